@@ -1,0 +1,105 @@
+//! The conformance harness (after ggml's test-backend-ops): a case builds a
+//! small graph with fresh random inputs; it runs on the CPU reference and on
+//! the wgpu device under every kernel variant the device supports, with
+//! activations poisoned with NaN first; the max-norm relative error must stay
+//! under the tolerance written next to the case.
+
+use std::sync::OnceLock;
+
+use sgwam::backend::cpu::CpuBackend;
+use sgwam::backend::wgpu::{Variants, WgpuBackend};
+use sgwam::backend::{Backend, Tensors};
+use sgwam::graph::{Graph, GraphBuilder};
+use sgwam::tensor::{compare, DType, Rng, Tensor};
+use sgwam::weights::WeightStore;
+
+/// Tolerances (max |a − b| / max |b| against the f64-accumulating CPU reference).
+pub const TOL_F32: f64 = 1e-4;
+/// 16-bit weights: both backends read the same rounded values, so only
+/// accumulation order differs; the bound is 1e-2, we hold 1e-3.
+pub const TOL_16: f64 = 1e-3;
+
+/// The device every test shares. No adapter is a failure, not a skip: CI installs lavapipe.
+pub fn gpu() -> &'static WgpuBackend {
+    static G: OnceLock<WgpuBackend> = OnceLock::new();
+    G.get_or_init(|| match WgpuBackend::open(None) {
+        Ok(b) => b,
+        Err(e) => panic!("conformance needs a wgpu adapter: {e}"),
+    })
+}
+
+pub fn variants() -> Vec<Variants> {
+    Variants::all_supported(gpu().gpu.features)
+}
+
+/// A case: weights and a graph built from them, plus inputs.
+pub struct Case {
+    pub name: String,
+    pub weights: WeightStore,
+    pub graph: Graph,
+    pub inputs: Tensors,
+    pub tol: f64,
+}
+
+impl Case {
+    pub fn build(name: &str, tol: f64, weights: WeightStore, f: impl FnOnce(&mut GraphBuilder, &mut Tensors, &mut Rng)) -> Case {
+        let mut rng = Rng::new(hash(name));
+        let mut inputs = Tensors::new();
+        let graph = {
+            let mut b = GraphBuilder::new(&weights);
+            f(&mut b, &mut inputs, &mut rng);
+            b.finish()
+        };
+        Case { name: name.to_string(), weights, graph, inputs, tol }
+    }
+
+    /// Runs the case on every variant; returns the worst error per variant.
+    pub fn check(&self) -> Vec<(String, f64)> {
+        let want = CpuBackend
+            .compile(&self.graph, &self.weights)
+            .and_then(|mut e| e.run(&self.inputs))
+            .unwrap_or_else(|e| panic!("{}: cpu: {e}", self.name));
+        let mut report = vec![];
+        for v in variants() {
+            let be = gpu().with_variants(v);
+            let mut exec =
+                be.compile_exec(&self.graph, &self.weights).unwrap_or_else(|e| panic!("{} [{}]: compile: {e}", self.name, v.describe()));
+            exec.poison();
+            let got = sgwam::backend::Executable::run(&mut exec, &self.inputs)
+                .unwrap_or_else(|e| panic!("{} [{}]: run: {e}", self.name, v.describe()));
+            let mut worst = 0f64;
+            for (k, w) in &want {
+                let s = compare(got[k].f32().unwrap(), w.f32().unwrap());
+                assert!(
+                    !s.non_finite && s.max_rel <= self.tol,
+                    "{} [{}] output {k}: max rel error {:.3e} (nmse {:.3e}) > tol {:.1e}",
+                    self.name,
+                    v.describe(),
+                    s.max_rel,
+                    s.nmse,
+                    self.tol
+                );
+                worst = worst.max(s.max_rel);
+            }
+            report.push((v.describe(), worst));
+        }
+        report
+    }
+}
+
+pub fn hash(s: &str) -> u64 {
+    s.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01b3))
+}
+
+/// A fresh random f32 input registered under `name`.
+pub fn rand_input(b: &mut GraphBuilder, inputs: &mut Tensors, rng: &mut Rng, name: &str, shape: &[usize], std: f32) -> sgwam::graph::Var {
+    let n: usize = shape.iter().product();
+    inputs.insert(name.to_string(), Tensor::new(shape, rng.normal_vec(n, std)).unwrap());
+    b.input(name, shape, DType::F32)
+}
+
+/// Random weights in a store, in the given dtype.
+pub fn rand_weight(ws: &mut WeightStore, rng: &mut Rng, name: &str, shape: &[usize], dtype: DType, std: f32) {
+    let n: usize = shape.iter().product();
+    ws.insert_as(name, dtype, shape, &rng.normal_vec(n, std));
+}

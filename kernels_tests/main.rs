@@ -1,0 +1,5 @@
+//! Kernel conformance suite and engine tests: `cargo test` runs it headless
+//! on whatever adapter wgpu finds (lavapipe in CI).
+
+mod harness;
+mod ops;

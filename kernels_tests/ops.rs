@@ -1,0 +1,332 @@
+//! The op table: every kernel family × shapes (odd sizes, length 1,
+//! non-multiples of every tile), each with its tolerance.
+
+use crate::harness::*;
+use sgwam::graph::*;
+use sgwam::tensor::{DType, Rng, Tensor};
+use sgwam::weights::WeightStore;
+
+fn run(case: Case) {
+    let r = case.check();
+    eprintln!("{}: {:?}", case.name, r);
+}
+
+#[test]
+fn linear_all_dtypes_and_shapes() {
+    let shapes = [(1, 1, 1), (1, 64, 1), (3, 17, 5), (4, 32, 4), (37, 64, 130), (65, 96, 67), (130, 33, 200), (7, 300, 9)];
+    for &(m, k, n) in &shapes {
+        for dt in [DType::F32, DType::F16, DType::BF16] {
+            for (bias, res) in [(false, false), (true, false), (true, true), (false, true)] {
+                let name = format!("linear m{m} k{k} n{n} {} bias{bias} res{res}", dt.name());
+                let mut ws = WeightStore::new();
+                let mut rng = Rng::new(hash(&name) ^ 7);
+                rand_weight(&mut ws, &mut rng, "l.weight", &[n, k], dt, 1.0 / (k as f32).sqrt());
+                rand_weight(&mut ws, &mut rng, "l.bias", &[n], DType::F32, 0.5);
+                let tol = if dt == DType::F32 { TOL_F32 } else { TOL_16 };
+                run(Case::build(&name, tol, ws, |b, ins, rng| {
+                    let x = rand_input(b, ins, rng, "x", &[m, k], 1.0);
+                    let r = if res { Some(rand_input(b, ins, rng, "r", &[m, n], 1.0)) } else { None };
+                    let y = b.linear_res(x, "l", n, bias, r).unwrap();
+                    b.output("y", y);
+                }));
+            }
+        }
+    }
+}
+
+#[test]
+fn linear_batched_3d_input() {
+    let mut ws = WeightStore::new();
+    let mut rng = Rng::new(3);
+    rand_weight(&mut ws, &mut rng, "l.weight", &[48, 40], DType::BF16, 0.2);
+    run(Case::build("linear [2,9,40]x[48,40]", TOL_16, ws, |b, ins, rng| {
+        let x = rand_input(b, ins, rng, "x", &[2, 9, 40], 1.0);
+        let y = b.linear(x, "l", 48, false).unwrap();
+        b.output("y", y);
+    }));
+}
+
+#[test]
+fn matmul_batched() {
+    for &(bt, m, k, n, tb) in &[(1, 1, 1, 1, false), (2, 5, 7, 3, false), (3, 9, 16, 11, true), (1, 65, 33, 70, true)] {
+        run(Case::build(&format!("matmul b{bt} m{m} k{k} n{n} tb{tb}"), TOL_F32, WeightStore::new(), |b, ins, rng| {
+            let a = rand_input(b, ins, rng, "a", &[bt, m, k], 1.0);
+            let bs = if tb { [bt, n, k] } else { [bt, k, n] };
+            let c = rand_input(b, ins, rng, "b", &bs, 1.0);
+            let y = b.matmul(a, c, tb).unwrap();
+            b.output("y", y);
+        }));
+    }
+}
+
+struct AttnCase {
+    b: usize,
+    lq: usize,
+    lk: usize,
+    lk2: usize,
+    h: usize,
+    hk: usize,
+    d: usize,
+    causal: bool,
+    mask: MaskKind,
+}
+
+fn attn_case(c: AttnCase) {
+    let name = format!("attention b{} lq{} lk{}+{} h{}/{} d{} causal{} mask{:?}", c.b, c.lq, c.lk, c.lk2, c.h, c.hk, c.d, c.causal, c.mask);
+    run(Case::build(&name, TOL_F32, WeightStore::new(), |b, ins, rng| {
+        let q = rand_input(b, ins, rng, "q", &[c.b, c.lq, c.h * c.d], 1.0);
+        let k = rand_input(b, ins, rng, "k", &[c.b, c.lk, c.hk * c.d], 1.0);
+        let v = rand_input(b, ins, rng, "v", &[c.b, c.lk, c.hk * c.d], 1.0);
+        let kv2 = if c.lk2 > 0 {
+            Some((
+                rand_input(b, ins, rng, "k2", &[c.b, c.lk2, c.hk * c.d], 1.0),
+                rand_input(b, ins, rng, "v2", &[c.b, c.lk2, c.hk * c.d], 1.0),
+            ))
+        } else {
+            None
+        };
+        let lt = c.lk + c.lk2;
+        let mask = match c.mask {
+            MaskKind::None => None,
+            MaskKind::Full => {
+                let n = c.b * c.lq * lt;
+                let data: Vec<f32> = (0..n).map(|_| if rng.uniform() < 0.3 { -10000.0 } else { rng.normal() }).collect();
+                ins.insert("m".into(), Tensor::new(&[c.b, c.lq, lt], data).unwrap());
+                Some(b.input("m", &[c.b, c.lq, lt], DType::F32))
+            }
+            MaskKind::Keys => {
+                // Key padding: the tail of each batch row masked, always ≥ 1 key visible.
+                let mut data = vec![0f32; c.b * lt];
+                for bi in 0..c.b {
+                    let keep = 1 + rng.below(lt);
+                    for j in keep..lt {
+                        data[bi * lt + j] = -10000.0;
+                    }
+                }
+                ins.insert("m".into(), Tensor::new(&[c.b, lt], data).unwrap());
+                Some(b.input("m", &[c.b, lt], DType::F32))
+            }
+        };
+        let cfg = AttnCfg {
+            n_heads: c.h,
+            n_kv_heads: c.hk,
+            head_dim: c.d,
+            scale: 1.0 / (c.d as f32).sqrt(),
+            causal: c.causal,
+            mask: c.mask,
+            two_segments: c.lk2 > 0,
+        };
+        let y = b.attention(q, k, v, kv2, mask, cfg).unwrap();
+        b.output("y", y);
+    }));
+}
+
+#[test]
+fn attention_self_causal_gqa_head_dims() {
+    for &d in &[32, 64, 80, 128, 256] {
+        attn_case(AttnCase { b: 1, lq: 37, lk: 37, lk2: 0, h: 4, hk: 2, d, causal: true, mask: MaskKind::None });
+    }
+    attn_case(AttnCase { b: 2, lq: 1, lk: 1, lk2: 0, h: 2, hk: 1, d: 32, causal: true, mask: MaskKind::None });
+    attn_case(AttnCase { b: 1, lq: 70, lk: 70, lk2: 0, h: 8, hk: 2, d: 64, causal: false, mask: MaskKind::None });
+}
+
+#[test]
+fn attention_cross_and_masks() {
+    attn_case(AttnCase { b: 2, lq: 13, lk: 29, lk2: 0, h: 4, hk: 4, d: 64, causal: false, mask: MaskKind::Keys });
+    attn_case(AttnCase { b: 1, lq: 5, lk: 130, lk2: 0, h: 3, hk: 3, d: 48, causal: false, mask: MaskKind::Full });
+    // Causal over a cached prefix: 3 new queries see 20 old keys plus themselves.
+    attn_case(AttnCase { b: 1, lq: 3, lk: 23, lk2: 0, h: 2, hk: 1, d: 64, causal: true, mask: MaskKind::None });
+}
+
+#[test]
+fn attention_two_segments() {
+    attn_case(AttnCase { b: 1, lq: 9, lk: 31, lk2: 9, h: 4, hk: 4, d: 16, causal: false, mask: MaskKind::None });
+    attn_case(AttnCase { b: 2, lq: 37, lk: 67, lk2: 37, h: 2, hk: 2, d: 64, causal: false, mask: MaskKind::Keys });
+}
+
+#[test]
+fn softmax_rows() {
+    for &(r, d) in &[(1, 1), (7, 33), (3, 1000), (64, 64)] {
+        run(Case::build(&format!("softmax {r}x{d}"), TOL_F32, WeightStore::new(), |b, ins, rng| {
+            let x = rand_input(b, ins, rng, "x", &[r, d], 3.0);
+            let y = b.softmax(x);
+            b.output("y", y);
+        }));
+    }
+}
+
+#[test]
+fn rms_norm_forms() {
+    for &(rows, d, group, plus_one, affine) in &[
+        (1, 1, 1, false, true),
+        (5, 64, 64, true, true),
+        (3, 96, 32, false, true),
+        (9, 130, 130, false, false),
+        (2, 2048, 256, true, true),
+    ] {
+        let name = format!("rms_norm {rows}x{d} group{group} plus_one{plus_one} affine{affine}");
+        let mut ws = WeightStore::new();
+        let mut rng = Rng::new(hash(&name));
+        rand_weight(&mut ws, &mut rng, "w", &[group], DType::BF16, 0.5);
+        run(Case::build(&name, TOL_F32, ws, |b, ins, rng| {
+            let x = rand_input(b, ins, rng, "x", &[rows, d], 2.0);
+            let w = if affine { Some(b.weight("w", &[group]).unwrap()) } else { None };
+            let y = b.rms_norm(x, w, group, 1e-6, plus_one).unwrap();
+            b.output("y", y);
+        }));
+    }
+}
+
+#[test]
+fn layer_norm_forms() {
+    for &(rows, d, affine) in &[(1, 1, false), (4, 65, true), (3, 1024, false), (17, 96, true)] {
+        let name = format!("layer_norm {rows}x{d} affine{affine}");
+        let mut ws = WeightStore::new();
+        let mut rng = Rng::new(hash(&name));
+        rand_weight(&mut ws, &mut rng, "w", &[d], DType::F32, 1.0);
+        rand_weight(&mut ws, &mut rng, "b", &[d], DType::F32, 1.0);
+        run(Case::build(&name, TOL_F32, ws, |b, ins, rng| {
+            // An offset mean checks the two-pass variance.
+            let x = rand_input(b, ins, rng, "x", &[rows, d], 2.0);
+            let x = b.affine(x, 1.0, 3.0);
+            let wb = if affine { Some((b.weight("w", &[d]).unwrap(), b.weight("b", &[d]).unwrap())) } else { None };
+            let y = b.layer_norm(x, wb, 1e-6).unwrap();
+            b.output("y", y);
+        }));
+    }
+}
+
+#[test]
+fn modulate_and_gated_residual() {
+    for &(bn, r, d, per_token) in &[(1, 1, 8, false), (2, 37, 64, false), (1, 19, 96, true), (3, 5, 130, true)] {
+        for norm in [NormKind::Rms, NormKind::Layer] {
+            let name = format!("modulate b{bn} r{r} d{d} per_token{per_token} {norm:?}");
+            run(Case::build(&name, TOL_F32, WeightStore::new(), |b, ins, rng| {
+                let x = rand_input(b, ins, rng, "x", &[bn, r, d], 2.0);
+                let mr = if per_token { r } else { 1 };
+                let sc = rand_input(b, ins, rng, "sc", &[bn, mr, d], 0.5);
+                let sh = rand_input(b, ins, rng, "sh", &[bn, mr, d], 0.5);
+                let g = rand_input(b, ins, rng, "g", &[if per_token { bn } else { 1 }, mr, d], 0.5);
+                let y = rand_input(b, ins, rng, "y", &[bn, r, d], 1.0);
+                let m = b.modulate(x, sc, sh, norm, 1e-6).unwrap();
+                let o = b.gated_residual(m, g, y).unwrap();
+                b.output("m", m);
+                b.output("o", o);
+            }));
+        }
+    }
+}
+
+#[test]
+fn rope_variants() {
+    // (pairing, batch, len, heads, head_dim, offset, rot dims, batched tables)
+    let cases = [
+        (RopePairing::Half, 1, 11, 4, 64, 0, 16, false),        // Qwen3.5 text: partial 25%
+        (RopePairing::Half, 2, 7, 2, 32, 0, 32, true),          // vision 2D: whole head
+        (RopePairing::Interleaved, 1, 30, 1, 64, 4, 60, false), // LTX 3D: D % 6 leading dims pass
+        (RopePairing::Interleaved, 2, 9, 2, 16, 0, 16, false),  // action 1D
+        (RopePairing::Half, 1, 1, 1, 2, 0, 2, false),
+    ];
+    for &(pairing, bn, l, h, d, off, rot, batched) in &cases {
+        let name = format!("rope {pairing:?} b{bn} l{l} h{h} d{d} off{off} rot{rot} batched{batched}");
+        run(Case::build(&name, TOL_F32, WeightStore::new(), |b, ins, rng| {
+            let x = rand_input(b, ins, rng, "x", &[bn, l, h * d], 1.0);
+            let cb = if batched { bn } else { 1 };
+            let n = cb * l * rot / 2;
+            let ang: Vec<f32> = (0..n).map(|_| rng.uniform() * 100.0).collect();
+            ins.insert("cos".into(), Tensor::new(&[cb, l, rot / 2], ang.iter().map(|a| a.cos()).collect()).unwrap());
+            ins.insert("sin".into(), Tensor::new(&[cb, l, rot / 2], ang.iter().map(|a| a.sin()).collect()).unwrap());
+            let c = b.input("cos", &[cb, l, rot / 2], DType::F32);
+            let s = b.input("sin", &[cb, l, rot / 2], DType::F32);
+            let cfg = RopeCfg { pairing, n_heads: h, head_dim: d, rot_offset: off, rot_dims: rot };
+            let y = b.rope(x, c, s, cfg).unwrap();
+            b.output("y", y);
+        }));
+    }
+}
+
+#[test]
+fn elementwise_unary_glu_binary_affine() {
+    let unaries = [Unary::Silu, Unary::GeluTanh, Unary::GeluErf, Unary::Sigmoid, Unary::Exp, Unary::Softplus, Unary::Relu, Unary::Neg];
+    for u in unaries {
+        run(Case::build(&format!("unary {u:?}"), TOL_F32, WeightStore::new(), |b, ins, rng| {
+            let x = rand_input(b, ins, rng, "x", &[3, 333], 3.0);
+            let y = b.unary(x, u);
+            b.output("y", y);
+        }));
+    }
+    for u in [Unary::Silu, Unary::GeluTanh] {
+        run(Case::build(&format!("glu {u:?}"), TOL_F32, WeightStore::new(), |b, ins, rng| {
+            let x = rand_input(b, ins, rng, "a", &[5, 77], 2.0);
+            let y = rand_input(b, ins, rng, "b", &[5, 77], 2.0);
+            let o = b.glu(x, y, u).unwrap();
+            b.output("o", o);
+        }));
+    }
+    let pairs: [(&[usize], &[usize]); 5] =
+        [(&[4, 5], &[4, 5]), (&[2, 3, 7], &[7]), (&[2, 1, 7], &[1, 3, 1]), (&[1], &[6, 1]), (&[2, 3, 4, 5], &[3, 1, 5])];
+    for (sa, sb) in pairs {
+        for op in [Binary::Add, Binary::Sub, Binary::Mul, Binary::Div] {
+            run(Case::build(&format!("binary {op:?} {sa:?} {sb:?}"), TOL_F32, WeightStore::new(), |b, ins, rng| {
+                let x = rand_input(b, ins, rng, "a", sa, 1.0);
+                let y = rand_input(b, ins, rng, "b", sb, 1.0);
+                // Keep divisors away from 0.
+                let y = if op == Binary::Div {
+                    let e = b.unary(y, Unary::Exp);
+                    b.affine(e, 1.0, 0.5)
+                } else {
+                    y
+                };
+                let o = b.binary(x, y, op).unwrap();
+                b.output("o", o);
+            }));
+        }
+    }
+    run(Case::build("affine", TOL_F32, WeightStore::new(), |b, ins, rng| {
+        let x = rand_input(b, ins, rng, "x", &[1001], 1.0);
+        let y = b.affine(x, -0.7, 2.5);
+        b.output("y", y);
+    }));
+}
+
+#[test]
+fn gather_all_dtypes() {
+    for dt in [DType::F32, DType::F16, DType::BF16] {
+        for &(v, d, n) in &[(1, 1, 1), (50, 7, 9), (300, 64, 33)] {
+            let name = format!("gather {} v{v} d{d} n{n}", dt.name());
+            let mut ws = WeightStore::new();
+            let mut rng = Rng::new(hash(&name));
+            rand_weight(&mut ws, &mut rng, "emb", &[v, d], dt, 1.0);
+            run(Case::build(&name, 0.0, ws, |b, ins, rng| {
+                let ids: Vec<i32> = (0..n).map(|_| rng.below(v) as i32).collect();
+                ins.insert("ids".into(), Tensor::new_i32(&[1, n], ids).unwrap());
+                let t = b.weight_packed("emb", &[v, d]).unwrap();
+                let i = b.input("ids", &[1, n], DType::I32);
+                let y = b.gather(t, i).unwrap();
+                b.output("y", y);
+            }));
+        }
+    }
+}
+
+#[test]
+fn permute_slice_concat() {
+    run(Case::build("permute [2,3,4,5] -> [0,2,1,3]", 0.0, WeightStore::new(), |b, ins, rng| {
+        let x = rand_input(b, ins, rng, "x", &[2, 3, 4, 5], 1.0);
+        let y = b.permute(x, &[0, 2, 1, 3]).unwrap();
+        let z = b.permute(x, &[3, 1, 2, 0]).unwrap();
+        b.output("y", y);
+        b.output("z", z);
+    }));
+    run(Case::build("slice and concat", 0.0, WeightStore::new(), |b, ins, rng| {
+        let x = rand_input(b, ins, rng, "x", &[3, 10, 7], 1.0);
+        let y = rand_input(b, ins, rng, "y", &[3, 4, 7], 1.0);
+        let s1 = b.slice(x, 1, 2, 5).unwrap();
+        let s2 = b.slice(x, 2, 6, 1).unwrap();
+        let c = b.concat(&[s1, y, x], 1).unwrap();
+        let c2 = b.concat(&[x, x], 2).unwrap();
+        b.output("s2", s2);
+        b.output("c", c);
+        b.output("c2", c2);
+    }));
+}

@@ -1,0 +1,155 @@
+// Fused attention with online softmax (flash style: no Lq×Lk score matrix
+// in memory). q [B, Lq, H·d]; keys/values in one or two segments read in
+// place (joint attention), [B, L1, Hkv·d] and [B, L2, Hkv·d]; GQA maps head
+// h to kv head h / (H / Hkv). Optional additive mask: full [B|1, Lq, Lt] or
+// per key [B, Lt]; causal: query i sees key j iff j ≤ i + Lt − Lq.
+//
+// params: 0 B, 1 Lq, 2 L1, 3 L2, 4 H, 5 Hkv, 6 d, 7 scale (f32), 8 causal,
+//         9 mask kind (0 none, 1 full, 2 keys), 10 mask batched
+
+@group(0) @binding(1) var<storage, read> Q: array<f32>;
+@group(0) @binding(2) var<storage, read> K1: array<f32>;
+@group(0) @binding(3) var<storage, read> V1: array<f32>;
+@group(0) @binding(4) var<storage, read> K2: array<f32>;
+@group(0) @binding(5) var<storage, read> V2: array<f32>;
+@group(0) @binding(6) var<storage, read> MASK: array<f32>;
+@group(0) @binding(7) var<storage, read_write> O: array<f32>;
+
+const NEG: f32 = -3.0e38;
+
+// Offset of key/value row j (over both segments) for batch b, kv head kh.
+fn kv_off(b: u32, j: u32, kh: u32) -> u32 {
+    let L1 = pu(2u); let Hkv = pu(5u); let d = pu(6u);
+    if (j < L1) { return (b * L1 + j) * Hkv * d + kh * d; }
+    return (b * pu(3u) + (j - L1)) * Hkv * d + kh * d;
+}
+fn k_at(b: u32, j: u32, e: u32) -> f32 {
+    if (j < pu(2u)) { return K1[e]; }
+    return K2[e];
+}
+fn v_at(b: u32, j: u32, e: u32) -> f32 {
+    if (j < pu(2u)) { return V1[e]; }
+    return V2[e];
+}
+
+// Additive bias of (query i, key j), NEG when the key is not visible.
+fn bias(b: u32, i: u32, j: u32) -> f32 {
+    let Lq = pu(1u); let Lt = pu(2u) + pu(3u);
+    if (pu(8u) != 0u && j > i + Lt - Lq) { return NEG; }
+    let mk = pu(9u);
+    if (mk == 1u) {
+        var mb = 0u;
+        if (pu(10u) != 0u) { mb = b; }
+        return MASK[(mb * Lq + i) * Lt + j];
+    }
+    if (mk == 2u) { return MASK[b * Lt + j]; }
+    return 0.0;
+}
+
+// GPU variant: one workgroup of 64 per (batch, head, query). Each pass scores
+// 64 keys (one per invocation), updates the running max and sum, and every
+// invocation accumulates its slice of the output dims (d ≤ 256).
+var<workgroup> QS: array<f32, 256>;
+var<workgroup> PS: array<f32, 64>;
+
+@compute @workgroup_size(64)
+fn attn_wg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+           @builtin(local_invocation_index) lid: u32 /*SG_ARGS*/) {
+    /*SG_INIT*/
+    let Bn = pu(0u); let Lq = pu(1u); let H = pu(4u); let Hkv = pu(5u); let d = pu(6u);
+    let scale = pf(7u);
+    let Lt = pu(2u) + pu(3u);
+    let flat = flat_group(wid, nwg);
+    if (flat >= Bn * H * Lq) { return; }
+    let i = flat % Lq;
+    let h = (flat / Lq) % H;
+    let b = flat / (Lq * H);
+    let kh = h / (H / Hkv);
+    let qo = (b * Lq + i) * H * d + h * d;
+    for (var t = lid; t < d; t = t + 64u) { QS[t] = Q[qo + t] * scale; }
+    workgroupBarrier();
+    var m = NEG;
+    var l = 0.0;
+    var acc = array<f32, 4>(0.0, 0.0, 0.0, 0.0);
+    for (var j0 = 0u; j0 < Lt; j0 = j0 + 64u) {
+        let j = j0 + lid;
+        var s = NEG;
+        if (j < Lt) {
+            let bj = bias(b, i, j);
+            if (bj > NEG) {
+                let ko = kv_off(b, j, kh);
+                var dot = 0.0;
+                for (var t = 0u; t < d; t = t + 1u) { dot = dot + QS[t] * k_at(b, j, ko + t); }
+                s = dot + bj;
+            }
+        }
+        let mb = wg_max(s, lid);
+        let mn = max(m, mb);
+        var p = 0.0;
+        if (s > NEG) { p = exp(s - mn); }
+        var corr = 0.0;
+        if (m > NEG) { corr = exp(m - mn); }
+        PS[lid] = p;
+        let ls = wg_sum(p, lid);
+        l = l * corr + ls;
+        for (var u = 0u; u < 4u; u = u + 1u) { acc[u] = acc[u] * corr; }
+        let nj = min(64u, Lt - j0);
+        for (var jj = 0u; jj < nj; jj = jj + 1u) {
+            let pj = PS[jj];
+            if (pj != 0.0) {
+                let vo = kv_off(b, j0 + jj, kh);
+                for (var u = 0u; u < 4u; u = u + 1u) {
+                    let t = lid + 64u * u;
+                    if (t < d) { acc[u] = acc[u] + pj * v_at(b, j0 + jj, vo + t); }
+                }
+            }
+        }
+        m = mn;
+        workgroupBarrier();
+    }
+    var inv = 0.0;
+    if (l > 0.0) { inv = 1.0 / l; }
+    for (var u = 0u; u < 4u; u = u + 1u) {
+        let t = lid + 64u * u;
+        if (t < d) { O[qo + t] = acc[u] * inv; }
+    }
+}
+
+// CPU variant: one invocation per (batch, head, query), the whole online
+// softmax in registers, no workgroup memory or barriers.
+@compute @workgroup_size(64)
+fn attn_row(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let Bn = pu(0u); let Lq = pu(1u); let H = pu(4u); let Hkv = pu(5u); let d = pu(6u);
+    let scale = pf(7u);
+    let Lt = pu(2u) + pu(3u);
+    let flat = gid.x + gid.y * nwg.x * 64u;
+    if (flat >= Bn * H * Lq) { return; }
+    let i = flat % Lq;
+    let h = (flat / Lq) % H;
+    let b = flat / (Lq * H);
+    let kh = h / (H / Hkv);
+    let qo = (b * Lq + i) * H * d + h * d;
+    var q: array<f32, 256>;
+    var acc: array<f32, 256>;
+    for (var t = 0u; t < d; t = t + 1u) { q[t] = Q[qo + t] * scale; acc[t] = 0.0; }
+    var m = NEG;
+    var l = 0.0;
+    for (var j = 0u; j < Lt; j = j + 1u) {
+        let bj = bias(b, i, j);
+        if (bj <= NEG) { continue; }
+        let ko = kv_off(b, j, kh);
+        var dot = 0.0;
+        for (var t = 0u; t < d; t = t + 1u) { dot = dot + q[t] * k_at(b, j, ko + t); }
+        let s = dot + bj;
+        let mn = max(m, s);
+        var corr = 0.0;
+        if (m > NEG) { corr = exp(m - mn); }
+        let p = exp(s - mn);
+        l = l * corr + p;
+        for (var t = 0u; t < d; t = t + 1u) { acc[t] = acc[t] * corr + p * v_at(b, j, ko + t); }
+        m = mn;
+    }
+    var inv = 0.0;
+    if (l > 0.0) { inv = 1.0 / l; }
+    for (var t = 0u; t < d; t = t + 1u) { O[qo + t] = acc[t] * inv; }
+}

@@ -1,0 +1,167 @@
+// Linear y = x Wᵀ (+ b) (+ residual). x [M, K] f32. The weight is stored
+// transposed, [K, ldw] (ldw = chunk columns padded to 4), as u32 words:
+// f32 one word per value, f16/bf16 two values per word (low half first).
+// A weight larger than one binding is split into column chunks; each chunk is
+// one dispatch writing columns [n0, n0 + nc) of y.
+//
+// params: 0 M, 1 K, 2 N (row stride of y), 3 n0, 4 nc, 5 ldw, 6 has_bias, 7 has_res
+
+override W_DTYPE: u32 = 0u; // 0 f32, 1 f16, 2 bf16
+
+@group(0) @binding(1) var<storage, read> X: array<f32>;
+@group(0) @binding(2) var<storage, read> W: array<u32>;
+@group(0) @binding(3) var<storage, read> B: array<f32>;
+@group(0) @binding(4) var<storage, read> R: array<f32>;
+@group(0) @binding(5) var<storage, read_write> Y: array<f32>;
+
+// Weight values (k, c..c+4) of the chunk; c is a multiple of 4.
+fn load_w4(k: u32, c: u32, ldw: u32) -> vec4<f32> {
+    let e = k * ldw + c;
+    if (W_DTYPE == 0u) {
+        return vec4<f32>(bitcast<f32>(W[e]), bitcast<f32>(W[e + 1u]), bitcast<f32>(W[e + 2u]), bitcast<f32>(W[e + 3u]));
+    }
+    let w0 = W[e >> 1u];
+    let w1 = W[(e >> 1u) + 1u];
+    if (W_DTYPE == 1u) {
+        return vec4<f32>(unpack2x16float(w0), unpack2x16float(w1));
+    }
+    return vec4<f32>(bf16_lo(w0), bf16_hi(w0), bf16_lo(w1), bf16_hi(w1));
+}
+
+fn load_w1(k: u32, c: u32, ldw: u32) -> f32 {
+    let e = k * ldw + c;
+    if (W_DTYPE == 0u) { return bitcast<f32>(W[e]); }
+    let w = W[e >> 1u];
+    if (W_DTYPE == 1u) { return unpack2x16float(w)[e & 1u]; }
+    if ((e & 1u) == 0u) { return bf16_lo(w); }
+    return bf16_hi(w);
+}
+
+// Adds bias and residual, stores one value if in range.
+fn store(row: u32, c: u32, v: f32) {
+    let M = pu(0u); let N = pu(2u); let n0 = pu(3u); let nc = pu(4u);
+    if (row >= M || c >= nc) { return; }
+    var o = v;
+    if (pu(6u) != 0u) { o = o + B[n0 + c]; }
+    let idx = row * N + n0 + c;
+    if (pu(7u) != 0u) { o = o + R[idx]; }
+    Y[idx] = o;
+}
+
+// Baseline: one invocation per output value.
+@compute @workgroup_size(64)
+fn linear_naive(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let K = pu(1u); let ldw = pu(5u);
+    let c = gid.x;
+    let row = gid.y;
+    if (c >= pu(4u) || row >= pu(0u)) { return; }
+    var acc = 0.0;
+    for (var k = 0u; k < K; k = k + 1u) {
+        acc = acc + X[row * K + k] * load_w1(k, c, ldw);
+    }
+    store(row, c, acc);
+}
+
+// CPU adapters: each invocation owns a 4×4 block (4 rows, 4 columns), no
+// workgroup memory. Neighbouring lanes take neighbouring column groups, so
+// the weight loads are contiguous across a SIMD row; x values are shared.
+@compute @workgroup_size(64)
+fn linear_rb(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let M = pu(0u); let K = pu(1u); let ldw = pu(5u);
+    let c = gid.x * 4u;
+    let r0 = gid.y * 4u;
+    if (c >= pu(4u) || r0 >= M) { return; }
+    let x0 = min(r0, M - 1u) * K;
+    let x1 = min(r0 + 1u, M - 1u) * K;
+    let x2 = min(r0 + 2u, M - 1u) * K;
+    let x3 = min(r0 + 3u, M - 1u) * K;
+    var a0 = vec4<f32>(0.0); var a1 = vec4<f32>(0.0); var a2 = vec4<f32>(0.0); var a3 = vec4<f32>(0.0);
+    for (var k = 0u; k < K; k = k + 1u) {
+        let w = load_w4(k, c, ldw);
+        a0 = a0 + X[x0 + k] * w;
+        a1 = a1 + X[x1 + k] * w;
+        a2 = a2 + X[x2 + k] * w;
+        a3 = a3 + X[x3 + k] * w;
+    }
+    for (var j = 0u; j < 4u; j = j + 1u) {
+        store(r0, c + j, a0[j]);
+        store(r0 + 1u, c + j, a1[j]);
+        store(r0 + 2u, c + j, a2[j]);
+        store(r0 + 3u, c + j, a3[j]);
+    }
+}
+
+// GPUs: 64×64 output tile per workgroup of 256, 16-deep k slices staged in
+// workgroup memory, 4×4 register block per invocation.
+const TILE: u32 = 64u;
+const BK: u32 = 16u;
+var<workgroup> AS: array<array<f32, 64>, 16>; // [k][m]
+var<workgroup> BS: array<array<f32, 64>, 16>; // [k][n]
+
+@compute @workgroup_size(256)
+fn linear_tiled(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let M = pu(0u); let K = pu(1u); let ldw = pu(5u);
+    let m0 = wid.y * TILE;
+    let c0 = wid.x * TILE;
+    let tx = lid % 16u;
+    let ty = lid / 16u;
+    var acc: array<vec4<f32>, 4>;
+    for (var i = 0u; i < 4u; i = i + 1u) { acc[i] = vec4<f32>(0.0); }
+    for (var k0 = 0u; k0 < K; k0 = k0 + BK) {
+        // x tile: 64 rows × 16 k, 4 values per invocation.
+        for (var t = 0u; t < 4u; t = t + 1u) {
+            let e = lid * 4u + t;
+            let r = e / BK;
+            let kk = e % BK;
+            let row = m0 + r;
+            let k = k0 + kk;
+            var v = 0.0;
+            if (row < M && k < K) { v = X[row * K + k]; }
+            AS[kk][r] = v;
+        }
+        // weight tile: 16 k × 64 columns, one vec4 per invocation.
+        {
+            let kk = lid / 16u;
+            let cc = (lid % 16u) * 4u;
+            let k = k0 + kk;
+            var w = vec4<f32>(0.0);
+            if (k < K && c0 + cc < ldw) { w = load_w4(k, c0 + cc, ldw); }
+            BS[kk][cc] = w.x; BS[kk][cc + 1u] = w.y; BS[kk][cc + 2u] = w.z; BS[kk][cc + 3u] = w.w;
+        }
+        workgroupBarrier();
+        for (var kk = 0u; kk < BK; kk = kk + 1u) {
+            let a = vec4<f32>(AS[kk][ty * 4u], AS[kk][ty * 4u + 1u], AS[kk][ty * 4u + 2u], AS[kk][ty * 4u + 3u]);
+            let b = vec4<f32>(BS[kk][tx * 4u], BS[kk][tx * 4u + 1u], BS[kk][tx * 4u + 2u], BS[kk][tx * 4u + 3u]);
+            acc[0] = acc[0] + a.x * b;
+            acc[1] = acc[1] + a.y * b;
+            acc[2] = acc[2] + a.z * b;
+            acc[3] = acc[3] + a.w * b;
+        }
+        workgroupBarrier();
+    }
+    for (var i = 0u; i < 4u; i = i + 1u) {
+        for (var j = 0u; j < 4u; j = j + 1u) {
+            store(m0 + ty * 4u + i, c0 + tx * 4u + j, acc[i][j]);
+        }
+    }
+}
+
+// Batched matmul C[b] = A[b] [M,K] × B[b] ([K,N], or [N,K] when trans_b), naive.
+// params: 0 batch, 1 M, 2 K, 3 N, 4 trans_b. Bindings: X = A, R = B, Y = C
+// (the auto layout holds only the bindings an entry point uses).
+@compute @workgroup_size(64)
+fn matmul_naive(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let M = pu(1u); let K = pu(2u); let N = pu(3u); let tb = pu(4u);
+    let n = gid.x;
+    let bm = gid.y + gid.z * nwg.y;
+    if (n >= N || bm >= pu(0u) * M) { return; }
+    let b = bm / M;
+    let m = bm % M;
+    var acc = 0.0;
+    for (var k = 0u; k < K; k = k + 1u) {
+        var bv: f32;
+        if (tb != 0u) { bv = R[b * N * K + n * K + k]; } else { bv = R[b * K * N + k * N + n]; }
+        acc = acc + X[b * M * K + m * K + k] * bv;
+    }
+    Y[bm * N + n] = acc;
+}

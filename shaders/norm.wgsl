@@ -1,0 +1,163 @@
+// Row reductions: RMSNorm (w or 1 + w, per row or per head group),
+// LayerNorm (with/without affine), softmax, and the AdaLN modulate
+// norm(x)(1 + scale) + shift fused with its norm. `_wg` variants: one
+// workgroup per row (GPUs); `_row`: one invocation per row (CPU adapters).
+
+@group(0) @binding(1) var<storage, read> X: array<f32>;
+@group(0) @binding(2) var<storage, read> WT: array<f32>;
+@group(0) @binding(3) var<storage, read_write> Y: array<f32>;
+@group(0) @binding(4) var<storage, read> BS: array<f32>;
+@group(0) @binding(5) var<storage, read> SC: array<f32>;
+@group(0) @binding(6) var<storage, read> SH: array<f32>;
+
+// ---- RMSNorm. params: 0 rows, 1 group, 2 eps, 3 plus_one, 4 affine --------
+fn rms_scale(i: u32) -> f32 {
+    if (pu(4u) == 0u) { return 1.0; }
+    if (pu(3u) != 0u) { return 1.0 + WT[i]; }
+    return WT[i];
+}
+
+@compute @workgroup_size(64)
+fn rms_wg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+          @builtin(local_invocation_index) lid: u32 /*SG_ARGS*/) {
+    /*SG_INIT*/
+    let row = flat_group(wid, nwg);
+    if (row >= pu(0u)) { return; }
+    let g = pu(1u);
+    let o = row * g;
+    var ss = 0.0;
+    for (var i = lid; i < g; i = i + WG) { let v = X[o + i]; ss = ss + v * v; }
+    let r = inverseSqrt(wg_sum(ss, lid) / f32(g) + pf(2u));
+    for (var i = lid; i < g; i = i + WG) { Y[o + i] = X[o + i] * r * rms_scale(i); }
+}
+
+@compute @workgroup_size(64)
+fn rms_row(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let row = gid.x + gid.y * nwg.x * 64u;
+    if (row >= pu(0u)) { return; }
+    let g = pu(1u);
+    let o = row * g;
+    var ss = 0.0;
+    for (var i = 0u; i < g; i = i + 1u) { let v = X[o + i]; ss = ss + v * v; }
+    let r = inverseSqrt(ss / f32(g) + pf(2u));
+    for (var i = 0u; i < g; i = i + 1u) { Y[o + i] = X[o + i] * r * rms_scale(i); }
+}
+
+// ---- LayerNorm. params: 0 rows, 1 d, 2 eps, 3 affine -----------------------
+fn ln_out(i: u32, v: f32) -> f32 {
+    if (pu(3u) == 0u) { return v; }
+    return v * WT[i] + BS[i];
+}
+
+@compute @workgroup_size(64)
+fn ln_wg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+         @builtin(local_invocation_index) lid: u32 /*SG_ARGS*/) {
+    /*SG_INIT*/
+    let row = flat_group(wid, nwg);
+    if (row >= pu(0u)) { return; }
+    let d = pu(1u);
+    let o = row * d;
+    var s = 0.0;
+    for (var i = lid; i < d; i = i + WG) { s = s + X[o + i]; }
+    let mean = wg_sum(s, lid) / f32(d);
+    var v = 0.0;
+    for (var i = lid; i < d; i = i + WG) { let t = X[o + i] - mean; v = v + t * t; }
+    let r = inverseSqrt(wg_sum(v, lid) / f32(d) + pf(2u));
+    for (var i = lid; i < d; i = i + WG) { Y[o + i] = ln_out(i, (X[o + i] - mean) * r); }
+}
+
+@compute @workgroup_size(64)
+fn ln_row(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let row = gid.x + gid.y * nwg.x * 64u;
+    if (row >= pu(0u)) { return; }
+    let d = pu(1u);
+    let o = row * d;
+    var s = 0.0;
+    for (var i = 0u; i < d; i = i + 1u) { s = s + X[o + i]; }
+    let mean = s / f32(d);
+    var v = 0.0;
+    for (var i = 0u; i < d; i = i + 1u) { let t = X[o + i] - mean; v = v + t * t; }
+    let r = inverseSqrt(v / f32(d) + pf(2u));
+    for (var i = 0u; i < d; i = i + 1u) { Y[o + i] = ln_out(i, (X[o + i] - mean) * r); }
+}
+
+// ---- softmax over the last dim. params: 0 rows, 1 d ------------------------
+@compute @workgroup_size(64)
+fn softmax_wg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+              @builtin(local_invocation_index) lid: u32 /*SG_ARGS*/) {
+    /*SG_INIT*/
+    let row = flat_group(wid, nwg);
+    if (row >= pu(0u)) { return; }
+    let d = pu(1u);
+    let o = row * d;
+    var m = -3.0e38;
+    for (var i = lid; i < d; i = i + WG) { m = max(m, X[o + i]); }
+    let mx = wg_max(m, lid);
+    var s = 0.0;
+    for (var i = lid; i < d; i = i + WG) { s = s + exp(X[o + i] - mx); }
+    let inv = 1.0 / wg_sum(s, lid);
+    for (var i = lid; i < d; i = i + WG) { Y[o + i] = exp(X[o + i] - mx) * inv; }
+}
+
+@compute @workgroup_size(64)
+fn softmax_row(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let row = gid.x + gid.y * nwg.x * 64u;
+    if (row >= pu(0u)) { return; }
+    let d = pu(1u);
+    let o = row * d;
+    var m = -3.0e38;
+    for (var i = 0u; i < d; i = i + 1u) { m = max(m, X[o + i]); }
+    var s = 0.0;
+    for (var i = 0u; i < d; i = i + 1u) { s = s + exp(X[o + i] - m); }
+    let inv = 1.0 / s;
+    for (var i = 0u; i < d; i = i + 1u) { Y[o + i] = exp(X[o + i] - m) * inv; }
+}
+
+// ---- AdaLN modulate: norm(x)(1 + scale) + shift, x [B, R, D] -----------------
+// params: 0 B, 1 R, 2 D, 3 eps, 4 norm (0 rms, 1 layer), 5/6 scale batch/row
+// stride, 7/8 shift batch/row stride (0 where broadcast)
+fn mod_out(row: u32, i: u32, v: f32) -> f32 {
+    let b = row / pu(1u);
+    let r = row % pu(1u);
+    let sc = SC[b * pu(5u) + r * pu(6u) + i];
+    let sh = SH[b * pu(7u) + r * pu(8u) + i];
+    return v * (1.0 + sc) + sh;
+}
+
+@compute @workgroup_size(64)
+fn modulate_wg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+               @builtin(local_invocation_index) lid: u32 /*SG_ARGS*/) {
+    /*SG_INIT*/
+    let row = flat_group(wid, nwg);
+    if (row >= pu(0u) * pu(1u)) { return; }
+    let d = pu(2u);
+    let o = row * d;
+    var mean = 0.0;
+    if (pu(4u) == 1u) {
+        var s = 0.0;
+        for (var i = lid; i < d; i = i + WG) { s = s + X[o + i]; }
+        mean = wg_sum(s, lid) / f32(d);
+    }
+    var v = 0.0;
+    for (var i = lid; i < d; i = i + WG) { let t = X[o + i] - mean; v = v + t * t; }
+    let r = inverseSqrt(wg_sum(v, lid) / f32(d) + pf(3u));
+    for (var i = lid; i < d; i = i + WG) { Y[o + i] = mod_out(row, i, (X[o + i] - mean) * r); }
+}
+
+@compute @workgroup_size(64)
+fn modulate_row(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let row = gid.x + gid.y * nwg.x * 64u;
+    if (row >= pu(0u) * pu(1u)) { return; }
+    let d = pu(2u);
+    let o = row * d;
+    var mean = 0.0;
+    if (pu(4u) == 1u) {
+        var s = 0.0;
+        for (var i = 0u; i < d; i = i + 1u) { s = s + X[o + i]; }
+        mean = s / f32(d);
+    }
+    var v = 0.0;
+    for (var i = 0u; i < d; i = i + 1u) { let t = X[o + i] - mean; v = v + t * t; }
+    let r = inverseSqrt(v / f32(d) + pf(3u));
+    for (var i = 0u; i < d; i = i + 1u) { Y[o + i] = mod_out(row, i, (X[o + i] - mean) * r); }
+}

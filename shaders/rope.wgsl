@@ -1,0 +1,41 @@
+// Rotary position embedding: x [B, L, H·d]; cos/sin [B|1, L, rot/2] hold one
+// angle per (token, pair). Pairs are (i, i + rot/2) ("rotate half") or
+// (2i, 2i + 1) (interleaved), inside [rot_offset, rot_offset + rot) of each
+// head; other dims pass through. The angle tables are built on the host.
+//
+// params: 0 n, 1 L, 2 H, 3 d, 4 rot_offset, 5 half (= rot/2), 6 interleaved, 7 cos/sin batched
+
+@group(0) @binding(1) var<storage, read> X: array<f32>;
+@group(0) @binding(2) var<storage, read> COS: array<f32>;
+@group(0) @binding(3) var<storage, read> SIN: array<f32>;
+@group(0) @binding(4) var<storage, read_write> Y: array<f32>;
+
+@compute @workgroup_size(256)
+fn rope(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let e = flat_group(wid, nwg) * 256u + lid;
+    if (e >= pu(0u)) { return; }
+    let L = pu(1u); let H = pu(2u); let d = pu(3u);
+    let off = pu(4u); let half = pu(5u);
+    let t = e % d;
+    let tok = e / (H * d); // b * L + l
+    let x = X[e];
+    if (t < off || t >= off + 2u * half) { Y[e] = x; return; }
+    let tt = t - off;
+    var pair: u32;
+    var partner: u32;
+    var first: bool;
+    if (pu(6u) != 0u) {
+        pair = tt / 2u;
+        first = (tt % 2u) == 0u;
+        if (first) { partner = e + 1u; } else { partner = e - 1u; }
+    } else {
+        first = tt < half;
+        if (first) { pair = tt; partner = e + half; } else { pair = tt - half; partner = e - half; }
+    }
+    var row = tok;
+    if (pu(7u) == 0u) { row = tok % L; }
+    let c = COS[row * half + pair];
+    let s = SIN[row * half + pair];
+    let xp = X[partner];
+    if (first) { Y[e] = x * c - xp * s; } else { Y[e] = x * c + xp * s; }
+}

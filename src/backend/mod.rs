@@ -1,0 +1,97 @@
+//! Backends execute graphs. `cpu` is the reference (plain Rust, f64
+//! accumulation); `wgpu` is the product. Both implement the same two traits,
+//! so every test and tool can run one graph on either.
+
+pub mod cpu;
+pub mod wgpu;
+
+use std::collections::BTreeMap;
+
+use crate::error::Result;
+use crate::graph::{Graph, Op};
+use crate::tensor::{DType, Tensor};
+use crate::weights::WeightStore;
+use crate::{bail, tensor};
+
+pub type Tensors = BTreeMap<String, Tensor>;
+
+pub trait Backend {
+    fn name(&self) -> String;
+    /// Prepares `graph` once: uploads weights, plans memory, builds pipelines.
+    fn compile(&self, graph: &Graph, weights: &WeightStore) -> Result<Box<dyn Executable>>;
+}
+
+pub trait Executable {
+    /// Runs with the named inputs; returns the graph's named outputs.
+    fn run(&mut self, inputs: &Tensors) -> Result<Tensors>;
+}
+
+/// Checks that `inputs` has every graph input with its shape and dtype, finite.
+pub fn check_inputs(graph: &Graph, inputs: &Tensors) -> Result<()> {
+    for (name, node) in graph.inputs() {
+        let Some(t) = inputs.get(name) else { bail!(Input, "missing input {name} (shape {:?})", node.shape) };
+        if t.shape != node.shape {
+            bail!(Input, "input {name} has shape {:?}, the graph expects {:?}", t.shape, node.shape);
+        }
+        if t.dtype() != node.dtype {
+            bail!(Input, "input {name} is {}, the graph expects {}", t.dtype().name(), node.dtype.name());
+        }
+        if let Some(i) = t.first_non_finite() {
+            bail!(NonFinite, "input {name} has NaN/Inf at flat index {i}");
+        }
+    }
+    Ok(())
+}
+
+/// Which backend to use, parsed from `--backend`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BackendKind {
+    Cpu,
+    Wgpu,
+}
+
+impl std::str::FromStr for BackendKind {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "cpu" => Ok(BackendKind::Cpu),
+            "wgpu" | "gpu" => Ok(BackendKind::Wgpu),
+            _ => Err(format!("unknown backend {s:?} (cpu | wgpu)")),
+        }
+    }
+}
+
+/// A node whose outputs on two backends differ beyond tolerance.
+#[derive(Debug)]
+pub struct Divergence {
+    pub node: usize,
+    pub name: String,
+    pub op: &'static str,
+    pub stats: tensor::ErrorStats,
+}
+
+/// Debug mode: runs every node of `graph` on both backends and names the first
+/// node (in execution order) whose max-norm relative error exceeds `tol`.
+pub fn first_divergence(
+    a: &dyn Backend,
+    b: &dyn Backend,
+    graph: &Graph,
+    weights: &WeightStore,
+    inputs: &Tensors,
+    tol: f64,
+) -> Result<Option<Divergence>> {
+    let all = graph.with_all_outputs();
+    let ra = a.compile(&all, weights)?.run(inputs)?;
+    let rb = b.compile(&all, weights)?.run(inputs)?;
+    for (name, id) in &all.outputs {
+        let node = &all.nodes[*id];
+        if node.dtype != DType::F32 || matches!(node.op, Op::Reshape) {
+            continue;
+        }
+        let s = tensor::compare(ra[name].f32()?, rb[name].f32()?);
+        if s.max_rel > tol || s.non_finite {
+            return Ok(Some(Divergence { node: *id, name: node.name.clone(), op: node.op.kind(), stats: s }));
+        }
+    }
+    Ok(None)
+}

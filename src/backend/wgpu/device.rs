@@ -1,0 +1,190 @@
+//! Adapter selection and device creation. Hardware GPUs first, then CPU
+//! adapters (lavapipe); `--device` / `SGWAM_DEVICE` picks by index or name.
+//! The device is created with the adapter's own limits and whichever of our
+//! optional features it has; errors are captured, never panics.
+
+use std::sync::{Arc, Mutex};
+
+use super::counters::Counters;
+use super::variants::Variants;
+use crate::bail;
+use crate::error::{Error, Result};
+
+/// One adapter as `sgwam devices` shows it.
+#[derive(Clone, Debug)]
+pub struct AdapterSummary {
+    pub index: usize,
+    pub name: String,
+    pub backend: String,
+    pub device_type: String,
+    pub driver: String,
+    pub features: Vec<&'static str>,
+    pub max_storage_binding: u64,
+    pub max_buffer: u64,
+    pub max_workgroup_invocations: u32,
+    pub max_workgroup_storage: u32,
+    pub max_workgroups_per_dim: u32,
+    pub subgroup_size: (u32, u32),
+}
+
+fn instance() -> wgpu::Instance {
+    let mut desc = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
+    if std::env::var_os("WGPU_BACKEND").is_none() {
+        desc.backends = wgpu::Backends::PRIMARY;
+    }
+    wgpu::Instance::new(desc)
+}
+
+fn rank(t: wgpu::DeviceType) -> u8 {
+    match t {
+        wgpu::DeviceType::DiscreteGpu => 0,
+        wgpu::DeviceType::IntegratedGpu => 1,
+        wgpu::DeviceType::VirtualGpu => 2,
+        wgpu::DeviceType::Other => 3,
+        wgpu::DeviceType::Cpu => 4,
+    }
+}
+
+/// Adapters in preference order (hardware first).
+fn sorted_adapters(inst: &wgpu::Instance) -> Vec<wgpu::Adapter> {
+    let mut v = pollster::block_on(inst.enumerate_adapters(wgpu::Backends::all()));
+    v.sort_by_key(|a| rank(a.get_info().device_type));
+    v
+}
+
+pub const OPTIONAL_FEATURES: [(&str, wgpu::Features); 4] = [
+    ("SHADER_F16", wgpu::Features::SHADER_F16),
+    ("SUBGROUP", wgpu::Features::SUBGROUP),
+    ("TIMESTAMP_QUERY", wgpu::Features::TIMESTAMP_QUERY),
+    ("TIMESTAMP_QUERY_INSIDE_PASSES", wgpu::Features::TIMESTAMP_QUERY_INSIDE_PASSES),
+];
+
+fn summary(index: usize, a: &wgpu::Adapter) -> AdapterSummary {
+    let info = a.get_info();
+    let f = a.features();
+    let l = a.limits();
+    AdapterSummary {
+        index,
+        name: info.name.clone(),
+        backend: format!("{:?}", info.backend),
+        device_type: format!("{:?}", info.device_type),
+        driver: format!("{} {}", info.driver, info.driver_info),
+        features: OPTIONAL_FEATURES.iter().filter(|(_, x)| f.contains(*x)).map(|(n, _)| *n).collect(),
+        max_storage_binding: l.max_storage_buffer_binding_size as u64,
+        max_buffer: l.max_buffer_size,
+        max_workgroup_invocations: l.max_compute_invocations_per_workgroup,
+        max_workgroup_storage: l.max_compute_workgroup_storage_size,
+        max_workgroups_per_dim: l.max_compute_workgroups_per_dimension,
+        subgroup_size: (info.subgroup_min_size, info.subgroup_max_size),
+    }
+}
+
+pub fn list_adapters() -> Vec<AdapterSummary> {
+    sorted_adapters(&instance()).iter().enumerate().map(|(i, a)| summary(i, a)).collect()
+}
+
+/// A device ready to run graphs, with its chosen kernel variants and counters.
+pub struct Gpu {
+    pub device: wgpu::Device,
+    pub queue: wgpu::Queue,
+    pub adapter: AdapterSummary,
+    pub features: wgpu::Features,
+    pub limits: wgpu::Limits,
+    pub variants: Variants,
+    pub counters: Arc<Counters>,
+    /// First uncaptured error or device loss, reported by the next operation.
+    pub fault: Arc<Mutex<Option<String>>>,
+}
+
+impl Gpu {
+    /// Opens the adapter chosen by `selector` (index or case-insensitive name
+    /// substring), else `SGWAM_DEVICE`, else the best one.
+    pub fn open(selector: Option<&str>) -> Result<Arc<Gpu>> {
+        let inst = instance();
+        let adapters = sorted_adapters(&inst);
+        if adapters.is_empty() {
+            bail!(
+                Device,
+                "no GPU adapter found (no Vulkan/Metal/DX12 device). On a CPU-only Linux machine install lavapipe: apt-get install -y mesa-vulkan-drivers libvulkan1"
+            );
+        }
+        let env = std::env::var("SGWAM_DEVICE").ok();
+        let sel = selector.map(String::from).or(env);
+        let idx = match sel.as_deref() {
+            None | Some("") => 0,
+            Some(s) => {
+                if let Ok(i) = s.parse::<usize>() {
+                    if i >= adapters.len() {
+                        bail!(Device, "device index {i} out of range: {} adapter(s) (see `sgwam devices`)", adapters.len());
+                    }
+                    i
+                } else {
+                    let low = s.to_lowercase();
+                    adapters
+                        .iter()
+                        .position(|a| a.get_info().name.to_lowercase().contains(&low))
+                        .ok_or_else(|| Error::Device(format!("no adapter matches {s:?} (see `sgwam devices`)")))?
+                }
+            }
+        };
+        let adapter = &adapters[idx];
+        let summ = summary(idx, adapter);
+        let wanted = wgpu::Features::SHADER_F16 | wgpu::Features::SUBGROUP | wgpu::Features::TIMESTAMP_QUERY;
+        let features = adapter.features() & wanted;
+        let limits = adapter.limits();
+        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("sgwam"),
+            required_features: features,
+            required_limits: limits.clone(),
+            experimental_features: wgpu::ExperimentalFeatures::disabled(),
+            memory_hints: wgpu::MemoryHints::Performance,
+            trace: wgpu::Trace::Off,
+        }))
+        .map_err(|e| Error::Device(format!("adapter {:?} refused a device: {e}", summ.name)))?;
+        let fault = Arc::new(Mutex::new(None));
+        let f2 = fault.clone();
+        device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
+            let mut g = f2.lock().unwrap();
+            if g.is_none() {
+                *g = Some(e.to_string());
+            }
+        }));
+        let f3 = fault.clone();
+        device.set_device_lost_callback(move |reason, msg| {
+            let mut g = f3.lock().unwrap();
+            if g.is_none() {
+                *g = Some(format!("device lost ({reason:?}): {msg}"));
+            }
+        });
+        let variants = Variants::choose(&summ, features);
+        Ok(Arc::new(Gpu { device, queue, adapter: summ, features, limits, variants, counters: Arc::new(Counters::default()), fault }))
+    }
+
+    /// Fails if the device reported an error or was lost since the last check.
+    pub fn check_fault(&self, doing: &str) -> Result<()> {
+        if let Some(m) = self.fault.lock().unwrap().take() {
+            bail!(Device, "while {doing}: {m}");
+        }
+        Ok(())
+    }
+
+    /// Runs `f` inside a validation error scope, turning a wgpu error into ours.
+    pub fn scoped<T>(&self, doing: &str, f: impl FnOnce() -> T) -> Result<T> {
+        let guard = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let oom = self.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+        let r = f();
+        if let Some(e) = pollster::block_on(oom.pop()) {
+            let _ = pollster::block_on(guard.pop());
+            bail!(Device, "out of device memory while {doing}: {e}");
+        }
+        if let Some(e) = pollster::block_on(guard.pop()) {
+            bail!(Device, "while {doing}: {e}");
+        }
+        self.check_fault(doing)?;
+        Ok(r)
+    }
+
+    pub fn max_binding(&self) -> u64 {
+        (self.limits.max_storage_buffer_binding_size as u64).min(self.limits.max_buffer_size)
+    }
+}

@@ -1,0 +1,299 @@
+//! A compiled graph on a device: record once, replay. Compile uploads
+//! weights, plans memory, lowers nodes to dispatches and builds every bind
+//! group; a run writes the inputs, encodes the recorded dispatches in one
+//! compute pass, submits once and reads the outputs back.
+
+use std::sync::Arc;
+
+use super::counters::{Counters, Snapshot};
+use super::kernels::{self, Loc, LowerCx};
+use super::plan::{self, MemoryPlan};
+use super::pool;
+use super::upload::{self, GpuWeight, Layout};
+use super::WgpuBackend;
+use crate::backend::{check_inputs, Executable, Tensors};
+use crate::bail;
+use crate::error::{Error, Result};
+use crate::graph::{Graph, Op};
+use crate::tensor::{DType, Tensor};
+use crate::weights::WeightStore;
+
+struct Recorded {
+    pipeline: Arc<wgpu::ComputePipeline>,
+    bind_group: wgpu::BindGroup,
+    groups: [u32; 3],
+}
+
+struct Output {
+    name: String,
+    shape: Vec<usize>,
+    dtype: DType,
+    src: wgpu::Buffer,
+    staging: wgpu::Buffer,
+    bytes: u64,
+}
+
+/// What a compiled plan holds, for reports and benches.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct PlanStats {
+    pub dispatches: usize,
+    pub activation_slots: usize,
+    pub peak_activation_bytes: u64,
+    pub weight_bytes: u64,
+    pub variants: String,
+}
+
+pub struct WgpuExec {
+    backend: WgpuBackend,
+    /// Input specs (shapes, dtypes) are checked against the graph on every run.
+    graph: Graph,
+    inputs: Vec<(String, wgpu::Buffer)>,
+    /// (input name, table rows) for ids that feed a gather: checked on the host.
+    id_limits: Vec<(String, usize)>,
+    recorded: Vec<Recorded>,
+    outputs: Vec<Output>,
+    slots: Vec<wgpu::Buffer>,
+    _weights: Vec<Arc<GpuWeight>>,
+    _keep: Vec<wgpu::Buffer>,
+    pub stats: PlanStats,
+}
+
+impl Drop for WgpuExec {
+    fn drop(&mut self) {
+        for b in self.slots.drain(..) {
+            self.backend.pool.release(b);
+        }
+    }
+}
+
+impl WgpuExec {
+    pub fn compile(be: &WgpuBackend, g: &Graph, weights: &WeightStore) -> Result<WgpuExec> {
+        let gpu = &be.gpu;
+        let max_binding = gpu.max_binding();
+        // Memory plan and activation buffers.
+        let mp: MemoryPlan = plan::plan(g);
+        for (i, node) in g.nodes.iter().enumerate() {
+            if let Some(s) = mp.slot_of[i] {
+                if mp.slot_bytes[s] > max_binding {
+                    bail!(
+                        Device,
+                        "{}: an activation of {:?} ({} bytes) exceeds the device's storage binding limit of {max_binding} bytes; tile this op",
+                        node.name,
+                        node.shape,
+                        mp.slot_bytes[s]
+                    );
+                }
+            }
+        }
+        let slots: Vec<wgpu::Buffer> = mp.slot_bytes.iter().map(|&b| be.pool.acquire(&gpu.device, b)).collect();
+        let mut keep = vec![];
+        let dummy = pool::create(&gpu.device, &gpu.counters, 16, pool::USAGE, "sgwam.dummy");
+        keep.push(dummy.clone());
+        // Locations of every node.
+        let mut locs: Vec<Option<Loc>> = vec![None; g.nodes.len()];
+        let mut held = vec![];
+        for (i, node) in g.nodes.iter().enumerate() {
+            locs[i] = match &node.op {
+                Op::Weight { name, for_linear } => {
+                    let w = weights.get(name)?;
+                    let layout = if *for_linear {
+                        Layout::Linear
+                    } else if node.dtype == DType::F32 && w.dtype != DType::F32 {
+                        Layout::Widened
+                    } else if w.shape.len() == 2 && w.dtype != DType::F32 {
+                        Layout::Table
+                    } else {
+                        Layout::Widened
+                    };
+                    let gw = be.weight(name, w, layout)?;
+                    held.push(gw.clone());
+                    Some(Loc::Weight(gw))
+                }
+                Op::Constant { data } => {
+                    let b = upload::upload_f32(gpu, data, &node.name)?;
+                    keep.push(b.clone());
+                    Some(Loc::Buf(b))
+                }
+                _ => mp.slot_of[i].map(|s| Loc::Buf(slots[s].clone())),
+            };
+        }
+        // Lowering.
+        let mut cx =
+            LowerCx { variants: be.variants, max_groups: gpu.limits.max_compute_workgroups_per_dimension, dummy: &dummy, out: vec![] };
+        for (i, node) in g.nodes.iter().enumerate() {
+            if node.op.is_leaf() || matches!(node.op, Op::Reshape) {
+                continue;
+            }
+            let shapes: Vec<&[usize]> = node.inputs.iter().map(|&j| g.nodes[j].shape.as_slice()).collect();
+            let ins: Vec<&Loc> = node.inputs.iter().map(|&j| locs[j].as_ref().expect("inputs placed")).collect();
+            let out = locs[i].as_ref().expect("computed values have a slot").buf().clone();
+            kernels::lower(&mut cx, node, &shapes, &ins, &out)?;
+        }
+        let dispatches = cx.out;
+        // Parameters: one 256-byte uniform block per dispatch, written once.
+        let align = (gpu.limits.min_uniform_buffer_offset_alignment as u64).max(256);
+        let params_buf = pool::create(
+            &gpu.device,
+            &gpu.counters,
+            (dispatches.len() as u64).max(1) * align,
+            wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+            "sgwam.params",
+        );
+        let mut pbytes = vec![0u8; dispatches.len() * align as usize];
+        for (i, d) in dispatches.iter().enumerate() {
+            let o = i * align as usize;
+            pbytes[o..o + 256].copy_from_slice(bytemuck::cast_slice(&d.params.words));
+        }
+        if !pbytes.is_empty() {
+            gpu.queue.write_buffer(&params_buf, 0, &pbytes);
+            Counters::add(&gpu.counters.bytes_uploaded, pbytes.len() as u64);
+        }
+        keep.push(params_buf.clone());
+        // Pipelines and bind groups.
+        let mut recorded = Vec::with_capacity(dispatches.len());
+        for (i, d) in dispatches.iter().enumerate() {
+            let pipeline = be.pipelines.get(gpu, &d.key)?;
+            let layout = pipeline.get_bind_group_layout(0);
+            let mut entries = vec![wgpu::BindGroupEntry {
+                binding: 0,
+                resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                    buffer: &params_buf,
+                    offset: i as u64 * align,
+                    size: std::num::NonZeroU64::new(256),
+                }),
+            }];
+            for (b, buf) in &d.binds {
+                entries.push(wgpu::BindGroupEntry { binding: *b, resource: buf.as_entire_binding() });
+            }
+            let bind_group = gpu.scoped(&format!("binding {}", d.key.entry), || {
+                gpu.device.create_bind_group(&wgpu::BindGroupDescriptor { label: Some(d.key.entry), layout: &layout, entries: &entries })
+            })?;
+            Counters::add(&gpu.counters.bind_groups_created, 1);
+            recorded.push(Recorded { pipeline, bind_group, groups: d.groups });
+        }
+        // Inputs and outputs.
+        let mut inputs = vec![];
+        for (i, node) in g.nodes.iter().enumerate() {
+            if let Op::Input { name } = &node.op {
+                inputs.push((name.clone(), locs[i].as_ref().unwrap().buf().clone()));
+            }
+        }
+        let mut id_limits = vec![];
+        for node in &g.nodes {
+            if let Op::Gather = node.op {
+                if let Op::Input { name } = &g.nodes[node.inputs[1]].op {
+                    id_limits.push((name.clone(), g.nodes[node.inputs[0]].shape[0]));
+                }
+            }
+        }
+        let mut outputs = vec![];
+        for (name, id) in &g.outputs {
+            let node = &g.nodes[*id];
+            let bytes = (node.shape.iter().product::<usize>() * 4) as u64;
+            let src = match locs[*id].as_ref() {
+                Some(Loc::Buf(b)) => b.clone(),
+                _ => bail!(Unsupported, "output {name} is a weight; outputs must be computed values"),
+            };
+            let staging = pool::create(
+                &gpu.device,
+                &gpu.counters,
+                bytes.max(4).next_multiple_of(4),
+                wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+                "sgwam.staging",
+            );
+            outputs.push(Output { name: name.clone(), shape: node.shape.clone(), dtype: node.dtype, src, staging, bytes });
+        }
+        gpu.check_fault("compiling a graph")?;
+        let stats = PlanStats {
+            dispatches: recorded.len(),
+            activation_slots: slots.len(),
+            peak_activation_bytes: mp.peak_bytes(),
+            weight_bytes: held.iter().map(|w| w.bytes()).sum(),
+            variants: be.variants.describe(),
+        };
+        Ok(WgpuExec {
+            backend: be.clone(),
+            graph: g.clone(),
+            inputs,
+            id_limits,
+            recorded,
+            outputs,
+            slots,
+            _weights: held,
+            _keep: keep,
+            stats,
+        })
+    }
+
+    /// Fills every activation buffer with NaN, so a kernel that skips an
+    /// element cannot pass a test by reading a stale value.
+    pub fn poison(&self) {
+        let gpu = &self.backend.gpu;
+        for b in &self.slots {
+            let words = vec![0x7fc0_0000u32; (b.size() / 4) as usize];
+            gpu.queue.write_buffer(b, 0, bytemuck::cast_slice(&words));
+        }
+    }
+
+    pub fn counters(&self) -> Snapshot {
+        self.backend.gpu.counters.snapshot()
+    }
+}
+
+impl Executable for WgpuExec {
+    fn run(&mut self, inputs: &Tensors) -> Result<Tensors> {
+        let gpu = self.backend.gpu.clone();
+        // Shapes, dtypes, finiteness: the same checks as the CPU backend.
+        check_inputs(&self.graph, inputs)?;
+        for (name, rows) in &self.id_limits {
+            let ids = inputs[name].i32()?;
+            if let Some(&bad) = ids.iter().find(|&&t| t < 0 || t as usize >= *rows) {
+                bail!(Input, "input {name}: id {bad} out of range for a table of {rows} rows");
+            }
+        }
+        for (name, buf) in &self.inputs {
+            let bytes = inputs[name].bytes();
+            if !bytes.is_empty() {
+                gpu.queue.write_buffer(buf, 0, bytes);
+            }
+            Counters::add(&gpu.counters.bytes_uploaded, bytes.len() as u64);
+        }
+        let mut enc = gpu.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("sgwam.run") });
+        {
+            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("sgwam.graph"), timestamp_writes: None });
+            for r in &self.recorded {
+                pass.set_pipeline(&r.pipeline);
+                pass.set_bind_group(0, &r.bind_group, &[]);
+                pass.dispatch_workgroups(r.groups[0], r.groups[1], r.groups[2]);
+            }
+        }
+        for o in &self.outputs {
+            enc.copy_buffer_to_buffer(&o.src, 0, &o.staging, 0, o.bytes.next_multiple_of(4));
+        }
+        gpu.queue.submit([enc.finish()]);
+        Counters::add(&gpu.counters.dispatches, self.recorded.len() as u64);
+        Counters::add(&gpu.counters.submits, 1);
+        for o in &self.outputs {
+            o.staging.slice(..).map_async(wgpu::MapMode::Read, |_| {});
+        }
+        gpu.device
+            .poll(wgpu::PollType::Wait { submission_index: None, timeout: None })
+            .map_err(|e| Error::Device(format!("waiting for the graph run: {e}")))?;
+        gpu.check_fault("running a graph")?;
+        let mut outs = Tensors::new();
+        for o in &self.outputs {
+            let t = {
+                let view = o.staging.get_mapped_range(..).map_err(|e| Error::Device(format!("reading output {}: {e:?}", o.name)))?;
+                let bytes = &view[..o.bytes as usize];
+                match o.dtype {
+                    DType::I32 => Tensor::new_i32(&o.shape, bytemuck::pod_collect_to_vec(bytes))?,
+                    _ => Tensor::new(&o.shape, bytemuck::pod_collect_to_vec(bytes))?,
+                }
+            };
+            o.staging.unmap();
+            Counters::add(&gpu.counters.bytes_downloaded, o.bytes);
+            outs.insert(o.name.clone(), t);
+        }
+        Ok(outs)
+    }
+}

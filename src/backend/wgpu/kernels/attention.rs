@@ -1,0 +1,53 @@
+//! Fused attention: one dispatch, keys/values read in place from one or two segments.
+
+use super::{Loc, LowerCx, Params};
+use crate::backend::wgpu::pipelines::{Family, KernelKey};
+use crate::backend::wgpu::variants::Tiling;
+use crate::error::Result;
+use crate::graph::{AttnCfg, MaskKind};
+
+pub fn lower(cx: &mut LowerCx, cfg: &AttnCfg, shapes: &[&[usize]], ins: &[&Loc], out: &wgpu::Buffer) -> Result<()> {
+    if cfg.head_dim > 256 {
+        crate::bail!(Unsupported, "attention head_dim {} > 256", cfg.head_dim);
+    }
+    let (b, lq) = (shapes[0][0], shapes[0][1]);
+    let l1 = shapes[1][1];
+    let (k2, v2, l2, mi) = if cfg.two_segments {
+        (ins[3].buf().clone(), ins[4].buf().clone(), shapes[3][1], 5)
+    } else {
+        (cx.dummy.clone(), cx.dummy.clone(), 0, 3)
+    };
+    let (mask, kind, batched) = match cfg.mask {
+        MaskKind::None => (cx.dummy.clone(), 0, false),
+        MaskKind::Full => (ins[mi].buf().clone(), 1, shapes[mi][0] > 1),
+        MaskKind::Keys => (ins[mi].buf().clone(), 2, true),
+    };
+    let params = Params::new()
+        .u(b)
+        .u(lq)
+        .u(l1)
+        .u(l2)
+        .u(cfg.n_heads)
+        .u(cfg.n_kv_heads)
+        .u(cfg.head_dim)
+        .f(cfg.scale)
+        .u(cfg.causal as usize)
+        .u(kind)
+        .u(batched as usize);
+    let binds = vec![
+        (1, ins[0].buf().clone()),
+        (2, ins[1].buf().clone()),
+        (3, ins[2].buf().clone()),
+        (4, k2),
+        (5, v2),
+        (6, mask),
+        (7, out.clone()),
+    ];
+    let rows = b * cfg.n_heads * lq;
+    let (key, groups) = match cx.variants.tiling {
+        Tiling::Gpu => (KernelKey::new(Family::Attention, "attn_wg").subgroups(cx.variants.use_subgroups()), cx.grid(rows)),
+        Tiling::Cpu | Tiling::Naive => (KernelKey::new(Family::Attention, "attn_row"), cx.grid(rows.div_ceil(64))),
+    };
+    cx.push(key, binds, params, groups);
+    Ok(())
+}

@@ -1,0 +1,114 @@
+//! Lowering: each graph op becomes one or more dispatches of a kernel from
+//! its family file. Lowering happens once per compile; the dispatches keep
+//! their buffers and parameters, and a run only replays them.
+
+pub mod attention;
+pub mod copy;
+pub mod elementwise;
+pub mod linear;
+pub mod norm;
+pub mod rope;
+
+use std::sync::Arc;
+
+use super::pipelines::KernelKey;
+use super::upload::GpuWeight;
+use super::variants::Variants;
+use crate::error::Result;
+use crate::graph::{Node, Op};
+
+/// Up to 64 u32 parameter words (256 bytes, one uniform block).
+#[derive(Clone, Debug)]
+pub struct Params {
+    pub words: [u32; 64],
+    len: usize,
+}
+
+impl Params {
+    pub fn new() -> Self {
+        Params { words: [0; 64], len: 0 }
+    }
+    pub fn u(mut self, v: usize) -> Self {
+        assert!(v <= u32::MAX as usize, "parameter {v} does not fit u32");
+        self.words[self.len] = v as u32;
+        self.len += 1;
+        self
+    }
+    pub fn f(mut self, v: f32) -> Self {
+        self.words[self.len] = v.to_bits();
+        self.len += 1;
+        self
+    }
+    /// Jumps to word `i` (for fixed layouts with gaps).
+    pub fn at(mut self, i: usize) -> Self {
+        self.len = i;
+        self
+    }
+}
+
+impl Default for Params {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+pub struct Dispatch {
+    pub key: KernelKey,
+    /// (binding index, buffer); binding 0 (parameters) is added by the executor.
+    pub binds: Vec<(u32, wgpu::Buffer)>,
+    pub params: Params,
+    pub groups: [u32; 3],
+}
+
+/// Where a node's value lives.
+#[derive(Clone)]
+pub enum Loc {
+    Buf(wgpu::Buffer),
+    Weight(Arc<GpuWeight>),
+}
+
+impl Loc {
+    pub fn buf(&self) -> &wgpu::Buffer {
+        match self {
+            Loc::Buf(b) => b,
+            Loc::Weight(w) => &w.chunks[0].buf,
+        }
+    }
+}
+
+pub struct LowerCx<'a> {
+    pub variants: Variants,
+    pub max_groups: u32,
+    /// A small buffer bound where a kernel's optional input is absent.
+    pub dummy: &'a wgpu::Buffer,
+    pub out: Vec<Dispatch>,
+}
+
+impl LowerCx<'_> {
+    /// A grid of `n` workgroups folded into 2-D when it exceeds the per-dimension limit.
+    pub fn grid(&self, n: usize) -> [u32; 3] {
+        let m = self.max_groups as usize;
+        if n <= m {
+            [n.max(1) as u32, 1, 1]
+        } else {
+            [m as u32, n.div_ceil(m) as u32, 1]
+        }
+    }
+    pub fn push(&mut self, key: KernelKey, binds: Vec<(u32, wgpu::Buffer)>, params: Params, groups: [u32; 3]) {
+        self.out.push(Dispatch { key, binds, params, groups });
+    }
+}
+
+/// Lowers one computed node given its inputs' and output's locations.
+pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], out: &wgpu::Buffer) -> Result<()> {
+    match &node.op {
+        Op::Linear { .. } => linear::lower_linear(cx, node, shapes, ins, out),
+        Op::MatMul { trans_b } => linear::lower_matmul(cx, *trans_b, shapes, ins, out),
+        Op::Attention(cfg) => attention::lower(cx, cfg, shapes, ins, out),
+        Op::Softmax | Op::RmsNorm { .. } | Op::LayerNorm { .. } | Op::Modulate { .. } => norm::lower(cx, node, shapes, ins, out),
+        Op::Unary(_) | Op::Glu(_) | Op::Binary(_) | Op::Affine { .. } | Op::GatedResidual => elementwise::lower(cx, node, shapes, ins, out),
+        Op::Rope(cfg) => rope::lower(cx, cfg, shapes, ins, out),
+        Op::Gather | Op::Permute { .. } | Op::Slice { .. } | Op::Concat { .. } => copy::lower(cx, node, shapes, ins, out),
+        Op::Input { .. } | Op::Weight { .. } | Op::Constant { .. } | Op::Reshape => Ok(()),
+    }
+}

@@ -1,0 +1,87 @@
+//! The wgpu backend: WGSL compute kernels (`shaders/`), one pipeline per
+//! (kernel, specialization), weights uploaded once and cached, activations in
+//! a lifetime-planned pool, one submit per graph run.
+
+pub mod counters;
+pub mod device;
+pub mod exec;
+pub mod kernels;
+pub mod pipelines;
+pub mod plan;
+pub mod pool;
+pub mod upload;
+pub mod variants;
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+
+pub use device::Gpu;
+pub use exec::{PlanStats, WgpuExec};
+pub use variants::{Tiling, Variants};
+
+use crate::backend::{Backend, Executable};
+use crate::error::Result;
+use crate::graph::Graph;
+use crate::weights::{Weight, WeightStore};
+use upload::{GpuWeight, Layout};
+
+/// A device plus the caches compiled graphs share. Cheap to clone.
+#[derive(Clone)]
+pub struct WgpuBackend {
+    pub gpu: Arc<Gpu>,
+    pub variants: Variants,
+    pipelines: Arc<pipelines::PipelineCache>,
+    pool: Arc<pool::Pool>,
+    weights: Arc<Mutex<HashMap<(u64, Layout), Arc<GpuWeight>>>>,
+}
+
+impl WgpuBackend {
+    /// Opens a device (see `Gpu::open`) with its default kernel variants.
+    pub fn open(selector: Option<&str>) -> Result<Self> {
+        let gpu = Gpu::open(selector)?;
+        let variants = gpu.variants;
+        Ok(Self::with_gpu(gpu, variants))
+    }
+
+    pub fn with_gpu(gpu: Arc<Gpu>, variants: Variants) -> Self {
+        let pool = Arc::new(pool::Pool::new(gpu.counters.clone()));
+        WgpuBackend { gpu, variants, pipelines: Default::default(), pool, weights: Default::default() }
+    }
+
+    /// The same device and caches with other kernel variants.
+    pub fn with_variants(&self, variants: Variants) -> Self {
+        WgpuBackend { variants, ..self.clone() }
+    }
+
+    /// The device copy of a weight in a layout, uploaded on first use.
+    fn weight(&self, name: &str, w: &Weight, layout: Layout) -> Result<Arc<GpuWeight>> {
+        if let Some(g) = self.weights.lock().unwrap().get(&(w.uid, layout)) {
+            return Ok(g.clone());
+        }
+        let g = Arc::new(match layout {
+            Layout::Linear => upload::upload_linear(&self.gpu, name, w)?,
+            Layout::Table => upload::upload_table(&self.gpu, name, w)?,
+            Layout::Widened => upload::upload_widened(&self.gpu, name, w)?,
+        });
+        self.weights.lock().unwrap().insert((w.uid, layout), g.clone());
+        Ok(g)
+    }
+
+    /// Forgets cached device weights (e.g. after a bundle is unloaded).
+    pub fn clear_weights(&self) {
+        self.weights.lock().unwrap().clear();
+    }
+
+    pub fn compile_exec(&self, graph: &Graph, weights: &WeightStore) -> Result<WgpuExec> {
+        WgpuExec::compile(self, graph, weights)
+    }
+}
+
+impl Backend for WgpuBackend {
+    fn name(&self) -> String {
+        format!("wgpu ({}, {:?}; {})", self.gpu.adapter.name, self.gpu.adapter.backend, self.variants.describe())
+    }
+    fn compile(&self, graph: &Graph, weights: &WeightStore) -> Result<Box<dyn Executable>> {
+        Ok(Box::new(self.compile_exec(graph, weights)?))
+    }
+}

@@ -1,0 +1,136 @@
+//! Compute pipelines, compiled once per key. A key is a small struct: the
+//! shader family, the entry point, whether the subgroup reduction is used,
+//! and pipeline-overridable constants (never shapes pasted into text).
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+
+use super::counters::Counters;
+use super::device::Gpu;
+use crate::error::Result;
+
+/// One WGSL file per kernel family (`shaders/`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Family {
+    Linear,
+    Attention,
+    Norm,
+    Elementwise,
+    Rope,
+    Copy,
+}
+
+impl Family {
+    fn source(self) -> &'static str {
+        match self {
+            Family::Linear => include_str!("../../../shaders/linear.wgsl"),
+            Family::Attention => include_str!("../../../shaders/attention.wgsl"),
+            Family::Norm => include_str!("../../../shaders/norm.wgsl"),
+            Family::Elementwise => include_str!("../../../shaders/elementwise.wgsl"),
+            Family::Rope => include_str!("../../../shaders/rope.wgsl"),
+            Family::Copy => include_str!("../../../shaders/copy.wgsl"),
+        }
+    }
+    /// Families whose kernels reduce across a workgroup.
+    fn reduces(self) -> bool {
+        matches!(self, Family::Attention | Family::Norm)
+    }
+}
+
+const COMMON: &str = include_str!("../../../shaders/common.wgsl");
+const REDUCE_SHARED: &str = include_str!("../../../shaders/reduce_shared.wgsl");
+const REDUCE_SUBGROUP: &str = include_str!("../../../shaders/reduce_subgroup.wgsl");
+
+#[derive(Clone, Debug, PartialEq, Eq, Hash)]
+pub struct KernelKey {
+    pub family: Family,
+    pub entry: &'static str,
+    pub subgroups: bool,
+    /// Override constants (name, value).
+    pub consts: Vec<(&'static str, u32)>,
+}
+
+impl KernelKey {
+    pub fn new(family: Family, entry: &'static str) -> Self {
+        KernelKey { family, entry, subgroups: false, consts: vec![] }
+    }
+    pub fn with(mut self, name: &'static str, v: u32) -> Self {
+        self.consts.push((name, v));
+        self
+    }
+    pub fn subgroups(mut self, on: bool) -> Self {
+        self.subgroups = on && self.family.reduces();
+        self
+    }
+}
+
+/// The full WGSL text of a family: common prelude, the reduction strategy
+/// (shared-memory tree or subgroup ops) where it reduces, then the kernels.
+/// Subgroup builtins must be entry-point arguments, so `SG_ARGS`/`SG_INIT`
+/// markers in entry points expand to them only in the subgroup build.
+pub fn module_source(family: Family, subgroups: bool) -> String {
+    // Naga takes subgroup builtins without `enable subgroups;` (it rejects the
+    // directive) once the device has `Features::SUBGROUP`.
+    let mut s = String::new();
+    s.push_str(COMMON);
+    if family.reduces() {
+        s.push_str(if subgroups { REDUCE_SUBGROUP } else { REDUCE_SHARED });
+    }
+    let body = family.source();
+    if subgroups {
+        s.push_str(
+            &body
+                .replace("/*SG_ARGS*/", ", @builtin(subgroup_invocation_id) sg_id: u32, @builtin(subgroup_size) sg_size: u32")
+                .replace("/*SG_INIT*/", "SG_ID = sg_id; SG_SIZE = sg_size;"),
+        );
+    } else {
+        s.push_str(body);
+    }
+    s
+}
+
+#[derive(Default)]
+pub struct PipelineCache {
+    modules: Mutex<HashMap<(Family, bool), wgpu::ShaderModule>>,
+    pipelines: Mutex<HashMap<KernelKey, Arc<wgpu::ComputePipeline>>>,
+}
+
+impl PipelineCache {
+    pub fn get(&self, gpu: &Gpu, key: &KernelKey) -> Result<Arc<wgpu::ComputePipeline>> {
+        if let Some(p) = self.pipelines.lock().unwrap().get(key) {
+            return Ok(p.clone());
+        }
+        let module = {
+            let mut mods = self.modules.lock().unwrap();
+            match mods.get(&(key.family, key.subgroups)) {
+                Some(m) => m.clone(),
+                None => {
+                    let src = module_source(key.family, key.subgroups);
+                    let m = gpu.scoped(&format!("compiling shaders/{:?}.wgsl", key.family), || {
+                        gpu.device.create_shader_module(wgpu::ShaderModuleDescriptor {
+                            label: Some(key.entry),
+                            source: wgpu::ShaderSource::Wgsl(src.into()),
+                        })
+                    })?;
+                    mods.insert((key.family, key.subgroups), m.clone());
+                    m
+                }
+            }
+        };
+        let consts: Vec<(&str, f64)> = key.consts.iter().map(|(n, v)| (*n, *v as f64)).collect();
+        let p = gpu.scoped(&format!("building pipeline {:?}", key), || {
+            gpu.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                label: Some(key.entry),
+                layout: None,
+                module: &module,
+                entry_point: Some(key.entry),
+                compilation_options: wgpu::PipelineCompilationOptions { constants: &consts, zero_initialize_workgroup_memory: false },
+                cache: None,
+            })
+        })?;
+        Counters::add(&gpu.counters.pipelines_compiled, 1);
+        let p = Arc::new(p);
+        self.pipelines.lock().unwrap().insert(key.clone(), p.clone());
+        Ok(p)
+    }
+}

@@ -1,0 +1,80 @@
+//! Memory plan: activations share buffers by lifetime. Reshapes alias their
+//! input; computed values take the best-fitting free slot (or grow the
+//! largest free one); inputs get slots of their own; graph outputs live to the end.
+
+use crate::graph::{Graph, Op};
+
+#[derive(Debug, Default, Clone)]
+pub struct MemoryPlan {
+    /// Slot of each node (None for weights/constants).
+    pub slot_of: Vec<Option<usize>>,
+    /// Bytes of each slot.
+    pub slot_bytes: Vec<u64>,
+}
+
+impl MemoryPlan {
+    pub fn peak_bytes(&self) -> u64 {
+        self.slot_bytes.iter().sum()
+    }
+}
+
+pub fn plan(g: &Graph) -> MemoryPlan {
+    let n = g.nodes.len();
+    let last = g.last_uses();
+    let mut root: Vec<usize> = (0..n).collect();
+    for (i, node) in g.nodes.iter().enumerate() {
+        if matches!(node.op, Op::Reshape) {
+            root[i] = root[node.inputs[0]];
+        }
+    }
+    let mut end = vec![0usize; n];
+    for i in 0..n {
+        end[root[i]] = end[root[i]].max(last[i]);
+    }
+    let mut slot_of: Vec<Option<usize>> = vec![None; n];
+    let mut slot_bytes: Vec<u64> = vec![];
+    let mut free: Vec<usize> = vec![];
+    let mut released = vec![false; n];
+    for (i, node) in g.nodes.iter().enumerate() {
+        match node.op {
+            Op::Weight { .. } | Op::Constant { .. } => continue,
+            Op::Reshape => {
+                slot_of[i] = slot_of[root[i]];
+            }
+            _ => {
+                let need = (node.shape.iter().product::<usize>().max(1) * 4) as u64;
+                let need = need.next_multiple_of(16);
+                let best =
+                    free.iter().enumerate().filter(|(_, &s)| slot_bytes[s] >= need).min_by_key(|(_, &s)| slot_bytes[s]).map(|(k, _)| k);
+                let pick = best.or_else(|| free.iter().enumerate().max_by_key(|(_, &s)| slot_bytes[s]).map(|(k, _)| k));
+                // Inputs are all written before the first dispatch, so they never
+                // take a slot that an earlier value frees.
+                let pick = if matches!(node.op, Op::Input { .. }) { None } else { pick };
+                let s = match pick {
+                    Some(k) => {
+                        let s = free.swap_remove(k);
+                        slot_bytes[s] = slot_bytes[s].max(need);
+                        s
+                    }
+                    None => {
+                        slot_bytes.push(need);
+                        slot_bytes.len() - 1
+                    }
+                };
+                slot_of[i] = Some(s);
+            }
+        }
+        // Release what ends here: inputs read for the last time, and unused values.
+        let mut cands: Vec<usize> = node.inputs.iter().map(|&j| root[j]).collect();
+        cands.push(root[i]);
+        for r in cands {
+            if end[r] == i && !released[r] {
+                if let Some(s) = slot_of[r] {
+                    released[r] = true;
+                    free.push(s);
+                }
+            }
+        }
+    }
+    MemoryPlan { slot_of, slot_bytes }
+}

@@ -1,0 +1,47 @@
+//! A pool of device buffers. Creating and first binding a buffer is expensive,
+//! so executables take buffers from here and give them back when dropped.
+
+use std::sync::{Arc, Mutex};
+
+use super::counters::Counters;
+
+pub const USAGE: wgpu::BufferUsages = wgpu::BufferUsages::STORAGE.union(wgpu::BufferUsages::COPY_SRC).union(wgpu::BufferUsages::COPY_DST);
+
+pub struct Pool {
+    free: Mutex<Vec<wgpu::Buffer>>,
+    counters: Arc<Counters>,
+}
+
+impl Pool {
+    pub fn new(counters: Arc<Counters>) -> Self {
+        Pool { free: Mutex::new(vec![]), counters }
+    }
+
+    /// A storage buffer of at least `size` bytes (reused if one within 2× is free).
+    pub fn acquire(&self, device: &wgpu::Device, size: u64) -> wgpu::Buffer {
+        let size = size.max(16).next_multiple_of(16);
+        let mut free = self.free.lock().unwrap();
+        let best =
+            free.iter().enumerate().filter(|(_, b)| b.size() >= size && b.size() <= size * 2).min_by_key(|(_, b)| b.size()).map(|(i, _)| i);
+        if let Some(i) = best {
+            return free.swap_remove(i);
+        }
+        drop(free);
+        create(device, &self.counters, size, USAGE, "sgwam.pool")
+    }
+
+    pub fn release(&self, b: wgpu::Buffer) {
+        self.free.lock().unwrap().push(b);
+    }
+
+    pub fn free_bytes(&self) -> u64 {
+        self.free.lock().unwrap().iter().map(|b| b.size()).sum()
+    }
+}
+
+/// Creates a buffer and counts it.
+pub fn create(device: &wgpu::Device, counters: &Counters, size: u64, usage: wgpu::BufferUsages, label: &str) -> wgpu::Buffer {
+    Counters::add(&counters.buffers_created, 1);
+    Counters::add(&counters.bytes_allocated, size);
+    device.create_buffer(&wgpu::BufferDescriptor { label: Some(label), size, usage, mapped_at_creation: false })
+}

@@ -1,0 +1,128 @@
+//! Weights on the device. A weight consumed by a linear is stored transposed
+//! ([K, N], columns padded to 4) so that neighbouring invocations read
+//! neighbouring words; 16-bit dtypes stay packed two to a word. Any weight
+//! larger than one storage binding is split into chunks (columns for linear
+//! weights, rows for tables), each its own buffer and dispatch.
+
+use super::device::Gpu;
+use super::pool;
+use crate::bail;
+use crate::error::Result;
+use crate::tensor::DType;
+use crate::weights::Weight;
+
+pub struct Chunk {
+    pub buf: wgpu::Buffer,
+    /// First column (linear layout) or row (table layout) held.
+    pub start: usize,
+    pub count: usize,
+    /// Padded row length of the chunk in elements (linear layout).
+    pub ldw: usize,
+}
+
+/// How a weight's values are arranged on the device.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Layout {
+    /// Transposed [K, ldw] column chunks, for linear kernels.
+    Linear,
+    /// Rows as stored, in its dtype, row chunks (gather tables).
+    Table,
+    /// Rows as stored, widened to f32, one buffer.
+    Widened,
+}
+
+pub struct GpuWeight {
+    pub layout: Layout,
+    pub dtype: DType,
+    pub shape: Vec<usize>,
+    pub chunks: Vec<Chunk>,
+}
+
+impl GpuWeight {
+    pub fn bytes(&self) -> u64 {
+        self.chunks.iter().map(|c| c.buf.size()).sum()
+    }
+}
+
+fn make_buffer(gpu: &Gpu, bytes: &[u8], label: &str) -> wgpu::Buffer {
+    let size = (bytes.len() as u64).max(16).next_multiple_of(16);
+    let buf = pool::create(&gpu.device, &gpu.counters, size, pool::USAGE, label);
+    // write_buffer needs a multiple of 4 bytes.
+    if bytes.len() % 4 == 0 {
+        gpu.queue.write_buffer(&buf, 0, bytes);
+    } else {
+        let mut padded = bytes.to_vec();
+        padded.resize(bytes.len().next_multiple_of(4), 0);
+        gpu.queue.write_buffer(&buf, 0, &padded);
+    }
+    super::counters::Counters::add(&gpu.counters.bytes_uploaded, bytes.len() as u64);
+    buf
+}
+
+/// A plain f32 buffer (widened weights, constants).
+pub fn upload_f32(gpu: &Gpu, data: &[f32], what: &str) -> Result<wgpu::Buffer> {
+    let bytes: &[u8] = bytemuck::cast_slice(data);
+    if bytes.len() as u64 > gpu.max_binding() {
+        bail!(Device, "{what}: {} bytes exceed the device's storage binding limit of {} bytes", bytes.len(), gpu.max_binding());
+    }
+    Ok(make_buffer(gpu, bytes, what))
+}
+
+/// A weight widened to f32, in one buffer.
+pub fn upload_widened(gpu: &Gpu, name: &str, w: &Weight) -> Result<GpuWeight> {
+    let data = w.to_f32()?;
+    let buf = upload_f32(gpu, &data, name)?;
+    Ok(GpuWeight {
+        layout: Layout::Widened,
+        dtype: DType::F32,
+        shape: w.shape.clone(),
+        chunks: vec![Chunk { buf, start: 0, count: *w.shape.first().unwrap_or(&1), ldw: 0 }],
+    })
+}
+
+/// A [V, D] table kept in its dtype, split by rows where it exceeds a binding.
+pub fn upload_table(gpu: &Gpu, name: &str, w: &Weight) -> Result<GpuWeight> {
+    let (v, d) = (w.shape[0], w.shape[1]);
+    let es = w.dtype.size();
+    let row_bytes = d * es;
+    let rows_per = ((gpu.max_binding() as usize - 16) / row_bytes).max(1);
+    let bytes = w.bytes()?;
+    let mut chunks = vec![];
+    let mut r0 = 0;
+    while r0 < v {
+        let n = rows_per.min(v - r0);
+        let buf = make_buffer(gpu, &bytes[r0 * row_bytes..(r0 + n) * row_bytes], name);
+        chunks.push(Chunk { buf, start: r0, count: n, ldw: d });
+        r0 += n;
+    }
+    Ok(GpuWeight { layout: Layout::Table, dtype: w.dtype, shape: w.shape.clone(), chunks })
+}
+
+/// A linear weight [N, K] stored as transposed column chunks [K, ldw].
+pub fn upload_linear(gpu: &Gpu, name: &str, w: &Weight) -> Result<GpuWeight> {
+    let (n, k) = (w.shape[0], w.shape[1]);
+    let es = w.dtype.size();
+    let max_cols = (gpu.max_binding() as usize / (k * es)) / 4 * 4;
+    if max_cols == 0 {
+        bail!(Device, "{name}: one column of {k} values exceeds the storage binding limit");
+    }
+    let bytes = w.bytes()?;
+    let mut chunks = vec![];
+    let mut n0 = 0;
+    while n0 < n {
+        let nc = max_cols.min(n - n0);
+        let ldw = nc.next_multiple_of(4);
+        let mut t = vec![0u8; k * ldw * es];
+        for c in 0..nc {
+            let src = &bytes[(n0 + c) * k * es..(n0 + c + 1) * k * es];
+            for kk in 0..k {
+                let o = (kk * ldw + c) * es;
+                t[o..o + es].copy_from_slice(&src[kk * es..(kk + 1) * es]);
+            }
+        }
+        let buf = make_buffer(gpu, &t, name);
+        chunks.push(Chunk { buf, start: n0, count: nc, ldw });
+        n0 += nc;
+    }
+    Ok(GpuWeight { layout: Layout::Linear, dtype: w.dtype, shape: w.shape.clone(), chunks })
+}

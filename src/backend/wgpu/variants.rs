@@ -1,0 +1,81 @@
+//! Kernel variants chosen per adapter from its type, features and limits.
+//! lavapipe/llvmpipe runs a workgroup as SIMD loops on CPU cores, where
+//! workgroup memory and barriers are costly, so CPU adapters get register-
+//! blocked kernels without shared memory; GPUs get shared-memory tiles.
+//! Every variant is tested; env vars force the fallbacks:
+//! `SGWAM_KERNELS=gpu|cpu|naive`, `SGWAM_NO_SUBGROUPS=1`, `SGWAM_NO_F16=1`.
+
+use super::device::AdapterSummary;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize)]
+pub enum Tiling {
+    /// Shared-memory tiles, workgroup-cooperative reductions (real GPUs).
+    Gpu,
+    /// Register blocking, one thread per row, no workgroup memory (CPU adapters).
+    Cpu,
+    /// One thread per output element: the baseline benches compare against.
+    Naive,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize)]
+pub struct Variants {
+    pub tiling: Tiling,
+    /// Subgroup reductions (only with `Tiling::Gpu`, where workgroups cooperate).
+    pub subgroups: bool,
+    /// `SHADER_F16` is present (f16 weights are unpacked with `unpack2x16float`
+    /// either way; this enables native f16 math where a kernel has it).
+    pub f16: bool,
+}
+
+fn env_on(k: &str) -> bool {
+    std::env::var(k).map(|v| v != "0" && !v.is_empty()).unwrap_or(false)
+}
+
+impl Variants {
+    pub fn choose(a: &AdapterSummary, features: wgpu::Features) -> Variants {
+        let tiling = match std::env::var("SGWAM_KERNELS").ok().as_deref() {
+            Some("gpu") => Tiling::Gpu,
+            Some("cpu") => Tiling::Cpu,
+            Some("naive") => Tiling::Naive,
+            _ if a.device_type == "Cpu" => Tiling::Cpu,
+            _ => Tiling::Gpu,
+        };
+        Variants {
+            tiling,
+            subgroups: features.contains(wgpu::Features::SUBGROUP) && !env_on("SGWAM_NO_SUBGROUPS"),
+            f16: features.contains(wgpu::Features::SHADER_F16) && !env_on("SGWAM_NO_F16"),
+        }
+    }
+
+    /// Every combination the device supports (for the conformance suite).
+    pub fn all_supported(features: wgpu::Features) -> Vec<Variants> {
+        let sg = features.contains(wgpu::Features::SUBGROUP) && !env_on("SGWAM_NO_SUBGROUPS");
+        let f16 = features.contains(wgpu::Features::SHADER_F16) && !env_on("SGWAM_NO_F16");
+        let mut v = vec![
+            Variants { tiling: Tiling::Cpu, subgroups: false, f16: false },
+            Variants { tiling: Tiling::Gpu, subgroups: false, f16: false },
+            Variants { tiling: Tiling::Naive, subgroups: false, f16: false },
+        ];
+        if sg {
+            v.push(Variants { tiling: Tiling::Gpu, subgroups: true, f16: false });
+        }
+        if f16 {
+            v.push(Variants { tiling: Tiling::Gpu, subgroups: sg, f16: true });
+        }
+        v
+    }
+
+    pub fn describe(&self) -> String {
+        format!(
+            "tiling={:?} subgroups={} f16={}",
+            self.tiling,
+            if self.subgroups { "on" } else { "off" },
+            if self.f16 { "on" } else { "off" }
+        )
+    }
+
+    /// Whether reductions use subgroup operations.
+    pub fn use_subgroups(&self) -> bool {
+        self.subgroups && self.tiling == Tiling::Gpu
+    }
+}

@@ -1,0 +1,426 @@
+//! Builds graphs with shape checking at every op, so a bad checkpoint or a
+//! wrong config fails while building, naming the node, not while running.
+
+use std::collections::HashMap;
+use std::sync::Arc;
+
+use super::ir::*;
+use crate::bail;
+use crate::error::Result;
+use crate::tensor::{numel, DType};
+use crate::weights::WeightStore;
+
+/// A handle to a node (its value).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct Var(pub NodeId);
+
+pub struct GraphBuilder<'w> {
+    pub graph: Graph,
+    weights: &'w WeightStore,
+    scope: Vec<String>,
+    weight_nodes: HashMap<(String, bool), NodeId>,
+}
+
+impl<'w> GraphBuilder<'w> {
+    pub fn new(weights: &'w WeightStore) -> Self {
+        GraphBuilder { graph: Graph::default(), weights, scope: vec![], weight_nodes: HashMap::new() }
+    }
+
+    pub fn weights(&self) -> &'w WeightStore {
+        self.weights
+    }
+
+    pub fn finish(self) -> Graph {
+        self.graph
+    }
+
+    /// Runs `f` with `name` pushed on the node-name scope.
+    pub fn scoped<T>(&mut self, name: &str, f: impl FnOnce(&mut Self) -> Result<T>) -> Result<T> {
+        self.scope.push(name.to_string());
+        let r = f(self);
+        self.scope.pop();
+        r
+    }
+
+    fn scoped_name(&self, leaf: &str) -> String {
+        if self.scope.is_empty() {
+            leaf.to_string()
+        } else {
+            format!("{}.{leaf}", self.scope.join("."))
+        }
+    }
+
+    pub fn shape(&self, v: Var) -> &[usize] {
+        &self.graph.nodes[v.0].shape
+    }
+    pub fn dtype(&self, v: Var) -> DType {
+        self.graph.nodes[v.0].dtype
+    }
+
+    fn push(&mut self, op: Op, inputs: Vec<Var>, shape: Vec<usize>, dtype: DType) -> Var {
+        let name = self.scoped_name(op.kind());
+        self.graph.nodes.push(Node { op, inputs: inputs.iter().map(|v| v.0).collect(), shape, dtype, name });
+        Var(self.graph.nodes.len() - 1)
+    }
+
+    pub fn output(&mut self, name: &str, v: Var) {
+        self.graph.outputs.push((name.to_string(), v.0));
+    }
+
+    // ---- leaves -------------------------------------------------------------
+
+    pub fn input(&mut self, name: &str, shape: &[usize], dtype: DType) -> Var {
+        let v = self.push(Op::Input { name: name.to_string() }, vec![], shape.to_vec(), dtype);
+        self.graph.nodes[v.0].name = name.to_string();
+        v
+    }
+
+    pub fn constant(&mut self, name: &str, shape: &[usize], data: Vec<f32>) -> Result<Var> {
+        if numel(shape) != data.len() {
+            bail!(Shape, "constant {name}: shape {shape:?} vs {} values", data.len());
+        }
+        let v = self.push(Op::Constant { data: Arc::new(data) }, vec![], shape.to_vec(), DType::F32);
+        self.graph.nodes[v.0].name = self.scoped_name(name);
+        Ok(v)
+    }
+
+    fn weight_node(&mut self, name: &str, shape: Option<&[usize]>, for_linear: bool) -> Result<Var> {
+        let w = match shape {
+            Some(s) => self.weights.get_shaped(name, s)?,
+            None => self.weights.get(name)?,
+        };
+        if let Some(&id) = self.weight_nodes.get(&(name.to_string(), for_linear)) {
+            return Ok(Var(id));
+        }
+        let (shape, dtype) = (w.shape.clone(), w.dtype);
+        if dtype == DType::I32 {
+            bail!(Weights, "tensor {name} is i32; weights must be f32, f16 or bf16");
+        }
+        let v = self.push(Op::Weight { name: name.to_string(), for_linear }, vec![], shape, dtype);
+        self.graph.nodes[v.0].name = name.to_string();
+        self.weight_nodes.insert((name.to_string(), for_linear), v.0);
+        Ok(v)
+    }
+
+    /// A weight used elementwise (norm scales, biases, tables): widened to f32 by the backend.
+    pub fn weight(&mut self, name: &str, shape: &[usize]) -> Result<Var> {
+        let v = self.weight_node(name, Some(shape), false)?;
+        self.graph.nodes[v.0].dtype = DType::F32;
+        Ok(v)
+    }
+
+    /// A weight consumed as a packed table (embedding gather), dtype kept.
+    pub fn weight_packed(&mut self, name: &str, shape: &[usize]) -> Result<Var> {
+        self.weight_node(name, Some(shape), false)
+    }
+
+    // ---- ops ----------------------------------------------------------------
+
+    /// y = x Wᵀ + b for weight `{prefix}.weight` [N, K] and, if present in the store and
+    /// `bias`, `{prefix}.bias` [N].
+    pub fn linear(&mut self, x: Var, prefix: &str, n: usize, bias: bool) -> Result<Var> {
+        self.linear_res(x, prefix, n, bias, None)
+    }
+
+    /// As `linear`, with a fused residual add.
+    pub fn linear_res(&mut self, x: Var, prefix: &str, n: usize, bias: bool, residual: Option<Var>) -> Result<Var> {
+        let k = *self.shape(x).last().unwrap_or(&0);
+        let w = self.weight_node(&format!("{prefix}.weight"), Some(&[n, k]), true)?;
+        let b = if bias { Some(self.weight(&format!("{prefix}.bias"), &[n])?) } else { None };
+        self.linear_w(x, w, b, residual)
+    }
+
+    pub fn linear_w(&mut self, x: Var, w: Var, b: Option<Var>, residual: Option<Var>) -> Result<Var> {
+        let xs = self.shape(x).to_vec();
+        let ws = self.shape(w).to_vec();
+        if ws.len() != 2 || xs.last() != Some(&ws[1]) {
+            bail!(Shape, "{}: linear of x {xs:?} with weight {ws:?} [N, K]", self.scoped_name("linear"));
+        }
+        let mut out = xs.clone();
+        *out.last_mut().unwrap() = ws[0];
+        let mut inputs = vec![x, w];
+        if let Some(b) = b {
+            if self.shape(b) != [ws[0]] {
+                bail!(Shape, "{}: bias {:?} for N = {}", self.scoped_name("linear"), self.shape(b), ws[0]);
+            }
+            inputs.push(b);
+        }
+        if let Some(r) = residual {
+            if self.shape(r) != out.as_slice() {
+                bail!(Shape, "{}: residual {:?} vs output {out:?}", self.scoped_name("linear"), self.shape(r));
+            }
+            inputs.push(r);
+        }
+        Ok(self.push(Op::Linear { bias: b.is_some(), residual: residual.is_some() }, inputs, out, DType::F32))
+    }
+
+    pub fn matmul(&mut self, a: Var, b: Var, trans_b: bool) -> Result<Var> {
+        let (sa, sb) = (self.shape(a).to_vec(), self.shape(b).to_vec());
+        if sa.len() != 3 || sb.len() != 3 || sa[0] != sb[0] {
+            bail!(Shape, "{}: matmul needs [B,M,K] and [B,K,N], got {sa:?} {sb:?}", self.scoped_name("matmul"));
+        }
+        let (k2, n) = if trans_b { (sb[2], sb[1]) } else { (sb[1], sb[2]) };
+        if sa[2] != k2 {
+            bail!(Shape, "{}: matmul inner dims {sa:?} {sb:?} (trans_b {trans_b})", self.scoped_name("matmul"));
+        }
+        Ok(self.push(Op::MatMul { trans_b }, vec![a, b], vec![sa[0], sa[1], n], DType::F32))
+    }
+
+    /// Fused attention. `kv2`: a second key/value segment read in place (joint attention).
+    pub fn attention(&mut self, q: Var, k: Var, v: Var, kv2: Option<(Var, Var)>, mask: Option<Var>, cfg: AttnCfg) -> Result<Var> {
+        let name = self.scoped_name("attention");
+        let (qs, ks, vs) = (self.shape(q).to_vec(), self.shape(k).to_vec(), self.shape(v).to_vec());
+        let (h, hk, d) = (cfg.n_heads, cfg.n_kv_heads, cfg.head_dim);
+        if qs.len() != 3 || ks.len() != 3 || vs != ks {
+            bail!(Shape, "{name}: q {qs:?}, k {ks:?}, v {vs:?} must be [B, L, heads·d] with k = v");
+        }
+        if hk == 0 || h % hk != 0 || qs[2] != h * d || ks[2] != hk * d || ks[0] != qs[0] {
+            bail!(Shape, "{name}: q {qs:?}, k {ks:?} do not fit {h} heads, {hk} kv heads, head_dim {d}");
+        }
+        let mut inputs = vec![q, k, v];
+        let mut lk = ks[1];
+        if cfg.two_segments != kv2.is_some() {
+            bail!(Shape, "{name}: two_segments = {} but kv2 given = {}", cfg.two_segments, kv2.is_some());
+        }
+        if let Some((k2, v2)) = kv2 {
+            let (k2s, v2s) = (self.shape(k2).to_vec(), self.shape(v2).to_vec());
+            if k2s != v2s || k2s.len() != 3 || k2s[0] != qs[0] || k2s[2] != hk * d {
+                bail!(Shape, "{name}: second segment k {k2s:?} v {v2s:?}");
+            }
+            lk += k2s[1];
+            inputs.push(k2);
+            inputs.push(v2);
+        }
+        match (cfg.mask, mask) {
+            (MaskKind::None, None) => {}
+            (MaskKind::Full, Some(m)) => {
+                let ms = self.shape(m);
+                if ms.len() != 3 || (ms[0] != 1 && ms[0] != qs[0]) || ms[1] != qs[1] || ms[2] != lk {
+                    bail!(Shape, "{name}: mask {ms:?}, expected [B|1, {}, {lk}]", qs[1]);
+                }
+                inputs.push(m);
+            }
+            (MaskKind::Keys, Some(m)) => {
+                if self.shape(m) != [qs[0], lk] {
+                    bail!(Shape, "{name}: key mask {:?}, expected [{}, {lk}]", self.shape(m), qs[0]);
+                }
+                inputs.push(m);
+            }
+            _ => bail!(Shape, "{name}: mask kind {:?} does not match the mask given", cfg.mask),
+        }
+        Ok(self.push(Op::Attention(cfg), inputs, qs, DType::F32))
+    }
+
+    pub fn softmax(&mut self, x: Var) -> Var {
+        let s = self.shape(x).to_vec();
+        self.push(Op::Softmax, vec![x], s, DType::F32)
+    }
+
+    /// RMSNorm over groups of `group` trailing values; weight `w` [group] if given.
+    pub fn rms_norm(&mut self, x: Var, w: Option<Var>, group: usize, eps: f32, plus_one: bool) -> Result<Var> {
+        let s = self.shape(x).to_vec();
+        if group == 0 || s.last().map(|l| l % group) != Some(0) {
+            bail!(Shape, "{}: rms_norm group {group} does not divide the last dim of {s:?}", self.scoped_name("rms_norm"));
+        }
+        let mut inputs = vec![x];
+        if let Some(w) = w {
+            if self.shape(w) != [group] {
+                bail!(Shape, "{}: rms_norm weight {:?}, expected [{group}]", self.scoped_name("rms_norm"), self.shape(w));
+            }
+            inputs.push(w);
+        }
+        Ok(self.push(Op::RmsNorm { eps, plus_one, group, affine: w.is_some() }, inputs, s, DType::F32))
+    }
+
+    pub fn layer_norm(&mut self, x: Var, wb: Option<(Var, Var)>, eps: f32) -> Result<Var> {
+        let s = self.shape(x).to_vec();
+        let d = *s.last().unwrap_or(&0);
+        let mut inputs = vec![x];
+        if let Some((w, b)) = wb {
+            if self.shape(w) != [d] || self.shape(b) != [d] {
+                bail!(Shape, "{}: layer_norm affine {:?} {:?} for dim {d}", self.scoped_name("layer_norm"), self.shape(w), self.shape(b));
+            }
+            inputs.push(w);
+            inputs.push(b);
+        }
+        Ok(self.push(Op::LayerNorm { eps, affine: wb.is_some() }, inputs, s, DType::F32))
+    }
+
+    /// Checks `m` broadcasts as [B|1, R|1, D] against x viewed as [B, R, D].
+    fn check_row_broadcast(&self, what: &str, x: Var, m: Var) -> Result<()> {
+        let (xs, ms) = (self.shape(x), self.shape(m));
+        let ok = xs.len() == 3 && ms.len() == 3 && (ms[0] == 1 || ms[0] == xs[0]) && (ms[1] == 1 || ms[1] == xs[1]) && ms[2] == xs[2];
+        if !ok {
+            bail!(Shape, "{}: {what} {ms:?} does not broadcast as [B|1, R|1, D] to x {xs:?}", self.scoped_name(what));
+        }
+        Ok(())
+    }
+
+    pub fn modulate(&mut self, x: Var, scale: Var, shift: Var, norm: NormKind, eps: f32) -> Result<Var> {
+        self.check_row_broadcast("modulate", x, scale)?;
+        self.check_row_broadcast("modulate", x, shift)?;
+        let s = self.shape(x).to_vec();
+        Ok(self.push(Op::Modulate { norm, eps }, vec![x, scale, shift], s, DType::F32))
+    }
+
+    pub fn gated_residual(&mut self, x: Var, g: Var, y: Var) -> Result<Var> {
+        self.check_row_broadcast("gated_residual", x, g)?;
+        if self.shape(x) != self.shape(y) {
+            bail!(Shape, "{}: x {:?} vs y {:?}", self.scoped_name("gated_residual"), self.shape(x), self.shape(y));
+        }
+        let s = self.shape(x).to_vec();
+        Ok(self.push(Op::GatedResidual, vec![x, g, y], s, DType::F32))
+    }
+
+    pub fn unary(&mut self, x: Var, u: Unary) -> Var {
+        let s = self.shape(x).to_vec();
+        self.push(Op::Unary(u), vec![x], s, DType::F32)
+    }
+
+    pub fn glu(&mut self, a: Var, b: Var, act: Unary) -> Result<Var> {
+        if self.shape(a) != self.shape(b) {
+            bail!(Shape, "{}: {:?} vs {:?}", self.scoped_name("glu"), self.shape(a), self.shape(b));
+        }
+        let s = self.shape(a).to_vec();
+        Ok(self.push(Op::Glu(act), vec![a, b], s, DType::F32))
+    }
+
+    pub fn binary(&mut self, a: Var, b: Var, op: Binary) -> Result<Var> {
+        let s = broadcast_shape(self.shape(a), self.shape(b)).ok_or_else(|| {
+            crate::error::Error::Shape(format!(
+                "{}: {:?} and {:?} do not broadcast",
+                self.scoped_name("binary"),
+                self.shape(a),
+                self.shape(b)
+            ))
+        })?;
+        Ok(self.push(Op::Binary(op), vec![a, b], s, DType::F32))
+    }
+    pub fn add(&mut self, a: Var, b: Var) -> Result<Var> {
+        self.binary(a, b, Binary::Add)
+    }
+    pub fn mul(&mut self, a: Var, b: Var) -> Result<Var> {
+        self.binary(a, b, Binary::Mul)
+    }
+
+    pub fn affine(&mut self, x: Var, mul: f32, add: f32) -> Var {
+        let s = self.shape(x).to_vec();
+        self.push(Op::Affine { mul, add }, vec![x], s, DType::F32)
+    }
+
+    pub fn rope(&mut self, x: Var, cos: Var, sin: Var, cfg: RopeCfg) -> Result<Var> {
+        let name = self.scoped_name("rope");
+        let xs = self.shape(x).to_vec();
+        let cs = self.shape(cos).to_vec();
+        if xs.len() != 3 || xs[2] != cfg.n_heads * cfg.head_dim {
+            bail!(Shape, "{name}: x {xs:?} is not [B, L, {}·{}]", cfg.n_heads, cfg.head_dim);
+        }
+        if cfg.rot_dims % 2 != 0 || cfg.rot_offset + cfg.rot_dims > cfg.head_dim {
+            bail!(Shape, "{name}: rotated dims {}..{} do not fit head_dim {}", cfg.rot_offset, cfg.rot_offset + cfg.rot_dims, cfg.head_dim);
+        }
+        if cs.len() != 3
+            || (cs[0] != 1 && cs[0] != xs[0])
+            || cs[1] != xs[1]
+            || cs[2] != cfg.rot_dims / 2
+            || self.shape(sin) != cs.as_slice()
+        {
+            bail!(Shape, "{name}: cos/sin {cs:?} {:?}, expected [B|1, {}, {}]", self.shape(sin), xs[1], cfg.rot_dims / 2);
+        }
+        Ok(self.push(Op::Rope(cfg), vec![x, cos, sin], xs, DType::F32))
+    }
+
+    /// Rows of `table` [V, D] at `ids` (i32).
+    pub fn gather(&mut self, table: Var, ids: Var) -> Result<Var> {
+        let ts = self.shape(table).to_vec();
+        if ts.len() != 2 || self.dtype(ids) != DType::I32 {
+            bail!(Shape, "{}: gather needs a [V, D] table and i32 ids, got {ts:?} and {:?}", self.scoped_name("gather"), self.dtype(ids));
+        }
+        let mut s = self.shape(ids).to_vec();
+        s.push(ts[1]);
+        Ok(self.push(Op::Gather, vec![table, ids], s, DType::F32))
+    }
+
+    pub fn reshape(&mut self, x: Var, shape: &[usize]) -> Result<Var> {
+        if numel(shape) != numel(self.shape(x)) {
+            bail!(Shape, "{}: cannot reshape {:?} to {shape:?}", self.scoped_name("reshape"), self.shape(x));
+        }
+        let dt = self.dtype(x);
+        Ok(self.push(Op::Reshape, vec![x], shape.to_vec(), dt))
+    }
+
+    pub fn permute(&mut self, x: Var, perm: &[usize]) -> Result<Var> {
+        let s = self.shape(x).to_vec();
+        let mut seen = vec![false; s.len()];
+        if perm.len() != s.len() || perm.iter().any(|&p| p >= s.len() || std::mem::replace(&mut seen[p], true)) {
+            bail!(Shape, "{}: {perm:?} is not a permutation of rank {}", self.scoped_name("permute"), s.len());
+        }
+        let out: Vec<usize> = perm.iter().map(|&p| s[p]).collect();
+        Ok(self.push(Op::Permute { perm: perm.to_vec() }, vec![x], out, DType::F32))
+    }
+
+    pub fn slice(&mut self, x: Var, axis: usize, start: usize, len: usize) -> Result<Var> {
+        let mut s = self.shape(x).to_vec();
+        if axis >= s.len() || start + len > s[axis] || len == 0 {
+            bail!(Shape, "{}: slice [{start}, {}) of axis {axis} of {s:?}", self.scoped_name("slice"), start + len);
+        }
+        s[axis] = len;
+        Ok(self.push(Op::Slice { axis, start, len }, vec![x], s, DType::F32))
+    }
+
+    pub fn concat(&mut self, xs: &[Var], axis: usize) -> Result<Var> {
+        let first = self.shape(xs[0]).to_vec();
+        let mut out = first.clone();
+        if axis >= first.len() {
+            bail!(Shape, "{}: axis {axis} of rank {}", self.scoped_name("concat"), first.len());
+        }
+        out[axis] = 0;
+        for &x in xs {
+            let s = self.shape(x);
+            if s.len() != first.len() || s.iter().enumerate().any(|(i, &d)| i != axis && d != first[i]) {
+                bail!(Shape, "{}: {:?} vs {first:?} along axis {axis}", self.scoped_name("concat"), s);
+            }
+            out[axis] += s[axis];
+        }
+        Ok(self.push(Op::Concat { axis }, xs.to_vec(), out, DType::F32))
+    }
+}
+
+/// numpy broadcasting of two shapes.
+pub fn broadcast_shape(a: &[usize], b: &[usize]) -> Option<Vec<usize>> {
+    let r = a.len().max(b.len());
+    let mut out = vec![0; r];
+    for i in 0..r {
+        let da = if i + a.len() >= r { a[i + a.len() - r] } else { 1 };
+        let db = if i + b.len() >= r { b[i + b.len() - r] } else { 1 };
+        out[i] = if da == db || db == 1 {
+            da
+        } else if da == 1 {
+            db
+        } else {
+            return None;
+        };
+    }
+    Some(out)
+}
+
+/// Strides (in elements) of `shape` read as broadcast to `out` (0 on broadcast axes).
+pub fn broadcast_strides(shape: &[usize], out: &[usize]) -> Vec<usize> {
+    let r = out.len();
+    let mut strides = vec![0; r];
+    let mut acc = 1;
+    for i in (0..shape.len()).rev() {
+        let oi = i + r - shape.len();
+        strides[oi] = if shape[i] == 1 && out[oi] != 1 { 0 } else { acc };
+        acc *= shape[i];
+    }
+    strides
+}
+
+/// Row-major contiguous strides.
+pub fn contiguous_strides(shape: &[usize]) -> Vec<usize> {
+    let mut s = vec![1; shape.len()];
+    for i in (0..shape.len().saturating_sub(1)).rev() {
+        s[i] = s[i + 1] * shape[i + 1];
+    }
+    s
+}

@@ -1,0 +1,265 @@
+//! The graph IR: ops with static shapes. Model code builds a `Graph` once
+//! (see `builder.rs`); a backend compiles it into an executable and runs it.
+//! Nothing here knows about devices, buffers or command encoders.
+
+use std::sync::Arc;
+
+use serde::Serialize;
+
+use crate::tensor::DType;
+
+pub type NodeId = usize;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize)]
+pub enum Unary {
+    Silu,
+    /// tanh approximation (`gelu_pytorch_tanh`, T5's `gelu_new`).
+    GeluTanh,
+    /// exact erf GELU.
+    GeluErf,
+    Sigmoid,
+    Exp,
+    /// log(1 + e^x), computed stably.
+    Softplus,
+    Relu,
+    Neg,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize)]
+pub enum Binary {
+    Add,
+    Sub,
+    Mul,
+    Div,
+}
+
+/// Which norm a fused AdaLN modulate applies before `(1 + scale) + shift`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize)]
+pub enum NormKind {
+    Rms,
+    Layer,
+}
+
+/// How RoPE pairs dimensions within a head.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize)]
+pub enum RopePairing {
+    /// (i, i + rot/2): HF "rotate_half" (Qwen, vision towers).
+    Half,
+    /// (2i, 2i + 1): LTX-Video's interleaved pairs.
+    Interleaved,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct RopeCfg {
+    pub pairing: RopePairing,
+    pub n_heads: usize,
+    pub head_dim: usize,
+    /// First rotated dim within each head (dims before it pass through).
+    pub rot_offset: usize,
+    /// Number of rotated dims (even); the cos/sin tables have rot_dims/2 columns.
+    pub rot_dims: usize,
+}
+
+/// Additive attention mask, broadcast over heads.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+pub enum MaskKind {
+    None,
+    /// [B or 1, Lq, Lk_total] additive bias.
+    Full,
+    /// [B, Lk_total] additive bias per key (key padding).
+    Keys,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct AttnCfg {
+    pub n_heads: usize,
+    pub n_kv_heads: usize,
+    pub head_dim: usize,
+    /// Multiplies q·k (1/√d usually; 1 for T5).
+    pub scale: f32,
+    /// Query i sees key j iff j ≤ i + (Lk_total − Lq).
+    pub causal: bool,
+    pub mask: MaskKind,
+    /// Keys/values come in two segments read in place (joint attention):
+    /// inputs then are q, k1, v1, k2, v2 [, mask].
+    pub two_segments: bool,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub enum Op {
+    /// A per-run input, uploaded on every run.
+    Input {
+        name: String,
+    },
+    /// A named weight from the store. `for_linear`: consumed as the `[N, K]` matrix of a
+    /// linear, so a backend may store it in another layout; otherwise rows as stored.
+    Weight {
+        name: String,
+        for_linear: bool,
+    },
+    /// A small constant made at build time (RoPE tables, position ids).
+    Constant {
+        #[serde(skip)]
+        data: Arc<Vec<f32>>,
+    },
+    /// y = x Wᵀ (+ b) (+ residual); inputs x [.., K], W [N, K], (b [N]), (residual [.., N]).
+    Linear {
+        bias: bool,
+        residual: bool,
+    },
+    /// Batched a [B, M, K] × b ([B, K, N] or, with trans_b, [B, N, K]).
+    MatMul {
+        trans_b: bool,
+    },
+    /// Fused attention with online softmax; q [B, Lq, H·d], k/v [B, Lk, Hkv·d] → [B, Lq, H·d].
+    Attention(AttnCfg),
+    /// Softmax over the last axis.
+    Softmax,
+    /// x·rsqrt(mean(x²)+eps) over groups of `group` values (the last dim, or a head),
+    /// times w or (1 + w) when affine; inputs x (, w [group]).
+    RmsNorm {
+        eps: f32,
+        plus_one: bool,
+        group: usize,
+        affine: bool,
+    },
+    /// (x − mean)·rsqrt(var + eps) over the last dim (· w + b when affine).
+    LayerNorm {
+        eps: f32,
+        affine: bool,
+    },
+    /// AdaLN: norm(x)(1 + scale) + shift, norm without affine; x [B, R, D], scale/shift
+    /// [B|1, R|1, D].
+    Modulate {
+        norm: NormKind,
+        eps: f32,
+    },
+    /// x + g ⊙ y with g [B|1, R|1, D] broadcast like `Modulate`.
+    GatedResidual,
+    Unary(Unary),
+    /// act(a) ⊙ b (SwiGLU with Silu, gated GELU with GeluTanh).
+    Glu(Unary),
+    /// Elementwise with numpy broadcasting of either side.
+    Binary(Binary),
+    /// x·mul + add.
+    Affine {
+        mul: f32,
+        add: f32,
+    },
+    /// Rotary embedding; inputs x [B, L, H·d], cos, sin [B|1, L, rot_dims/2].
+    Rope(RopeCfg),
+    /// Rows of a table [V, D] (packed dtype allowed) at i32 ids [..] → [.., D].
+    Gather,
+    /// Same data, new shape (no copy).
+    Reshape,
+    Permute {
+        perm: Vec<usize>,
+    },
+    Slice {
+        axis: usize,
+        start: usize,
+        len: usize,
+    },
+    Concat {
+        axis: usize,
+    },
+}
+
+impl Op {
+    /// Short kind name for dumps and counters.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            Op::Input { .. } => "input",
+            Op::Weight { .. } => "weight",
+            Op::Constant { .. } => "constant",
+            Op::Linear { .. } => "linear",
+            Op::MatMul { .. } => "matmul",
+            Op::Attention(_) => "attention",
+            Op::Softmax => "softmax",
+            Op::RmsNorm { .. } => "rms_norm",
+            Op::LayerNorm { .. } => "layer_norm",
+            Op::Modulate { .. } => "modulate",
+            Op::GatedResidual => "gated_residual",
+            Op::Unary(_) => "unary",
+            Op::Glu(_) => "glu",
+            Op::Binary(_) => "binary",
+            Op::Affine { .. } => "affine",
+            Op::Rope(_) => "rope",
+            Op::Gather => "gather",
+            Op::Reshape => "reshape",
+            Op::Permute { .. } => "permute",
+            Op::Slice { .. } => "slice",
+            Op::Concat { .. } => "concat",
+        }
+    }
+    /// Leaves hold data that is not computed by a kernel.
+    pub fn is_leaf(&self) -> bool {
+        matches!(self, Op::Input { .. } | Op::Weight { .. } | Op::Constant { .. })
+    }
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct Node {
+    pub op: Op,
+    pub inputs: Vec<NodeId>,
+    pub shape: Vec<usize>,
+    pub dtype: DType,
+    /// Scoped name, e.g. `layers.3.self_attn.q_proj`.
+    pub name: String,
+}
+
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct Graph {
+    pub nodes: Vec<Node>,
+    /// Named outputs, in order.
+    pub outputs: Vec<(String, NodeId)>,
+}
+
+impl Graph {
+    pub fn inputs(&self) -> impl Iterator<Item = (&str, &Node)> {
+        self.nodes.iter().filter_map(|n| match &n.op {
+            Op::Input { name } => Some((name.as_str(), n)),
+            _ => None,
+        })
+    }
+
+    /// Per node, the index of the last node that reads it (outputs live to the end).
+    pub fn last_uses(&self) -> Vec<usize> {
+        let mut last: Vec<usize> = (0..self.nodes.len()).collect();
+        for (i, n) in self.nodes.iter().enumerate() {
+            for &j in &n.inputs {
+                last[j] = last[j].max(i);
+            }
+        }
+        for &(_, o) in &self.outputs {
+            last[o] = usize::MAX;
+        }
+        last
+    }
+
+    /// A copy in which every computed node is also an output (for node-by-node debugging).
+    pub fn with_all_outputs(&self) -> Graph {
+        let mut g = self.clone();
+        g.outputs = self
+            .nodes
+            .iter()
+            .enumerate()
+            .filter(|(_, n)| !n.op.is_leaf() && !matches!(n.op, Op::Reshape))
+            .map(|(i, n)| (format!("#{i} {}", n.name), i))
+            .collect();
+        g
+    }
+
+    /// Counts of nodes by op kind (for dumps and benches).
+    pub fn op_histogram(&self) -> std::collections::BTreeMap<&'static str, usize> {
+        let mut h = std::collections::BTreeMap::new();
+        for n in &self.nodes {
+            *h.entry(n.op.kind()).or_insert(0) += 1;
+        }
+        h
+    }
+
+    pub fn to_json(&self) -> String {
+        serde_json::to_string_pretty(self).expect("graph serializes")
+    }
+}

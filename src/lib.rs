@@ -1,0 +1,11 @@
+//! sgwam: an inference engine for SG-WAM, a world-action model for robot
+//! manipulation. Model code builds graphs (`graph`), backends run them
+//! (`backend::cpu` is the reference, `backend::wgpu` the product).
+
+pub mod backend;
+pub mod error;
+pub mod graph;
+pub mod tensor;
+pub mod weights;
+
+pub use error::{Error, Result};

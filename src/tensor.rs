@@ -1,0 +1,182 @@
+//! Host tensors: what goes into and comes out of a graph run.
+//!
+//! Activations are f32 (ids are i32); weights keep their storage dtype
+//! (see `weights.rs`) and are only unpacked inside kernels.
+
+use crate::bail;
+use crate::error::Result;
+
+/// Storage dtype of a weight, or of a graph value.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DType {
+    F32,
+    F16,
+    BF16,
+    I32,
+}
+
+impl DType {
+    pub fn size(self) -> usize {
+        match self {
+            DType::F32 | DType::I32 => 4,
+            DType::F16 | DType::BF16 => 2,
+        }
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            DType::F32 => "f32",
+            DType::F16 => "f16",
+            DType::BF16 => "bf16",
+            DType::I32 => "i32",
+        }
+    }
+}
+
+pub fn numel(shape: &[usize]) -> usize {
+    shape.iter().product()
+}
+
+/// Host data of a graph value.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Data {
+    F32(Vec<f32>),
+    I32(Vec<i32>),
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct Tensor {
+    pub shape: Vec<usize>,
+    pub data: Data,
+}
+
+impl Tensor {
+    pub fn new(shape: &[usize], data: Vec<f32>) -> Result<Self> {
+        if numel(shape) != data.len() {
+            bail!(Shape, "tensor of shape {shape:?} needs {} values, got {}", numel(shape), data.len());
+        }
+        Ok(Tensor { shape: shape.to_vec(), data: Data::F32(data) })
+    }
+    pub fn new_i32(shape: &[usize], data: Vec<i32>) -> Result<Self> {
+        if numel(shape) != data.len() {
+            bail!(Shape, "tensor of shape {shape:?} needs {} values, got {}", numel(shape), data.len());
+        }
+        Ok(Tensor { shape: shape.to_vec(), data: Data::I32(data) })
+    }
+    pub fn zeros(shape: &[usize]) -> Self {
+        Tensor { shape: shape.to_vec(), data: Data::F32(vec![0.0; numel(shape)]) }
+    }
+    pub fn dtype(&self) -> DType {
+        match self.data {
+            Data::F32(_) => DType::F32,
+            Data::I32(_) => DType::I32,
+        }
+    }
+    pub fn numel(&self) -> usize {
+        numel(&self.shape)
+    }
+    /// The f32 values; an error for id tensors.
+    pub fn f32(&self) -> Result<&[f32]> {
+        match &self.data {
+            Data::F32(v) => Ok(v),
+            Data::I32(_) => bail!(Shape, "expected an f32 tensor, got i32 of shape {:?}", self.shape),
+        }
+    }
+    pub fn i32(&self) -> Result<&[i32]> {
+        match &self.data {
+            Data::I32(v) => Ok(v),
+            Data::F32(_) => bail!(Shape, "expected an i32 tensor, got f32 of shape {:?}", self.shape),
+        }
+    }
+    pub fn into_f32(self) -> Result<Vec<f32>> {
+        match self.data {
+            Data::F32(v) => Ok(v),
+            Data::I32(_) => bail!(Shape, "expected an f32 tensor, got i32 of shape {:?}", self.shape),
+        }
+    }
+    pub fn reshape(mut self, shape: &[usize]) -> Result<Self> {
+        if numel(shape) != self.numel() {
+            bail!(Shape, "cannot reshape {:?} to {shape:?}", self.shape);
+        }
+        self.shape = shape.to_vec();
+        Ok(self)
+    }
+    /// Index of the first NaN/Inf, if any.
+    pub fn first_non_finite(&self) -> Option<usize> {
+        match &self.data {
+            Data::F32(v) => v.iter().position(|x| !x.is_finite()),
+            Data::I32(_) => None,
+        }
+    }
+    /// Raw little-endian bytes, as uploaded to a device.
+    pub fn bytes(&self) -> &[u8] {
+        match &self.data {
+            Data::F32(v) => bytemuck::cast_slice(v),
+            Data::I32(v) => bytemuck::cast_slice(v),
+        }
+    }
+}
+
+/// Error metrics between a result and a reference, as the conformance suite reports them.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct ErrorStats {
+    /// max |a − b| / max |b| (max-norm relative error).
+    pub max_rel: f64,
+    /// Σ(a − b)² / Σ b² (normalized mean squared error, ggml's test-backend-ops metric).
+    pub nmse: f64,
+    /// NaN/Inf in the result where the reference is finite.
+    pub non_finite: bool,
+}
+
+pub fn compare(got: &[f32], want: &[f32]) -> ErrorStats {
+    assert_eq!(got.len(), want.len(), "compare: length mismatch");
+    let (mut max_diff, mut max_ref, mut se, mut sr) = (0f64, 0f64, 0f64, 0f64);
+    let mut non_finite = false;
+    for (&g, &w) in got.iter().zip(want) {
+        if !g.is_finite() && w.is_finite() {
+            non_finite = true;
+            continue;
+        }
+        let d = (g as f64 - w as f64).abs();
+        max_diff = max_diff.max(d);
+        max_ref = max_ref.max((w as f64).abs());
+        se += d * d;
+        sr += (w as f64) * (w as f64);
+    }
+    let max_rel = if max_ref > 0.0 { max_diff / max_ref } else { max_diff };
+    let nmse = if sr > 0.0 { se / sr } else { se };
+    ErrorStats { max_rel: if non_finite { f64::INFINITY } else { max_rel }, nmse, non_finite }
+}
+
+/// A small deterministic RNG (SplitMix64) so tests and random-init bundles need no extra crate.
+#[derive(Clone, Debug)]
+pub struct Rng(u64);
+
+impl Rng {
+    pub fn new(seed: u64) -> Self {
+        Rng(seed ^ 0x9E37_79B9_7F4A_7C15)
+    }
+    pub fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+    /// Uniform in [0, 1).
+    pub fn uniform(&mut self) -> f32 {
+        (self.next_u64() >> 40) as f32 / (1u64 << 24) as f32
+    }
+    /// Standard normal (Box–Muller).
+    pub fn normal(&mut self) -> f32 {
+        let u1 = ((self.next_u64() >> 11) as f64 + 0.5) / (1u64 << 53) as f64;
+        let u2 = (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64;
+        ((-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()) as f32
+    }
+    pub fn normal_vec(&mut self, n: usize, std: f32) -> Vec<f32> {
+        (0..n).map(|_| self.normal() * std).collect()
+    }
+    pub fn below(&mut self, n: usize) -> usize {
+        (self.next_u64() % n as u64) as usize
+    }
+}

@@ -1,0 +1,252 @@
+//! Weights: named tensors in their storage dtype (f32, f16 or bf16), memory-
+//! mapped from safetensors or generated in memory. Kernels unpack 16-bit
+//! weights themselves, so nothing is widened on the host unless asked.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::sync::Arc;
+
+use crate::bail;
+use crate::error::{Error, Result};
+use crate::tensor::{numel, DType};
+
+#[derive(Clone)]
+enum Source {
+    Mapped {
+        map: Arc<memmap2::Mmap>,
+        start: usize,
+        end: usize,
+    },
+    Owned(Arc<Vec<u8>>),
+    /// Shape and dtype only: enough to build (and check) a graph, not to run it.
+    Meta,
+}
+
+/// Process-unique id per inserted tensor, so device caches never confuse
+/// two stores that use the same names.
+static NEXT_UID: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
+fn next_uid() -> u64 {
+    NEXT_UID.fetch_add(1, std::sync::atomic::Ordering::Relaxed)
+}
+
+#[derive(Clone)]
+pub struct Weight {
+    pub uid: u64,
+    pub dtype: DType,
+    pub shape: Vec<usize>,
+    /// Where the tensor came from (file name), for error messages.
+    pub origin: String,
+    src: Source,
+}
+
+impl std::fmt::Debug for Weight {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Weight({} {:?} from {})", self.dtype.name(), self.shape, self.origin)
+    }
+}
+
+impl Weight {
+    pub fn numel(&self) -> usize {
+        numel(&self.shape)
+    }
+    pub fn nbytes(&self) -> usize {
+        self.numel() * self.dtype.size()
+    }
+    pub fn bytes(&self) -> Result<&[u8]> {
+        match &self.src {
+            Source::Mapped { map, start, end } => Ok(&map[*start..*end]),
+            Source::Owned(v) => Ok(v),
+            Source::Meta => bail!(Weights, "weight from {} has no data (shape-only store)", self.origin),
+        }
+    }
+    pub fn has_data(&self) -> bool {
+        !matches!(self.src, Source::Meta)
+    }
+    /// Widened to f32 (host copy).
+    pub fn to_f32(&self) -> Result<Vec<f32>> {
+        let b = self.bytes()?;
+        Ok(match self.dtype {
+            DType::F32 => b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
+            DType::F16 => b.chunks_exact(2).map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32()).collect(),
+            DType::BF16 => b.chunks_exact(2).map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32()).collect(),
+            DType::I32 => b.chunks_exact(4).map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]) as f32).collect(),
+        })
+    }
+}
+
+/// Every weight a model may reference, by name.
+#[derive(Clone, Default)]
+pub struct WeightStore {
+    map: BTreeMap<String, Weight>,
+}
+
+impl WeightStore {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Memory-maps one safetensors file and adds all its tensors (names kept as in the file).
+    pub fn load_safetensors(&mut self, path: &Path) -> Result<usize> {
+        self.load_safetensors_prefixed(path, "")
+    }
+
+    /// As `load_safetensors`, with `prefix` prepended to every name.
+    pub fn load_safetensors_prefixed(&mut self, path: &Path, prefix: &str) -> Result<usize> {
+        let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+        // SAFETY: the map is read-only; a file truncated underneath us is the
+        // usual mmap caveat, and safetensors validates offsets against its length.
+        let map = Arc::new(unsafe { memmap2::Mmap::map(&file) }.map_err(|e| Error::io(path, e))?);
+        let st = safetensors::SafeTensors::deserialize(&map)
+            .map_err(|e| Error::Weights(format!("{}: not a valid safetensors file: {e}", path.display())))?;
+        let base = map.as_ptr() as usize;
+        let origin = path.file_name().map(|s| s.to_string_lossy().to_string()).unwrap_or_default();
+        let mut n = 0;
+        for (name, view) in st.tensors() {
+            let dtype = match view.dtype() {
+                safetensors::Dtype::F32 => DType::F32,
+                safetensors::Dtype::F16 => DType::F16,
+                safetensors::Dtype::BF16 => DType::BF16,
+                safetensors::Dtype::I32 => DType::I32,
+                other => bail!(Weights, "{}: tensor {name} has unsupported dtype {other:?}", path.display()),
+            };
+            let start = view.data().as_ptr() as usize - base;
+            let end = start + view.data().len();
+            self.map.insert(
+                format!("{prefix}{name}"),
+                Weight {
+                    uid: next_uid(),
+                    dtype,
+                    shape: view.shape().to_vec(),
+                    origin: origin.clone(),
+                    src: Source::Mapped { map: map.clone(), start, end },
+                },
+            );
+            n += 1;
+        }
+        Ok(n)
+    }
+
+    /// Loads a checkpoint directory as published upstream: `model.safetensors`,
+    /// or shards listed in `*.safetensors.index.json`, or every `*.safetensors` file.
+    pub fn load_dir(&mut self, dir: &Path) -> Result<usize> {
+        let mut n = 0;
+        let rd = std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))?;
+        let mut index = None;
+        let mut files = vec![];
+        for e in rd {
+            let p = e.map_err(|e| Error::io(dir, e))?.path();
+            let name = p.file_name().unwrap_or_default().to_string_lossy().to_string();
+            if name.ends_with(".safetensors.index.json") {
+                index = Some(p);
+            } else if name.ends_with(".safetensors") && name != "golden.safetensors" {
+                files.push(p);
+            }
+        }
+        if let Some(ix) = index {
+            let text = std::fs::read_to_string(&ix).map_err(|e| Error::io(&ix, e))?;
+            let v: serde_json::Value =
+                serde_json::from_str(&text).map_err(|e| Error::Weights(format!("{}: invalid JSON: {e}", ix.display())))?;
+            let wm = v
+                .get("weight_map")
+                .and_then(|m| m.as_object())
+                .ok_or_else(|| Error::Weights(format!("{}: no weight_map", ix.display())))?;
+            let mut shards: Vec<String> = wm.values().filter_map(|s| s.as_str().map(String::from)).collect();
+            shards.sort();
+            shards.dedup();
+            for s in &shards {
+                let p = dir.join(s);
+                if !p.exists() {
+                    bail!(Weights, "{}: shard {s} listed in the index is missing", dir.display());
+                }
+                n += self.load_safetensors(&p)?;
+            }
+            for name in wm.keys() {
+                if !self.map.contains_key(name) {
+                    bail!(Weights, "{}: tensor {name} is listed in the index but in no shard", dir.display());
+                }
+            }
+        } else {
+            if files.is_empty() {
+                bail!(Weights, "{}: no .safetensors file", dir.display());
+            }
+            files.sort();
+            for p in files {
+                n += self.load_safetensors(&p)?;
+            }
+        }
+        Ok(n)
+    }
+
+    pub fn insert_f32(&mut self, name: &str, shape: &[usize], data: Vec<f32>) {
+        assert_eq!(numel(shape), data.len(), "insert_f32 {name}: shape/data mismatch");
+        let bytes: Vec<u8> = bytemuck::cast_slice(&data).to_vec();
+        self.insert_bytes(name, DType::F32, shape, bytes);
+    }
+
+    /// Stores f32 values converted to a 16-bit dtype (or kept f32).
+    pub fn insert_as(&mut self, name: &str, dtype: DType, shape: &[usize], data: &[f32]) {
+        let bytes: Vec<u8> = match dtype {
+            DType::F32 => bytemuck::cast_slice(data).to_vec(),
+            DType::F16 => data.iter().flat_map(|&x| half::f16::from_f32(x).to_le_bytes()).collect(),
+            DType::BF16 => data.iter().flat_map(|&x| half::bf16::from_f32(x).to_le_bytes()).collect(),
+            DType::I32 => data.iter().flat_map(|&x| (x as i32).to_le_bytes()).collect(),
+        };
+        self.insert_bytes(name, dtype, shape, bytes);
+    }
+
+    pub fn insert_bytes(&mut self, name: &str, dtype: DType, shape: &[usize], bytes: Vec<u8>) {
+        assert_eq!(numel(shape) * dtype.size(), bytes.len(), "insert_bytes {name}: size mismatch");
+        self.map.insert(
+            name.to_string(),
+            Weight { uid: next_uid(), dtype, shape: shape.to_vec(), origin: "memory".into(), src: Source::Owned(Arc::new(bytes)) },
+        );
+    }
+
+    /// A shape-only entry (for building graphs of models too large to hold here).
+    pub fn insert_meta(&mut self, name: &str, dtype: DType, shape: &[usize]) {
+        self.map
+            .insert(name.to_string(), Weight { uid: next_uid(), dtype, shape: shape.to_vec(), origin: "meta".into(), src: Source::Meta });
+    }
+
+    pub fn get(&self, name: &str) -> Result<&Weight> {
+        self.map.get(name).ok_or_else(|| Error::Weights(format!("missing tensor {name}")))
+    }
+
+    /// The weight, checked against the shape the model expects.
+    pub fn get_shaped(&self, name: &str, shape: &[usize]) -> Result<&Weight> {
+        let w = self.get(name)?;
+        if w.shape != shape {
+            bail!(Weights, "tensor {name} (from {}) has shape {:?}, expected {shape:?}", w.origin, w.shape);
+        }
+        Ok(w)
+    }
+
+    pub fn contains(&self, name: &str) -> bool {
+        self.map.contains_key(name)
+    }
+    pub fn names(&self) -> impl Iterator<Item = &String> {
+        self.map.keys()
+    }
+    pub fn iter(&self) -> impl Iterator<Item = (&String, &Weight)> {
+        self.map.iter()
+    }
+    pub fn len(&self) -> usize {
+        self.map.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.map.is_empty()
+    }
+
+    /// Fails naming the first tensor that holds NaN or Inf.
+    pub fn check_finite(&self) -> Result<()> {
+        for (name, w) in &self.map {
+            if !w.has_data() || w.dtype == DType::I32 {
+                continue;
+            }
+            if let Some(i) = w.to_f32()?.iter().position(|x| !x.is_finite()) {
+                bail!(NonFinite, "weight {name} (from {}) has a non-finite value at flat index {i}", w.origin);
+            }
+        }
+        Ok(())
+    }
+}
