@@ -4,8 +4,11 @@
 
 pub mod backend;
 pub mod error;
+pub mod golden;
 pub mod graph;
+pub mod model;
 pub mod tensor;
+pub mod verify;
 pub mod weights;
 
 pub use error::{Error, Result};

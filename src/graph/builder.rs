@@ -19,11 +19,25 @@ pub struct GraphBuilder<'w> {
     weights: &'w WeightStore,
     scope: Vec<String>,
     weight_nodes: HashMap<(String, bool), NodeId>,
+    /// In recording mode, weights missing from the store are listed here
+    /// (name, shape) instead of failing: how `weights_tool init` learns every
+    /// parameter a model needs from the model code itself.
+    recording: Option<Vec<(String, Vec<usize>)>>,
 }
 
 impl<'w> GraphBuilder<'w> {
     pub fn new(weights: &'w WeightStore) -> Self {
-        GraphBuilder { graph: Graph::default(), weights, scope: vec![], weight_nodes: HashMap::new() }
+        GraphBuilder { graph: Graph::default(), weights, scope: vec![], weight_nodes: HashMap::new(), recording: None }
+    }
+
+    /// A builder that records the weights it is asked for (see `recorded`).
+    pub fn recording(weights: &'w WeightStore) -> Self {
+        GraphBuilder { recording: Some(vec![]), ..Self::new(weights) }
+    }
+
+    /// The (name, shape) of every weight requested but absent, in request order.
+    pub fn recorded(&self) -> &[(String, Vec<usize>)] {
+        self.recording.as_deref().unwrap_or(&[])
     }
 
     pub fn weights(&self) -> &'w WeightStore {
@@ -85,6 +99,20 @@ impl<'w> GraphBuilder<'w> {
     }
 
     fn weight_node(&mut self, name: &str, shape: Option<&[usize]>, for_linear: bool) -> Result<Var> {
+        if let (Some(rec), Some(s)) = (self.recording.as_mut(), shape) {
+            if !self.weights.contains(name) {
+                if let Some(&id) = self.weight_nodes.get(&(name.to_string(), for_linear)) {
+                    return Ok(Var(id));
+                }
+                if !rec.iter().any(|(n, _)| n == name) {
+                    rec.push((name.to_string(), s.to_vec()));
+                }
+                let v = self.push(Op::Weight { name: name.to_string(), for_linear }, vec![], s.to_vec(), DType::F32);
+                self.graph.nodes[v.0].name = name.to_string();
+                self.weight_nodes.insert((name.to_string(), for_linear), v.0);
+                return Ok(v);
+            }
+        }
         let w = match shape {
             Some(s) => self.weights.get_shaped(name, s)?,
             None => self.weights.get(name)?,

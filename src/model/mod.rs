@@ -1,0 +1,4 @@
+//! Model graphs. Each component reads its upstream config, checks its
+//! weights' names and shapes, and builds graphs; nothing here touches a device.
+
+pub mod config;
