@@ -1,1 +1,212 @@
-fn main() {}
+//! Kernel benches at model-relevant shapes. First a table (median wall time
+//! per run, GFLOP/s, and ratios measured in the same process: to the CPU
+//! reference backend, to the naive WGSL variant, and for linear to a blocked
+//! CPU sgemm from `matrixmultiply`), then criterion groups for the same cases.
+//! `SGWAM_BENCH_QUICK=1` runs a reduced set.
+
+use std::time::{Duration, Instant};
+
+use criterion::{criterion_group, Criterion};
+use sgwam::backend::cpu::CpuBackend;
+use sgwam::backend::wgpu::{Tiling, Variants, WgpuBackend};
+use sgwam::backend::{Backend, Executable, Tensors};
+use sgwam::graph::*;
+use sgwam::tensor::{DType, Rng, Tensor};
+use sgwam::weights::WeightStore;
+
+struct BenchCase {
+    name: String,
+    flops: f64,
+    bytes: f64,
+    weights: WeightStore,
+    graph: Graph,
+    inputs: Tensors,
+    /// (m, k, n) for the sgemm comparison.
+    gemm: Option<(usize, usize, usize)>,
+    cpu_ref: bool,
+}
+
+fn input(b: &mut GraphBuilder, ins: &mut Tensors, rng: &mut Rng, name: &str, shape: &[usize]) -> Var {
+    let n: usize = shape.iter().product();
+    ins.insert(name.into(), Tensor::new(shape, rng.normal_vec(n, 1.0)).unwrap());
+    b.input(name, shape, DType::F32)
+}
+
+fn linear_case(m: usize, k: usize, n: usize, dt: DType, cpu_ref: bool) -> BenchCase {
+    let mut rng = Rng::new(1);
+    let mut ws = WeightStore::new();
+    ws.insert_as("l.weight", dt, &[n, k], &rng.normal_vec(n * k, 0.02));
+    let mut ins = Tensors::new();
+    let graph = {
+        let mut b = GraphBuilder::new(&ws);
+        let x = input(&mut b, &mut ins, &mut rng, "x", &[m, k]);
+        let y = b.linear(x, "l", n, false).unwrap();
+        b.output("y", y);
+        b.finish()
+    };
+    BenchCase {
+        name: format!("linear {m}x{k}x{n} {}", dt.name()),
+        flops: 2.0 * (m * k * n) as f64,
+        bytes: (n * k * dt.size() + 4 * (m * k + m * n)) as f64,
+        weights: ws,
+        graph,
+        inputs: ins,
+        gemm: if dt == DType::F32 { Some((m, k, n)) } else { None },
+        cpu_ref,
+    }
+}
+
+fn attention_case(h: usize, d: usize, lq: usize, lk: usize, causal: bool) -> BenchCase {
+    let mut rng = Rng::new(2);
+    let ws = WeightStore::new();
+    let mut ins = Tensors::new();
+    let graph = {
+        let mut b = GraphBuilder::new(&ws);
+        let q = input(&mut b, &mut ins, &mut rng, "q", &[1, lq, h * d]);
+        let k = input(&mut b, &mut ins, &mut rng, "k", &[1, lk, h * d]);
+        let v = input(&mut b, &mut ins, &mut rng, "v", &[1, lk, h * d]);
+        let cfg = AttnCfg { n_heads: h, n_kv_heads: h, head_dim: d, scale: 0.125, causal, mask: MaskKind::None, two_segments: false };
+        let y = b.attention(q, k, v, None, None, cfg).unwrap();
+        b.output("y", y);
+        b.finish()
+    };
+    BenchCase {
+        name: format!("attention {h}x{d} q{lq} k{lk}{}", if causal { " causal" } else { "" }),
+        flops: 4.0 * (h * d * lq * lk) as f64,
+        bytes: 4.0 * ((lq + 2 * lk) * h * d + lq * h * d) as f64,
+        weights: ws,
+        graph,
+        inputs: ins,
+        gemm: None,
+        cpu_ref: lq * lk <= 256 * 256,
+    }
+}
+
+fn norm_case(rows: usize, d: usize) -> BenchCase {
+    let mut rng = Rng::new(3);
+    let mut ws = WeightStore::new();
+    ws.insert_f32("w", &[d], rng.normal_vec(d, 0.1));
+    let mut ins = Tensors::new();
+    let graph = {
+        let mut b = GraphBuilder::new(&ws);
+        let x = input(&mut b, &mut ins, &mut rng, "x", &[rows, d]);
+        let w = b.weight("w", &[d]).unwrap();
+        let y = b.rms_norm(x, Some(w), d, 1e-6, true).unwrap();
+        b.output("y", y);
+        b.finish()
+    };
+    BenchCase {
+        name: format!("rms_norm {rows}x{d}"),
+        flops: 3.0 * (rows * d) as f64,
+        bytes: 8.0 * (rows * d) as f64,
+        weights: ws,
+        graph,
+        inputs: ins,
+        gemm: None,
+        cpu_ref: true,
+    }
+}
+
+fn median_time(mut f: impl FnMut(), min_runs: usize, budget: Duration) -> Duration {
+    f(); // warm-up
+    let mut t = vec![];
+    let start = Instant::now();
+    while t.len() < min_runs || (start.elapsed() < budget && t.len() < 50) {
+        let s = Instant::now();
+        f();
+        t.push(s.elapsed());
+    }
+    t.sort();
+    t[t.len() / 2]
+}
+
+fn sgemm_time(m: usize, k: usize, n: usize) -> Duration {
+    let mut rng = Rng::new(4);
+    let a = rng.normal_vec(m * k, 1.0);
+    let b = rng.normal_vec(n * k, 1.0);
+    let mut c = vec![0f32; m * n];
+    median_time(
+        || unsafe {
+            // y = x · Wᵀ with W [N, K] row-major: B = Wᵀ via strides.
+            matrixmultiply::sgemm(m, k, n, 1.0, a.as_ptr(), k as isize, 1, b.as_ptr(), 1, k as isize, 0.0, c.as_mut_ptr(), n as isize, 1);
+        },
+        3,
+        Duration::from_secs(2),
+    )
+}
+
+fn cases(quick: bool) -> Vec<BenchCase> {
+    let mut v = vec![linear_case(256, 2048, 6144, DType::F32, false), linear_case(256, 2048, 6144, DType::BF16, false)];
+    if !quick {
+        for m in [64, 1024] {
+            v.push(linear_case(m, 2048, 6144, DType::BF16, false));
+        }
+        v.push(linear_case(37, 1024, 4096, DType::BF16, false));
+    }
+    v.push(linear_case(64, 256, 512, DType::F32, true));
+    for lk in if quick { vec![128, 512] } else { vec![128, 512, 2048] } {
+        v.push(attention_case(32, 64, if lk <= 512 { lk } else { 64 }, lk, false));
+    }
+    v.push(attention_case(16, 64, 37, 37 + 512, false));
+    v.push(norm_case(256, 2048));
+    v
+}
+
+fn print_table(gpu: &WgpuBackend, quick: bool) {
+    let default = gpu.variants;
+    let naive = Variants { tiling: Tiling::Naive, ..default };
+    println!("\nsgwam kernel table on {} (default variants: {})", gpu.gpu.adapter.name, default.describe());
+    println!(
+        "{:<34} {:>10} {:>9} {:>9} {:>10} {:>10} {:>10} {:>8}",
+        "case", "ms/run", "GFLOP/s", "GB/s", "x naive", "x cpu-ref", "x sgemm", "disp"
+    );
+    for c in cases(quick) {
+        let mut exec = gpu.compile_exec(&c.graph, &c.weights).unwrap();
+        let t = median_time(|| drop(exec.run(&c.inputs).unwrap()), 3, Duration::from_secs(3));
+        let disp = exec.stats.dispatches;
+        let mut nexec = gpu.with_variants(naive).compile_exec(&c.graph, &c.weights).unwrap();
+        let tn = median_time(|| drop(nexec.run(&c.inputs).unwrap()), 1, Duration::from_secs(2));
+        let tc = if c.cpu_ref {
+            let mut e = CpuBackend.compile(&c.graph, &c.weights).unwrap();
+            Some(median_time(|| drop(e.run(&c.inputs).unwrap()), 1, Duration::from_secs(2)))
+        } else {
+            None
+        };
+        let tg = c.gemm.map(|(m, k, n)| sgemm_time(m, k, n));
+        let s = t.as_secs_f64();
+        let fmt_ratio = |o: Option<Duration>| o.map(|o| format!("{:.2}", o.as_secs_f64() / s)).unwrap_or_else(|| "-".into());
+        println!(
+            "{:<34} {:>10.3} {:>9.2} {:>9.2} {:>10} {:>10} {:>10} {:>8}",
+            c.name,
+            s * 1e3,
+            c.flops / s / 1e9,
+            c.bytes / s / 1e9,
+            fmt_ratio(Some(tn)),
+            fmt_ratio(tc),
+            fmt_ratio(tg),
+            disp
+        );
+    }
+    println!("(ratios > 1: the wgpu default variant is faster; x sgemm = matrixmultiply time / wgpu time, single-threaded sgemm)\n");
+}
+
+fn criterion_benches(c: &mut Criterion) {
+    let quick = std::env::var("SGWAM_BENCH_QUICK").is_ok();
+    let gpu = WgpuBackend::open(None).expect("a wgpu adapter");
+    print_table(&gpu, quick);
+    let mut g = c.benchmark_group("kernels");
+    g.sample_size(10).measurement_time(Duration::from_secs(3)).warm_up_time(Duration::from_millis(500));
+    for case in cases(true) {
+        let mut exec = gpu.compile_exec(&case.graph, &case.weights).unwrap();
+        g.throughput(criterion::Throughput::Elements(case.flops as u64));
+        g.bench_function(&case.name, |b| b.iter(|| exec.run(&case.inputs).unwrap()));
+    }
+    g.finish();
+}
+
+criterion_group!(benches, criterion_benches);
+
+fn main() {
+    benches();
+    Criterion::default().configure_from_args().final_summary();
+}

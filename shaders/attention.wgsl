@@ -115,18 +115,18 @@ fn attn_wg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: 
     }
 }
 
-// CPU variant: one invocation per (batch, head, query), the whole online
-// softmax in registers, no workgroup memory or barriers.
+// CPU variant: one invocation per query, a workgroup = 64 consecutive queries
+// of one (batch, head), the whole online softmax in registers, no workgroup
+// memory or barriers. Key/value rows depend only on the workgroup, so their
+// loads have uniform addresses (scalar load + broadcast on llvmpipe).
 @compute @workgroup_size(64)
-fn attn_row(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let Bn = pu(0u); let Lq = pu(1u); let H = pu(4u); let Hkv = pu(5u); let d = pu(6u);
+fn attn_row(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let Lq = pu(1u); let H = pu(4u); let Hkv = pu(5u); let d = pu(6u);
     let scale = pf(7u);
     let Lt = pu(2u) + pu(3u);
-    let flat = gid.x + gid.y * nwg.x * 64u;
-    if (flat >= Bn * H * Lq) { return; }
-    let i = flat % Lq;
-    let h = (flat / Lq) % H;
-    let b = flat / (Lq * H);
+    let h = wid.y % H;
+    let b = wid.y / H;
+    let i = min(wid.x * 64u + lid, Lq - 1u);
     let kh = h / (H / Hkv);
     let qo = (b * Lq + i) * H * d + h * d;
     var q: array<f32, 256>;
@@ -135,21 +135,21 @@ fn attn_row(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgrou
     var m = NEG;
     var l = 0.0;
     for (var j = 0u; j < Lt; j = j + 1u) {
-        let bj = bias(b, i, j);
-        if (bj <= NEG) { continue; }
         let ko = kv_off(b, j, kh);
         var dot = 0.0;
         for (var t = 0u; t < d; t = t + 1u) { dot = dot + q[t] * k_at(b, j, ko + t); }
-        let s = dot + bj;
+        let bj = bias(b, i, j);
+        let visible = bj > NEG;
+        let s = select(NEG, dot + bj, visible);
         let mn = max(m, s);
-        var corr = 0.0;
-        if (m > NEG) { corr = exp(m - mn); }
-        let p = exp(s - mn);
+        let corr = select(0.0, exp(m - mn), m > NEG);
+        let p = select(0.0, exp(s - mn), visible);
         l = l * corr + p;
         for (var t = 0u; t < d; t = t + 1u) { acc[t] = acc[t] * corr + p * v_at(b, j, ko + t); }
         m = mn;
     }
-    var inv = 0.0;
-    if (l > 0.0) { inv = 1.0 / l; }
-    for (var t = 0u; t < d; t = t + 1u) { O[qo + t] = acc[t] * inv; }
+    let inv = select(0.0, 1.0 / l, l > 0.0);
+    if (wid.x * 64u + lid < Lq) {
+        for (var t = 0u; t < d; t = t + 1u) { O[qo + t] = acc[t] * inv; }
+    }
 }

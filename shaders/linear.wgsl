@@ -1,5 +1,5 @@
 // Linear y = x Wᵀ (+ b) (+ residual). x [M, K] f32. The weight is stored
-// transposed, [K, ldw] (ldw = chunk columns padded to 4), as u32 words:
+// transposed, [K, ldw] (ldw = chunk columns padded to 8), as u32 words:
 // f32 one word per value, f16/bf16 two values per word (low half first).
 // A weight larger than one binding is split into column chunks; each chunk is
 // one dispatch writing columns [n0, n0 + nc) of y.
@@ -60,35 +60,6 @@ fn linear_naive(@builtin(global_invocation_id) gid: vec3<u32>) {
         acc = acc + X[row * K + k] * load_w1(k, c, ldw);
     }
     store(row, c, acc);
-}
-
-// CPU adapters: each invocation owns a 4×4 block (4 rows, 4 columns), no
-// workgroup memory. Neighbouring lanes take neighbouring column groups, so
-// the weight loads are contiguous across a SIMD row; x values are shared.
-@compute @workgroup_size(64)
-fn linear_rb(@builtin(global_invocation_id) gid: vec3<u32>) {
-    let M = pu(0u); let K = pu(1u); let ldw = pu(5u);
-    let c = gid.x * 4u;
-    let r0 = gid.y * 4u;
-    if (c >= pu(4u) || r0 >= M) { return; }
-    let x0 = min(r0, M - 1u) * K;
-    let x1 = min(r0 + 1u, M - 1u) * K;
-    let x2 = min(r0 + 2u, M - 1u) * K;
-    let x3 = min(r0 + 3u, M - 1u) * K;
-    var a0 = vec4<f32>(0.0); var a1 = vec4<f32>(0.0); var a2 = vec4<f32>(0.0); var a3 = vec4<f32>(0.0);
-    for (var k = 0u; k < K; k = k + 1u) {
-        let w = load_w4(k, c, ldw);
-        a0 = a0 + X[x0 + k] * w;
-        a1 = a1 + X[x1 + k] * w;
-        a2 = a2 + X[x2 + k] * w;
-        a3 = a3 + X[x3 + k] * w;
-    }
-    for (var j = 0u; j < 4u; j = j + 1u) {
-        store(r0, c + j, a0[j]);
-        store(r0 + 1u, c + j, a1[j]);
-        store(r0 + 2u, c + j, a2[j]);
-        store(r0 + 3u, c + j, a3[j]);
-    }
 }
 
 // GPUs: 64×64 output tile per workgroup of 256, 16-deep k slices staged in

@@ -13,6 +13,8 @@ use crate::error::Result;
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Family {
     Linear,
+    /// Register-blocked linear for CPU adapters (vec4 bindings).
+    LinearCpu,
     Attention,
     Norm,
     Elementwise,
@@ -24,6 +26,7 @@ impl Family {
     fn source(self) -> &'static str {
         match self {
             Family::Linear => include_str!("../../../shaders/linear.wgsl"),
+            Family::LinearCpu => include_str!("../../../shaders/linear_cpu.wgsl"),
             Family::Attention => include_str!("../../../shaders/attention.wgsl"),
             Family::Norm => include_str!("../../../shaders/norm.wgsl"),
             Family::Elementwise => include_str!("../../../shaders/elementwise.wgsl"),

@@ -1,5 +1,5 @@
 //! Weights on the device. A weight consumed by a linear is stored transposed
-//! ([K, N], columns padded to 4) so that neighbouring invocations read
+//! ([K, N], columns padded to 8) so that neighbouring invocations read
 //! neighbouring words; 16-bit dtypes stay packed two to a word. Any weight
 //! larger than one storage binding is split into chunks (columns for linear
 //! weights, rows for tables), each its own buffer and dispatch.
@@ -102,7 +102,7 @@ pub fn upload_table(gpu: &Gpu, name: &str, w: &Weight) -> Result<GpuWeight> {
 pub fn upload_linear(gpu: &Gpu, name: &str, w: &Weight) -> Result<GpuWeight> {
     let (n, k) = (w.shape[0], w.shape[1]);
     let es = w.dtype.size();
-    let max_cols = (gpu.max_binding() as usize / (k * es)) / 4 * 4;
+    let max_cols = (gpu.max_binding() as usize / (k * es)) / 8 * 8;
     if max_cols == 0 {
         bail!(Device, "{name}: one column of {k} values exceeds the storage binding limit");
     }
@@ -111,7 +111,7 @@ pub fn upload_linear(gpu: &Gpu, name: &str, w: &Weight) -> Result<GpuWeight> {
     let mut n0 = 0;
     while n0 < n {
         let nc = max_cols.min(n - n0);
-        let ldw = nc.next_multiple_of(4);
+        let ldw = nc.next_multiple_of(8);
         let mut t = vec![0u8; k * ldw * es];
         for c in 0..nc {
             let src = &bytes[(n0 + c) * k * es..(n0 + c + 1) * k * es];

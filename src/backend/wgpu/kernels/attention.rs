@@ -46,7 +46,12 @@ pub fn lower(cx: &mut LowerCx, cfg: &AttnCfg, shapes: &[&[usize]], ins: &[&Loc],
     let rows = b * cfg.n_heads * lq;
     let (key, groups) = match cx.variants.tiling {
         Tiling::Gpu => (KernelKey::new(Family::Attention, "attn_wg").subgroups(cx.variants.use_subgroups()), cx.grid(rows)),
-        Tiling::Cpu | Tiling::Naive => (KernelKey::new(Family::Attention, "attn_row"), cx.grid(rows.div_ceil(64))),
+        Tiling::Cpu | Tiling::Naive => {
+            if b * cfg.n_heads > cx.max_groups as usize {
+                crate::bail!(Device, "attention: batch × heads = {} exceeds the workgroup grid limit", b * cfg.n_heads);
+            }
+            (KernelKey::new(Family::Attention, "attn_row"), [lq.div_ceil(64) as u32, (b * cfg.n_heads) as u32, 1])
+        }
     };
     cx.push(key, binds, params, groups);
     Ok(())

@@ -26,13 +26,16 @@ pub fn lower_linear(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&
     let m = shapes[0].iter().product::<usize>() / k;
     let b = if bias { ins[2].buf().clone() } else { cx.dummy.clone() };
     let r = if residual { ins[ins.len() - 1].buf().clone() } else { cx.dummy.clone() };
-    let (entry, per_group): (&'static str, (usize, usize)) = match cx.variants.tiling {
-        Tiling::Naive => ("linear_naive", (64, 1)),
-        Tiling::Cpu => ("linear_rb", (256, 4)),
-        Tiling::Gpu => ("linear_tiled", (64, 64)),
+    // The CPU-adapter kernel reads x as vec4 rows, so it needs K % 4 == 0.
+    let (family, entry, per_group): (Family, &'static str, (usize, usize)) = match cx.variants.tiling {
+        Tiling::Naive => (Family::Linear, "linear_naive", (64, 1)),
+        Tiling::Cpu if k % 4 == 0 && w.dtype == DType::F32 => (Family::LinearCpu, "linear_rb_f32", (256, 4)),
+        Tiling::Cpu if k % 4 == 0 => (Family::LinearCpu, "linear_rb_h16", (512, 2)),
+        Tiling::Cpu => (Family::Linear, "linear_naive", (64, 1)),
+        Tiling::Gpu => (Family::Linear, "linear_tiled", (64, 64)),
     };
     for ch in &w.chunks {
-        let key = KernelKey::new(Family::Linear, entry).with("W_DTYPE", dtype_code(w.dtype));
+        let key = KernelKey::new(family, entry).with("W_DTYPE", dtype_code(w.dtype));
         let params = Params::new().u(m).u(k).u(n).u(ch.start).u(ch.count).u(ch.ldw).u(bias as usize).u(residual as usize);
         let gx = ch.count.div_ceil(per_group.0);
         let gy = m.div_ceil(per_group.1);

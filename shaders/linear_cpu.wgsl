@@ -1,0 +1,100 @@
+// Linear for CPU adapters (lavapipe/llvmpipe). llvmpipe runs 8 invocations as
+// one SIMD row and, inside any loop, performs each storage load lane by lane;
+// a vec4 load costs about what a scalar one does. So each invocation loads
+// whole vec4s and reuses every loaded value in many FMAs: a 4×4 register block
+// (f32 weights) or 2×8 (16-bit weights, 8 columns per vec4<u32>), no
+// workgroup memory. Needs K % 4 == 0; weights [K, ldw] with ldw % 8 == 0.
+//
+// params as linear.wgsl: 0 M, 1 K, 2 N, 3 n0, 4 nc, 5 ldw, 6 has_bias, 7 has_res
+
+override W_DTYPE: u32 = 0u; // 0 f32, 1 f16, 2 bf16
+
+@group(0) @binding(1) var<storage, read> X4: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> W4: array<vec4<u32>>;
+@group(0) @binding(3) var<storage, read> B: array<f32>;
+@group(0) @binding(4) var<storage, read> R: array<f32>;
+@group(0) @binding(5) var<storage, read_write> Y: array<f32>;
+
+fn store(row: u32, c: u32, v: f32) {
+    let M = pu(0u); let N = pu(2u); let n0 = pu(3u); let nc = pu(4u);
+    if (row >= M || c >= nc) { return; }
+    var o = v;
+    if (pu(6u) != 0u) { o = o + B[n0 + c]; }
+    let idx = row * N + n0 + c;
+    if (pu(7u) != 0u) { o = o + R[idx]; }
+    Y[idx] = o;
+}
+
+fn f32x4(w: vec4<u32>) -> vec4<f32> { return bitcast<vec4<f32>>(w); }
+
+fn h16x8(w: vec4<u32>, hi: bool) -> vec4<f32> {
+    // Columns 0..3 (hi = false) or 4..7 of the 8 packed in w.
+    var a = w.x; var b = w.y;
+    if (hi) { a = w.z; b = w.w; }
+    if (W_DTYPE == 1u) { return vec4<f32>(unpack2x16float(a), unpack2x16float(b)); }
+    return vec4<f32>(bf16_lo(a), bf16_hi(a), bf16_lo(b), bf16_hi(b));
+}
+
+// f32 weights: invocation = 4 rows × 4 columns. Grid: (ceil(nc/4)/64, ceil(M/4)).
+@compute @workgroup_size(64)
+fn linear_rb_f32(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let M = pu(0u); let K = pu(1u); let ldw = pu(5u);
+    let c = gid.x * 4u;
+    let r0 = gid.y * 4u;
+    if (c >= pu(4u) || r0 >= M) { return; }
+    let k4 = K / 4u;
+    let x0 = min(r0, M - 1u) * k4;
+    let x1 = min(r0 + 1u, M - 1u) * k4;
+    let x2 = min(r0 + 2u, M - 1u) * k4;
+    let x3 = min(r0 + 3u, M - 1u) * k4;
+    let lw = ldw / 4u;
+    var a0 = vec4<f32>(0.0); var a1 = vec4<f32>(0.0); var a2 = vec4<f32>(0.0); var a3 = vec4<f32>(0.0);
+    var wo = c / 4u;
+    for (var k = 0u; k < k4; k = k + 1u) {
+        let xa = X4[x0 + k]; let xb = X4[x1 + k]; let xc = X4[x2 + k]; let xd = X4[x3 + k];
+        let w0 = f32x4(W4[wo]); let w1 = f32x4(W4[wo + lw]); let w2 = f32x4(W4[wo + 2u * lw]); let w3 = f32x4(W4[wo + 3u * lw]);
+        wo = wo + 4u * lw;
+        a0 = a0 + xa.x * w0 + xa.y * w1 + xa.z * w2 + xa.w * w3;
+        a1 = a1 + xb.x * w0 + xb.y * w1 + xb.z * w2 + xb.w * w3;
+        a2 = a2 + xc.x * w0 + xc.y * w1 + xc.z * w2 + xc.w * w3;
+        a3 = a3 + xd.x * w0 + xd.y * w1 + xd.z * w2 + xd.w * w3;
+    }
+    for (var j = 0u; j < 4u; j = j + 1u) {
+        store(r0, c + j, a0[j]);
+        store(r0 + 1u, c + j, a1[j]);
+        store(r0 + 2u, c + j, a2[j]);
+        store(r0 + 3u, c + j, a3[j]);
+    }
+}
+
+// 16-bit weights: invocation = 2 rows × 8 columns. Grid: (ceil(nc/8)/64, ceil(M/2)).
+@compute @workgroup_size(64)
+fn linear_rb_h16(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let M = pu(0u); let K = pu(1u); let ldw = pu(5u);
+    let c = gid.x * 8u;
+    let r0 = gid.y * 2u;
+    if (c >= pu(4u) || r0 >= M) { return; }
+    let k4 = K / 4u;
+    let x0 = min(r0, M - 1u) * k4;
+    let x1 = min(r0 + 1u, M - 1u) * k4;
+    let lw = ldw / 8u;
+    var a0 = vec4<f32>(0.0); var a1 = vec4<f32>(0.0); var b0 = vec4<f32>(0.0); var b1 = vec4<f32>(0.0);
+    var wo = c / 8u;
+    for (var k = 0u; k < k4; k = k + 1u) {
+        let xa = X4[x0 + k]; let xb = X4[x1 + k];
+        let q0 = W4[wo]; let q1 = W4[wo + lw]; let q2 = W4[wo + 2u * lw]; let q3 = W4[wo + 3u * lw];
+        wo = wo + 4u * lw;
+        let l0 = h16x8(q0, false); let l1 = h16x8(q1, false); let l2 = h16x8(q2, false); let l3 = h16x8(q3, false);
+        let h0 = h16x8(q0, true); let h1 = h16x8(q1, true); let h2 = h16x8(q2, true); let h3 = h16x8(q3, true);
+        a0 = a0 + xa.x * l0 + xa.y * l1 + xa.z * l2 + xa.w * l3;
+        b0 = b0 + xa.x * h0 + xa.y * h1 + xa.z * h2 + xa.w * h3;
+        a1 = a1 + xb.x * l0 + xb.y * l1 + xb.z * l2 + xb.w * l3;
+        b1 = b1 + xb.x * h0 + xb.y * h1 + xb.z * h2 + xb.w * h3;
+    }
+    for (var j = 0u; j < 4u; j = j + 1u) {
+        store(r0, c + j, a0[j]);
+        store(r0, c + 4u + j, b0[j]);
+        store(r0 + 1u, c + j, a1[j]);
+        store(r0 + 1u, c + 4u + j, b1[j]);
+    }
+}
