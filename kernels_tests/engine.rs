@@ -204,3 +204,48 @@ fn out_of_range_ids_and_oversize_activations_are_errors() {
     let e = gpu().compile_exec(&b.finish(), &ws).err().expect("must refuse").to_string();
     assert!(e.contains("binding limit") && e.contains("huge"), "{e}");
 }
+
+#[test]
+fn device_outputs_feed_another_graph_without_transfer() {
+    // Graph A makes a K/V-like tensor and keeps it on the device; graph B reads
+    // it in place every step: the step uploads only its own small input.
+    let ws = WeightStore::new();
+    let (mut a, mut bld) = (GraphBuilder::new(&ws), None);
+    let x = a.input("x", &[1, 20, 32], DType::F32);
+    let kv = a.unary(x, Unary::Silu);
+    a.output("kv", kv);
+    let ga = a.finish();
+    {
+        let mut b = GraphBuilder::new(&ws);
+        let q = b.input("q", &[1, 3, 32], DType::F32);
+        let k = b.input("kv", &[1, 20, 32], DType::F32);
+        let cfg =
+            AttnCfg { n_heads: 2, n_kv_heads: 2, head_dim: 16, scale: 0.25, causal: false, mask: MaskKind::None, two_segments: false };
+        let o = b.attention(q, k, k, None, None, cfg).unwrap();
+        b.output("o", o);
+        bld = Some(b.finish());
+    }
+    let gb = bld.unwrap();
+    let be = gpu();
+    let opts_a = sgwam::backend::wgpu::CompileOptions { device_outputs: vec!["kv".into()], ..Default::default() };
+    let mut ea = be.compile_with(&ga, &ws, &opts_a).unwrap();
+    let mut rng = Rng::new(8);
+    let mut ins = Tensors::new();
+    ins.insert("x".into(), Tensor::new(&[1, 20, 32], rng.normal_vec(640, 1.0)).unwrap());
+    assert!(ea.run(&ins).unwrap().is_empty(), "device outputs are not read back");
+    let opts_b =
+        sgwam::backend::wgpu::CompileOptions { bound_inputs: vec![("kv".into(), ea.output_buffer("kv").unwrap())], ..Default::default() };
+    let mut eb = be.compile_with(&gb, &ws, &opts_b).unwrap();
+    let mut qin = Tensors::new();
+    qin.insert("q".into(), Tensor::new(&[1, 3, 32], rng.normal_vec(96, 1.0)).unwrap());
+    let c0 = eb.counters();
+    let got = eb.run(&qin).unwrap();
+    let d = eb.counters() - c0;
+    assert_eq!(d.bytes_uploaded, 96 * 4, "only q is uploaded per step");
+    // Reference: both graphs on the CPU with the K/V passed through the host.
+    let kvh = CpuBackend.compile(&ga, &ws).unwrap().run(&ins).unwrap();
+    let mut all = qin.clone();
+    all.insert("kv".into(), kvh["kv"].clone());
+    let want = CpuBackend.compile(&gb, &ws).unwrap().run(&all).unwrap();
+    assert!(compare(got["o"].f32().unwrap(), want["o"].f32().unwrap()).max_rel < TOL_F32);
+}

@@ -28,7 +28,15 @@ pub trait Executable {
 
 /// Checks that `inputs` has every graph input with its shape and dtype, finite.
 pub fn check_inputs(graph: &Graph, inputs: &Tensors) -> Result<()> {
+    check_inputs_except(graph, inputs, &[])
+}
+
+/// As `check_inputs`, skipping inputs bound to device buffers at compile time.
+pub fn check_inputs_except(graph: &Graph, inputs: &Tensors, bound: &[String]) -> Result<()> {
     for (name, node) in graph.inputs() {
+        if bound.iter().any(|b| b == name) {
+            continue;
+        }
         let Some(t) = inputs.get(name) else { bail!(Input, "missing input {name} (shape {:?})", node.shape) };
         if t.shape != node.shape {
             bail!(Input, "input {name} has shape {:?}, the graph expects {:?}", t.shape, node.shape);

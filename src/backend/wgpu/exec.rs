@@ -11,7 +11,7 @@ use super::plan::{self, MemoryPlan};
 use super::pool;
 use super::upload::{self, GpuWeight, Layout};
 use super::WgpuBackend;
-use crate::backend::{check_inputs, Executable, Tensors};
+use crate::backend::{check_inputs_except, Executable, Tensors};
 use crate::bail;
 use crate::error::{Error, Result};
 use crate::graph::{Graph, Op};
@@ -33,6 +33,16 @@ struct Output {
     bytes: u64,
 }
 
+/// How a graph is bound to device memory beyond its own plan.
+#[derive(Clone, Default)]
+pub struct CompileOptions {
+    /// Inputs read from device buffers owned elsewhere (e.g. another graph's
+    /// cached K/V): not uploaded per run, not part of the run's inputs.
+    pub bound_inputs: Vec<(String, wgpu::Buffer)>,
+    /// Outputs left on the device, not read back (see `WgpuExec::output_buffer`).
+    pub device_outputs: Vec<String>,
+}
+
 /// What a compiled plan holds, for reports and benches.
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct PlanStats {
@@ -47,6 +57,8 @@ pub struct WgpuExec {
     backend: WgpuBackend,
     /// Input specs (shapes, dtypes) are checked against the graph on every run.
     graph: Graph,
+    bound: Vec<String>,
+    device_outputs: Vec<(String, wgpu::Buffer)>,
     inputs: Vec<(String, wgpu::Buffer)>,
     /// (input name, table rows) for ids that feed a gather: checked on the host.
     id_limits: Vec<(String, usize)>,
@@ -68,10 +80,26 @@ impl Drop for WgpuExec {
 
 impl WgpuExec {
     pub fn compile(be: &WgpuBackend, g: &Graph, weights: &WeightStore) -> Result<WgpuExec> {
+        Self::compile_with(be, g, weights, &CompileOptions::default())
+    }
+
+    pub fn compile_with(be: &WgpuBackend, g: &Graph, weights: &WeightStore, opts: &CompileOptions) -> Result<WgpuExec> {
         let gpu = &be.gpu;
         let max_binding = gpu.max_binding();
+        // Inputs bound to outside buffers get no slot of their own.
+        let mut external = vec![];
+        for (name, buf) in &opts.bound_inputs {
+            let Some((i, node)) = g.nodes.iter().enumerate().find(|(_, n)| matches!(&n.op, Op::Input { name: m } if m == name)) else {
+                bail!(Input, "bound input {name} is not an input of this graph");
+            };
+            let need = (node.shape.iter().product::<usize>() * 4) as u64;
+            if buf.size() < need {
+                bail!(Input, "bound input {name} needs {need} bytes, its buffer has {}", buf.size());
+            }
+            external.push(i);
+        }
         // Memory plan and activation buffers.
-        let mp: MemoryPlan = plan::plan(g);
+        let mp: MemoryPlan = plan::plan_except(g, &external);
         for (i, node) in g.nodes.iter().enumerate() {
             if let Some(s) = mp.slot_of[i] {
                 if mp.slot_bytes[s] > max_binding {
@@ -113,6 +141,9 @@ impl WgpuExec {
                     let b = upload::upload_f32(gpu, data, &node.name)?;
                     keep.push(b.clone());
                     Some(Loc::Buf(b))
+                }
+                Op::Input { name } if external.contains(&i) => {
+                    opts.bound_inputs.iter().find(|(n, _)| n == name).map(|(_, b)| Loc::Buf(b.clone()))
                 }
                 _ => mp.slot_of[i].map(|s| Loc::Buf(slots[s].clone())),
             };
@@ -175,7 +206,9 @@ impl WgpuExec {
         let mut inputs = vec![];
         for (i, node) in g.nodes.iter().enumerate() {
             if let Op::Input { name } = &node.op {
-                inputs.push((name.clone(), locs[i].as_ref().unwrap().buf().clone()));
+                if !external.contains(&i) {
+                    inputs.push((name.clone(), locs[i].as_ref().unwrap().buf().clone()));
+                }
             }
         }
         let mut id_limits = vec![];
@@ -187,8 +220,16 @@ impl WgpuExec {
             }
         }
         let mut outputs = vec![];
+        let mut device_outputs = vec![];
         for (name, id) in &g.outputs {
             let node = &g.nodes[*id];
+            if opts.device_outputs.contains(name) {
+                match locs[*id].as_ref() {
+                    Some(Loc::Buf(b)) => device_outputs.push((name.clone(), b.clone())),
+                    _ => bail!(Unsupported, "device output {name} must be a computed value"),
+                }
+                continue;
+            }
             let bytes = (node.shape.iter().product::<usize>() * 4) as u64;
             let src = match locs[*id].as_ref() {
                 Some(Loc::Buf(b)) => b.clone(),
@@ -214,6 +255,8 @@ impl WgpuExec {
         Ok(WgpuExec {
             backend: be.clone(),
             graph: g.clone(),
+            bound: opts.bound_inputs.iter().map(|(n, _)| n.clone()).collect(),
+            device_outputs,
             inputs,
             id_limits,
             recorded,
@@ -235,6 +278,12 @@ impl WgpuExec {
         }
     }
 
+    /// The device buffer of an output kept on the device (`CompileOptions::device_outputs`),
+    /// valid until this executable runs again. Bind it as another graph's input.
+    pub fn output_buffer(&self, name: &str) -> Option<wgpu::Buffer> {
+        self.device_outputs.iter().find(|(n, _)| n == name).map(|(_, b)| b.clone())
+    }
+
     pub fn counters(&self) -> Snapshot {
         self.backend.gpu.counters.snapshot()
     }
@@ -244,7 +293,7 @@ impl Executable for WgpuExec {
     fn run(&mut self, inputs: &Tensors) -> Result<Tensors> {
         let gpu = self.backend.gpu.clone();
         // Shapes, dtypes, finiteness: the same checks as the CPU backend.
-        check_inputs(&self.graph, inputs)?;
+        check_inputs_except(&self.graph, inputs, &self.bound)?;
         for (name, rows) in &self.id_limits {
             let ids = inputs[name].i32()?;
             if let Some(&bad) = ids.iter().find(|&&t| t < 0 || t as usize >= *rows) {

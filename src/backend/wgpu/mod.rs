@@ -16,7 +16,7 @@ use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 
 pub use device::Gpu;
-pub use exec::{PlanStats, WgpuExec};
+pub use exec::{CompileOptions, PlanStats, WgpuExec};
 pub use variants::{Tiling, Variants};
 
 use crate::backend::{Backend, Executable};
@@ -74,6 +74,11 @@ impl WgpuBackend {
 
     pub fn compile_exec(&self, graph: &Graph, weights: &WeightStore) -> Result<WgpuExec> {
         WgpuExec::compile(self, graph, weights)
+    }
+
+    /// Compiles with inputs bound to device buffers and outputs kept on the device.
+    pub fn compile_with(&self, graph: &Graph, weights: &WeightStore, opts: &CompileOptions) -> Result<WgpuExec> {
+        WgpuExec::compile_with(self, graph, weights, opts)
     }
 }
 

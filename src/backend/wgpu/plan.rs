@@ -19,6 +19,11 @@ impl MemoryPlan {
 }
 
 pub fn plan(g: &Graph) -> MemoryPlan {
+    plan_except(g, &[])
+}
+
+/// As `plan`, leaving the nodes in `external` (inputs bound to outside buffers) without a slot.
+pub fn plan_except(g: &Graph, external: &[usize]) -> MemoryPlan {
     let n = g.nodes.len();
     let last = g.last_uses();
     let mut root: Vec<usize> = (0..n).collect();
@@ -36,6 +41,9 @@ pub fn plan(g: &Graph) -> MemoryPlan {
     let mut free: Vec<usize> = vec![];
     let mut released = vec![false; n];
     for (i, node) in g.nodes.iter().enumerate() {
+        if external.contains(&i) {
+            continue;
+        }
         match node.op {
             Op::Weight { .. } | Op::Constant { .. } => continue,
             Op::Reshape => {
