@@ -3,3 +3,6 @@
 
 mod harness;
 mod ops;
+mod golden_qwen3_5;
+mod ops_conv1d;
+mod ops_deltanet;

@@ -411,6 +411,49 @@ impl<'w> GraphBuilder<'w> {
         }
         Ok(self.push(Op::Concat { axis }, xs.to_vec(), out, DType::F32))
     }
+
+    /// Causal depthwise conv1d over x [B, L, C] with kernel `w` (C·K values, K last:
+    /// [C, K] or the checkpoint's [C, 1, K]), SiLU fused when `silu`.
+    pub fn causal_conv1d(&mut self, x: Var, w: Var, silu: bool) -> Result<Var> {
+        let name = self.scoped_name("causal_conv1d");
+        let (xs, ws) = (self.shape(x).to_vec(), self.shape(w).to_vec());
+        if xs.len() != 3 {
+            bail!(Shape, "{name}: x {xs:?} is not [B, L, C]");
+        }
+        let c = xs[2];
+        let k = *ws.last().unwrap_or(&0);
+        if ws.len() < 2 || ws[0] != c || k == 0 || numel(&ws) != c * k {
+            bail!(Shape, "{name}: kernel {ws:?} is not [{c}, (1,) K] for {c} channels");
+        }
+        Ok(self.push(Op::CausalConv1d { silu }, vec![x, w], xs, DType::F32))
+    }
+
+    /// The gated delta rule (see `Op::GatedDeltaRule`): qkv [B, L, 2·nk·dk + nv·dv],
+    /// a and b [B, L, nv], a_log and dt_bias [nv] → [B, L, nv·dv].
+    pub fn gated_delta_rule(&mut self, qkv: Var, a: Var, b: Var, a_log: Var, dt_bias: Var, cfg: DeltaCfg) -> Result<Var> {
+        let name = self.scoped_name("gated_delta_rule");
+        let qs = self.shape(qkv).to_vec();
+        let (nk, nv) = (cfg.n_k_heads, cfg.n_v_heads);
+        if nk == 0 || nv == 0 || nv % nk != 0 || cfg.k_dim == 0 || cfg.v_dim == 0 {
+            bail!(Shape, "{name}: {nv} value heads must be a positive multiple of {nk} key heads (dims {} / {})", cfg.k_dim, cfg.v_dim);
+        }
+        if qs.len() != 3 || qs[2] != cfg.channels() {
+            bail!(Shape, "{name}: qkv {qs:?} is not [B, L, {}] (2·{nk}·{} + {nv}·{})", cfg.channels(), cfg.k_dim, cfg.v_dim);
+        }
+        let gate_shape = [qs[0], qs[1], nv];
+        for (what, v) in [("a", a), ("b", b)] {
+            if self.shape(v) != gate_shape {
+                bail!(Shape, "{name}: {what} {:?}, expected {gate_shape:?}", self.shape(v));
+            }
+        }
+        for (what, v) in [("A_log", a_log), ("dt_bias", dt_bias)] {
+            if self.shape(v) != [nv] {
+                bail!(Shape, "{name}: {what} {:?}, expected [{nv}]", self.shape(v));
+            }
+        }
+        let out = vec![qs[0], qs[1], nv * cfg.v_dim];
+        Ok(self.push(Op::GatedDeltaRule(cfg), vec![qkv, a, b, a_log, dt_bias], out, DType::F32))
+    }
 }
 
 /// numpy broadcasting of two shapes.

@@ -85,6 +85,22 @@ pub struct AttnCfg {
     pub two_segments: bool,
 }
 
+/// Shapes of a gated delta rule (Gated DeltaNet core), see `Op::GatedDeltaRule`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+pub struct DeltaCfg {
+    pub n_k_heads: usize,
+    pub n_v_heads: usize,
+    pub k_dim: usize,
+    pub v_dim: usize,
+}
+
+impl DeltaCfg {
+    /// Channels of the packed `[q | k | v]` input row.
+    pub fn channels(&self) -> usize {
+        2 * self.n_k_heads * self.k_dim + self.n_v_heads * self.v_dim
+    }
+}
+
 #[derive(Clone, Debug, Serialize)]
 pub enum Op {
     /// A per-run input, uploaded on every run.
@@ -163,6 +179,19 @@ pub enum Op {
     Concat {
         axis: usize,
     },
+    /// Causal depthwise conv over time: x [B, L, C], w (C·K values, K last, e.g. the
+    /// checkpoint's [C, 1, K]); y[b, t, c] = Σ_j w[c, j]·x[b, t − (K−1) + j, c] (zero
+    /// before t = 0), then SiLU when `silu`.
+    CausalConv1d {
+        silu: bool,
+    },
+    /// Gated delta rule with its input preparation fused (Qwen3.5 Gated DeltaNet):
+    /// inputs qkv [B, L, 2·nk·dk + nv·dv] (flat `[q | k | v]`, head-major), a [B, L, nv],
+    /// b [B, L, nv], A_log [nv], dt_bias [nv] → o [B, L, nv·dv]. Per token: q, k are
+    /// L2-normalized `x·rsqrt(Σx² + 1e-6)`, q scaled by dk^−½, β = sigmoid(b),
+    /// g = −exp(A_log)·softplus(a + dt_bias); value head h uses key head h / (nv / nk);
+    /// per head S₀ = 0 ∈ R^{dk×dv}: `S ← e^g S; δ = β(v − Sᵀk); S ← S + k δᵀ; o = Sᵀq`.
+    GatedDeltaRule(DeltaCfg),
 }
 
 impl Op {
@@ -190,6 +219,8 @@ impl Op {
             Op::Permute { .. } => "permute",
             Op::Slice { .. } => "slice",
             Op::Concat { .. } => "concat",
+            Op::CausalConv1d { .. } => "causal_conv1d",
+            Op::GatedDeltaRule(_) => "gated_delta_rule",
         }
     }
     /// Leaves hold data that is not computed by a kernel.

@@ -2,6 +2,8 @@
 //! reference ops in this folder. Obviously correct first, fast never.
 
 pub mod attention;
+pub mod conv1d;
+pub mod deltanet;
 pub mod elementwise;
 pub mod layout;
 pub mod linear;
@@ -141,6 +143,14 @@ impl Executable for CpuExec {
                 Op::Concat { axis } => {
                     let parts: Vec<(&[f32], &[usize])> = (0..node.inputs.len()).map(|j| (fin(j), sh(j))).collect();
                     Val::F(Arc::new(layout::concat(&parts, *axis)))
+                }
+                Op::CausalConv1d { silu } => {
+                    let (xs, k) = (sh(0), *sh(1).last().unwrap());
+                    Val::F(Arc::new(conv1d::causal_conv1d(fin(0), fin(1), xs[0], xs[1], xs[2], k, *silu)))
+                }
+                Op::GatedDeltaRule(cfg) => {
+                    let xs = sh(0);
+                    Val::F(Arc::new(deltanet::gated_delta_rule(fin(0), fin(1), fin(2), fin(3), fin(4), xs[0], xs[1], cfg)))
                 }
             };
             vals[i] = Some(out);

@@ -114,6 +114,8 @@ impl WgpuExec {
                     keep.push(b.clone());
                     Some(Loc::Buf(b))
                 }
+                // A reshape aliases its input, weights and constants included.
+                Op::Reshape => locs[node.inputs[0]].clone(),
                 _ => mp.slot_of[i].map(|s| Loc::Buf(slots[s].clone())),
             };
         }

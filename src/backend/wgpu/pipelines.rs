@@ -18,6 +18,8 @@ pub enum Family {
     Elementwise,
     Rope,
     Copy,
+    Conv1d,
+    DeltaNet,
 }
 
 impl Family {
@@ -29,6 +31,8 @@ impl Family {
             Family::Elementwise => include_str!("../../../shaders/elementwise.wgsl"),
             Family::Rope => include_str!("../../../shaders/rope.wgsl"),
             Family::Copy => include_str!("../../../shaders/copy.wgsl"),
+            Family::Conv1d => include_str!("../../../shaders/conv1d.wgsl"),
+            Family::DeltaNet => include_str!("../../../shaders/deltanet.wgsl"),
         }
     }
     /// Families whose kernels reduce across a workgroup.

@@ -3,7 +3,9 @@
 //! their buffers and parameters, and a run only replays them.
 
 pub mod attention;
+pub mod conv1d;
 pub mod copy;
+pub mod deltanet;
 pub mod elementwise;
 pub mod linear;
 pub mod norm;
@@ -109,6 +111,8 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
         Op::Unary(_) | Op::Glu(_) | Op::Binary(_) | Op::Affine { .. } | Op::GatedResidual => elementwise::lower(cx, node, shapes, ins, out),
         Op::Rope(cfg) => rope::lower(cx, cfg, shapes, ins, out),
         Op::Gather | Op::Permute { .. } | Op::Slice { .. } | Op::Concat { .. } => copy::lower(cx, node, shapes, ins, out),
+        Op::CausalConv1d { silu } => conv1d::lower(cx, *silu, shapes, ins, out),
+        Op::GatedDeltaRule(cfg) => deltanet::lower(cx, cfg, shapes, ins, out),
         Op::Input { .. } | Op::Weight { .. } | Op::Constant { .. } | Op::Reshape => Ok(()),
     }
 }

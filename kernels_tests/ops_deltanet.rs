@@ -1,0 +1,57 @@
+//! The gated delta rule: the wgpu kernels (chunked WY form on the GPU tiling,
+//! per-column recurrence on the CPU/naive tilings) against the CPU reference
+//! token-by-token recurrence, at lengths around the chunk size 64, with more
+//! value heads than key heads, batches, and value dims that are not a multiple
+//! of the kernel's column tile.
+
+use crate::harness::*;
+use sgwam::graph::DeltaCfg;
+use sgwam::tensor::{DType, Rng};
+use sgwam::weights::WeightStore;
+
+fn gdr_case(bn: usize, l: usize, cfg: DeltaCfg) {
+    let name = format!("gated_delta_rule b{bn} l{l} nk{} nv{} dk{} dv{}", cfg.n_k_heads, cfg.n_v_heads, cfg.k_dim, cfg.v_dim);
+    let nv = cfg.n_v_heads;
+    let mut ws = WeightStore::new();
+    let mut rng = Rng::new(hash(&name));
+    // A_log spans the checkpoint's range (A = e^A_log ∈ [0.01, 16] upstream); dt_bias ~ N(0, 1).
+    let a_log: Vec<f32> = (0..nv).map(|_| (0.01f32 + rng.uniform() * 16.0).ln()).collect();
+    ws.insert_f32("A_log", &[nv], a_log);
+    rand_weight(&mut ws, &mut rng, "dt_bias", &[nv], DType::F32, 1.0);
+    let r = Case::build(&name, TOL_F32, ws, |b, ins, rng| {
+        let qkv = rand_input(b, ins, rng, "qkv", &[bn, l, cfg.channels()], 1.0);
+        let a = rand_input(b, ins, rng, "a", &[bn, l, nv], 1.5);
+        let bb = rand_input(b, ins, rng, "b", &[bn, l, nv], 1.5);
+        let al = b.weight("A_log", &[nv]).unwrap();
+        let dt = b.weight("dt_bias", &[nv]).unwrap();
+        let y = b.gated_delta_rule(qkv, a, bb, al, dt, cfg).unwrap();
+        b.output("y", y);
+    })
+    .check();
+    eprintln!("{name}: {r:?}");
+}
+
+#[test]
+fn gated_delta_rule_chunk_boundaries() {
+    let cfg = DeltaCfg { n_k_heads: 2, n_v_heads: 2, k_dim: 16, v_dim: 16 };
+    for l in [1, 63, 64, 65, 130] {
+        gdr_case(1, l, cfg);
+    }
+}
+
+#[test]
+fn gated_delta_rule_more_value_heads() {
+    for l in [1, 63, 64, 65, 130] {
+        gdr_case(1, l, DeltaCfg { n_k_heads: 1, n_v_heads: 4, k_dim: 32, v_dim: 8 });
+    }
+    gdr_case(2, 65, DeltaCfg { n_k_heads: 2, n_v_heads: 4, k_dim: 16, v_dim: 12 });
+}
+
+#[test]
+fn gated_delta_rule_wide_heads() {
+    // 2B-like head dims (dk = dv = 128), a value dim off the 8-column tile, and
+    // dk > 128 (beyond the chunked kernel: every tiling takes the recurrence).
+    gdr_case(1, 70, DeltaCfg { n_k_heads: 1, n_v_heads: 1, k_dim: 128, v_dim: 128 });
+    gdr_case(2, 33, DeltaCfg { n_k_heads: 1, n_v_heads: 2, k_dim: 64, v_dim: 20 });
+    gdr_case(1, 40, DeltaCfg { n_k_heads: 1, n_v_heads: 1, k_dim: 160, v_dim: 8 });
+}

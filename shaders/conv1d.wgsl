@@ -1,0 +1,31 @@
+// Causal depthwise conv1d over time (Gated DeltaNet's short conv), SiLU fused
+// optionally. x [B, L, C], w [C, K] (f32), y [B, L, C]:
+// y[b, t, c] = Σ_j w[c, j]·x[b, t − (K−1) + j, c], zero before t = 0.
+// One invocation per output value: the kernel is K ≤ a few taps wide and reads
+// neighbouring channels with neighbouring invocations, so it needs no
+// workgroup memory and serves every adapter.
+//
+// params: 0 n (= B·L·C), 1 L, 2 C, 3 K, 4 silu
+
+@group(0) @binding(1) var<storage, read> X: array<f32>;
+@group(0) @binding(2) var<storage, read> W: array<f32>;
+@group(0) @binding(3) var<storage, read_write> Y: array<f32>;
+
+@compute @workgroup_size(256)
+fn conv1d_causal(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let i = flat_group(wid, nwg) * 256u + lid;
+    if (i >= pu(0u)) { return; }
+    let L = pu(1u); let C = pu(2u); let K = pu(3u);
+    let c = i % C;
+    let t = (i / C) % L;
+    let t0 = i - t * C; // (b·L + 0)·C + c
+    var acc = 0.0;
+    for (var j = 0u; j < K; j = j + 1u) {
+        if (t + j + 1u >= K) {
+            let tt = t + j + 1u - K;
+            acc = acc + W[c * K + j] * X[t0 + tt * C];
+        }
+    }
+    if (pu(4u) != 0u) { acc = acc / (1.0 + exp(-acc)); }
+    Y[i] = acc;
+}

@@ -1,0 +1,230 @@
+// Gated delta rule (Qwen3.5 Gated DeltaNet core) with its input preparation
+// fused: L2-normalized q, k (x·rsqrt(Σx² + 1e-6)), q·dk^−½, β = sigmoid(b),
+// g = −exp(A_log)·softplus(a + dt_bias), all in f32. Value head h reads key head
+// h / (nv / nk). Per head, S₀ = 0 ∈ R^{dk×dv}:
+//   S ← e^g S;  δ = β(v − Sᵀk);  S ← S + k δᵀ;  o = Sᵀq.
+//
+// qkv [B, L, C] with C = 2·nk·dk + nv·dv (flat [q | k | v], head-major),
+// a, b [B, L, nv], A_log, dt_bias [nv], o [B, L, nv·dv].
+// params: 0 B, 1 L, 2 nk, 3 nv, 4 dk, 5 dv
+//
+// `gdr_chunk` (GPUs): the chunked WY form, chunk 64. One workgroup of 256 per
+// (batch, value head, tile of DVT value columns); the columns of S evolve
+// independently, so a tile carries its own [dk × DVT] slice of the state in
+// workgroup memory. Per chunk of n ≤ 64 tokens, with γ = cumsum g,
+// A_il = β_i (k_i·k_l) e^{γ_i − γ_l} (l < i) and Γ_il = e^{γ_i − γ_l} (l ≤ i):
+//   R  = β ⊙ (V − e^γ ⊙ (K S))            (= U − W S of the WY form)
+//   V' = (I + A)⁻¹ R                      (forward substitution, per column)
+//   O  = e^γ ⊙ (Q S) + ((Q Kᵀ) ⊙ Γ) V'
+//   S  = e^{γ_n} S + (K ⊙ e^{γ_n − γ})ᵀ V'
+// A partial last chunk just has n < 64 (the same as zero padding: later tokens
+// never reach earlier outputs). Workgroup memory: 3872 f32 (15.5 KB ≤ 16 KB),
+// so it fits every adapter; dk ≤ 128 (larger dk uses `gdr_seq`).
+//
+// `gdr_seq` (CPU adapters; no workgroup memory, no barriers): one invocation per
+// (batch, value head, value column), the token-by-token recurrence with the
+// state column in registers (dk ≤ 256).
+
+@group(0) @binding(1) var<storage, read> QKV: array<f32>;
+@group(0) @binding(2) var<storage, read> GA: array<f32>;
+@group(0) @binding(3) var<storage, read> GB: array<f32>;
+@group(0) @binding(4) var<storage, read> ALOG: array<f32>;
+@group(0) @binding(5) var<storage, read> DTB: array<f32>;
+@group(0) @binding(6) var<storage, read_write> O: array<f32>;
+
+fn softplus(x: f32) -> f32 {
+    if (x > 20.0) { return x; }
+    // log(1 + e^x) loses e^x below ~1e-7; there e^x itself is exact to f32.
+    if (x < -15.0) { return exp(x); }
+    return log(1.0 + exp(x));
+}
+
+fn sigmoid(x: f32) -> f32 { return 1.0 / (1.0 + exp(-x)); }
+
+// Decay log g and β of (batch-row token `bt`, value head h).
+fn gate_g(bt: u32, h: u32) -> f32 {
+    let nv = pu(3u);
+    return -exp(ALOG[h]) * softplus(GA[bt * nv + h] + DTB[h]);
+}
+fn gate_beta(bt: u32, h: u32) -> f32 { return sigmoid(GB[bt * pu(3u) + h]); }
+
+// ---- chunked WY form -----------------------------------------------------------
+const CH: u32 = 64u;
+const DVT: u32 = 8u;
+const MAXDK: u32 = 128u;
+var<workgroup> S: array<f32, 1024>;    // [MAXDK][DVT] state slice
+var<workgroup> VN: array<f32, 512>;    // [CH][DVT]: R, then V'
+var<workgroup> TRI: array<f32, 2080>;  // packed lower triangle (i, l ≤ i) at i(i+1)/2 + l: A, then QKᵀ⊙Γ
+var<workgroup> GAM: array<f32, 64>;    // g, then γ = cumsum g
+var<workgroup> BET: array<f32, 64>;
+var<workgroup> RQ: array<f32, 64>;     // 1/‖q‖ · dk^−½
+var<workgroup> RK: array<f32, 64>;     // 1/‖k‖
+
+fn tri(i: u32, l: u32) -> u32 { return i * (i + 1u) / 2u + l; }
+
+@compute @workgroup_size(256)
+fn gdr_chunk(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let Bn = pu(0u); let L = pu(1u); let nk = pu(2u); let nv = pu(3u); let dk = pu(4u); let dv = pu(5u);
+    let tiles = (dv + DVT - 1u) / DVT;
+    let flat = flat_group(wid, nwg);
+    if (flat >= Bn * nv * tiles) { return; }
+    let tile = flat % tiles;
+    let h = (flat / tiles) % nv;
+    let bi = flat / (tiles * nv);
+    let kh = h / (nv / nk);
+    let C = 2u * nk * dk + nv * dv;
+    let qo = kh * dk;
+    let ko = nk * dk + kh * dk;
+    let vo = 2u * nk * dk + h * dv + tile * DVT;
+    let jn = min(DVT, dv - tile * DVT); // columns in this tile
+    let qscale = 1.0 / sqrt(f32(dk));
+
+    for (var p = lid; p < MAXDK * DVT; p = p + 256u) { S[p] = 0.0; }
+
+    for (var c0 = 0u; c0 < L; c0 = c0 + CH) {
+        let n = min(CH, L - c0);
+        let row0 = bi * L + c0; // batch-row token index of the chunk's first token
+        // 1. per-token norms and gates.
+        if (lid < n) {
+            let r = (row0 + lid) * C;
+            var sq = 0.0;
+            var sk = 0.0;
+            for (var d = 0u; d < dk; d = d + 1u) {
+                let qv = QKV[r + qo + d];
+                let kv = QKV[r + ko + d];
+                sq = sq + qv * qv;
+                sk = sk + kv * kv;
+            }
+            RQ[lid] = qscale / sqrt(sq + 1e-6);
+            RK[lid] = 1.0 / sqrt(sk + 1e-6);
+            BET[lid] = gate_beta(row0 + lid, h);
+            GAM[lid] = gate_g(row0 + lid, h);
+        }
+        workgroupBarrier();
+        // 2. γ = cumsum g (sequential, like torch's cumsum).
+        if (lid == 0u) {
+            var acc = 0.0;
+            for (var i = 0u; i < n; i = i + 1u) { acc = acc + GAM[i]; GAM[i] = acc; }
+        }
+        workgroupBarrier();
+        // 3. A (strict lower) and R = β ⊙ (V − e^γ ⊙ (K S)).
+        for (var p = lid; p < n * n; p = p + 256u) {
+            let i = p / n;
+            let l = p % n;
+            if (l < i) {
+                let ri = (row0 + i) * C + ko;
+                let rl = (row0 + l) * C + ko;
+                var dot = 0.0;
+                for (var d = 0u; d < dk; d = d + 1u) { dot = dot + QKV[ri + d] * QKV[rl + d]; }
+                TRI[tri(i, l)] = BET[i] * dot * RK[i] * RK[l] * exp(GAM[i] - GAM[l]);
+            }
+        }
+        for (var p = lid; p < n * DVT; p = p + 256u) {
+            let i = p / DVT;
+            let j = p % DVT;
+            if (j < jn) {
+                let ri = (row0 + i) * C;
+                var ks = 0.0;
+                for (var d = 0u; d < dk; d = d + 1u) { ks = ks + QKV[ri + ko + d] * S[d * DVT + j]; }
+                VN[i * DVT + j] = BET[i] * (QKV[ri + vo + j] - exp(GAM[i]) * RK[i] * ks);
+            }
+        }
+        workgroupBarrier();
+        // 4. V' = (I + A)⁻¹ R by forward substitution, one column per invocation.
+        if (lid < jn) {
+            for (var i = 1u; i < n; i = i + 1u) {
+                var acc = VN[i * DVT + lid];
+                for (var l = 0u; l < i; l = l + 1u) { acc = acc - TRI[tri(i, l)] * VN[l * DVT + lid]; }
+                VN[i * DVT + lid] = acc;
+            }
+        }
+        workgroupBarrier();
+        // 5. QKᵀ ⊙ Γ (lower, diagonal included) over A.
+        for (var p = lid; p < n * n; p = p + 256u) {
+            let i = p / n;
+            let l = p % n;
+            if (l <= i) {
+                let ri = (row0 + i) * C + qo;
+                let rl = (row0 + l) * C + ko;
+                var dot = 0.0;
+                for (var d = 0u; d < dk; d = d + 1u) { dot = dot + QKV[ri + d] * QKV[rl + d]; }
+                TRI[tri(i, l)] = dot * RQ[i] * RK[l] * exp(GAM[i] - GAM[l]);
+            }
+        }
+        workgroupBarrier();
+        // 6. O = e^γ ⊙ (Q S) + (QKᵀ ⊙ Γ) V', with the chunk's incoming state.
+        for (var p = lid; p < n * DVT; p = p + 256u) {
+            let i = p / DVT;
+            let j = p % DVT;
+            if (j < jn) {
+                let ri = (row0 + i) * C + qo;
+                var qs = 0.0;
+                for (var d = 0u; d < dk; d = d + 1u) { qs = qs + QKV[ri + d] * S[d * DVT + j]; }
+                var acc = exp(GAM[i]) * RQ[i] * qs;
+                for (var l = 0u; l <= i; l = l + 1u) { acc = acc + TRI[tri(i, l)] * VN[l * DVT + j]; }
+                O[(row0 + i) * nv * dv + h * dv + tile * DVT + j] = acc;
+            }
+        }
+        workgroupBarrier();
+        // 7. S = e^{γ_n} S + (K ⊙ e^{γ_n − γ})ᵀ V'.
+        let gl = GAM[n - 1u];
+        for (var p = lid; p < dk * DVT; p = p + 256u) {
+            let d = p / DVT;
+            let j = p % DVT;
+            if (j >= jn) { continue; }
+            var acc = exp(gl) * S[p];
+            for (var i = 0u; i < n; i = i + 1u) {
+                acc = acc + QKV[(row0 + i) * C + ko + d] * RK[i] * exp(gl - GAM[i]) * VN[i * DVT + j];
+            }
+            S[p] = acc;
+        }
+        workgroupBarrier();
+    }
+}
+
+// ---- sequential recurrence (no workgroup memory) ------------------------------
+@compute @workgroup_size(64)
+fn gdr_seq(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let Bn = pu(0u); let L = pu(1u); let nk = pu(2u); let nv = pu(3u); let dk = pu(4u); let dv = pu(5u);
+    let flat = gid.x + gid.y * nwg.x * 64u;
+    if (flat >= Bn * nv * dv) { return; }
+    let j = flat % dv;
+    let h = (flat / dv) % nv;
+    let bi = flat / (dv * nv);
+    let kh = h / (nv / nk);
+    let C = 2u * nk * dk + nv * dv;
+    let qo = kh * dk;
+    let ko = nk * dk + kh * dk;
+    let vo = 2u * nk * dk + h * dv + j;
+    let qscale = 1.0 / sqrt(f32(dk));
+    var s: array<f32, 256>;
+    for (var d = 0u; d < dk; d = d + 1u) { s[d] = 0.0; }
+    for (var t = 0u; t < L; t = t + 1u) {
+        let bt = bi * L + t;
+        let r = bt * C;
+        var sq = 0.0;
+        var sk = 0.0;
+        for (var d = 0u; d < dk; d = d + 1u) {
+            let qv = QKV[r + qo + d];
+            let kv = QKV[r + ko + d];
+            sq = sq + qv * qv;
+            sk = sk + kv * kv;
+        }
+        let rq = qscale / sqrt(sq + 1e-6);
+        let rk = 1.0 / sqrt(sk + 1e-6);
+        let beta = gate_beta(bt, h);
+        let decay = exp(gate_g(bt, h));
+        var ks = 0.0;
+        for (var d = 0u; d < dk; d = d + 1u) {
+            s[d] = s[d] * decay;
+            ks = ks + s[d] * QKV[r + ko + d];
+        }
+        let delta = beta * (QKV[r + vo] - ks * rk);
+        var o = 0.0;
+        for (var d = 0u; d < dk; d = d + 1u) {
+            s[d] = s[d] + QKV[r + ko + d] * rk * delta;
+            o = o + s[d] * QKV[r + qo + d];
+        }
+        O[bt * nv * dv + h * dv + j] = o * rq;
+    }
+}

@@ -1,0 +1,34 @@
+//! Gated delta rule: one dispatch. GPUs run the chunked WY form (`gdr_chunk`,
+//! workgroup memory, chunk 64, dk ≤ 128); CPU adapters, the naive tiling and
+//! larger key heads run the per-column recurrence (`gdr_seq`, no workgroup memory).
+
+use super::{Loc, LowerCx, Params};
+use crate::backend::wgpu::pipelines::{Family, KernelKey};
+use crate::backend::wgpu::variants::Tiling;
+use crate::error::Result;
+use crate::graph::DeltaCfg;
+
+/// Value columns per workgroup of `gdr_chunk` (`DVT` in shaders/deltanet.wgsl).
+pub const CHUNK_COLS: usize = 8;
+/// Largest key head dim of `gdr_chunk` (`MAXDK`) and of `gdr_seq` (its register array).
+pub const CHUNK_MAX_DK: usize = 128;
+pub const SEQ_MAX_DK: usize = 256;
+
+pub fn lower(cx: &mut LowerCx, cfg: &DeltaCfg, shapes: &[&[usize]], ins: &[&Loc], out: &wgpu::Buffer) -> Result<()> {
+    if cfg.k_dim > SEQ_MAX_DK {
+        crate::bail!(Unsupported, "gated delta rule with key head dim {} > {SEQ_MAX_DK}", cfg.k_dim);
+    }
+    let (b, l) = (shapes[0][0], shapes[0][1]);
+    let params = Params::new().u(b).u(l).u(cfg.n_k_heads).u(cfg.n_v_heads).u(cfg.k_dim).u(cfg.v_dim);
+    let binds: Vec<(u32, wgpu::Buffer)> = (0..5).map(|i| (i as u32 + 1, ins[i].buf().clone())).chain([(6, out.clone())]).collect();
+    let chunked = cx.variants.tiling == Tiling::Gpu && cfg.k_dim <= CHUNK_MAX_DK;
+    if chunked {
+        let groups = b * cfg.n_v_heads * cfg.v_dim.div_ceil(CHUNK_COLS);
+        let g = cx.grid(groups);
+        cx.push(KernelKey::new(Family::DeltaNet, "gdr_chunk"), binds, params, g);
+    } else {
+        let g = cx.grid((b * cfg.n_v_heads * cfg.v_dim).div_ceil(64));
+        cx.push(KernelKey::new(Family::DeltaNet, "gdr_seq"), binds, params, g);
+    }
+    Ok(())
+}

@@ -1,0 +1,113 @@
+//! Qwen3.5 VLM trunk (SPEC §2; reference walkthrough docs/golden/qwen3_5.md): the
+//! vision tower and the hybrid Gated DeltaNet / gated-attention decoder, built as
+//! graphs for either backend. No lm_head: the planner reads final hidden states.
+//!
+//! Pieces for the planner: [`vision_tower`] (pixel rows of several images →
+//! image embeddings), [`embed_tokens`], [`splice_images`], [`decoder`] (batch B,
+//! extra rows such as query tokens appended by the caller, positions from
+//! [`Positions`]); [`trunk`] wires them for one prompt (what `sgwam verify` runs).
+
+pub mod config;
+pub mod deltanet;
+pub mod positions;
+pub mod text;
+pub mod vision;
+
+use std::path::Path;
+
+pub use config::{LayerType, Qwen35Config, TextConfig, VisionAct, VisionConfig};
+pub use positions::{token_types, Positions};
+pub use text::{decoder, decoder_full, embed_tokens, splice_images};
+pub use vision::{vision_tower, vision_tower_full, VisionOut};
+
+use crate::bail;
+use crate::error::Result;
+use crate::graph::{GraphBuilder, Var};
+use crate::tensor::DType;
+use crate::weights::WeightStore;
+
+/// Graph input names used by [`trunk`].
+pub const INPUT_IDS: &str = "input_ids";
+pub const PIXEL_VALUES: &str = "pixel_values";
+
+/// A checkpoint: its config and weights (with the derived tensors of
+/// [`prepare_weights`] added).
+pub struct Qwen35 {
+    pub config: Qwen35Config,
+    pub weights: WeightStore,
+}
+
+impl Qwen35 {
+    /// Loads `config.json` and the safetensors of a checkpoint directory as upstream
+    /// publishes it (`model.language_model.*`, `model.visual.*`).
+    pub fn load(dir: &Path) -> Result<Self> {
+        let config = Qwen35Config::load(dir)?;
+        let mut weights = WeightStore::new();
+        weights.load_dir(dir)?;
+        prepare_weights(&mut weights, &config)?;
+        Ok(Qwen35 { config, weights })
+    }
+}
+
+/// Adds the derived tensors the graphs read (the patch-embed Conv3d kernel as a
+/// linear weight, see `vision::prepare_weights`). Call once after loading a store.
+pub fn prepare_weights(store: &mut WeightStore, cfg: &Qwen35Config) -> Result<()> {
+    vision::prepare_weights(store, &cfg.vision)
+}
+
+/// What [`trunk`] built.
+pub struct TrunkOut {
+    /// [1, L, H] after the final norm.
+    pub last_hidden_state: Var,
+    /// [Σ pads, H] merger output of all images (None without images).
+    pub image_embeds: Option<Var>,
+    /// [1, L, H] the decoder input (token embeddings with image rows spliced in).
+    pub inputs_embeds: Var,
+    /// Every decoder layer's output [1, L, H] (before the final norm).
+    pub layers: Vec<Var>,
+    pub vision: Option<VisionOut>,
+    pub positions: Positions,
+}
+
+/// The whole trunk for one prompt (batch 1): graph inputs `input_ids` [1, L] (i32) and,
+/// with images, `pixel_values` [N, C·tp·p·p] for `grids` (t, gh, gw) per image.
+/// `mm_token_type_ids` defaults to the one derived from the ids. The token layout
+/// (pad positions, M-RoPE positions) is fixed at build time from `input_ids`.
+pub fn trunk(
+    b: &mut GraphBuilder,
+    cfg: &Qwen35Config,
+    input_ids: &[i32],
+    mm_token_type_ids: Option<&[i32]>,
+    grids: &[[usize; 3]],
+) -> Result<TrunkOut> {
+    let l = input_ids.len();
+    if l == 0 {
+        bail!(Input, "trunk: empty input_ids");
+    }
+    let types = match mm_token_type_ids {
+        Some(t) if t.len() != l => bail!(Input, "trunk: mm_token_type_ids has {} entries for {l} input_ids", t.len()),
+        Some(t) => t.to_vec(),
+        None => token_types(input_ids, cfg.image_token_id, cfg.video_token_id),
+    };
+    for (i, (&id, &t)) in input_ids.iter().zip(&types).enumerate() {
+        if (id == cfg.image_token_id) != (t == positions::IMAGE) {
+            bail!(Input, "trunk: token {i} (id {id}) and mm_token_type_ids {t} disagree about the image pad id {}", cfg.image_token_id);
+        }
+    }
+    let m = cfg.vision.spatial_merge_size;
+    let positions = Positions::from_token_types(&types, grids, &[], m)?;
+    let ids = b.input(INPUT_IDS, &[1, l], DType::I32);
+    let emb = embed_tokens(b, &cfg.text, ids)?;
+    let (image_embeds, vision, inputs_embeds) = if grids.is_empty() {
+        (None, None, emb)
+    } else {
+        let n = vision::check_grids(&cfg.vision, grids)?;
+        let px = b.input(PIXEL_VALUES, &[n, cfg.vision.patch_dim()], DType::F32);
+        let vo = vision_tower_full(b, &cfg.vision, px, grids)?;
+        let pad: Vec<bool> = input_ids.iter().map(|&t| t == cfg.image_token_id).collect();
+        let spliced = splice_images(b, emb, vo.image_embeds, &[pad])?;
+        (Some(vo.image_embeds), Some(vo), spliced)
+    };
+    let (last_hidden_state, layers) = decoder_full(b, &cfg.text, inputs_embeds, &positions)?;
+    Ok(TrunkOut { last_hidden_state, image_embeds, inputs_embeds, layers, vision, positions })
+}
