@@ -4,3 +4,6 @@
 mod engine;
 mod harness;
 mod ops;
+mod golden_qwen3_5;
+mod ops_conv1d;
+mod ops_deltanet;

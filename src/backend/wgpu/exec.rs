@@ -145,6 +145,8 @@ impl WgpuExec {
                 Op::Input { name } if external.contains(&i) => {
                     opts.bound_inputs.iter().find(|(n, _)| n == name).map(|(_, b)| Loc::Buf(b.clone()))
                 }
+                // A reshape aliases its input, weights and constants included.
+                Op::Reshape => locs[node.inputs[0]].clone(),
                 _ => mp.slot_of[i].map(|s| Loc::Buf(slots[s].clone())),
             };
         }
