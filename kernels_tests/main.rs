@@ -3,3 +3,6 @@
 
 mod harness;
 mod ops;
+mod golden_ltx_transformer;
+mod golden_sgwam_wam;
+mod ops_joint_attention;

@@ -9,8 +9,11 @@ use crate::bail;
 use crate::error::Result;
 use crate::golden::Report;
 
+pub mod ltx_transformer;
+pub mod sgwam_wam;
+
 /// Components `sgwam verify --component` accepts.
-pub const COMPONENTS: &[&str] = &[];
+pub const COMPONENTS: &[&str] = &["ltx_transformer", "sgwam_wam"];
 
 /// The default tolerance for a backend: cpu ≤ 1e-4, wgpu ≤ 1e-3 (max-norm relative).
 pub fn default_tol(backend_name: &str) -> f64 {
@@ -23,8 +26,9 @@ pub fn default_tol(backend_name: &str) -> f64 {
 
 pub fn verify(component: &str, checkpoint: &Path, golden: &Path, backend: &dyn Backend, tol: Option<f64>) -> Result<Report> {
     let tol = tol.unwrap_or_else(|| default_tol(&backend.name()));
-    let _ = (checkpoint, golden, tol);
     match component {
+        "ltx_transformer" => ltx_transformer::verify(checkpoint, golden, backend, tol),
+        "sgwam_wam" => sgwam_wam::verify(checkpoint, golden, backend, tol),
         _ => bail!(Input, "unknown component {component:?}; known: {}", COMPONENTS.join(", ")),
     }
 }

@@ -1,0 +1,269 @@
+//! The LTX-Video DiT (diffusers `LTXVideoTransformer3DModel`) as a graph, plus
+//! the building blocks SG-WAM reuses (block halves, attentions, FFN, heads).
+//! The walkthrough these follow op by op is `docs/golden/ltx_transformer.md`.
+
+use crate::bail;
+use crate::error::Result;
+use crate::graph::{AttnCfg, Graph, GraphBuilder, MaskKind, NormKind, RopeCfg, Unary, Var};
+use crate::tensor::DType;
+use crate::weights::WeightStore;
+
+use super::config::LtxConfig;
+use super::rope::{video_rope, video_rope_cfg, VideoCoords, VideoGrid};
+use super::timestep::{ada_values, time_embed, SINUSOID_DIM};
+
+/// qk RMSNorm eps inside every LTX attention (fixed by diffusers, not `norm_eps`).
+pub const QK_NORM_EPS: f32 = 1e-5;
+/// The output LayerNorm's eps (fixed 1e-6 in diffusers).
+pub const OUT_NORM_EPS: f32 = 1e-6;
+/// Additive bias of a masked text key.
+pub const MASK_BIAS: f32 = -10000.0;
+
+/// Multi-head attention config with LTX's SDPA scale 1/√head_dim.
+pub fn attn_cfg(heads: usize, head_dim: usize, mask: MaskKind, two_segments: bool) -> AttnCfg {
+    AttnCfg { n_heads: heads, n_kv_heads: heads, head_dim, scale: 1.0 / (head_dim as f32).sqrt(), causal: false, mask, two_segments }
+}
+
+/// `(1 − m)·(−10000)` from a 0/1 mask (exact in f32).
+pub fn mask_to_bias(b: &mut GraphBuilder, mask: Var) -> Var {
+    b.affine(mask, -MASK_BIAS, MASK_BIAS)
+}
+
+/// q, k, v of an `LTXAttention` for self-attention: `to_{q,k,v}` (with bias) into width `d`,
+/// RMSNorm across all heads (weight `norm_{q,k}.weight` [d], eps 1e-5) on q and k, then rope
+/// on q and k when tables are given. `prefix` is the attention module (`…attn1`).
+pub fn self_qkv(b: &mut GraphBuilder, prefix: &str, x: Var, d: usize, rope: Option<(Var, Var, RopeCfg)>) -> Result<(Var, Var, Var)> {
+    let q = b.linear(x, &format!("{prefix}.to_q"), d, true)?;
+    let k = b.linear(x, &format!("{prefix}.to_k"), d, true)?;
+    let v = b.linear(x, &format!("{prefix}.to_v"), d, true)?;
+    let wq = b.weight(&format!("{prefix}.norm_q.weight"), &[d])?;
+    let wk = b.weight(&format!("{prefix}.norm_k.weight"), &[d])?;
+    let q = b.rms_norm(q, Some(wq), d, QK_NORM_EPS, false)?;
+    let k = b.rms_norm(k, Some(wk), d, QK_NORM_EPS, false)?;
+    let (q, k) = match rope {
+        Some((c, s, cfg)) => (b.rope(q, c, s, cfg)?, b.rope(k, c, s, cfg)?),
+        None => (q, k),
+    };
+    Ok((q, k, v))
+}
+
+/// `residual + to_out.0(MHA(norm_q(to_q(x)), norm_k(to_k(kv)), to_v(kv)))` for an un-roped
+/// cross-attention module `prefix` (`attn2`, `attn_guid`); `bias` [Bk, Lk] is an additive key
+/// bias. `x` [B, N, d]; `kv` [Bk, Lk, d_kv] with Bk = B, or Bk = 1 shared by the whole batch (then
+/// the queries of all batch rows are attended as one row: the same keys, the same result).
+pub fn cross_attention(
+    b: &mut GraphBuilder,
+    prefix: &str,
+    x: Var,
+    kv: Var,
+    bias: Option<Var>,
+    heads: usize,
+    head_dim: usize,
+    residual: Var,
+) -> Result<Var> {
+    let d = heads * head_dim;
+    let (xs, ks) = (b.shape(x).to_vec(), b.shape(kv).to_vec());
+    if xs.len() != 3 || ks.len() != 3 || (ks[0] != xs[0] && ks[0] != 1) {
+        bail!(Shape, "{prefix}: queries {xs:?} and keys/values {ks:?} must be [B, N, ·] and [B|1, L, ·]");
+    }
+    let q = b.linear(x, &format!("{prefix}.to_q"), d, true)?;
+    let k = b.linear(kv, &format!("{prefix}.to_k"), d, true)?;
+    let v = b.linear(kv, &format!("{prefix}.to_v"), d, true)?;
+    let wq = b.weight(&format!("{prefix}.norm_q.weight"), &[d])?;
+    let wk = b.weight(&format!("{prefix}.norm_k.weight"), &[d])?;
+    let q = b.rms_norm(q, Some(wq), d, QK_NORM_EPS, false)?;
+    let k = b.rms_norm(k, Some(wk), d, QK_NORM_EPS, false)?;
+    let shared = ks[0] == 1 && xs[0] > 1;
+    let q = if shared { b.reshape(q, &[1, xs[0] * xs[1], d])? } else { q };
+    let kind = if bias.is_some() { MaskKind::Keys } else { MaskKind::None };
+    let o = b.attention(q, k, v, None, bias, attn_cfg(heads, head_dim, kind, false))?;
+    let o = if shared { b.reshape(o, &[xs[0], xs[1], d])? } else { o };
+    b.linear_res(o, &format!("{prefix}.to_out.0"), xs[2], true, Some(residual))
+}
+
+/// `ff.net.2(gelu_tanh(ff.net.0.proj(x)))` (diffusers `FeedForward`, GELU-tanh).
+pub fn feed_forward(b: &mut GraphBuilder, prefix: &str, x: Var, d: usize, inner: usize) -> Result<Var> {
+    let h = b.linear(x, &format!("{prefix}.net.0.proj"), inner, true)?;
+    let h = b.unary(h, Unary::GeluTanh);
+    b.linear(h, &format!("{prefix}.net.2"), d, true)
+}
+
+/// The output head: `(shift, scale) = table[2, d] + e`, `LayerNorm₀(x)·(1 + scale) + shift`,
+/// then `proj`. `e` [B, T, d] (the embedded timestep, not silu'd).
+pub fn output_head(b: &mut GraphBuilder, table: &str, e: Var, x: Var, proj: &str, out: usize) -> Result<Var> {
+    let es = b.shape(e).to_vec();
+    let d = es[2];
+    let w = b.weight(table, &[2, d])?;
+    let e4 = b.reshape(e, &[es[0], es[1], 1, d])?;
+    let ss = b.add(e4, w)?;
+    let shift = b.slice(ss, 2, 0, 1)?;
+    let shift = b.reshape(shift, &[es[0], es[1], d])?;
+    let scale = b.slice(ss, 2, 1, 1)?;
+    let scale = b.reshape(scale, &[es[0], es[1], d])?;
+    let h = b.modulate(x, scale, shift, NormKind::Layer, OUT_NORM_EPS)?;
+    b.linear(h, proj, out, true)
+}
+
+/// What the first half of a block leaves for the second: self-attention q/k/v (k after
+/// qk-norm and rope: the values SG-WAM's action expert reads) and the remaining modulation.
+#[derive(Clone, Copy, Debug)]
+pub struct BlockPre {
+    pub q: Var,
+    pub k: Var,
+    pub v: Var,
+    pub g1: Var,
+    pub sh2: Var,
+    pub sc2: Var,
+    pub g2: Var,
+}
+
+/// The values every video block reads.
+#[derive(Clone, Copy, Debug)]
+pub struct VideoStream {
+    /// Hidden states after `proj_in` [B, N, D].
+    pub x: Var,
+    /// Embedded timestep e [B, T, D] and its 6D projection temb [B, T, 6D] (T = 1 or N).
+    pub e: Var,
+    pub temb: Var,
+    /// Rope tables (constants) and the op config.
+    pub cos: Var,
+    pub sin: Var,
+    pub rope: RopeCfg,
+    /// Projected caption [Bt, L, D] and its additive key bias [Bt, L].
+    pub ctx: Var,
+    pub bias: Var,
+}
+
+impl LtxConfig {
+    /// `transformer_blocks.{i}` first half: modulation rows, `norm1` + modulate, attn1 q/k/v.
+    pub fn block_pre(&self, b: &mut GraphBuilder, i: usize, x: Var, s: &VideoStream) -> Result<BlockPre> {
+        let d = self.dim();
+        let p = format!("transformer_blocks.{i}");
+        let m = ada_values(b, &format!("{p}.scale_shift_table"), s.temb, 6, d)?;
+        let n = b.modulate(x, m[1], m[0], NormKind::Rms, self.norm_eps as f32)?;
+        let (q, k, v) = self_qkv(b, &format!("{p}.attn1"), n, d, Some((s.cos, s.sin, s.rope)))?;
+        Ok(BlockPre { q, k, v, g1: m[2], sh2: m[3], sc2: m[4], g2: m[5] })
+    }
+
+    /// `transformer_blocks.{i}` second half: gated self-attention output, text cross-attention
+    /// and (SG-WAM) the parallel guidance branch `attn_guid` over `guidance` [1|B, Nz, D] when
+    /// given (both read the same x; no norm, no gate), then the gated FFN.
+    pub fn block_post(
+        &self,
+        b: &mut GraphBuilder,
+        i: usize,
+        x: Var,
+        pre: &BlockPre,
+        s: &VideoStream,
+        guidance: Option<Var>,
+    ) -> Result<Var> {
+        let (d, h, hd) = (self.dim(), self.num_attention_heads, self.attention_head_dim);
+        let p = format!("transformer_blocks.{i}");
+        let o =
+            b.scoped(&format!("{p}.attn1"), |b| b.attention(pre.q, pre.k, pre.v, None, None, attn_cfg(h, hd, MaskKind::None, false)))?;
+        let a = b.linear(o, &format!("{p}.attn1.to_out.0"), d, true)?;
+        let x = b.gated_residual(x, pre.g1, a)?;
+        let mut y = b.scoped(&format!("{p}.attn2"), |b| cross_attention(b, &format!("{p}.attn2"), x, s.ctx, Some(s.bias), h, hd, x))?;
+        if let Some(z) = guidance {
+            y = b.scoped(&format!("{p}.attn_guid"), |b| cross_attention(b, &format!("{p}.attn_guid"), x, z, None, h, hd, y))?;
+        }
+        let n2 = b.modulate(y, pre.sc2, pre.sh2, NormKind::Rms, self.norm_eps as f32)?;
+        let f = feed_forward(b, &format!("{p}.ff"), n2, d, 4 * d)?;
+        b.gated_residual(y, pre.g2, f)
+    }
+
+    /// `proj_in`, `time_embed`, `caption_projection`, the text bias and the rope tables.
+    /// `latents` [B, N, C_in], `tsin` [B, T, 256] (sinusoid of σ·1000, T = 1 or N),
+    /// `text` [Bt, L, C_cap], `mask` [Bt, L] (1 keep / 0 pad).
+    pub fn embed(
+        &self,
+        b: &mut GraphBuilder,
+        latents: Var,
+        tsin: Var,
+        text: Var,
+        mask: Var,
+        grid: VideoGrid,
+        coords: &VideoCoords,
+    ) -> Result<VideoStream> {
+        let d = self.dim();
+        let x = b.linear(latents, "proj_in", d, true)?;
+        let (e, temb) = b.scoped("time_embed", |b| time_embed(b, tsin, "time_embed", d))?;
+        let c = b.linear(text, "caption_projection.linear_1", d, true)?;
+        let c = b.unary(c, Unary::GeluTanh);
+        let ctx = b.linear(c, "caption_projection.linear_2", d, true)?;
+        let bias = mask_to_bias(b, mask);
+        let tables = video_rope(d, grid, coords)?;
+        let (cos, sin) = tables.constants(b, "video_rope")?;
+        Ok(VideoStream { x, e, temb, cos, sin, rope: video_rope_cfg(d), ctx, bias })
+    }
+}
+
+/// Shapes of one LTX transformer graph.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LtxSpec {
+    pub batch: usize,
+    pub grid: VideoGrid,
+    pub coords: VideoCoords,
+    /// Per-token timesteps `[B, N]` (image-to-video: clean tokens at 0) instead of one per sample.
+    pub per_token_timestep: bool,
+    pub text_len: usize,
+    /// 1 (one caption shared by the batch) or `batch`.
+    pub text_batch: usize,
+    /// Also output `embedded_timestep` and `temb`.
+    pub debug_outputs: bool,
+}
+
+/// Graph input names of [`build_ltx_graph`].
+pub mod names {
+    pub const HIDDEN_STATES: &str = "hidden_states";
+    pub const TIMESTEP_PROJ: &str = "timestep_proj";
+    pub const ENCODER_HIDDEN_STATES: &str = "encoder_hidden_states";
+    pub const ENCODER_ATTENTION_MASK: &str = "encoder_attention_mask";
+    pub const SAMPLE: &str = "sample";
+    pub const EMBEDDED_TIMESTEP: &str = "embedded_timestep";
+    pub const TEMB: &str = "temb";
+}
+
+/// The full `LTXVideoTransformer3DModel` forward.
+///
+/// Inputs: `hidden_states` [B, N, C_in] (packed latents), `timestep_proj` [B, T, 256]
+/// (`timestep::sinusoid` of σ·1000; T = N when `per_token_timestep`, else 1),
+/// `encoder_hidden_states` [Bt, L, caption_channels], `encoder_attention_mask` [Bt, L] (f32 1/0).
+/// Output: `sample` [B, N, C_out] (+ `embedded_timestep` [B, T, D], `temb` [B, T, 6D]).
+pub fn build_ltx_graph(cfg: &LtxConfig, weights: &WeightStore, spec: &LtxSpec) -> Result<Graph> {
+    let mut b = GraphBuilder::new(weights);
+    build_ltx_into(&mut b, cfg, spec)?;
+    Ok(b.finish())
+}
+
+/// As [`build_ltx_graph`], into a given builder (e.g. a recording one).
+pub fn build_ltx_into(b: &mut GraphBuilder, cfg: &LtxConfig, spec: &LtxSpec) -> Result<()> {
+    if spec.batch == 0 || spec.text_len == 0 || (spec.text_batch != 1 && spec.text_batch != spec.batch) {
+        bail!(
+            Shape,
+            "ltx graph: batch {}, text batch {} (must be 1 or the batch), text length {}",
+            spec.batch,
+            spec.text_batch,
+            spec.text_len
+        );
+    }
+    let n = spec.grid.tokens();
+    let t = if spec.per_token_timestep { n } else { 1 };
+    let lat = b.input(names::HIDDEN_STATES, &[spec.batch, n, cfg.in_channels], DType::F32);
+    let ts = b.input(names::TIMESTEP_PROJ, &[spec.batch, t, SINUSOID_DIM], DType::F32);
+    let text = b.input(names::ENCODER_HIDDEN_STATES, &[spec.text_batch, spec.text_len, cfg.caption_channels], DType::F32);
+    let mask = b.input(names::ENCODER_ATTENTION_MASK, &[spec.text_batch, spec.text_len], DType::F32);
+    let s = cfg.embed(b, lat, ts, text, mask, spec.grid, &spec.coords)?;
+    let mut x = s.x;
+    for i in 0..cfg.num_layers {
+        let pre = cfg.block_pre(b, i, x, &s)?;
+        x = cfg.block_post(b, i, x, &pre, &s, None)?;
+    }
+    let out = output_head(b, "scale_shift_table", s.e, x, "proj_out", cfg.out_channels)?;
+    b.output(names::SAMPLE, out);
+    if spec.debug_outputs {
+        b.output(names::EMBEDDED_TIMESTEP, s.e);
+        b.output(names::TEMB, s.temb);
+    }
+    Ok(())
+}

@@ -1,0 +1,99 @@
+//! `sgwam verify --component ltx_transformer`: the LTX-Video DiT against goldens written
+//! by `weights_tool/python/gen_ltx_transformer.py` (diffusers 0.43).
+//!
+//! `checkpoint`: the transformer folder (`config.json` + weights). `golden`: one golden file,
+//! or a folder whose `golden*.safetensors` files are all run. Rows are named `{case}.{output}`.
+
+use std::path::{Path, PathBuf};
+
+use crate::backend::Backend;
+use crate::bail;
+use crate::error::{Error, Result};
+use crate::golden::{Golden, Report};
+use crate::model::ltx::rope::video_rope;
+use crate::model::ltx::{self, transformer::names, LtxSpec, VideoCoords, VideoGrid};
+
+/// The golden files under `golden` (itself if a file), sorted.
+pub fn golden_files(golden: &Path) -> Result<Vec<PathBuf>> {
+    if golden.is_file() {
+        return Ok(vec![golden.to_path_buf()]);
+    }
+    let mut v = vec![];
+    for e in std::fs::read_dir(golden).map_err(|e| Error::io(golden, e))? {
+        let p = e.map_err(|e| Error::io(golden, e))?.path();
+        let n = p.file_name().unwrap_or_default().to_string_lossy().to_string();
+        if n.starts_with("golden") && n.ends_with(".safetensors") {
+            v.push(p);
+        }
+    }
+    if v.is_empty() {
+        bail!(Input, "{}: no golden*.safetensors file", golden.display());
+    }
+    v.sort();
+    Ok(v)
+}
+
+pub fn verify(checkpoint: &Path, golden: &Path, backend: &dyn Backend, tol: f64) -> Result<Report> {
+    let (cfg, weights) = ltx::load_checkpoint(checkpoint)?;
+    let mut report = Report::new("ltx_transformer", &backend.name(), tol);
+    for file in golden_files(golden)? {
+        let g = Golden::open(&file)?;
+        let case = file.file_stem().unwrap_or_default().to_string_lossy().to_string();
+        let hs = g.f32("hidden_states")?;
+        let text = g.f32("encoder_hidden_states")?;
+        if hs.shape.len() != 3 || text.shape.len() != 3 {
+            bail!(Input, "{}: hidden_states {:?} / encoder_hidden_states {:?} must be rank 3", file.display(), hs.shape, text.shape);
+        }
+        let grid = VideoGrid::new(g.scalar_int("num_frames")? as usize, g.scalar_int("height")? as usize, g.scalar_int("width")? as usize);
+        let (batch, n) = (hs.shape[0], hs.shape[1]);
+        if grid.tokens() != n {
+            bail!(Input, "{}: grid {grid:?} has {} tokens, hidden_states has {n}", file.display(), grid.tokens());
+        }
+        let t = g.f32("timestep")?;
+        let per_token = t.numel() == batch * n && t.numel() != batch;
+        if !per_token && t.numel() != batch {
+            bail!(Input, "{}: timestep {:?} is neither [B] nor [B, N]", file.display(), t.shape);
+        }
+        let coords = if g.has("video_coords") {
+            let vc = g.f32("video_coords")?;
+            VideoCoords::Explicit { batch: vc.shape[0], coords: vc.f32()?.to_vec() }
+        } else if g.has("rope_interpolation_scale") {
+            let s = g.f32("rope_interpolation_scale")?;
+            let s = s.f32()?;
+            if s.len() != 3 {
+                bail!(Input, "{}: rope_interpolation_scale has {} values, expected 3", file.display(), s.len());
+            }
+            VideoCoords::Scaled([s[0], s[1], s[2]])
+        } else {
+            VideoCoords::Raw
+        };
+        let (_, mask) = g.ints("encoder_attention_mask")?;
+        let mask: Vec<f32> = mask.iter().map(|&m| m as f32).collect();
+        let debug = g.has("embedded_timestep") && g.has("temb");
+        let spec = LtxSpec {
+            batch,
+            grid,
+            coords: coords.clone(),
+            per_token_timestep: per_token,
+            text_len: text.shape[1],
+            text_batch: text.shape[0],
+            debug_outputs: debug,
+        };
+        let graph = ltx::build_ltx_graph(&cfg, &weights, &spec)?;
+        let inputs = ltx::ltx_inputs(&spec, hs, t.f32()?, text, &mask)?;
+        let out = backend.compile(&graph, &weights)?.run(&inputs)?;
+        report.compare(&format!("{case}.sample"), out[names::SAMPLE].f32()?, &g.f32("sample")?)?;
+        if debug {
+            report.compare(&format!("{case}.embedded_timestep"), out[names::EMBEDDED_TIMESTEP].f32()?, &g.f32("embedded_timestep")?)?;
+            report.compare(&format!("{case}.temb"), out[names::TEMB].f32()?, &g.f32("temb")?)?;
+        }
+        if g.has("rope_cos") && g.has("rope_sin") {
+            let d = cfg.dim();
+            let tables = video_rope(d, grid, &coords)?;
+            let (c, s) = tables.full_width(d % 6);
+            report.compare(&format!("{case}.rope_cos"), &c, &g.f32("rope_cos")?)?;
+            report.compare(&format!("{case}.rope_sin"), &s, &g.f32("rope_sin")?)?;
+        }
+    }
+    Ok(report)
+}
