@@ -1,0 +1,96 @@
+//! The action expert (`action_expert.*`, docs/sgwam_heads.md §7): a state token and H action
+//! tokens, their own AdaLN-single from the action timestep, 1D rope, one block per video block
+//! whose self-attention is the joint attention over [that layer's video K/V ; action K/V].
+
+use crate::bail;
+use crate::error::Result;
+use crate::graph::{GraphBuilder, MaskKind, NormKind, RopeCfg, Var};
+use crate::model::ltx::rope::{action_rope, action_rope_cfg};
+use crate::model::ltx::timestep::{ada_values, time_embed};
+use crate::model::ltx::transformer::{attn_cfg, feed_forward, output_head, self_qkv, BlockPre};
+
+use super::WamConfig;
+
+/// The values every action block reads.
+#[derive(Clone, Copy, Debug)]
+pub struct ActionStream {
+    /// Tokens [B, 1 + H, D_a] (state first).
+    pub x: Var,
+    /// Embedded action timestep [B, 1, D_a] and its 6·D_a projection.
+    pub e: Var,
+    pub temb: Var,
+    pub cos: Var,
+    pub sin: Var,
+    pub rope: RopeCfg,
+}
+
+/// `state_in`, `action_in`, `time_embed`, the 1D rope. `state` [B, S], `actions` [B, H, A],
+/// `tsin` [B, 1, 256].
+pub fn prep(b: &mut GraphBuilder, cfg: &WamConfig, state: Var, actions: Var, tsin: Var) -> Result<ActionStream> {
+    let a = &cfg.action_expert;
+    let da = a.hidden_size;
+    let bs = b.shape(actions)[0];
+    if b.shape(state) != [bs, a.state_dim] || b.shape(actions) != [bs, a.action_horizon, a.action_dim] || b.shape(tsin)[..2] != [bs, 1] {
+        bail!(
+            Shape,
+            "action expert: state {:?}, actions {:?}, timestep {:?} do not fit [B, {}], [B, {}, {}], [B, 1, 256]",
+            b.shape(state),
+            b.shape(actions),
+            b.shape(tsin),
+            a.state_dim,
+            a.action_horizon,
+            a.action_dim
+        );
+    }
+    let s = b.linear(state, "action_expert.state_in", da, true)?;
+    let s = b.reshape(s, &[bs, 1, da])?;
+    let t = b.linear(actions, "action_expert.action_in", da, true)?;
+    let x = b.concat(&[s, t], 1)?;
+    let (e, temb) = b.scoped("action_expert.time_embed", |b| time_embed(b, tsin, "action_expert.time_embed", da))?;
+    let (h, hd) = (cfg.transformer.num_attention_heads, cfg.transformer.attention_head_dim);
+    let tables = action_rope(1 + a.action_horizon, hd, a.rope_theta as f32)?;
+    let (cos, sin) = tables.constants(b, "action_rope")?;
+    Ok(ActionStream { x, e, temb, cos, sin, rope: action_rope_cfg(h, hd) })
+}
+
+/// Block i's first half: modulation rows, `norm1` + modulate, attn1 q/k/v (D_a → D, qk-norm,
+/// 1D rope).
+pub fn block_pre(b: &mut GraphBuilder, cfg: &WamConfig, i: usize, x: Var, s: &ActionStream) -> Result<BlockPre> {
+    let (da, d) = (cfg.action_expert.hidden_size, cfg.dim());
+    let p = format!("action_expert.transformer_blocks.{i}");
+    let m = ada_values(b, &format!("{p}.scale_shift_table"), s.temb, 6, da)?;
+    let n = b.modulate(x, m[1], m[0], NormKind::Rms, cfg.action_expert.norm_eps as f32)?;
+    let (q, k, v) = self_qkv(b, &format!("{p}.attn1"), n, d, Some((s.cos, s.sin, s.rope)))?;
+    Ok(BlockPre { q, k, v, g1: m[2], sh2: m[3], sc2: m[4], g2: m[5] })
+}
+
+/// Joint attention of the action queries `q_a` [B, 1+H, D]: one softmax over
+/// `[k_video ; k_a]` with values `[v_video ; v_a]`, no mask. `k_video`/`v_video` [B, V·N, D]
+/// are read in place as the first key segment of the fused attention op, the action keys as
+/// its second: no concatenated copy is built.
+pub fn joint_attention(b: &mut GraphBuilder, cfg: &WamConfig, q_a: Var, k_video: Var, v_video: Var, k_a: Var, v_a: Var) -> Result<Var> {
+    let (h, hd) = (cfg.transformer.num_attention_heads, cfg.transformer.attention_head_dim);
+    b.attention(q_a, k_video, v_video, Some((k_a, v_a)), None, attn_cfg(h, hd, MaskKind::None, true))
+}
+
+/// Block i's second half: joint attention against this layer's video K/V, gated residual,
+/// gated FFN.
+pub fn block_post(b: &mut GraphBuilder, cfg: &WamConfig, i: usize, x: Var, pre: &BlockPre, k_video: Var, v_video: Var) -> Result<Var> {
+    let a = &cfg.action_expert;
+    let da = a.hidden_size;
+    let p = format!("action_expert.transformer_blocks.{i}");
+    let o = b.scoped(&format!("{p}.attn1"), |b| joint_attention(b, cfg, pre.q, k_video, v_video, pre.k, pre.v))?;
+    let o = b.linear(o, &format!("{p}.attn1.to_out.0"), da, true)?;
+    let x = b.gated_residual(x, pre.g1, o)?;
+    let n2 = b.modulate(x, pre.sc2, pre.sh2, NormKind::Rms, a.norm_eps as f32)?;
+    let f = feed_forward(b, &format!("{p}.ff"), n2, da, a.ffn_mult * da)?;
+    b.gated_residual(x, pre.g2, f)
+}
+
+/// Output head: `(shift, scale) = action_expert.scale_shift_table + e`, LayerNorm₀, `action_out`;
+/// the state token's row is dropped → [B, H, A].
+pub fn head(b: &mut GraphBuilder, cfg: &WamConfig, x: Var, s: &ActionStream) -> Result<Var> {
+    let a = &cfg.action_expert;
+    let out = output_head(b, "action_expert.scale_shift_table", s.e, x, "action_expert.action_out", a.action_dim)?;
+    b.slice(out, 1, 1, a.action_horizon)
+}

@@ -1,0 +1,142 @@
+//! The three WAM graphs: `fast` mode's video-KV graph and action-step graph, and `joint`
+//! mode's graph advancing both streams layer by layer.
+//!
+//! Joint attention mask (docs/sgwam_heads.md §7.3): video queries see the video keys of their
+//! own view only (ordinary per-view self-attention, so the video stream never depends on the
+//! actions); action/state queries see all video keys of all views and all action keys, in one
+//! softmax (the fused attention op's two key segments).
+
+use crate::error::Result;
+use crate::graph::{Graph, GraphBuilder, Var};
+use crate::model::ltx::timestep::SINUSOID_DIM;
+use crate::model::ltx::transformer::{output_head, VideoStream};
+use crate::tensor::DType;
+use crate::weights::WeightStore;
+
+use super::{action_expert as ae, names, WamConfig, WamSpec};
+
+/// Video-side inputs and the embedded video stream.
+fn video_embed(b: &mut GraphBuilder, cfg: &WamConfig, spec: &WamSpec) -> Result<(VideoStream, Option<Var>)> {
+    spec.check(cfg)?;
+    let t = &cfg.transformer;
+    let n = spec.tokens();
+    let tt = if spec.per_token_timestep { n } else { 1 };
+    let lat = b.input(names::VIDEO_LATENTS, &[spec.views, n, t.in_channels], DType::F32);
+    let ts = b.input(names::VIDEO_TIMESTEP_PROJ, &[spec.views, tt, SINUSOID_DIM], DType::F32);
+    let text = b.input(names::TEXT_EMBEDS, &[1, spec.text_len, t.caption_channels], DType::F32);
+    let mask = b.input(names::TEXT_MASK, &[1, spec.text_len], DType::F32);
+    let z = spec.guidance_tokens.map(|nz| b.input(names::GUIDANCE, &[1, nz, cfg.dim()], DType::F32));
+    let s = t.embed(b, lat, ts, text, mask, spec.grid, &spec.coords(cfg))?;
+    Ok((s, z))
+}
+
+/// Action-side inputs (batch `batch`) and the embedded action stream.
+fn action_embed(b: &mut GraphBuilder, cfg: &WamConfig, batch: usize) -> Result<ae::ActionStream> {
+    let a = &cfg.action_expert;
+    let st = b.input(names::STATE, &[batch, a.state_dim], DType::F32);
+    let ac = b.input(names::ACTIONS, &[batch, a.action_horizon, a.action_dim], DType::F32);
+    let ts = b.input(names::ACTION_TIMESTEP_PROJ, &[batch, 1, SINUSOID_DIM], DType::F32);
+    ae::prep(b, cfg, st, ac, ts)
+}
+
+/// Layer K or V [V, N, D] viewed as one key sequence [1, V·N, D] (view-major; no copy).
+fn all_views(b: &mut GraphBuilder, x: Var) -> Result<Var> {
+    let s = b.shape(x).to_vec();
+    b.reshape(x, &[1, s[0] * s[1], s[2]])
+}
+
+/// `fast` mode, once per control step: the video stream over the conditioning latents.
+///
+/// Inputs: `video_latents` [V, N, C_in], `video_timestep_proj` [V, T, 256] (t = 0 in fast mode),
+/// `text_embeds` [1, L, C_txt], `text_mask` [1, L], and `guidance` [1, Nz, D] when
+/// `spec.guidance_tokens` is set (else the guidance branch is skipped in every block).
+/// Outputs: `video_k.{i}`, `video_v.{i}` [1, V·N, D] for every layer i (keys after qk-norm and
+/// rope). The last block's post-attention half and the video head are not built.
+pub fn build_video_kv_graph(cfg: &WamConfig, weights: &WeightStore, spec: &WamSpec) -> Result<Graph> {
+    let mut b = GraphBuilder::new(weights);
+    build_video_kv_into(&mut b, cfg, spec)?;
+    Ok(b.finish())
+}
+
+pub fn build_video_kv_into(b: &mut GraphBuilder, cfg: &WamConfig, spec: &WamSpec) -> Result<()> {
+    let (s, z) = video_embed(b, cfg, spec)?;
+    let t = &cfg.transformer;
+    let mut x = s.x;
+    for i in 0..t.num_layers {
+        let pre = t.block_pre(b, i, x, &s)?;
+        let k = all_views(b, pre.k)?;
+        let v = all_views(b, pre.v)?;
+        b.output(&names::video_k(i), k);
+        b.output(&names::video_v(i), v);
+        if i + 1 < t.num_layers {
+            x = t.block_post(b, i, x, &pre, &s, z)?;
+        }
+    }
+    Ok(())
+}
+
+/// `fast` mode, once per denoising step (per CFG branch, or both at once with `batch` = 2):
+/// the action expert against cached video K/V.
+///
+/// Inputs: `video_k.{i}`, `video_v.{i}` [B, V·N, D] for every layer, `state` [B, S],
+/// `actions` [B, H, A], `action_timestep_proj` [B, 1, 256]. Output: `action_velocity` [B, H, A].
+/// Batch rows are independent (B = 2 runs the guided and the unguided cache in one pass).
+pub fn build_action_step_graph(cfg: &WamConfig, weights: &WeightStore, spec: &WamSpec, batch: usize) -> Result<Graph> {
+    let mut b = GraphBuilder::new(weights);
+    build_action_step_into(&mut b, cfg, spec, batch)?;
+    Ok(b.finish())
+}
+
+pub fn build_action_step_into(b: &mut GraphBuilder, cfg: &WamConfig, spec: &WamSpec, batch: usize) -> Result<()> {
+    if batch == 0 || spec.video_keys() == 0 {
+        crate::bail!(Shape, "action step graph: batch {batch}, video keys {}", spec.video_keys());
+    }
+    let d = cfg.dim();
+    let nk = spec.video_keys();
+    let s = action_embed(b, cfg, batch)?;
+    let mut x = s.x;
+    for i in 0..cfg.action_expert.num_layers {
+        let kv = b.input(&names::video_k(i), &[batch, nk, d], DType::F32);
+        let vv = b.input(&names::video_v(i), &[batch, nk, d], DType::F32);
+        let pre = ae::block_pre(b, cfg, i, x, &s)?;
+        x = ae::block_post(b, cfg, i, x, &pre, kv, vv)?;
+    }
+    let out = ae::head(b, cfg, x, &s)?;
+    b.output(names::ACTION_VELOCITY, out);
+    Ok(())
+}
+
+/// `joint` mode: both streams advance layer by layer; action block i reads video block i's K/V.
+///
+/// Inputs: the video inputs of [`build_video_kv_graph`] plus `state` [1, S], `actions` [1, H, A],
+/// `action_timestep_proj` [1, 1, 256]. Outputs: `video_sample` [V, N, C_out], `action_velocity`
+/// [1, H, A], and with `kv_outputs` also `video_k.{i}`, `video_v.{i}` [1, V·N, D].
+pub fn build_joint_graph(cfg: &WamConfig, weights: &WeightStore, spec: &WamSpec, kv_outputs: bool) -> Result<Graph> {
+    let mut b = GraphBuilder::new(weights);
+    build_joint_into(&mut b, cfg, spec, kv_outputs)?;
+    Ok(b.finish())
+}
+
+pub fn build_joint_into(b: &mut GraphBuilder, cfg: &WamConfig, spec: &WamSpec, kv_outputs: bool) -> Result<()> {
+    let (s, z) = video_embed(b, cfg, spec)?;
+    let a = action_embed(b, cfg, 1)?;
+    let t = &cfg.transformer;
+    let (mut x, mut xa) = (s.x, a.x);
+    for i in 0..t.num_layers {
+        let pre = t.block_pre(b, i, x, &s)?;
+        let pre_a = ae::block_pre(b, cfg, i, xa, &a)?;
+        let k = all_views(b, pre.k)?;
+        let v = all_views(b, pre.v)?;
+        if kv_outputs {
+            b.output(&names::video_k(i), k);
+            b.output(&names::video_v(i), v);
+        }
+        xa = ae::block_post(b, cfg, i, xa, &pre_a, k, v)?;
+        x = t.block_post(b, i, x, &pre, &s, z)?;
+    }
+    let vs = output_head(b, "scale_shift_table", s.e, x, "proj_out", t.out_channels)?;
+    b.output(names::VIDEO_SAMPLE, vs);
+    let av = ae::head(b, cfg, xa, &a)?;
+    b.output(names::ACTION_VELOCITY, av);
+    Ok(())
+}
