@@ -7,3 +7,6 @@ mod ops;
 mod golden_qwen3_5;
 mod ops_conv1d;
 mod ops_deltanet;
+mod golden_ltx_transformer;
+mod golden_sgwam_wam;
+mod ops_joint_attention;

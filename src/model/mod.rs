@@ -3,3 +3,5 @@
 
 pub mod config;
 pub mod qwen3_5;
+pub mod ltx;
+pub mod wam;

@@ -11,8 +11,11 @@ use crate::bail;
 use crate::error::Result;
 use crate::golden::Report;
 
+pub mod ltx_transformer;
+pub mod sgwam_wam;
+
 /// Components `sgwam verify --component` accepts.
-pub const COMPONENTS: &[&str] = &["qwen3_5"];
+pub const COMPONENTS: &[&str] = &["qwen3_5", "ltx_transformer", "sgwam_wam"];
 
 /// The default tolerance for a backend: cpu ≤ 1e-4, wgpu ≤ 1e-3 (max-norm relative).
 pub fn default_tol(backend_name: &str) -> f64 {
@@ -25,9 +28,10 @@ pub fn default_tol(backend_name: &str) -> f64 {
 
 pub fn verify(component: &str, checkpoint: &Path, golden: &Path, backend: &dyn Backend, tol: Option<f64>) -> Result<Report> {
     let tol = tol.unwrap_or_else(|| default_tol(&backend.name()));
-    let _ = (checkpoint, golden, tol);
     match component {
         "qwen3_5" => qwen3_5::verify(checkpoint, golden, backend, tol),
+        "ltx_transformer" => ltx_transformer::verify(checkpoint, golden, backend, tol),
+        "sgwam_wam" => sgwam_wam::verify(checkpoint, golden, backend, tol),
         _ => bail!(Input, "unknown component {component:?}; known: {}", COMPONENTS.join(", ")),
     }
 }
