@@ -106,6 +106,7 @@ fn attn_case(c: AttnCase) {
                 ins.insert("m".into(), Tensor::new(&[c.b, lt], data).unwrap());
                 Some(b.input("m", &[c.b, lt], DType::F32))
             }
+            MaskKind::HeadBias | MaskKind::HeadBiasKeys => unreachable!("head-bias cases are in ops_attention_bias.rs"),
         };
         let cfg = AttnCfg {
             n_heads: c.h,

@@ -1,11 +1,14 @@
 // Fused attention with online softmax (flash style: no Lq×Lk score matrix
 // in memory). q [B, Lq, H·d]; keys/values in one or two segments read in
 // place (joint attention), [B, L1, Hkv·d] and [B, L2, Hkv·d]; GQA maps head
-// h to kv head h / (H / Hkv). Optional additive mask: full [B|1, Lq, Lt] or
-// per key [B, Lt]; causal: query i sees key j iff j ≤ i + Lt − Lq.
+// h to kv head h / (H / Hkv). Optional additive mask: full [B|1, Lq, Lt],
+// per key [B, Lt], per head [B|1, H, Lq, Lt] (T5's relative position bias),
+// or per head plus a key mask (KMASK [B, Lt]); causal: query i sees key j
+// iff j ≤ i + Lt − Lq.
 //
 // params: 0 B, 1 Lq, 2 L1, 3 L2, 4 H, 5 Hkv, 6 d, 7 scale (f32), 8 causal,
-//         9 mask kind (0 none, 1 full, 2 keys), 10 mask batched
+//         9 mask kind (0 none, 1 full, 2 keys, 3 head bias, 4 head bias + keys),
+//         10 mask batched
 
 @group(0) @binding(1) var<storage, read> Q: array<f32>;
 @group(0) @binding(2) var<storage, read> K1: array<f32>;
@@ -14,6 +17,7 @@
 @group(0) @binding(5) var<storage, read> V2: array<f32>;
 @group(0) @binding(6) var<storage, read> MASK: array<f32>;
 @group(0) @binding(7) var<storage, read_write> O: array<f32>;
+@group(0) @binding(8) var<storage, read> KMASK: array<f32>;
 
 const NEG: f32 = -3.0e38;
 
@@ -32,8 +36,8 @@ fn v_at(b: u32, j: u32, e: u32) -> f32 {
     return V2[e];
 }
 
-// Additive bias of (query i, key j), NEG when the key is not visible.
-fn bias(b: u32, i: u32, j: u32) -> f32 {
+// Additive bias of (query i, key j) for head h, NEG when the key is not visible.
+fn bias(b: u32, h: u32, i: u32, j: u32) -> f32 {
     let Lq = pu(1u); let Lt = pu(2u) + pu(3u);
     if (pu(8u) != 0u && j > i + Lt - Lq) { return NEG; }
     let mk = pu(9u);
@@ -43,6 +47,13 @@ fn bias(b: u32, i: u32, j: u32) -> f32 {
         return MASK[(mb * Lq + i) * Lt + j];
     }
     if (mk == 2u) { return MASK[b * Lt + j]; }
+    if (mk >= 3u) {
+        var mb = 0u;
+        if (pu(10u) != 0u) { mb = b; }
+        var v = MASK[((mb * pu(4u) + h) * Lq + i) * Lt + j];
+        if (mk == 4u) { v = v + KMASK[b * Lt + j]; }
+        return v;
+    }
     return 0.0;
 }
 
@@ -75,7 +86,7 @@ fn attn_wg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: 
         let j = j0 + lid;
         var s = NEG;
         if (j < Lt) {
-            let bj = bias(b, i, j);
+            let bj = bias(b, h, i, j);
             if (bj > NEG) {
                 let ko = kv_off(b, j, kh);
                 var dot = 0.0;
@@ -135,7 +146,7 @@ fn attn_row(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgrou
     var m = NEG;
     var l = 0.0;
     for (var j = 0u; j < Lt; j = j + 1u) {
-        let bj = bias(b, i, j);
+        let bj = bias(b, h, i, j);
         if (bj <= NEG) { continue; }
         let ko = kv_off(b, j, kh);
         var dot = 0.0;

@@ -234,6 +234,14 @@ impl<'w> GraphBuilder<'w> {
                 }
                 inputs.push(m);
             }
+            (MaskKind::HeadBias, Some(m)) => {
+                let ms = self.shape(m);
+                if ms.len() != 4 || (ms[0] != 1 && ms[0] != qs[0]) || ms[1] != h || ms[2] != qs[1] || ms[3] != lk {
+                    bail!(Shape, "{name}: head bias {ms:?}, expected [B|1, {h}, {}, {lk}]", qs[1]);
+                }
+                inputs.push(m);
+            }
+            (MaskKind::HeadBiasKeys, _) => bail!(Shape, "{name}: a head bias with a key mask takes two inputs; use attention_biased"),
             _ => bail!(Shape, "{name}: mask kind {:?} does not match the mask given", cfg.mask),
         }
         Ok(self.push(Op::Attention(cfg), inputs, qs, DType::F32))
@@ -410,6 +418,32 @@ impl<'w> GraphBuilder<'w> {
             out[axis] += s[axis];
         }
         Ok(self.push(Op::Concat { axis }, xs.to_vec(), out, DType::F32))
+    }
+
+    /// Attention with a per-head additive bias [B|1, H, Lq, Lk_total] and, optionally, a key
+    /// mask [B, Lk_total] added on top (T5: relative position bias + key padding).
+    /// `cfg.mask` is set here (`HeadBias` or `HeadBiasKeys`).
+    pub fn attention_biased(
+        &mut self,
+        q: Var,
+        k: Var,
+        v: Var,
+        kv2: Option<(Var, Var)>,
+        bias: Var,
+        key_mask: Option<Var>,
+        cfg: AttnCfg,
+    ) -> Result<Var> {
+        let y = self.attention(q, k, v, kv2, Some(bias), AttnCfg { mask: MaskKind::HeadBias, ..cfg })?;
+        if let Some(m) = key_mask {
+            let (bq, lk) = (self.shape(q)[0], self.shape(bias)[3]);
+            if self.shape(m) != [bq, lk] {
+                bail!(Shape, "{}: key mask {:?}, expected [{bq}, {lk}]", self.graph.nodes[y.0].name, self.shape(m));
+            }
+            let node = &mut self.graph.nodes[y.0];
+            node.inputs.push(m.0);
+            node.op = Op::Attention(AttnCfg { mask: MaskKind::HeadBiasKeys, ..cfg });
+        }
+        Ok(y)
     }
 }
 

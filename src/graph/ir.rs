@@ -68,6 +68,11 @@ pub enum MaskKind {
     Full,
     /// [B, Lk_total] additive bias per key (key padding).
     Keys,
+    /// [B or 1, H, Lq, Lk_total] additive bias per head (T5's relative position bias).
+    HeadBias,
+    /// `HeadBias` plus a `Keys` mask [B, Lk_total] added on top; inputs: bias, then key mask
+    /// (build it with `GraphBuilder::attention_biased`).
+    HeadBiasKeys,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]

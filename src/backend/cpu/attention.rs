@@ -19,6 +19,20 @@ pub fn attention(
     s: &AttnShapes,
     cfg: &AttnCfg,
 ) -> Vec<f32> {
+    attention_masked(q, segs, mask, None, mask_batched, s, cfg)
+}
+
+/// As `attention`, with the key mask [B, Lk_total] that `MaskKind::HeadBiasKeys` adds on
+/// top of the per-head bias `mask` [B|1, H, Lq, Lk_total].
+pub fn attention_masked(
+    q: &[f32],
+    segs: &[(&[f32], &[f32])],
+    mask: Option<&[f32]>,
+    key_mask: Option<&[f32]>,
+    mask_batched: bool,
+    s: &AttnShapes,
+    cfg: &AttnCfg,
+) -> Vec<f32> {
     let (h, hk, d) = (cfg.n_heads, cfg.n_kv_heads, cfg.head_dim);
     let group = h / hk;
     let lt: usize = s.lk[..segs.len()].iter().sum();
@@ -43,6 +57,12 @@ pub fn attention(
                                 mask.unwrap()[(mb * s.lq + i) * lt + j] as f64
                             }
                             MaskKind::Keys => mask.unwrap()[b * lt + j] as f64,
+                            MaskKind::HeadBias | MaskKind::HeadBiasKeys => {
+                                let mb = if mask_batched { b } else { 0 };
+                                let hb = mask.unwrap()[((mb * h + hi) * s.lq + i) * lt + j] as f64;
+                                let km = if cfg.mask == MaskKind::HeadBiasKeys { key_mask.unwrap()[b * lt + j] as f64 } else { 0.0 };
+                                hb + km
+                            }
                         };
                         if cfg.causal && j > i + (lt - s.lq) {
                             sc = f64::NEG_INFINITY;

@@ -102,8 +102,9 @@ impl Executable for CpuExec {
                         MaskKind::None => (None, false),
                         _ => (Some(fin(mi)), sh(mi)[0] > 1),
                     };
+                    let km = if cfg.mask == MaskKind::HeadBiasKeys { Some(fin(mi + 1)) } else { None };
                     let s = attention::AttnShapes { batch: qs[0], lq: qs[1], lk };
-                    Val::F(Arc::new(attention::attention(fin(0), &segs, mask, mb, &s, cfg)))
+                    Val::F(Arc::new(attention::attention_masked(fin(0), &segs, mask, km, mb, &s, cfg)))
                 }
                 Op::Softmax => Val::F(Arc::new(norm::softmax(fin(0), *node.shape.last().unwrap()))),
                 Op::RmsNorm { eps, plus_one, group, affine } => {

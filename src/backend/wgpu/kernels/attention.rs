@@ -21,7 +21,10 @@ pub fn lower(cx: &mut LowerCx, cfg: &AttnCfg, shapes: &[&[usize]], ins: &[&Loc],
         MaskKind::None => (cx.dummy.clone(), 0, false),
         MaskKind::Full => (ins[mi].buf().clone(), 1, shapes[mi][0] > 1),
         MaskKind::Keys => (ins[mi].buf().clone(), 2, true),
+        MaskKind::HeadBias => (ins[mi].buf().clone(), 3, shapes[mi][0] > 1),
+        MaskKind::HeadBiasKeys => (ins[mi].buf().clone(), 4, shapes[mi][0] > 1),
     };
+    let kmask = if cfg.mask == MaskKind::HeadBiasKeys { ins[mi + 1].buf().clone() } else { cx.dummy.clone() };
     let params = Params::new()
         .u(b)
         .u(lq)
@@ -42,6 +45,7 @@ pub fn lower(cx: &mut LowerCx, cfg: &AttnCfg, shapes: &[&[usize]], ins: &[&Loc],
         (5, v2),
         (6, mask),
         (7, out.clone()),
+        (8, kmask),
     ];
     let rows = b * cfg.n_heads * lq;
     let (key, groups) = match cx.variants.tiling {
