@@ -4,3 +4,4 @@
 mod harness;
 mod ops;
 mod ops_attention_bias;
+mod golden_t5;

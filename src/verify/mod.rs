@@ -2,6 +2,8 @@
 //! the error of each output. One file per component; each exposes
 //! `verify(checkpoint, golden, backend) -> Report`.
 
+pub mod t5;
+
 use std::path::Path;
 
 use crate::backend::Backend;
@@ -10,7 +12,7 @@ use crate::error::Result;
 use crate::golden::Report;
 
 /// Components `sgwam verify --component` accepts.
-pub const COMPONENTS: &[&str] = &[];
+pub const COMPONENTS: &[&str] = &["t5"];
 
 /// The default tolerance for a backend: cpu ≤ 1e-4, wgpu ≤ 1e-3 (max-norm relative).
 pub fn default_tol(backend_name: &str) -> f64 {
@@ -25,6 +27,7 @@ pub fn verify(component: &str, checkpoint: &Path, golden: &Path, backend: &dyn B
     let tol = tol.unwrap_or_else(|| default_tol(&backend.name()));
     let _ = (checkpoint, golden, tol);
     match component {
+        "t5" => t5::verify(checkpoint, golden, backend, tol),
         _ => bail!(Input, "unknown component {component:?}; known: {}", COMPONENTS.join(", ")),
     }
 }
