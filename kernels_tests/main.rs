@@ -10,3 +10,5 @@ mod ops_deltanet;
 mod golden_ltx_transformer;
 mod golden_sgwam_wam;
 mod ops_joint_attention;
+mod ops_attention_bias;
+mod golden_t5;

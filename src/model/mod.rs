@@ -5,3 +5,4 @@ pub mod config;
 pub mod qwen3_5;
 pub mod ltx;
 pub mod wam;
+pub mod t5;

@@ -3,6 +3,7 @@
 //! `verify(checkpoint, golden, backend) -> Report`.
 
 pub mod qwen3_5;
+pub mod t5;
 
 use std::path::Path;
 
@@ -15,7 +16,7 @@ pub mod ltx_transformer;
 pub mod sgwam_wam;
 
 /// Components `sgwam verify --component` accepts.
-pub const COMPONENTS: &[&str] = &["qwen3_5", "ltx_transformer", "sgwam_wam"];
+pub const COMPONENTS: &[&str] = &["qwen3_5", "ltx_transformer", "sgwam_wam", "t5"];
 
 /// The default tolerance for a backend: cpu ≤ 1e-4, wgpu ≤ 1e-3 (max-norm relative).
 pub fn default_tol(backend_name: &str) -> f64 {
@@ -32,6 +33,7 @@ pub fn verify(component: &str, checkpoint: &Path, golden: &Path, backend: &dyn B
         "qwen3_5" => qwen3_5::verify(checkpoint, golden, backend, tol),
         "ltx_transformer" => ltx_transformer::verify(checkpoint, golden, backend, tol),
         "sgwam_wam" => sgwam_wam::verify(checkpoint, golden, backend, tol),
+        "t5" => t5::verify(checkpoint, golden, backend, tol),
         _ => bail!(Input, "unknown component {component:?}; known: {}", COMPONENTS.join(", ")),
     }
 }
