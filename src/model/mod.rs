@@ -2,3 +2,5 @@
 //! weights' names and shapes, and builds graphs; nothing here touches a device.
 
 pub mod config;
+pub mod qwen3_5;
+pub mod sgwam;
