@@ -3,3 +3,6 @@
 
 mod harness;
 mod ops;
+mod golden_sgwam_heads;
+mod preprocess;
+mod tokenizer_qwen;

@@ -9,8 +9,10 @@ use crate::bail;
 use crate::error::Result;
 use crate::golden::Report;
 
+pub mod sgwam_heads;
+
 /// Components `sgwam verify --component` accepts.
-pub const COMPONENTS: &[&str] = &[];
+pub const COMPONENTS: &[&str] = &["sgwam_heads"];
 
 /// The default tolerance for a backend: cpu ≤ 1e-4, wgpu ≤ 1e-3 (max-norm relative).
 pub fn default_tol(backend_name: &str) -> f64 {
@@ -23,8 +25,8 @@ pub fn default_tol(backend_name: &str) -> f64 {
 
 pub fn verify(component: &str, checkpoint: &Path, golden: &Path, backend: &dyn Backend, tol: Option<f64>) -> Result<Report> {
     let tol = tol.unwrap_or_else(|| default_tol(&backend.name()));
-    let _ = (checkpoint, golden, tol);
     match component {
+        "sgwam_heads" => sgwam_heads::verify(checkpoint, golden, backend, tol),
         _ => bail!(Input, "unknown component {component:?}; known: {}", COMPONENTS.join(", ")),
     }
 }
