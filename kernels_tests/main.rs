@@ -12,3 +12,6 @@ mod golden_sgwam_wam;
 mod ops_joint_attention;
 mod ops_attention_bias;
 mod golden_t5;
+mod golden_sgwam_heads;
+mod preprocess;
+mod tokenizer_qwen;

@@ -6,3 +6,4 @@ pub mod qwen3_5;
 pub mod ltx;
 pub mod wam;
 pub mod t5;
+pub mod sgwam;

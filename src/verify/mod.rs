@@ -2,7 +2,10 @@
 //! the error of each output. One file per component; each exposes
 //! `verify(checkpoint, golden, backend) -> Report`.
 
+pub mod ltx_transformer;
 pub mod qwen3_5;
+pub mod sgwam_heads;
+pub mod sgwam_wam;
 pub mod t5;
 
 use std::path::Path;
@@ -12,11 +15,8 @@ use crate::bail;
 use crate::error::Result;
 use crate::golden::Report;
 
-pub mod ltx_transformer;
-pub mod sgwam_wam;
-
 /// Components `sgwam verify --component` accepts.
-pub const COMPONENTS: &[&str] = &["qwen3_5", "ltx_transformer", "sgwam_wam", "t5"];
+pub const COMPONENTS: &[&str] = &["qwen3_5", "ltx_transformer", "sgwam_wam", "t5", "sgwam_heads"];
 
 /// The default tolerance for a backend: cpu ≤ 1e-4, wgpu ≤ 1e-3 (max-norm relative).
 pub fn default_tol(backend_name: &str) -> f64 {
@@ -34,6 +34,7 @@ pub fn verify(component: &str, checkpoint: &Path, golden: &Path, backend: &dyn B
         "ltx_transformer" => ltx_transformer::verify(checkpoint, golden, backend, tol),
         "sgwam_wam" => sgwam_wam::verify(checkpoint, golden, backend, tol),
         "t5" => t5::verify(checkpoint, golden, backend, tol),
+        "sgwam_heads" => sgwam_heads::verify(checkpoint, golden, backend, tol),
         _ => bail!(Input, "unknown component {component:?}; known: {}", COMPONENTS.join(", ")),
     }
 }

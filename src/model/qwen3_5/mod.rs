@@ -6,11 +6,16 @@
 //! image embeddings), [`embed_tokens`], [`splice_images`], [`decoder`] (batch B,
 //! extra rows such as query tokens appended by the caller, positions from
 //! [`Positions`]); [`trunk`] wires them for one prompt (what `sgwam verify` runs).
+//! The planner's front end: [`tokenizer`], [`prompt`] (chat template, query
+//! slots), [`preprocess`] (smart_resize, normalization, patch order).
 
 pub mod config;
 pub mod deltanet;
 pub mod positions;
+pub mod preprocess;
+pub mod prompt;
 pub mod text;
+pub mod tokenizer;
 pub mod vision;
 
 use std::path::Path;
