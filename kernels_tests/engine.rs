@@ -9,6 +9,10 @@ use sgwam::graph::*;
 use sgwam::tensor::{compare, DType, Rng, Tensor};
 use sgwam::weights::WeightStore;
 
+fn own_device() -> sgwam::backend::wgpu::WgpuBackend {
+    sgwam::backend::wgpu::WgpuBackend::open(None).expect("a wgpu adapter")
+}
+
 /// A small pre-norm MLP block: the shape of real model code.
 fn block(ws: &WeightStore, d: usize, ff: usize) -> Graph {
     let mut b = GraphBuilder::new(ws);
@@ -46,7 +50,8 @@ fn x_input(d: usize, seed: u64) -> Tensors {
 fn warm_run_creates_nothing_and_counts_one_submit() {
     let ws = block_weights(64, 160);
     let g = block(&ws, 64, 160);
-    let be = gpu();
+    // A device of its own: counters are per device and other tests run in parallel.
+    let be = &own_device();
     let mut exec = be.compile_exec(&g, &ws).unwrap();
     let before = exec.counters();
     let a = exec.run(&x_input(64, 1)).unwrap();
@@ -226,7 +231,7 @@ fn device_outputs_feed_another_graph_without_transfer() {
         bld = Some(b.finish());
     }
     let gb = bld.unwrap();
-    let be = gpu();
+    let be = &own_device();
     let opts_a = sgwam::backend::wgpu::CompileOptions { device_outputs: vec!["kv".into()], ..Default::default() };
     let mut ea = be.compile_with(&ga, &ws, &opts_a).unwrap();
     let mut rng = Rng::new(8);
