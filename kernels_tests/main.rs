@@ -3,3 +3,4 @@
 
 mod harness;
 mod ops;
+mod ops_conv3d;

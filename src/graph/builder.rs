@@ -411,6 +411,75 @@ impl<'w> GraphBuilder<'w> {
         }
         Ok(self.push(Op::Concat { axis }, xs.to_vec(), out, DType::F32))
     }
+
+    /// 3-D convolution of a channels-last x [F, H, W, C_in] with the checkpoint weight
+    /// `{prefix}.weight` [c_out, C_in, kt, kh, kw] (+ `{prefix}.bias` when `cfg.bias`).
+    pub fn conv3d(&mut self, x: Var, prefix: &str, c_out: usize, cfg: Conv3dCfg, residual: Option<Var>) -> Result<Var> {
+        let cin = *self.shape(x).last().unwrap_or(&0);
+        let [kt, kh, kw] = cfg.kernel;
+        let w = self.weight_node(&format!("{prefix}.weight"), Some(&[c_out, cin, kt, kh, kw]), true)?;
+        let b = if cfg.bias { Some(self.weight(&format!("{prefix}.bias"), &[c_out])?) } else { None };
+        self.conv3d_w(x, w, b, residual, cfg)
+    }
+
+    pub fn conv3d_w(&mut self, x: Var, w: Var, b: Option<Var>, residual: Option<Var>, cfg: Conv3dCfg) -> Result<Var> {
+        let name = self.scoped_name("conv3d");
+        let (xs, ws) = (self.shape(x).to_vec(), self.shape(w).to_vec());
+        if xs.len() != 4 || ws.len() != 5 || ws[1] != xs[3] || ws[2..] != cfg.kernel {
+            bail!(Shape, "{name}: x {xs:?} must be [F, H, W, C_in] and the weight {ws:?} [C_out, C_in, {:?}]", cfg.kernel);
+        }
+        if cfg.bias != b.is_some() || cfg.residual != residual.is_some() {
+            bail!(Shape, "{name}: bias/residual flags {}/{} do not match the operands given", cfg.bias, cfg.residual);
+        }
+        let Some([fo, ho, wo]) = cfg.out_dims(xs[0], xs[1], xs[2]) else {
+            bail!(Shape, "{name}: kernel {:?} stride {:?} pads t{:?} h{:?} w{:?} leave no output for x {xs:?}", cfg.kernel, cfg.stride, cfg.pad_t, cfg.pad_h, cfg.pad_w);
+        };
+        let out = vec![fo, ho, wo, ws[0]];
+        let mut inputs = vec![x, w];
+        if let Some(b) = b {
+            if self.shape(b) != [ws[0]] {
+                bail!(Shape, "{name}: bias {:?} for {} output channels", self.shape(b), ws[0]);
+            }
+            inputs.push(b);
+        }
+        if let Some(r) = residual {
+            if self.shape(r) != out.as_slice() {
+                bail!(Shape, "{name}: residual {:?} vs output {out:?}", self.shape(r));
+            }
+            inputs.push(r);
+        }
+        Ok(self.push(Op::Conv3d(cfg), inputs, out, DType::F32))
+    }
+
+    /// Space-to-depth of a channels-last x [F, H, W, C] (see `Op::SpaceToDepth`).
+    pub fn space_to_depth(&mut self, x: Var, stride: [usize; 3], group: usize, pad_t: usize) -> Result<Var> {
+        let xs = self.shape(x).to_vec();
+        let s = stride;
+        let ok = xs.len() == 4
+            && s.iter().all(|&v| v > 0)
+            && (xs[0] + pad_t) % s[0] == 0
+            && xs[1] % s[1] == 0
+            && xs[2] % s[2] == 0
+            && group > 0
+            && (xs[3] * s[0] * s[1] * s[2]) % group == 0;
+        if !ok {
+            bail!(Shape, "{}: space_to_depth of {xs:?} (+{pad_t} frames) by {s:?} with channel groups of {group}", self.scoped_name("space_to_depth"));
+        }
+        let out = vec![(xs[0] + pad_t) / s[0], xs[1] / s[1], xs[2] / s[2], xs[3] * s[0] * s[1] * s[2] / group];
+        Ok(self.push(Op::SpaceToDepth { stride, group, pad_t }, vec![x], out, DType::F32))
+    }
+
+    /// Depth-to-space of a channels-last x [F, H, W, C·s0s1s2] (see `Op::DepthToSpace`).
+    pub fn depth_to_space(&mut self, x: Var, stride: [usize; 3], drop_t: usize) -> Result<Var> {
+        let xs = self.shape(x).to_vec();
+        let s = stride;
+        let prod = s[0] * s[1] * s[2];
+        if xs.len() != 4 || prod == 0 || xs[3] % prod != 0 || xs[0] * s[0] <= drop_t {
+            bail!(Shape, "{}: depth_to_space of {xs:?} by {s:?} dropping {drop_t} frames", self.scoped_name("depth_to_space"));
+        }
+        let out = vec![xs[0] * s[0] - drop_t, xs[1] * s[1], xs[2] * s[2], xs[3] / prod];
+        Ok(self.push(Op::DepthToSpace { stride, drop_t }, vec![x], out, DType::F32))
+    }
 }
 
 /// numpy broadcasting of two shapes.

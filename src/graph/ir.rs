@@ -85,6 +85,39 @@ pub struct AttnCfg {
     pub two_segments: bool,
 }
 
+/// A 3-D convolution over channels-last activations [F, H, W, C_in] → [F', H', W', C_out].
+/// The weight is `[C_out, C_in, kt, kh, kw]` as PyTorch stores it. Time is padded by
+/// replicating frames (`pad_t` = copies of the first / last frame: LTX's causal and
+/// non-causal padding), space by zeros (`pad_h` rows above/below, `pad_w` columns
+/// left/right; asymmetric pads let a band of rows read its neighbours' rows instead).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize)]
+pub struct Conv3dCfg {
+    pub kernel: [usize; 3],
+    pub stride: [usize; 3],
+    pub pad_t: [usize; 2],
+    pub pad_h: [usize; 2],
+    pub pad_w: [usize; 2],
+    pub bias: bool,
+    /// A residual [F', H', W', C_out] added to the output.
+    pub residual: bool,
+}
+
+impl Conv3dCfg {
+    /// Output (frames, rows, cols) for an input of (frames, rows, cols), if at least one.
+    pub fn out_dims(&self, f: usize, h: usize, w: usize) -> Option<[usize; 3]> {
+        let dims = [(f, self.pad_t), (h, self.pad_h), (w, self.pad_w)];
+        let mut out = [0; 3];
+        for (i, &(n, p)) in dims.iter().enumerate() {
+            let padded = n + p[0] + p[1];
+            if n == 0 || self.stride[i] == 0 || self.kernel[i] == 0 || padded < self.kernel[i] {
+                return None;
+            }
+            out[i] = (padded - self.kernel[i]) / self.stride[i] + 1;
+        }
+        Some(out)
+    }
+}
+
 #[derive(Clone, Debug, Serialize)]
 pub enum Op {
     /// A per-run input, uploaded on every run.
@@ -163,6 +196,22 @@ pub enum Op {
     Concat {
         axis: usize,
     },
+    /// 3-D convolution, channels-last; inputs x, w (, b) (, residual).
+    Conv3d(Conv3dCfg),
+    /// Space-to-depth over a channels-last [F, H, W, C] → [F/s0, H/s1, W/s2, C·s0·s1·s2/group]:
+    /// channel `c·s0s1s2 + (t·s1 + h)·s2 + w` (c, t, h, w order), then the mean of each run
+    /// of `group` consecutive channels. `pad_t` copies of frame 0 are prepended first.
+    SpaceToDepth {
+        stride: [usize; 3],
+        group: usize,
+        pad_t: usize,
+    },
+    /// The inverse arrangement: [F, H, W, C·s0·s1·s2] → [F·s0 − drop_t, H·s1, W·s2, C], dropping
+    /// the first `drop_t` output frames.
+    DepthToSpace {
+        stride: [usize; 3],
+        drop_t: usize,
+    },
 }
 
 impl Op {
@@ -190,6 +239,9 @@ impl Op {
             Op::Permute { .. } => "permute",
             Op::Slice { .. } => "slice",
             Op::Concat { .. } => "concat",
+            Op::Conv3d(_) => "conv3d",
+            Op::SpaceToDepth { .. } => "space_to_depth",
+            Op::DepthToSpace { .. } => "depth_to_space",
         }
     }
     /// Leaves hold data that is not computed by a kernel.

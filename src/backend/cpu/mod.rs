@@ -2,6 +2,7 @@
 //! reference ops in this folder. Obviously correct first, fast never.
 
 pub mod attention;
+pub mod conv3d;
 pub mod elementwise;
 pub mod layout;
 pub mod linear;
@@ -142,6 +143,16 @@ impl Executable for CpuExec {
                     let parts: Vec<(&[f32], &[usize])> = (0..node.inputs.len()).map(|j| (fin(j), sh(j))).collect();
                     Val::F(Arc::new(layout::concat(&parts, *axis)))
                 }
+                Op::Conv3d(cfg) => {
+                    let b = if cfg.bias { Some(fin(2)) } else { None };
+                    let r = if cfg.residual { Some(fin(node.inputs.len() - 1)) } else { None };
+                    let out = [node.shape[0], node.shape[1], node.shape[2]];
+                    Val::F(Arc::new(conv3d::conv3d(fin(0), sh(0), fin(1), node.shape[3], b, r, cfg, out)))
+                }
+                Op::SpaceToDepth { stride, group, pad_t } => {
+                    Val::F(Arc::new(conv3d::space_to_depth(fin(0), sh(0), *stride, *group, *pad_t, &node.shape)))
+                }
+                Op::DepthToSpace { stride, drop_t } => Val::F(Arc::new(conv3d::depth_to_space(fin(0), sh(0), *stride, *drop_t, &node.shape))),
             };
             vals[i] = Some(out);
             // Free what no later node reads (outputs are marked live to the end).

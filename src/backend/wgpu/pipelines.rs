@@ -18,6 +18,8 @@ pub enum Family {
     Elementwise,
     Rope,
     Copy,
+    Conv3d,
+    Space,
 }
 
 impl Family {
@@ -29,6 +31,8 @@ impl Family {
             Family::Elementwise => include_str!("../../../shaders/elementwise.wgsl"),
             Family::Rope => include_str!("../../../shaders/rope.wgsl"),
             Family::Copy => include_str!("../../../shaders/copy.wgsl"),
+            Family::Conv3d => include_str!("../../../shaders/conv3d.wgsl"),
+            Family::Space => include_str!("../../../shaders/space.wgsl"),
         }
     }
     /// Families whose kernels reduce across a workgroup.

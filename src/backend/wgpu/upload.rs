@@ -98,9 +98,11 @@ pub fn upload_table(gpu: &Gpu, name: &str, w: &Weight) -> Result<GpuWeight> {
     Ok(GpuWeight { layout: Layout::Table, dtype: w.dtype, shape: w.shape.clone(), chunks })
 }
 
-/// A linear weight [N, K] stored as transposed column chunks [K, ldw].
+/// A linear weight [N, K] stored as transposed column chunks [K, ldw]. Higher-rank
+/// weights (conv kernels [N, C, kt, kh, kw]) are read as [N, C·kt·kh·kw].
 pub fn upload_linear(gpu: &Gpu, name: &str, w: &Weight) -> Result<GpuWeight> {
-    let (n, k) = (w.shape[0], w.shape[1]);
+    let n = w.shape[0];
+    let k = w.numel() / n.max(1);
     let es = w.dtype.size();
     let max_cols = (gpu.max_binding() as usize / (k * es)) / 4 * 4;
     if max_cols == 0 {

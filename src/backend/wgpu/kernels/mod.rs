@@ -3,6 +3,7 @@
 //! their buffers and parameters, and a run only replays them.
 
 pub mod attention;
+pub mod conv3d;
 pub mod copy;
 pub mod elementwise;
 pub mod linear;
@@ -109,6 +110,8 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
         Op::Unary(_) | Op::Glu(_) | Op::Binary(_) | Op::Affine { .. } | Op::GatedResidual => elementwise::lower(cx, node, shapes, ins, out),
         Op::Rope(cfg) => rope::lower(cx, cfg, shapes, ins, out),
         Op::Gather | Op::Permute { .. } | Op::Slice { .. } | Op::Concat { .. } => copy::lower(cx, node, shapes, ins, out),
+        Op::Conv3d(cfg) => conv3d::lower_conv(cx, node, cfg, shapes, ins, out),
+        Op::SpaceToDepth { .. } | Op::DepthToSpace { .. } => conv3d::lower_space(cx, node, shapes, ins, out),
         Op::Input { .. } | Op::Weight { .. } | Op::Constant { .. } | Op::Reshape => Ok(()),
     }
 }
