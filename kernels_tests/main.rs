@@ -4,3 +4,4 @@
 mod harness;
 mod ops;
 mod ops_conv3d;
+mod golden_ltx_vae;

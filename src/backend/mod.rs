@@ -19,6 +19,11 @@ pub trait Backend {
     fn name(&self) -> String;
     /// Prepares `graph` once: uploads weights, plans memory, builds pipelines.
     fn compile(&self, graph: &Graph, weights: &WeightStore) -> Result<Box<dyn Executable>>;
+    /// The largest buffer one kernel can bind (bytes), if the backend has such a limit:
+    /// models that tile (the VAE) size their tiles from it.
+    fn max_binding_bytes(&self) -> Option<u64> {
+        None
+    }
 }
 
 pub trait Executable {

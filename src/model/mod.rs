@@ -2,3 +2,4 @@
 //! weights' names and shapes, and builds graphs; nothing here touches a device.
 
 pub mod config;
+pub mod ltx_vae;

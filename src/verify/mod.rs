@@ -2,6 +2,8 @@
 //! the error of each output. One file per component; each exposes
 //! `verify(checkpoint, golden, backend) -> Report`.
 
+pub mod ltx_vae;
+
 use std::path::Path;
 
 use crate::backend::Backend;
@@ -10,7 +12,7 @@ use crate::error::Result;
 use crate::golden::Report;
 
 /// Components `sgwam verify --component` accepts.
-pub const COMPONENTS: &[&str] = &[];
+pub const COMPONENTS: &[&str] = &["ltx_vae_encoder", "ltx_vae_decoder"];
 
 /// The default tolerance for a backend: cpu ≤ 1e-4, wgpu ≤ 1e-3 (max-norm relative).
 pub fn default_tol(backend_name: &str) -> f64 {
@@ -25,6 +27,8 @@ pub fn verify(component: &str, checkpoint: &Path, golden: &Path, backend: &dyn B
     let tol = tol.unwrap_or_else(|| default_tol(&backend.name()));
     let _ = (checkpoint, golden, tol);
     match component {
+        "ltx_vae_encoder" => ltx_vae::verify_encoder(checkpoint, golden, backend, tol),
+        "ltx_vae_decoder" => ltx_vae::verify_decoder(checkpoint, golden, backend, tol),
         _ => bail!(Input, "unknown component {component:?}; known: {}", COMPONENTS.join(", ")),
     }
 }

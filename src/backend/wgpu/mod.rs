@@ -84,4 +84,7 @@ impl Backend for WgpuBackend {
     fn compile(&self, graph: &Graph, weights: &WeightStore) -> Result<Box<dyn Executable>> {
         Ok(Box::new(self.compile_exec(graph, weights)?))
     }
+    fn max_binding_bytes(&self) -> Option<u64> {
+        Some(self.gpu.max_binding())
+    }
 }

@@ -1,0 +1,572 @@
+//! The LTX-Video causal VAE (diffusers `AutoencoderKLLTXVideo`, layouts 0.9.0,
+//! 0.9.1 and 0.9.5+): encoder (frames → posterior mean), the latent
+//! normalization the DiT sees, and the timestep-conditioned decoder.
+//! See docs/golden/ltx_vae.md for the reference walkthrough.
+//!
+//! Activations are channels-last `[F, H, W, C]` inside the graphs, so channel
+//! norms are row ops and convolutions read contiguous channels; the public
+//! tensors keep PyTorch's layout (`[1, 3, F, H, W]` frames, `[1, C, F', H', W']`
+//! latents) and are converted at the boundary. Graphs are split into row bands
+//! when an activation would exceed the device's binding limit (`tiling.rs`).
+
+pub mod blocks;
+pub mod config;
+pub mod decoder;
+pub mod encoder;
+pub mod tiling;
+
+use std::path::Path;
+
+use crate::backend::{Backend, Executable, Tensors};
+use crate::bail;
+use crate::error::{Error, Result};
+use crate::graph::{Binary, Graph, GraphBuilder, Var};
+use crate::tensor::{DType, Rng, Tensor};
+use crate::weights::WeightStore;
+pub use blocks::Act;
+pub use config::{DecoderLayout, EncoderLayout, LtxVaeConfig};
+pub use tiling::BandPlan;
+
+/// A loaded VAE: config, weights and the host-side scalars.
+pub struct LtxVae {
+    pub config: LtxVaeConfig,
+    pub weights: WeightStore,
+    pub encoder_layout: EncoderLayout,
+    pub decoder_layout: DecoderLayout,
+    /// Buffers `latents_mean`, `latents_std` [C].
+    pub latents_mean: Vec<f32>,
+    pub latents_std: Vec<f32>,
+    /// `decoder.timestep_scale_multiplier` (timestep-conditioned decoders).
+    pub timestep_scale_multiplier: Option<f32>,
+}
+
+/// Options of a compiled encoder.
+#[derive(Clone, Debug, Default)]
+pub struct EncodeOptions {
+    /// Caps the per-buffer bytes below the device's binding limit (forces tiling).
+    pub max_binding: Option<u64>,
+}
+
+/// Options of a compiled decoder.
+#[derive(Clone, Debug)]
+pub struct DecodeOptions {
+    /// `decode_timestep` (before `timestep_scale_multiplier`); diffusers' pipeline default 0.
+    pub timestep: f32,
+    /// The pipeline's `z ← (1 − s)·z + s·ε` before decoding (`decode_noise_scale`), applied
+    /// by `VaeDecoder::decode` only; default 0 (SPEC §5).
+    pub noise_scale: f32,
+    /// Add the 0.9.1 decoder's per-call spatial noise in the resnets that have
+    /// `per_channel_scale*` (diffusers draws it from the global RNG); off by default.
+    pub inject_noise: bool,
+    /// Seed of the engine's own draws (injected noise, `noise_scale` mixing).
+    pub seed: u64,
+    /// Caps the per-buffer bytes below the device's binding limit (forces tiling).
+    pub max_binding: Option<u64>,
+}
+
+impl Default for DecodeOptions {
+    fn default() -> Self {
+        DecodeOptions { timestep: 0.0, noise_scale: 0.0, inject_noise: false, seed: 0, max_binding: None }
+    }
+}
+
+/// A built VAE graph and how it is banded.
+pub struct VaeGraph {
+    pub graph: Graph,
+    pub plan: BandPlan,
+    /// Graph input names of the row bands, top to bottom.
+    pub inputs: Vec<String>,
+    /// Rows of each input band (pixel rows for the encoder, latent rows for the decoder).
+    pub input_rows: Vec<usize>,
+    /// Graph output names of the row bands, top to bottom.
+    pub outputs: Vec<String>,
+}
+
+fn band_names(base: &str, n: usize) -> Vec<String> {
+    if n == 1 {
+        vec![base.to_string()]
+    } else {
+        (0..n).map(|i| format!("{base}.{i}")).collect()
+    }
+}
+
+impl LtxVae {
+    /// Loads a diffusers VAE folder: `config.json` + `diffusion_pytorch_model.safetensors`
+    /// (or its sharded index, or every `*.safetensors` of the folder).
+    pub fn load(dir: &Path) -> Result<Self> {
+        let config = LtxVaeConfig::load(&dir.join("config.json"))?;
+        let mut weights = WeightStore::new();
+        let single = dir.join("diffusion_pytorch_model.safetensors");
+        if single.exists() {
+            weights.load_safetensors(&single)?;
+        } else {
+            weights.load_dir(dir)?;
+        }
+        Self::from_store(config, weights).map_err(|e| match e {
+            Error::Weights(m) => Error::Weights(format!("{}: {m}", dir.display())),
+            other => other,
+        })
+    }
+
+    /// Checks the store against the config (every tensor the graphs read, by name and shape).
+    pub fn from_store(config: LtxVaeConfig, weights: WeightStore) -> Result<Self> {
+        let encoder_layout = config.encoder_layout()?;
+        let decoder_layout = config.decoder_layout()?;
+        let c = config.latent_channels;
+        let vec_of = |name: &str| -> Result<Vec<f32>> { weights.get_shaped(name, &[c])?.to_f32() };
+        let latents_mean = vec_of("latents_mean")?;
+        let latents_std = vec_of("latents_std")?;
+        if let Some(i) = latents_std.iter().position(|&s| !(s.is_finite() && s != 0.0)) {
+            bail!(Weights, "latents_std[{i}] = {} (must be finite and non-zero)", latents_std[i]);
+        }
+        let timestep_scale_multiplier = if config.timestep_conditioning {
+            let w = weights.get("decoder.timestep_scale_multiplier")?;
+            if w.numel() != 1 {
+                bail!(Weights, "decoder.timestep_scale_multiplier has shape {:?}, expected a scalar", w.shape);
+            }
+            Some(w.to_f32()?[0])
+        } else {
+            None
+        };
+        let vae = LtxVae { config, weights, encoder_layout, decoder_layout, latents_mean, latents_std, timestep_scale_multiplier };
+        // Build both graphs once at the smallest size: every weight name and shape is checked here.
+        let r = vae.encoder_layout.spatial_ratio;
+        vae.encoder_graph([1, r, r], u64::MAX)?;
+        vae.decoder_graph([1, 1, 1], true, u64::MAX)?;
+        Ok(vae)
+    }
+
+    /// A VAE with random weights (initialized as the golden generator does), for benches and
+    /// tests of configs that have no checkpoint. Weights are stored in `dtype`.
+    pub fn random(config: LtxVaeConfig, seed: u64, dtype: DType) -> Result<Self> {
+        let enc = config.encoder_layout()?;
+        let dec = config.decoder_layout()?;
+        let empty = WeightStore::new();
+        let mut b = GraphBuilder::recording(&empty);
+        let r = enc.spatial_ratio;
+        let frames = b.input("frames", &[config.in_channels, 1, r, r], DType::F32);
+        encoder::build(&mut b, &config, &enc, &Act::one(frames))?;
+        let z = b.input("latents", &[1, 1, 1, config.latent_channels], DType::F32);
+        let t = if config.timestep_conditioning { Some(b.input("timestep_proj", &[1, 256], DType::F32)) } else { None };
+        decoder::build(&mut b, &config, &dec, &Act::one(z), t, true)?;
+        let mut rng = Rng::new(seed);
+        let mut ws = WeightStore::new();
+        for (name, shape) in b.recorded() {
+            let n: usize = shape.iter().product();
+            let data: Vec<f32> = if name.ends_with("scale_shift_table") {
+                rng.normal_vec(n, 0.3)
+            } else if name.contains("per_channel_scale") {
+                rng.normal_vec(n, 0.5)
+            } else if name.contains(".norm3.") && name.ends_with(".weight") {
+                (0..n).map(|_| 0.5 + rng.uniform()).collect()
+            } else if name.ends_with(".bias") {
+                rng.normal_vec(n, 0.1)
+            } else {
+                let fan_in = n / shape[0].max(1);
+                rng.normal_vec(n, (fan_in as f32).powf(-0.5))
+            };
+            ws.insert_as(name, dtype, shape, &data);
+        }
+        let c = config.latent_channels;
+        let mean = rng.normal_vec(c, 0.5);
+        let std: Vec<f32> = (0..c).map(|_| 0.5 + 1.5 * rng.uniform()).collect();
+        ws.insert_as("latents_mean", dtype, &[c], &mean);
+        ws.insert_as("latents_std", dtype, &[c], &std);
+        if config.timestep_conditioning {
+            ws.insert_as("decoder.timestep_scale_multiplier", dtype, &[], &[500.0 + 1000.0 * rng.uniform()]);
+        }
+        Self::from_store(config, ws)
+    }
+
+    pub fn latent_channels(&self) -> usize {
+        self.config.latent_channels
+    }
+
+    /// Latent (F', H', W') of frames (F, H, W); F = 1 + k·temporal_ratio, H and W
+    /// multiples of the spatial ratio.
+    pub fn latent_dims(&self, frames: [usize; 3]) -> Result<[usize; 3]> {
+        let (sr, tr) = (self.encoder_layout.spatial_ratio, self.encoder_layout.temporal_ratio);
+        let [f, h, w] = frames;
+        if f == 0 || (f - 1) % tr != 0 || h == 0 || w == 0 || h % sr != 0 || w % sr != 0 {
+            bail!(Input, "VAE encoder input of {f} frames of {h}×{w}: needs 1 + k·{tr} frames and sides that are multiples of {sr}");
+        }
+        Ok([1 + (f - 1) / tr, h / sr, w / sr])
+    }
+
+    /// Frames (F, H, W) the decoder makes from latents (F', H', W').
+    pub fn frame_dims(&self, latent: [usize; 3]) -> Result<[usize; 3]> {
+        let (sr, tr) = (self.decoder_layout.spatial_ratio, self.decoder_layout.temporal_ratio);
+        let [f, h, w] = latent;
+        if f == 0 || h == 0 || w == 0 {
+            bail!(Input, "VAE decoder input of {f}×{h}×{w} latents");
+        }
+        Ok([1 + (f - 1) * tr, h * sr, w * sr])
+    }
+
+    /// The encoder graph for frames (F, H, W): inputs `frames` (or `frames.{i}` per row band)
+    /// `[3, F, h_i, W]`, output `latent` `[F', H', W', C]` (raw posterior mean, channels-last).
+    pub fn encoder_graph(&self, frames: [usize; 3], limit: u64) -> Result<VaeGraph> {
+        let [f, _, w] = frames;
+        let [_, hl, _] = self.latent_dims(frames)?;
+        let sr = self.encoder_layout.spatial_ratio;
+        let cin = self.config.in_channels;
+        let (plan, graph) = tiling::plan(hl, limit, |rows| {
+            let mut b = GraphBuilder::new(&self.weights);
+            let names = band_names("frames", rows.len());
+            let parts = names.iter().zip(rows).map(|(n, r)| b.input(n, &[cin, f, r * sr, w], DType::F32)).collect();
+            let z = encoder::build(&mut b, &self.config, &self.encoder_layout, &Act { parts })?;
+            let z = z.joined(&mut b)?;
+            b.output("latent", z);
+            Ok(b.finish())
+        })?;
+        let n = plan.bands();
+        Ok(VaeGraph { graph, inputs: band_names("frames", n), input_rows: plan.rows_at(sr), outputs: vec!["latent".into()], plan })
+    }
+
+    /// The decoder graph for latents (F', H', W'): inputs `latents` (or `latents.{i}`)
+    /// `[F', h_i, W', C]` channels-last and de-normalized, `timestep_proj` [1, 256] if
+    /// conditioned, `injected_noise.*` [H, W] if `noise`; outputs `video` (or `video.{i}`)
+    /// `[3, F, h_i·ratio, W]`.
+    pub fn decoder_graph(&self, latent: [usize; 3], noise: bool, limit: u64) -> Result<VaeGraph> {
+        let [f, h, w] = latent;
+        self.frame_dims(latent)?;
+        let c = self.config.latent_channels;
+        let (plan, graph) = tiling::plan(h, limit, |rows| {
+            let mut b = GraphBuilder::new(&self.weights);
+            let names = band_names("latents", rows.len());
+            let parts = names.iter().zip(rows).map(|(n, &r)| b.input(n, &[f, r, w, c], DType::F32)).collect();
+            let t = if self.config.timestep_conditioning { Some(b.input("timestep_proj", &[1, 256], DType::F32)) } else { None };
+            let video = decoder::build(&mut b, &self.config, &self.decoder_layout, &Act { parts }, t, noise)?;
+            for (name, v) in band_names("video", video.len()).iter().zip(video) {
+                b.output(name, v);
+            }
+            Ok(b.finish())
+        })?;
+        let n = plan.bands();
+        Ok(VaeGraph {
+            graph,
+            inputs: band_names("latents", n),
+            input_rows: plan.latent_rows.clone(),
+            outputs: band_names("video", n),
+            plan,
+        })
+    }
+
+    /// The untiled encoder inside a caller's graph: frames `[3, F, H, W]` → raw posterior
+    /// mean `[F', H', W', C]` channels-last (= DiT tokens in (f, h, w) order).
+    pub fn encode_graph(&self, b: &mut GraphBuilder, frames: Var) -> Result<Var> {
+        let z = encoder::build(b, &self.config, &self.encoder_layout, &Act::one(frames))?;
+        z.joined(b)
+    }
+
+    /// `(z − latents_mean)·scaling_factor / latents_std` on channels-last `[.., C]` latents.
+    pub fn normalize_graph(&self, b: &mut GraphBuilder, z: Var) -> Result<Var> {
+        let c = self.config.latent_channels;
+        let m = b.weight("latents_mean", &[c])?;
+        let s = b.weight("latents_std", &[c])?;
+        let d = b.binary(z, m, Binary::Sub)?;
+        let d = b.binary(d, s, Binary::Div)?;
+        Ok(if self.config.scaling_factor != 1.0 { b.affine(d, self.config.scaling_factor, 0.0) } else { d })
+    }
+
+    /// Compiles the encoder for frames (F, H, W) on `backend`, tiled to its binding limit.
+    pub fn encoder(&self, backend: &dyn Backend, frames: [usize; 3], opts: &EncodeOptions) -> Result<VaeEncoder> {
+        let limit = tiling::effective_limit(backend.max_binding_bytes(), opts.max_binding)?;
+        let g = self.encoder_graph(frames, limit)?;
+        let exec = backend.compile(&g.graph, &self.weights)?;
+        let [fl, hl, wl] = self.latent_dims(frames)?;
+        Ok(VaeEncoder {
+            exec,
+            frames,
+            latent: [fl, hl, wl, self.config.latent_channels],
+            in_channels: self.config.in_channels,
+            inputs: g.inputs,
+            input_rows: g.input_rows,
+            plan: g.plan,
+            norm: self.norm_params(),
+        })
+    }
+
+    /// Compiles the decoder for latents (F', H', W') on `backend`.
+    pub fn decoder(&self, backend: &dyn Backend, latent: [usize; 3], opts: &DecodeOptions) -> Result<VaeDecoder> {
+        let limit = tiling::effective_limit(backend.max_binding_bytes(), opts.max_binding)?;
+        let g = self.decoder_graph(latent, opts.inject_noise, limit)?;
+        let exec = backend.compile(&g.graph, &self.weights)?;
+        let noise_inputs = g
+            .graph
+            .inputs()
+            .filter(|(n, _)| n.starts_with("injected_noise."))
+            .map(|(n, node)| (n.to_string(), [node.shape[0], node.shape[1]]))
+            .collect();
+        let frames = self.frame_dims(latent)?;
+        let timestep_proj = self.timestep_scale_multiplier.map(|m| decoder::timestep_proj(opts.timestep * m));
+        Ok(VaeDecoder {
+            exec,
+            latent: [latent[0], latent[1], latent[2], self.config.latent_channels],
+            frames,
+            out_channels: self.config.out_channels,
+            inputs: g.inputs,
+            input_rows: g.input_rows,
+            outputs: g.outputs,
+            noise_inputs,
+            timestep_proj,
+            noise_scale: opts.noise_scale,
+            rng: Rng::new(opts.seed),
+            plan: g.plan,
+            norm: self.norm_params(),
+        })
+    }
+
+    /// One-shot encode: frames `[1, 3, F, H, W]` (or `[3, F, H, W]`) in [−1, 1] → raw
+    /// posterior mean `[1, C, F', H', W']`.
+    pub fn encode(&self, backend: &dyn Backend, frames: &Tensor) -> Result<Tensor> {
+        let dims = video_dims(frames, self.config.in_channels, "frames")?;
+        self.encoder(backend, dims, &EncodeOptions::default())?.run(frames)
+    }
+
+    /// One-shot decode of normalized latents `[1, C, F', H', W']` (what the DiT produces) →
+    /// video `[1, 3, F, H, W]`.
+    pub fn decode(&self, backend: &dyn Backend, latents: &Tensor, opts: &DecodeOptions) -> Result<Tensor> {
+        let dims = video_dims(latents, self.config.latent_channels, "latents")?;
+        self.decoder(backend, dims, opts)?.decode(latents)
+    }
+
+    fn norm_params(&self) -> NormParams {
+        NormParams { mean: self.latents_mean.clone(), std: self.latents_std.clone(), scaling: self.config.scaling_factor }
+    }
+
+    /// `(z − latents_mean)·scaling_factor / latents_std` of `[1, C, F', H', W']` latents.
+    pub fn normalize(&self, z: &Tensor) -> Result<Tensor> {
+        self.norm_params().apply(z, false)
+    }
+
+    /// The inverse: `z·latents_std / scaling_factor + latents_mean`.
+    pub fn denormalize(&self, z: &Tensor) -> Result<Tensor> {
+        self.norm_params().apply(z, true)
+    }
+}
+
+#[derive(Clone, Debug)]
+struct NormParams {
+    mean: Vec<f32>,
+    std: Vec<f32>,
+    scaling: f32,
+}
+
+impl NormParams {
+    fn apply(&self, z: &Tensor, inverse: bool) -> Result<Tensor> {
+        let c = self.mean.len();
+        video_dims(z, c, "latents")?;
+        let per = z.numel() / c;
+        let mut out = z.f32()?.to_vec();
+        for (i, v) in out.iter_mut().enumerate() {
+            let ch = i / per;
+            *v =
+                if inverse { *v * self.std[ch] / self.scaling + self.mean[ch] } else { (*v - self.mean[ch]) * self.scaling / self.std[ch] };
+        }
+        Tensor::new(&z.shape, out)
+    }
+}
+
+/// (F, H, W) of a `[1, C, F, H, W]` or `[C, F, H, W]` tensor with `c` channels.
+fn video_dims(t: &Tensor, c: usize, what: &str) -> Result<[usize; 3]> {
+    let s = &t.shape;
+    let s4: &[usize] = match s.len() {
+        5 if s[0] == 1 => &s[1..],
+        4 => s,
+        _ => bail!(Shape, "{what}: shape {s:?}, expected [1, {c}, F, H, W] or [{c}, F, H, W]"),
+    };
+    if s4[0] != c {
+        bail!(Shape, "{what}: shape {s:?} has {} channels, expected {c}", s4[0]);
+    }
+    Ok([s4[1], s4[2], s4[3]])
+}
+
+/// Channels-first `[1, C, F, H, W]` / `[C, F, H, W]` → channels-last `[F, H, W, C]`.
+pub fn to_channels_last(t: &Tensor) -> Result<Tensor> {
+    let c = if t.shape.len() == 5 { t.shape[1] } else { *t.shape.first().unwrap_or(&0) };
+    let [f, h, w] = video_dims(t, c, "tensor")?;
+    let x = t.f32()?;
+    let p = f * h * w;
+    let mut out = vec![0f32; x.len()];
+    for ch in 0..c {
+        for i in 0..p {
+            out[i * c + ch] = x[ch * p + i];
+        }
+    }
+    Tensor::new(&[f, h, w, c], out)
+}
+
+/// Channels-last `[F, H, W, C]` → channels-first `[1, C, F, H, W]`.
+pub fn to_channels_first(t: &Tensor) -> Result<Tensor> {
+    if t.shape.len() != 4 {
+        bail!(Shape, "expected a channels-last [F, H, W, C] tensor, got {:?}", t.shape);
+    }
+    let (f, h, w, c) = (t.shape[0], t.shape[1], t.shape[2], t.shape[3]);
+    let x = t.f32()?;
+    let p = f * h * w;
+    let mut out = vec![0f32; x.len()];
+    for i in 0..p {
+        for ch in 0..c {
+            out[ch * p + i] = x[i * c + ch];
+        }
+    }
+    Tensor::new(&[1, c, f, h, w], out)
+}
+
+/// Rows [r0, r0 + n) of a channels-first `[C, F, H, W]` block (as one flat slice of data).
+fn rows_of(x: &[f32], c_f: usize, h: usize, w: usize, r0: usize, n: usize) -> Vec<f32> {
+    let mut out = Vec::with_capacity(c_f * n * w);
+    for cf in 0..c_f {
+        out.extend_from_slice(&x[(cf * h + r0) * w..(cf * h + r0 + n) * w]);
+    }
+    out
+}
+
+/// A compiled encoder for one frame size.
+pub struct VaeEncoder {
+    exec: Box<dyn Executable>,
+    frames: [usize; 3],
+    latent: [usize; 4],
+    in_channels: usize,
+    inputs: Vec<String>,
+    input_rows: Vec<usize>,
+    pub plan: BandPlan,
+    norm: NormParams,
+}
+
+impl VaeEncoder {
+    /// Latent `[F', H', W', C]`.
+    pub fn latent_shape(&self) -> [usize; 4] {
+        self.latent
+    }
+
+    /// Frames `[1, 3, F, H, W]` (or `[3, F, H, W]`) → raw posterior mean channels-last `[F', H', W', C]`.
+    pub fn run_channels_last(&mut self, frames: &Tensor) -> Result<Tensor> {
+        let dims = video_dims(frames, self.in_channels, "frames")?;
+        if dims != self.frames {
+            bail!(Input, "frames of {dims:?} (F, H, W) given to an encoder compiled for {:?}", self.frames);
+        }
+        let [f, h, w] = dims;
+        let x = frames.f32()?;
+        let mut ins = Tensors::new();
+        let mut r0 = 0;
+        for (name, &n) in self.inputs.iter().zip(&self.input_rows) {
+            let data = if self.inputs.len() == 1 { x.to_vec() } else { rows_of(x, self.in_channels * f, h, w, r0, n) };
+            ins.insert(name.clone(), Tensor::new(&[self.in_channels, f, n, w], data)?);
+            r0 += n;
+        }
+        let mut out = self.exec.run(&ins)?;
+        out.remove("latent").ok_or_else(|| Error::Device("encoder graph returned no latent".into()))
+    }
+
+    /// Frames → raw posterior mean `[1, C, F', H', W']`.
+    pub fn run(&mut self, frames: &Tensor) -> Result<Tensor> {
+        to_channels_first(&self.run_channels_last(frames)?)
+    }
+
+    /// Frames → normalized latents `[1, C, F', H', W']` (what the DiT conditions on).
+    pub fn encode(&mut self, frames: &Tensor) -> Result<Tensor> {
+        let z = self.run(frames)?;
+        self.norm.apply(&z, false)
+    }
+}
+
+/// A compiled decoder for one latent size.
+pub struct VaeDecoder {
+    exec: Box<dyn Executable>,
+    latent: [usize; 4],
+    frames: [usize; 3],
+    out_channels: usize,
+    inputs: Vec<String>,
+    input_rows: Vec<usize>,
+    outputs: Vec<String>,
+    noise_inputs: Vec<(String, [usize; 2])>,
+    timestep_proj: Option<Vec<f32>>,
+    noise_scale: f32,
+    rng: Rng,
+    pub plan: BandPlan,
+    norm: NormParams,
+}
+
+impl VaeDecoder {
+    /// Output video (F, H, W).
+    pub fn frame_dims(&self) -> [usize; 3] {
+        self.frames
+    }
+
+    /// The injected-noise inputs (`injected_noise.<module>.<1|2>`, [H, W]) in module order;
+    /// empty unless compiled with `inject_noise`.
+    pub fn noise_inputs(&self) -> &[(String, [usize; 2])] {
+        &self.noise_inputs
+    }
+
+    /// Sets the decode timestep (before `timestep_scale_multiplier`).
+    pub fn set_timestep(&mut self, t: f32, multiplier: Option<f32>) {
+        self.timestep_proj = multiplier.map(|m| decoder::timestep_proj(t * m));
+    }
+
+    /// De-normalized latents `[1, C, F', H', W']` → video `[1, 3, F, H, W]`, drawing the
+    /// injected noise (if compiled with it) from the decoder's own RNG.
+    pub fn run_raw(&mut self, z: &Tensor) -> Result<Tensor> {
+        let mut noise = Tensors::new();
+        for (name, [h, w]) in self.noise_inputs.clone() {
+            noise.insert(name, Tensor::new(&[h, w], self.rng.normal_vec(h * w, 1.0))?);
+        }
+        self.run_raw_with_noise(z, &noise)
+    }
+
+    /// As `run_raw` with given injected-noise tensors (e.g. a golden's recorded draws).
+    pub fn run_raw_with_noise(&mut self, z: &Tensor, noise: &Tensors) -> Result<Tensor> {
+        let dims = video_dims(z, self.latent[3], "latents")?;
+        if dims != [self.latent[0], self.latent[1], self.latent[2]] {
+            bail!(Input, "latents of {dims:?} (F', H', W') given to a decoder compiled for {:?}", &self.latent[..3]);
+        }
+        let zl = to_channels_last(z)?;
+        let x = zl.f32()?;
+        let [f, _, w, c] = self.latent;
+        let mut ins = Tensors::new();
+        let mut r0 = 0;
+        for (name, &n) in self.inputs.iter().zip(&self.input_rows) {
+            let data = if self.inputs.len() == 1 { x.to_vec() } else { rows_of(x, f, self.latent[1], w * c, r0, n) };
+            ins.insert(name.clone(), Tensor::new(&[f, n, w, c], data)?);
+            r0 += n;
+        }
+        if let Some(t) = &self.timestep_proj {
+            ins.insert("timestep_proj".into(), Tensor::new(&[1, 256], t.clone())?);
+        }
+        for (name, _) in &self.noise_inputs {
+            let t = noise.get(name).ok_or_else(|| Error::Input(format!("injected noise {name} not given")))?;
+            ins.insert(name.clone(), t.clone());
+        }
+        let mut out = self.exec.run(&ins)?;
+        // Stack the bands' [3, F, h_i, W] along H.
+        let [ff, hh, ww] = self.frames;
+        let co = self.out_channels;
+        let mut video = vec![0f32; co * ff * hh * ww];
+        let mut r0 = 0;
+        for name in &self.outputs {
+            let t = out.remove(name).ok_or_else(|| Error::Device(format!("decoder graph returned no {name}")))?;
+            let n = t.shape[2];
+            let v = t.f32()?;
+            for cf in 0..co * ff {
+                video[(cf * hh + r0) * ww..(cf * hh + r0 + n) * ww].copy_from_slice(&v[cf * n * ww..(cf + 1) * n * ww]);
+            }
+            r0 += n;
+        }
+        Tensor::new(&[1, co, ff, hh, ww], video)
+    }
+
+    /// Normalized latents (from the DiT) → video: de-normalize, mix `noise_scale` of fresh
+    /// noise (`z ← (1 − s)·z + s·ε`), decode.
+    pub fn decode(&mut self, z: &Tensor) -> Result<Tensor> {
+        let mut z = self.norm.apply(z, true)?;
+        if self.noise_scale != 0.0 {
+            let s = self.noise_scale;
+            let eps = self.rng.normal_vec(z.numel(), 1.0);
+            let v = z.f32()?.iter().zip(&eps).map(|(&a, &e)| (1.0 - s) * a + s * e).collect();
+            z = Tensor::new(&z.shape, v)?;
+        }
+        self.run_raw(&z)
+    }
+}
