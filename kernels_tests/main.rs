@@ -15,3 +15,5 @@ mod golden_t5;
 mod golden_sgwam_heads;
 mod preprocess;
 mod tokenizer_qwen;
+mod ops_conv3d;
+mod golden_ltx_vae;

@@ -7,3 +7,4 @@ pub mod ltx;
 pub mod wam;
 pub mod t5;
 pub mod sgwam;
+pub mod ltx_vae;

@@ -7,6 +7,7 @@ pub mod qwen3_5;
 pub mod sgwam_heads;
 pub mod sgwam_wam;
 pub mod t5;
+pub mod ltx_vae;
 
 use std::path::Path;
 
@@ -16,7 +17,7 @@ use crate::error::Result;
 use crate::golden::Report;
 
 /// Components `sgwam verify --component` accepts.
-pub const COMPONENTS: &[&str] = &["qwen3_5", "ltx_transformer", "sgwam_wam", "t5", "sgwam_heads"];
+pub const COMPONENTS: &[&str] = &["qwen3_5", "ltx_transformer", "sgwam_wam", "t5", "sgwam_heads", "ltx_vae_encoder", "ltx_vae_decoder"];
 
 /// The default tolerance for a backend: cpu ≤ 1e-4, wgpu ≤ 1e-3 (max-norm relative).
 pub fn default_tol(backend_name: &str) -> f64 {
@@ -35,6 +36,8 @@ pub fn verify(component: &str, checkpoint: &Path, golden: &Path, backend: &dyn B
         "sgwam_wam" => sgwam_wam::verify(checkpoint, golden, backend, tol),
         "t5" => t5::verify(checkpoint, golden, backend, tol),
         "sgwam_heads" => sgwam_heads::verify(checkpoint, golden, backend, tol),
+        "ltx_vae_encoder" => ltx_vae::verify_encoder(checkpoint, golden, backend, tol),
+        "ltx_vae_decoder" => ltx_vae::verify_decoder(checkpoint, golden, backend, tol),
         _ => bail!(Input, "unknown component {component:?}; known: {}", COMPONENTS.join(", ")),
     }
 }

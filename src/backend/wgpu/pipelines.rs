@@ -22,6 +22,8 @@ pub enum Family {
     Copy,
     Conv1d,
     DeltaNet,
+    Conv3d,
+    Space,
 }
 
 impl Family {
@@ -36,6 +38,8 @@ impl Family {
             Family::Copy => include_str!("../../../shaders/copy.wgsl"),
             Family::Conv1d => include_str!("../../../shaders/conv1d.wgsl"),
             Family::DeltaNet => include_str!("../../../shaders/deltanet.wgsl"),
+            Family::Conv3d => include_str!("../../../shaders/conv3d.wgsl"),
+            Family::Space => include_str!("../../../shaders/space.wgsl"),
         }
     }
     /// Families whose kernels reduce across a workgroup.

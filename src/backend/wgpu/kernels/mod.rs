@@ -4,6 +4,7 @@
 
 pub mod attention;
 pub mod conv1d;
+pub mod conv3d;
 pub mod copy;
 pub mod deltanet;
 pub mod elementwise;
@@ -113,6 +114,8 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
         Op::Gather | Op::Permute { .. } | Op::Slice { .. } | Op::Concat { .. } => copy::lower(cx, node, shapes, ins, out),
         Op::CausalConv1d { silu } => conv1d::lower(cx, *silu, shapes, ins, out),
         Op::GatedDeltaRule(cfg) => deltanet::lower(cx, cfg, shapes, ins, out),
+        Op::Conv3d(cfg) => conv3d::lower_conv(cx, node, cfg, shapes, ins, out),
+        Op::SpaceToDepth { .. } | Op::DepthToSpace { .. } => conv3d::lower_space(cx, node, shapes, ins, out),
         Op::Input { .. } | Op::Weight { .. } | Op::Constant { .. } | Op::Reshape => Ok(()),
     }
 }
