@@ -2,7 +2,8 @@
 //! per run, GFLOP/s, and ratios measured in the same process: to the CPU
 //! reference backend, to the naive WGSL variant, and for linear to a blocked
 //! CPU sgemm from `matrixmultiply`), then criterion groups for the same cases.
-//! `SGWAM_BENCH_QUICK=1` runs a reduced set.
+//! `SGWAM_BENCH_QUICK=1` runs a reduced set; `SGWAM_BENCH_ONLY=linear` the cases
+//! whose name contains the string.
 
 use std::time::{Duration, Instant};
 
@@ -160,7 +161,9 @@ fn print_table(gpu: &WgpuBackend, quick: bool) {
         "{:<34} {:>10} {:>9} {:>9} {:>10} {:>10} {:>10} {:>8}",
         "case", "ms/run", "GFLOP/s", "GB/s", "x naive", "x cpu-ref", "x sgemm", "disp"
     );
-    for c in cases(quick) {
+    // `SGWAM_BENCH_ONLY=substr` keeps the cases whose name contains it.
+    let only = std::env::var("SGWAM_BENCH_ONLY").unwrap_or_default();
+    for c in cases(quick).into_iter().filter(|c| c.name.contains(only.as_str())) {
         let mut exec = gpu.compile_exec(&c.graph, &c.weights).unwrap();
         let t = median_time(|| drop(exec.run(&c.inputs).unwrap()), 3, Duration::from_secs(3));
         let disp = exec.stats.dispatches;

@@ -4,3 +4,4 @@
 mod engine;
 mod harness;
 mod ops;
+mod ops_cpu_sg;

@@ -20,6 +20,8 @@ pub enum Family {
     Elementwise,
     Rope,
     Copy,
+    /// CPU-adapter linear sharing x through subgroup broadcasts (needs `Features::SUBGROUP`).
+    LinearCpuSg,
 }
 
 impl Family {
@@ -32,6 +34,7 @@ impl Family {
             Family::Elementwise => include_str!("../../../shaders/elementwise.wgsl"),
             Family::Rope => include_str!("../../../shaders/rope.wgsl"),
             Family::Copy => include_str!("../../../shaders/copy.wgsl"),
+            Family::LinearCpuSg => include_str!("../../../shaders/linear_cpu_sg.wgsl"),
         }
     }
     /// Families whose kernels reduce across a workgroup.

@@ -26,9 +26,13 @@ pub fn lower_linear(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&
     let m = shapes[0].iter().product::<usize>() / k;
     let b = if bias { ins[2].buf().clone() } else { cx.dummy.clone() };
     let r = if residual { ins[ins.len() - 1].buf().clone() } else { cx.dummy.clone() };
-    // The CPU-adapter kernel reads x as vec4 rows, so it needs K % 4 == 0.
+    // The CPU-adapter kernels read x as vec4 rows, so they need K % 4 == 0; with
+    // subgroups they share x loads across the subgroup (any subgroup size works,
+    // sizes other than 8 take the kernel's plain path).
     let (family, entry, per_group): (Family, &'static str, (usize, usize)) = match cx.variants.tiling {
         Tiling::Naive => (Family::Linear, "linear_naive", (64, 1)),
+        Tiling::Cpu if k % 4 == 0 && cx.variants.subgroups && w.dtype == DType::F32 => (Family::LinearCpuSg, "linear_sg_f32", (256, 16)),
+        Tiling::Cpu if k % 4 == 0 && cx.variants.subgroups => (Family::LinearCpuSg, "linear_sg_h16", (512, 8)),
         Tiling::Cpu if k % 4 == 0 && w.dtype == DType::F32 => (Family::LinearCpu, "linear_rb_f32", (256, 4)),
         Tiling::Cpu if k % 4 == 0 => (Family::LinearCpu, "linear_rb_h16", (512, 2)),
         Tiling::Cpu => (Family::Linear, "linear_naive", (64, 1)),
