@@ -17,3 +17,4 @@ mod preprocess;
 mod tokenizer_qwen;
 mod ops_conv3d;
 mod golden_ltx_vae;
+mod ops_cpu_sg;

@@ -24,6 +24,8 @@ pub enum Family {
     DeltaNet,
     Conv3d,
     Space,
+    /// CPU-adapter linear sharing x through subgroup broadcasts (needs `Features::SUBGROUP`).
+    LinearCpuSg,
 }
 
 impl Family {
@@ -40,6 +42,7 @@ impl Family {
             Family::DeltaNet => include_str!("../../../shaders/deltanet.wgsl"),
             Family::Conv3d => include_str!("../../../shaders/conv3d.wgsl"),
             Family::Space => include_str!("../../../shaders/space.wgsl"),
+            Family::LinearCpuSg => include_str!("../../../shaders/linear_cpu_sg.wgsl"),
         }
     }
     /// Families whose kernels reduce across a workgroup.
