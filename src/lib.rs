@@ -3,10 +3,14 @@
 //! (`backend::cpu` is the reference, `backend::wgpu` the product).
 
 pub mod backend;
+pub mod bundle;
 pub mod error;
 pub mod golden;
 pub mod graph;
 pub mod model;
+pub mod npy;
+pub mod progress;
+pub mod sampler;
 pub mod tensor;
 pub mod verify;
 pub mod weights;
