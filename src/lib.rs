@@ -9,6 +9,7 @@ pub mod golden;
 pub mod graph;
 pub mod model;
 pub mod npy;
+pub mod policy;
 pub mod progress;
 pub mod sampler;
 pub mod tensor;

@@ -221,6 +221,13 @@ impl WeightStore {
         Ok(w)
     }
 
+    /// Adds every tensor of `other` (shared, not copied); names already here are kept.
+    pub fn merge_from(&mut self, other: &WeightStore) {
+        for (k, w) in &other.map {
+            self.map.entry(k.clone()).or_insert_with(|| w.clone());
+        }
+    }
+
     pub fn contains(&self, name: &str) -> bool {
         self.map.contains_key(name)
     }

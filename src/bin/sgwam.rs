@@ -20,6 +20,37 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Cmd {
+    /// One control step: images + state + instruction → an action chunk (H × A).
+    /// Without --bundle, a built-in random-init tiny bundle and a built-in test image.
+    Run {
+        /// Bundle directory (see docs/bundle.md); default: the built-in tiny bundle.
+        #[arg(long)]
+        bundle: Option<PathBuf>,
+        /// A camera frame, VIEW=PATH (PNG/JPEG), once per view; default: a built-in test image.
+        #[arg(long = "image")]
+        images: Vec<String>,
+        /// Robot state, comma- or space-separated (raw units); default: zeros.
+        #[arg(long)]
+        state: Option<String>,
+        #[arg(long, default_value = "put the red block in the bowl")]
+        instruction: String,
+        /// auto (wgpu if an adapter exists, else cpu), wgpu or cpu.
+        #[arg(long, default_value = "auto")]
+        backend: String,
+        /// Denoising steps (default: the bundle's).
+        #[arg(long)]
+        steps: Option<usize>,
+        /// CFG scale on the semantic guidance (1 = no unguided pass).
+        #[arg(long)]
+        cfg: Option<f32>,
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Write the chunk as JSON here (and the actions as .npy beside it).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Summarize a bundle: components, parameter counts, dtypes, views, statistics.
+    Info { dir: PathBuf },
     /// List GPU adapters with backend, type, features, key limits and chosen kernel variants.
     Devices,
     /// Run one component on a golden file's inputs and print each output's error.
@@ -71,9 +102,153 @@ fn devices() -> sgwam::Result<()> {
     Ok(())
 }
 
+/// The built-in tiny bundle, written once (random init, seed 0) under the user's cache dir.
+fn builtin_bundle() -> sgwam::Result<PathBuf> {
+    let base = std::env::var_os("XDG_CACHE_HOME")
+        .map(PathBuf::from)
+        .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache")))
+        .unwrap_or_else(std::env::temp_dir);
+    let dir = base.join("sgwam").join(format!("builtin-tiny-v{}", env!("CARGO_PKG_VERSION")));
+    if dir.join(sgwam::bundle::manifest::MANIFEST_FILE).is_file() {
+        return Ok(dir);
+    }
+    eprintln!("sgwam: writing the built-in tiny bundle (random init, seed 0) to {}", dir.display());
+    let specs = sgwam::bundle::presets::param_specs("tiny")?;
+    let opts = sgwam::bundle::init::InitOptions {
+        preset: "tiny".into(),
+        created_by: "sgwam run (built-in tiny bundle)".into(),
+        force: true,
+        ..Default::default()
+    };
+    sgwam::bundle::init::write_random_bundle(&dir, &specs, &opts)?;
+    Ok(dir)
+}
+
+/// A built-in 96×128 test frame: a table-top gradient with two coloured blocks.
+fn builtin_image(view: usize) -> sgwam::model::qwen3_5::preprocess::RgbImage {
+    let (h, w) = (96usize, 128usize);
+    let mut d = Vec::with_capacity(h * w * 3);
+    for y in 0..h {
+        for x in 0..w {
+            let (mut r, mut g, mut b) = (90 + (y * 80 / h) as u8, 70 + (x * 60 / w) as u8, 50u8);
+            if (20..44).contains(&y) && (30 + 10 * view..54 + 10 * view).contains(&x) {
+                (r, g, b) = (200, 30, 30);
+            }
+            if (60..84).contains(&y) && (80..110).contains(&x) {
+                (r, g, b) = (30, 60, 190);
+            }
+            d.extend_from_slice(&[r, g, b]);
+        }
+    }
+    sgwam::model::qwen3_5::preprocess::RgbImage::new(h, w, d).expect("sizes match")
+}
+
+fn parse_state(s: &str) -> sgwam::Result<Vec<f32>> {
+    s.split(|c: char| c == ',' || c.is_whitespace())
+        .filter(|t| !t.is_empty())
+        .map(|t| t.parse::<f32>().map_err(|e| sgwam::Error::Input(format!("--state: {t:?} is not a number: {e}"))))
+        .collect()
+}
+
+#[allow(clippy::too_many_arguments)]
+fn run(
+    device: Option<&str>,
+    bundle: Option<PathBuf>,
+    images: Vec<String>,
+    state: Option<String>,
+    instruction: String,
+    backend_kind: String,
+    steps: Option<usize>,
+    cfg: Option<f32>,
+    seed: Option<u64>,
+    out: Option<PathBuf>,
+) -> sgwam::Result<()> {
+    use sgwam::policy::{InferOptions, Observation, Policy};
+    let dir = match bundle {
+        Some(d) => d,
+        None => builtin_bundle()?,
+    };
+    let be: Box<dyn Backend> = match backend_kind.as_str() {
+        "cpu" => Box::new(CpuBackend),
+        "wgpu" | "gpu" => Box::new(WgpuBackend::open(device)?),
+        "auto" => match WgpuBackend::open(device) {
+            Ok(b) => Box::new(b),
+            Err(e) => {
+                eprintln!("sgwam: no usable GPU adapter ({e}); using the CPU reference backend");
+                Box::new(CpuBackend)
+            }
+        },
+        other => return Err(sgwam::Error::Input(format!("--backend {other:?}: expected auto, wgpu or cpu"))),
+    };
+    let t = std::time::Instant::now();
+    let mut policy = Policy::load(&dir, be)?;
+    let load_ms = t.elapsed().as_secs_f64() * 1e3;
+    let cams = policy.bundle.cameras().to_vec();
+    let mut obs_images = vec![];
+    if images.is_empty() {
+        for (i, c) in cams.iter().enumerate() {
+            obs_images.push((c.clone(), builtin_image(i)));
+        }
+    } else {
+        for spec in &images {
+            let (view, path) = spec
+                .split_once('=')
+                .ok_or_else(|| sgwam::Error::Input(format!("--image {spec:?}: expected VIEW=PATH (views: {})", cams.join(", "))))?;
+            obs_images.push((view.to_string(), sgwam::model::qwen3_5::preprocess::RgbImage::open(std::path::Path::new(path))?));
+        }
+    }
+    let state = match state {
+        Some(s) => parse_state(&s)?,
+        None => vec![0.0; policy.bundle.dims.state_dim],
+    };
+    let obs = Observation { images: obs_images, state, instruction };
+    let chunk = policy.infer(&obs, &InferOptions { num_steps: steps, guidance_scale: cfg, seed })?;
+    println!("bundle {} on {}", dir.display(), policy.backend_name());
+    println!("action chunk {} × {}:", chunk.horizon, chunk.action_dim);
+    for r in chunk.actions.chunks(chunk.action_dim) {
+        println!("  [{}]", r.iter().map(|x| format!("{x:+.4}")).collect::<Vec<_>>().join(", "));
+    }
+    let stages: Vec<String> = chunk.timings.iter().map(|(k, v)| format!("{k} {v:.1} ms")).collect();
+    println!("latency: load {load_ms:.0} ms (once); {}; action passes {}", stages.join(", "), chunk.action_passes);
+    if let Some(p) = out {
+        let json = serde_json::json!({
+            "actions": chunk.actions.chunks(chunk.action_dim).map(|r| r.to_vec()).collect::<Vec<_>>(),
+            "horizon": chunk.horizon,
+            "action_dim": chunk.action_dim,
+            "timings_ms": chunk.timings.iter().map(|(k, v)| (k.to_string(), *v)).collect::<std::collections::BTreeMap<_, _>>(),
+            "backend": policy.backend_name(),
+        });
+        std::fs::write(&p, serde_json::to_string_pretty(&json).unwrap()).map_err(|e| sgwam::Error::io(&p, e))?;
+        let npy = p.with_extension("npy");
+        sgwam::npy::write_f32(&npy, &[chunk.horizon, chunk.action_dim], &chunk.actions)?;
+        println!("wrote {} and {}", p.display(), npy.display());
+    }
+    Ok(())
+}
+
+fn info(dir: &std::path::Path) -> sgwam::Result<()> {
+    let b = sgwam::bundle::Bundle::open(dir)?;
+    println!("bundle {} ({:?})", dir.display(), b.dims);
+    for c in sgwam::bundle::manifest::Component::ALL {
+        let store = b.store(c);
+        let mut dtypes = std::collections::BTreeMap::new();
+        for (_, w) in store.iter() {
+            *dtypes.entry(w.dtype.name()).or_insert(0usize) += w.numel();
+        }
+        println!("  {:<13} {:>12} parameters in {:>4} tensors  {:?}", c.name(), b.param_count(c), store.len(), dtypes);
+    }
+    println!("  views: {}", b.cameras().join(", "));
+    println!("  sampler: {:?}", b.sampler);
+    Ok(())
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let r = match cli.cmd {
+        Cmd::Run { bundle, images, state, instruction, backend, steps, cfg, seed, out } => {
+            run(cli.device.as_deref(), bundle, images, state, instruction, backend, steps, cfg, seed, out)
+        }
+        Cmd::Info { dir } => info(&dir),
         Cmd::Devices => devices(),
         Cmd::Verify { component, checkpoint, golden, backend: kind, tol } => (|| {
             let be = backend(kind, cli.device.as_deref())?;

@@ -509,7 +509,15 @@ impl<'w> GraphBuilder<'w> {
             bail!(Shape, "{name}: bias/residual flags {}/{} do not match the operands given", cfg.bias, cfg.residual);
         }
         let Some([fo, ho, wo]) = cfg.out_dims(xs[0], xs[1], xs[2]) else {
-            bail!(Shape, "{name}: kernel {:?} stride {:?} pads t{:?} h{:?} w{:?} leave no output for x {xs:?}", cfg.kernel, cfg.stride, cfg.pad_t, cfg.pad_h, cfg.pad_w);
+            bail!(
+                Shape,
+                "{name}: kernel {:?} stride {:?} pads t{:?} h{:?} w{:?} leave no output for x {xs:?}",
+                cfg.kernel,
+                cfg.stride,
+                cfg.pad_t,
+                cfg.pad_h,
+                cfg.pad_w
+            );
         };
         let out = vec![fo, ho, wo, ws[0]];
         let mut inputs = vec![x, w];
@@ -540,7 +548,11 @@ impl<'w> GraphBuilder<'w> {
             && group > 0
             && (xs[3] * s[0] * s[1] * s[2]) % group == 0;
         if !ok {
-            bail!(Shape, "{}: space_to_depth of {xs:?} (+{pad_t} frames) by {s:?} with channel groups of {group}", self.scoped_name("space_to_depth"));
+            bail!(
+                Shape,
+                "{}: space_to_depth of {xs:?} (+{pad_t} frames) by {s:?} with channel groups of {group}",
+                self.scoped_name("space_to_depth")
+            );
         }
         let out = vec![(xs[0] + pad_t) / s[0], xs[1] / s[1], xs[2] / s[2], xs[3] * s[0] * s[1] * s[2] / group];
         Ok(self.push(Op::SpaceToDepth { stride, group, pad_t }, vec![x], out, DType::F32))

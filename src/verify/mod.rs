@@ -3,11 +3,11 @@
 //! `verify(checkpoint, golden, backend) -> Report`.
 
 pub mod ltx_transformer;
+pub mod ltx_vae;
 pub mod qwen3_5;
 pub mod sgwam_heads;
 pub mod sgwam_wam;
 pub mod t5;
-pub mod ltx_vae;
 
 use std::path::Path;
 

@@ -3,8 +3,8 @@
 
 pub mod attention;
 pub mod conv1d;
-pub mod deltanet;
 pub mod conv3d;
+pub mod deltanet;
 pub mod elementwise;
 pub mod layout;
 pub mod linear;
@@ -163,7 +163,9 @@ impl Executable for CpuExec {
                 Op::SpaceToDepth { stride, group, pad_t } => {
                     Val::F(Arc::new(conv3d::space_to_depth(fin(0), sh(0), *stride, *group, *pad_t, &node.shape)))
                 }
-                Op::DepthToSpace { stride, drop_t } => Val::F(Arc::new(conv3d::depth_to_space(fin(0), sh(0), *stride, *drop_t, &node.shape))),
+                Op::DepthToSpace { stride, drop_t } => {
+                    Val::F(Arc::new(conv3d::depth_to_space(fin(0), sh(0), *stride, *drop_t, &node.shape)))
+                }
             };
             vals[i] = Some(out);
             // Free what no later node reads (outputs are marked live to the end).
