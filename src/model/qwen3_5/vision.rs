@@ -183,8 +183,10 @@ pub fn vision_tower_full(b: &mut GraphBuilder, cfg: &VisionConfig, pixel_values:
             if b.weights().contains(&conv) {
                 bail!(Weights, "{conv} is a Conv3d kernel: call qwen3_5::prepare_weights on the store first (it adds {lin})");
             }
-            // Names the checkpoint tensor when it is absent (or records it when recording).
+            // Names the checkpoint tensors when absent; a recording builder records them
+            // (and the derived `PATCH_LINEAR` pair below, which `prepare_weights` makes).
             b.weight(&conv, &[d, cfg.in_channels, cfg.temporal_patch_size, cfg.patch_size, cfg.patch_size])?;
+            b.weight(&p(cfg, "patch_embed.proj.bias"), &[d])?;
         }
         let mut x = b.scoped("patch_embed", |b| b.linear_res(pixel_values, &p(cfg, PATCH_LINEAR), d, true, Some(pe)))?;
         let vision_input = x;
