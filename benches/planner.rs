@@ -188,5 +188,56 @@ fn bench(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, bench);
+/// The two new kernels alone at 2B-like layer sizes (one view, L = 256): the
+/// causal conv over the 6144 qkv channels and the gated delta rule with 16 heads
+/// of 128 × 128, on the adapter's default variant and on the GPU tiling (chunked WY form).
+fn bench_kernels(c: &mut Criterion) {
+    use sgwam::backend::wgpu::{Tiling, Variants};
+    use sgwam::graph::DeltaCfg;
+    let gpu = WgpuBackend::open(None).expect("a wgpu adapter");
+    let mut group = c.benchmark_group("planner_kernels");
+    group.sample_size(10);
+    let (l, nh, d, k) = (256, 16, 128, 4);
+    let cfg = DeltaCfg { n_k_heads: nh, n_v_heads: nh, k_dim: d, v_dim: d };
+    let ch = cfg.channels();
+    let mut rng = Rng::new(9);
+    let mut ws = WeightStore::new();
+    ws.insert_as("conv.weight", DType::BF16, &[ch, 1, k], &rng.normal_vec(ch * k, 0.5));
+    ws.insert_f32("A_log", &[nh], (0..nh).map(|_| (1.0 + rng.uniform() * 15.0).ln()).collect());
+    ws.insert_f32("dt_bias", &[nh], rng.normal_vec(nh, 1.0));
+    let mut inputs = Tensors::new();
+    inputs.insert("x".into(), Tensor::new(&[1, l, ch], rng.normal_vec(l * ch, 1.0)).unwrap());
+    inputs.insert("a".into(), Tensor::new(&[1, l, nh], rng.normal_vec(l * nh, 1.0)).unwrap());
+    inputs.insert("b".into(), Tensor::new(&[1, l, nh], rng.normal_vec(l * nh, 1.0)).unwrap());
+    let graph = |conv: bool| {
+        let mut b = GraphBuilder::new(&ws);
+        let x = b.input("x", &[1, l, ch], DType::F32);
+        let y = if conv {
+            let w = b.weight("conv.weight", &[ch, 1, k]).unwrap();
+            b.causal_conv1d(x, w, true).unwrap()
+        } else {
+            let a = b.input("a", &[1, l, nh], DType::F32);
+            let bb = b.input("b", &[1, l, nh], DType::F32);
+            let al = b.weight("A_log", &[nh]).unwrap();
+            let dt = b.weight("dt_bias", &[nh]).unwrap();
+            b.gated_delta_rule(x, a, bb, al, dt, cfg).unwrap()
+        };
+        b.output("y", y);
+        b.finish()
+    };
+    let gpu_tiling = gpu.with_variants(Variants { tiling: Tiling::Gpu, subgroups: false, f16: false });
+    for (name, conv) in [("causal_conv1d L256 C6144", true), ("gated_delta_rule L256 16x128x128", false)] {
+        // Inputs the graph does not read (a, b for the conv) are ignored.
+        let (g, ins) = (graph(conv), &inputs);
+        for (tag, be) in [("default", &gpu), ("gpu-tiling", &gpu_tiling)] {
+            let mut e = be.compile_exec(&g, &ws).unwrap();
+            e.run(ins).unwrap();
+            group.throughput(Throughput::Elements(l as u64));
+            group.bench_function(format!("{name}/{tag} [{}]", e.stats.variants), |bch| bch.iter(|| e.run(ins).unwrap()));
+        }
+    }
+    group.finish();
+}
+
+criterion_group!(benches, bench, bench_kernels);
 criterion_main!(benches);

@@ -202,23 +202,22 @@ fn gdr_seq(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
     for (var t = 0u; t < L; t = t + 1u) {
         let bt = bi * L + t;
         let r = bt * C;
+        // One pass: decay the state, read Sᵀk with the raw k, and the norms of q and k.
+        let beta = gate_beta(bt, h);
+        let decay = exp(gate_g(bt, h));
         var sq = 0.0;
         var sk = 0.0;
+        var ks = 0.0;
         for (var d = 0u; d < dk; d = d + 1u) {
             let qv = QKV[r + qo + d];
             let kv = QKV[r + ko + d];
             sq = sq + qv * qv;
             sk = sk + kv * kv;
+            s[d] = s[d] * decay;
+            ks = ks + s[d] * kv;
         }
         let rq = qscale / sqrt(sq + 1e-6);
         let rk = 1.0 / sqrt(sk + 1e-6);
-        let beta = gate_beta(bt, h);
-        let decay = exp(gate_g(bt, h));
-        var ks = 0.0;
-        for (var d = 0u; d < dk; d = d + 1u) {
-            s[d] = s[d] * decay;
-            ks = ks + s[d] * QKV[r + ko + d];
-        }
         let delta = beta * (QKV[r + vo] - ks * rk);
         var o = 0.0;
         for (var d = 0u; d < dk; d = d + 1u) {
