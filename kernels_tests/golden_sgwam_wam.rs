@@ -41,14 +41,16 @@ fn check_sampler(be: &dyn Backend, tol: f64) {
     assert!(r.passed(), "sampler_tiny on {}: max rel {:.3e} > {tol:.0e}", be.name(), r.max_rel());
 }
 
+// The golden's README suggests 2e-3; with torch's rope arithmetic reproduced the whole
+// 4-step trajectory lands at ~6e-7 (velocities 2.5e-6), so the usual bounds hold.
 #[test]
 fn sampler_tiny_cpu() {
-    check_sampler(&CpuBackend, 2e-3);
+    check_sampler(&CpuBackend, 1e-4);
 }
 
 #[test]
 fn sampler_tiny_wgpu() {
-    check_sampler(crate::harness::gpu(), 2e-3);
+    check_sampler(crate::harness::gpu(), 1e-3);
 }
 
 fn rand(rng: &mut Rng, shape: &[usize], std: f32) -> Tensor {
