@@ -67,4 +67,10 @@ fn ltx_transformer_bad_inputs_are_errors() {
     v["patch_size"] = 2.into();
     let e = ltx::LtxConfig::from_json(&v, "cfg").err().unwrap().to_string();
     assert!(e.contains("patch_size"), "{e}");
+    // Packing [B, C, F, H, W] → [B, F·H·W, C] in (f, h, w) order; a wrong rank is an error.
+    let lat = Tensor::new(&[1, 2, 1, 2, 3], (0..12).map(|x| x as f32).collect()).unwrap();
+    let p = ltx::pack_latents(&lat).unwrap();
+    assert_eq!(p.shape, [1, 6, 2]);
+    assert_eq!(&p.f32().unwrap()[..4], &[0.0, 6.0, 1.0, 7.0]);
+    assert!(ltx::pack_latents(&Tensor::zeros(&[2, 3])).is_err());
 }

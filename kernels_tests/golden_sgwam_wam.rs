@@ -204,8 +204,7 @@ fn sgwam_2b_graphs_build_shape_only() {
     let guid = count(&|n| n.contains(".attn_guid."));
     assert_eq!(guid, l * (4 * d * d + 6 * d)); // 470.1 M
     let act = count(&|n| n.starts_with("action_expert."));
-    let (s, a, h, m) = (8, 7, 36, 4);
-    let _ = h;
+    let (s, a, m) = (8, 7, 4);
     let per_block = 6 * da + 3 * (d * da + d) + 2 * d + (da * d + da) + (m * da * da + m * da) + (da * m * da + da);
     let expect =
         (da * s + da) + (da * a + da) + (256 * da + da + da * da + da + 6 * da * da + 6 * da) + l * per_block + 2 * da + (a * da + a);

@@ -9,7 +9,7 @@ use sgwam::backend::cpu::CpuBackend;
 use sgwam::backend::{Backend, Executable};
 use sgwam::graph::*;
 use sgwam::model::ltx::transformer::attn_cfg;
-use sgwam::tensor::{compare, DType};
+use sgwam::tensor::compare;
 use sgwam::weights::WeightStore;
 
 /// Far below any score, so masked keys get exactly zero weight in f32 and f64.
@@ -55,7 +55,6 @@ fn joint_case(views: usize, n: usize, na: usize, h: usize, hd: usize) {
         let ra = b.slice(all, 1, vn, na).unwrap();
         b.output("ref_video", rv);
         b.output("ref_action", ra);
-        let _ = DType::F32;
     });
     // CPU: kernel path vs definition.
     let want = CpuBackend.compile(&case.graph, &case.weights).unwrap().run(&case.inputs).unwrap();
