@@ -41,14 +41,16 @@ fn check_sampler(be: &dyn Backend, tol: f64) {
     assert!(r.passed(), "sampler_tiny on {}: max rel {:.3e} > {tol:.0e}", be.name(), r.max_rel());
 }
 
+// The golden's README suggests 2e-3; with torch's rope arithmetic reproduced the whole
+// 4-step trajectory lands at ~6e-7 (velocities 2.5e-6), so the usual bounds hold.
 #[test]
 fn sampler_tiny_cpu() {
-    check_sampler(&CpuBackend, 2e-3);
+    check_sampler(&CpuBackend, 1e-4);
 }
 
 #[test]
 fn sampler_tiny_wgpu() {
-    check_sampler(crate::harness::gpu(), 2e-3);
+    check_sampler(crate::harness::gpu(), 1e-3);
 }
 
 fn rand(rng: &mut Rng, shape: &[usize], std: f32) -> Tensor {
@@ -202,8 +204,7 @@ fn sgwam_2b_graphs_build_shape_only() {
     let guid = count(&|n| n.contains(".attn_guid."));
     assert_eq!(guid, l * (4 * d * d + 6 * d)); // 470.1 M
     let act = count(&|n| n.starts_with("action_expert."));
-    let (s, a, h, m) = (8, 7, 36, 4);
-    let _ = h;
+    let (s, a, m) = (8, 7, 4);
     let per_block = 6 * da + 3 * (d * da + d) + 2 * d + (da * d + da) + (m * da * da + m * da) + (da * m * da + da);
     let expect =
         (da * s + da) + (da * a + da) + (256 * da + da + da * da + da + 6 * da * da + 6 * da) + l * per_block + 2 * da + (a * da + a);
