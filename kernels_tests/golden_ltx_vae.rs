@@ -4,7 +4,7 @@
 
 use std::path::{Path, PathBuf};
 
-use crate::harness::gpu;
+use crate::harness::{gpu, variants};
 use sgwam::backend::cpu::CpuBackend;
 use sgwam::backend::{Backend, Tensors};
 use sgwam::golden::Golden;
@@ -41,9 +41,12 @@ fn ltx_vae_encoder_goldens_cpu() {
     run_goldens(&CpuBackend, 1e-4, &ENC, true);
 }
 
+/// Every kernel variant the device supports (the default one is what `sgwam verify` runs).
 #[test]
 fn ltx_vae_encoder_goldens_wgpu() {
-    run_goldens(gpu(), 1e-3, &ENC, true);
+    for v in variants() {
+        run_goldens(&gpu().with_variants(v), 1e-3, &ENC, true);
+    }
 }
 
 #[test]
@@ -53,7 +56,9 @@ fn ltx_vae_decoder_goldens_cpu() {
 
 #[test]
 fn ltx_vae_decoder_goldens_wgpu() {
-    run_goldens(gpu(), 1e-3, &DEC, false);
+    for v in variants() {
+        run_goldens(&gpu().with_variants(v), 1e-3, &DEC, false);
+    }
 }
 
 /// Decoding with injected noise differs from decoding without (the paths are distinct),
@@ -192,4 +197,37 @@ fn ltx_vae_errors_name_the_problem() {
     }
     let e = LtxVae::from_store(vae.config.clone(), ws).err().unwrap().to_string();
     assert!(e.contains("encoder.down_blocks.0.conv_out.norm3.bias"), "{e}");
+}
+
+/// The binding-limit requirement at size: a mid-size random 0.9.1-layout VAE (encoder
+/// 32-64-128-128, decoder 128-64-32, real depths, 128 latent channels) encodes one
+/// 256×256 frame and decodes 2 latent frames into 9 frames of 256×256 on the device,
+/// under its own binding limit and under a forced limit of a quarter of the largest
+/// untiled activation (tiled == untiled).
+/// Slow on lavapipe: `cargo test --test kernels ltx_vae_mid -- --ignored --nocapture`.
+#[test]
+#[ignore]
+fn ltx_vae_mid_256_within_binding_limit() {
+    let vae = LtxVae::random(LtxVaeConfig::mid_091(), 1, DType::BF16).unwrap();
+    let be = gpu();
+    let x = rand_video(&[1, 3, 1, 256, 256], 31);
+    let t = std::time::Instant::now();
+    let mut e0 = vae.encoder(be, [1, 256, 256], &EncodeOptions::default()).unwrap();
+    let want = e0.run(&x).unwrap();
+    eprintln!("mid encode 256×256: {:?} in {:.2?} (with compile)", e0.plan, t.elapsed());
+    let lim = e0.plan.max_value_bytes / 4;
+    let mut e1 = vae.encoder(be, [1, 256, 256], &EncodeOptions { max_binding: Some(lim) }).unwrap();
+    assert!(e1.plan.bands() >= 2 && e1.plan.max_value_bytes <= lim, "{:?}", e1.plan);
+    assert_same(&format!("mid encoder, {} bands under {lim} B", e1.plan.bands()), &e1.run(&x).unwrap(), &want, 1e-6);
+    let z = rand_video(&[1, 128, 2, 8, 8], 32);
+    let opts = DecodeOptions { timestep: 0.05, ..Default::default() };
+    let t = std::time::Instant::now();
+    let mut d0 = vae.decoder(be, [2, 8, 8], &opts).unwrap();
+    let want = d0.run_raw(&z).unwrap();
+    eprintln!("mid decode 2×8×8: {:?} in {:.2?} (with compile)", d0.plan, t.elapsed());
+    assert_eq!(want.shape, [1, 3, 9, 256, 256]);
+    let lim = d0.plan.max_value_bytes / 4;
+    let mut d1 = vae.decoder(be, [2, 8, 8], &DecodeOptions { max_binding: Some(lim), ..opts }).unwrap();
+    assert!(d1.plan.bands() >= 2 && d1.plan.max_value_bytes <= lim, "{:?}", d1.plan);
+    assert_same(&format!("mid decoder, {} bands under {lim} B", d1.plan.bands()), &d1.run_raw(&z).unwrap(), &want, 1e-6);
 }

@@ -396,6 +396,36 @@ impl LtxVaeConfig {
         })
     }
 
+    /// The published LTX-Video 0.9.1 VAE layout (for planning; weights come from a checkpoint).
+    pub fn ltx_091() -> Self {
+        LtxVaeConfig {
+            decoder_block_out_channels: vec![256, 512, 1024],
+            decoder_layers_per_block: vec![5, 6, 7, 8],
+            decoder_spatio_temporal_scaling: vec![true, true, true],
+            decoder_inject_noise: vec![true, true, true, false],
+            upsample_residual: vec![true, true, true],
+            upsample_factor: vec![2, 2, 2],
+            timestep_conditioning: true,
+            ..Self::default()
+        }
+    }
+
+    /// The published LTX-Video 0.9.5 / 0.9.7 VAE layout.
+    pub fn ltx_095() -> Self {
+        LtxVaeConfig {
+            block_out_channels: vec![128, 256, 512, 1024, 2048],
+            down_block_types: vec!["LTXVideo095DownBlock3D".into(); 4],
+            layers_per_block: vec![4, 6, 6, 2, 2],
+            spatio_temporal_scaling: vec![true; 4],
+            downsample_type: ["spatial", "temporal", "spatiotemporal", "spatiotemporal"].map(String::from).to_vec(),
+            decoder_layers_per_block: vec![5, 5, 5, 5],
+            decoder_inject_noise: vec![false; 4],
+            spatial_compression_ratio: Some(32),
+            temporal_compression_ratio: Some(8),
+            ..Self::ltx_091()
+        }
+    }
+
     /// A random-weight config of the 0.9.1 layout at reduced width, for benches and
     /// binding-limit tests: encoder 32, 64, 128, 128 (real depths 4, 3, 3, 3, 4),
     /// decoder 32, 64, 128 (real depths 5, 6, 7, 8), 128 latent channels.

@@ -136,22 +136,41 @@ impl LtxVae {
         Ok(vae)
     }
 
-    /// A VAE with random weights (initialized as the golden generator does), for benches and
-    /// tests of configs that have no checkpoint. Weights are stored in `dtype`.
-    pub fn random(config: LtxVaeConfig, seed: u64, dtype: DType) -> Result<Self> {
+    /// Every parameter (name, shape) the encoder and decoder graphs of `config` read, in
+    /// request order (learned from the model code with a recording builder), without the
+    /// buffers `latents_mean`, `latents_std` and `decoder.timestep_scale_multiplier`.
+    pub fn param_shapes(config: &LtxVaeConfig) -> Result<Vec<(String, Vec<usize>)>> {
         let enc = config.encoder_layout()?;
         let dec = config.decoder_layout()?;
         let empty = WeightStore::new();
         let mut b = GraphBuilder::recording(&empty);
         let r = enc.spatial_ratio;
         let frames = b.input("frames", &[config.in_channels, 1, r, r], DType::F32);
-        encoder::build(&mut b, &config, &enc, &Act::one(frames))?;
+        encoder::build(&mut b, config, &enc, &Act::one(frames))?;
         let z = b.input("latents", &[1, 1, 1, config.latent_channels], DType::F32);
         let t = if config.timestep_conditioning { Some(b.input("timestep_proj", &[1, 256], DType::F32)) } else { None };
-        decoder::build(&mut b, &config, &dec, &Act::one(z), t, true)?;
+        decoder::build(&mut b, config, &dec, &Act::one(z), t, true)?;
+        Ok(b.recorded().to_vec())
+    }
+
+    fn with_buffers(config: LtxVaeConfig, mut ws: WeightStore, rng: &mut Rng, dtype: DType) -> Result<Self> {
+        let c = config.latent_channels;
+        let mean = rng.normal_vec(c, 0.5);
+        let std: Vec<f32> = (0..c).map(|_| 0.5 + 1.5 * rng.uniform()).collect();
+        ws.insert_as("latents_mean", dtype, &[c], &mean);
+        ws.insert_as("latents_std", dtype, &[c], &std);
+        if config.timestep_conditioning {
+            ws.insert_as("decoder.timestep_scale_multiplier", dtype, &[], &[500.0 + 1000.0 * rng.uniform()]);
+        }
+        Self::from_store(config, ws)
+    }
+
+    /// A VAE with random weights (initialized as the golden generator does), for benches and
+    /// tests of configs that have no checkpoint. Weights are stored in `dtype`.
+    pub fn random(config: LtxVaeConfig, seed: u64, dtype: DType) -> Result<Self> {
         let mut rng = Rng::new(seed);
         let mut ws = WeightStore::new();
-        for (name, shape) in b.recorded() {
+        for (name, shape) in Self::param_shapes(&config)? {
             let n: usize = shape.iter().product();
             let data: Vec<f32> = if name.ends_with("scale_shift_table") {
                 rng.normal_vec(n, 0.3)
@@ -165,17 +184,19 @@ impl LtxVae {
                 let fan_in = n / shape[0].max(1);
                 rng.normal_vec(n, (fan_in as f32).powf(-0.5))
             };
-            ws.insert_as(name, dtype, shape, &data);
+            ws.insert_as(&name, dtype, &shape, &data);
         }
-        let c = config.latent_channels;
-        let mean = rng.normal_vec(c, 0.5);
-        let std: Vec<f32> = (0..c).map(|_| 0.5 + 1.5 * rng.uniform()).collect();
-        ws.insert_as("latents_mean", dtype, &[c], &mean);
-        ws.insert_as("latents_std", dtype, &[c], &std);
-        if config.timestep_conditioning {
-            ws.insert_as("decoder.timestep_scale_multiplier", dtype, &[], &[500.0 + 1000.0 * rng.uniform()]);
+        Self::with_buffers(config, ws, &mut rng, dtype)
+    }
+
+    /// A VAE whose weights are shapes only (`dtype` recorded): its graphs can be built and
+    /// memory-planned (e.g. for full-size checkpoints not on this machine), not run.
+    pub fn shapes_only(config: LtxVaeConfig, dtype: DType) -> Result<Self> {
+        let mut ws = WeightStore::new();
+        for (name, shape) in Self::param_shapes(&config)? {
+            ws.insert_meta(&name, dtype, &shape);
         }
-        Self::from_store(config, ws)
+        Self::with_buffers(config, ws, &mut Rng::new(0), dtype)
     }
 
     pub fn latent_channels(&self) -> usize {

@@ -1,0 +1,246 @@
+//! LTX-Video VAE benches: encode at 256×256 with the tiny golden VAE (wgpu and the
+//! CPU reference, for the ratio) and a mid-size random 0.9.1-layout VAE (wgpu),
+//! with dispatches per encode, conv GFLOP/s and device memory (planned
+//! activations + uploaded weights). Before the timed part it prints a memory
+//! report: the mid-size encode at 256×256 and the 2-latent-frame (9-frame) decode
+//! at 256×256 under the device's binding limit and under forced smaller limits
+//! (8 MiB, a quarter of the largest untiled value; run once each, tiled checked
+//! against untiled), and the plans of the published
+//! 0.9.1 / 0.9.5 layouts (shapes only, not run).
+//!
+//! `cargo bench --bench vae -- --warm-up-time 1 --measurement-time 2`
+//! (`SGWAM_VAE_BENCH_QUICK=1` skips the one-shot decode runs of the report).
+
+use std::path::Path;
+use std::time::Instant;
+
+use criterion::{criterion_group, criterion_main, Criterion};
+use sgwam::backend::cpu::CpuBackend;
+use sgwam::backend::wgpu::{plan, WgpuBackend};
+use sgwam::backend::{Backend, Executable, Tensors};
+use sgwam::graph::{Graph, Op};
+use sgwam::model::ltx_vae::{LtxVae, LtxVaeConfig, VaeGraph};
+use sgwam::tensor::{compare, DType, Rng, Tensor};
+
+const MIB: f64 = (1u64 << 20) as f64;
+
+fn tiny() -> LtxVae {
+    LtxVae::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("kernels_tests/golden/ltx_vae/tiny_091")).expect("tiny_091 golden VAE")
+}
+
+fn mid() -> LtxVae {
+    LtxVae::random(LtxVaeConfig::mid_091(), 1, DType::BF16).expect("mid-size VAE")
+}
+
+fn frames(shape: &[usize], seed: u64) -> Tensor {
+    let mut rng = Rng::new(seed);
+    let n = shape.iter().product();
+    Tensor::new(shape, (0..n).map(|_| rng.uniform() * 2.0 - 1.0).collect()).unwrap()
+}
+
+/// Multiply-adds ×2 of every conv3d in the graph.
+fn conv_flops(g: &Graph) -> f64 {
+    g.nodes
+        .iter()
+        .filter_map(|n| match &n.op {
+            Op::Conv3d(c) => {
+                let cin = g.nodes[n.inputs[0]].shape[3] as f64;
+                Some(2.0 * n.shape.iter().product::<usize>() as f64 * cin * c.kernel.iter().product::<usize>() as f64)
+            }
+            _ => None,
+        })
+        .sum()
+}
+
+/// Planned activation bytes and weight bytes of a graph without a device (weights as
+/// uploaded: linear/conv kernels keep their dtype, elementwise weights widened to f32).
+fn planned_bytes(g: &Graph, vae: &LtxVae) -> (u64, u64) {
+    let mut w = 0u64;
+    let mut seen = std::collections::BTreeSet::new();
+    for n in &g.nodes {
+        if let Op::Weight { name, for_linear } = &n.op {
+            if seen.insert(name.clone()) {
+                let t = vae.weights.get(name).unwrap();
+                w += if *for_linear { (t.nbytes() as u64).next_multiple_of(16) } else { (t.numel() as u64 * 4).next_multiple_of(16) };
+            }
+        }
+    }
+    (plan::plan(g).peak_bytes(), w)
+}
+
+fn inputs_for(g: &VaeGraph, full: &Tensor, channels_first: bool) -> Tensors {
+    // Slices the rows of `full` ([1, C, F, H, W]) for each input band.
+    let (c, f, h, w) = (full.shape[1], full.shape[2], full.shape[3], full.shape[4]);
+    let x = full.f32().unwrap();
+    let mut ins = Tensors::new();
+    let mut r0 = 0;
+    for (name, &n) in g.inputs.iter().zip(&g.input_rows) {
+        let mut d = vec![];
+        if channels_first {
+            for cf in 0..c * f {
+                d.extend_from_slice(&x[(cf * h + r0) * w..(cf * h + r0 + n) * w]);
+            }
+            ins.insert(name.clone(), Tensor::new(&[c, f, n, w], d).unwrap());
+        } else {
+            for ff in 0..f {
+                for y in r0..r0 + n {
+                    for xx in 0..w {
+                        for ch in 0..c {
+                            d.push(x[((ch * f + ff) * h + y) * w + xx]);
+                        }
+                    }
+                }
+            }
+            ins.insert(name.clone(), Tensor::new(&[f, n, w, c], d).unwrap());
+        }
+        r0 += n;
+    }
+    ins
+}
+
+fn report(gpu: &WgpuBackend) {
+    let limit = gpu.gpu.max_binding();
+    println!("== LTX VAE memory report on {} (max storage binding {} MiB) ==", gpu.name(), limit >> 20);
+    let quick = std::env::var("SGWAM_VAE_BENCH_QUICK").is_ok();
+    let vae = mid();
+    let x = frames(&[1, 3, 1, 256, 256], 7);
+    // Encode 256×256, one frame: device limit vs forced 8 MiB.
+    let mut first: Option<Tensor> = None;
+    let quarter = vae.encoder_graph([1, 256, 256], limit).unwrap().plan.max_value_bytes / 4;
+    for (label, lim) in [("device limit".to_string(), limit), (format!("forced {quarter} B"), quarter)] {
+        let g = vae.encoder_graph([1, 256, 256], lim).unwrap();
+        let mut e = gpu.compile_exec(&g.graph, &vae.weights).unwrap();
+        let ins = inputs_for(&g, &x, true);
+        let t = Instant::now();
+        let out = e.run(&ins).unwrap().remove("latent").unwrap();
+        let dt = t.elapsed().as_secs_f64();
+        let s = &e.stats;
+        println!(
+            "mid encode 1×256×256 [{label}]: {} band(s), largest value {:.2} MiB ({}), activations {:.2} MiB + weights {:.2} MiB = {:.2} MiB, {} dispatches, {:.2} s ({:.2} conv GFLOP/s)",
+            g.plan.bands(),
+            g.plan.max_value_bytes as f64 / MIB,
+            g.plan.max_value,
+            s.peak_activation_bytes as f64 / MIB,
+            s.weight_bytes as f64 / MIB,
+            (s.peak_activation_bytes + s.weight_bytes) as f64 / MIB,
+            s.dispatches,
+            dt,
+            conv_flops(&g.graph) / dt / 1e9
+        );
+        match &first {
+            None => first = Some(out),
+            Some(f) => println!("  tiled vs untiled max_rel {:.3e}", compare(out.f32().unwrap(), f.f32().unwrap()).max_rel),
+        }
+    }
+    // Decode 2 latent frames → 9 frames at 256×256.
+    let z = frames(&[1, 128, 2, 8, 8], 8);
+    let mut first: Option<Tensor> = None;
+    let quarter = vae.decoder_graph([2, 8, 8], false, limit).unwrap().plan.max_value_bytes / 4;
+    for (label, lim) in
+        [("device limit".to_string(), limit), ("forced 8 MiB".to_string(), 8 << 20), (format!("forced {quarter} B"), quarter)]
+    {
+        let g = vae.decoder_graph([2, 8, 8], false, lim).unwrap();
+        let mut e = gpu.compile_exec(&g.graph, &vae.weights).unwrap();
+        let mut ins = inputs_for(&g, &z, false);
+        let proj = sgwam::model::ltx_vae::decoder::timestep_proj(0.05 * vae.timestep_scale_multiplier.unwrap());
+        ins.insert("timestep_proj".into(), Tensor::new(&[1, 256], proj).unwrap());
+        let s = e.stats.clone();
+        let line = format!(
+            "mid decode 2×8×8 → 9×256×256 [{label}]: {} band(s), largest value {:.2} MiB ({}), activations {:.2} MiB + weights {:.2} MiB = {:.2} MiB, {} dispatches",
+            g.plan.bands(),
+            g.plan.max_value_bytes as f64 / MIB,
+            g.plan.max_value,
+            s.peak_activation_bytes as f64 / MIB,
+            s.weight_bytes as f64 / MIB,
+            (s.peak_activation_bytes + s.weight_bytes) as f64 / MIB,
+            s.dispatches
+        );
+        if quick {
+            println!("{line} (not run: quick)");
+            continue;
+        }
+        let t = Instant::now();
+        let out = e.run(&ins).unwrap();
+        let dt = t.elapsed().as_secs_f64();
+        println!("{line}, {:.2} s ({:.2} conv GFLOP/s)", dt, conv_flops(&g.graph) / dt / 1e9);
+        // Stack bands along H for the comparison.
+        let mut v = vec![];
+        for name in &g.outputs {
+            v.push(out[name].clone());
+        }
+        let joined: Vec<f32> = {
+            let (c, f, w) = (v[0].shape[0], v[0].shape[1], v[0].shape[3]);
+            let h: usize = v.iter().map(|t| t.shape[2]).sum();
+            let mut d = vec![0f32; c * f * h * w];
+            let mut r0 = 0;
+            for t in &v {
+                let n = t.shape[2];
+                for cf in 0..c * f {
+                    d[(cf * h + r0) * w..(cf * h + r0 + n) * w].copy_from_slice(&t.f32().unwrap()[cf * n * w..(cf + 1) * n * w]);
+                }
+                r0 += n;
+            }
+            d
+        };
+        let joined = Tensor::new(&[joined.len()], joined).unwrap();
+        match &first {
+            None => first = Some(joined),
+            Some(f) => println!("  tiled vs untiled max_rel {:.3e}", compare(joined.f32().unwrap(), f.f32().unwrap()).max_rel),
+        }
+    }
+    // The published layouts, planned only (not run): bf16 weights.
+    for (name, cfg) in [("0.9.1", LtxVaeConfig::ltx_091()), ("0.9.5", LtxVaeConfig::ltx_095())] {
+        let v = LtxVae::shapes_only(cfg, DType::BF16).unwrap();
+        for (what, g) in [
+            ("encode 1×256×256", v.encoder_graph([1, 256, 256], limit).unwrap()),
+            ("encode 9×256×256", v.encoder_graph([9, 256, 256], limit).unwrap()),
+            ("decode 2×8×8", v.decoder_graph([2, 8, 8], false, limit).unwrap()),
+        ] {
+            let (a, w) = planned_bytes(&g.graph, &v);
+            println!(
+                "published {name} {what} (planned, not run): {} band(s), largest value {:.2} MiB, activations {:.1} MiB + weights {:.1} MiB = {:.1} MiB, {:.1} conv GFLOP",
+                g.plan.bands(),
+                g.plan.max_value_bytes as f64 / MIB,
+                a as f64 / MIB,
+                w as f64 / MIB,
+                (a + w) as f64 / MIB,
+                conv_flops(&g.graph) / 1e9
+            );
+        }
+    }
+}
+
+fn bench(c: &mut Criterion) {
+    let gpu = WgpuBackend::open(None).expect("a wgpu adapter");
+    report(&gpu);
+    let mut grp = c.benchmark_group("ltx_vae_encode_256");
+    grp.sample_size(10);
+    let x = frames(&[1, 3, 1, 256, 256], 3);
+    for (label, vae) in [("tiny_091", tiny()), ("mid_091", mid())] {
+        let g = vae.encoder_graph([1, 256, 256], gpu.gpu.max_binding()).unwrap();
+        let ins = inputs_for(&g, &x, true);
+        let mut e = gpu.compile_exec(&g.graph, &vae.weights).unwrap();
+        e.run(&ins).unwrap();
+        let before = e.counters();
+        e.run(&ins).unwrap();
+        let d = e.counters() - before;
+        println!(
+            "{label} encode 256×256 wgpu: {} dispatches/encode, {} submits, {} creations on a warm run, {:.2} GFLOP conv, activations {:.2} MiB + weights {:.2} MiB",
+            d.dispatches,
+            d.submits,
+            d.creations(),
+            conv_flops(&g.graph) / 1e9,
+            e.stats.peak_activation_bytes as f64 / MIB,
+            e.stats.weight_bytes as f64 / MIB
+        );
+        grp.bench_function(format!("{label}/wgpu"), |bch| bch.iter(|| e.run(&ins).unwrap()));
+        if label == "tiny_091" {
+            let mut cpu = CpuBackend.compile(&g.graph, &vae.weights).unwrap();
+            grp.bench_function(format!("{label}/cpu_reference"), |bch| bch.iter(|| cpu.run(&ins).unwrap()));
+        }
+    }
+    grp.finish();
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);
