@@ -123,30 +123,34 @@ fn tokenizer_qwen3_5_real_vocabulary_matches_package_ids() {
     for (name, id) in cases["special_tokens"].as_object().unwrap() {
         assert_eq!(tok.token_id(name).unwrap() as u64, id.as_u64().unwrap(), "{name}");
     }
-    let t1 = Instant::now();
     let list = cases["cases"].as_array().unwrap();
     let mut bad = vec![];
+    let (mut t_enc, mut t_dec) = (std::time::Duration::ZERO, std::time::Duration::ZERO);
     for c in list {
         let text = c["text"].as_str().unwrap();
         let want: Vec<u32> = c["ids"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as u32).collect();
+        let t = Instant::now();
         let got = tok.encode(text).unwrap();
+        t_enc += t.elapsed();
         if got != want {
             bad.push(format!("{text:?}\n  package {want:?}\n  rust    {got:?}"));
             continue;
         }
+        let t = Instant::now();
         let back = tok.decode(&got).unwrap();
+        t_dec += t.elapsed();
         if back != c["text_nfc"].as_str().unwrap() {
             bad.push(format!("{text:?}: decode gives {back:?}"));
         }
     }
-    let t_enc = t1.elapsed();
     eprintln!(
-        "qwen3.5 tokenizer: derive {:.2} s ({} MB JSON), load {:.2} s, {} encodes+decodes {:.1} ms",
+        "qwen3.5 tokenizer: derive {:.2} s ({} MB JSON), parse {:.2} s, {} encodes {:.2} ms, decodes {:.2} ms",
         t_derive.as_secs_f64(),
         json.len() >> 20,
         t_load.as_secs_f64(),
         list.len(),
-        t_enc.as_secs_f64() * 1e3
+        t_enc.as_secs_f64() * 1e3,
+        t_dec.as_secs_f64() * 1e3
     );
     assert!(bad.is_empty(), "{} of {} cases differ:\n{}", bad.len(), list.len(), bad.join("\n"));
     assert!(list.len() >= 71);

@@ -79,6 +79,9 @@ pub struct QwenTokenizer {
     inner: tokenizers::Tokenizer,
     /// Where it came from, for error messages.
     pub origin: String,
+    /// Model vocabulary plus added tokens (`get_vocab_size(true)` clones the whole
+    /// vocabulary on every call, so it is counted once here).
+    vocab_size: usize,
 }
 
 impl QwenTokenizer {
@@ -86,7 +89,8 @@ impl QwenTokenizer {
     pub fn from_json_str(json: &str, origin: &str) -> Result<Self> {
         let inner: tokenizers::Tokenizer =
             json.parse().map_err(|e| Error::Weights(format!("{origin}: not a valid tokenizer.json: {e}")))?;
-        Ok(QwenTokenizer { inner, origin: origin.to_string() })
+        let vocab_size = inner.get_vocab_size(true);
+        Ok(QwenTokenizer { inner, origin: origin.to_string(), vocab_size })
     }
 
     pub fn from_file(path: &Path) -> Result<Self> {
@@ -131,7 +135,7 @@ impl QwenTokenizer {
 
     /// Number of ids (model vocabulary plus added tokens).
     pub fn vocab_size(&self) -> usize {
-        self.inner.get_vocab_size(true)
+        self.vocab_size
     }
 
     pub fn inner(&self) -> &tokenizers::Tokenizer {

@@ -68,3 +68,16 @@ pub fn heads(b: &mut GraphBuilder, cfg: &HeadsConfig, image_states: Var, query_s
     let f_spa = b.reshape(f[1], &[v, k, p, cfg.out_dim_spa])?;
     Ok(Heads { f_tg, f_spa, z, layer_states })
 }
+
+/// (name, shape) of every `sgwam.*` tensor the heads read at `cfg` (query tokens,
+/// both resamplers, fusion), learned from the graph code itself with a recording builder.
+pub fn heads_weight_specs(cfg: &HeadsConfig) -> Result<Vec<(String, Vec<usize>)>> {
+    let store = crate::weights::WeightStore::new();
+    let mut b = GraphBuilder::recording(&store);
+    let hid = cfg.planner_hidden;
+    let e = b.input("image_states", &[1, 1, hid], crate::tensor::DType::F32);
+    let q = b.input("query_states", &[1, cfg.num_keyframes, 3 * cfg.num_query_tokens, hid], crate::tensor::DType::F32);
+    heads(&mut b, cfg, e, q)?;
+    queries::query_block(&mut b, cfg)?;
+    Ok(b.recorded().to_vec())
+}
