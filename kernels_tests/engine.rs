@@ -215,7 +215,8 @@ fn device_outputs_feed_another_graph_without_transfer() {
     // Graph A makes a K/V-like tensor and keeps it on the device; graph B reads
     // it in place every step: the step uploads only its own small input.
     let ws = WeightStore::new();
-    let (mut a, mut bld) = (GraphBuilder::new(&ws), None);
+    let mut a = GraphBuilder::new(&ws);
+    let bld;
     let x = a.input("x", &[1, 20, 32], DType::F32);
     let kv = a.unary(x, Unary::Silu);
     a.output("kv", kv);

@@ -18,3 +18,4 @@ mod ops_deltanet;
 mod ops_joint_attention;
 mod preprocess;
 mod tokenizer_qwen;
+mod policy;
