@@ -68,6 +68,7 @@ pub struct InferOptions {
 /// Graphs compiled for one planner image size.
 struct Compiled {
     planner: Box<dyn Executable>,
+    planner_graph: crate::graph::Graph,
     sampler: FastSampler,
     vae_dims: [usize; 3],
 }
@@ -131,6 +132,11 @@ impl Policy {
             bail!(Weights, "bundle: dims {:?} disagree with the wam config", bundle.dims);
         }
         Ok(Policy { backend, bundle, qwen, planner_weights, preprocess, tokenizer, heads, wam, t5, vae, compiled: HashMap::new() })
+    }
+
+    /// The planner graphs compiled so far (one per image size), for `sgwam graph`.
+    pub fn planner_graphs(&self) -> Vec<&crate::graph::Graph> {
+        self.compiled.values().map(|c| &c.planner_graph).collect()
     }
 
     pub fn backend_name(&self) -> String {
@@ -306,6 +312,6 @@ impl Policy {
             per_token_timestep: false,
         };
         let sampler = FastSampler::new(self.backend.as_ref(), &self.wam, self.bundle.store(Component::Wam), &spec, w)?;
-        Ok(Compiled { planner, sampler, vae_dims })
+        Ok(Compiled { planner, planner_graph: graph, sampler, vae_dims })
     }
 }

@@ -49,6 +49,14 @@ enum Cmd {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// Print the planner graph of a bundle (built for the built-in test image): op counts,
+    /// or every node with its shape, dtype and inputs as JSON.
+    Graph {
+        #[arg(long)]
+        bundle: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
     /// Summarize a bundle: components, parameter counts, dtypes, views, statistics.
     Info { dir: PathBuf },
     /// List GPU adapters with backend, type, features, key limits and chosen kernel variants.
@@ -226,6 +234,31 @@ fn run(
     Ok(())
 }
 
+fn graph(bundle: Option<PathBuf>, json: bool) -> sgwam::Result<()> {
+    use sgwam::policy::{InferOptions, Observation, Policy};
+    let dir = match bundle {
+        Some(d) => d,
+        None => builtin_bundle()?,
+    };
+    let mut policy = Policy::load(&dir, Box::new(CpuBackend))?;
+    let cams = policy.bundle.cameras().to_vec();
+    let images = cams.iter().enumerate().map(|(i, c)| (c.clone(), builtin_image(i))).collect();
+    let state = vec![0.0; policy.bundle.dims.state_dim];
+    let obs = Observation { images, state, instruction: "put the red block in the bowl".into() };
+    policy.infer(&obs, &InferOptions { num_steps: Some(1), ..Default::default() })?;
+    for g in policy.planner_graphs() {
+        if json {
+            println!("{}", g.to_json());
+        } else {
+            println!("planner graph: {} nodes, outputs {:?}", g.nodes.len(), g.outputs.iter().map(|(n, _)| n).collect::<Vec<_>>());
+            for (k, n) in g.op_histogram() {
+                println!("  {k:<18} {n}");
+            }
+        }
+    }
+    Ok(())
+}
+
 fn info(dir: &std::path::Path) -> sgwam::Result<()> {
     let b = sgwam::bundle::Bundle::open(dir)?;
     println!("bundle {} ({:?})", dir.display(), b.dims);
@@ -249,6 +282,7 @@ fn main() -> ExitCode {
             run(cli.device.as_deref(), bundle, images, state, instruction, backend, steps, cfg, seed, out)
         }
         Cmd::Info { dir } => info(&dir),
+        Cmd::Graph { bundle, json } => graph(bundle, json),
         Cmd::Devices => devices(),
         Cmd::Verify { component, checkpoint, golden, backend: kind, tol } => (|| {
             let be = backend(kind, cli.device.as_deref())?;
