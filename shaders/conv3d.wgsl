@@ -97,12 +97,13 @@ fn conv_naive(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgr
 
 // CPU adapters: each invocation owns 4 output pixels × 4 output channels, no
 // workgroup memory. x of the workgroup walks channel groups (contiguous weight
-// loads across lanes), y walks pixel groups; z folds grids over the y limit.
-@compute @workgroup_size(8, 8)
-fn conv_rb(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+// loads across lanes), y walks pixel groups; z folds grids over the y limit. The
+// workgroup is 8×8, 4×16, 2×32 or 1×64 (entries conv_rb8/4/2/1) so that layers
+// with few output channels do not leave lanes idle.
+fn conv_rb(gid: vec3<u32>, rows_per_z: u32) {
     let M = pu(22u); let Cin = pu(3u); let T = pu(23u); let ldw = pu(19u);
     let c = gid.x * 4u;
-    let m0 = (gid.y + gid.z * nwg.y * 8u) * 4u;
+    let m0 = (gid.y + gid.z * rows_per_z) * 4u;
     if (c >= pu(18u) || m0 >= M) { return; }
     let p0 = pixel(m0);
     let p1 = pixel(min(m0 + 1u, M - 1u));
@@ -132,6 +133,15 @@ fn conv_rb(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
         store(m0 + 3u, c + j, a3[j]);
     }
 }
+
+@compute @workgroup_size(8, 8)
+fn conv_rb8(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) { conv_rb(gid, nwg.y * 8u); }
+@compute @workgroup_size(4, 16)
+fn conv_rb4(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) { conv_rb(gid, nwg.y * 16u); }
+@compute @workgroup_size(2, 32)
+fn conv_rb2(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) { conv_rb(gid, nwg.y * 32u); }
+@compute @workgroup_size(1, 64)
+fn conv_rb1(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) { conv_rb(gid, nwg.y * 64u); }
 
 // GPUs: implicit GEMM. 64 pixels × 64 channels per workgroup of 256, the
 // reduction (taps-major, K' = tap·Cin + ci) in 16-deep slices staged in

@@ -30,12 +30,14 @@ pub fn lower_conv(cx: &mut LowerCx, node: &Node, cfg: &Conv3dCfg, shapes: &[&[us
     let taps = cfg.kernel.iter().product::<usize>();
     let b = if cfg.bias { ins[2].buf().clone() } else { cx.dummy.clone() };
     let r = if cfg.residual { ins[ins.len() - 1].buf().clone() } else { cx.dummy.clone() };
-    let entry = match cx.variants.tiling {
-        Tiling::Naive => "conv_naive",
-        Tiling::Cpu => "conv_rb",
-        Tiling::Gpu => "conv_tiled",
-    };
     for ch in &w.chunks {
+        // conv_rb: 4 channels per lane, as many lanes across channels as there are groups (≤ 8).
+        let wx = ch.count.div_ceil(4).next_power_of_two().min(8);
+        let entry = match cx.variants.tiling {
+            Tiling::Naive => "conv_naive",
+            Tiling::Cpu => ["conv_rb1", "conv_rb2", "conv_rb4", "conv_rb8"][wx.trailing_zeros() as usize],
+            Tiling::Gpu => "conv_tiled",
+        };
         let key = KernelKey::new(Family::Conv3d, entry).with("W_DTYPE", dtype_code(w.dtype));
         let mut p = Params::new();
         for v in [xs[0], xs[1], xs[2], xs[3], fo, ho, wo, cout] {
@@ -48,7 +50,7 @@ pub fn lower_conv(cx: &mut LowerCx, node: &Node, cfg: &Conv3dCfg, shapes: &[&[us
         p = p.u(ch.start).u(ch.count).u(ch.ldw).u(cfg.bias as usize).u(cfg.residual as usize).u(m).u(taps);
         let groups = match cx.variants.tiling {
             Tiling::Naive => cx.grid((m * ch.count).div_ceil(64)),
-            Tiling::Cpu => fold(cx, &node.name, ch.count.div_ceil(4).div_ceil(8), m.div_ceil(4).div_ceil(8))?,
+            Tiling::Cpu => fold(cx, &node.name, ch.count.div_ceil(4).div_ceil(wx), m.div_ceil(4).div_ceil(64 / wx))?,
             Tiling::Gpu => fold(cx, &node.name, ch.count.div_ceil(64), m.div_ceil(64))?,
         };
         let binds = vec![(1, ins[0].buf().clone()), (2, ch.buf.clone()), (3, b.clone()), (4, r.clone()), (5, out.clone())];
