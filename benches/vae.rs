@@ -1,4 +1,5 @@
-//! LTX-Video VAE benches: encode at 256×256 with the tiny golden VAE (wgpu and the
+//! LTX-Video VAE benches: one conv3d layer per kernel variant (FLOP/s as elements/s);
+//! encode at 256×256 with the tiny golden VAE (wgpu and the
 //! CPU reference, for the ratio) and a mid-size random 0.9.1-layout VAE (wgpu),
 //! with dispatches per encode, conv GFLOP/s and device memory (planned
 //! activations + uploaded weights). Before the timed part it prints a memory
@@ -210,9 +211,41 @@ fn report(gpu: &WgpuBackend) {
     }
 }
 
+/// One conv3d layer of the mid-size encoder (3×3×3, 32 → 32 channels at 64×64) on every
+/// kernel variant, as FLOP/s.
+fn bench_conv(c: &mut Criterion, gpu: &WgpuBackend) {
+    use sgwam::graph::{Conv3dCfg, GraphBuilder};
+    use sgwam::weights::WeightStore;
+    let (f, h, w, cin, cout) = (1, 64, 64, 32, 32);
+    let mut rng = Rng::new(2);
+    let mut ws = WeightStore::new();
+    ws.insert_as("c.conv.weight", DType::BF16, &[cout, cin, 3, 3, 3], &rng.normal_vec(cout * cin * 27, 0.05));
+    ws.insert_as("c.conv.bias", DType::F32, &[cout], &rng.normal_vec(cout, 0.1));
+    let mut b = GraphBuilder::new(&ws);
+    let x = b.input("x", &[f, h, w, cin], DType::F32);
+    let cfg = Conv3dCfg { kernel: [3, 3, 3], stride: [1, 1, 1], pad_t: [2, 0], pad_h: [1, 1], pad_w: [1, 1], bias: true, residual: false };
+    let y = b.conv3d(x, "c.conv", cout, cfg, None).unwrap();
+    b.output("y", y);
+    let g = b.finish();
+    let mut ins = Tensors::new();
+    ins.insert("x".into(), Tensor::new(&[f, h, w, cin], rng.normal_vec(f * h * w * cin, 1.0)).unwrap());
+    let mut grp = c.benchmark_group("conv3d_64x64_32to32");
+    grp.sample_size(10);
+    grp.throughput(criterion::Throughput::Elements(conv_flops(&g) as u64));
+    for v in sgwam::backend::wgpu::Variants::all_supported(gpu.gpu.features).into_iter().filter(|v| !v.f16) {
+        let mut e = gpu.with_variants(v).compile_exec(&g, &ws).unwrap();
+        e.run(&ins).unwrap();
+        grp.bench_function(format!("wgpu {}", v.describe()), |bch| bch.iter(|| e.run(&ins).unwrap()));
+    }
+    let mut cpu = CpuBackend.compile(&g, &ws).unwrap();
+    grp.bench_function("cpu_reference", |bch| bch.iter(|| cpu.run(&ins).unwrap()));
+    grp.finish();
+}
+
 fn bench(c: &mut Criterion) {
     let gpu = WgpuBackend::open(None).expect("a wgpu adapter");
     report(&gpu);
+    bench_conv(c, &gpu);
     let mut grp = c.benchmark_group("ltx_vae_encode_256");
     grp.sample_size(10);
     let x = frames(&[1, 3, 1, 256, 256], 3);

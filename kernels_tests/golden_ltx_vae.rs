@@ -69,7 +69,13 @@ fn ltx_vae_decoder_noise_paths_differ() {
     let g = Golden::open(&dir("tiny_091").join("golden_dec.safetensors")).unwrap();
     let z = g.f32("latents").unwrap();
     let opts = DecodeOptions { timestep: 0.05, ..Default::default() };
-    let plain = vae.decoder(&CpuBackend, [2, 2, 3], &opts).unwrap().run_raw(&z).unwrap();
+    let mut dec = vae.decoder(&CpuBackend, [2, 2, 3], &opts).unwrap();
+    let plain = dec.run_raw(&z).unwrap();
+    // The decode timestep is an input: changing it changes the output, and back restores it.
+    dec.set_timestep(0.5);
+    assert!(compare(dec.run_raw(&z).unwrap().f32().unwrap(), plain.f32().unwrap()).max_rel > 1e-3);
+    dec.set_timestep(0.05);
+    assert_eq!(dec.run_raw(&z).unwrap(), plain);
     let mut noisy = vae.decoder(&CpuBackend, [2, 2, 3], &DecodeOptions { inject_noise: true, seed: 9, ..opts.clone() }).unwrap();
     assert_eq!(noisy.noise_inputs().len(), 4, "two resnets with two draws each");
     let a = noisy.run_raw(&z).unwrap();

@@ -330,6 +330,7 @@ impl LtxVae {
             input_rows: g.input_rows,
             outputs: g.outputs,
             noise_inputs,
+            multiplier: self.timestep_scale_multiplier,
             timestep_proj,
             noise_scale: opts.noise_scale,
             rng: Rng::new(opts.seed),
@@ -503,6 +504,7 @@ pub struct VaeDecoder {
     input_rows: Vec<usize>,
     outputs: Vec<String>,
     noise_inputs: Vec<(String, [usize; 2])>,
+    multiplier: Option<f32>,
     timestep_proj: Option<Vec<f32>>,
     noise_scale: f32,
     rng: Rng,
@@ -522,9 +524,9 @@ impl VaeDecoder {
         &self.noise_inputs
     }
 
-    /// Sets the decode timestep (before `timestep_scale_multiplier`).
-    pub fn set_timestep(&mut self, t: f32, multiplier: Option<f32>) {
-        self.timestep_proj = multiplier.map(|m| decoder::timestep_proj(t * m));
+    /// Sets the decode timestep (before `timestep_scale_multiplier`) for the next runs.
+    pub fn set_timestep(&mut self, t: f32) {
+        self.timestep_proj = self.multiplier.map(|m| decoder::timestep_proj(t * m));
     }
 
     /// De-normalized latents `[1, C, F', H', W']` → video `[1, 3, F, H, W]`, drawing the
