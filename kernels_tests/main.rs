@@ -3,3 +3,6 @@
 
 mod harness;
 mod ops;
+mod bundle;
+mod sampler;
+mod weights_tool;

@@ -67,7 +67,7 @@ const fn r(pattern: &'static str, ranks: (usize, usize), init: Init, keep_f32: b
 }
 
 /// The init rules, first match wins.
-pub const RULES: &[Rule] = &[
+pub static RULES: &[Rule] = &[
     r("*.A_log", ANY, Init::LogUniform { lo: 1.0, hi: 16.0 }, true, "DeltaNet decay: A = exp(A_log) in [1, 16]"),
     r("*.dt_bias", ANY, Init::InvSoftplusDt { lo: 1e-3, hi: 0.1 }, false, "softplus(dt_bias) in [1e-3, 0.1]"),
     r("*linear_attn.norm.weight", ANY, Init::Normal { mean: 1.0, std: 0.02 }, true, "DeltaNet output norm scales by plain w"),

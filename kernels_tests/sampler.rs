@@ -1,0 +1,355 @@
+//! Sampler: schedules against diffusers' goldens, the Euler/CFG driver against the
+//! `sampler_tiny` golden trajectory, pass counting, errors, and the noise source.
+
+use std::path::Path;
+
+use sgwam::error::Error;
+use sgwam::golden::Golden;
+use sgwam::sampler::{
+    action_sigmas, cfg_combine, linspace, portable_ln, sample, sample_batched, sample_streams, FlowMatchConfig, Guided, Noise,
+    SampleOptions, Stream,
+};
+use sgwam::tensor::Rng;
+
+fn golden_dir() -> &'static Path {
+    Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/kernels_tests/golden"))
+}
+
+fn schedule_json() -> serde_json::Value {
+    let p = golden_dir().join("schedule/ltx_sigmas.json");
+    serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
+}
+
+fn floats(v: &serde_json::Value) -> Vec<f32> {
+    v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32).collect()
+}
+
+fn max_abs(a: &[f32], b: &[f32]) -> f64 {
+    assert_eq!(a.len(), b.len());
+    a.iter().zip(b).map(|(x, y)| (*x as f64 - *y as f64).abs()).fold(0.0, f64::max)
+}
+
+#[test]
+fn ltx_sigmas_match_diffusers() {
+    let g = schedule_json();
+    let cfg = FlowMatchConfig::from_json(&g["scheduler_config"], "golden scheduler_config").unwrap();
+    assert_eq!(cfg, FlowMatchConfig::ltx_video(), "the golden config is LTX-Video 0.9.1's");
+    let cases = g["cases"].as_array().unwrap();
+    assert_eq!(cases.len(), 30);
+    let mut worst = 0f64;
+    for c in cases {
+        let n = c["num_steps"].as_u64().unwrap() as usize;
+        let tok = c["num_tokens"].as_u64().unwrap() as usize;
+        let mu = c["mu"].as_f64().unwrap();
+        assert!((cfg.mu(tok) - mu).abs() <= 1e-12 * mu.abs().max(1.0), "mu({tok}) = {} vs {mu}", cfg.mu(tok));
+        let s = cfg.sigmas(n, tok).unwrap();
+        let want = floats(&c["sigmas"]);
+        let e = max_abs(&s, &want);
+        worst = worst.max(e);
+        // the golden is f32 arithmetic restated from diffusers; we do the same ops in the same order
+        assert!(e <= 2.5e-7, "N={n} tokens={tok}: sigmas {s:?} vs {want:?} (max abs {e:.2e})");
+        assert_eq!(s.len(), n + 1);
+        assert_eq!(*s.last().unwrap(), 0.0);
+        assert!((s[n - 1] - 0.1).abs() < 1e-6, "terminal stretch puts the last non-zero sigma at 0.1");
+        let t = cfg.timesteps(&s);
+        let tw = floats(&c["timesteps"]);
+        assert!(max_abs(&t, &tw) <= 2.5e-4, "timesteps {t:?} vs {tw:?}");
+    }
+    eprintln!("LTX schedule: worst |Δσ| over 30 cases = {worst:.2e}");
+}
+
+#[test]
+fn ltx_example_from_the_doc() {
+    // docs/golden/schedule.md: N = 10, N_tok = 704 (2 × 16 × 22)
+    let s = FlowMatchConfig::ltx_video().sigmas(10, 2 * 16 * 22).unwrap();
+    let want = [1.0, 0.94802, 0.88941, 0.82280, 0.74643, 0.65800, 0.55440, 0.43135, 0.28283, 0.1, 0.0];
+    for (a, b) in s.iter().zip(want) {
+        assert!((*a as f64 - b).abs() < 6e-6, "{s:?}");
+    }
+}
+
+#[test]
+fn ltx_schedule_errors_and_defaults() {
+    let c = FlowMatchConfig::ltx_video();
+    assert!(matches!(c.sigmas(1, 100), Err(Error::Input(_))), "N = 1 with a terminal stretch is NaN in diffusers: an error here");
+    assert!(matches!(c.sigmas(0, 100), Err(Error::Input(_))));
+    // diffusers class defaults for missing keys
+    let d = FlowMatchConfig::from_json(&serde_json::json!({}), "empty").unwrap();
+    assert_eq!(d, FlowMatchConfig::default());
+    assert_eq!(d.base_shift, 0.5);
+    assert_eq!(d.max_shift, 1.15);
+    // unshifted: plain linspace (0.9.5+ conversions)
+    let plain = d.sigmas(4, 999).unwrap();
+    assert_eq!(plain, vec![1.0, 0.75, 0.5, 0.25, 0.0]);
+    for (k, v) in [("use_karras_sigmas", true), ("invert_sigmas", true), ("stochastic_sampling", true)] {
+        let e = FlowMatchConfig::from_json(&serde_json::json!({ k: v }), "cfg").unwrap_err();
+        assert!(matches!(e, Error::Unsupported(_)) && e.to_string().contains(k), "{e}");
+    }
+    let e = FlowMatchConfig::from_json(&serde_json::json!({"base_shift": "x"}), "sched.json").unwrap_err();
+    assert!(e.to_string().contains("sched.json") && e.to_string().contains("base_shift"), "{e}");
+    let e = FlowMatchConfig::from_json(&serde_json::json!({"time_shift_type": "cubic"}), "s").unwrap_err();
+    assert!(e.to_string().contains("time_shift_type"), "{e}");
+    // linear time shift follows mu/(mu + 1/s - 1)
+    let lin = FlowMatchConfig::from_json(
+        &serde_json::json!({"use_dynamic_shifting": true, "time_shift_type": "linear", "base_shift": 0.95, "max_shift": 2.05,
+                            "base_image_seq_len": 1024, "max_image_seq_len": 4096}),
+        "lin",
+    )
+    .unwrap();
+    let s = lin.sigmas(4, 1024).unwrap();
+    let mu = 0.95f32;
+    assert_eq!(s[1], mu / (mu + (1.0 / 0.75f32 - 1.0)));
+}
+
+#[test]
+fn action_schedule_matches_goldens() {
+    // SPEC §8 static shift (f64), against diffusers' static-shift schedules (f32 arithmetic)
+    let g = schedule_json();
+    for c in g["static_shift_cases"].as_array().unwrap() {
+        let n = c["num_steps"].as_u64().unwrap() as usize;
+        let shift = c["shift"].as_f64().unwrap();
+        let s = action_sigmas(n, shift).unwrap();
+        let e = max_abs(&s, &floats(&c["sigmas"]));
+        assert!(e <= 2e-7, "N={n}: {s:?} vs {:?}", c["sigmas"]);
+    }
+    // docs/sgwam_heads.md §9: N = 4, s = 5
+    let s = action_sigmas(4, 5.0).unwrap();
+    let want = [1.0f32, 0.9375, 0.833_333_3, 0.625, 0.0];
+    assert!(max_abs(&s, &want) < 1e-7, "{s:?}");
+    // sampler_tiny golden sigmas (torch f64 schedule cast to f32): bit-exact
+    let gold = Golden::open(&golden_dir().join("sgwam/sampler_tiny/golden.safetensors")).unwrap();
+    assert_eq!(s, gold.f32("sigmas").unwrap().into_f32().unwrap());
+    // default 10 steps
+    let s10 = action_sigmas(10, 5.0).unwrap();
+    assert_eq!(s10.len(), 11);
+    assert!(s10.windows(2).all(|w| w[0] > w[1]), "{s10:?}");
+    assert_eq!(action_sigmas(3, 1.0).unwrap(), vec![1.0, (2.0f64 / 3.0) as f32, (1.0f64 / 3.0) as f32, 0.0]);
+    assert!(action_sigmas(0, 5.0).is_err());
+    assert!(action_sigmas(4, 0.0).is_err());
+    assert!(action_sigmas(4, f64::NAN).is_err());
+}
+
+#[test]
+fn linspace_is_numpys() {
+    assert_eq!(linspace(1.0, 0.1, 10).last().copied(), Some(0.1));
+    assert_eq!(linspace(1.0, 0.5, 1), vec![1.0]);
+    assert!(linspace(0.0, 1.0, 0).is_empty());
+    let v = linspace(1.0, 1.0 / 7.0, 7);
+    for (i, x) in v.iter().enumerate().take(6) {
+        assert_eq!(*x, i as f64 * ((1.0 / 7.0 - 1.0) / 6.0) + 1.0);
+    }
+}
+
+/// The Euler + CFG driver fed the golden's recorded velocities must retrace the golden
+/// trajectory of `sampler_tiny` (N = 4, s = 5, w = 2, fast mode).
+#[test]
+fn driver_reproduces_sampler_tiny_trajectory() {
+    let g = Golden::open(&golden_dir().join("sgwam/sampler_tiny/golden.safetensors")).unwrap();
+    let noise = g.f32("noise").unwrap().into_f32().unwrap();
+    let traj = g.f32("trajectory").unwrap();
+    let vc = g.f32("velocity_guided").unwrap();
+    let vu = g.f32("velocity_unguided").unwrap();
+    let vel = g.f32("velocity").unwrap();
+    let n = 8 * 7;
+    let step = |t: &sgwam::tensor::Tensor, i: usize| t.f32().unwrap()[i * n..(i + 1) * n].to_vec();
+    let sigmas = action_sigmas(4, 5.0).unwrap();
+    let mut seen_taus = vec![];
+    let mut worst_in = 0f64;
+    let out = sample(noise.clone(), &sigmas, SampleOptions { guidance_scale: 2.0, record: true }, |i, tau, x, guided| {
+        worst_in = worst_in.max(max_abs(x, &step(&traj, i)));
+        if guided {
+            seen_taus.push(tau);
+        }
+        Ok(if guided { step(&vc, i) } else { step(&vu, i) })
+    })
+    .unwrap();
+    assert_eq!(seen_taus, sigmas[..4].to_vec());
+    assert_eq!(out.passes, vec![2; 4], "w = 2: a guided and an unguided pass per step");
+    assert_eq!(out.evaluations, vec![2; 4]);
+    let want = g.f32("actions").unwrap().into_f32().unwrap();
+    let e = max_abs(&out.x, &want);
+    assert!(e <= 1e-6, "final actions differ from the golden by {e:.2e}");
+    assert!(worst_in <= 1e-6, "the states handed to the model drift from the golden trajectory by {worst_in:.2e}");
+    assert_eq!(out.trajectory.len(), 5);
+    for i in 0..5 {
+        assert!(max_abs(&out.trajectory[i], &step(&traj, i)) <= 1e-6, "trajectory[{i}]");
+    }
+    for i in 0..4 {
+        assert!(max_abs(&out.velocity[i], &step(&vel, i)) <= 1e-6, "combined velocity at step {i}");
+    }
+    // the batched form gives the same bits with one model call per step
+    let out_b = sample_batched(noise, &sigmas, SampleOptions { guidance_scale: 2.0, record: true }, |i, _tau, _x, want_u| {
+        assert!(want_u);
+        Ok(Guided { cond: step(&vc, i), uncond: Some(step(&vu, i)) })
+    })
+    .unwrap();
+    assert_eq!(out_b.x, out.x);
+    assert_eq!(out_b.passes, vec![1; 4]);
+    assert_eq!(out_b.evaluations, vec![2; 4]);
+    eprintln!("sampler_tiny: final |Δ| = {e:.2e}");
+}
+
+/// For one data point y the exact flow-matching velocity is (x − y)/τ; Euler then lands on y.
+#[test]
+fn euler_follows_the_straight_path() {
+    let mut rng = Rng::new(11);
+    let y: Vec<f32> = rng.normal_vec(37, 1.5);
+    let x0 = Noise::new(5).normal_vec(37);
+    for shift in [1.0, 5.0] {
+        let sig = action_sigmas(10, shift).unwrap();
+        let out = sample(x0.clone(), &sig, SampleOptions::default(), |_, tau, x, guided| {
+            assert!(guided, "scale 1 never asks for the unguided branch");
+            Ok(x.iter().zip(&y).map(|(a, b)| (a - b) / tau).collect())
+        })
+        .unwrap();
+        assert_eq!(out.passes, vec![1; 10]);
+        assert_eq!(out.evaluations, vec![1; 10]);
+        assert!(out.trajectory.is_empty(), "not recorded unless asked");
+        let e = max_abs(&out.x, &y);
+        assert!(e < 1e-5, "shift {shift}: ended {e:.2e} from the data point");
+    }
+}
+
+#[test]
+fn pass_counting_and_cfg() {
+    let sig = action_sigmas(6, 5.0).unwrap();
+    let x0 = vec![0.5f32; 5];
+    for (w, passes) in [(1.0f32, 1usize), (2.0, 2), (0.0, 2), (3.5, 2)] {
+        let mut calls = vec![0usize; 6];
+        let out = sample(x0.clone(), &sig, SampleOptions { guidance_scale: w, record: false }, |i, _, x, guided| {
+            calls[i] += 1;
+            Ok(x.iter().map(|v| if guided { v + 1.0 } else { v - 1.0 }).collect())
+        })
+        .unwrap();
+        assert_eq!(calls, vec![passes; 6], "w = {w}");
+        assert_eq!(out.passes, vec![passes; 6]);
+    }
+    // batched: w = 1 asks for no unguided velocity, w ≠ 1 asks for it in the same call
+    for w in [1.0f32, 2.0] {
+        let mut asked = vec![];
+        let out = sample_batched(x0.clone(), &sig, SampleOptions { guidance_scale: w, record: false }, |_, _, x, want_u| {
+            asked.push(want_u);
+            Ok(Guided { cond: x.to_vec(), uncond: want_u.then(|| vec![0.0; x.len()]) })
+        })
+        .unwrap();
+        assert_eq!(asked, vec![w != 1.0; 6]);
+        assert_eq!(out.passes, vec![1; 6]);
+        assert_eq!(out.evaluations, vec![if w == 1.0 { 1 } else { 2 }; 6]);
+    }
+    // the combination itself
+    let c = [1.0f32, -2.0, 3.0];
+    let u = [0.5f32, 0.5, -1.0];
+    assert_eq!(cfg_combine(&c, &u, 1.0).unwrap(), c.to_vec());
+    assert_eq!(cfg_combine(&c, &u, 0.0).unwrap(), u.to_vec());
+    assert_eq!(cfg_combine(&c, &u, 2.0).unwrap(), vec![1.5, -4.5, 7.0]);
+    assert!(matches!(cfg_combine(&c, &u[..2], 2.0), Err(Error::Shape(_))));
+}
+
+#[test]
+fn joint_streams_use_their_own_schedules() {
+    let act = action_sigmas(5, 5.0).unwrap();
+    let vid = FlowMatchConfig::ltx_video().sigmas(5, 2 * 3 * 4).unwrap();
+    let streams = vec![
+        Stream { name: "video".into(), x: vec![1.0; 6], sigmas: vid.clone() },
+        Stream { name: "actions".into(), x: vec![2.0; 3], sigmas: act.clone() },
+    ];
+    let mut taus = vec![];
+    let out = sample_streams(streams, SampleOptions { guidance_scale: 1.5, record: true }, |i, t, xs, guided| {
+        if guided {
+            taus.push((i, t.to_vec()));
+        }
+        // frozen first video token: zero velocity keeps it exactly
+        let mut v0 = vec![if guided { 1.0 } else { 0.0 }; xs[0].len()];
+        v0[0] = 0.0;
+        Ok(vec![v0, vec![if guided { -1.0 } else { 1.0 }; xs[1].len()]])
+    })
+    .unwrap();
+    for (i, t) in &taus {
+        assert_eq!(t, &vec![vid[*i], act[*i]]);
+    }
+    assert_eq!(out.x[0][0], 1.0, "a zero velocity leaves a conditioning token untouched");
+    // v = u + 1.5 (c − u): video 1.5, actions 1 + 1.5·(−2) = −2; x_N = x_0 + (0 − 1)·v
+    assert!((out.x[0][1] - (1.0 - 1.5)).abs() < 1e-6, "{:?}", out.x[0]);
+    assert!((out.x[1][0] - (2.0 + 2.0)).abs() < 1e-6, "{:?}", out.x[1]);
+    assert_eq!(out.passes, vec![2; 5]);
+    assert_eq!(out.trajectory.len(), 6);
+    assert_eq!(out.velocity_unguided.len(), 5);
+}
+
+#[test]
+fn driver_errors_are_errors() {
+    let sig = action_sigmas(3, 5.0).unwrap();
+    let o = SampleOptions::default();
+    let e = sample(vec![0.0; 4], &sig, o, |_, _, _, _| Ok(vec![0.0; 3])).unwrap_err();
+    assert!(matches!(e, Error::Shape(_)) && e.to_string().contains("step 0"), "{e}");
+    let e = sample(vec![0.0; 4], &sig, o, |i, _, _, _| Ok(vec![if i == 1 { f32::NAN } else { 0.0 }; 4])).unwrap_err();
+    assert!(matches!(e, Error::NonFinite(_)) && e.to_string().contains("step 1"), "{e}");
+    let e = sample(vec![0.0; 4], &[1.0], o, |_, _, _, _| Ok(vec![0.0; 4])).unwrap_err();
+    assert!(matches!(e, Error::Input(_)), "{e}");
+    let e = sample(vec![f32::INFINITY; 4], &sig, o, |_, _, _, _| Ok(vec![0.0; 4])).unwrap_err();
+    assert!(matches!(e, Error::NonFinite(_)), "{e}");
+    let e =
+        sample(vec![0.0; 4], &sig, SampleOptions { guidance_scale: f32::NAN, record: false }, |_, _, _, _| Ok(vec![0.0; 4])).unwrap_err();
+    assert!(matches!(e, Error::Input(_)), "{e}");
+    let e = sample_batched(vec![0.0; 4], &sig, SampleOptions { guidance_scale: 2.0, record: false }, |_, _, x, _| {
+        Ok(Guided { cond: x.to_vec(), uncond: None })
+    })
+    .unwrap_err();
+    assert!(e.to_string().contains("unguided"), "{e}");
+    let e = sample(vec![0.0; 4], &sig, o, |_, _, _, _| Err(Error::Device("lost".into()))).unwrap_err();
+    assert!(matches!(e, Error::Device(_)), "the model's error comes through: {e}");
+    let streams = vec![
+        Stream { name: "a".into(), x: vec![0.0], sigmas: sig.clone() },
+        Stream { name: "b".into(), x: vec![0.0], sigmas: action_sigmas(4, 5.0).unwrap() },
+    ];
+    let e = sample_streams(streams, o, |_, _, xs, _| Ok(xs.to_vec())).unwrap_err();
+    assert!(e.to_string().contains("same steps"), "{e}");
+}
+
+#[test]
+fn noise_is_reproducible_and_gaussian() {
+    let a = Noise::new(42).normal_vec(1000);
+    let b = Noise::new(42).normal_vec(1000);
+    assert_eq!(a.iter().map(|x| x.to_bits()).collect::<Vec<_>>(), b.iter().map(|x| x.to_bits()).collect::<Vec<_>>());
+    assert_ne!(a, Noise::new(43).normal_vec(1000));
+    assert_ne!(Noise::stream(42, 0).normal_vec(8), Noise::stream(42, 1).normal_vec(8));
+    assert_eq!(Noise::stream(7, 3).normal_vec(8), Noise::stream(7, 3).normal_vec(8));
+    // Pinned bits for seed 0: the noise is part of the reproducibility contract (docs/bundle.md).
+    let first: Vec<u32> = Noise::new(0).normal_vec(4).iter().map(|x| x.to_bits()).collect();
+    assert_eq!(first, PINNED_SEED0, "Noise::new(0) changed: seeded runs are no longer reproducible");
+    let n = 400_000;
+    let v = Noise::new(1).normal_vec(n);
+    let mean = v.iter().map(|&x| x as f64).sum::<f64>() / n as f64;
+    let var = v.iter().map(|&x| (x as f64 - mean).powi(2)).sum::<f64>() / n as f64;
+    let kurt = v.iter().map(|&x| (x as f64 - mean).powi(4)).sum::<f64>() / n as f64 / (var * var);
+    let tail = v.iter().filter(|x| x.abs() > 3.0).count() as f64 / n as f64;
+    assert!(mean.abs() < 0.006, "mean {mean}");
+    assert!((var - 1.0).abs() < 0.01, "var {var}");
+    assert!((kurt - 3.0).abs() < 0.05, "kurtosis {kurt}");
+    assert!((tail - 0.0027).abs() < 0.0006, "P(|z| > 3) = {tail}");
+}
+
+const PINNED_SEED0: [u32; 4] = [3178615149, 3201598484, 3204712894, 3212403149];
+
+#[test]
+fn portable_ln_is_accurate() {
+    let mut rng = Rng::new(3);
+    let mut worst = 0f64;
+    for i in 0..200_000 {
+        let x = match i % 4 {
+            0 => ((rng.next_u64() >> 11) as f64 + 1.0) / (1u64 << 53) as f64,
+            1 => f64::from_bits(rng.next_u64() >> 2) + 1e-300,
+            2 => 1.0 + (rng.uniform() as f64 - 0.5) * 1e-6,
+            _ => f64::from_bits((rng.next_u64() % 0x000f_ffff_ffff_ffff) + 1), // subnormal
+        };
+        if !(x > 0.0 && x.is_finite()) {
+            continue;
+        }
+        let (a, b) = (portable_ln(x), x.ln());
+        let err = if b == 0.0 { a.abs() } else { ((a - b) / b).abs() };
+        worst = worst.max(err);
+    }
+    assert!(worst < 1e-14, "portable ln relative error {worst:e}");
+    assert_eq!(portable_ln(1.0), 0.0);
+    assert!(portable_ln(0.0).is_nan() && portable_ln(-1.0).is_nan() && portable_ln(f64::INFINITY).is_nan());
+}
