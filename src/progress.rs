@@ -77,7 +77,7 @@ impl Progress {
                 self.draw(false);
             }
         } else {
-            let decile = if self.total == 0 { 10 } else { self.done * 10 / self.total };
+            let decile = (self.done * 10).checked_div(self.total).unwrap_or(10);
             if decile > self.last_decile {
                 self.last_decile = decile;
                 self.draw(false);

@@ -455,14 +455,14 @@ where
 
 // ---- noise ----------------------------------------------------------------------
 
-const LN2_HI: f64 = 6.931_471_803_691_238_164_90e-01;
-const LN2_LO: f64 = 1.908_214_929_270_587_700_02e-10;
+const LN2_HI: f64 = f64::from_bits(0x3fe6_2e42_fee0_0000); // fdlibm ln2_hi
+const LN2_LO: f64 = f64::from_bits(0x3dea_39ef_3579_3c76); // fdlibm ln2_lo
 
 /// ln(x) for finite x > 0 from IEEE +, −, ×, ÷ only (so identical on every platform):
 /// x = m·2^e with m ∈ [√½, √2), ln m = 2·atanh((m − 1)/(m + 1)) by its odd series.
 /// Accurate to a few ulp; non-positive or non-finite input gives NaN.
 pub fn portable_ln(x: f64) -> f64 {
-    if !(x > 0.0) || !x.is_finite() {
+    if x.is_nan() || x <= 0.0 || x.is_infinite() {
         return f64::NAN;
     }
     let mut bits = x.to_bits();

@@ -370,7 +370,7 @@ pub fn run(a: Args) -> Result<()> {
         "keep" => None,
         d => Some(crate::init::parse_dtype(d)?),
     };
-    if !(a.shard_size_gb > 0.0) {
+    if a.shard_size_gb.is_nan() || a.shard_size_gb <= 0.0 {
         return Err(Error::Input("--shard-size-gb must be > 0".into()));
     }
     let shard_bytes = (a.shard_size_gb * 1e9) as u64;

@@ -94,7 +94,7 @@ pub fn run(a: Args) -> Result<()> {
         (None, Some(s)) => read_spec(s)?,
         (None, None) => return Err(Error::Input("pass --preset or --spec".into())),
     };
-    if !(a.shard_size_gb > 0.0) {
+    if a.shard_size_gb.is_nan() || a.shard_size_gb <= 0.0 {
         return Err(Error::Input("--shard-size-gb must be > 0".into()));
     }
     let mut opts = InitOptions {

@@ -34,6 +34,9 @@ pub type ParamList = Vec<(String, Vec<usize>)>;
 /// `presets::component_params`).
 pub type Expected = BTreeMap<Component, ParamList>;
 
+/// The model's expected tensors of a component, given the component's config.
+pub type ExpectFn<'a> = &'a dyn Fn(Component, &serde_json::Value) -> Result<ParamList>;
+
 /// Sampler defaults (`components.wam.config.sampler`).
 #[derive(Clone, Debug, PartialEq)]
 pub struct SamplerDefaults {
@@ -67,7 +70,7 @@ pub struct LoadOptions<'a> {
     /// Scan every weight for NaN/Inf (reads all weight bytes once; streaming).
     pub check_finite: bool,
     /// Expected tensors of a component given its config; `None` skips the name/shape check.
-    pub expected: Option<&'a dyn Fn(Component, &serde_json::Value) -> Result<ParamList>>,
+    pub expected: Option<ExpectFn<'a>>,
 }
 
 impl Default for LoadOptions<'_> {
@@ -415,7 +418,7 @@ impl Bundle {
 
     /// Model-space actions `[H, A]` (or any `[…, A]`) → robot actions.
     pub fn unnormalize_actions(&self, x: &[f32]) -> Result<Vec<f32>> {
-        if self.dims.action_dim == 0 || x.len() % self.dims.action_dim != 0 {
+        if self.dims.action_dim == 0 || !x.len().is_multiple_of(self.dims.action_dim) {
             return Err(Error::Shape(format!("actions: {} values are not rows of A = {}", x.len(), self.dims.action_dim)));
         }
         self.manifest.normalization.action.unnormalize(x)

@@ -139,7 +139,7 @@ impl NormStats {
         };
         let base = base.as_deref().unwrap_or(&[]);
         let dim = base.len();
-        if dim == 0 || len % dim != 0 {
+        if dim == 0 || !len.is_multiple_of(dim) {
             bail!(Shape, "{what}: {len} values are not a whole number of {dim}-dimensional vectors");
         }
         Ok((base, spread))

@@ -70,7 +70,7 @@ impl SafetensorsWriter {
             off = end;
         }
         let mut h = serde_json::to_vec(&serde_json::Value::Object(header)).expect("header serializes");
-        while h.len() % 8 != 0 {
+        while !h.len().is_multiple_of(8) {
             h.push(b' ');
         }
         if let Some(parent) = path.parent() {
