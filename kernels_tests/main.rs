@@ -19,3 +19,6 @@ mod ops_joint_attention;
 mod preprocess;
 mod tokenizer_qwen;
 mod policy;
+mod bundle;
+mod sampler;
+mod weights_tool;
