@@ -63,6 +63,9 @@ pub struct InferOptions {
     pub num_steps: Option<usize>,
     pub guidance_scale: Option<f32>,
     pub seed: Option<u64>,
+    /// The initial action noise (H × A, normalized space) instead of drawing it from the seed:
+    /// for goldens and for callers that bring their own noise.
+    pub noise: Option<Vec<f32>>,
 }
 
 /// Graphs compiled for one planner image size.
@@ -244,8 +247,14 @@ impl Policy {
         let t = Instant::now();
         let a = &self.wam.action_expert;
         let state = Tensor::new(&[1, a.state_dim], self.bundle.normalize_state(&obs.state)?)?;
-        let mut rng = Rng::new(opts.seed.unwrap_or(self.bundle.sampler.seed));
-        let noise = Tensor::new(&[1, a.action_horizon, a.action_dim], rng.normal_vec(a.action_horizon * a.action_dim, 1.0))?;
+        let ha = a.action_horizon * a.action_dim;
+        let noise = match &opts.noise {
+            Some(n) if n.len() != ha => bail!(Input, "noise has {} values, the action chunk has H × A = {ha}", n.len()),
+            Some(n) if n.iter().any(|x| !x.is_finite()) => bail!(NonFinite, "the given noise has a non-finite value"),
+            Some(n) => n.clone(),
+            None => Rng::new(opts.seed.unwrap_or(self.bundle.sampler.seed)).normal_vec(ha, 1.0),
+        };
+        let noise = Tensor::new(&[1, a.action_horizon, a.action_dim], noise)?;
         let steps = opts.num_steps.unwrap_or(self.bundle.sampler.num_steps);
         let out = c.sampler.sample(&cache, &state, &noise, steps, self.bundle.sampler.action_shift)?;
         timings.push(("actions", t.elapsed().as_secs_f64() * 1e3));

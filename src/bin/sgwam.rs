@@ -210,7 +210,7 @@ fn run(
         None => vec![0.0; policy.bundle.dims.state_dim],
     };
     let obs = Observation { images: obs_images, state, instruction };
-    let chunk = policy.infer(&obs, &InferOptions { num_steps: steps, guidance_scale: cfg, seed })?;
+    let chunk = policy.infer(&obs, &InferOptions { num_steps: steps, guidance_scale: cfg, seed, noise: None })?;
     println!("bundle {} on {}", dir.display(), policy.backend_name());
     println!("action chunk {} × {}:", chunk.horizon, chunk.action_dim);
     for r in chunk.actions.chunks(chunk.action_dim) {
