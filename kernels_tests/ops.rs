@@ -129,6 +129,18 @@ fn attention_self_causal_gqa_head_dims() {
     }
     attn_case(AttnCase { b: 2, lq: 1, lk: 1, lk2: 0, h: 2, hk: 1, d: 32, causal: true, mask: MaskKind::None });
     attn_case(AttnCase { b: 1, lq: 70, lk: 70, lk2: 0, h: 8, hk: 2, d: 64, causal: false, mask: MaskKind::None });
+    // The `small` planner's full-attention layers: several query workgroups, batch 2, d 128.
+    attn_case(AttnCase { b: 2, lq: 150, lk: 150, lk2: 0, h: 4, hk: 2, d: 128, causal: true, mask: MaskKind::None });
+}
+
+/// Long key sequences: on gallivm (lavapipe) a shader's loops end silently after 65535
+/// iterations in total, so these push each CPU variant past its budget and check that the
+/// lowering switches to one that fits (attn_row → attn_row4 → attn_wg) instead of truncating.
+#[test]
+fn attention_long_keys_fit_the_loop_budget() {
+    attn_case(AttnCase { b: 2, lq: 300, lk: 300, lk2: 0, h: 4, hk: 2, d: 128, causal: true, mask: MaskKind::None });
+    attn_case(AttnCase { b: 1, lq: 5, lk: 1100, lk2: 0, h: 2, hk: 1, d: 128, causal: false, mask: MaskKind::Keys });
+    attn_case(AttnCase { b: 1, lq: 9, lk: 1200, lk2: 31, h: 2, hk: 2, d: 30, causal: false, mask: MaskKind::None });
 }
 
 #[test]

@@ -164,3 +164,57 @@ fn attn_row(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_ind
         for (var t = 0u; t < d; t = t + 1u) { O[qo + t] = acc[t] * inv; }
     }
 }
+
+// CPU variant for d % 4 == 0: as attn_row with the head dims in vec4s, so each
+// key costs d/2 loop iterations instead of 2d. (gallivm ends every loop of a
+// shader once 65535 iterations have run in total, so the lowering picks the
+// variant whose count fits: see kernels/attention.rs.)
+@compute @workgroup_size(64)
+fn attn_row4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let Lq = pu(1u); let H = pu(4u); let Hkv = pu(5u); let d = pu(6u);
+    let scale = pf(7u);
+    let Lt = pu(2u) + pu(3u);
+    let d4 = d / 4u;
+    let h = wid.y % H;
+    let b = wid.y / H;
+    let i = min(wid.x * 64u + lid, Lq - 1u);
+    let kh = h / (H / Hkv);
+    let qo = (b * Lq + i) * H * d + h * d;
+    var q: array<vec4<f32>, 64>;
+    var acc: array<vec4<f32>, 64>;
+    for (var t = 0u; t < d4; t = t + 1u) {
+        let e = qo + 4u * t;
+        q[t] = vec4<f32>(Q[e], Q[e + 1u], Q[e + 2u], Q[e + 3u]) * scale;
+        acc[t] = vec4<f32>(0.0);
+    }
+    var m = NEG;
+    var l = 0.0;
+    for (var j = 0u; j < Lt; j = j + 1u) {
+        let ko = kv_off(b, j, kh);
+        var dot4 = vec4<f32>(0.0);
+        for (var t = 0u; t < d4; t = t + 1u) {
+            let e = ko + 4u * t;
+            dot4 = dot4 + q[t] * vec4<f32>(k_at(b, j, e), k_at(b, j, e + 1u), k_at(b, j, e + 2u), k_at(b, j, e + 3u));
+        }
+        let bj = bias(b, h, i, j);
+        let visible = bj > NEG;
+        let s = select(NEG, dot4.x + dot4.y + dot4.z + dot4.w + bj, visible);
+        let mn = max(m, s);
+        let corr = select(0.0, exp(m - mn), m > NEG);
+        let p = select(0.0, exp(s - mn), visible);
+        l = l * corr + p;
+        for (var t = 0u; t < d4; t = t + 1u) {
+            let e = ko + 4u * t;
+            acc[t] = acc[t] * corr + p * vec4<f32>(v_at(b, j, e), v_at(b, j, e + 1u), v_at(b, j, e + 2u), v_at(b, j, e + 3u));
+        }
+        m = mn;
+    }
+    let inv = select(0.0, 1.0 / l, l > 0.0);
+    if (wid.x * 64u + lid < Lq) {
+        for (var t = 0u; t < d4; t = t + 1u) {
+            let e = qo + 4u * t;
+            let o = acc[t] * inv;
+            O[e] = o.x; O[e + 1u] = o.y; O[e + 2u] = o.z; O[e + 3u] = o.w;
+        }
+    }
+}

@@ -3,6 +3,7 @@
 //! so every test and tool can run one graph on either.
 
 pub mod cpu;
+pub mod linked;
 pub mod wgpu;
 
 use std::collections::BTreeMap;
@@ -24,11 +25,22 @@ pub trait Backend {
     fn max_binding_bytes(&self) -> Option<u64> {
         None
     }
+    /// Compiles `producer` and `consumer`, where the consumer's inputs named in `linked` are the
+    /// producer's outputs of the same names (not returned by the producer's `run`, not passed to
+    /// the consumer's). The default carries them on the host; wgpu keeps them on the device.
+    fn compile_linked(&self, producer: &Graph, consumer: &Graph, linked: &[String], weights: &WeightStore) -> Result<linked::Linked> {
+        Ok(linked::host_linked(self.compile(producer, weights)?, self.compile(consumer, weights)?, linked))
+    }
 }
 
 pub trait Executable {
     /// Runs with the named inputs; returns the graph's named outputs.
     fn run(&mut self, inputs: &Tensors) -> Result<Tensors>;
+    /// The device's running counters (dispatches, submits, bytes moved), where the backend keeps
+    /// them: subtract two snapshots to measure a stretch of work.
+    fn device_counters(&self) -> Option<crate::backend::wgpu::counters::Snapshot> {
+        None
+    }
 }
 
 /// Checks that `inputs` has every graph input with its shape and dtype, finite.

@@ -18,37 +18,50 @@ struct Cli {
     cmd: Cmd,
 }
 
+#[derive(clap::Args)]
+struct RunArgs {
+    /// Bundle directory (see docs/bundle.md); default: the built-in tiny bundle.
+    #[arg(long)]
+    bundle: Option<PathBuf>,
+    /// A camera frame, VIEW=PATH (PNG/JPEG), once per view; default: a built-in test image.
+    #[arg(long = "image")]
+    images: Vec<String>,
+    /// Robot state, comma- or space-separated (raw units); default: zeros.
+    #[arg(long)]
+    state: Option<String>,
+    #[arg(long, default_value = "put the red block in the bowl")]
+    instruction: String,
+    /// auto (wgpu if an adapter exists, else cpu), wgpu or cpu.
+    #[arg(long, default_value = "auto")]
+    backend: String,
+    /// fast (video once at t = 0, cached K/V, then the action steps) or joint (video and actions
+    /// denoised together); default: the bundle's (joint if --save-video is given).
+    #[arg(long)]
+    mode: Option<String>,
+    /// Denoising steps (default: the bundle's).
+    #[arg(long)]
+    steps: Option<usize>,
+    /// CFG scale on the semantic guidance (1 = no unguided pass).
+    #[arg(long)]
+    cfg: Option<f32>,
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Write the chunk as JSON here (and the actions as .npy beside it).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Write each keyframe's F_tg / F_spa as PCA-to-RGB PNGs into this folder.
+    #[arg(long)]
+    save_foresight: Option<PathBuf>,
+    /// joint mode: write the decoded future frames (PNGs) and an animated GIF per view here.
+    #[arg(long)]
+    save_video: Option<PathBuf>,
+}
+
 #[derive(Subcommand)]
 enum Cmd {
     /// One control step: images + state + instruction → an action chunk (H × A).
     /// Without --bundle, a built-in random-init tiny bundle and a built-in test image.
-    Run {
-        /// Bundle directory (see docs/bundle.md); default: the built-in tiny bundle.
-        #[arg(long)]
-        bundle: Option<PathBuf>,
-        /// A camera frame, VIEW=PATH (PNG/JPEG), once per view; default: a built-in test image.
-        #[arg(long = "image")]
-        images: Vec<String>,
-        /// Robot state, comma- or space-separated (raw units); default: zeros.
-        #[arg(long)]
-        state: Option<String>,
-        #[arg(long, default_value = "put the red block in the bowl")]
-        instruction: String,
-        /// auto (wgpu if an adapter exists, else cpu), wgpu or cpu.
-        #[arg(long, default_value = "auto")]
-        backend: String,
-        /// Denoising steps (default: the bundle's).
-        #[arg(long)]
-        steps: Option<usize>,
-        /// CFG scale on the semantic guidance (1 = no unguided pass).
-        #[arg(long)]
-        cfg: Option<f32>,
-        #[arg(long)]
-        seed: Option<u64>,
-        /// Write the chunk as JSON here (and the actions as .npy beside it).
-        #[arg(long)]
-        out: Option<PathBuf>,
-    },
+    Run(RunArgs),
     /// Print the planner graph of a bundle (built for the built-in test image): op counts,
     /// or every node with its shape, dtype and inputs as JSON.
     Graph {
@@ -158,19 +171,13 @@ fn parse_state(s: &str) -> sgwam::Result<Vec<f32>> {
         .collect()
 }
 
-#[allow(clippy::too_many_arguments)]
-fn run(
-    device: Option<&str>,
-    bundle: Option<PathBuf>,
-    images: Vec<String>,
-    state: Option<String>,
-    instruction: String,
-    backend_kind: String,
-    steps: Option<usize>,
-    cfg: Option<f32>,
-    seed: Option<u64>,
-    out: Option<PathBuf>,
-) -> sgwam::Result<()> {
+fn run(device: Option<&str>, args: RunArgs) -> sgwam::Result<()> {
+    let RunArgs { bundle, images, state, instruction, backend: backend_kind, mode, steps, cfg, seed, out, save_foresight, save_video } = args;
+    let mode = match (mode.as_deref(), &save_video) {
+        (Some(m), _) => Some(m.parse::<sgwam::sampler::Mode>()?),
+        (None, Some(_)) => Some(sgwam::sampler::Mode::Joint),
+        (None, None) => None,
+    };
     use sgwam::policy::{InferOptions, Observation, Policy};
     let dir = match bundle {
         Some(d) => d,
@@ -210,14 +217,43 @@ fn run(
         None => vec![0.0; policy.bundle.dims.state_dim],
     };
     let obs = Observation { images: obs_images, state, instruction };
-    let chunk = policy.infer(&obs, &InferOptions { num_steps: steps, guidance_scale: cfg, seed, noise: None })?;
+    let mode = mode.unwrap_or(policy.bundle.sampler.mode);
+    if save_video.is_some() && mode != sgwam::sampler::Mode::Joint {
+        return Err(sgwam::Error::Input("--save-video needs --mode joint (fast mode does not denoise the video)".into()));
+    }
+    let opts = InferOptions {
+        mode: Some(mode),
+        num_steps: steps,
+        guidance_scale: cfg,
+        seed,
+        noise: None,
+        foresight: save_foresight.is_some(),
+        decode_video: save_video.is_some(),
+    };
+    let chunk = policy.infer(&obs, &opts)?;
     println!("bundle {} on {}", dir.display(), policy.backend_name());
     println!("action chunk {} × {}:", chunk.horizon, chunk.action_dim);
     for r in chunk.actions.chunks(chunk.action_dim) {
         println!("  [{}]", r.iter().map(|x| format!("{x:+.4}")).collect::<Vec<_>>().join(", "));
     }
     let stages: Vec<String> = chunk.timings.iter().map(|(k, v)| format!("{k} {v:.1} ms")).collect();
-    println!("latency: load {load_ms:.0} ms (once); {}; action passes {}", stages.join(", "), chunk.action_passes);
+    println!("latency ({} mode): load {load_ms:.0} ms (once); {}", chunk.mode, stages.join(", "));
+    print!("denoising: {} passes, {} velocity evaluations", chunk.action_passes, chunk.evaluations);
+    match &chunk.per_step {
+        Some(c) => println!(
+            "; per step {} dispatches, {} submits, {} bytes uploaded, {} bytes read back",
+            c.dispatches, c.submits, c.bytes_uploaded, c.bytes_downloaded
+        ),
+        None => println!(),
+    }
+    if let (Some(dir), Some(f)) = (&save_foresight, &chunk.foresight) {
+        let n = save_foresight_pngs(dir, f, &cams)?;
+        println!("wrote {n} foresight images to {}", dir.display());
+    }
+    if let (Some(dir), Some(v)) = (&save_video, &chunk.video) {
+        let files = v.save(dir, 125)?;
+        println!("wrote {} video files ({} views) to {}", files.len(), v.views.len(), dir.display());
+    }
     if let Some(p) = out {
         let json = serde_json::json!({
             "actions": chunk.actions.chunks(chunk.action_dim).map(|r| r.to_vec()).collect::<Vec<_>>(),
@@ -225,6 +261,9 @@ fn run(
             "action_dim": chunk.action_dim,
             "timings_ms": chunk.timings.iter().map(|(k, v)| (k.to_string(), *v)).collect::<std::collections::BTreeMap<_, _>>(),
             "backend": policy.backend_name(),
+            "mode": chunk.mode.to_string(),
+            "passes": chunk.action_passes,
+            "per_step": chunk.per_step,
         });
         std::fs::write(&p, serde_json::to_string_pretty(&json).unwrap()).map_err(|e| sgwam::Error::io(&p, e))?;
         let npy = p.with_extension("npy");
@@ -232,6 +271,23 @@ fn run(
         println!("wrote {} and {}", p.display(), npy.display());
     }
     Ok(())
+}
+
+/// `DIR/{view}_k{k}_{tg|spa}.png` for every view and keyframe.
+fn save_foresight_pngs(dir: &std::path::Path, f: &sgwam::policy::Foresight, cams: &[String]) -> sgwam::Result<usize> {
+    use sgwam::policy::foresight::pca_rgb;
+    std::fs::create_dir_all(dir).map_err(|e| sgwam::Error::io(dir, e))?;
+    let cell = (256 / f.grid[0].max(f.grid[1])).max(1);
+    let mut n = 0;
+    for (tag, t) in [("tg", &f.f_tg), ("spa", &f.f_spa)] {
+        let k = t.shape[1];
+        for (i, img) in pca_rgb(t, f.grid, cell)?.iter().enumerate() {
+            let p = dir.join(format!("{}_k{}_{tag}.png", cams[i / k], i % k));
+            sgwam::policy::video::save_png(img, &p)?;
+            n += 1;
+        }
+    }
+    Ok(n)
 }
 
 fn graph(bundle: Option<PathBuf>, json: bool) -> sgwam::Result<()> {
@@ -278,9 +334,7 @@ fn info(dir: &std::path::Path) -> sgwam::Result<()> {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let r = match cli.cmd {
-        Cmd::Run { bundle, images, state, instruction, backend, steps, cfg, seed, out } => {
-            run(cli.device.as_deref(), bundle, images, state, instruction, backend, steps, cfg, seed, out)
-        }
+        Cmd::Run(args) => run(cli.device.as_deref(), args),
         Cmd::Info { dir } => info(&dir),
         Cmd::Graph { bundle, json } => graph(bundle, json),
         Cmd::Devices => devices(),

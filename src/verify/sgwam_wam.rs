@@ -20,12 +20,12 @@ use crate::error::{Error, Result};
 use crate::golden::{Golden, Report};
 use crate::model::config::read_json;
 use crate::model::ltx::VideoGrid;
-use crate::model::wam::sampler_ref::FastSampler;
+use crate::policy::fast::FastMode;
+use crate::sampler::action_sigmas;
 use crate::model::wam::{
     action_inputs, build_action_step_graph, build_joint_graph, build_video_kv_graph, load_bundle, names, video_inputs, KvCache,
     VideoInputs, WamSpec,
 };
-use crate::tensor::Tensor;
 
 fn grid_of(checkpoint: &Path, golden: &Path) -> Result<VideoGrid> {
     let mut cands = vec![];
@@ -74,7 +74,7 @@ pub fn verify(checkpoint: &Path, golden: &Path, backend: &dyn Backend, tol: f64)
         let w = gnum("guidance_scale", cfg.sampler.guidance_scale) as f32;
         let spec =
             WamSpec { views: lat.shape[0], grid, text_len: text.shape[1], guidance_tokens: Some(z.shape[1]), per_token_timestep: false };
-        let mut s = FastSampler::new(backend, &cfg, &weights, &spec, w)?;
+        let mut s = FastMode::new(backend, &cfg, &weights, &spec, w != 1.0)?;
         let vin = VideoInputs {
             latents: lat,
             timestep: vec![0.0; spec.views],
@@ -82,18 +82,16 @@ pub fn verify(checkpoint: &Path, golden: &Path, backend: &dyn Backend, tol: f64)
             text_mask: g.f32("text_mask")?.into_f32()?,
             guidance: Some(z),
         };
-        let cache = s.caches(&vin)?;
-        let out = s.sample(&cache, &g.f32("state")?, &g.f32("noise")?, steps, shift)?;
-        report.compare("sampler.actions", out.actions.f32()?, &g.f32("actions")?)?;
-        let sig = g.f32("sigmas")?;
-        report.compare("sampler.sigmas", &out.sigmas, &sig)?;
-        let flat =
-            |v: &[Tensor]| -> Result<Vec<f32>> { Ok(v.iter().map(|t| t.f32().map(|x| x.to_vec())).collect::<Result<Vec<_>>>()?.concat()) };
-        report.compare("sampler.trajectory", &flat(&out.trajectory)?, &g.f32("trajectory")?)?;
-        report.compare("sampler.velocity", &flat(&out.velocity)?, &g.f32("velocity")?)?;
-        report.compare("sampler.velocity_guided", &flat(&out.velocity_guided)?, &g.f32("velocity_guided")?)?;
+        s.video_pass(&vin)?;
+        let sigmas = action_sigmas(steps, shift)?;
+        let out = s.sample(g.f32("state")?.f32()?, g.f32("noise")?.into_f32()?, &sigmas, w, true)?.sample;
+        report.compare("sampler.actions", &out.x, &g.f32("actions")?)?;
+        report.compare("sampler.sigmas", &sigmas, &g.f32("sigmas")?)?;
+        report.compare("sampler.trajectory", &out.trajectory.concat(), &g.f32("trajectory")?)?;
+        report.compare("sampler.velocity", &out.velocity.concat(), &g.f32("velocity")?)?;
+        report.compare("sampler.velocity_guided", &out.velocity_guided.concat(), &g.f32("velocity_guided")?)?;
         if g.has("velocity_unguided") {
-            report.compare("sampler.velocity_unguided", &flat(&out.velocity_unguided)?, &g.f32("velocity_unguided")?)?;
+            report.compare("sampler.velocity_unguided", &out.velocity_unguided.concat(), &g.f32("velocity_unguided")?)?;
         }
         return Ok(report);
     }

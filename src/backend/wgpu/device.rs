@@ -97,6 +97,16 @@ pub struct Gpu {
 }
 
 impl Gpu {
+    /// Loop iterations one shader invocation may run in total before the driver silently ends
+    /// its loops: gallivm (llvmpipe, lavapipe) stops every loop of a shader once 65535
+    /// iterations have run, counted together over all its loops (`LP_MAX_TGSI_LOOP_ITERATIONS`),
+    /// and the kernel then writes wrong values without any error. None on other drivers.
+    pub fn loop_budget(&self) -> Option<u64> {
+        let a = &self.adapter;
+        let gallivm = a.name.to_lowercase().contains("llvmpipe") || a.driver.to_lowercase().contains("llvmpipe");
+        gallivm.then_some(65_535)
+    }
+
     /// Opens the adapter chosen by `selector` (index or case-insensitive name
     /// substring), else `SGWAM_DEVICE`, else the best one.
     pub fn open(selector: Option<&str>) -> Result<Arc<Gpu>> {

@@ -152,7 +152,13 @@ impl WgpuExec {
         }
         // Lowering.
         let mut cx =
-            LowerCx { variants: be.variants, max_groups: gpu.limits.max_compute_workgroups_per_dimension, dummy: &dummy, out: vec![] };
+            LowerCx {
+            variants: be.variants,
+            max_groups: gpu.limits.max_compute_workgroups_per_dimension,
+            loop_budget: gpu.loop_budget(),
+            dummy: &dummy,
+            out: vec![],
+        };
         for (i, node) in g.nodes.iter().enumerate() {
             if node.op.is_leaf() || matches!(node.op, Op::Reshape) {
                 continue;
@@ -292,6 +298,9 @@ impl WgpuExec {
 }
 
 impl Executable for WgpuExec {
+    fn device_counters(&self) -> Option<Snapshot> {
+        Some(self.counters())
+    }
     fn run(&mut self, inputs: &Tensors) -> Result<Tensors> {
         let gpu = self.backend.gpu.clone();
         // Shapes, dtypes, finiteness: the same checks as the CPU backend.

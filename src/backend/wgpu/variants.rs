@@ -62,6 +62,10 @@ impl Variants {
         if f16 {
             v.push(Variants { tiling: Tiling::Gpu, subgroups: sg, f16: true });
         }
+        // What a CPU adapter (lavapipe) runs by default.
+        if sg || f16 {
+            v.push(Variants { tiling: Tiling::Cpu, subgroups: sg, f16 });
+        }
         v
     }
 

@@ -60,19 +60,47 @@ pub fn build_video_kv_graph(cfg: &WamConfig, weights: &WeightStore, spec: &WamSp
 
 pub fn build_video_kv_into(b: &mut GraphBuilder, cfg: &WamConfig, spec: &WamSpec) -> Result<()> {
     let (s, z) = video_embed(b, cfg, spec)?;
-    let t = &cfg.transformer;
-    let mut x = s.x;
-    for i in 0..t.num_layers {
-        let pre = t.block_pre(b, i, x, &s)?;
-        let k = all_views(b, pre.k)?;
-        let v = all_views(b, pre.v)?;
+    for (i, (k, v)) in video_kv_layers(b, cfg, &s, z)?.into_iter().enumerate() {
         b.output(&names::video_k(i), k);
         b.output(&names::video_v(i), v);
-        if i + 1 < t.num_layers {
-            x = t.block_post(b, i, x, &pre, &s, z)?;
-        }
     }
     Ok(())
+}
+
+/// The layer stack of the video-KV pass: `(k, v)` `[1, V·N, D]` of every layer.
+fn video_kv_layers(b: &mut GraphBuilder, cfg: &WamConfig, s: &VideoStream, z: Option<Var>) -> Result<Vec<(Var, Var)>> {
+    let t = &cfg.transformer;
+    let mut x = s.x;
+    let mut out = vec![];
+    for i in 0..t.num_layers {
+        let pre = t.block_pre(b, i, x, s)?;
+        out.push((all_views(b, pre.k)?, all_views(b, pre.v)?));
+        if i + 1 < t.num_layers {
+            x = t.block_post(b, i, x, &pre, s, z)?;
+        }
+    }
+    Ok(out)
+}
+
+/// `fast` mode with CFG, once per control step: the guided and the unguided (guidance dropped)
+/// video passes in one graph over one embedding of the shared inputs. Inputs as
+/// [`build_video_kv_graph`] with guidance; outputs `video_k.{i}`, `video_v.{i}` `[2, V·N, D]`
+/// = `[guided; unguided]`, the batch the CFG action step reads.
+pub fn build_video_kv_cfg_graph(cfg: &WamConfig, weights: &WeightStore, spec: &WamSpec) -> Result<Graph> {
+    if spec.guidance_tokens.is_none() {
+        crate::bail!(Input, "the CFG video pass needs a guided spec (guidance_tokens)");
+    }
+    let mut b = GraphBuilder::new(weights);
+    let (s, z) = video_embed(&mut b, cfg, spec)?;
+    let guided = video_kv_layers(&mut b, cfg, &s, z)?;
+    let unguided = video_kv_layers(&mut b, cfg, &s, None)?;
+    for (i, ((kg, vg), (ku, vu))) in guided.into_iter().zip(unguided).enumerate() {
+        let k = b.concat(&[kg, ku], 0)?;
+        let v = b.concat(&[vg, vu], 0)?;
+        b.output(&names::video_k(i), k);
+        b.output(&names::video_v(i), v);
+    }
+    Ok(b.finish())
 }
 
 /// `fast` mode, once per denoising step (per CFG branch, or both at once with `batch` = 2):
@@ -120,11 +148,26 @@ pub fn build_joint_graph(cfg: &WamConfig, weights: &WeightStore, spec: &WamSpec,
 pub fn build_joint_into(b: &mut GraphBuilder, cfg: &WamConfig, spec: &WamSpec, kv_outputs: bool) -> Result<()> {
     let (s, z) = video_embed(b, cfg, spec)?;
     let a = action_embed(b, cfg, 1)?;
+    let (vs, av) = joint_layers(b, cfg, &s, &a, z, kv_outputs)?;
+    b.output(names::VIDEO_SAMPLE, vs);
+    b.output(names::ACTION_VELOCITY, av);
+    Ok(())
+}
+
+/// Both streams through every block and their output heads: (video sample, action velocity).
+fn joint_layers(
+    b: &mut GraphBuilder,
+    cfg: &WamConfig,
+    s: &VideoStream,
+    a: &ae::ActionStream,
+    z: Option<Var>,
+    kv_outputs: bool,
+) -> Result<(Var, Var)> {
     let t = &cfg.transformer;
     let (mut x, mut xa) = (s.x, a.x);
     for i in 0..t.num_layers {
-        let pre = t.block_pre(b, i, x, &s)?;
-        let pre_a = ae::block_pre(b, cfg, i, xa, &a)?;
+        let pre = t.block_pre(b, i, x, s)?;
+        let pre_a = ae::block_pre(b, cfg, i, xa, a)?;
         let k = all_views(b, pre.k)?;
         let v = all_views(b, pre.v)?;
         if kv_outputs {
@@ -132,11 +175,28 @@ pub fn build_joint_into(b: &mut GraphBuilder, cfg: &WamConfig, spec: &WamSpec, k
             b.output(&names::video_v(i), v);
         }
         xa = ae::block_post(b, cfg, i, xa, &pre_a, k, v)?;
-        x = t.block_post(b, i, x, &pre, &s, z)?;
+        x = t.block_post(b, i, x, &pre, s, z)?;
     }
     let vs = output_head(b, "scale_shift_table", s.e, x, "proj_out", t.out_channels)?;
+    let av = ae::head(b, cfg, xa, a)?;
+    Ok((vs, av))
+}
+
+/// `joint` mode with CFG: the guided and the unguided (guidance dropped) joint passes in one graph
+/// over one embedding of the shared inputs. Inputs as [`build_joint_graph`] with guidance; outputs
+/// `video_sample` `[2V, N, C_out]` and `action_velocity` `[2, H, A]`, each `[guided; unguided]`.
+pub fn build_joint_cfg_graph(cfg: &WamConfig, weights: &WeightStore, spec: &WamSpec) -> Result<Graph> {
+    if spec.guidance_tokens.is_none() {
+        crate::bail!(Input, "the CFG joint pass needs a guided spec (guidance_tokens)");
+    }
+    let mut b = GraphBuilder::new(weights);
+    let (s, z) = video_embed(&mut b, cfg, spec)?;
+    let a = action_embed(&mut b, cfg, 1)?;
+    let (vg, ag) = joint_layers(&mut b, cfg, &s, &a, z, false)?;
+    let (vu, au) = joint_layers(&mut b, cfg, &s, &a, None, false)?;
+    let vs = b.concat(&[vg, vu], 0)?;
+    let av = b.concat(&[ag, au], 0)?;
     b.output(names::VIDEO_SAMPLE, vs);
-    let av = ae::head(b, cfg, xa, &a)?;
     b.output(names::ACTION_VELOCITY, av);
-    Ok(())
+    Ok(b.finish())
 }

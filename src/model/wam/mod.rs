@@ -8,18 +8,17 @@
 //! - [`build_joint_graph`] (`joint` mode): both streams together → video and action velocities.
 //!
 //! Graph tensor names are in [`names`]; [`video_inputs`], [`action_inputs`] and [`KvCache`]
-//! build the input maps from user-level values. [`sampler_ref`] is a small reference driver of
-//! the flow-matching Euler loop with CFG.
+//! build the input maps from user-level values. The product drivers of the two modes are
+//! `policy::fast` and `policy::joint`; the Euler loop with CFG is `sampler`.
 
 pub mod action_expert;
 pub mod joint;
-pub mod sampler_ref;
 
 use std::path::Path;
 
 use serde::Deserialize;
 
-pub use joint::{build_action_step_graph, build_joint_graph, build_video_kv_graph};
+pub use joint::{build_action_step_graph, build_joint_cfg_graph, build_joint_graph, build_video_kv_cfg_graph, build_video_kv_graph};
 
 use crate::backend::Tensors;
 use crate::bail;

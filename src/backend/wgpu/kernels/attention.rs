@@ -48,14 +48,30 @@ pub fn lower(cx: &mut LowerCx, cfg: &AttnCfg, shapes: &[&[usize]], ins: &[&Loc],
         (8, kmask),
     ];
     let rows = b * cfg.n_heads * lq;
-    let (key, groups) = match cx.variants.tiling {
-        Tiling::Gpu => (KernelKey::new(Family::Attention, "attn_wg").subgroups(cx.variants.use_subgroups()), cx.grid(rows)),
-        Tiling::Cpu | Tiling::Naive => {
-            if b * cfg.n_heads > cx.max_groups as usize {
-                crate::bail!(Device, "attention: batch × heads = {} exceeds the workgroup grid limit", b * cfg.n_heads);
-            }
-            (KernelKey::new(Family::Attention, "attn_row"), [lq.div_ceil(64) as u32, (b * cfg.n_heads) as u32, 1])
+    // Loop iterations one invocation runs (an upper estimate), per variant: a CPU adapter whose
+    // driver ends loops after a shared budget (gallivm) must not get a kernel that exceeds it.
+    let (lt, d) = ((l1 + l2) as u64, cfg.head_dim as u64);
+    let iters_row = lt * (2 * d + 1) + 2 * d;
+    let iters_row4 = lt * (d / 2 + 1) + d;
+    let iters_wg = lt.div_ceil(64) * (d + 64 + 32) + 8;
+    let fits = |n: u64| cx.loop_budget.is_none_or(|budget| n <= budget);
+    let wg = || (KernelKey::new(Family::Attention, "attn_wg").subgroups(cx.variants.use_subgroups()), cx.grid(rows));
+    let row = |entry: &'static str| -> Result<(KernelKey, [u32; 3])> {
+        if b * cfg.n_heads > cx.max_groups as usize {
+            crate::bail!(Device, "attention: batch × heads = {} exceeds the workgroup grid limit", b * cfg.n_heads);
         }
+        Ok((KernelKey::new(Family::Attention, entry), [lq.div_ceil(64) as u32, (b * cfg.n_heads) as u32, 1]))
+    };
+    let (key, groups) = match cx.variants.tiling {
+        Tiling::Gpu if fits(iters_wg) => wg(),
+        Tiling::Cpu if cfg.head_dim % 4 == 0 && fits(iters_row4) => row("attn_row4")?,
+        Tiling::Cpu | Tiling::Naive if fits(iters_row) => row("attn_row")?,
+        Tiling::Cpu | Tiling::Naive if fits(iters_wg) => wg(),
+        _ => crate::bail!(
+            Unsupported,
+            "attention over {lt} keys × head_dim {d} needs more shader loop iterations than this driver allows per invocation ({:?})",
+            cx.loop_budget
+        ),
     };
     cx.push(key, binds, params, groups);
     Ok(())

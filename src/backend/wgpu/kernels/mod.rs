@@ -82,6 +82,9 @@ impl Loc {
 pub struct LowerCx<'a> {
     pub variants: Variants,
     pub max_groups: u32,
+    /// Loop iterations one shader invocation may run in total, where the driver caps them
+    /// (see `Gpu::loop_budget`); kernels choose a variant that fits or refuse.
+    pub loop_budget: Option<u64>,
     /// A small buffer bound where a kernel's optional input is absent.
     pub dummy: &'a wgpu::Buffer,
     pub out: Vec<Dispatch>,

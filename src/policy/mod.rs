@@ -1,0 +1,458 @@
+//! The library's front door: `Policy::load(bundle, backend)` then `policy.infer(&Observation)`
+//! → `ActionChunk` (SPEC §1, §8).
+//!
+//! One control step: the planner (Qwen3.5 over each view's image + instruction + query tokens,
+//! views batched, then resamplers and gated fusion) makes the guidance tokens Z; T5 encodes the
+//! instruction (cached per instruction); the VAE encodes each view's frame; then either
+//! - `fast` ([`fast`]): the video expert runs once at t = 0 and keeps its per-layer K/V for the
+//!   N flow-matching steps of the action expert, or
+//! - `joint` ([`joint`]): future video latents and actions are denoised together, and the video
+//!   can be decoded ([`video`]).
+//!
+//! CFG on Z batches the unguided branch into the same pass. Actions are un-normalized with the
+//! bundle's statistics. Every graph is compiled on first use for its shapes and reused: the
+//! planner per prompt layout, the VAE per frame size, the WAM graphs per (mode, views, latent
+//! grid, CFG on/off), so a warm call allocates no device buffers.
+
+pub mod fast;
+pub mod foresight;
+pub mod joint;
+pub mod planner;
+pub mod video;
+
+use std::collections::HashMap;
+use std::path::Path;
+use std::time::Instant;
+
+use crate::backend::wgpu::counters::Snapshot;
+use crate::backend::Backend;
+use crate::bail;
+use crate::bundle::{Bundle, Component, LoadOptions};
+use crate::error::{Error, Result};
+use crate::model::config::parse;
+use crate::model::ltx::pack_latents;
+use crate::model::ltx::rope::VideoGrid;
+use crate::model::ltx_vae::{DecodeOptions, EncodeOptions, LtxVae, LtxVaeConfig, VaeDecoder, VaeEncoder};
+use crate::model::qwen3_5::preprocess::{preprocess_image, PreprocessConfig, RgbImage};
+use crate::model::qwen3_5::prompt::build_prompt_text;
+use crate::model::qwen3_5::tokenizer::QwenTokenizer;
+use crate::model::qwen3_5::{self, Qwen35Config};
+use crate::model::sgwam::config::HeadsConfig;
+use crate::model::t5::{T5Config, T5Encoder, T5Tokenizer};
+use crate::model::wam::{VideoInputs, WamConfig, WamSpec};
+use crate::sampler::{action_sigmas, Mode, Noise};
+use crate::tensor::Tensor;
+use crate::weights::WeightStore;
+
+pub use foresight::Foresight;
+pub use video::FutureVideo;
+
+use fast::FastMode;
+use joint::{JointInputs, JointMode};
+use planner::{Planner, PlannerKey};
+
+/// Frames `joint` mode imagines per view, the conditioning frame included (SPEC §8: 9 frames
+/// → 2 latent frames with LTX's ×8 temporal compression).
+pub const JOINT_FRAMES: usize = 9;
+
+/// One observation: a frame per camera view (names as the bundle lists them), the
+/// robot state (raw, un-normalized) and the instruction.
+pub struct Observation {
+    pub images: Vec<(String, RgbImage)>,
+    pub state: Vec<f32>,
+    pub instruction: String,
+}
+
+/// The result of one control step.
+#[derive(Clone, Debug)]
+pub struct ActionChunk {
+    /// H × A actions, un-normalized, row-major.
+    pub actions: Vec<f32>,
+    pub horizon: usize,
+    pub action_dim: usize,
+    pub mode: Mode,
+    /// Milliseconds per stage, in order.
+    pub timings: Vec<(&'static str, f64)>,
+    /// The guidance tokens Z [1, V·K·P, D] (the semantic foresight in video-expert space).
+    pub guidance: Tensor,
+    /// F_tg / F_spa when asked for (`InferOptions::foresight`).
+    pub foresight: Option<Foresight>,
+    /// `joint` mode with `InferOptions::decode_video`: the decoded future frames.
+    pub video: Option<FutureVideo>,
+    /// Model passes over the denoising steps (one per step: CFG's unguided branch is batched
+    /// into the same pass).
+    pub action_passes: usize,
+    /// Velocity fields evaluated (1 per step, 2 with CFG).
+    pub evaluations: usize,
+    /// Device work per denoising step (dispatches, submits, bytes uploaded), where counted (wgpu).
+    pub per_step: Option<Snapshot>,
+}
+
+/// Sampling overrides for one call (defaults from the bundle).
+#[derive(Clone, Debug, Default)]
+pub struct InferOptions {
+    pub mode: Option<Mode>,
+    pub num_steps: Option<usize>,
+    pub guidance_scale: Option<f32>,
+    pub seed: Option<u64>,
+    /// The initial action noise (H × A, normalized space) instead of drawing it from the seed:
+    /// for goldens and for callers that bring their own noise.
+    pub noise: Option<Vec<f32>>,
+    /// Return F_tg / F_spa.
+    pub foresight: bool,
+    /// `joint` mode: decode the future latents to frames with the VAE.
+    pub decode_video: bool,
+}
+
+/// What the WAM graphs are compiled for.
+#[derive(Clone, Debug, PartialEq, Eq, Hash)]
+struct WamKey {
+    views: usize,
+    /// Latent (F', H', W') of each view.
+    grid: [usize; 3],
+    cfg_on: bool,
+}
+
+pub struct Policy {
+    backend: Box<dyn Backend>,
+    pub bundle: Bundle,
+    qwen: Qwen35Config,
+    planner_weights: WeightStore,
+    preprocess: PreprocessConfig,
+    tokenizer: QwenTokenizer,
+    heads: HeadsConfig,
+    wam: WamConfig,
+    t5: T5Encoder,
+    vae: LtxVae,
+    planners: HashMap<PlannerKey, Planner>,
+    encoders: HashMap<[usize; 3], VaeEncoder>,
+    decoders: HashMap<[usize; 3], VaeDecoder>,
+    fast: HashMap<WamKey, FastMode>,
+    joint: HashMap<WamKey, JointMode>,
+}
+
+/// Frames go to the VAE at the nearest multiple of 32 per side, at most 256.
+fn vae_side(n: usize) -> usize {
+    (((n as f64 / 32.0).round() as usize).max(1) * 32).min(256)
+}
+
+/// `img` resized to h × w (bilinear), as a [3, h, w] plane in [−1, 1].
+fn vae_frame(img: &RgbImage, h: usize, w: usize) -> Result<Vec<f32>> {
+    let bad = || Error::Input(format!("image of {}×{} has {} bytes", img.h, img.w, img.data.len()));
+    let src = image::ImageBuffer::<image::Rgb<u8>, &[u8]>::from_raw(img.w as u32, img.h as u32, &img.data[..]).ok_or_else(bad)?;
+    let resized;
+    let data: &[u8] = if img.h == h && img.w == w {
+        &img.data
+    } else {
+        resized = image::imageops::resize(&src, w as u32, h as u32, image::imageops::FilterType::Triangle).into_raw();
+        &resized
+    };
+    let mut frame = vec![0f32; 3 * h * w];
+    for (i, px) in data.chunks_exact(3).enumerate() {
+        for ch in 0..3 {
+            frame[ch * h * w + i] = px[ch] as f32 / 127.5 - 1.0;
+        }
+    }
+    Ok(frame)
+}
+
+/// Latent tokens `[N, C]` of one view (f, h, w order) → `[1, C, F', H', W']`.
+fn unpack_view(tokens: &[f32], c: usize, grid: [usize; 3]) -> Result<Tensor> {
+    let n = grid.iter().product::<usize>();
+    let mut out = vec![0f32; n * c];
+    for t in 0..n {
+        for ci in 0..c {
+            out[ci * n + t] = tokens[t * c + ci];
+        }
+    }
+    Tensor::new(&[1, c, grid[0], grid[1], grid[2]], out)
+}
+
+fn ms(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+impl Policy {
+    /// Loads and validates a bundle (tensor names and shapes against each component's
+    /// parameter list, NaN/Inf, statistics) and prepares the components.
+    pub fn load(dir: &Path, backend: Box<dyn Backend>) -> Result<Policy> {
+        let expected = |c: Component, v: &serde_json::Value| crate::bundle::presets::component_params(c, v);
+        let bundle = Bundle::load(dir, &LoadOptions { check_finite: true, expected: Some(&expected) })?;
+        let qwen = Qwen35Config::from_json(bundle.config(Component::Planner), "bundle planner config")?;
+        let mut planner_weights = bundle.store(Component::Planner).clone();
+        qwen3_5::prepare_weights(&mut planner_weights, &qwen)?;
+        // The planner-side SG-WAM heads (query tokens, resamplers, fusion) live with the WAM.
+        planner_weights.merge_from(bundle.store(Component::Wam));
+        let preprocess = PreprocessConfig::from_json(bundle.preprocessor(), "bundle preprocessor config")?;
+        let tok_path =
+            bundle.tokenizer_path(Component::Planner).ok_or_else(|| Error::Weights("bundle: planner has no tokenizer".into()))?;
+        let tokenizer = QwenTokenizer::from_file(&tok_path)?;
+        let wam_json = bundle.config(Component::Wam);
+        let heads = HeadsConfig::from_json(wam_json, "bundle wam config")?;
+        let wam = WamConfig::from_json(wam_json, "bundle wam config")?;
+        let t5_cfg: T5Config = parse(bundle.config(Component::TextEncoder), "bundle text_encoder config")?;
+        t5_cfg.validate()?;
+        let t5_tok_path =
+            bundle.tokenizer_path(Component::TextEncoder).ok_or_else(|| Error::Weights("bundle: text encoder has no tokenizer".into()))?;
+        let t5_tok = T5Tokenizer::from_file(&t5_tok_path, &t5_cfg)?;
+        let t5 = T5Encoder::from_parts(t5_cfg, bundle.store(Component::TextEncoder).clone(), t5_tok)?;
+        let vae_cfg: LtxVaeConfig = parse(bundle.config(Component::Vae), "bundle vae config")?;
+        let vae = LtxVae::from_store(vae_cfg, bundle.store(Component::Vae).clone())?;
+        if bundle.dims.action_dim != wam.action_expert.action_dim || bundle.dims.state_dim != wam.action_expert.state_dim {
+            bail!(Weights, "bundle: dims {:?} disagree with the wam config", bundle.dims);
+        }
+        if vae.latent_channels() != wam.transformer.in_channels {
+            bail!(
+                Weights,
+                "bundle: the VAE makes {} latent channels, the video expert reads {}",
+                vae.latent_channels(),
+                wam.transformer.in_channels
+            );
+        }
+        Ok(Policy {
+            backend,
+            bundle,
+            qwen,
+            planner_weights,
+            preprocess,
+            tokenizer,
+            heads,
+            wam,
+            t5,
+            vae,
+            planners: HashMap::new(),
+            encoders: HashMap::new(),
+            decoders: HashMap::new(),
+            fast: HashMap::new(),
+            joint: HashMap::new(),
+        })
+    }
+
+    /// The planner graphs compiled so far (one per prompt layout), for `sgwam graph`.
+    pub fn planner_graphs(&self) -> Vec<&crate::graph::Graph> {
+        self.planners.values().map(|p| &p.graph).collect()
+    }
+
+    pub fn backend_name(&self) -> String {
+        self.backend.name()
+    }
+
+    fn check(&self, obs: &Observation, opts: &InferOptions) -> Result<()> {
+        let cams = self.bundle.cameras();
+        if obs.images.len() != cams.len() {
+            bail!(Input, "observation has {} images, the bundle expects {} views: {}", obs.images.len(), cams.len(), cams.join(", "));
+        }
+        for (i, (name, _)) in obs.images.iter().enumerate() {
+            if !cams.contains(name) {
+                bail!(Input, "unknown camera view {name:?}; the bundle's views: {}", cams.join(", "));
+            }
+            if obs.images[..i].iter().any(|(n, _)| n == name) {
+                bail!(Input, "camera view {name:?} given twice");
+            }
+        }
+        let s = self.wam.action_expert.state_dim;
+        if obs.state.len() != s {
+            bail!(Input, "state has {} values, the bundle expects {s}", obs.state.len());
+        }
+        if let Some(i) = obs.state.iter().position(|x| !x.is_finite()) {
+            bail!(NonFinite, "state value {i} is {}", obs.state[i]);
+        }
+        if obs.instruction.trim().is_empty() {
+            bail!(Input, "empty instruction");
+        }
+        let first = &obs.images[0].1;
+        for (name, im) in &obs.images {
+            if im.h == 0 || im.w == 0 || im.data.len() != im.h * im.w * 3 {
+                bail!(Input, "view {name}: image of {}×{} with {} bytes", im.h, im.w, im.data.len());
+            }
+            if (im.h, im.w) != (first.h, first.w) {
+                bail!(Input, "view {name}: {}×{}; all views must share one size ({}×{})", im.h, im.w, first.h, first.w);
+            }
+        }
+        if let Some(w) = opts.guidance_scale {
+            if !w.is_finite() {
+                bail!(Input, "guidance scale {w} is not finite");
+            }
+        }
+        if opts.num_steps == Some(0) {
+            bail!(Input, "num_steps must be at least 1");
+        }
+        Ok(())
+    }
+
+    /// One control step.
+    pub fn infer(&mut self, obs: &Observation, opts: &InferOptions) -> Result<ActionChunk> {
+        self.check(obs, opts)?;
+        let mode = opts.mode.unwrap_or(self.bundle.sampler.mode);
+        let steps = opts.num_steps.unwrap_or(self.bundle.sampler.num_steps);
+        let w = opts.guidance_scale.unwrap_or(self.bundle.sampler.guidance_scale);
+        let seed = opts.seed.unwrap_or(self.bundle.sampler.seed);
+        let a = self.wam.action_expert.clone();
+        let ha = a.action_horizon * a.action_dim;
+        let action_noise = match &opts.noise {
+            Some(n) if n.len() != ha => bail!(Input, "noise has {} values, the action chunk has H × A = {ha}", n.len()),
+            Some(n) if n.iter().any(|x| !x.is_finite()) => bail!(NonFinite, "the given noise has a non-finite value"),
+            Some(n) => n.clone(),
+            None => Noise::stream(seed, 0).normal_vec(ha),
+        };
+        let state = self.bundle.normalize_state(&obs.state)?;
+        let mut timings = vec![];
+
+        // Views in the bundle's camera order.
+        let cams = self.bundle.cameras().to_vec();
+        let images: Vec<&RgbImage> = cams.iter().map(|c| &obs.images.iter().find(|(n, _)| n == c).unwrap().1).collect();
+        let v = images.len();
+
+        // Planner → Z (and F_tg / F_spa).
+        let t = Instant::now();
+        let mut pixels = vec![];
+        let mut grid0 = None;
+        for (j, im) in images.iter().enumerate() {
+            let pv = preprocess_image(im, &self.preprocess).map_err(|e| Error::Input(format!("view {}: {e}", cams[j])))?;
+            grid0.get_or_insert(pv.grids[0]);
+            pixels.extend(pv.data);
+        }
+        let grid0 = grid0.unwrap();
+        let prompt = build_prompt_text(&self.tokenizer, &[grid0], self.preprocess.merge_size, &obs.instruction)?
+            .with_queries(self.heads.query_layout())?;
+        let pkey = PlannerKey::new(v, grid0, &prompt);
+        if !self.planners.contains_key(&pkey) {
+            let p = Planner::new(self.backend.as_ref(), &self.qwen, &self.heads, &self.planner_weights, &pkey, &prompt)?;
+            self.planners.insert(pkey.clone(), p);
+        }
+        let rows = pixels.len() / self.qwen.vision.patch_dim();
+        let pl = self.planners.get_mut(&pkey).unwrap().run(&prompt.input_ids_i32(), Tensor::new(&[rows, self.qwen.vision.patch_dim()], pixels)?)?;
+        timings.push(("planner", ms(t)));
+
+        // Text.
+        let t = Instant::now();
+        let (text, mask) = self.t5.encode(self.backend.as_ref(), &obs.instruction)?;
+        let text_mask = mask.f32()?.to_vec();
+        timings.push(("text", ms(t)));
+
+        // VAE: each view's frame → normalized latents, packed [V, N0, C].
+        let t = Instant::now();
+        let (vh, vw) = (vae_side(images[0].h), vae_side(images[0].w));
+        let fdims = [1, vh, vw];
+        if !self.encoders.contains_key(&fdims) {
+            let e = self.vae.encoder(self.backend.as_ref(), fdims, &EncodeOptions::default())?;
+            self.encoders.insert(fdims, e);
+        }
+        let enc = self.encoders.get_mut(&fdims).unwrap();
+        let mut packed = vec![];
+        for im in &images {
+            let z = enc.encode(&Tensor::new(&[1, 3, 1, vh, vw], vae_frame(im, vh, vw)?)?)?;
+            packed.extend_from_slice(pack_latents(&z)?.f32()?);
+        }
+        let c_lat = self.vae.latent_channels();
+        let cond = Tensor::new(&[v, packed.len() / (v * c_lat), c_lat], packed)?;
+        timings.push(("vae", ms(t)));
+
+        let d = *pl.guidance.shape.last().unwrap();
+        let nz = pl.guidance.numel() / d;
+        let cfg_on = w != 1.0;
+        let text_len = text.shape[1];
+        let asig = action_sigmas(steps, self.bundle.sampler.action_shift)?;
+        let (actions_n, passes, evaluations, per_step, video) = match mode {
+            Mode::Fast => {
+                let lat = self.vae.latent_dims(fdims)?;
+                let key = WamKey { views: v, grid: lat, cfg_on };
+                let t = Instant::now();
+                if !self.fast.contains_key(&key) {
+                    let spec = WamSpec {
+                        views: v,
+                        grid: VideoGrid::new(lat[0], lat[1], lat[2]),
+                        text_len,
+                        guidance_tokens: Some(nz),
+                        per_token_timestep: false,
+                    };
+                    let f = FastMode::new(self.backend.as_ref(), &self.wam, self.bundle.store(Component::Wam), &spec, cfg_on)?;
+                    self.fast.insert(key.clone(), f);
+                }
+                let f = self.fast.get_mut(&key).unwrap();
+                let vin = VideoInputs { latents: cond, timestep: vec![0.0; v], text_embeds: text, text_mask, guidance: Some(pl.guidance.clone()) };
+                f.video_pass(&vin)?;
+                timings.push(("video", ms(t)));
+                let t = Instant::now();
+                let out = f.sample(&state, action_noise, &asig, w, false)?;
+                timings.push(("actions", ms(t)));
+                let s = out.sample;
+                (s.x, s.passes.iter().sum(), s.evaluations.iter().sum(), out.per_step, None)
+            }
+            Mode::Joint => {
+                let lat = self.vae.latent_dims([JOINT_FRAMES, vh, vw])?;
+                let key = WamKey { views: v, grid: lat, cfg_on };
+                let t = Instant::now();
+                if !self.joint.contains_key(&key) {
+                    let spec = WamSpec {
+                        views: v,
+                        grid: VideoGrid::new(lat[0], lat[1], lat[2]),
+                        text_len,
+                        guidance_tokens: Some(nz),
+                        per_token_timestep: true,
+                    };
+                    let j = JointMode::new(self.backend.as_ref(), &self.wam, self.bundle.store(Component::Wam), &spec, cfg_on)?;
+                    self.joint.insert(key.clone(), j);
+                }
+                let j = self.joint.get_mut(&key).unwrap();
+                let nf = j.future_tokens();
+                let vsig = self.bundle.scheduler.sigmas(steps, lat.iter().product())?;
+                let out = j.sample(&JointInputs {
+                    cond: &cond,
+                    text_embeds: &text,
+                    text_mask: &text_mask,
+                    guidance: &pl.guidance,
+                    state: &state,
+                    action_noise,
+                    video_noise: Noise::stream(seed, 1).normal_vec(v * nf * c_lat),
+                    action_sigmas: &asig,
+                    video_sigmas: &vsig,
+                    guidance_scale: w,
+                    record: false,
+                })?;
+                timings.push(("joint", ms(t)));
+                let video = if opts.decode_video {
+                    let t = Instant::now();
+                    if !self.decoders.contains_key(&lat) {
+                        let dec = self.vae.decoder(self.backend.as_ref(), lat, &DecodeOptions::default())?;
+                        self.decoders.insert(lat, dec);
+                    }
+                    let dec = self.decoders.get_mut(&lat).unwrap();
+                    let n = lat.iter().product::<usize>();
+                    let lv = out.video_latents.f32()?;
+                    let mut views = vec![];
+                    for (vi, cam) in cams.iter().enumerate() {
+                        let z = unpack_view(&lv[vi * n * c_lat..(vi + 1) * n * c_lat], c_lat, lat)?;
+                        views.push((cam.clone(), video::frames_of(&dec.decode(&z)?)?));
+                    }
+                    timings.push(("decode", ms(t)));
+                    Some(FutureVideo { views })
+                } else {
+                    None
+                };
+                let s = out.streams;
+                let actions = s.x.into_iter().nth(1).unwrap_or_default();
+                (actions, s.passes.iter().sum(), s.evaluations.iter().sum(), out.per_step, video)
+            }
+        };
+        let actions = self.bundle.unnormalize_actions(&actions_n)?;
+        if let Some(i) = actions.iter().position(|x| !x.is_finite()) {
+            bail!(NonFinite, "the model produced a non-finite action at {i}: check the bundle's weights");
+        }
+        let foresight =
+            opts.foresight.then(|| Foresight { f_tg: pl.f_tg, f_spa: pl.f_spa, grid: self.heads.grid });
+        Ok(ActionChunk {
+            actions,
+            horizon: a.action_horizon,
+            action_dim: a.action_dim,
+            mode,
+            timings,
+            guidance: pl.guidance,
+            foresight,
+            video,
+            action_passes: passes,
+            evaluations,
+            per_step,
+        })
+    }
+}
