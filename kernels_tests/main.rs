@@ -2,6 +2,7 @@
 //! on whatever adapter wgpu finds (lavapipe in CI).
 
 mod engine;
+mod golden_e2e;
 mod golden_ltx_transformer;
 mod golden_ltx_vae;
 mod golden_qwen3_5;
