@@ -19,8 +19,9 @@ const SAMPLER: &str = "kernels_tests/golden/sgwam/sampler_tiny";
 fn check_wam(be: &dyn Backend, tol: f64) {
     let r = verify::verify("sgwam_wam", Path::new(WAM), &Path::new(WAM).join("golden.safetensors"), be, Some(tol)).unwrap();
     r.print();
-    // Per pass: 2 joint outputs, 2 × 2 layers of K/V, 1 fast action step.
-    assert_eq!(r.rows.len(), 2 * (2 + 4 + 1));
+    // Per pass: 2 joint outputs, 2 × 2 layers of K/V, 1 fast action step; then the policy's
+    // joint step graph over the context K/V graph: 2 outputs × [guided; unguided].
+    assert_eq!(r.rows.len(), 2 * (2 + 4 + 1) + 4);
     assert!(r.passed(), "wam_tiny on {}: max rel {:.3e} > {tol:.0e}", be.name(), r.max_rel());
 }
 

@@ -8,6 +8,7 @@ use std::path::PathBuf;
 use sgwam::backend::cpu::CpuBackend;
 use sgwam::model::qwen3_5::preprocess::RgbImage;
 use sgwam::policy::{InferOptions, Observation, Policy};
+use sgwam::bundle::Component;
 use sgwam::sampler::Mode;
 use sgwam::tensor::{compare, Rng};
 
@@ -136,6 +137,28 @@ fn fast_mode_step_counters() {
         assert_eq!(s.bytes_downloaded, (bsz * h * a * 4) as u64, "a step reads back the velocity only");
         assert!(s.dispatches > 0);
         assert_eq!(c.action_passes, 4);
+    }
+    // joint mode: the text and guidance K/V are made once per chunk, so a step uploads only the
+    // video latents + their per-token timestep embedding + the text mask + the action-side inputs.
+    for w in [1.0f32, 2.0] {
+        let o = InferOptions { mode: Some(Mode::Joint), num_steps: Some(3), guidance_scale: Some(w), seed: Some(1), ..Default::default() };
+        p.infer(&obs, &o).unwrap();
+        let before = gpu_counters.snapshot();
+        let c = p.infer(&obs, &o).unwrap();
+        let total = gpu_counters.snapshot() - before;
+        assert_eq!((total.buffers_created, total.pipelines_compiled, total.bind_groups_created), (0, 0, 0), "warm joint call created objects");
+        let s = c.per_step.expect("wgpu counts per step");
+        eprintln!("joint step at w={w}: {s:?}");
+        let (h, a, sd) = (c.horizon, c.action_dim, p.bundle.dims.state_dim);
+        // The observation's 64 × 96 frames → 2 × 3 latents per frame (×32), 2 latent frames.
+        let cfgv = |c: Component, k: &str| p.bundle.config(c)[k].as_u64().unwrap() as usize;
+        let (v, n) = (obs.images.len(), 2 * (64 / 32) * (96 / 32));
+        let t5: sgwam::model::t5::T5Config = serde_json::from_value(p.bundle.config(Component::TextEncoder).clone()).unwrap();
+        let (ch, l) = (cfgv(Component::Vae, "latent_channels"), t5.max_length);
+        let want = (v * n * (ch + 256) + l + sd + h * a + 256) * 4;
+        assert_eq!(s.submits, 1);
+        assert_eq!(s.bytes_uploaded, want as u64, "a joint step uploads latents, timestep embeddings, mask and action inputs only");
+        assert_eq!((c.action_passes, c.evaluations), (3, if w == 1.0 { 3 } else { 6 }));
     }
     let _ = std::fs::remove_dir_all(&dir);
 }

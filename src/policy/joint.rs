@@ -2,13 +2,20 @@
 //! The video stream is the conditioning frame's latents (kept clean, timestep 0) followed by the
 //! future latent frames (noisy, timestep τ_video); both streams take the same number of steps,
 //! each on its own schedule (LTX's resolution-shifted one for video, the action shift for
-//! actions). With CFG one graph runs the guided and the unguided pass over a shared embedding.
+//! actions). The blocks' text and guidance K/V depend only on the instruction and Z: a context
+//! graph computes them once per chunk and leaves them where the step graph reads them (device
+//! memory on wgpu). With CFG one step graph runs the guided and the unguided pass over a shared
+//! embedding.
 
 use crate::backend::wgpu::counters::Snapshot;
-use crate::backend::{Backend, Executable, Tensors};
+use crate::backend::linked::Linked;
+use crate::backend::{Backend, Tensors};
 use crate::bail;
 use crate::error::{Error, Result};
-use crate::model::wam::{action_inputs, build_joint_cfg_graph, build_joint_graph, names, video_inputs, VideoInputs, WamConfig, WamSpec};
+use crate::model::wam::{
+    action_inputs, build_context_kv_graph, build_joint_step_graph, context_kv_names, names, WamConfig, WamSpec,
+};
+use crate::model::ltx::timestep::{sinusoid, SINUSOID_DIM};
 use crate::sampler::{sample_streams_batched, Guided, SampleOptions, Stream, StreamsOutput};
 use crate::tensor::Tensor;
 use crate::weights::WeightStore;
@@ -22,7 +29,8 @@ pub struct JointMode {
     /// Tokens of the conditioning latent frame per view (the first F' = 1 frame of the grid).
     pub cond_tokens: usize,
     cfg: WamConfig,
-    exec: Box<dyn Executable>,
+    /// Producer: the context K/V graph; consumer: the step graph.
+    graphs: Linked,
 }
 
 /// The per-call inputs of a joint run.
@@ -65,10 +73,11 @@ impl JointMode {
         if t.in_channels != t.out_channels {
             bail!(Weights, "joint mode: the video expert maps {} to {} channels; denoising needs them equal", t.in_channels, t.out_channels);
         }
-        let g = if cfg_on { build_joint_cfg_graph(cfg, weights, spec)? } else { build_joint_graph(cfg, weights, spec, false)? };
-        let exec = backend.compile(&g, weights)?;
+        let context = build_context_kv_graph(cfg, weights, spec)?;
+        let step = build_joint_step_graph(cfg, weights, spec, cfg_on)?;
+        let graphs = backend.compile_linked(&context, &step, &context_kv_names(cfg), weights)?;
         let cond_tokens = spec.grid.height * spec.grid.width;
-        Ok(JointMode { spec: spec.clone(), cfg_on, cond_tokens, cfg: cfg.clone(), exec })
+        Ok(JointMode { spec: spec.clone(), cfg_on, cond_tokens, cfg: cfg.clone(), graphs })
     }
 
     /// Future latent tokens per view.
@@ -105,8 +114,13 @@ impl JointMode {
             Stream { name: "actions".into(), x: x.action_noise.clone(), sigmas: x.action_sigmas.to_vec() },
         ];
         let state = Tensor::new(&[1, sd], x.state.to_vec())?;
-        let exec = &mut self.exec;
-        let spec = &self.spec;
+        // Once per chunk: the text and guidance K/V of every block.
+        let mut ctx = Tensors::new();
+        ctx.insert(names::TEXT_EMBEDS.into(), x.text_embeds.clone());
+        ctx.insert(names::GUIDANCE.into(), x.guidance.clone());
+        self.graphs.producer.run(&ctx)?;
+        let text_mask = Tensor::new(&[1, x.text_mask.len()], x.text_mask.iter().map(|&m| if m != 0.0 { 1.0 } else { 0.0 }).collect())?;
+        let exec = &mut self.graphs.consumer;
         let before = exec.device_counters();
         let mut steps = 0usize;
         let latents_of = |fut: &[f32]| -> Vec<f32> {
@@ -125,14 +139,10 @@ impl JointMode {
                 ts.extend(std::iter::repeat(0.0).take(n0));
                 ts.extend(std::iter::repeat(taus[0] * 1000.0).take(nf));
             }
-            let vin = VideoInputs {
-                latents: Tensor::new(&[v, n, c], latents_of(&xs[0]))?,
-                timestep: ts,
-                text_embeds: x.text_embeds.clone(),
-                text_mask: x.text_mask.to_vec(),
-                guidance: Some(x.guidance.clone()),
-            };
-            let mut ins: Tensors = video_inputs(spec, &vin)?;
+            let mut ins = Tensors::new();
+            ins.insert(names::VIDEO_LATENTS.into(), Tensor::new(&[v, n, c], latents_of(&xs[0]))?);
+            ins.insert(names::VIDEO_TIMESTEP_PROJ.into(), Tensor::new(&[v, n, SINUSOID_DIM], sinusoid(&ts))?);
+            ins.insert(names::TEXT_MASK.into(), text_mask.clone());
             ins.extend(action_inputs(&state, &Tensor::new(&[1, h, ad], xs[1].clone())?, &[taus[1] * 1000.0])?);
             let out = exec.run(&ins)?;
             let vs = out.get(names::VIDEO_SAMPLE).ok_or_else(|| Error::Device("joint graph returned no video sample".into()))?.f32()?;

@@ -14,7 +14,7 @@
 
 use std::path::Path;
 
-use crate::backend::Backend;
+use crate::backend::{Backend, Tensors};
 use crate::bail;
 use crate::error::{Error, Result};
 use crate::golden::{Golden, Report};
@@ -23,7 +23,7 @@ use crate::model::ltx::VideoGrid;
 use crate::policy::fast::FastMode;
 use crate::sampler::action_sigmas;
 use crate::model::wam::{
-    action_inputs, build_action_step_graph, build_joint_graph, build_video_kv_graph, load_bundle, names, video_inputs, KvCache,
+    action_inputs, build_action_step_graph, build_context_kv_graph, build_joint_step_graph, build_joint_graph, build_video_kv_graph, load_bundle, names, video_inputs, KvCache,
     VideoInputs, WamSpec,
 };
 
@@ -149,6 +149,33 @@ pub fn verify(checkpoint: &Path, golden: &Path, backend: &dyn Backend, tol: f64)
             step[names::ACTION_VELOCITY].f32()?,
             &g.f32(&format!("action_velocity_{tag}"))?,
         )?;
+    }
+    // joint mode as the policy runs it: the context K/V graph once, then the step graph reading it,
+    // with CFG's [guided; unguided] batch in one pass.
+    let z = g.f32("guidance")?;
+    let spec = WamSpec { views, grid, text_len: text.shape[1], guidance_tokens: Some(z.shape[1]), per_token_timestep: per_token };
+    let mut cins = Tensors::new();
+    cins.insert(names::TEXT_EMBEDS.into(), text.clone());
+    cins.insert(names::GUIDANCE.into(), z.clone());
+    let ctx = backend.compile(&build_context_kv_graph(&cfg, &weights, &spec)?, &weights)?.run(&cins)?;
+    let vin = VideoInputs {
+        latents: lat.clone(),
+        timestep: vt.f32()?.to_vec(),
+        text_embeds: text.clone(),
+        text_mask: g.f32("text_mask")?.into_f32()?,
+        guidance: Some(z),
+    };
+    let mut ins = video_inputs(&spec, &vin)?;
+    ins.remove(names::TEXT_EMBEDS);
+    ins.remove(names::GUIDANCE);
+    ins.extend(action_inputs(&state, &actions, &at)?);
+    ins.extend(ctx);
+    let out = backend.compile(&build_joint_step_graph(&cfg, &weights, &spec, true)?, &weights)?.run(&ins)?;
+    let (vs, av) = (out[names::VIDEO_SAMPLE].f32()?, out[names::ACTION_VELOCITY].f32()?);
+    let (hv, ha) = (vs.len() / 2, av.len() / 2);
+    for (i, tag) in ["guided", "unguided"].iter().enumerate() {
+        report.compare(&format!("joint_step.video_sample_{tag}"), &vs[i * hv..(i + 1) * hv], &g.f32(&format!("video_sample_{tag}"))?)?;
+        report.compare(&format!("joint_step.action_velocity_{tag}"), &av[i * ha..(i + 1) * ha], &g.f32(&format!("action_velocity_{tag}"))?)?;
     }
     Ok(report)
 }

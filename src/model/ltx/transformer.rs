@@ -61,24 +61,74 @@ pub fn cross_attention(
     head_dim: usize,
     residual: Var,
 ) -> Result<Var> {
-    let d = heads * head_dim;
-    let (xs, ks) = (b.shape(x).to_vec(), b.shape(kv).to_vec());
-    if xs.len() != 3 || ks.len() != 3 || (ks[0] != xs[0] && ks[0] != 1) {
-        bail!(Shape, "{prefix}: queries {xs:?} and keys/values {ks:?} must be [B, N, ·] and [B|1, L, ·]");
-    }
-    let q = b.linear(x, &format!("{prefix}.to_q"), d, true)?;
+    let ctx = cross_kv(b, prefix, kv, heads * head_dim)?;
+    cross_attention_kv(b, prefix, x, ctx, bias, heads, head_dim, residual)
+}
+
+/// Projected keys (after `norm_k`) and values of a cross-attention's context: what depends only
+/// on the context, so a sampler can compute it once per chunk rather than once per step.
+#[derive(Clone, Copy, Debug)]
+pub struct CrossKv {
+    /// `[B|1, L, D]`.
+    pub k: Var,
+    pub v: Var,
+}
+
+/// `to_k` + `norm_k` and `to_v` of `{prefix}` over `kv` `[B|1, L, ·]`.
+pub fn cross_kv(b: &mut GraphBuilder, prefix: &str, kv: Var, d: usize) -> Result<CrossKv> {
     let k = b.linear(kv, &format!("{prefix}.to_k"), d, true)?;
     let v = b.linear(kv, &format!("{prefix}.to_v"), d, true)?;
-    let wq = b.weight(&format!("{prefix}.norm_q.weight"), &[d])?;
     let wk = b.weight(&format!("{prefix}.norm_k.weight"), &[d])?;
-    let q = b.rms_norm(q, Some(wq), d, QK_NORM_EPS, false)?;
     let k = b.rms_norm(k, Some(wk), d, QK_NORM_EPS, false)?;
+    Ok(CrossKv { k, v })
+}
+
+/// The query side of a cross-attention against projected context K/V.
+#[allow(clippy::too_many_arguments)]
+pub fn cross_attention_kv(
+    b: &mut GraphBuilder,
+    prefix: &str,
+    x: Var,
+    ctx: CrossKv,
+    bias: Option<Var>,
+    heads: usize,
+    head_dim: usize,
+    residual: Var,
+) -> Result<Var> {
+    let d = heads * head_dim;
+    let (xs, ks) = (b.shape(x).to_vec(), b.shape(ctx.k).to_vec());
+    if xs.len() != 3 || ks.len() != 3 || (ks[0] != xs[0] && ks[0] != 1) || ks[2] != d {
+        bail!(Shape, "{prefix}: queries {xs:?} and keys/values {ks:?} must be [B, N, ·] and [B|1, L, {d}]");
+    }
+    let q = b.linear(x, &format!("{prefix}.to_q"), d, true)?;
+    let wq = b.weight(&format!("{prefix}.norm_q.weight"), &[d])?;
+    let q = b.rms_norm(q, Some(wq), d, QK_NORM_EPS, false)?;
     let shared = ks[0] == 1 && xs[0] > 1;
     let q = if shared { b.reshape(q, &[1, xs[0] * xs[1], d])? } else { q };
     let kind = if bias.is_some() { MaskKind::Keys } else { MaskKind::None };
-    let o = b.attention(q, k, v, None, bias, attn_cfg(heads, head_dim, kind, false))?;
+    let o = b.attention(q, ctx.k, ctx.v, None, bias, attn_cfg(heads, head_dim, kind, false))?;
     let o = if shared { b.reshape(o, &[xs[0], xs[1], d])? } else { o };
     b.linear_res(o, &format!("{prefix}.to_out.0"), xs[2], true, Some(residual))
+}
+
+/// Block i's cross-attention contexts: the text (`attn2`) and, for SG-WAM, the guidance tokens
+/// (`attn_guid`), each raw (projected inside the block) or already projected.
+#[derive(Clone, Copy, Debug)]
+pub enum Context {
+    Raw(Var),
+    Projected(CrossKv),
+}
+
+/// The per-layer context K/V of a whole stack, for `block_post_ctx`.
+pub fn block_contexts(b: &mut GraphBuilder, cfg: &LtxConfig, i: usize, text: Var, guidance: Option<Var>) -> Result<(CrossKv, Option<CrossKv>)> {
+    let p = format!("transformer_blocks.{i}");
+    let d = cfg.dim();
+    let t = b.scoped(&format!("{p}.attn2"), |b| cross_kv(b, &format!("{p}.attn2"), text, d))?;
+    let g = match guidance {
+        Some(z) => Some(b.scoped(&format!("{p}.attn_guid"), |b| cross_kv(b, &format!("{p}.attn_guid"), z, d))?),
+        None => None,
+    };
+    Ok((t, g))
 }
 
 /// `ff.net.2(gelu_tanh(ff.net.0.proj(x)))` (diffusers `FeedForward`, GELU-tanh).
@@ -129,8 +179,9 @@ pub struct VideoStream {
     pub cos: Var,
     pub sin: Var,
     pub rope: RopeCfg,
-    /// Projected caption [Bt, L, D] and its additive key bias [Bt, L].
-    pub ctx: Var,
+    /// Projected caption [Bt, L, D] (None where the blocks get projected text K/V instead) and
+    /// its additive key bias [Bt, L].
+    pub ctx: Option<Var>,
     pub bias: Var,
 }
 
@@ -157,15 +208,41 @@ impl LtxConfig {
         s: &VideoStream,
         guidance: Option<Var>,
     ) -> Result<Var> {
+        let Some(ctx) = s.ctx else { bail!(Shape, "transformer_blocks.{i}: no text context (embedded without the caption)") };
+        self.block_post_ctx(b, i, x, pre, s, Context::Raw(ctx), guidance.map(Context::Raw))
+    }
+
+    /// `block_post` with the text and guidance contexts given raw or already projected.
+    #[allow(clippy::too_many_arguments)]
+    pub fn block_post_ctx(
+        &self,
+        b: &mut GraphBuilder,
+        i: usize,
+        x: Var,
+        pre: &BlockPre,
+        s: &VideoStream,
+        text: Context,
+        guidance: Option<Context>,
+    ) -> Result<Var> {
         let (d, h, hd) = (self.dim(), self.num_attention_heads, self.attention_head_dim);
         let p = format!("transformer_blocks.{i}");
         let o =
             b.scoped(&format!("{p}.attn1"), |b| b.attention(pre.q, pre.k, pre.v, None, None, attn_cfg(h, hd, MaskKind::None, false)))?;
         let a = b.linear(o, &format!("{p}.attn1.to_out.0"), d, true)?;
         let x = b.gated_residual(x, pre.g1, a)?;
-        let mut y = b.scoped(&format!("{p}.attn2"), |b| cross_attention(b, &format!("{p}.attn2"), x, s.ctx, Some(s.bias), h, hd, x))?;
+        let cross = |b: &mut GraphBuilder, name: &str, ctx: Context, bias: Option<Var>, res: Var| -> Result<Var> {
+            let pre = format!("{p}.{name}");
+            b.scoped(&pre, |b| {
+                let kv = match ctx {
+                    Context::Raw(c) => cross_kv(b, &pre, c, d)?,
+                    Context::Projected(kv) => kv,
+                };
+                cross_attention_kv(b, &pre, x, kv, bias, h, hd, res)
+            })
+        };
+        let mut y = cross(b, "attn2", text, Some(s.bias), x)?;
         if let Some(z) = guidance {
-            y = b.scoped(&format!("{p}.attn_guid"), |b| cross_attention(b, &format!("{p}.attn_guid"), x, z, None, h, hd, y))?;
+            y = cross(b, "attn_guid", z, None, y)?;
         }
         let n2 = b.modulate(y, pre.sc2, pre.sh2, NormKind::Rms, self.norm_eps as f32)?;
         let f = feed_forward(b, &format!("{p}.ff"), n2, d, 4 * d)?;
@@ -185,12 +262,33 @@ impl LtxConfig {
         grid: VideoGrid,
         coords: &VideoCoords,
     ) -> Result<VideoStream> {
+        let ctx = self.caption_projection(b, text)?;
+        self.embed_video(b, latents, tsin, Some(ctx), mask, grid, coords)
+    }
+
+    /// `caption_projection`: T5 states `[Bt, L, C_cap]` → `[Bt, L, D]`.
+    pub fn caption_projection(&self, b: &mut GraphBuilder, text: Var) -> Result<Var> {
+        let d = self.dim();
+        let c = b.linear(text, "caption_projection.linear_1", d, true)?;
+        let c = b.unary(c, Unary::GeluTanh);
+        b.linear(c, "caption_projection.linear_2", d, true)
+    }
+
+    /// `embed` with the caption already projected (or left out: `ctx` None).
+    #[allow(clippy::too_many_arguments)]
+    pub fn embed_video(
+        &self,
+        b: &mut GraphBuilder,
+        latents: Var,
+        tsin: Var,
+        ctx: Option<Var>,
+        mask: Var,
+        grid: VideoGrid,
+        coords: &VideoCoords,
+    ) -> Result<VideoStream> {
         let d = self.dim();
         let x = b.linear(latents, "proj_in", d, true)?;
         let (e, temb) = b.scoped("time_embed", |b| time_embed(b, tsin, "time_embed", d))?;
-        let c = b.linear(text, "caption_projection.linear_1", d, true)?;
-        let c = b.unary(c, Unary::GeluTanh);
-        let ctx = b.linear(c, "caption_projection.linear_2", d, true)?;
         let bias = mask_to_bias(b, mask);
         let tables = video_rope(d, grid, coords)?;
         let (cos, sin) = tables.constants(b, "video_rope")?;

@@ -9,7 +9,7 @@
 use crate::error::Result;
 use crate::graph::{Graph, GraphBuilder, Var};
 use crate::model::ltx::timestep::SINUSOID_DIM;
-use crate::model::ltx::transformer::{output_head, VideoStream};
+use crate::model::ltx::transformer::{block_contexts, output_head, Context, CrossKv, VideoStream};
 use crate::tensor::DType;
 use crate::weights::WeightStore;
 
@@ -182,20 +182,77 @@ fn joint_layers(
     Ok((vs, av))
 }
 
-/// `joint` mode with CFG: the guided and the unguided (guidance dropped) joint passes in one graph
-/// over one embedding of the shared inputs. Inputs as [`build_joint_graph`] with guidance; outputs
-/// `video_sample` `[2V, N, C_out]` and `action_velocity` `[2, H, A]`, each `[guided; unguided]`.
-pub fn build_joint_cfg_graph(cfg: &WamConfig, weights: &WeightStore, spec: &WamSpec) -> Result<Graph> {
-    if spec.guidance_tokens.is_none() {
-        crate::bail!(Input, "the CFG joint pass needs a guided spec (guidance_tokens)");
-    }
+/// `joint` mode, once per control step: every block's text (`attn2`) and guidance (`attn_guid`)
+/// keys/values, which depend only on the instruction and Z, not on the denoising step.
+///
+/// Inputs: `text_embeds` [1, L, C_txt] and `guidance` [1, Nz, D]. Outputs `text_k.{i}`,
+/// `text_v.{i}` [1, L, D] and `guid_k.{i}`, `guid_v.{i}` [1, Nz, D] for every layer i.
+pub fn build_context_kv_graph(cfg: &WamConfig, weights: &WeightStore, spec: &WamSpec) -> Result<Graph> {
+    spec.check(cfg)?;
+    let Some(nz) = spec.guidance_tokens else { crate::bail!(Input, "the context K/V graph needs guidance tokens") };
+    let t = &cfg.transformer;
     let mut b = GraphBuilder::new(weights);
-    let (s, z) = video_embed(&mut b, cfg, spec)?;
+    let text = b.input(names::TEXT_EMBEDS, &[1, spec.text_len, t.caption_channels], DType::F32);
+    let z = b.input(names::GUIDANCE, &[1, nz, cfg.dim()], DType::F32);
+    let ctx = t.caption_projection(&mut b, text)?;
+    for i in 0..t.num_layers {
+        let (tk, gk) = block_contexts(&mut b, t, i, ctx, Some(z))?;
+        let gk = gk.expect("guidance given");
+        b.output(&names::text_k(i), tk.k);
+        b.output(&names::text_v(i), tk.v);
+        b.output(&names::guid_k(i), gk.k);
+        b.output(&names::guid_v(i), gk.v);
+    }
+    Ok(b.finish())
+}
+
+/// The outputs of [`build_context_kv_graph`] that [`build_joint_step_graph`] reads.
+pub fn context_kv_names(cfg: &WamConfig) -> Vec<String> {
+    (0..cfg.transformer.num_layers).flat_map(|i| [names::text_k(i), names::text_v(i), names::guid_k(i), names::guid_v(i)]).collect()
+}
+
+/// `joint` mode, once per denoising step, against the context K/V of [`build_context_kv_graph`]:
+/// as [`build_joint_graph`] (or [`build_joint_cfg_graph`] with `cfg_on`) without `text_embeds`
+/// and `guidance`, reading `text_k.{i}` … `guid_v.{i}` instead.
+pub fn build_joint_step_graph(cfg: &WamConfig, weights: &WeightStore, spec: &WamSpec, cfg_on: bool) -> Result<Graph> {
+    spec.check(cfg)?;
+    let Some(nz) = spec.guidance_tokens else { crate::bail!(Input, "the joint step graph needs guidance tokens") };
+    let t = &cfg.transformer;
+    let (d, l) = (cfg.dim(), spec.text_len);
+    let mut b = GraphBuilder::new(weights);
+    let n = spec.tokens();
+    let tt = if spec.per_token_timestep { n } else { 1 };
+    let lat = b.input(names::VIDEO_LATENTS, &[spec.views, n, t.in_channels], DType::F32);
+    let ts = b.input(names::VIDEO_TIMESTEP_PROJ, &[spec.views, tt, SINUSOID_DIM], DType::F32);
+    let mask = b.input(names::TEXT_MASK, &[1, l], DType::F32);
+    let s = t.embed_video(&mut b, lat, ts, None, mask, spec.grid, &spec.coords(cfg))?;
     let a = action_embed(&mut b, cfg, 1)?;
-    let (vg, ag) = joint_layers(&mut b, cfg, &s, &a, z, false)?;
-    let (vu, au) = joint_layers(&mut b, cfg, &s, &a, None, false)?;
-    let vs = b.concat(&[vg, vu], 0)?;
-    let av = b.concat(&[ag, au], 0)?;
+    let mut ctx = vec![];
+    for i in 0..t.num_layers {
+        let tk = CrossKv { k: b.input(&names::text_k(i), &[1, l, d], DType::F32), v: b.input(&names::text_v(i), &[1, l, d], DType::F32) };
+        let gk = CrossKv { k: b.input(&names::guid_k(i), &[1, nz, d], DType::F32), v: b.input(&names::guid_v(i), &[1, nz, d], DType::F32) };
+        ctx.push((tk, gk));
+    }
+    let branch = |b: &mut GraphBuilder, guided: bool| -> Result<(Var, Var)> {
+        let (mut x, mut xa) = (s.x, a.x);
+        for (i, (tk, gk)) in ctx.iter().enumerate() {
+            let pre = t.block_pre(b, i, x, &s)?;
+            let pre_a = ae::block_pre(b, cfg, i, xa, &a)?;
+            let k = all_views(b, pre.k)?;
+            let v = all_views(b, pre.v)?;
+            xa = ae::block_post(b, cfg, i, xa, &pre_a, k, v)?;
+            x = t.block_post_ctx(b, i, x, &pre, &s, Context::Projected(*tk), guided.then_some(Context::Projected(*gk)))?;
+        }
+        let vs = output_head(b, "scale_shift_table", s.e, x, "proj_out", t.out_channels)?;
+        Ok((vs, ae::head(b, cfg, xa, &a)?))
+    };
+    let (vg, ag) = branch(&mut b, true)?;
+    let (vs, av) = if cfg_on {
+        let (vu, au) = branch(&mut b, false)?;
+        (b.concat(&[vg, vu], 0)?, b.concat(&[ag, au], 0)?)
+    } else {
+        (vg, ag)
+    };
     b.output(names::VIDEO_SAMPLE, vs);
     b.output(names::ACTION_VELOCITY, av);
     Ok(b.finish())

@@ -18,7 +18,10 @@ use std::path::Path;
 
 use serde::Deserialize;
 
-pub use joint::{build_action_step_graph, build_joint_cfg_graph, build_joint_graph, build_video_kv_cfg_graph, build_video_kv_graph};
+pub use joint::{
+    build_action_step_graph, build_context_kv_graph, build_joint_graph, build_joint_step_graph, build_video_kv_cfg_graph,
+    build_video_kv_graph, context_kv_names,
+};
 
 use crate::backend::Tensors;
 use crate::bail;
@@ -292,6 +295,20 @@ pub mod names {
     /// Layer i's video keys (post qk-norm, post rope) [B, V·N, D].
     pub fn video_k(i: usize) -> String {
         format!("video_k.{i}")
+    }
+    /// Layer i's text cross-attention keys (after `norm_k`) / values [1, L, D] (joint mode's context graph).
+    pub fn text_k(i: usize) -> String {
+        format!("text_k.{i}")
+    }
+    pub fn text_v(i: usize) -> String {
+        format!("text_v.{i}")
+    }
+    /// Layer i's guidance cross-attention keys / values [1, Nz, D].
+    pub fn guid_k(i: usize) -> String {
+        format!("guid_k.{i}")
+    }
+    pub fn guid_v(i: usize) -> String {
+        format!("guid_v.{i}")
     }
     /// Layer i's video values [B, V·N, D].
     pub fn video_v(i: usize) -> String {
