@@ -62,11 +62,18 @@ enum Cmd {
     /// One control step: images + state + instruction → an action chunk (H × A).
     /// Without --bundle, a built-in random-init tiny bundle and a built-in test image.
     Run(RunArgs),
-    /// Print the planner graph of a bundle (built for the built-in test image): op counts,
-    /// or every node with its shape, dtype and inputs as JSON.
+    /// Print the graphs a control step runs (planner, and the world-action model's graphs of the
+    /// chosen mode), built for the built-in test images: op counts, or every node with its shape,
+    /// dtype and inputs as JSON (one object per line: {"name", "graph"}).
     Graph {
         #[arg(long)]
         bundle: Option<PathBuf>,
+        /// fast or joint (default: the bundle's).
+        #[arg(long)]
+        mode: Option<String>,
+        /// CFG scale the graphs are built for (≠ 1 adds the batched unguided branch).
+        #[arg(long)]
+        cfg: Option<f32>,
         #[arg(long)]
         json: bool,
     },
@@ -290,23 +297,25 @@ fn save_foresight_pngs(dir: &std::path::Path, f: &sgwam::policy::Foresight, cams
     Ok(n)
 }
 
-fn graph(bundle: Option<PathBuf>, json: bool) -> sgwam::Result<()> {
+fn graph(bundle: Option<PathBuf>, mode: Option<String>, cfg: Option<f32>, json: bool) -> sgwam::Result<()> {
     use sgwam::policy::{InferOptions, Observation, Policy};
     let dir = match bundle {
         Some(d) => d,
         None => builtin_bundle()?,
     };
+    let mode = mode.map(|m| m.parse::<sgwam::sampler::Mode>()).transpose()?;
     let mut policy = Policy::load(&dir, Box::new(CpuBackend))?;
     let cams = policy.bundle.cameras().to_vec();
     let images = cams.iter().enumerate().map(|(i, c)| (c.clone(), builtin_image(i))).collect();
     let state = vec![0.0; policy.bundle.dims.state_dim];
     let obs = Observation { images, state, instruction: "put the red block in the bowl".into() };
-    policy.infer(&obs, &InferOptions { num_steps: Some(1), ..Default::default() })?;
-    for g in policy.planner_graphs() {
+    policy.infer(&obs, &InferOptions { num_steps: Some(2), mode, guidance_scale: cfg, ..Default::default() })?;
+    for (name, g) in policy.graphs() {
         if json {
-            println!("{}", g.to_json());
+            let v: serde_json::Value = serde_json::from_str(&g.to_json()).map_err(|e| sgwam::Error::Input(format!("graph json: {e}")))?;
+            println!("{}", serde_json::json!({ "name": name, "graph": v }));
         } else {
-            println!("planner graph: {} nodes, outputs {:?}", g.nodes.len(), g.outputs.iter().map(|(n, _)| n).collect::<Vec<_>>());
+            println!("{name} graph: {} nodes, outputs {:?}", g.nodes.len(), g.outputs.iter().map(|(n, _)| n).collect::<Vec<_>>());
             for (k, n) in g.op_histogram() {
                 println!("  {k:<18} {n}");
             }
@@ -336,7 +345,7 @@ fn main() -> ExitCode {
     let r = match cli.cmd {
         Cmd::Run(args) => run(cli.device.as_deref(), args),
         Cmd::Info { dir } => info(&dir),
-        Cmd::Graph { bundle, json } => graph(bundle, json),
+        Cmd::Graph { bundle, mode, cfg, json } => graph(bundle, mode, cfg, json),
         Cmd::Devices => devices(),
         Cmd::Verify { component, checkpoint, golden, backend: kind, tol } => (|| {
             let be = backend(kind, cli.device.as_deref())?;

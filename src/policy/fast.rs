@@ -9,6 +9,7 @@ use crate::backend::wgpu::counters::Snapshot;
 use crate::backend::{Backend, Tensors};
 use crate::bail;
 use crate::error::{Error, Result};
+use crate::graph::Graph;
 use crate::model::wam::{
     action_inputs, build_action_step_graph, build_video_kv_cfg_graph, build_video_kv_graph, names, video_inputs, VideoInputs,
     WamConfig, WamSpec,
@@ -24,6 +25,9 @@ pub struct FastMode {
     pub cfg_on: bool,
     cfg: WamConfig,
     graphs: Linked,
+    /// The two graphs as built (for `sgwam graph`).
+    pub video_graph: Graph,
+    pub step_graph: Graph,
     /// The video pass ran since compile (the step graph's K/V are valid).
     primed: bool,
 }
@@ -44,7 +48,7 @@ impl FastMode {
         let step = build_action_step_graph(cfg, weights, spec, if cfg_on { 2 } else { 1 })?;
         let linked: Vec<String> = (0..cfg.transformer.num_layers).flat_map(|i| [names::video_k(i), names::video_v(i)]).collect();
         let graphs = backend.compile_linked(&video, &step, &linked, weights)?;
-        Ok(FastMode { spec: spec.clone(), cfg_on, cfg: cfg.clone(), graphs, primed: false })
+        Ok(FastMode { spec: spec.clone(), cfg_on, cfg: cfg.clone(), graphs, video_graph: video, step_graph: step, primed: false })
     }
 
     /// The video pass over the conditioning latents; its timestep is forced to 0 (clean tokens).

@@ -12,6 +12,7 @@ use crate::backend::linked::Linked;
 use crate::backend::{Backend, Tensors};
 use crate::bail;
 use crate::error::{Error, Result};
+use crate::graph::Graph;
 use crate::model::wam::{
     action_inputs, build_context_kv_graph, build_joint_step_graph, context_kv_names, names, WamConfig, WamSpec,
 };
@@ -31,6 +32,9 @@ pub struct JointMode {
     cfg: WamConfig,
     /// Producer: the context K/V graph; consumer: the step graph.
     graphs: Linked,
+    /// The two graphs as built (for `sgwam graph`).
+    pub context_graph: Graph,
+    pub step_graph: Graph,
 }
 
 /// The per-call inputs of a joint run.
@@ -77,7 +81,7 @@ impl JointMode {
         let step = build_joint_step_graph(cfg, weights, spec, cfg_on)?;
         let graphs = backend.compile_linked(&context, &step, &context_kv_names(cfg), weights)?;
         let cond_tokens = spec.grid.height * spec.grid.width;
-        Ok(JointMode { spec: spec.clone(), cfg_on, cond_tokens, cfg: cfg.clone(), graphs })
+        Ok(JointMode { spec: spec.clone(), cfg_on, cond_tokens, cfg: cfg.clone(), graphs, context_graph: context, step_graph: step })
     }
 
     /// Future latent tokens per view.

@@ -228,9 +228,25 @@ impl Policy {
         })
     }
 
-    /// The planner graphs compiled so far (one per prompt layout), for `sgwam graph`.
+    /// The planner graphs compiled so far (one per prompt layout).
     pub fn planner_graphs(&self) -> Vec<&crate::graph::Graph> {
         self.planners.values().map(|p| &p.graph).collect()
+    }
+
+    /// Every model graph compiled so far, named (planner, fast-mode video-KV and action-step,
+    /// joint-mode context and step), for `sgwam graph`. The VAE's graphs are not listed.
+    pub fn graphs(&self) -> Vec<(String, &crate::graph::Graph)> {
+        let mut out: Vec<(String, &crate::graph::Graph)> = self.planners.values().map(|p| ("planner".to_string(), &p.graph)).collect();
+        let cfg = |on: bool| if on { " (cfg)" } else { "" };
+        for f in self.fast.values() {
+            out.push((format!("fast.video_kv{}", cfg(f.cfg_on)), &f.video_graph));
+            out.push((format!("fast.action_step{}", cfg(f.cfg_on)), &f.step_graph));
+        }
+        for j in self.joint.values() {
+            out.push((format!("joint.context_kv{}", cfg(j.cfg_on)), &j.context_graph));
+            out.push((format!("joint.step{}", cfg(j.cfg_on)), &j.step_graph));
+        }
+        out
     }
 
     pub fn backend_name(&self) -> String {
