@@ -347,18 +347,29 @@ impl Bundle {
 
         // NaN / Inf
         if opts.check_finite {
+            // Reading every weight byte once takes a while on multi-GB bundles: show a bar (stderr)
+            // past 512 MiB.
+            let total: u64 = Component::ALL
+                .iter()
+                .filter_map(|&c| manifest.component(c).filter(|_| weights.contains_key(&c)))
+                .flat_map(|e| e.weights.iter())
+                .filter_map(|f| std::fs::metadata(dir.join(f)).ok().map(|m| m.len()))
+                .sum();
+            let mut bar = crate::progress::Progress::new("load (NaN/Inf scan)", total, 512 << 20);
             for c in Component::ALL {
                 let Some(entry) = manifest.component(c) else { continue };
                 if !weights.contains_key(&c) {
                     continue;
                 }
                 for f in &entry.weights {
-                    match validate::scan_file_finite(&dir.join(f), |_| {}) {
+                    bar.set_message(f);
+                    match validate::scan_file_finite(&dir.join(f), |n| bar.inc(n)) {
                         Ok(bad) => problems.extend(bad.into_iter().map(|b| format!("{c}: {b}"))),
                         Err(e) => problems.push(format!("{c}: {e}")),
                     }
                 }
             }
+            bar.finish();
         }
 
         if !problems.is_empty() {
