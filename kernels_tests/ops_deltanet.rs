@@ -55,3 +55,37 @@ fn gated_delta_rule_wide_heads() {
     gdr_case(2, 33, DeltaCfg { n_k_heads: 1, n_v_heads: 2, k_dim: 64, v_dim: 20 });
     gdr_case(1, 40, DeltaCfg { n_k_heads: 1, n_v_heads: 1, k_dim: 160, v_dim: 8 });
 }
+
+/// Past the gallivm loop budget (65535 iterations per invocation, shared by all loops): the
+/// recurrence over 300 tokens × dk 128 needs ~77k, so on lavapipe every tiling must switch to
+/// the chunked form (and still match the reference) instead of ending its loops early.
+#[test]
+fn gated_delta_rule_long_sequence_fits_the_loop_budget() {
+    gdr_case(1, 300, DeltaCfg { n_k_heads: 1, n_v_heads: 1, k_dim: 128, v_dim: 16 });
+}
+
+/// Where neither variant fits the driver's loop budget, compiling is a clear error, not a kernel
+/// that silently stops early.
+#[test]
+fn gated_delta_rule_over_the_loop_budget_is_refused() {
+    let g = gpu();
+    if g.gpu.loop_budget().is_none() {
+        return; // no such cap on this driver
+    }
+    let cfg = DeltaCfg { n_k_heads: 1, n_v_heads: 1, k_dim: 128, v_dim: 8 };
+    let mut ws = WeightStore::new();
+    ws.insert_f32("A_log", &[1], vec![0.5]);
+    ws.insert_f32("dt_bias", &[1], vec![0.1]);
+    let mut b = sgwam::graph::GraphBuilder::new(&ws);
+    let l = 4000;
+    let qkv = b.input("qkv", &[1, l, cfg.channels()], DType::F32);
+    let a = b.input("a", &[1, l, 1], DType::F32);
+    let bb = b.input("b", &[1, l, 1], DType::F32);
+    let al = b.weight("A_log", &[1]).unwrap();
+    let dt = b.weight("dt_bias", &[1]).unwrap();
+    let y = b.gated_delta_rule(qkv, a, bb, al, dt, cfg).unwrap();
+    b.output("y", y);
+    let graph = b.finish();
+    let e = g.compile_exec(&graph, &ws).err().expect("must refuse").to_string();
+    assert!(e.contains("loop iterations"), "{e}");
+}

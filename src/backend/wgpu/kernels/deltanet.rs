@@ -1,6 +1,7 @@
 //! Gated delta rule: one dispatch. GPUs run the chunked WY form (`gdr_chunk`,
 //! workgroup memory, chunk 64, dk ≤ 128); CPU adapters, the naive tiling and
-//! larger key heads run the per-column recurrence (`gdr_seq`, no workgroup memory).
+//! larger key heads run the per-column recurrence (`gdr_seq`, no workgroup memory), unless its
+//! loop count exceeds the driver's budget (`Gpu::loop_budget`), where the chunked form is used.
 
 use super::{Loc, LowerCx, Params};
 use crate::backend::wgpu::pipelines::{Family, KernelKey};
@@ -21,7 +22,24 @@ pub fn lower(cx: &mut LowerCx, cfg: &DeltaCfg, shapes: &[&[usize]], ins: &[&Loc]
     let (b, l) = (shapes[0][0], shapes[0][1]);
     let params = Params::new().u(b).u(l).u(cfg.n_k_heads).u(cfg.n_v_heads).u(cfg.k_dim).u(cfg.v_dim);
     let binds: Vec<(u32, wgpu::Buffer)> = (0..5).map(|i| (i as u32 + 1, ins[i].buf().clone())).chain([(6, out.clone())]).collect();
-    let chunked = cx.variants.tiling == Tiling::Gpu && cfg.k_dim <= CHUNK_MAX_DK;
+    // Loop iterations per invocation (upper estimates): gallivm ends a shader's loops after a
+    // shared budget, so on such a driver pick the variant that fits, or refuse.
+    let (lu, dk) = (l as u64, cfg.k_dim as u64);
+    let iters_seq = lu * (2 * dk + 1) + dk;
+    let ch = 64u64;
+    let iters_chunk = lu.div_ceil(ch) * (3 * dk + ch * ch / 2 + 3 * (ch * ch / 256) * dk + 4 * ch + 64) + 64;
+    let fits = |n: u64| cx.loop_budget.is_none_or(|budget| n <= budget);
+    let chunk_ok = cfg.k_dim <= CHUNK_MAX_DK && fits(iters_chunk);
+    let chunked = match cx.variants.tiling {
+        Tiling::Gpu if chunk_ok => true,
+        _ if fits(iters_seq) => false,
+        _ if chunk_ok => true,
+        _ => crate::bail!(
+            Unsupported,
+            "gated delta rule over {l} tokens × key head dim {dk} needs more shader loop iterations than this driver allows per invocation ({:?})",
+            cx.loop_budget
+        ),
+    };
     if chunked {
         let groups = b * cfg.n_v_heads * cfg.v_dim.div_ceil(CHUNK_COLS);
         let g = cx.grid(groups);
