@@ -20,21 +20,13 @@ fn load_w4(k: u32, c: u32, ldw: u32) -> vec4<f32> {
     if (W_DTYPE == 0u) {
         return vec4<f32>(bitcast<f32>(W[e]), bitcast<f32>(W[e + 1u]), bitcast<f32>(W[e + 2u]), bitcast<f32>(W[e + 3u]));
     }
-    let w0 = W[e >> 1u];
-    let w1 = W[(e >> 1u) + 1u];
-    if (W_DTYPE == 1u) {
-        return vec4<f32>(unpack2x16float(w0), unpack2x16float(w1));
-    }
-    return vec4<f32>(bf16_lo(w0), bf16_hi(w0), bf16_lo(w1), bf16_hi(w1));
+    return unpack_h16x4(W[e >> 1u], W[(e >> 1u) + 1u], W_DTYPE);
 }
 
 fn load_w1(k: u32, c: u32, ldw: u32) -> f32 {
     let e = k * ldw + c;
     if (W_DTYPE == 0u) { return bitcast<f32>(W[e]); }
-    let w = W[e >> 1u];
-    if (W_DTYPE == 1u) { return unpack2x16float(w)[e & 1u]; }
-    if ((e & 1u) == 0u) { return bf16_lo(w); }
-    return bf16_hi(w);
+    return unpack_h16(W[e >> 1u], e & 1u, W_DTYPE);
 }
 
 // Adds bias and residual, stores one value if in range.

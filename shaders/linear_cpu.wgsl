@@ -31,8 +31,7 @@ fn h16x8(w: vec4<u32>, hi: bool) -> vec4<f32> {
     // Columns 0..3 (hi = false) or 4..7 of the 8 packed in w.
     var a = w.x; var b = w.y;
     if (hi) { a = w.z; b = w.w; }
-    if (W_DTYPE == 1u) { return vec4<f32>(unpack2x16float(a), unpack2x16float(b)); }
-    return vec4<f32>(bf16_lo(a), bf16_hi(a), bf16_lo(b), bf16_hi(b));
+    return unpack_h16x4(a, b, W_DTYPE);
 }
 
 // f32 weights: invocation = 4 rows × 4 columns. Grid: (ceil(nc/4)/64, ceil(M/4)).
