@@ -2,10 +2,12 @@
 //! what `Variants::choose` picks on lavapipe). `Variants::all_supported` lists
 //! the Cpu tiling only without subgroups, so these cases run that variant
 //! explicitly: K blocks of 32 with tails, K % 4 != 0 (fallback kernel), rows
-//! and columns that are not multiples of the register block, single rows.
+//! and columns that are not multiples of the register block, single rows, and
+//! an M for every row block of `shaders/linear_cpu_sg.wgsl` (checked).
 
 use crate::harness::*;
 use sgwam::backend::cpu::CpuBackend;
+use sgwam::backend::wgpu::kernels::linear::{cpu_sg_entries, cpu_sg_entry};
 use sgwam::backend::wgpu::{Tiling, Variants};
 use sgwam::backend::{Backend, Executable};
 use sgwam::tensor::{compare, DType, Rng};
@@ -38,8 +40,28 @@ fn check_cpu_sg(case: &Case) {
 
 #[test]
 fn linear_cpu_subgroup_variant() {
-    // (m, k, n): K = 32·b, 32·b + 4·t, < 32, odd; M and N off the 16/8 × 4/8 blocks.
-    let shapes = [(1, 64, 1), (1, 32, 8), (3, 96, 5), (17, 36, 33), (16, 128, 64), (37, 160, 130), (9, 100, 7), (5, 33, 12), (2, 4, 3)];
+    // (m, k, n): K = 32·b, 32·b + 4·t, < 32, odd; M and N off the row blocks
+    // (1, 4, 16, 32 rows) and the 4/8 columns; M picks the row block, and
+    // every block of the file must be picked by some M below.
+    let shapes = [
+        (1, 64, 1),
+        (1, 32, 8),
+        (3, 96, 5),
+        (17, 36, 33),
+        (16, 128, 64),
+        (37, 160, 130),
+        (9, 100, 7),
+        (5, 33, 12),
+        (2, 4, 3),
+        (60, 68, 20),
+        (130, 40, 9),
+    ];
+    for dt in [DType::F32, DType::F16] {
+        let hit: std::collections::BTreeSet<&str> = shapes.iter().map(|s| cpu_sg_entry(dt, s.0)).collect();
+        for e in cpu_sg_entries(dt) {
+            assert!(hit.contains(e), "no conformance shape selects {e} ({} weights): add an M for it", dt.name());
+        }
+    }
     for &(m, k, n) in &shapes {
         for dt in [DType::F32, DType::F16, DType::BF16] {
             for (bias, res) in [(false, false), (true, true)] {
