@@ -331,3 +331,48 @@ fn permute_slice_concat() {
         b.output("c2", c2);
     }));
 }
+
+#[test]
+fn attention_large_logits_need_the_running_max() {
+    // Logits of a few hundred (q, k of std 6, d 64: q·k/8 has std ~36): exp
+    // overflows f32 unless the kernel subtracts the running max, which random
+    // unit inputs never show (an attention without it passed every case above).
+    for &(lq, lk, causal) in &[(9, 33, false), (17, 17, true)] {
+        let name = format!("attention large logits lq{lq} lk{lk} causal{causal}");
+        run(Case::build(&name, TOL_F32, WeightStore::new(), |b, ins, rng| {
+            let (h, d) = (2, 64);
+            let q = rand_input(b, ins, rng, "q", &[1, lq, h * d], 6.0);
+            let k = rand_input(b, ins, rng, "k", &[1, lk, h * d], 6.0);
+            let v = rand_input(b, ins, rng, "v", &[1, lk, h * d], 1.0);
+            let cfg = AttnCfg {
+                n_heads: h,
+                n_kv_heads: h,
+                head_dim: d,
+                scale: 1.0 / (d as f32).sqrt(),
+                causal,
+                mask: MaskKind::None,
+                two_segments: false,
+            };
+            let y = b.attention(q, k, v, None, None, cfg).unwrap();
+            b.output("y", y);
+        }));
+    }
+}
+
+#[test]
+fn rms_norm_eps_matters() {
+    // Rows of mean square ~1e-6 with eps 1e-6: eps is half the denominator, so
+    // a kernel that drops or misplaces it fails (at unit scale it is invisible).
+    for &(rows, d, group) in &[(3, 48, 48), (2, 130, 65), (4, 512, 512)] {
+        let name = format!("rms_norm tiny rows {rows}x{d} group{group}");
+        let mut ws = WeightStore::new();
+        let mut rng = Rng::new(hash(&name));
+        rand_weight(&mut ws, &mut rng, "w", &[group], DType::F32, 0.5);
+        run(Case::build(&name, TOL_F32, ws, |b, ins, rng| {
+            let x = rand_input(b, ins, rng, "x", &[rows, d], 1e-3);
+            let w = b.weight("w", &[group]).unwrap();
+            let y = b.rms_norm(x, Some(w), group, 1e-6, false).unwrap();
+            b.output("y", y);
+        }));
+    }
+}
