@@ -88,7 +88,13 @@ fn main() {
             if let Some(s) = chunk.per_step {
                 println!(
                     "{:<15} per denoising step: {} dispatches, {} submit, {} B up, {} B down; {} steps, {} passes",
-                    "", s.dispatches, s.submits, s.bytes_uploaded, s.bytes_downloaded, chunk.evaluations / if w == 1.0 { 1 } else { 2 }, chunk.action_passes
+                    "",
+                    s.dispatches,
+                    s.submits,
+                    s.bytes_uploaded,
+                    s.bytes_downloaded,
+                    chunk.evaluations / if w == 1.0 { 1 } else { 2 },
+                    chunk.action_passes
                 );
             }
         }

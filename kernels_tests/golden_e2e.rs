@@ -155,7 +155,8 @@ fn run(be: Box<dyn Backend>, tag: &str, tol: f64) {
     let want_z = c.gold.f32("Z").unwrap();
     let mut prev: Option<Vec<f32>> = None;
     for (i, &w) in scales.iter().enumerate() {
-        let o = InferOptions { num_steps: Some(steps), guidance_scale: Some(w), noise: Some(noise.clone()), seed: None, ..Default::default() };
+        let o =
+            InferOptions { num_steps: Some(steps), guidance_scale: Some(w), noise: Some(noise.clone()), seed: None, ..Default::default() };
         let a = p.infer(&obs, &o).unwrap();
         assert_eq!(a.guidance.shape.last(), want_z.shape.last(), "e2e guidance tokens Z width");
         check(&format!("planner+heads (Z), w={w}"), tag, a.guidance.f32().unwrap(), &want_z, tol);

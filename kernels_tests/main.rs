@@ -1,6 +1,7 @@
 //! Kernel conformance suite and engine tests: `cargo test` runs it headless
 //! on whatever adapter wgpu finds (lavapipe in CI).
 
+mod bundle;
 mod engine;
 mod golden_e2e;
 mod golden_ltx_transformer;
@@ -17,9 +18,8 @@ mod ops_conv3d;
 mod ops_cpu_sg;
 mod ops_deltanet;
 mod ops_joint_attention;
-mod preprocess;
-mod tokenizer_qwen;
 mod policy;
-mod bundle;
+mod preprocess;
 mod sampler;
+mod tokenizer_qwen;
 mod weights_tool;

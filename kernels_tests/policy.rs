@@ -6,9 +6,9 @@
 use std::path::PathBuf;
 
 use sgwam::backend::cpu::CpuBackend;
+use sgwam::bundle::Component;
 use sgwam::model::qwen3_5::preprocess::RgbImage;
 use sgwam::policy::{InferOptions, Observation, Policy};
-use sgwam::bundle::Component;
 use sgwam::sampler::Mode;
 use sgwam::tensor::{compare, Rng};
 
@@ -146,7 +146,11 @@ fn fast_mode_step_counters() {
         let before = gpu_counters.snapshot();
         let c = p.infer(&obs, &o).unwrap();
         let total = gpu_counters.snapshot() - before;
-        assert_eq!((total.buffers_created, total.pipelines_compiled, total.bind_groups_created), (0, 0, 0), "warm joint call created objects");
+        assert_eq!(
+            (total.buffers_created, total.pipelines_compiled, total.bind_groups_created),
+            (0, 0, 0),
+            "warm joint call created objects"
+        );
         let s = c.per_step.expect("wgpu counts per step");
         eprintln!("joint step at w={w}: {s:?}");
         let (h, a, sd) = (c.horizon, c.action_dim, p.bundle.dims.state_dim);
@@ -220,7 +224,8 @@ fn bad_observations_are_errors_and_the_policy_survives() {
         std::fs::create_dir_all(to.parent().unwrap()).unwrap();
         std::fs::copy(&e, &to).unwrap();
     }
-    let vae = walk(&bad).into_iter().find(|p| p.to_string_lossy().contains("vae") && p.extension().is_some_and(|x| x == "safetensors")).unwrap();
+    let vae =
+        walk(&bad).into_iter().find(|p| p.to_string_lossy().contains("vae") && p.extension().is_some_and(|x| x == "safetensors")).unwrap();
     let bytes = std::fs::read(&vae).unwrap();
     std::fs::write(&vae, &bytes[..bytes.len() / 2]).unwrap();
     let e = Policy::load(&bad, Box::new(CpuBackend)).err().expect("truncated weights must fail").to_string();

@@ -179,7 +179,8 @@ fn parse_state(s: &str) -> sgwam::Result<Vec<f32>> {
 }
 
 fn run(device: Option<&str>, args: RunArgs) -> sgwam::Result<()> {
-    let RunArgs { bundle, images, state, instruction, backend: backend_kind, mode, steps, cfg, seed, out, save_foresight, save_video } = args;
+    let RunArgs { bundle, images, state, instruction, backend: backend_kind, mode, steps, cfg, seed, out, save_foresight, save_video } =
+        args;
     let mode = match (mode.as_deref(), &save_video) {
         (Some(m), _) => Some(m.parse::<sgwam::sampler::Mode>()?),
         (None, Some(_)) => Some(sgwam::sampler::Mode::Joint),

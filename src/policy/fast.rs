@@ -11,8 +11,8 @@ use crate::bail;
 use crate::error::{Error, Result};
 use crate::graph::Graph;
 use crate::model::wam::{
-    action_inputs, build_action_step_graph, build_video_kv_cfg_graph, build_video_kv_graph, names, video_inputs, VideoInputs,
-    WamConfig, WamSpec,
+    action_inputs, build_action_step_graph, build_video_kv_cfg_graph, build_video_kv_graph, names, video_inputs, VideoInputs, WamConfig,
+    WamSpec,
 };
 use crate::sampler::{sample_batched, Guided, SampleOptions, SampleOutput};
 use crate::tensor::Tensor;

@@ -7,16 +7,14 @@
 //! memory on wgpu). With CFG one step graph runs the guided and the unguided pass over a shared
 //! embedding.
 
-use crate::backend::wgpu::counters::Snapshot;
 use crate::backend::linked::Linked;
+use crate::backend::wgpu::counters::Snapshot;
 use crate::backend::{Backend, Tensors};
 use crate::bail;
 use crate::error::{Error, Result};
 use crate::graph::Graph;
-use crate::model::wam::{
-    action_inputs, build_context_kv_graph, build_joint_step_graph, context_kv_names, names, WamConfig, WamSpec,
-};
 use crate::model::ltx::timestep::{sinusoid, SINUSOID_DIM};
+use crate::model::wam::{action_inputs, build_context_kv_graph, build_joint_step_graph, context_kv_names, names, WamConfig, WamSpec};
 use crate::sampler::{sample_streams_batched, Guided, SampleOptions, Stream, StreamsOutput};
 use crate::tensor::Tensor;
 use crate::weights::WeightStore;
@@ -75,7 +73,12 @@ impl JointMode {
         }
         let t = &cfg.transformer;
         if t.in_channels != t.out_channels {
-            bail!(Weights, "joint mode: the video expert maps {} to {} channels; denoising needs them equal", t.in_channels, t.out_channels);
+            bail!(
+                Weights,
+                "joint mode: the video expert maps {} to {} channels; denoising needs them equal",
+                t.in_channels,
+                t.out_channels
+            );
         }
         let context = build_context_kv_graph(cfg, weights, spec)?;
         let step = build_joint_step_graph(cfg, weights, spec, cfg_on)?;

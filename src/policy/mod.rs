@@ -337,7 +337,11 @@ impl Policy {
             self.planners.insert(pkey.clone(), p);
         }
         let rows = pixels.len() / self.qwen.vision.patch_dim();
-        let pl = self.planners.get_mut(&pkey).unwrap().run(&prompt.input_ids_i32(), Tensor::new(&[rows, self.qwen.vision.patch_dim()], pixels)?)?;
+        let pl = self
+            .planners
+            .get_mut(&pkey)
+            .unwrap()
+            .run(&prompt.input_ids_i32(), Tensor::new(&[rows, self.qwen.vision.patch_dim()], pixels)?)?;
         timings.push(("planner", ms(t)));
 
         // Text.
@@ -369,24 +373,31 @@ impl Policy {
         let cfg_on = w != 1.0;
         let text_len = text.shape[1];
         let asig = action_sigmas(steps, self.bundle.sampler.action_shift)?;
+        let spec_of = |lat: [usize; 3], per_token_timestep: bool| WamSpec {
+            views: v,
+            grid: VideoGrid::new(lat[0], lat[1], lat[2]),
+            text_len,
+            guidance_tokens: Some(nz),
+            per_token_timestep,
+        };
         let (actions_n, passes, evaluations, per_step, video) = match mode {
             Mode::Fast => {
                 let lat = self.vae.latent_dims(fdims)?;
                 let key = WamKey { views: v, grid: lat, cfg_on };
                 let t = Instant::now();
                 if !self.fast.contains_key(&key) {
-                    let spec = WamSpec {
-                        views: v,
-                        grid: VideoGrid::new(lat[0], lat[1], lat[2]),
-                        text_len,
-                        guidance_tokens: Some(nz),
-                        per_token_timestep: false,
-                    };
+                    let spec = spec_of(lat, false);
                     let f = FastMode::new(self.backend.as_ref(), &self.wam, self.bundle.store(Component::Wam), &spec, cfg_on)?;
                     self.fast.insert(key.clone(), f);
                 }
                 let f = self.fast.get_mut(&key).unwrap();
-                let vin = VideoInputs { latents: cond, timestep: vec![0.0; v], text_embeds: text, text_mask, guidance: Some(pl.guidance.clone()) };
+                let vin = VideoInputs {
+                    latents: cond,
+                    timestep: vec![0.0; v],
+                    text_embeds: text,
+                    text_mask,
+                    guidance: Some(pl.guidance.clone()),
+                };
                 f.video_pass(&vin)?;
                 timings.push(("video", ms(t)));
                 let t = Instant::now();
@@ -400,13 +411,7 @@ impl Policy {
                 let key = WamKey { views: v, grid: lat, cfg_on };
                 let t = Instant::now();
                 if !self.joint.contains_key(&key) {
-                    let spec = WamSpec {
-                        views: v,
-                        grid: VideoGrid::new(lat[0], lat[1], lat[2]),
-                        text_len,
-                        guidance_tokens: Some(nz),
-                        per_token_timestep: true,
-                    };
+                    let spec = spec_of(lat, true);
                     let j = JointMode::new(self.backend.as_ref(), &self.wam, self.bundle.store(Component::Wam), &spec, cfg_on)?;
                     self.joint.insert(key.clone(), j);
                 }
@@ -455,8 +460,7 @@ impl Policy {
         if let Some(i) = actions.iter().position(|x| !x.is_finite()) {
             bail!(NonFinite, "the model produced a non-finite action at {i}: check the bundle's weights");
         }
-        let foresight =
-            opts.foresight.then(|| Foresight { f_tg: pl.f_tg, f_spa: pl.f_spa, grid: self.heads.grid });
+        let foresight = opts.foresight.then(|| Foresight { f_tg: pl.f_tg, f_spa: pl.f_spa, grid: self.heads.grid });
         Ok(ActionChunk {
             actions,
             horizon: a.action_horizon,

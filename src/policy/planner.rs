@@ -46,7 +46,14 @@ pub struct PlannerOut {
 }
 
 impl Planner {
-    pub fn new(backend: &dyn Backend, cfg: &Qwen35Config, heads_cfg: &HeadsConfig, weights: &WeightStore, key: &PlannerKey, prompt: &Prompt) -> Result<Self> {
+    pub fn new(
+        backend: &dyn Backend,
+        cfg: &Qwen35Config,
+        heads_cfg: &HeadsConfig,
+        weights: &WeightStore,
+        key: &PlannerKey,
+        prompt: &Prompt,
+    ) -> Result<Self> {
         let graph = build(cfg, heads_cfg, weights, key, prompt)?;
         let exec = backend.compile(&graph, weights)?;
         Ok(Planner { graph, exec })

@@ -20,12 +20,12 @@ use crate::error::{Error, Result};
 use crate::golden::{Golden, Report};
 use crate::model::config::read_json;
 use crate::model::ltx::VideoGrid;
+use crate::model::wam::{
+    action_inputs, build_action_step_graph, build_context_kv_graph, build_joint_graph, build_joint_step_graph, build_video_kv_graph,
+    load_bundle, names, video_inputs, KvCache, VideoInputs, WamSpec,
+};
 use crate::policy::fast::FastMode;
 use crate::sampler::action_sigmas;
-use crate::model::wam::{
-    action_inputs, build_action_step_graph, build_context_kv_graph, build_joint_step_graph, build_joint_graph, build_video_kv_graph, load_bundle, names, video_inputs, KvCache,
-    VideoInputs, WamSpec,
-};
 
 fn grid_of(checkpoint: &Path, golden: &Path) -> Result<VideoGrid> {
     let mut cands = vec![];
@@ -175,7 +175,11 @@ pub fn verify(checkpoint: &Path, golden: &Path, backend: &dyn Backend, tol: f64)
     let (hv, ha) = (vs.len() / 2, av.len() / 2);
     for (i, tag) in ["guided", "unguided"].iter().enumerate() {
         report.compare(&format!("joint_step.video_sample_{tag}"), &vs[i * hv..(i + 1) * hv], &g.f32(&format!("video_sample_{tag}"))?)?;
-        report.compare(&format!("joint_step.action_velocity_{tag}"), &av[i * ha..(i + 1) * ha], &g.f32(&format!("action_velocity_{tag}"))?)?;
+        report.compare(
+            &format!("joint_step.action_velocity_{tag}"),
+            &av[i * ha..(i + 1) * ha],
+            &g.f32(&format!("action_velocity_{tag}"))?,
+        )?;
     }
     Ok(report)
 }

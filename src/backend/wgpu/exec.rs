@@ -151,8 +151,7 @@ impl WgpuExec {
             };
         }
         // Lowering.
-        let mut cx =
-            LowerCx {
+        let mut cx = LowerCx {
             variants: be.variants,
             max_groups: gpu.limits.max_compute_workgroups_per_dimension,
             loop_budget: gpu.loop_budget(),

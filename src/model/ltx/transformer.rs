@@ -120,7 +120,13 @@ pub enum Context {
 }
 
 /// The per-layer context K/V of a whole stack, for `block_post_ctx`.
-pub fn block_contexts(b: &mut GraphBuilder, cfg: &LtxConfig, i: usize, text: Var, guidance: Option<Var>) -> Result<(CrossKv, Option<CrossKv>)> {
+pub fn block_contexts(
+    b: &mut GraphBuilder,
+    cfg: &LtxConfig,
+    i: usize,
+    text: Var,
+    guidance: Option<Var>,
+) -> Result<(CrossKv, Option<CrossKv>)> {
     let p = format!("transformer_blocks.{i}");
     let d = cfg.dim();
     let t = b.scoped(&format!("{p}.attn2"), |b| cross_kv(b, &format!("{p}.attn2"), text, d))?;
