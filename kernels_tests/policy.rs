@@ -213,6 +213,12 @@ fn bad_observations_are_errors_and_the_policy_survives() {
         let e = p.infer(&obs, &o).unwrap_err().to_string();
         assert!(e.contains(want), "expected {want:?} in {e:?}");
     }
+    let e = p.infer(&good, &InferOptions { mode: Some(Mode::Fast), decode_video: true, ..Default::default() }).unwrap_err().to_string();
+    assert!(e.contains("joint"), "{e}");
+    let e = p.infer(&good, &InferOptions { noise: Some(vec![0.5; 3]), ..Default::default() }).unwrap_err().to_string();
+    assert!(e.contains("noise has 3 values"), "{e}");
+    let e = p.infer(&good, &InferOptions { guidance_scale: Some(f32::NAN), ..Default::default() }).unwrap_err().to_string();
+    assert!(e.contains("guidance scale"), "{e}");
     assert!(p.infer(&good, &o).is_ok(), "the policy must stay usable after bad input");
     // A bundle with a corrupted weight file is refused at load, naming the file.
     let bad = std::env::temp_dir().join(format!("sgwam-test-tiny-corrupt-{}", std::process::id()));

@@ -300,6 +300,9 @@ impl Policy {
     pub fn infer(&mut self, obs: &Observation, opts: &InferOptions) -> Result<ActionChunk> {
         self.check(obs, opts)?;
         let mode = opts.mode.unwrap_or(self.bundle.sampler.mode);
+        if opts.decode_video && mode != Mode::Joint {
+            bail!(Input, "decode_video needs joint mode (fast mode does not denoise the video)");
+        }
         let steps = opts.num_steps.unwrap_or(self.bundle.sampler.num_steps);
         let w = opts.guidance_scale.unwrap_or(self.bundle.sampler.guidance_scale);
         let seed = opts.seed.unwrap_or(self.bundle.sampler.seed);
