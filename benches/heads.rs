@@ -89,10 +89,16 @@ fn main() {
         let after = exec.counters();
         let dispatches = after.dispatches - before.dispatches;
         assert_eq!(dispatches as usize, exec.stats.dispatches);
-        c.bench_function(&format!("heads {} wgpu", s.name), |b| b.iter(|| exec.run(&s.inputs).unwrap()));
-        c.bench_function(&format!("heads {} cpu", s.name), |b| b.iter(|| cpu.run(&s.inputs).unwrap()));
+        {
+            // Few samples: a `small` CPU-reference forward takes seconds.
+            let mut g = c.benchmark_group(format!("heads {}", s.name));
+            g.sample_size(10);
+            g.bench_function("wgpu", |b| b.iter(|| exec.run(&s.inputs).unwrap()));
+            g.bench_function("cpu", |b| b.iter(|| cpu.run(&s.inputs).unwrap()));
+            g.finish();
+        }
         let tg = median_secs(|| drop(exec.run(&s.inputs).unwrap()), 9);
-        let tc = median_secs(|| drop(cpu.run(&s.inputs).unwrap()), 5);
+        let tc = median_secs(|| drop(cpu.run(&s.inputs).unwrap()), 3);
         summary.push(format!(
             "{}: {} dispatches/forward, {:.2} MFLOP; wgpu {:.3} ms ({:.2} GFLOP/s), cpu {:.3} ms; cpu/wgpu = {:.2}x",
             s.name,
