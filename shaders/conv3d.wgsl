@@ -11,27 +11,13 @@
 //         13 sw, 14 pad_t, 15 pad_h, 16 pad_w, 17 n0, 18 nc, 19 ldw, 20 has_bias,
 //         21 has_res, 22 M (= Fo·Ho·Wo), 23 T
 
-override W_DTYPE: u32 = 0u; // 0 f32, 1 f16, 2 bf16
+// W_DTYPE, load_w4, load_w1: shaders/weights.wgsl.
 
 @group(0) @binding(1) var<storage, read> X: array<f32>;
 @group(0) @binding(2) var<storage, read> W: array<u32>;
 @group(0) @binding(3) var<storage, read> B: array<f32>;
 @group(0) @binding(4) var<storage, read> R: array<f32>;
 @group(0) @binding(5) var<storage, read_write> Y: array<f32>;
-
-fn load_w4(k: u32, c: u32, ldw: u32) -> vec4<f32> {
-    let e = k * ldw + c;
-    if (W_DTYPE == 0u) {
-        return vec4<f32>(bitcast<f32>(W[e]), bitcast<f32>(W[e + 1u]), bitcast<f32>(W[e + 2u]), bitcast<f32>(W[e + 3u]));
-    }
-    return unpack_h16x4(W[e >> 1u], W[(e >> 1u) + 1u], W_DTYPE);
-}
-
-fn load_w1(k: u32, c: u32, ldw: u32) -> f32 {
-    let e = k * ldw + c;
-    if (W_DTYPE == 0u) { return bitcast<f32>(W[e]); }
-    return unpack_h16(W[e >> 1u], e & 1u, W_DTYPE);
-}
 
 // Output pixel m as (fo, yo, xo).
 fn pixel(m: u32) -> vec3<u32> {

@@ -6,28 +6,13 @@
 //
 // params: 0 M, 1 K, 2 N (row stride of y), 3 n0, 4 nc, 5 ldw, 6 has_bias, 7 has_res
 
-override W_DTYPE: u32 = 0u; // 0 f32, 1 f16, 2 bf16
+// W_DTYPE, load_w4, load_w1: shaders/weights.wgsl.
 
 @group(0) @binding(1) var<storage, read> X: array<f32>;
 @group(0) @binding(2) var<storage, read> W: array<u32>;
 @group(0) @binding(3) var<storage, read> B: array<f32>;
 @group(0) @binding(4) var<storage, read> R: array<f32>;
 @group(0) @binding(5) var<storage, read_write> Y: array<f32>;
-
-// Weight values (k, c..c+4) of the chunk; c is a multiple of 4.
-fn load_w4(k: u32, c: u32, ldw: u32) -> vec4<f32> {
-    let e = k * ldw + c;
-    if (W_DTYPE == 0u) {
-        return vec4<f32>(bitcast<f32>(W[e]), bitcast<f32>(W[e + 1u]), bitcast<f32>(W[e + 2u]), bitcast<f32>(W[e + 3u]));
-    }
-    return unpack_h16x4(W[e >> 1u], W[(e >> 1u) + 1u], W_DTYPE);
-}
-
-fn load_w1(k: u32, c: u32, ldw: u32) -> f32 {
-    let e = k * ldw + c;
-    if (W_DTYPE == 0u) { return bitcast<f32>(W[e]); }
-    return unpack_h16(W[e >> 1u], e & 1u, W_DTYPE);
-}
 
 // Adds bias and residual, stores one value if in range.
 fn store(row: u32, c: u32, v: f32) {

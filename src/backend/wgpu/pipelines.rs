@@ -45,6 +45,10 @@ impl Family {
             Family::LinearCpuSg => include_str!("../../../shaders/linear_cpu_sg.wgsl"),
         }
     }
+    /// Families that read packed linear weights (`shaders/weights.wgsl`).
+    fn reads_packed_weights(self) -> bool {
+        matches!(self, Family::Linear | Family::Conv3d)
+    }
     /// Families whose kernels reduce across a workgroup.
     fn reduces(self) -> bool {
         matches!(self, Family::Attention | Family::Norm)
@@ -52,6 +56,7 @@ impl Family {
 }
 
 const COMMON: &str = include_str!("../../../shaders/common.wgsl");
+const WEIGHTS: &str = include_str!("../../../shaders/weights.wgsl");
 const REDUCE_SHARED: &str = include_str!("../../../shaders/reduce_shared.wgsl");
 const REDUCE_SUBGROUP: &str = include_str!("../../../shaders/reduce_subgroup.wgsl");
 
@@ -78,7 +83,8 @@ impl KernelKey {
     }
 }
 
-/// The full WGSL text of a family: common prelude, the reduction strategy
+/// The full WGSL text of a family: common prelude, the packed-weight readers
+/// where it reads linear weights, the reduction strategy
 /// (shared-memory tree or subgroup ops) where it reduces, then the kernels.
 /// Subgroup builtins must be entry-point arguments, so `SG_ARGS`/`SG_INIT`
 /// markers in entry points expand to them only in the subgroup build.
@@ -87,6 +93,9 @@ pub fn module_source(family: Family, subgroups: bool) -> String {
     // directive) once the device has `Features::SUBGROUP`.
     let mut s = String::new();
     s.push_str(COMMON);
+    if family.reads_packed_weights() {
+        s.push_str(WEIGHTS);
+    }
     if family.reduces() {
         s.push_str(if subgroups { REDUCE_SUBGROUP } else { REDUCE_SHARED });
     }
