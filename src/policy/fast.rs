@@ -91,25 +91,7 @@ impl FastMode {
             let uncond = want_u.then(|| vel[per..2 * per].to_vec());
             Ok(Guided { cond, uncond })
         })?;
-        let per_step = match (before, step.device_counters()) {
-            (Some(b), Some(a)) if steps > 0 => Some(per_step(a - b, steps)),
-            _ => None,
-        };
+        let per_step = Snapshot::per_step(before, step.device_counters(), steps);
         Ok(FastOutput { sample, per_step })
-    }
-}
-
-/// Counters of `n` steps divided by `n` (rounded down).
-pub fn per_step(total: Snapshot, n: usize) -> Snapshot {
-    let n = n as u64;
-    Snapshot {
-        buffers_created: total.buffers_created / n,
-        bytes_allocated: total.bytes_allocated / n,
-        pipelines_compiled: total.pipelines_compiled / n,
-        bind_groups_created: total.bind_groups_created / n,
-        dispatches: total.dispatches / n,
-        submits: total.submits / n,
-        bytes_uploaded: total.bytes_uploaded / n,
-        bytes_downloaded: total.bytes_downloaded / n,
     }
 }

@@ -19,8 +19,6 @@ use crate::sampler::{sample_streams_batched, Guided, SampleOptions, Stream, Stre
 use crate::tensor::Tensor;
 use crate::weights::WeightStore;
 
-use super::fast::per_step;
-
 /// Compiled `joint`-mode graph for one [`WamSpec`] (per-token timesteps) and CFG on/off.
 pub struct JointMode {
     pub spec: WamSpec,
@@ -169,10 +167,7 @@ impl JointMode {
             Ok(Guided { cond, uncond })
         })?;
         let video_latents = Tensor::new(&[v, n, c], latents_of(&out.x[0]))?;
-        let per_step = match (before, exec.device_counters()) {
-            (Some(b), Some(a)) if steps > 0 => Some(per_step(a - b, steps)),
-            _ => None,
-        };
+        let per_step = Snapshot::per_step(before, exec.device_counters(), steps);
         Ok(JointOutput { streams: out, video_latents, per_step })
     }
 }

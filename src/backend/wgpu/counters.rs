@@ -46,6 +46,26 @@ impl Counters {
     }
 }
 
+impl Snapshot {
+    /// The work between two snapshots divided over `n` steps (rounded down); None where the
+    /// backend keeps no counters or no step ran.
+    pub fn per_step(before: Option<Snapshot>, after: Option<Snapshot>, n: usize) -> Option<Snapshot> {
+        let (b, a) = (before?, after?);
+        let n = u64::try_from(n).ok().filter(|&n| n > 0)?;
+        let d = a - b;
+        Some(Snapshot {
+            buffers_created: d.buffers_created / n,
+            bytes_allocated: d.bytes_allocated / n,
+            pipelines_compiled: d.pipelines_compiled / n,
+            bind_groups_created: d.bind_groups_created / n,
+            dispatches: d.dispatches / n,
+            submits: d.submits / n,
+            bytes_uploaded: d.bytes_uploaded / n,
+            bytes_downloaded: d.bytes_downloaded / n,
+        })
+    }
+}
+
 impl std::ops::Sub for Snapshot {
     type Output = Snapshot;
     fn sub(self, o: Snapshot) -> Snapshot {
