@@ -54,7 +54,6 @@ pub fn lower(cx: &mut LowerCx, cfg: &AttnCfg, shapes: &[&[usize]], ins: &[&Loc],
     let iters_row = lt * (2 * d + 1) + 2 * d;
     let iters_row4 = lt * (d / 2 + 1) + d;
     let iters_wg = lt.div_ceil(64) * (d + 64 + 32) + 8;
-    let fits = |n: u64| cx.loop_budget.is_none_or(|budget| n <= budget);
     let wg = || (KernelKey::new(Family::Attention, "attn_wg").subgroups(cx.variants.use_subgroups()), cx.grid(rows));
     let row = |entry: &'static str| -> Result<(KernelKey, [u32; 3])> {
         if b * cfg.n_heads > cx.max_groups as usize {
@@ -63,10 +62,10 @@ pub fn lower(cx: &mut LowerCx, cfg: &AttnCfg, shapes: &[&[usize]], ins: &[&Loc],
         Ok((KernelKey::new(Family::Attention, entry), [lq.div_ceil(64) as u32, (b * cfg.n_heads) as u32, 1]))
     };
     let (key, groups) = match cx.variants.tiling {
-        Tiling::Gpu if fits(iters_wg) => wg(),
-        Tiling::Cpu if cfg.head_dim % 4 == 0 && fits(iters_row4) => row("attn_row4")?,
-        Tiling::Cpu | Tiling::Naive if fits(iters_row) => row("attn_row")?,
-        Tiling::Cpu | Tiling::Naive if fits(iters_wg) => wg(),
+        Tiling::Gpu if cx.fits_loop_budget(iters_wg) => wg(),
+        Tiling::Cpu if cfg.head_dim % 4 == 0 && cx.fits_loop_budget(iters_row4) => row("attn_row4")?,
+        Tiling::Cpu | Tiling::Naive if cx.fits_loop_budget(iters_row) => row("attn_row")?,
+        Tiling::Cpu | Tiling::Naive if cx.fits_loop_budget(iters_wg) => wg(),
         _ => crate::bail!(
             Unsupported,
             "attention over {lt} keys × head_dim {d} needs more shader loop iterations than this driver allows per invocation ({:?})",

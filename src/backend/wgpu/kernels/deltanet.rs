@@ -28,11 +28,10 @@ pub fn lower(cx: &mut LowerCx, cfg: &DeltaCfg, shapes: &[&[usize]], ins: &[&Loc]
     let iters_seq = lu * (2 * dk + 1) + dk;
     let ch = 64u64;
     let iters_chunk = lu.div_ceil(ch) * (3 * dk + ch * ch / 2 + 3 * (ch * ch / 256) * dk + 4 * ch + 64) + 64;
-    let fits = |n: u64| cx.loop_budget.is_none_or(|budget| n <= budget);
-    let chunk_ok = cfg.k_dim <= CHUNK_MAX_DK && fits(iters_chunk);
+    let chunk_ok = cfg.k_dim <= CHUNK_MAX_DK && cx.fits_loop_budget(iters_chunk);
     let chunked = match cx.variants.tiling {
         Tiling::Gpu if chunk_ok => true,
-        _ if fits(iters_seq) => false,
+        _ if cx.fits_loop_budget(iters_seq) => false,
         _ if chunk_ok => true,
         _ => crate::bail!(
             Unsupported,

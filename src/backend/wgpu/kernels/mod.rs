@@ -91,6 +91,10 @@ pub struct LowerCx<'a> {
 }
 
 impl LowerCx<'_> {
+    /// Whether a kernel running `iterations` loop iterations per invocation fits the driver's cap.
+    pub fn fits_loop_budget(&self, iterations: u64) -> bool {
+        self.loop_budget.is_none_or(|budget| iterations <= budget)
+    }
     /// A grid of `n` workgroups folded into 2-D when it exceeds the per-dimension limit.
     pub fn grid(&self, n: usize) -> [u32; 3] {
         let m = self.max_groups as usize;
