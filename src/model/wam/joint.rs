@@ -148,24 +148,28 @@ pub fn build_joint_graph(cfg: &WamConfig, weights: &WeightStore, spec: &WamSpec,
 pub fn build_joint_into(b: &mut GraphBuilder, cfg: &WamConfig, spec: &WamSpec, kv_outputs: bool) -> Result<()> {
     let (s, z) = video_embed(b, cfg, spec)?;
     let a = action_embed(b, cfg, 1)?;
-    let (vs, av) = joint_layers(b, cfg, &s, &a, z, kv_outputs)?;
+    let Some(text) = s.ctx else { crate::bail!(Shape, "joint graph: the video stream was embedded without its caption") };
+    let contexts = vec![(Context::Raw(text), z.map(Context::Raw)); cfg.transformer.num_layers];
+    let (vs, av) = joint_layers(b, cfg, &s, &a, &contexts, kv_outputs)?;
     b.output(names::VIDEO_SAMPLE, vs);
     b.output(names::ACTION_VELOCITY, av);
     Ok(())
 }
 
 /// Both streams through every block and their output heads: (video sample, action velocity).
+/// `contexts[i]` is block i's text context and guidance (None: the guidance branch is skipped),
+/// raw or already projected.
 fn joint_layers(
     b: &mut GraphBuilder,
     cfg: &WamConfig,
     s: &VideoStream,
     a: &ae::ActionStream,
-    z: Option<Var>,
+    contexts: &[(Context, Option<Context>)],
     kv_outputs: bool,
 ) -> Result<(Var, Var)> {
     let t = &cfg.transformer;
     let (mut x, mut xa) = (s.x, a.x);
-    for i in 0..t.num_layers {
+    for (i, &(text, guidance)) in contexts.iter().enumerate() {
         let pre = t.block_pre(b, i, x, s)?;
         let pre_a = ae::block_pre(b, cfg, i, xa, a)?;
         let k = all_views(b, pre.k)?;
@@ -175,7 +179,7 @@ fn joint_layers(
             b.output(&names::video_v(i), v);
         }
         xa = ae::block_post(b, cfg, i, xa, &pre_a, k, v)?;
-        x = t.block_post(b, i, x, &pre, s, z)?;
+        x = t.block_post_ctx(b, i, x, &pre, s, text, guidance)?;
     }
     let vs = output_head(b, "scale_shift_table", s.e, x, "proj_out", t.out_channels)?;
     let av = ae::head(b, cfg, xa, a)?;
@@ -212,8 +216,10 @@ pub fn context_kv_names(cfg: &WamConfig) -> Vec<String> {
 }
 
 /// `joint` mode, once per denoising step, against the context K/V of [`build_context_kv_graph`]:
-/// as [`build_joint_graph`] (or [`build_joint_cfg_graph`] with `cfg_on`) without `text_embeds`
-/// and `guidance`, reading `text_k.{i}` … `guid_v.{i}` instead.
+/// as [`build_joint_graph`] without `text_embeds` and `guidance`, reading `text_k.{i}` …
+/// `guid_v.{i}` instead. With `cfg_on` the guided and the unguided (guidance dropped) passes run
+/// over one embedding: outputs `video_sample` `[2V, N, C_out]` and `action_velocity` `[2, H, A]`,
+/// each `[guided; unguided]`.
 pub fn build_joint_step_graph(cfg: &WamConfig, weights: &WeightStore, spec: &WamSpec, cfg_on: bool) -> Result<Graph> {
     spec.check(cfg)?;
     let Some(nz) = spec.guidance_tokens else { crate::bail!(Input, "the joint step graph needs guidance tokens") };
@@ -227,28 +233,16 @@ pub fn build_joint_step_graph(cfg: &WamConfig, weights: &WeightStore, spec: &Wam
     let mask = b.input(names::TEXT_MASK, &[1, l], DType::F32);
     let s = t.embed_video(&mut b, lat, ts, None, mask, spec.grid, &spec.coords(cfg))?;
     let a = action_embed(&mut b, cfg, 1)?;
-    let mut ctx = vec![];
+    let mut guided = vec![];
     for i in 0..t.num_layers {
         let tk = CrossKv { k: b.input(&names::text_k(i), &[1, l, d], DType::F32), v: b.input(&names::text_v(i), &[1, l, d], DType::F32) };
         let gk = CrossKv { k: b.input(&names::guid_k(i), &[1, nz, d], DType::F32), v: b.input(&names::guid_v(i), &[1, nz, d], DType::F32) };
-        ctx.push((tk, gk));
+        guided.push((Context::Projected(tk), Some(Context::Projected(gk))));
     }
-    let branch = |b: &mut GraphBuilder, guided: bool| -> Result<(Var, Var)> {
-        let (mut x, mut xa) = (s.x, a.x);
-        for (i, (tk, gk)) in ctx.iter().enumerate() {
-            let pre = t.block_pre(b, i, x, &s)?;
-            let pre_a = ae::block_pre(b, cfg, i, xa, &a)?;
-            let k = all_views(b, pre.k)?;
-            let v = all_views(b, pre.v)?;
-            xa = ae::block_post(b, cfg, i, xa, &pre_a, k, v)?;
-            x = t.block_post_ctx(b, i, x, &pre, &s, Context::Projected(*tk), guided.then_some(Context::Projected(*gk)))?;
-        }
-        let vs = output_head(b, "scale_shift_table", s.e, x, "proj_out", t.out_channels)?;
-        Ok((vs, ae::head(b, cfg, xa, &a)?))
-    };
-    let (vg, ag) = branch(&mut b, true)?;
+    let (vg, ag) = joint_layers(&mut b, cfg, &s, &a, &guided, false)?;
     let (vs, av) = if cfg_on {
-        let (vu, au) = branch(&mut b, false)?;
+        let unguided: Vec<_> = guided.iter().map(|&(text, _)| (text, None)).collect();
+        let (vu, au) = joint_layers(&mut b, cfg, &s, &a, &unguided, false)?;
         (b.concat(&[vg, vu], 0)?, b.concat(&[ag, au], 0)?)
     } else {
         (vg, ag)
