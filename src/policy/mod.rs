@@ -20,7 +20,9 @@ pub mod joint;
 pub mod planner;
 pub mod video;
 
+use std::collections::hash_map::Entry;
 use std::collections::HashMap;
+use std::hash::Hash;
 use std::path::Path;
 use std::time::Instant;
 
@@ -30,8 +32,8 @@ use crate::bail;
 use crate::bundle::{Bundle, Component, LoadOptions};
 use crate::error::{Error, Result};
 use crate::model::config::parse;
-use crate::model::ltx::pack_latents;
 use crate::model::ltx::rope::VideoGrid;
+use crate::model::ltx::{pack_latents, unpack_latents};
 use crate::model::ltx_vae::{DecodeOptions, EncodeOptions, LtxVae, LtxVaeConfig, VaeDecoder, VaeEncoder};
 use crate::model::qwen3_5::preprocess::{preprocess_image, PreprocessConfig, RgbImage};
 use crate::model::qwen3_5::prompt::build_prompt_text;
@@ -156,16 +158,12 @@ fn vae_frame(img: &RgbImage, h: usize, w: usize) -> Result<Vec<f32>> {
     Ok(frame)
 }
 
-/// Latent tokens `[N, C]` of one view (f, h, w order) → `[1, C, F', H', W']`.
-fn unpack_view(tokens: &[f32], c: usize, grid: [usize; 3]) -> Result<Tensor> {
-    let n = grid.iter().product::<usize>();
-    let mut out = vec![0f32; n * c];
-    for t in 0..n {
-        for ci in 0..c {
-            out[ci * n + t] = tokens[t * c + ci];
-        }
-    }
-    Tensor::new(&[1, c, grid[0], grid[1], grid[2]], out)
+/// The compiled value of `key`, built by `make` on first use.
+fn cached<K: Eq + Hash, V>(map: &mut HashMap<K, V>, key: K, make: impl FnOnce() -> Result<V>) -> Result<&mut V> {
+    Ok(match map.entry(key) {
+        Entry::Occupied(e) => e.into_mut(),
+        Entry::Vacant(e) => e.insert(make()?),
+    })
 }
 
 fn ms(t: Instant) -> f64 {
@@ -335,16 +333,11 @@ impl Policy {
         let prompt = build_prompt_text(&self.tokenizer, &[grid0], self.preprocess.merge_size, &obs.instruction)?
             .with_queries(self.heads.query_layout())?;
         let pkey = PlannerKey::new(v, grid0, &prompt);
-        if !self.planners.contains_key(&pkey) {
-            let p = Planner::new(self.backend.as_ref(), &self.qwen, &self.heads, &self.planner_weights, &pkey, &prompt)?;
-            self.planners.insert(pkey.clone(), p);
-        }
+        let planner = cached(&mut self.planners, pkey.clone(), || {
+            Planner::new(self.backend.as_ref(), &self.qwen, &self.heads, &self.planner_weights, &pkey, &prompt)
+        })?;
         let rows = pixels.len() / self.qwen.vision.patch_dim();
-        let pl = self
-            .planners
-            .get_mut(&pkey)
-            .unwrap()
-            .run(&prompt.input_ids_i32(), Tensor::new(&[rows, self.qwen.vision.patch_dim()], pixels)?)?;
+        let pl = planner.run(&prompt.input_ids_i32(), Tensor::new(&[rows, self.qwen.vision.patch_dim()], pixels)?)?;
         timings.push(("planner", ms(t)));
 
         // Text.
@@ -357,11 +350,7 @@ impl Policy {
         let t = Instant::now();
         let (vh, vw) = (vae_side(images[0].h), vae_side(images[0].w));
         let fdims = [1, vh, vw];
-        if !self.encoders.contains_key(&fdims) {
-            let e = self.vae.encoder(self.backend.as_ref(), fdims, &EncodeOptions::default())?;
-            self.encoders.insert(fdims, e);
-        }
-        let enc = self.encoders.get_mut(&fdims).unwrap();
+        let enc = cached(&mut self.encoders, fdims, || self.vae.encoder(self.backend.as_ref(), fdims, &EncodeOptions::default()))?;
         let mut packed = vec![];
         for im in &images {
             let z = enc.encode(&Tensor::new(&[1, 3, 1, vh, vw], vae_frame(im, vh, vw)?)?)?;
@@ -388,12 +377,9 @@ impl Policy {
                 let lat = self.vae.latent_dims(fdims)?;
                 let key = WamKey { views: v, grid: lat, cfg_on };
                 let t = Instant::now();
-                if !self.fast.contains_key(&key) {
-                    let spec = spec_of(lat, false);
-                    let f = FastMode::new(self.backend.as_ref(), &self.wam, self.bundle.store(Component::Wam), &spec, cfg_on)?;
-                    self.fast.insert(key.clone(), f);
-                }
-                let f = self.fast.get_mut(&key).unwrap();
+                let f = cached(&mut self.fast, key, || {
+                    FastMode::new(self.backend.as_ref(), &self.wam, self.bundle.store(Component::Wam), &spec_of(lat, false), cfg_on)
+                })?;
                 let vin = VideoInputs {
                     latents: cond,
                     timestep: vec![0.0; v],
@@ -413,12 +399,9 @@ impl Policy {
                 let lat = self.vae.latent_dims([JOINT_FRAMES, vh, vw])?;
                 let key = WamKey { views: v, grid: lat, cfg_on };
                 let t = Instant::now();
-                if !self.joint.contains_key(&key) {
-                    let spec = spec_of(lat, true);
-                    let j = JointMode::new(self.backend.as_ref(), &self.wam, self.bundle.store(Component::Wam), &spec, cfg_on)?;
-                    self.joint.insert(key.clone(), j);
-                }
-                let j = self.joint.get_mut(&key).unwrap();
+                let j = cached(&mut self.joint, key, || {
+                    JointMode::new(self.backend.as_ref(), &self.wam, self.bundle.store(Component::Wam), &spec_of(lat, true), cfg_on)
+                })?;
                 let nf = j.future_tokens();
                 let vsig = self.bundle.scheduler.sigmas(steps, lat.iter().product())?;
                 let out = j.sample(&JointInputs {
@@ -437,16 +420,12 @@ impl Policy {
                 timings.push(("joint", ms(t)));
                 let video = if opts.decode_video {
                     let t = Instant::now();
-                    if !self.decoders.contains_key(&lat) {
-                        let dec = self.vae.decoder(self.backend.as_ref(), lat, &DecodeOptions::default())?;
-                        self.decoders.insert(lat, dec);
-                    }
-                    let dec = self.decoders.get_mut(&lat).unwrap();
-                    let n = lat.iter().product::<usize>();
-                    let lv = out.video_latents.f32()?;
+                    let dec = cached(&mut self.decoders, lat, || self.vae.decoder(self.backend.as_ref(), lat, &DecodeOptions::default()))?;
+                    let per_view = lat.iter().product::<usize>() * c_lat;
+                    let all = unpack_latents(&out.video_latents, lat)?;
                     let mut views = vec![];
                     for (vi, cam) in cams.iter().enumerate() {
-                        let z = unpack_view(&lv[vi * n * c_lat..(vi + 1) * n * c_lat], c_lat, lat)?;
+                        let z = Tensor::new(&[1, c_lat, lat[0], lat[1], lat[2]], all.f32()?[vi * per_view..(vi + 1) * per_view].to_vec())?;
                         views.push((cam.clone(), video::frames_of(&dec.decode(&z)?)?));
                     }
                     timings.push(("decode", ms(t)));

@@ -89,3 +89,37 @@ pub fn pack_latents(lat: &Tensor) -> Result<Tensor> {
     }
     Tensor::new(&[b, n, c], out)
 }
+
+/// The inverse of [`pack_latents`]: tokens `[B, F·H·W, C]` → `[B, C, F, H, W]` for `grid` (F, H, W).
+pub fn unpack_latents(tokens: &Tensor, grid: [usize; 3]) -> Result<Tensor> {
+    let s = &tokens.shape;
+    let n = grid.iter().product::<usize>();
+    if s.len() != 3 || s[1] != n {
+        bail!(Shape, "unpack_latents: tokens {s:?} do not hold {n} = {}×{}×{} tokens per sample", grid[0], grid[1], grid[2]);
+    }
+    let (b, c) = (s[0], s[2]);
+    let src = tokens.f32()?;
+    let mut out = vec![0f32; b * n * c];
+    for bi in 0..b {
+        for t in 0..n {
+            for ci in 0..c {
+                out[(bi * c + ci) * n + t] = src[(bi * n + t) * c + ci];
+            }
+        }
+    }
+    Tensor::new(&[b, c, grid[0], grid[1], grid[2]], out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn unpack_inverts_pack() {
+        let lat = Tensor::new(&[2, 3, 2, 2, 5], (0..120).map(|i| i as f32 * 0.5 - 7.0).collect()).unwrap();
+        let tokens = pack_latents(&lat).unwrap();
+        assert_eq!(tokens.shape, [2, 20, 3]);
+        assert_eq!(unpack_latents(&tokens, [2, 2, 5]).unwrap(), lat);
+        assert!(unpack_latents(&tokens, [2, 2, 4]).is_err());
+    }
+}
