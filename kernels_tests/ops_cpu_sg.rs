@@ -7,7 +7,7 @@
 
 use crate::harness::*;
 use sgwam::backend::cpu::CpuBackend;
-use sgwam::backend::wgpu::kernels::linear::{cpu_sg_entries, cpu_sg_entry};
+use sgwam::backend::wgpu::kernels::linear::{cpu_sg_entries, cpu_sg_entry, cpu_tex_entries, cpu_tex_entry};
 use sgwam::backend::wgpu::{Tiling, Variants};
 use sgwam::backend::{Backend, Executable};
 use sgwam::tensor::{compare, DType, Rng};
@@ -20,7 +20,7 @@ fn check_cpu_sg(case: &Case) {
     }
     let want = CpuBackend.compile(&case.graph, &case.weights).and_then(|mut e| e.run(&case.inputs)).unwrap();
     for f16 in [false, true] {
-        let v = Variants { tiling: Tiling::Cpu, subgroups: true, f16 };
+        let v = Variants { tiling: Tiling::Cpu, subgroups: true, f16, textures: false };
         let mut exec = gpu().with_variants(v).compile_exec(&case.graph, &case.weights).unwrap();
         exec.poison();
         let got = exec.run(&case.inputs).unwrap();
@@ -91,5 +91,101 @@ fn linear_cpu_sg_shader_matches_its_generator() {
     match std::process::Command::new("python3").arg("weights_tool/gen_linear_cpu_sg.py").arg("--check").current_dir(root).output() {
         Ok(o) => assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr)),
         Err(e) => eprintln!("python3 not runnable ({e}): cannot check shaders/linear_cpu_sg.wgsl against its generator"),
+    }
+}
+
+#[test]
+fn linear_cpu_texture_variant() {
+    // The texture linears (lavapipe's default): x packed into a texture, weights
+    // as textures. (m, k, n): K % 32 != 0 and K % 4 != 0 (both textures are
+    // zero-padded), N across several 64-lane column groups and off the 4/8
+    // columns, M off the row blocks; every block must be picked by some M.
+    if !gpu().gpu.features.contains(wgpu::Features::SUBGROUP) || gpu().gpu.adapter.subgroup_size != (8, 8) {
+        eprintln!("the texture linears need subgroups of 8: not on this adapter");
+        return;
+    }
+    let shapes = [(16, 64, 1), (17, 36, 33), (37, 160, 300), (60, 66, 20), (130, 40, 9), (24, 33, 12), (48, 100, 517), (20, 5, 70)];
+    for dt in [DType::F32, DType::F16] {
+        let hit: std::collections::BTreeSet<&str> = shapes.iter().map(|s| cpu_tex_entry(dt, s.0)).collect();
+        for e in cpu_tex_entries(dt) {
+            assert!(hit.contains(e), "no conformance shape selects {e} ({} weights): add an M for it", dt.name());
+        }
+    }
+    for &(m, k, n) in &shapes {
+        for dt in [DType::F32, DType::F16, DType::BF16] {
+            for (bias, res) in [(false, false), (true, true)] {
+                let name = format!("linear cpu-tex m{m} k{k} n{n} {} bias{bias} res{res}", dt.name());
+                let mut ws = WeightStore::new();
+                let mut rng = Rng::new(hash(&name) ^ 13);
+                rand_weight(&mut ws, &mut rng, "l.weight", &[n, k], dt, 1.0 / (k as f32).sqrt());
+                rand_weight(&mut ws, &mut rng, "l.bias", &[n], DType::F32, 0.5);
+                let tol = if dt == DType::F32 { TOL_F32 } else { TOL_16 };
+                let case = Case::build(&name, tol, ws, |b, ins, rng| {
+                    let x = rand_input(b, ins, rng, "x", &[m, k], 1.0);
+                    let r = if res { Some(rand_input(b, ins, rng, "r", &[m, n], 1.0)) } else { None };
+                    let y = b.linear_res(x, "l", n, bias, r).unwrap();
+                    b.output("y", y);
+                });
+                check_tex(&case, 2);
+            }
+        }
+    }
+}
+
+#[test]
+fn linear_cpu_texture_shares_packs_and_splits_tall_weights() {
+    // q/k/v-style: three linears on one x pack it once (4 dispatches), and a
+    // fourth on another value repacks; a weight taller than one texture
+    // (N / 4 texel rows over the device's texture height) is split.
+    if !gpu().gpu.features.contains(wgpu::Features::SUBGROUP) || gpu().gpu.adapter.subgroup_size != (8, 8) {
+        eprintln!("the texture linears need subgroups of 8: not on this adapter");
+        return;
+    }
+    let (m, k) = (20, 40);
+    let mut ws = WeightStore::new();
+    let mut rng = Rng::new(5);
+    for (name, n, kin) in [("q", 24, k), ("k", 16, k), ("v", 16, k), ("o", 40, 56)] {
+        rand_weight(&mut ws, &mut rng, &format!("{name}.weight"), &[n, kin], DType::F32, 0.2);
+    }
+    let case = Case::build("linear cpu-tex shared pack", TOL_F32, ws, |b, ins, rng| {
+        let x = rand_input(b, ins, rng, "x", &[m, k], 1.0);
+        let q = b.linear(x, "q", 24, false).unwrap();
+        let kk = b.linear(x, "k", 16, false).unwrap();
+        let v = b.linear(x, "v", 16, false).unwrap();
+        let qkv = b.concat(&[q, kk, v], 1).unwrap();
+        let o = b.linear(qkv, "o", 40, false).unwrap();
+        b.output("o", o);
+    });
+    // 4 linears + 2 packs + the concat's copies.
+    let concat_dispatches = {
+        let v = Variants { tiling: Tiling::Cpu, subgroups: true, f16: true, textures: false };
+        gpu().with_variants(v).compile_exec(&case.graph, &case.weights).unwrap().stats.dispatches - 4
+    };
+    check_tex(&case, 6 + concat_dispatches);
+
+    let max_dim = gpu().gpu.limits.max_texture_dimension_2d as usize;
+    let n = 4 * max_dim + 37;
+    let mut ws = WeightStore::new();
+    rand_weight(&mut ws, &mut rng, "tall.weight", &[n, 8], DType::F32, 0.3);
+    let case = Case::build("linear cpu-tex tall weight", TOL_F32, ws, |b, ins, rng| {
+        let x = rand_input(b, ins, rng, "x", &[16, 8], 1.0);
+        let y = b.linear(x, "tall", n, false).unwrap();
+        b.output("y", y);
+    });
+    check_tex(&case, 3);
+}
+
+/// Runs `case` on the texture variant, checks it took `dispatches` dispatches
+/// (so the texture path was taken) and matches the CPU reference.
+fn check_tex(case: &Case, dispatches: usize) {
+    let want = CpuBackend.compile(&case.graph, &case.weights).and_then(|mut e| e.run(&case.inputs)).unwrap();
+    let v = Variants { tiling: Tiling::Cpu, subgroups: true, f16: true, textures: true };
+    let mut exec = gpu().with_variants(v).compile_exec(&case.graph, &case.weights).unwrap();
+    assert_eq!(exec.stats.dispatches, dispatches, "{}: dispatches (pack + linears) on the texture variant", case.name);
+    exec.poison();
+    let got = exec.run(&case.inputs).unwrap();
+    for (k, w) in &want {
+        let s = compare(got[k].f32().unwrap(), w.f32().unwrap());
+        assert!(!s.non_finite && s.max_rel <= case.tol, "{} [{}] {k}: max rel {:.3e} > {:.1e}", case.name, v.describe(), s.max_rel, case.tol);
     }
 }

@@ -67,6 +67,7 @@ pub struct WgpuExec {
     slots: Vec<wgpu::Buffer>,
     _weights: Vec<Arc<GpuWeight>>,
     _keep: Vec<wgpu::Buffer>,
+    _textures: Vec<wgpu::Texture>,
     pub stats: PlanStats,
 }
 
@@ -124,7 +125,9 @@ impl WgpuExec {
             locs[i] = match &node.op {
                 Op::Weight { name, for_linear } => {
                     let w = weights.get(name)?;
-                    let layout = if *for_linear {
+                    let layout = if *for_linear && kernels::linear::takes_textures(gpu, be.variants, g, i) {
+                        Layout::LinearTex
+                    } else if *for_linear {
                         Layout::Linear
                     } else if node.dtype == DType::F32 && w.dtype != DType::F32 {
                         Layout::Widened
@@ -152,11 +155,13 @@ impl WgpuExec {
         }
         // Lowering.
         let mut cx = LowerCx {
+            gpu,
             variants: be.variants,
             max_groups: gpu.limits.max_compute_workgroups_per_dimension,
             loop_budget: gpu.loop_budget(),
             dummy: &dummy,
             out: vec![],
+            x_textures: Default::default(),
         };
         for (i, node) in g.nodes.iter().enumerate() {
             if node.op.is_leaf() || matches!(node.op, Op::Reshape) {
@@ -168,6 +173,7 @@ impl WgpuExec {
             kernels::lower(&mut cx, node, &shapes, &ins, &out)?;
         }
         let dispatches = cx.out;
+        let textures: Vec<wgpu::Texture> = cx.x_textures.into_values().map(|t| t.texture).collect();
         // Parameters: one 256-byte uniform block per dispatch, written once.
         let align = (gpu.limits.min_uniform_buffer_offset_alignment as u64).max(256);
         let params_buf = pool::create(
@@ -202,6 +208,9 @@ impl WgpuExec {
             }];
             for (b, buf) in &d.binds {
                 entries.push(wgpu::BindGroupEntry { binding: *b, resource: buf.as_entire_binding() });
+            }
+            for (b, view) in &d.textures {
+                entries.push(wgpu::BindGroupEntry { binding: *b, resource: wgpu::BindingResource::TextureView(view) });
             }
             let bind_group = gpu.scoped(&format!("binding {}", d.key.entry), || {
                 gpu.device.create_bind_group(&wgpu::BindGroupDescriptor { label: Some(d.key.entry), layout: &layout, entries: &entries })
@@ -271,6 +280,7 @@ impl WgpuExec {
             slots,
             _weights: held,
             _keep: keep,
+            _textures: textures,
             stats,
         })
     }

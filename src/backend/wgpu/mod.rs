@@ -61,6 +61,7 @@ impl WgpuBackend {
         }
         let g = Arc::new(match layout {
             Layout::Linear => upload::upload_linear(&self.gpu, name, w)?,
+            Layout::LinearTex => upload::upload_linear_tex(&self.gpu, name, w)?,
             Layout::Table => upload::upload_table(&self.gpu, name, w)?,
             Layout::Widened => upload::upload_widened(&self.gpu, name, w)?,
         });

@@ -26,6 +26,8 @@ pub enum Family {
     Space,
     /// CPU-adapter linear sharing x through subgroup broadcasts (needs `Features::SUBGROUP`).
     LinearCpuSg,
+    /// `LinearCpuSg`'s scheme with x and the weights in storage textures (subgroups of 8).
+    LinearCpuTex,
 }
 
 impl Family {
@@ -43,6 +45,7 @@ impl Family {
             Family::Conv3d => include_str!("../../../shaders/conv3d.wgsl"),
             Family::Space => include_str!("../../../shaders/space.wgsl"),
             Family::LinearCpuSg => include_str!("../../../shaders/linear_cpu_sg.wgsl"),
+            Family::LinearCpuTex => include_str!("../../../shaders/linear_cpu_tex.wgsl"),
         }
     }
     /// Families that read packed linear weights (`shaders/weights.wgsl`).

@@ -45,3 +45,19 @@ pub fn create(device: &wgpu::Device, counters: &Counters, size: u64, usage: wgpu
     Counters::add(&counters.bytes_allocated, size);
     device.create_buffer(&wgpu::BufferDescriptor { label: Some(label), size, usage, mapped_at_creation: false })
 }
+
+/// A 2-D texture of `width` × `height` 16-byte texels (counted with the buffers).
+pub fn create_texture(device: &wgpu::Device, counters: &Counters, width: usize, height: usize, format: wgpu::TextureFormat, label: &str) -> wgpu::Texture {
+    Counters::add(&counters.buffers_created, 1);
+    Counters::add(&counters.bytes_allocated, (width * height * 16) as u64);
+    device.create_texture(&wgpu::TextureDescriptor {
+        label: Some(label),
+        size: wgpu::Extent3d { width: width as u32, height: height as u32, depth_or_array_layers: 1 },
+        mip_level_count: 1,
+        sample_count: 1,
+        dimension: wgpu::TextureDimension::D2,
+        format,
+        usage: wgpu::TextureUsages::STORAGE_BINDING | wgpu::TextureUsages::COPY_DST,
+        view_formats: &[],
+    })
+}

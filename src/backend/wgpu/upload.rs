@@ -2,7 +2,9 @@
 //! ([K, N], columns padded to 8) so that neighbouring invocations read
 //! neighbouring words; 16-bit dtypes stay packed two to a word. Any weight
 //! larger than one storage binding is split into chunks (columns for linear
-//! weights, rows for tables), each its own buffer and dispatch.
+//! weights, rows for tables), each its own buffer and dispatch. On CPU
+//! adapters with the texture variant, linear weights are read-only storage
+//! textures instead (`Layout::LinearTex`, see `upload_linear_tex`).
 
 use super::device::Gpu;
 use super::pool;
@@ -20,6 +22,14 @@ pub struct Chunk {
     pub ldw: usize,
 }
 
+/// One texture of a `Layout::LinearTex` weight: columns start..start + count.
+pub struct TexChunk {
+    pub view: wgpu::TextureView,
+    pub start: usize,
+    pub count: usize,
+    _texture: wgpu::Texture,
+}
+
 /// How a weight's values are arranged on the device.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Layout {
@@ -29,6 +39,9 @@ pub enum Layout {
     Table,
     /// Rows as stored, widened to f32, one buffer.
     Widened,
+    /// Texel (k, q) = columns q·c .. q·c + c - 1 at row k (c = 4 for f32, 8 for
+    /// 16-bit dtypes packed two a word), zero-padded: the texture linears.
+    LinearTex,
 }
 
 pub struct GpuWeight {
@@ -36,11 +49,14 @@ pub struct GpuWeight {
     pub dtype: DType,
     pub shape: Vec<usize>,
     pub chunks: Vec<Chunk>,
+    /// The textures of a `Layout::LinearTex` weight (`chunks` is empty then).
+    pub tex: Vec<TexChunk>,
 }
 
 impl GpuWeight {
     pub fn bytes(&self) -> u64 {
-        self.chunks.iter().map(|c| c.buf.size()).sum()
+        let tex: u64 = self.tex.iter().map(|t| t._texture.width() as u64 * t._texture.height() as u64 * 16).sum();
+        self.chunks.iter().map(|c| c.buf.size()).sum::<u64>() + tex
     }
 }
 
@@ -77,6 +93,7 @@ pub fn upload_widened(gpu: &Gpu, name: &str, w: &Weight) -> Result<GpuWeight> {
         dtype: DType::F32,
         shape: w.shape.clone(),
         chunks: vec![Chunk { buf, start: 0, count: *w.shape.first().unwrap_or(&1), ldw: 0 }],
+        tex: vec![],
     })
 }
 
@@ -95,7 +112,7 @@ pub fn upload_table(gpu: &Gpu, name: &str, w: &Weight) -> Result<GpuWeight> {
         chunks.push(Chunk { buf, start: r0, count: n, ldw: d });
         r0 += n;
     }
-    Ok(GpuWeight { layout: Layout::Table, dtype: w.dtype, shape: w.shape.clone(), chunks })
+    Ok(GpuWeight { layout: Layout::Table, dtype: w.dtype, shape: w.shape.clone(), chunks, tex: vec![] })
 }
 
 /// A linear weight [N, K] stored as transposed column chunks [K, ldw]. Higher-rank
@@ -126,5 +143,70 @@ pub fn upload_linear(gpu: &Gpu, name: &str, w: &Weight) -> Result<GpuWeight> {
         chunks.push(Chunk { buf, start: n0, count: nc, ldw });
         n0 += nc;
     }
-    Ok(GpuWeight { layout: Layout::Linear, dtype: w.dtype, shape: w.shape.clone(), chunks })
+    Ok(GpuWeight { layout: Layout::Linear, dtype: w.dtype, shape: w.shape.clone(), chunks, tex: vec![] })
+}
+
+/// Texels along k of a `Layout::LinearTex` weight (and 4× the x texture's
+/// width): K rounded up to the kernels' blocks of 32.
+pub fn tex_width(k: usize) -> usize {
+    k.next_multiple_of(32)
+}
+
+/// A linear weight [N, K] as `Layout::LinearTex` textures: texel (k, q) holds
+/// columns q·c .. q·c + c - 1 (c = 16 bytes / element size) at row k, rows of
+/// texels padded to 64 (one workgroup's columns) and k to `tex_width`, with
+/// zeros, so that the kernels read no texel out of bounds. Columns beyond
+/// the device's texture height go to further textures. Uploaded in bands of
+/// 64 texel rows so that the host copy stays small.
+pub fn upload_linear_tex(gpu: &Gpu, name: &str, w: &Weight) -> Result<GpuWeight> {
+    let (n, k) = (w.shape[0], w.numel() / w.shape[0].max(1));
+    let es = w.dtype.size();
+    let cpt = 16 / es;
+    let width = tex_width(k);
+    let max_dim = gpu.limits.max_texture_dimension_2d as usize;
+    if width > max_dim {
+        bail!(Device, "{name}: K = {k} exceeds the device's texture width of {max_dim}");
+    }
+    let format = if w.dtype == DType::F32 { wgpu::TextureFormat::Rgba32Float } else { wgpu::TextureFormat::Rgba32Uint };
+    let rows_per = max_dim / 64 * 64;
+    let bytes = w.bytes()?;
+    let mut tex = vec![];
+    let mut n0 = 0;
+    while n0 < n {
+        let nc = (rows_per * cpt).min(n - n0);
+        let height = nc.div_ceil(cpt).next_multiple_of(64);
+        let texture = pool::create_texture(&gpu.device, &gpu.counters, width, height, format, name);
+        for band in (0..height).step_by(64) {
+            let mut t = vec![0u8; 64 * width * 16];
+            for q in 0..64 {
+                for j in 0..cpt {
+                    let c = (band + q) * cpt + j;
+                    if c >= nc {
+                        break;
+                    }
+                    let src = &bytes[(n0 + c) * k * es..(n0 + c + 1) * k * es];
+                    for kk in 0..k {
+                        let o = (q * width + kk) * 16 + j * es;
+                        t[o..o + es].copy_from_slice(&src[kk * es..(kk + 1) * es]);
+                    }
+                }
+            }
+            gpu.queue.write_texture(
+                wgpu::TexelCopyTextureInfo {
+                    texture: &texture,
+                    mip_level: 0,
+                    origin: wgpu::Origin3d { x: 0, y: band as u32, z: 0 },
+                    aspect: wgpu::TextureAspect::All,
+                },
+                &t,
+                wgpu::TexelCopyBufferLayout { offset: 0, bytes_per_row: Some((width * 16) as u32), rows_per_image: Some(64) },
+                wgpu::Extent3d { width: width as u32, height: 64, depth_or_array_layers: 1 },
+            );
+            super::counters::Counters::add(&gpu.counters.bytes_uploaded, t.len() as u64);
+        }
+        let view = texture.create_view(&Default::default());
+        tex.push(TexChunk { view, start: n0, count: nc, _texture: texture });
+        n0 += nc;
+    }
+    Ok(GpuWeight { layout: Layout::LinearTex, dtype: w.dtype, shape: w.shape.clone(), chunks: vec![], tex })
 }

@@ -3,7 +3,8 @@
 //! workgroup memory and barriers are costly, so CPU adapters get register-
 //! blocked kernels without shared memory; GPUs get shared-memory tiles.
 //! Every variant is tested; env vars force the fallbacks:
-//! `SGWAM_KERNELS=gpu|cpu|naive`, `SGWAM_NO_SUBGROUPS=1`, `SGWAM_NO_F16=1`.
+//! `SGWAM_KERNELS=gpu|cpu|naive`, `SGWAM_NO_SUBGROUPS=1`, `SGWAM_NO_F16=1`,
+//! `SGWAM_NO_TEXTURES=1`.
 
 use super::device::AdapterSummary;
 
@@ -25,6 +26,10 @@ pub struct Variants {
     /// `SHADER_F16` is present (f16 weights are unpacked with `unpack2x16float`
     /// either way; this enables native f16 math where a kernel has it).
     pub f16: bool,
+    /// CPU-adapter linears read x and the weights from read-only storage
+    /// textures (llvmpipe loads a texel for all lanes at once, a storage
+    /// buffer lane by lane); needs subgroups of 8, see `kernels::linear`.
+    pub textures: bool,
 }
 
 fn env_on(k: &str) -> bool {
@@ -40,10 +45,12 @@ impl Variants {
             _ if a.device_type == "Cpu" => Tiling::Cpu,
             _ => Tiling::Gpu,
         };
+        let subgroups = features.contains(wgpu::Features::SUBGROUP) && !env_on("SGWAM_NO_SUBGROUPS");
         Variants {
             tiling,
-            subgroups: features.contains(wgpu::Features::SUBGROUP) && !env_on("SGWAM_NO_SUBGROUPS"),
+            subgroups,
             f16: features.contains(wgpu::Features::SHADER_F16) && !env_on("SGWAM_NO_F16"),
+            textures: tiling == Tiling::Cpu && subgroups && a.subgroup_size == (8, 8) && !env_on("SGWAM_NO_TEXTURES"),
         }
     }
 
@@ -52,29 +59,34 @@ impl Variants {
         let sg = features.contains(wgpu::Features::SUBGROUP) && !env_on("SGWAM_NO_SUBGROUPS");
         let f16 = features.contains(wgpu::Features::SHADER_F16) && !env_on("SGWAM_NO_F16");
         let mut v = vec![
-            Variants { tiling: Tiling::Cpu, subgroups: false, f16: false },
-            Variants { tiling: Tiling::Gpu, subgroups: false, f16: false },
-            Variants { tiling: Tiling::Naive, subgroups: false, f16: false },
+            Variants { tiling: Tiling::Cpu, subgroups: false, f16: false, textures: false },
+            Variants { tiling: Tiling::Gpu, subgroups: false, f16: false, textures: false },
+            Variants { tiling: Tiling::Naive, subgroups: false, f16: false, textures: false },
         ];
         if sg {
-            v.push(Variants { tiling: Tiling::Gpu, subgroups: true, f16: false });
+            v.push(Variants { tiling: Tiling::Gpu, subgroups: true, f16: false, textures: false });
         }
         if f16 {
-            v.push(Variants { tiling: Tiling::Gpu, subgroups: sg, f16: true });
+            v.push(Variants { tiling: Tiling::Gpu, subgroups: sg, f16: true, textures: false });
         }
-        // What a CPU adapter (lavapipe) runs by default.
+        // What a CPU adapter (lavapipe) runs by default, with and without the
+        // texture linears (which take effect only with subgroups of 8).
         if sg || f16 {
-            v.push(Variants { tiling: Tiling::Cpu, subgroups: sg, f16 });
+            v.push(Variants { tiling: Tiling::Cpu, subgroups: sg, f16, textures: false });
+        }
+        if sg && !env_on("SGWAM_NO_TEXTURES") {
+            v.push(Variants { tiling: Tiling::Cpu, subgroups: sg, f16, textures: true });
         }
         v
     }
 
     pub fn describe(&self) -> String {
         format!(
-            "tiling={:?} subgroups={} f16={}",
+            "tiling={:?} subgroups={} f16={} textures={}",
             self.tiling,
             if self.subgroups { "on" } else { "off" },
-            if self.f16 { "on" } else { "off" }
+            if self.f16 { "on" } else { "off" },
+            if self.textures { "on" } else { "off" }
         )
     }
 

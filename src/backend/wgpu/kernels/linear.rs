@@ -1,11 +1,13 @@
 //! Linear (one dispatch per weight chunk) and batched matmul.
 
-use super::{Loc, LowerCx, Params};
+use super::{Loc, LowerCx, Params, XTexture};
+use crate::backend::wgpu::device::Gpu;
 use crate::backend::wgpu::pipelines::{Family, KernelKey};
-use crate::backend::wgpu::upload::Layout;
-use crate::backend::wgpu::variants::Tiling;
+use crate::backend::wgpu::pool;
+use crate::backend::wgpu::upload::{self, GpuWeight, Layout};
+use crate::backend::wgpu::variants::{Tiling, Variants};
 use crate::error::Result;
-use crate::graph::{Node, Op};
+use crate::graph::{Graph, Node, Op};
 use crate::tensor::DType;
 
 pub fn dtype_code(d: DType) -> u32 {
@@ -25,6 +27,69 @@ pub fn dtype_code(d: DType) -> u32 {
 const CPU_SG_F32: [(&str, usize, f64); 4] =
     [("linear_sg_f32_r1", 1, 10.0), ("linear_sg_f32_r4", 4, 3.0), ("linear_sg_f32_r16", 16, 1.1), ("linear_sg_f32_r32", 32, 0.65)];
 const CPU_SG_H16: [(&str, usize, f64); 3] = [("linear_sg_h16_r1", 1, 10.0), ("linear_sg_h16_r4", 4, 3.0), ("linear_sg_h16_r16", 16, 1.0)];
+
+/// Row blocks of `shaders/linear_cpu_tex.wgsl` (same generator), as above.
+/// Costs per row from 256×2048×6144 f32 runs on lavapipe (R = 24 about 0.15 s,
+/// R = 16 ~15 % slower per row; R = 8, ~60 % slower, never won from M = 16 on
+/// and is not generated); 16-bit blocks are 8 columns wide.
+const CPU_TEX_F32: [(&str, usize, f64); 2] = [("linear_tex_f32_r16", 16, 1.15), ("linear_tex_f32_r24", 24, 1.0)];
+const CPU_TEX_H16: [(&str, usize, f64); 2] = [("linear_tex_h16_r8", 8, 1.3), ("linear_tex_h16_r12", 12, 1.0)];
+
+/// Fewest rows of x for which a linear takes the texture kernels: below it the
+/// buffer kernels' small row blocks waste less, and x is not worth packing.
+pub const TEX_MIN_ROWS: usize = 16;
+
+/// Rows of the x texture are padded to a multiple of this (every row block of
+/// the texture kernels divides it), so that one texture serves every block.
+const TEX_ROW_PAD: usize = 48;
+
+/// Whether weight node `w` of `g` goes to the device as textures for the
+/// texture linears: the variant asks for them, the adapter has subgroups of 8
+/// (the kernels broadcast over 8 lanes), K fits a texture row, and every
+/// consumer is a linear with at least `TEX_MIN_ROWS` rows that fit a texture.
+pub fn takes_textures(gpu: &Gpu, v: Variants, g: &Graph, w: usize) -> bool {
+    if !(v.textures && v.subgroups && v.tiling == Tiling::Cpu && gpu.adapter.subgroup_size == (8, 8)) {
+        return false;
+    }
+    let shape = &g.nodes[w].shape;
+    let (n, k) = (shape[0], shape.iter().product::<usize>() / shape[0].max(1));
+    let max_dim = gpu.limits.max_texture_dimension_2d as usize;
+    if n == 0 || upload::tex_width(k) > max_dim || shape.len() != 2 {
+        return false;
+    }
+    let mut any = false;
+    for node in &g.nodes {
+        if !node.inputs.contains(&w) {
+            continue;
+        }
+        let linear = matches!(node.op, Op::Linear { .. }) && node.inputs[1] == w && node.inputs[0] != w;
+        let m = node.shape.iter().product::<usize>() / n;
+        if !linear || m < TEX_MIN_ROWS || m.next_multiple_of(TEX_ROW_PAD) > max_dim {
+            return false;
+        }
+        any = true;
+    }
+    any
+}
+
+/// The `linear_cpu_tex.wgsl` entry the lowering picks for m rows (for the
+/// conformance suite's coverage check).
+pub fn cpu_tex_entry(dt: DType, m: usize) -> &'static str {
+    cpu_sg_rows(cpu_tex_table(dt), m).0
+}
+
+/// Every linear entry of `linear_cpu_tex.wgsl` for weights of dtype `dt`.
+pub fn cpu_tex_entries(dt: DType) -> Vec<&'static str> {
+    cpu_tex_table(dt).iter().map(|e| e.0).collect()
+}
+
+fn cpu_tex_table(dt: DType) -> &'static [(&'static str, usize, f64)] {
+    if dt == DType::F32 {
+        &CPU_TEX_F32
+    } else {
+        &CPU_TEX_H16
+    }
+}
 
 /// The `linear_cpu_sg.wgsl` entry the lowering picks for m rows of x and
 /// weights of dtype `dt` (for the conformance suite's coverage check).
@@ -55,6 +120,7 @@ fn cpu_sg_rows(table: &[(&'static str, usize, f64)], m: usize) -> (&'static str,
 pub fn lower_linear(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], out: &wgpu::Buffer) -> Result<()> {
     let Op::Linear { bias, residual } = node.op else { unreachable!() };
     let w = match ins[1] {
+        Loc::Weight(w) if w.layout == Layout::LinearTex => return lower_linear_tex(cx, node, shapes, ins, w, out),
         Loc::Weight(w) if w.layout == Layout::Linear => w,
         _ => crate::bail!(Unsupported, "{}: the wgpu linear needs a linear-layout weight operand (use matmul for activations)", node.name),
     };
@@ -90,6 +156,43 @@ pub fn lower_linear(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&
         }
         let binds = vec![(1, ins[0].buf().clone()), (2, ch.buf.clone()), (3, b.clone()), (4, r.clone()), (5, out.clone())];
         cx.push(key, binds, params, [gx as u32, gy as u32, 1]);
+    }
+    Ok(())
+}
+
+/// x packed into a texture (once per value: linears reading the same x share
+/// the pack), then one dispatch per weight texture.
+fn lower_linear_tex(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], w: &GpuWeight, out: &wgpu::Buffer) -> Result<()> {
+    let Op::Linear { bias, residual } = node.op else { unreachable!() };
+    let (n, k) = (w.shape[0], w.shape[1]);
+    let m = shapes[0].iter().product::<usize>() / k;
+    let k4p = upload::tex_width(k) / 4;
+    let mp = m.next_multiple_of(TEX_ROW_PAD);
+    let x_value = node.inputs[0];
+    let xt = cx.x_textures.entry((k4p, mp)).or_insert_with(|| {
+        let texture = pool::create_texture(&cx.gpu.device, &cx.gpu.counters, k4p, mp, wgpu::TextureFormat::Rgba32Float, "sgwam.x_texture");
+        XTexture { view: texture.create_view(&Default::default()), texture, holds: None }
+    });
+    let xview = xt.view.clone();
+    let params = Params::new().u(m).u(k).u(n).u(0).u(0).u(k4p).u(bias as usize).u(residual as usize).u(mp);
+    if xt.holds != Some(x_value) {
+        xt.holds = Some(x_value);
+        let key = KernelKey::new(Family::LinearCpuTex, "pack_x");
+        cx.push_tex(key, vec![(7, ins[0].buf().clone())], vec![(8, xview.clone())], params.clone(), [k4p.div_ceil(64) as u32, mp as u32, 1]);
+    }
+    let b = if bias { ins[2].buf().clone() } else { cx.dummy.clone() };
+    let r = if residual { ins[ins.len() - 1].buf().clone() } else { cx.dummy.clone() };
+    let (entry, rows) = cpu_sg_rows(cpu_tex_table(w.dtype), m);
+    let (cols, wbind) = if w.dtype == DType::F32 { (4, 2) } else { (8, 6) };
+    for ch in &w.tex {
+        let key = KernelKey::new(Family::LinearCpuTex, entry).with("W_DTYPE", dtype_code(w.dtype));
+        let p = params.clone().at(3).u(ch.start).u(ch.count);
+        let groups = [m.div_ceil(rows) as u32, ch.count.div_ceil(64 * cols) as u32, 1];
+        if groups[1] > cx.max_groups {
+            crate::bail!(Device, "{}: linear grid {groups:?} exceeds the device's workgroup limit", node.name);
+        }
+        let binds = vec![(3, b.clone()), (4, r.clone()), (5, out.clone())];
+        cx.push_tex(key, binds, vec![(1, xview.clone()), (wbind, ch.view.clone())], p, groups);
     }
     Ok(())
 }

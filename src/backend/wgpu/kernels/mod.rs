@@ -12,8 +12,10 @@ pub mod linear;
 pub mod norm;
 pub mod rope;
 
+use std::collections::HashMap;
 use std::sync::Arc;
 
+use super::device::Gpu;
 use super::pipelines::KernelKey;
 use super::upload::GpuWeight;
 use super::variants::Variants;
@@ -59,6 +61,8 @@ pub struct Dispatch {
     pub key: KernelKey,
     /// (binding index, buffer); binding 0 (parameters) is added by the executor.
     pub binds: Vec<(u32, wgpu::Buffer)>,
+    /// (binding index, texture view) for kernels that read storage textures.
+    pub textures: Vec<(u32, wgpu::TextureView)>,
     pub params: Params,
     pub groups: [u32; 3],
 }
@@ -74,12 +78,23 @@ impl Loc {
     pub fn buf(&self) -> &wgpu::Buffer {
         match self {
             Loc::Buf(b) => b,
-            Loc::Weight(w) => &w.chunks[0].buf,
+            // Texture-layout weights only ever feed the linear lowering, which reads `tex`.
+            Loc::Weight(w) => &w.chunks.first().expect("a buffer-layout weight").buf,
         }
     }
 }
 
+/// A texture that x of the texture linears is packed into, shared by every
+/// linear whose x has its shape; `holds` is the graph value packed last, so
+/// that linears reading the same x (q, k, v) pack it once.
+pub struct XTexture {
+    pub view: wgpu::TextureView,
+    pub texture: wgpu::Texture,
+    pub holds: Option<usize>,
+}
+
 pub struct LowerCx<'a> {
+    pub gpu: &'a Gpu,
     pub variants: Variants,
     pub max_groups: u32,
     /// Loop iterations one shader invocation may run in total, where the driver caps them
@@ -88,6 +103,8 @@ pub struct LowerCx<'a> {
     /// A small buffer bound where a kernel's optional input is absent.
     pub dummy: &'a wgpu::Buffer,
     pub out: Vec<Dispatch>,
+    /// x textures of the texture linears by (width, height) in texels.
+    pub x_textures: HashMap<(usize, usize), XTexture>,
 }
 
 impl LowerCx<'_> {
@@ -105,7 +122,17 @@ impl LowerCx<'_> {
         }
     }
     pub fn push(&mut self, key: KernelKey, binds: Vec<(u32, wgpu::Buffer)>, params: Params, groups: [u32; 3]) {
-        self.out.push(Dispatch { key, binds, params, groups });
+        self.out.push(Dispatch { key, binds, textures: vec![], params, groups });
+    }
+    pub fn push_tex(
+        &mut self,
+        key: KernelKey,
+        binds: Vec<(u32, wgpu::Buffer)>,
+        textures: Vec<(u32, wgpu::TextureView)>,
+        params: Params,
+        groups: [u32; 3],
+    ) {
+        self.out.push(Dispatch { key, binds, textures, params, groups });
     }
 }
 
