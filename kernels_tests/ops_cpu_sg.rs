@@ -186,6 +186,13 @@ fn check_tex(case: &Case, dispatches: usize) {
     let got = exec.run(&case.inputs).unwrap();
     for (k, w) in &want {
         let s = compare(got[k].f32().unwrap(), w.f32().unwrap());
-        assert!(!s.non_finite && s.max_rel <= case.tol, "{} [{}] {k}: max rel {:.3e} > {:.1e}", case.name, v.describe(), s.max_rel, case.tol);
+        assert!(
+            !s.non_finite && s.max_rel <= case.tol,
+            "{} [{}] {k}: max rel {:.3e} > {:.1e}",
+            case.name,
+            v.describe(),
+            s.max_rel,
+            case.tol
+        );
     }
 }

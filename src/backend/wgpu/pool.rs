@@ -47,7 +47,14 @@ pub fn create(device: &wgpu::Device, counters: &Counters, size: u64, usage: wgpu
 }
 
 /// A 2-D texture of `width` × `height` 16-byte texels (counted with the buffers).
-pub fn create_texture(device: &wgpu::Device, counters: &Counters, width: usize, height: usize, format: wgpu::TextureFormat, label: &str) -> wgpu::Texture {
+pub fn create_texture(
+    device: &wgpu::Device,
+    counters: &Counters,
+    width: usize,
+    height: usize,
+    format: wgpu::TextureFormat,
+    label: &str,
+) -> wgpu::Texture {
     Counters::add(&counters.buffers_created, 1);
     Counters::add(&counters.bytes_allocated, (width * height * 16) as u64);
     device.create_texture(&wgpu::TextureDescriptor {

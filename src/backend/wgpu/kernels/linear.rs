@@ -178,7 +178,13 @@ fn lower_linear_tex(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&
     if xt.holds != Some(x_value) {
         xt.holds = Some(x_value);
         let key = KernelKey::new(Family::LinearCpuTex, "pack_x");
-        cx.push_tex(key, vec![(7, ins[0].buf().clone())], vec![(8, xview.clone())], params.clone(), [k4p.div_ceil(64) as u32, mp as u32, 1]);
+        cx.push_tex(
+            key,
+            vec![(7, ins[0].buf().clone())],
+            vec![(8, xview.clone())],
+            params.clone(),
+            [k4p.div_ceil(64) as u32, mp as u32, 1],
+        );
     }
     let b = if bias { ins[2].buf().clone() } else { cx.dummy.clone() };
     let r = if residual { ins[ins.len() - 1].buf().clone() } else { cx.dummy.clone() };
