@@ -121,19 +121,68 @@ fn median_time(mut f: impl FnMut(), min_runs: usize, budget: Duration) -> Durati
     t[t.len() / 2]
 }
 
-fn sgemm_time(m: usize, k: usize, n: usize) -> Duration {
-    let mut rng = Rng::new(4);
-    let a = rng.normal_vec(m * k, 1.0);
-    let b = rng.normal_vec(n * k, 1.0);
-    let mut c = vec![0f32; m * n];
-    median_time(
-        || unsafe {
-            // y = x · Wᵀ with W [N, K] row-major: B = Wᵀ via strides.
-            matrixmultiply::sgemm(m, k, n, 1.0, a.as_ptr(), k as isize, 1, b.as_ptr(), 1, k as isize, 0.0, c.as_mut_ptr(), n as isize, 1);
-        },
-        3,
-        Duration::from_secs(2),
-    )
+/// Single-threaded blocked sgemm for y = x · Wᵀ (W [N, K] row-major).
+struct Sgemm {
+    m: usize,
+    k: usize,
+    n: usize,
+    a: Vec<f32>,
+    b: Vec<f32>,
+    c: Vec<f32>,
+}
+
+impl Sgemm {
+    fn new(m: usize, k: usize, n: usize) -> Self {
+        let mut rng = Rng::new(4);
+        Sgemm { m, k, n, a: rng.normal_vec(m * k, 1.0), b: rng.normal_vec(n * k, 1.0), c: vec![0f32; m * n] }
+    }
+    fn run(&mut self) {
+        let (m, k, n) = (self.m, self.k, self.n);
+        // B = Wᵀ via strides.
+        unsafe {
+            matrixmultiply::sgemm(
+                m,
+                k,
+                n,
+                1.0,
+                self.a.as_ptr(),
+                k as isize,
+                1,
+                self.b.as_ptr(),
+                1,
+                k as isize,
+                0.0,
+                self.c.as_mut_ptr(),
+                n as isize,
+                1,
+            );
+        }
+    }
+}
+
+/// Median times of `a` and `b` and the median of the per-pair ratios t_b / t_a,
+/// measured alternately: this machine's speed drifts by up to 2x over minutes,
+/// and a pair taken back to back sees the same speed.
+fn paired_times(mut a: impl FnMut(), mut b: impl FnMut(), min_pairs: usize, budget: Duration) -> (Duration, Duration, f64) {
+    a();
+    b();
+    let (mut ta, mut tb, mut r) = (vec![], vec![], vec![]);
+    let start = Instant::now();
+    while ta.len() < min_pairs || (start.elapsed() < budget && ta.len() < 50) {
+        let s = Instant::now();
+        a();
+        let x = s.elapsed();
+        let s = Instant::now();
+        b();
+        let y = s.elapsed();
+        ta.push(x);
+        tb.push(y);
+        r.push(y.as_secs_f64() / x.as_secs_f64());
+    }
+    ta.sort();
+    tb.sort();
+    r.sort_by(f64::total_cmp);
+    (ta[ta.len() / 2], tb[tb.len() / 2], r[r.len() / 2])
 }
 
 fn cases(quick: bool) -> Vec<BenchCase> {
@@ -165,7 +214,15 @@ fn print_table(gpu: &WgpuBackend, quick: bool) {
     let only = std::env::var("SGWAM_BENCH_ONLY").unwrap_or_default();
     for c in cases(quick).into_iter().filter(|c| c.name.contains(only.as_str())) {
         let mut exec = gpu.compile_exec(&c.graph, &c.weights).unwrap();
-        let t = median_time(|| drop(exec.run(&c.inputs).unwrap()), 3, Duration::from_secs(3));
+        // Against sgemm: alternate runs, ratio of each pair (see paired_times).
+        let (t, tg) = match c.gemm {
+            Some((m, k, n)) => {
+                let mut sg = Sgemm::new(m, k, n);
+                let (t, _, r) = paired_times(|| drop(exec.run(&c.inputs).unwrap()), || sg.run(), 5, Duration::from_secs(6));
+                (t, Some(r))
+            }
+            None => (median_time(|| drop(exec.run(&c.inputs).unwrap()), 3, Duration::from_secs(3)), None),
+        };
         let disp = exec.stats.dispatches;
         let mut nexec = gpu.with_variants(naive).compile_exec(&c.graph, &c.weights).unwrap();
         let tn = median_time(|| drop(nexec.run(&c.inputs).unwrap()), 1, Duration::from_secs(2));
@@ -175,7 +232,6 @@ fn print_table(gpu: &WgpuBackend, quick: bool) {
         } else {
             None
         };
-        let tg = c.gemm.map(|(m, k, n)| sgemm_time(m, k, n));
         let s = t.as_secs_f64();
         let fmt_ratio = |o: Option<Duration>| o.map(|o| format!("{:.2}", o.as_secs_f64() / s)).unwrap_or_else(|| "-".into());
         println!(
@@ -186,11 +242,14 @@ fn print_table(gpu: &WgpuBackend, quick: bool) {
             c.bytes / s / 1e9,
             fmt_ratio(Some(tn)),
             fmt_ratio(tc),
-            fmt_ratio(tg),
+            tg.map(|r| format!("{r:.2}")).unwrap_or_else(|| "-".into()),
             disp
         );
     }
-    println!("(ratios > 1: the wgpu default variant is faster; x sgemm = matrixmultiply time / wgpu time, single-threaded sgemm)\n");
+    println!(
+        "(ratios > 1: the wgpu default variant is faster; x sgemm = matrixmultiply time / wgpu time, single-threaded sgemm, \
+         the median over runs taken alternately)\n"
+    );
 }
 
 fn criterion_benches(c: &mut Criterion) {
