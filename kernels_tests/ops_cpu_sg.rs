@@ -7,7 +7,7 @@
 
 use crate::harness::*;
 use sgwam::backend::cpu::CpuBackend;
-use sgwam::backend::wgpu::kernels::linear::{cpu_sg_entries, cpu_sg_entry, cpu_tex_entries, cpu_tex_entry};
+use sgwam::backend::wgpu::kernels::linear::{cpu_entries, cpu_entry};
 use sgwam::backend::wgpu::{Tiling, Variants};
 use sgwam::backend::{Backend, Executable};
 use sgwam::tensor::{compare, DType, Rng};
@@ -56,31 +56,41 @@ fn linear_cpu_subgroup_variant() {
         (60, 68, 20),
         (130, 40, 9),
     ];
+    for case in linear_cases(false, &shapes) {
+        check_cpu_sg(&case);
+    }
+}
+
+/// Every dtype, with and without bias + residual, for each (m, k, n); first
+/// checks that some m selects every row block of the buffer (or texture) file.
+fn linear_cases(textures: bool, shapes: &[(usize, usize, usize)]) -> Vec<Case> {
     for dt in [DType::F32, DType::F16] {
-        let hit: std::collections::BTreeSet<&str> = shapes.iter().map(|s| cpu_sg_entry(dt, s.0)).collect();
-        for e in cpu_sg_entries(dt) {
+        let hit: std::collections::BTreeSet<&str> = shapes.iter().map(|s| cpu_entry(textures, dt, s.0)).collect();
+        for e in cpu_entries(textures, dt) {
             assert!(hit.contains(e), "no conformance shape selects {e} ({} weights): add an M for it", dt.name());
         }
     }
-    for &(m, k, n) in &shapes {
+    let mut cases = vec![];
+    for &(m, k, n) in shapes {
         for dt in [DType::F32, DType::F16, DType::BF16] {
             for (bias, res) in [(false, false), (true, true)] {
-                let name = format!("linear cpu-sg m{m} k{k} n{n} {} bias{bias} res{res}", dt.name());
+                let tag = if textures { "cpu-tex" } else { "cpu-sg" };
+                let name = format!("linear {tag} m{m} k{k} n{n} {} bias{bias} res{res}", dt.name());
                 let mut ws = WeightStore::new();
                 let mut rng = Rng::new(hash(&name) ^ 11);
                 rand_weight(&mut ws, &mut rng, "l.weight", &[n, k], dt, 1.0 / (k as f32).sqrt());
                 rand_weight(&mut ws, &mut rng, "l.bias", &[n], DType::F32, 0.5);
                 let tol = if dt == DType::F32 { TOL_F32 } else { TOL_16 };
-                let case = Case::build(&name, tol, ws, |b, ins, rng| {
+                cases.push(Case::build(&name, tol, ws, |b, ins, rng| {
                     let x = rand_input(b, ins, rng, "x", &[m, k], 1.0);
                     let r = if res { Some(rand_input(b, ins, rng, "r", &[m, n], 1.0)) } else { None };
                     let y = b.linear_res(x, "l", n, bias, r).unwrap();
                     b.output("y", y);
-                });
-                check_cpu_sg(&case);
+                }));
             }
         }
     }
+    cases
 }
 
 #[test]
@@ -105,30 +115,8 @@ fn linear_cpu_texture_variant() {
         return;
     }
     let shapes = [(16, 64, 1), (17, 36, 33), (37, 160, 300), (60, 66, 20), (130, 40, 9), (24, 33, 12), (48, 100, 517), (20, 5, 70)];
-    for dt in [DType::F32, DType::F16] {
-        let hit: std::collections::BTreeSet<&str> = shapes.iter().map(|s| cpu_tex_entry(dt, s.0)).collect();
-        for e in cpu_tex_entries(dt) {
-            assert!(hit.contains(e), "no conformance shape selects {e} ({} weights): add an M for it", dt.name());
-        }
-    }
-    for &(m, k, n) in &shapes {
-        for dt in [DType::F32, DType::F16, DType::BF16] {
-            for (bias, res) in [(false, false), (true, true)] {
-                let name = format!("linear cpu-tex m{m} k{k} n{n} {} bias{bias} res{res}", dt.name());
-                let mut ws = WeightStore::new();
-                let mut rng = Rng::new(hash(&name) ^ 13);
-                rand_weight(&mut ws, &mut rng, "l.weight", &[n, k], dt, 1.0 / (k as f32).sqrt());
-                rand_weight(&mut ws, &mut rng, "l.bias", &[n], DType::F32, 0.5);
-                let tol = if dt == DType::F32 { TOL_F32 } else { TOL_16 };
-                let case = Case::build(&name, tol, ws, |b, ins, rng| {
-                    let x = rand_input(b, ins, rng, "x", &[m, k], 1.0);
-                    let r = if res { Some(rand_input(b, ins, rng, "r", &[m, n], 1.0)) } else { None };
-                    let y = b.linear_res(x, "l", n, bias, r).unwrap();
-                    b.output("y", y);
-                });
-                check_tex(&case, 2);
-            }
-        }
+    for case in linear_cases(true, &shapes) {
+        check_tex(&case, 2);
     }
 }
 

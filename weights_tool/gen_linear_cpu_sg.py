@@ -90,6 +90,21 @@ def fma4(acc, s, w):
     return e
 
 
+def unpack_h16(p, ind):
+    """The 16-bit weights of q0..q3 as columns 0..3 (l0..l3) and 4..7 (h0..h3)."""
+    p(f"{ind}let l0 = h16x8(q0, false); let l1 = h16x8(q1, false); let l2 = h16x8(q2, false); let l3 = h16x8(q3, false);")
+    p(f"{ind}let h0 = h16x8(q0, true); let h1 = h16x8(q1, true); let h2 = h16x8(q2, true); let h3 = h16x8(q3, true);")
+
+
+def accumulate(p, ind, r, s, h16):
+    """Row r's accumulators += x values s (a vec4 over k) times the block's weights."""
+    if h16:
+        p(f"{ind}a{r} = {fma4(f'a{r}', s, 'l')};")
+        p(f"{ind}b{r} = {fma4(f'b{r}', s, 'h')};")
+    else:
+        p(f"{ind}a{r} = {fma4(f'a{r}', s, 'w')};")
+
+
 def kernel(dtype, rows):
     h16 = dtype == "h16"
     cols = 8 if h16 else 4
@@ -115,8 +130,7 @@ def kernel(dtype, rows):
         p(f"{ind}{{ let wo = {wo};")
         if h16:
             p(f"{ind}  let q0 = W4[wo]; let q1 = W4[wo + lw]; let q2 = W4[wo + 2u * lw]; let q3 = W4[wo + 3u * lw];")
-            p(f"{ind}  let l0 = h16x8(q0, false); let l1 = h16x8(q1, false); let l2 = h16x8(q2, false); let l3 = h16x8(q3, false);")
-            p(f"{ind}  let h0 = h16x8(q0, true); let h1 = h16x8(q1, true); let h2 = h16x8(q2, true); let h3 = h16x8(q3, true);")
+            unpack_h16(p, ind + "  ")
         else:
             p(f"{ind}  let w0 = f32x4(W4[wo]); let w1 = f32x4(W4[wo + lw]); let w2 = f32x4(W4[wo + 2u * lw]); let w3 = f32x4(W4[wo + 3u * lw]);")
         for r in range(rows):
@@ -124,11 +138,7 @@ def kernel(dtype, rows):
             if s.startswith("subgroupBroadcast"):
                 p(f"{ind}  let s{r} = {s};")
                 s = f"s{r}"
-            if h16:
-                p(f"{ind}  a{r} = {fma4(f'a{r}', s, 'l')};")
-                p(f"{ind}  b{r} = {fma4(f'b{r}', s, 'h')};")
-            else:
-                p(f"{ind}  a{r} = {fma4(f'a{r}', s, 'w')};")
+            accumulate(p, ind + "  ", r, s, h16)
         p(f"{ind}}}")
 
     p("    var k0 = 0u;")
@@ -232,18 +242,13 @@ def tex_kernel(dtype, rows):
         if h16:
             p("          let q0 = textureLoad(WH, vec2<i32>(kk, qi)); let q1 = textureLoad(WH, vec2<i32>(kk + 1, qi));")
             p("          let q2 = textureLoad(WH, vec2<i32>(kk + 2, qi)); let q3 = textureLoad(WH, vec2<i32>(kk + 3, qi));")
-            p("          let l0 = h16x8(q0, false); let l1 = h16x8(q1, false); let l2 = h16x8(q2, false); let l3 = h16x8(q3, false);")
-            p("          let h0 = h16x8(q0, true); let h1 = h16x8(q1, true); let h2 = h16x8(q2, true); let h3 = h16x8(q3, true);")
+            unpack_h16(p, "          ")
         else:
             p("          let w0 = textureLoad(WT, vec2<i32>(kk, qi)); let w1 = textureLoad(WT, vec2<i32>(kk + 1, qi));")
             p("          let w2 = textureLoad(WT, vec2<i32>(kk + 2, qi)); let w3 = textureLoad(WT, vec2<i32>(kk + 3, qi));")
         for r in range(rows):
             p(f"          let s{r} = subgroupBroadcast(v{r}, {l}u);")
-            if h16:
-                p(f"          a{r} = {fma4(f'a{r}', f's{r}', 'l')};")
-                p(f"          b{r} = {fma4(f'b{r}', f's{r}', 'h')};")
-            else:
-                p(f"          a{r} = {fma4(f'a{r}', f's{r}', 'w')};")
+            accumulate(p, "          ", r, f"s{r}", h16)
         p("        }")
     p("    }")
     for r in range(rows):

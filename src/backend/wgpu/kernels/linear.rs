@@ -72,41 +72,24 @@ pub fn takes_textures(gpu: &Gpu, v: Variants, g: &Graph, w: usize) -> bool {
     any
 }
 
-/// The `linear_cpu_tex.wgsl` entry the lowering picks for m rows (for the
+/// The entry of `linear_cpu_sg.wgsl` (or with `textures`, `linear_cpu_tex.wgsl`)
+/// the lowering picks for m rows of x and weights of dtype `dt` (for the
 /// conformance suite's coverage check).
-pub fn cpu_tex_entry(dt: DType, m: usize) -> &'static str {
-    cpu_sg_rows(cpu_tex_table(dt), m).0
+pub fn cpu_entry(textures: bool, dt: DType, m: usize) -> &'static str {
+    cpu_sg_rows(cpu_table(textures, dt), m).0
 }
 
-/// Every linear entry of `linear_cpu_tex.wgsl` for weights of dtype `dt`.
-pub fn cpu_tex_entries(dt: DType) -> Vec<&'static str> {
-    cpu_tex_table(dt).iter().map(|e| e.0).collect()
+/// Every linear entry of that file for weights of dtype `dt`.
+pub fn cpu_entries(textures: bool, dt: DType) -> Vec<&'static str> {
+    cpu_table(textures, dt).iter().map(|e| e.0).collect()
 }
 
-fn cpu_tex_table(dt: DType) -> &'static [(&'static str, usize, f64)] {
-    if dt == DType::F32 {
-        &CPU_TEX_F32
-    } else {
-        &CPU_TEX_H16
-    }
-}
-
-/// The `linear_cpu_sg.wgsl` entry the lowering picks for m rows of x and
-/// weights of dtype `dt` (for the conformance suite's coverage check).
-pub fn cpu_sg_entry(dt: DType, m: usize) -> &'static str {
-    cpu_sg_rows(cpu_sg_table(dt), m).0
-}
-
-/// Every entry of `linear_cpu_sg.wgsl` for weights of dtype `dt`.
-pub fn cpu_sg_entries(dt: DType) -> Vec<&'static str> {
-    cpu_sg_table(dt).iter().map(|e| e.0).collect()
-}
-
-fn cpu_sg_table(dt: DType) -> &'static [(&'static str, usize, f64)] {
-    if dt == DType::F32 {
-        &CPU_SG_F32
-    } else {
-        &CPU_SG_H16
+fn cpu_table(textures: bool, dt: DType) -> &'static [(&'static str, usize, f64)] {
+    match (textures, dt == DType::F32) {
+        (false, true) => &CPU_SG_F32,
+        (false, false) => &CPU_SG_H16,
+        (true, true) => &CPU_TEX_F32,
+        (true, false) => &CPU_TEX_H16,
     }
 }
 
@@ -188,7 +171,7 @@ fn lower_linear_tex(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&
     }
     let b = if bias { ins[2].buf().clone() } else { cx.dummy.clone() };
     let r = if residual { ins[ins.len() - 1].buf().clone() } else { cx.dummy.clone() };
-    let (entry, rows) = cpu_sg_rows(cpu_tex_table(w.dtype), m);
+    let (entry, rows) = cpu_sg_rows(cpu_table(true, w.dtype), m);
     let (cols, wbind) = if w.dtype == DType::F32 { (4, 2) } else { (8, 6) };
     for ch in &w.tex {
         let key = KernelKey::new(Family::LinearCpuTex, entry).with("W_DTYPE", dtype_code(w.dtype));
