@@ -3,7 +3,9 @@
 //! the Cpu tiling only without subgroups, so these cases run that variant
 //! explicitly: K blocks of 32 with tails, K % 4 != 0 (fallback kernel), rows
 //! and columns that are not multiples of the register block, single rows, and
-//! an M for every row block of `shaders/linear_cpu_sg.wgsl` (checked).
+//! an M for every row block of `shaders/linear_cpu_sg.wgsl` (checked). The
+//! same for the texture form (`shaders/linear_cpu_tex.wgsl`, lavapipe's
+//! default), plus shared x packs and a weight split over two textures.
 
 use crate::harness::*;
 use sgwam::backend::cpu::CpuBackend;
@@ -18,23 +20,31 @@ fn check_cpu_sg(case: &Case) {
         eprintln!("{}: no subgroups on this adapter, the sg path cannot be selected", case.name);
         return;
     }
-    let want = CpuBackend.compile(&case.graph, &case.weights).and_then(|mut e| e.run(&case.inputs)).unwrap();
     for f16 in [false, true] {
-        let v = Variants { tiling: Tiling::Cpu, subgroups: true, f16, textures: false };
-        let mut exec = gpu().with_variants(v).compile_exec(&case.graph, &case.weights).unwrap();
-        exec.poison();
-        let got = exec.run(&case.inputs).unwrap();
-        for (k, w) in &want {
-            let s = compare(got[k].f32().unwrap(), w.f32().unwrap());
-            assert!(
-                !s.non_finite && s.max_rel <= case.tol,
-                "{} [{}] {k}: max rel {:.3e} > {:.1e}",
-                case.name,
-                v.describe(),
-                s.max_rel,
-                case.tol
-            );
-        }
+        check_variant(case, Variants { tiling: Tiling::Cpu, subgroups: true, f16, textures: false }, None);
+    }
+}
+
+/// Runs `case` on variant `v` against the CPU reference; with `dispatches`,
+/// also checks the plan's dispatch count (which tells the texture path was taken).
+fn check_variant(case: &Case, v: Variants, dispatches: Option<usize>) {
+    let want = CpuBackend.compile(&case.graph, &case.weights).and_then(|mut e| e.run(&case.inputs)).unwrap();
+    let mut exec = gpu().with_variants(v).compile_exec(&case.graph, &case.weights).unwrap();
+    if let Some(d) = dispatches {
+        assert_eq!(exec.stats.dispatches, d, "{}: dispatches (pack + linears) on the texture variant", case.name);
+    }
+    exec.poison();
+    let got = exec.run(&case.inputs).unwrap();
+    for (k, w) in &want {
+        let s = compare(got[k].f32().unwrap(), w.f32().unwrap());
+        assert!(
+            !s.non_finite && s.max_rel <= case.tol,
+            "{} [{}] {k}: max rel {:.3e} > {:.1e}",
+            case.name,
+            v.describe(),
+            s.max_rel,
+            case.tol
+        );
     }
 }
 
@@ -163,24 +173,7 @@ fn linear_cpu_texture_shares_packs_and_splits_tall_weights() {
     check_tex(&case, 3);
 }
 
-/// Runs `case` on the texture variant, checks it took `dispatches` dispatches
-/// (so the texture path was taken) and matches the CPU reference.
+/// `case` on the texture variant, taking `dispatches` dispatches.
 fn check_tex(case: &Case, dispatches: usize) {
-    let want = CpuBackend.compile(&case.graph, &case.weights).and_then(|mut e| e.run(&case.inputs)).unwrap();
-    let v = Variants { tiling: Tiling::Cpu, subgroups: true, f16: true, textures: true };
-    let mut exec = gpu().with_variants(v).compile_exec(&case.graph, &case.weights).unwrap();
-    assert_eq!(exec.stats.dispatches, dispatches, "{}: dispatches (pack + linears) on the texture variant", case.name);
-    exec.poison();
-    let got = exec.run(&case.inputs).unwrap();
-    for (k, w) in &want {
-        let s = compare(got[k].f32().unwrap(), w.f32().unwrap());
-        assert!(
-            !s.non_finite && s.max_rel <= case.tol,
-            "{} [{}] {k}: max rel {:.3e} > {:.1e}",
-            case.name,
-            v.describe(),
-            s.max_rel,
-            case.tol
-        );
-    }
+    check_variant(case, Variants { tiling: Tiling::Cpu, subgroups: true, f16: true, textures: true }, Some(dispatches));
 }
