@@ -160,6 +160,13 @@ fn linear_cpu_texture_shares_packs_and_splits_tall_weights() {
         gpu().with_variants(v).compile_exec(&case.graph, &case.weights).unwrap().stats.dispatches - 4
     };
     check_tex(&case, 6 + concat_dispatches);
+    // Both x values ([20, 40] and [20, 56]) pack into one 16 × 48-texel texture,
+    // counted with the activations.
+    let peak = |textures| {
+        let v = Variants { tiling: Tiling::Cpu, subgroups: true, f16: true, textures };
+        gpu().with_variants(v).compile_exec(&case.graph, &case.weights).unwrap().stats.peak_activation_bytes
+    };
+    assert_eq!(peak(true) - peak(false), 16 * 48 * 16, "x texture bytes in the plan's peak");
 
     let max_dim = gpu().gpu.limits.max_texture_dimension_2d as usize;
     let n = 4 * max_dim + 37;

@@ -48,6 +48,7 @@ pub struct CompileOptions {
 pub struct PlanStats {
     pub dispatches: usize,
     pub activation_slots: usize,
+    /// Activation slots at their peak plus the x textures of the texture linears.
     pub peak_activation_bytes: u64,
     pub weight_bytes: u64,
     pub variants: String,
@@ -174,6 +175,7 @@ impl WgpuExec {
         }
         let dispatches = cx.out;
         let textures: Vec<wgpu::Texture> = cx.x_textures.into_values().map(|t| t.texture).collect();
+        let texture_bytes: u64 = textures.iter().map(|t| t.width() as u64 * t.height() as u64 * 16).sum();
         // Parameters: one 256-byte uniform block per dispatch, written once.
         let align = (gpu.limits.min_uniform_buffer_offset_alignment as u64).max(256);
         let params_buf = pool::create(
@@ -264,7 +266,7 @@ impl WgpuExec {
         let stats = PlanStats {
             dispatches: recorded.len(),
             activation_slots: slots.len(),
-            peak_activation_bytes: mp.peak_bytes(),
+            peak_activation_bytes: mp.peak_bytes() + texture_bytes,
             weight_bytes: held.iter().map(|w| w.bytes()).sum(),
             variants: be.variants.describe(),
         };
