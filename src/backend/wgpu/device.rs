@@ -25,6 +25,8 @@ pub struct AdapterSummary {
     pub max_workgroup_storage: u32,
     pub max_workgroups_per_dim: u32,
     pub subgroup_size: (u32, u32),
+    /// rgba32float and rgba32uint can be read-only storage textures (the texture linears).
+    pub storage_read_textures: bool,
 }
 
 fn instance() -> wgpu::Instance {
@@ -76,6 +78,13 @@ fn summary(index: usize, a: &wgpu::Adapter) -> AdapterSummary {
         max_workgroup_storage: l.max_compute_workgroup_storage_size,
         max_workgroups_per_dim: l.max_compute_workgroups_per_dimension,
         subgroup_size: (info.subgroup_min_size, info.subgroup_max_size),
+        storage_read_textures: [wgpu::TextureFormat::Rgba32Float, wgpu::TextureFormat::Rgba32Uint].iter().all(|&t| {
+            let ff = a.get_texture_format_features(t);
+            ff.allowed_usages.contains(wgpu::TextureUsages::STORAGE_BINDING)
+                && ff
+                    .flags
+                    .contains(wgpu::TextureFormatFeatureFlags::STORAGE_READ_ONLY | wgpu::TextureFormatFeatureFlags::STORAGE_WRITE_ONLY)
+        }),
     }
 }
 

@@ -45,10 +45,11 @@ const TEX_ROW_PAD: usize = 48;
 
 /// Whether weight node `w` of `g` goes to the device as textures for the
 /// texture linears: the variant asks for them, the adapter has subgroups of 8
-/// (the kernels broadcast over 8 lanes), K fits a texture row, and every
+/// (the kernels broadcast over 8 lanes) and read-only rgba32 storage textures, K fits a texture row, and every
 /// consumer is a linear with at least `TEX_MIN_ROWS` rows that fit a texture.
 pub fn takes_textures(gpu: &Gpu, v: Variants, g: &Graph, w: usize) -> bool {
-    if !(v.textures && v.subgroups && v.tiling == Tiling::Cpu && gpu.adapter.subgroup_size == (8, 8)) {
+    let a = &gpu.adapter;
+    if !(v.textures && v.subgroups && v.tiling == Tiling::Cpu && a.subgroup_size == (8, 8) && a.storage_read_textures) {
         return false;
     }
     let shape = &g.nodes[w].shape;
