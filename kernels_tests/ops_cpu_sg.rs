@@ -120,11 +120,7 @@ fn linear_cpu_texture_variant() {
     // as textures. (m, k, n): K % 32 != 0 and K % 4 != 0 (both textures are
     // zero-padded), N across several 64-lane column groups and off the 4/8
     // columns, M off the row blocks; every block must be picked by some M.
-    if !gpu().gpu.features.contains(wgpu::Features::SUBGROUP)
-        || gpu().gpu.adapter.subgroup_size != (8, 8)
-        || !gpu().gpu.adapter.storage_read_textures
-    {
-        eprintln!("the texture linears need subgroups of 8 and read-only storage textures: not on this adapter");
+    if !texture_linears_here() {
         return;
     }
     let shapes = [(16, 64, 1), (17, 36, 33), (37, 160, 300), (60, 66, 20), (130, 40, 9), (24, 33, 12), (48, 100, 517), (20, 5, 70)];
@@ -138,11 +134,7 @@ fn linear_cpu_texture_shares_packs_and_splits_tall_weights() {
     // q/k/v-style: three linears on one x pack it once (4 dispatches), and a
     // fourth on another value repacks; a weight taller than one texture
     // (N / 4 texel rows over the device's texture height) is split.
-    if !gpu().gpu.features.contains(wgpu::Features::SUBGROUP)
-        || gpu().gpu.adapter.subgroup_size != (8, 8)
-        || !gpu().gpu.adapter.storage_read_textures
-    {
-        eprintln!("the texture linears need subgroups of 8 and read-only storage textures: not on this adapter");
+    if !texture_linears_here() {
         return;
     }
     let (m, k) = (20, 40);
@@ -184,6 +176,15 @@ fn linear_cpu_texture_shares_packs_and_splits_tall_weights() {
         b.output("y", y);
     });
     check_tex(&case, 3);
+}
+
+/// Whether this adapter can take the texture linears (else the tests say so and skip).
+fn texture_linears_here() -> bool {
+    let here = gpu().gpu.features.contains(wgpu::Features::SUBGROUP) && gpu().gpu.adapter.supports_texture_linears();
+    if !here {
+        eprintln!("the texture linears need subgroups of 8 and read-only storage textures: not on this adapter");
+    }
+    here
 }
 
 /// `case` on the texture variant, taking `dispatches` dispatches.

@@ -29,6 +29,14 @@ pub struct AdapterSummary {
     pub storage_read_textures: bool,
 }
 
+impl AdapterSummary {
+    /// What the texture linears need of the adapter: subgroups of exactly 8 (their
+    /// broadcasts run over 8 lanes) and read-only rgba32 storage textures.
+    pub fn supports_texture_linears(&self) -> bool {
+        self.subgroup_size == (8, 8) && self.storage_read_textures
+    }
+}
+
 fn instance() -> wgpu::Instance {
     let mut desc = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
     if std::env::var_os("WGPU_BACKEND").is_none() {

@@ -50,11 +50,7 @@ impl Variants {
             tiling,
             subgroups,
             f16: features.contains(wgpu::Features::SHADER_F16) && !env_on("SGWAM_NO_F16"),
-            textures: tiling == Tiling::Cpu
-                && subgroups
-                && a.subgroup_size == (8, 8)
-                && a.storage_read_textures
-                && !env_on("SGWAM_NO_TEXTURES"),
+            textures: tiling == Tiling::Cpu && subgroups && a.supports_texture_linears() && !env_on("SGWAM_NO_TEXTURES"),
         }
     }
 

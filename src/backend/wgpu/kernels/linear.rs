@@ -44,18 +44,17 @@ pub const TEX_MIN_ROWS: usize = 16;
 const TEX_ROW_PAD: usize = 48;
 
 /// Whether weight node `w` of `g` goes to the device as textures for the
-/// texture linears: the variant asks for them, the adapter has subgroups of 8
-/// (the kernels broadcast over 8 lanes) and read-only rgba32 storage textures, K fits a texture row, and every
-/// consumer is a linear with at least `TEX_MIN_ROWS` rows that fit a texture.
+/// texture linears: the variant asks for them (variants set by hand included,
+/// so the adapter is asked again), the weight is 2-D with K fitting a texture
+/// row, and every consumer is a linear with at least `TEX_MIN_ROWS` rows that
+/// fit a texture.
 pub fn takes_textures(gpu: &Gpu, v: Variants, g: &Graph, w: usize) -> bool {
-    let a = &gpu.adapter;
-    if !(v.textures && v.subgroups && v.tiling == Tiling::Cpu && a.subgroup_size == (8, 8) && a.storage_read_textures) {
+    if !(v.textures && v.subgroups && v.tiling == Tiling::Cpu && gpu.adapter.supports_texture_linears()) {
         return false;
     }
-    let shape = &g.nodes[w].shape;
-    let (n, k) = (shape[0], shape.iter().product::<usize>() / shape[0].max(1));
+    let &[n, k] = g.nodes[w].shape.as_slice() else { return false };
     let max_dim = gpu.limits.max_texture_dimension_2d as usize;
-    if n == 0 || upload::tex_width(k) > max_dim || shape.len() != 2 {
+    if n == 0 || upload::tex_width(k) > max_dim {
         return false;
     }
     let mut any = false;
