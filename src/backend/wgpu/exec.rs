@@ -175,7 +175,7 @@ impl WgpuExec {
         }
         let dispatches = cx.out;
         let textures: Vec<wgpu::Texture> = cx.x_textures.into_values().map(|t| t.texture).collect();
-        let texture_bytes: u64 = textures.iter().map(|t| t.width() as u64 * t.height() as u64 * 16).sum();
+        let texture_bytes: u64 = textures.iter().map(pool::texture_bytes).sum();
         // Parameters: one 256-byte uniform block per dispatch, written once.
         let align = (gpu.limits.min_uniform_buffer_offset_alignment as u64).max(256);
         let params_buf = pool::create(

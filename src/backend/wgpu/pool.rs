@@ -46,6 +46,11 @@ pub fn create(device: &wgpu::Device, counters: &Counters, size: u64, usage: wgpu
     device.create_buffer(&wgpu::BufferDescriptor { label: Some(label), size, usage, mapped_at_creation: false })
 }
 
+/// Device bytes of a texture of 16-byte texels (the only kind the engine makes).
+pub fn texture_bytes(t: &wgpu::Texture) -> u64 {
+    t.width() as u64 * t.height() as u64 * 16
+}
+
 /// A 2-D texture of `width` × `height` 16-byte texels (counted with the buffers).
 pub fn create_texture(
     device: &wgpu::Device,
@@ -55,9 +60,7 @@ pub fn create_texture(
     format: wgpu::TextureFormat,
     label: &str,
 ) -> wgpu::Texture {
-    Counters::add(&counters.buffers_created, 1);
-    Counters::add(&counters.bytes_allocated, (width * height * 16) as u64);
-    device.create_texture(&wgpu::TextureDescriptor {
+    let t = device.create_texture(&wgpu::TextureDescriptor {
         label: Some(label),
         size: wgpu::Extent3d { width: width as u32, height: height as u32, depth_or_array_layers: 1 },
         mip_level_count: 1,
@@ -66,5 +69,8 @@ pub fn create_texture(
         format,
         usage: wgpu::TextureUsages::STORAGE_BINDING | wgpu::TextureUsages::COPY_DST,
         view_formats: &[],
-    })
+    });
+    Counters::add(&counters.buffers_created, 1);
+    Counters::add(&counters.bytes_allocated, texture_bytes(&t));
+    t
 }

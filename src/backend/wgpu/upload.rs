@@ -55,7 +55,7 @@ pub struct GpuWeight {
 
 impl GpuWeight {
     pub fn bytes(&self) -> u64 {
-        let tex: u64 = self.tex.iter().map(|t| t._texture.width() as u64 * t._texture.height() as u64 * 16).sum();
+        let tex: u64 = self.tex.iter().map(|t| pool::texture_bytes(&t._texture)).sum();
         self.chunks.iter().map(|c| c.buf.size()).sum::<u64>() + tex
     }
 }
