@@ -160,13 +160,13 @@ impl Sgemm {
     }
 }
 
-/// Median times of `a` and `b` and the median of the per-pair ratios t_b / t_a,
+/// The median time of `a` and the median of the per-pair ratios t_b / t_a,
 /// measured alternately: this machine's speed drifts by up to 2x over minutes,
 /// and a pair taken back to back sees the same speed.
-fn paired_times(mut a: impl FnMut(), mut b: impl FnMut(), min_pairs: usize, budget: Duration) -> (Duration, Duration, f64) {
+fn paired_times(mut a: impl FnMut(), mut b: impl FnMut(), min_pairs: usize, budget: Duration) -> (Duration, f64) {
     a();
     b();
-    let (mut ta, mut tb, mut r) = (vec![], vec![], vec![]);
+    let (mut ta, mut r) = (vec![], vec![]);
     let start = Instant::now();
     while ta.len() < min_pairs || (start.elapsed() < budget && ta.len() < 50) {
         let s = Instant::now();
@@ -176,13 +176,11 @@ fn paired_times(mut a: impl FnMut(), mut b: impl FnMut(), min_pairs: usize, budg
         b();
         let y = s.elapsed();
         ta.push(x);
-        tb.push(y);
         r.push(y.as_secs_f64() / x.as_secs_f64());
     }
     ta.sort();
-    tb.sort();
     r.sort_by(f64::total_cmp);
-    (ta[ta.len() / 2], tb[tb.len() / 2], r[r.len() / 2])
+    (ta[ta.len() / 2], r[r.len() / 2])
 }
 
 fn cases(quick: bool) -> Vec<BenchCase> {
@@ -218,7 +216,7 @@ fn print_table(gpu: &WgpuBackend, quick: bool) {
         let (t, tg) = match c.gemm {
             Some((m, k, n)) => {
                 let mut sg = Sgemm::new(m, k, n);
-                let (t, _, r) = paired_times(|| drop(exec.run(&c.inputs).unwrap()), || sg.run(), 5, Duration::from_secs(6));
+                let (t, r) = paired_times(|| drop(exec.run(&c.inputs).unwrap()), || sg.run(), 5, Duration::from_secs(6));
                 (t, Some(r))
             }
             None => (median_time(|| drop(exec.run(&c.inputs).unwrap()), 3, Duration::from_secs(3)), None),
