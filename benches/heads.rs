@@ -8,10 +8,11 @@ use std::time::Instant;
 use criterion::Criterion;
 use sgwam::backend::cpu::CpuBackend;
 use sgwam::backend::wgpu::WgpuBackend;
-use sgwam::backend::{Backend, Executable, Tensors};
+use sgwam::backend::{Backend, Executable};
 use sgwam::graph::{Graph, GraphBuilder, Op};
 use sgwam::model::sgwam::config::HeadsConfig;
 use sgwam::model::sgwam::{heads, heads_weight_specs};
+use sgwam::tensor::Tensors;
 use sgwam::tensor::{DType, Rng, Tensor};
 use sgwam::weights::WeightStore;
 

@@ -10,8 +10,9 @@ use std::time::{Duration, Instant};
 use criterion::{criterion_group, Criterion};
 use sgwam::backend::cpu::CpuBackend;
 use sgwam::backend::wgpu::{Tiling, Variants, WgpuBackend};
-use sgwam::backend::{Backend, Executable, Tensors};
+use sgwam::backend::{Backend, Executable};
 use sgwam::graph::*;
+use sgwam::tensor::Tensors;
 use sgwam::tensor::{DType, Rng, Tensor};
 use sgwam::weights::WeightStore;
 

@@ -11,11 +11,12 @@ use std::time::Instant;
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use sgwam::backend::cpu::CpuBackend;
 use sgwam::backend::wgpu::{WgpuBackend, WgpuExec};
-use sgwam::backend::{Backend, Executable, Tensors};
+use sgwam::backend::{Backend, Executable};
 use sgwam::golden::Golden;
 use sgwam::graph::{Graph, GraphBuilder};
 use sgwam::model::qwen3_5::vision::PATCH_LINEAR;
 use sgwam::model::qwen3_5::{prepare_weights, trunk, Qwen35, Qwen35Config, INPUT_IDS, PIXEL_VALUES};
+use sgwam::tensor::Tensors;
 use sgwam::tensor::{DType, Rng, Tensor};
 use sgwam::weights::WeightStore;
 

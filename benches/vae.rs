@@ -18,9 +18,10 @@ use std::time::Instant;
 use criterion::{criterion_group, criterion_main, Criterion};
 use sgwam::backend::cpu::CpuBackend;
 use sgwam::backend::wgpu::{plan, WgpuBackend};
-use sgwam::backend::{Backend, Executable, Tensors};
+use sgwam::backend::{Backend, Executable};
 use sgwam::graph::{Graph, Op};
 use sgwam::model::ltx_vae::{LtxVae, LtxVaeConfig, VaeGraph};
+use sgwam::tensor::Tensors;
 use sgwam::tensor::{compare, DType, Rng, Tensor};
 
 const MIB: f64 = (1u64 << 20) as f64;

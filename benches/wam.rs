@@ -12,12 +12,13 @@ use std::time::Instant;
 use criterion::{criterion_group, criterion_main, Criterion};
 use sgwam::backend::cpu::CpuBackend;
 use sgwam::backend::wgpu::WgpuBackend;
-use sgwam::backend::{Backend, Executable, Tensors};
+use sgwam::backend::{Backend, Executable};
 use sgwam::graph::{Graph, GraphBuilder};
 use sgwam::model::ltx::rope::{video_rope, video_rope_cfg, VideoCoords};
 use sgwam::model::ltx::transformer::{mask_to_bias, VideoStream};
 use sgwam::model::ltx::{LtxConfig, VideoGrid};
 use sgwam::model::wam::{self, joint, ActionExpertConfig, KvCache, SamplerConfig, WamConfig, WamSpec};
+use sgwam::tensor::Tensors;
 use sgwam::tensor::{DType, Rng, Tensor};
 use sgwam::weights::WeightStore;
 

@@ -4,13 +4,14 @@
 
 use crate::harness::*;
 use sgwam::backend::cpu::CpuBackend;
-use sgwam::backend::{first_divergence, Backend, Executable, Tensors};
+use sgwam::backend::{first_divergence, Backend, BackendKind, Executable};
 use sgwam::graph::*;
+use sgwam::tensor::Tensors;
 use sgwam::tensor::{compare, DType, Rng, Tensor};
 use sgwam::weights::WeightStore;
 
 fn own_device() -> sgwam::backend::wgpu::WgpuBackend {
-    sgwam::backend::wgpu::WgpuBackend::open(None).expect("a wgpu adapter")
+    open_gpu()
 }
 
 /// A small pre-norm MLP block: the shape of real model code.
@@ -134,6 +135,9 @@ fn debug_mode_names_the_first_diverging_node() {
     rand_weight(&mut ws2, &mut rng, "mlp.down_proj.weight", &[32, 48], DType::BF16, 0.1);
     struct Skewed<'a>(&'a WeightStore);
     impl Backend for Skewed<'_> {
+        fn kind(&self) -> BackendKind {
+            BackendKind::Cpu
+        }
         fn name(&self) -> String {
             "cpu with other down_proj".into()
         }

@@ -17,7 +17,8 @@ use sgwam::golden::Golden;
 use sgwam::model::config::parse;
 use sgwam::model::ltx_vae::{LtxVae, LtxVaeConfig};
 use sgwam::model::qwen3_5::preprocess::RgbImage;
-use sgwam::model::t5::{T5Config, T5Encoder, T5Tokenizer};
+use sgwam::model::t5::{T5Config, T5Tokenizer};
+use sgwam::policy::text_encoder::TextEncoder;
 use sgwam::policy::{InferOptions, Observation, Policy};
 use sgwam::tensor::{compare, Tensor};
 
@@ -120,7 +121,7 @@ fn check_text_and_vae(c: &Case, p: &Policy, be: &dyn Backend, tag: &str, tol: f6
     let bundle = &p.bundle;
     let cfg: T5Config = parse(bundle.config(Component::TextEncoder), "t5").unwrap();
     let tok = T5Tokenizer::from_file(&bundle.tokenizer_path(Component::TextEncoder).unwrap(), &cfg).unwrap();
-    let mut t5 = T5Encoder::from_parts(cfg, bundle.store(Component::TextEncoder).clone(), tok).unwrap();
+    let mut t5 = TextEncoder::from_parts(cfg, bundle.store(Component::TextEncoder).clone(), tok).unwrap();
     let (text, mask) = t5.encode(be, c.meta["instruction"].as_str().unwrap()).unwrap();
     assert_eq!(mask.f32().unwrap(), c.gold.f32("text_mask").unwrap().f32().unwrap(), "e2e text mask on {tag} differs from T5 tokenization");
     check("text (T5 states)", tag, text.f32().unwrap(), &c.gold.f32("text_states").unwrap(), tol);
@@ -137,7 +138,7 @@ fn check_text_and_vae(c: &Case, p: &Policy, be: &dyn Backend, tag: &str, tol: f6
                 frame[ch * h * w + i] = px[ch] as f32 / 127.5 - 1.0;
             }
         }
-        let z = vae.normalize(&vae.encode(be, &Tensor::new(&[1, 3, 1, h, w], frame).unwrap()).unwrap()).unwrap();
+        let z = vae.normalize(&sgwam::policy::vae::encode(&vae, be, &Tensor::new(&[1, 3, 1, h, w], frame).unwrap()).unwrap()).unwrap();
         packed.extend_from_slice(sgwam::model::ltx::pack_latents(&z).unwrap().f32().unwrap());
     }
     check("vae (packed latents)", tag, &packed, &c.gold.f32("vae_latents").unwrap(), tol);

@@ -6,9 +6,11 @@ use std::path::{Path, PathBuf};
 
 use crate::harness::{gpu, variants};
 use sgwam::backend::cpu::CpuBackend;
-use sgwam::backend::{Backend, Tensors};
+use sgwam::backend::Backend;
 use sgwam::golden::Golden;
 use sgwam::model::ltx_vae::{DecodeOptions, EncodeOptions, LtxVae, LtxVaeConfig};
+use sgwam::policy::vae::{VaeDecoder, VaeEncoder};
+use sgwam::tensor::Tensors;
 use sgwam::tensor::{compare, DType, Rng, Tensor};
 use sgwam::verify::ltx_vae::{verify_decoder, verify_encoder};
 
@@ -69,14 +71,14 @@ fn ltx_vae_decoder_noise_paths_differ() {
     let g = Golden::open(&dir("tiny_091").join("golden_dec.safetensors")).unwrap();
     let z = g.f32("latents").unwrap();
     let opts = DecodeOptions { timestep: 0.05, ..Default::default() };
-    let mut dec = vae.decoder(&CpuBackend, [2, 2, 3], &opts).unwrap();
+    let mut dec = VaeDecoder::new(&vae, &CpuBackend, [2, 2, 3], &opts).unwrap();
     let plain = dec.run_raw(&z).unwrap();
     // The decode timestep is an input: changing it changes the output, and back restores it.
     dec.set_timestep(0.5);
     assert!(compare(dec.run_raw(&z).unwrap().f32().unwrap(), plain.f32().unwrap()).max_rel > 1e-3);
     dec.set_timestep(0.05);
     assert_eq!(dec.run_raw(&z).unwrap(), plain);
-    let mut noisy = vae.decoder(&CpuBackend, [2, 2, 3], &DecodeOptions { inject_noise: true, seed: 9, ..opts.clone() }).unwrap();
+    let mut noisy = VaeDecoder::new(&vae, &CpuBackend, [2, 2, 3], &DecodeOptions { inject_noise: true, seed: 9, ..opts.clone() }).unwrap();
     assert_eq!(noisy.noise_inputs().len(), 4, "two resnets with two draws each");
     let a = noisy.run_raw(&z).unwrap();
     let b = noisy.run_raw(&z).unwrap();
@@ -109,8 +111,8 @@ fn ltx_vae_tiled_encoder_equals_untiled() {
         let limit = full.plan.max_value_bytes / 3;
         let x = rand_video(&[1, 3, 5, 96, 64], 17);
         for be in [&CpuBackend as &dyn Backend, gpu()] {
-            let want = vae.encoder(be, frames, &EncodeOptions::default()).unwrap().run(&x).unwrap();
-            let mut enc = vae.encoder(be, frames, &EncodeOptions { max_binding: Some(limit) }).unwrap();
+            let want = VaeEncoder::new(&vae, be, frames, &EncodeOptions::default()).unwrap().run(&x).unwrap();
+            let mut enc = VaeEncoder::new(&vae, be, frames, &EncodeOptions { max_binding: Some(limit) }).unwrap();
             assert!(enc.plan.bands() >= 3, "{case}: {:?}", enc.plan);
             assert!(enc.plan.max_value_bytes <= limit);
             let got = enc.run(&x).unwrap();
@@ -130,14 +132,14 @@ fn ltx_vae_tiled_decoder_equals_untiled() {
     let z = rand_video(&[1, 16, 2, 5, 3], 23);
     let opts = DecodeOptions { timestep: 0.05, inject_noise: true, ..Default::default() };
     for be in [&CpuBackend as &dyn Backend, gpu()] {
-        let mut d0 = vae.decoder(be, lat, &opts).unwrap();
+        let mut d0 = VaeDecoder::new(&vae, be, lat, &opts).unwrap();
         let mut rng = Rng::new(5);
         let mut noise = Tensors::new();
         for (name, [h, w]) in d0.noise_inputs().to_vec() {
             noise.insert(name, Tensor::new(&[h, w], rng.normal_vec(h * w, 1.0)).unwrap());
         }
         let want = d0.run_raw_with_noise(&z, &noise).unwrap();
-        let mut d1 = vae.decoder(be, lat, &DecodeOptions { max_binding: Some(limit), ..opts.clone() }).unwrap();
+        let mut d1 = VaeDecoder::new(&vae, be, lat, &DecodeOptions { max_binding: Some(limit), ..opts.clone() }).unwrap();
         assert!(d1.plan.bands() >= 3, "{:?}", d1.plan);
         let got = d1.run_raw_with_noise(&z, &noise).unwrap();
         assert_same(&format!("decoder {} bands on {}", d1.plan.bands(), be.name()), &got, &want, 1e-6);
@@ -170,15 +172,15 @@ fn ltx_vae_random_090_layout_backends_agree() {
     let vae = LtxVae::random(cfg, 3, DType::BF16).unwrap();
     assert!(vae.decoder_layout.blocks.iter().any(|b| b.conv_in));
     let x = rand_video(&[1, 3, 5, 32, 48], 4);
-    let zc = vae.encode(&CpuBackend, &x).unwrap();
-    let zg = vae.encode(gpu(), &x).unwrap();
+    let zc = sgwam::policy::vae::encode(&vae, &CpuBackend, &x).unwrap();
+    let zg = sgwam::policy::vae::encode(&vae, gpu(), &x).unwrap();
     assert_eq!(zc.shape, [1, 8, 2, 2, 3]);
     assert!(compare(zg.f32().unwrap(), zc.f32().unwrap()).max_rel < 1e-3);
     let n = vae.normalize(&zc).unwrap();
     let back = vae.denormalize(&n).unwrap();
     assert!(compare(back.f32().unwrap(), zc.f32().unwrap()).max_rel < 1e-5);
-    let vc = vae.decode(&CpuBackend, &n, &DecodeOptions::default()).unwrap();
-    let vg = vae.decode(gpu(), &n, &DecodeOptions::default()).unwrap();
+    let vc = sgwam::policy::vae::decode(&vae, &CpuBackend, &n, &DecodeOptions::default()).unwrap();
+    let vg = sgwam::policy::vae::decode(&vae, gpu(), &n, &DecodeOptions::default()).unwrap();
     assert_eq!(vc.shape, [1, 3, 5, 32, 48]);
     assert!(compare(vg.f32().unwrap(), vc.f32().unwrap()).max_rel < 1e-3);
 }
@@ -187,11 +189,11 @@ fn ltx_vae_random_090_layout_backends_agree() {
 #[test]
 fn ltx_vae_errors_name_the_problem() {
     let vae = LtxVae::load(&dir("tiny_091")).unwrap();
-    let e = vae.encoder(&CpuBackend, [4, 64, 64], &EncodeOptions::default()).err().unwrap().to_string();
+    let e = VaeEncoder::new(&vae, &CpuBackend, [4, 64, 64], &EncodeOptions::default()).err().unwrap().to_string();
     assert!(e.contains("1 + k·4 frames"), "{e}");
-    let e = vae.encoder(&CpuBackend, [1, 60, 64], &EncodeOptions::default()).err().unwrap().to_string();
+    let e = VaeEncoder::new(&vae, &CpuBackend, [1, 60, 64], &EncodeOptions::default()).err().unwrap().to_string();
     assert!(e.contains("multiples of 16"), "{e}");
-    let mut enc = vae.encoder(&CpuBackend, [1, 64, 64], &EncodeOptions::default()).unwrap();
+    let mut enc = VaeEncoder::new(&vae, &CpuBackend, [1, 64, 64], &EncodeOptions::default()).unwrap();
     let e = enc.run(&Tensor::zeros(&[1, 3, 1, 32, 64])).unwrap_err().to_string();
     assert!(e.contains("compiled for"), "{e}");
     // A checkpoint missing a tensor names it.
@@ -218,22 +220,22 @@ fn ltx_vae_mid_256_within_binding_limit() {
     let be = gpu();
     let x = rand_video(&[1, 3, 1, 256, 256], 31);
     let t = std::time::Instant::now();
-    let mut e0 = vae.encoder(be, [1, 256, 256], &EncodeOptions::default()).unwrap();
+    let mut e0 = VaeEncoder::new(&vae, be, [1, 256, 256], &EncodeOptions::default()).unwrap();
     let want = e0.run(&x).unwrap();
     eprintln!("mid encode 256×256: {:?} in {:.2?} (with compile)", e0.plan, t.elapsed());
     let lim = e0.plan.max_value_bytes / 4;
-    let mut e1 = vae.encoder(be, [1, 256, 256], &EncodeOptions { max_binding: Some(lim) }).unwrap();
+    let mut e1 = VaeEncoder::new(&vae, be, [1, 256, 256], &EncodeOptions { max_binding: Some(lim) }).unwrap();
     assert!(e1.plan.bands() >= 2 && e1.plan.max_value_bytes <= lim, "{:?}", e1.plan);
     assert_same(&format!("mid encoder, {} bands under {lim} B", e1.plan.bands()), &e1.run(&x).unwrap(), &want, 1e-6);
     let z = rand_video(&[1, 128, 2, 8, 8], 32);
     let opts = DecodeOptions { timestep: 0.05, ..Default::default() };
     let t = std::time::Instant::now();
-    let mut d0 = vae.decoder(be, [2, 8, 8], &opts).unwrap();
+    let mut d0 = VaeDecoder::new(&vae, be, [2, 8, 8], &opts).unwrap();
     let want = d0.run_raw(&z).unwrap();
     eprintln!("mid decode 2×8×8: {:?} in {:.2?} (with compile)", d0.plan, t.elapsed());
     assert_eq!(want.shape, [1, 3, 9, 256, 256]);
     let lim = d0.plan.max_value_bytes / 4;
-    let mut d1 = vae.decoder(be, [2, 8, 8], &DecodeOptions { max_binding: Some(lim), ..opts }).unwrap();
+    let mut d1 = VaeDecoder::new(&vae, be, [2, 8, 8], &DecodeOptions { max_binding: Some(lim), ..opts }).unwrap();
     assert!(d1.plan.bands() >= 2 && d1.plan.max_value_bytes <= lim, "{:?}", d1.plan);
     assert_same(&format!("mid decoder, {} bands under {lim} B", d1.plan.bands()), &d1.run_raw(&z).unwrap(), &want, 1e-6);
 }

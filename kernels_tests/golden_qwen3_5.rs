@@ -116,10 +116,10 @@ fn qwen3_5_malformed_checkpoints() {
 /// from reaching them), on cpu and on every wgpu variant.
 #[test]
 fn qwen3_5_batched_views_with_appended_rows() {
-    use sgwam::backend::Tensors;
     use sgwam::golden::Golden;
     use sgwam::graph::GraphBuilder;
     use sgwam::model::qwen3_5::*;
+    use sgwam::tensor::Tensors;
     use sgwam::tensor::{compare, DType, Rng, Tensor};
     let dir = case_dir("tiny_f32");
     let model = Qwen35::load(&dir).unwrap();
@@ -179,9 +179,9 @@ fn qwen3_5_batched_views_with_appended_rows() {
 /// Splicing with different pad layouts per batch row (the per-row path).
 #[test]
 fn qwen3_5_splice_rows_with_different_layouts() {
-    use sgwam::backend::Tensors;
     use sgwam::graph::GraphBuilder;
     use sgwam::model::qwen3_5::splice_images;
+    use sgwam::tensor::Tensors;
     use sgwam::tensor::{DType, Tensor};
     use sgwam::weights::WeightStore;
     let ws = WeightStore::new();

@@ -5,11 +5,12 @@
 use std::path::PathBuf;
 
 use sgwam::backend::cpu::CpuBackend;
-use sgwam::backend::{Backend, Tensors};
+use sgwam::backend::Backend;
 use sgwam::graph::GraphBuilder;
 use sgwam::model::qwen3_5::prompt::{build_prompt, ChatIds, ImageGrid};
 use sgwam::model::sgwam::config::{Branch, HeadsConfig};
 use sgwam::model::sgwam::{fusion, heads, queries, resampler};
+use sgwam::tensor::Tensors;
 use sgwam::tensor::{DType, Rng, Tensor};
 use sgwam::weights::WeightStore;
 

@@ -5,10 +5,11 @@
 use std::path::Path;
 
 use sgwam::backend::cpu::CpuBackend;
-use sgwam::backend::{Backend, Tensors};
+use sgwam::backend::Backend;
 use sgwam::graph::GraphBuilder;
 use sgwam::model::ltx::VideoGrid;
 use sgwam::model::wam::{self, joint, names, KvCache, VideoInputs, WamConfig, WamSpec};
+use sgwam::tensor::Tensors;
 use sgwam::tensor::{compare, Rng, Tensor};
 use sgwam::verify;
 use sgwam::weights::WeightStore;

@@ -8,7 +8,8 @@ use sgwam::backend::cpu::CpuBackend;
 use sgwam::backend::Backend;
 use sgwam::golden::Golden;
 use sgwam::graph::{GraphBuilder, MaskKind, Op};
-use sgwam::model::t5::{self, tokenizer, T5Config, T5Encoder, TextEncoderCache};
+use sgwam::model::t5::{self, tokenizer, T5Config};
+use sgwam::policy::text_encoder::{TextEncoder, TextEncoderCache};
 use sgwam::tensor::{DType, Tensor};
 use sgwam::weights::WeightStore;
 
@@ -247,7 +248,7 @@ fn t5_instruction_padding_and_truncation() {
 /// the graph; the cache is an LRU of 16.
 #[test]
 fn t5_encoder_cache_runs_once() {
-    let mut enc = T5Encoder::tiny(7).unwrap();
+    let mut enc = TextEncoder::tiny(7).unwrap();
     let be = CpuBackend;
     let (h1, m1) = enc.encode(&be, "pick up the red cube").unwrap();
     assert_eq!(enc.runs(), 1);
@@ -270,7 +271,7 @@ fn t5_encoder_cache_runs_once() {
     enc.encode(&be, "pick up the red cube").unwrap();
     assert_eq!(enc.runs(), runs + 1, "evicted: runs again");
     // The cached result equals a fresh run on the device backend.
-    let mut enc2 = T5Encoder::tiny(7).unwrap();
+    let mut enc2 = TextEncoder::tiny(7).unwrap();
     let (hg, _) = enc2.encode(crate::harness::gpu(), "pick up the red cube").unwrap();
     let s = sgwam::tensor::compare(hg.f32().unwrap(), h1.f32().unwrap());
     assert!(s.max_rel <= 1e-3, "wgpu vs cpu on the tiny preset: {:.3e}", s.max_rel);

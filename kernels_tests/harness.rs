@@ -8,8 +8,9 @@ use std::sync::OnceLock;
 
 use sgwam::backend::cpu::CpuBackend;
 use sgwam::backend::wgpu::{Variants, WgpuBackend};
-use sgwam::backend::{Backend, Tensors};
+use sgwam::backend::Backend;
 use sgwam::graph::{Graph, GraphBuilder};
+use sgwam::tensor::Tensors;
 use sgwam::tensor::{compare, DType, Rng, Tensor};
 use sgwam::weights::WeightStore;
 
@@ -19,12 +20,34 @@ pub const TOL_F32: f64 = 1e-4;
 /// accumulation order differs; the issue's bound is 1e-2, we hold 1e-3.
 pub const TOL_16: f64 = 1e-3;
 
-/// The device every test shares. No adapter is a failure, not a skip: CI installs lavapipe.
+/// What to do when no adapter opens: the one line every wgpu test fails with.
+const NO_ADAPTER_FIX: &str = "run `bash .ci/run` (it installs Mesa's lavapipe where no Vulkan driver is present: \
+                              apt-get install mesa-vulkan-drivers libvulkan1), or name an adapter with SGWAM_DEVICE";
+
+/// A device of its own (the first adapter, as `sgwam run` picks it). No adapter is a failure
+/// with the fix named, never a skip.
+pub fn open_gpu() -> WgpuBackend {
+    WgpuBackend::open(None).unwrap_or_else(|e| panic!("this test needs a wgpu adapter ({e}); {NO_ADAPTER_FIX}"))
+}
+
+/// The device every test shares (see `open_gpu`).
 pub fn gpu() -> &'static WgpuBackend {
     static G: OnceLock<WgpuBackend> = OnceLock::new();
-    G.get_or_init(|| match WgpuBackend::open(None) {
-        Ok(b) => b,
-        Err(e) => panic!("conformance needs a wgpu adapter: {e}"),
+    G.get_or_init(open_gpu)
+}
+
+/// A CPU adapter (lavapipe), whatever adapter `gpu()` is: the CPU-adapter kernels (register
+/// tiling, subgroups of 8, texture linears) and llvmpipe's loop budget are tested on one even on
+/// a machine whose first adapter is a real GPU. None is a failure naming the fix.
+pub fn cpu_adapter() -> &'static WgpuBackend {
+    static G: OnceLock<WgpuBackend> = OnceLock::new();
+    G.get_or_init(|| {
+        let list = sgwam::backend::wgpu::device::list_adapters();
+        let Some(a) = list.iter().find(|a| a.device_type == wgpu::DeviceType::Cpu) else {
+            let names: Vec<_> = list.iter().map(|a| format!("{} ({:?})", a.name, a.device_type)).collect();
+            panic!("this test needs a CPU adapter (lavapipe); adapters here: [{}]; {NO_ADAPTER_FIX}", names.join(", "));
+        };
+        WgpuBackend::open(Some(&a.index.to_string())).unwrap_or_else(|e| panic!("opening CPU adapter {}: {e}; {NO_ADAPTER_FIX}", a.name))
     })
 }
 
@@ -53,7 +76,8 @@ impl Case {
         Case { name: name.to_string(), weights, graph, inputs, tol }
     }
 
-    /// Runs the case on every variant; returns the worst error per variant.
+    /// Runs the case on every variant; returns the worst error per variant, and prints which
+    /// variants ran (`cargo test -- --nocapture` shows it).
     pub fn check(&self) -> Vec<(String, f64)> {
         let want = CpuBackend
             .compile(&self.graph, &self.weights)
@@ -83,6 +107,8 @@ impl Case {
             }
             report.push((v.describe(), worst));
         }
+        assert!(!report.is_empty(), "{}: no kernel variant ran", self.name);
+        println!("{}: {}", self.name, report.iter().map(|(v, e)| format!("[{v}] {e:.1e}")).collect::<Vec<_>>().join(", "));
         report
     }
 }

@@ -38,9 +38,10 @@ fn causal_conv1d_shapes_and_dtypes() {
 fn causal_conv1d_is_causal_with_left_zero_padding() {
     // Against a direct evaluation here, not only the CPU backend: y[t] depends on x[≤ t] only.
     use sgwam::backend::cpu::CpuBackend;
-    use sgwam::backend::{Backend, Tensors};
+    use sgwam::backend::Backend;
     use sgwam::graph::GraphBuilder;
     use sgwam::tensor::Tensor;
+    use sgwam::tensor::Tensors;
     let (l, c, k) = (6, 2, 3);
     let mut ws = WeightStore::new();
     let w: Vec<f32> = vec![0.5, -1.0, 2.0, 1.5, 0.25, -0.75];

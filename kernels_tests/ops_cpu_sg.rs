@@ -16,10 +16,13 @@ use sgwam::tensor::{compare, DType, Rng};
 use sgwam::weights::WeightStore;
 
 fn check_cpu_sg(case: &Case) {
-    if !gpu().gpu.features.contains(wgpu::Features::SUBGROUP) {
-        eprintln!("{}: no subgroups on this adapter, the sg path cannot be selected", case.name);
-        return;
-    }
+    let g = cpu_adapter();
+    assert!(
+        g.gpu.features.contains(wgpu::Features::SUBGROUP) && g.gpu.adapter.subgroup_size == (8, 8),
+        "{}: the CPU adapter {} has no 8-wide subgroups, which the sg linears need",
+        case.name,
+        g.gpu.adapter.name
+    );
     for f16 in [false, true] {
         check_variant(case, Variants { tiling: Tiling::Cpu, subgroups: true, f16, textures: false }, None);
     }
@@ -29,7 +32,7 @@ fn check_cpu_sg(case: &Case) {
 /// also checks the plan's dispatch count (which tells the texture path was taken).
 fn check_variant(case: &Case, v: Variants, dispatches: Option<usize>) {
     let want = CpuBackend.compile(&case.graph, &case.weights).and_then(|mut e| e.run(&case.inputs)).unwrap();
-    let mut exec = gpu().with_variants(v).compile_exec(&case.graph, &case.weights).unwrap();
+    let mut exec = cpu_adapter().with_variants(v).compile_exec(&case.graph, &case.weights).unwrap();
     if let Some(d) = dispatches {
         assert_eq!(exec.stats.dispatches, d, "{}: dispatches (pack + linears) on the texture variant", case.name);
     }
@@ -110,7 +113,7 @@ fn linear_cpu_sg_shader_matches_its_generator() {
     let root = env!("CARGO_MANIFEST_DIR");
     match std::process::Command::new("python3").arg("weights_tool/gen_linear_cpu_sg.py").arg("--check").current_dir(root).output() {
         Ok(o) => assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr)),
-        Err(e) => eprintln!("python3 not runnable ({e}): cannot check shaders/linear_cpu_sg.wgsl against its generator"),
+        Err(e) => panic!("python3 not runnable ({e}): cannot check shaders/linear_cpu_sg.wgsl against its generator; install python3"),
     }
 }
 
@@ -120,9 +123,7 @@ fn linear_cpu_texture_variant() {
     // as textures. (m, k, n): K % 32 != 0 and K % 4 != 0 (both textures are
     // zero-padded), N across several 64-lane column groups and off the 4/8
     // columns, M off the row blocks; every block must be picked by some M.
-    if !texture_linears_here() {
-        return;
-    }
+    assert_texture_linears_here();
     let shapes = [(16, 64, 1), (17, 36, 33), (37, 160, 300), (60, 66, 20), (130, 40, 9), (24, 33, 12), (48, 100, 517), (20, 5, 70)];
     for case in linear_cases(true, &shapes) {
         check_tex(&case, 2);
@@ -134,9 +135,7 @@ fn linear_cpu_texture_shares_packs_and_splits_tall_weights() {
     // q/k/v-style: three linears on one x pack it once (4 dispatches), and a
     // fourth on another value repacks; a weight taller than one texture
     // (N / 4 texel rows over the device's texture height) is split.
-    if !texture_linears_here() {
-        return;
-    }
+    assert_texture_linears_here();
     let (m, k) = (20, 40);
     let mut ws = WeightStore::new();
     let mut rng = Rng::new(5);
@@ -155,18 +154,18 @@ fn linear_cpu_texture_shares_packs_and_splits_tall_weights() {
     // 4 linears + 2 packs + the concat's copies.
     let concat_dispatches = {
         let v = Variants { tiling: Tiling::Cpu, subgroups: true, f16: true, textures: false };
-        gpu().with_variants(v).compile_exec(&case.graph, &case.weights).unwrap().stats.dispatches - 4
+        cpu_adapter().with_variants(v).compile_exec(&case.graph, &case.weights).unwrap().stats.dispatches - 4
     };
     check_tex(&case, 6 + concat_dispatches);
     // Both x values ([20, 40] and [20, 56]) pack into one 16 × 48-texel texture,
     // counted with the activations.
     let peak = |textures| {
         let v = Variants { tiling: Tiling::Cpu, subgroups: true, f16: true, textures };
-        gpu().with_variants(v).compile_exec(&case.graph, &case.weights).unwrap().stats.peak_activation_bytes
+        cpu_adapter().with_variants(v).compile_exec(&case.graph, &case.weights).unwrap().stats.peak_activation_bytes
     };
     assert_eq!(peak(true) - peak(false), 16 * 48 * 16, "x texture bytes in the plan's peak");
 
-    let max_dim = gpu().gpu.limits.max_texture_dimension_2d as usize;
+    let max_dim = cpu_adapter().gpu.limits.max_texture_dimension_2d as usize;
     let n = 4 * max_dim + 37;
     let mut ws = WeightStore::new();
     rand_weight(&mut ws, &mut rng, "tall.weight", &[n, 8], DType::F32, 0.3);
@@ -179,12 +178,14 @@ fn linear_cpu_texture_shares_packs_and_splits_tall_weights() {
 }
 
 /// Whether this adapter can take the texture linears (else the tests say so and skip).
-fn texture_linears_here() -> bool {
-    let here = gpu().gpu.features.contains(wgpu::Features::SUBGROUP) && gpu().gpu.adapter.supports_texture_linears();
-    if !here {
-        eprintln!("the texture linears need subgroups of 8 and read-only storage textures: not on this adapter");
-    }
-    here
+/// The texture linears run on the CPU adapter; one without what they need fails the case.
+fn assert_texture_linears_here() {
+    let g = cpu_adapter();
+    assert!(
+        g.gpu.features.contains(wgpu::Features::SUBGROUP) && g.gpu.adapter.supports_texture_linears(),
+        "the texture linears need subgroups of 8 and read-only rgba32 storage textures: the CPU adapter {} lacks them",
+        g.gpu.adapter.name
+    );
 }
 
 /// `case` on the texture variant, taking `dispatches` dispatches.

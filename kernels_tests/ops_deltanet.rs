@@ -68,10 +68,9 @@ fn gated_delta_rule_long_sequence_fits_the_loop_budget() {
 /// that silently stops early.
 #[test]
 fn gated_delta_rule_over_the_loop_budget_is_refused() {
-    let g = gpu();
-    if g.gpu.loop_budget().is_none() {
-        return; // no such cap on this driver
-    }
+    // The cap is llvmpipe's (gallivm): tested on the CPU adapter whatever the first adapter is.
+    let g = cpu_adapter();
+    assert!(g.gpu.loop_budget().is_some(), "the CPU adapter {} reports no loop budget", g.gpu.adapter.name);
     let cfg = DeltaCfg { n_k_heads: 1, n_v_heads: 1, k_dim: 128, v_dim: 8 };
     let mut ws = WeightStore::new();
     ws.insert_f32("A_log", &[1], vec![0.5]);

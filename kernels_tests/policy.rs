@@ -116,7 +116,7 @@ fn tiny_joint_mode_agrees_decodes_and_batches_cfg() {
 #[test]
 fn fast_mode_step_counters() {
     let dir = tiny_bundle("counters");
-    let be = sgwam::backend::wgpu::WgpuBackend::open(None).unwrap();
+    let be = crate::harness::open_gpu();
     let gpu_counters = be.gpu.counters.clone();
     let mut p = Policy::load(&dir, Box::new(be)).unwrap();
     let obs = observation(&p, 6);

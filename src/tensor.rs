@@ -3,6 +3,8 @@
 //! Activations are f32 (ids are i32); weights keep their storage dtype
 //! (see `weights.rs`) and are only unpacked inside kernels.
 
+use std::collections::BTreeMap;
+
 use crate::bail;
 use crate::error::Result;
 
@@ -117,6 +119,9 @@ impl Tensor {
     }
 }
 
+/// Named tensors: a graph run's inputs or outputs.
+pub type Tensors = BTreeMap<String, Tensor>;
+
 /// Error metrics between a result and a reference, as the conformance suite reports them.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct ErrorStats {
@@ -124,16 +129,19 @@ pub struct ErrorStats {
     pub max_rel: f64,
     /// Σ(a − b)² / Σ b² (normalized mean squared error, ggml's test-backend-ops metric).
     pub nmse: f64,
-    /// NaN/Inf in the result where the reference is finite.
+    /// A NaN/Inf in the result or in the reference: a failure whatever the other numbers say.
     pub non_finite: bool,
 }
 
+/// Compares `got` with the reference `want` (same length). Any non-finite value on either side
+/// makes `non_finite` true and `max_rel` infinite: a NaN in a golden is a broken golden, never
+/// zero error (`f64::max` would silently drop it).
 pub fn compare(got: &[f32], want: &[f32]) -> ErrorStats {
     assert_eq!(got.len(), want.len(), "compare: length mismatch");
     let (mut max_diff, mut max_ref, mut se, mut sr) = (0f64, 0f64, 0f64, 0f64);
     let mut non_finite = false;
     for (&g, &w) in got.iter().zip(want) {
-        if !g.is_finite() && w.is_finite() {
+        if !g.is_finite() || !w.is_finite() {
             non_finite = true;
             continue;
         }
@@ -145,7 +153,31 @@ pub fn compare(got: &[f32], want: &[f32]) -> ErrorStats {
     }
     let max_rel = if max_ref > 0.0 { max_diff / max_ref } else { max_diff };
     let nmse = if sr > 0.0 { se / sr } else { se };
-    ErrorStats { max_rel: if non_finite { f64::INFINITY } else { max_rel }, nmse, non_finite }
+    if non_finite {
+        return ErrorStats { max_rel: f64::INFINITY, nmse: f64::INFINITY, non_finite };
+    }
+    ErrorStats { max_rel, nmse, non_finite }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::compare;
+
+    #[test]
+    fn compare_fails_on_non_finite_either_side() {
+        let good = [1.0f32, -2.0, 3.0];
+        assert!(compare(&good, &good).max_rel == 0.0);
+        for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+            let mut b = good;
+            b[1] = bad;
+            let s = compare(&good, &b);
+            assert!(s.non_finite && s.max_rel.is_infinite(), "reference {bad}: {s:?}");
+            let s = compare(&b, &good);
+            assert!(s.non_finite && s.max_rel.is_infinite(), "result {bad}: {s:?}");
+        }
+        let s = compare(&[1.1, -2.0, 3.0], &good);
+        assert!((s.max_rel - 0.1 / 3.0).abs() < 1e-6, "{s:?}");
+    }
 }
 
 /// A small deterministic RNG (SplitMix64) so tests and random-init bundles need no extra crate.

@@ -6,8 +6,9 @@
 use std::cell::RefCell;
 use std::rc::Rc;
 
-use super::{Executable, Tensors};
+use super::Executable;
 use crate::error::{Error, Result};
+use crate::tensor::Tensors;
 
 /// Compiled producer and consumer (run the producer first; the consumer reads its latest outputs).
 pub struct Linked {

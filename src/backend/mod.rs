@@ -2,21 +2,24 @@
 //! accumulation); `wgpu` is the product. Both implement the same two traits,
 //! so every test and tool can run one graph on either.
 
+pub mod counters;
 pub mod cpu;
 pub mod linked;
 pub mod wgpu;
 
-use std::collections::BTreeMap;
+pub use counters::DeviceCounters;
 
 use crate::error::Result;
 use crate::graph::{Graph, Op};
-use crate::tensor::{DType, Tensor};
+use crate::tensor::{DType, Tensors};
 use crate::weights::WeightStore;
 use crate::{bail, tensor};
 
-pub type Tensors = BTreeMap<String, Tensor>;
-
 pub trait Backend {
+    /// Which backend this is (the reference or the device runtime): what tolerances and
+    /// fallbacks are keyed by, never the display name.
+    fn kind(&self) -> BackendKind;
+    /// A display name (adapter and kernel variants for wgpu).
     fn name(&self) -> String;
     /// Prepares `graph` once: uploads weights, plans memory, builds pipelines.
     fn compile(&self, graph: &Graph, weights: &WeightStore) -> Result<Box<dyn Executable>>;
@@ -38,7 +41,7 @@ pub trait Executable {
     fn run(&mut self, inputs: &Tensors) -> Result<Tensors>;
     /// The device's running counters (dispatches, submits, bytes moved), where the backend keeps
     /// them: subtract two snapshots to measure a stretch of work.
-    fn device_counters(&self) -> Option<crate::backend::wgpu::counters::Snapshot> {
+    fn device_counters(&self) -> Option<DeviceCounters> {
         None
     }
 }
@@ -68,22 +71,51 @@ pub fn check_inputs_except(graph: &Graph, inputs: &Tensors, bound: &[String]) ->
     Ok(())
 }
 
-/// Which backend to use, parsed from `--backend`.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+/// The two backends: the CPU reference and the wgpu device runtime.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum BackendKind {
     Cpu,
     Wgpu,
 }
 
-impl std::str::FromStr for BackendKind {
+/// What `--backend` asks for: a backend, or `auto` (wgpu where an adapter opens, else cpu).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum BackendChoice {
+    #[default]
+    Auto,
+    Only(BackendKind),
+}
+
+impl std::str::FromStr for BackendChoice {
     type Err = String;
     fn from_str(s: &str) -> std::result::Result<Self, String> {
         match s {
-            "cpu" => Ok(BackendKind::Cpu),
-            "wgpu" | "gpu" => Ok(BackendKind::Wgpu),
-            _ => Err(format!("unknown backend {s:?} (cpu | wgpu)")),
+            "auto" => Ok(BackendChoice::Auto),
+            "cpu" => Ok(BackendChoice::Only(BackendKind::Cpu)),
+            "wgpu" | "gpu" => Ok(BackendChoice::Only(BackendKind::Wgpu)),
+            _ => Err(format!("unknown backend {s:?} (auto | wgpu | cpu)")),
         }
     }
+}
+
+/// An opened backend, and why `auto` fell back to the CPU reference if it did.
+pub struct Opened {
+    pub backend: Box<dyn Backend>,
+    pub fallback: Option<String>,
+}
+
+/// Opens the backend `choice` names, on the adapter `device` names (index or name substring;
+/// default `SGWAM_DEVICE`, else the first hardware adapter). The one way every command picks.
+pub fn open(choice: BackendChoice, device: Option<&str>) -> Result<Opened> {
+    let cpu = || -> Box<dyn Backend> { Box::new(cpu::CpuBackend) };
+    Ok(match choice {
+        BackendChoice::Only(BackendKind::Cpu) => Opened { backend: cpu(), fallback: None },
+        BackendChoice::Only(BackendKind::Wgpu) => Opened { backend: Box::new(wgpu::WgpuBackend::open(device)?), fallback: None },
+        BackendChoice::Auto => match wgpu::WgpuBackend::open(device) {
+            Ok(b) => Opened { backend: Box::new(b), fallback: None },
+            Err(e) => Opened { backend: cpu(), fallback: Some(format!("no usable GPU adapter ({e}); using the CPU reference backend")) },
+        },
+    })
 }
 
 /// A node whose outputs on two backends differ beyond tolerance.

@@ -5,8 +5,7 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 use sgwam::backend::cpu::CpuBackend;
-use sgwam::backend::wgpu::WgpuBackend;
-use sgwam::backend::{Backend, BackendKind};
+use sgwam::backend::{Backend, BackendChoice};
 
 #[derive(Parser)]
 #[command(name = "sgwam", version, about = "SG-WAM inference engine: a world-action model for robot manipulation on wgpu")]
@@ -31,9 +30,9 @@ struct RunArgs {
     state: Option<String>,
     #[arg(long, default_value = "put the red block in the bowl")]
     instruction: String,
-    /// auto (wgpu if an adapter exists, else cpu), wgpu or cpu.
+    /// auto (wgpu if an adapter opens, else cpu), wgpu or cpu.
     #[arg(long, default_value = "auto")]
-    backend: String,
+    backend: BackendChoice,
     /// fast (video once at t = 0, cached K/V, then the action steps) or joint (video and actions
     /// denoised together); default: the bundle's (joint if --save-video is given).
     #[arg(long)]
@@ -89,19 +88,22 @@ enum Cmd {
         checkpoint: PathBuf,
         #[arg(long)]
         golden: PathBuf,
+        /// wgpu (default: what is verified is the product), cpu or auto.
         #[arg(long, default_value = "wgpu")]
-        backend: BackendKind,
+        backend: BackendChoice,
         /// Max-norm relative tolerance (default: cpu 1e-4, wgpu 1e-3).
         #[arg(long)]
         tol: Option<f64>,
     },
 }
 
-fn backend(kind: BackendKind, device: Option<&str>) -> sgwam::Result<Box<dyn Backend>> {
-    Ok(match kind {
-        BackendKind::Cpu => Box::new(CpuBackend),
-        BackendKind::Wgpu => Box::new(WgpuBackend::open(device)?),
-    })
+/// The backend `choice` names, saying so on stderr when `auto` falls back to the CPU reference.
+fn backend(choice: BackendChoice, device: Option<&str>) -> sgwam::Result<Box<dyn Backend>> {
+    let opened = sgwam::backend::open(choice, device)?;
+    if let Some(why) = &opened.fallback {
+        eprintln!("sgwam: {why}");
+    }
+    Ok(opened.backend)
 }
 
 fn devices() -> sgwam::Result<()> {
@@ -111,7 +113,7 @@ fn devices() -> sgwam::Result<()> {
         return Ok(());
     }
     for a in &list {
-        println!("[{}] {} ({}, {})", a.index, a.name, a.backend, a.device_type);
+        println!("[{}] {} ({}, {:?})", a.index, a.name, a.backend, a.device_type);
         println!("    driver: {}", a.driver.trim());
         println!("    features: {}", if a.features.is_empty() { "none".to_string() } else { a.features.join(", ") });
         println!(
@@ -128,47 +130,6 @@ fn devices() -> sgwam::Result<()> {
         println!("    kernel variants: {}", sgwam::backend::wgpu::Variants::choose(a, feats).describe());
     }
     Ok(())
-}
-
-/// The built-in tiny bundle, written once (random init, seed 0) under the user's cache dir.
-fn builtin_bundle() -> sgwam::Result<PathBuf> {
-    let base = std::env::var_os("XDG_CACHE_HOME")
-        .map(PathBuf::from)
-        .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache")))
-        .unwrap_or_else(std::env::temp_dir);
-    let dir = base.join("sgwam").join(format!("builtin-tiny-v{}", env!("CARGO_PKG_VERSION")));
-    if dir.join(sgwam::bundle::manifest::MANIFEST_FILE).is_file() {
-        return Ok(dir);
-    }
-    eprintln!("sgwam: writing the built-in tiny bundle (random init, seed 0) to {}", dir.display());
-    let specs = sgwam::bundle::presets::param_specs("tiny")?;
-    let opts = sgwam::bundle::init::InitOptions {
-        preset: "tiny".into(),
-        created_by: "sgwam run (built-in tiny bundle)".into(),
-        force: true,
-        ..Default::default()
-    };
-    sgwam::bundle::init::write_random_bundle(&dir, &specs, &opts)?;
-    Ok(dir)
-}
-
-/// A built-in 96×128 test frame: a table-top gradient with two coloured blocks.
-fn builtin_image(view: usize) -> sgwam::model::qwen3_5::preprocess::RgbImage {
-    let (h, w) = (96usize, 128usize);
-    let mut d = Vec::with_capacity(h * w * 3);
-    for y in 0..h {
-        for x in 0..w {
-            let (mut r, mut g, mut b) = (90 + (y * 80 / h) as u8, 70 + (x * 60 / w) as u8, 50u8);
-            if (20..44).contains(&y) && (30 + 10 * view..54 + 10 * view).contains(&x) {
-                (r, g, b) = (200, 30, 30);
-            }
-            if (60..84).contains(&y) && (80..110).contains(&x) {
-                (r, g, b) = (30, 60, 190);
-            }
-            d.extend_from_slice(&[r, g, b]);
-        }
-    }
-    sgwam::model::qwen3_5::preprocess::RgbImage::new(h, w, d).expect("sizes match")
 }
 
 fn parse_state(s: &str) -> sgwam::Result<Vec<f32>> {
@@ -189,20 +150,9 @@ fn run(device: Option<&str>, args: RunArgs) -> sgwam::Result<()> {
     use sgwam::policy::{InferOptions, Observation, Policy};
     let dir = match bundle {
         Some(d) => d,
-        None => builtin_bundle()?,
+        None => sgwam::policy::builtin::tiny_bundle()?,
     };
-    let be: Box<dyn Backend> = match backend_kind.as_str() {
-        "cpu" => Box::new(CpuBackend),
-        "wgpu" | "gpu" => Box::new(WgpuBackend::open(device)?),
-        "auto" => match WgpuBackend::open(device) {
-            Ok(b) => Box::new(b),
-            Err(e) => {
-                eprintln!("sgwam: no usable GPU adapter ({e}); using the CPU reference backend");
-                Box::new(CpuBackend)
-            }
-        },
-        other => return Err(sgwam::Error::Input(format!("--backend {other:?}: expected auto, wgpu or cpu"))),
-    };
+    let be = backend(backend_kind, device)?;
     let t = std::time::Instant::now();
     let mut policy = Policy::load(&dir, be)?;
     let load_ms = t.elapsed().as_secs_f64() * 1e3;
@@ -210,7 +160,7 @@ fn run(device: Option<&str>, args: RunArgs) -> sgwam::Result<()> {
     let mut obs_images = vec![];
     if images.is_empty() {
         for (i, c) in cams.iter().enumerate() {
-            obs_images.push((c.clone(), builtin_image(i)));
+            obs_images.push((c.clone(), sgwam::policy::builtin::test_image(i)));
         }
     } else {
         for spec in &images {
@@ -302,12 +252,12 @@ fn graph(bundle: Option<PathBuf>, mode: Option<String>, cfg: Option<f32>, json: 
     use sgwam::policy::{InferOptions, Observation, Policy};
     let dir = match bundle {
         Some(d) => d,
-        None => builtin_bundle()?,
+        None => sgwam::policy::builtin::tiny_bundle()?,
     };
     let mode = mode.map(|m| m.parse::<sgwam::sampler::Mode>()).transpose()?;
     let mut policy = Policy::load(&dir, Box::new(CpuBackend))?;
     let cams = policy.bundle.cameras().to_vec();
-    let images = cams.iter().enumerate().map(|(i, c)| (c.clone(), builtin_image(i))).collect();
+    let images = cams.iter().enumerate().map(|(i, c)| (c.clone(), sgwam::policy::builtin::test_image(i))).collect();
     let state = vec![0.0; policy.bundle.dims.state_dim];
     let obs = Observation { images, state, instruction: "put the red block in the bowl".into() };
     policy.infer(&obs, &InferOptions { num_steps: Some(2), mode, guidance_scale: cfg, ..Default::default() })?;

@@ -5,8 +5,8 @@
 //! pass and every step runs both branches as one batch-2 pass.
 
 use crate::backend::linked::Linked;
-use crate::backend::wgpu::counters::Snapshot;
-use crate::backend::{Backend, Tensors};
+use crate::backend::Backend;
+use crate::backend::DeviceCounters;
 use crate::bail;
 use crate::error::{Error, Result};
 use crate::graph::Graph;
@@ -16,6 +16,7 @@ use crate::model::wam::{
 };
 use crate::sampler::{sample_batched, Guided, SampleOptions, SampleOutput};
 use crate::tensor::Tensor;
+use crate::tensor::Tensors;
 use crate::weights::WeightStore;
 
 /// Compiled `fast`-mode graphs for one [`WamSpec`] and CFG on/off.
@@ -36,7 +37,7 @@ pub struct FastMode {
 pub struct FastOutput {
     pub sample: SampleOutput,
     /// Device work per denoising step (dispatches, submits, bytes uploaded), where counted.
-    pub per_step: Option<Snapshot>,
+    pub per_step: Option<DeviceCounters>,
 }
 
 impl FastMode {
@@ -91,7 +92,7 @@ impl FastMode {
             let uncond = want_u.then(|| vel[per..2 * per].to_vec());
             Ok(Guided { cond, uncond })
         })?;
-        let per_step = Snapshot::per_step(before, step.device_counters(), steps);
+        let per_step = DeviceCounters::per_step(before, step.device_counters(), steps);
         Ok(FastOutput { sample, per_step })
     }
 }

@@ -8,8 +8,8 @@
 //! embedding.
 
 use crate::backend::linked::Linked;
-use crate::backend::wgpu::counters::Snapshot;
-use crate::backend::{Backend, Tensors};
+use crate::backend::Backend;
+use crate::backend::DeviceCounters;
 use crate::bail;
 use crate::error::{Error, Result};
 use crate::graph::Graph;
@@ -17,6 +17,7 @@ use crate::model::ltx::timestep::{sinusoid, SINUSOID_DIM};
 use crate::model::wam::{action_inputs, build_context_kv_graph, build_joint_step_graph, context_kv_names, names, WamConfig, WamSpec};
 use crate::sampler::{sample_streams_batched, Guided, SampleOptions, Stream, StreamsOutput};
 use crate::tensor::Tensor;
+use crate::tensor::Tensors;
 use crate::weights::WeightStore;
 
 /// Compiled `joint`-mode graph for one [`WamSpec`] (per-token timesteps) and CFG on/off.
@@ -58,7 +59,7 @@ pub struct JointOutput {
     pub streams: StreamsOutput,
     /// Final video latents `[V, N, C]` (conditioning tokens then the denoised future ones).
     pub video_latents: Tensor,
-    pub per_step: Option<Snapshot>,
+    pub per_step: Option<DeviceCounters>,
 }
 
 impl JointMode {
@@ -167,7 +168,7 @@ impl JointMode {
             Ok(Guided { cond, uncond })
         })?;
         let video_latents = Tensor::new(&[v, n, c], latents_of(&out.x[0]))?;
-        let per_step = Snapshot::per_step(before, exec.device_counters(), steps);
+        let per_step = DeviceCounters::per_step(before, exec.device_counters(), steps);
         Ok(JointOutput { streams: out, video_latents, per_step })
     }
 }

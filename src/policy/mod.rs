@@ -14,10 +14,13 @@
 //! planner per prompt layout, the VAE per frame size, the WAM graphs per (mode, views, latent
 //! grid, CFG on/off), so a warm call allocates no device buffers.
 
+pub mod builtin;
 pub mod fast;
 pub mod foresight;
 pub mod joint;
 pub mod planner;
+pub mod text_encoder;
+pub mod vae;
 pub mod video;
 
 use std::collections::hash_map::Entry;
@@ -26,21 +29,21 @@ use std::hash::Hash;
 use std::path::Path;
 use std::time::Instant;
 
-use crate::backend::wgpu::counters::Snapshot;
 use crate::backend::Backend;
+use crate::backend::DeviceCounters;
 use crate::bail;
 use crate::bundle::{Bundle, Component, LoadOptions};
 use crate::error::{Error, Result};
 use crate::model::config::parse;
 use crate::model::ltx::rope::VideoGrid;
 use crate::model::ltx::{pack_latents, unpack_latents};
-use crate::model::ltx_vae::{DecodeOptions, EncodeOptions, LtxVae, LtxVaeConfig, VaeDecoder, VaeEncoder};
+use crate::model::ltx_vae::{DecodeOptions, EncodeOptions, LtxVae, LtxVaeConfig};
 use crate::model::qwen3_5::preprocess::{preprocess_image, PreprocessConfig, RgbImage};
 use crate::model::qwen3_5::prompt::build_prompt_text;
 use crate::model::qwen3_5::tokenizer::QwenTokenizer;
 use crate::model::qwen3_5::{self, Qwen35Config};
 use crate::model::sgwam::config::HeadsConfig;
-use crate::model::t5::{T5Config, T5Encoder, T5Tokenizer};
+use crate::model::t5::{T5Config, T5Tokenizer};
 use crate::model::wam::{VideoInputs, WamConfig, WamSpec};
 use crate::sampler::{action_sigmas, Mode, Noise};
 use crate::tensor::Tensor;
@@ -52,6 +55,8 @@ pub use video::FutureVideo;
 use fast::FastMode;
 use joint::{JointInputs, JointMode};
 use planner::{Planner, PlannerKey};
+use text_encoder::TextEncoder;
+use vae::{VaeDecoder, VaeEncoder};
 
 /// Frames `joint` mode imagines per view, the conditioning frame included (SPEC §8: 9 frames
 /// → 2 latent frames with LTX's ×8 temporal compression).
@@ -87,7 +92,7 @@ pub struct ActionChunk {
     /// Velocity fields evaluated (1 per step, 2 with CFG).
     pub evaluations: usize,
     /// Device work per denoising step (dispatches, submits, bytes uploaded), where counted (wgpu).
-    pub per_step: Option<Snapshot>,
+    pub per_step: Option<DeviceCounters>,
 }
 
 /// Sampling overrides for one call (defaults from the bundle).
@@ -124,7 +129,7 @@ pub struct Policy {
     tokenizer: QwenTokenizer,
     heads: HeadsConfig,
     wam: WamConfig,
-    t5: T5Encoder,
+    t5: TextEncoder,
     vae: LtxVae,
     planners: HashMap<PlannerKey, Planner>,
     encoders: HashMap<[usize; 3], VaeEncoder>,
@@ -193,7 +198,7 @@ impl Policy {
         let t5_tok_path =
             bundle.tokenizer_path(Component::TextEncoder).ok_or_else(|| Error::Weights("bundle: text encoder has no tokenizer".into()))?;
         let t5_tok = T5Tokenizer::from_file(&t5_tok_path, &t5_cfg)?;
-        let t5 = T5Encoder::from_parts(t5_cfg, bundle.store(Component::TextEncoder).clone(), t5_tok)?;
+        let t5 = TextEncoder::from_parts(t5_cfg, bundle.store(Component::TextEncoder).clone(), t5_tok)?;
         let vae_cfg: LtxVaeConfig = parse(bundle.config(Component::Vae), "bundle vae config")?;
         let vae = LtxVae::from_store(vae_cfg, bundle.store(Component::Vae).clone())?;
         if bundle.dims.action_dim != wam.action_expert.action_dim || bundle.dims.state_dim != wam.action_expert.state_dim {
@@ -294,17 +299,62 @@ impl Policy {
         Ok(())
     }
 
-    /// One control step.
+    /// One control step: planner → text → VAE → fast or joint denoising → un-normalized actions.
     pub fn infer(&mut self, obs: &Observation, opts: &InferOptions) -> Result<ActionChunk> {
         self.check(obs, opts)?;
+        let run = self.resolve(opts)?;
+        let state = self.bundle.normalize_state(&obs.state)?;
+        let images = self.views_in_bundle_order(obs);
+        let mut timings = vec![];
+
+        let t = Instant::now();
+        let pl = self.plan(&images, &obs.instruction)?;
+        timings.push(("planner", ms(t)));
+
+        let t = Instant::now();
+        let (text, mask) = self.t5.encode(self.backend.as_ref(), &obs.instruction)?;
+        let text = TextContext { mask: mask.f32()?.to_vec(), embeds: text };
+        timings.push(("text", ms(t)));
+
+        let t = Instant::now();
+        let (cond, frame) = self.encode_frames(&images)?;
+        timings.push(("vae", ms(t)));
+
+        let ctx = StepContext { guidance: &pl.guidance, text, cond, frame, state };
+        let out = match run.mode {
+            Mode::Fast => self.run_fast(&ctx, &run, &mut timings)?,
+            Mode::Joint => self.run_joint(&ctx, &run, opts.decode_video, &mut timings)?,
+        };
+        let actions = self.bundle.unnormalize_actions(&out.actions)?;
+        if let Some(i) = actions.iter().position(|x| !x.is_finite()) {
+            bail!(NonFinite, "the model produced a non-finite action at {i}: check the bundle's weights");
+        }
+        let a = &self.wam.action_expert;
+        let foresight = opts.foresight.then(|| Foresight { f_tg: pl.f_tg, f_spa: pl.f_spa, grid: self.heads.grid });
+        Ok(ActionChunk {
+            actions,
+            horizon: a.action_horizon,
+            action_dim: a.action_dim,
+            mode: run.mode,
+            timings,
+            guidance: pl.guidance,
+            foresight,
+            video: out.video,
+            action_passes: out.passes,
+            evaluations: out.evaluations,
+            per_step: out.per_step,
+        })
+    }
+
+    /// The call's sampling settings (options over the bundle's defaults) and its action noise.
+    fn resolve(&self, opts: &InferOptions) -> Result<RunSettings> {
         let mode = opts.mode.unwrap_or(self.bundle.sampler.mode);
         if opts.decode_video && mode != Mode::Joint {
             bail!(Input, "decode_video needs joint mode (fast mode does not denoise the video)");
         }
         let steps = opts.num_steps.unwrap_or(self.bundle.sampler.num_steps);
-        let w = opts.guidance_scale.unwrap_or(self.bundle.sampler.guidance_scale);
         let seed = opts.seed.unwrap_or(self.bundle.sampler.seed);
-        let a = self.wam.action_expert.clone();
+        let a = &self.wam.action_expert;
         let ha = a.action_horizon * a.action_dim;
         let action_noise = match &opts.noise {
             Some(n) if n.len() != ha => bail!(Input, "noise has {} values, the action chunk has H × A = {ha}", n.len()),
@@ -312,149 +362,197 @@ impl Policy {
             Some(n) => n.clone(),
             None => Noise::stream(seed, 0).normal_vec(ha),
         };
-        let state = self.bundle.normalize_state(&obs.state)?;
-        let mut timings = vec![];
+        Ok(RunSettings {
+            mode,
+            steps,
+            guidance_scale: opts.guidance_scale.unwrap_or(self.bundle.sampler.guidance_scale),
+            seed,
+            action_noise,
+            action_sigmas: action_sigmas(steps, self.bundle.sampler.action_shift)?,
+        })
+    }
 
-        // Views in the bundle's camera order.
-        let cams = self.bundle.cameras().to_vec();
-        let images: Vec<&RgbImage> = cams.iter().map(|c| &obs.images.iter().find(|(n, _)| n == c).unwrap().1).collect();
-        let v = images.len();
+    /// The observation's frames in the bundle's camera order (`check` made sure each is there).
+    fn views_in_bundle_order<'o>(&self, obs: &'o Observation) -> Vec<&'o RgbImage> {
+        self.bundle.cameras().iter().filter_map(|c| obs.images.iter().find(|(n, _)| n == c).map(|(_, im)| im)).collect()
+    }
 
-        // Planner → Z (and F_tg / F_spa).
-        let t = Instant::now();
+    /// Planner stage: each view's pixels + the prompt with query tokens → Z, F_tg, F_spa.
+    fn plan(&mut self, images: &[&RgbImage], instruction: &str) -> Result<planner::PlannerOut> {
+        let cams = self.bundle.cameras();
         let mut pixels = vec![];
         let mut grid0 = None;
-        for (j, im) in images.iter().enumerate() {
-            let pv = preprocess_image(im, &self.preprocess).map_err(|e| Error::Input(format!("view {}: {e}", cams[j])))?;
+        for (im, cam) in images.iter().zip(cams) {
+            let pv = preprocess_image(im, &self.preprocess).map_err(|e| Error::Input(format!("view {cam}: {e}")))?;
             grid0.get_or_insert(pv.grids[0]);
             pixels.extend(pv.data);
         }
-        let grid0 = grid0.unwrap();
-        let prompt = build_prompt_text(&self.tokenizer, &[grid0], self.preprocess.merge_size, &obs.instruction)?
+        let grid0 = grid0.ok_or_else(|| Error::Input("observation has no images".into()))?;
+        let prompt = build_prompt_text(&self.tokenizer, &[grid0], self.preprocess.merge_size, instruction)?
             .with_queries(self.heads.query_layout())?;
-        let pkey = PlannerKey::new(v, grid0, &prompt);
-        let planner = cached(&mut self.planners, pkey.clone(), || {
-            Planner::new(self.backend.as_ref(), &self.qwen, &self.heads, &self.planner_weights, &pkey, &prompt)
+        let key = PlannerKey::new(images.len(), grid0, &prompt);
+        let planner = cached(&mut self.planners, key.clone(), || {
+            Planner::new(self.backend.as_ref(), &self.qwen, &self.heads, &self.planner_weights, &key, &prompt)
         })?;
         let rows = pixels.len() / self.qwen.vision.patch_dim();
-        let pl = planner.run(&prompt.input_ids_i32(), Tensor::new(&[rows, self.qwen.vision.patch_dim()], pixels)?)?;
-        timings.push(("planner", ms(t)));
+        planner.run(&prompt.input_ids_i32(), Tensor::new(&[rows, self.qwen.vision.patch_dim()], pixels)?)
+    }
 
-        // Text.
-        let t = Instant::now();
-        let (text, mask) = self.t5.encode(self.backend.as_ref(), &obs.instruction)?;
-        let text_mask = mask.f32()?.to_vec();
-        timings.push(("text", ms(t)));
-
-        // VAE: each view's frame → normalized latents, packed [V, N0, C].
-        let t = Instant::now();
+    /// VAE stage: each view's frame → normalized conditioning latents packed [V, N0, C], and the
+    /// frame size they were encoded at.
+    fn encode_frames(&mut self, images: &[&RgbImage]) -> Result<(Tensor, [usize; 2])> {
         let (vh, vw) = (vae_side(images[0].h), vae_side(images[0].w));
         let fdims = [1, vh, vw];
-        let enc = cached(&mut self.encoders, fdims, || self.vae.encoder(self.backend.as_ref(), fdims, &EncodeOptions::default()))?;
+        let enc =
+            cached(&mut self.encoders, fdims, || VaeEncoder::new(&self.vae, self.backend.as_ref(), fdims, &EncodeOptions::default()))?;
         let mut packed = vec![];
-        for im in &images {
+        for im in images {
             let z = enc.encode(&Tensor::new(&[1, 3, 1, vh, vw], vae_frame(im, vh, vw)?)?)?;
             packed.extend_from_slice(pack_latents(&z)?.f32()?);
         }
-        let c_lat = self.vae.latent_channels();
-        let cond = Tensor::new(&[v, packed.len() / (v * c_lat), c_lat], packed)?;
-        timings.push(("vae", ms(t)));
+        let (v, c) = (images.len(), self.vae.latent_channels());
+        Ok((Tensor::new(&[v, packed.len() / (v * c), c], packed)?, [vh, vw]))
+    }
 
-        let d = *pl.guidance.shape.last().unwrap();
-        let nz = pl.guidance.numel() / d;
-        let cfg_on = w != 1.0;
-        let text_len = text.shape[1];
-        let asig = action_sigmas(steps, self.bundle.sampler.action_shift)?;
-        let spec_of = |lat: [usize; 3], per_token_timestep: bool| WamSpec {
-            views: v,
+    /// What the WAM graphs of `lat` are built for.
+    fn wam_spec(&self, ctx: &StepContext, lat: [usize; 3], per_token_timestep: bool) -> WamSpec {
+        let d = ctx.guidance.shape.last().copied().unwrap_or(1);
+        WamSpec {
+            views: ctx.cond.shape[0],
             grid: VideoGrid::new(lat[0], lat[1], lat[2]),
-            text_len,
-            guidance_tokens: Some(nz),
+            text_len: ctx.text.embeds.shape[1],
+            guidance_tokens: Some(ctx.guidance.numel() / d),
             per_token_timestep,
-        };
-        let (actions_n, passes, evaluations, per_step, video) = match mode {
-            Mode::Fast => {
-                let lat = self.vae.latent_dims(fdims)?;
-                let key = WamKey { views: v, grid: lat, cfg_on };
-                let t = Instant::now();
-                let f = cached(&mut self.fast, key, || {
-                    FastMode::new(self.backend.as_ref(), &self.wam, self.bundle.store(Component::Wam), &spec_of(lat, false), cfg_on)
-                })?;
-                let vin = VideoInputs {
-                    latents: cond,
-                    timestep: vec![0.0; v],
-                    text_embeds: text,
-                    text_mask,
-                    guidance: Some(pl.guidance.clone()),
-                };
-                f.video_pass(&vin)?;
-                timings.push(("video", ms(t)));
-                let t = Instant::now();
-                let out = f.sample(&state, action_noise, &asig, w, false)?;
-                timings.push(("actions", ms(t)));
-                let s = out.sample;
-                (s.x, s.passes.iter().sum(), s.evaluations.iter().sum(), out.per_step, None)
-            }
-            Mode::Joint => {
-                let lat = self.vae.latent_dims([JOINT_FRAMES, vh, vw])?;
-                let key = WamKey { views: v, grid: lat, cfg_on };
-                let t = Instant::now();
-                let j = cached(&mut self.joint, key, || {
-                    JointMode::new(self.backend.as_ref(), &self.wam, self.bundle.store(Component::Wam), &spec_of(lat, true), cfg_on)
-                })?;
-                let nf = j.future_tokens();
-                let vsig = self.bundle.scheduler.sigmas(steps, lat.iter().product())?;
-                let out = j.sample(&JointInputs {
-                    cond: &cond,
-                    text_embeds: &text,
-                    text_mask: &text_mask,
-                    guidance: &pl.guidance,
-                    state: &state,
-                    action_noise,
-                    video_noise: Noise::stream(seed, 1).normal_vec(v * nf * c_lat),
-                    action_sigmas: &asig,
-                    video_sigmas: &vsig,
-                    guidance_scale: w,
-                    record: false,
-                })?;
-                timings.push(("joint", ms(t)));
-                let video = if opts.decode_video {
-                    let t = Instant::now();
-                    let dec = cached(&mut self.decoders, lat, || self.vae.decoder(self.backend.as_ref(), lat, &DecodeOptions::default()))?;
-                    let per_view = lat.iter().product::<usize>() * c_lat;
-                    let all = unpack_latents(&out.video_latents, lat)?;
-                    let mut views = vec![];
-                    for (vi, cam) in cams.iter().enumerate() {
-                        let z = Tensor::new(&[1, c_lat, lat[0], lat[1], lat[2]], all.f32()?[vi * per_view..(vi + 1) * per_view].to_vec())?;
-                        views.push((cam.clone(), video::frames_of(&dec.decode(&z)?)?));
-                    }
-                    timings.push(("decode", ms(t)));
-                    Some(FutureVideo { views })
-                } else {
-                    None
-                };
-                let s = out.streams;
-                let actions = s.x.into_iter().nth(1).unwrap_or_default();
-                (actions, s.passes.iter().sum(), s.evaluations.iter().sum(), out.per_step, video)
-            }
-        };
-        let actions = self.bundle.unnormalize_actions(&actions_n)?;
-        if let Some(i) = actions.iter().position(|x| !x.is_finite()) {
-            bail!(NonFinite, "the model produced a non-finite action at {i}: check the bundle's weights");
         }
-        let foresight = opts.foresight.then(|| Foresight { f_tg: pl.f_tg, f_spa: pl.f_spa, grid: self.heads.grid });
-        Ok(ActionChunk {
-            actions,
-            horizon: a.action_horizon,
-            action_dim: a.action_dim,
-            mode,
-            timings,
-            guidance: pl.guidance,
-            foresight,
-            video,
-            action_passes: passes,
-            evaluations,
-            per_step,
+    }
+
+    /// `fast` mode: the video pass at t = 0 (K/V kept for the steps), then the action steps.
+    fn run_fast(&mut self, ctx: &StepContext, run: &RunSettings, timings: &mut Vec<(&'static str, f64)>) -> Result<Denoised> {
+        let [vh, vw] = ctx.frame;
+        let lat = self.vae.latent_dims([1, vh, vw])?;
+        let cfg_on = run.guidance_scale != 1.0;
+        let spec = self.wam_spec(ctx, lat, false);
+        let t = Instant::now();
+        let f = cached(&mut self.fast, WamKey { views: spec.views, grid: lat, cfg_on }, || {
+            FastMode::new(self.backend.as_ref(), &self.wam, self.bundle.store(Component::Wam), &spec, cfg_on)
+        })?;
+        f.video_pass(&VideoInputs {
+            latents: ctx.cond.clone(),
+            timestep: vec![0.0; spec.views],
+            text_embeds: ctx.text.embeds.clone(),
+            text_mask: ctx.text.mask.clone(),
+            guidance: Some(ctx.guidance.clone()),
+        })?;
+        timings.push(("video", ms(t)));
+        let t = Instant::now();
+        let out = f.sample(&ctx.state, run.action_noise.clone(), &run.action_sigmas, run.guidance_scale, false)?;
+        timings.push(("actions", ms(t)));
+        let s = out.sample;
+        Ok(Denoised {
+            actions: s.x,
+            passes: s.passes.iter().sum(),
+            evaluations: s.evaluations.iter().sum(),
+            per_step: out.per_step,
+            video: None,
         })
     }
+
+    /// `joint` mode: future video latents and actions denoised together; optionally decoded.
+    fn run_joint(
+        &mut self,
+        ctx: &StepContext,
+        run: &RunSettings,
+        decode_video: bool,
+        timings: &mut Vec<(&'static str, f64)>,
+    ) -> Result<Denoised> {
+        let [vh, vw] = ctx.frame;
+        let lat = self.vae.latent_dims([JOINT_FRAMES, vh, vw])?;
+        let cfg_on = run.guidance_scale != 1.0;
+        let spec = self.wam_spec(ctx, lat, true);
+        let c_lat = self.vae.latent_channels();
+        let t = Instant::now();
+        let j = cached(&mut self.joint, WamKey { views: spec.views, grid: lat, cfg_on }, || {
+            JointMode::new(self.backend.as_ref(), &self.wam, self.bundle.store(Component::Wam), &spec, cfg_on)
+        })?;
+        let nf = j.future_tokens();
+        let vsig = self.bundle.scheduler.sigmas(run.steps, lat.iter().product())?;
+        let out = j.sample(&JointInputs {
+            cond: &ctx.cond,
+            text_embeds: &ctx.text.embeds,
+            text_mask: &ctx.text.mask,
+            guidance: ctx.guidance,
+            state: &ctx.state,
+            action_noise: run.action_noise.clone(),
+            video_noise: Noise::stream(run.seed, 1).normal_vec(spec.views * nf * c_lat),
+            action_sigmas: &run.action_sigmas,
+            video_sigmas: &vsig,
+            guidance_scale: run.guidance_scale,
+            record: false,
+        })?;
+        timings.push(("joint", ms(t)));
+        let video = if decode_video {
+            let t = Instant::now();
+            let v = self.decode_future(&out.video_latents, lat)?;
+            timings.push(("decode", ms(t)));
+            Some(v)
+        } else {
+            None
+        };
+        let s = out.streams;
+        let actions = s.x.into_iter().nth(1).unwrap_or_default();
+        Ok(Denoised { actions, passes: s.passes.iter().sum(), evaluations: s.evaluations.iter().sum(), per_step: out.per_step, video })
+    }
+
+    /// Decodes each view's denoised future latents (packed [V, N, C]) to frames.
+    fn decode_future(&mut self, latents: &Tensor, lat: [usize; 3]) -> Result<FutureVideo> {
+        let c_lat = self.vae.latent_channels();
+        let dec = cached(&mut self.decoders, lat, || VaeDecoder::new(&self.vae, self.backend.as_ref(), lat, &DecodeOptions::default()))?;
+        let per_view = lat.iter().product::<usize>() * c_lat;
+        let all = unpack_latents(latents, lat)?;
+        let mut views = vec![];
+        for (vi, cam) in self.bundle.cameras().iter().enumerate() {
+            let z = Tensor::new(&[1, c_lat, lat[0], lat[1], lat[2]], all.f32()?[vi * per_view..(vi + 1) * per_view].to_vec())?;
+            views.push((cam.clone(), video::frames_of(&dec.decode(&z)?)?));
+        }
+        Ok(FutureVideo { views })
+    }
+}
+
+/// One call's resolved sampling settings.
+struct RunSettings {
+    mode: Mode,
+    steps: usize,
+    guidance_scale: f32,
+    seed: u64,
+    /// H × A initial action noise (normalized space).
+    action_noise: Vec<f32>,
+    action_sigmas: Vec<f32>,
+}
+
+/// The instruction's T5 states [1, L, d] and their 0/1 mask.
+struct TextContext {
+    embeds: Tensor,
+    mask: Vec<f32>,
+}
+
+/// What the denoising stage conditions on.
+struct StepContext<'a> {
+    guidance: &'a Tensor,
+    text: TextContext,
+    /// Normalized conditioning latents [V, N0, C].
+    cond: Tensor,
+    /// (H, W) the frames were encoded at.
+    frame: [usize; 2],
+    /// Normalized robot state.
+    state: Vec<f32>,
+}
+
+/// What a denoising stage returns.
+struct Denoised {
+    /// H × A, normalized space.
+    actions: Vec<f32>,
+    passes: usize,
+    evaluations: usize,
+    per_step: Option<DeviceCounters>,
+    video: Option<FutureVideo>,
 }

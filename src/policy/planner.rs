@@ -3,7 +3,7 @@
 //! The graph depends on the views, the image grid and where the image pads sit in the prompt,
 //! not on the instruction's token ids (an input), so instructions of one length share it.
 
-use crate::backend::{Backend, Executable, Tensors};
+use crate::backend::{Backend, Executable};
 use crate::error::{Error, Result};
 use crate::graph::{Graph, GraphBuilder};
 use crate::model::qwen3_5::prompt::ImageGrid;
@@ -12,6 +12,7 @@ use crate::model::qwen3_5::{decoder, embed_tokens, splice_images, token_types, v
 use crate::model::sgwam::config::HeadsConfig;
 use crate::model::sgwam::heads;
 use crate::model::sgwam::queries::{planner_states, query_block};
+use crate::tensor::Tensors;
 use crate::tensor::{DType, Tensor};
 use crate::weights::WeightStore;
 

@@ -3,10 +3,12 @@
 
 use std::path::Path;
 
-use crate::backend::{Backend, Tensors};
+use crate::backend::Backend;
 use crate::error::Result;
 use crate::golden::{Golden, Report};
 use crate::model::ltx_vae::{DecodeOptions, EncodeOptions, LtxVae};
+use crate::policy::vae::{VaeDecoder, VaeEncoder};
+use crate::tensor::Tensors;
 
 fn dims(shape: &[usize]) -> [usize; 3] {
     let n = shape.len();
@@ -18,7 +20,7 @@ pub fn verify_encoder(checkpoint: &Path, golden: &Path, backend: &dyn Backend, t
     let vae = LtxVae::load(checkpoint)?;
     let g = Golden::open(golden)?;
     let sample = g.f32("sample")?;
-    let mut enc = vae.encoder(backend, dims(&sample.shape), &EncodeOptions::default())?;
+    let mut enc = VaeEncoder::new(&vae, backend, dims(&sample.shape), &EncodeOptions::default())?;
     let mean = enc.run(&sample)?;
     let mut r = Report::new("ltx_vae_encoder", &backend.name(), tol);
     r.compare("latent_mean", mean.f32()?, &g.f32("latent_mean")?)?;
@@ -38,12 +40,12 @@ pub fn verify_decoder(checkpoint: &Path, golden: &Path, backend: &dyn Backend, t
     let timestep = if g.has("timestep") { g.f32("timestep")?.f32()?[0] } else { 0.0 };
     let opts = DecodeOptions { timestep, ..Default::default() };
     let mut r = Report::new("ltx_vae_decoder", &backend.name(), tol);
-    let out = vae.decoder(backend, dims(&z.shape), &opts)?.run_raw(&z)?;
+    let out = VaeDecoder::new(&vae, backend, dims(&z.shape), &opts)?.run_raw(&z)?;
     let plain = if g.has("decoded_nonoise") { "decoded_nonoise" } else { "decoded" };
     r.compare(plain, out.f32()?, &g.f32(plain)?)?;
     let recorded: Vec<String> = g.names().filter(|n| n.starts_with("injected_noise.")).cloned().collect();
     if !recorded.is_empty() {
-        let mut dec = vae.decoder(backend, dims(&z.shape), &DecodeOptions { inject_noise: true, ..opts })?;
+        let mut dec = VaeDecoder::new(&vae, backend, dims(&z.shape), &DecodeOptions { inject_noise: true, ..opts })?;
         let mut noise = Tensors::new();
         for n in &recorded {
             noise.insert(n.clone(), g.f32(n)?);

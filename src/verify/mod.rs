@@ -11,7 +11,7 @@ pub mod t5;
 
 use std::path::Path;
 
-use crate::backend::Backend;
+use crate::backend::{Backend, BackendKind};
 use crate::bail;
 use crate::error::Result;
 use crate::golden::Report;
@@ -20,16 +20,15 @@ use crate::golden::Report;
 pub const COMPONENTS: &[&str] = &["qwen3_5", "ltx_transformer", "sgwam_wam", "t5", "sgwam_heads", "ltx_vae_encoder", "ltx_vae_decoder"];
 
 /// The default tolerance for a backend: cpu ≤ 1e-4, wgpu ≤ 1e-3 (max-norm relative).
-pub fn default_tol(backend_name: &str) -> f64 {
-    if backend_name.starts_with("cpu") {
-        1e-4
-    } else {
-        1e-3
+pub fn default_tol(kind: BackendKind) -> f64 {
+    match kind {
+        BackendKind::Cpu => 1e-4,
+        BackendKind::Wgpu => 1e-3,
     }
 }
 
 pub fn verify(component: &str, checkpoint: &Path, golden: &Path, backend: &dyn Backend, tol: Option<f64>) -> Result<Report> {
-    let tol = tol.unwrap_or_else(|| default_tol(&backend.name()));
+    let tol = tol.unwrap_or_else(|| default_tol(backend.kind()));
     match component {
         "qwen3_5" => qwen3_5::verify(checkpoint, golden, backend, tol),
         "ltx_transformer" => ltx_transformer::verify(checkpoint, golden, backend, tol),

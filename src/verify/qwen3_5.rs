@@ -6,12 +6,13 @@
 
 use std::path::Path;
 
-use crate::backend::{Backend, Tensors};
+use crate::backend::Backend;
 use crate::error::Result;
 use crate::golden::{Golden, Report};
 use crate::graph::GraphBuilder;
 use crate::model::qwen3_5::{trunk, Qwen35, INPUT_IDS, PIXEL_VALUES};
 use crate::tensor::Tensor;
+use crate::tensor::Tensors;
 
 pub fn verify(checkpoint: &Path, golden: &Path, backend: &dyn Backend, tol: f64) -> Result<Report> {
     let model = Qwen35::load(checkpoint)?;

@@ -4,13 +4,14 @@
 
 use std::path::Path;
 
-use crate::backend::{Backend, Tensors};
+use crate::backend::Backend;
 use crate::error::Result;
 use crate::golden::{Golden, Report};
 use crate::graph::GraphBuilder;
 use crate::model::sgwam::config::HeadsConfig;
 use crate::model::sgwam::{fusion, heads};
 use crate::tensor::DType;
+use crate::tensor::Tensors;
 use crate::weights::WeightStore;
 
 /// `checkpoint`: a directory with `config.json` and the `sgwam.*` weights; `golden`: the

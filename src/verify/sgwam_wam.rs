@@ -14,7 +14,7 @@
 
 use std::path::Path;
 
-use crate::backend::{Backend, Tensors};
+use crate::backend::Backend;
 use crate::bail;
 use crate::error::{Error, Result};
 use crate::golden::{Golden, Report};
@@ -26,6 +26,7 @@ use crate::model::wam::{
 };
 use crate::policy::fast::FastMode;
 use crate::sampler::action_sigmas;
+use crate::tensor::Tensors;
 
 fn grid_of(checkpoint: &Path, golden: &Path) -> Result<VideoGrid> {
     let mut cands = vec![];

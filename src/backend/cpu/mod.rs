@@ -14,15 +14,19 @@ pub mod rope;
 use std::collections::HashMap;
 use std::sync::Arc;
 
-use super::{check_inputs, Backend, Executable, Tensors};
+use super::{check_inputs, Backend, BackendKind, Executable};
 use crate::error::Result;
 use crate::graph::{Graph, MaskKind, Op};
+use crate::tensor::Tensors;
 use crate::tensor::{Data, Tensor};
 use crate::weights::WeightStore;
 
 pub struct CpuBackend;
 
 impl Backend for CpuBackend {
+    fn kind(&self) -> BackendKind {
+        BackendKind::Cpu
+    }
     fn name(&self) -> String {
         "cpu (reference)".into()
     }

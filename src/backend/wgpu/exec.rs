@@ -5,16 +5,18 @@
 
 use std::sync::Arc;
 
-use super::counters::{Counters, Snapshot};
+use super::counters::Counters;
 use super::kernels::{self, Loc, LowerCx};
 use super::plan::{self, MemoryPlan};
 use super::pool;
 use super::upload::{self, GpuWeight, Layout};
 use super::WgpuBackend;
-use crate::backend::{check_inputs_except, Executable, Tensors};
+use crate::backend::DeviceCounters;
+use crate::backend::{check_inputs_except, Executable};
 use crate::bail;
 use crate::error::{Error, Result};
 use crate::graph::{Graph, Op};
+use crate::tensor::Tensors;
 use crate::tensor::{DType, Tensor};
 use crate::weights::WeightStore;
 
@@ -303,13 +305,13 @@ impl WgpuExec {
         self.device_outputs.iter().find(|(n, _)| n == name).map(|(_, b)| b.clone())
     }
 
-    pub fn counters(&self) -> Snapshot {
+    pub fn counters(&self) -> DeviceCounters {
         self.backend.gpu.counters.snapshot()
     }
 }
 
 impl Executable for WgpuExec {
-    fn device_counters(&self) -> Option<Snapshot> {
+    fn device_counters(&self) -> Option<DeviceCounters> {
         Some(self.counters())
     }
     fn run(&mut self, inputs: &Tensors) -> Result<Tensors> {

@@ -20,7 +20,7 @@ pub use exec::{CompileOptions, PlanStats, WgpuExec};
 pub use variants::{Tiling, Variants};
 
 use crate::backend::linked::Linked;
-use crate::backend::{Backend, Executable};
+use crate::backend::{Backend, BackendKind, Executable};
 use crate::error::{Error, Result};
 use crate::graph::Graph;
 use crate::weights::{Weight, WeightStore};
@@ -85,6 +85,9 @@ impl WgpuBackend {
 }
 
 impl Backend for WgpuBackend {
+    fn kind(&self) -> BackendKind {
+        BackendKind::Wgpu
+    }
     fn name(&self) -> String {
         format!("wgpu ({}, {:?}; {})", self.gpu.adapter.name, self.gpu.adapter.backend, self.variants.describe())
     }

@@ -42,7 +42,7 @@ impl Variants {
             Some("gpu") => Tiling::Gpu,
             Some("cpu") => Tiling::Cpu,
             Some("naive") => Tiling::Naive,
-            _ if a.device_type == "Cpu" => Tiling::Cpu,
+            _ if a.device_type == wgpu::DeviceType::Cpu => Tiling::Cpu,
             _ => Tiling::Gpu,
         };
         let subgroups = features.contains(wgpu::Features::SUBGROUP) && !env_on("SGWAM_NO_SUBGROUPS");

@@ -16,10 +16,10 @@ pub use config::LtxConfig;
 pub use rope::{VideoCoords, VideoGrid};
 pub use transformer::{build_ltx_graph, LtxSpec};
 
-use crate::backend::Tensors;
 use crate::bail;
 use crate::error::Result;
 use crate::tensor::Tensor;
+use crate::tensor::Tensors;
 use crate::weights::WeightStore;
 
 /// Loads an LTX transformer checkpoint: a diffusers `transformer/` folder (`config.json` +

@@ -17,7 +17,6 @@ pub mod tiling;
 
 use std::path::Path;
 
-use crate::backend::{Backend, Executable, Tensors};
 use crate::bail;
 use crate::error::{Error, Result};
 use crate::graph::{Binary, Graph, GraphBuilder, Var};
@@ -290,70 +289,8 @@ impl LtxVae {
         Ok(if self.config.scaling_factor != 1.0 { b.affine(d, self.config.scaling_factor, 0.0) } else { d })
     }
 
-    /// Compiles the encoder for frames (F, H, W) on `backend`, tiled to its binding limit.
-    pub fn encoder(&self, backend: &dyn Backend, frames: [usize; 3], opts: &EncodeOptions) -> Result<VaeEncoder> {
-        let limit = tiling::effective_limit(backend.max_binding_bytes(), opts.max_binding)?;
-        let g = self.encoder_graph(frames, limit)?;
-        let exec = backend.compile(&g.graph, &self.weights)?;
-        let [fl, hl, wl] = self.latent_dims(frames)?;
-        Ok(VaeEncoder {
-            exec,
-            frames,
-            latent: [fl, hl, wl, self.config.latent_channels],
-            in_channels: self.config.in_channels,
-            inputs: g.inputs,
-            input_rows: g.input_rows,
-            plan: g.plan,
-            norm: self.norm_params(),
-        })
-    }
-
-    /// Compiles the decoder for latents (F', H', W') on `backend`.
-    pub fn decoder(&self, backend: &dyn Backend, latent: [usize; 3], opts: &DecodeOptions) -> Result<VaeDecoder> {
-        let limit = tiling::effective_limit(backend.max_binding_bytes(), opts.max_binding)?;
-        let g = self.decoder_graph(latent, opts.inject_noise, limit)?;
-        let exec = backend.compile(&g.graph, &self.weights)?;
-        let noise_inputs = g
-            .graph
-            .inputs()
-            .filter(|(n, _)| n.starts_with("injected_noise."))
-            .map(|(n, node)| (n.to_string(), [node.shape[0], node.shape[1]]))
-            .collect();
-        let frames = self.frame_dims(latent)?;
-        let timestep_proj = self.timestep_scale_multiplier.map(|m| decoder::timestep_proj(opts.timestep * m));
-        Ok(VaeDecoder {
-            exec,
-            latent: [latent[0], latent[1], latent[2], self.config.latent_channels],
-            frames,
-            out_channels: self.config.out_channels,
-            inputs: g.inputs,
-            input_rows: g.input_rows,
-            outputs: g.outputs,
-            noise_inputs,
-            multiplier: self.timestep_scale_multiplier,
-            timestep_proj,
-            noise_scale: opts.noise_scale,
-            rng: Rng::new(opts.seed),
-            plan: g.plan,
-            norm: self.norm_params(),
-        })
-    }
-
-    /// One-shot encode: frames `[1, 3, F, H, W]` (or `[3, F, H, W]`) in [−1, 1] → raw
-    /// posterior mean `[1, C, F', H', W']`.
-    pub fn encode(&self, backend: &dyn Backend, frames: &Tensor) -> Result<Tensor> {
-        let dims = video_dims(frames, self.config.in_channels, "frames")?;
-        self.encoder(backend, dims, &EncodeOptions::default())?.run(frames)
-    }
-
-    /// One-shot decode of normalized latents `[1, C, F', H', W']` (what the DiT produces) →
-    /// video `[1, 3, F, H, W]`.
-    pub fn decode(&self, backend: &dyn Backend, latents: &Tensor, opts: &DecodeOptions) -> Result<Tensor> {
-        let dims = video_dims(latents, self.config.latent_channels, "latents")?;
-        self.decoder(backend, dims, opts)?.decode(latents)
-    }
-
-    fn norm_params(&self) -> NormParams {
+    /// The latent normalization (`latents_mean`, `latents_std`, `scaling_factor`).
+    pub fn norm_params(&self) -> NormParams {
         NormParams { mean: self.latents_mean.clone(), std: self.latents_std.clone(), scaling: self.config.scaling_factor }
     }
 
@@ -368,15 +305,16 @@ impl LtxVae {
     }
 }
 
+/// `(z − mean)·scaling / std` per channel, and its inverse, on host latents.
 #[derive(Clone, Debug)]
-struct NormParams {
-    mean: Vec<f32>,
-    std: Vec<f32>,
-    scaling: f32,
+pub struct NormParams {
+    pub mean: Vec<f32>,
+    pub std: Vec<f32>,
+    pub scaling: f32,
 }
 
 impl NormParams {
-    fn apply(&self, z: &Tensor, inverse: bool) -> Result<Tensor> {
+    pub fn apply(&self, z: &Tensor, inverse: bool) -> Result<Tensor> {
         let c = self.mean.len();
         video_dims(z, c, "latents")?;
         let per = z.numel() / c;
@@ -391,7 +329,7 @@ impl NormParams {
 }
 
 /// (F, H, W) of a `[1, C, F, H, W]` or `[C, F, H, W]` tensor with `c` channels.
-fn video_dims(t: &Tensor, c: usize, what: &str) -> Result<[usize; 3]> {
+pub fn video_dims(t: &Tensor, c: usize, what: &str) -> Result<[usize; 3]> {
     let s = &t.shape;
     let s4: &[usize] = match s.len() {
         5 if s[0] == 1 => &s[1..],
@@ -437,159 +375,10 @@ pub fn to_channels_first(t: &Tensor) -> Result<Tensor> {
 }
 
 /// Rows [r0, r0 + n) of a channels-first `[C, F, H, W]` block (as one flat slice of data).
-fn rows_of(x: &[f32], c_f: usize, h: usize, w: usize, r0: usize, n: usize) -> Vec<f32> {
+pub fn rows_of(x: &[f32], c_f: usize, h: usize, w: usize, r0: usize, n: usize) -> Vec<f32> {
     let mut out = Vec::with_capacity(c_f * n * w);
     for cf in 0..c_f {
         out.extend_from_slice(&x[(cf * h + r0) * w..(cf * h + r0 + n) * w]);
     }
     out
-}
-
-/// A compiled encoder for one frame size.
-pub struct VaeEncoder {
-    exec: Box<dyn Executable>,
-    frames: [usize; 3],
-    latent: [usize; 4],
-    in_channels: usize,
-    inputs: Vec<String>,
-    input_rows: Vec<usize>,
-    pub plan: BandPlan,
-    norm: NormParams,
-}
-
-impl VaeEncoder {
-    /// Latent `[F', H', W', C]`.
-    pub fn latent_shape(&self) -> [usize; 4] {
-        self.latent
-    }
-
-    /// Frames `[1, 3, F, H, W]` (or `[3, F, H, W]`) → raw posterior mean channels-last `[F', H', W', C]`.
-    pub fn run_channels_last(&mut self, frames: &Tensor) -> Result<Tensor> {
-        let dims = video_dims(frames, self.in_channels, "frames")?;
-        if dims != self.frames {
-            bail!(Input, "frames of {dims:?} (F, H, W) given to an encoder compiled for {:?}", self.frames);
-        }
-        let [f, h, w] = dims;
-        let x = frames.f32()?;
-        let mut ins = Tensors::new();
-        let mut r0 = 0;
-        for (name, &n) in self.inputs.iter().zip(&self.input_rows) {
-            let data = if self.inputs.len() == 1 { x.to_vec() } else { rows_of(x, self.in_channels * f, h, w, r0, n) };
-            ins.insert(name.clone(), Tensor::new(&[self.in_channels, f, n, w], data)?);
-            r0 += n;
-        }
-        let mut out = self.exec.run(&ins)?;
-        out.remove("latent").ok_or_else(|| Error::Device("encoder graph returned no latent".into()))
-    }
-
-    /// Frames → raw posterior mean `[1, C, F', H', W']`.
-    pub fn run(&mut self, frames: &Tensor) -> Result<Tensor> {
-        to_channels_first(&self.run_channels_last(frames)?)
-    }
-
-    /// Frames → normalized latents `[1, C, F', H', W']` (what the DiT conditions on).
-    pub fn encode(&mut self, frames: &Tensor) -> Result<Tensor> {
-        let z = self.run(frames)?;
-        self.norm.apply(&z, false)
-    }
-}
-
-/// A compiled decoder for one latent size.
-pub struct VaeDecoder {
-    exec: Box<dyn Executable>,
-    latent: [usize; 4],
-    frames: [usize; 3],
-    out_channels: usize,
-    inputs: Vec<String>,
-    input_rows: Vec<usize>,
-    outputs: Vec<String>,
-    noise_inputs: Vec<(String, [usize; 2])>,
-    multiplier: Option<f32>,
-    timestep_proj: Option<Vec<f32>>,
-    noise_scale: f32,
-    rng: Rng,
-    pub plan: BandPlan,
-    norm: NormParams,
-}
-
-impl VaeDecoder {
-    /// Output video (F, H, W).
-    pub fn frame_dims(&self) -> [usize; 3] {
-        self.frames
-    }
-
-    /// The injected-noise inputs (`injected_noise.<module>.<1|2>`, [H, W]) in module order;
-    /// empty unless compiled with `inject_noise`.
-    pub fn noise_inputs(&self) -> &[(String, [usize; 2])] {
-        &self.noise_inputs
-    }
-
-    /// Sets the decode timestep (before `timestep_scale_multiplier`) for the next runs.
-    pub fn set_timestep(&mut self, t: f32) {
-        self.timestep_proj = self.multiplier.map(|m| decoder::timestep_proj(t * m));
-    }
-
-    /// De-normalized latents `[1, C, F', H', W']` → video `[1, 3, F, H, W]`, drawing the
-    /// injected noise (if compiled with it) from the decoder's own RNG.
-    pub fn run_raw(&mut self, z: &Tensor) -> Result<Tensor> {
-        let mut noise = Tensors::new();
-        for (name, [h, w]) in self.noise_inputs.clone() {
-            noise.insert(name, Tensor::new(&[h, w], self.rng.normal_vec(h * w, 1.0))?);
-        }
-        self.run_raw_with_noise(z, &noise)
-    }
-
-    /// As `run_raw` with given injected-noise tensors (e.g. a golden's recorded draws).
-    pub fn run_raw_with_noise(&mut self, z: &Tensor, noise: &Tensors) -> Result<Tensor> {
-        let dims = video_dims(z, self.latent[3], "latents")?;
-        if dims != [self.latent[0], self.latent[1], self.latent[2]] {
-            bail!(Input, "latents of {dims:?} (F', H', W') given to a decoder compiled for {:?}", &self.latent[..3]);
-        }
-        let zl = to_channels_last(z)?;
-        let x = zl.f32()?;
-        let [f, _, w, c] = self.latent;
-        let mut ins = Tensors::new();
-        let mut r0 = 0;
-        for (name, &n) in self.inputs.iter().zip(&self.input_rows) {
-            let data = if self.inputs.len() == 1 { x.to_vec() } else { rows_of(x, f, self.latent[1], w * c, r0, n) };
-            ins.insert(name.clone(), Tensor::new(&[f, n, w, c], data)?);
-            r0 += n;
-        }
-        if let Some(t) = &self.timestep_proj {
-            ins.insert("timestep_proj".into(), Tensor::new(&[1, 256], t.clone())?);
-        }
-        for (name, _) in &self.noise_inputs {
-            let t = noise.get(name).ok_or_else(|| Error::Input(format!("injected noise {name} not given")))?;
-            ins.insert(name.clone(), t.clone());
-        }
-        let mut out = self.exec.run(&ins)?;
-        // Stack the bands' [3, F, h_i, W] along H.
-        let [ff, hh, ww] = self.frames;
-        let co = self.out_channels;
-        let mut video = vec![0f32; co * ff * hh * ww];
-        let mut r0 = 0;
-        for name in &self.outputs {
-            let t = out.remove(name).ok_or_else(|| Error::Device(format!("decoder graph returned no {name}")))?;
-            let n = t.shape[2];
-            let v = t.f32()?;
-            for cf in 0..co * ff {
-                video[(cf * hh + r0) * ww..(cf * hh + r0 + n) * ww].copy_from_slice(&v[cf * n * ww..(cf + 1) * n * ww]);
-            }
-            r0 += n;
-        }
-        Tensor::new(&[1, co, ff, hh, ww], video)
-    }
-
-    /// Normalized latents (from the DiT) → video: de-normalize, mix `noise_scale` of fresh
-    /// noise (`z ← (1 − s)·z + s·ε`), decode.
-    pub fn decode(&mut self, z: &Tensor) -> Result<Tensor> {
-        let mut z = self.norm.apply(z, true)?;
-        if self.noise_scale != 0.0 {
-            let s = self.noise_scale;
-            let eps = self.rng.normal_vec(z.numel(), 1.0);
-            let v = z.f32()?.iter().zip(&eps).map(|(&a, &e)| (1.0 - s) * a + s * e).collect();
-            z = Tensor::new(&z.shape, v)?;
-        }
-        self.run_raw(&z)
-    }
 }

@@ -23,7 +23,6 @@ pub use joint::{
     build_video_kv_graph, context_kv_names,
 };
 
-use crate::backend::Tensors;
 use crate::bail;
 use crate::error::{Error, Result};
 use crate::model::config::{parse, read_json};
@@ -31,6 +30,7 @@ use crate::model::ltx::rope::{VideoCoords, VideoGrid};
 use crate::model::ltx::timestep::{sinusoid, SINUSOID_DIM};
 use crate::model::ltx::LtxConfig;
 use crate::tensor::Tensor;
+use crate::tensor::Tensors;
 use crate::weights::WeightStore;
 
 /// `action_expert` section of the SG-WAM `config.json`.
