@@ -20,7 +20,7 @@ use sgwam::tensor::Rng;
 fn bundle(preset: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("sgwam-bench-policy-{preset}"));
     if !dir.join("sgwam.json").exists() {
-        let specs = sgwam::bundle::presets::param_specs(preset).unwrap();
+        let specs = sgwam::policy::params::param_specs(preset).unwrap();
         let opts = sgwam::bundle::init::InitOptions { preset: preset.into(), force: true, seed: 11, ..Default::default() };
         sgwam::bundle::init::write_random_bundle(&dir, &specs, &opts).unwrap();
     }

@@ -8,11 +8,12 @@ use std::path::{Path, PathBuf};
 use sgwam::bundle::init::{
     chunk_seed, fill, generate_tensor, glob, rule_for, storage_dtype, write_random_bundle, Init, InitOptions, RULES,
 };
-use sgwam::bundle::presets::{component_params, param_specs, preset_configs, ComponentSpec, PRESETS};
+use sgwam::bundle::presets::{preset_configs, ComponentSpec, PRESETS};
 use sgwam::bundle::validate::{read_header, scan_file_finite};
 use sgwam::bundle::writer::{plan_shards, SafetensorsWriter, TensorMeta};
 use sgwam::bundle::{Bundle, Component, LoadOptions, NormMode, NormStats, Normalization, ParamList};
 use sgwam::error::Error;
+use sgwam::policy::params::{component_params, param_specs};
 use sgwam::sampler::Mode;
 use sgwam::tensor::{numel, DType};
 use sgwam::weights::WeightStore;

@@ -64,7 +64,7 @@ fn setup(tag: &str) -> Case {
     let seed = b["seed"].as_u64().unwrap();
     assert_eq!(b["dtype"], "bf16");
     let dir = std::env::temp_dir().join(format!("sgwam-test-e2e-{tag}-{}", std::process::id()));
-    let specs = sgwam::bundle::presets::param_specs(&preset).unwrap();
+    let specs = sgwam::policy::params::param_specs(&preset).unwrap();
     let cameras: Vec<String> = meta["cameras"].as_array().unwrap().iter().map(|c| c.as_str().unwrap().to_string()).collect();
     let opts = sgwam::bundle::init::InitOptions { preset: preset.clone(), force: true, seed, cameras, ..Default::default() };
     sgwam::bundle::init::write_random_bundle(&dir, &specs, &opts).unwrap();

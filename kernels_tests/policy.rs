@@ -14,7 +14,7 @@ use sgwam::tensor::{compare, Rng};
 
 fn bundle(preset: &str, tag: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("sgwam-test-{preset}-{tag}-{}", std::process::id()));
-    let specs = sgwam::bundle::presets::param_specs(preset).unwrap();
+    let specs = sgwam::policy::params::param_specs(preset).unwrap();
     let opts = sgwam::bundle::init::InitOptions { preset: preset.into(), force: true, seed: 7, ..Default::default() };
     sgwam::bundle::init::write_random_bundle(&dir, &specs, &opts).unwrap();
     dir

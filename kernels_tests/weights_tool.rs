@@ -6,9 +6,9 @@ use std::collections::BTreeMap;
 use std::path::Path;
 use std::process::Command;
 
-use sgwam::bundle::presets::component_params;
 use sgwam::bundle::writer::{SafetensorsWriter, TensorMeta};
 use sgwam::bundle::{Bundle, Component, LoadOptions, NormMode};
+use sgwam::policy::params::component_params;
 use sgwam::tensor::DType;
 use sgwam::weights::WeightStore;
 
@@ -79,7 +79,7 @@ fn cli_init_and_inspect() {
 #[test]
 fn cli_init_from_spec_file() {
     let s = Scratch::new("cli_spec");
-    let cfg = sgwam::bundle::presets::param_specs("tiny").unwrap();
+    let cfg = sgwam::policy::params::param_specs("tiny").unwrap();
     let mut comps = serde_json::Map::new();
     for c in &cfg {
         let mut o = serde_json::json!({"config": c.config});

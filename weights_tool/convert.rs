@@ -10,13 +10,14 @@ use std::path::{Path, PathBuf};
 
 use sgwam::bundle::init::rule_for;
 use sgwam::bundle::manifest::{Component, ComponentEntry, Manifest, FORMAT_VERSION, MANIFEST_FILE};
-use sgwam::bundle::presets::{component_params, ltx_scheduler_config};
+use sgwam::bundle::presets::ltx_scheduler_config;
 use sgwam::bundle::stats::{NormMode, Normalization};
 use sgwam::bundle::validate::{non_finite_in, read_header, Header, HeaderEntry};
 use sgwam::bundle::writer::{convert_bytes, plan_shards, prepare_out_dir, shard_names, write_manifest, SafetensorsWriter, TensorMeta};
 use sgwam::bundle::{Bundle, LoadOptions};
 use sgwam::error::{Error, Result};
 use sgwam::model::config::read_json;
+use sgwam::policy::params::component_params;
 use sgwam::progress::Progress;
 use sgwam::sampler::FlowMatchConfig;
 use sgwam::tensor::DType;

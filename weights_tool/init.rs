@@ -3,9 +3,10 @@
 use std::path::PathBuf;
 
 use sgwam::bundle::init::{write_random_bundle, InitOptions};
-use sgwam::bundle::presets::{component_params, param_specs, ComponentSpec};
+use sgwam::bundle::presets::ComponentSpec;
 use sgwam::bundle::Component;
 use sgwam::error::{Error, Result};
+use sgwam::policy::params::{component_params, param_specs};
 use sgwam::tensor::DType;
 
 #[derive(clap::Args)]

@@ -3,9 +3,9 @@
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
-use sgwam::bundle::presets::component_params;
 use sgwam::bundle::{Bundle, Component, LoadOptions, NormStats};
 use sgwam::error::Result;
+use sgwam::policy::params::component_params;
 
 #[derive(clap::Args)]
 pub struct Args {

@@ -13,6 +13,7 @@ pub mod init;
 pub mod manifest;
 pub mod presets;
 pub mod stats;
+pub mod synthetic_tokenizer;
 pub mod validate;
 pub mod writer;
 
@@ -20,7 +21,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 pub use manifest::{Component, ComponentEntry, Manifest, FORMAT_VERSION, MANIFEST_FILE};
-pub use presets::{param_specs, ComponentSpec};
+pub use presets::ComponentSpec;
 pub use stats::{NormMode, NormStats, Normalization};
 
 use crate::error::{Error, Result};
@@ -30,8 +31,7 @@ use crate::weights::WeightStore;
 /// (tensor name, shape) pairs: what a component's model code reads.
 pub type ParamList = Vec<(String, Vec<usize>)>;
 
-/// Expected tensors per component (from the model code's `GraphBuilder::recording`, or
-/// `presets::component_params`).
+/// Expected tensors per component (from the model code: `policy::params::component_params`).
 pub type Expected = BTreeMap<Component, ParamList>;
 
 /// The model's expected tensors of a component, given the component's config.

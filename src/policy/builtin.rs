@@ -18,7 +18,7 @@ pub fn tiny_bundle() -> Result<PathBuf> {
         return Ok(dir);
     }
     eprintln!("sgwam: writing the built-in tiny bundle (random init, seed 0) to {}", dir.display());
-    let specs = crate::bundle::presets::param_specs("tiny")?;
+    let specs = crate::policy::params::param_specs("tiny")?;
     let opts = crate::bundle::init::InitOptions {
         preset: "tiny".into(),
         created_by: "sgwam run (built-in tiny bundle)".into(),

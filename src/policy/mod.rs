@@ -18,6 +18,7 @@ pub mod builtin;
 pub mod fast;
 pub mod foresight;
 pub mod joint;
+pub mod params;
 pub mod planner;
 pub mod text_encoder;
 pub mod vae;
@@ -179,7 +180,7 @@ impl Policy {
     /// Loads and validates a bundle (tensor names and shapes against each component's
     /// parameter list, NaN/Inf, statistics) and prepares the components.
     pub fn load(dir: &Path, backend: Box<dyn Backend>) -> Result<Policy> {
-        let expected = |c: Component, v: &serde_json::Value| crate::bundle::presets::component_params(c, v);
+        let expected = |c: Component, v: &serde_json::Value| crate::policy::params::component_params(c, v);
         let bundle = Bundle::load(dir, &LoadOptions { check_finite: true, expected: Some(&expected) })?;
         let qwen = Qwen35Config::from_json(bundle.config(Component::Planner), "bundle planner config")?;
         let mut planner_weights = bundle.store(Component::Planner).clone();

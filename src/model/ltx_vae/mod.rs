@@ -152,6 +152,20 @@ impl LtxVae {
         Ok(b.recorded().to_vec())
     }
 
+    /// Every tensor (name, shape) a checkpoint of `config` holds: `param_shapes` plus the
+    /// buffers `latents_mean`, `latents_std` and (timestep-conditioned decoders)
+    /// `decoder.timestep_scale_multiplier`.
+    pub fn checkpoint_params(config: &LtxVaeConfig) -> Result<Vec<(String, Vec<usize>)>> {
+        let mut p = Self::param_shapes(config)?;
+        if config.timestep_conditioning {
+            p.push(("decoder.timestep_scale_multiplier".into(), vec![]));
+        }
+        let c = config.latent_channels;
+        p.push(("latents_mean".into(), vec![c]));
+        p.push(("latents_std".into(), vec![c]));
+        Ok(p)
+    }
+
     fn with_buffers(config: LtxVaeConfig, mut ws: WeightStore, rng: &mut Rng, dtype: DType) -> Result<Self> {
         let c = config.latent_channels;
         let mean = rng.normal_vec(c, 0.5);

@@ -54,6 +54,26 @@ impl Qwen35 {
     }
 }
 
+/// Every tensor (name, shape) a checkpoint of `cfg` holds, learned from the model code: the trunk
+/// is built over a one-image prompt with a recording builder, and the derived patch-embed linear
+/// is named as the Conv3d kernel it is made from (`vision::checkpoint_name`).
+pub fn checkpoint_params(cfg: &Qwen35Config) -> Result<Vec<(String, Vec<usize>)>> {
+    let m = cfg.vision.spatial_merge_size;
+    let grid = [1, m, m];
+    let ids = [cfg.vision_start_token_id, cfg.image_token_id, cfg.vision_end_token_id, 0];
+    let empty = WeightStore::new();
+    let mut b = GraphBuilder::recording(&empty);
+    trunk(&mut b, cfg, &ids, None, &[grid])?;
+    let mut out: Vec<(String, Vec<usize>)> = vec![];
+    for (name, shape) in b.recorded() {
+        let (name, shape) = vision::checkpoint_name(&cfg.vision, name, shape);
+        if !out.iter().any(|(n, _)| *n == name) {
+            out.push((name, shape));
+        }
+    }
+    Ok(out)
+}
+
 /// Adds the derived tensors the graphs read (the patch-embed Conv3d kernel as a
 /// linear weight, see `vision::prepare_weights`). Call once after loading a store.
 pub fn prepare_weights(store: &mut WeightStore, cfg: &Qwen35Config) -> Result<()> {

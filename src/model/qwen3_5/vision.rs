@@ -47,6 +47,20 @@ pub fn prepare_weights(store: &mut WeightStore, cfg: &VisionConfig) -> Result<()
     Ok(())
 }
 
+/// The checkpoint tensor a graph weight comes from: the derived patch-embed linear
+/// (`prepare_weights`) is the Conv3d kernel `patch_embed.proj.*`; every other weight is itself.
+pub fn checkpoint_name(cfg: &VisionConfig, name: &str, shape: &[usize]) -> (String, Vec<usize>) {
+    let linear = format!("{}.{PATCH_LINEAR}.", cfg.prefix);
+    match name.strip_prefix(&linear) {
+        Some("weight") => (
+            format!("{}.patch_embed.proj.weight", cfg.prefix),
+            vec![cfg.hidden_size, cfg.in_channels, cfg.temporal_patch_size, cfg.patch_size, cfg.patch_size],
+        ),
+        Some(rest) => (format!("{}.patch_embed.proj.{rest}", cfg.prefix), shape.to_vec()),
+        None => (name.to_string(), shape.to_vec()),
+    }
+}
+
 /// Checks a grid list against the config; returns the total patch count.
 pub fn check_grids(cfg: &VisionConfig, grids: &[[usize; 3]]) -> Result<usize> {
     let m = cfg.spatial_merge_size;
