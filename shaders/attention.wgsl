@@ -5,10 +5,24 @@
 // per key [B, Lt], per head [B|1, H, Lq, Lt] (T5's relative position bias),
 // or per head plus a key mask (KMASK [B, Lt]); causal: query i sees key j
 // iff j ≤ i + Lt − Lq.
-//
-// params: 0 B, 1 Lq, 2 L1, 3 L2, 4 H, 5 Hkv, 6 d, 7 scale (f32), 8 causal,
-//         9 mask kind (0 none, 1 full, 2 keys, 3 head bias, 4 head bias + keys),
-//         10 mask batched
+
+// `AttentionParams` in src/backend/wgpu/kernels/attention.rs.
+struct AttentionParams {
+    batch: u32,
+    lq: u32,
+    l1: u32,
+    l2: u32,
+    n_heads: u32,
+    n_kv_heads: u32,
+    head_dim: u32,
+    scale: f32,
+    causal: u32,
+    // 0 none, 1 full, 2 keys, 3 head bias, 4 head bias + keys
+    mask_kind: u32,
+    mask_batched: u32,
+}
+
+@group(0) @binding(0) var<uniform> P: AttentionParams;
 
 @group(0) @binding(1) var<storage, read> Q: array<f32>;
 @group(0) @binding(2) var<storage, read> K1: array<f32>;
@@ -23,34 +37,34 @@ const NEG: f32 = -3.0e38;
 
 // Offset of key/value row j (over both segments) for batch b, kv head kh.
 fn kv_off(b: u32, j: u32, kh: u32) -> u32 {
-    let L1 = pu(2u); let Hkv = pu(5u); let d = pu(6u);
+    let L1 = P.l1; let Hkv = P.n_kv_heads; let d = P.head_dim;
     if (j < L1) { return (b * L1 + j) * Hkv * d + kh * d; }
-    return (b * pu(3u) + (j - L1)) * Hkv * d + kh * d;
+    return (b * P.l2 + (j - L1)) * Hkv * d + kh * d;
 }
 fn k_at(b: u32, j: u32, e: u32) -> f32 {
-    if (j < pu(2u)) { return K1[e]; }
+    if (j < P.l1) { return K1[e]; }
     return K2[e];
 }
 fn v_at(b: u32, j: u32, e: u32) -> f32 {
-    if (j < pu(2u)) { return V1[e]; }
+    if (j < P.l1) { return V1[e]; }
     return V2[e];
 }
 
 // Additive bias of (query i, key j) for head h, NEG when the key is not visible.
 fn bias(b: u32, h: u32, i: u32, j: u32) -> f32 {
-    let Lq = pu(1u); let Lt = pu(2u) + pu(3u);
-    if (pu(8u) != 0u && j > i + Lt - Lq) { return NEG; }
-    let mk = pu(9u);
+    let Lq = P.lq; let Lt = P.l1 + P.l2;
+    if (P.causal != 0u && j > i + Lt - Lq) { return NEG; }
+    let mk = P.mask_kind;
     if (mk == 1u) {
         var mb = 0u;
-        if (pu(10u) != 0u) { mb = b; }
+        if (P.mask_batched != 0u) { mb = b; }
         return MASK[(mb * Lq + i) * Lt + j];
     }
     if (mk == 2u) { return MASK[b * Lt + j]; }
     if (mk >= 3u) {
         var mb = 0u;
-        if (pu(10u) != 0u) { mb = b; }
-        var v = MASK[((mb * pu(4u) + h) * Lq + i) * Lt + j];
+        if (P.mask_batched != 0u) { mb = b; }
+        var v = MASK[((mb * P.n_heads + h) * Lq + i) * Lt + j];
         if (mk == 4u) { v = v + KMASK[b * Lt + j]; }
         return v;
     }
@@ -67,9 +81,9 @@ var<workgroup> PS: array<f32, 64>;
 fn attn_wg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
            @builtin(local_invocation_index) lid: u32 /*SG_ARGS*/) {
     /*SG_INIT*/
-    let Bn = pu(0u); let Lq = pu(1u); let H = pu(4u); let Hkv = pu(5u); let d = pu(6u);
-    let scale = pf(7u);
-    let Lt = pu(2u) + pu(3u);
+    let Bn = P.batch; let Lq = P.lq; let H = P.n_heads; let Hkv = P.n_kv_heads; let d = P.head_dim;
+    let scale = P.scale;
+    let Lt = P.l1 + P.l2;
     let flat = flat_group(wid, nwg);
     if (flat >= Bn * H * Lq) { return; }
     let i = flat % Lq;
@@ -132,9 +146,9 @@ fn attn_wg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: 
 // loads have uniform addresses (scalar load + broadcast on llvmpipe).
 @compute @workgroup_size(64)
 fn attn_row(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
-    let Lq = pu(1u); let H = pu(4u); let Hkv = pu(5u); let d = pu(6u);
-    let scale = pf(7u);
-    let Lt = pu(2u) + pu(3u);
+    let Lq = P.lq; let H = P.n_heads; let Hkv = P.n_kv_heads; let d = P.head_dim;
+    let scale = P.scale;
+    let Lt = P.l1 + P.l2;
     let h = wid.y % H;
     let b = wid.y / H;
     let i = min(wid.x * 64u + lid, Lq - 1u);
@@ -171,9 +185,9 @@ fn attn_row(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_ind
 // variant whose count fits: see kernels/attention.rs.)
 @compute @workgroup_size(64)
 fn attn_row4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
-    let Lq = pu(1u); let H = pu(4u); let Hkv = pu(5u); let d = pu(6u);
-    let scale = pf(7u);
-    let Lt = pu(2u) + pu(3u);
+    let Lq = P.lq; let H = P.n_heads; let Hkv = P.n_kv_heads; let d = P.head_dim;
+    let scale = P.scale;
+    let Lt = P.l1 + P.l2;
     let d4 = d / 4u;
     let h = wid.y % H;
     let b = wid.y / H;

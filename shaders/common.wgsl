@@ -1,11 +1,6 @@
-// Shared by every kernel family. Each dispatch gets 64 u32 words of
-// parameters in a uniform block (floats bitcast); kernels read them by index.
-
-struct Params { v: array<vec4<u32>, 16> }
-@group(0) @binding(0) var<uniform> P: Params;
-
-fn pu(i: u32) -> u32 { return P.v[i >> 2u][i & 3u]; }
-fn pf(i: u32) -> f32 { return bitcast<f32>(pu(i)); }
+// Shared by every kernel family. Each dispatch's parameters are one struct in
+// a uniform block at binding 0, declared by its family's file next to the
+// entries that read it and mirrored by a Rust struct (src/backend/wgpu/kernels/).
 
 // Workgroup index over a 2-D grid (grids over 65,535 groups fold into y).
 fn flat_group(wid: vec3<u32>, nwg: vec3<u32>) -> u32 { return wid.x + wid.y * nwg.x; }

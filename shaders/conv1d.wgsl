@@ -4,8 +4,19 @@
 // One invocation per output value: the kernel is K ≤ a few taps wide and reads
 // neighbouring channels with neighbouring invocations, so it needs no
 // workgroup memory and serves every adapter.
-//
-// params: 0 n (= B·L·C), 1 L, 2 C, 3 K, 4 silu
+
+// `CausalConv1dParams` in src/backend/wgpu/kernels/conv1d.rs.
+struct CausalConv1dParams {
+    // B·L·C
+    n: u32,
+    len: u32,
+    channels: u32,
+    k: u32,
+    // 0 or 1
+    silu: u32,
+}
+
+@group(0) @binding(0) var<uniform> P: CausalConv1dParams;
 
 @group(0) @binding(1) var<storage, read> X: array<f32>;
 @group(0) @binding(2) var<storage, read> W: array<f32>;
@@ -14,8 +25,8 @@
 @compute @workgroup_size(256)
 fn conv1d_causal(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let i = flat_group(wid, nwg) * 256u + lid;
-    if (i >= pu(0u)) { return; }
-    let L = pu(1u); let C = pu(2u); let K = pu(3u);
+    if (i >= P.n) { return; }
+    let L = P.len; let C = P.channels; let K = P.k;
     let c = i % C;
     let t = (i / C) % L;
     let t0 = i - t * C; // (b·L + 0)·C + c
@@ -26,6 +37,6 @@ fn conv1d_causal(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups)
             acc = acc + W[c * K + j] * X[t0 + tt * C];
         }
     }
-    if (pu(4u) != 0u) { acc = acc / (1.0 + exp(-acc)); }
+    if (P.silu != 0u) { acc = acc / (1.0 + exp(-acc)); }
     Y[i] = acc;
 }

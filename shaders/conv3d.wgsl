@@ -6,12 +6,40 @@
 // writing output channels [n0, n0 + nc). Time is padded by replicating the first/last
 // frame (the frame index is clamped), space by zeros (pad_h rows above, pad_w columns
 // left; what lies below/right of the input is zero as well).
-//
-// params: 0 F, 1 H, 2 W, 3 Cin, 4 Fo, 5 Ho, 6 Wo, 7 Cout, 8 kt, 9 kh, 10 kw, 11 st, 12 sh,
-//         13 sw, 14 pad_t, 15 pad_h, 16 pad_w, 17 n0, 18 nc, 19 ldw, 20 has_bias,
-//         21 has_res, 22 M (= Fo·Ho·Wo), 23 T
 
 // W_DTYPE, load_w4, load_w1: shaders/weights.wgsl.
+
+// `Conv3dParams` in src/backend/wgpu/kernels/conv3d.rs; flags are 0 or 1.
+struct Conv3dParams {
+    f: u32,
+    h: u32,
+    w: u32,
+    cin: u32,
+    fo: u32,
+    ho: u32,
+    wo: u32,
+    cout: u32,
+    kt: u32,
+    kh: u32,
+    kw: u32,
+    stride_t: u32,
+    stride_h: u32,
+    stride_w: u32,
+    pad_t: u32,
+    pad_h: u32,
+    pad_w: u32,
+    n0: u32,
+    nc: u32,
+    ldw: u32,
+    has_bias: u32,
+    has_res: u32,
+    // Fo·Ho·Wo
+    m: u32,
+    // kt·kh·kw
+    taps: u32,
+}
+
+@group(0) @binding(0) var<uniform> P: Conv3dParams;
 
 @group(0) @binding(1) var<storage, read> X: array<f32>;
 @group(0) @binding(2) var<storage, read> W: array<u32>;
@@ -21,44 +49,44 @@
 
 // Output pixel m as (fo, yo, xo).
 fn pixel(m: u32) -> vec3<u32> {
-    let Ho = pu(5u); let Wo = pu(6u);
+    let Ho = P.ho; let Wo = P.wo;
     return vec3<u32>(m / (Ho * Wo), (m / Wo) % Ho, m % Wo);
 }
 
 // Tap index as (dt, dy, dx).
 fn tap3(tap: u32) -> vec3<u32> {
-    let kh = pu(9u); let kw = pu(10u);
+    let kh = P.kh; let kw = P.kw;
     return vec3<u32>(tap / (kh * kw), (tap / kw) % kh, tap % kw);
 }
 
 // Element index of channel 0 of the input pixel that output pixel p reads at tap d,
 // or -1 where that pixel is zero padding.
 fn tap_base(p: vec3<u32>, d: vec3<u32>) -> i32 {
-    let F = i32(pu(0u)); let H = i32(pu(1u)); let Wd = i32(pu(2u));
-    let f = clamp(i32(p.x * pu(11u) + d.x) - i32(pu(14u)), 0, F - 1);
-    let y = i32(p.y * pu(12u) + d.y) - i32(pu(15u));
-    let x = i32(p.z * pu(13u) + d.z) - i32(pu(16u));
+    let F = i32(P.f); let H = i32(P.h); let Wd = i32(P.w);
+    let f = clamp(i32(p.x * P.stride_t + d.x) - i32(P.pad_t), 0, F - 1);
+    let y = i32(p.y * P.stride_h + d.y) - i32(P.pad_h);
+    let x = i32(p.z * P.stride_w + d.z) - i32(P.pad_w);
     if (y < 0 || y >= H || x < 0 || x >= Wd) { return -1; }
-    return ((f * H + y) * Wd + x) * i32(pu(3u));
+    return ((f * H + y) * Wd + x) * i32(P.cin);
 }
 
 // Adds bias and residual, stores one value if in range.
 fn store(m: u32, c: u32, v: f32) {
-    let M = pu(22u); let N = pu(7u); let n0 = pu(17u); let nc = pu(18u);
+    let M = P.m; let N = P.cout; let n0 = P.n0; let nc = P.nc;
     if (m >= M || c >= nc) { return; }
     var o = v;
-    if (pu(20u) != 0u) { o = o + B[n0 + c]; }
+    if (P.has_bias != 0u) { o = o + B[n0 + c]; }
     let idx = m * N + n0 + c;
-    if (pu(21u) != 0u) { o = o + R[idx]; }
+    if (P.has_res != 0u) { o = o + R[idx]; }
     Y[idx] = o;
 }
 
 // Baseline: one invocation per output value.
 @compute @workgroup_size(64)
 fn conv_naive(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let nc = pu(18u); let Cin = pu(3u); let T = pu(23u); let ldw = pu(19u);
+    let nc = P.nc; let Cin = P.cin; let T = P.taps; let ldw = P.ldw;
     let i = gid.x + gid.y * nwg.x * 64u;
-    if (i >= pu(22u) * nc) { return; }
+    if (i >= P.m * nc) { return; }
     let c = i % nc;
     let m = i / nc;
     let p = pixel(m);
@@ -79,10 +107,10 @@ fn conv_naive(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgr
 // workgroup is 8×8, 4×16, 2×32 or 1×64 (entries conv_rb8/4/2/1) so that layers
 // with few output channels do not leave lanes idle.
 fn conv_rb(gid: vec3<u32>, rows_per_z: u32) {
-    let M = pu(22u); let Cin = pu(3u); let T = pu(23u); let ldw = pu(19u);
+    let M = P.m; let Cin = P.cin; let T = P.taps; let ldw = P.ldw;
     let c = gid.x * 4u;
     let m0 = (gid.y + gid.z * rows_per_z) * 4u;
-    if (c >= pu(18u) || m0 >= M) { return; }
+    if (c >= P.nc || m0 >= M) { return; }
     let p0 = pixel(m0);
     let p1 = pixel(min(m0 + 1u, M - 1u));
     let p2 = pixel(min(m0 + 2u, M - 1u));
@@ -132,7 +160,7 @@ var<workgroup> BS: array<array<f32, 64>, 16>; // [k][n]
 @compute @workgroup_size(256)
 fn conv_tiled(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
               @builtin(local_invocation_index) lid: u32) {
-    let M = pu(22u); let Cin = pu(3u); let T = pu(23u); let ldw = pu(19u);
+    let M = P.m; let Cin = P.cin; let T = P.taps; let ldw = P.ldw;
     let K = Cin * T;
     let m0 = (wid.y + wid.z * nwg.y) * TILE;
     let c0 = wid.x * TILE;

@@ -1,44 +1,64 @@
 // Data movement: a strided copy (permute, slice, concat parts) and the
-// embedding gather from a (possibly 16-bit, possibly chunked) table.
+// embedding gather from a (possibly 16-bit, possibly chunked) table. The
+// parameter structs mirror src/backend/wgpu/kernels/copy.rs.
 
 @group(0) @binding(1) var<storage, read> SRC: array<u32>;
 @group(0) @binding(2) var<storage, read> IDS: array<i32>;
 @group(0) @binding(3) var<storage, read_write> DST: array<u32>;
 
-// params: 0 n, 1 rank, 2..7 shape, 8..13 src strides, 14 src offset,
-//         15..20 dst strides, 21 dst offset
+// n values of a rank ≤ 6 shape; the shape and strides of axis ax at [ax >> 2u][ax & 3u].
+struct StridedCopyParams {
+    n: u32,
+    rank: u32,
+    src_offset: u32,
+    dst_offset: u32,
+    shape: array<vec4<u32>, 2>,
+    src_strides: array<vec4<u32>, 2>,
+    dst_strides: array<vec4<u32>, 2>,
+}
+@group(0) @binding(0) var<uniform> CP: StridedCopyParams;
+
 @compute @workgroup_size(256)
 fn copy_strided(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let i = flat_group(wid, nwg) * 256u + lid;
-    if (i >= pu(0u)) { return; }
-    let rank = pu(1u);
+    if (i >= CP.n) { return; }
+    let rank = CP.rank;
     var rem = i;
-    var s = pu(14u);
-    var o = pu(21u);
+    var s = CP.src_offset;
+    var o = CP.dst_offset;
     for (var d = 0u; d < rank; d = d + 1u) {
         let ax = rank - 1u - d;
-        let n = pu(2u + ax);
+        let n = CP.shape[ax >> 2u][ax & 3u];
         let ix = rem % n;
         rem = rem / n;
-        s = s + ix * pu(8u + ax);
-        o = o + ix * pu(15u + ax);
+        s = s + ix * CP.src_strides[ax >> 2u][ax & 3u];
+        o = o + ix * CP.dst_strides[ax >> 2u][ax & 3u];
     }
     DST[o] = SRC[s];
 }
 
 // Rows [row0, row0 + rows) of a table chunk; ids outside are left to other chunks.
-// params: 0 n ids, 1 D, 2 row0, 3 rows, 4 dtype (0 f32, 1 f16, 2 bf16)
+struct GatherParams {
+    n_ids: u32,
+    d: u32,
+    row0: u32,
+    rows: u32,
+    // 0 f32, 1 f16, 2 bf16
+    dtype: u32,
+}
+@group(0) @binding(0) var<uniform> GA: GatherParams;
+
 @compute @workgroup_size(256)
 fn gather(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let i = flat_group(wid, nwg) * 256u + lid;
-    let D = pu(1u);
-    if (i >= pu(0u) * D) { return; }
+    let D = GA.d;
+    if (i >= GA.n_ids * D) { return; }
     let id = IDS[i / D];
     let c = i % D;
-    let row0 = i32(pu(2u));
-    if (id < row0 || id >= row0 + i32(pu(3u))) { return; }
+    let row0 = i32(GA.row0);
+    if (id < row0 || id >= row0 + i32(GA.rows)) { return; }
     let e = u32(id - row0) * D + c;
-    let dt = pu(4u);
+    let dt = GA.dtype;
     var v: f32;
     if (dt == 0u) {
         v = bitcast<f32>(SRC[e]);

@@ -5,8 +5,8 @@
 //   S ← e^g S;  δ = β(v − Sᵀk);  S ← S + k δᵀ;  o = Sᵀq.
 //
 // qkv [B, L, C] with C = 2·nk·dk + nv·dv (flat [q | k | v], head-major),
-// a, b [B, L, nv], A_log, dt_bias [nv], o [B, L, nv·dv].
-// params: 0 B, 1 L, 2 nk, 3 nv, 4 dk, 5 dv
+// a, b [B, L, nv], A_log, dt_bias [nv], o [B, L, nv·dv]
+// (B, L, nk, nv, dk, dv: `GatedDeltaParams`).
 //
 // `gdr_chunk` (GPUs): the chunked WY form, chunk 64. One workgroup of 256 per
 // (batch, value head, tile of DVT value columns); the columns of S evolve
@@ -25,6 +25,17 @@
 // (batch, value head, value column), the token-by-token recurrence with the
 // state column in registers (dk ≤ 256).
 
+// `GatedDeltaParams` in src/backend/wgpu/kernels/deltanet.rs.
+struct GatedDeltaParams {
+    batch: u32,
+    len: u32,
+    n_k_heads: u32,
+    n_v_heads: u32,
+    k_dim: u32,
+    v_dim: u32,
+}
+
+@group(0) @binding(0) var<uniform> P: GatedDeltaParams;
 @group(0) @binding(1) var<storage, read> QKV: array<f32>;
 @group(0) @binding(2) var<storage, read> GA: array<f32>;
 @group(0) @binding(3) var<storage, read> GB: array<f32>;
@@ -43,10 +54,10 @@ fn sigmoid(x: f32) -> f32 { return 1.0 / (1.0 + exp(-x)); }
 
 // Decay log g and β of (batch-row token `bt`, value head h).
 fn gate_g(bt: u32, h: u32) -> f32 {
-    let nv = pu(3u);
+    let nv = P.n_v_heads;
     return -exp(ALOG[h]) * softplus(GA[bt * nv + h] + DTB[h]);
 }
-fn gate_beta(bt: u32, h: u32) -> f32 { return sigmoid(GB[bt * pu(3u) + h]); }
+fn gate_beta(bt: u32, h: u32) -> f32 { return sigmoid(GB[bt * P.n_v_heads + h]); }
 
 // ---- chunked WY form -----------------------------------------------------------
 const CH: u32 = 64u;
@@ -64,7 +75,7 @@ fn tri(i: u32, l: u32) -> u32 { return i * (i + 1u) / 2u + l; }
 
 @compute @workgroup_size(256)
 fn gdr_chunk(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
-    let Bn = pu(0u); let L = pu(1u); let nk = pu(2u); let nv = pu(3u); let dk = pu(4u); let dv = pu(5u);
+    let Bn = P.batch; let L = P.len; let nk = P.n_k_heads; let nv = P.n_v_heads; let dk = P.k_dim; let dv = P.v_dim;
     let tiles = (dv + DVT - 1u) / DVT;
     let flat = flat_group(wid, nwg);
     if (flat >= Bn * nv * tiles) { return; }
@@ -185,7 +196,7 @@ fn gdr_chunk(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg
 // ---- sequential recurrence (no workgroup memory) ------------------------------
 @compute @workgroup_size(64)
 fn gdr_seq(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let Bn = pu(0u); let L = pu(1u); let nk = pu(2u); let nv = pu(3u); let dk = pu(4u); let dv = pu(5u);
+    let Bn = P.batch; let L = P.len; let nk = P.n_k_heads; let nv = P.n_v_heads; let dk = P.k_dim; let dv = P.v_dim;
     let flat = gid.x + gid.y * nwg.x * 64u;
     if (flat >= Bn * nv * dv) { return; }
     let j = flat % dv;

@@ -1,5 +1,6 @@
 // Elementwise ops over flat index spaces: unary activations, GLU, affine,
-// broadcast binary, gated residual. 256 invocations a group, 2-D grid.
+// broadcast binary, gated residual. 256 invocations a group, 2-D grid. The
+// parameter structs mirror src/backend/wgpu/kernels/elementwise.rs.
 
 @group(0) @binding(1) var<storage, read> A: array<f32>;
 @group(0) @binding(2) var<storage, read> BV: array<f32>;
@@ -42,51 +43,76 @@ fn act(op: u32, x: f32) -> f32 {
     }
 }
 
-// params: 0 n, 1 op
+// n values; op as `act`'s codes.
+struct UnaryParams {
+    n: u32,
+    op: u32,
+}
+@group(0) @binding(0) var<uniform> UN: UnaryParams;
+
 @compute @workgroup_size(256)
 fn unary(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let i = flat_index(wid, nwg, lid);
-    if (i >= pu(0u)) { return; }
-    Y[i] = act(pu(1u), A[i]);
+    if (i >= UN.n) { return; }
+    Y[i] = act(UN.op, A[i]);
 }
 
-// act(a) ⊙ b. params: 0 n, 1 op
+// act(a) ⊙ b.
 @compute @workgroup_size(256)
 fn glu(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let i = flat_index(wid, nwg, lid);
-    if (i >= pu(0u)) { return; }
-    Y[i] = act(pu(1u), A[i]) * BV[i];
+    if (i >= UN.n) { return; }
+    Y[i] = act(UN.op, A[i]) * BV[i];
 }
 
-// params: 0 n, 1 mul, 2 add
+// a · mul + add.
+struct AffineParams {
+    n: u32,
+    mul: f32,
+    add: f32,
+}
+@group(0) @binding(0) var<uniform> AF: AffineParams;
+
 @compute @workgroup_size(256)
 fn affine(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let i = flat_index(wid, nwg, lid);
-    if (i >= pu(0u)) { return; }
-    Y[i] = A[i] * pf(1u) + pf(2u);
+    if (i >= AF.n) { return; }
+    Y[i] = A[i] * AF.mul + AF.add;
 }
 
-// Broadcast binary, rank ≤ 6. params: 0 n, 1 op (add, sub, mul, div), 2 rank,
-// 3..8 out shape, 9..14 a strides, 15..20 b strides
+// Broadcast binary, rank ≤ 6: out shape and the operands' strides per axis ax
+// at [ax >> 2u][ax & 3u].
+struct BinaryParams {
+    n: u32,
+    // 0 add, 1 sub, 2 mul, 3 div
+    op: u32,
+    rank: u32,
+    _pad0: u32,
+    shape: array<vec4<u32>, 2>,
+    a_strides: array<vec4<u32>, 2>,
+    b_strides: array<vec4<u32>, 2>,
+}
+@group(0) @binding(0) var<uniform> BIN: BinaryParams;
+
 @compute @workgroup_size(256)
 fn binary(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let i = flat_index(wid, nwg, lid);
-    if (i >= pu(0u)) { return; }
-    let rank = pu(2u);
+    if (i >= BIN.n) { return; }
+    let rank = BIN.rank;
     var rem = i;
     var ia = 0u;
     var ib = 0u;
     for (var d = 0u; d < rank; d = d + 1u) {
         let ax = rank - 1u - d;
-        let n = pu(3u + ax);
+        let n = BIN.shape[ax >> 2u][ax & 3u];
         let ix = rem % n;
         rem = rem / n;
-        ia = ia + ix * pu(9u + ax);
-        ib = ib + ix * pu(15u + ax);
+        ia = ia + ix * BIN.a_strides[ax >> 2u][ax & 3u];
+        ib = ib + ix * BIN.b_strides[ax >> 2u][ax & 3u];
     }
     let a = A[ia];
     let b = BV[ib];
-    switch pu(1u) {
+    switch BIN.op {
         case 0u: { Y[i] = a + b; }
         case 1u: { Y[i] = a - b; }
         case 2u: { Y[i] = a * b; }
@@ -94,15 +120,24 @@ fn binary(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: v
     }
 }
 
-// x + g ⊙ y, x [B, R, D], g [B|1, R|1, D]. params: 0 n, 1 R, 2 D, 3 g batch stride, 4 g row stride
+// x + g ⊙ y, x [B, len, d], g [B|1, len|1, d] read by batch/row strides.
+struct GatedResidualParams {
+    n: u32,
+    len: u32,
+    d: u32,
+    gate_stride_b: u32,
+    gate_stride_r: u32,
+}
+@group(0) @binding(0) var<uniform> GR: GatedResidualParams;
+
 @compute @workgroup_size(256)
 fn gated_residual(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let i = flat_index(wid, nwg, lid);
-    if (i >= pu(0u)) { return; }
-    let D = pu(2u);
+    if (i >= GR.n) { return; }
+    let D = GR.d;
     let row = i / D;
     let c = i % D;
-    let b = row / pu(1u);
-    let r = row % pu(1u);
-    Y[i] = A[i] + G[b * pu(3u) + r * pu(4u) + c] * BV[i];
+    let b = row / GR.len;
+    let r = row % GR.len;
+    Y[i] = A[i] + G[b * GR.gate_stride_b + r * GR.gate_stride_r + c] * BV[i];
 }

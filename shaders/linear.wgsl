@@ -3,10 +3,19 @@
 // f32 one word per value, f16/bf16 two values per word (low half first).
 // A weight larger than one binding is split into column chunks; each chunk is
 // one dispatch writing columns [n0, n0 + nc) of y.
-//
-// params: 0 M, 1 K, 2 N (row stride of y), 3 n0, 4 nc, 5 ldw, 6 has_bias, 7 has_res
 
-// W_DTYPE, load_w4, load_w1: shaders/weights.wgsl.
+// W_DTYPE, load_w4, load_w1: shaders/weights.wgsl; LinearParams: shaders/linear_params.wgsl.
+
+struct MatmulParams {
+    batch: u32,
+    m: u32,
+    k: u32,
+    n: u32,
+    trans_b: u32,
+}
+
+@group(0) @binding(0) var<uniform> P: LinearParams;
+@group(0) @binding(0) var<uniform> MM: MatmulParams;
 
 @group(0) @binding(1) var<storage, read> X: array<f32>;
 @group(0) @binding(2) var<storage, read> W: array<u32>;
@@ -16,22 +25,22 @@
 
 // Adds bias and residual, stores one value if in range.
 fn store(row: u32, c: u32, v: f32) {
-    let M = pu(0u); let N = pu(2u); let n0 = pu(3u); let nc = pu(4u);
+    let M = P.m; let N = P.n; let n0 = P.n0; let nc = P.nc;
     if (row >= M || c >= nc) { return; }
     var o = v;
-    if (pu(6u) != 0u) { o = o + B[n0 + c]; }
+    if (P.has_bias != 0u) { o = o + B[n0 + c]; }
     let idx = row * N + n0 + c;
-    if (pu(7u) != 0u) { o = o + R[idx]; }
+    if (P.has_res != 0u) { o = o + R[idx]; }
     Y[idx] = o;
 }
 
 // Baseline: one invocation per output value.
 @compute @workgroup_size(64)
 fn linear_naive(@builtin(global_invocation_id) gid: vec3<u32>) {
-    let K = pu(1u); let ldw = pu(5u);
+    let K = P.k; let ldw = P.ldw;
     let c = gid.x;
     let row = gid.y;
-    if (c >= pu(4u) || row >= pu(0u)) { return; }
+    if (c >= P.nc || row >= P.m) { return; }
     var acc = 0.0;
     for (var k = 0u; k < K; k = k + 1u) {
         acc = acc + X[row * K + k] * load_w1(k, c, ldw);
@@ -48,7 +57,7 @@ var<workgroup> BS: array<array<f32, 64>, 16>; // [k][n]
 
 @compute @workgroup_size(256)
 fn linear_tiled(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
-    let M = pu(0u); let K = pu(1u); let ldw = pu(5u);
+    let M = P.m; let K = P.k; let ldw = P.ldw;
     let m0 = wid.y * TILE;
     let c0 = wid.x * TILE;
     let tx = lid % 16u;
@@ -95,14 +104,14 @@ fn linear_tiled(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
 }
 
 // Batched matmul C[b] = A[b] [M,K] × B[b] ([K,N], or [N,K] when trans_b), naive.
-// params: 0 batch, 1 M, 2 K, 3 N, 4 trans_b. Bindings: X = A, R = B, Y = C
+// Parameters MM. Bindings: X = A, R = B, Y = C
 // (the auto layout holds only the bindings an entry point uses).
 @compute @workgroup_size(64)
 fn matmul_naive(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let M = pu(1u); let K = pu(2u); let N = pu(3u); let tb = pu(4u);
+    let M = MM.m; let K = MM.k; let N = MM.n; let tb = MM.trans_b;
     let n = gid.x;
     let bm = gid.y + gid.z * nwg.y;
-    if (n >= N || bm >= pu(0u) * M) { return; }
+    if (n >= N || bm >= MM.batch * M) { return; }
     let b = bm / M;
     let m = bm % M;
     var acc = 0.0;

@@ -4,10 +4,11 @@
 // whole vec4s and reuses every loaded value in many FMAs: a 4×4 register block
 // (f32 weights) or 2×8 (16-bit weights, 8 columns per vec4<u32>), no
 // workgroup memory. Needs K % 4 == 0; weights [K, ldw] with ldw % 8 == 0.
-//
-// params as linear.wgsl: 0 M, 1 K, 2 N, 3 n0, 4 nc, 5 ldw, 6 has_bias, 7 has_res
 
 override W_DTYPE: u32 = 0u; // 0 f32, 1 f16, 2 bf16
+
+// LinearParams: shaders/linear_params.wgsl.
+@group(0) @binding(0) var<uniform> P: LinearParams;
 
 @group(0) @binding(1) var<storage, read> X4: array<vec4<f32>>;
 @group(0) @binding(2) var<storage, read> W4: array<vec4<u32>>;
@@ -16,12 +17,12 @@ override W_DTYPE: u32 = 0u; // 0 f32, 1 f16, 2 bf16
 @group(0) @binding(5) var<storage, read_write> Y: array<f32>;
 
 fn store(row: u32, c: u32, v: f32) {
-    let M = pu(0u); let N = pu(2u); let n0 = pu(3u); let nc = pu(4u);
+    let M = P.m; let N = P.n; let n0 = P.n0; let nc = P.nc;
     if (row >= M || c >= nc) { return; }
     var o = v;
-    if (pu(6u) != 0u) { o = o + B[n0 + c]; }
+    if (P.has_bias != 0u) { o = o + B[n0 + c]; }
     let idx = row * N + n0 + c;
-    if (pu(7u) != 0u) { o = o + R[idx]; }
+    if (P.has_res != 0u) { o = o + R[idx]; }
     Y[idx] = o;
 }
 
@@ -37,10 +38,10 @@ fn h16x8(w: vec4<u32>, hi: bool) -> vec4<f32> {
 // f32 weights: invocation = 4 rows × 4 columns. Grid: (ceil(nc/4)/64, ceil(M/4)).
 @compute @workgroup_size(64)
 fn linear_rb_f32(@builtin(global_invocation_id) gid: vec3<u32>) {
-    let M = pu(0u); let K = pu(1u); let ldw = pu(5u);
+    let M = P.m; let K = P.k; let ldw = P.ldw;
     let c = gid.x * 4u;
     let r0 = gid.y * 4u;
-    if (c >= pu(4u) || r0 >= M) { return; }
+    if (c >= P.nc || r0 >= M) { return; }
     let k4 = K / 4u;
     let x0 = min(r0, M - 1u) * k4;
     let x1 = min(r0 + 1u, M - 1u) * k4;
@@ -69,10 +70,10 @@ fn linear_rb_f32(@builtin(global_invocation_id) gid: vec3<u32>) {
 // 16-bit weights: invocation = 2 rows × 8 columns. Grid: (ceil(nc/8)/64, ceil(M/2)).
 @compute @workgroup_size(64)
 fn linear_rb_h16(@builtin(global_invocation_id) gid: vec3<u32>) {
-    let M = pu(0u); let K = pu(1u); let ldw = pu(5u);
+    let M = P.m; let K = P.k; let ldw = P.ldw;
     let c = gid.x * 8u;
     let r0 = gid.y * 2u;
-    if (c >= pu(4u) || r0 >= M) { return; }
+    if (c >= P.nc || r0 >= M) { return; }
     let k4 = K / 4u;
     let x0 = min(r0, M - 1u) * k4;
     let x1 = min(r0 + 1u, M - 1u) * k4;

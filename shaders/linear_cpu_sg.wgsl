@@ -16,10 +16,11 @@
 // (K % 32) and subgroups of another size take the
 // plain path (every lane loads its own x). Needs K % 4 == 0; weights [K, ldw]
 // with ldw % 8 == 0.
-//
-// params as linear.wgsl: 0 M, 1 K, 2 N, 3 n0, 4 nc, 5 ldw, 6 has_bias, 7 has_res
 
 override W_DTYPE: u32 = 0u; // 0 f32, 1 f16, 2 bf16
+
+// LinearParams: shaders/linear_params.wgsl.
+@group(0) @binding(0) var<uniform> P: LinearParams;
 
 @group(0) @binding(1) var<storage, read> X4: array<vec4<f32>>;
 @group(0) @binding(2) var<storage, read> W4: array<vec4<u32>>;
@@ -28,14 +29,14 @@ override W_DTYPE: u32 = 0u; // 0 f32, 1 f16, 2 bf16
 @group(0) @binding(5) var<storage, read_write> Y: array<f32>;
 
 fn store4(row: u32, c: u32, v: vec4<f32>) {
-    let M = pu(0u); let N = pu(2u); let n0 = pu(3u); let nc = pu(4u);
+    let M = P.m; let N = P.n; let n0 = P.n0; let nc = P.nc;
     if (row >= M) { return; }
     for (var j = 0u; j < 4u; j = j + 1u) {
         if (c + j < nc) {
             var o = v[j];
-            if (pu(6u) != 0u) { o = o + B[n0 + c + j]; }
+            if (P.has_bias != 0u) { o = o + B[n0 + c + j]; }
             let idx = row * N + n0 + c + j;
-            if (pu(7u) != 0u) { o = o + R[idx]; }
+            if (P.has_res != 0u) { o = o + R[idx]; }
             Y[idx] = o;
         }
     }
@@ -54,7 +55,7 @@ fn h16x8(w: vec4<u32>, hi: bool) -> vec4<f32> {
 @compute @workgroup_size(64)
 fn linear_sg_f32_r1(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32,
         @builtin(subgroup_size) sg: u32) {
-    let M = pu(0u); let K = pu(1u); let ldw = pu(5u);
+    let M = P.m; let K = P.k; let ldw = P.ldw;
     let c = gid.x * 4u;
     let r0 = gid.y * 1u;
     let k4 = K / 4u;
@@ -134,7 +135,7 @@ fn linear_sg_f32_r1(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(subg
 @compute @workgroup_size(64)
 fn linear_sg_f32_r4(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32,
         @builtin(subgroup_size) sg: u32) {
-    let M = pu(0u); let K = pu(1u); let ldw = pu(5u);
+    let M = P.m; let K = P.k; let ldw = P.ldw;
     let c = gid.x * 4u;
     let r0 = gid.y * 4u;
     let k4 = K / 4u;
@@ -280,7 +281,7 @@ fn linear_sg_f32_r4(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(subg
 @compute @workgroup_size(64)
 fn linear_sg_f32_r16(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32,
         @builtin(subgroup_size) sg: u32) {
-    let M = pu(0u); let K = pu(1u); let ldw = pu(5u);
+    let M = P.m; let K = P.k; let ldw = P.ldw;
     let c = gid.x * 4u;
     let r0 = gid.y * 16u;
     let k4 = K / 4u;
@@ -690,7 +691,7 @@ fn linear_sg_f32_r16(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(sub
 @compute @workgroup_size(64)
 fn linear_sg_f32_r32(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32,
         @builtin(subgroup_size) sg: u32) {
-    let M = pu(0u); let K = pu(1u); let ldw = pu(5u);
+    let M = P.m; let K = P.k; let ldw = P.ldw;
     let c = gid.x * 4u;
     let r0 = gid.y * 32u;
     let k4 = K / 4u;
@@ -1452,7 +1453,7 @@ fn linear_sg_f32_r32(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(sub
 @compute @workgroup_size(64)
 fn linear_sg_h16_r1(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32,
         @builtin(subgroup_size) sg: u32) {
-    let M = pu(0u); let K = pu(1u); let ldw = pu(5u);
+    let M = P.m; let K = P.k; let ldw = P.ldw;
     let c = gid.x * 8u;
     let r0 = gid.y * 1u;
     let k4 = K / 4u;
@@ -1559,7 +1560,7 @@ fn linear_sg_h16_r1(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(subg
 @compute @workgroup_size(64)
 fn linear_sg_h16_r4(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32,
         @builtin(subgroup_size) sg: u32) {
-    let M = pu(0u); let K = pu(1u); let ldw = pu(5u);
+    let M = P.m; let K = P.k; let ldw = P.ldw;
     let c = gid.x * 8u;
     let r0 = gid.y * 4u;
     let k4 = K / 4u;
@@ -1759,7 +1760,7 @@ fn linear_sg_h16_r4(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(subg
 @compute @workgroup_size(64)
 fn linear_sg_h16_r16(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32,
         @builtin(subgroup_size) sg: u32) {
-    let M = pu(0u); let K = pu(1u); let ldw = pu(5u);
+    let M = P.m; let K = P.k; let ldw = P.ldw;
     let c = gid.x * 8u;
     let r0 = gid.y * 16u;
     let k4 = K / 4u;

@@ -14,10 +14,25 @@
 // the fastest dimension) runs over them. Both textures are zero-padded (x to
 // K4p = ceil(K/32)*8 texels and a multiple of R rows, the weights to 32*K4p/8
 // texels and 64-texel rows), so no load needs a bounds check.
-//
-// params: 0 M, 1 K, 2 N, 3 n0, 4 nc, 5 K4p, 6 has_bias, 7 has_res, 8 Mp
 
 override W_DTYPE: u32 = 0u; // 0 f32, 1 f16, 2 bf16
+
+// `LinearTexParams` in src/backend/wgpu/kernels/linear.rs: y [m, n] (+ bias)
+// (+ residual) from x [m, k], packed into a k4p × mp texture, and a weight
+// texture that writes columns [n0, n0 + nc) of y. Flags are 0 or 1.
+struct LinearTexParams {
+    m: u32,
+    k: u32,
+    n: u32,
+    n0: u32,
+    nc: u32,
+    k4p: u32,
+    has_bias: u32,
+    has_res: u32,
+    mp: u32,
+}
+
+@group(0) @binding(0) var<uniform> P: LinearTexParams;
 
 @group(0) @binding(1) var XT: texture_storage_2d<rgba32float, read>;
 @group(0) @binding(2) var WT: texture_storage_2d<rgba32float, read>;
@@ -32,7 +47,7 @@ override W_DTYPE: u32 = 0u; // 0 f32, 1 f16, 2 bf16
 // and past M (up to the texture's K4p x Mp). Grid: (ceil(K4p/64), Mp).
 @compute @workgroup_size(64)
 fn pack_x(@builtin(global_invocation_id) gid: vec3<u32>) {
-    let M = pu(0u); let K = pu(1u); let K4p = pu(5u);
+    let M = P.m; let K = P.k; let K4p = P.k4p;
     let t = gid.x; let m = gid.y;
     if (t >= K4p) { return; }
     var v = vec4<f32>(0.0);
@@ -46,14 +61,14 @@ fn pack_x(@builtin(global_invocation_id) gid: vec3<u32>) {
 }
 
 fn store4(row: u32, c: u32, v: vec4<f32>) {
-    let M = pu(0u); let N = pu(2u); let n0 = pu(3u); let nc = pu(4u);
+    let M = P.m; let N = P.n; let n0 = P.n0; let nc = P.nc;
     if (row >= M) { return; }
     for (var j = 0u; j < 4u; j = j + 1u) {
         if (c + j < nc) {
             var o = v[j];
-            if (pu(6u) != 0u) { o = o + B[n0 + c + j]; }
+            if (P.has_bias != 0u) { o = o + B[n0 + c + j]; }
             let idx = row * N + n0 + c + j;
-            if (pu(7u) != 0u) { o = o + R[idx]; }
+            if (P.has_res != 0u) { o = o + R[idx]; }
             Y[idx] = o;
         }
     }
@@ -107,7 +122,7 @@ fn linear_tex_f32_r16(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invo
     var a13 = vec4<f32>(0.0);
     var a14 = vec4<f32>(0.0);
     var a15 = vec4<f32>(0.0);
-    let nb = pu(5u) / 8u;
+    let nb = P.k4p / 8u;
     for (var kb = 0u; kb < nb; kb = kb + 1u) {
         let xo = i32(kb * 8u + lane);
         let v0 = textureLoad(XT, vec2<i32>(xo, x0));
@@ -496,7 +511,7 @@ fn linear_tex_f32_r24(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invo
     var a21 = vec4<f32>(0.0);
     var a22 = vec4<f32>(0.0);
     var a23 = vec4<f32>(0.0);
-    let nb = pu(5u) / 8u;
+    let nb = P.k4p / 8u;
     for (var kb = 0u; kb < nb; kb = kb + 1u) {
         let xo = i32(kb * 8u + lane);
         let v0 = textureLoad(XT, vec2<i32>(xo, x0));
@@ -997,7 +1012,7 @@ fn linear_tex_h16_r8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invoc
     var a5 = vec4<f32>(0.0); var b5 = vec4<f32>(0.0);
     var a6 = vec4<f32>(0.0); var b6 = vec4<f32>(0.0);
     var a7 = vec4<f32>(0.0); var b7 = vec4<f32>(0.0);
-    let nb = pu(5u) / 8u;
+    let nb = P.k4p / 8u;
     for (var kb = 0u; kb < nb; kb = kb + 1u) {
         let xo = i32(kb * 8u + lane);
         let v0 = textureLoad(XT, vec2<i32>(xo, x0));
@@ -1298,7 +1313,7 @@ fn linear_tex_h16_r12(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invo
     var a9 = vec4<f32>(0.0); var b9 = vec4<f32>(0.0);
     var a10 = vec4<f32>(0.0); var b10 = vec4<f32>(0.0);
     var a11 = vec4<f32>(0.0); var b11 = vec4<f32>(0.0);
-    let nb = pu(5u) / 8u;
+    let nb = P.k4p / 8u;
     for (var kb = 0u; kb < nb; kb = kb + 1u) {
         let xo = i32(kb * 8u + lane);
         let v0 = textureLoad(XT, vec2<i32>(xo, x0));

@@ -10,10 +10,21 @@
 @group(0) @binding(5) var<storage, read> SC: array<f32>;
 @group(0) @binding(6) var<storage, read> SH: array<f32>;
 
-// ---- RMSNorm. params: 0 rows, 1 group, 2 eps, 3 plus_one, 4 affine --------
+// The parameter structs mirror src/backend/wgpu/kernels/norm.rs; flags are 0 or 1.
+
+// ---- RMSNorm over rows of `group` values (scale w, or 1 + w where plus_one) --
+struct RmsNormParams {
+    rows: u32,
+    group: u32,
+    eps: f32,
+    plus_one: u32,
+    affine: u32,
+}
+@group(0) @binding(0) var<uniform> RMS: RmsNormParams;
+
 fn rms_scale(i: u32) -> f32 {
-    if (pu(4u) == 0u) { return 1.0; }
-    if (pu(3u) != 0u) { return 1.0 + WT[i]; }
+    if (RMS.affine == 0u) { return 1.0; }
+    if (RMS.plus_one != 0u) { return 1.0 + WT[i]; }
     return WT[i];
 }
 
@@ -22,30 +33,38 @@ fn rms_wg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: v
           @builtin(local_invocation_index) lid: u32 /*SG_ARGS*/) {
     /*SG_INIT*/
     let row = flat_group(wid, nwg);
-    if (row >= pu(0u)) { return; }
-    let g = pu(1u);
+    if (row >= RMS.rows) { return; }
+    let g = RMS.group;
     let o = row * g;
     var ss = 0.0;
     for (var i = lid; i < g; i = i + WG) { let v = X[o + i]; ss = ss + v * v; }
-    let r = inverseSqrt(wg_sum(ss, lid) / f32(g) + pf(2u));
+    let r = inverseSqrt(wg_sum(ss, lid) / f32(g) + RMS.eps);
     for (var i = lid; i < g; i = i + WG) { Y[o + i] = X[o + i] * r * rms_scale(i); }
 }
 
 @compute @workgroup_size(64)
 fn rms_row(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let row = gid.x + gid.y * nwg.x * 64u;
-    if (row >= pu(0u)) { return; }
-    let g = pu(1u);
+    if (row >= RMS.rows) { return; }
+    let g = RMS.group;
     let o = row * g;
     var ss = 0.0;
     for (var i = 0u; i < g; i = i + 1u) { let v = X[o + i]; ss = ss + v * v; }
-    let r = inverseSqrt(ss / f32(g) + pf(2u));
+    let r = inverseSqrt(ss / f32(g) + RMS.eps);
     for (var i = 0u; i < g; i = i + 1u) { Y[o + i] = X[o + i] * r * rms_scale(i); }
 }
 
-// ---- LayerNorm. params: 0 rows, 1 d, 2 eps, 3 affine -----------------------
+// ---- LayerNorm ----------------------------------------------------------------
+struct LayerNormParams {
+    rows: u32,
+    d: u32,
+    eps: f32,
+    affine: u32,
+}
+@group(0) @binding(0) var<uniform> LN: LayerNormParams;
+
 fn ln_out(i: u32, v: f32) -> f32 {
-    if (pu(3u) == 0u) { return v; }
+    if (LN.affine == 0u) { return v; }
     return v * WT[i] + BS[i];
 }
 
@@ -54,41 +73,47 @@ fn ln_wg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: ve
          @builtin(local_invocation_index) lid: u32 /*SG_ARGS*/) {
     /*SG_INIT*/
     let row = flat_group(wid, nwg);
-    if (row >= pu(0u)) { return; }
-    let d = pu(1u);
+    if (row >= LN.rows) { return; }
+    let d = LN.d;
     let o = row * d;
     var s = 0.0;
     for (var i = lid; i < d; i = i + WG) { s = s + X[o + i]; }
     let mean = wg_sum(s, lid) / f32(d);
     var v = 0.0;
     for (var i = lid; i < d; i = i + WG) { let t = X[o + i] - mean; v = v + t * t; }
-    let r = inverseSqrt(wg_sum(v, lid) / f32(d) + pf(2u));
+    let r = inverseSqrt(wg_sum(v, lid) / f32(d) + LN.eps);
     for (var i = lid; i < d; i = i + WG) { Y[o + i] = ln_out(i, (X[o + i] - mean) * r); }
 }
 
 @compute @workgroup_size(64)
 fn ln_row(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let row = gid.x + gid.y * nwg.x * 64u;
-    if (row >= pu(0u)) { return; }
-    let d = pu(1u);
+    if (row >= LN.rows) { return; }
+    let d = LN.d;
     let o = row * d;
     var s = 0.0;
     for (var i = 0u; i < d; i = i + 1u) { s = s + X[o + i]; }
     let mean = s / f32(d);
     var v = 0.0;
     for (var i = 0u; i < d; i = i + 1u) { let t = X[o + i] - mean; v = v + t * t; }
-    let r = inverseSqrt(v / f32(d) + pf(2u));
+    let r = inverseSqrt(v / f32(d) + LN.eps);
     for (var i = 0u; i < d; i = i + 1u) { Y[o + i] = ln_out(i, (X[o + i] - mean) * r); }
 }
 
-// ---- softmax over the last dim. params: 0 rows, 1 d ------------------------
+// ---- softmax over the last dim --------------------------------------------------
+struct SoftmaxParams {
+    rows: u32,
+    d: u32,
+}
+@group(0) @binding(0) var<uniform> SM: SoftmaxParams;
+
 @compute @workgroup_size(64)
 fn softmax_wg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
               @builtin(local_invocation_index) lid: u32 /*SG_ARGS*/) {
     /*SG_INIT*/
     let row = flat_group(wid, nwg);
-    if (row >= pu(0u)) { return; }
-    let d = pu(1u);
+    if (row >= SM.rows) { return; }
+    let d = SM.d;
     let o = row * d;
     var m = -3.0e38;
     for (var i = lid; i < d; i = i + WG) { m = max(m, X[o + i]); }
@@ -102,8 +127,8 @@ fn softmax_wg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nw
 @compute @workgroup_size(64)
 fn softmax_row(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let row = gid.x + gid.y * nwg.x * 64u;
-    if (row >= pu(0u)) { return; }
-    let d = pu(1u);
+    if (row >= SM.rows) { return; }
+    let d = SM.d;
     let o = row * d;
     var m = -3.0e38;
     for (var i = 0u; i < d; i = i + 1u) { m = max(m, X[o + i]); }
@@ -113,14 +138,27 @@ fn softmax_row(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workg
     for (var i = 0u; i < d; i = i + 1u) { Y[o + i] = exp(X[o + i] - m) * inv; }
 }
 
-// ---- AdaLN modulate: norm(x)(1 + scale) + shift, x [B, R, D] -----------------
-// params: 0 B, 1 R, 2 D, 3 eps, 4 norm (0 rms, 1 layer), 5/6 scale batch/row
-// stride, 7/8 shift batch/row stride (0 where broadcast)
+// ---- AdaLN modulate: norm(x)(1 + scale) + shift, x [batch, len, d] -------------
+// Scale and shift are read with batch/row strides (0 where broadcast).
+struct ModulateParams {
+    batch: u32,
+    len: u32,
+    d: u32,
+    eps: f32,
+    // 0 RMSNorm, 1 LayerNorm
+    norm_kind: u32,
+    scale_stride_b: u32,
+    scale_stride_r: u32,
+    shift_stride_b: u32,
+    shift_stride_r: u32,
+}
+@group(0) @binding(0) var<uniform> MOD: ModulateParams;
+
 fn mod_out(row: u32, i: u32, v: f32) -> f32 {
-    let b = row / pu(1u);
-    let r = row % pu(1u);
-    let sc = SC[b * pu(5u) + r * pu(6u) + i];
-    let sh = SH[b * pu(7u) + r * pu(8u) + i];
+    let b = row / MOD.len;
+    let r = row % MOD.len;
+    let sc = SC[b * MOD.scale_stride_b + r * MOD.scale_stride_r + i];
+    let sh = SH[b * MOD.shift_stride_b + r * MOD.shift_stride_r + i];
     return v * (1.0 + sc) + sh;
 }
 
@@ -129,35 +167,35 @@ fn modulate_wg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) n
                @builtin(local_invocation_index) lid: u32 /*SG_ARGS*/) {
     /*SG_INIT*/
     let row = flat_group(wid, nwg);
-    if (row >= pu(0u) * pu(1u)) { return; }
-    let d = pu(2u);
+    if (row >= MOD.batch * MOD.len) { return; }
+    let d = MOD.d;
     let o = row * d;
     var mean = 0.0;
-    if (pu(4u) == 1u) {
+    if (MOD.norm_kind == 1u) {
         var s = 0.0;
         for (var i = lid; i < d; i = i + WG) { s = s + X[o + i]; }
         mean = wg_sum(s, lid) / f32(d);
     }
     var v = 0.0;
     for (var i = lid; i < d; i = i + WG) { let t = X[o + i] - mean; v = v + t * t; }
-    let r = inverseSqrt(wg_sum(v, lid) / f32(d) + pf(3u));
+    let r = inverseSqrt(wg_sum(v, lid) / f32(d) + MOD.eps);
     for (var i = lid; i < d; i = i + WG) { Y[o + i] = mod_out(row, i, (X[o + i] - mean) * r); }
 }
 
 @compute @workgroup_size(64)
 fn modulate_row(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let row = gid.x + gid.y * nwg.x * 64u;
-    if (row >= pu(0u) * pu(1u)) { return; }
-    let d = pu(2u);
+    if (row >= MOD.batch * MOD.len) { return; }
+    let d = MOD.d;
     let o = row * d;
     var mean = 0.0;
-    if (pu(4u) == 1u) {
+    if (MOD.norm_kind == 1u) {
         var s = 0.0;
         for (var i = 0u; i < d; i = i + 1u) { s = s + X[o + i]; }
         mean = s / f32(d);
     }
     var v = 0.0;
     for (var i = 0u; i < d; i = i + 1u) { let t = X[o + i] - mean; v = v + t * t; }
-    let r = inverseSqrt(v / f32(d) + pf(3u));
+    let r = inverseSqrt(v / f32(d) + MOD.eps);
     for (var i = 0u; i < d; i = i + 1u) { Y[o + i] = mod_out(row, i, (X[o + i] - mean) * r); }
 }

@@ -2,8 +2,22 @@
 // angle per (token, pair). Pairs are (i, i + rot/2) ("rotate half") or
 // (2i, 2i + 1) (interleaved), inside [rot_offset, rot_offset + rot) of each
 // head; other dims pass through. The angle tables are built on the host.
-//
-// params: 0 n, 1 L, 2 H, 3 d, 4 rot_offset, 5 half (= rot/2), 6 interleaved, 7 cos/sin batched
+
+// `RopeParams` in src/backend/wgpu/kernels/rope.rs; flags are 0 or 1.
+struct RopeParams {
+    n: u32,
+    len: u32,
+    n_heads: u32,
+    head_dim: u32,
+    rot_offset: u32,
+    // rot / 2
+    half_rot: u32,
+    interleaved: u32,
+    // cos/sin per batch row ([B, L, rot/2]) rather than shared ([1, L, rot/2])
+    batched: u32,
+}
+
+@group(0) @binding(0) var<uniform> P: RopeParams;
 
 @group(0) @binding(1) var<storage, read> X: array<f32>;
 @group(0) @binding(2) var<storage, read> COS: array<f32>;
@@ -13,9 +27,9 @@
 @compute @workgroup_size(256)
 fn rope(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let e = flat_group(wid, nwg) * 256u + lid;
-    if (e >= pu(0u)) { return; }
-    let L = pu(1u); let H = pu(2u); let d = pu(3u);
-    let off = pu(4u); let half = pu(5u);
+    if (e >= P.n) { return; }
+    let L = P.len; let H = P.n_heads; let d = P.head_dim;
+    let off = P.rot_offset; let half = P.half_rot;
     let t = e % d;
     let tok = e / (H * d); // b * L + l
     let x = X[e];
@@ -24,7 +38,7 @@ fn rope(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     var pair: u32;
     var partner: u32;
     var first: bool;
-    if (pu(6u) != 0u) {
+    if (P.interleaved != 0u) {
         pair = tt / 2u;
         first = (tt % 2u) == 0u;
         if (first) { partner = e + 1u; } else { partner = e - 1u; }
@@ -33,7 +47,7 @@ fn rope(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
         if (first) { pair = tt; partner = e + half; } else { pair = tt - half; partner = e - half; }
     }
     var row = tok;
-    if (pu(7u) == 0u) { row = tok % L; }
+    if (P.batched == 0u) { row = tok % L; }
     let c = COS[row * half + pair];
     let s = SIN[row * half + pair];
     let xp = X[partner];

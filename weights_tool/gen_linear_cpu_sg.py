@@ -43,10 +43,11 @@ HEADER = """\
 // (K % 32) and subgroups of another size take the
 // plain path (every lane loads its own x). Needs K % 4 == 0; weights [K, ldw]
 // with ldw % 8 == 0.
-//
-// params as linear.wgsl: 0 M, 1 K, 2 N, 3 n0, 4 nc, 5 ldw, 6 has_bias, 7 has_res
 
 override W_DTYPE: u32 = 0u; // 0 f32, 1 f16, 2 bf16
+
+// LinearParams: shaders/linear_params.wgsl.
+@group(0) @binding(0) var<uniform> P: LinearParams;
 
 @group(0) @binding(1) var<storage, read> X4: array<vec4<f32>>;
 @group(0) @binding(2) var<storage, read> W4: array<vec4<u32>>;
@@ -55,17 +56,17 @@ override W_DTYPE: u32 = 0u; // 0 f32, 1 f16, 2 bf16
 @group(0) @binding(5) var<storage, read_write> Y: array<f32>;
 """
 
-# Stores and unpacking, shared by both files.
+# Stores and unpacking, shared by both files (each names its parameters P).
 HELPERS = """
 fn store4(row: u32, c: u32, v: vec4<f32>) {
-    let M = pu(0u); let N = pu(2u); let n0 = pu(3u); let nc = pu(4u);
+    let M = P.m; let N = P.n; let n0 = P.n0; let nc = P.nc;
     if (row >= M) { return; }
     for (var j = 0u; j < 4u; j = j + 1u) {
         if (c + j < nc) {
             var o = v[j];
-            if (pu(6u) != 0u) { o = o + B[n0 + c + j]; }
+            if (P.has_bias != 0u) { o = o + B[n0 + c + j]; }
             let idx = row * N + n0 + c + j;
-            if (pu(7u) != 0u) { o = o + R[idx]; }
+            if (P.has_res != 0u) { o = o + R[idx]; }
             Y[idx] = o;
         }
     }
@@ -114,7 +115,7 @@ def kernel(dtype, rows):
     p("@compute @workgroup_size(64)")
     p(f"fn linear_sg_{dtype}_r{rows}(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32,")
     p("        @builtin(subgroup_size) sg: u32) {")
-    p("    let M = pu(0u); let K = pu(1u); let ldw = pu(5u);")
+    p("    let M = P.m; let K = P.k; let ldw = P.ldw;")
     p(f"    let c = gid.x * {cols}u;")
     p(f"    let r0 = gid.y * {rows}u;")
     p("    let k4 = K / 4u;")
@@ -182,10 +183,25 @@ TEX_HEADER = """\
 // the fastest dimension) runs over them. Both textures are zero-padded (x to
 // K4p = ceil(K/32)*8 texels and a multiple of R rows, the weights to 32*K4p/8
 // texels and 64-texel rows), so no load needs a bounds check.
-//
-// params: 0 M, 1 K, 2 N, 3 n0, 4 nc, 5 K4p, 6 has_bias, 7 has_res, 8 Mp
 
 override W_DTYPE: u32 = 0u; // 0 f32, 1 f16, 2 bf16
+
+// `LinearTexParams` in src/backend/wgpu/kernels/linear.rs: y [m, n] (+ bias)
+// (+ residual) from x [m, k], packed into a k4p × mp texture, and a weight
+// texture that writes columns [n0, n0 + nc) of y. Flags are 0 or 1.
+struct LinearTexParams {
+    m: u32,
+    k: u32,
+    n: u32,
+    n0: u32,
+    nc: u32,
+    k4p: u32,
+    has_bias: u32,
+    has_res: u32,
+    mp: u32,
+}
+
+@group(0) @binding(0) var<uniform> P: LinearTexParams;
 
 @group(0) @binding(1) var XT: texture_storage_2d<rgba32float, read>;
 @group(0) @binding(2) var WT: texture_storage_2d<rgba32float, read>;
@@ -200,7 +216,7 @@ override W_DTYPE: u32 = 0u; // 0 f32, 1 f16, 2 bf16
 // and past M (up to the texture's K4p x Mp). Grid: (ceil(K4p/64), Mp).
 @compute @workgroup_size(64)
 fn pack_x(@builtin(global_invocation_id) gid: vec3<u32>) {
-    let M = pu(0u); let K = pu(1u); let K4p = pu(5u);
+    let M = P.m; let K = P.k; let K4p = P.k4p;
     let t = gid.x; let m = gid.y;
     if (t >= K4p) { return; }
     var v = vec4<f32>(0.0);
@@ -231,7 +247,7 @@ def tex_kernel(dtype, rows):
         p(f"    let x{r} = i32(r0 + {r}u);")
     for r in range(rows):
         p(f"    var a{r} = vec4<f32>(0.0);" + (f" var b{r} = vec4<f32>(0.0);" if h16 else ""))
-    p("    let nb = pu(5u) / 8u;")
+    p("    let nb = P.k4p / 8u;")
     p("    for (var kb = 0u; kb < nb; kb = kb + 1u) {")
     p("        let xo = i32(kb * 8u + lane);")
     for r in range(rows):

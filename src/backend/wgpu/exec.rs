@@ -215,7 +215,11 @@ impl WgpuExec {
                 entries.push(wgpu::BindGroupEntry { binding: *b, resource: wgpu::BindingResource::TextureView(view) });
             }
             let bind_group = gpu.scoped(&format!("binding {}", d.key.entry), || {
-                gpu.device.create_bind_group(&wgpu::BindGroupDescriptor { label: Some(d.key.entry), layout: &layout, entries: &entries })
+                gpu.device.create_bind_group(&wgpu::BindGroupDescriptor {
+                    label: Some(d.key.entry.name()),
+                    layout: &layout,
+                    entries: &entries,
+                })
             })?;
             Counters::add(&gpu.counters.bind_groups_created, 1);
             recorded.push(Recorded { pipeline, bind_group, groups: d.groups });

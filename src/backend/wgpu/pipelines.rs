@@ -1,12 +1,15 @@
 //! Compute pipelines, compiled once per key. A key is a small struct: the
-//! shader family, the entry point, whether the subgroup reduction is used,
-//! and pipeline-overridable constants (never shapes pasted into text).
+//! entry point (which names its shader family and parameter struct), whether
+//! the subgroup reduction is used, and pipeline-overridable constants (never
+//! shapes pasted into text).
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 
 use super::counters::Counters;
 use super::device::Gpu;
+use super::kernels::params::{KernelParams, ParamsLayout};
+use super::kernels::{attention, conv1d, conv3d, copy, deltanet, elementwise, linear, norm, rope};
 use crate::error::Result;
 
 /// One WGSL file per kernel family (`shaders/`).
@@ -48,6 +51,10 @@ impl Family {
             Family::LinearCpuTex => include_str!("../../../shaders/linear_cpu_tex.wgsl"),
         }
     }
+    /// Families whose kernels read `LinearParams` (`shaders/linear_params.wgsl`).
+    fn reads_linear_params(self) -> bool {
+        matches!(self, Family::Linear | Family::LinearCpu | Family::LinearCpuSg)
+    }
     /// Families that read packed linear weights (`shaders/weights.wgsl`).
     fn reads_packed_weights(self) -> bool {
         matches!(self, Family::Linear | Family::Conv3d)
@@ -59,34 +66,128 @@ impl Family {
 }
 
 const COMMON: &str = include_str!("../../../shaders/common.wgsl");
+const LINEAR_PARAMS: &str = include_str!("../../../shaders/linear_params.wgsl");
 const WEIGHTS: &str = include_str!("../../../shaders/weights.wgsl");
 const REDUCE_SHARED: &str = include_str!("../../../shaders/reduce_shared.wgsl");
 const REDUCE_SUBGROUP: &str = include_str!("../../../shaders/reduce_subgroup.wgsl");
 
+/// Declares `Entry`: every kernel entry point, with its family, its name in the
+/// WGSL and the parameter struct it reads (checked against the WGSL by `kernels::layout_tests`).
+macro_rules! entries {
+    ($($(#[$meta:meta])* $variant:ident = $family:ident $name:literal $params:ty;)*) => {
+        /// A kernel entry point (one `@compute fn` of a family's shader).
+        #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+        pub enum Entry {
+            $($(#[$meta])* $variant),*
+        }
+
+        impl Entry {
+            pub const ALL: &[Entry] = &[$(Entry::$variant),*];
+            pub fn family(self) -> Family {
+                match self {
+                    $(Entry::$variant => Family::$family),*
+                }
+            }
+            /// The entry point's name in the WGSL.
+            pub fn name(self) -> &'static str {
+                match self {
+                    $(Entry::$variant => $name),*
+                }
+            }
+            /// The parameter struct the entry reads at binding 0.
+            pub fn params(self) -> &'static ParamsLayout {
+                match self {
+                    $(Entry::$variant => <$params as KernelParams>::LAYOUT),*
+                }
+            }
+        }
+    };
+}
+
+impl std::fmt::Display for Entry {
+    fn fmt(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+entries! {
+    LinearNaive = Linear "linear_naive" linear::LinearParams;
+    LinearTiled = Linear "linear_tiled" linear::LinearParams;
+    MatmulNaive = Linear "matmul_naive" linear::MatmulParams;
+    LinearRbF32 = LinearCpu "linear_rb_f32" linear::LinearParams;
+    LinearRbH16 = LinearCpu "linear_rb_h16" linear::LinearParams;
+    LinearSgF32R1 = LinearCpuSg "linear_sg_f32_r1" linear::LinearParams;
+    LinearSgF32R4 = LinearCpuSg "linear_sg_f32_r4" linear::LinearParams;
+    LinearSgF32R16 = LinearCpuSg "linear_sg_f32_r16" linear::LinearParams;
+    LinearSgF32R32 = LinearCpuSg "linear_sg_f32_r32" linear::LinearParams;
+    LinearSgH16R1 = LinearCpuSg "linear_sg_h16_r1" linear::LinearParams;
+    LinearSgH16R4 = LinearCpuSg "linear_sg_h16_r4" linear::LinearParams;
+    LinearSgH16R16 = LinearCpuSg "linear_sg_h16_r16" linear::LinearParams;
+    /// x into the texture that the texture linears read.
+    PackX = LinearCpuTex "pack_x" linear::LinearTexParams;
+    LinearTexF32R16 = LinearCpuTex "linear_tex_f32_r16" linear::LinearTexParams;
+    LinearTexF32R24 = LinearCpuTex "linear_tex_f32_r24" linear::LinearTexParams;
+    LinearTexH16R8 = LinearCpuTex "linear_tex_h16_r8" linear::LinearTexParams;
+    LinearTexH16R12 = LinearCpuTex "linear_tex_h16_r12" linear::LinearTexParams;
+    AttnWg = Attention "attn_wg" attention::AttentionParams;
+    AttnRow = Attention "attn_row" attention::AttentionParams;
+    AttnRow4 = Attention "attn_row4" attention::AttentionParams;
+    RmsWg = Norm "rms_wg" norm::RmsNormParams;
+    RmsRow = Norm "rms_row" norm::RmsNormParams;
+    LnWg = Norm "ln_wg" norm::LayerNormParams;
+    LnRow = Norm "ln_row" norm::LayerNormParams;
+    SoftmaxWg = Norm "softmax_wg" norm::SoftmaxParams;
+    SoftmaxRow = Norm "softmax_row" norm::SoftmaxParams;
+    ModulateWg = Norm "modulate_wg" norm::ModulateParams;
+    ModulateRow = Norm "modulate_row" norm::ModulateParams;
+    Unary = Elementwise "unary" elementwise::UnaryParams;
+    Glu = Elementwise "glu" elementwise::UnaryParams;
+    Affine = Elementwise "affine" elementwise::AffineParams;
+    Binary = Elementwise "binary" elementwise::BinaryParams;
+    GatedResidual = Elementwise "gated_residual" elementwise::GatedResidualParams;
+    Rope = Rope "rope" rope::RopeParams;
+    CopyStrided = Copy "copy_strided" copy::StridedCopyParams;
+    Gather = Copy "gather" copy::GatherParams;
+    Conv1dCausal = Conv1d "conv1d_causal" conv1d::CausalConv1dParams;
+    GdrChunk = DeltaNet "gdr_chunk" deltanet::GatedDeltaParams;
+    GdrSeq = DeltaNet "gdr_seq" deltanet::GatedDeltaParams;
+    ConvNaive = Conv3d "conv_naive" conv3d::Conv3dParams;
+    ConvRb1 = Conv3d "conv_rb1" conv3d::Conv3dParams;
+    ConvRb2 = Conv3d "conv_rb2" conv3d::Conv3dParams;
+    ConvRb4 = Conv3d "conv_rb4" conv3d::Conv3dParams;
+    ConvRb8 = Conv3d "conv_rb8" conv3d::Conv3dParams;
+    ConvTiled = Conv3d "conv_tiled" conv3d::Conv3dParams;
+    SpaceToDepth = Space "s2d" conv3d::SpaceToDepthParams;
+    DepthToSpace = Space "d2s" conv3d::DepthToSpaceParams;
+}
+
 #[derive(Clone, Debug, PartialEq, Eq, Hash)]
 pub struct KernelKey {
-    pub family: Family,
-    pub entry: &'static str,
+    pub entry: Entry,
     pub subgroups: bool,
     /// Override constants (name, value).
     pub consts: Vec<(&'static str, u32)>,
 }
 
 impl KernelKey {
-    pub fn new(family: Family, entry: &'static str) -> Self {
-        KernelKey { family, entry, subgroups: false, consts: vec![] }
+    pub fn new(entry: Entry) -> Self {
+        KernelKey { entry, subgroups: false, consts: vec![] }
+    }
+    pub fn family(&self) -> Family {
+        self.entry.family()
     }
     pub fn with(mut self, name: &'static str, v: u32) -> Self {
         self.consts.push((name, v));
         self
     }
     pub fn subgroups(mut self, on: bool) -> Self {
-        self.subgroups = on && self.family.reduces();
+        self.subgroups = on && self.family().reduces();
         self
     }
 }
 
-/// The full WGSL text of a family: common prelude, the packed-weight readers
+/// The full WGSL text of a family: common prelude, the linears' parameter
+/// struct where it reads it, the packed-weight readers
 /// where it reads linear weights, the reduction strategy
 /// (shared-memory tree or subgroup ops) where it reduces, then the kernels.
 /// Subgroup builtins must be entry-point arguments, so `SG_ARGS`/`SG_INIT`
@@ -96,6 +197,9 @@ pub fn module_source(family: Family, subgroups: bool) -> String {
     // directive) once the device has `Features::SUBGROUP`.
     let mut s = String::new();
     s.push_str(COMMON);
+    if family.reads_linear_params() {
+        s.push_str(LINEAR_PARAMS);
+    }
     if family.reads_packed_weights() {
         s.push_str(WEIGHTS);
     }
@@ -126,19 +230,20 @@ impl PipelineCache {
         if let Some(p) = self.pipelines.lock().unwrap().get(key) {
             return Ok(p.clone());
         }
+        let family = key.family();
         let module = {
             let mut mods = self.modules.lock().unwrap();
-            match mods.get(&(key.family, key.subgroups)) {
+            match mods.get(&(family, key.subgroups)) {
                 Some(m) => m.clone(),
                 None => {
-                    let src = module_source(key.family, key.subgroups);
-                    let m = gpu.scoped(&format!("compiling shaders/{:?}.wgsl", key.family), || {
+                    let src = module_source(family, key.subgroups);
+                    let m = gpu.scoped(&format!("compiling shaders/{:?}.wgsl", family), || {
                         gpu.device.create_shader_module(wgpu::ShaderModuleDescriptor {
-                            label: Some(key.entry),
+                            label: Some(key.entry.name()),
                             source: wgpu::ShaderSource::Wgsl(src.into()),
                         })
                     })?;
-                    mods.insert((key.family, key.subgroups), m.clone());
+                    mods.insert((family, key.subgroups), m.clone());
                     m
                 }
             }
@@ -146,10 +251,10 @@ impl PipelineCache {
         let consts: Vec<(&str, f64)> = key.consts.iter().map(|(n, v)| (*n, *v as f64)).collect();
         let p = gpu.scoped(&format!("building pipeline {:?}", key), || {
             gpu.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-                label: Some(key.entry),
+                label: Some(key.entry.name()),
                 layout: None,
                 module: &module,
-                entry_point: Some(key.entry),
+                entry_point: Some(key.entry.name()),
                 compilation_options: wgpu::PipelineCompilationOptions { constants: &consts, zero_initialize_workgroup_memory: false },
                 cache: None,
             })

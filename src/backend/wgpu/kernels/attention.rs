@@ -1,10 +1,30 @@
 //! Fused attention: one dispatch, keys/values read in place from one or two segments.
 
+use super::params::{kernel_params, u};
 use super::{Loc, LowerCx, Params};
-use crate::backend::wgpu::pipelines::{Family, KernelKey};
+use crate::backend::wgpu::pipelines::{Entry, KernelKey};
 use crate::backend::wgpu::variants::Tiling;
 use crate::error::Result;
 use crate::graph::{AttnCfg, MaskKind};
+
+kernel_params! {
+    /// q [batch, lq, n_heads·head_dim]; keys/values in segments of l1 and l2
+    /// rows (l2 = 0 for one); mask_kind 0 none, 1 full, 2 keys, 3 head bias,
+    /// 4 head bias + keys; flags are 0 or 1.
+    pub struct AttentionParams {
+        batch: u32,
+        lq: u32,
+        l1: u32,
+        l2: u32,
+        n_heads: u32,
+        n_kv_heads: u32,
+        head_dim: u32,
+        scale: f32,
+        causal: u32,
+        mask_kind: u32,
+        mask_batched: u32,
+    }
+}
 
 pub fn lower(cx: &mut LowerCx, cfg: &AttnCfg, shapes: &[&[usize]], ins: &[&Loc], out: &wgpu::Buffer) -> Result<()> {
     if cfg.head_dim > 256 {
@@ -25,18 +45,19 @@ pub fn lower(cx: &mut LowerCx, cfg: &AttnCfg, shapes: &[&[usize]], ins: &[&Loc],
         MaskKind::HeadBiasKeys => (ins[mi].buf().clone(), 4, shapes[mi][0] > 1),
     };
     let kmask = if cfg.mask == MaskKind::HeadBiasKeys { ins[mi + 1].buf().clone() } else { cx.dummy.clone() };
-    let params = Params::new()
-        .u(b)
-        .u(lq)
-        .u(l1)
-        .u(l2)
-        .u(cfg.n_heads)
-        .u(cfg.n_kv_heads)
-        .u(cfg.head_dim)
-        .f(cfg.scale)
-        .u(cfg.causal as usize)
-        .u(kind)
-        .u(batched as usize);
+    let params = Params::of(&AttentionParams {
+        batch: u(b),
+        lq: u(lq),
+        l1: u(l1),
+        l2: u(l2),
+        n_heads: u(cfg.n_heads),
+        n_kv_heads: u(cfg.n_kv_heads),
+        head_dim: u(cfg.head_dim),
+        scale: cfg.scale,
+        causal: cfg.causal.into(),
+        mask_kind: kind,
+        mask_batched: batched.into(),
+    });
     let binds = vec![
         (1, ins[0].buf().clone()),
         (2, ins[1].buf().clone()),
@@ -54,17 +75,17 @@ pub fn lower(cx: &mut LowerCx, cfg: &AttnCfg, shapes: &[&[usize]], ins: &[&Loc],
     let iters_row = lt * (2 * d + 1) + 2 * d;
     let iters_row4 = lt * (d / 2 + 1) + d;
     let iters_wg = lt.div_ceil(64) * (d + 64 + 32) + 8;
-    let wg = || (KernelKey::new(Family::Attention, "attn_wg").subgroups(cx.variants.use_subgroups()), cx.grid(rows));
-    let row = |entry: &'static str| -> Result<(KernelKey, [u32; 3])> {
+    let wg = || (KernelKey::new(Entry::AttnWg).subgroups(cx.variants.use_subgroups()), cx.grid(rows));
+    let row = |entry: Entry| -> Result<(KernelKey, [u32; 3])> {
         if b * cfg.n_heads > cx.max_groups as usize {
             crate::bail!(Device, "attention: batch × heads = {} exceeds the workgroup grid limit", b * cfg.n_heads);
         }
-        Ok((KernelKey::new(Family::Attention, entry), [lq.div_ceil(64) as u32, (b * cfg.n_heads) as u32, 1]))
+        Ok((KernelKey::new(entry), [lq.div_ceil(64) as u32, (b * cfg.n_heads) as u32, 1]))
     };
     let (key, groups) = match cx.variants.tiling {
         Tiling::Gpu if cx.fits_loop_budget(iters_wg) => wg(),
-        Tiling::Cpu if cfg.head_dim % 4 == 0 && cx.fits_loop_budget(iters_row4) => row("attn_row4")?,
-        Tiling::Cpu | Tiling::Naive if cx.fits_loop_budget(iters_row) => row("attn_row")?,
+        Tiling::Cpu if cfg.head_dim.is_multiple_of(4) && cx.fits_loop_budget(iters_row4) => row(Entry::AttnRow4)?,
+        Tiling::Cpu | Tiling::Naive if cx.fits_loop_budget(iters_row) => row(Entry::AttnRow)?,
         Tiling::Cpu | Tiling::Naive if cx.fits_loop_budget(iters_wg) => wg(),
         _ => crate::bail!(
             Unsupported,

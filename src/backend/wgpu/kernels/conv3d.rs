@@ -2,12 +2,81 @@
 //! rearrangements of the LTX-Video VAE, over channels-last activations.
 
 use super::linear::dtype_code;
+use super::params::{kernel_params, u};
 use super::{Loc, LowerCx, Params};
-use crate::backend::wgpu::pipelines::{Family, KernelKey};
+use crate::backend::wgpu::pipelines::{Entry, KernelKey};
 use crate::backend::wgpu::upload::Layout;
 use crate::backend::wgpu::variants::Tiling;
 use crate::error::Result;
 use crate::graph::{Conv3dCfg, Node, Op};
+
+kernel_params! {
+    /// x [f, h, w, cin] to y [fo, ho, wo, cout] (m = fo·ho·wo pixels) with a
+    /// kt × kh × kw kernel (taps of them), strides, front/top/left pads; one weight
+    /// chunk [cin·taps, ldw] writes channels [n0, n0 + nc). Flags are 0 or 1.
+    pub struct Conv3dParams {
+        f: u32,
+        h: u32,
+        w: u32,
+        cin: u32,
+        fo: u32,
+        ho: u32,
+        wo: u32,
+        cout: u32,
+        kt: u32,
+        kh: u32,
+        kw: u32,
+        stride_t: u32,
+        stride_h: u32,
+        stride_w: u32,
+        pad_t: u32,
+        pad_h: u32,
+        pad_w: u32,
+        n0: u32,
+        nc: u32,
+        ldw: u32,
+        has_bias: u32,
+        has_res: u32,
+        m: u32,
+        taps: u32,
+    }
+
+    /// n output values [fo, ho, wo, co] from x [f, h, w, c]: each output channel
+    /// averages `group` space-to-depth channels; pad_t replicated first frames.
+    pub struct SpaceToDepthParams {
+        n: u32,
+        fo: u32,
+        ho: u32,
+        wo: u32,
+        co: u32,
+        f: u32,
+        h: u32,
+        w: u32,
+        c: u32,
+        stride_t: u32,
+        stride_h: u32,
+        stride_w: u32,
+        group: u32,
+        pad_t: u32,
+    }
+
+    /// n output values [fo, ho, wo, co] from x [f, h, w, c], dropping the first drop_t frames.
+    pub struct DepthToSpaceParams {
+        n: u32,
+        fo: u32,
+        ho: u32,
+        wo: u32,
+        co: u32,
+        f: u32,
+        h: u32,
+        w: u32,
+        c: u32,
+        stride_t: u32,
+        stride_h: u32,
+        stride_w: u32,
+        drop_t: u32,
+    }
+}
 
 /// A grid of (gx, rows) workgroups with rows folded into z over the per-dimension limit.
 fn fold(cx: &LowerCx, name: &str, gx: usize, rows: usize) -> Result<[u32; 3]> {
@@ -34,20 +103,37 @@ pub fn lower_conv(cx: &mut LowerCx, node: &Node, cfg: &Conv3dCfg, shapes: &[&[us
         // conv_rb: 4 channels per lane, as many lanes across channels as there are groups (≤ 8).
         let wx = ch.count.div_ceil(4).next_power_of_two().min(8);
         let entry = match cx.variants.tiling {
-            Tiling::Naive => "conv_naive",
-            Tiling::Cpu => ["conv_rb1", "conv_rb2", "conv_rb4", "conv_rb8"][wx.trailing_zeros() as usize],
-            Tiling::Gpu => "conv_tiled",
+            Tiling::Naive => Entry::ConvNaive,
+            Tiling::Cpu => [Entry::ConvRb1, Entry::ConvRb2, Entry::ConvRb4, Entry::ConvRb8][wx.trailing_zeros() as usize],
+            Tiling::Gpu => Entry::ConvTiled,
         };
-        let key = KernelKey::new(Family::Conv3d, entry).with("W_DTYPE", dtype_code(w.dtype));
-        let mut p = Params::new();
-        for v in [xs[0], xs[1], xs[2], xs[3], fo, ho, wo, cout] {
-            p = p.u(v);
-        }
-        for v in cfg.kernel.iter().chain(&cfg.stride) {
-            p = p.u(*v);
-        }
-        p = p.u(cfg.pad_t[0]).u(cfg.pad_h[0]).u(cfg.pad_w[0]);
-        p = p.u(ch.start).u(ch.count).u(ch.ldw).u(cfg.bias as usize).u(cfg.residual as usize).u(m).u(taps);
+        let key = KernelKey::new(entry).with("W_DTYPE", dtype_code(w.dtype));
+        let p = Params::of(&Conv3dParams {
+            f: u(xs[0]),
+            h: u(xs[1]),
+            w: u(xs[2]),
+            cin: u(xs[3]),
+            fo: u(fo),
+            ho: u(ho),
+            wo: u(wo),
+            cout: u(cout),
+            kt: u(cfg.kernel[0]),
+            kh: u(cfg.kernel[1]),
+            kw: u(cfg.kernel[2]),
+            stride_t: u(cfg.stride[0]),
+            stride_h: u(cfg.stride[1]),
+            stride_w: u(cfg.stride[2]),
+            pad_t: u(cfg.pad_t[0]),
+            pad_h: u(cfg.pad_h[0]),
+            pad_w: u(cfg.pad_w[0]),
+            n0: u(ch.start),
+            nc: u(ch.count),
+            ldw: u(ch.ldw),
+            has_bias: cfg.bias.into(),
+            has_res: cfg.residual.into(),
+            m: u(m),
+            taps: u(taps),
+        });
         let groups = match cx.variants.tiling {
             Tiling::Naive => cx.grid((m * ch.count).div_ceil(64)),
             Tiling::Cpu => fold(cx, &node.name, ch.count.div_ceil(4).div_ceil(wx), m.div_ceil(4).div_ceil(64 / wx))?,
@@ -60,20 +146,50 @@ pub fn lower_conv(cx: &mut LowerCx, node: &Node, cfg: &Conv3dCfg, shapes: &[&[us
 }
 
 pub fn lower_space(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], out: &wgpu::Buffer) -> Result<()> {
-    let xs = shapes[0];
-    let os = &node.shape;
-    let n: usize = os.iter().product();
-    let (entry, stride, a, pad) = match &node.op {
-        Op::SpaceToDepth { stride, group, pad_t } => ("s2d", stride, *group, *pad_t),
-        Op::DepthToSpace { stride, drop_t } => ("d2s", stride, *drop_t, 0),
+    // Both are rank 4 (checked by the graph builder).
+    let (x, o) = (shapes[0], &node.shape);
+    let n: usize = o.iter().product();
+    let (entry, params) = match node.op {
+        Op::SpaceToDepth { stride: s, group, pad_t } => {
+            let p = SpaceToDepthParams {
+                n: u(n),
+                fo: u(o[0]),
+                ho: u(o[1]),
+                wo: u(o[2]),
+                co: u(o[3]),
+                f: u(x[0]),
+                h: u(x[1]),
+                w: u(x[2]),
+                c: u(x[3]),
+                stride_t: u(s[0]),
+                stride_h: u(s[1]),
+                stride_w: u(s[2]),
+                group: u(group),
+                pad_t: u(pad_t),
+            };
+            (Entry::SpaceToDepth, Params::of(&p))
+        }
+        Op::DepthToSpace { stride: s, drop_t } => {
+            let p = DepthToSpaceParams {
+                n: u(n),
+                fo: u(o[0]),
+                ho: u(o[1]),
+                wo: u(o[2]),
+                co: u(o[3]),
+                f: u(x[0]),
+                h: u(x[1]),
+                w: u(x[2]),
+                c: u(x[3]),
+                stride_t: u(s[0]),
+                stride_h: u(s[1]),
+                stride_w: u(s[2]),
+                drop_t: u(drop_t),
+            };
+            (Entry::DepthToSpace, Params::of(&p))
+        }
         _ => unreachable!(),
     };
-    let mut p = Params::new().u(n);
-    for v in os.iter().chain(xs.iter()).chain(stride.iter()) {
-        p = p.u(*v);
-    }
-    p = p.u(a).u(pad);
     let groups = cx.grid(n.div_ceil(256));
-    cx.push(KernelKey::new(Family::Space, entry), vec![(1, ins[0].buf().clone()), (3, out.clone())], p, groups);
+    cx.push(KernelKey::new(entry), vec![(1, ins[0].buf().clone()), (3, out.clone())], params, groups);
     Ok(())
 }

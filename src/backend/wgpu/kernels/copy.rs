@@ -1,42 +1,66 @@
 //! Data movement: strided copies (permute, slice, concat) and gather.
 
 use super::linear::dtype_code;
+use super::params::{axes, kernel_params, u};
 use super::{Loc, LowerCx, Params};
-use crate::backend::wgpu::pipelines::{Family, KernelKey};
+use crate::backend::wgpu::pipelines::{Entry, KernelKey};
 use crate::backend::wgpu::upload::Layout;
 use crate::error::Result;
 use crate::graph::builder::contiguous_strides;
 use crate::graph::{Node, Op};
 
-/// One strided copy: `shape` elements from src (strides, offset) to dst (strides, offset).
-fn strided(
-    cx: &mut LowerCx,
-    src: &wgpu::Buffer,
-    dst: &wgpu::Buffer,
-    shape: &[usize],
-    ss: &[usize],
-    so: usize,
-    ds: &[usize],
-    dof: usize,
-) -> Result<()> {
+kernel_params! {
+    /// n values of a rank ≤ 6 shape from src (strides, offset) to dst (strides, offset).
+    pub struct StridedCopyParams {
+        n: u32,
+        rank: u32,
+        src_offset: u32,
+        dst_offset: u32,
+        shape: [[u32; 4]; 2],
+        src_strides: [[u32; 4]; 2],
+        dst_strides: [[u32; 4]; 2],
+    }
+
+    /// n_ids rows of d values from table rows [row0, row0 + rows) of one chunk (`dtype_code`).
+    pub struct GatherParams {
+        n_ids: u32,
+        d: u32,
+        row0: u32,
+        rows: u32,
+        dtype: u32,
+    }
+}
+
+/// One side of a strided copy: a buffer read or written with per-axis strides from an offset.
+struct Strided<'a> {
+    buf: &'a wgpu::Buffer,
+    strides: &'a [usize],
+    offset: usize,
+}
+
+impl<'a> Strided<'a> {
+    fn new(buf: &'a wgpu::Buffer, strides: &'a [usize], offset: usize) -> Self {
+        Strided { buf, strides, offset }
+    }
+}
+
+/// One strided copy of `shape` elements from src to dst.
+fn strided(cx: &mut LowerCx, shape: &[usize], src: Strided, dst: Strided) -> Result<()> {
     if shape.len() > 6 {
         crate::bail!(Unsupported, "copy of rank {} > 6", shape.len());
     }
     let n: usize = shape.iter().product();
-    let mut p = Params::new().u(n).u(shape.len());
-    for i in 0..6 {
-        p = p.u(*shape.get(i).unwrap_or(&1));
-    }
-    for i in 0..6 {
-        p = p.u(*ss.get(i).unwrap_or(&0));
-    }
-    p = p.u(so);
-    for i in 0..6 {
-        p = p.u(*ds.get(i).unwrap_or(&0));
-    }
-    p = p.u(dof);
+    let p = Params::of(&StridedCopyParams {
+        n: u(n),
+        rank: u(shape.len()),
+        src_offset: u(src.offset),
+        dst_offset: u(dst.offset),
+        shape: axes(shape, 1),
+        src_strides: axes(src.strides, 0),
+        dst_strides: axes(dst.strides, 0),
+    });
     let groups = cx.grid(n.div_ceil(256));
-    cx.push(KernelKey::new(Family::Copy, "copy_strided"), vec![(1, src.clone()), (3, dst.clone())], p, groups);
+    cx.push(KernelKey::new(Entry::CopyStrided), vec![(1, src.buf.clone()), (3, dst.buf.clone())], p, groups);
     Ok(())
 }
 
@@ -50,31 +74,35 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
             let n_ids: usize = shapes[1].iter().product();
             let d = t.shape[1];
             for ch in &t.chunks {
-                let p = Params::new().u(n_ids).u(d).u(ch.start).u(ch.count).u(dtype_code(t.dtype) as usize);
+                let p = Params::of(&GatherParams {
+                    n_ids: u(n_ids),
+                    d: u(d),
+                    row0: u(ch.start),
+                    rows: u(ch.count),
+                    dtype: dtype_code(t.dtype),
+                });
                 let groups = cx.grid((n_ids * d).div_ceil(256));
-                cx.push(
-                    KernelKey::new(Family::Copy, "gather"),
-                    vec![(1, ch.buf.clone()), (2, ins[1].buf().clone()), (3, out.clone())],
-                    p,
-                    groups,
-                );
+                cx.push(KernelKey::new(Entry::Gather), vec![(1, ch.buf.clone()), (2, ins[1].buf().clone()), (3, out.clone())], p, groups);
             }
             Ok(())
         }
         Op::Permute { perm } => {
             let st = contiguous_strides(shapes[0]);
             let ss: Vec<usize> = perm.iter().map(|&p| st[p]).collect();
-            strided(cx, ins[0].buf(), out, &node.shape, &ss, 0, &contiguous_strides(&node.shape), 0)
+            let ds = contiguous_strides(&node.shape);
+            strided(cx, &node.shape, Strided::new(ins[0].buf(), &ss, 0), Strided::new(out, &ds, 0))
         }
         Op::Slice { axis, start, .. } => {
             let st = contiguous_strides(shapes[0]);
-            strided(cx, ins[0].buf(), out, &node.shape, &st, start * st[*axis], &contiguous_strides(&node.shape), 0)
+            let ds = contiguous_strides(&node.shape);
+            strided(cx, &node.shape, Strided::new(ins[0].buf(), &st, start * st[*axis]), Strided::new(out, &ds, 0))
         }
         Op::Concat { axis } => {
             let ds = contiguous_strides(&node.shape);
             let mut off = 0;
             for (j, s) in shapes.iter().enumerate() {
-                strided(cx, ins[j].buf(), out, s, &contiguous_strides(s), 0, &ds, off * ds[*axis])?;
+                let ss = contiguous_strides(s);
+                strided(cx, s, Strided::new(ins[j].buf(), &ss, 0), Strided::new(out, &ds, off * ds[*axis]))?;
                 off += s[*axis];
             }
             Ok(())

@@ -3,11 +3,24 @@
 //! larger key heads run the per-column recurrence (`gdr_seq`, no workgroup memory), unless its
 //! loop count exceeds the driver's budget (`Gpu::loop_budget`), where the chunked form is used.
 
+use super::params::{kernel_params, u};
 use super::{Loc, LowerCx, Params};
-use crate::backend::wgpu::pipelines::{Family, KernelKey};
+use crate::backend::wgpu::pipelines::{Entry, KernelKey};
 use crate::backend::wgpu::variants::Tiling;
 use crate::error::Result;
 use crate::graph::DeltaCfg;
+
+kernel_params! {
+    /// qkv [batch, len, 2·n_k_heads·k_dim + n_v_heads·v_dim] (`DeltaCfg`'s names).
+    pub struct GatedDeltaParams {
+        batch: u32,
+        len: u32,
+        n_k_heads: u32,
+        n_v_heads: u32,
+        k_dim: u32,
+        v_dim: u32,
+    }
+}
 
 /// Value columns per workgroup of `gdr_chunk` (`DVT` in shaders/deltanet.wgsl).
 pub const CHUNK_COLS: usize = 8;
@@ -20,7 +33,14 @@ pub fn lower(cx: &mut LowerCx, cfg: &DeltaCfg, shapes: &[&[usize]], ins: &[&Loc]
         crate::bail!(Unsupported, "gated delta rule with key head dim {} > {SEQ_MAX_DK}", cfg.k_dim);
     }
     let (b, l) = (shapes[0][0], shapes[0][1]);
-    let params = Params::new().u(b).u(l).u(cfg.n_k_heads).u(cfg.n_v_heads).u(cfg.k_dim).u(cfg.v_dim);
+    let params = Params::of(&GatedDeltaParams {
+        batch: u(b),
+        len: u(l),
+        n_k_heads: u(cfg.n_k_heads),
+        n_v_heads: u(cfg.n_v_heads),
+        k_dim: u(cfg.k_dim),
+        v_dim: u(cfg.v_dim),
+    });
     let binds: Vec<(u32, wgpu::Buffer)> = (0..5).map(|i| (i as u32 + 1, ins[i].buf().clone())).chain([(6, out.clone())]).collect();
     // Loop iterations per invocation (upper estimates): gallivm ends a shader's loops after a
     // shared budget, so on such a driver pick the variant that fits, or refuse.
@@ -42,10 +62,10 @@ pub fn lower(cx: &mut LowerCx, cfg: &DeltaCfg, shapes: &[&[usize]], ins: &[&Loc]
     if chunked {
         let groups = b * cfg.n_v_heads * cfg.v_dim.div_ceil(CHUNK_COLS);
         let g = cx.grid(groups);
-        cx.push(KernelKey::new(Family::DeltaNet, "gdr_chunk"), binds, params, g);
+        cx.push(KernelKey::new(Entry::GdrChunk), binds, params, g);
     } else {
         let g = cx.grid((b * cfg.n_v_heads * cfg.v_dim).div_ceil(64));
-        cx.push(KernelKey::new(Family::DeltaNet, "gdr_seq"), binds, params, g);
+        cx.push(KernelKey::new(Entry::GdrSeq), binds, params, g);
     }
     Ok(())
 }

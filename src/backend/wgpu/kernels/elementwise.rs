@@ -1,14 +1,51 @@
 //! Flat elementwise ops.
 
 use super::norm::row_strides;
+use super::params::{axes, kernel_params, u};
 use super::{Loc, LowerCx, Params};
-use crate::backend::wgpu::pipelines::{Family, KernelKey};
+use crate::backend::wgpu::pipelines::{Entry, KernelKey};
 use crate::error::Result;
 use crate::graph::builder::broadcast_strides;
 use crate::graph::{Binary, Node, Op, Unary};
 
-pub fn unary_code(u: Unary) -> usize {
-    match u {
+kernel_params! {
+    /// `unary` and `glu` over n values; op is `unary_code`.
+    pub struct UnaryParams {
+        n: u32,
+        op: u32,
+    }
+
+    /// a · mul + add over n values.
+    pub struct AffineParams {
+        n: u32,
+        mul: f32,
+        add: f32,
+    }
+
+    /// Broadcast binary of rank ≤ 6 (op 0 add, 1 sub, 2 mul, 3 div): the out
+    /// shape and each operand's strides per axis.
+    pub struct BinaryParams {
+        n: u32,
+        op: u32,
+        rank: u32,
+        _pad0: u32,
+        shape: [[u32; 4]; 2],
+        a_strides: [[u32; 4]; 2],
+        b_strides: [[u32; 4]; 2],
+    }
+
+    /// x + g ⊙ y over x [B, len, d], g read by batch/row strides (`row_strides`).
+    pub struct GatedResidualParams {
+        n: u32,
+        len: u32,
+        d: u32,
+        gate_stride_b: u32,
+        gate_stride_r: u32,
+    }
+}
+
+pub fn unary_code(op: Unary) -> u32 {
+    match op {
         Unary::Silu => 0,
         Unary::GeluTanh => 1,
         Unary::GeluErf => 2,
@@ -26,42 +63,41 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
     let a = ins[0].buf().clone();
     let o = out.clone();
     let (entry, params, binds) = match &node.op {
-        Op::Unary(u) => ("unary", Params::new().u(n).u(unary_code(*u)), vec![(1, a), (3, o)]),
-        Op::Glu(u) => ("glu", Params::new().u(n).u(unary_code(*u)), vec![(1, a), (2, ins[1].buf().clone()), (3, o)]),
-        Op::Affine { mul, add } => ("affine", Params::new().u(n).f(*mul).f(*add), vec![(1, a), (3, o)]),
+        Op::Unary(op) => (Entry::Unary, Params::of(&UnaryParams { n: u(n), op: unary_code(*op) }), vec![(1, a), (3, o)]),
+        Op::Glu(op) => {
+            (Entry::Glu, Params::of(&UnaryParams { n: u(n), op: unary_code(*op) }), vec![(1, a), (2, ins[1].buf().clone()), (3, o)])
+        }
+        Op::Affine { mul, add } => (Entry::Affine, Params::of(&AffineParams { n: u(n), mul: *mul, add: *add }), vec![(1, a), (3, o)]),
         Op::Binary(b) => {
             let rank = node.shape.len();
             if rank > 6 {
                 crate::bail!(Unsupported, "{}: broadcast binary of rank {rank} > 6", node.name);
             }
-            let code = match b {
+            let op = match b {
                 Binary::Add => 0,
                 Binary::Sub => 1,
                 Binary::Mul => 2,
                 Binary::Div => 3,
             };
-            let sa = broadcast_strides(shapes[0], &node.shape);
-            let sb = broadcast_strides(shapes[1], &node.shape);
-            let mut p = Params::new().u(n).u(code).u(rank);
-            for i in 0..6 {
-                p = p.u(*node.shape.get(i).unwrap_or(&1));
-            }
-            for i in 0..6 {
-                p = p.u(*sa.get(i).unwrap_or(&0));
-            }
-            for i in 0..6 {
-                p = p.u(*sb.get(i).unwrap_or(&0));
-            }
-            ("binary", p, vec![(1, a), (2, ins[1].buf().clone()), (3, o)])
+            let p = BinaryParams {
+                n: u(n),
+                op,
+                rank: u(rank),
+                _pad0: 0,
+                shape: axes(&node.shape, 1),
+                a_strides: axes(&broadcast_strides(shapes[0], &node.shape), 0),
+                b_strides: axes(&broadcast_strides(shapes[1], &node.shape), 0),
+            };
+            (Entry::Binary, Params::of(&p), vec![(1, a), (2, ins[1].buf().clone()), (3, o)])
         }
         Op::GatedResidual => {
             let xs = shapes[0];
             let (gb, gr) = row_strides(shapes[1]);
-            let p = Params::new().u(n).u(xs[1]).u(xs[2]).u(gb).u(gr);
-            ("gated_residual", p, vec![(1, a), (4, ins[1].buf().clone()), (2, ins[2].buf().clone()), (3, o)])
+            let p = GatedResidualParams { n: u(n), len: u(xs[1]), d: u(xs[2]), gate_stride_b: u(gb), gate_stride_r: u(gr) };
+            (Entry::GatedResidual, Params::of(&p), vec![(1, a), (4, ins[1].buf().clone()), (2, ins[2].buf().clone()), (3, o)])
         }
         _ => unreachable!(),
     };
-    cx.push(KernelKey::new(Family::Elementwise, entry), binds, params, groups);
+    cx.push(KernelKey::new(entry), binds, params, groups);
     Ok(())
 }

@@ -1,14 +1,54 @@
 //! Linear (one dispatch per weight chunk) and batched matmul.
 
+use super::params::{kernel_params, u};
 use super::{Loc, LowerCx, Params, XTexture};
 use crate::backend::wgpu::device::Gpu;
-use crate::backend::wgpu::pipelines::{Family, KernelKey};
+use crate::backend::wgpu::pipelines::{Entry, KernelKey};
 use crate::backend::wgpu::pool;
 use crate::backend::wgpu::upload::{self, GpuWeight, Layout};
 use crate::backend::wgpu::variants::{Tiling, Variants};
 use crate::error::Result;
 use crate::graph::{Graph, Node, Op};
 use crate::tensor::DType;
+
+kernel_params! {
+    /// The buffer linears (`shaders/linear_params.wgsl`): y [m, n] (+ bias)
+    /// (+ residual) from x [m, k] and a [k, ldw] weight chunk that writes
+    /// columns [n0, n0 + nc) of y. Flags are 0 or 1.
+    pub struct LinearParams {
+        m: u32,
+        k: u32,
+        n: u32,
+        n0: u32,
+        nc: u32,
+        ldw: u32,
+        has_bias: u32,
+        has_res: u32,
+    }
+
+    /// The texture linears and `pack_x` (`shaders/linear_cpu_tex.wgsl`): as
+    /// `LinearParams`, with x packed into a k4p × mp texture of texels.
+    pub struct LinearTexParams {
+        m: u32,
+        k: u32,
+        n: u32,
+        n0: u32,
+        nc: u32,
+        k4p: u32,
+        has_bias: u32,
+        has_res: u32,
+        mp: u32,
+    }
+
+    /// Batched matmul C[b] [m, n] = A[b] [m, k] × B[b] ([k, n], or [n, k] when trans_b).
+    pub struct MatmulParams {
+        batch: u32,
+        m: u32,
+        k: u32,
+        n: u32,
+        trans_b: u32,
+    }
+}
 
 pub fn dtype_code(d: DType) -> u32 {
     match d {
@@ -24,16 +64,17 @@ pub fn dtype_code(d: DType) -> u32 {
 /// rows (loads dominate on llvmpipe) but compute the padding rows of the last
 /// block too. Costs per row measured at 256×2048×6144 f32 (CPU-seconds: R = 32
 /// 0.6-0.7, R = 16 1.0-1.2), the small blocks estimated from loads per FMA.
-const CPU_SG_F32: [(&str, usize, f64); 4] =
-    [("linear_sg_f32_r1", 1, 10.0), ("linear_sg_f32_r4", 4, 3.0), ("linear_sg_f32_r16", 16, 1.1), ("linear_sg_f32_r32", 32, 0.65)];
-const CPU_SG_H16: [(&str, usize, f64); 3] = [("linear_sg_h16_r1", 1, 10.0), ("linear_sg_h16_r4", 4, 3.0), ("linear_sg_h16_r16", 16, 1.0)];
+const CPU_SG_F32: [(Entry, usize, f64); 4] =
+    [(Entry::LinearSgF32R1, 1, 10.0), (Entry::LinearSgF32R4, 4, 3.0), (Entry::LinearSgF32R16, 16, 1.1), (Entry::LinearSgF32R32, 32, 0.65)];
+const CPU_SG_H16: [(Entry, usize, f64); 3] =
+    [(Entry::LinearSgH16R1, 1, 10.0), (Entry::LinearSgH16R4, 4, 3.0), (Entry::LinearSgH16R16, 16, 1.0)];
 
 /// Row blocks of `shaders/linear_cpu_tex.wgsl` (same generator), as above.
 /// Costs per row from 256×2048×6144 f32 runs on lavapipe (R = 24 about 0.15 s,
 /// R = 16 ~15 % slower per row; R = 8, ~60 % slower, never won from M = 16 on
 /// and is not generated); 16-bit blocks are 8 columns wide.
-const CPU_TEX_F32: [(&str, usize, f64); 2] = [("linear_tex_f32_r16", 16, 1.15), ("linear_tex_f32_r24", 24, 1.0)];
-const CPU_TEX_H16: [(&str, usize, f64); 2] = [("linear_tex_h16_r8", 8, 1.3), ("linear_tex_h16_r12", 12, 1.0)];
+const CPU_TEX_F32: [(Entry, usize, f64); 2] = [(Entry::LinearTexF32R16, 16, 1.15), (Entry::LinearTexF32R24, 24, 1.0)];
+const CPU_TEX_H16: [(Entry, usize, f64); 2] = [(Entry::LinearTexH16R8, 8, 1.3), (Entry::LinearTexH16R12, 12, 1.0)];
 
 /// Fewest rows of x for which a linear takes the texture kernels: below it the
 /// buffer kernels' small row blocks waste less, and x is not worth packing.
@@ -76,15 +117,15 @@ pub fn takes_textures(gpu: &Gpu, v: Variants, g: &Graph, w: usize) -> bool {
 /// the lowering picks for m rows of x and weights of dtype `dt` (for the
 /// conformance suite's coverage check).
 pub fn cpu_entry(textures: bool, dt: DType, m: usize) -> &'static str {
-    cpu_sg_rows(cpu_table(textures, dt), m).0
+    cpu_sg_rows(cpu_table(textures, dt), m).0.name()
 }
 
 /// Every linear entry of that file for weights of dtype `dt`.
 pub fn cpu_entries(textures: bool, dt: DType) -> Vec<&'static str> {
-    cpu_table(textures, dt).iter().map(|e| e.0).collect()
+    cpu_table(textures, dt).iter().map(|e| e.0.name()).collect()
 }
 
-fn cpu_table(textures: bool, dt: DType) -> &'static [(&'static str, usize, f64)] {
+fn cpu_table(textures: bool, dt: DType) -> &'static [(Entry, usize, f64)] {
     match (textures, dt == DType::F32) {
         (false, true) => &CPU_SG_F32,
         (false, false) => &CPU_SG_H16,
@@ -94,8 +135,8 @@ fn cpu_table(textures: bool, dt: DType) -> &'static [(&'static str, usize, f64)]
 }
 
 /// The row block with the least estimated cost for m rows (padding included).
-fn cpu_sg_rows(table: &[(&'static str, usize, f64)], m: usize) -> (&'static str, usize) {
-    let cost = |&(_, r, c): &(&str, usize, f64)| (m.div_ceil(r) * r) as f64 * c;
+fn cpu_sg_rows(table: &[(Entry, usize, f64)], m: usize) -> (Entry, usize) {
+    let cost = |&(_, r, c): &(Entry, usize, f64)| (m.div_ceil(r) * r) as f64 * c;
     let best = table.iter().min_by(|a, b| cost(a).total_cmp(&cost(b))).expect("a non-empty table");
     (best.0, best.1)
 }
@@ -114,24 +155,33 @@ pub fn lower_linear(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&
     // The CPU-adapter kernels read x as vec4 rows, so they need K % 4 == 0; with
     // subgroups they share x loads across the subgroup (any subgroup size works,
     // sizes other than 8 take the kernel's plain path).
-    let (family, entry, per_group): (Family, &'static str, (usize, usize)) = match cx.variants.tiling {
-        Tiling::Naive => (Family::Linear, "linear_naive", (64, 1)),
+    let (entry, per_group): (Entry, (usize, usize)) = match cx.variants.tiling {
+        Tiling::Naive => (Entry::LinearNaive, (64, 1)),
         Tiling::Cpu if k % 4 == 0 && cx.variants.subgroups && w.dtype == DType::F32 => {
             let (entry, rows) = cpu_sg_rows(&CPU_SG_F32, m);
-            (Family::LinearCpuSg, entry, (256, rows))
+            (entry, (256, rows))
         }
         Tiling::Cpu if k % 4 == 0 && cx.variants.subgroups => {
             let (entry, rows) = cpu_sg_rows(&CPU_SG_H16, m);
-            (Family::LinearCpuSg, entry, (512, rows))
+            (entry, (512, rows))
         }
-        Tiling::Cpu if k % 4 == 0 && w.dtype == DType::F32 => (Family::LinearCpu, "linear_rb_f32", (256, 4)),
-        Tiling::Cpu if k % 4 == 0 => (Family::LinearCpu, "linear_rb_h16", (512, 2)),
-        Tiling::Cpu => (Family::Linear, "linear_naive", (64, 1)),
-        Tiling::Gpu => (Family::Linear, "linear_tiled", (64, 64)),
+        Tiling::Cpu if k % 4 == 0 && w.dtype == DType::F32 => (Entry::LinearRbF32, (256, 4)),
+        Tiling::Cpu if k % 4 == 0 => (Entry::LinearRbH16, (512, 2)),
+        Tiling::Cpu => (Entry::LinearNaive, (64, 1)),
+        Tiling::Gpu => (Entry::LinearTiled, (64, 64)),
     };
     for ch in &w.chunks {
-        let key = KernelKey::new(family, entry).with("W_DTYPE", dtype_code(w.dtype));
-        let params = Params::new().u(m).u(k).u(n).u(ch.start).u(ch.count).u(ch.ldw).u(bias as usize).u(residual as usize);
+        let key = KernelKey::new(entry).with("W_DTYPE", dtype_code(w.dtype));
+        let params = Params::of(&LinearParams {
+            m: u(m),
+            k: u(k),
+            n: u(n),
+            n0: u(ch.start),
+            nc: u(ch.count),
+            ldw: u(ch.ldw),
+            has_bias: bias.into(),
+            has_res: residual.into(),
+        });
         let gx = ch.count.div_ceil(per_group.0);
         let gy = m.div_ceil(per_group.1);
         if gx > cx.max_groups as usize || gy > cx.max_groups as usize {
@@ -157,15 +207,25 @@ fn lower_linear_tex(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&
         XTexture { view: texture.create_view(&Default::default()), texture, holds: None }
     });
     let xview = xt.view.clone();
-    let params = Params::new().u(m).u(k).u(n).u(0).u(0).u(k4p).u(bias as usize).u(residual as usize).u(mp);
+    // pack_x reads m, k, k4p and mp; each weight texture sets its columns n0, nc.
+    let params = LinearTexParams {
+        m: u(m),
+        k: u(k),
+        n: u(n),
+        n0: 0,
+        nc: 0,
+        k4p: u(k4p),
+        has_bias: bias.into(),
+        has_res: residual.into(),
+        mp: u(mp),
+    };
     if xt.holds != Some(x_value) {
         xt.holds = Some(x_value);
-        let key = KernelKey::new(Family::LinearCpuTex, "pack_x");
         cx.push_tex(
-            key,
+            KernelKey::new(Entry::PackX),
             vec![(7, ins[0].buf().clone())],
             vec![(8, xview.clone())],
-            params.clone(),
+            Params::of(&params),
             [k4p.div_ceil(64) as u32, mp as u32, 1],
         );
     }
@@ -174,8 +234,8 @@ fn lower_linear_tex(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&
     let (entry, rows) = cpu_sg_rows(cpu_table(true, w.dtype), m);
     let (cols, wbind) = if w.dtype == DType::F32 { (4, 2) } else { (8, 6) };
     for ch in &w.tex {
-        let key = KernelKey::new(Family::LinearCpuTex, entry).with("W_DTYPE", dtype_code(w.dtype));
-        let p = params.clone().at(3).u(ch.start).u(ch.count);
+        let key = KernelKey::new(entry).with("W_DTYPE", dtype_code(w.dtype));
+        let p = Params::of(&LinearTexParams { n0: u(ch.start), nc: u(ch.count), ..params });
         let groups = [m.div_ceil(rows) as u32, ch.count.div_ceil(64 * cols) as u32, 1];
         if groups[1] > cx.max_groups {
             crate::bail!(Device, "{}: linear grid {groups:?} exceeds the device's workgroup limit", node.name);
@@ -192,8 +252,8 @@ pub fn lower_matmul(cx: &mut LowerCx, trans_b: bool, shapes: &[&[usize]], ins: &
     let n = if trans_b { sb[1] } else { sb[2] };
     let rows = batch * m;
     let (gy, gz) = if rows <= cx.max_groups as usize { (rows, 1) } else { (cx.max_groups as usize, rows.div_ceil(cx.max_groups as usize)) };
-    let params = Params::new().u(batch).u(m).u(k).u(n).u(trans_b as usize);
+    let params = Params::of(&MatmulParams { batch: u(batch), m: u(m), k: u(k), n: u(n), trans_b: trans_b.into() });
     let binds = vec![(1, ins[0].buf().clone()), (4, ins[1].buf().clone()), (5, out.clone())];
-    cx.push(KernelKey::new(Family::Linear, "matmul_naive"), binds, params, [n.div_ceil(64) as u32, gy as u32, gz as u32]);
+    cx.push(KernelKey::new(Entry::MatmulNaive), binds, params, [n.div_ceil(64) as u32, gy as u32, gz as u32]);
     Ok(())
 }

@@ -10,52 +10,19 @@ pub mod deltanet;
 pub mod elementwise;
 pub mod linear;
 pub mod norm;
+pub mod params;
 pub mod rope;
 
 use std::collections::HashMap;
 use std::sync::Arc;
 
+pub use self::params::Params;
 use super::device::Gpu;
 use super::pipelines::KernelKey;
 use super::upload::GpuWeight;
 use super::variants::Variants;
 use crate::error::Result;
 use crate::graph::{Node, Op};
-
-/// Up to 64 u32 parameter words (256 bytes, one uniform block).
-#[derive(Clone, Debug)]
-pub struct Params {
-    pub words: [u32; 64],
-    len: usize,
-}
-
-impl Params {
-    pub fn new() -> Self {
-        Params { words: [0; 64], len: 0 }
-    }
-    pub fn u(mut self, v: usize) -> Self {
-        assert!(v <= u32::MAX as usize, "parameter {v} does not fit u32");
-        self.words[self.len] = v as u32;
-        self.len += 1;
-        self
-    }
-    pub fn f(mut self, v: f32) -> Self {
-        self.words[self.len] = v.to_bits();
-        self.len += 1;
-        self
-    }
-    /// Jumps to word `i` (for fixed layouts with gaps).
-    pub fn at(mut self, i: usize) -> Self {
-        self.len = i;
-        self
-    }
-}
-
-impl Default for Params {
-    fn default() -> Self {
-        Self::new()
-    }
-}
 
 pub struct Dispatch {
     pub key: KernelKey,
@@ -122,7 +89,7 @@ impl LowerCx<'_> {
         }
     }
     pub fn push(&mut self, key: KernelKey, binds: Vec<(u32, wgpu::Buffer)>, params: Params, groups: [u32; 3]) {
-        self.out.push(Dispatch { key, binds, textures: vec![], params, groups });
+        self.push_tex(key, binds, vec![], params, groups);
     }
     pub fn push_tex(
         &mut self,
@@ -132,6 +99,8 @@ impl LowerCx<'_> {
         params: Params,
         groups: [u32; 3],
     ) {
+        // A lowering bug, not bad input: the entry would read another struct's bytes.
+        assert_eq!(key.entry.params().name, params.layout.name, "parameters of {:?}", key.entry);
         self.out.push(Dispatch { key, binds, textures, params, groups });
     }
 }

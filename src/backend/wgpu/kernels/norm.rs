@@ -1,10 +1,49 @@
 //! Row reductions: RMSNorm, LayerNorm, softmax, fused AdaLN modulate.
 
+use super::params::{kernel_params, u};
 use super::{Loc, LowerCx, Params};
-use crate::backend::wgpu::pipelines::{Family, KernelKey};
+use crate::backend::wgpu::pipelines::{Entry, KernelKey};
 use crate::backend::wgpu::variants::Tiling;
 use crate::error::Result;
 use crate::graph::{Node, NormKind, Op};
+
+kernel_params! {
+    /// RMSNorm over rows of `group` values, scaled by w (or 1 + w where
+    /// plus_one) where affine; flags are 0 or 1.
+    pub struct RmsNormParams {
+        rows: u32,
+        group: u32,
+        eps: f32,
+        plus_one: u32,
+        affine: u32,
+    }
+
+    pub struct LayerNormParams {
+        rows: u32,
+        d: u32,
+        eps: f32,
+        affine: u32,
+    }
+
+    pub struct SoftmaxParams {
+        rows: u32,
+        d: u32,
+    }
+
+    /// AdaLN modulate norm(x)(1 + scale) + shift over x [batch, len, d]; scale
+    /// and shift by batch/row strides (`row_strides`); norm_kind 0 RMSNorm, 1 LayerNorm.
+    pub struct ModulateParams {
+        batch: u32,
+        len: u32,
+        d: u32,
+        eps: f32,
+        norm_kind: u32,
+        scale_stride_b: u32,
+        scale_stride_r: u32,
+        shift_stride_b: u32,
+        shift_stride_r: u32,
+    }
+}
 
 /// Strides (batch, row) of a [B|1, R|1, D] operand; 0 where broadcast.
 pub fn row_strides(s: &[usize]) -> (usize, usize) {
@@ -17,59 +56,52 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
     let d = *shapes[0].last().unwrap();
     let n: usize = shapes[0].iter().product();
     let dummy = cx.dummy.clone();
-    let (name, params, rows, binds): (&str, Params, usize, Vec<(u32, wgpu::Buffer)>) = match &node.op {
+    // (workgroup-per-row entry, invocation-per-row entry)
+    let ((wg, row), params, rows, binds) = match &node.op {
         Op::RmsNorm { eps, plus_one, group, affine } => {
             let w = if *affine { ins[1].buf().clone() } else { dummy };
             let rows = n / group;
-            (
-                "rms",
-                Params::new().u(rows).u(*group).f(*eps).u(*plus_one as usize).u(*affine as usize),
-                rows,
-                vec![(1, x), (2, w), (3, out.clone())],
-            )
+            let p = RmsNormParams { rows: u(rows), group: u(*group), eps: *eps, plus_one: (*plus_one).into(), affine: (*affine).into() };
+            ((Entry::RmsWg, Entry::RmsRow), Params::of(&p), rows, vec![(1, x), (2, w), (3, out.clone())])
         }
         Op::LayerNorm { eps, affine } => {
             let (w, b) = if *affine { (ins[1].buf().clone(), ins[2].buf().clone()) } else { (dummy.clone(), dummy) };
             let rows = n / d;
-            ("ln", Params::new().u(rows).u(d).f(*eps).u(*affine as usize), rows, vec![(1, x), (2, w), (4, b), (3, out.clone())])
+            let p = LayerNormParams { rows: u(rows), d: u(d), eps: *eps, affine: (*affine).into() };
+            ((Entry::LnWg, Entry::LnRow), Params::of(&p), rows, vec![(1, x), (2, w), (4, b), (3, out.clone())])
         }
         Op::Softmax => {
             let rows = n / d;
-            ("softmax", Params::new().u(rows).u(d), rows, vec![(1, x), (3, out.clone())])
+            let p = SoftmaxParams { rows: u(rows), d: u(d) };
+            ((Entry::SoftmaxWg, Entry::SoftmaxRow), Params::of(&p), rows, vec![(1, x), (3, out.clone())])
         }
         Op::Modulate { norm, eps } => {
             let xs = shapes[0];
             let (sb, sr) = row_strides(shapes[1]);
             let (hb, hr) = row_strides(shapes[2]);
-            let kind = match norm {
+            let norm_kind = match norm {
                 NormKind::Rms => 0,
                 NormKind::Layer => 1,
             };
-            let p = Params::new().u(xs[0]).u(xs[1]).u(xs[2]).f(*eps).u(kind).u(sb).u(sr).u(hb).u(hr);
+            let p = ModulateParams {
+                batch: u(xs[0]),
+                len: u(xs[1]),
+                d: u(xs[2]),
+                eps: *eps,
+                norm_kind,
+                scale_stride_b: u(sb),
+                scale_stride_r: u(sr),
+                shift_stride_b: u(hb),
+                shift_stride_r: u(hr),
+            };
             let binds = vec![(1, x), (5, ins[1].buf().clone()), (6, ins[2].buf().clone()), (3, out.clone())];
-            ("modulate", p, xs[0] * xs[1], binds)
+            ((Entry::ModulateWg, Entry::ModulateRow), Params::of(&p), xs[0] * xs[1], binds)
         }
         _ => unreachable!(),
     };
     let (key, groups) = match cx.variants.tiling {
-        Tiling::Gpu => {
-            let entry = match name {
-                "rms" => "rms_wg",
-                "ln" => "ln_wg",
-                "softmax" => "softmax_wg",
-                _ => "modulate_wg",
-            };
-            (KernelKey::new(Family::Norm, entry).subgroups(cx.variants.use_subgroups()), cx.grid(rows))
-        }
-        Tiling::Cpu | Tiling::Naive => {
-            let entry = match name {
-                "rms" => "rms_row",
-                "ln" => "ln_row",
-                "softmax" => "softmax_row",
-                _ => "modulate_row",
-            };
-            (KernelKey::new(Family::Norm, entry), cx.grid(rows.div_ceil(64)))
-        }
+        Tiling::Gpu => (KernelKey::new(wg).subgroups(cx.variants.use_subgroups()), cx.grid(rows)),
+        Tiling::Cpu | Tiling::Naive => (KernelKey::new(row), cx.grid(rows.div_ceil(64))),
     };
     cx.push(key, binds, params, groups);
     Ok(())
