@@ -13,6 +13,9 @@ pub mod norm;
 pub mod params;
 pub mod rope;
 
+#[cfg(test)]
+mod layout_tests;
+
 use std::collections::HashMap;
 use std::sync::Arc;
 
