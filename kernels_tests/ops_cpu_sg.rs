@@ -111,7 +111,7 @@ fn linear_cpu_sg_shader_matches_its_generator() {
     // shaders/linear_cpu_sg.wgsl is generated; an edit by hand (or a generator
     // change without regenerating) fails here.
     let root = env!("CARGO_MANIFEST_DIR");
-    match std::process::Command::new("python3").arg("weights_tool/gen_linear_cpu_sg.py").arg("--check").current_dir(root).output() {
+    match std::process::Command::new("python3").arg("shaders/gen/linear_cpu.py").arg("--check").current_dir(root).output() {
         Ok(o) => assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr)),
         Err(e) => panic!("python3 not runnable ({e}): cannot check shaders/linear_cpu_sg.wgsl against its generator; install python3"),
     }

@@ -87,75 +87,19 @@ impl WgpuExec {
         Self::compile_with(be, g, weights, &CompileOptions::default())
     }
 
+    /// Compile in stages: bind outside inputs, plan activation memory, place every node (weights
+    /// uploaded in the layout their consumers need), lower nodes to dispatches, record their
+    /// parameters and bind groups, and set up the input and output buffers.
     pub fn compile_with(be: &WgpuBackend, g: &Graph, weights: &WeightStore, opts: &CompileOptions) -> Result<WgpuExec> {
         let gpu = &be.gpu;
-        let max_binding = gpu.max_binding();
-        // Inputs bound to outside buffers get no slot of their own.
-        let mut external = vec![];
-        for (name, buf) in &opts.bound_inputs {
-            let Some((i, node)) = g.nodes.iter().enumerate().find(|(_, n)| matches!(&n.op, Op::Input { name: m } if m == name)) else {
-                bail!(Input, "bound input {name} is not an input of this graph");
-            };
-            let need = (node.shape.iter().product::<usize>() * 4) as u64;
-            if buf.size() < need {
-                bail!(Input, "bound input {name} needs {need} bytes, its buffer has {}", buf.size());
-            }
-            external.push(i);
-        }
-        // Memory plan and activation buffers.
+        let external = external_inputs(g, opts)?;
         let mp: MemoryPlan = plan::plan_except(g, &external);
-        for (i, node) in g.nodes.iter().enumerate() {
-            if let Some(s) = mp.slot_of[i] {
-                if mp.slot_bytes[s] > max_binding {
-                    bail!(
-                        Device,
-                        "{}: an activation of {:?} ({} bytes) exceeds the device's storage binding limit of {max_binding} bytes; tile this op",
-                        node.name,
-                        node.shape,
-                        mp.slot_bytes[s]
-                    );
-                }
-            }
-        }
+        check_slot_sizes(g, &mp, gpu.max_binding())?;
         let slots: Vec<wgpu::Buffer> = mp.slot_bytes.iter().map(|&b| be.pool.acquire(&gpu.device, b)).collect();
         let mut keep = vec![];
         let dummy = pool::create(&gpu.device, &gpu.counters, 16, pool::USAGE, "sgwam.dummy");
         keep.push(dummy.clone());
-        // Locations of every node.
-        let mut locs: Vec<Option<Loc>> = vec![None; g.nodes.len()];
-        let mut held = vec![];
-        for (i, node) in g.nodes.iter().enumerate() {
-            locs[i] = match &node.op {
-                Op::Weight { name, for_linear } => {
-                    let w = weights.get(name)?;
-                    let layout = if *for_linear && kernels::linear::takes_textures(gpu, be.variants, g, i) {
-                        Layout::LinearTex
-                    } else if *for_linear {
-                        Layout::Linear
-                    } else if node.dtype == DType::F32 && w.dtype != DType::F32 {
-                        Layout::Widened
-                    } else if w.shape.len() == 2 && w.dtype != DType::F32 {
-                        Layout::Table
-                    } else {
-                        Layout::Widened
-                    };
-                    let gw = be.weight(name, w, layout)?;
-                    held.push(gw.clone());
-                    Some(Loc::Weight(gw))
-                }
-                Op::Constant { data } => {
-                    let b = upload::upload_f32(gpu, data, &node.name)?;
-                    keep.push(b.clone());
-                    Some(Loc::Buf(b))
-                }
-                Op::Input { name } if external.contains(&i) => {
-                    opts.bound_inputs.iter().find(|(n, _)| n == name).map(|(_, b)| Loc::Buf(b.clone()))
-                }
-                // A reshape aliases its input, weights and constants included.
-                Op::Reshape => locs[node.inputs[0]].clone(),
-                _ => mp.slot_of[i].map(|s| Loc::Buf(slots[s].clone())),
-            };
-        }
+        let (locs, held) = place_nodes(be, g, weights, opts, &external, &mp, &slots, &mut keep)?;
         // Lowering.
         let mut cx = LowerCx {
             gpu,
@@ -178,96 +122,17 @@ impl WgpuExec {
         let dispatches = cx.out;
         let textures: Vec<wgpu::Texture> = cx.x_textures.into_values().map(|t| t.texture).collect();
         let texture_bytes: u64 = textures.iter().map(pool::texture_bytes).sum();
-        // Parameters: one 256-byte uniform block per dispatch, written once.
-        let align = (gpu.limits.min_uniform_buffer_offset_alignment as u64).max(256);
-        let params_buf = pool::create(
-            &gpu.device,
-            &gpu.counters,
-            (dispatches.len() as u64).max(1) * align,
-            wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
-            "sgwam.params",
-        );
-        let mut pbytes = vec![0u8; dispatches.len() * align as usize];
-        for (i, d) in dispatches.iter().enumerate() {
-            let o = i * align as usize;
-            pbytes[o..o + 256].copy_from_slice(bytemuck::cast_slice(&d.params.words));
-        }
-        if !pbytes.is_empty() {
-            gpu.queue.write_buffer(&params_buf, 0, &pbytes);
-            Counters::add(&gpu.counters.bytes_uploaded, pbytes.len() as u64);
-        }
-        keep.push(params_buf.clone());
-        // Pipelines and bind groups.
-        let mut recorded = Vec::with_capacity(dispatches.len());
-        for (i, d) in dispatches.iter().enumerate() {
-            let pipeline = be.pipelines.get(gpu, &d.key)?;
-            let layout = pipeline.get_bind_group_layout(0);
-            let mut entries = vec![wgpu::BindGroupEntry {
-                binding: 0,
-                resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
-                    buffer: &params_buf,
-                    offset: i as u64 * align,
-                    size: std::num::NonZeroU64::new(256),
-                }),
-            }];
-            for (b, buf) in &d.binds {
-                entries.push(wgpu::BindGroupEntry { binding: *b, resource: buf.as_entire_binding() });
-            }
-            for (b, view) in &d.textures {
-                entries.push(wgpu::BindGroupEntry { binding: *b, resource: wgpu::BindingResource::TextureView(view) });
-            }
-            let bind_group = gpu.scoped(&format!("binding {}", d.key.entry), || {
-                gpu.device.create_bind_group(&wgpu::BindGroupDescriptor {
-                    label: Some(d.key.entry.name()),
-                    layout: &layout,
-                    entries: &entries,
-                })
-            })?;
-            Counters::add(&gpu.counters.bind_groups_created, 1);
-            recorded.push(Recorded { pipeline, bind_group, groups: d.groups });
-        }
-        // Inputs and outputs.
-        let mut inputs = vec![];
-        for (i, node) in g.nodes.iter().enumerate() {
-            if let Op::Input { name } = &node.op {
-                if !external.contains(&i) {
-                    inputs.push((name.clone(), locs[i].as_ref().unwrap().buf().clone()));
-                }
-            }
-        }
-        let mut id_limits = vec![];
-        for node in &g.nodes {
-            if let Op::Gather = node.op {
-                if let Op::Input { name } = &g.nodes[node.inputs[1]].op {
-                    id_limits.push((name.clone(), g.nodes[node.inputs[0]].shape[0]));
-                }
-            }
-        }
-        let mut outputs = vec![];
-        let mut device_outputs = vec![];
-        for (name, id) in &g.outputs {
-            let node = &g.nodes[*id];
-            if opts.device_outputs.contains(name) {
-                match locs[*id].as_ref() {
-                    Some(Loc::Buf(b)) => device_outputs.push((name.clone(), b.clone())),
-                    _ => bail!(Unsupported, "device output {name} must be a computed value"),
-                }
-                continue;
-            }
-            let bytes = (node.shape.iter().product::<usize>() * 4) as u64;
-            let src = match locs[*id].as_ref() {
-                Some(Loc::Buf(b)) => b.clone(),
-                _ => bail!(Unsupported, "output {name} is a weight; outputs must be computed values"),
-            };
-            let staging = pool::create(
-                &gpu.device,
-                &gpu.counters,
-                bytes.max(4).next_multiple_of(4),
-                wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-                "sgwam.staging",
-            );
-            outputs.push(Output { name: name.clone(), shape: node.shape.clone(), dtype: node.dtype, src, staging, bytes });
-        }
+        let recorded = record(be, &dispatches, &mut keep)?;
+        let inputs = g
+            .nodes
+            .iter()
+            .enumerate()
+            .filter_map(|(i, node)| match &node.op {
+                Op::Input { name } if !external.contains(&i) => Some((name.clone(), locs[i].as_ref().unwrap().buf().clone())),
+                _ => None,
+            })
+            .collect();
+        let (outputs, device_outputs) = outputs_of(be, g, &locs, opts)?;
         gpu.check_fault("compiling a graph")?;
         let stats = PlanStats {
             dispatches: recorded.len(),
@@ -282,7 +147,7 @@ impl WgpuExec {
             bound: opts.bound_inputs.iter().map(|(n, _)| n.clone()).collect(),
             device_outputs,
             inputs,
-            id_limits,
+            id_limits: id_limits(g),
             recorded,
             outputs,
             slots,
@@ -373,4 +238,189 @@ impl Executable for WgpuExec {
         }
         Ok(outs)
     }
+}
+
+/// The graph nodes of inputs bound to outside buffers (`CompileOptions::bound_inputs`): they get
+/// no slot of their own. Each must be an input of the graph with a buffer large enough.
+fn external_inputs(g: &Graph, opts: &CompileOptions) -> Result<Vec<usize>> {
+    let mut external = vec![];
+    for (name, buf) in &opts.bound_inputs {
+        let Some((i, node)) = g.nodes.iter().enumerate().find(|(_, n)| matches!(&n.op, Op::Input { name: m } if m == name)) else {
+            bail!(Input, "bound input {name} is not an input of this graph");
+        };
+        let need = (node.shape.iter().product::<usize>() * 4) as u64;
+        if buf.size() < need {
+            bail!(Input, "bound input {name} needs {need} bytes, its buffer has {}", buf.size());
+        }
+        external.push(i);
+    }
+    Ok(external)
+}
+
+/// Every activation slot must fit one storage binding; the error names the node.
+fn check_slot_sizes(g: &Graph, mp: &MemoryPlan, max_binding: u64) -> Result<()> {
+    for (i, node) in g.nodes.iter().enumerate() {
+        if let Some(s) = mp.slot_of[i] {
+            if mp.slot_bytes[s] > max_binding {
+                bail!(
+                    Device,
+                    "{}: an activation of {:?} ({} bytes) exceeds the device's storage binding limit of {max_binding} bytes; tile this op",
+                    node.name,
+                    node.shape,
+                    mp.slot_bytes[s]
+                );
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Where every node's value lives: weights on the device in the layout their consumers read
+/// (uploaded once per process), constants uploaded, bound inputs in their outside buffers,
+/// reshapes aliasing their input, everything else in its planned slot. Returns the locations
+/// and the weights held.
+#[allow(clippy::too_many_arguments)]
+fn place_nodes(
+    be: &WgpuBackend,
+    g: &Graph,
+    weights: &WeightStore,
+    opts: &CompileOptions,
+    external: &[usize],
+    mp: &MemoryPlan,
+    slots: &[wgpu::Buffer],
+    keep: &mut Vec<wgpu::Buffer>,
+) -> Result<(Vec<Option<Loc>>, Vec<Arc<GpuWeight>>)> {
+    let gpu = &be.gpu;
+    let mut locs: Vec<Option<Loc>> = vec![None; g.nodes.len()];
+    let mut held = vec![];
+    for (i, node) in g.nodes.iter().enumerate() {
+        locs[i] = match &node.op {
+            Op::Weight { name, for_linear } => {
+                let w = weights.get(name)?;
+                let layout = if *for_linear && kernels::linear::takes_textures(gpu, be.variants, g, i) {
+                    Layout::LinearTex
+                } else if *for_linear {
+                    Layout::Linear
+                } else if node.dtype == DType::F32 && w.dtype != DType::F32 {
+                    Layout::Widened
+                } else if w.shape.len() == 2 && w.dtype != DType::F32 {
+                    Layout::Table
+                } else {
+                    Layout::Widened
+                };
+                let gw = be.weight(name, w, layout)?;
+                held.push(gw.clone());
+                Some(Loc::Weight(gw))
+            }
+            Op::Constant { data } => {
+                let b = upload::upload_f32(gpu, data, &node.name)?;
+                keep.push(b.clone());
+                Some(Loc::Buf(b))
+            }
+            Op::Input { name } if external.contains(&i) => {
+                opts.bound_inputs.iter().find(|(n, _)| n == name).map(|(_, b)| Loc::Buf(b.clone()))
+            }
+            // A reshape aliases its input, weights and constants included.
+            Op::Reshape => locs[node.inputs[0]].clone(),
+            _ => mp.slot_of[i].map(|s| Loc::Buf(slots[s].clone())),
+        };
+    }
+    Ok((locs, held))
+}
+
+/// Records the dispatches: one 256-byte parameter block each in one uniform buffer (written
+/// once), the pipeline, and a bind group per dispatch.
+fn record(be: &WgpuBackend, dispatches: &[kernels::Dispatch], keep: &mut Vec<wgpu::Buffer>) -> Result<Vec<Recorded>> {
+    let gpu = &be.gpu;
+    let align = (gpu.limits.min_uniform_buffer_offset_alignment as u64).max(256);
+    let params_buf = pool::create(
+        &gpu.device,
+        &gpu.counters,
+        (dispatches.len() as u64).max(1) * align,
+        wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+        "sgwam.params",
+    );
+    let mut pbytes = vec![0u8; dispatches.len() * align as usize];
+    for (i, d) in dispatches.iter().enumerate() {
+        let o = i * align as usize;
+        pbytes[o..o + 256].copy_from_slice(bytemuck::cast_slice(&d.params.words));
+    }
+    if !pbytes.is_empty() {
+        gpu.queue.write_buffer(&params_buf, 0, &pbytes);
+        Counters::add(&gpu.counters.bytes_uploaded, pbytes.len() as u64);
+    }
+    keep.push(params_buf.clone());
+    let mut recorded = Vec::with_capacity(dispatches.len());
+    for (i, d) in dispatches.iter().enumerate() {
+        let pipeline = be.pipelines.get(gpu, &d.key)?;
+        let layout = pipeline.get_bind_group_layout(0);
+        let mut entries = vec![wgpu::BindGroupEntry {
+            binding: 0,
+            resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                buffer: &params_buf,
+                offset: i as u64 * align,
+                size: std::num::NonZeroU64::new(256),
+            }),
+        }];
+        for (b, buf) in &d.binds {
+            entries.push(wgpu::BindGroupEntry { binding: *b, resource: buf.as_entire_binding() });
+        }
+        for (b, view) in &d.textures {
+            entries.push(wgpu::BindGroupEntry { binding: *b, resource: wgpu::BindingResource::TextureView(view) });
+        }
+        let bind_group = gpu.scoped(&format!("binding {}", d.key.entry), || {
+            gpu.device.create_bind_group(&wgpu::BindGroupDescriptor { label: Some(d.key.entry.name()), layout: &layout, entries: &entries })
+        })?;
+        Counters::add(&gpu.counters.bind_groups_created, 1);
+        recorded.push(Recorded { pipeline, bind_group, groups: d.groups });
+    }
+    Ok(recorded)
+}
+
+/// (input name, table rows) for ids that feed a gather: checked on the host before a run.
+fn id_limits(g: &Graph) -> Vec<(String, usize)> {
+    let mut out = vec![];
+    for node in &g.nodes {
+        if let Op::Gather = node.op {
+            if let Op::Input { name } = &g.nodes[node.inputs[1]].op {
+                out.push((name.clone(), g.nodes[node.inputs[0]].shape[0]));
+            }
+        }
+    }
+    out
+}
+
+/// The outputs read back (each with its staging buffer) and those left on the device.
+fn outputs_of(
+    be: &WgpuBackend,
+    g: &Graph,
+    locs: &[Option<Loc>],
+    opts: &CompileOptions,
+) -> Result<(Vec<Output>, Vec<(String, wgpu::Buffer)>)> {
+    let gpu = &be.gpu;
+    let mut outputs = vec![];
+    let mut device_outputs = vec![];
+    for (name, id) in &g.outputs {
+        let node = &g.nodes[*id];
+        let on_device = opts.device_outputs.contains(name);
+        let src = match locs[*id].as_ref() {
+            Some(Loc::Buf(b)) => b.clone(),
+            _ if on_device => bail!(Unsupported, "device output {name} must be a computed value"),
+            _ => bail!(Unsupported, "output {name} is a weight; outputs must be computed values"),
+        };
+        if on_device {
+            device_outputs.push((name.clone(), src));
+            continue;
+        }
+        let bytes = (node.shape.iter().product::<usize>() * 4) as u64;
+        let staging = pool::create(
+            &gpu.device,
+            &gpu.counters,
+            bytes.max(4).next_multiple_of(4),
+            wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            "sgwam.staging",
+        );
+        outputs.push(Output { name: name.clone(), shape: node.shape.clone(), dtype: node.dtype, src, staging, bytes });
+    }
+    Ok((outputs, device_outputs))
 }
