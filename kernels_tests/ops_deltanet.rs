@@ -57,34 +57,37 @@ fn gated_delta_rule_wide_heads() {
 }
 
 /// Past the gallivm loop budget (65535 iterations per invocation, shared by all loops): the
-/// recurrence over 300 tokens × dk 128 needs ~77k, so on lavapipe every tiling must switch to
-/// the chunked form (and still match the reference) instead of ending its loops early.
+/// recurrence over 300 tokens × dk 128 needs ~77k, so on lavapipe it runs as two dispatches that
+/// carry the state (and still matches the reference) instead of ending its loops early.
 #[test]
 fn gated_delta_rule_long_sequence_fits_the_loop_budget() {
     gdr_case(1, 300, DeltaCfg { n_k_heads: 1, n_v_heads: 1, k_dim: 128, v_dim: 16 });
 }
 
-/// Where neither variant fits the driver's loop budget, compiling is a clear error, not a kernel
-/// that silently stops early.
+/// Far past the loop budget (4000 tokens × dk 128 is ~1M iterations for the recurrence, ~560k
+/// for the chunked form): the sequence is split into dispatches that carry the state, on every
+/// tiling, and still matches the reference — never refused, never cut short.
 #[test]
-fn gated_delta_rule_over_the_loop_budget_is_refused() {
-    // The cap is llvmpipe's (gallivm): tested on the CPU adapter whatever the first adapter is.
+fn gated_delta_rule_past_the_loop_budget_splits_into_segments() {
+    let cfg = DeltaCfg { n_k_heads: 1, n_v_heads: 2, k_dim: 128, v_dim: 8 };
+    gdr_case(1, 4000, cfg);
+    // On llvmpipe (the CPU adapter) the split is visible in the dispatch count.
     let g = cpu_adapter();
     assert!(g.gpu.loop_budget().is_some(), "the CPU adapter {} reports no loop budget", g.gpu.adapter.name);
-    let cfg = DeltaCfg { n_k_heads: 1, n_v_heads: 1, k_dim: 128, v_dim: 8 };
     let mut ws = WeightStore::new();
-    ws.insert_f32("A_log", &[1], vec![0.5]);
-    ws.insert_f32("dt_bias", &[1], vec![0.1]);
+    ws.insert_f32("A_log", &[2], vec![0.5, -0.3]);
+    ws.insert_f32("dt_bias", &[2], vec![0.1, 0.2]);
     let mut b = sgwam::graph::GraphBuilder::new(&ws);
     let l = 4000;
     let qkv = b.input("qkv", &[1, l, cfg.channels()], DType::F32);
-    let a = b.input("a", &[1, l, 1], DType::F32);
-    let bb = b.input("b", &[1, l, 1], DType::F32);
-    let al = b.weight("A_log", &[1]).unwrap();
-    let dt = b.weight("dt_bias", &[1]).unwrap();
+    let a = b.input("a", &[1, l, 2], DType::F32);
+    let bb = b.input("b", &[1, l, 2], DType::F32);
+    let al = b.weight("A_log", &[2]).unwrap();
+    let dt = b.weight("dt_bias", &[2]).unwrap();
     let y = b.gated_delta_rule(qkv, a, bb, al, dt, cfg).unwrap();
     b.output("y", y);
     let graph = b.finish();
-    let e = g.compile_exec(&graph, &ws).err().expect("must refuse").to_string();
-    assert!(e.contains("loop iterations"), "{e}");
+    let exec = g.compile_exec(&graph, &ws).unwrap();
+    // 250 tokens per recurrence dispatch fit 65535 iterations at dk 128: 16 segments.
+    assert_eq!(exec.stats.dispatches, 16, "recurrence segments on {}", g.gpu.adapter.name);
 }

@@ -24,6 +24,12 @@
 // `gdr_seq` (CPU adapters; no workgroup memory, no barriers): one invocation per
 // (batch, value head, value column), the token-by-token recurrence with the
 // state column in registers (dk ≤ 256).
+//
+// Both run the tokens [t0, t1) of each row. Where one dispatch would exceed the
+// driver's loop budget the lowering splits the sequence into several dispatches
+// that carry the state in STATE [B, nv, dv, dk] (value column-major, dk
+// contiguous): a dispatch with t0 > 0 starts from it, one with t1 < len leaves
+// its state there. A single dispatch (t0 = 0, t1 = len) touches neither.
 
 // `GatedDeltaParams` in src/backend/wgpu/kernels/deltanet.rs.
 struct GatedDeltaParams {
@@ -33,6 +39,8 @@ struct GatedDeltaParams {
     n_v_heads: u32,
     k_dim: u32,
     v_dim: u32,
+    t0: u32,
+    t1: u32,
 }
 
 @group(0) @binding(0) var<uniform> P: GatedDeltaParams;
@@ -42,6 +50,10 @@ struct GatedDeltaParams {
 @group(0) @binding(4) var<storage, read> ALOG: array<f32>;
 @group(0) @binding(5) var<storage, read> DTB: array<f32>;
 @group(0) @binding(6) var<storage, read_write> O: array<f32>;
+@group(0) @binding(7) var<storage, read_write> STATE: array<f32>;
+
+// Where value column j of head h in batch row bi keeps its state in STATE.
+fn state_at(bi: u32, h: u32, j: u32) -> u32 { return ((bi * P.n_v_heads + h) * P.v_dim + j) * P.k_dim; }
 
 fn softplus(x: f32) -> f32 {
     if (x > 20.0) { return x; }
@@ -90,10 +102,17 @@ fn gdr_chunk(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg
     let jn = min(DVT, dv - tile * DVT); // columns in this tile
     let qscale = 1.0 / sqrt(f32(dk));
 
-    for (var p = lid; p < MAXDK * DVT; p = p + 256u) { S[p] = 0.0; }
+    for (var p = lid; p < MAXDK * DVT; p = p + 256u) {
+        let d = p / DVT;
+        let j = p % DVT;
+        var v = 0.0;
+        if (P.t0 > 0u && d < dk && j < jn) { v = STATE[state_at(bi, h, tile * DVT + j) + d]; }
+        S[p] = v;
+    }
+    workgroupBarrier();
 
-    for (var c0 = 0u; c0 < L; c0 = c0 + CH) {
-        let n = min(CH, L - c0);
+    for (var c0 = P.t0; c0 < P.t1; c0 = c0 + CH) {
+        let n = min(CH, P.t1 - c0);
         let row0 = bi * L + c0; // batch-row token index of the chunk's first token
         // 1. per-token norms and gates.
         if (lid < n) {
@@ -191,6 +210,13 @@ fn gdr_chunk(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg
         }
         workgroupBarrier();
     }
+    if (P.t1 < L) {
+        for (var p = lid; p < dk * DVT; p = p + 256u) {
+            let d = p / DVT;
+            let j = p % DVT;
+            if (j < jn) { STATE[state_at(bi, h, tile * DVT + j) + d] = S[p]; }
+        }
+    }
 }
 
 // ---- sequential recurrence (no workgroup memory) ------------------------------
@@ -209,8 +235,13 @@ fn gdr_seq(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
     let vo = 2u * nk * dk + h * dv + j;
     let qscale = 1.0 / sqrt(f32(dk));
     var s: array<f32, 256>;
-    for (var d = 0u; d < dk; d = d + 1u) { s[d] = 0.0; }
-    for (var t = 0u; t < L; t = t + 1u) {
+    let st = state_at(bi, h, j);
+    for (var d = 0u; d < dk; d = d + 1u) {
+        var v = 0.0;
+        if (P.t0 > 0u) { v = STATE[st + d]; }
+        s[d] = v;
+    }
+    for (var t = P.t0; t < P.t1; t = t + 1u) {
         let bt = bi * L + t;
         let r = bt * C;
         // One pass: decay the state, read Sᵀk with the raw k, and the norms of q and k.
@@ -236,5 +267,8 @@ fn gdr_seq(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
             o = o + s[d] * QKV[r + qo + d];
         }
         O[bt * nv * dv + h * dv + j] = o * rq;
+    }
+    if (P.t1 < L) {
+        for (var d = 0u; d < dk; d = d + 1u) { STATE[st + d] = s[d]; }
     }
 }

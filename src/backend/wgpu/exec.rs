@@ -109,6 +109,7 @@ impl WgpuExec {
             dummy: &dummy,
             out: vec![],
             x_textures: Default::default(),
+            scratch: vec![],
         };
         for (i, node) in g.nodes.iter().enumerate() {
             if node.op.is_leaf() || matches!(node.op, Op::Reshape) {
@@ -120,6 +121,7 @@ impl WgpuExec {
             kernels::lower(&mut cx, node, &shapes, &ins, &out)?;
         }
         let dispatches = cx.out;
+        keep.extend(cx.scratch);
         let textures: Vec<wgpu::Texture> = cx.x_textures.into_values().map(|t| t.texture).collect();
         let texture_bytes: u64 = textures.iter().map(pool::texture_bytes).sum();
         let recorded = record(be, &dispatches, &mut keep)?;

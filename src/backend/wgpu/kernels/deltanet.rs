@@ -1,7 +1,10 @@
-//! Gated delta rule: one dispatch. GPUs run the chunked WY form (`gdr_chunk`,
-//! workgroup memory, chunk 64, dk ≤ 128); CPU adapters, the naive tiling and
-//! larger key heads run the per-column recurrence (`gdr_seq`, no workgroup memory), unless its
-//! loop count exceeds the driver's budget (`Gpu::loop_budget`), where the chunked form is used.
+//! Gated delta rule. GPUs run the chunked WY form (`gdr_chunk`, workgroup memory, chunk 64,
+//! dk ≤ 128); CPU adapters, the naive tiling and larger key heads run the per-column recurrence
+//! (`gdr_seq`, no workgroup memory). Where the driver caps a shader's loop iterations
+//! (`Gpu::loop_budget`: gallivm silently ends them) and one dispatch over the whole sequence
+//! would exceed the cap, the sequence is split into segments, one dispatch each, that carry
+//! the recurrent state in a scratch buffer: the result is the same as one dispatch, never a
+//! kernel that stops early.
 
 use super::params::{kernel_params, u};
 use super::{Loc, LowerCx, Params};
@@ -19,6 +22,9 @@ kernel_params! {
         n_v_heads: u32,
         k_dim: u32,
         v_dim: u32,
+        /// The tokens [t0, t1) of every row this dispatch runs (a segment of `len`).
+        t0: u32,
+        t1: u32,
     }
 }
 
@@ -28,44 +34,81 @@ pub const CHUNK_COLS: usize = 8;
 pub const CHUNK_MAX_DK: usize = 128;
 pub const SEQ_MAX_DK: usize = 256;
 
+/// Loop iterations one invocation of `gdr_seq` runs for `tokens` tokens (upper estimate,
+/// state load and store included; gallivm also counts each loop's exit test, hence + 4).
+fn seq_iterations(tokens: u64, dk: u64) -> u64 {
+    tokens * (2 * dk + 4) + 3 * dk + 64
+}
+
+/// Loop iterations one invocation of `gdr_chunk` runs for `chunks` chunks of 64 tokens.
+fn chunk_iterations(chunks: u64, dk: u64) -> u64 {
+    let ch = CHUNK as u64;
+    chunks * (3 * dk + ch * ch / 2 + 3 * (ch * ch / 256) * dk + 4 * ch + 64) + 64 + 2 * dk
+}
+
+/// Tokens per chunk of `gdr_chunk` (`CH`).
+const CHUNK: usize = 64;
+
 pub fn lower(cx: &mut LowerCx, cfg: &DeltaCfg, shapes: &[&[usize]], ins: &[&Loc], out: &wgpu::Buffer) -> Result<()> {
     if cfg.k_dim > SEQ_MAX_DK {
         crate::bail!(Unsupported, "gated delta rule with key head dim {} > {SEQ_MAX_DK}", cfg.k_dim);
     }
     let (b, l) = (shapes[0][0], shapes[0][1]);
-    let params = Params::of(&GatedDeltaParams {
-        batch: u(b),
-        len: u(l),
-        n_k_heads: u(cfg.n_k_heads),
-        n_v_heads: u(cfg.n_v_heads),
-        k_dim: u(cfg.k_dim),
-        v_dim: u(cfg.v_dim),
-    });
-    let binds: Vec<(u32, wgpu::Buffer)> = (0..5).map(|i| (i as u32 + 1, ins[i].buf().clone())).chain([(6, out.clone())]).collect();
-    // Loop iterations per invocation (upper estimates): gallivm ends a shader's loops after a
-    // shared budget, so on such a driver pick the variant that fits, or refuse.
-    let (lu, dk) = (l as u64, cfg.k_dim as u64);
-    let iters_seq = lu * (2 * dk + 1) + dk;
-    let ch = 64u64;
-    let iters_chunk = lu.div_ceil(ch) * (3 * dk + ch * ch / 2 + 3 * (ch * ch / 256) * dk + 4 * ch + 64) + 64;
-    let chunk_ok = cfg.k_dim <= CHUNK_MAX_DK && cx.fits_loop_budget(iters_chunk);
-    let chunked = match cx.variants.tiling {
-        Tiling::Gpu if chunk_ok => true,
-        _ if cx.fits_loop_budget(iters_seq) => false,
-        _ if chunk_ok => true,
-        _ => crate::bail!(
-            Unsupported,
-            "gated delta rule over {l} tokens × key head dim {dk} needs more shader loop iterations than this driver allows per invocation ({:?})",
-            cx.loop_budget
-        ),
+    let dk = cfg.k_dim as u64;
+    let chunked = cx.variants.tiling == Tiling::Gpu && cfg.k_dim <= CHUNK_MAX_DK;
+    // Tokens per dispatch: all of them, or as many as fit the driver's loop budget.
+    let segment = match (chunked, cx.loop_budget) {
+        (_, None) => l,
+        (true, Some(_)) => {
+            let chunks = (1..=l.div_ceil(CHUNK) as u64).take_while(|&c| cx.fits_loop_budget(chunk_iterations(c, dk))).last();
+            chunks.map_or(0, |c| c as usize * CHUNK)
+        }
+        (false, Some(budget)) => (budget.saturating_sub(seq_iterations(0, dk)) / (2 * dk + 4)) as usize,
     };
-    if chunked {
-        let groups = b * cfg.n_v_heads * cfg.v_dim.div_ceil(CHUNK_COLS);
-        let g = cx.grid(groups);
-        cx.push(KernelKey::new(Entry::GdrChunk), binds, params, g);
+    if segment == 0 {
+        crate::bail!(
+            Unsupported,
+            "gated delta rule with key head dim {dk}: not even one {} fits this driver's loop budget ({:?} iterations per invocation)",
+            if chunked { "chunk of 64 tokens" } else { "token" },
+            cx.loop_budget
+        );
+    }
+    let segments = l.div_ceil(segment).max(1);
+    // The state carried between segments: [B, nv, dv, dk] f32, only where there are several.
+    let state = if segments > 1 {
+        let bytes = (b * cfg.n_v_heads * cfg.v_dim * cfg.k_dim * 4) as u64;
+        let buf = crate::backend::wgpu::pool::create(
+            &cx.gpu.device,
+            &cx.gpu.counters,
+            bytes,
+            crate::backend::wgpu::pool::USAGE,
+            "sgwam.gdr_state",
+        );
+        cx.scratch.push(buf.clone());
+        buf
     } else {
-        let g = cx.grid((b * cfg.n_v_heads * cfg.v_dim).div_ceil(64));
-        cx.push(KernelKey::new(Entry::GdrSeq), binds, params, g);
+        cx.dummy.clone()
+    };
+    let binds: Vec<(u32, wgpu::Buffer)> =
+        (0..5).map(|i| (i as u32 + 1, ins[i].buf().clone())).chain([(6, out.clone()), (7, state)]).collect();
+    for s in 0..segments {
+        let params = Params::of(&GatedDeltaParams {
+            batch: u(b),
+            len: u(l),
+            n_k_heads: u(cfg.n_k_heads),
+            n_v_heads: u(cfg.n_v_heads),
+            k_dim: u(cfg.k_dim),
+            v_dim: u(cfg.v_dim),
+            t0: u(s * segment),
+            t1: u(((s + 1) * segment).min(l)),
+        });
+        if chunked {
+            let g = cx.grid(b * cfg.n_v_heads * cfg.v_dim.div_ceil(CHUNK_COLS));
+            cx.push(KernelKey::new(Entry::GdrChunk), binds.clone(), params, g);
+        } else {
+            let g = cx.grid((b * cfg.n_v_heads * cfg.v_dim).div_ceil(64));
+            cx.push(KernelKey::new(Entry::GdrSeq), binds.clone(), params, g);
+        }
     }
     Ok(())
 }

@@ -75,6 +75,9 @@ pub struct LowerCx<'a> {
     pub out: Vec<Dispatch>,
     /// x textures of the texture linears by (width, height) in texels.
     pub x_textures: HashMap<(usize, usize), XTexture>,
+    /// Buffers a kernel needs between its own dispatches (the delta rule's carried state):
+    /// kept alive by the executable.
+    pub scratch: Vec<wgpu::Buffer>,
 }
 
 impl LowerCx<'_> {
