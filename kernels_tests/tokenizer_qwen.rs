@@ -15,9 +15,9 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
+use sgwam::model::heads::config::{Branch, HeadsConfig};
 use sgwam::model::qwen3_5::prompt::{build_prompt, build_prompt_text, render_prompt, ChatIds, ImageGrid};
 use sgwam::model::qwen3_5::tokenizer::*;
-use sgwam::model::sgwam::config::{Branch, HeadsConfig};
 use sgwam::tensor::Rng;
 
 fn root() -> PathBuf {

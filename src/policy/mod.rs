@@ -36,6 +36,7 @@ use crate::bail;
 use crate::bundle::{Bundle, Component, LoadOptions};
 use crate::error::{Error, Result};
 use crate::model::config::parse;
+use crate::model::heads::config::HeadsConfig;
 use crate::model::ltx::rope::VideoGrid;
 use crate::model::ltx::{pack_latents, unpack_latents};
 use crate::model::ltx_vae::{DecodeOptions, EncodeOptions, LtxVae, LtxVaeConfig};
@@ -43,7 +44,6 @@ use crate::model::qwen3_5::preprocess::{preprocess_image, PreprocessConfig, RgbI
 use crate::model::qwen3_5::prompt::build_prompt_text;
 use crate::model::qwen3_5::tokenizer::QwenTokenizer;
 use crate::model::qwen3_5::{self, Qwen35Config};
-use crate::model::sgwam::config::HeadsConfig;
 use crate::model::t5::{T5Config, T5Tokenizer};
 use crate::model::wam::{VideoInputs, WamConfig, WamSpec};
 use crate::sampler::{action_sigmas, Mode, Noise};

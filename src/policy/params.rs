@@ -10,9 +10,9 @@ use crate::bundle::presets::{preset_configs, ComponentSpec};
 use crate::bundle::{Component, ParamList};
 use crate::error::{Error, Result};
 use crate::model::config::parse;
+use crate::model::heads::config::HeadsConfig;
 use crate::model::ltx_vae::{LtxVae, LtxVaeConfig};
 use crate::model::qwen3_5::{self, Qwen35Config};
-use crate::model::sgwam::config::HeadsConfig;
 use crate::model::t5::{self, T5Config};
 use crate::model::wam::{self, WamConfig};
 

@@ -6,12 +6,12 @@
 use crate::backend::{Backend, Executable};
 use crate::error::{Error, Result};
 use crate::graph::{Graph, GraphBuilder};
+use crate::model::heads::config::HeadsConfig;
+use crate::model::heads::heads;
+use crate::model::heads::queries::{planner_states, query_block};
 use crate::model::qwen3_5::prompt::ImageGrid;
 use crate::model::qwen3_5::prompt::Prompt;
 use crate::model::qwen3_5::{decoder, embed_tokens, splice_images, token_types, vision_tower, Positions, Qwen35Config};
-use crate::model::sgwam::config::HeadsConfig;
-use crate::model::sgwam::heads;
-use crate::model::sgwam::queries::{planner_states, query_block};
 use crate::tensor::Tensors;
 use crate::tensor::{DType, Tensor};
 use crate::weights::WeightStore;

@@ -9,7 +9,7 @@
 //! `ChatIds` (read from a tokenizer, or given), the instruction is tokenized on its own
 //! (special tokens split the template, so this equals tokenizing the rendered string).
 //! The query slots have no token ids: the planner feeds the `sgwam.queries.*`
-//! embeddings there (see `model::sgwam::queries`). Their text positions continue
+//! embeddings there (see `model::heads::queries`). Their text positions continue
 //! the last text run (T = H = W advance by one per slot).
 
 use std::ops::Range;
@@ -17,7 +17,7 @@ use std::ops::Range;
 use super::tokenizer::{QwenTokenizer, IMAGE_PAD, IM_END, IM_START, VIDEO_PAD, VISION_END, VISION_START};
 use crate::bail;
 use crate::error::Result;
-use crate::model::sgwam::config::{Branch, QueryLayout};
+use crate::model::heads::config::{Branch, QueryLayout};
 
 /// The ids of the chat template's framing.
 #[derive(Clone, Debug, PartialEq, Eq)]

@@ -247,7 +247,7 @@ pub struct WamSpec {
 /// the SG-WAM heads, the video expert with its guidance branch, the action expert), learned from
 /// the model code: the heads and every graph of both modes built once at the smallest sizes with
 /// a recording builder.
-pub fn checkpoint_params(cfg: &WamConfig, heads: &crate::model::sgwam::config::HeadsConfig) -> Result<Vec<(String, Vec<usize>)>> {
+pub fn checkpoint_params(cfg: &WamConfig, heads: &crate::model::heads::config::HeadsConfig) -> Result<Vec<(String, Vec<usize>)>> {
     let guidance_tokens = Some(1);
     let fast = WamSpec { views: 1, grid: VideoGrid::new(1, 1, 1), text_len: 1, guidance_tokens, per_token_timestep: false };
     let joint = WamSpec { grid: VideoGrid::new(2, 1, 1), per_token_timestep: true, ..fast.clone() };
@@ -256,7 +256,7 @@ pub fn checkpoint_params(cfg: &WamConfig, heads: &crate::model::sgwam::config::H
     joint::build_joint_into(&mut b, cfg, &joint, false)?;
     joint::build_video_kv_into(&mut b, cfg, &fast)?;
     joint::build_action_step_into(&mut b, cfg, &fast, 1)?;
-    let mut out = crate::model::sgwam::heads_weight_specs(heads)?;
+    let mut out = crate::model::heads::heads_weight_specs(heads)?;
     for (name, shape) in b.recorded() {
         if !out.iter().any(|(n, _)| n == name) {
             out.push((name.clone(), shape.clone()));
