@@ -535,6 +535,7 @@ pub fn run(a: Args) -> Result<()> {
         components,
         normalization,
         cameras,
+        serve_keys: None,
     };
     write_manifest(&a.out, &manifest)?;
     let expect = |c: Component, cfg: &serde_json::Value| component_params(c, cfg);

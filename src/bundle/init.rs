@@ -343,6 +343,7 @@ pub fn write_random_bundle(out: &Path, specs: &[ComponentSpec], opts: &InitOptio
         components,
         normalization: Normalization { action: NormStats::identity(a), state: NormStats::identity(s) },
         cameras: opts.cameras.clone(),
+        serve_keys: None,
     };
     write_manifest(out, &manifest)?;
     Ok(manifest)

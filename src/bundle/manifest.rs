@@ -101,6 +101,26 @@ pub struct Manifest {
     pub normalization: Normalization,
     /// Camera view names, in the order the model sees the views.
     pub cameras: Vec<String>,
+    /// Observation keys `sgwam serve` reads for this bundle (docs/serve.md); absent: the defaults.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub serve_keys: Option<ServeKeys>,
+}
+
+/// Which openpi observation keys hold each camera's image, the state and the instruction
+/// (docs/serve.md §2). Every entry is optional; an absent one keeps its default.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ServeKeys {
+    /// Camera name → key (default `observation/<camera>`).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub images: BTreeMap<String, String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub state: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub prompt: Option<String>,
+    /// Image keys a client sends that no camera reads (otherwise an unmapped image is an error).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub ignore: Vec<String>,
 }
 
 impl Manifest {
