@@ -12,6 +12,7 @@ pub mod npy;
 pub mod policy;
 pub mod progress;
 pub mod sampler;
+pub mod serve;
 pub mod tensor;
 pub mod verify;
 pub mod weights;
