@@ -57,11 +57,48 @@ struct RunArgs {
     save_video: Option<PathBuf>,
 }
 
+#[derive(clap::Args)]
+struct ServeArgs {
+    /// Bundle directory (see docs/bundle.md); default: the built-in tiny bundle.
+    #[arg(long)]
+    bundle: Option<PathBuf>,
+    #[arg(long, default_value = "127.0.0.1")]
+    host: String,
+    /// 0 picks a free port (the ready line names it).
+    #[arg(long, default_value_t = 8000)]
+    port: u16,
+    /// auto (wgpu if an adapter exists, else cpu), wgpu or cpu.
+    #[arg(long, default_value = "auto")]
+    backend: String,
+    /// fast or joint (default: the bundle's).
+    #[arg(long)]
+    mode: Option<String>,
+    /// Denoising steps (default: the bundle's).
+    #[arg(long)]
+    steps: Option<usize>,
+    /// CFG scale on the semantic guidance (1 = no unguided pass).
+    #[arg(long)]
+    cfg: Option<f32>,
+    /// HxW every image is resized to; the graphs for it are compiled before the port opens.
+    #[arg(long, default_value = "224x224")]
+    image_size: String,
+    /// Largest request accepted (a larger one gets a text error and a 1009 close).
+    #[arg(long, default_value_t = sgwam::serve::DEFAULT_MAX_MESSAGE_BYTES)]
+    max_message_bytes: usize,
+    /// Observation key override TARGET=KEY, TARGET one of image.CAMERA, state, prompt, ignore
+    /// (repeatable; docs/serve.md).
+    #[arg(long = "key")]
+    keys: Vec<String>,
+}
+
 #[derive(Subcommand)]
 enum Cmd {
     /// One control step: images + state + instruction → an action chunk (H × A).
     /// Without --bundle, a built-in random-init tiny bundle and a built-in test image.
     Run(RunArgs),
+    /// Serve the policy over openpi's WebSocket protocol (openpi-client's WebsocketClientPolicy),
+    /// with GET /healthz on the same port, until SIGINT/SIGTERM (docs/serve.md).
+    Serve(ServeArgs),
     /// Print the graphs a control step runs (planner, and the world-action model's graphs of the
     /// chosen mode), built for the built-in test images: op counts, or every node with its shape,
     /// dtype and inputs as JSON (one object per line: {"name", "graph"}).
@@ -341,10 +378,30 @@ fn info(dir: &std::path::Path) -> sgwam::Result<()> {
     Ok(())
 }
 
+fn serve(device: Option<&str>, a: ServeArgs) -> sgwam::Result<()> {
+    let bundle = match a.bundle {
+        Some(d) => d,
+        None => builtin_bundle()?,
+    };
+    let sampling =
+        sgwam::serve::worker::Sampling { mode: a.mode.map(|m| m.parse()).transpose()?, num_steps: a.steps, guidance_scale: a.cfg };
+    let image_size = sgwam::serve::parse_image_size(&a.image_size)?;
+    let opts = sgwam::serve::ServeOptions {
+        host: a.host,
+        port: a.port,
+        sampling,
+        image_size,
+        max_message_bytes: a.max_message_bytes,
+        keys: a.keys,
+    };
+    sgwam::serve::run(&bundle, &a.backend, device, opts)
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let r = match cli.cmd {
         Cmd::Run(args) => run(cli.device.as_deref(), args),
+        Cmd::Serve(args) => serve(cli.device.as_deref(), args),
         Cmd::Info { dir } => info(&dir),
         Cmd::Graph { bundle, mode, cfg, json } => graph(bundle, mode, cfg, json),
         Cmd::Devices => devices(),
