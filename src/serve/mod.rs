@@ -92,6 +92,7 @@ pub fn open_backend(choice: &str, device: Option<&str>) -> Result<Box<dyn Backen
 pub struct Server {
     addr: SocketAddr,
     shared: Arc<Shared>,
+    busy: Arc<AtomicBool>,
     accept: Option<JoinHandle<Vec<JoinHandle<()>>>>,
     worker: Option<JoinHandle<()>>,
 }
@@ -105,6 +106,7 @@ impl Server {
         }
         let stopping = Arc::new(AtomicBool::new(false));
         let healthy = Arc::new(AtomicBool::new(true));
+        let busy = Arc::new(AtomicBool::new(false));
         let (jobs, queue) = mpsc::channel();
         let (ready, is_ready) = mpsc::channel();
         let w = Worker {
@@ -114,6 +116,7 @@ impl Server {
             extra_metadata: vec![("max_message_bytes", Value::from(opts.max_message_bytes as u64))],
             stopping: stopping.clone(),
             healthy: healthy.clone(),
+            busy: busy.clone(),
         };
         let worker = std::thread::Builder::new()
             .name("sgwam-policy".into())
@@ -141,7 +144,7 @@ impl Server {
             .name("sgwam-accept".into())
             .spawn(move || accept_loop(listener, s))
             .map_err(|e| Error::Device(format!("cannot start the accept thread: {e}")))?;
-        Ok(Server { addr, shared, accept: Some(accept), worker: Some(worker) })
+        Ok(Server { addr, shared, busy, accept: Some(accept), worker: Some(worker) })
     }
 
     pub fn local_addr(&self) -> SocketAddr {
@@ -152,6 +155,11 @@ impl Server {
     pub fn warm_up_ms(&self) -> (f64, f64, f64) {
         let s = &self.shared.served;
         (s.load_ms, s.warm_up_ms, s.warm_infer_ms)
+    }
+
+    /// Whether an inference is running now.
+    pub fn busy(&self) -> bool {
+        self.busy.load(Ordering::SeqCst)
     }
 
     /// Requests answered with actions so far.

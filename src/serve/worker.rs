@@ -85,13 +85,15 @@ pub struct Worker {
     pub stopping: Arc<AtomicBool>,
     /// Cleared if the policy ever panics (`/healthz` then answers 503).
     pub healthy: Arc<AtomicBool>,
+    /// Set while an inference runs.
+    pub busy: Arc<AtomicBool>,
 }
 
 impl Worker {
     /// Loads the policy, warms the served shapes, reports on `ready`, then serves `jobs` until
     /// `Msg::Stop`.
     pub fn run(self, load: impl FnOnce() -> Result<Policy>, ready: Sender<Result<Served>>, jobs: Receiver<Msg>) {
-        let Worker { sampling, key_flags, image_size, extra_metadata, stopping, healthy } = self;
+        let Worker { sampling, key_flags, image_size, extra_metadata, stopping, healthy, busy } = self;
         let prepared = (|| -> Result<(Policy, Served, InferOptions)> {
             let t = Instant::now();
             let mut policy = load()?;
@@ -138,7 +140,10 @@ impl Worker {
             }
             let queue_ms = ms(job.queued);
             let t = Instant::now();
-            let answer = match catch_unwind(AssertUnwindSafe(|| policy.infer(&job.obs, &opts))) {
+            busy.store(true, Ordering::SeqCst);
+            let result = catch_unwind(AssertUnwindSafe(|| policy.infer(&job.obs, &opts)));
+            busy.store(false, Ordering::SeqCst);
+            let answer = match result {
                 Ok(Ok(c)) => Ok(Inferred {
                     actions: c.actions,
                     horizon: c.horizon,
