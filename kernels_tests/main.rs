@@ -21,5 +21,6 @@ mod ops_joint_attention;
 mod policy;
 mod preprocess;
 mod sampler;
+mod serve;
 mod tokenizer_qwen;
 mod weights_tool;
