@@ -114,6 +114,7 @@ pub struct ServeKeys {
     /// Camera name → key (default `observation/<camera>`).
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub images: BTreeMap<String, String>,
+    /// One key, or several comma-separated whose vectors are concatenated.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub state: Option<String>,
     #[serde(default, skip_serializing_if = "Option::is_none")]

@@ -45,7 +45,7 @@ fn ms(t: Instant) -> f64 {
 pub fn serve(mut stream: TcpStream, shared: &Shared) {
     let peer = stream.peer_addr().map(|a| a.to_string()).unwrap_or_else(|_| "?".into());
     let _ = stream.set_nodelay(true);
-    if stream.set_read_timeout(Some(http::HEAD_TIMEOUT)).is_err() || stream.set_write_timeout(Some(WRITE_TIMEOUT)).is_err() {
+    if stream.set_write_timeout(Some(WRITE_TIMEOUT)).is_err() {
         return;
     }
     let Ok((head, request)) = http::read_head(&mut stream) else { return };

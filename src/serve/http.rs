@@ -5,12 +5,12 @@
 
 use std::io::{self, Read, Write};
 use std::net::TcpStream;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 /// A request head longer than this is refused.
 const MAX_HEAD_BYTES: usize = 16 * 1024;
-/// A client that has not sent its request head within this is dropped.
-pub const HEAD_TIMEOUT: Duration = Duration::from_secs(10);
+/// A client that has not sent its whole request head within this is dropped.
+const HEAD_TIMEOUT: Duration = Duration::from_secs(10);
 
 /// What the first request on a connection asks for.
 #[derive(Debug, PartialEq)]
@@ -20,12 +20,19 @@ pub enum Request {
     Other { method: String, path: String },
 }
 
-/// Reads the request head (up to the blank line) from `stream`; returns the bytes read and what
-/// the request is.
+/// Reads the request head (up to the blank line) from `stream` within [`HEAD_TIMEOUT`] in all
+/// (not per read: a byte every few seconds does not hold a thread); returns the bytes read and
+/// what the request is.
 pub fn read_head(stream: &mut TcpStream) -> io::Result<(Vec<u8>, Request)> {
+    let deadline = Instant::now() + HEAD_TIMEOUT;
     let mut buf = Vec::with_capacity(1024);
     let mut chunk = [0u8; 1024];
     loop {
+        let left = deadline.saturating_duration_since(Instant::now());
+        if left.is_zero() {
+            return Err(io::Error::new(io::ErrorKind::TimedOut, "no complete request head in time"));
+        }
+        stream.set_read_timeout(Some(left))?;
         let n = stream.read(&mut chunk)?;
         if n == 0 {
             return Err(io::Error::new(io::ErrorKind::UnexpectedEof, "connection closed before the request head ended"));

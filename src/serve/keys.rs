@@ -3,7 +3,9 @@
 //! Defaults follow openpi's LIBERO client: camera `C` reads `observation/C` (a bundle whose views
 //! are `image` and `wrist_image` reads `observation/image` and `observation/wrist_image`), the
 //! state `observation/state`, the instruction `prompt`. A bundle overrides them in
-//! `sgwam.json` (`serve_keys`), a run with `--key TARGET=KEY`; the run wins.
+//! `sgwam.json` (`serve_keys`), a run with `--key TARGET=KEY`; the run wins. The state may be
+//! several keys, concatenated in order (`observation/joint_position,observation/gripper_position`
+//! for DROID's client).
 
 use std::collections::BTreeMap;
 
@@ -17,7 +19,8 @@ use crate::error::Result;
 pub struct KeyMap {
     /// (camera, key), in the bundle's camera order.
     pub images: Vec<(String, String)>,
-    pub state: String,
+    /// Keys whose float vectors, concatenated, are the state.
+    pub state: Vec<String>,
     pub prompt: String,
     /// Image keys no camera reads that a client may send anyway.
     pub ignore: Vec<String>,
@@ -28,15 +31,15 @@ impl KeyMap {
     /// (`image.CAMERA`, `state`, `prompt` or `ignore`).
     pub fn new(cameras: &[String], bundle: Option<&ServeKeys>, flags: &[String]) -> Result<KeyMap> {
         let mut images: BTreeMap<&str, String> = cameras.iter().map(|c| (c.as_str(), format!("observation/{c}"))).collect();
-        let mut state = "observation/state".to_string();
+        let mut state = vec!["observation/state".to_string()];
         let mut prompt = "prompt".to_string();
         let mut ignore = vec![];
         let mut set = |target: &str, key: &str, origin: &str| -> Result<()> {
-            if key.is_empty() {
+            if key.is_empty() || (target == "state" && key.split(',').any(str::is_empty)) {
                 bail!(Input, "{origin}: empty key for {target}");
             }
             match target {
-                "state" => state = key.to_string(),
+                "state" => state = key.split(',').map(String::from).collect(),
                 "prompt" => prompt = key.to_string(),
                 "ignore" => ignore.push(key.to_string()),
                 t => match t.strip_prefix("image.").and_then(|c| images.get_mut(c)) {
@@ -80,7 +83,8 @@ impl KeyMap {
             .images
             .iter()
             .map(|(c, k)| (k.as_str(), format!("camera {c}")))
-            .chain([(self.state.as_str(), "the state".to_string()), (self.prompt.as_str(), "the prompt".to_string())])
+            .chain(self.state.iter().map(|k| (k.as_str(), "the state".to_string())))
+            .chain([(self.prompt.as_str(), "the prompt".to_string())])
             .chain(self.ignore.iter().map(|k| (k.as_str(), "ignore".to_string())));
         for (key, use_) in uses {
             if let Some(prev) = seen.insert(key, use_.clone()) {
@@ -90,11 +94,16 @@ impl KeyMap {
         Ok(())
     }
 
-    /// For the connect metadata: `{"images": {camera: key}, "state": key, "prompt": key, "ignore": [..]}`.
+    /// The state's keys as `--key state=` takes them (comma-separated).
+    pub fn state_keys(&self) -> String {
+        self.state.join(",")
+    }
+
+    /// For the connect metadata: `{"images": {camera: key}, "state": keys, "prompt": key, "ignore": [..]}`.
     pub fn to_value(&self) -> Value {
         super::protocol::map(vec![
             ("images", super::protocol::map(self.images.iter().map(|(c, k)| (c.as_str(), Value::from(k.as_str()))).collect())),
-            ("state", Value::from(self.state.as_str())),
+            ("state", Value::from(self.state_keys())),
             ("prompt", Value::from(self.prompt.as_str())),
             ("ignore", Value::Array(self.ignore.iter().map(|k| Value::from(k.as_str())).collect())),
         ])
@@ -119,7 +128,7 @@ mod tests {
         let m = KeyMap::new(&cams(), None, &[]).unwrap();
         let want = [("image", "observation/image"), ("wrist_image", "observation/wrist_image")];
         assert_eq!(m.images, want.map(|(c, k)| (c.to_string(), k.to_string())));
-        assert_eq!((m.state.as_str(), m.prompt.as_str()), ("observation/state", "prompt"));
+        assert_eq!((m.state_keys().as_str(), m.prompt.as_str()), ("observation/state", "prompt"));
     }
 
     #[test]
@@ -128,8 +137,11 @@ mod tests {
         let flags = ["image.wrist_image=obs/wrist".to_string(), "prompt=instruction".to_string(), "ignore=obs/side".to_string()];
         let m = KeyMap::new(&cams(), Some(&bundle), &flags).unwrap();
         assert_eq!(m.images[1].1, "obs/wrist");
-        assert_eq!((m.state.as_str(), m.prompt.as_str()), ("observation/joints", "instruction"));
+        assert_eq!((m.state_keys().as_str(), m.prompt.as_str()), ("observation/joints", "instruction"));
         assert_eq!(m.ignore, ["obs/side"]);
+        let droid = KeyMap::new(&cams(), None, &["state=observation/joint_position,observation/gripper_position".into()]).unwrap();
+        assert_eq!(droid.state, ["observation/joint_position", "observation/gripper_position"]);
+        assert!(KeyMap::new(&cams(), None, &["state=a,,b".into()]).is_err());
     }
 
     #[test]

@@ -97,13 +97,17 @@ pub fn observation(msg: &ValueRef, ex: &Expect) -> Result<Observation, String> {
         }
     }
 
-    let sv = lookup(map, &keys.state).ok_or_else(|| missing("the robot state", &keys.state))?;
-    let state = protocol::float_vector(sv, &keys.state)?;
-    if state.len() != ex.state_dim {
-        return Err(format!("{}: state has {} values, the bundle expects {}", keys.state, state.len(), ex.state_dim));
+    let mut state = vec![];
+    for key in &keys.state {
+        let v = lookup(map, key).ok_or_else(|| missing("the robot state", key))?;
+        let part = protocol::float_vector(v, key)?;
+        if let Some(i) = part.iter().position(|x| !x.is_finite() || x.abs() > f32::MAX as f64) {
+            return Err(format!("{key}[{i}] is {}: the state must be finite float32", part[i]));
+        }
+        state.extend(part);
     }
-    if let Some(i) = state.iter().position(|x| !x.is_finite() || x.abs() > f32::MAX as f64) {
-        return Err(format!("{}[{i}] is {}: the state must be finite float32", keys.state, state[i]));
+    if state.len() != ex.state_dim {
+        return Err(format!("{}: state has {} values, the bundle expects {}", keys.state.join(" + "), state.len(), ex.state_dim));
     }
 
     let pv = lookup(map, &keys.prompt).ok_or_else(|| missing("the instruction", &keys.prompt))?;
@@ -163,5 +167,25 @@ mod tests {
         assert!(e.starts_with("observation/side_image: an image for an unknown camera"), "{e}");
         let ignoring = KeyMap::new(&["image".into(), "wrist_image".into()], None, &["ignore=observation/side_image".into()]).unwrap();
         assert!(observation(&decode(&bytes).unwrap(), &Expect { keys: &ignoring, ..ex }).is_ok());
+    }
+
+    #[test]
+    fn a_state_of_several_keys_is_concatenated() {
+        let flags = ["state=observation/joint_position,observation/gripper_position".to_string()];
+        let keys = KeyMap::new(&["image".into(), "wrist_image".into()], None, &flags).unwrap();
+        let ex = Expect { keys: &keys, state_dim: 3, image_size: (8, 8) };
+        let msg = |gripper: Vec<Value>| {
+            encode(&map(vec![
+                ("observation/image", u8_image(8, 8)),
+                ("observation/wrist_image", u8_image(8, 8)),
+                ("observation/joint_position", Value::Array(vec![Value::from(0.25), Value::from(-0.5)])),
+                ("observation/gripper_position", Value::Array(gripper)),
+                ("prompt", Value::from("open the drawer")),
+            ]))
+        };
+        let o = observation(&decode(&msg(vec![Value::from(1.0)])).unwrap(), &ex).unwrap();
+        assert_eq!(o.state, [0.25, -0.5, 1.0]);
+        let e = observation(&decode(&msg(vec![])).unwrap(), &ex).err().expect("2 of 3 state values");
+        assert!(e.contains("observation/joint_position + observation/gripper_position: state has 2 values"), "{e}");
     }
 }
