@@ -169,6 +169,40 @@ mod tests {
         assert!(observation(&decode(&bytes).unwrap(), &Expect { keys: &ignoring, ..ex }).is_ok());
     }
 
+    /// Truncated and bit-flipped requests: each is an observation or an error, never a panic.
+    #[test]
+    fn mutated_requests_never_panic() {
+        let keys = keys();
+        let ex = Expect { keys: &keys, state_dim: 2, image_size: (4, 4) };
+        let good = encode(&map(vec![
+            ("observation/image", u8_image(2, 3)),
+            ("observation/wrist_image", u8_image(3, 2)),
+            ("observation/state", Value::Array(vec![Value::from(0.5), Value::from(-1.0)])),
+            ("prompt", Value::from("stack the cups")),
+        ]));
+        assert!(observation(&decode(&good).unwrap(), &ex).is_ok());
+        let mut rng = crate::tensor::Rng::new(17);
+        let (mut ok, mut errors) = (0, 0);
+        for cut in 0..good.len() {
+            assert!(decode(&good[..cut]).and_then(|v| observation(&v, &ex)).is_err(), "a request cut at {cut} was accepted");
+        }
+        for _ in 0..20_000 {
+            let mut m = good.clone();
+            for _ in 0..1 + rng.below(3) {
+                let i = rng.below(m.len());
+                m[i] ^= 1 << rng.below(8);
+            }
+            match decode(&m).and_then(|v| observation(&v, &ex)) {
+                Ok(_) => ok += 1,
+                Err(e) => {
+                    assert!(!e.is_empty());
+                    errors += 1;
+                }
+            }
+        }
+        assert!(errors > 1000 && ok > 100, "mutations: {ok} accepted, {errors} errors");
+    }
+
     #[test]
     fn a_state_of_several_keys_is_concatenated() {
         let flags = ["state=observation/joint_position,observation/gripper_position".to_string()];
