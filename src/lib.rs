@@ -7,6 +7,8 @@ pub mod bundle;
 pub mod error;
 pub mod golden;
 pub mod graph;
+pub mod io_limits;
+pub mod limits;
 pub mod model;
 pub mod npy;
 pub mod policy;
