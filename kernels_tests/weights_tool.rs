@@ -98,7 +98,12 @@ fn cli_init_from_spec_file() {
     let spec = s.path().join("spec.json");
     std::fs::write(&spec, serde_json::to_string(&serde_json::json!({"preset": "fake", "components": comps})).unwrap()).unwrap();
     let out = s.path().join("b");
-    ok(&["init", "--spec", p(&spec), "--out", p(&out)]);
+    // a hand-made parameter list is what `sgwam run` refuses: so does init, unless told
+    let e = fails(&["init", "--spec", p(&spec), "--out", p(&out)]);
+    assert!(e.contains("vae: missing tensor") && e.contains("nothing was written"), "{e}");
+    assert!(!out.exists(), "a refused init leaves no output directory");
+    assert_eq!(std::fs::read_dir(s.path()).unwrap().count(), 1, "no staging directory is left behind");
+    ok(&["init", "--spec", p(&spec), "--out", p(&out), "--no-validate"]);
     let b = Bundle::open(&out).unwrap();
     assert_eq!(b.store(Component::Vae).len(), 3);
     assert_eq!(b.manifest.preset.as_deref(), Some("fake"));
@@ -236,7 +241,7 @@ fn cli_convert_roundtrip() {
     let (succ, _, err) = tool(&args.iter().map(String::as_str).collect::<Vec<_>>());
     assert!(succ, "convert failed:\n{err}");
     assert!(err.contains("planner: left out 2 tensor(s)") && err.contains("text_encoder: left out 2 tensor(s)"), "{err}");
-    let b = Bundle::load(&out, &LoadOptions { check_finite: true, expected: Some(&expect) }).unwrap();
+    let b = Bundle::load(&out, &LoadOptions { check_finite: true, expected: Some(&expect), ..LoadOptions::default() }).unwrap();
     for c in Component::ALL {
         same_tensors(orig.store(c), b.store(c), c.name());
     }

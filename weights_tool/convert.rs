@@ -13,7 +13,9 @@ use sgwam::bundle::manifest::{Component, ComponentEntry, Manifest, FORMAT_VERSIO
 use sgwam::bundle::presets::{component_params, ltx_scheduler_config};
 use sgwam::bundle::stats::{NormMode, Normalization};
 use sgwam::bundle::validate::{non_finite_in, read_header, Header, HeaderEntry};
-use sgwam::bundle::writer::{convert_bytes, plan_shards, prepare_out_dir, shard_names, write_manifest, SafetensorsWriter, TensorMeta};
+use sgwam::bundle::writer::{
+    check_out_against_inputs, convert_bytes, plan_shards, shard_names, write_manifest, SafetensorsWriter, Staging, TensorMeta,
+};
 use sgwam::bundle::{Bundle, LoadOptions};
 use sgwam::error::{Error, Result};
 use sgwam::model::config::read_json;
@@ -66,7 +68,9 @@ pub struct Args {
     shard_size_gb: f64,
     #[arg(long)]
     out: PathBuf,
-    /// Overwrite a non-empty output directory.
+    /// Replace an existing bundle at --out (only a directory holding sgwam.json, never an
+    /// input or a directory holding one; the old bundle is removed only after the new one is
+    /// complete).
     #[arg(long)]
     force: bool,
     /// Skip checking the tensors against the expected lists (names and shapes) after writing.
@@ -374,6 +378,14 @@ pub fn run(a: Args) -> Result<()> {
         return Err(Error::Input("--shard-size-gb must be > 0".into()));
     }
     let shard_bytes = (a.shard_size_gb * 1e9) as u64;
+    let mut inputs: Vec<(&str, &Path)> =
+        vec![("--qwen", &a.qwen), ("--t5", &a.t5), ("--ltx", &a.ltx), ("--vae", &a.vae), ("--heads", &a.heads)];
+    for (what, p) in [("--heads-config", &a.heads_config), ("--stats", &a.stats), ("--t5-tokenizer", &a.t5_tokenizer)] {
+        if let Some(p) = p {
+            inputs.push((what, p));
+        }
+    }
+    check_out_against_inputs(&a.out, &inputs)?;
 
     // --- inputs: configs, tokenizers, tensor plans (nothing written yet) ---
     let qwen_cfg = read_json(&need(a.qwen.join("config.json"), "--qwen")?)?;
@@ -457,15 +469,22 @@ pub fn run(a: Args) -> Result<()> {
     }
     wam.sources.push(heads_src);
 
-    // --- output ---
-    prepare_out_dir(&a.out, a.force)?;
+    // --- output: written into a staging directory beside --out, moved into place when valid ---
+    let derived = [
+        ("the T5 tokenizer", t5_tok.as_path()),
+        ("the LTX transformer directory", ltx_dir.as_path()),
+        ("the VAE directory", vae_dir.as_path()),
+    ];
+    inputs.extend(derived);
+    let staging = Staging::begin(&a.out, a.force, &inputs)?;
+    let out = staging.path().to_path_buf();
     let plans = [&planner, &t5, &vae, &wam];
     let total: u64 = plans.iter().flat_map(|p| p.items.values().map(|i| (i.entry.end - i.entry.begin) as u64)).sum();
     let mut bar = Progress::new("convert", total, 64 << 20);
     let mut components = BTreeMap::new();
     let mut bad = vec![];
     for p in plans {
-        let (files, b) = write_component(&a.out, p, shard_bytes, &mut bar)?;
+        let (files, b) = write_component(&out, p, shard_bytes, &mut bar)?;
         bad.extend(b);
         let c = p.component;
         let mut entry = ComponentEntry {
@@ -480,19 +499,19 @@ pub fn run(a: Args) -> Result<()> {
         match c {
             Component::Planner => {
                 entry.config = qwen_cfg.clone();
-                entry.tokenizer = Some(copy_file(&qwen_tok, &a.out, "planner/tokenizer.json")?);
+                entry.tokenizer = Some(copy_file(&qwen_tok, &out, "planner/tokenizer.json")?);
                 entry.preprocessor = Some(qwen_pre.clone());
                 for extra in ["tokenizer_config.json", "chat_template.jinja", "generation_config.json"] {
                     let src = a.qwen.join(extra);
                     if src.is_file() {
-                        entry.files.push(copy_file(&src, &a.out, &format!("planner/{extra}"))?);
+                        entry.files.push(copy_file(&src, &out, &format!("planner/{extra}"))?);
                     }
                 }
                 entry.source = Some(a.qwen.display().to_string());
             }
             Component::TextEncoder => {
                 entry.config = t5_cfg.clone();
-                entry.tokenizer = Some(copy_file(&t5_tok, &a.out, "text_encoder/tokenizer.json")?);
+                entry.tokenizer = Some(copy_file(&t5_tok, &out, "text_encoder/tokenizer.json")?);
                 entry.source = Some(a.t5.display().to_string());
             }
             Component::Vae => {
@@ -524,7 +543,7 @@ pub fn run(a: Args) -> Result<()> {
     }
     if !bad.is_empty() {
         return Err(sgwam::bundle::validate::problems_error(
-            &format!("{}: not written (no {MANIFEST_FILE}) because the inputs hold NaN/Inf", a.out.display()),
+            &format!("{}: not written (no {MANIFEST_FILE}, nothing changed there) because the inputs hold NaN/Inf", a.out.display()),
             &bad,
         ));
     }
@@ -536,15 +555,13 @@ pub fn run(a: Args) -> Result<()> {
         normalization,
         cameras,
     };
-    write_manifest(&a.out, &manifest)?;
+    write_manifest(&out, &manifest)?;
     let expect = |c: Component, cfg: &serde_json::Value| component_params(c, cfg);
-    let opts = LoadOptions { check_finite: false, expected: if a.no_validate { None } else { Some(&expect) } };
-    if let Err(e) = Bundle::load(&a.out, &opts) {
-        let _ = std::fs::rename(a.out.join(MANIFEST_FILE), a.out.join(format!("{MANIFEST_FILE}.invalid")));
-        return Err(Error::Weights(format!(
-            "the converted bundle failed validation ({MANIFEST_FILE} renamed to {MANIFEST_FILE}.invalid):\n{e}"
-        )));
+    let opts = LoadOptions { check_finite: false, expected: if a.no_validate { None } else { Some(&expect) }, ..LoadOptions::default() };
+    if let Err(e) = Bundle::load(&out, &opts) {
+        return Err(Error::Weights(format!("the converted bundle failed validation, so nothing was written to {}:\n{e}", a.out.display())));
     }
+    staging.commit()?;
     eprintln!("wrote {} ({:.2} GB) in {:.1}s", a.out.display(), total as f64 / 1e9, t0.elapsed().as_secs_f64());
     Ok(())
 }

@@ -4,7 +4,8 @@ use std::path::PathBuf;
 
 use sgwam::bundle::init::{write_random_bundle, InitOptions};
 use sgwam::bundle::presets::{component_params, param_specs, ComponentSpec};
-use sgwam::bundle::Component;
+use sgwam::bundle::writer::{check_out_against_inputs, Staging};
+use sgwam::bundle::{Bundle, Component, LoadOptions};
 use sgwam::error::{Error, Result};
 use sgwam::tensor::DType;
 
@@ -34,9 +35,15 @@ pub struct Args {
     /// Camera view names, comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "image,wrist_image")]
     cameras: Vec<String>,
-    /// Overwrite a non-empty output directory.
+    /// Replace an existing bundle at --out (only a directory holding sgwam.json; the old
+    /// bundle is removed only after the new one is complete and valid).
     #[arg(long)]
     force: bool,
+    /// Skip checking the tensors against the model's expected lists (names and shapes), for
+    /// spec files with hand-made "params"; every other check still runs. `sgwam run` refuses
+    /// such a bundle.
+    #[arg(long)]
+    no_validate: bool,
 }
 
 pub fn parse_dtype(s: &str) -> Result<DType> {
@@ -89,6 +96,8 @@ fn read_spec(path: &std::path::Path) -> Result<(String, Vec<ComponentSpec>)> {
 }
 
 pub fn run(a: Args) -> Result<()> {
+    let inputs: Vec<(&str, &std::path::Path)> = a.spec.iter().map(|p| ("--spec", p.as_path())).collect();
+    check_out_against_inputs(&a.out, &inputs)?;
     let (preset, specs) = match (&a.preset, &a.spec) {
         (Some(p), _) => (p.clone(), param_specs(p)?),
         (None, Some(s)) => read_spec(s)?,
@@ -104,14 +113,23 @@ pub fn run(a: Args) -> Result<()> {
         cameras: a.cameras.clone(),
         preset: preset.clone(),
         created_by: format!("weights_tool init --preset {preset} --seed {} --dtype {}", a.seed, a.dtype),
-        force: a.force,
+        // the staging directory is new and empty
+        force: false,
         ..InitOptions::default()
     };
     if let Some(t) = a.threads {
         opts.threads = t.max(1);
     }
     let t0 = std::time::Instant::now();
-    let m = write_random_bundle(&a.out, &specs, &opts)?;
+    let staging = Staging::begin(&a.out, a.force, &inputs)?;
+    let m = write_random_bundle(staging.path(), &specs, &opts)?;
+    // refuse what `sgwam run` would refuse: the same checks as Policy::load's bundle load
+    let expect = |c: Component, cfg: &serde_json::Value| component_params(c, cfg);
+    let lo = LoadOptions { check_finite: true, expected: if a.no_validate { None } else { Some(&expect) }, ..LoadOptions::default() };
+    if let Err(e) = Bundle::load(staging.path(), &lo) {
+        return Err(Error::Input(format!("the bundle for {} would not load, so nothing was written:\n{e}", a.out.display())));
+    }
+    staging.commit()?;
     let params: usize = specs.iter().flat_map(|s| s.params.iter().map(|(_, sh)| sh.iter().product::<usize>())).sum();
     eprintln!(
         "wrote {} ({} components, {:.3} M parameters, {} files) in {:.1}s",

@@ -248,6 +248,8 @@ pub fn write_json(path: &Path, v: &serde_json::Value) -> Result<()> {
 
 /// Prepares an output bundle directory: it must not exist or be empty, unless `force`, in
 /// which case the old `sgwam.json` and the component sub-directories are removed first.
+/// `weights_tool` writes through `Staging` instead, which never removes anything before the
+/// new bundle is complete; this stays for callers writing into a directory they own.
 pub fn prepare_out_dir(out: &Path, force: bool) -> Result<()> {
     if out.exists() {
         if !out.is_dir() {
@@ -258,6 +260,13 @@ pub fn prepare_out_dir(out: &Path, force: bool) -> Result<()> {
             bail!(Input, "{}: directory is not empty (pass --force to overwrite a bundle there)", out.display());
         }
         if non_empty {
+            if !is_bundle_dir(out) {
+                bail!(
+                    Input,
+                    "{}: holds no {MANIFEST_FILE}, so it is not a bundle; refusing to overwrite it even with --force",
+                    out.display()
+                );
+            }
             for f in [MANIFEST_FILE.to_string(), format!("{MANIFEST_FILE}.tmp")] {
                 let p = out.join(f);
                 if p.exists() {
@@ -273,4 +282,126 @@ pub fn prepare_out_dir(out: &Path, force: bool) -> Result<()> {
         }
     }
     std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))
+}
+
+/// Whether `dir` holds a bundle written before (its manifest, or the `.invalid` one a failed
+/// validation leaves).
+pub fn is_bundle_dir(dir: &Path) -> bool {
+    dir.join(MANIFEST_FILE).is_file() || dir.join(format!("{MANIFEST_FILE}.invalid")).is_file()
+}
+
+/// Refuses an output location that equals, contains or lies inside one of `inputs` (compared
+/// with symlinks resolved): writing or replacing it could destroy what the run reads.
+pub fn check_out_against_inputs(out: &Path, inputs: &[(&str, &Path)]) -> Result<()> {
+    let o = crate::io_limits::resolve(out)?;
+    for (what, i) in inputs {
+        let Ok(c) = std::fs::canonicalize(i) else { continue };
+        let rel = if o == c {
+            "is"
+        } else if c.starts_with(&o) {
+            "contains"
+        } else if o.starts_with(&c) {
+            "lies inside"
+        } else {
+            continue;
+        };
+        bail!(
+            Input,
+            "--out {} {rel} the input {what} {}: the output must be a separate directory (nothing an input holds is ever replaced)",
+            out.display(),
+            i.display()
+        );
+    }
+    Ok(())
+}
+
+/// An output bundle written in a fresh temporary directory beside the target and moved into
+/// place by `commit` only when complete: an interrupted or failed run leaves the target as it
+/// was, and nothing is removed before the new bundle exists. Dropped without `commit`, the
+/// temporary directory is removed (it holds only what this run wrote).
+pub struct Staging {
+    tmp: PathBuf,
+    target: PathBuf,
+    committed: bool,
+}
+
+impl Staging {
+    /// Checks `target` against `inputs` and its current content (an existing non-empty target
+    /// needs `force` and must itself be a bundle), then creates the temporary directory.
+    pub fn begin(target: &Path, force: bool, inputs: &[(&str, &Path)]) -> Result<Staging> {
+        let t = target.display();
+        check_out_against_inputs(target, inputs)?;
+        match std::fs::symlink_metadata(target) {
+            Ok(m) if m.file_type().is_symlink() => {
+                bail!(Input, "{t}: is a symbolic link; give the directory it points to, or a new path")
+            }
+            Ok(m) if !m.is_dir() => bail!(Input, "{t}: exists and is not a directory"),
+            Ok(_) => {
+                let non_empty = std::fs::read_dir(target).map_err(|e| Error::io(target, e))?.next().is_some();
+                if non_empty && !force {
+                    bail!(Input, "{t}: directory is not empty (pass --force to replace a bundle there)");
+                }
+                if non_empty && !is_bundle_dir(target) {
+                    bail!(Input, "{t}: holds no {MANIFEST_FILE}, so it is not a bundle; refusing to replace it even with --force");
+                }
+            }
+            Err(_) => {}
+        }
+        let abs = crate::io_limits::resolve(target)?;
+        let (Some(parent), Some(name)) = (abs.parent(), abs.file_name()) else {
+            bail!(Input, "{t}: not a usable output directory");
+        };
+        std::fs::create_dir_all(parent).map_err(|e| Error::io(parent, e))?;
+        let stamp = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0);
+        let tmp = parent.join(format!(".{}.partial-{}-{stamp}", name.to_string_lossy(), std::process::id()));
+        // create_dir (not _all): fails if the name exists, so the directory is ours alone
+        std::fs::create_dir(&tmp).map_err(|e| Error::io(&tmp, e))?;
+        Ok(Staging { tmp, target: abs, committed: false })
+    }
+
+    /// Where to write the bundle.
+    pub fn path(&self) -> &Path {
+        &self.tmp
+    }
+
+    /// Moves the finished bundle into place. An existing target is first renamed aside and
+    /// removed only after the new bundle is in place (restored if the move fails).
+    pub fn commit(mut self) -> Result<()> {
+        let target = self.target.clone();
+        let exists = std::fs::symlink_metadata(&target).is_ok();
+        if exists {
+            let empty = std::fs::read_dir(&target).map_err(|e| Error::io(&target, e))?.next().is_none();
+            if empty {
+                std::fs::remove_dir(&target).map_err(|e| Error::io(&target, e))?;
+                std::fs::rename(&self.tmp, &target).map_err(|e| Error::io(&target, e))?;
+            } else {
+                let old = self
+                    .tmp
+                    .with_file_name(format!("{}.old", self.tmp.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default()));
+                std::fs::rename(&target, &old).map_err(|e| Error::io(&target, e))?;
+                if let Err(e) = std::fs::rename(&self.tmp, &target) {
+                    let _ = std::fs::rename(&old, &target);
+                    return Err(Error::io(&target, e));
+                }
+                std::fs::remove_dir_all(&old).map_err(|e| Error::io(&old, e))?;
+            }
+        } else {
+            std::fs::rename(&self.tmp, &target).map_err(|e| Error::io(&target, e))?;
+        }
+        if let Some(p) = target.parent() {
+            if let Ok(d) = std::fs::File::open(p) {
+                let _ = d.sync_all();
+            }
+        }
+        self.committed = true;
+        Ok(())
+    }
+}
+
+impl Drop for Staging {
+    fn drop(&mut self) {
+        if !self.committed {
+            let _ = std::fs::remove_dir_all(&self.tmp);
+        }
+    }
 }
