@@ -180,7 +180,7 @@ fn opts_quiet(seed: u64) -> InitOptions {
 }
 
 fn load_fake(dir: &Path) -> sgwam::Result<Bundle> {
-    Bundle::load(dir, &LoadOptions { check_finite: true, expected: Some(&fake_expected) })
+    Bundle::load(dir, &LoadOptions { check_finite: true, expected: Some(&fake_expected), ..LoadOptions::default() })
 }
 
 #[test]
@@ -190,7 +190,7 @@ fn init_tiny_preset_loads_and_validates() {
     let m = write_random_bundle(s.path(), &specs, &InitOptions { preset: "tiny".into(), ..opts_quiet(7) }).unwrap();
     assert_eq!(m.preset.as_deref(), Some("tiny"));
     let expect = |c: Component, cfg: &serde_json::Value| component_params(c, cfg);
-    let b = Bundle::load(s.path(), &LoadOptions { check_finite: true, expected: Some(&expect) }).unwrap();
+    let b = Bundle::load(s.path(), &LoadOptions { check_finite: true, expected: Some(&expect), ..LoadOptions::default() }).unwrap();
     assert_eq!(b.dims.action_dim, 7);
     assert_eq!(b.dims.state_dim, 8);
     assert_eq!(b.dims.action_horizon, 8);
@@ -211,7 +211,9 @@ fn init_tiny_preset_loads_and_validates() {
     assert_eq!(st.get("model.language_model.embed_tokens.weight").unwrap().dtype, DType::BF16);
     // the same bundle validated against the wrong preset's lists fails, naming tensors
     let small = |c: Component, _: &serde_json::Value| component_params(c, &preset_configs("small").unwrap().config(c).clone());
-    let e = Bundle::load(s.path(), &LoadOptions { check_finite: false, expected: Some(&small) }).unwrap_err().to_string();
+    let e = Bundle::load(s.path(), &LoadOptions { check_finite: false, expected: Some(&small), ..LoadOptions::default() })
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("has shape") && e.contains("missing tensor"), "{e}");
     // identity statistics: unnormalize is the identity
     let x = [0.25f32, -1.0, 3.0, 0.0, 1.0, 2.0, -0.5];
@@ -315,7 +317,7 @@ fn multi_shard_bundles_load() {
         }
     }
     let expect = |c: Component, cfg: &serde_json::Value| component_params(c, cfg);
-    Bundle::load(s.path(), &LoadOptions { check_finite: true, expected: Some(&expect) }).unwrap();
+    Bundle::load(s.path(), &LoadOptions { check_finite: true, expected: Some(&expect), ..LoadOptions::default() }).unwrap();
 }
 
 // ---- malformed bundles --------------------------------------------------------------

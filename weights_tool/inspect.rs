@@ -16,6 +16,9 @@ pub struct Args {
     /// Also scan for NaN/Inf and check names/shapes against the expected lists.
     #[arg(long)]
     check: bool,
+    /// Follow symbolic links that lead out of the bundle directory (refused by default).
+    #[arg(long)]
+    allow_links_outside: bool,
 }
 
 fn human(n: usize) -> String {
@@ -48,7 +51,8 @@ fn group(name: &str) -> String {
 
 pub fn run(a: Args) -> Result<()> {
     let expect = |c: Component, cfg: &serde_json::Value| component_params(c, cfg);
-    let opts = LoadOptions { check_finite: a.check, expected: if a.check { Some(&expect) } else { None } };
+    let mut opts = LoadOptions { check_finite: a.check, expected: if a.check { Some(&expect) } else { None }, ..LoadOptions::default() };
+    opts.allow_links_outside |= a.allow_links_outside;
     let b = Bundle::load(&a.dir, &opts)?;
     let m = &b.manifest;
     println!("bundle {} (format {}, preset {})", a.dir.display(), m.format_version, m.preset.as_deref().unwrap_or("-"));

@@ -9,6 +9,7 @@
 //! widths — and reports every problem at once, each naming the file, tensor or
 //! field.
 
+pub mod bounds;
 pub mod init;
 pub mod manifest;
 pub mod presets;
@@ -26,6 +27,9 @@ pub use stats::{NormMode, NormStats, Normalization};
 use crate::error::{Error, Result};
 use crate::sampler::{FlowMatchConfig, Mode};
 use crate::weights::WeightStore;
+
+/// Most values of one action chunk (action_horizon × action_dim) a bundle may declare.
+pub const MAX_ACTION_CHUNK: usize = 1 << 20;
 
 /// (tensor name, shape) pairs: what a component's model code reads.
 pub type ParamList = Vec<(String, Vec<usize>)>;
@@ -67,15 +71,23 @@ pub struct Dims {
 /// How thoroughly `Bundle::load` checks.
 #[derive(Clone, Copy)]
 pub struct LoadOptions<'a> {
-    /// Scan every weight for NaN/Inf (reads all weight bytes once; streaming).
+    /// Scan every weight for NaN/Inf (reads all weight bytes once; streaming), and 16-bit
+    /// tensors for data of the other 16-bit dtype.
     pub check_finite: bool,
     /// Expected tensors of a component given its config; `None` skips the name/shape check.
     pub expected: Option<ExpectFn<'a>>,
+    /// Follow symlinks that lead out of the bundle directory. Off by default: a bundle is a
+    /// trust boundary, and a link inside it must not make the engine read arbitrary files.
+    /// `LoadOptions::default()` turns it on when `ALLOW_LINKS_ENV` is `1`.
+    pub allow_links_outside: bool,
 }
+
+/// The environment variable that lets `LoadOptions::default()` follow symlinks out of a bundle.
+pub const ALLOW_LINKS_ENV: &str = "SGWAM_ALLOW_LINKS_OUTSIDE_BUNDLE";
 
 impl Default for LoadOptions<'_> {
     fn default() -> Self {
-        LoadOptions { check_finite: true, expected: None }
+        LoadOptions { check_finite: true, expected: None, allow_links_outside: std::env::var(ALLOW_LINKS_ENV).is_ok_and(|v| v == "1") }
     }
 }
 
@@ -107,6 +119,60 @@ fn rel_path_ok(p: &str) -> bool {
     !p.is_empty() && path.is_relative() && path.components().all(|c| matches!(c, std::path::Component::Normal(_)))
 }
 
+/// A file the manifest names, as a regular file inside the bundle directory `root` (already
+/// canonical) once symlinks are resolved; the problem otherwise, naming `what` and `rel`.
+fn bundle_file(root: &Path, rel: &str, what: &str, allow_outside: bool) -> std::result::Result<PathBuf, String> {
+    let p = root.join(rel);
+    let real = match std::fs::canonicalize(&p) {
+        Ok(r) => r,
+        Err(_) if std::fs::symlink_metadata(&p).is_ok() => return Err(format!("{what} {rel} is a broken symbolic link")),
+        Err(_) => return Err(format!("{what} {rel} is missing")),
+    };
+    if !allow_outside && !real.starts_with(root) {
+        return Err(format!(
+            "{what} {rel} resolves to {}, outside the bundle directory (symbolic link?); set {ALLOW_LINKS_ENV}=1 to allow it",
+            real.display()
+        ));
+    }
+    match std::fs::metadata(&real) {
+        Ok(m) if m.is_file() => Ok(p),
+        Ok(_) => Err(format!("{what} {rel} is not a regular file")),
+        Err(e) => Err(format!("{what} {rel}: {e}")),
+    }
+}
+
+/// Whether a tokenizer.json fits the component it serves, told by its special tokens: the
+/// planner's (Qwen3.5) has the chat and vision tokens, T5's has `</s>` and `<pad>` and none of
+/// Qwen's. The problem otherwise, naming the file.
+fn tokenizer_identity(c: Component, file: &str, v: &serde_json::Value) -> Option<String> {
+    let added: std::collections::BTreeSet<&str> =
+        v.get("added_tokens").and_then(|a| a.as_array()).into_iter().flatten().filter_map(|t| t.get("content")?.as_str()).collect();
+    let has_vocab = |tok: &str| v["model"].get("vocab").and_then(|m| m.as_object()).is_some_and(|m| m.contains_key(tok));
+    let has = |tok: &str| added.contains(tok) || has_vocab(tok);
+    let qwen = ["<|im_start|>", "<|im_end|>", "<|vision_start|>", "<|image_pad|>"];
+    match c {
+        Component::Planner => {
+            let kind = v["model"].get("type").and_then(|k| k.as_str()).unwrap_or("?");
+            let missing: Vec<&str> = qwen.iter().copied().filter(|t| !has(t)).collect();
+            if kind != "BPE" || !missing.is_empty() {
+                return Some(format!(
+                    "tokenizer file {file} is not Qwen3.5's (a {kind} model{}); the planner needs Qwen's byte-level BPE tokenizer.json (is this T5's?)",
+                    if missing.is_empty() { String::new() } else { format!(" without {}", missing.join(", ")) }
+                ));
+            }
+        }
+        _ => {
+            if qwen.iter().any(|t| has(t)) {
+                return Some(format!("tokenizer file {file} has Qwen's chat tokens: it is the planner's, not T5's"));
+            }
+            if !has("</s>") {
+                return Some(format!("tokenizer file {file} has no </s> token; the text encoder needs T5's tokenizer.json"));
+            }
+        }
+    }
+    None
+}
+
 impl Bundle {
     /// Loads and validates a bundle with the default options but no expected tensor lists
     /// (structure, files, statistics, NaN/Inf).
@@ -121,13 +187,15 @@ impl Bundle {
         if !dir.is_dir() {
             return Err(Error::Weights(format!("{d}: bundle directory does not exist")));
         }
+        let root = std::fs::canonicalize(dir).map_err(|e| Error::io(dir, e))?;
         let mpath = dir.join(MANIFEST_FILE);
         if !mpath.is_file() {
             return Err(Error::Weights(format!(
                 "{d}: not an sgwam bundle: no {MANIFEST_FILE} (weights_tool writes it last, so an interrupted init/convert leaves none)"
             )));
         }
-        let text = std::fs::read_to_string(&mpath).map_err(|e| Error::io(&mpath, e))?;
+        bundle_file(&root, MANIFEST_FILE, "manifest", opts.allow_links_outside).map_err(|e| Error::Weights(format!("{d}: {e}")))?;
+        let text = crate::io_limits::read_text_bounded(&mpath, crate::io_limits::MAX_JSON_BYTES, "manifest")?;
         let raw: serde_json::Value =
             serde_json::from_str(&text).map_err(|e| Error::Weights(format!("{}: invalid JSON: {e}", mpath.display())))?;
         if let Some(v) = raw.get("format_version").and_then(|v| v.as_u64()) {
@@ -154,6 +222,8 @@ impl Bundle {
 
         // components: files, headers, stores
         let mut weights = BTreeMap::new();
+        // components whose config breaks a sanity bound: no tensor list is derived from it
+        let mut unbounded = std::collections::BTreeSet::new();
         for c in Component::ALL {
             let key = format!("components.{c}");
             let Some(entry) = manifest.component(c) else {
@@ -174,12 +244,14 @@ impl Bundle {
                     files_ok = false;
                     continue;
                 }
-                let p = dir.join(f);
-                if !p.is_file() {
-                    problems.push(format!("{c}: weight file {f} is missing"));
-                    files_ok = false;
-                    continue;
-                }
+                let p = match bundle_file(&root, f, "weight file", opts.allow_links_outside) {
+                    Ok(p) => p,
+                    Err(e) => {
+                        problems.push(format!("{c}: {e}"));
+                        files_ok = false;
+                        continue;
+                    }
+                };
                 match validate::read_header(&p) {
                     Ok(h) => {
                         for e in &h.entries {
@@ -220,22 +292,32 @@ impl Bundle {
                 match &entry.tokenizer {
                     None => problems.push(format!("{MANIFEST_FILE}: {key}.tokenizer is missing (a tokenizer.json path)")),
                     Some(t) if !rel_path_ok(t) => problems.push(format!("{MANIFEST_FILE}: {key}.tokenizer {t:?} must be a relative path")),
-                    Some(t) => {
-                        let p = dir.join(t);
-                        match std::fs::read(&p) {
-                            Err(_) => problems.push(format!("{c}: tokenizer file {t} is missing")),
-                            Ok(b) => match serde_json::from_slice::<serde_json::Value>(&b) {
-                                Err(e) => problems.push(format!("{c}: tokenizer file {t} is not valid JSON: {e}")),
-                                Ok(v) if v.get("model").is_none() => {
-                                    problems.push(format!("{c}: tokenizer file {t} has no \"model\" (not a Hugging Face tokenizer.json)"))
-                                }
-                                Ok(_) => {}
-                            },
-                        }
-                    }
+                    Some(t) => match bundle_file(&root, t, "tokenizer file", opts.allow_links_outside).and_then(|p| {
+                        crate::io_limits::read_bounded(&p, crate::io_limits::MAX_JSON_BYTES, "tokenizer file").map_err(|e| e.to_string())
+                    }) {
+                        Err(e) => problems.push(format!("{c}: {e}")),
+                        Ok(b) => match serde_json::from_slice::<serde_json::Value>(&b) {
+                            Err(e) => problems.push(format!("{c}: tokenizer file {t} is not valid JSON: {e}")),
+                            Ok(v) if v.get("model").is_none() => {
+                                problems.push(format!("{c}: tokenizer file {t} has no \"model\" (not a Hugging Face tokenizer.json)"))
+                            }
+                            Ok(v) => problems.extend(tokenizer_identity(c, t, &v).map(|p| format!("{c}: {p}"))),
+                        },
+                    },
                 }
             } else if entry.tokenizer.is_some() {
                 problems.push(format!("{MANIFEST_FILE}: {key}.tokenizer is not used by this component"));
+            }
+            let table = match c {
+                Component::Planner => bounds::PLANNER,
+                Component::TextEncoder => bounds::TEXT_ENCODER,
+                Component::Vae => bounds::VAE,
+                Component::Wam => bounds::WAM,
+            };
+            let out_of_bounds = bounds::problems(MANIFEST_FILE, &format!("{key}.config"), &entry.config, table);
+            if !out_of_bounds.is_empty() {
+                unbounded.insert(c);
+                problems.extend(out_of_bounds);
             }
             if c == Component::Planner {
                 match &entry.preprocessor {
@@ -246,6 +328,7 @@ impl Bundle {
                                 problems.push(format!("{MANIFEST_FILE}: {key}.preprocessor.{k} is missing"));
                             }
                         }
+                        problems.extend(bounds::problems(MANIFEST_FILE, &format!("{key}.preprocessor"), p, bounds::PREPROCESSOR));
                     }
                 }
             } else if entry.preprocessor.is_some() {
@@ -257,8 +340,8 @@ impl Bundle {
             for f in &entry.files {
                 if !rel_path_ok(f) {
                     problems.push(format!("{MANIFEST_FILE}: {key}.files entry {f:?} must be a relative path"));
-                } else if !dir.join(f).is_file() {
-                    problems.push(format!("{c}: file {f} is missing"));
+                } else if let Err(e) = bundle_file(&root, f, "file", opts.allow_links_outside) {
+                    problems.push(format!("{c}: {e}"));
                 }
             }
         }
@@ -286,6 +369,12 @@ impl Bundle {
         let s = num("action_expert.state_dim", &mut problems);
         let h = num("action_expert.action_horizon", &mut problems);
         let dims = Dims { action_dim: a.unwrap_or(0), state_dim: s.unwrap_or(0), action_horizon: h.unwrap_or(0) };
+        if dims.action_horizon.saturating_mul(dims.action_dim) > MAX_ACTION_CHUNK {
+            problems.push(format!(
+                "{MANIFEST_FILE}: components.wam.config.action_expert: action_horizon × action_dim = {} × {} is above the sane maximum of {MAX_ACTION_CHUNK} values per chunk",
+                dims.action_horizon, dims.action_dim
+            ));
+        }
         let sampler = match wcfg.and_then(|c| c.get("sampler")) {
             None => SamplerDefaults::default(),
             Some(sv) => parse_sampler(sv, &mut problems),
@@ -307,6 +396,13 @@ impl Bundle {
         // cameras
         if manifest.cameras.is_empty() {
             problems.push(format!("{MANIFEST_FILE}: cameras lists no camera view"));
+        }
+        if manifest.cameras.len() > bounds::MAX_CAMERAS {
+            problems.push(format!(
+                "{MANIFEST_FILE}: cameras lists {} views, above the sane maximum of {}",
+                manifest.cameras.len(),
+                bounds::MAX_CAMERAS
+            ));
         }
         let mut seen = std::collections::BTreeSet::new();
         for (i, cam) in manifest.cameras.iter().enumerate() {
@@ -338,6 +434,9 @@ impl Bundle {
         if let Some(expect) = opts.expected {
             for c in Component::ALL {
                 let (Some(entry), Some(store)) = (manifest.component(c), weights.get(&c)) else { continue };
+                if unbounded.contains(&c) {
+                    continue;
+                }
                 match expect(c, &entry.config) {
                     Ok(list) => problems.extend(validate::tensor_problems(c.name(), store, &list)),
                     Err(e) => problems.push(format!("components.{c}.config: {e}")),
@@ -365,6 +464,10 @@ impl Bundle {
                     bar.set_message(f);
                     match validate::scan_file_finite(&dir.join(f), |n| bar.inc(n)) {
                         Ok(bad) => problems.extend(bad.into_iter().map(|b| format!("{c}: {b}"))),
+                        Err(e) => problems.push(format!("{c}: {e}")),
+                    }
+                    match validate::dtype_mislabels(&dir.join(f)) {
+                        Ok(bad) => problems.extend(bad.into_iter().map(|b| format!("{c}: {f}: {b}"))),
                         Err(e) => problems.push(format!("{c}: {e}")),
                     }
                 }
@@ -469,7 +572,10 @@ fn parse_sampler(v: &serde_json::Value, problems: &mut Vec<String>) -> SamplerDe
     }
     if let Some(n) = o.get("num_steps") {
         match n.as_u64() {
-            Some(n) if n >= 1 => s.num_steps = n as usize,
+            Some(n) if n >= 1 => match crate::limits::check_steps(&format!("{key}.num_steps"), n.min(usize::MAX as u64) as usize) {
+                Ok(()) => s.num_steps = n as usize,
+                Err(e) => problems.push(e.to_string()),
+            },
             _ => problems.push(format!("{key}.num_steps must be an integer >= 1, got {n}")),
         }
     }
@@ -481,7 +587,10 @@ fn parse_sampler(v: &serde_json::Value, problems: &mut Vec<String>) -> SamplerDe
     }
     if let Some(x) = o.get("guidance_scale") {
         match x.as_f64() {
-            Some(x) if x.is_finite() => s.guidance_scale = x as f32,
+            Some(x) => match crate::limits::check_guidance(&format!("{key}.guidance_scale"), x) {
+                Ok(()) => s.guidance_scale = x as f32,
+                Err(e) => problems.push(e.to_string()),
+            },
             _ => problems.push(format!("{key}.guidance_scale must be a finite number, got {x}")),
         }
     }

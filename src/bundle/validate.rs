@@ -6,7 +6,7 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 
 use crate::error::{Error, Result};
-use crate::tensor::{numel, DType};
+use crate::tensor::DType;
 use crate::weights::WeightStore;
 
 /// How many names one problem category lists before "… and N more".
@@ -76,6 +76,7 @@ pub struct Header {
 pub fn read_header(path: &Path) -> Result<Header> {
     use std::io::Read;
     let p = path.display();
+    crate::io_limits::check_regular_file(path, "safetensors file")?;
     let mut f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
     let file_len = f.metadata().map_err(|e| Error::io(path, e))?.len();
     let mut n = [0u8; 8];
@@ -119,7 +120,11 @@ pub fn read_header(path: &Path) -> Result<Header> {
             .filter(|o| o.len() == 2)
             .ok_or_else(|| bad("data_offsets is not [begin, end]"))?;
         let size = dtype_str_size(&dtype).ok_or_else(|| bad(&format!("unknown dtype {dtype}")))?;
-        let want = numel(&shape) as u64 * size as u64;
+        // checked: a hostile shape must not overflow into a small, "valid" byte count
+        let want = shape
+            .iter()
+            .try_fold(size as u64, |acc, &d| acc.checked_mul(d as u64))
+            .ok_or_else(|| bad(&format!("shape {shape:?} of {dtype} overflows a 64-bit byte count")))?;
         if off[1] < off[0] || off[1] - off[0] != want {
             return Err(bad(&format!(
                 "data_offsets {off:?} span {} bytes, shape {shape:?} of {dtype} needs {want}",
@@ -199,6 +204,66 @@ pub fn non_finite_in(bytes: &[u8], dtype: DType) -> (usize, Option<(usize, bool)
         DType::I32 => {}
     }
     (count, first)
+}
+
+/// Elements of each 16-bit tensor sampled by `dtype_mislabels`.
+pub const MISLABEL_SAMPLE: usize = 1 << 16;
+
+/// Whether 16-bit weight data looks like it was written in the other 16-bit dtype than the
+/// header declares: `Some(reason)` when it clearly does, `None` when it is plausible or
+/// cannot be told (small tensors, narrow distributions such as norm scales near 1).
+///
+/// * bf16 read as f16: every bf16 weight of magnitude 2⁻²⁰..2⁴ has its top byte in
+///   0x35..0x41, which as f16 is a magnitude in [0.25, 4). Weights of mixed sign cross zero,
+///   so real f16 weights always have values below 0.25; an "f16" tensor of mixed signs with
+///   none (and a bf16 reading spread over ≥ 4 binary exponents) was written as bf16.
+/// * f16 read as bf16: f16 weights have top bytes ≤ 0x4C, i.e. bf16 magnitudes below 2⁻³⁰;
+///   a "bf16" tensor with nothing but such values is f16 data.
+pub fn mislabel_in(bytes: &[u8], dtype: DType) -> Option<&'static str> {
+    let vals: Vec<u16> = bytes.chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]])).filter(|b| b & 0x7FFF != 0).collect();
+    if vals.len() < 256 {
+        return None;
+    }
+    let bf16_exp = |b: u16| ((b >> 7) & 0xFF) as i32 - 127;
+    match dtype {
+        DType::F16 => {
+            let f16_in_band = vals.iter().all(|&b| {
+                let m = half::f16::from_bits(b).to_f32().abs();
+                (0.25..4.0).contains(&m)
+            });
+            // mixed signs: a weight matrix or bias, whose values cross zero (norm scales near 1 are
+            // all positive and stay undecided)
+            let neg = vals.iter().filter(|&&b| b & 0x8000 != 0).count() as f64 / vals.len() as f64;
+            let exps: std::collections::BTreeSet<i32> = vals.iter().map(|&b| bf16_exp(b)).collect();
+            let plausible_bf16 = exps.iter().all(|&e| (-20..=4).contains(&e)) && exps.len() >= 4;
+            (f16_in_band && (0.2..=0.8).contains(&neg) && plausible_bf16)
+                .then_some("declared F16 but the data reads as BF16 weights (a bf16 file relabelled f16?)")
+        }
+        DType::BF16 => vals
+            .iter()
+            .all(|&b| bf16_exp(b) < -30)
+            .then_some("declared BF16 but every value is below 1e-9: the data reads as F16 weights (an f16 file relabelled bf16?)"),
+        _ => None,
+    }
+}
+
+/// Tensors of a safetensors file whose 16-bit data looks like the other 16-bit dtype
+/// (`mislabel_in` on the first `MISLABEL_SAMPLE` elements of each), one line each.
+pub fn dtype_mislabels(path: &Path) -> Result<Vec<String>> {
+    let header = read_header(path)?;
+    let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    // SAFETY: read-only map of a file we do not modify; see weights.rs for the usual caveat.
+    let map = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| Error::io(path, e))?;
+    let mut out = vec![];
+    for e in &header.entries {
+        let Some(dt @ (DType::F16 | DType::BF16)) = e.dtype() else { continue };
+        let start = header.data_start + e.begin;
+        let end = (header.data_start + e.end).min(start + 2 * MISLABEL_SAMPLE);
+        if let Some(why) = mislabel_in(&map[start..end], dt) {
+            out.push(format!("tensor {}: {why}", e.name));
+        }
+    }
+    Ok(out)
 }
 
 /// Bytes scanned per step of the streaming scan.
