@@ -118,6 +118,12 @@ impl T5Tokenizer {
     /// Wraps a tokenizer for `cfg` (ids must fit the embedding; EOS is `</s>` if the
     /// tokenizer has it, else the config's eos_token_id).
     pub fn new(inner: Tokenizer, cfg: &T5Config, origin: &str) -> Result<T5Tokenizer> {
+        // The planner's tokenizer gives ids that index the T5 embedding without error but mean
+        // nothing to it: told apart by Qwen's chat tokens (random-init bundles ship a byte-level
+        // BPE for T5 too, so the model type cannot tell).
+        if inner.token_to_id("<|im_start|>").is_some() || inner.token_to_id("<|image_pad|>").is_some() {
+            bail!(Weights, "{origin}: has Qwen's chat tokens: this is the planner's tokenizer, not T5's");
+        }
         let n = inner.get_vocab_size(true);
         if n > cfg.vocab_size {
             bail!(Weights, "{origin}: the tokenizer has {n} tokens, more than the T5 vocab_size {}", cfg.vocab_size);
@@ -131,7 +137,8 @@ impl T5Tokenizer {
     }
 
     pub fn from_file(path: &Path, cfg: &T5Config) -> Result<T5Tokenizer> {
-        let t = Tokenizer::from_file(path).map_err(|e| Error::Weights(format!("{}: not a usable tokenizer.json: {e}", path.display())))?;
+        let text = crate::io_limits::read_text_bounded(path, crate::io_limits::MAX_JSON_BYTES, "tokenizer file")?;
+        let t: Tokenizer = text.parse().map_err(|e| Error::Weights(format!("{}: not a usable tokenizer.json: {e}", path.display())))?;
         Self::new(t, cfg, &path.display().to_string())
     }
 
@@ -141,8 +148,13 @@ impl T5Tokenizer {
         Self::new(t, cfg, "assets/tiny/t5_tokenizer.json")
     }
 
-    /// The text's piece ids, without EOS or padding.
+    /// The text's piece ids, without EOS or padding. Texts longer than
+    /// `limits::INSTRUCTION_BYTES` are refused before tokenizing.
     pub fn pieces(&self, text: &str) -> Result<Vec<i32>> {
+        let max = crate::limits::INSTRUCTION_BYTES.get_usize()?;
+        if text.len() > max {
+            return Err(crate::limits::INSTRUCTION_BYTES.exceeded("T5 tokenizer input", text.len(), max));
+        }
         let enc = self.inner.encode(text, false).map_err(|e| Error::Input(format!("tokenizing {text:?}: {e}")))?;
         let ids: Vec<i32> = enc.get_ids().iter().map(|&x| x as i32).collect();
         if let Some(&bad) = ids.iter().find(|&&x| x as usize >= self.vocab_size) {
