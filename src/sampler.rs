@@ -38,9 +38,7 @@ pub fn linspace(start: f64, stop: f64, n: usize) -> Vec<f64> {
 /// `base_i = linspace(1, 1/N, N)[i]`, `τ_i = s·base_i / (1 + (s − 1)·base_i)` in f64, cast to f32,
 /// then `τ_N = 0`. Shift 1 is the plain linear schedule.
 pub fn action_sigmas(num_steps: usize, shift: f64) -> Result<Vec<f32>> {
-    if num_steps == 0 {
-        bail!(Input, "sampler: num_steps must be at least 1");
-    }
+    crate::limits::check_steps("action schedule", num_steps)?;
     if !shift.is_finite() || shift <= 0.0 {
         bail!(Input, "sampler: action_shift must be a finite number > 0, got {shift}");
     }
@@ -173,9 +171,7 @@ impl FlowMatchConfig {
     /// in diffusers' f32 arithmetic. N = 1 with a terminal stretch is an error (diffusers
     /// yields NaN there).
     pub fn sigmas(&self, num_steps: usize, num_tokens: usize) -> Result<Vec<f32>> {
-        if num_steps == 0 {
-            bail!(Input, "LTX schedule: num_steps must be at least 1");
-        }
+        crate::limits::check_steps("LTX schedule", num_steps)?;
         if self.shift_terminal.is_some() && num_steps < 2 {
             bail!(Input, "LTX schedule: with shift_terminal the schedule needs at least 2 steps (diffusers gives NaN for 1)");
         }
@@ -314,9 +310,7 @@ pub struct Guided<T> {
 }
 
 fn check_streams(streams: &[Stream], w: f32) -> Result<usize> {
-    if !w.is_finite() {
-        bail!(Input, "sampler: guidance scale must be finite, got {w}");
-    }
+    crate::limits::check_guidance("sampler", w as f64)?;
     let first = streams.first().ok_or_else(|| Error::Input("sampler: no stream to denoise".into()))?;
     let n = first.sigmas.len();
     if n < 2 {

@@ -203,6 +203,9 @@ fn run(device: Option<&str>, args: RunArgs) -> sgwam::Result<()> {
         },
         other => return Err(sgwam::Error::Input(format!("--backend {other:?}: expected auto, wgpu or cpu"))),
     };
+    let image_paths: Vec<&std::path::Path> =
+        images.iter().filter_map(|s| s.split_once('=')).map(|(_, p)| std::path::Path::new(p)).collect();
+    let out = sgwam::io_limits::check_run_outputs(out.as_deref(), save_foresight.as_deref(), save_video.as_deref(), &image_paths)?;
     let t = std::time::Instant::now();
     let mut policy = Policy::load(&dir, be)?;
     let load_ms = t.elapsed().as_secs_f64() * 1e3;
@@ -262,7 +265,7 @@ fn run(device: Option<&str>, args: RunArgs) -> sgwam::Result<()> {
         let files = v.save(dir, 125)?;
         println!("wrote {} video files ({} views) to {}", files.len(), v.views.len(), dir.display());
     }
-    if let Some(p) = out {
+    if let Some((p, npy)) = out {
         let json = serde_json::json!({
             "actions": chunk.actions.chunks(chunk.action_dim).map(|r| r.to_vec()).collect::<Vec<_>>(),
             "horizon": chunk.horizon,
@@ -274,7 +277,6 @@ fn run(device: Option<&str>, args: RunArgs) -> sgwam::Result<()> {
             "per_step": chunk.per_step,
         });
         std::fs::write(&p, serde_json::to_string_pretty(&json).unwrap()).map_err(|e| sgwam::Error::io(&p, e))?;
-        let npy = p.with_extension("npy");
         sgwam::npy::write_f32(&npy, &[chunk.horizon, chunk.action_dim], &chunk.actions)?;
         println!("wrote {} and {}", p.display(), npy.display());
     }
@@ -353,11 +355,7 @@ fn main() -> ExitCode {
             let report = sgwam::verify::verify(&component, &checkpoint, &golden, be.as_ref(), tol)?;
             report.print();
             if !report.passed() {
-                return Err(sgwam::Error::Input(format!(
-                    "{component}: max relative error {:.3e} above tolerance {:.0e}",
-                    report.max_rel(),
-                    report.tol
-                )));
+                return Err(sgwam::Error::Input(report.failure_summary()));
             }
             Ok(())
         })(),

@@ -16,6 +16,7 @@
 
 pub mod fast;
 pub mod foresight;
+pub mod guard;
 pub mod joint;
 pub mod planner;
 pub mod video;
@@ -175,7 +176,7 @@ impl Policy {
     /// parameter list, NaN/Inf, statistics) and prepares the components.
     pub fn load(dir: &Path, backend: Box<dyn Backend>) -> Result<Policy> {
         let expected = |c: Component, v: &serde_json::Value| crate::bundle::presets::component_params(c, v);
-        let bundle = Bundle::load(dir, &LoadOptions { check_finite: true, expected: Some(&expected) })?;
+        let bundle = Bundle::load(dir, &LoadOptions { check_finite: true, expected: Some(&expected), ..LoadOptions::default() })?;
         let qwen = Qwen35Config::from_json(bundle.config(Component::Planner), "bundle planner config")?;
         let mut planner_weights = bundle.store(Component::Planner).clone();
         qwen3_5::prepare_weights(&mut planner_weights, &qwen)?;
@@ -297,6 +298,7 @@ impl Policy {
     /// One control step.
     pub fn infer(&mut self, obs: &Observation, opts: &InferOptions) -> Result<ActionChunk> {
         self.check(obs, opts)?;
+        guard::check_request(self, obs, opts)?;
         let mode = opts.mode.unwrap_or(self.bundle.sampler.mode);
         if opts.decode_video && mode != Mode::Joint {
             bail!(Input, "decode_video needs joint mode (fast mode does not denoise the video)");
@@ -336,6 +338,7 @@ impl Policy {
         let planner = cached(&mut self.planners, pkey.clone(), || {
             Planner::new(self.backend.as_ref(), &self.qwen, &self.heads, &self.planner_weights, &pkey, &prompt)
         })?;
+        guard::check_graph_memory(&planner.graph, "planner")?;
         let rows = pixels.len() / self.qwen.vision.patch_dim();
         let pl = planner.run(&prompt.input_ids_i32(), Tensor::new(&[rows, self.qwen.vision.patch_dim()], pixels)?)?;
         timings.push(("planner", ms(t)));
@@ -387,6 +390,7 @@ impl Policy {
                     text_mask,
                     guidance: Some(pl.guidance.clone()),
                 };
+                guard::check_graph_memory(&f.video_graph, "fast video pass")?;
                 f.video_pass(&vin)?;
                 timings.push(("video", ms(t)));
                 let t = Instant::now();
@@ -402,6 +406,7 @@ impl Policy {
                 let j = cached(&mut self.joint, key, || {
                     JointMode::new(self.backend.as_ref(), &self.wam, self.bundle.store(Component::Wam), &spec_of(lat, true), cfg_on)
                 })?;
+                guard::check_graph_memory(&j.step_graph, "joint step")?;
                 let nf = j.future_tokens();
                 let vsig = self.bundle.scheduler.sigmas(steps, lat.iter().product())?;
                 let out = j.sample(&JointInputs {
@@ -438,6 +443,7 @@ impl Policy {
                 (actions, s.passes.iter().sum(), s.evaluations.iter().sum(), out.per_step, video)
             }
         };
+        guard::check_actions(&actions_n, a.action_dim, w)?;
         let actions = self.bundle.unnormalize_actions(&actions_n)?;
         if let Some(i) = actions.iter().position(|x| !x.is_finite()) {
             bail!(NonFinite, "the model produced a non-finite action at {i}: check the bundle's weights");
