@@ -18,8 +18,13 @@ pub struct Golden {
 
 impl Golden {
     pub fn open(path: &Path) -> Result<Golden> {
-        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-        let st = safetensors::SafeTensors::deserialize(&bytes)
+        let bytes = crate::io_limits::read_bounded(path, crate::io_limits::MAX_ARRAY_FILE_BYTES, "golden file")?;
+        Self::from_bytes(&bytes, path)
+    }
+
+    /// Parses golden file bytes; `path` names them in errors.
+    pub fn from_bytes(bytes: &[u8], path: &Path) -> Result<Golden> {
+        let st = safetensors::SafeTensors::deserialize(bytes)
             .map_err(|e| Error::Input(format!("{}: not a valid safetensors golden file: {e}", path.display())))?;
         let mut raw = BTreeMap::new();
         let mut store = WeightStore::new();
@@ -103,6 +108,20 @@ impl Golden {
 pub struct Row {
     pub output: String,
     pub stats: ErrorStats,
+    /// NaN/Inf in the output or in the golden: the row fails whatever the error.
+    pub non_finite: Option<String>,
+}
+
+impl Row {
+    pub fn ok(&self, tol: f64) -> bool {
+        self.non_finite.is_none() && !self.stats.non_finite && self.stats.max_rel <= tol
+    }
+}
+
+/// Where `v` holds NaN/Inf: (count, first index, first value).
+fn non_finite(v: &[f32]) -> Option<(usize, usize, f32)> {
+    let first = v.iter().position(|x| !x.is_finite())?;
+    Some((v.iter().filter(|x| !x.is_finite()).count(), first, v[first]))
 }
 
 /// `sgwam verify`'s result: each output's error against a tolerance.
@@ -118,26 +137,70 @@ impl Report {
     pub fn new(component: &str, backend: &str, tol: f64) -> Self {
         Report { component: component.into(), backend: backend.into(), tol, rows: vec![] }
     }
-    /// Compares `got` with golden tensor `name`; shapes must match in element count.
-    pub fn compare(&mut self, output: &str, got: &[f32], want: &Tensor) -> Result<()> {
+
+    /// Compares output tensor `got` with golden tensor `want`: shapes must be equal.
+    pub fn compare(&mut self, output: &str, got: &Tensor, want: &Tensor) -> Result<()> {
+        self.compare_flat(output, got.f32()?, &got.shape, want)
+    }
+
+    /// Compares `got` (of shape `got_shape`) with golden tensor `want`: the shapes must be
+    /// equal — the same element count in another shape is an error, not a pass. NaN/Inf on
+    /// either side fails the row with a message saying which side and where.
+    pub fn compare_flat(&mut self, output: &str, got: &[f32], got_shape: &[usize], want: &Tensor) -> Result<()> {
         let w = want.f32()?;
-        if got.len() != w.len() {
-            bail!(Shape, "output {output}: {} values, golden has {} ({:?})", got.len(), w.len(), want.shape);
+        if got_shape != want.shape.as_slice() {
+            bail!(Shape, "output {output}: shape {got_shape:?}, golden has {:?}", want.shape);
         }
-        self.rows.push(Row { output: output.into(), stats: compare(got, w) });
+        if got.len() != w.len() {
+            bail!(Shape, "output {output}: {} values for shape {got_shape:?}", got.len());
+        }
+        let mut why = vec![];
+        if let Some((n, i, x)) = non_finite(w) {
+            why.push(format!("the golden has {n} non-finite value(s), the first ({x}) at flat index {i}: a broken golden file"));
+        }
+        if let Some((n, i, x)) = non_finite(got) {
+            why.push(format!("the output has {n} non-finite value(s), the first ({x}) at flat index {i}"));
+        }
+        let stats =
+            if why.is_empty() { compare(got, w) } else { ErrorStats { max_rel: f64::INFINITY, nmse: f64::INFINITY, non_finite: true } };
+        self.rows.push(Row { output: output.into(), stats, non_finite: (!why.is_empty()).then(|| why.join("; ")) });
         Ok(())
     }
+
     pub fn max_rel(&self) -> f64 {
         self.rows.iter().map(|r| r.stats.max_rel).fold(0.0, f64::max)
     }
+
     pub fn passed(&self) -> bool {
-        !self.rows.is_empty() && self.rows.iter().all(|r| !r.stats.non_finite && r.stats.max_rel <= self.tol)
+        !self.rows.is_empty() && self.rows.iter().all(|r| r.ok(self.tol))
     }
+
+    /// Why the report failed, one clause per failing output (empty when it passed).
+    pub fn failure_summary(&self) -> String {
+        if self.rows.is_empty() {
+            return format!("{}: no output was compared", self.component);
+        }
+        let bad: Vec<String> = self
+            .rows
+            .iter()
+            .filter(|r| !r.ok(self.tol))
+            .map(|r| match &r.non_finite {
+                Some(why) => format!("{}: {why}", r.output),
+                None => format!("{}: max relative error {:.3e} above tolerance {:.0e}", r.output, r.stats.max_rel, self.tol),
+            })
+            .collect();
+        format!("{}: {}", self.component, bad.join("; "))
+    }
+
     pub fn print(&self) {
         println!("{} on {} (tolerance {:.0e} max-norm relative)", self.component, self.backend, self.tol);
         for r in &self.rows {
-            let ok = !r.stats.non_finite && r.stats.max_rel <= self.tol;
-            println!("  {:<28} max_rel {:.3e}  nmse {:.3e}  {}", r.output, r.stats.max_rel, r.stats.nmse, if ok { "ok" } else { "FAIL" });
+            let verdict = match &r.non_finite {
+                Some(why) => format!("FAIL ({why})"),
+                None if r.ok(self.tol) => "ok".to_string(),
+                None => "FAIL".to_string(),
+            };
+            println!("  {:<28} max_rel {:.3e}  nmse {:.3e}  {verdict}", r.output, r.stats.max_rel, r.stats.nmse);
         }
         println!("{}", if self.passed() { "PASS" } else { "FAIL" });
     }

@@ -135,7 +135,6 @@ pub fn decode(bytes: &[u8]) -> Result<NpyArray> {
     for part in shape_txt.split(',').map(str::trim).filter(|s| !s.is_empty()) {
         shape.push(part.parse::<usize>().map_err(|_| Error::Input(format!("npy: bad shape entry {part:?}")))?);
     }
-    let n = numel(&shape);
     let body = &bytes[start + hlen..];
     let (size, conv): (usize, fn(&[u8]) -> f32) = match descr.as_str() {
         "<f4" => (4, |c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])),
@@ -146,8 +145,12 @@ pub fn decode(bytes: &[u8]) -> Result<NpyArray> {
         "|u1" | "|b1" => (1, |c| c[0] as f32),
         other => bail!(Input, "npy: unsupported dtype {other:?} (want <f4, <f8, <f2, <i4, <i8, |u1 or |b1)"),
     };
-    if body.len() != n * size {
-        bail!(Input, "npy: shape {shape:?} of {descr} needs {} data bytes, file has {}", n * size, body.len());
+    // checked: a hostile shape must not overflow into a small, "valid" byte count
+    let need = shape.iter().try_fold(size, |a, &d| a.checked_mul(d));
+    match need {
+        Some(need) if need == body.len() => {}
+        Some(need) => bail!(Input, "npy: shape {shape:?} of {descr} needs {need} data bytes, file has {}", body.len()),
+        None => bail!(Input, "npy: shape {shape:?} of {descr} overflows the addressable size"),
     }
     let data = body.chunks_exact(size).map(conv).collect();
     Ok(NpyArray { shape, data, descr })
@@ -155,6 +158,6 @@ pub fn decode(bytes: &[u8]) -> Result<NpyArray> {
 
 /// Reads a `.npy` file (see `decode`); errors name the file.
 pub fn read(path: &Path) -> Result<NpyArray> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let bytes = crate::io_limits::read_bounded(path, crate::io_limits::MAX_ARRAY_FILE_BYTES, ".npy file")?;
     decode(&bytes).map_err(|e| Error::Input(format!("{}: {e}", path.display())))
 }

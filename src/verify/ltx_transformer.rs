@@ -85,18 +85,18 @@ pub fn verify(checkpoint: &Path, golden: &Path, backend: &dyn Backend, tol: f64)
         let graph = ltx::build_ltx_graph(&cfg, &weights, &spec)?;
         let inputs = ltx::ltx_inputs(&spec, hs, t.f32()?, text, &mask)?;
         let out = backend.compile(&graph, &weights)?.run(&inputs)?;
-        report.compare(&format!("{case}.sample"), out[names::SAMPLE].f32()?, &g.f32("sample")?)?;
+        report.compare(&format!("{case}.sample"), &out[names::SAMPLE], &g.f32("sample")?)?;
         if debug {
-            report.compare(&format!("{case}.embedded_timestep"), out[names::EMBEDDED_TIMESTEP].f32()?, &g.f32("embedded_timestep")?)?;
-            report.compare(&format!("{case}.temb"), out[names::TEMB].f32()?, &g.f32("temb")?)?;
+            report.compare(&format!("{case}.embedded_timestep"), &out[names::EMBEDDED_TIMESTEP], &g.f32("embedded_timestep")?)?;
+            report.compare(&format!("{case}.temb"), &out[names::TEMB], &g.f32("temb")?)?;
         }
         if g.has("rope_cos") && g.has("rope_sin") {
             let d = cfg.dim();
             let tables = video_rope(d, grid, &coords)?;
             let (c, s) = tables.full_width(d % 6);
             if d / 6 < SLEEF_POW_MIN {
-                report.compare(&format!("{case}.rope_cos"), &c, &g.f32("rope_cos")?)?;
-                report.compare(&format!("{case}.rope_sin"), &s, &g.f32("rope_sin")?)?;
+                report.compare_flat(&format!("{case}.rope_cos"), &c, &[1, c.len() / d, d], &g.f32("rope_cos")?)?;
+                report.compare_flat(&format!("{case}.rope_sin"), &s, &[1, s.len() / d, d], &g.f32("rope_sin")?)?;
             } else {
                 // torch evaluates `10000 ** linspace` with SIMD Sleef powf (≤ 1 ulp) on the
                 // vectorized part: a few frequencies differ by one ulp from libm's, i.e. up to

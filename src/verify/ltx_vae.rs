@@ -21,9 +21,9 @@ pub fn verify_encoder(checkpoint: &Path, golden: &Path, backend: &dyn Backend, t
     let mut enc = vae.encoder(backend, dims(&sample.shape), &EncodeOptions::default())?;
     let mean = enc.run(&sample)?;
     let mut r = Report::new("ltx_vae_encoder", &backend.name(), tol);
-    r.compare("latent_mean", mean.f32()?, &g.f32("latent_mean")?)?;
+    r.compare("latent_mean", &mean, &g.f32("latent_mean")?)?;
     if g.has("latent_normalized") {
-        r.compare("latent_normalized", vae.normalize(&mean)?.f32()?, &g.f32("latent_normalized")?)?;
+        r.compare("latent_normalized", &vae.normalize(&mean)?, &g.f32("latent_normalized")?)?;
     }
     Ok(r)
 }
@@ -40,7 +40,7 @@ pub fn verify_decoder(checkpoint: &Path, golden: &Path, backend: &dyn Backend, t
     let mut r = Report::new("ltx_vae_decoder", &backend.name(), tol);
     let out = vae.decoder(backend, dims(&z.shape), &opts)?.run_raw(&z)?;
     let plain = if g.has("decoded_nonoise") { "decoded_nonoise" } else { "decoded" };
-    r.compare(plain, out.f32()?, &g.f32(plain)?)?;
+    r.compare(plain, &out, &g.f32(plain)?)?;
     let recorded: Vec<String> = g.names().filter(|n| n.starts_with("injected_noise.")).cloned().collect();
     if !recorded.is_empty() {
         let mut dec = vae.decoder(backend, dims(&z.shape), &DecodeOptions { inject_noise: true, ..opts })?;
@@ -58,7 +58,7 @@ pub fn verify_decoder(checkpoint: &Path, golden: &Path, backend: &dyn Backend, t
             );
         }
         let out = dec.run_raw_with_noise(&z, &noise)?;
-        r.compare("decoded (recorded noise)", out.f32()?, &g.f32("decoded")?)?;
+        r.compare("decoded (recorded noise)", &out, &g.f32("decoded")?)?;
     }
     Ok(r)
 }

@@ -30,6 +30,9 @@ pub fn default_tol(backend_name: &str) -> f64 {
 
 pub fn verify(component: &str, checkpoint: &Path, golden: &Path, backend: &dyn Backend, tol: Option<f64>) -> Result<Report> {
     let tol = tol.unwrap_or_else(|| default_tol(&backend.name()));
+    if !(tol.is_finite() && tol > 0.0 && tol < 1.0) {
+        bail!(Input, "--tol {tol}: the max-norm relative tolerance must be a number in (0, 1), e.g. 1e-3");
+    }
     match component {
         "qwen3_5" => qwen3_5::verify(checkpoint, golden, backend, tol),
         "ltx_transformer" => ltx_transformer::verify(checkpoint, golden, backend, tol),

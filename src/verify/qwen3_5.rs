@@ -57,7 +57,7 @@ pub fn verify(checkpoint: &Path, golden: &Path, backend: &dyn Backend, tol: f64)
         if !g.has(name) {
             continue;
         }
-        report.compare(name, outs[name].f32()?, &g.f32(name)?)?;
+        report.compare(name, &outs[name], &g.f32(name)?)?;
     }
     Ok(report)
 }

@@ -43,13 +43,10 @@ pub fn verify(checkpoint: &Path, golden: &Path, backend: &dyn Backend, tol: f64)
     names.extend(h.layer_states.iter().map(|(n, _)| n.clone()));
     for n in &names {
         let want = g.f32(n)?;
-        if out[n].shape != want.shape {
-            crate::bail!(Shape, "output {n}: shape {:?}, golden {:?}", out[n].shape, want.shape);
-        }
-        report.compare(n, out[n].f32()?, &want)?;
+        report.compare(n, &out[n], &want)?;
     }
     let k = g.shape("F_tg")?.get(1).copied().unwrap_or(cfg.num_keyframes);
     let pe = fusion::fusion_pe(k, cfg.grid[0], cfg.grid[1], cfg.video_width, cfg.pe_theta);
-    report.compare("fusion_pe", &pe, &g.f32("fusion_pe")?)?;
+    report.compare_flat("fusion_pe", &pe, &[pe.len() / cfg.video_width.max(1), cfg.video_width], &g.f32("fusion_pe")?)?;
     Ok(report)
 }

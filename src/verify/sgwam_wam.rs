@@ -85,13 +85,26 @@ pub fn verify(checkpoint: &Path, golden: &Path, backend: &dyn Backend, tol: f64)
         s.video_pass(&vin)?;
         let sigmas = action_sigmas(steps, shift)?;
         let out = s.sample(g.f32("state")?.f32()?, g.f32("noise")?.into_f32()?, &sigmas, w, true)?.sample;
-        report.compare("sampler.actions", &out.x, &g.f32("actions")?)?;
-        report.compare("sampler.sigmas", &sigmas, &g.f32("sigmas")?)?;
-        report.compare("sampler.trajectory", &out.trajectory.concat(), &g.f32("trajectory")?)?;
-        report.compare("sampler.velocity", &out.velocity.concat(), &g.f32("velocity")?)?;
-        report.compare("sampler.velocity_guided", &out.velocity_guided.concat(), &g.f32("velocity_guided")?)?;
+        // one sample of H × A actions; per step (or per sigma) one such chunk
+        let chunk = [1, cfg.action_expert.action_horizon, cfg.action_expert.action_dim];
+        let per = |n: usize| [n, chunk[0], chunk[1], chunk[2]];
+        report.compare_flat("sampler.actions", &out.x, &chunk, &g.f32("actions")?)?;
+        report.compare_flat("sampler.sigmas", &sigmas, &[sigmas.len()], &g.f32("sigmas")?)?;
+        report.compare_flat("sampler.trajectory", &out.trajectory.concat(), &per(out.trajectory.len()), &g.f32("trajectory")?)?;
+        report.compare_flat("sampler.velocity", &out.velocity.concat(), &per(out.velocity.len()), &g.f32("velocity")?)?;
+        report.compare_flat(
+            "sampler.velocity_guided",
+            &out.velocity_guided.concat(),
+            &per(out.velocity_guided.len()),
+            &g.f32("velocity_guided")?,
+        )?;
         if g.has("velocity_unguided") {
-            report.compare("sampler.velocity_unguided", &out.velocity_unguided.concat(), &g.f32("velocity_unguided")?)?;
+            report.compare_flat(
+                "sampler.velocity_unguided",
+                &out.velocity_unguided.concat(),
+                &per(out.velocity_unguided.len()),
+                &g.f32("velocity_unguided")?,
+            )?;
         }
         return Ok(report);
     }
@@ -128,25 +141,25 @@ pub fn verify(checkpoint: &Path, golden: &Path, backend: &dyn Backend, tol: f64)
         let mut ins = vmap.clone();
         ins.extend(amap.clone());
         let joint = backend.compile(&build_joint_graph(&cfg, &weights, &spec, false)?, &weights)?.run(&ins)?;
-        report.compare(&format!("joint.video_sample_{tag}"), joint[names::VIDEO_SAMPLE].f32()?, &g.f32(&format!("video_sample_{tag}"))?)?;
+        report.compare(&format!("joint.video_sample_{tag}"), &joint[names::VIDEO_SAMPLE], &g.f32(&format!("video_sample_{tag}"))?)?;
         report.compare(
             &format!("joint.action_velocity_{tag}"),
-            joint[names::ACTION_VELOCITY].f32()?,
+            &joint[names::ACTION_VELOCITY],
             &g.f32(&format!("action_velocity_{tag}"))?,
         )?;
         // fast: video K/V, then one action step on the cache
         let mut kv = backend.compile(&build_video_kv_graph(&cfg, &weights, &spec)?, &weights)?.run(&vmap)?;
         let cache = KvCache::from_outputs(&mut kv, layers)?;
         for i in 0..layers {
-            report.compare(&format!("fast.kv_cache_{tag}.k.{i}"), cache.k[i].f32()?, &g.f32(&format!("kv_cache_{tag}.k.{i}"))?)?;
-            report.compare(&format!("fast.kv_cache_{tag}.v.{i}"), cache.v[i].f32()?, &g.f32(&format!("kv_cache_{tag}.v.{i}"))?)?;
+            report.compare(&format!("fast.kv_cache_{tag}.k.{i}"), &cache.k[i], &g.f32(&format!("kv_cache_{tag}.k.{i}"))?)?;
+            report.compare(&format!("fast.kv_cache_{tag}.v.{i}"), &cache.v[i], &g.f32(&format!("kv_cache_{tag}.v.{i}"))?)?;
         }
         let mut sins = amap;
         cache.insert_into(&mut sins);
         let step = backend.compile(&build_action_step_graph(&cfg, &weights, &spec, 1)?, &weights)?.run(&sins)?;
         report.compare(
             &format!("fast.action_velocity_{tag}"),
-            step[names::ACTION_VELOCITY].f32()?,
+            &step[names::ACTION_VELOCITY],
             &g.f32(&format!("action_velocity_{tag}"))?,
         )?;
     }
@@ -173,11 +186,26 @@ pub fn verify(checkpoint: &Path, golden: &Path, backend: &dyn Backend, tol: f64)
     let out = backend.compile(&build_joint_step_graph(&cfg, &weights, &spec, true)?, &weights)?.run(&ins)?;
     let (vs, av) = (out[names::VIDEO_SAMPLE].f32()?, out[names::ACTION_VELOCITY].f32()?);
     let (hv, ha) = (vs.len() / 2, av.len() / 2);
+    // [guided; unguided] along the batch axis: each half has batch 1
+    let half = |t: &crate::tensor::Tensor| -> Vec<usize> {
+        let mut s = t.shape.clone();
+        if let Some(b) = s.first_mut() {
+            *b /= 2;
+        }
+        s
+    };
+    let (vshape, ashape) = (half(&out[names::VIDEO_SAMPLE]), half(&out[names::ACTION_VELOCITY]));
     for (i, tag) in ["guided", "unguided"].iter().enumerate() {
-        report.compare(&format!("joint_step.video_sample_{tag}"), &vs[i * hv..(i + 1) * hv], &g.f32(&format!("video_sample_{tag}"))?)?;
-        report.compare(
+        report.compare_flat(
+            &format!("joint_step.video_sample_{tag}"),
+            &vs[i * hv..(i + 1) * hv],
+            &vshape,
+            &g.f32(&format!("video_sample_{tag}"))?,
+        )?;
+        report.compare_flat(
             &format!("joint_step.action_velocity_{tag}"),
             &av[i * ha..(i + 1) * ha],
+            &ashape,
             &g.f32(&format!("action_velocity_{tag}"))?,
         )?;
     }

@@ -37,13 +37,14 @@ pub fn verify(checkpoint: &Path, golden: &Path, backend: &dyn Backend, tol: f64)
     let inputs = t5::graph_inputs(&cfg, bn, ids.i32()?, &mask)?;
     let mut report = Report::new(if cfg.mask_in_encoder { "t5 (mask inside T5)" } else { "t5 (no mask inside T5)" }, &backend.name(), tol);
     if g.has("relative_position_bucket") {
-        let (_, want) = g.ints("relative_position_bucket")?;
+        let (shape, want) = g.ints("relative_position_bucket")?;
         let want: Vec<f32> = want.iter().map(|&x| x as f32).collect();
-        let got: Vec<f32> = inputs[t5::BUCKETS].i32()?.iter().map(|&x| x as f32).collect();
-        report.compare("relative_position_bucket", &got, &crate::tensor::Tensor::new(&[want.len()], want)?)?;
+        let buckets = &inputs[t5::BUCKETS];
+        let got: Vec<f32> = buckets.i32()?.iter().map(|&x| x as f32).collect();
+        report.compare_flat("relative_position_bucket", &got, &buckets.shape, &crate::tensor::Tensor::new(&shape, want)?)?;
     }
     let out = backend.compile(&graph, &weights)?.run(&inputs)?;
     let got = out.get(t5::OUTPUT).ok_or_else(|| Error::Device(format!("t5: no {} output", t5::OUTPUT)))?;
-    report.compare("last_hidden_state", got.f32()?, &g.f32("last_hidden_state")?)?;
+    report.compare("last_hidden_state", got, &g.f32("last_hidden_state")?)?;
     Ok(report)
 }
