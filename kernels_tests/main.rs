@@ -10,6 +10,7 @@ mod golden_qwen3_5;
 mod golden_sgwam_heads;
 mod golden_sgwam_wam;
 mod golden_t5;
+mod hardening;
 mod harness;
 mod ops;
 mod ops_attention_bias;

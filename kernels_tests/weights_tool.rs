@@ -14,7 +14,7 @@ use sgwam::weights::WeightStore;
 
 use crate::bundle::Scratch;
 
-fn tool(args: &[&str]) -> (bool, String, String) {
+pub fn tool(args: &[&str]) -> (bool, String, String) {
     let out = Command::new(env!("CARGO_BIN_EXE_weights_tool")).args(args).output().expect("weights_tool runs");
     (out.status.success(), String::from_utf8_lossy(&out.stdout).to_string(), String::from_utf8_lossy(&out.stderr).to_string())
 }
@@ -31,7 +31,7 @@ fn fails(args: &[&str]) -> String {
     e
 }
 
-fn p(path: &Path) -> &str {
+pub fn p(path: &Path) -> &str {
     path.to_str().unwrap()
 }
 
@@ -136,7 +136,7 @@ fn json(path: &Path, v: &serde_json::Value) {
 /// tensors convert must drop), T5 dir (decoder + duplicate embedding to drop; tokenizer in a
 /// sibling tokenizer/ dir), LTX repo root (transformer/ + scheduler/), VAE dir, heads file +
 /// heads config (with normalization statistics and cameras).
-fn upstream_from(b: &Bundle, root: &Path) {
+pub fn upstream_from(b: &Bundle, root: &Path) {
     let planner = b.store(Component::Planner);
     let all = tensors_of(planner, |_| true);
     let (a, rest): (Tensors, Tensors) = all.into_iter().partition(|t| t.0.starts_with("model.visual"));
