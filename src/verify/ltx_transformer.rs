@@ -87,8 +87,18 @@ pub fn verify(checkpoint: &Path, golden: &Path, backend: &dyn Backend, tol: f64)
         let out = backend.compile(&graph, &weights)?.run(&inputs)?;
         report.compare(&format!("{case}.sample"), &out[names::SAMPLE], &g.f32("sample")?)?;
         if debug {
-            report.compare(&format!("{case}.embedded_timestep"), &out[names::EMBEDDED_TIMESTEP], &g.f32("embedded_timestep")?)?;
-            report.compare(&format!("{case}.temb"), &out[names::TEMB], &g.f32("temb")?)?;
+            // The engine keeps a token axis ([B, 1, D] for a per-sample timestep, [B, T, D] per
+            // token); diffusers returns [B, D] for the per-sample case.
+            let per_sample = |t: &crate::tensor::Tensor| -> Vec<usize> {
+                match t.shape.as_slice() {
+                    [b, 1, d] => vec![*b, *d],
+                    s => s.to_vec(),
+                }
+            };
+            for (name, key) in [("embedded_timestep", names::EMBEDDED_TIMESTEP), ("temb", names::TEMB)] {
+                let t = &out[key];
+                report.compare_flat(&format!("{case}.{name}"), t.f32()?, &per_sample(t), &g.f32(name)?)?;
+            }
         }
         if g.has("rope_cos") && g.has("rope_sin") {
             let d = cfg.dim();
