@@ -17,6 +17,7 @@
 pub mod builtin;
 pub mod fast;
 pub mod foresight;
+pub mod guard;
 pub mod joint;
 pub mod params;
 pub mod planner;
@@ -181,7 +182,7 @@ impl Policy {
     /// parameter list, NaN/Inf, statistics) and prepares the components.
     pub fn load(dir: &Path, backend: Box<dyn Backend>) -> Result<Policy> {
         let expected = |c: Component, v: &serde_json::Value| crate::policy::params::component_params(c, v);
-        let bundle = Bundle::load(dir, &LoadOptions { check_finite: true, expected: Some(&expected) })?;
+        let bundle = Bundle::load(dir, &LoadOptions { check_finite: true, expected: Some(&expected), ..LoadOptions::default() })?;
         let qwen = Qwen35Config::from_json(bundle.config(Component::Planner), "bundle planner config")?;
         let mut planner_weights = bundle.store(Component::Planner).clone();
         qwen3_5::prepare_weights(&mut planner_weights, &qwen)?;
@@ -303,6 +304,7 @@ impl Policy {
     /// One control step: planner → text → VAE → fast or joint denoising → un-normalized actions.
     pub fn infer(&mut self, obs: &Observation, opts: &InferOptions) -> Result<ActionChunk> {
         self.check(obs, opts)?;
+        guard::check_request(self, obs, opts)?;
         let run = self.resolve(opts)?;
         let state = self.bundle.normalize_state(&obs.state)?;
         let images = self.views_in_bundle_order(obs);
@@ -326,6 +328,7 @@ impl Policy {
             Mode::Fast => self.run_fast(&ctx, &run, &mut timings)?,
             Mode::Joint => self.run_joint(&ctx, &run, opts.decode_video, &mut timings)?,
         };
+        guard::check_actions(&out.actions, self.wam.action_expert.action_dim, run.guidance_scale)?;
         let actions = self.bundle.unnormalize_actions(&out.actions)?;
         if let Some(i) = actions.iter().position(|x| !x.is_finite()) {
             bail!(NonFinite, "the model produced a non-finite action at {i}: check the bundle's weights");
@@ -395,6 +398,7 @@ impl Policy {
         let planner = cached(&mut self.planners, key.clone(), || {
             Planner::new(self.backend.as_ref(), &self.qwen, &self.heads, &self.planner_weights, &key, &prompt)
         })?;
+        guard::check_graph_memory(&planner.graph, "planner")?;
         let rows = pixels.len() / self.qwen.vision.patch_dim();
         planner.run(&prompt.input_ids_i32(), Tensor::new(&[rows, self.qwen.vision.patch_dim()], pixels)?)
     }
@@ -437,6 +441,7 @@ impl Policy {
         let f = cached(&mut self.fast, WamKey { views: spec.views, grid: lat, cfg_on }, || {
             FastMode::new(self.backend.as_ref(), &self.wam, self.bundle.store(Component::Wam), &spec, cfg_on)
         })?;
+        guard::check_graph_memory(&f.video_graph, "fast video pass")?;
         f.video_pass(&VideoInputs {
             latents: ctx.cond.clone(),
             timestep: vec![0.0; spec.views],
@@ -475,6 +480,7 @@ impl Policy {
         let j = cached(&mut self.joint, WamKey { views: spec.views, grid: lat, cfg_on }, || {
             JointMode::new(self.backend.as_ref(), &self.wam, self.bundle.store(Component::Wam), &spec, cfg_on)
         })?;
+        guard::check_graph_memory(&j.step_graph, "joint step")?;
         let nf = j.future_tokens();
         let vsig = self.bundle.scheduler.sigmas(run.steps, lat.iter().product())?;
         let out = j.sample(&JointInputs {

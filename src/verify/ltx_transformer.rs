@@ -85,18 +85,28 @@ pub fn verify(checkpoint: &Path, golden: &Path, backend: &dyn Backend, tol: f64)
         let graph = ltx::build_ltx_graph(&cfg, &weights, &spec)?;
         let inputs = ltx::ltx_inputs(&spec, hs, t.f32()?, text, &mask)?;
         let out = backend.compile(&graph, &weights)?.run(&inputs)?;
-        report.compare(&format!("{case}.sample"), out[names::SAMPLE].f32()?, &g.f32("sample")?)?;
+        report.compare(&format!("{case}.sample"), &out[names::SAMPLE], &g.f32("sample")?)?;
         if debug {
-            report.compare(&format!("{case}.embedded_timestep"), out[names::EMBEDDED_TIMESTEP].f32()?, &g.f32("embedded_timestep")?)?;
-            report.compare(&format!("{case}.temb"), out[names::TEMB].f32()?, &g.f32("temb")?)?;
+            // The engine keeps a token axis ([B, 1, D] for a per-sample timestep, [B, T, D] per
+            // token); diffusers returns [B, D] for the per-sample case.
+            let per_sample = |t: &crate::tensor::Tensor| -> Vec<usize> {
+                match t.shape.as_slice() {
+                    [b, 1, d] => vec![*b, *d],
+                    s => s.to_vec(),
+                }
+            };
+            for (name, key) in [("embedded_timestep", names::EMBEDDED_TIMESTEP), ("temb", names::TEMB)] {
+                let t = &out[key];
+                report.compare_flat(&format!("{case}.{name}"), t.f32()?, &per_sample(t), &g.f32(name)?)?;
+            }
         }
         if g.has("rope_cos") && g.has("rope_sin") {
             let d = cfg.dim();
             let tables = video_rope(d, grid, &coords)?;
             let (c, s) = tables.full_width(d % 6);
             if d / 6 < SLEEF_POW_MIN {
-                report.compare(&format!("{case}.rope_cos"), &c, &g.f32("rope_cos")?)?;
-                report.compare(&format!("{case}.rope_sin"), &s, &g.f32("rope_sin")?)?;
+                report.compare_flat(&format!("{case}.rope_cos"), &c, &[1, c.len() / d, d], &g.f32("rope_cos")?)?;
+                report.compare_flat(&format!("{case}.rope_sin"), &s, &[1, s.len() / d, d], &g.f32("rope_sin")?)?;
             } else {
                 // torch evaluates `10000 ** linspace` with SIMD Sleef powf (≤ 1 ulp) on the
                 // vectorized part: a few frequencies differ by one ulp from libm's, i.e. up to

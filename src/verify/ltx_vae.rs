@@ -23,9 +23,9 @@ pub fn verify_encoder(checkpoint: &Path, golden: &Path, backend: &dyn Backend, t
     let mut enc = VaeEncoder::new(&vae, backend, dims(&sample.shape), &EncodeOptions::default())?;
     let mean = enc.run(&sample)?;
     let mut r = Report::new("ltx_vae_encoder", &backend.name(), tol);
-    r.compare("latent_mean", mean.f32()?, &g.f32("latent_mean")?)?;
+    r.compare("latent_mean", &mean, &g.f32("latent_mean")?)?;
     if g.has("latent_normalized") {
-        r.compare("latent_normalized", vae.normalize(&mean)?.f32()?, &g.f32("latent_normalized")?)?;
+        r.compare("latent_normalized", &vae.normalize(&mean)?, &g.f32("latent_normalized")?)?;
     }
     Ok(r)
 }
@@ -42,7 +42,7 @@ pub fn verify_decoder(checkpoint: &Path, golden: &Path, backend: &dyn Backend, t
     let mut r = Report::new("ltx_vae_decoder", &backend.name(), tol);
     let out = VaeDecoder::new(&vae, backend, dims(&z.shape), &opts)?.run_raw(&z)?;
     let plain = if g.has("decoded_nonoise") { "decoded_nonoise" } else { "decoded" };
-    r.compare(plain, out.f32()?, &g.f32(plain)?)?;
+    r.compare(plain, &out, &g.f32(plain)?)?;
     let recorded: Vec<String> = g.names().filter(|n| n.starts_with("injected_noise.")).cloned().collect();
     if !recorded.is_empty() {
         let mut dec = VaeDecoder::new(&vae, backend, dims(&z.shape), &DecodeOptions { inject_noise: true, ..opts })?;
@@ -60,7 +60,7 @@ pub fn verify_decoder(checkpoint: &Path, golden: &Path, backend: &dyn Backend, t
             );
         }
         let out = dec.run_raw_with_noise(&z, &noise)?;
-        r.compare("decoded (recorded noise)", out.f32()?, &g.f32("decoded")?)?;
+        r.compare("decoded (recorded noise)", &out, &g.f32("decoded")?)?;
     }
     Ok(r)
 }
