@@ -177,7 +177,8 @@ fn full_load(dir: &Path) -> sgwam::Result<Bundle> {
 /// used to pass and then abort allocating); so is an absurd step count.
 #[test]
 fn absurd_manifest_sizes_are_load_errors() {
-    let cases: Vec<(&str, Box<dyn Fn(&mut serde_json::Value)>, &str)> = vec![
+    type Edit = Box<dyn Fn(&mut serde_json::Value)>;
+    let cases: Vec<(&str, Edit, &str)> = vec![
         (
             "horizon",
             Box::new(|v| v["components"]["wam"]["config"]["action_expert"]["action_horizon"] = 1_000_000_000u64.into()),
@@ -305,7 +306,8 @@ fn truncated_and_corrupted_images_are_errors() {
     assert!(RgbImage::decode(&bad, "crc.png").is_err(), "a PNG with a bad CRC decoded");
     // corruptions a decoder can tell: stray markers in the scan, a broken header
     let sos = jpeg.windows(2).position(|w| w == [0xFF, 0xDA]).unwrap();
-    let corruptions: Vec<(&str, Box<dyn Fn(&mut Vec<u8>)>)> = vec![
+    type Corrupt = Box<dyn Fn(&mut Vec<u8>)>;
+    let corruptions: Vec<(&str, Corrupt)> = vec![
         (
             "rst markers",
             Box::new(move |b: &mut Vec<u8>| (sos + 40..b.len() - 4).step_by(17).for_each(|i| b[i..i + 2].copy_from_slice(&[0xFF, 0xD3]))),

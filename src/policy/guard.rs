@@ -165,10 +165,10 @@ pub fn activation_peak_bytes(g: &Graph) -> u64 {
         n.shape.iter().try_fold(n.dtype.size() as u64, |a, &d| a.checked_mul(d as u64)).unwrap_or(u64::MAX)
     };
     let (mut live, mut peak) = (0u64, 0u64);
-    for i in 0..g.nodes.len() {
+    for (i, freed) in frees.iter().enumerate() {
         live = live.saturating_add(bytes(i));
         peak = peak.max(live);
-        for &j in &frees[i] {
+        for &j in freed {
             live = live.saturating_sub(bytes(j));
         }
     }

@@ -242,7 +242,7 @@ fn b64_value(c: u8) -> Option<u32> {
 
 /// Standard base64 (with `=` padding) to bytes; None on a malformed string.
 fn base64_decode(s: &[u8]) -> Option<Vec<u8>> {
-    if s.is_empty() || s.len() % 4 != 0 {
+    if s.is_empty() || !s.len().is_multiple_of(4) {
         return None;
     }
     let mut out = Vec::with_capacity(s.len() / 4 * 3);
