@@ -396,6 +396,14 @@ fn swapped_tokenizers_are_refused() {
         let e = Bundle::open(&dir).unwrap_err().to_string();
         assert!(e.contains(want) && e.contains(to), "{e}");
     }
+    // the tokenizer loaders check too (a bundle loaded past the manifest check, a checkpoint)
+    let (_s, dir) = tiny_edited("hard_tok_loaders", |_| {});
+    let b = Bundle::open(&dir).unwrap();
+    let t5_cfg: sgwam::model::t5::T5Config = sgwam::model::config::parse(b.config(Component::TextEncoder), "t5").unwrap();
+    let e = sgwam::model::t5::T5Tokenizer::from_file(&dir.join("planner/tokenizer.json"), &t5_cfg).err().unwrap().to_string();
+    assert!(e.contains("planner's tokenizer"), "{e}");
+    let e = sgwam::model::qwen3_5::tokenizer::QwenTokenizer::from_file(&dir.join("text_encoder/tokenizer.json")).err().unwrap().to_string();
+    assert!(e.contains("<|im_start|>"), "{e}");
 }
 
 /// A symlink inside the bundle that leads out of it is refused unless explicitly allowed.

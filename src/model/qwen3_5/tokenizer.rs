@@ -89,23 +89,32 @@ impl QwenTokenizer {
     pub fn from_json_str(json: &str, origin: &str) -> Result<Self> {
         let inner: tokenizers::Tokenizer =
             json.parse().map_err(|e| Error::Weights(format!("{origin}: not a valid tokenizer.json: {e}")))?;
-        // Qwen's tokenizer is a byte-level BPE with the chat and vision specials the prompt is
-        // built from; anything else (T5's SentencePiece tokenizer, say) is the wrong file.
-        if !matches!(inner.get_model(), tokenizers::ModelWrapper::BPE(_)) {
-            bail!(Weights, "{origin}: not a BPE tokenizer; the planner needs Qwen's byte-level BPE tokenizer.json (is this T5's?)");
-        }
-        for special in [IM_START, IM_END, VISION_START, VISION_END, IMAGE_PAD] {
-            if inner.token_to_id(special).is_none() {
-                bail!(Weights, "{origin}: has no {special} token; the planner needs Qwen3.5's tokenizer.json");
-            }
-        }
         let vocab_size = inner.get_vocab_size(true);
         Ok(QwenTokenizer { inner, origin: origin.to_string(), vocab_size })
     }
 
+    /// Reads a checkpoint's or bundle's `tokenizer.json`, which must be Qwen3.5's (see
+    /// `check_is_qwen`).
     pub fn from_file(path: &Path) -> Result<Self> {
         let text = crate::io_limits::read_text_bounded(path, crate::io_limits::MAX_JSON_BYTES, "tokenizer file")?;
-        Self::from_json_str(&text, &path.display().to_string())
+        let t = Self::from_json_str(&text, &path.display().to_string())?;
+        t.check_is_qwen()?;
+        Ok(t)
+    }
+
+    /// Qwen's tokenizer is a byte-level BPE with the chat and vision specials the prompt is
+    /// built from; anything else (T5's SentencePiece tokenizer, say) is the wrong file.
+    pub fn check_is_qwen(&self) -> Result<()> {
+        let origin = &self.origin;
+        if !matches!(self.inner.get_model(), tokenizers::ModelWrapper::BPE(_)) {
+            bail!(Weights, "{origin}: not a BPE tokenizer; the planner needs Qwen's byte-level BPE tokenizer.json (is this T5's?)");
+        }
+        for special in [IM_START, IM_END, VISION_START, VISION_END, IMAGE_PAD] {
+            if self.inner.token_to_id(special).is_none() {
+                bail!(Weights, "{origin}: has no {special} token; the planner needs Qwen3.5's tokenizer.json");
+            }
+        }
+        Ok(())
     }
 
     /// `{dir}/tokenizer.json` of a checkpoint.
