@@ -177,7 +177,8 @@ fn full_load(dir: &Path) -> sgwam::Result<Bundle> {
 /// used to pass and then abort allocating); so is an absurd step count.
 #[test]
 fn absurd_manifest_sizes_are_load_errors() {
-    let cases: Vec<(&str, Box<dyn Fn(&mut serde_json::Value)>, &str)> = vec![
+    type Edit = Box<dyn Fn(&mut serde_json::Value)>;
+    let cases: Vec<(&str, Edit, &str)> = vec![
         (
             "horizon",
             Box::new(|v| v["components"]["wam"]["config"]["action_expert"]["action_horizon"] = 1_000_000_000u64.into()),
@@ -305,7 +306,8 @@ fn truncated_and_corrupted_images_are_errors() {
     assert!(RgbImage::decode(&bad, "crc.png").is_err(), "a PNG with a bad CRC decoded");
     // corruptions a decoder can tell: stray markers in the scan, a broken header
     let sos = jpeg.windows(2).position(|w| w == [0xFF, 0xDA]).unwrap();
-    let corruptions: Vec<(&str, Box<dyn Fn(&mut Vec<u8>)>)> = vec![
+    type Corrupt = Box<dyn Fn(&mut Vec<u8>)>;
+    let corruptions: Vec<(&str, Corrupt)> = vec![
         (
             "rst markers",
             Box::new(move |b: &mut Vec<u8>| (sos + 40..b.len() - 4).step_by(17).for_each(|i| b[i..i + 2].copy_from_slice(&[0xFF, 0xD3]))),
@@ -394,6 +396,14 @@ fn swapped_tokenizers_are_refused() {
         let e = Bundle::open(&dir).unwrap_err().to_string();
         assert!(e.contains(want) && e.contains(to), "{e}");
     }
+    // the tokenizer loaders check too (a bundle loaded past the manifest check, a checkpoint)
+    let (_s, dir) = tiny_edited("hard_tok_loaders", |_| {});
+    let b = Bundle::open(&dir).unwrap();
+    let t5_cfg: sgwam::model::t5::T5Config = sgwam::model::config::parse(b.config(Component::TextEncoder), "t5").unwrap();
+    let e = sgwam::model::t5::T5Tokenizer::from_file(&dir.join("planner/tokenizer.json"), &t5_cfg).err().unwrap().to_string();
+    assert!(e.contains("planner's tokenizer"), "{e}");
+    let e = sgwam::model::qwen3_5::tokenizer::QwenTokenizer::from_file(&dir.join("text_encoder/tokenizer.json")).err().unwrap().to_string();
+    assert!(e.contains("<|im_start|>"), "{e}");
 }
 
 /// A symlink inside the bundle that leads out of it is refused unless explicitly allowed.
