@@ -104,6 +104,12 @@ impl Server {
         if opts.max_message_bytes == 0 {
             bail!(Input, "--max-message-bytes must be at least 1");
         }
+        // A bad host or a port in use fails now, not after a long warm-up; the port opens after.
+        let bind = || {
+            TcpListener::bind((opts.host.as_str(), opts.port))
+                .map_err(|e| Error::Input(format!("cannot listen on {}:{}: {e}", opts.host, opts.port)))
+        };
+        drop(bind()?);
         let stopping = Arc::new(AtomicBool::new(false));
         let healthy = Arc::new(AtomicBool::new(true));
         let busy = Arc::new(AtomicBool::new(false));
@@ -126,8 +132,7 @@ impl Server {
             Ok(r) => r?,
             Err(_) => bail!(Device, "the policy thread panicked while loading or warming up (see above)"),
         };
-        let listener = TcpListener::bind((opts.host.as_str(), opts.port))
-            .map_err(|e| Error::Input(format!("cannot listen on {}:{}: {e}", opts.host, opts.port)))?;
+        let listener = bind()?;
         let addr = listener.local_addr().map_err(|e| Error::Input(format!("listening socket: {e}")))?;
         let shared = Arc::new(Shared {
             served,
