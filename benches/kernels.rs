@@ -109,6 +109,41 @@ fn norm_case(rows: usize, d: usize) -> BenchCase {
     }
 }
 
+/// The sampler's loop tail at joint mode's shape (future latents [V, N_f, C] with a CFG velocity
+/// [2V, N_f, C]): the per-token timestep sinusoid of the step and the Euler step with the CFG
+/// combine, the two kernels the device loop adds per step.
+fn sampler_case(v: usize, nf: usize, c: usize) -> BenchCase {
+    let mut rng = Rng::new(5);
+    let ws = WeightStore::new();
+    let mut ins = Tensors::new();
+    let sig = sgwam::sampler::action_sigmas(10, 5.0).unwrap();
+    let graph = {
+        let mut b = GraphBuilder::new(&ws);
+        ins.insert("sigmas".into(), Tensor::new(&[sig.len()], sig.clone()).unwrap());
+        let s = b.input("sigmas", &[sig.len()], DType::F32);
+        ins.insert("w".into(), Tensor::new(&[1], vec![2.5]).unwrap());
+        let w = b.input("w", &[1], DType::F32);
+        let x = input(&mut b, &mut ins, &mut rng, "x", &[v, nf, c]);
+        let vel = input(&mut b, &mut ins, &mut rng, "v", &[2 * v, nf, c]);
+        let f = sgwam::model::ltx::timestep::sinusoid_freqs_constant(&mut b).unwrap();
+        let t = b.timestep_sinusoid(s, f, 3, 1000.0, [v, 2 * nf], nf).unwrap();
+        let y = b.euler_step(x, vel, s, Some(w), 3).unwrap();
+        b.output("t", t);
+        b.output("y", y);
+        b.finish()
+    };
+    BenchCase {
+        name: format!("sampler euler+cfg+sinusoid {v}x{nf}x{c}"),
+        flops: (4 * v * nf * c + 2 * v * 2 * nf * 128 * 20) as f64,
+        bytes: (4 * (4 * v * nf * c + v * 2 * nf * 256)) as f64,
+        weights: ws,
+        graph,
+        inputs: ins,
+        gemm: None,
+        cpu_ref: true,
+    }
+}
+
 fn median_time(mut f: impl FnMut(), min_runs: usize, budget: Duration) -> Duration {
     f(); // warm-up
     let mut t = vec![];
@@ -198,6 +233,7 @@ fn cases(quick: bool) -> Vec<BenchCase> {
     }
     v.push(attention_case(16, 64, 37, 37 + 512, false));
     v.push(norm_case(256, 2048));
+    v.push(sampler_case(2, 704, 128));
     v
 }
 

@@ -1,15 +1,25 @@
 //! Sampler: schedules against diffusers' goldens, the Euler/CFG driver against the
-//! `sampler_tiny` golden trajectory, pass counting, errors, and the noise source.
+//! `sampler_tiny` golden trajectory, pass counting, errors, the noise source, and the sampler's
+//! device kernels (Euler step with CFG, timestep sinusoid) against the CPU reference and the
+//! host sampler.
 
 use std::path::Path;
 
+use sgwam::backend::cpu::CpuBackend;
+use sgwam::backend::Backend;
 use sgwam::error::Error;
 use sgwam::golden::Golden;
+use sgwam::graph::{GraphBuilder, Var};
+use sgwam::model::ltx::timestep::{sinusoid, sinusoid_freqs, SINUSOID_DIM, TIMESTEP_SCALE};
+use sgwam::sampler::euler_step;
 use sgwam::sampler::{
     action_sigmas, cfg_combine, linspace, portable_ln, sample, sample_batched, sample_streams, FlowMatchConfig, Guided, Noise,
     SampleOptions, Stream,
 };
-use sgwam::tensor::Rng;
+use sgwam::tensor::{DType, Rng, Tensor, Tensors};
+use sgwam::weights::WeightStore;
+
+use crate::harness::{rand_input, Case};
 
 fn golden_dir() -> &'static Path {
     Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/kernels_tests/golden"))
@@ -352,4 +362,157 @@ fn portable_ln_is_accurate() {
     assert!(worst < 1e-14, "portable ln relative error {worst:e}");
     assert_eq!(portable_ln(1.0), 0.0);
     assert!(portable_ln(0.0).is_nan() && portable_ln(-1.0).is_nan() && portable_ln(f64::INFINITY).is_nan());
+}
+
+// ---- the sampler's device kernels -------------------------------------------------
+
+/// The σ tables the kernel cases step through: the action schedule, LTX's resolution-shifted one
+/// and a random decreasing table (never all one value).
+fn sigma_tables(rng: &mut Rng) -> Vec<(&'static str, Vec<f32>)> {
+    let mut random: Vec<f32> = (0..7).map(|_| rng.uniform()).collect();
+    random.sort_by(|a, b| b.partial_cmp(a).unwrap());
+    random.push(0.0);
+    vec![
+        ("action N=10 s=5", action_sigmas(10, 5.0).unwrap()),
+        ("ltx N=6 704 tokens", FlowMatchConfig::ltx_video().sigmas(6, 704).unwrap()),
+        ("random N=7", random),
+    ]
+}
+
+fn sigma_input(b: &mut GraphBuilder, ins: &mut Tensors, sig: &[f32]) -> Var {
+    ins.insert("sigmas".into(), Tensor::new(&[sig.len()], sig.to_vec()).unwrap());
+    b.input("sigmas", &[sig.len()], DType::F32)
+}
+
+/// The Euler step with the CFG combine fused, every step of each table, on every kernel
+/// variant against the CPU reference: the shapes of the device loops (fast-mode actions
+/// [1, H, A] with a [2, H, A] velocity, joint mode's future latents [V, N_f, C] with [2V, N_f, C])
+/// and sizes off the 256-wide workgroup. Random state and velocities; f32 throughout, so the
+/// tolerance is a few ulp (FMA contraction on the device): 1e-6 max-norm relative.
+#[test]
+fn euler_step_kernel_conforms() {
+    let mut rng = Rng::new(17);
+    for (tag, sig) in sigma_tables(&mut rng) {
+        for &(shape, cfg) in &[(&[1usize, 8, 7][..], false), (&[1, 8, 7], true), (&[2, 12, 16], true), (&[3, 301], false), (&[1, 1], true)]
+        {
+            let name = format!("euler_step {tag} {shape:?} cfg{cfg}");
+            let steps = sig.len() - 1;
+            let r = Case::build(&name, 1e-6, WeightStore::new(), |b, ins, rng| {
+                let s = sigma_input(b, ins, &sig);
+                let x = rand_input(b, ins, rng, "x", shape, 1.0);
+                let g = if cfg { 2 } else { 1 };
+                let mut vs = shape.to_vec();
+                vs[0] *= g;
+                let v = rand_input(b, ins, rng, "v", &vs, 2.0);
+                let w = cfg.then(|| {
+                    ins.insert("w".into(), Tensor::new(&[1], vec![1.0 + 3.0 * rng.uniform()]).unwrap());
+                    b.input("w", &[1], DType::F32)
+                });
+                for step in 0..steps {
+                    let y = b.euler_step(x, v, s, w, step).unwrap();
+                    b.output(&format!("x{step}"), y);
+                }
+            })
+            .check();
+            assert!(!r.is_empty());
+        }
+    }
+}
+
+/// The timestep sinusoid from the σ table, every step of each table, on every variant against
+/// the CPU reference (f64 cosine / sine of the f32 argument): one row per batch (fast mode's
+/// action timestep), and joint mode's per-token layout with a clean conditioning frame at t = 0.
+/// Arguments reach 1000 rad; tolerance 1e-6 absolute (the values are in [−1, 1]).
+#[test]
+fn timestep_sinusoid_kernel_conforms() {
+    let mut rng = Rng::new(19);
+    for (tag, sig) in sigma_tables(&mut rng) {
+        for &(rows, tokens, clean) in &[(1usize, 1usize, 0usize), (2, 1, 0), (2, 12, 6), (3, 5, 5)] {
+            let name = format!("timestep_sinusoid {tag} rows{rows} tokens{tokens} clean{clean}");
+            Case::build(&name, 1e-6, WeightStore::new(), |b, ins, _| {
+                let s = sigma_input(b, ins, &sig);
+                let f = sgwam::model::ltx::timestep::sinusoid_freqs_constant(b).unwrap();
+                for step in 0..sig.len() - 1 {
+                    let y = b.timestep_sinusoid(s, f, step, TIMESTEP_SCALE, [rows, tokens], clean).unwrap();
+                    b.output(&format!("t{step}"), y);
+                }
+            })
+            .check();
+        }
+    }
+}
+
+/// On the CPU reference the two sampler ops give exactly the host sampler's bits
+/// (`cfg_combine` then `euler_step`; `timestep::sinusoid` of τ·1000), so the device loop and the
+/// host loop agree exactly there.
+#[test]
+fn sampler_ops_on_the_cpu_are_the_host_sampler_bit_for_bit() {
+    let mut rng = Rng::new(23);
+    let sig = action_sigmas(10, 5.0).unwrap();
+    let (n, w) = (56usize, 2.5f32);
+    let (x0, vc, vu) = (rng.normal_vec(n, 1.0), rng.normal_vec(n, 2.0), rng.normal_vec(n, 2.0));
+    let ws = WeightStore::new();
+    let mut b = GraphBuilder::new(&ws);
+    let s = b.input("sigmas", &[sig.len()], DType::F32);
+    let x = b.input("x", &[1, n], DType::F32);
+    let v = b.input("v", &[2, n], DType::F32);
+    let vg = b.input("vc", &[1, n], DType::F32);
+    let wv = b.input("w", &[1], DType::F32);
+    let f = sgwam::model::ltx::timestep::sinusoid_freqs_constant(&mut b).unwrap();
+    for step in 0..10 {
+        let y = b.euler_step(x, v, s, Some(wv), step).unwrap();
+        b.output(&format!("x{step}"), y);
+        let g = b.euler_step(x, vg, s, None, step).unwrap();
+        b.output(&format!("g{step}"), g);
+        let t = b.timestep_sinusoid(s, f, step, TIMESTEP_SCALE, [2, 3], 1).unwrap();
+        b.output(&format!("t{step}"), t);
+    }
+    let g = b.finish();
+    let mut ins = Tensors::new();
+    ins.insert("sigmas".into(), Tensor::new(&[11], sig.clone()).unwrap());
+    ins.insert("x".into(), Tensor::new(&[1, n], x0.clone()).unwrap());
+    ins.insert("v".into(), Tensor::new(&[2, n], [vc.clone(), vu.clone()].concat()).unwrap());
+    ins.insert("vc".into(), Tensor::new(&[1, n], vc.clone()).unwrap());
+    ins.insert("w".into(), Tensor::new(&[1], vec![w]).unwrap());
+    let out = CpuBackend.compile(&g, &ws).unwrap().run(&ins).unwrap();
+    assert_eq!(sinusoid_freqs().len(), SINUSOID_DIM / 2);
+    for step in 0..10 {
+        let mut want = x0.clone();
+        euler_step(&mut want, &cfg_combine(&vc, &vu, w).unwrap(), sig[step], sig[step + 1]).unwrap();
+        assert_eq!(out[&format!("x{step}")].f32().unwrap(), want.as_slice(), "CFG Euler step {step}");
+        let mut want = x0.clone();
+        euler_step(&mut want, &vc, sig[step], sig[step + 1]).unwrap();
+        assert_eq!(out[&format!("g{step}")].f32().unwrap(), want.as_slice(), "guided Euler step {step}");
+        let t = sig[step] * TIMESTEP_SCALE;
+        let want = sinusoid(&[0.0, t, t, 0.0, t, t]);
+        assert_eq!(out[&format!("t{step}")].f32().unwrap(), want.as_slice(), "sinusoid of step {step}");
+        assert_eq!(out[&format!("t{step}")].shape, [2, 3, SINUSOID_DIM]);
+    }
+}
+
+/// The builder refuses what the kernels cannot run, naming the node.
+#[test]
+fn sampler_op_shapes_are_checked() {
+    let ws = WeightStore::new();
+    let mut b = GraphBuilder::new(&ws);
+    let s = b.input("sigmas", &[5], DType::F32);
+    let x = b.input("x", &[1, 8, 7], DType::F32);
+    let v1 = b.input("v1", &[1, 8, 7], DType::F32);
+    let v2 = b.input("v2", &[2, 8, 7], DType::F32);
+    let w = b.input("w", &[1], DType::F32);
+    let f = b.input("f", &[128], DType::F32);
+    assert!(b.euler_step(x, v1, s, None, 3).is_ok());
+    let e = b.euler_step(x, v1, s, Some(w), 0).unwrap_err().to_string();
+    assert!(e.contains("euler_step") && e.contains("velocity"), "{e}");
+    assert!(b.euler_step(x, v2, s, Some(w), 0).is_ok());
+    let e = b.euler_step(x, v1, s, None, 4).unwrap_err().to_string();
+    assert!(e.contains("σ table"), "{e}");
+    let e = b.euler_step(x, v2, s, Some(v1), 0).unwrap_err().to_string();
+    assert!(e.contains("guidance scale"), "{e}");
+    let e = b.timestep_sinusoid(s, f, 5, 1000.0, [1, 1], 0).unwrap_err().to_string();
+    assert!(e.contains("past the σ table"), "{e}");
+    let e = b.timestep_sinusoid(s, f, 0, 1000.0, [1, 4], 5).unwrap_err().to_string();
+    assert!(e.contains("clean"), "{e}");
+    let t = b.timestep_sinusoid(s, f, 4, 1000.0, [2, 3], 1).unwrap();
+    assert_eq!(b.shape(t), [2, 3, 256]);
 }

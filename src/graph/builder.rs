@@ -569,6 +569,58 @@ impl<'w> GraphBuilder<'w> {
         let out = vec![xs[0] * s[0] - drop_t, xs[1] * s[1], xs[2] * s[2], xs[3] / prod];
         Ok(self.push(Op::DepthToSpace { stride, drop_t }, vec![x], out, DType::F32))
     }
+
+    /// One Euler step of the flow-matching sampler with the CFG combine fused (see
+    /// `Op::EulerStep`): `x` [R, ..], `v` [G·R, ..] with G = 2 (guided rows first) when the
+    /// scale `w` [1] is given, else 1; `sigmas` [S] with S ≥ step + 2.
+    pub fn euler_step(&mut self, x: Var, v: Var, sigmas: Var, w: Option<Var>, step: usize) -> Result<Var> {
+        let name = self.scoped_name("euler_step");
+        let (xs, vs, ss) = (self.shape(x).to_vec(), self.shape(v).to_vec(), self.shape(sigmas).to_vec());
+        let g = if w.is_some() { 2 } else { 1 };
+        let mut want = xs.clone();
+        if let Some(r) = want.first_mut() {
+            *r *= g;
+        }
+        if xs.is_empty() || vs != want {
+            bail!(Shape, "{name}: velocity {vs:?}, expected {want:?} ({g} branch(es) of the state {xs:?})");
+        }
+        if ss.len() != 1 || ss[0] < step + 2 {
+            bail!(Shape, "{name}: step {step} needs a σ table of at least {} values, got {ss:?}", step + 2);
+        }
+        let mut inputs = vec![x, v, sigmas];
+        if let Some(w) = w {
+            if self.shape(w) != [1] {
+                bail!(Shape, "{name}: the guidance scale is {:?}, expected [1]", self.shape(w));
+            }
+            inputs.push(w);
+        }
+        Ok(self.push(Op::EulerStep { step, cfg: w.is_some() }, inputs, xs, DType::F32))
+    }
+
+    /// The timestep sinusoid of step `step` (see `Op::TimestepSinusoid`): `[rows, tokens, 2h]`
+    /// from `sigmas` [S] (S > step) and `freqs` [h]; the first `clean` tokens of a row get t = 0.
+    pub fn timestep_sinusoid(
+        &mut self,
+        sigmas: Var,
+        freqs: Var,
+        step: usize,
+        scale: f32,
+        [rows, tokens]: [usize; 2],
+        clean: usize,
+    ) -> Result<Var> {
+        let name = self.scoped_name("timestep_sinusoid");
+        let (ss, fs) = (self.shape(sigmas).to_vec(), self.shape(freqs).to_vec());
+        if ss.len() != 1 || ss[0] <= step {
+            bail!(Shape, "{name}: step {step} is past the σ table {ss:?}");
+        }
+        if fs.len() != 1 || fs[0] == 0 {
+            bail!(Shape, "{name}: frequencies {fs:?}, expected [h] with h > 0");
+        }
+        if rows == 0 || tokens == 0 || clean > tokens || !scale.is_finite() {
+            bail!(Shape, "{name}: {rows} rows of {tokens} tokens with {clean} clean, scale {scale}");
+        }
+        Ok(self.push(Op::TimestepSinusoid { step, scale, clean }, vec![sigmas, freqs], vec![rows, tokens, 2 * fs[0]], DType::F32))
+    }
 }
 
 /// numpy broadcasting of two shapes.

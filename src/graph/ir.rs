@@ -246,6 +246,23 @@ pub enum Op {
         stride: [usize; 3],
         drop_t: usize,
     },
+    /// One flow-matching Euler step fused with the CFG combine (the device twin of
+    /// `sampler::euler_step` ∘ `sampler::cfg_combine`): inputs x [R, ..], v [G·R, ..] (G = 2 with
+    /// `cfg`: the guided rows, then the unguided ones), the σ table [S] and, with `cfg`, the scale
+    /// w [1] → `x + (σ[step + 1] − σ[step])·(v_u + w·(v_c − v_u))` (`v_c` alone without `cfg`),
+    /// in f32, in this order.
+    EulerStep {
+        step: usize,
+        cfg: bool,
+    },
+    /// The timestep sinusoid computed from the σ table: `t = σ[step]·scale`, 0 for the first
+    /// `clean` tokens of every row (joint mode's conditioning frame), then
+    /// `[cos(t·f_0..h) | sin(t·f_0..h)]`; inputs σ [S] and the frequencies f [h] → [B, T, 2h].
+    TimestepSinusoid {
+        step: usize,
+        scale: f32,
+        clean: usize,
+    },
 }
 
 impl Op {
@@ -278,6 +295,8 @@ impl Op {
             Op::Conv3d(_) => "conv3d",
             Op::SpaceToDepth { .. } => "space_to_depth",
             Op::DepthToSpace { .. } => "depth_to_space",
+            Op::EulerStep { .. } => "euler_step",
+            Op::TimestepSinusoid { .. } => "timestep_sinusoid",
         }
     }
     /// Leaves hold data that is not computed by a kernel.

@@ -10,6 +10,7 @@ pub mod layout;
 pub mod linear;
 pub mod norm;
 pub mod rope;
+pub mod sampler;
 
 use std::collections::HashMap;
 use std::sync::Arc;
@@ -169,6 +170,14 @@ impl Executable for CpuExec {
                 }
                 Op::DepthToSpace { stride, drop_t } => {
                     Val::F(Arc::new(conv3d::depth_to_space(fin(0), sh(0), *stride, *drop_t, &node.shape)))
+                }
+                Op::EulerStep { step, cfg } => {
+                    let w = if *cfg { Some(fin(3)[0]) } else { None };
+                    Val::F(Arc::new(sampler::euler_step(fin(0), fin(1), fin(2), w, *step)))
+                }
+                Op::TimestepSinusoid { step, scale, clean } => {
+                    let (rows, tokens) = (node.shape[0], node.shape[1]);
+                    Val::F(Arc::new(sampler::timestep_sinusoid(fin(0), fin(1), *step, *scale, *clean, rows, tokens)))
                 }
             };
             vals[i] = Some(out);

@@ -28,6 +28,8 @@ pub enum Family {
     LinearCpuSg,
     /// `LinearCpuSg`'s scheme with x and the weights in storage textures (subgroups of 8).
     LinearCpuTex,
+    /// The flow-matching sampler: Euler step with the CFG combine, timestep sinusoid.
+    Sampler,
 }
 
 impl Family {
@@ -46,6 +48,7 @@ impl Family {
             Family::Space => include_str!("../../../shaders/space.wgsl"),
             Family::LinearCpuSg => include_str!("../../../shaders/linear_cpu_sg.wgsl"),
             Family::LinearCpuTex => include_str!("../../../shaders/linear_cpu_tex.wgsl"),
+            Family::Sampler => include_str!("../../../shaders/sampler.wgsl"),
         }
     }
     /// Families that read packed linear weights (`shaders/weights.wgsl`).

@@ -1,12 +1,16 @@
 //! Timestep conditioning (diffusers `Timesteps(256, flip_sin_to_cos=True,
 //! downscale_freq_shift=0)` + `TimestepEmbedding` + `AdaLayerNormSingle`).
 //!
-//! The 256-channel sinusoid is computed on the host (the IR has no sin/cos op,
-//! and it is tiny: one row per distinct timestep) and enters a graph as an
-//! input; the MLP and the 6-way modulation projection are graph ops.
+//! The 256-channel sinusoid of a timestep either enters a graph as an input computed on the
+//! host ([`sinusoid`]), or is computed in the graph from the sampler's σ table
+//! ([`sinusoid_of_step`], the device-resident denoising loop); the MLP and the 6-way modulation
+//! projection are graph ops.
 
 use crate::error::Result;
 use crate::graph::{GraphBuilder, Unary, Var};
+
+/// The model's timestep is `τ·1000` (diffusers' `num_train_timesteps`).
+pub const TIMESTEP_SCALE: f32 = 1000.0;
 
 /// Channels of the timestep sinusoid.
 pub const SINUSOID_DIM: usize = 256;
@@ -15,9 +19,7 @@ pub const SINUSOID_DIM: usize = 256;
 /// evaluated in f32 in torch's order (exponent, divide, exp, product; the cos/sin of
 /// the f32 argument rounded once). Returns `t.len() × 256` values, row-major.
 pub fn sinusoid(t: &[f32]) -> Vec<f32> {
-    let half = SINUSOID_DIM / 2;
-    let neg_ln = -(10000f64.ln()) as f32;
-    let freqs: Vec<f32> = (0..half).map(|k| ((neg_ln * k as f32) / half as f32).exp()).collect();
+    let freqs = sinusoid_freqs();
     let mut out = Vec::with_capacity(t.len() * SINUSOID_DIM);
     for &tv in t {
         let args: Vec<f32> = freqs.iter().map(|&f| tv * f).collect();
@@ -25,6 +27,25 @@ pub fn sinusoid(t: &[f32]) -> Vec<f32> {
         out.extend(args.iter().map(|&a| (a as f64).sin() as f32));
     }
     out
+}
+
+/// The sinusoid's 128 frequencies `f_k = exp(−ln(10000)·k/128)` in f32 (torch's order).
+pub fn sinusoid_freqs() -> Vec<f32> {
+    let half = SINUSOID_DIM / 2;
+    let neg_ln = -(10000f64.ln()) as f32;
+    (0..half).map(|k| ((neg_ln * k as f32) / half as f32).exp()).collect()
+}
+
+/// The frequencies as a graph constant, for [`sinusoid_of_step`].
+pub fn sinusoid_freqs_constant(b: &mut GraphBuilder) -> Result<Var> {
+    b.constant("timestep_freqs", &[SINUSOID_DIM / 2], sinusoid_freqs())
+}
+
+/// [`sinusoid`] of `σ[step]·1000` computed in the graph from the σ table `sigmas` [N + 1]:
+/// `[rows, tokens, 256]`, the first `clean` tokens of each row at t = 0 (joint mode's
+/// conditioning frame). `freqs` is [`sinusoid_freqs_constant`].
+pub fn sinusoid_of_step(b: &mut GraphBuilder, sigmas: Var, freqs: Var, step: usize, rows_tokens: [usize; 2], clean: usize) -> Result<Var> {
+    b.timestep_sinusoid(sigmas, freqs, step, TIMESTEP_SCALE, rows_tokens, clean)
 }
 
 /// `AdaLayerNormSingle` under `prefix` (e.g. `time_embed`): from the sinusoid `s`

@@ -11,6 +11,7 @@ pub mod elementwise;
 pub mod linear;
 pub mod norm;
 pub mod rope;
+pub mod sampler;
 
 use std::collections::HashMap;
 use std::sync::Arc;
@@ -150,6 +151,7 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
         Op::GatedDeltaRule(cfg) => deltanet::lower(cx, cfg, shapes, ins, out),
         Op::Conv3d(cfg) => conv3d::lower_conv(cx, node, cfg, shapes, ins, out),
         Op::SpaceToDepth { .. } | Op::DepthToSpace { .. } => conv3d::lower_space(cx, node, shapes, ins, out),
+        Op::EulerStep { .. } | Op::TimestepSinusoid { .. } => sampler::lower(cx, node, shapes, ins, out),
         Op::Input { .. } | Op::Weight { .. } | Op::Constant { .. } | Op::Reshape => Ok(()),
     }
 }

@@ -1,0 +1,64 @@
+// Flow-matching sampler kernels, so the denoising loop never leaves the device: the Euler
+// step fused with the CFG combine, and the timestep sinusoid computed from the σ table.
+// 256 invocations a group, 2-D grid.
+
+@group(0) @binding(1) var<storage, read> X: array<f32>;
+@group(0) @binding(2) var<storage, read> V: array<f32>;
+@group(0) @binding(3) var<storage, read> SIGMA: array<f32>;
+// The CFG scale w [1] (a dummy without CFG).
+@group(0) @binding(4) var<storage, read> W: array<f32>;
+@group(0) @binding(5) var<storage, read_write> Y: array<f32>;
+// The sinusoid's frequencies f [h].
+@group(0) @binding(6) var<storage, read> FREQ: array<f32>;
+
+// x + (σ[step + 1] − σ[step])·(v_u + w·(v_c − v_u)); V holds v_c [n] then, with CFG, v_u [n].
+// params: 0 n, 1 step, 2 cfg (0 / 1)
+@compute @workgroup_size(256)
+fn euler_step(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let i = flat_group(wid, nwg) * 256u + lid;
+    let n = pu(0u);
+    if (i >= n) { return; }
+    let s = pu(1u);
+    let dt = SIGMA[s + 1u] - SIGMA[s];
+    var v = V[i];
+    if (pu(2u) == 1u) {
+        let u = V[n + i];
+        v = u + W[0] * (v - u);
+    }
+    Y[i] = X[i] + dt * v;
+}
+
+// (cos a, sin a) of an f32 argument to about an ulp for |a| < 8192, the same on every driver
+// (WGSL's own sin / cos promise 2^-11 on [−π, π] only): Cody–Waite reduction by π/2 in three
+// parts (the products with the quadrant count are exact below 2^13), then Cephes' sinf / cosf
+// polynomials on [−π/4, π/4].
+fn cos_sin(a: f32) -> vec2<f32> {
+    let j = round(a * 0.63661977236758134);
+    let r = ((a - j * 1.5703125) - j * 4.837512969970703125e-4) - j * 7.54978995489188216e-8;
+    let z = r * r;
+    let s = ((-1.9515295891e-4 * z + 8.3321608736e-3) * z - 1.6666654611e-1) * z * r + r;
+    let c = ((2.443315711809948e-5 * z - 1.388731625493765e-3) * z + 4.166664568298827e-2) * z * z - 0.5 * z + 1.0;
+    switch (i32(j) & 3) {
+        case 0: { return vec2<f32>(c, s); }
+        case 1: { return vec2<f32>(-s, c); }
+        case 2: { return vec2<f32>(-c, -s); }
+        default: { return vec2<f32>(s, -c); }
+    }
+}
+
+// Y [rows, T, 2h]: [cos(t·f) | sin(t·f)] with t = σ[step]·scale, 0 on the first `clean`
+// tokens of each row. One invocation per (row, token, k < h).
+// params: 0 n = rows·T·h, 1 step, 2 scale (f32), 3 clean, 4 T, 5 h
+@compute @workgroup_size(256)
+fn timestep_sinusoid(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let i = flat_group(wid, nwg) * 256u + lid;
+    if (i >= pu(0u)) { return; }
+    let h = pu(5u);
+    let k = i % h;
+    let row = i / h;
+    var t = SIGMA[pu(1u)] * pf(2u);
+    if (row % pu(4u) < pu(3u)) { t = 0.0; }
+    let cs = cos_sin(t * FREQ[k]);
+    Y[row * 2u * h + k] = cs.x;
+    Y[row * 2u * h + h + k] = cs.y;
+}
