@@ -1,7 +1,7 @@
 //! The policy end to end on random-init `tiny` (and `small`) bundles: both backends agree in
 //! both modes, the same seed repeats bit for bit, CFG changes the actions in one pass per step,
-//! a fast-mode step uploads only its own small inputs (the video K/V stay on the device), joint
-//! mode decodes a video, and bad observations are errors that leave the loaded policy usable.
+//! the denoising loop runs on the device in one submission per chunk and equals the host sampler,
+//! joint mode decodes a video, and bad observations are errors that leave the loaded policy usable.
 
 use std::path::PathBuf;
 
@@ -9,7 +9,7 @@ use sgwam::backend::cpu::CpuBackend;
 use sgwam::bundle::Component;
 use sgwam::model::qwen3_5::preprocess::RgbImage;
 use sgwam::policy::{InferOptions, Observation, Policy};
-use sgwam::sampler::Mode;
+use sgwam::sampler::{Mode, SamplerLoop};
 use sgwam::tensor::{compare, Rng};
 
 fn bundle(preset: &str, tag: &str) -> PathBuf {
@@ -110,59 +110,103 @@ fn tiny_joint_mode_agrees_decodes_and_batches_cfg() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// A fast-mode denoising step on its own device: 1 submit, the step graph's dispatches, and
-/// uploads of only state + noisy actions + timestep embedding per batch row (the per-layer
-/// video K/V never leave the device); a warm call creates no buffers, pipelines or bind groups.
+/// The device-resident denoising loop on its own device: in both modes a warm call creates no
+/// buffer, texture, pipeline or bind group; the denoising stage is the video (or context K/V)
+/// pass plus ONE loop submission whatever the step count, uploading the chunk's inputs once and
+/// reading back only the final chunk; per step nothing moves but the loop's dispatches.
 #[test]
-fn fast_mode_step_counters() {
+fn device_loop_counters() {
     let dir = tiny_bundle("counters");
     let be = crate::harness::open_gpu();
     let gpu_counters = be.gpu.counters.clone();
     let mut p = Policy::load(&dir, Box::new(be)).unwrap();
     let obs = observation(&p, 6);
-    for w in [1.0f32, 2.0] {
-        let o = InferOptions { num_steps: Some(4), guidance_scale: Some(w), seed: Some(1), ..Default::default() };
-        p.infer(&obs, &o).unwrap();
-        let before = gpu_counters.snapshot();
-        let c = p.infer(&obs, &o).unwrap();
-        let total = gpu_counters.snapshot() - before;
-        assert_eq!((total.buffers_created, total.pipelines_compiled, total.bind_groups_created), (0, 0, 0), "warm call created objects");
-        let s = c.per_step.expect("wgpu counts per step");
-        let bsz = if w == 1.0 { 1 } else { 2 };
-        let (h, a, sd) = (c.horizon, c.action_dim, p.bundle.dims.state_dim);
-        let want = (bsz * (sd + h * a + 256) * 4) as u64;
-        eprintln!("fast step at w={w}: {s:?}");
-        assert_eq!(s.submits, 1, "one submit per denoising step");
-        assert_eq!(s.bytes_uploaded, want, "a step uploads state + actions + timestep only");
-        assert_eq!(s.bytes_downloaded, (bsz * h * a * 4) as u64, "a step reads back the velocity only");
-        assert!(s.dispatches > 0);
-        assert_eq!(c.action_passes, 4);
+    let sd = p.bundle.dims.state_dim;
+    for mode in [Mode::Fast, Mode::Joint] {
+        for w in [1.0f32, 2.0] {
+            let (mut chunk_submits, mut uploads) = (vec![], vec![]);
+            for steps in [4usize, 16] {
+                let o =
+                    InferOptions { mode: Some(mode), num_steps: Some(steps), guidance_scale: Some(w), seed: Some(1), ..Default::default() };
+                p.infer(&obs, &o).unwrap();
+                let before = gpu_counters.snapshot();
+                let c = p.infer(&obs, &o).unwrap();
+                let total = gpu_counters.snapshot() - before;
+                assert_eq!(total.creations(), 0, "{mode} w={w} N={steps}: a warm call created objects: {total:?}");
+                assert_eq!(c.sampler_loop, SamplerLoop::Device, "wgpu runs the loop on the device by default");
+                let (s, d, chunk) = (c.per_step.unwrap(), c.denoise.unwrap(), c.per_chunk.unwrap());
+                eprintln!("{mode} w={w} N={steps}: per step {s:?}\n  denoising {d:?}\n  chunk {chunk:?}");
+                assert_eq!(chunk, total, "the chunk's counters are the call's");
+                assert_eq!((s.submits, s.bytes_uploaded, s.bytes_downloaded), (0, 0, 0), "nothing moves per step");
+                assert!(s.dispatches > 0);
+                assert_eq!(d.submits, 2, "the video (context) pass and one loop submission");
+                let (ha, g) = (c.horizon * c.action_dim, if w == 1.0 { 1 } else { 2 });
+                let down = match mode {
+                    Mode::Fast => ha * 4,
+                    // The loop reads back the future latents and the actions.
+                    Mode::Joint => {
+                        let lat = |k: &str| p.bundle.config(Component::Vae)[k].as_u64().unwrap() as usize;
+                        (obs.images.len() * (64 / 32) * (96 / 32) * lat("latent_channels") + ha) * 4
+                    }
+                };
+                assert_eq!(d.bytes_downloaded, down as u64, "{mode}: one readback of the final chunk");
+                assert_eq!((c.action_passes, c.evaluations), (steps, g * steps));
+                chunk_submits.push(chunk.submits);
+                uploads.push(d.bytes_uploaded);
+            }
+            assert_eq!(chunk_submits[0], chunk_submits[1], "{mode} w={w}: submits per chunk depend on the step count");
+            // 12 more steps upload 12 more σ values per stream (one table each), nothing else.
+            let tables = if mode == Mode::Fast { 1 } else { 2 };
+            assert_eq!(uploads[1] - uploads[0], 12 * 4 * tables, "{mode} w={w}: the denoising upload grows with the step count");
+        }
     }
-    // joint mode: the text and guidance K/V are made once per chunk, so a step uploads only the
-    // video latents + their per-token timestep embedding + the text mask + the action-side inputs.
-    for w in [1.0f32, 2.0] {
-        let o = InferOptions { mode: Some(Mode::Joint), num_steps: Some(3), guidance_scale: Some(w), seed: Some(1), ..Default::default() };
-        p.infer(&obs, &o).unwrap();
-        let before = gpu_counters.snapshot();
-        let c = p.infer(&obs, &o).unwrap();
-        let total = gpu_counters.snapshot() - before;
-        assert_eq!(
-            (total.buffers_created, total.pipelines_compiled, total.bind_groups_created),
-            (0, 0, 0),
-            "warm joint call created objects"
-        );
-        let s = c.per_step.expect("wgpu counts per step");
-        eprintln!("joint step at w={w}: {s:?}");
-        let (h, a, sd) = (c.horizon, c.action_dim, p.bundle.dims.state_dim);
-        // The observation's 64 × 96 frames → 2 × 3 latents per frame (×32), 2 latent frames.
-        let cfgv = |c: Component, k: &str| p.bundle.config(c)[k].as_u64().unwrap() as usize;
-        let (v, n) = (obs.images.len(), 2 * (64 / 32) * (96 / 32));
-        let t5: sgwam::model::t5::T5Config = serde_json::from_value(p.bundle.config(Component::TextEncoder).clone()).unwrap();
-        let (ch, l) = (cfgv(Component::Vae, "latent_channels"), t5.max_length);
-        let want = (v * n * (ch + 256) + l + sd + h * a + 256) * 4;
-        assert_eq!(s.submits, 1);
-        assert_eq!(s.bytes_uploaded, want as u64, "a joint step uploads latents, timestep embeddings, mask and action inputs only");
-        assert_eq!((c.action_passes, c.evaluations), (3, if w == 1.0 { 3 } else { 6 }));
+    // The host loop on the same device still does one submit per step, uploading only the step's
+    // own inputs (the video K/V stay on the device).
+    let o = InferOptions { num_steps: Some(4), seed: Some(1), sampler_loop: Some(SamplerLoop::Host), ..Default::default() };
+    p.infer(&obs, &o).unwrap();
+    let before = gpu_counters.snapshot();
+    let c = p.infer(&obs, &o).unwrap();
+    assert_eq!((gpu_counters.snapshot() - before).creations(), 0, "warm host-loop call created objects");
+    let s = c.per_step.unwrap();
+    assert_eq!(s.submits, 1);
+    assert_eq!(s.bytes_uploaded, ((sd + c.horizon * c.action_dim + 256) * 4) as u64);
+    assert_eq!(s.bytes_downloaded, (c.horizon * c.action_dim * 4) as u64);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The device loop equals the host sampler (`sampler.rs` driving the step graph): same seed and
+/// noise, both modes, CFG off and on, on the device (f32, ≤ 1e-5 max-norm relative on the final
+/// chunk) and on the CPU reference (exactly: the same f32 ops in the same order).
+#[test]
+fn device_loop_equals_host_sampler() {
+    let dir = tiny_bundle("loop");
+    let mut gpu = Policy::load(&dir, Box::new(crate::harness::gpu().clone())).unwrap();
+    let mut cpu = Policy::load(&dir, Box::new(CpuBackend)).unwrap();
+    let obs = observation(&gpu, 12);
+    for mode in [Mode::Fast, Mode::Joint] {
+        for w in [1.0f32, 2.5] {
+            let o = |l: SamplerLoop| InferOptions {
+                mode: Some(mode),
+                num_steps: Some(if mode == Mode::Fast { 6 } else { 3 }),
+                guidance_scale: Some(w),
+                seed: Some(21),
+                sampler_loop: Some(l),
+                ..Default::default()
+            };
+            let host = gpu.infer(&obs, &o(SamplerLoop::Host)).unwrap();
+            let dev = gpu.infer(&obs, &o(SamplerLoop::Device)).unwrap();
+            assert_eq!((host.sampler_loop, dev.sampler_loop), (SamplerLoop::Host, SamplerLoop::Device));
+            let s = compare(&dev.actions, &host.actions);
+            let hc = cpu.infer(&obs, &o(SamplerLoop::Host)).unwrap();
+            let dc = cpu.infer(&obs, &o(SamplerLoop::Device)).unwrap();
+            let sc = compare(&dc.actions, &hc.actions);
+            eprintln!("{mode} w={w}: device loop vs host loop: wgpu max rel {:.2e}, cpu {:.2e}", s.max_rel, sc.max_rel);
+            assert_eq!(dev.actions.len(), host.actions.len());
+            assert!(!s.non_finite && s.max_rel <= 1e-5, "{mode} w={w}: wgpu device loop vs host sampler: {s:?}");
+            assert_eq!(dc.actions, hc.actions, "{mode} w={w}: on the CPU reference the device loop is the host sampler's bits");
+            assert_eq!((dev.action_passes, dev.evaluations), (host.action_passes, host.evaluations));
+            assert!(compare(&dev.actions, &hc.actions).max_rel <= 1e-3, "{mode} w={w}: wgpu device loop vs the cpu reference");
+        }
     }
     let _ = std::fs::remove_dir_all(&dir);
 }

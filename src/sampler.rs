@@ -15,6 +15,10 @@
 //!   +, −, ×, ÷ only; no platform libm).
 //!
 //! The model receives the timestep `t = τ·1000` (f32); callbacks get τ.
+//!
+//! This driver is the reference loop. The device loop (`SamplerLoop::Device`) runs the same
+//! steps as one graph (`model::wam::denoise`, with the `EulerStep` and `TimestepSinusoid` ops)
+//! and must match it.
 
 use crate::bail;
 use crate::error::{Error, Result};
@@ -564,5 +568,36 @@ impl std::fmt::Display for Mode {
             Mode::Fast => "fast",
             Mode::Joint => "joint",
         })
+    }
+}
+
+/// Where a chunk's denoising loop runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum SamplerLoop {
+    /// This module's driver: one model run per step from the host (the reference, and the CPU
+    /// backend's path).
+    Host,
+    /// All N steps as one graph (`model::wam::denoise`): the Euler updates, the CFG combine and
+    /// the timestep embeddings in the graph; on a device, one submission per chunk.
+    Device,
+}
+
+impl std::fmt::Display for SamplerLoop {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            SamplerLoop::Host => "host",
+            SamplerLoop::Device => "device",
+        })
+    }
+}
+
+impl std::str::FromStr for SamplerLoop {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<SamplerLoop> {
+        match s {
+            "host" => Ok(SamplerLoop::Host),
+            "device" => Ok(SamplerLoop::Device),
+            other => Err(Error::Input(format!("unknown sampler loop {other:?} (want host or device)"))),
+        }
     }
 }

@@ -1,19 +1,36 @@
-//! A producer graph whose outputs feed a consumer graph's inputs of the same names, kept where
+//! A producer graph whose outputs feed consumer graphs' inputs of the same names, kept where
 //! the backend keeps values: `fast` mode's video pass produces per-layer K/V that every action
-//! step reads. On wgpu they stay in device memory (nothing read back, nothing re-uploaded per
-//! step); this host version, the default, carries them as tensors between the two runs.
+//! step (or the whole denoising loop) reads. On wgpu they stay in device memory (nothing read
+//! back, nothing re-uploaded per step); this host version, the default, carries them as tensors
+//! between the runs.
 
 use std::cell::RefCell;
 use std::rc::Rc;
 
-use super::Executable;
+use super::{Backend, Executable};
 use crate::error::{Error, Result};
+use crate::graph::Graph;
 use crate::tensor::Tensors;
+use crate::weights::WeightStore;
 
-/// Compiled producer and consumer (run the producer first; the consumer reads its latest outputs).
+/// How a backend compiles another consumer of a producer's linked outputs.
+pub type Binder = Box<dyn Fn(&dyn Backend, &Graph, &WeightStore) -> Result<Box<dyn Executable>>>;
+
+/// A compiled producer (run it first; its consumers read its latest outputs).
 pub struct Linked {
     pub producer: Box<dyn Executable>,
-    pub consumer: Box<dyn Executable>,
+    binder: Binder,
+}
+
+impl Linked {
+    pub fn new(producer: Box<dyn Executable>, binder: Binder) -> Self {
+        Linked { producer, binder }
+    }
+    /// Compiles `consumer` on `backend` (the one that compiled the producer) with its inputs named
+    /// like the producer's linked outputs bound to them.
+    pub fn bind(&self, backend: &dyn Backend, consumer: &Graph, weights: &WeightStore) -> Result<Box<dyn Executable>> {
+        (self.binder)(backend, consumer, weights)
+    }
 }
 
 type Carry = Rc<RefCell<Option<Tensors>>>;
@@ -56,11 +73,12 @@ impl Executable for HostConsumer {
     }
 }
 
-/// The host-carried pairing of two compiled graphs (see the module doc).
-pub fn host_linked(producer: Box<dyn Executable>, consumer: Box<dyn Executable>, linked: &[String]) -> Linked {
+/// The host-carried producer (see the module doc).
+pub fn host_linked(producer: Box<dyn Executable>, linked: &[String]) -> Linked {
     let carry: Carry = Rc::new(RefCell::new(None));
-    Linked {
-        producer: Box::new(HostProducer { inner: producer, linked: linked.to_vec(), carry: carry.clone() }),
-        consumer: Box::new(HostConsumer { inner: consumer, carry }),
-    }
+    let producer = Box::new(HostProducer { inner: producer, linked: linked.to_vec(), carry: carry.clone() });
+    let binder: Binder = Box::new(move |backend: &dyn Backend, g: &Graph, w: &WeightStore| -> Result<Box<dyn Executable>> {
+        Ok(Box::new(HostConsumer { inner: backend.compile(g, w)?, carry: carry.clone() }))
+    });
+    Linked::new(producer, binder)
 }

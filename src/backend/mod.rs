@@ -28,11 +28,16 @@ pub trait Backend {
     fn max_binding_bytes(&self) -> Option<u64> {
         None
     }
-    /// Compiles `producer` and `consumer`, where the consumer's inputs named in `linked` are the
-    /// producer's outputs of the same names (not returned by the producer's `run`, not passed to
-    /// the consumer's). The default carries them on the host; wgpu keeps them on the device.
-    fn compile_linked(&self, producer: &Graph, consumer: &Graph, linked: &[String], weights: &WeightStore) -> Result<linked::Linked> {
-        Ok(linked::host_linked(self.compile(producer, weights)?, self.compile(consumer, weights)?, linked))
+    /// Compiles `producer`, whose outputs named in `linked` are read in place by the consumers
+    /// that [`linked::Linked::bind`] compiles (inputs of the same names; not returned by the
+    /// producer's `run`, not passed to the consumers'). The default carries them on the host;
+    /// wgpu keeps them on the device.
+    fn compile_producer(&self, producer: &Graph, linked: &[String], weights: &WeightStore) -> Result<linked::Linked> {
+        Ok(linked::host_linked(self.compile(producer, weights)?, linked))
+    }
+    /// The device's running counters, where the backend keeps them (see `Executable`).
+    fn device_counters(&self) -> Option<DeviceCounters> {
+        None
     }
 }
 

@@ -187,6 +187,7 @@ fn run(device: Option<&str>, args: RunArgs) -> sgwam::Result<()> {
         noise: None,
         foresight: save_foresight.is_some(),
         decode_video: save_video.is_some(),
+        sampler_loop: None,
     };
     let chunk = policy.infer(&obs, &opts)?;
     println!("bundle {} on {}", dir.display(), policy.backend_name());
@@ -196,13 +197,22 @@ fn run(device: Option<&str>, args: RunArgs) -> sgwam::Result<()> {
     }
     let stages: Vec<String> = chunk.timings.iter().map(|(k, v)| format!("{k} {v:.1} ms")).collect();
     println!("latency ({} mode): load {load_ms:.0} ms (once); {}", chunk.mode, stages.join(", "));
-    print!("denoising: {} passes, {} velocity evaluations", chunk.action_passes, chunk.evaluations);
+    print!("denoising ({} loop): {} passes, {} velocity evaluations", chunk.sampler_loop, chunk.action_passes, chunk.evaluations);
     match &chunk.per_step {
         Some(c) => println!(
             "; per step {} dispatches, {} submits, {} bytes uploaded, {} bytes read back",
             c.dispatches, c.submits, c.bytes_uploaded, c.bytes_downloaded
         ),
         None => println!(),
+    }
+    let work = |c: &sgwam::backend::DeviceCounters| {
+        format!(
+            "{} dispatches, {} submits, {} bytes uploaded, {} bytes read back",
+            c.dispatches, c.submits, c.bytes_uploaded, c.bytes_downloaded
+        )
+    };
+    if let (Some(d), Some(c)) = (&chunk.denoise, &chunk.per_chunk) {
+        println!("device work: denoising stage {}; whole chunk {}", work(d), work(c));
     }
     if let (Some(dir), Some(f)) = (&save_foresight, &chunk.foresight) {
         let n = save_foresight_pngs(dir, f, &cams)?;
@@ -221,7 +231,11 @@ fn run(device: Option<&str>, args: RunArgs) -> sgwam::Result<()> {
             "backend": policy.backend_name(),
             "mode": chunk.mode.to_string(),
             "passes": chunk.action_passes,
+            "evaluations": chunk.evaluations,
+            "sampler_loop": chunk.sampler_loop.to_string(),
             "per_step": chunk.per_step,
+            "denoise": chunk.denoise,
+            "per_chunk": chunk.per_chunk,
         });
         std::fs::write(&p, serde_json::to_string_pretty(&json).unwrap()).map_err(|e| sgwam::Error::io(&p, e))?;
         let npy = p.with_extension("npy");

@@ -30,8 +30,8 @@ use std::hash::Hash;
 use std::path::Path;
 use std::time::Instant;
 
-use crate::backend::Backend;
 use crate::backend::DeviceCounters;
+use crate::backend::{Backend, BackendKind};
 use crate::bail;
 use crate::bundle::{Bundle, Component, LoadOptions};
 use crate::error::{Error, Result};
@@ -46,7 +46,7 @@ use crate::model::qwen3_5::{self, Qwen35Config};
 use crate::model::sgwam::config::HeadsConfig;
 use crate::model::t5::{T5Config, T5Tokenizer};
 use crate::model::wam::{VideoInputs, WamConfig, WamSpec};
-use crate::sampler::{action_sigmas, Mode, Noise};
+use crate::sampler::{action_sigmas, Mode, Noise, SamplerLoop};
 use crate::tensor::Tensor;
 use crate::weights::WeightStore;
 
@@ -92,8 +92,16 @@ pub struct ActionChunk {
     pub action_passes: usize,
     /// Velocity fields evaluated (1 per step, 2 with CFG).
     pub evaluations: usize,
-    /// Device work per denoising step (dispatches, submits, bytes uploaded), where counted (wgpu).
+    /// Where the denoising loop ran.
+    pub sampler_loop: SamplerLoop,
+    /// Device work per denoising step (dispatches, submits, bytes up / down), where counted (wgpu).
+    /// The device loop uploads, submits and reads back once per chunk: its per-step work is its
+    /// dispatches over N.
     pub per_step: Option<DeviceCounters>,
+    /// Device work of the denoising stage (video pass or context K/V included), where counted.
+    pub denoise: Option<DeviceCounters>,
+    /// Device work of the whole control step, where counted.
+    pub per_chunk: Option<DeviceCounters>,
 }
 
 /// Sampling overrides for one call (defaults from the bundle).
@@ -110,6 +118,9 @@ pub struct InferOptions {
     pub foresight: bool,
     /// `joint` mode: decode the future latents to frames with the VAE.
     pub decode_video: bool,
+    /// Where the denoising loop runs (default: on the device on wgpu, the host sampler on the
+    /// CPU reference).
+    pub sampler_loop: Option<SamplerLoop>,
 }
 
 /// What the WAM graphs are compiled for.
@@ -245,10 +256,12 @@ impl Policy {
         for f in self.fast.values() {
             out.push((format!("fast.video_kv{}", cfg(f.cfg_on)), &f.video_graph));
             out.push((format!("fast.action_step{}", cfg(f.cfg_on)), &f.step_graph));
+            out.extend(f.loop_graphs.iter().map(|(n, g)| (format!("fast.loop{} ({n} steps)", cfg(f.cfg_on)), g)));
         }
         for j in self.joint.values() {
             out.push((format!("joint.context_kv{}", cfg(j.cfg_on)), &j.context_graph));
             out.push((format!("joint.step{}", cfg(j.cfg_on)), &j.step_graph));
+            out.extend(j.loop_graphs.iter().map(|(n, g)| (format!("joint.loop{} ({n} steps)", cfg(j.cfg_on)), g)));
         }
         out
     }
@@ -303,6 +316,7 @@ impl Policy {
     /// One control step: planner → text → VAE → fast or joint denoising → un-normalized actions.
     pub fn infer(&mut self, obs: &Observation, opts: &InferOptions) -> Result<ActionChunk> {
         self.check(obs, opts)?;
+        let c0 = self.backend.device_counters();
         let run = self.resolve(opts)?;
         let state = self.bundle.normalize_state(&obs.state)?;
         let images = self.views_in_bundle_order(obs);
@@ -343,7 +357,10 @@ impl Policy {
             video: out.video,
             action_passes: out.passes,
             evaluations: out.evaluations,
+            sampler_loop: run.sampler_loop,
             per_step: out.per_step,
+            denoise: out.denoise,
+            per_chunk: c0.zip(self.backend.device_counters()).map(|(b, a)| a - b),
         })
     }
 
@@ -370,6 +387,10 @@ impl Policy {
             seed,
             action_noise,
             action_sigmas: action_sigmas(steps, self.bundle.sampler.action_shift)?,
+            sampler_loop: opts.sampler_loop.unwrap_or(match self.backend.kind() {
+                BackendKind::Cpu => SamplerLoop::Host,
+                BackendKind::Wgpu => SamplerLoop::Device,
+            }),
         })
     }
 
@@ -434,6 +455,7 @@ impl Policy {
         let cfg_on = run.guidance_scale != 1.0;
         let spec = self.wam_spec(ctx, lat, false);
         let t = Instant::now();
+        let c0 = self.backend.device_counters();
         let f = cached(&mut self.fast, WamKey { views: spec.views, grid: lat, cfg_on }, || {
             FastMode::new(self.backend.as_ref(), &self.wam, self.bundle.store(Component::Wam), &spec, cfg_on)
         })?;
@@ -446,7 +468,12 @@ impl Policy {
         })?;
         timings.push(("video", ms(t)));
         let t = Instant::now();
-        let out = f.sample(&ctx.state, run.action_noise.clone(), &run.action_sigmas, run.guidance_scale, false)?;
+        let be = self.backend.as_ref();
+        let (noise, sigmas, w) = (run.action_noise.clone(), &run.action_sigmas, run.guidance_scale);
+        let out = match run.sampler_loop {
+            SamplerLoop::Host => f.sample(be, &ctx.state, noise, sigmas, w, false)?,
+            SamplerLoop::Device => f.sample_on_device(be, &ctx.state, noise, sigmas, w)?,
+        };
         timings.push(("actions", ms(t)));
         let s = out.sample;
         Ok(Denoised {
@@ -454,6 +481,7 @@ impl Policy {
             passes: s.passes.iter().sum(),
             evaluations: s.evaluations.iter().sum(),
             per_step: out.per_step,
+            denoise: c0.zip(be.device_counters()).map(|(b, a)| a - b),
             video: None,
         })
     }
@@ -477,7 +505,7 @@ impl Policy {
         })?;
         let nf = j.future_tokens();
         let vsig = self.bundle.scheduler.sigmas(run.steps, lat.iter().product())?;
-        let out = j.sample(&JointInputs {
+        let inputs = JointInputs {
             cond: &ctx.cond,
             text_embeds: &ctx.text.embeds,
             text_mask: &ctx.text.mask,
@@ -489,7 +517,12 @@ impl Policy {
             video_sigmas: &vsig,
             guidance_scale: run.guidance_scale,
             record: false,
-        })?;
+        };
+        let be = self.backend.as_ref();
+        let out = match run.sampler_loop {
+            SamplerLoop::Host => j.sample(be, &inputs)?,
+            SamplerLoop::Device => j.sample_on_device(be, &inputs)?,
+        };
         timings.push(("joint", ms(t)));
         let video = if decode_video {
             let t = Instant::now();
@@ -501,7 +534,14 @@ impl Policy {
         };
         let s = out.streams;
         let actions = s.x.into_iter().nth(1).unwrap_or_default();
-        Ok(Denoised { actions, passes: s.passes.iter().sum(), evaluations: s.evaluations.iter().sum(), per_step: out.per_step, video })
+        Ok(Denoised {
+            actions,
+            passes: s.passes.iter().sum(),
+            evaluations: s.evaluations.iter().sum(),
+            per_step: out.per_step,
+            denoise: out.chunk,
+            video,
+        })
     }
 
     /// Decodes each view's denoised future latents (packed [V, N, C]) to frames.
@@ -528,6 +568,7 @@ struct RunSettings {
     /// H × A initial action noise (normalized space).
     action_noise: Vec<f32>,
     action_sigmas: Vec<f32>,
+    sampler_loop: SamplerLoop,
 }
 
 /// The instruction's T5 states [1, L, d] and their 0/1 mask.
@@ -555,5 +596,6 @@ struct Denoised {
     passes: usize,
     evaluations: usize,
     per_step: Option<DeviceCounters>,
+    denoise: Option<DeviceCounters>,
     video: Option<FutureVideo>,
 }

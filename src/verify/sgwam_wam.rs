@@ -85,7 +85,7 @@ pub fn verify(checkpoint: &Path, golden: &Path, backend: &dyn Backend, tol: f64)
         };
         s.video_pass(&vin)?;
         let sigmas = action_sigmas(steps, shift)?;
-        let out = s.sample(g.f32("state")?.f32()?, g.f32("noise")?.into_f32()?, &sigmas, w, true)?.sample;
+        let out = s.sample(backend, g.f32("state")?.f32()?, g.f32("noise")?.into_f32()?, &sigmas, w, true)?.sample;
         report.compare("sampler.actions", &out.x, &g.f32("actions")?)?;
         report.compare("sampler.sigmas", &sigmas, &g.f32("sigmas")?)?;
         report.compare("sampler.trajectory", &out.trajectory.concat(), &g.f32("trajectory")?)?;

@@ -19,7 +19,7 @@ pub use device::Gpu;
 pub use exec::{CompileOptions, PlanStats, WgpuExec};
 pub use variants::{Tiling, Variants};
 
-use crate::backend::linked::Linked;
+use crate::backend::linked::{Binder, Linked};
 use crate::backend::{Backend, BackendKind, Executable};
 use crate::error::{Error, Result};
 use crate::graph::Graph;
@@ -97,15 +97,21 @@ impl Backend for WgpuBackend {
     fn max_binding_bytes(&self) -> Option<u64> {
         Some(self.gpu.max_binding())
     }
-    /// The linked values stay in the producer's device buffers, bound as the consumer's inputs.
-    fn compile_linked(&self, producer: &Graph, consumer: &Graph, linked: &[String], weights: &WeightStore) -> Result<Linked> {
+    /// The linked values stay in the producer's device buffers, bound as the consumers' inputs.
+    fn compile_producer(&self, producer: &Graph, linked: &[String], weights: &WeightStore) -> Result<Linked> {
         let p = self.compile_with(producer, weights, &CompileOptions { device_outputs: linked.to_vec(), ..Default::default() })?;
         let mut bound = vec![];
         for name in linked {
             let buf = p.output_buffer(name).ok_or_else(|| Error::Input(format!("linked graphs: the producer has no output {name}")))?;
             bound.push((name.clone(), buf));
         }
-        let c = self.compile_with(consumer, weights, &CompileOptions { bound_inputs: bound, ..Default::default() })?;
-        Ok(Linked { producer: Box::new(p), consumer: Box::new(c) })
+        let be = self.clone();
+        let binder: Binder = Box::new(move |_: &dyn Backend, g: &Graph, w: &WeightStore| -> Result<Box<dyn Executable>> {
+            Ok(Box::new(be.compile_with(g, w, &CompileOptions { bound_inputs: bound.clone(), ..Default::default() })?))
+        });
+        Ok(Linked::new(Box::new(p), binder))
+    }
+    fn device_counters(&self) -> Option<crate::backend::DeviceCounters> {
+        Some(self.gpu.counters.snapshot())
     }
 }

@@ -62,7 +62,7 @@ pub fn cross_attention(
     residual: Var,
 ) -> Result<Var> {
     let ctx = cross_kv(b, prefix, kv, heads * head_dim)?;
-    cross_attention_kv(b, prefix, x, ctx, bias, heads, head_dim, residual)
+    cross_attention_kv(b, prefix, x, ctx, bias, heads, head_dim, Some(residual))
 }
 
 /// Projected keys (after `norm_k`) and values of a cross-attention's context: what depends only
@@ -83,7 +83,7 @@ pub fn cross_kv(b: &mut GraphBuilder, prefix: &str, kv: Var, d: usize) -> Result
     Ok(CrossKv { k, v })
 }
 
-/// The query side of a cross-attention against projected context K/V.
+/// The query side of a cross-attention against projected context K/V (`+ residual` when given).
 #[allow(clippy::too_many_arguments)]
 pub fn cross_attention_kv(
     b: &mut GraphBuilder,
@@ -93,7 +93,7 @@ pub fn cross_attention_kv(
     bias: Option<Var>,
     heads: usize,
     head_dim: usize,
-    residual: Var,
+    residual: Option<Var>,
 ) -> Result<Var> {
     let d = heads * head_dim;
     let (xs, ks) = (b.shape(x).to_vec(), b.shape(ctx.k).to_vec());
@@ -108,7 +108,7 @@ pub fn cross_attention_kv(
     let kind = if bias.is_some() { MaskKind::Keys } else { MaskKind::None };
     let o = b.attention(q, ctx.k, ctx.v, None, bias, attn_cfg(heads, head_dim, kind, false))?;
     let o = if shared { b.reshape(o, &[xs[0], xs[1], d])? } else { o };
-    b.linear_res(o, &format!("{prefix}.to_out.0"), xs[2], true, Some(residual))
+    b.linear_res(o, &format!("{prefix}.to_out.0"), xs[2], true, residual)
 }
 
 /// Block i's cross-attention contexts: the text (`attn2`) and, for SG-WAM, the guidance tokens
@@ -215,10 +215,12 @@ impl LtxConfig {
         guidance: Option<Var>,
     ) -> Result<Var> {
         let Some(ctx) = s.ctx else { bail!(Shape, "transformer_blocks.{i}: no text context (embedded without the caption)") };
-        self.block_post_ctx(b, i, x, pre, s, Context::Raw(ctx), guidance.map(Context::Raw))
+        self.block_post_ctx(b, i, x, pre, s, Context::Raw(ctx), guidance.map(Context::Raw), None)
     }
 
     /// `block_post` with the text and guidance contexts given raw or already projected.
+    /// `guidance_gate` [B, 1, D] (1 on guided rows, 0 elsewhere) adds the guidance branch to the
+    /// guided rows only: CFG's guided and unguided passes as one batch.
     #[allow(clippy::too_many_arguments)]
     pub fn block_post_ctx(
         &self,
@@ -229,6 +231,7 @@ impl LtxConfig {
         s: &VideoStream,
         text: Context,
         guidance: Option<Context>,
+        guidance_gate: Option<Var>,
     ) -> Result<Var> {
         let (d, h, hd) = (self.dim(), self.num_attention_heads, self.attention_head_dim);
         let p = format!("transformer_blocks.{i}");
@@ -236,7 +239,7 @@ impl LtxConfig {
             b.scoped(&format!("{p}.attn1"), |b| b.attention(pre.q, pre.k, pre.v, None, None, attn_cfg(h, hd, MaskKind::None, false)))?;
         let a = b.linear(o, &format!("{p}.attn1.to_out.0"), d, true)?;
         let x = b.gated_residual(x, pre.g1, a)?;
-        let cross = |b: &mut GraphBuilder, name: &str, ctx: Context, bias: Option<Var>, res: Var| -> Result<Var> {
+        let cross = |b: &mut GraphBuilder, name: &str, ctx: Context, bias: Option<Var>, res: Option<Var>| -> Result<Var> {
             let pre = format!("{p}.{name}");
             b.scoped(&pre, |b| {
                 let kv = match ctx {
@@ -246,9 +249,15 @@ impl LtxConfig {
                 cross_attention_kv(b, &pre, x, kv, bias, h, hd, res)
             })
         };
-        let mut y = cross(b, "attn2", text, Some(s.bias), x)?;
+        let mut y = cross(b, "attn2", text, Some(s.bias), Some(x))?;
         if let Some(z) = guidance {
-            y = cross(b, "attn_guid", z, None, y)?;
+            y = match guidance_gate {
+                None => cross(b, "attn_guid", z, None, Some(y))?,
+                Some(g) => {
+                    let o = cross(b, "attn_guid", z, None, None)?;
+                    b.gated_residual(y, g, o)?
+                }
+            };
         }
         let n2 = b.modulate(y, pre.sc2, pre.sh2, NormKind::Rms, self.norm_eps as f32)?;
         let f = feed_forward(b, &format!("{p}.ff"), n2, d, 4 * d)?;

@@ -24,33 +24,84 @@ pub struct ActionStream {
     pub rope: RopeCfg,
 }
 
-/// `state_in`, `action_in`, `time_embed`, the 1D rope. `state` [B, S], `actions` [B, H, A],
-/// `tsin` [B, 1, 256].
-pub fn prep(b: &mut GraphBuilder, cfg: &WamConfig, state: Var, actions: Var, tsin: Var) -> Result<ActionStream> {
+/// What an action stream reads that does not change over the denoising steps: the state token
+/// and the rope tables.
+#[derive(Clone, Copy, Debug)]
+pub struct ActionFixed {
+    /// `state_in(state)` [B, 1, D_a].
+    pub state: Var,
+    pub cos: Var,
+    pub sin: Var,
+    pub rope: RopeCfg,
+}
+
+/// `state_in` over `state` [B, S] and the 1D rope tables.
+pub fn prep_fixed(b: &mut GraphBuilder, cfg: &WamConfig, state: Var) -> Result<ActionFixed> {
     let a = &cfg.action_expert;
     let da = a.hidden_size;
-    let bs = b.shape(actions)[0];
-    if b.shape(state) != [bs, a.state_dim] || b.shape(actions) != [bs, a.action_horizon, a.action_dim] || b.shape(tsin)[..2] != [bs, 1] {
+    let ss = b.shape(state).to_vec();
+    if ss.len() != 2 || ss[1] != a.state_dim {
+        bail!(Shape, "action expert: state {ss:?} does not fit [B, {}]", a.state_dim);
+    }
+    let s = b.linear(state, "action_expert.state_in", da, true)?;
+    let s = b.reshape(s, &[ss[0], 1, da])?;
+    let (h, hd) = (cfg.transformer.num_attention_heads, cfg.transformer.attention_head_dim);
+    let tables = action_rope(1 + a.action_horizon, hd, a.rope_theta as f32)?;
+    let (cos, sin) = tables.constants(b, "action_rope")?;
+    Ok(ActionFixed { state: s, cos, sin, rope: action_rope_cfg(h, hd) })
+}
+
+/// One step's action stream over the fixed part: `action_in` of `actions` [B, H, A] after the
+/// state token, `time_embed` of `tsin` [B, 1, 256].
+pub fn prep_step(b: &mut GraphBuilder, cfg: &WamConfig, fixed: &ActionFixed, actions: Var, tsin: Var) -> Result<ActionStream> {
+    let a = &cfg.action_expert;
+    let da = a.hidden_size;
+    let bs = b.shape(fixed.state)[0];
+    if b.shape(actions) != [bs, a.action_horizon, a.action_dim] || b.shape(tsin)[..2] != [bs, 1] {
         bail!(
             Shape,
-            "action expert: state {:?}, actions {:?}, timestep {:?} do not fit [B, {}], [B, {}, {}], [B, 1, 256]",
-            b.shape(state),
+            "action expert: actions {:?}, timestep {:?} do not fit [{bs}, {}, {}], [{bs}, 1, 256]",
             b.shape(actions),
             b.shape(tsin),
-            a.state_dim,
             a.action_horizon,
             a.action_dim
         );
     }
-    let s = b.linear(state, "action_expert.state_in", da, true)?;
-    let s = b.reshape(s, &[bs, 1, da])?;
     let t = b.linear(actions, "action_expert.action_in", da, true)?;
-    let x = b.concat(&[s, t], 1)?;
+    let x = b.concat(&[fixed.state, t], 1)?;
     let (e, temb) = b.scoped("action_expert.time_embed", |b| time_embed(b, tsin, "action_expert.time_embed", da))?;
-    let (h, hd) = (cfg.transformer.num_attention_heads, cfg.transformer.attention_head_dim);
-    let tables = action_rope(1 + a.action_horizon, hd, a.rope_theta as f32)?;
-    let (cos, sin) = tables.constants(b, "action_rope")?;
-    Ok(ActionStream { x, e, temb, cos, sin, rope: action_rope_cfg(h, hd) })
+    Ok(ActionStream { x, e, temb, cos: fixed.cos, sin: fixed.sin, rope: fixed.rope })
+}
+
+/// `state_in`, `action_in`, `time_embed`, the 1D rope. `state` [B, S], `actions` [B, H, A],
+/// `tsin` [B, 1, 256].
+pub fn prep(b: &mut GraphBuilder, cfg: &WamConfig, state: Var, actions: Var, tsin: Var) -> Result<ActionStream> {
+    let fixed = prep_fixed(b, cfg, state)?;
+    prep_step(b, cfg, &fixed, actions, tsin)
+}
+
+/// The stream as one batch of `branches` (CFG: the guided and the unguided pass): the tokens
+/// repeated; the timestep embedding of batch 1 broadcasts.
+pub fn branches(b: &mut GraphBuilder, s: &ActionStream, branches: usize) -> Result<ActionStream> {
+    if branches == 1 {
+        return Ok(*s);
+    }
+    if b.shape(s.x)[0] != 1 {
+        bail!(Shape, "action stream of batch {:?}: only a batch-1 stream is repeated over CFG branches", b.shape(s.x));
+    }
+    let x = b.concat(&vec![s.x; branches], 0)?;
+    Ok(ActionStream { x, ..*s })
+}
+
+/// Every action block against its layer's video K/V `[B, V·N, D]`, then the head → the velocity
+/// [B, H, A].
+pub fn layers(b: &mut GraphBuilder, cfg: &WamConfig, s: &ActionStream, video_kv: &[(Var, Var)]) -> Result<Var> {
+    let mut x = s.x;
+    for (i, &(k, v)) in video_kv.iter().enumerate() {
+        let pre = block_pre(b, cfg, i, x, s)?;
+        x = block_post(b, cfg, i, x, &pre, k, v)?;
+    }
+    head(b, cfg, x, s)
 }
 
 /// Block i's first half: modulation rows, `norm1` + modulate, attn1 q/k/v (D_a → D, qk-norm,

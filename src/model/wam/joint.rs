@@ -1,6 +1,10 @@
 //! The three WAM graphs: `fast` mode's video-KV graph and action-step graph, and `joint`
 //! mode's graph advancing both streams layer by layer.
 //!
+//! CFG as one batch: the guided and the unguided pass run as one batch of 2 branches
+//! (`[guided; unguided]`, each the V views) through one layer stack, over one embedding of the
+//! inputs; the guidance branch `attn_guid` is added to the guided rows only (a 0/1 gate).
+//!
 //! Joint attention mask (docs/sgwam_heads.md §7.3): video queries see the video keys of their
 //! own view only (ordinary per-view self-attention, so the video stream never depends on the
 //! actions); action/state queries see all video keys of all views and all action keys, in one
@@ -39,10 +43,34 @@ fn action_embed(b: &mut GraphBuilder, cfg: &WamConfig, batch: usize) -> Result<a
     ae::prep(b, cfg, st, ac, ts)
 }
 
-/// Layer K or V [V, N, D] viewed as one key sequence [1, V·N, D] (view-major; no copy).
-fn all_views(b: &mut GraphBuilder, x: Var) -> Result<Var> {
+/// Layer K or V [G·V, N, D] viewed as one key sequence per branch [G, V·N, D] (view-major;
+/// no copy).
+fn branch_keys(b: &mut GraphBuilder, x: Var, branches: usize) -> Result<Var> {
     let s = b.shape(x).to_vec();
-    b.reshape(x, &[1, s[0] * s[1], s[2]])
+    b.reshape(x, &[branches, s[0] / branches * s[1], s[2]])
+}
+
+/// The video stream as one batch of `branches` (rows `branch·V + view`): the tokens repeated,
+/// and the timestep embedding too where it is per view (V > 1; batch 1 broadcasts). With two
+/// branches, also the guidance gate [2V, 1, D]: 1 on the guided rows, 0 on the unguided ones.
+pub(crate) fn video_branches(b: &mut GraphBuilder, s: &VideoStream, branches: usize) -> Result<(VideoStream, Option<Var>)> {
+    if branches == 1 {
+        return Ok((*s, None));
+    }
+    let repeat = |b: &mut GraphBuilder, x: Var| -> Result<Var> {
+        if b.shape(x)[0] == 1 {
+            Ok(x)
+        } else {
+            b.concat(&vec![x; branches], 0)
+        }
+    };
+    let views = b.shape(s.x)[0];
+    let d = b.shape(s.x)[2];
+    let x = b.concat(&vec![s.x; branches], 0)?;
+    let (e, temb) = (repeat(b, s.e)?, repeat(b, s.temb)?);
+    let gate: Vec<f32> = (0..branches * views).flat_map(|r| std::iter::repeat_n(if r < views { 1.0 } else { 0.0 }, d)).collect();
+    let gate = b.constant("guidance_gate", &[branches * views, 1, d], gate)?;
+    Ok((VideoStream { x, e, temb, ..*s }, Some(gate)))
 }
 
 /// `fast` mode, once per control step: the video stream over the conditioning latents.
@@ -60,30 +88,33 @@ pub fn build_video_kv_graph(cfg: &WamConfig, weights: &WeightStore, spec: &WamSp
 
 pub fn build_video_kv_into(b: &mut GraphBuilder, cfg: &WamConfig, spec: &WamSpec) -> Result<()> {
     let (s, z) = video_embed(b, cfg, spec)?;
-    for (i, (k, v)) in video_kv_layers(b, cfg, &s, z)?.into_iter().enumerate() {
+    for (i, (k, v)) in video_kv_layers(b, cfg, &s, z, 1)?.into_iter().enumerate() {
         b.output(&names::video_k(i), k);
         b.output(&names::video_v(i), v);
     }
     Ok(())
 }
 
-/// The layer stack of the video-KV pass: `(k, v)` `[1, V·N, D]` of every layer.
-fn video_kv_layers(b: &mut GraphBuilder, cfg: &WamConfig, s: &VideoStream, z: Option<Var>) -> Result<Vec<(Var, Var)>> {
+/// The layer stack of the video-KV pass over `branches` (2: guided and unguided as one batch):
+/// `(k, v)` `[G, V·N, D]` of every layer.
+fn video_kv_layers(b: &mut GraphBuilder, cfg: &WamConfig, s: &VideoStream, z: Option<Var>, branches: usize) -> Result<Vec<(Var, Var)>> {
     let t = &cfg.transformer;
+    let Some(text) = s.ctx else { crate::bail!(Shape, "video-KV graph: the video stream was embedded without its caption") };
+    let (s, gate) = video_branches(b, s, branches)?;
     let mut x = s.x;
     let mut out = vec![];
     for i in 0..t.num_layers {
-        let pre = t.block_pre(b, i, x, s)?;
-        out.push((all_views(b, pre.k)?, all_views(b, pre.v)?));
+        let pre = t.block_pre(b, i, x, &s)?;
+        out.push((branch_keys(b, pre.k, branches)?, branch_keys(b, pre.v, branches)?));
         if i + 1 < t.num_layers {
-            x = t.block_post(b, i, x, &pre, s, z)?;
+            x = t.block_post_ctx(b, i, x, &pre, &s, Context::Raw(text), z.map(Context::Raw), gate)?;
         }
     }
     Ok(out)
 }
 
 /// `fast` mode with CFG, once per control step: the guided and the unguided (guidance dropped)
-/// video passes in one graph over one embedding of the shared inputs. Inputs as
+/// video passes as one batch of 2 over one embedding of the shared inputs. Inputs as
 /// [`build_video_kv_graph`] with guidance; outputs `video_k.{i}`, `video_v.{i}` `[2, V·N, D]`
 /// = `[guided; unguided]`, the batch the CFG action step reads.
 pub fn build_video_kv_cfg_graph(cfg: &WamConfig, weights: &WeightStore, spec: &WamSpec) -> Result<Graph> {
@@ -92,11 +123,7 @@ pub fn build_video_kv_cfg_graph(cfg: &WamConfig, weights: &WeightStore, spec: &W
     }
     let mut b = GraphBuilder::new(weights);
     let (s, z) = video_embed(&mut b, cfg, spec)?;
-    let guided = video_kv_layers(&mut b, cfg, &s, z)?;
-    let unguided = video_kv_layers(&mut b, cfg, &s, None)?;
-    for (i, ((kg, vg), (ku, vu))) in guided.into_iter().zip(unguided).enumerate() {
-        let k = b.concat(&[kg, ku], 0)?;
-        let v = b.concat(&[vg, vu], 0)?;
+    for (i, (k, v)) in video_kv_layers(&mut b, cfg, &s, z, 2)?.into_iter().enumerate() {
         b.output(&names::video_k(i), k);
         b.output(&names::video_v(i), v);
     }
@@ -119,19 +146,19 @@ pub fn build_action_step_into(b: &mut GraphBuilder, cfg: &WamConfig, spec: &WamS
     if batch == 0 || spec.video_keys() == 0 {
         crate::bail!(Shape, "action step graph: batch {batch}, video keys {}", spec.video_keys());
     }
-    let d = cfg.dim();
-    let nk = spec.video_keys();
     let s = action_embed(b, cfg, batch)?;
-    let mut x = s.x;
-    for i in 0..cfg.action_expert.num_layers {
-        let kv = b.input(&names::video_k(i), &[batch, nk, d], DType::F32);
-        let vv = b.input(&names::video_v(i), &[batch, nk, d], DType::F32);
-        let pre = ae::block_pre(b, cfg, i, x, &s)?;
-        x = ae::block_post(b, cfg, i, x, &pre, kv, vv)?;
-    }
-    let out = ae::head(b, cfg, x, &s)?;
+    let kv = video_kv_inputs(b, cfg, spec, batch);
+    let out = ae::layers(b, cfg, &s, &kv)?;
     b.output(names::ACTION_VELOCITY, out);
     Ok(())
+}
+
+/// The inputs `video_k.{i}`, `video_v.{i}` [B, V·N, D] of every layer.
+pub(crate) fn video_kv_inputs(b: &mut GraphBuilder, cfg: &WamConfig, spec: &WamSpec, batch: usize) -> Vec<(Var, Var)> {
+    let (d, nk) = (cfg.dim(), spec.video_keys());
+    (0..cfg.action_expert.num_layers)
+        .map(|i| (b.input(&names::video_k(i), &[batch, nk, d], DType::F32), b.input(&names::video_v(i), &[batch, nk, d], DType::F32)))
+        .collect()
 }
 
 /// `joint` mode: both streams advance layer by layer; action block i reads video block i's K/V.
@@ -150,7 +177,7 @@ pub fn build_joint_into(b: &mut GraphBuilder, cfg: &WamConfig, spec: &WamSpec, k
     let a = action_embed(b, cfg, 1)?;
     let Some(text) = s.ctx else { crate::bail!(Shape, "joint graph: the video stream was embedded without its caption") };
     let contexts = vec![(Context::Raw(text), z.map(Context::Raw)); cfg.transformer.num_layers];
-    let (vs, av) = joint_layers(b, cfg, &s, &a, &contexts, kv_outputs)?;
+    let (vs, av) = joint_layers(b, cfg, &s, &a, &contexts, kv_outputs, None)?;
     b.output(names::VIDEO_SAMPLE, vs);
     b.output(names::ACTION_VELOCITY, av);
     Ok(())
@@ -158,28 +185,31 @@ pub fn build_joint_into(b: &mut GraphBuilder, cfg: &WamConfig, spec: &WamSpec, k
 
 /// Both streams through every block and their output heads: (video sample, action velocity).
 /// `contexts[i]` is block i's text context and guidance (None: the guidance branch is skipped),
-/// raw or already projected.
-fn joint_layers(
+/// raw or already projected. The streams are batched over G branches (G = the action batch;
+/// video rows `branch·V + view`); `gate` is [`video_branches`]' guidance gate when G = 2.
+pub(crate) fn joint_layers(
     b: &mut GraphBuilder,
     cfg: &WamConfig,
     s: &VideoStream,
     a: &ae::ActionStream,
     contexts: &[(Context, Option<Context>)],
     kv_outputs: bool,
+    gate: Option<Var>,
 ) -> Result<(Var, Var)> {
     let t = &cfg.transformer;
+    let branches = b.shape(a.x)[0];
     let (mut x, mut xa) = (s.x, a.x);
     for (i, &(text, guidance)) in contexts.iter().enumerate() {
         let pre = t.block_pre(b, i, x, s)?;
         let pre_a = ae::block_pre(b, cfg, i, xa, a)?;
-        let k = all_views(b, pre.k)?;
-        let v = all_views(b, pre.v)?;
+        let k = branch_keys(b, pre.k, branches)?;
+        let v = branch_keys(b, pre.v, branches)?;
         if kv_outputs {
             b.output(&names::video_k(i), k);
             b.output(&names::video_v(i), v);
         }
         xa = ae::block_post(b, cfg, i, xa, &pre_a, k, v)?;
-        x = t.block_post_ctx(b, i, x, &pre, s, text, guidance)?;
+        x = t.block_post_ctx(b, i, x, &pre, s, text, guidance, gate)?;
     }
     let vs = output_head(b, "scale_shift_table", s.e, x, "proj_out", t.out_channels)?;
     let av = ae::head(b, cfg, xa, a)?;
@@ -218,36 +248,39 @@ pub fn context_kv_names(cfg: &WamConfig) -> Vec<String> {
 /// `joint` mode, once per denoising step, against the context K/V of [`build_context_kv_graph`]:
 /// as [`build_joint_graph`] without `text_embeds` and `guidance`, reading `text_k.{i}` …
 /// `guid_v.{i}` instead. With `cfg_on` the guided and the unguided (guidance dropped) passes run
-/// over one embedding: outputs `video_sample` `[2V, N, C_out]` and `action_velocity` `[2, H, A]`,
-/// each `[guided; unguided]`.
+/// as one batch of 2 over one embedding: outputs `video_sample` `[2V, N, C_out]` and
+/// `action_velocity` `[2, H, A]`, each `[guided; unguided]`.
 pub fn build_joint_step_graph(cfg: &WamConfig, weights: &WeightStore, spec: &WamSpec, cfg_on: bool) -> Result<Graph> {
     spec.check(cfg)?;
-    let Some(nz) = spec.guidance_tokens else { crate::bail!(Input, "the joint step graph needs guidance tokens") };
     let t = &cfg.transformer;
-    let (d, l) = (cfg.dim(), spec.text_len);
     let mut b = GraphBuilder::new(weights);
     let n = spec.tokens();
     let tt = if spec.per_token_timestep { n } else { 1 };
     let lat = b.input(names::VIDEO_LATENTS, &[spec.views, n, t.in_channels], DType::F32);
     let ts = b.input(names::VIDEO_TIMESTEP_PROJ, &[spec.views, tt, SINUSOID_DIM], DType::F32);
-    let mask = b.input(names::TEXT_MASK, &[1, l], DType::F32);
+    let mask = b.input(names::TEXT_MASK, &[1, spec.text_len], DType::F32);
     let s = t.embed_video(&mut b, lat, ts, None, mask, spec.grid, &spec.coords(cfg))?;
     let a = action_embed(&mut b, cfg, 1)?;
-    let mut guided = vec![];
-    for i in 0..t.num_layers {
-        let tk = CrossKv { k: b.input(&names::text_k(i), &[1, l, d], DType::F32), v: b.input(&names::text_v(i), &[1, l, d], DType::F32) };
-        let gk = CrossKv { k: b.input(&names::guid_k(i), &[1, nz, d], DType::F32), v: b.input(&names::guid_v(i), &[1, nz, d], DType::F32) };
-        guided.push((Context::Projected(tk), Some(Context::Projected(gk))));
-    }
-    let (vg, ag) = joint_layers(&mut b, cfg, &s, &a, &guided, false)?;
-    let (vs, av) = if cfg_on {
-        let unguided: Vec<_> = guided.iter().map(|&(text, _)| (text, None)).collect();
-        let (vu, au) = joint_layers(&mut b, cfg, &s, &a, &unguided, false)?;
-        (b.concat(&[vg, vu], 0)?, b.concat(&[ag, au], 0)?)
-    } else {
-        (vg, ag)
-    };
+    let contexts = context_kv_inputs(&mut b, cfg, spec)?;
+    let branches = if cfg_on { 2 } else { 1 };
+    let (s, gate) = video_branches(&mut b, &s, branches)?;
+    let a = ae::branches(&mut b, &a, branches)?;
+    let (vs, av) = joint_layers(&mut b, cfg, &s, &a, &contexts, false, gate)?;
     b.output(names::VIDEO_SAMPLE, vs);
     b.output(names::ACTION_VELOCITY, av);
     Ok(b.finish())
+}
+
+/// The inputs `text_k.{i}` … `guid_v.{i}` of every layer (the context graph's outputs), as the
+/// blocks' projected contexts.
+pub(crate) fn context_kv_inputs(b: &mut GraphBuilder, cfg: &WamConfig, spec: &WamSpec) -> Result<Vec<(Context, Option<Context>)>> {
+    let Some(nz) = spec.guidance_tokens else { crate::bail!(Input, "the joint step graph needs guidance tokens") };
+    let (d, l) = (cfg.dim(), spec.text_len);
+    let mut out = vec![];
+    for i in 0..cfg.transformer.num_layers {
+        let tk = CrossKv { k: b.input(&names::text_k(i), &[1, l, d], DType::F32), v: b.input(&names::text_v(i), &[1, l, d], DType::F32) };
+        let gk = CrossKv { k: b.input(&names::guid_k(i), &[1, nz, d], DType::F32), v: b.input(&names::guid_v(i), &[1, nz, d], DType::F32) };
+        out.push((Context::Projected(tk), Some(Context::Projected(gk))));
+    }
+    Ok(out)
 }

@@ -5,19 +5,22 @@
 //! Graphs (all built from one [`WamConfig`] and a [`WamSpec`]):
 //! - [`build_video_kv_graph`] (`fast` mode): the video stream alone → each layer's video K/V;
 //! - [`build_action_step_graph`] (`fast` mode): one action-expert forward against cached K/V;
-//! - [`build_joint_graph`] (`joint` mode): both streams together → video and action velocities.
+//! - [`build_joint_graph`] (`joint` mode): both streams together → video and action velocities;
+//! - [`build_fast_loop_graph`] / [`build_joint_loop_graph`]: a chunk's whole denoising loop.
 //!
 //! Graph tensor names are in [`names`]; [`video_inputs`], [`action_inputs`] and [`KvCache`]
 //! build the input maps from user-level values. The product drivers of the two modes are
 //! `policy::fast` and `policy::joint`; the Euler loop with CFG is `sampler`.
 
 pub mod action_expert;
+pub mod denoise;
 pub mod joint;
 
 use std::path::Path;
 
 use serde::Deserialize;
 
+pub use denoise::{build_fast_loop_graph, build_joint_loop_graph};
 pub use joint::{
     build_action_step_graph, build_context_kv_graph, build_joint_graph, build_joint_step_graph, build_video_kv_cfg_graph,
     build_video_kv_graph, context_kv_names,
@@ -314,6 +317,16 @@ pub mod names {
     pub const VIDEO_SAMPLE: &str = "video_sample";
     /// [B, H, A] action velocity.
     pub const ACTION_VELOCITY: &str = "action_velocity";
+    /// The denoising loops (`denoise`): the σ tables [N + 1] of the streams, the CFG scale [1],
+    /// the conditioning latents [V, N_0, C] and the future latents' noise [V, N_f, C] in; the
+    /// denoised future latents [V, N_f, C] and actions [1, H, A] out.
+    pub const ACTION_SIGMAS: &str = "action_sigmas";
+    pub const VIDEO_SIGMAS: &str = "video_sigmas";
+    pub const CFG_SCALE: &str = "cfg_scale";
+    pub const VIDEO_COND: &str = "video_cond";
+    pub const VIDEO_NOISE: &str = "video_noise";
+    pub const VIDEO_FUTURE: &str = "video_future";
+    pub const ACTION_SAMPLE: &str = "action_sample";
     /// Layer i's video keys (post qk-norm, post rope) [B, V·N, D].
     pub fn video_k(i: usize) -> String {
         format!("video_k.{i}")
