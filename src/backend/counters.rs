@@ -13,6 +13,10 @@ pub struct DeviceCounters {
     pub submits: u64,
     pub bytes_uploaded: u64,
     pub bytes_downloaded: u64,
+    /// Device time of the graph runs, where the adapter has timestamp queries and they are on.
+    pub gpu_ns: u64,
+    /// Wall time spent creating shader modules and pipelines.
+    pub pipeline_compile_ns: u64,
 }
 
 impl DeviceCounters {
@@ -31,7 +35,17 @@ impl DeviceCounters {
             submits: d.submits / n,
             bytes_uploaded: d.bytes_uploaded / n,
             bytes_downloaded: d.bytes_downloaded / n,
+            gpu_ns: d.gpu_ns / n,
+            pipeline_compile_ns: d.pipeline_compile_ns / n,
         })
+    }
+
+    /// A step of a device-resident loop of `n` steps whose whole run was `chunk`: its dispatches
+    /// and device time over `n`; nothing else repeats per step (the loop uploads, submits and
+    /// reads back once).
+    pub fn loop_step(chunk: DeviceCounters, n: usize) -> DeviceCounters {
+        let n = n.max(1) as u64;
+        DeviceCounters { dispatches: chunk.dispatches / n, gpu_ns: chunk.gpu_ns / n, ..Default::default() }
     }
 }
 
@@ -47,6 +61,8 @@ impl std::ops::Sub for DeviceCounters {
             submits: self.submits - o.submits,
             bytes_uploaded: self.bytes_uploaded - o.bytes_uploaded,
             bytes_downloaded: self.bytes_downloaded - o.bytes_downloaded,
+            gpu_ns: self.gpu_ns - o.gpu_ns,
+            pipeline_compile_ns: self.pipeline_compile_ns - o.pipeline_compile_ns,
         }
     }
 }
@@ -56,4 +72,17 @@ impl DeviceCounters {
     pub fn creations(&self) -> u64 {
         self.buffers_created + self.pipelines_compiled + self.bind_groups_created
     }
+}
+
+/// What a backend holds on its device, for reports and benches.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
+pub struct MemoryStats {
+    /// Weights uploaded (every tensor in every layout it was uploaded in).
+    pub weight_bytes: u64,
+    /// Activation memory of the compiled plans alive now (their slots at their peak, plus the
+    /// texture linears' x textures), and the most they held at once.
+    pub activation_bytes: u64,
+    pub peak_activation_bytes: u64,
+    /// The largest single plan's activation memory.
+    pub largest_plan_bytes: u64,
 }

@@ -7,7 +7,7 @@ pub mod cpu;
 pub mod linked;
 pub mod wgpu;
 
-pub use counters::DeviceCounters;
+pub use counters::{DeviceCounters, MemoryStats};
 
 use crate::error::Result;
 use crate::graph::{Graph, Op};
@@ -38,6 +38,15 @@ pub trait Backend {
     /// The device's running counters, where the backend keeps them (see `Executable`).
     fn device_counters(&self) -> Option<DeviceCounters> {
         None
+    }
+    /// The device memory the backend holds (weights, live plans' activations), where it counts it.
+    fn memory_stats(&self) -> Option<MemoryStats> {
+        None
+    }
+    /// Makes graph runs measure their device time (`DeviceCounters::gpu_ns`) where the device
+    /// can; returns whether it can. Costs a small readback per run, so it is off by default.
+    fn time_device(&self, _on: bool) -> bool {
+        false
     }
 }
 

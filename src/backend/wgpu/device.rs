@@ -62,11 +62,12 @@ fn sorted_adapters(inst: &wgpu::Instance) -> Vec<wgpu::Adapter> {
     v
 }
 
-pub const OPTIONAL_FEATURES: [(&str, wgpu::Features); 4] = [
+pub const OPTIONAL_FEATURES: [(&str, wgpu::Features); 5] = [
     ("SHADER_F16", wgpu::Features::SHADER_F16),
     ("SUBGROUP", wgpu::Features::SUBGROUP),
     ("TIMESTAMP_QUERY", wgpu::Features::TIMESTAMP_QUERY),
     ("TIMESTAMP_QUERY_INSIDE_PASSES", wgpu::Features::TIMESTAMP_QUERY_INSIDE_PASSES),
+    ("PIPELINE_CACHE", wgpu::Features::PIPELINE_CACHE),
 ];
 
 fn summary(index: usize, a: &wgpu::Adapter) -> AdapterSummary {
@@ -111,6 +112,62 @@ pub struct Gpu {
     pub counters: Arc<Counters>,
     /// First uncaptured error or device loss, reported by the next operation.
     pub fault: Arc<Mutex<Option<String>>>,
+    /// Compiled pipelines kept across processes, where the adapter has `PIPELINE_CACHE`.
+    pub pipeline_cache: Option<DiskPipelineCache>,
+}
+
+/// wgpu's pipeline cache backed by a file in the user's cache directory
+/// (`…/sgwam/pipelines/<adapter>-<driver hash>.bin`), keyed by adapter and driver so another
+/// driver never reads it; safe to delete (a missing or stale file is an empty cache: wgpu checks
+/// the data's header and falls back). `SGWAM_NO_PIPELINE_CACHE=1` turns it off.
+pub struct DiskPipelineCache {
+    pub cache: wgpu::PipelineCache,
+    pub path: std::path::PathBuf,
+    /// Bytes read at open (0: a cold cache).
+    pub loaded_bytes: usize,
+}
+
+impl DiskPipelineCache {
+    fn open(device: &wgpu::Device, info: &wgpu::AdapterInfo) -> Option<Self> {
+        if std::env::var_os("SGWAM_NO_PIPELINE_CACHE").is_some_and(|v| v == "1") {
+            return None;
+        }
+        let key = wgpu::util::pipeline_cache_key(info)?;
+        let base = std::env::var_os("XDG_CACHE_HOME")
+            .map(std::path::PathBuf::from)
+            .or_else(|| std::env::var_os("HOME").map(|h| std::path::PathBuf::from(h).join(".cache")))?;
+        // The driver and its version are part of the key: FNV-1a of the driver strings.
+        let driver = format!("{} {} {}", info.driver, info.driver_info, env!("CARGO_PKG_VERSION"));
+        let h = driver.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01b3));
+        let path = base.join("sgwam").join("pipelines").join(format!("{key}-{h:016x}.bin"));
+        let data = std::fs::read(&path).ok();
+        // SAFETY: the data was written by `persist` from `PipelineCache::get_data` of a device of
+        // this adapter and driver (the file name says so); wgpu validates its header and, with
+        // `fallback`, starts empty when it does not match.
+        let cache = unsafe {
+            device.create_pipeline_cache(&wgpu::PipelineCacheDescriptor {
+                label: Some("sgwam.pipelines"),
+                data: data.as_deref(),
+                fallback: true,
+            })
+        };
+        Some(DiskPipelineCache { cache, path, loaded_bytes: data.map_or(0, |d| d.len()) })
+    }
+
+    /// Writes the cache's data (to a temporary file, then renamed over the old one).
+    pub fn persist(&self) -> Result<usize> {
+        let Some(data) = self.cache.get_data() else { return Ok(0) };
+        let io = |e: std::io::Error| Error::Device(format!("writing the pipeline cache {}: {e}", self.path.display()));
+        if let Some(dir) = self.path.parent() {
+            std::fs::create_dir_all(dir).map_err(io)?;
+        }
+        static WRITES: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+        let n = WRITES.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let tmp = self.path.with_extension(format!("tmp{}.{n}", std::process::id()));
+        std::fs::write(&tmp, &data).map_err(io)?;
+        std::fs::rename(&tmp, &self.path).map_err(io)?;
+        Ok(data.len())
+    }
 }
 
 impl Gpu {
@@ -156,7 +213,8 @@ impl Gpu {
         };
         let adapter = &adapters[idx];
         let summ = summary(idx, adapter);
-        let wanted = wgpu::Features::SHADER_F16 | wgpu::Features::SUBGROUP | wgpu::Features::TIMESTAMP_QUERY;
+        let wanted =
+            wgpu::Features::SHADER_F16 | wgpu::Features::SUBGROUP | wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::PIPELINE_CACHE;
         let features = adapter.features() & wanted;
         let limits = adapter.limits();
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
@@ -184,7 +242,10 @@ impl Gpu {
             }
         });
         let variants = Variants::choose(&summ, features);
-        Ok(Arc::new(Gpu { device, queue, adapter: summ, features, limits, variants, counters: Arc::new(Counters::default()), fault }))
+        let pipeline_cache =
+            if features.contains(wgpu::Features::PIPELINE_CACHE) { DiskPipelineCache::open(&device, &adapter.get_info()) } else { None };
+        let counters = Arc::new(Counters::default());
+        Ok(Arc::new(Gpu { device, queue, adapter: summ, features, limits, variants, counters, fault, pipeline_cache }))
     }
 
     /// Fails if the device reported an error or was lost since the last check.

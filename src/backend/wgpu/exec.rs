@@ -71,7 +71,16 @@ pub struct WgpuExec {
     _weights: Vec<Arc<GpuWeight>>,
     _keep: Vec<wgpu::Buffer>,
     _textures: Vec<wgpu::Texture>,
+    /// Where the adapter has timestamp queries: the pass's start and end, resolved and read back
+    /// when `Counters::timing` is on.
+    timestamps: Option<Timestamps>,
     pub stats: PlanStats,
+}
+
+struct Timestamps {
+    queries: wgpu::QuerySet,
+    resolve: wgpu::Buffer,
+    staging: wgpu::Buffer,
 }
 
 impl Drop for WgpuExec {
@@ -79,6 +88,7 @@ impl Drop for WgpuExec {
         for b in self.slots.drain(..) {
             self.backend.pool.release(b);
         }
+        self.backend.gpu.counters.plan_alive(self.stats.peak_activation_bytes, false);
     }
 }
 
@@ -264,6 +274,24 @@ impl WgpuExec {
             );
             outputs.push(Output { name: name.clone(), shape: node.shape.clone(), dtype: node.dtype, src, staging, bytes });
         }
+        let timestamps = gpu.features.contains(wgpu::Features::TIMESTAMP_QUERY).then(|| {
+            let usage = wgpu::BufferUsages::QUERY_RESOLVE | wgpu::BufferUsages::COPY_SRC;
+            Timestamps {
+                queries: gpu.device.create_query_set(&wgpu::QuerySetDescriptor {
+                    label: Some("sgwam.timestamps"),
+                    ty: wgpu::QueryType::Timestamp,
+                    count: 2,
+                }),
+                resolve: pool::create(&gpu.device, &gpu.counters, 16, usage, "sgwam.timestamps.resolve"),
+                staging: pool::create(
+                    &gpu.device,
+                    &gpu.counters,
+                    16,
+                    wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+                    "sgwam.timestamps.staging",
+                ),
+            }
+        });
         gpu.check_fault("compiling a graph")?;
         let stats = PlanStats {
             dispatches: recorded.len(),
@@ -285,8 +313,10 @@ impl WgpuExec {
             _weights: held,
             _keep: keep,
             _textures: textures,
+            timestamps,
             stats,
         })
+        .inspect(|e| gpu.counters.plan_alive(e.stats.peak_activation_bytes, true))
     }
 
     /// Fills every activation buffer with NaN, so a kernel that skips an
@@ -332,8 +362,14 @@ impl Executable for WgpuExec {
             Counters::add(&gpu.counters.bytes_uploaded, bytes.len() as u64);
         }
         let mut enc = gpu.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("sgwam.run") });
+        let timed = self.timestamps.as_ref().filter(|_| gpu.counters.timing());
         {
-            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("sgwam.graph"), timestamp_writes: None });
+            let timestamp_writes = timed.map(|t| wgpu::ComputePassTimestampWrites {
+                query_set: &t.queries,
+                beginning_of_pass_write_index: Some(0),
+                end_of_pass_write_index: Some(1),
+            });
+            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("sgwam.graph"), timestamp_writes });
             for r in &self.recorded {
                 pass.set_pipeline(&r.pipeline);
                 pass.set_bind_group(0, &r.bind_group, &[]);
@@ -343,16 +379,32 @@ impl Executable for WgpuExec {
         for o in &self.outputs {
             enc.copy_buffer_to_buffer(&o.src, 0, &o.staging, 0, o.bytes.next_multiple_of(4));
         }
+        if let Some(t) = timed {
+            enc.resolve_query_set(&t.queries, 0..2, &t.resolve, 0);
+            enc.copy_buffer_to_buffer(&t.resolve, 0, &t.staging, 0, 16);
+        }
         gpu.queue.submit([enc.finish()]);
         Counters::add(&gpu.counters.dispatches, self.recorded.len() as u64);
         Counters::add(&gpu.counters.submits, 1);
         for o in &self.outputs {
             o.staging.slice(..).map_async(wgpu::MapMode::Read, |_| {});
         }
+        if let Some(t) = timed {
+            t.staging.slice(..).map_async(wgpu::MapMode::Read, |_| {});
+        }
         gpu.device
             .poll(wgpu::PollType::Wait { submission_index: None, timeout: None })
             .map_err(|e| Error::Device(format!("waiting for the graph run: {e}")))?;
         gpu.check_fault("running a graph")?;
+        if let Some(t) = timed {
+            let ticks: [u64; 2] = {
+                let view = t.staging.get_mapped_range(..).map_err(|e| Error::Device(format!("reading the timestamps: {e:?}")))?;
+                bytemuck::pod_read_unaligned(&view[..16])
+            };
+            t.staging.unmap();
+            let ns = ticks[1].saturating_sub(ticks[0]) as f64 * gpu.queue.get_timestamp_period() as f64;
+            Counters::add(&gpu.counters.gpu_ns, ns as u64);
+        }
         let mut outs = Tensors::new();
         for o in &self.outputs {
             let t = {

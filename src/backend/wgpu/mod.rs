@@ -75,12 +75,19 @@ impl WgpuBackend {
     }
 
     pub fn compile_exec(&self, graph: &Graph, weights: &WeightStore) -> Result<WgpuExec> {
-        WgpuExec::compile(self, graph, weights)
+        self.compile_with(graph, weights, &CompileOptions::default())
     }
 
-    /// Compiles with inputs bound to device buffers and outputs kept on the device.
+    /// Compiles with inputs bound to device buffers and outputs kept on the device. Pipelines
+    /// compiled on the way are written to the on-disk pipeline cache, where there is one.
     pub fn compile_with(&self, graph: &Graph, weights: &WeightStore, opts: &CompileOptions) -> Result<WgpuExec> {
-        WgpuExec::compile_with(self, graph, weights, opts)
+        let before = self.gpu.counters.snapshot().pipelines_compiled;
+        let exec = WgpuExec::compile_with(self, graph, weights, opts)?;
+        if let Some(cache) = self.gpu.pipeline_cache.as_ref().filter(|_| self.gpu.counters.snapshot().pipelines_compiled > before) {
+            // Best effort: a cache that cannot be written only costs the next process time.
+            let _ = cache.persist();
+        }
+        Ok(exec)
     }
 }
 
@@ -113,5 +120,20 @@ impl Backend for WgpuBackend {
     }
     fn device_counters(&self) -> Option<crate::backend::DeviceCounters> {
         Some(self.gpu.counters.snapshot())
+    }
+    fn memory_stats(&self) -> Option<crate::backend::MemoryStats> {
+        use std::sync::atomic::Ordering::Relaxed;
+        let c = &self.gpu.counters;
+        Some(crate::backend::MemoryStats {
+            weight_bytes: self.weights.lock().unwrap().values().map(|w| w.bytes()).sum(),
+            activation_bytes: c.activation_bytes.load(Relaxed),
+            peak_activation_bytes: c.peak_activation_bytes.load(Relaxed),
+            largest_plan_bytes: c.largest_plan_bytes.load(Relaxed),
+        })
+    }
+    fn time_device(&self, on: bool) -> bool {
+        let can = self.gpu.features.contains(wgpu::Features::TIMESTAMP_QUERY);
+        self.gpu.counters.timing.store(on && can, std::sync::atomic::Ordering::Relaxed);
+        can
     }
 }

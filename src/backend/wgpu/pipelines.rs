@@ -1,6 +1,8 @@
 //! Compute pipelines, compiled once per key. A key is a small struct: the
 //! shader family, the entry point, whether the subgroup reduction is used,
 //! and pipeline-overridable constants (never shapes pasted into text).
+//! Where the adapter has `PIPELINE_CACHE`, the driver's compiled code also goes through the
+//! on-disk pipeline cache (`device::DiskPipelineCache`), so the next process compiles faster.
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
@@ -129,6 +131,7 @@ impl PipelineCache {
         if let Some(p) = self.pipelines.lock().unwrap().get(key) {
             return Ok(p.clone());
         }
+        let t0 = std::time::Instant::now();
         let module = {
             let mut mods = self.modules.lock().unwrap();
             match mods.get(&(key.family, key.subgroups)) {
@@ -154,10 +157,11 @@ impl PipelineCache {
                 module: &module,
                 entry_point: Some(key.entry),
                 compilation_options: wgpu::PipelineCompilationOptions { constants: &consts, zero_initialize_workgroup_memory: false },
-                cache: None,
+                cache: gpu.pipeline_cache.as_ref().map(|c| &c.cache),
             })
         })?;
         Counters::add(&gpu.counters.pipelines_compiled, 1);
+        Counters::add(&gpu.counters.pipeline_compile_ns, t0.elapsed().as_nanos() as u64);
         let p = Arc::new(p);
         self.pipelines.lock().unwrap().insert(key.clone(), p.clone());
         Ok(p)
