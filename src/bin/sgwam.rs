@@ -76,6 +76,39 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// Load a bundle, warm up, run N inferences on the built-in test images: per-stage latency
+    /// (median, p90, device time where timestamps exist), device work per chunk and per step,
+    /// weight and activation memory, pipeline compile time.
+    Bench {
+        /// Bundle directory (default: --preset).
+        #[arg(long, conflicts_with = "preset")]
+        bundle: Option<PathBuf>,
+        /// A random-init preset bundle, written once under the user's cache directory.
+        #[arg(long, default_value = "tiny")]
+        preset: String,
+        /// fast or joint (default: the bundle's).
+        #[arg(long)]
+        mode: Option<String>,
+        #[arg(long)]
+        steps: Option<usize>,
+        #[arg(long)]
+        cfg: Option<f32>,
+        /// Timed inferences after the warm-up.
+        #[arg(long, default_value_t = 10)]
+        iters: usize,
+        /// Where the denoising loop runs: device (default on wgpu) or host.
+        #[arg(long = "loop")]
+        sampler_loop: Option<String>,
+        /// auto, wgpu or cpu.
+        #[arg(long, default_value = "auto")]
+        backend: BackendChoice,
+        /// Also time the CPU reference on the same bundle and observation (same process).
+        #[arg(long)]
+        vs_cpu: bool,
+        /// One JSON object on stdout instead of the table.
+        #[arg(long)]
+        json: bool,
+    },
     /// Summarize a bundle: components, parameter counts, dtypes, views, statistics.
     Info { dir: PathBuf },
     /// List GPU adapters with backend, type, features, key limits and chosen kernel variants.
@@ -312,6 +345,26 @@ fn main() -> ExitCode {
         Cmd::Info { dir } => info(&dir),
         Cmd::Graph { bundle, mode, cfg, json } => graph(bundle, mode, cfg, json),
         Cmd::Devices => devices(),
+        Cmd::Bench { bundle, preset, mode, steps, cfg, iters, sampler_loop, backend: kind, vs_cpu, json } => (|| {
+            let dir = match bundle {
+                Some(d) => d,
+                None => sgwam::policy::bench::preset_bundle(&preset)?,
+            };
+            let opts = sgwam::policy::bench::BenchOptions {
+                mode: mode.map(|m| m.parse()).transpose()?,
+                steps,
+                guidance_scale: cfg,
+                sampler_loop: sampler_loop.map(|l| l.parse()).transpose()?,
+                iters,
+            };
+            let report = sgwam::policy::bench::bench(&dir, backend(kind, cli.device.as_deref())?, &opts, vs_cpu)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report).map_err(|e| sgwam::Error::Input(format!("bench json: {e}")))?);
+            } else {
+                report.print();
+            }
+            Ok(())
+        })(),
         Cmd::Verify { component, checkpoint, golden, backend: kind, tol } => (|| {
             let be = backend(kind, cli.device.as_deref())?;
             let report = sgwam::verify::verify(&component, &checkpoint, &golden, be.as_ref(), tol)?;

@@ -204,7 +204,7 @@ impl FastMode {
             bail!(NonFinite, "fast mode: the denoised action chunk is non-finite at index {i}");
         }
         let chunk = before.zip(after).map(|(b, a)| a - b);
-        let per_step = chunk.map(|c| DeviceCounters { dispatches: c.dispatches / steps as u64, ..Default::default() });
+        let per_step = chunk.map(|c| DeviceCounters::loop_step(c, steps));
         let g = if self.cfg_on { 2 } else { 1 };
         let sample = SampleOutput { x, passes: vec![1; steps], evaluations: vec![g; steps], ..Default::default() };
         Ok(FastOutput { sample, per_step, chunk })

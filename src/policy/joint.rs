@@ -290,8 +290,7 @@ impl JointMode {
         let video_latents = Tensor::new(&[v, n, c], self.latents_of(x.cond.f32()?, &fut))?;
         let g = if self.cfg_on { 2 } else { 1 };
         let streams = StreamsOutput { x: vec![fut, act], passes: vec![1; steps], evaluations: vec![g; steps], ..Default::default() };
-        let per_step =
-            before.zip(after).map(|(b, a)| DeviceCounters { dispatches: (a - b).dispatches / steps as u64, ..Default::default() });
+        let per_step = before.zip(after).map(|(b, a)| DeviceCounters::loop_step(a - b, steps));
         let chunk = c0.zip(backend.device_counters()).map(|(b, a)| a - b);
         Ok(JointOutput { streams, video_latents, per_step, chunk })
     }

@@ -14,6 +14,7 @@
 //! planner per prompt layout, the VAE per frame size, the WAM graphs per (mode, views, latent
 //! grid, CFG on/off), so a warm call allocates no device buffers.
 
+pub mod bench;
 pub mod builtin;
 pub mod fast;
 pub mod foresight;
@@ -81,6 +82,9 @@ pub struct ActionChunk {
     pub mode: Mode,
     /// Milliseconds per stage, in order.
     pub timings: Vec<(&'static str, f64)>,
+    /// Device work per stage (same order), where counted; `gpu_ns` where device timing is on
+    /// (`Backend::time_device`).
+    pub stage_counters: Vec<(&'static str, DeviceCounters)>,
     /// The guidance tokens Z [1, V·K·P, D] (the semantic foresight in video-expert space).
     pub guidance: Tensor,
     /// F_tg / F_spa when asked for (`InferOptions::foresight`).
@@ -187,6 +191,34 @@ fn ms(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
 }
 
+/// The start of a stage: the time and the device's counters.
+struct Mark {
+    t: Instant,
+    counters: Option<DeviceCounters>,
+}
+
+impl Mark {
+    fn now(be: &dyn Backend) -> Mark {
+        Mark { t: Instant::now(), counters: be.device_counters() }
+    }
+}
+
+/// Each stage's wall time and device work, in order.
+#[derive(Default)]
+struct Stages {
+    timings: Vec<(&'static str, f64)>,
+    counters: Vec<(&'static str, DeviceCounters)>,
+}
+
+impl Stages {
+    fn end(&mut self, be: &dyn Backend, name: &'static str, start: Mark) {
+        self.timings.push((name, ms(start.t)));
+        if let (Some(b), Some(a)) = (start.counters, be.device_counters()) {
+            self.counters.push((name, a - b));
+        }
+    }
+}
+
 impl Policy {
     /// Loads and validates a bundle (tensor names and shapes against each component's
     /// parameter list, NaN/Inf, statistics) and prepares the components.
@@ -241,6 +273,14 @@ impl Policy {
             fast: HashMap::new(),
             joint: HashMap::new(),
         })
+    }
+
+    /// Compiles (and runs once) every graph a call with `opts` makes for observations shaped
+    /// like `obs` (its views, frame size and instruction length; the instruction's T5 states are
+    /// cached too), so the next such `infer` is as fast as the tenth. The compiled pipelines go
+    /// to the on-disk pipeline cache where the adapter has one.
+    pub fn warm_up(&mut self, obs: &Observation, opts: &InferOptions) -> Result<ActionChunk> {
+        self.infer(obs, opts)
     }
 
     /// The planner graphs compiled so far (one per prompt layout).
@@ -320,25 +360,25 @@ impl Policy {
         let run = self.resolve(opts)?;
         let state = self.bundle.normalize_state(&obs.state)?;
         let images = self.views_in_bundle_order(obs);
-        let mut timings = vec![];
+        let mut stages = Stages::default();
 
-        let t = Instant::now();
+        let t = Mark::now(self.backend.as_ref());
         let pl = self.plan(&images, &obs.instruction)?;
-        timings.push(("planner", ms(t)));
+        stages.end(self.backend.as_ref(), "planner", t);
 
-        let t = Instant::now();
+        let t = Mark::now(self.backend.as_ref());
         let (text, mask) = self.t5.encode(self.backend.as_ref(), &obs.instruction)?;
         let text = TextContext { mask: mask.f32()?.to_vec(), embeds: text };
-        timings.push(("text", ms(t)));
+        stages.end(self.backend.as_ref(), "text", t);
 
-        let t = Instant::now();
+        let t = Mark::now(self.backend.as_ref());
         let (cond, frame) = self.encode_frames(&images)?;
-        timings.push(("vae", ms(t)));
+        stages.end(self.backend.as_ref(), "vae", t);
 
         let ctx = StepContext { guidance: &pl.guidance, text, cond, frame, state };
         let out = match run.mode {
-            Mode::Fast => self.run_fast(&ctx, &run, &mut timings)?,
-            Mode::Joint => self.run_joint(&ctx, &run, opts.decode_video, &mut timings)?,
+            Mode::Fast => self.run_fast(&ctx, &run, &mut stages)?,
+            Mode::Joint => self.run_joint(&ctx, &run, opts.decode_video, &mut stages)?,
         };
         let actions = self.bundle.unnormalize_actions(&out.actions)?;
         if let Some(i) = actions.iter().position(|x| !x.is_finite()) {
@@ -351,7 +391,8 @@ impl Policy {
             horizon: a.action_horizon,
             action_dim: a.action_dim,
             mode: run.mode,
-            timings,
+            timings: stages.timings,
+            stage_counters: stages.counters,
             guidance: pl.guidance,
             foresight,
             video: out.video,
@@ -449,12 +490,12 @@ impl Policy {
     }
 
     /// `fast` mode: the video pass at t = 0 (K/V kept for the steps), then the action steps.
-    fn run_fast(&mut self, ctx: &StepContext, run: &RunSettings, timings: &mut Vec<(&'static str, f64)>) -> Result<Denoised> {
+    fn run_fast(&mut self, ctx: &StepContext, run: &RunSettings, stages: &mut Stages) -> Result<Denoised> {
         let [vh, vw] = ctx.frame;
         let lat = self.vae.latent_dims([1, vh, vw])?;
         let cfg_on = run.guidance_scale != 1.0;
         let spec = self.wam_spec(ctx, lat, false);
-        let t = Instant::now();
+        let t = Mark::now(self.backend.as_ref());
         let c0 = self.backend.device_counters();
         let f = cached(&mut self.fast, WamKey { views: spec.views, grid: lat, cfg_on }, || {
             FastMode::new(self.backend.as_ref(), &self.wam, self.bundle.store(Component::Wam), &spec, cfg_on)
@@ -466,15 +507,15 @@ impl Policy {
             text_mask: ctx.text.mask.clone(),
             guidance: Some(ctx.guidance.clone()),
         })?;
-        timings.push(("video", ms(t)));
-        let t = Instant::now();
         let be = self.backend.as_ref();
+        stages.end(be, "video", t);
+        let t = Mark::now(be);
         let (noise, sigmas, w) = (run.action_noise.clone(), &run.action_sigmas, run.guidance_scale);
         let out = match run.sampler_loop {
             SamplerLoop::Host => f.sample(be, &ctx.state, noise, sigmas, w, false)?,
             SamplerLoop::Device => f.sample_on_device(be, &ctx.state, noise, sigmas, w)?,
         };
-        timings.push(("actions", ms(t)));
+        stages.end(be, "actions", t);
         let s = out.sample;
         Ok(Denoised {
             actions: s.x,
@@ -487,19 +528,13 @@ impl Policy {
     }
 
     /// `joint` mode: future video latents and actions denoised together; optionally decoded.
-    fn run_joint(
-        &mut self,
-        ctx: &StepContext,
-        run: &RunSettings,
-        decode_video: bool,
-        timings: &mut Vec<(&'static str, f64)>,
-    ) -> Result<Denoised> {
+    fn run_joint(&mut self, ctx: &StepContext, run: &RunSettings, decode_video: bool, stages: &mut Stages) -> Result<Denoised> {
         let [vh, vw] = ctx.frame;
         let lat = self.vae.latent_dims([JOINT_FRAMES, vh, vw])?;
         let cfg_on = run.guidance_scale != 1.0;
         let spec = self.wam_spec(ctx, lat, true);
         let c_lat = self.vae.latent_channels();
-        let t = Instant::now();
+        let t = Mark::now(self.backend.as_ref());
         let j = cached(&mut self.joint, WamKey { views: spec.views, grid: lat, cfg_on }, || {
             JointMode::new(self.backend.as_ref(), &self.wam, self.bundle.store(Component::Wam), &spec, cfg_on)
         })?;
@@ -523,11 +558,11 @@ impl Policy {
             SamplerLoop::Host => j.sample(be, &inputs)?,
             SamplerLoop::Device => j.sample_on_device(be, &inputs)?,
         };
-        timings.push(("joint", ms(t)));
+        stages.end(be, "joint", t);
         let video = if decode_video {
-            let t = Instant::now();
+            let t = Mark::now(self.backend.as_ref());
             let v = self.decode_future(&out.video_latents, lat)?;
-            timings.push(("decode", ms(t)));
+            stages.end(self.backend.as_ref(), "decode", t);
             Some(v)
         } else {
             None
