@@ -113,6 +113,39 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// Load a bundle, warm up, run N inferences on the built-in test images: per-stage latency
+    /// (median, p90, device time where timestamps exist), device work per chunk and per step,
+    /// weight and activation memory, pipeline compile time.
+    Bench {
+        /// Bundle directory (default: --preset).
+        #[arg(long, conflicts_with = "preset")]
+        bundle: Option<PathBuf>,
+        /// A random-init preset bundle, written once under the user's cache directory.
+        #[arg(long, default_value = "tiny")]
+        preset: String,
+        /// fast or joint (default: the bundle's).
+        #[arg(long)]
+        mode: Option<String>,
+        #[arg(long)]
+        steps: Option<usize>,
+        #[arg(long)]
+        cfg: Option<f32>,
+        /// Timed inferences after the warm-up.
+        #[arg(long, default_value_t = 10)]
+        iters: usize,
+        /// Where the denoising loop runs: device (default on wgpu) or host.
+        #[arg(long = "loop")]
+        sampler_loop: Option<String>,
+        /// auto, wgpu or cpu.
+        #[arg(long, default_value = "auto")]
+        backend: BackendChoice,
+        /// Also time the CPU reference on the same bundle and observation (same process).
+        #[arg(long)]
+        vs_cpu: bool,
+        /// One JSON object on stdout instead of the table.
+        #[arg(long)]
+        json: bool,
+    },
     /// Summarize a bundle: components, parameter counts, dtypes, views, statistics.
     Info { dir: PathBuf },
     /// List GPU adapters with backend, type, features, key limits and chosen kernel variants.
@@ -227,6 +260,7 @@ fn run(device: Option<&str>, args: RunArgs) -> sgwam::Result<()> {
         noise: None,
         foresight: save_foresight.is_some(),
         decode_video: save_video.is_some(),
+        sampler_loop: None,
     };
     let chunk = policy.infer(&obs, &opts)?;
     println!("bundle {} on {}", dir.display(), policy.backend_name());
@@ -236,13 +270,22 @@ fn run(device: Option<&str>, args: RunArgs) -> sgwam::Result<()> {
     }
     let stages: Vec<String> = chunk.timings.iter().map(|(k, v)| format!("{k} {v:.1} ms")).collect();
     println!("latency ({} mode): load {load_ms:.0} ms (once); {}", chunk.mode, stages.join(", "));
-    print!("denoising: {} passes, {} velocity evaluations", chunk.action_passes, chunk.evaluations);
+    print!("denoising ({} loop): {} passes, {} velocity evaluations", chunk.sampler_loop, chunk.action_passes, chunk.evaluations);
     match &chunk.per_step {
         Some(c) => println!(
             "; per step {} dispatches, {} submits, {} bytes uploaded, {} bytes read back",
             c.dispatches, c.submits, c.bytes_uploaded, c.bytes_downloaded
         ),
         None => println!(),
+    }
+    let work = |c: &sgwam::backend::DeviceCounters| {
+        format!(
+            "{} dispatches, {} submits, {} bytes uploaded, {} bytes read back",
+            c.dispatches, c.submits, c.bytes_uploaded, c.bytes_downloaded
+        )
+    };
+    if let (Some(d), Some(c)) = (&chunk.denoise, &chunk.per_chunk) {
+        println!("device work: denoising stage {}; whole chunk {}", work(d), work(c));
     }
     if let (Some(dir), Some(f)) = (&save_foresight, &chunk.foresight) {
         let n = save_foresight_pngs(dir, f, &cams)?;
@@ -261,7 +304,11 @@ fn run(device: Option<&str>, args: RunArgs) -> sgwam::Result<()> {
             "backend": policy.backend_name(),
             "mode": chunk.mode.to_string(),
             "passes": chunk.action_passes,
+            "evaluations": chunk.evaluations,
+            "sampler_loop": chunk.sampler_loop.to_string(),
             "per_step": chunk.per_step,
+            "denoise": chunk.denoise,
+            "per_chunk": chunk.per_chunk,
         });
         std::fs::write(&p, serde_json::to_string_pretty(&json).unwrap()).map_err(|e| sgwam::Error::io(&p, e))?;
         sgwam::npy::write_f32(&npy, &[chunk.horizon, chunk.action_dim], &chunk.actions)?;
@@ -357,6 +404,26 @@ fn main() -> ExitCode {
         Cmd::Info { dir } => info(&dir),
         Cmd::Graph { bundle, mode, cfg, json } => graph(bundle, mode, cfg, json),
         Cmd::Devices => devices(),
+        Cmd::Bench { bundle, preset, mode, steps, cfg, iters, sampler_loop, backend: kind, vs_cpu, json } => (|| {
+            let dir = match bundle {
+                Some(d) => d,
+                None => sgwam::policy::bench::preset_bundle(&preset)?,
+            };
+            let opts = sgwam::policy::bench::BenchOptions {
+                mode: mode.map(|m| m.parse()).transpose()?,
+                steps,
+                guidance_scale: cfg,
+                sampler_loop: sampler_loop.map(|l| l.parse()).transpose()?,
+                iters,
+            };
+            let report = sgwam::policy::bench::bench(&dir, backend(kind, cli.device.as_deref())?, &opts, vs_cpu)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report).map_err(|e| sgwam::Error::Input(format!("bench json: {e}")))?);
+            } else {
+                report.print();
+            }
+            Ok(())
+        })(),
         Cmd::Verify { component, checkpoint, golden, backend: kind, tol } => (|| {
             let be = backend(kind, cli.device.as_deref())?;
             let report = sgwam::verify::verify(&component, &checkpoint, &golden, be.as_ref(), tol)?;

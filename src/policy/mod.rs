@@ -14,6 +14,7 @@
 //! planner per prompt layout, the VAE per frame size, the WAM graphs per (mode, views, latent
 //! grid, CFG on/off), so a warm call allocates no device buffers.
 
+pub mod bench;
 pub mod builtin;
 pub mod fast;
 pub mod foresight;
@@ -31,8 +32,8 @@ use std::hash::Hash;
 use std::path::Path;
 use std::time::Instant;
 
-use crate::backend::Backend;
 use crate::backend::DeviceCounters;
+use crate::backend::{Backend, BackendKind};
 use crate::bail;
 use crate::bundle::{Bundle, Component, LoadOptions};
 use crate::error::{Error, Result};
@@ -47,7 +48,7 @@ use crate::model::qwen3_5::tokenizer::QwenTokenizer;
 use crate::model::qwen3_5::{self, Qwen35Config};
 use crate::model::t5::{T5Config, T5Tokenizer};
 use crate::model::wam::{VideoInputs, WamConfig, WamSpec};
-use crate::sampler::{action_sigmas, Mode, Noise};
+use crate::sampler::{action_sigmas, Mode, Noise, SamplerLoop};
 use crate::tensor::Tensor;
 use crate::weights::WeightStore;
 
@@ -82,6 +83,9 @@ pub struct ActionChunk {
     pub mode: Mode,
     /// Milliseconds per stage, in order.
     pub timings: Vec<(&'static str, f64)>,
+    /// Device work per stage (same order), where counted; `gpu_ns` where device timing is on
+    /// (`Backend::time_device`).
+    pub stage_counters: Vec<(&'static str, DeviceCounters)>,
     /// The guidance tokens Z [1, V·K·P, D] (the semantic foresight in video-expert space).
     pub guidance: Tensor,
     /// F_tg / F_spa when asked for (`InferOptions::foresight`).
@@ -93,8 +97,16 @@ pub struct ActionChunk {
     pub action_passes: usize,
     /// Velocity fields evaluated (1 per step, 2 with CFG).
     pub evaluations: usize,
-    /// Device work per denoising step (dispatches, submits, bytes uploaded), where counted (wgpu).
+    /// Where the denoising loop ran.
+    pub sampler_loop: SamplerLoop,
+    /// Device work per denoising step (dispatches, submits, bytes up / down), where counted (wgpu).
+    /// The device loop uploads, submits and reads back once per chunk: its per-step work is its
+    /// dispatches over N.
     pub per_step: Option<DeviceCounters>,
+    /// Device work of the denoising stage (video pass or context K/V included), where counted.
+    pub denoise: Option<DeviceCounters>,
+    /// Device work of the whole control step, where counted.
+    pub per_chunk: Option<DeviceCounters>,
 }
 
 /// Sampling overrides for one call (defaults from the bundle).
@@ -111,6 +123,9 @@ pub struct InferOptions {
     pub foresight: bool,
     /// `joint` mode: decode the future latents to frames with the VAE.
     pub decode_video: bool,
+    /// Where the denoising loop runs (default: on the device on wgpu, the host sampler on the
+    /// CPU reference).
+    pub sampler_loop: Option<SamplerLoop>,
 }
 
 /// What the WAM graphs are compiled for.
@@ -177,6 +192,34 @@ fn ms(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
 }
 
+/// The start of a stage: the time and the device's counters.
+struct Mark {
+    t: Instant,
+    counters: Option<DeviceCounters>,
+}
+
+impl Mark {
+    fn now(be: &dyn Backend) -> Mark {
+        Mark { t: Instant::now(), counters: be.device_counters() }
+    }
+}
+
+/// Each stage's wall time and device work, in order.
+#[derive(Default)]
+struct Stages {
+    timings: Vec<(&'static str, f64)>,
+    counters: Vec<(&'static str, DeviceCounters)>,
+}
+
+impl Stages {
+    fn end(&mut self, be: &dyn Backend, name: &'static str, start: Mark) {
+        self.timings.push((name, ms(start.t)));
+        if let (Some(b), Some(a)) = (start.counters, be.device_counters()) {
+            self.counters.push((name, a - b));
+        }
+    }
+}
+
 impl Policy {
     /// Loads and validates a bundle (tensor names and shapes against each component's
     /// parameter list, NaN/Inf, statistics) and prepares the components.
@@ -233,6 +276,14 @@ impl Policy {
         })
     }
 
+    /// Compiles (and runs once) every graph a call with `opts` makes for observations shaped
+    /// like `obs` (its views, frame size and instruction length; the instruction's T5 states are
+    /// cached too), so the next such `infer` is as fast as the tenth. The compiled pipelines go
+    /// to the on-disk pipeline cache where the adapter has one.
+    pub fn warm_up(&mut self, obs: &Observation, opts: &InferOptions) -> Result<ActionChunk> {
+        self.infer(obs, opts)
+    }
+
     /// The planner graphs compiled so far (one per prompt layout).
     pub fn planner_graphs(&self) -> Vec<&crate::graph::Graph> {
         self.planners.values().map(|p| &p.graph).collect()
@@ -246,10 +297,12 @@ impl Policy {
         for f in self.fast.values() {
             out.push((format!("fast.video_kv{}", cfg(f.cfg_on)), &f.video_graph));
             out.push((format!("fast.action_step{}", cfg(f.cfg_on)), &f.step_graph));
+            out.extend(f.loop_graphs.iter().map(|(n, g)| (format!("fast.loop{} ({n} steps)", cfg(f.cfg_on)), g)));
         }
         for j in self.joint.values() {
             out.push((format!("joint.context_kv{}", cfg(j.cfg_on)), &j.context_graph));
             out.push((format!("joint.step{}", cfg(j.cfg_on)), &j.step_graph));
+            out.extend(j.loop_graphs.iter().map(|(n, g)| (format!("joint.loop{} ({n} steps)", cfg(j.cfg_on)), g)));
         }
         out
     }
@@ -305,28 +358,29 @@ impl Policy {
     pub fn infer(&mut self, obs: &Observation, opts: &InferOptions) -> Result<ActionChunk> {
         self.check(obs, opts)?;
         guard::check_request(self, obs, opts)?;
+        let c0 = self.backend.device_counters();
         let run = self.resolve(opts)?;
         let state = self.bundle.normalize_state(&obs.state)?;
         let images = self.views_in_bundle_order(obs);
-        let mut timings = vec![];
+        let mut stages = Stages::default();
 
-        let t = Instant::now();
+        let t = Mark::now(self.backend.as_ref());
         let pl = self.plan(&images, &obs.instruction)?;
-        timings.push(("planner", ms(t)));
+        stages.end(self.backend.as_ref(), "planner", t);
 
-        let t = Instant::now();
+        let t = Mark::now(self.backend.as_ref());
         let (text, mask) = self.t5.encode(self.backend.as_ref(), &obs.instruction)?;
         let text = TextContext { mask: mask.f32()?.to_vec(), embeds: text };
-        timings.push(("text", ms(t)));
+        stages.end(self.backend.as_ref(), "text", t);
 
-        let t = Instant::now();
+        let t = Mark::now(self.backend.as_ref());
         let (cond, frame) = self.encode_frames(&images)?;
-        timings.push(("vae", ms(t)));
+        stages.end(self.backend.as_ref(), "vae", t);
 
         let ctx = StepContext { guidance: &pl.guidance, text, cond, frame, state };
         let out = match run.mode {
-            Mode::Fast => self.run_fast(&ctx, &run, &mut timings)?,
-            Mode::Joint => self.run_joint(&ctx, &run, opts.decode_video, &mut timings)?,
+            Mode::Fast => self.run_fast(&ctx, &run, &mut stages)?,
+            Mode::Joint => self.run_joint(&ctx, &run, opts.decode_video, &mut stages)?,
         };
         guard::check_actions(&out.actions, self.wam.action_expert.action_dim, run.guidance_scale)?;
         let actions = self.bundle.unnormalize_actions(&out.actions)?;
@@ -340,13 +394,17 @@ impl Policy {
             horizon: a.action_horizon,
             action_dim: a.action_dim,
             mode: run.mode,
-            timings,
+            timings: stages.timings,
+            stage_counters: stages.counters,
             guidance: pl.guidance,
             foresight,
             video: out.video,
             action_passes: out.passes,
             evaluations: out.evaluations,
+            sampler_loop: run.sampler_loop,
             per_step: out.per_step,
+            denoise: out.denoise,
+            per_chunk: c0.zip(self.backend.device_counters()).map(|(b, a)| a - b),
         })
     }
 
@@ -373,6 +431,10 @@ impl Policy {
             seed,
             action_noise,
             action_sigmas: action_sigmas(steps, self.bundle.sampler.action_shift)?,
+            sampler_loop: opts.sampler_loop.unwrap_or(match self.backend.kind() {
+                BackendKind::Cpu => SamplerLoop::Host,
+                BackendKind::Wgpu => SamplerLoop::Device,
+            }),
         })
     }
 
@@ -432,12 +494,13 @@ impl Policy {
     }
 
     /// `fast` mode: the video pass at t = 0 (K/V kept for the steps), then the action steps.
-    fn run_fast(&mut self, ctx: &StepContext, run: &RunSettings, timings: &mut Vec<(&'static str, f64)>) -> Result<Denoised> {
+    fn run_fast(&mut self, ctx: &StepContext, run: &RunSettings, stages: &mut Stages) -> Result<Denoised> {
         let [vh, vw] = ctx.frame;
         let lat = self.vae.latent_dims([1, vh, vw])?;
         let cfg_on = run.guidance_scale != 1.0;
         let spec = self.wam_spec(ctx, lat, false);
-        let t = Instant::now();
+        let t = Mark::now(self.backend.as_ref());
+        let c0 = self.backend.device_counters();
         let f = cached(&mut self.fast, WamKey { views: spec.views, grid: lat, cfg_on }, || {
             FastMode::new(self.backend.as_ref(), &self.wam, self.bundle.store(Component::Wam), &spec, cfg_on)
         })?;
@@ -449,41 +512,41 @@ impl Policy {
             text_mask: ctx.text.mask.clone(),
             guidance: Some(ctx.guidance.clone()),
         })?;
-        timings.push(("video", ms(t)));
-        let t = Instant::now();
-        let out = f.sample(&ctx.state, run.action_noise.clone(), &run.action_sigmas, run.guidance_scale, false)?;
-        timings.push(("actions", ms(t)));
+        let be = self.backend.as_ref();
+        stages.end(be, "video", t);
+        let t = Mark::now(be);
+        let (noise, sigmas, w) = (run.action_noise.clone(), &run.action_sigmas, run.guidance_scale);
+        let out = match run.sampler_loop {
+            SamplerLoop::Host => f.sample(be, &ctx.state, noise, sigmas, w, false)?,
+            SamplerLoop::Device => f.sample_on_device(be, &ctx.state, noise, sigmas, w)?,
+        };
+        stages.end(be, "actions", t);
         let s = out.sample;
         Ok(Denoised {
             actions: s.x,
             passes: s.passes.iter().sum(),
             evaluations: s.evaluations.iter().sum(),
             per_step: out.per_step,
+            denoise: c0.zip(be.device_counters()).map(|(b, a)| a - b),
             video: None,
         })
     }
 
     /// `joint` mode: future video latents and actions denoised together; optionally decoded.
-    fn run_joint(
-        &mut self,
-        ctx: &StepContext,
-        run: &RunSettings,
-        decode_video: bool,
-        timings: &mut Vec<(&'static str, f64)>,
-    ) -> Result<Denoised> {
+    fn run_joint(&mut self, ctx: &StepContext, run: &RunSettings, decode_video: bool, stages: &mut Stages) -> Result<Denoised> {
         let [vh, vw] = ctx.frame;
         let lat = self.vae.latent_dims([JOINT_FRAMES, vh, vw])?;
         let cfg_on = run.guidance_scale != 1.0;
         let spec = self.wam_spec(ctx, lat, true);
         let c_lat = self.vae.latent_channels();
-        let t = Instant::now();
+        let t = Mark::now(self.backend.as_ref());
         let j = cached(&mut self.joint, WamKey { views: spec.views, grid: lat, cfg_on }, || {
             JointMode::new(self.backend.as_ref(), &self.wam, self.bundle.store(Component::Wam), &spec, cfg_on)
         })?;
         guard::check_graph_memory(&j.step_graph, "joint step")?;
         let nf = j.future_tokens();
         let vsig = self.bundle.scheduler.sigmas(run.steps, lat.iter().product())?;
-        let out = j.sample(&JointInputs {
+        let inputs = JointInputs {
             cond: &ctx.cond,
             text_embeds: &ctx.text.embeds,
             text_mask: &ctx.text.mask,
@@ -495,19 +558,31 @@ impl Policy {
             video_sigmas: &vsig,
             guidance_scale: run.guidance_scale,
             record: false,
-        })?;
-        timings.push(("joint", ms(t)));
+        };
+        let be = self.backend.as_ref();
+        let out = match run.sampler_loop {
+            SamplerLoop::Host => j.sample(be, &inputs)?,
+            SamplerLoop::Device => j.sample_on_device(be, &inputs)?,
+        };
+        stages.end(be, "joint", t);
         let video = if decode_video {
-            let t = Instant::now();
+            let t = Mark::now(self.backend.as_ref());
             let v = self.decode_future(&out.video_latents, lat)?;
-            timings.push(("decode", ms(t)));
+            stages.end(self.backend.as_ref(), "decode", t);
             Some(v)
         } else {
             None
         };
         let s = out.streams;
         let actions = s.x.into_iter().nth(1).unwrap_or_default();
-        Ok(Denoised { actions, passes: s.passes.iter().sum(), evaluations: s.evaluations.iter().sum(), per_step: out.per_step, video })
+        Ok(Denoised {
+            actions,
+            passes: s.passes.iter().sum(),
+            evaluations: s.evaluations.iter().sum(),
+            per_step: out.per_step,
+            denoise: out.chunk,
+            video,
+        })
     }
 
     /// Decodes each view's denoised future latents (packed [V, N, C]) to frames.
@@ -534,6 +609,7 @@ struct RunSettings {
     /// H × A initial action noise (normalized space).
     action_noise: Vec<f32>,
     action_sigmas: Vec<f32>,
+    sampler_loop: SamplerLoop,
 }
 
 /// The instruction's T5 states [1, L, d] and their 0/1 mask.
@@ -561,5 +637,6 @@ struct Denoised {
     passes: usize,
     evaluations: usize,
     per_step: Option<DeviceCounters>,
+    denoise: Option<DeviceCounters>,
     video: Option<FutureVideo>,
 }

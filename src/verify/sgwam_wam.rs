@@ -85,7 +85,7 @@ pub fn verify(checkpoint: &Path, golden: &Path, backend: &dyn Backend, tol: f64)
         };
         s.video_pass(&vin)?;
         let sigmas = action_sigmas(steps, shift)?;
-        let out = s.sample(g.f32("state")?.f32()?, g.f32("noise")?.into_f32()?, &sigmas, w, true)?.sample;
+        let out = s.sample(backend, g.f32("state")?.f32()?, g.f32("noise")?.into_f32()?, &sigmas, w, true)?.sample;
         // one sample of H × A actions; per step (or per sigma) one such chunk
         let chunk = [1, cfg.action_expert.action_horizon, cfg.action_expert.action_dim];
         let per = |n: usize| [n, chunk[0], chunk[1], chunk[2]];

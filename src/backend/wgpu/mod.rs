@@ -19,7 +19,7 @@ pub use device::Gpu;
 pub use exec::{CompileOptions, PlanStats, WgpuExec};
 pub use variants::{Tiling, Variants};
 
-use crate::backend::linked::Linked;
+use crate::backend::linked::{Binder, Linked};
 use crate::backend::{Backend, BackendKind, Executable};
 use crate::error::{Error, Result};
 use crate::graph::Graph;
@@ -75,12 +75,19 @@ impl WgpuBackend {
     }
 
     pub fn compile_exec(&self, graph: &Graph, weights: &WeightStore) -> Result<WgpuExec> {
-        WgpuExec::compile(self, graph, weights)
+        self.compile_with(graph, weights, &CompileOptions::default())
     }
 
-    /// Compiles with inputs bound to device buffers and outputs kept on the device.
+    /// Compiles with inputs bound to device buffers and outputs kept on the device. Pipelines
+    /// compiled on the way are written to the on-disk pipeline cache, where there is one.
     pub fn compile_with(&self, graph: &Graph, weights: &WeightStore, opts: &CompileOptions) -> Result<WgpuExec> {
-        WgpuExec::compile_with(self, graph, weights, opts)
+        let before = self.gpu.counters.snapshot().pipelines_compiled;
+        let exec = WgpuExec::compile_with(self, graph, weights, opts)?;
+        if let Some(cache) = self.gpu.pipeline_cache.as_ref().filter(|_| self.gpu.counters.snapshot().pipelines_compiled > before) {
+            // Best effort: a cache that cannot be written only costs the next process time.
+            let _ = cache.persist();
+        }
+        Ok(exec)
     }
 }
 
@@ -97,15 +104,36 @@ impl Backend for WgpuBackend {
     fn max_binding_bytes(&self) -> Option<u64> {
         Some(self.gpu.max_binding())
     }
-    /// The linked values stay in the producer's device buffers, bound as the consumer's inputs.
-    fn compile_linked(&self, producer: &Graph, consumer: &Graph, linked: &[String], weights: &WeightStore) -> Result<Linked> {
+    /// The linked values stay in the producer's device buffers, bound as the consumers' inputs.
+    fn compile_producer(&self, producer: &Graph, linked: &[String], weights: &WeightStore) -> Result<Linked> {
         let p = self.compile_with(producer, weights, &CompileOptions { device_outputs: linked.to_vec(), ..Default::default() })?;
         let mut bound = vec![];
         for name in linked {
             let buf = p.output_buffer(name).ok_or_else(|| Error::Input(format!("linked graphs: the producer has no output {name}")))?;
             bound.push((name.clone(), buf));
         }
-        let c = self.compile_with(consumer, weights, &CompileOptions { bound_inputs: bound, ..Default::default() })?;
-        Ok(Linked { producer: Box::new(p), consumer: Box::new(c) })
+        let be = self.clone();
+        let binder: Binder = Box::new(move |_: &dyn Backend, g: &Graph, w: &WeightStore| -> Result<Box<dyn Executable>> {
+            Ok(Box::new(be.compile_with(g, w, &CompileOptions { bound_inputs: bound.clone(), ..Default::default() })?))
+        });
+        Ok(Linked::new(Box::new(p), binder))
+    }
+    fn device_counters(&self) -> Option<crate::backend::DeviceCounters> {
+        Some(self.gpu.counters.snapshot())
+    }
+    fn memory_stats(&self) -> Option<crate::backend::MemoryStats> {
+        use std::sync::atomic::Ordering::Relaxed;
+        let c = &self.gpu.counters;
+        Some(crate::backend::MemoryStats {
+            weight_bytes: self.weights.lock().unwrap().values().map(|w| w.bytes()).sum(),
+            activation_bytes: c.activation_bytes.load(Relaxed),
+            peak_activation_bytes: c.peak_activation_bytes.load(Relaxed),
+            largest_plan_bytes: c.largest_plan_bytes.load(Relaxed),
+        })
+    }
+    fn time_device(&self, on: bool) -> bool {
+        let can = self.gpu.features.contains(wgpu::Features::TIMESTAMP_QUERY);
+        self.gpu.counters.timing.store(on && can, std::sync::atomic::Ordering::Relaxed);
+        can
     }
 }

@@ -2,6 +2,8 @@
 //! entry point (which names its shader family and parameter struct), whether
 //! the subgroup reduction is used, and pipeline-overridable constants (never
 //! shapes pasted into text).
+//! Where the adapter has `PIPELINE_CACHE`, the driver's compiled code also goes through the
+//! on-disk pipeline cache (`device::DiskPipelineCache`), so the next process compiles faster.
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
@@ -9,7 +11,7 @@ use std::sync::{Arc, Mutex};
 use super::counters::Counters;
 use super::device::Gpu;
 use super::kernels::params::{KernelParams, ParamsLayout};
-use super::kernels::{attention, conv1d, conv3d, copy, deltanet, elementwise, linear, norm, rope};
+use super::kernels::{attention, conv1d, conv3d, copy, deltanet, elementwise, linear, norm, rope, sampler};
 use crate::error::Result;
 
 /// One WGSL file per kernel family (`shaders/`).
@@ -31,6 +33,8 @@ pub enum Family {
     LinearCpuSg,
     /// `LinearCpuSg`'s scheme with x and the weights in storage textures (subgroups of 8).
     LinearCpuTex,
+    /// The flow-matching sampler: Euler step with the CFG combine, timestep sinusoid.
+    Sampler,
 }
 
 impl Family {
@@ -49,6 +53,7 @@ impl Family {
             Family::Space => include_str!("../../../shaders/space.wgsl"),
             Family::LinearCpuSg => include_str!("../../../shaders/linear_cpu_sg.wgsl"),
             Family::LinearCpuTex => include_str!("../../../shaders/linear_cpu_tex.wgsl"),
+            Family::Sampler => include_str!("../../../shaders/sampler.wgsl"),
         }
     }
     /// Families whose kernels read `LinearParams` (`shaders/linear_params.wgsl`).
@@ -159,6 +164,8 @@ entries! {
     ConvTiled = Conv3d "conv_tiled" conv3d::Conv3dParams;
     SpaceToDepth = Space "s2d" conv3d::SpaceToDepthParams;
     DepthToSpace = Space "d2s" conv3d::DepthToSpaceParams;
+    EulerStep = Sampler "euler_step" sampler::EulerStepParams;
+    TimestepSinusoid = Sampler "timestep_sinusoid" sampler::TimestepSinusoidParams;
 }
 
 #[derive(Clone, Debug, PartialEq, Eq, Hash)]
@@ -231,6 +238,7 @@ impl PipelineCache {
             return Ok(p.clone());
         }
         let family = key.family();
+        let t0 = std::time::Instant::now();
         let module = {
             let mut mods = self.modules.lock().unwrap();
             match mods.get(&(family, key.subgroups)) {
@@ -256,10 +264,11 @@ impl PipelineCache {
                 module: &module,
                 entry_point: Some(key.entry.name()),
                 compilation_options: wgpu::PipelineCompilationOptions { constants: &consts, zero_initialize_workgroup_memory: false },
-                cache: None,
+                cache: gpu.pipeline_cache.as_ref().map(|c| &c.cache),
             })
         })?;
         Counters::add(&gpu.counters.pipelines_compiled, 1);
+        Counters::add(&gpu.counters.pipeline_compile_ns, t0.elapsed().as_nanos() as u64);
         let p = Arc::new(p);
         self.pipelines.lock().unwrap().insert(key.clone(), p.clone());
         Ok(p)

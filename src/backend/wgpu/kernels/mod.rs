@@ -12,6 +12,7 @@ pub mod linear;
 pub mod norm;
 pub mod params;
 pub mod rope;
+pub mod sampler;
 
 #[cfg(test)]
 mod layout_tests;
@@ -125,6 +126,7 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
         Op::GatedDeltaRule(cfg) => deltanet::lower(cx, cfg, shapes, ins, out),
         Op::Conv3d(cfg) => conv3d::lower_conv(cx, node, cfg, shapes, ins, out),
         Op::SpaceToDepth { .. } | Op::DepthToSpace { .. } => conv3d::lower_space(cx, node, shapes, ins, out),
+        Op::EulerStep { .. } | Op::TimestepSinusoid { .. } => sampler::lower(cx, node, shapes, ins, out),
         Op::Input { .. } | Op::Weight { .. } | Op::Constant { .. } | Op::Reshape => Ok(()),
     }
 }
