@@ -179,3 +179,34 @@ fn fusion_pe_layout() {
     assert!((x[41] as f64 - (3.0 * w1).sin()).abs() < 1e-7);
     assert_eq!(row(0, 0, 0)[10], 1.0);
 }
+
+/// Issue 12: the resampler normalizes and projects the planner's image states once per view,
+/// not once per keyframe: every `norm_kv` / `k_proj` / `v_proj` reads V·(N_img + K·2Q) rows.
+#[test]
+fn resampler_projects_the_memory_once_per_view() {
+    let cfg = HeadsConfig::preset("tiny").unwrap();
+    let (v, n_img, k) = (2, 12, cfg.num_keyframes);
+    assert!(k > 1, "the tiny preset must have several keyframes for this test to mean anything");
+    let store = WeightStore::new();
+    let mut b = GraphBuilder::recording(&store);
+    let hid = cfg.planner_hidden;
+    let e = b.input("image_states", &[v, n_img, hid], DType::F32);
+    let q = b.input("query_states", &[v, k, 3 * cfg.num_query_tokens, hid], DType::F32);
+    heads(&mut b, &cfg, e, q).unwrap();
+    let g = b.finish();
+    let rows = v * (n_img + k * 2 * cfg.num_query_tokens);
+    let mut seen = 0;
+    for node in &g.nodes {
+        // The node that reads the weight `…norm_kv.weight`, `…k_proj.weight` or `…v_proj.weight`.
+        let reads = |w: &str| node.inputs.iter().any(|&i| g.nodes[i].name.ends_with(w));
+        let kv = ["norm_kv.weight", "attn.k_proj.weight", "attn.v_proj.weight"].iter().any(|w| reads(w));
+        if !kv || !matches!(node.op, sgwam::graph::Op::Linear { .. } | sgwam::graph::Op::LayerNorm { .. }) {
+            continue;
+        }
+        let r: usize = node.shape[..node.shape.len() - 1].iter().product();
+        assert_eq!(r, rows, "{} reads {r} memory rows; once per view is {rows}", node.name);
+        seen += 1;
+    }
+    // Two branches (tg, spa), each with `resampler_layers` layers of norm_kv, k_proj, v_proj.
+    assert_eq!(seen, 2 * cfg.resampler_layers * 3, "memory projections found");
+}

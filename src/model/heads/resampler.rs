@@ -4,9 +4,11 @@
 //! attention (cross, no mask), GELU-tanh MLP.
 //!
 //! Batching: one graph runs every (view v, keyframe k) at once as batch row
-//! `b = v·K + k`. The image part of the memory is projected once per view and repeated
-//! over the K keyframes (a broadcast add of zeros); everything after is row-wise or
-//! per batch row.
+//! `b = v·K + k` of the queries. The memory is laid out per view as
+//! `[E_v ; M_v^0 ; … ; M_v^{K−1}]`, so its projection, layer norms and K/V projections run once
+//! per view for the image part (not once per keyframe); the K keyframes' queries of a view
+//! attend it as one row, with the other keyframes' M blocks masked out (an additive −∞ bias,
+//! exactly 0 weight): the same attention as over each keyframe's own `[E ; M^k]`.
 
 use super::config::{Branch, HeadsConfig};
 use crate::bail;
@@ -16,21 +18,6 @@ use crate::graph::{AttnCfg, GraphBuilder, MaskKind, Unary, Var};
 /// Prefix of branch `m`'s weights: `sgwam.resampler_{m}`.
 pub fn prefix(branch: Branch) -> String {
     format!("sgwam.resampler_{}", branch.name())
-}
-
-/// `x` [B, R, C] repeated `reps` times per batch row → [B·reps, R, C] (row b·reps + i = x[b]).
-pub(crate) fn repeat_rows(b: &mut GraphBuilder, x: Var, reps: usize) -> Result<Var> {
-    if reps == 1 {
-        return Ok(x);
-    }
-    let s = b.shape(x).to_vec();
-    if s.len() != 3 {
-        bail!(Shape, "repeat_rows of {s:?}: expected [B, R, C]");
-    }
-    let flat = b.reshape(x, &[s[0], 1, s[1] * s[2]])?;
-    let zeros = b.constant("repeat_zeros", &[1, reps, 1], vec![0.0; reps])?;
-    let rep = b.add(flat, zeros)?;
-    b.reshape(rep, &[s[0] * reps, s[1], s[2]])
 }
 
 fn to3(b: &mut GraphBuilder, x: Var, what: &str, hidden: usize) -> Result<Var> {
@@ -73,9 +60,23 @@ pub fn resampler_with_states(b: &mut GraphBuilder, cfg: &HeadsConfig, branch: Br
         let (dr, p, eps) = (cfg.resampler_hidden, cfg.num_grid(), cfg.norm_eps);
         let mem_proj = format!("{pre}.mem_proj");
         let me = b.linear(e, &mem_proj, dr, true)?;
-        let me = repeat_rows(b, me, k)?;
         let mm = b.linear(m, &mem_proj, dr, true)?;
+        // Rows v·K + k of M are contiguous per view: [V, K·2Q, dr] without a copy.
+        let mm = b.reshape(mm, &[v, k * qm, dr])?;
         let mem = b.concat(&[me, mm], 1)?;
+        let n_img = b.shape(me)[1];
+        let lk = n_img + k * qm;
+        // Keyframe kq's queries see E and their own M block only.
+        let mut mask = vec![0f32; k * p * lk];
+        for (r, row) in mask.chunks_exact_mut(lk).enumerate() {
+            let kq = r / p;
+            for (kk, block) in row[n_img..].chunks_exact_mut(qm).enumerate() {
+                if kk != kq {
+                    block.fill(f32::NEG_INFINITY);
+                }
+            }
+        }
+        let mask = b.constant("keyframe_mask", &[1, k * p, lk], mask)?;
         let u = b.weight(&format!("{pre}.queries"), &[p, dr])?;
         let zeros = b.constant("batch_zeros", &[bm, 1, 1], vec![0.0; bm])?;
         let mut x = b.add(u, zeros)?;
@@ -86,7 +87,7 @@ pub fn resampler_with_states(b: &mut GraphBuilder, cfg: &HeadsConfig, branch: Br
             head_dim: hd,
             scale: 1.0 / (hd as f32).sqrt(),
             causal: false,
-            mask: MaskKind::None,
+            mask: MaskKind::Full,
             two_segments: false,
         };
         let ln = |b: &mut GraphBuilder, x: Var, n: &str| -> Result<Var> {
@@ -100,10 +101,12 @@ pub fn resampler_with_states(b: &mut GraphBuilder, cfg: &HeadsConfig, branch: Br
             x = b.scoped(&format!("layers.{j}"), |b| {
                 let qn = ln(b, x, &format!("{lp}.norm_q"))?;
                 let q = b.linear(qn, &format!("{lp}.attn.q_proj"), dr, true)?;
+                let q = b.reshape(q, &[v, k * p, dr])?;
                 let c = ln(b, mem, &format!("{lp}.norm_kv"))?;
                 let kk = b.linear(c, &format!("{lp}.attn.k_proj"), dr, true)?;
                 let vv = b.linear(c, &format!("{lp}.attn.v_proj"), dr, true)?;
-                let a = b.attention(q, kk, vv, None, None, attn)?;
+                let a = b.attention(q, kk, vv, None, Some(mask), attn)?;
+                let a = b.reshape(a, &[bm, p, dr])?;
                 let x = b.linear_res(a, &format!("{lp}.attn.o_proj"), dr, true, Some(x))?;
                 let h = ln(b, x, &format!("{lp}.norm_mlp"))?;
                 let h = b.linear(h, &format!("{lp}.mlp.fc1"), cfg.mlp_ratio * dr, true)?;
