@@ -150,7 +150,7 @@ fn run(be: Box<dyn Backend>, tag: &str, tol: f64) {
     let obs = observation(&c);
     let noise = c.gold.f32("noise").unwrap().f32().unwrap().to_vec();
     let steps = c.meta["num_steps"].as_u64().unwrap() as usize;
-    assert_eq!(p.bundle.sampler.action_shift as f64, c.meta["action_shift"].as_f64().unwrap());
+    assert_eq!(p.bundle.sampler.action_shift, c.meta["action_shift"].as_f64().unwrap());
     let scales: Vec<f32> = c.meta["guidance_scales"].as_array().unwrap().iter().map(|w| w.as_f64().unwrap() as f32).collect();
     assert!(scales.contains(&1.0) && scales.iter().any(|&w| w != 1.0), "the golden must cover CFG off and on");
     let want_z = c.gold.f32("Z").unwrap();

@@ -49,7 +49,7 @@ fn ltx_transformer_bad_inputs_are_errors() {
     // Wrong latent channels: the run names the input.
     let mut ins = ltx::ltx_inputs(&spec, hs, &[700.0], text, &[1.0; 8]).unwrap();
     ins.insert("hidden_states".into(), Tensor::zeros(&[1, 30, 7]));
-    let e = CpuBackend.compile(&g, &w).unwrap().run(&ins).err().expect("bad shape must fail").to_string();
+    let e = CpuBackend.compile(&g, &w).unwrap().run(&ins).expect_err("bad shape must fail").to_string();
     assert!(e.contains("hidden_states"), "{e}");
     // A checkpoint whose weight has the wrong shape fails while building, naming the tensor.
     let mut bad = sgwam::weights::WeightStore::new();
@@ -60,7 +60,7 @@ fn ltx_transformer_bad_inputs_are_errors() {
             bad.insert_bytes(n, t.dtype, &t.shape, t.bytes().unwrap().to_vec());
         }
     }
-    let e = ltx::build_ltx_graph(&cfg, &bad, &spec).err().expect("bad weight must fail").to_string();
+    let e = ltx::build_ltx_graph(&cfg, &bad, &spec).expect_err("bad weight must fail").to_string();
     assert!(e.contains("proj_out.weight"), "{e}");
     // A config with an unsupported field.
     let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(format!("{DIR}/config.json")).unwrap()).unwrap();

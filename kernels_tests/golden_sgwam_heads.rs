@@ -36,8 +36,11 @@ fn golden_sgwam_heads_wgpu() {
     check(crate::harness::gpu(), 1e-3);
 }
 
+/// The weights the heads request (name, shape) and the shapes of F_tg, F_spa, Z and the query block.
+type Recorded = (Vec<(String, Vec<usize>)>, Vec<Vec<usize>>);
+
 /// Every (name, shape) the heads graph asks for at `cfg`, with the graph's output shapes.
-fn record(cfg: &HeadsConfig, views: usize, n_img: usize) -> (Vec<(String, Vec<usize>)>, Vec<Vec<usize>>) {
+fn record(cfg: &HeadsConfig, views: usize, n_img: usize) -> Recorded {
     let store = WeightStore::new();
     let mut b = GraphBuilder::recording(&store);
     let hid = cfg.planner_hidden;

@@ -351,7 +351,7 @@ impl<'w> GraphBuilder<'w> {
         if xs.len() != 3 || xs[2] != cfg.n_heads * cfg.head_dim {
             bail!(Shape, "{name}: x {xs:?} is not [B, L, {}·{}]", cfg.n_heads, cfg.head_dim);
         }
-        if cfg.rot_dims % 2 != 0 || cfg.rot_offset + cfg.rot_dims > cfg.head_dim {
+        if !cfg.rot_dims.is_multiple_of(2) || cfg.rot_offset + cfg.rot_dims > cfg.head_dim {
             bail!(Shape, "{name}: rotated dims {}..{} do not fit head_dim {}", cfg.rot_offset, cfg.rot_offset + cfg.rot_dims, cfg.head_dim);
         }
         if cs.len() != 3
@@ -466,6 +466,8 @@ impl<'w> GraphBuilder<'w> {
     /// Attention with a per-head additive bias [B|1, H, Lq, Lk_total] and, optionally, a key
     /// mask [B, Lk_total] added on top (T5: relative position bias + key padding).
     /// `cfg.mask` is set here (`HeadBias` or `HeadBiasKeys`).
+    // `attention`'s operands plus the bias and the key mask.
+    #[allow(clippy::too_many_arguments)]
     pub fn attention_biased(
         &mut self,
         q: Var,
@@ -542,11 +544,11 @@ impl<'w> GraphBuilder<'w> {
         let s = stride;
         let ok = xs.len() == 4
             && s.iter().all(|&v| v > 0)
-            && (xs[0] + pad_t) % s[0] == 0
-            && xs[1] % s[1] == 0
-            && xs[2] % s[2] == 0
+            && (xs[0] + pad_t).is_multiple_of(s[0])
+            && xs[1].is_multiple_of(s[1])
+            && xs[2].is_multiple_of(s[2])
             && group > 0
-            && (xs[3] * s[0] * s[1] * s[2]) % group == 0;
+            && (xs[3] * s[0] * s[1] * s[2]).is_multiple_of(group);
         if !ok {
             bail!(
                 Shape,
@@ -563,7 +565,7 @@ impl<'w> GraphBuilder<'w> {
         let xs = self.shape(x).to_vec();
         let s = stride;
         let prod = s[0] * s[1] * s[2];
-        if xs.len() != 4 || prod == 0 || xs[3] % prod != 0 || xs[0] * s[0] <= drop_t {
+        if xs.len() != 4 || prod == 0 || !xs[3].is_multiple_of(prod) || xs[0] * s[0] <= drop_t {
             bail!(Shape, "{}: depth_to_space of {xs:?} by {s:?} dropping {drop_t} frames", self.scoped_name("depth_to_space"));
         }
         let out = vec![xs[0] * s[0] - drop_t, xs[1] * s[1], xs[2] * s[2], xs[3] / prod];

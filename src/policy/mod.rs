@@ -388,7 +388,7 @@ impl Policy {
             bail!(NonFinite, "the model produced a non-finite action at {i}: check the bundle's weights");
         }
         let a = &self.wam.action_expert;
-        let foresight = opts.foresight.then(|| Foresight { f_tg: pl.f_tg, f_spa: pl.f_spa, grid: self.heads.grid });
+        let foresight = opts.foresight.then_some(Foresight { f_tg: pl.f_tg, f_spa: pl.f_spa, grid: self.heads.grid });
         Ok(ActionChunk {
             actions,
             horizon: a.action_horizon,

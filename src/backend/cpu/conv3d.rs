@@ -5,6 +5,8 @@ use crate::graph::Conv3dCfg;
 
 /// y[fo, yo, xo, co] = b[co] + r[..] + Σ_{ci, dt, dy, dx} w[co, ci, dt, dy, dx] · x[f, y, x, ci] with
 /// f = clamp(fo·st + dt − pad_t, 0, F − 1) (replicated frames), and zero where y or x fall outside.
+// The CPU twin takes the operands and shapes as the kernel binds them, one argument each.
+#[allow(clippy::too_many_arguments)]
 pub fn conv3d(
     x: &[f32],
     xs: &[usize],

@@ -13,6 +13,8 @@ pub fn softplus(x: f64) -> f64 {
 }
 
 /// qkv [B, L, 2·nk·dk + nv·dv], a and b [B, L, nv], a_log and dt_bias [nv] → o [B, L, nv·dv].
+// The CPU twin takes the operands and shapes as the kernel binds them, one argument each.
+#[allow(clippy::too_many_arguments)]
 pub fn gated_delta_rule(
     qkv: &[f32],
     a: &[f32],

@@ -57,6 +57,8 @@ pub fn row_of<'a>(m: &'a [f32], mshape: &[usize], b: usize, r: usize) -> &'a [f3
 }
 
 /// norm(x)(1 + scale) + shift over rows of x [B, R, D].
+// The CPU twin takes the operands and shapes as the kernel binds them, one argument each.
+#[allow(clippy::too_many_arguments)]
 pub fn modulate(
     x: &[f32],
     xshape: &[usize],

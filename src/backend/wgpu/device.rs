@@ -81,7 +81,7 @@ fn summary(index: usize, a: &wgpu::Adapter) -> AdapterSummary {
         device_type: info.device_type,
         driver: format!("{} {}", info.driver, info.driver_info),
         features: OPTIONAL_FEATURES.iter().filter(|(_, x)| f.contains(*x)).map(|(n, _)| *n).collect(),
-        max_storage_binding: l.max_storage_buffer_binding_size as u64,
+        max_storage_binding: l.max_storage_buffer_binding_size,
         max_buffer: l.max_buffer_size,
         max_workgroup_invocations: l.max_compute_invocations_per_workgroup,
         max_workgroup_storage: l.max_compute_workgroup_storage_size,
@@ -273,6 +273,6 @@ impl Gpu {
     }
 
     pub fn max_binding(&self) -> u64 {
-        (self.limits.max_storage_buffer_binding_size as u64).min(self.limits.max_buffer_size)
+        self.limits.max_storage_buffer_binding_size.min(self.limits.max_buffer_size)
     }
 }

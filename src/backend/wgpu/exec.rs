@@ -77,6 +77,11 @@ pub struct WgpuExec {
     pub stats: PlanStats,
 }
 
+/// Where each node's value lives, and the uploaded weights the executable holds.
+type Placed = (Vec<Option<Loc>>, Vec<Arc<GpuWeight>>);
+/// Outputs left on the device for a consumer (`CompileOptions::device_outputs`), by name.
+type DeviceOutputs = Vec<(String, wgpu::Buffer)>;
+
 struct Timestamps {
     queries: wgpu::QuerySet,
     resolve: wgpu::Buffer,
@@ -343,7 +348,7 @@ fn place_nodes(
     mp: &MemoryPlan,
     slots: &[wgpu::Buffer],
     keep: &mut Vec<wgpu::Buffer>,
-) -> Result<(Vec<Option<Loc>>, Vec<Arc<GpuWeight>>)> {
+) -> Result<Placed> {
     let gpu = &be.gpu;
     let mut locs: Vec<Option<Loc>> = vec![None; g.nodes.len()];
     let mut held = vec![];
@@ -445,12 +450,7 @@ fn id_limits(g: &Graph) -> Vec<(String, usize)> {
 }
 
 /// The outputs read back (each with its staging buffer) and those left on the device.
-fn outputs_of(
-    be: &WgpuBackend,
-    g: &Graph,
-    locs: &[Option<Loc>],
-    opts: &CompileOptions,
-) -> Result<(Vec<Output>, Vec<(String, wgpu::Buffer)>)> {
+fn outputs_of(be: &WgpuBackend, g: &Graph, locs: &[Option<Loc>], opts: &CompileOptions) -> Result<(Vec<Output>, DeviceOutputs)> {
     let gpu = &be.gpu;
     let mut outputs = vec![];
     let mut device_outputs = vec![];

@@ -33,8 +33,11 @@ pub struct WgpuBackend {
     pub variants: Variants,
     pipelines: Arc<pipelines::PipelineCache>,
     pool: Arc<pool::Pool>,
-    weights: Arc<Mutex<HashMap<(u64, Layout), Arc<GpuWeight>>>>,
+    weights: Arc<Mutex<WeightCache>>,
 }
+
+/// Uploaded weights by (content id, device layout), shared by every executable of a backend.
+type WeightCache = HashMap<(u64, Layout), Arc<GpuWeight>>;
 
 impl WgpuBackend {
     /// Opens a device (see `Gpu::open`) with its default kernel variants.

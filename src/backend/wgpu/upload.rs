@@ -64,7 +64,7 @@ fn make_buffer(gpu: &Gpu, bytes: &[u8], label: &str) -> wgpu::Buffer {
     let size = (bytes.len() as u64).max(16).next_multiple_of(16);
     let buf = pool::create(&gpu.device, &gpu.counters, size, pool::USAGE, label);
     // write_buffer needs a multiple of 4 bytes.
-    if bytes.len() % 4 == 0 {
+    if bytes.len().is_multiple_of(4) {
         gpu.queue.write_buffer(&buf, 0, bytes);
     } else {
         let mut padded = bytes.to_vec();

@@ -286,7 +286,7 @@ impl HeadsConfig {
                 bail!(Weights, "{k} must be positive");
             }
         }
-        if self.resampler_hidden % self.resampler_heads != 0 {
+        if !self.resampler_hidden.is_multiple_of(self.resampler_heads) {
             bail!(
                 Weights,
                 "resampler.hidden_size {} is not divisible by resampler.num_heads {}",

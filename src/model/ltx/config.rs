@@ -80,7 +80,7 @@ impl LtxConfig {
         if self.in_channels == 0 || self.out_channels == 0 || self.caption_channels == 0 {
             bail!(Weights, "{what}: in_channels, out_channels and caption_channels must be positive");
         }
-        if d % 2 != 0 {
+        if !d.is_multiple_of(2) {
             bail!(Weights, "{what}: inner dim {d} (heads × head_dim) must be even for the interleaved rope");
         }
         if d / 6 < 2 {
@@ -113,7 +113,7 @@ impl LtxConfig {
         if !self.attention_bias || !self.attention_out_bias {
             bail!(Unsupported, "{what}: attention_bias and attention_out_bias must be true");
         }
-        if !(self.norm_eps > 0.0) {
+        if self.norm_eps.is_nan() || self.norm_eps <= 0.0 {
             bail!(Weights, "{what}: norm_eps {} must be positive", self.norm_eps);
         }
         Ok(())

@@ -66,8 +66,8 @@ impl RopeTables {
         let mut c = Vec::with_capacity(self.batch * self.tokens * w);
         let mut s = Vec::with_capacity(self.batch * self.tokens * w);
         for r in 0..self.batch * self.tokens {
-            c.extend(std::iter::repeat(1.0).take(lead));
-            s.extend(std::iter::repeat(0.0).take(lead));
+            c.extend(std::iter::repeat_n(1.0, lead));
+            s.extend(std::iter::repeat_n(0.0, lead));
             for p in 0..self.pairs {
                 let (cv, sv) = (self.cos[r * self.pairs + p], self.sin[r * self.pairs + p]);
                 c.extend([cv, cv]);
@@ -108,7 +108,7 @@ pub fn video_rope_cfg(dim: usize) -> RopeCfg {
 /// `ω_j·(2·pos_a − 1)` for axis a ∈ (f, h, w) (frequency-major).
 pub fn video_rope(dim: usize, grid: VideoGrid, coords: &VideoCoords) -> Result<RopeTables> {
     let n = dim / 6;
-    if n < 2 || dim % 2 != 0 {
+    if n < 2 || !dim.is_multiple_of(2) {
         bail!(Shape, "video rope: dim {dim} must be even with at least 2 frequencies per axis");
     }
     let tokens = grid.tokens();
@@ -178,7 +178,7 @@ pub fn action_rope_cfg(heads: usize, head_dim: usize) -> RopeCfg {
 /// SG-WAM's 1D action rope over `tokens` positions (state 0, actions 1..H): pair j of every
 /// head turns by `pos · 1/θ^(2j/hd)` (f32, as the reference). Table `[1, tokens, hd/2]`.
 pub fn action_rope(tokens: usize, head_dim: usize, theta: f32) -> Result<RopeTables> {
-    if head_dim % 2 != 0 || head_dim == 0 || tokens == 0 {
+    if !head_dim.is_multiple_of(2) || head_dim == 0 || tokens == 0 {
         bail!(Shape, "action rope: head_dim {head_dim} must be even and positive, tokens {tokens} positive");
     }
     let pairs = head_dim / 2;

@@ -51,6 +51,8 @@ pub fn self_qkv(b: &mut GraphBuilder, prefix: &str, x: Var, d: usize, rope: Opti
 /// cross-attention module `prefix` (`attn2`, `attn_guid`); `bias` [Bk, Lk] is an additive key
 /// bias. `x` [B, N, d]; `kv` [Bk, Lk, d_kv] with Bk = B, or Bk = 1 shared by the whole batch (then
 /// the queries of all batch rows are attended as one row: the same keys, the same result).
+// The diffusers module's inputs as they are (query, context, bias, head layout, residual).
+#[allow(clippy::too_many_arguments)]
 pub fn cross_attention(
     b: &mut GraphBuilder,
     prefix: &str,
@@ -267,6 +269,8 @@ impl LtxConfig {
     /// `proj_in`, `time_embed`, `caption_projection`, the text bias and the rope tables.
     /// `latents` [B, N, C_in], `tsin` [B, T, 256] (sinusoid of σ·1000, T = 1 or N),
     /// `text` [Bt, L, C_cap], `mask` [Bt, L] (1 keep / 0 pad).
+    // The transformer's forward inputs before the blocks, as diffusers takes them.
+    #[allow(clippy::too_many_arguments)]
     pub fn embed(
         &self,
         b: &mut GraphBuilder,

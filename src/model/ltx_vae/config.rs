@@ -254,7 +254,7 @@ impl LtxVaeConfig {
                     }
                     if let Downsample::SpaceToDepth(s) = down {
                         let prod = s[0] * s[1] * s[2];
-                        if out % prod != 0 || (cin * prod) % out != 0 {
+                        if !out.is_multiple_of(prod) || !(cin * prod).is_multiple_of(out) {
                             bail!(Weights, "config: down block {i}: {cin} → {out} channels do not fit a {s:?} space-to-depth downsampler");
                         }
                     }

@@ -300,20 +300,20 @@ fn parse_text(f: &Fields, root: &Value) -> Result<TextConfig> {
         pad_token_id: f.opt(t, "pad_token_id").and_then(|x| x.as_i64()),
         eos_token_id: ids("eos_token_id"),
     };
-    if cfg.num_attention_heads % cfg.num_key_value_heads != 0 {
+    if !cfg.num_attention_heads.is_multiple_of(cfg.num_key_value_heads) {
         return Err(f.err(
             &p("num_key_value_heads"),
             &format!("{} does not divide num_attention_heads {}", cfg.num_key_value_heads, cfg.num_attention_heads),
         ));
     }
-    if cfg.linear_num_value_heads % cfg.linear_num_key_heads != 0 {
+    if !cfg.linear_num_value_heads.is_multiple_of(cfg.linear_num_key_heads) {
         return Err(f.err(
             &p("linear_num_key_heads"),
             &format!("{} does not divide linear_num_value_heads {}", cfg.linear_num_key_heads, cfg.linear_num_value_heads),
         ));
     }
     let rd = cfg.rotary_dim();
-    if rd % 2 != 0 || rd == 0 || rd > cfg.head_dim {
+    if !rd.is_multiple_of(2) || rd == 0 || rd > cfg.head_dim {
         return Err(f.err(&prf_path, &format!("gives {rd} rotary dims of head_dim {}: must be even, in (0, head_dim]", cfg.head_dim)));
     }
     if cfg.mrope_section.len() != 3 {
@@ -348,7 +348,7 @@ fn parse_vision(f: &Fields, root: &Value) -> Result<VisionConfig> {
         rope_theta: theta_v.as_f64().ok_or_else(|| f.err(&theta_path, "expected a number"))?,
         hidden_act,
     };
-    if cfg.hidden_size % cfg.num_heads != 0 || cfg.head_dim() % 4 != 0 {
+    if !cfg.hidden_size.is_multiple_of(cfg.num_heads) || !cfg.head_dim().is_multiple_of(4) {
         return Err(f.err(
             &p("num_heads"),
             &format!("hidden_size {} / num_heads {} must give a head dim divisible by 4", cfg.hidden_size, cfg.num_heads),

@@ -339,7 +339,7 @@ pub fn build_graph(b: &mut GraphBuilder, cfg: &T5Config, batch: usize, len: usiz
 
 /// The graph inputs for `ids` (i32, [B, L] row-major) and the 0/1 `mask` (same shape).
 pub fn graph_inputs(cfg: &T5Config, batch: usize, ids: &[i32], mask: &[f32]) -> Result<Tensors> {
-    if batch == 0 || ids.len() % batch != 0 || mask.len() != ids.len() {
+    if batch == 0 || !ids.len().is_multiple_of(batch) || mask.len() != ids.len() {
         bail!(Input, "t5 inputs: {} ids and {} mask values for batch {batch}", ids.len(), mask.len());
     }
     let l = ids.len() / batch;

@@ -165,17 +165,17 @@ impl WamConfig {
         if a.hidden_size == 0 || a.state_dim == 0 || a.action_dim == 0 || a.action_horizon == 0 || a.ffn_mult == 0 {
             bail!(Weights, "{what}: action_expert sizes must be positive: {a:?}");
         }
-        if self.transformer.attention_head_dim % 2 != 0 {
+        if !self.transformer.attention_head_dim.is_multiple_of(2) {
             bail!(Weights, "{what}: attention_head_dim {} must be even for the action rope", self.transformer.attention_head_dim);
         }
-        if !(a.rope_theta > 0.0) || !(a.norm_eps > 0.0) {
+        if [a.rope_theta, a.norm_eps].iter().any(|x| x.is_nan() || *x <= 0.0) {
             bail!(Weights, "{what}: action_expert.rope_theta and norm_eps must be positive");
         }
         let s = &self.sampler;
         if s.mode != "fast" && s.mode != "joint" {
             bail!(Weights, "{what}: sampler.mode {:?} (\"fast\" or \"joint\")", s.mode);
         }
-        if s.num_steps == 0 || !(s.action_shift > 0.0) || !s.guidance_scale.is_finite() {
+        if s.num_steps == 0 || s.action_shift.is_nan() || s.action_shift <= 0.0 || !s.guidance_scale.is_finite() {
             bail!(
                 Weights,
                 "{what}: sampler num_steps {} / action_shift {} / guidance_scale {} out of range",

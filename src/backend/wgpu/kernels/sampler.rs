@@ -42,14 +42,7 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
         Op::TimestepSinusoid { step, scale, clean } => {
             let (rows, tokens, h) = (node.shape[0], node.shape[1], shapes[1][0]);
             let n = rows * tokens * h;
-            let p = Params::of(&TimestepSinusoidParams {
-                n: u(n),
-                step: u(step),
-                scale,
-                clean: u(clean),
-                tokens: u(tokens),
-                h: u(h),
-            });
+            let p = Params::of(&TimestepSinusoidParams { n: u(n), step: u(step), scale, clean: u(clean), tokens: u(tokens), h: u(h) });
             let binds = vec![(3, buf(0)), (6, buf(1)), (5, out.clone())];
             let groups = cx.grid(n.div_ceil(256));
             cx.push(KernelKey::new(Entry::TimestepSinusoid), binds, p, groups);
