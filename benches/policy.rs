@@ -12,7 +12,7 @@ use std::path::PathBuf;
 use sgwam::backend::cpu::CpuBackend;
 use sgwam::backend::wgpu::WgpuBackend;
 use sgwam::backend::Backend;
-use sgwam::model::qwen3_5::preprocess::RgbImage;
+use sgwam::rgb_image::RgbImage;
 use sgwam::policy::{ActionChunk, InferOptions, Observation, Policy};
 use sgwam::sampler::Mode;
 use sgwam::tensor::Rng;

@@ -16,7 +16,7 @@ use sgwam::bundle::Component;
 use sgwam::golden::Golden;
 use sgwam::model::config::parse;
 use sgwam::model::ltx_vae::{LtxVae, LtxVaeConfig};
-use sgwam::model::qwen3_5::preprocess::RgbImage;
+use sgwam::rgb_image::RgbImage;
 use sgwam::model::t5::{T5Config, T5Tokenizer};
 use sgwam::policy::text_encoder::TextEncoder;
 use sgwam::policy::{InferOptions, Observation, Policy};

@@ -7,7 +7,7 @@ use std::path::PathBuf;
 
 use sgwam::backend::cpu::CpuBackend;
 use sgwam::bundle::Component;
-use sgwam::model::qwen3_5::preprocess::RgbImage;
+use sgwam::rgb_image::RgbImage;
 use sgwam::policy::{InferOptions, Observation, Policy};
 use sgwam::sampler::{Mode, SamplerLoop};
 use sgwam::tensor::{compare, Rng};

@@ -8,6 +8,7 @@ use std::path::PathBuf;
 use sgwam::golden::Golden;
 use sgwam::model::qwen3_5::preprocess::*;
 use sgwam::model::qwen3_5::prompt::ImageGrid;
+use sgwam::rgb_image::RgbImage;
 
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))

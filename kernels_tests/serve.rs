@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 
 use rmpv::Value;
 use sgwam::backend::cpu::CpuBackend;
-use sgwam::model::qwen3_5::preprocess::RgbImage;
+use sgwam::rgb_image::RgbImage;
 use sgwam::policy::{InferOptions, Observation, Policy};
 use sgwam::serve::protocol::{decode, encode, get, map, ndarray};
 use sgwam::serve::worker::Sampling;

@@ -13,6 +13,7 @@ pub mod model;
 pub mod npy;
 pub mod policy;
 pub mod progress;
+pub mod rgb_image;
 pub mod sampler;
 pub mod serve;
 pub mod tensor;

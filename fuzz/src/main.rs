@@ -122,8 +122,6 @@ fn main() {
     if std::env::var_os("SGWAM_MAX_IMAGE_PIXELS").is_none() {
         std::env::set_var("SGWAM_MAX_IMAGE_PIXELS", "1048576");
     }
-    // Panics are findings, reported once each by the loop, not printed by the hook.
-    std::panic::set_hook(Box::new(|_| {}));
     let which = &args[0];
     let selected: Vec<&Target> = TARGETS.iter().filter(|t| which == "all" || t.name == which).collect();
     if selected.is_empty() {
@@ -144,6 +142,9 @@ fn main() {
         }
         return;
     }
+    // Panics are findings, reported once each by the loop, not printed by the hook (a replay
+    // keeps the default hook: it prints where the panic happened).
+    std::panic::set_hook(Box::new(|_| {}));
     let secs: f64 = flag("--seconds").map(|s| s.parse().expect("--seconds N")).unwrap_or(10.0);
     let seed: u64 = flag("--seed").map(|s| s.parse().expect("--seed N")).unwrap_or(0);
     let slow = Duration::from_millis(flag("--slow-ms").map(|s| s.parse().expect("--slow-ms N")).unwrap_or(2000));

@@ -7,7 +7,8 @@ use std::path::{Path, PathBuf};
 
 use sgwam::bundle::{Bundle, Component, LoadOptions};
 use sgwam::golden::Golden;
-use sgwam::model::qwen3_5::preprocess::{preprocess_image, PreprocessConfig, RgbImage};
+use sgwam::model::qwen3_5::preprocess::{preprocess_image, PreprocessConfig};
+use sgwam::rgb_image::RgbImage;
 
 /// A fuzz target: its name (the corpus folder under fuzz/corpus/) and its body.
 pub struct Target {

@@ -240,7 +240,7 @@ fn run(device: Option<&str>, args: RunArgs) -> sgwam::Result<()> {
             let (view, path) = spec
                 .split_once('=')
                 .ok_or_else(|| sgwam::Error::Input(format!("--image {spec:?}: expected VIEW=PATH (views: {})", cams.join(", "))))?;
-            obs_images.push((view.to_string(), sgwam::model::qwen3_5::preprocess::RgbImage::open(std::path::Path::new(path))?));
+            obs_images.push((view.to_string(), sgwam::rgb_image::RgbImage::open(std::path::Path::new(path))?));
         }
     }
     let state = match state {

@@ -5,7 +5,7 @@
 use std::path::PathBuf;
 
 use crate::error::Result;
-use crate::model::qwen3_5::preprocess::RgbImage;
+use crate::rgb_image::RgbImage;
 
 /// The built-in tiny bundle, written once (random init, seed 0) under the user's cache dir.
 pub fn tiny_bundle() -> Result<PathBuf> {

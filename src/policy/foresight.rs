@@ -5,7 +5,7 @@
 
 use crate::bail;
 use crate::error::Result;
-use crate::model::qwen3_5::preprocess::RgbImage;
+use crate::rgb_image::RgbImage;
 use crate::tensor::Tensor;
 
 /// The heads' feature maps of one control step.

@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use crate::bail;
 use crate::error::{Error, Result};
-use crate::model::qwen3_5::preprocess::RgbImage;
+use crate::rgb_image::RgbImage;
 use crate::tensor::Tensor;
 
 /// Decoded frames per camera view (frame 0 reconstructs the conditioning frame).

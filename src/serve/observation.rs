@@ -9,7 +9,7 @@ use rmpv::ValueRef;
 
 use super::keys::KeyMap;
 use super::protocol::{self, get, key_str, kind, ndarray};
-use crate::model::qwen3_5::preprocess::RgbImage;
+use crate::rgb_image::RgbImage;
 use crate::policy::Observation;
 
 /// The longest image side accepted (a frame bigger than this is a client bug, not a camera).

@@ -14,7 +14,7 @@ use rmpv::Value;
 use super::keys::KeyMap;
 use super::protocol::map;
 use crate::error::Result;
-use crate::model::qwen3_5::preprocess::RgbImage;
+use crate::rgb_image::RgbImage;
 use crate::policy::{InferOptions, Observation, Policy};
 
 /// The instruction of the warm-up request (the planner compiles one graph per prompt length;

@@ -319,6 +319,10 @@ fn parse_text(f: &Fields, root: &Value) -> Result<TextConfig> {
     if cfg.mrope_section.len() != 3 {
         return Err(f.err(&sec_path, &format!("{:?} must have 3 entries (T, H, W)", cfg.mrope_section)));
     }
+    // Each section counts rotary frequencies (rd / 2 of them); larger is a corrupt config.
+    if let Some(s) = cfg.mrope_section.iter().find(|&&s| s > rd / 2) {
+        return Err(f.err(&sec_path, &format!("entry {s} exceeds the {} rotary frequencies (rotary dims {rd} / 2)", rd / 2)));
+    }
     Ok(cfg)
 }
 
@@ -402,5 +406,12 @@ mod tests {
         v["text_config"]["num_key_value_heads"] = serde_json::json!(3);
         let e = Qwen35Config::from_json(&v, "config.json").unwrap_err().to_string();
         assert!(e.contains("num_key_value_heads"), "{e}");
+        // Found by the manifest fuzz target: a huge section overflowed the M-RoPE table builder.
+        let mut v = golden_cfg("tiny_f32");
+        let sec = v["text_config"]["rope_parameters"]["mrope_section"].as_array().cloned();
+        assert!(sec.is_some(), "tiny_f32 keeps mrope_section under rope_parameters");
+        v["text_config"]["rope_parameters"]["mrope_section"] = serde_json::json!([3, u64::MAX, 1]);
+        let e = Qwen35Config::from_json(&v, "config.json").unwrap_err().to_string();
+        assert!(e.contains("mrope_section") && e.contains("rotary frequencies"), "{e}");
     }
 }
