@@ -12,8 +12,8 @@ use std::path::PathBuf;
 use sgwam::backend::cpu::CpuBackend;
 use sgwam::backend::wgpu::WgpuBackend;
 use sgwam::backend::Backend;
-use sgwam::rgb_image::RgbImage;
 use sgwam::policy::{ActionChunk, InferOptions, Observation, Policy};
+use sgwam::rgb_image::RgbImage;
 use sgwam::sampler::Mode;
 use sgwam::tensor::Rng;
 

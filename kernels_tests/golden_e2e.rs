@@ -16,10 +16,10 @@ use sgwam::bundle::Component;
 use sgwam::golden::Golden;
 use sgwam::model::config::parse;
 use sgwam::model::ltx_vae::{LtxVae, LtxVaeConfig};
-use sgwam::rgb_image::RgbImage;
 use sgwam::model::t5::{T5Config, T5Tokenizer};
 use sgwam::policy::text_encoder::TextEncoder;
 use sgwam::policy::{InferOptions, Observation, Policy};
+use sgwam::rgb_image::RgbImage;
 use sgwam::tensor::{compare, Tensor};
 
 const GOLDEN: &str = "kernels_tests/golden/e2e/tiny";

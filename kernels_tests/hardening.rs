@@ -13,9 +13,9 @@ use sgwam::bundle::validate::{dtype_mislabels, mislabel_in, read_header};
 use sgwam::bundle::{Bundle, Component, LoadOptions};
 use sgwam::golden::Report;
 use sgwam::model::qwen3_5::preprocess::PreprocessConfig;
-use sgwam::rgb_image::RgbImage;
 use sgwam::policy::guard::{activation_peak_bytes, check_actions, check_instruction, check_vision_patches};
 use sgwam::policy::{InferOptions, Observation, Policy};
+use sgwam::rgb_image::RgbImage;
 use sgwam::tensor::{DType, Rng, Tensor};
 
 use crate::bundle::Scratch;

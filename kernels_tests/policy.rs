@@ -7,8 +7,8 @@ use std::path::PathBuf;
 
 use sgwam::backend::cpu::CpuBackend;
 use sgwam::bundle::Component;
-use sgwam::rgb_image::RgbImage;
 use sgwam::policy::{InferOptions, Observation, Policy};
+use sgwam::rgb_image::RgbImage;
 use sgwam::sampler::{Mode, SamplerLoop};
 use sgwam::tensor::{compare, Rng};
 

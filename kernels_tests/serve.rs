@@ -13,8 +13,8 @@ use std::time::{Duration, Instant};
 
 use rmpv::Value;
 use sgwam::backend::cpu::CpuBackend;
-use sgwam::rgb_image::RgbImage;
 use sgwam::policy::{InferOptions, Observation, Policy};
+use sgwam::rgb_image::RgbImage;
 use sgwam::serve::protocol::{decode, encode, get, map, ndarray};
 use sgwam::serve::worker::Sampling;
 use sgwam::serve::{ServeOptions, Server};

@@ -9,8 +9,8 @@ use rmpv::ValueRef;
 
 use super::keys::KeyMap;
 use super::protocol::{self, get, key_str, kind, ndarray};
-use crate::rgb_image::RgbImage;
 use crate::policy::Observation;
+use crate::rgb_image::RgbImage;
 
 /// The longest image side accepted (a frame bigger than this is a client bug, not a camera).
 pub const MAX_IMAGE_SIDE: usize = 8192;

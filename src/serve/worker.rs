@@ -14,8 +14,8 @@ use rmpv::Value;
 use super::keys::KeyMap;
 use super::protocol::map;
 use crate::error::Result;
-use crate::rgb_image::RgbImage;
 use crate::policy::{InferOptions, Observation, Policy};
+use crate::rgb_image::RgbImage;
 
 /// The instruction of the warm-up request (the planner compiles one graph per prompt length;
 /// a LIBERO-style instruction warms the common one).
