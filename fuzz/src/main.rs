@@ -4,11 +4,14 @@
 //! know the formats' weak spots instead (lengths, offsets, shapes and numbers in JSON, cut
 //! and spliced files). Findings are written to fuzz/findings/<target>-<hash>.bin.
 //!
+//! It is the engine's `fuzz` test target (`harness = false`), so it shares the test build:
+//!
 //! ```text
-//! sgwam-fuzz <target|all> [--seconds N] [--seed N] [--slow-ms N]
-//! sgwam-fuzz <target> --replay FILE
-//! sgwam-fuzz --list
-//! sgwam-fuzz --write-seeds
+//! cargo test --test fuzz                                  every target for SGWAM_FUZZ_SECONDS (6) each,
+//!                                                         mutation seed SGWAM_FUZZ_SEED (0): part of `cargo test`
+//! cargo test --test fuzz -- <target|all> [--seconds N] [--seed N] [--slow-ms N]
+//! cargo test --test fuzz -- <target> --replay FILE
+//! cargo test --test fuzz -- --list | --write-seeds
 //! ```
 
 mod mutate;
@@ -21,8 +24,9 @@ use std::time::{Duration, Instant};
 
 use targets::{Scratch, Target, TARGETS};
 
+/// `fuzz/` of the engine's checkout (corpus, findings).
 fn fuzz_dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).to_path_buf()
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz")
 }
 
 fn seeds(t: &Target, scratch: &Scratch) -> Vec<Vec<u8>> {
@@ -111,7 +115,7 @@ fn main() {
         std::fs::write(fuzz_dir().join("corpus/manifest/tiny.json"), s.manifest()).expect("manifest seed");
         return;
     }
-    if args.first().map(String::as_str) == Some("--list") || args.is_empty() {
+    if args.first().map(String::as_str) == Some("--list") {
         for t in TARGETS {
             println!("{}", t.name);
         }
@@ -122,11 +126,17 @@ fn main() {
     if std::env::var_os("SGWAM_MAX_IMAGE_PIXELS").is_none() {
         std::env::set_var("SGWAM_MAX_IMAGE_PIXELS", "1048576");
     }
-    let which = &args[0];
+    // Plain `cargo test` passes no arguments: every target, briefly.
+    let which = args.first().cloned().unwrap_or_else(|| "all".into());
     let selected: Vec<&Target> = TARGETS.iter().filter(|t| which == "all" || t.name == which).collect();
     if selected.is_empty() {
-        eprintln!("unknown target {which:?}; known: all, {}", TARGETS.iter().map(|t| t.name).collect::<Vec<_>>().join(", "));
-        std::process::exit(2);
+        // `cargo test -- <filter>` hands its filter to every test binary: a filter that names
+        // no fuzz target selects nothing here, as it would in a libtest binary.
+        println!(
+            "fuzz: {which:?} names no target (known: all, {}); nothing fuzzed",
+            TARGETS.iter().map(|t| t.name).collect::<Vec<_>>().join(", ")
+        );
+        return;
     }
     let scratch = Scratch::new();
     if let Some(file) = flag("--replay") {
@@ -145,8 +155,9 @@ fn main() {
     // Panics are findings, reported once each by the loop, not printed by the hook (a replay
     // keeps the default hook: it prints where the panic happened).
     std::panic::set_hook(Box::new(|_| {}));
-    let secs: f64 = flag("--seconds").map(|s| s.parse().expect("--seconds N")).unwrap_or(10.0);
-    let seed: u64 = flag("--seed").map(|s| s.parse().expect("--seed N")).unwrap_or(0);
+    let env = |k: &str| std::env::var(k).ok();
+    let secs: f64 = flag("--seconds").or_else(|| env("SGWAM_FUZZ_SECONDS")).map(|s| s.parse().expect("--seconds N")).unwrap_or(6.0);
+    let seed: u64 = flag("--seed").or_else(|| env("SGWAM_FUZZ_SEED")).map(|s| s.parse().expect("--seed N")).unwrap_or(0);
     let slow = Duration::from_millis(flag("--slow-ms").map(|s| s.parse().expect("--slow-ms N")).unwrap_or(2000));
     let mut total = 0;
     for t in selected {
