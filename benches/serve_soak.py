@@ -81,7 +81,10 @@ def main():
             timing.append(out["server_timing"])
             act = out["actions"]
             assert act.shape == (h, a) and np.isfinite(act).all(), (act.shape, i)
-            state = state + 0.01 * np.resize(act[0].astype(np.float64), s)
+            # Follow the actions like a robot would, within the joints' range: an unbounded
+            # random walk leaves the bundle's statistics after a few hundred requests, and the
+            # server rightly refuses such a state.
+            state = np.clip(state + 0.01 * np.resize(act[0].astype(np.float64), s), -3.0, 3.0)
             if i in (10, args.requests) or i % 100 == 0:
                 rss[i] = rss_kib(server.pid)
         lat = np.array(lat_ms)

@@ -42,6 +42,9 @@ fn seeds(t: &Target, scratch: &Scratch) -> Vec<Vec<u8>> {
     if t.name == "manifest" {
         out.push(scratch.manifest());
     }
+    if t.name == "serve_message" {
+        out.push(targets::serve_message_seed());
+    }
     out
 }
 

@@ -16,17 +16,14 @@ pub struct Target {
     pub run: fn(&Scratch, &[u8]),
 }
 
-/// Every target. To add the server's message parser (src/serve, written separately), add a
-/// `Target { name: "serve_message", run: serve_message }` whose body hands the bytes to the
-/// parser the server uses for one request, plus seeds in fuzz/corpus/serve_message/ —
-/// SERVE_MESSAGE_HOOK below marks the place.
+/// Every target.
 pub const TARGETS: &[Target] = &[
     Target { name: "manifest", run: manifest },
     Target { name: "safetensors_header", run: safetensors_header },
     Target { name: "golden", run: golden },
     Target { name: "npy", run: npy },
     Target { name: "observation_image", run: observation_image },
-    // SERVE_MESSAGE_HOOK: Target { name: "serve_message", run: serve_message },
+    Target { name: "serve_message", run: serve_message },
 ];
 
 /// Per-process working files: a random-init tiny bundle whose manifest the `manifest` target
@@ -115,4 +112,37 @@ fn observation_image(s: &Scratch, data: &[u8]) {
     if let Ok(img) = RgbImage::decode(data, "fuzz image") {
         let _ = preprocess_image(&img, &s.preprocess);
     }
+}
+
+/// One `sgwam serve` request: the msgpack decoder and the observation parser the connection
+/// runs on every message (keys, nesting, numpy arrays, dtypes, shapes, the resize).
+fn serve_message(_: &Scratch, data: &[u8]) {
+    use sgwam::serve::keys::KeyMap;
+    use sgwam::serve::observation::{observation, Expect};
+    let keys = KeyMap::new(&["image".into(), "wrist_image".into()], None, &[]).expect("default keys");
+    let ex = Expect { keys: &keys, state_dim: 8, image_size: (32, 32) };
+    let _ = sgwam::serve::protocol::decode(data).and_then(|v| observation(&v, &ex));
+}
+
+/// A LIBERO-style request as openpi-client encodes it (numpy arrays as `__ndarray__` maps).
+pub fn serve_message_seed() -> Vec<u8> {
+    use rmpv::Value;
+    use sgwam::serve::protocol::{encode, map};
+    let bin = |k: &str| Value::Binary(k.as_bytes().to_vec());
+    let nd = |dtype: &str, shape: &[u64], data: Vec<u8>| {
+        Value::Map(vec![
+            (bin("__ndarray__"), Value::Boolean(true)),
+            (bin("data"), Value::Binary(data)),
+            (bin("dtype"), Value::from(dtype)),
+            (bin("shape"), Value::Array(shape.iter().map(|&d| Value::from(d)).collect())),
+        ])
+    };
+    let image = |h: u64, w: u64| nd("|u1", &[h, w, 3], (0..h * w * 3).map(|i| (i * 7 % 251) as u8).collect());
+    let state: Vec<u8> = (0..8).flat_map(|i| (0.1 * i as f64 - 0.3).to_le_bytes()).collect();
+    encode(&map(vec![
+        ("observation/image", image(24, 40)),
+        ("observation/wrist_image", image(32, 32)),
+        ("observation/state", nd("<f8", &[8], state)),
+        ("prompt", Value::from("put the bowl on the plate")),
+    ]))
 }
