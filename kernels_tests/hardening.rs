@@ -19,7 +19,7 @@ use sgwam::rgb_image::RgbImage;
 use sgwam::tensor::{DType, Rng, Tensor};
 
 use crate::bundle::Scratch;
-use crate::weights_tool::{p, tool, upstream_from};
+use crate::weights_tool::{convert_args, p, tool, upstream_from};
 
 /// Every file under `root` with its length and content hash.
 fn tree_hashes(root: &Path) -> BTreeMap<PathBuf, (u64, u64)> {
@@ -47,27 +47,6 @@ fn tiny(dir: &Path, seed: u64, extra: &[&str]) {
     args.extend(extra);
     let (ok, _, e) = tool(&args);
     assert!(ok, "init failed: {e}");
-}
-
-fn convert_args(up: &Path, out: &Path) -> Vec<String> {
-    [
-        "convert",
-        "--qwen",
-        p(&up.join("qwen")),
-        "--t5",
-        p(&up.join("repo/text_encoder")),
-        "--ltx",
-        p(&up.join("repo")),
-        "--vae",
-        p(&up.join("repo")),
-        "--heads",
-        p(&up.join("heads.safetensors")),
-        "--out",
-        p(out),
-    ]
-    .iter()
-    .map(|s| s.to_string())
-    .collect()
 }
 
 fn run_tool(args: &[String]) -> (bool, String) {

@@ -35,6 +35,28 @@ pub fn p(path: &Path) -> &str {
     path.to_str().unwrap()
 }
 
+/// `weights_tool convert` of the upstream layout `upstream_from` writes under `up`, into `out`.
+pub fn convert_args(up: &Path, out: &Path) -> Vec<String> {
+    [
+        "convert",
+        "--qwen",
+        p(&up.join("qwen")),
+        "--t5",
+        p(&up.join("repo/text_encoder")),
+        "--ltx",
+        p(&up.join("repo")),
+        "--vae",
+        p(&up.join("repo")),
+        "--heads",
+        p(&up.join("heads.safetensors")),
+        "--out",
+        p(out),
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect()
+}
+
 fn expect(c: Component, cfg: &serde_json::Value) -> sgwam::Result<Vec<(String, Vec<usize>)>> {
     component_params(c, cfg)
 }
@@ -217,26 +239,7 @@ fn cli_convert_roundtrip() {
     let up = s.path().join("up");
     upstream_from(&orig, &up);
     let out = s.path().join("out");
-    let base = |out: &Path| -> Vec<String> {
-        [
-            "convert",
-            "--qwen",
-            p(&up.join("qwen")),
-            "--t5",
-            p(&up.join("repo/text_encoder")),
-            "--ltx",
-            p(&up.join("repo")),
-            "--vae",
-            p(&up.join("repo")),
-            "--heads",
-            p(&up.join("heads.safetensors")),
-            "--out",
-            p(out),
-        ]
-        .iter()
-        .map(|x| x.to_string())
-        .collect()
-    };
+    let base = |out: &Path| convert_args(&up, out);
     let args = base(&out);
     let (succ, _, err) = tool(&args.iter().map(String::as_str).collect::<Vec<_>>());
     assert!(succ, "convert failed:\n{err}");
