@@ -59,6 +59,25 @@ impl Weight {
             Source::Meta => bail!(Weights, "weight from {} has no data (shape-only store)", self.origin),
         }
     }
+    /// Drops this tensor's resident pages of a mapped file (after its device copy is made), so
+    /// the host does not hold a second copy of uploaded weights; a later read faults them back
+    /// in from the file. Owned and shape-only tensors are left as they are.
+    pub fn release_host_pages(&self) {
+        if let Source::Mapped { map, start, end } = &self.src {
+            // Whole pages inside the tensor only (its neighbours may still be in use), at 64 KiB
+            // so that every page size the kernel may use divides it; a misaligned range would
+            // only make madvise refuse.
+            let page = 64 << 10;
+            let (a, b) = (start.next_multiple_of(page), end / page * page);
+            if b > a {
+                // SAFETY: DONTNEED on a read-only file mapping only drops resident pages; later
+                // reads fault them back in from the file.
+                unsafe {
+                    let _ = map.unchecked_advise_range(memmap2::UncheckedAdvice::DontNeed, a, b - a);
+                }
+            }
+        }
+    }
     pub fn has_data(&self) -> bool {
         !matches!(self.src, Source::Meta)
     }

@@ -43,6 +43,20 @@ pub trait Backend {
     fn memory_stats(&self) -> Option<MemoryStats> {
         None
     }
+    /// Forgets the device copies of `weights` (call once the executables that use them are
+    /// dropped), so a component needed once per instruction can give its memory back; the next
+    /// compile uploads them again. Backends that keep no copies do nothing.
+    fn release_weights(&self, _weights: &WeightStore) {}
+    /// Device bytes of the uploaded weights whose uid `include` accepts, where the backend
+    /// keeps device copies (None: it reads the host's).
+    fn device_weight_bytes(&self, _include: &dyn Fn(u64) -> bool) -> Option<u64> {
+        None
+    }
+    /// Whether the device's memory is the host's (CPU and integrated adapters, the CPU backend):
+    /// then device weights and host memory compete for the same RAM.
+    fn shares_host_memory(&self) -> bool {
+        true
+    }
     /// Makes graph runs measure their device time (`DeviceCounters::gpu_ns`) where the device
     /// can; returns whether it can. Costs a small readback per run, so it is off by default.
     fn time_device(&self, _on: bool) -> bool {

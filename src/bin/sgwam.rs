@@ -54,6 +54,10 @@ struct RunArgs {
     /// joint mode: write the decoded future frames (PNGs) and an animated GIF per view here.
     #[arg(long)]
     save_video: Option<PathBuf>,
+    /// Text encoder residency: auto (evict T5 after each new instruction where the device
+    /// shares host memory and the bundle's weights exceed half of it), keep or evict.
+    #[arg(long, default_value = "auto")]
+    text_encoder: sgwam::policy::TextEncoderResidency,
 }
 
 #[derive(clap::Args)]
@@ -210,8 +214,21 @@ fn parse_state(s: &str) -> sgwam::Result<Vec<f32>> {
 }
 
 fn run(device: Option<&str>, args: RunArgs) -> sgwam::Result<()> {
-    let RunArgs { bundle, images, state, instruction, backend: backend_kind, mode, steps, cfg, seed, out, save_foresight, save_video } =
-        args;
+    let RunArgs {
+        bundle,
+        images,
+        state,
+        instruction,
+        backend: backend_kind,
+        mode,
+        steps,
+        cfg,
+        seed,
+        out,
+        save_foresight,
+        save_video,
+        text_encoder,
+    } = args;
     let mode = match (mode.as_deref(), &save_video) {
         (Some(m), _) => Some(m.parse::<sgwam::sampler::Mode>()?),
         (None, Some(_)) => Some(sgwam::sampler::Mode::Joint),
@@ -227,7 +244,7 @@ fn run(device: Option<&str>, args: RunArgs) -> sgwam::Result<()> {
     let out = sgwam::io_limits::check_run_outputs(out.as_deref(), save_foresight.as_deref(), save_video.as_deref(), &image_paths)?;
     let be = backend(backend_kind, device)?;
     let t = std::time::Instant::now();
-    let mut policy = Policy::load(&dir, be)?;
+    let mut policy = Policy::load(&dir, be)?.with_text_encoder_residency(text_encoder);
     let load_ms = t.elapsed().as_secs_f64() * 1e3;
     let cams = policy.bundle.cameras().to_vec();
     let mut obs_images = vec![];
@@ -287,6 +304,12 @@ fn run(device: Option<&str>, args: RunArgs) -> sgwam::Result<()> {
     if let (Some(d), Some(c)) = (&chunk.denoise, &chunk.per_chunk) {
         println!("device work: denoising stage {}; whole chunk {}", work(d), work(c));
     }
+    let memory = policy.memory_report();
+    print!(
+        "memory (text encoder {} after use):\n{}",
+        if policy.evicts_text_encoder() { "evicted" } else { "kept" },
+        sgwam::policy::memory::format_memory_table(&memory)
+    );
     if let (Some(dir), Some(f)) = (&save_foresight, &chunk.foresight) {
         let n = save_foresight_pngs(dir, f, &cams)?;
         println!("wrote {n} foresight images to {}", dir.display());
@@ -309,6 +332,12 @@ fn run(device: Option<&str>, args: RunArgs) -> sgwam::Result<()> {
             "per_step": chunk.per_step,
             "denoise": chunk.denoise,
             "per_chunk": chunk.per_chunk,
+            "memory": memory.iter().map(|m| serde_json::json!({
+                "component": m.component,
+                "disk_bytes": m.disk_bytes,
+                "device_bytes": m.device_bytes,
+                "peak_activation_bytes": m.peak_activation_bytes,
+            })).collect::<Vec<_>>(),
         });
         std::fs::write(&p, serde_json::to_string_pretty(&json).unwrap()).map_err(|e| sgwam::Error::io(&p, e))?;
         sgwam::npy::write_f32(&npy, &[chunk.horizon, chunk.action_dim], &chunk.actions)?;

@@ -20,8 +20,10 @@ pub mod fast;
 pub mod foresight;
 pub mod guard;
 pub mod joint;
+pub mod memory;
 pub mod params;
 pub mod planner;
+pub mod residency;
 pub mod text_encoder;
 pub mod vae;
 pub mod video;
@@ -59,6 +61,7 @@ pub use video::FutureVideo;
 use fast::FastMode;
 use joint::{JointInputs, JointMode};
 use planner::{Planner, PlannerKey};
+pub use residency::TextEncoderResidency;
 use text_encoder::TextEncoder;
 use vae::{VaeDecoder, VaeEncoder};
 
@@ -154,6 +157,8 @@ pub struct Policy {
     decoders: HashMap<[usize; 3], VaeDecoder>,
     fast: HashMap<WamKey, FastMode>,
     joint: HashMap<WamKey, JointMode>,
+    /// Whether the text encoder's device copy goes after each new instruction (`residency`).
+    evict_text_encoder: bool,
 }
 
 /// Frames go to the VAE at the nearest multiple of 32 per side, at most 256.
@@ -179,6 +184,11 @@ fn vae_frame(img: &RgbImage, h: usize, w: usize) -> Result<Vec<f32>> {
         }
     }
     Ok(frame)
+}
+
+/// Bytes of a store's tensors as stored (on disk, for a bundle's).
+fn store_bytes(store: &WeightStore) -> u64 {
+    store.iter().map(|(_, w)| w.nbytes() as u64).sum()
 }
 
 /// The compiled value of `key`, built by `make` on first use.
@@ -274,7 +284,22 @@ impl Policy {
             decoders: HashMap::new(),
             fast: HashMap::new(),
             joint: HashMap::new(),
-        })
+            evict_text_encoder: false,
+        }
+        .with_text_encoder_residency(TextEncoderResidency::Auto))
+    }
+
+    /// Sets when the text encoder's device weights are evicted (see `residency`); `Auto` decides
+    /// from the bundle's weight bytes, the device and the host's memory.
+    pub fn with_text_encoder_residency(mut self, r: TextEncoderResidency) -> Policy {
+        let weight_bytes: u64 = Component::ALL.iter().map(|&c| store_bytes(self.bundle.store(c))).sum();
+        self.evict_text_encoder = r.evicts(weight_bytes, self.backend.shares_host_memory(), residency::host_memory_bytes());
+        self
+    }
+
+    /// Whether the text encoder is evicted after each new instruction.
+    pub fn evicts_text_encoder(&self) -> bool {
+        self.evict_text_encoder
     }
 
     /// Compiles (and runs once) every graph a call with `opts` makes for observations shaped
@@ -372,6 +397,9 @@ impl Policy {
         let t = Mark::now(self.backend.as_ref());
         let (text, mask) = self.t5.encode(self.backend.as_ref(), &obs.instruction)?;
         let text = TextContext { mask: mask.f32()?.to_vec(), embeds: text };
+        if self.evict_text_encoder {
+            self.t5.evict(self.backend.as_ref());
+        }
         stages.end(self.backend.as_ref(), "text", t);
 
         let t = Mark::now(self.backend.as_ref());

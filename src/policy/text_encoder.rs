@@ -131,6 +131,22 @@ impl TextEncoder {
         &self.graph
     }
 
+    /// Drops the compiled graph and its device weights (`Backend::release_weights`); the
+    /// instruction cache stays, and the next new instruction compiles and uploads again.
+    /// Returns whether anything was resident.
+    pub fn evict(&mut self, backend: &dyn Backend) -> bool {
+        let resident = self.exec.take().is_some();
+        if resident {
+            backend.release_weights(&self.weights);
+        }
+        resident
+    }
+
+    /// Whether the graph is compiled (its weights on the device).
+    pub fn is_resident(&self) -> bool {
+        self.exec.is_some()
+    }
+
     /// How many times the graph has run (cache hits do not run it).
     pub fn runs(&self) -> u64 {
         self.runs

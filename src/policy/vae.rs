@@ -21,6 +21,8 @@ pub struct VaeEncoder {
     input_rows: Vec<usize>,
     pub plan: BandPlan,
     norm: NormParams,
+    /// Activation memory of the compiled graph at its peak (`guard::activation_peak_bytes`).
+    pub activation_bytes: u64,
 }
 
 impl VaeEncoder {
@@ -31,6 +33,7 @@ impl VaeEncoder {
         let exec = backend.compile(&g.graph, &vae.weights)?;
         let [fl, hl, wl] = vae.latent_dims(frames)?;
         Ok(VaeEncoder {
+            activation_bytes: crate::policy::guard::activation_peak_bytes(&g.graph),
             exec,
             frames,
             latent: [fl, hl, wl, vae.config.latent_channels],
@@ -90,6 +93,8 @@ pub struct VaeDecoder {
     noise_inputs: Vec<(String, [usize; 2])>,
     multiplier: Option<f32>,
     timestep_proj: Option<Vec<f32>>,
+    /// Activation memory of the compiled graph at its peak (`guard::activation_peak_bytes`).
+    pub activation_bytes: u64,
     noise_scale: f32,
     rng: Rng,
     pub plan: BandPlan,
@@ -111,6 +116,7 @@ impl VaeDecoder {
         let frames = vae.frame_dims(latent)?;
         let multiplier = vae.timestep_scale_multiplier;
         Ok(VaeDecoder {
+            activation_bytes: crate::policy::guard::activation_peak_bytes(&g.graph),
             exec,
             latent: [latent[0], latent[1], latent[2], vae.config.latent_channels],
             frames,

@@ -114,7 +114,14 @@ pub struct Gpu {
     pub fault: Arc<Mutex<Option<String>>>,
     /// Compiled pipelines kept across processes, where the adapter has `PIPELINE_CACHE`.
     pub pipeline_cache: Option<DiskPipelineCache>,
+    /// Bytes written through the queue (weight uploads) since the last flush: wgpu keeps each
+    /// write in a staging copy until a submission completes, so uploads flush every
+    /// `STAGING_FLUSH_BYTES` to keep the host copy bounded (`Gpu::staged`).
+    staged_bytes: std::sync::atomic::AtomicU64,
 }
+
+/// Staging memory an upload may pile up before it is flushed to the device.
+pub const STAGING_FLUSH_BYTES: u64 = 256 << 20;
 
 /// wgpu's pipeline cache backed by a file in the user's cache directory
 /// (`…/sgwam/pipelines/<adapter>-<driver hash>.bin`), keyed by adapter and driver so another
@@ -171,6 +178,18 @@ impl DiskPipelineCache {
 }
 
 impl Gpu {
+    /// Records `bytes` just written through the queue; past `STAGING_FLUSH_BYTES` submits
+    /// nothing and waits, which runs the pending copies and frees their staging buffers.
+    pub fn staged(&self, bytes: u64) {
+        use std::sync::atomic::Ordering::Relaxed;
+        if self.staged_bytes.fetch_add(bytes, Relaxed) + bytes >= STAGING_FLUSH_BYTES {
+            self.staged_bytes.store(0, Relaxed);
+            self.queue.submit(std::iter::empty());
+            // A lost device reports itself at the next graph run (`fault`).
+            let _ = self.device.poll(wgpu::PollType::Wait { submission_index: None, timeout: None });
+        }
+    }
+
     /// Loop iterations one shader invocation may run in total before the driver silently ends
     /// its loops: gallivm (llvmpipe, lavapipe) stops every loop of a shader once 65535
     /// iterations have run, counted together over all its loops (`LP_MAX_TGSI_LOOP_ITERATIONS`),
@@ -245,7 +264,18 @@ impl Gpu {
         let pipeline_cache =
             if features.contains(wgpu::Features::PIPELINE_CACHE) { DiskPipelineCache::open(&device, &adapter.get_info()) } else { None };
         let counters = Arc::new(Counters::default());
-        Ok(Arc::new(Gpu { device, queue, adapter: summ, features, limits, variants, counters, fault, pipeline_cache }))
+        Ok(Arc::new(Gpu {
+            device,
+            queue,
+            adapter: summ,
+            features,
+            limits,
+            variants,
+            counters,
+            fault,
+            pipeline_cache,
+            staged_bytes: Default::default(),
+        }))
     }
 
     /// Fails if the device reported an error or was lost since the last check.

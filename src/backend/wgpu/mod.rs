@@ -68,6 +68,7 @@ impl WgpuBackend {
             Layout::Table => upload::upload_table(&self.gpu, name, w)?,
             Layout::Widened => upload::upload_widened(&self.gpu, name, w)?,
         });
+        w.release_host_pages();
         self.weights.lock().unwrap().insert((w.uid, layout), g.clone());
         Ok(g)
     }
@@ -133,6 +134,16 @@ impl Backend for WgpuBackend {
             peak_activation_bytes: c.peak_activation_bytes.load(Relaxed),
             largest_plan_bytes: c.largest_plan_bytes.load(Relaxed),
         })
+    }
+    fn release_weights(&self, weights: &WeightStore) {
+        let uids: std::collections::HashSet<u64> = weights.iter().map(|(_, w)| w.uid).collect();
+        self.weights.lock().unwrap().retain(|(uid, _), _| !uids.contains(uid));
+    }
+    fn device_weight_bytes(&self, include: &dyn Fn(u64) -> bool) -> Option<u64> {
+        Some(self.weights.lock().unwrap().iter().filter(|((uid, _), _)| include(*uid)).map(|(_, w)| w.bytes()).sum())
+    }
+    fn shares_host_memory(&self) -> bool {
+        matches!(self.gpu.adapter.device_type, wgpu::DeviceType::Cpu | wgpu::DeviceType::IntegratedGpu)
     }
     fn time_device(&self, on: bool) -> bool {
         let can = self.gpu.features.contains(wgpu::Features::TIMESTAMP_QUERY);

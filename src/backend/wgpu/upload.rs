@@ -72,6 +72,7 @@ fn make_buffer(gpu: &Gpu, bytes: &[u8], label: &str) -> wgpu::Buffer {
         gpu.queue.write_buffer(&buf, 0, &padded);
     }
     super::counters::Counters::add(&gpu.counters.bytes_uploaded, bytes.len() as u64);
+    gpu.staged(bytes.len() as u64);
     buf
 }
 
@@ -203,6 +204,7 @@ pub fn upload_linear_tex(gpu: &Gpu, name: &str, w: &Weight) -> Result<GpuWeight>
                 wgpu::Extent3d { width: width as u32, height: 64, depth_or_array_layers: 1 },
             );
             super::counters::Counters::add(&gpu.counters.bytes_uploaded, t.len() as u64);
+            gpu.staged(t.len() as u64);
         }
         let view = texture.create_view(&Default::default());
         tex.push(TexChunk { view, start: n0, count: nc, _texture: texture });
