@@ -296,3 +296,36 @@ fn walk(d: &std::path::Path) -> Vec<PathBuf> {
     }
     out
 }
+
+/// The text encoder evicted after use (`TextEncoderResidency::Evict`) gives its device weights
+/// back, changes no action bit, and comes back for a new instruction; the memory table accounts
+/// for every component.
+#[test]
+fn evicted_text_encoder_frees_its_device_weights_and_changes_nothing() {
+    use sgwam::policy::TextEncoderResidency;
+    let dir = tiny_bundle("evict");
+    let gpu = crate::harness::gpu().clone();
+    let mut keep = Policy::load(&dir, Box::new(gpu.clone())).unwrap().with_text_encoder_residency(TextEncoderResidency::Keep);
+    let mut evict = Policy::load(&dir, Box::new(gpu.clone())).unwrap().with_text_encoder_residency(TextEncoderResidency::Evict);
+    assert!(evict.evicts_text_encoder() && !keep.evicts_text_encoder());
+    let obs = observation(&keep, 5);
+    let o = InferOptions { seed: Some(2), ..Default::default() };
+    let a = keep.infer(&obs, &o).unwrap();
+    let b = evict.infer(&obs, &o).unwrap();
+    assert_eq!(a.actions, b.actions, "evicting the text encoder after use changed the actions");
+    let text_bytes = |p: &Policy| p.memory_report().iter().find(|m| m.component == "text_encoder").unwrap().device_bytes;
+    assert!(text_bytes(&keep).unwrap() > 0, "the kept text encoder holds no device weights");
+    assert_eq!(text_bytes(&evict), Some(0), "the evicted text encoder still holds device weights");
+    for m in evict.memory_report() {
+        assert!(m.disk_bytes > 0, "{}: no bytes on disk", m.component);
+        if m.component != "text_encoder" {
+            assert!(m.device_bytes.unwrap() > 0 && m.peak_activation_bytes > 0, "{m:?}: nothing on the device after a run");
+        }
+    }
+    // A new instruction compiles the encoder again; the result equals the kept encoder's.
+    let obs2 = Observation { instruction: "open the top drawer".into(), ..obs };
+    assert_eq!(keep.infer(&obs2, &o).unwrap().actions, evict.infer(&obs2, &o).unwrap().actions);
+    // The CPU reference reads host weights: no device column.
+    let cpu = Policy::load(&dir, Box::new(CpuBackend)).unwrap();
+    assert!(cpu.memory_report().iter().all(|m| m.device_bytes.is_none()));
+}

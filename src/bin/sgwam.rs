@@ -310,6 +310,9 @@ fn run(device: Option<&str>, args: RunArgs) -> sgwam::Result<()> {
         if policy.evicts_text_encoder() { "evicted" } else { "kept" },
         sgwam::policy::memory::format_memory_table(&memory)
     );
+    if let Some(r) = sgwam::policy::memory::peak_rss_bytes() {
+        println!("peak RSS {:.1} MiB", r as f64 / 1048576.0);
+    }
     if let (Some(dir), Some(f)) = (&save_foresight, &chunk.foresight) {
         let n = save_foresight_pngs(dir, f, &cams)?;
         println!("wrote {n} foresight images to {}", dir.display());

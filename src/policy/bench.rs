@@ -79,6 +79,11 @@ pub struct BenchReport {
     /// (it uploads, submits and reads back once per chunk).
     pub per_step: Work,
     pub memory: MemoryStats,
+    /// Per component: bytes on disk, on the device, peak activations (`Policy::memory_report`).
+    pub components: Vec<super::memory::ComponentMemory>,
+    pub text_encoder_evicted: bool,
+    /// The process's peak resident set after the run (Linux).
+    pub peak_rss_bytes: Option<u64>,
     /// Median total of the CPU reference on the same bundle and observation, when asked for.
     pub cpu_reference: Option<CpuReference>,
 }
@@ -263,6 +268,9 @@ pub fn bench(dir: &Path, backend: Box<dyn Backend>, opts: &BenchOptions, cpu_ref
         per_chunk: last.per_chunk.map(Work::from).unwrap_or_default(),
         per_step: last.per_step.map(Work::from).unwrap_or_default(),
         memory: policy.backend.memory_stats().unwrap_or_default(),
+        components: policy.memory_report(),
+        text_encoder_evicted: policy.evicts_text_encoder(),
+        peak_rss_bytes: super::memory::peak_rss_bytes(),
         cpu_reference: cpu,
     })
 }
@@ -307,6 +315,14 @@ impl BenchReport {
             m.peak_activation_bytes as f64 / 1048576.0,
             m.largest_plan_bytes as f64 / 1048576.0
         );
+        print!(
+            "per component (text encoder {} after use):\n{}",
+            if self.text_encoder_evicted { "evicted" } else { "kept" },
+            super::memory::format_memory_table(&self.components)
+        );
+        if let Some(r) = self.peak_rss_bytes {
+            println!("peak RSS {:.1} MiB", r as f64 / 1048576.0);
+        }
         if let Some(c) = &self.cpu_reference {
             let r: Vec<String> = c.speedup.iter().map(|(k, v)| format!("{k} {v:.2}×")).collect();
             println!("vs the CPU reference (cpu time / this time): {}", r.join(", "));

@@ -9,7 +9,7 @@ use super::{guard, store_bytes, Policy};
 use crate::bundle::Component;
 
 /// One row of the memory table.
-#[derive(Clone, Debug, PartialEq, Eq)]
+#[derive(Clone, Debug, PartialEq, Eq, serde::Serialize)]
 pub struct ComponentMemory {
     pub component: &'static str,
     /// The bundle's tensors as stored (bf16 in presets).
@@ -71,4 +71,12 @@ pub fn format_memory_table(rows: &[ComponentMemory]) -> String {
         s += &format!("{:<13} {:>12} {:>12} {:>14}\n", r.component, mib(r.disk_bytes), dev, mib(r.peak_activation_bytes));
     }
     s
+}
+
+/// This process's peak resident set (`VmHWM` of /proc/self/status), where the OS says.
+pub fn peak_rss_bytes() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib * 1024)
 }
