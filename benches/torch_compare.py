@@ -46,7 +46,7 @@ present, the random-init bf16 weights) of --planner-bundle (a `weights_tool init
 bundle); without weights, random init rounded to bf16. Compute in --planner-dtype (f32, or bf16).
 About 9 GB of RAM in f32: run it under `flock /work/bigmem.lock`.
 --full-vae (slow) times the full-size LTX-Video 0.9.1 VAE encode (diffusers AutoencoderKLLTXVideo,
-the published 0.9.1 layout, random weights) of 9 frames of 256 x 256.
+the published 0.9.1 layout, random weights) of 9 frames of 256 x 256 (about 4.6 GB peak: flock too).
 sgwam has no command that times those two exact shapes: see docs/torch_compare.md.
 
 Needs torch 2.15.0, transformers 5.27.1, diffusers 0.43.0 (weights_tool/python/requirements.txt),
