@@ -14,7 +14,7 @@ torch.set_num_threads(1)
 from sgwam_ref.config import get_preset, validate  # noqa: E402
 from sgwam_ref.fusion import SGWAMHeads, fusion_pe  # noqa: E402
 from sgwam_ref.init import randomize_  # noqa: E402
-from sgwam_ref.sampler import sample_actions_fast, shifted_schedule  # noqa: E402
+from sgwam_ref.sampler import pack_latents, sample_actions_fast, sample_joint, shifted_schedule, unpack_latents  # noqa: E402
 from sgwam_ref.wam import SGWAM, action_rope, attend  # noqa: E402
 
 
@@ -210,6 +210,57 @@ def test_sampler():
     assert maxdiff(vc["action_velocity"], o2["velocity_guided"][0]) < 1e-5
     a1 = noise + (s[1] - s[0]) * o2["velocity"][0]
     assert maxdiff(a1, o2["trajectory"][1]) < 1e-6
+
+
+LTX_SCHEDULER = {
+    "_class_name": "FlowMatchEulerDiscreteScheduler", "num_train_timesteps": 1000, "shift": 1.0,
+    "use_dynamic_shifting": True, "base_shift": 0.95, "max_shift": 2.05, "base_image_seq_len": 1024,
+    "max_image_seq_len": 4096, "shift_terminal": 0.1, "invert_sigmas": False, "use_karras_sigmas": False,
+    "use_exponential_sigmas": False, "use_beta_sigmas": False, "time_shift_type": "exponential",
+}
+
+
+@torch.no_grad()
+def test_joint_sampler():
+    cfg, m = tiny_model()
+    V, F, Hh, Ww, steps = 2, 2, 3, 4, 3
+    x = make_inputs(cfg, V=V, F=1, Hh=Hh, Ww=Ww, video_t=(0.0,))
+    g = torch.Generator().manual_seed(3)
+    C = cfg["transformer"]["in_channels"]
+    cond = x["video_latents"]
+    vnoise = torch.randn(V, C, F, Hh, Ww, generator=g)
+    z = pack_latents(vnoise)
+    assert torch.equal(unpack_latents(z, F, Hh, Ww), vnoise)
+    assert torch.equal(z[0, Hh * Ww + 5], vnoise[0, :, 1, 5 // Ww, 5 % Ww])  # (f, h, w) order, channels last
+
+    def run(w, anoise):
+        return sample_joint(m, LTX_SCHEDULER, cond, x["text_embeds"], x["text_mask"], x["guidance"], x["state"],
+                            vnoise, anoise, F, Hh, Ww, steps, 5.0, w)
+
+    o1, o2 = run(1.0, x["actions"]), run(2.0, x["actions"])
+    n0 = Hh * Ww
+    for o in (o1, o2):
+        assert torch.equal(o["video_latents"][:, :n0], cond)  # the conditioning frame stays clean
+        assert o["video_sigmas"][0] == 1.0 and o["video_sigmas"][-1] == 0.0
+        assert abs(o["video_sigmas"][-2].item() - 0.1) < 1e-6  # terminal stretch
+    assert maxdiff(o1["actions"], o2["actions"]) > 1e-3 and maxdiff(o1["video_latents"], o2["video_latents"]) > 1e-3
+    # the video never depends on the actions
+    o3 = run(2.0, -x["actions"] * 2)
+    assert torch.equal(o3["video_latents"], o2["video_latents"])
+    assert maxdiff(o3["actions"], o2["actions"]) > 1e-3
+    # step 0 by hand: per-token timesteps (0 on frame 0), the joint forward, CFG, Euler on each schedule
+    lat0 = o2["video_trajectory"][0]
+    assert torch.equal(lat0[:, n0:], z[:, n0:])
+    sv, sa = o2["video_sigmas"], o2["action_sigmas"]
+    ts = torch.cat([torch.zeros(n0), torch.full((lat0.shape[1] - n0,), sv[0].item() * 1000.0)])[None].expand(V, -1)
+    args = dict(video_latents=lat0, video_timestep=ts, text_embeds=x["text_embeds"], text_mask=x["text_mask"],
+                state=x["state"], actions=x["actions"], action_timestep=(sa[0] * 1000.0).reshape(1),
+                num_frames=F, height=Hh, width=Ww)
+    c, u = m(**args, guidance=x["guidance"]), m(**args, guidance=None)
+    vv = u["sample"] + 2.0 * (c["sample"] - u["sample"])
+    va = u["action_velocity"] + 2.0 * (c["action_velocity"] - u["action_velocity"])
+    assert maxdiff(lat0[:, n0:] + (sv[1] - sv[0]) * vv[:, n0:], o2["video_trajectory"][1][:, n0:]) < 1e-5
+    assert maxdiff(x["actions"] + (sa[1] - sa[0]) * va, o2["action_trajectory"][1]) < 1e-5
 
 
 GOLDEN = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "..", "kernels_tests", "golden", "sgwam")
