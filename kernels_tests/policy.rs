@@ -261,6 +261,11 @@ fn bad_observations_are_errors_and_the_policy_survives() {
     assert!(e.contains("joint"), "{e}");
     let e = p.infer(&good, &InferOptions { noise: Some(vec![0.5; 3]), ..Default::default() }).unwrap_err().to_string();
     assert!(e.contains("noise has 3 values"), "{e}");
+    let e = p.infer(&good, &InferOptions { mode: Some(Mode::Fast), video_noise: Some(vec![0.5; 3]), ..Default::default() });
+    assert!(e.unwrap_err().to_string().contains("video_noise needs joint mode"));
+    let joint = InferOptions { mode: Some(Mode::Joint), num_steps: Some(2), ..Default::default() };
+    let e = p.infer(&good, &InferOptions { video_noise: Some(vec![0.5; 3]), ..joint.clone() }).unwrap_err().to_string();
+    assert!(e.contains("video_noise has 3 values"), "{e}");
     let e = p.infer(&good, &InferOptions { guidance_scale: Some(f32::NAN), ..Default::default() }).unwrap_err().to_string();
     assert!(e.contains("guidance scale"), "{e}");
     assert!(p.infer(&good, &o).is_ok(), "the policy must stay usable after bad input");

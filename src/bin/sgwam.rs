@@ -258,6 +258,7 @@ fn run(device: Option<&str>, args: RunArgs) -> sgwam::Result<()> {
         guidance_scale: cfg,
         seed,
         noise: None,
+        video_noise: None,
         foresight: save_foresight.is_some(),
         decode_video: save_video.is_some(),
         sampler_loop: None,

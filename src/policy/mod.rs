@@ -93,6 +93,9 @@ pub struct ActionChunk {
     pub foresight: Option<Foresight>,
     /// `joint` mode with `InferOptions::decode_video`: the decoded future frames.
     pub video: Option<FutureVideo>,
+    /// `joint` mode: the denoised video latents `[V, N, C]` (normalized, packed in (f, h, w)
+    /// order; the conditioning frame's tokens first, then the future frames').
+    pub video_latents: Option<Tensor>,
     /// Model passes over the denoising steps (one per step: CFG's unguided branch is batched
     /// into the same pass).
     pub action_passes: usize,
@@ -120,6 +123,9 @@ pub struct InferOptions {
     /// The initial action noise (H × A, normalized space) instead of drawing it from the seed:
     /// for goldens and for callers that bring their own noise.
     pub noise: Option<Vec<f32>>,
+    /// `joint` mode: the initial noise of the future video latents (`[V, N_future, C]`, packed in
+    /// (f, h, w) order, normalized space) instead of drawing it from the seed.
+    pub video_noise: Option<Vec<f32>>,
     /// Return F_tg / F_spa.
     pub foresight: bool,
     /// `joint` mode: decode the future latents to frames with the VAE.
@@ -381,7 +387,7 @@ impl Policy {
         let ctx = StepContext { guidance: &pl.guidance, text, cond, frame, state };
         let out = match run.mode {
             Mode::Fast => self.run_fast(&ctx, &run, &mut stages)?,
-            Mode::Joint => self.run_joint(&ctx, &run, opts.decode_video, &mut stages)?,
+            Mode::Joint => self.run_joint(&ctx, &run, opts, &mut stages)?,
         };
         guard::check_actions(&out.actions, self.wam.action_expert.action_dim, run.guidance_scale)?;
         let actions = self.bundle.unnormalize_actions(&out.actions)?;
@@ -400,6 +406,7 @@ impl Policy {
             guidance: pl.guidance,
             foresight,
             video: out.video,
+            video_latents: out.video_latents,
             action_passes: out.passes,
             evaluations: out.evaluations,
             sampler_loop: run.sampler_loop,
@@ -414,6 +421,9 @@ impl Policy {
         let mode = opts.mode.unwrap_or(self.bundle.sampler.mode);
         if opts.decode_video && mode != Mode::Joint {
             bail!(Input, "decode_video needs joint mode (fast mode does not denoise the video)");
+        }
+        if opts.video_noise.is_some() && mode != Mode::Joint {
+            bail!(Input, "video_noise needs joint mode (fast mode does not denoise the video)");
         }
         let steps = opts.num_steps.unwrap_or(self.bundle.sampler.num_steps);
         let seed = opts.seed.unwrap_or(self.bundle.sampler.seed);
@@ -530,11 +540,12 @@ impl Policy {
             per_step: out.per_step,
             denoise: c0.zip(be.device_counters()).map(|(b, a)| a - b),
             video: None,
+            video_latents: None,
         })
     }
 
     /// `joint` mode: future video latents and actions denoised together; optionally decoded.
-    fn run_joint(&mut self, ctx: &StepContext, run: &RunSettings, decode_video: bool, stages: &mut Stages) -> Result<Denoised> {
+    fn run_joint(&mut self, ctx: &StepContext, run: &RunSettings, opts: &InferOptions, stages: &mut Stages) -> Result<Denoised> {
         let [vh, vw] = ctx.frame;
         let lat = self.vae.latent_dims([JOINT_FRAMES, vh, vw])?;
         let cfg_on = run.guidance_scale != 1.0;
@@ -547,6 +558,15 @@ impl Policy {
         guard::check_graph_memory(&j.step_graph, "joint step")?;
         let nf = j.future_tokens();
         let vsig = self.bundle.scheduler.sigmas(run.steps, lat.iter().product())?;
+        let nv = spec.views * nf * c_lat;
+        let video_noise = match &opts.video_noise {
+            Some(n) if n.len() != nv => {
+                bail!(Input, "video_noise has {} values, the future latents have V × N_future × C = {nv}", n.len())
+            }
+            Some(n) if n.iter().any(|x| !x.is_finite()) => bail!(NonFinite, "the given video noise has a non-finite value"),
+            Some(n) => n.clone(),
+            None => Noise::stream(run.seed, 1).normal_vec(nv),
+        };
         let inputs = JointInputs {
             cond: &ctx.cond,
             text_embeds: &ctx.text.embeds,
@@ -554,7 +574,7 @@ impl Policy {
             guidance: ctx.guidance,
             state: &ctx.state,
             action_noise: run.action_noise.clone(),
-            video_noise: Noise::stream(run.seed, 1).normal_vec(spec.views * nf * c_lat),
+            video_noise,
             action_sigmas: &run.action_sigmas,
             video_sigmas: &vsig,
             guidance_scale: run.guidance_scale,
@@ -566,7 +586,7 @@ impl Policy {
             SamplerLoop::Device => j.sample_on_device(be, &inputs)?,
         };
         stages.end(be, "joint", t);
-        let video = if decode_video {
+        let video = if opts.decode_video {
             let t = Mark::now(self.backend.as_ref());
             let v = self.decode_future(&out.video_latents, lat)?;
             stages.end(self.backend.as_ref(), "decode", t);
@@ -583,6 +603,7 @@ impl Policy {
             per_step: out.per_step,
             denoise: out.chunk,
             video,
+            video_latents: Some(out.video_latents),
         })
     }
 
@@ -592,12 +613,14 @@ impl Policy {
         let dec = cached(&mut self.decoders, lat, || VaeDecoder::new(&self.vae, self.backend.as_ref(), lat, &DecodeOptions::default()))?;
         let per_view = lat.iter().product::<usize>() * c_lat;
         let all = unpack_latents(latents, lat)?;
-        let mut views = vec![];
+        let (mut views, mut decoded) = (vec![], vec![]);
         for (vi, cam) in self.bundle.cameras().iter().enumerate() {
             let z = Tensor::new(&[1, c_lat, lat[0], lat[1], lat[2]], all.f32()?[vi * per_view..(vi + 1) * per_view].to_vec())?;
-            views.push((cam.clone(), video::frames_of(&dec.decode(&z)?)?));
+            let d = dec.decode(&z)?;
+            views.push((cam.clone(), video::frames_of(&d)?));
+            decoded.push(d);
         }
-        Ok(FutureVideo { views })
+        Ok(FutureVideo { views, decoded })
     }
 }
 
@@ -640,4 +663,5 @@ struct Denoised {
     per_step: Option<DeviceCounters>,
     denoise: Option<DeviceCounters>,
     video: Option<FutureVideo>,
+    video_latents: Option<Tensor>,
 }

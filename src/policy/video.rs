@@ -13,6 +13,9 @@ use crate::tensor::Tensor;
 pub struct FutureVideo {
     /// (view name, frames).
     pub views: Vec<(String, Vec<RgbImage>)>,
+    /// The decoder's output per view (same order), `[1, 3, F, H, W]` in about [−1, 1], before
+    /// the frames are clamped and rounded to 8 bits.
+    pub decoded: Vec<Tensor>,
 }
 
 /// `[1, 3, F, H, W]` in [−1, 1] → F RGB frames (clamped, rounded).
