@@ -36,6 +36,14 @@ Stages and the upstream code that runs them (float32 throughout, weights widened
   stats       state normalized and actions un-normalized (f64) with the statistics stored in the
               golden (the test writes them into the bundle's sgwam.json: random-init bundles ship
               identity statistics, which would not exercise this stage).
+
+--mode joint (-> kernels_tests/golden/e2e/tiny_joint): 64x64 frames (the bundle's Qwen min_pixels
+lowered to 64*64 through `manifest_overrides`, so smart_resize stays the identity), and instead of
+the fast sampler sgwam_ref `sample_joint` (after diffusers' LTXImageToVideoPipeline: conditioning
+mask, per-token timesteps, the bundle's LTX scheduler config, CFG on both streams) over 9 frames
+-> 2 latent frames, with video noise [V, C, F', H', W'] drawn after the action noise; then
+`decode_video` (the pipeline's unpack, de-normalize, timestep-conditioned decode at t = 0) of the
+final latents for the --decode-scales, with the decoder's injected noise zeroed.
 """
 
 import argparse
@@ -54,11 +62,13 @@ import torch  # noqa: E402
 from safetensors.torch import load_file, save_file  # noqa: E402
 
 from sgwam_ref.fusion import SGWAMHeads  # noqa: E402
-from sgwam_ref.sampler import sample_actions_fast, shifted_schedule  # noqa: E402
+from sgwam_ref.sampler import decode_video, sample_actions_fast, sample_joint, shifted_schedule  # noqa: E402
 from sgwam_ref.wam import SGWAM  # noqa: E402
 
 INSTRUCTION = "put the black bowl on the plate"
-IMAGE_SIDE = 256
+IMAGE_SIDE = 256  # fast mode; joint mode uses JOINT_IMAGE_SIDE
+JOINT_IMAGE_SIDE = 64
+JOINT_FRAMES = 9  # SPEC §8: 9 frames -> 2 latent frames with the conditioning frame
 # Non-trivial statistics (both modes) for the test to write into the bundle's manifest.
 NORMALIZATION = {
     "action": {"mode": "quantile", "q01": [-0.9, -1.1, -0.4, -0.5, -0.25, -0.6, 0.0],
@@ -80,10 +90,10 @@ def load_component(bundle, manifest, name):
     return sd
 
 
-def make_images(seed, cams):
+def make_images(seed, cams, side=IMAGE_SIDE):
     """A smooth colour pattern plus seeded noise per view (uint8 HxWx3)."""
     rng = np.random.default_rng(seed)
-    yy, xx = np.mgrid[0:IMAGE_SIDE, 0:IMAGE_SIDE].astype(np.float64)
+    yy, xx = np.mgrid[0:side, 0:side].astype(np.float64)
     out = []
     for v, _ in enumerate(cams):
         base = np.stack([
@@ -149,7 +159,8 @@ def planner_and_heads(bundle, manifest, images, instruction):
     for img in images:
         px = proc(images=[img], return_tensors="pt")
         pv, grid = px["pixel_values"].float(), px["image_grid_thw"]
-        assert grid.tolist() == [[1, IMAGE_SIDE // pp["patch_size"], IMAGE_SIDE // pp["patch_size"]]], grid
+        side = img.shape[0]
+        assert grid.tolist() == [[1, side // pp["patch_size"], img.shape[1] // pp["patch_size"]]], grid
         px_all.append(pv)
         n_pad = int(grid.prod()) // pp["merge_size"] ** 2
         text = ("<|im_start|>user\n<|vision_start|>" + "<|image_pad|>" * n_pad + "<|vision_end|>"
@@ -205,18 +216,24 @@ def text_encoder(bundle, manifest, instruction):
 
 
 @torch.no_grad()
-def vae_encode(bundle, manifest, images):
+def load_vae(bundle, manifest):
     from diffusers import AutoencoderKLLTXVideo
-    from diffusers.video_processor import VideoProcessor
-    from PIL import Image
 
     cfg = {k: v for k, v in manifest["components"]["vae"]["config"].items() if not k.startswith("_")}
     vae = AutoencoderKLLTXVideo(**cfg).eval().float()
     vae.load_state_dict(load_component(bundle, manifest, "vae"), strict=True)
+    return vae
+
+
+@torch.no_grad()
+def vae_encode(vae, images):
+    from diffusers.video_processor import VideoProcessor
+    from PIL import Image
+
     vp = VideoProcessor(vae_scale_factor=32)
     lat = []
     for img in images:
-        x = vp.preprocess(Image.fromarray(img), height=IMAGE_SIDE, width=IMAGE_SIDE).float()  # [1, 3, H, W]
+        x = vp.preprocess(Image.fromarray(img), height=img.shape[0], width=img.shape[1]).float()  # [1, 3, H, W]
         manual = torch.from_numpy(img.astype(np.float32) / 127.5 - 1.0).permute(2, 0, 1)[None]
         assert float((x - manual).abs().max()) <= 1e-6, "VideoProcessor resampled or normalized differently"
         post = vae.encode(x.unsqueeze(2)).latent_dist
@@ -231,28 +248,76 @@ def vae_encode(bundle, manifest, images):
     return {"vae_latents": packed}, (F, h, w)
 
 
+class ZeroInjectedNoise:
+    """Within the block, the spatial noise that the 0.9.1 decoder's `inject_noise` resnets draw with
+    the global `torch.randn` is zero (the engine's policy decodes without it: DecodeOptions'
+    inject_noise is off; the injection path itself is covered by the VAE golden). Counts the draws."""
+
+    def __init__(self, vae):
+        import diffusers.models.autoencoders.autoencoder_kl_ltx as ltx_mod
+        self.mod = ltx_mod
+        self.expected = 2 * sum(1 for m in vae.decoder.modules()
+                                if isinstance(m, ltx_mod.LTXVideoResnetBlock3d) and m.per_channel_scale1 is not None)
+        self.count = 0
+
+    def __enter__(self):
+        self.orig = torch.randn
+
+        def randn(*args, **kw):
+            if kw.get("generator") is not None:  # the pipeline's own seeded draw (decode noise mix)
+                return self.orig(*args, **kw)
+            self.count += 1
+            return torch.zeros_like(self.orig(*args, **kw))
+
+        torch.randn = randn
+        return self
+
+    def __exit__(self, *exc):
+        torch.randn = self.orig
+
+
+def apply_overrides(manifest, overrides):
+    for dotted, value in overrides.items():
+        d = manifest
+        keys = dotted.split(".")
+        for k in keys[:-1]:
+            d = d[k]
+        assert keys[-1] in d, dotted
+        d[keys[-1]] = value
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--bundle", required=True, help="a bundle written by `weights_tool init --preset tiny --seed S`")
-    ap.add_argument("--out", default="kernels_tests/golden/e2e/tiny")
+    ap.add_argument("--mode", choices=["fast", "joint"], default="fast")
+    ap.add_argument("--out", default=None, help="default kernels_tests/golden/e2e/tiny (fast), .../tiny_joint (joint)")
     ap.add_argument("--image-seed", type=int, default=11)
     ap.add_argument("--noise-seed", type=int, default=12)
     ap.add_argument("--steps", type=int, default=4)
     ap.add_argument("--scales", default="1,2.5", help="CFG guidance scales, comma separated")
+    ap.add_argument("--decode-scales", default="2.5", help="joint: the scales whose video is decoded and stored")
     args = ap.parse_args()
     torch.set_num_threads(1)
+    joint = args.mode == "joint"
+    out = Path(args.out or ("kernels_tests/golden/e2e/tiny_joint" if joint else "kernels_tests/golden/e2e/tiny"))
     bundle = Path(args.bundle)
     manifest = json.loads((bundle / "sgwam.json").read_text())
     preset = manifest.get("preset")
     src = manifest["components"]["wam"].get("source", "")
     assert src.startswith("random init, seed "), f"not a random-init bundle: {src!r}"
     seed = int(src.split()[-1])
+    side = JOINT_IMAGE_SIDE if joint else IMAGE_SIDE
+    # Joint mode decodes 9 frames per view: 64x64 frames keep the golden small. The Qwen processor's
+    # min_pixels is lowered to 64*64 so that smart_resize stays the identity (no resampling anywhere);
+    # the test writes the same override into the bundle's manifest.
+    overrides = {"components.planner.preprocessor.size.shortest_edge": side * side} if joint else {}
+    apply_overrides(manifest, overrides)
     wcfg = manifest["components"]["wam"]["config"]
     ae = wcfg["action_expert"]
     H, A, S = ae["action_horizon"], ae["action_dim"], ae["state_dim"]
     cams = manifest["cameras"]
 
-    images = make_images(args.image_seed, cams)
+    images = make_images(args.image_seed, cams, side)
     rng = np.random.default_rng(args.noise_seed)
     state = rng.normal(0, 0.7, S).astype(np.float32)
     noise = rng.standard_normal((H, A)).astype(np.float32)
@@ -261,21 +326,61 @@ def main():
     gold = {}
     gold.update(planner_and_heads(bundle, manifest, images, INSTRUCTION))
     gold.update(text_encoder(bundle, manifest, INSTRUCTION))
-    vae_out, (F, h, w) = vae_encode(bundle, manifest, images)
+    vae = load_vae(bundle, manifest)
+    vae_out, (F, h, w) = vae_encode(vae, images)
     gold.update(vae_out)
 
     model = SGWAM(wcfg).eval()
     model.load_flat_state_dict(load_component(bundle, manifest, "wam"))
     state_n = normalize_state(state, NORMALIZATION["state"])
     shift = manifest["components"]["wam"]["config"]["sampler"]["action_shift"]
-    for i, w_ in enumerate(scales):
-        o = sample_actions_fast(model, gold["vae_latents"], gold["text_states"], gold["text_mask"], gold["Z"][None],
-                                torch.from_numpy(state_n)[None], torch.from_numpy(noise)[None], F, h, w,
-                                args.steps, shift, w_)
-        gold[f"actions_normalized.{i}"] = o["actions"][0]
-        gold[f"actions.{i}"] = torch.from_numpy(unnormalize_actions(o["actions"][0].numpy(), NORMALIZATION["action"]))
-        gold[f"trajectory.{i}"] = o["trajectory"][:, 0]
-    gold["sigmas"] = shifted_schedule(args.steps, shift)
+    extra = {}
+    if not joint:
+        for i, w_ in enumerate(scales):
+            o = sample_actions_fast(model, gold["vae_latents"], gold["text_states"], gold["text_mask"], gold["Z"][None],
+                                    torch.from_numpy(state_n)[None], torch.from_numpy(noise)[None], F, h, w,
+                                    args.steps, shift, w_)
+            gold[f"actions_normalized.{i}"] = o["actions"][0]
+            gold[f"actions.{i}"] = torch.from_numpy(unnormalize_actions(o["actions"][0].numpy(), NORMALIZATION["action"]))
+            gold[f"trajectory.{i}"] = o["trajectory"][:, 0]
+        gold["sigmas"] = shifted_schedule(args.steps, shift)
+    else:
+        V, C = len(cams), vae.config.latent_channels
+        Fj = (JOINT_FRAMES - 1) // vae.temporal_compression_ratio + 1
+        assert F == 1 and Fj == 2, (F, Fj)
+        video_noise = rng.standard_normal((V, C, Fj, h, w)).astype(np.float32)
+        gold["video_noise"] = torch.from_numpy(video_noise)
+        scheduler_cfg = manifest["components"]["wam"]["scheduler"]
+        decode_scales = [float(s) for s in args.decode_scales.split(",")]
+        assert set(decode_scales) <= set(scales), (decode_scales, scales)
+        for i, w_ in enumerate(scales):
+            o = sample_joint(model, scheduler_cfg, gold["vae_latents"], gold["text_states"], gold["text_mask"],
+                             gold["Z"][None], torch.from_numpy(state_n)[None], torch.from_numpy(video_noise),
+                             torch.from_numpy(noise)[None], Fj, h, w, args.steps, shift, w_)
+            n0 = h * w
+            assert torch.equal(o["video_latents"][:, :n0], gold["vae_latents"]), "the conditioning frame moved"
+            gold[f"actions_normalized.{i}"] = o["actions"][0]
+            gold[f"actions.{i}"] = torch.from_numpy(unnormalize_actions(o["actions"][0].numpy(), NORMALIZATION["action"]))
+            gold[f"action_trajectory.{i}"] = o["action_trajectory"][:, 0]
+            gold[f"video_latents.{i}"] = o["video_latents"]
+            gold[f"video_trajectory.{i}"] = o["video_trajectory"]
+            gold["action_sigmas"] = o["action_sigmas"]
+            gold["video_sigmas"] = o["video_sigmas"]
+            if w_ in decode_scales:
+                with ZeroInjectedNoise(vae) as zn:
+                    video = decode_video(vae, o["video_latents"], Fj, h, w, decode_timestep=0.0,
+                                         generator=torch.Generator().manual_seed(0))
+                assert zn.count == zn.expected > 0, (zn.count, zn.expected)
+                assert video.shape == (V, 3, JOINT_FRAMES, side, side), video.shape
+                gold[f"decoded.{i}"] = video
+        extra = {
+            "mode": "joint",
+            "manifest_overrides": overrides,
+            "frames": JOINT_FRAMES,
+            "joint_latent_grid": [Fj, h, w],
+            "decode": {"scales": decode_scales, "decode_timestep": 0.0, "decode_noise_scale": 0.0,
+                       "injected_noise": "zeroed"},
+        }
     for v, img in enumerate(images):
         gold[f"image.{v}"] = torch.from_numpy(img)
     gold["state"] = torch.from_numpy(state)
@@ -288,11 +393,11 @@ def main():
     import tokenizers
     import transformers
     meta = {
-        "generator": "weights_tool/python/gen_e2e_golden.py",
+        "generator": "weights_tool/python/gen_e2e_golden.py" + (" --mode joint" if joint else ""),
         "bundle": {"preset": preset, "seed": seed, "dtype": "bf16", "weights": weights},
         "cameras": cams,
         "instruction": INSTRUCTION,
-        "image_size": [IMAGE_SIDE, IMAGE_SIDE],
+        "image_size": [side, side],
         "image_seed": args.image_seed,
         "noise_seed": args.noise_seed,
         "num_steps": args.steps,
@@ -300,11 +405,11 @@ def main():
         "guidance_scales": scales,
         "normalization": NORMALIZATION,
         "latent_grid": [F, h, w],
+        **extra,
         "versions": {"torch": torch.__version__, "transformers": transformers.__version__,
                      "diffusers": diffusers.__version__, "tokenizers": tokenizers.__version__},
         "tensors": {k: list(v.shape) for k, v in sorted(gold.items())},
     }
-    out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "golden.json").write_text(json.dumps(meta, indent=2) + "\n")
     keep_dtype = (torch.uint8, torch.int64)
@@ -316,6 +421,9 @@ def main():
         print(f"  w={w_}: actions[0] = {g[f'actions.{i}'][0].tolist()}")
     d = (g["actions.0"] - g[f"actions.{len(scales) - 1}"]).abs().max()
     print(f"  max |actions(w={scales[0]}) - actions(w={scales[-1]})| = {float(d):.3e}")
+    if joint:
+        d = (g["video_latents.0"] - g[f"video_latents.{len(scales) - 1}"]).abs().max()
+        print(f"  max |video_latents(w={scales[0]}) - video_latents(w={scales[-1]})| = {float(d):.3e}")
 
 
 if __name__ == "__main__":
