@@ -5,6 +5,11 @@
 //! `write_random_bundle` and its weight files are checked against the golden's CRC-32s first, so a
 //! drift of the Rust init is reported as such, not as a model mismatch.
 //!
+//! `joint` mode has its own golden, `kernels_tests/golden/e2e/tiny_joint` (`gen_e2e_golden.py
+//! --mode joint`: sgwam_ref's `sample_joint`, after diffusers' `LTXImageToVideoPipeline`, and the
+//! diffusers VAE decode of the final latents): the actions, the denoised video latents and the
+//! decoded video are compared, with the golden's action and video noise injected.
+//!
 //! Tolerances (max-norm relative error): cpu 1e-4, wgpu 1e-3 for every stage.
 
 use std::path::{Path, PathBuf};
@@ -20,9 +25,11 @@ use sgwam::model::t5::{T5Config, T5Tokenizer};
 use sgwam::policy::text_encoder::TextEncoder;
 use sgwam::policy::{InferOptions, Observation, Policy};
 use sgwam::rgb_image::RgbImage;
+use sgwam::sampler::{Mode, SamplerLoop};
 use sgwam::tensor::{compare, Tensor};
 
 const GOLDEN: &str = "kernels_tests/golden/e2e/tiny";
+const GOLDEN_JOINT: &str = "kernels_tests/golden/e2e/tiny_joint";
 
 /// CRC-32 (IEEE, as zlib.crc32).
 fn crc32(bytes: &[u8]) -> u32 {
@@ -54,16 +61,18 @@ impl Drop for Case {
 }
 
 /// Writes the golden's bundle (preset, seed) into a temp dir, checks its weight files against the
-/// golden's checksums and writes the golden's normalization statistics into its manifest.
-fn setup(tag: &str) -> Case {
-    let root = Path::new(GOLDEN);
+/// golden's checksums and writes the golden's normalization statistics (and its
+/// `manifest_overrides`, dotted paths into `sgwam.json`) into its manifest.
+fn setup(golden: &str, tag: &str) -> Case {
+    let root = Path::new(golden);
     let meta: Value = serde_json::from_str(&std::fs::read_to_string(root.join("golden.json")).unwrap()).unwrap();
     let gold = Golden::open(&root.join("golden.safetensors")).unwrap();
     let b = &meta["bundle"];
     let preset = b["preset"].as_str().unwrap().to_string();
     let seed = b["seed"].as_u64().unwrap();
     assert_eq!(b["dtype"], "bf16");
-    let dir = std::env::temp_dir().join(format!("sgwam-test-e2e-{tag}-{}", std::process::id()));
+    let name = root.file_name().unwrap().to_str().unwrap();
+    let dir = std::env::temp_dir().join(format!("sgwam-test-e2e-{name}-{tag}-{}", std::process::id()));
     let specs = sgwam::policy::params::param_specs(&preset).unwrap();
     let cameras: Vec<String> = meta["cameras"].as_array().unwrap().iter().map(|c| c.as_str().unwrap().to_string()).collect();
     let opts = sgwam::bundle::init::InitOptions { preset: preset.clone(), force: true, seed, cameras, ..Default::default() };
@@ -84,6 +93,15 @@ fn setup(tag: &str) -> Case {
     let mpath = case.dir.join("sgwam.json");
     let mut m: Value = serde_json::from_str(&std::fs::read_to_string(&mpath).unwrap()).unwrap();
     m["normalization"] = case.meta["normalization"].clone();
+    if let Some(o) = case.meta.get("manifest_overrides").and_then(|o| o.as_object()) {
+        for (path, value) in o {
+            let mut node = &mut m;
+            for key in path.split('.') {
+                node = node.get_mut(key).unwrap_or_else(|| panic!("manifest override {path}: no key {key} in the bundle's sgwam.json"));
+            }
+            *node = value.clone();
+        }
+    }
     std::fs::write(&mpath, serde_json::to_string_pretty(&m).unwrap()).unwrap();
     case
 }
@@ -109,6 +127,9 @@ fn observation(c: &Case) -> Observation {
 fn check(stage: &str, be: &str, got: &[f32], want: &Tensor, tol: f64) -> f64 {
     let w = want.f32().unwrap();
     assert_eq!(got.len(), w.len(), "e2e {stage} on {be}: {} values, the golden has {} ({:?})", got.len(), w.len(), want.shape);
+    if let Some(i) = got.iter().position(|x| !x.is_finite()) {
+        panic!("e2e stage {stage} on {be}: non-finite value {} at index {i}", got[i]);
+    }
     let s = compare(got, w);
     eprintln!("e2e {stage:<28} {be:<6} max rel {:.3e} (nmse {:.1e})", s.max_rel, s.nmse);
     assert!(s.max_rel <= tol, "e2e stage {stage} on {be}: max rel {:.3e} > {tol:.0e} against PyTorch ({s:?})", s.max_rel);
@@ -145,7 +166,7 @@ fn check_text_and_vae(c: &Case, p: &Policy, be: &dyn Backend, tag: &str, tol: f6
 }
 
 fn run(be: Box<dyn Backend>, tag: &str, tol: f64) {
-    let c = setup(tag);
+    let c = setup(GOLDEN, tag);
     let mut p = Policy::load(&c.dir, be).unwrap();
     let obs = observation(&c);
     let noise = c.gold.f32("noise").unwrap().f32().unwrap().to_vec();
@@ -186,6 +207,119 @@ fn golden_e2e_tiny_cpu() {
 #[test]
 fn golden_e2e_tiny_wgpu() {
     run(Box::new(crate::harness::gpu().clone()), "wgpu", 1e-3);
+}
+
+/// The golden's video noise `[V, C, F', H', W']` (as diffusers' `prepare_latents` draws it; frame
+/// 0 is masked out there) → the future tokens the policy takes, `[V, N_future, C]` packed.
+fn future_noise(c: &Case) -> Vec<f32> {
+    let n = c.gold.f32("video_noise").unwrap();
+    let [v, ch, f, h, w] = n.shape[..] else { panic!("video_noise {:?} is not [V, C, F, H, W]", n.shape) };
+    let per = ch * f * h * w;
+    let mut out = vec![];
+    for vi in 0..v {
+        let z = Tensor::new(&[1, ch, f, h, w], n.f32().unwrap()[vi * per..(vi + 1) * per].to_vec()).unwrap();
+        out.extend_from_slice(&sgwam::model::ltx::pack_latents(&z).unwrap().f32().unwrap()[h * w * ch..]);
+    }
+    out
+}
+
+/// `joint` mode against `tiny_joint`: Z, the un-normalized actions, the denoised video latents
+/// and (where the golden has them) the decoded video, at every scale of the golden; `sampler_loop`
+/// picks the host loop (sampler.rs) or the device loop (model::wam::denoise).
+fn run_joint(be: Box<dyn Backend>, tag: &str, sampler_loop: SamplerLoop, tol: f64) {
+    let c = setup(GOLDEN_JOINT, tag);
+    assert_eq!(c.meta["mode"], "joint");
+    let mut p = Policy::load(&c.dir, be).unwrap();
+    let obs = observation(&c);
+    let noise = c.gold.f32("noise").unwrap().f32().unwrap().to_vec();
+    let video_noise = future_noise(&c);
+    let steps = c.meta["num_steps"].as_u64().unwrap() as usize;
+    assert_eq!(p.bundle.sampler.action_shift, c.meta["action_shift"].as_f64().unwrap());
+    let vsig = p
+        .bundle
+        .scheduler
+        .sigmas(steps, c.meta["joint_latent_grid"].as_array().unwrap().iter().map(|x| x.as_u64().unwrap() as usize).product())
+        .unwrap();
+    assert_eq!(vsig, c.gold.f32("video_sigmas").unwrap().f32().unwrap(), "the LTX video schedule differs from diffusers'");
+    let scales: Vec<f32> = c.meta["guidance_scales"].as_array().unwrap().iter().map(|w| w.as_f64().unwrap() as f32).collect();
+    assert!(scales.contains(&1.0) && scales.iter().any(|&w| w != 1.0), "the golden must cover CFG off and on");
+    let want_z = c.gold.f32("Z").unwrap();
+    let mut prev: Option<(Vec<f32>, Vec<f32>)> = None;
+    let mut decoded_any = false;
+    for (i, &w) in scales.iter().enumerate() {
+        let decode = c.gold.has(&format!("decoded.{i}"));
+        let o = InferOptions {
+            mode: Some(Mode::Joint),
+            num_steps: Some(steps),
+            guidance_scale: Some(w),
+            noise: Some(noise.clone()),
+            video_noise: Some(video_noise.clone()),
+            decode_video: decode,
+            sampler_loop: Some(sampler_loop),
+            ..Default::default()
+        };
+        let a = p.infer(&obs, &o).unwrap();
+        let tag = format!("{tag}/{sampler_loop}");
+        assert_eq!((a.mode, a.sampler_loop), (Mode::Joint, sampler_loop));
+        assert_eq!(a.guidance.shape.last(), want_z.shape.last(), "e2e guidance tokens Z width");
+        check(&format!("planner+heads (Z), w={w}"), &tag, a.guidance.f32().unwrap(), &want_z, tol);
+        let want_a = c.gold.f32(&format!("actions.{i}")).unwrap();
+        assert_eq!([a.horizon, a.action_dim], want_a.shape[..], "e2e joint action chunk shape");
+        check(&format!("joint actions, w={w}"), &tag, &a.actions, &want_a, tol);
+        let lat = a.video_latents.expect("joint mode returns its video latents");
+        let want_lat = c.gold.f32(&format!("video_latents.{i}")).unwrap();
+        assert_eq!(lat.shape, want_lat.shape, "e2e joint video latents shape");
+        check(&format!("joint video latents, w={w}"), &tag, lat.f32().unwrap(), &want_lat, tol);
+        if decode {
+            decoded_any = true;
+            let video = a.video.expect("decode_video asked for");
+            let want = c.gold.f32(&format!("decoded.{i}")).unwrap();
+            let (views, rest) = (want.shape[0], want.shape[1..].to_vec());
+            assert_eq!(video.decoded.len(), views, "e2e decoded views");
+            let per: usize = rest.iter().product();
+            let mut got = vec![];
+            for (d, (_, frames)) in video.decoded.iter().zip(&video.views) {
+                assert_eq!(d.shape[..], [&[1][..], &rest[..]].concat()[..], "e2e decoded video shape per view");
+                assert_eq!(frames.len(), rest[1], "e2e decoded frame count");
+                got.extend_from_slice(d.f32().unwrap());
+            }
+            check(&format!("joint decoded video, w={w}"), &tag, &got, &want, tol);
+            // The 8-bit frames are the decoded values clamped and rounded: within one level of the golden's.
+            let wv = want.f32().unwrap();
+            let (f, hh, ww) = (rest[1], rest[2], rest[3]);
+            let mut worst = 0i32;
+            for (vi, (_, frames)) in video.views.iter().enumerate() {
+                for (fi, fr) in frames.iter().enumerate() {
+                    for (px, rgb) in fr.data.chunks_exact(3).enumerate() {
+                        for (ch, &g) in rgb.iter().enumerate() {
+                            let x = wv[vi * per + ((ch * f + fi) * hh * ww) + px];
+                            let q = ((x.clamp(-1.0, 1.0) + 1.0) * 127.5).round() as i32;
+                            worst = worst.max((g as i32 - q).abs());
+                        }
+                    }
+                }
+            }
+            assert!(worst <= 1, "e2e joint frames on {tag}: an 8-bit value is {worst} levels off the golden's");
+        }
+        if let Some((pa, pl)) = &prev {
+            assert!(compare(&a.actions, pa).max_rel > 1e-3, "CFG scale {w} left the joint actions unchanged");
+            assert!(compare(lat.f32().unwrap(), pl).max_rel > 1e-3, "CFG scale {w} left the video latents unchanged");
+        }
+        prev = Some((a.actions, lat.f32().unwrap().to_vec()));
+    }
+    assert!(decoded_any, "the joint golden holds no decoded video");
+}
+
+#[test]
+fn golden_e2e_tiny_joint_cpu() {
+    run_joint(Box::new(CpuBackend), "cpu", SamplerLoop::Host, 1e-4);
+}
+
+#[test]
+fn golden_e2e_tiny_joint_wgpu() {
+    let gpu = crate::harness::gpu();
+    run_joint(Box::new(gpu.clone()), "wgpu", SamplerLoop::Device, 1e-3);
+    run_joint(Box::new(gpu.clone()), "wgpu", SamplerLoop::Host, 1e-3);
 }
 
 #[test]
