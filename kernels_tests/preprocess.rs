@@ -8,6 +8,7 @@ use std::path::PathBuf;
 use sgwam::golden::Golden;
 use sgwam::model::qwen3_5::preprocess::*;
 use sgwam::model::qwen3_5::prompt::ImageGrid;
+use sgwam::pil_resize::{resize, Filter};
 use sgwam::rgb_image::RgbImage;
 
 fn root() -> PathBuf {
@@ -53,7 +54,7 @@ fn resize_is_pillow_bicubic_bit_exact() {
     while g.has(&format!("src.{j}")) {
         let src = u8_image(&g, &format!("src.{j}"));
         let want = u8_image(&g, &format!("pil.{j}"));
-        let got = resize_bicubic(&src, want.h, want.w).unwrap();
+        let got = resize(&src, want.h, want.w, Filter::Bicubic).unwrap();
         let diff = got.data.iter().zip(&want.data).filter(|(a, b)| a != b).count();
         assert_eq!(diff, 0, "case {j}: {}×{} → {}×{}: {diff} bytes differ from Pillow", src.h, src.w, want.h, want.w);
         j += 1;

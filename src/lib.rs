@@ -11,6 +11,7 @@ pub mod io_limits;
 pub mod limits;
 pub mod model;
 pub mod npy;
+pub mod pil_resize;
 pub mod policy;
 pub mod progress;
 pub mod rgb_image;

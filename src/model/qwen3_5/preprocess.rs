@@ -2,12 +2,11 @@
 //! docs/golden/qwen3_5.md §2.1): `smart_resize` → bicubic resize → rescale and
 //! normalize → patchify with temporal duplication, merge-block-major rows.
 //!
-//! Resize: `resize_bicubic` reproduces Pillow's `Image.resize(size, BICUBIC)` on 8-bit
-//! RGB bit for bit (Pillow 13.0.0's `Resample.c`, the version pinned in
-//! weights_tool/python/requirements.txt: Keys cubic a = −0.5 with the support scaled by
-//! the downscale factor — i.e. antialiased —, 22-bit fixed-point coefficients, two
-//! separable passes with a uint8 intermediate, pass order as in `resize_bicubic`). That is
-//! what transformers' PIL backend calls. Other resizers differ when a resize happens:
+//! Resize: `pil_resize::resize(…, Filter::Bicubic)` reproduces Pillow's
+//! `Image.resize(size, BICUBIC)` on 8-bit RGB bit for bit (Pillow 13.0.0's `Resample.c`:
+//! Keys cubic a = −0.5 with the support scaled by the downscale factor — i.e. antialiased —,
+//! 22-bit fixed-point coefficients, two separable passes with a uint8 intermediate; see
+//! `crate::pil_resize`). That is what transformers' PIL backend calls. Other resizers differ when a resize happens:
 //! Pillow ≤ 12 always ran the horizontal pass first (±1 in some pixels), and the
 //! torchvision backend (`tvF.resize(BICUBIC, antialias=True)`) computes in float without
 //! the uint8 intermediate (about ±1 in uint8). With no resize (sides already multiples of
@@ -19,6 +18,7 @@ use super::prompt::ImageGrid;
 use crate::bail;
 use crate::error::{Error, Result};
 use crate::model::config::read_json;
+use crate::pil_resize::{resize, Filter};
 use crate::rgb_image::RgbImage;
 
 /// The checkpoint's `preprocessor_config.json` settings that matter.
@@ -144,149 +144,6 @@ pub fn smart_resize(h: usize, w: usize, factor: usize, min_pixels: usize, max_pi
     Ok((hb as usize, wb as usize))
 }
 
-// ---- Pillow-exact bicubic resampling --------------------------------------------------
-
-const PRECISION_BITS: u32 = 32 - 8 - 2;
-
-fn bicubic_filter(x: f64) -> f64 {
-    const A: f64 = -0.5;
-    let x = x.abs();
-    if x < 1.0 {
-        ((A + 2.0) * x - (A + 3.0)) * x * x + 1.0
-    } else if x < 2.0 {
-        (((x - 5.0) * x + 8.0) * x - 4.0) * A
-    } else {
-        0.0
-    }
-}
-
-/// Pillow's `precompute_coeffs` + `normalize_coeffs_8bpc` for the full box [0, in_size):
-/// per output pixel (first input index, tap count) and ksize fixed-point weights.
-fn coeffs(in_size: usize, out_size: usize) -> (usize, Vec<(usize, usize)>, Vec<i32>) {
-    let support0 = 2.0;
-    let scale = in_size as f64 / out_size as f64;
-    let filterscale = scale.max(1.0);
-    let support = support0 * filterscale;
-    let ksize = support.ceil() as usize * 2 + 1;
-    let mut bounds = Vec::with_capacity(out_size);
-    let mut kk = vec![0i32; out_size * ksize];
-    let mut k = vec![0f64; ksize];
-    for xx in 0..out_size {
-        let center = (xx as f64 + 0.5) * scale;
-        let ss = 1.0 / filterscale;
-        // C casts truncate toward zero; center − support + 0.5 can be negative.
-        let xmin = ((center - support + 0.5) as i64).max(0) as usize;
-        let xmax = ((center + support + 0.5) as i64).min(in_size as i64) as usize - xmin;
-        let mut ww = 0.0;
-        for (x, kx) in k.iter_mut().enumerate().take(xmax) {
-            let w = bicubic_filter((x as f64 + xmin as f64 - center + 0.5) * ss);
-            *kx = w;
-            ww += w;
-        }
-        for x in 0..ksize {
-            let v = if x < xmax && ww != 0.0 {
-                k[x] / ww
-            } else if x < xmax {
-                k[x]
-            } else {
-                0.0
-            };
-            let f = v * (1u32 << PRECISION_BITS) as f64;
-            kk[xx * ksize + x] = if v < 0.0 { (-0.5 + f) as i32 } else { (0.5 + f) as i32 };
-        }
-        bounds.push((xmin, xmax));
-    }
-    (ksize, bounds, kk)
-}
-
-fn clip8(v: i32) -> u8 {
-    if v >= (1 << PRECISION_BITS << 8) {
-        255
-    } else if v <= 0 {
-        0
-    } else {
-        (v >> PRECISION_BITS) as u8
-    }
-}
-
-/// Horizontal pass: rows `row0 .. row0 + rows` of `src` (`sw` wide) to `w` columns.
-fn pass_h(src: &[u8], sw: usize, row0: usize, rows: usize, w: usize) -> Vec<u8> {
-    let (kh, bh, ch) = coeffs(sw, w);
-    let mut out = vec![0u8; rows * w * 3];
-    for yy in 0..rows {
-        let srow = &src[(yy + row0) * sw * 3..(yy + row0 + 1) * sw * 3];
-        for (xx, &(xmin, xmax)) in bh.iter().enumerate() {
-            let k = &ch[xx * kh..xx * kh + xmax];
-            for c in 0..3 {
-                let mut ss: i32 = 1 << (PRECISION_BITS - 1);
-                for (x, &kx) in k.iter().enumerate() {
-                    ss = ss.wrapping_add(srow[(x + xmin) * 3 + c] as i32 * kx);
-                }
-                out[(yy * w + xx) * 3 + c] = clip8(ss);
-            }
-        }
-    }
-    out
-}
-
-/// Vertical pass of a `sw`-wide image to `h` rows, with coefficients for `in_h` source rows
-/// whose first row is held at index `row0` of `src` (the horizontal pass keeps only the used rows).
-fn pass_v(src: &[u8], sw: usize, in_h: usize, row0: usize, h: usize) -> Vec<u8> {
-    let (kv, bv, cv) = coeffs(in_h, h);
-    let mut out = vec![0u8; h * sw * 3];
-    for (yy, &(ymin, ymax)) in bv.iter().enumerate() {
-        let k = &cv[yy * kv..yy * kv + ymax];
-        let ymin = ymin - row0;
-        for xx in 0..sw {
-            for c in 0..3 {
-                let mut ss: i32 = 1 << (PRECISION_BITS - 1);
-                for (y, &ky) in k.iter().enumerate() {
-                    ss = ss.wrapping_add(src[((y + ymin) * sw + xx) * 3 + c] as i32 * ky);
-                }
-                out[(yy * sw + xx) * 3 + c] = clip8(ss);
-            }
-        }
-    }
-    out
-}
-
-/// Pillow-exact `Image.resize((w, h), BICUBIC)` of an RGB image (see the module doc).
-/// Pass order as Pillow 13 (`ImagingResampleInner`): vertical first when the height shrinks
-/// by more than twice the width's shrink (in pixels), else horizontal first (Pillow ≤ 12
-/// always ran horizontal first; the two orders differ by ±1 in a few pixels).
-pub fn resize_bicubic(img: &RgbImage, h: usize, w: usize) -> Result<RgbImage> {
-    if h == 0 || w == 0 {
-        bail!(Input, "resize to {h}×{w}: empty target");
-    }
-    if (h, w) == (img.h, img.w) {
-        return Ok(img.clone());
-    }
-    let (need_h, need_v) = (w != img.w, h != img.h);
-    let (dh, dw) = (img.h as i64 - h as i64, img.w as i64 - w as i64);
-    let horizontal_first = !(dh > 0 && dh > dw * 2);
-    let data = if horizontal_first {
-        if !need_v {
-            pass_h(&img.data, img.w, 0, img.h, w)
-        } else {
-            // Only the source rows the vertical pass reads.
-            let (_, bv, _) = coeffs(img.h, h);
-            let first = bv[0].0;
-            let last = bv[h - 1].0 + bv[h - 1].1;
-            let tmp = if need_h { pass_h(&img.data, img.w, first, last - first, w) } else { img.data.clone() };
-            let row0 = if need_h { first } else { 0 };
-            pass_v(&tmp, w, img.h, row0, h)
-        }
-    } else {
-        let tmp = pass_v(&img.data, img.w, img.h, 0, h);
-        if need_h {
-            pass_h(&tmp, img.w, 0, h, w)
-        } else {
-            tmp
-        }
-    };
-    RgbImage::new(h, w, data)
-}
-
 // ---- normalize + patchify ------------------------------------------------------------------
 
 /// `pixel_values` of one or more images, rows concatenated in image order.
@@ -329,7 +186,7 @@ pub fn preprocess_image(img: &RgbImage, cfg: &PreprocessConfig) -> Result<PixelV
     if th % f != 0 || tw % f != 0 {
         bail!(Input, "image {}×{}: sides must be multiples of patch·merge = {f} when do_resize is false", img.h, img.w);
     }
-    let resized = resize_bicubic(img, th, tw)?;
+    let resized = resize(img, th, tw, Filter::Bicubic)?;
     let chw = normalize_chw(&resized, cfg);
     let (p, m, tp) = (cfg.patch_size, cfg.merge_size, cfg.temporal_patch_size);
     let (gh, gw) = (th / p, tw / p);
