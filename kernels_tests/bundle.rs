@@ -556,6 +556,51 @@ fn malformed_bundles_give_clear_errors() {
     has(&e, &["3 problems", "vae/model.safetensors is missing", "cameras", "normalization.action.mean"]);
 }
 
+/// `vae_frame`: written by init, absent in older manifests (the default then), every bad value
+/// an error naming the field.
+#[test]
+fn vae_frame_setting_loads_defaults_and_names_bad_fields() {
+    use sgwam::bundle::{ResizeMode, VaeFrame};
+    use sgwam::pil_resize::Filter;
+    let s = Scratch::new("vae_frame");
+    write_random_bundle(s.path(), &fake_specs(), &opts_quiet(6)).unwrap();
+    let written = manifest_json(s.path());
+    assert_eq!(written["vae_frame"], serde_json::json!({"height": 256, "width": 256, "resample": "lanczos", "resize_mode": "default"}));
+    assert_eq!(load_fake(s.path()).unwrap().vae_frame, VaeFrame::default());
+    // a manifest from before the field: the default
+    edit(s.path(), |v| {
+        v.as_object_mut().unwrap().remove("vae_frame");
+    });
+    assert_eq!(load_fake(s.path()).unwrap().vae_frame, VaeFrame::default());
+    // only the sides: the filter and mode default
+    edit(s.path(), |v| v["vae_frame"] = serde_json::json!({"height": 480, "width": 640}));
+    let f = load_fake(s.path()).unwrap().vae_frame;
+    assert_eq!((f.height, f.width, f.resample, f.resize_mode), (480, 640, Filter::Lanczos, ResizeMode::Default));
+    edit(s.path(), |v| v["vae_frame"] = serde_json::json!({"height": 224, "width": 320, "resample": "bicubic", "resize_mode": "crop"}));
+    let f = load_fake(s.path()).unwrap().vae_frame;
+    assert_eq!((f.resample, f.resize_mode), (Filter::Bicubic, ResizeMode::Crop));
+    let has = |e: &str, parts: &[&str]| {
+        for p in parts {
+            assert!(e.contains(p), "error should mention {p:?}:\n{e}");
+        }
+    };
+    let bad = |tag: &str, frame: serde_json::Value| broken(tag, |d| edit(d, |v| v["vae_frame"] = frame));
+    has(&bad("vf_side", serde_json::json!({"height": 250, "width": 256})), &["vae_frame.height = 250", "multiple of 32", "224 or 256"]);
+    has(&bad("vf_zero", serde_json::json!({"height": 256, "width": 0})), &["vae_frame.width = 0"]);
+    has(
+        &bad("vf_huge", serde_json::json!({"height": 1u64 << 40, "width": 256})),
+        &["vae_frame.height = 1099511627776", "sane maximum 4096"],
+    );
+    has(
+        &bad("vf_filter", serde_json::json!({"height": 256, "width": 256, "resample": "nearest"})),
+        &["vae_frame.resample \"nearest\"", "lanczos"],
+    );
+    has(&bad("vf_mode", serde_json::json!({"height": 256, "width": 256, "resize_mode": "pad"})), &["sgwam.json", "pad", "crop"]);
+    has(&bad("vf_neg", serde_json::json!({"height": -32, "width": 256})), &["sgwam.json", "-32"]);
+    has(&bad("vf_missing", serde_json::json!({"height": 256})), &["sgwam.json", "width"]);
+    has(&bad("vf_typo", serde_json::json!({"height": 256, "width": 256, "resampel": "lanczos"})), &["sgwam.json", "resampel"]);
+}
+
 #[test]
 fn validate_after_open() {
     let s = Scratch::new("validate");

@@ -9,7 +9,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use sgwam::bundle::init::rule_for;
-use sgwam::bundle::manifest::{Component, ComponentEntry, Manifest, FORMAT_VERSION, MANIFEST_FILE};
+use sgwam::bundle::manifest::{Component, ComponentEntry, Manifest, VaeFrame, FORMAT_VERSION, MANIFEST_FILE};
 use sgwam::bundle::presets::ltx_scheduler_config;
 use sgwam::bundle::stats::{NormMode, Normalization};
 use sgwam::bundle::validate::{non_finite_in, read_header, Header, HeaderEntry};
@@ -556,6 +556,7 @@ pub fn run(a: Args) -> Result<()> {
         normalization,
         cameras,
         serve_keys: None,
+        vae_frame: Some(VaeFrame::default()),
     };
     write_manifest(&out, &manifest)?;
     let expect = |c: Component, cfg: &serde_json::Value| component_params(c, cfg);

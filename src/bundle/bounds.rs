@@ -114,6 +114,33 @@ pub const WAM: FieldBounds = &[
 /// Most camera views a bundle may list (each view is a planner image and a VAE frame).
 pub const MAX_CAMERAS: usize = 64;
 
+/// Every `vae_frame` side is a multiple of this: the LTX-Video VAE's spatial compression (4 × 4
+/// patchify, then three 2× downsamplings; diffusers' `VideoProcessor(vae_scale_factor=32)`).
+pub const VAE_FRAME_MULTIPLE: usize = 32;
+
+/// Largest `vae_frame` side: almost 6× the long side of the LTX pipelines' default frame
+/// (512 × 704 in diffusers), so no real setting meets it.
+pub const MAX_VAE_FRAME_SIDE: usize = 4096;
+
+/// Problems of a manifest's `vae_frame` (sides positive, multiples of `VAE_FRAME_MULTIPLE`,
+/// at most `MAX_VAE_FRAME_SIDE`), each naming `file` and the field.
+pub fn vae_frame_problems(file: &str, f: &super::manifest::VaeFrame) -> Vec<String> {
+    let mut out = vec![];
+    for (name, v) in [("height", f.height), ("width", f.width)] {
+        let m = VAE_FRAME_MULTIPLE;
+        if v == 0 || v % m != 0 {
+            let lower = v / m * m;
+            let near = if lower == 0 { format!("{m}") } else { format!("{lower} or {}", lower + m) };
+            out.push(format!(
+                "{file}: vae_frame.{name} = {v} must be a positive multiple of {m}, the VAE's spatial compression (e.g. {near})"
+            ));
+        } else if v > MAX_VAE_FRAME_SIDE {
+            out.push(format!("{file}: vae_frame.{name} = {v} is above the sane maximum {MAX_VAE_FRAME_SIDE}"));
+        }
+    }
+    out
+}
+
 /// Walks a JSON object along a dotted path.
 fn at<'a>(v: &'a Value, path: &str) -> Option<&'a Value> {
     path.split('.').try_fold(v, |cur, k| cur.get(k))
@@ -161,5 +188,20 @@ mod tests {
         assert!(p.len() == 1 && p[0].contains("block_out_channels[1]"), "{p:?}");
         let big = serde_json::json!({"d_model": 1e300});
         assert_eq!(problems("f", "k", &big, TEXT_ENCODER).len(), 1);
+    }
+
+    #[test]
+    fn vae_frame_sides_are_checked_by_name() {
+        use super::super::manifest::VaeFrame;
+        assert!(vae_frame_problems("f", &VaeFrame::default()).is_empty());
+        let at = |height, width| vae_frame_problems("sgwam.json", &VaeFrame { height, width, ..VaeFrame::default() });
+        assert!(at(480, 640).is_empty() && at(32, 4096).is_empty());
+        let p = at(250, 256);
+        assert!(p.len() == 1 && p[0].contains("vae_frame.height = 250") && p[0].contains("224 or 256"), "{p:?}");
+        let p = at(0, 8192);
+        assert_eq!(p.len(), 2, "{p:?}");
+        assert!(p[0].contains("vae_frame.height = 0") && p[0].contains("(e.g. 32)"), "{p:?}");
+        assert!(p[1].contains("vae_frame.width = 8192 is above the sane maximum 4096"), "{p:?}");
+        assert!(at(256, 1 << 40).iter().any(|m| m.contains("vae_frame.width")));
     }
 }

@@ -5,6 +5,7 @@ use std::collections::BTreeMap;
 use serde::{Deserialize, Serialize};
 
 use super::stats::Normalization;
+use crate::pil_resize::Filter;
 
 /// The manifest file name inside a bundle directory.
 pub const MANIFEST_FILE: &str = "sgwam.json";
@@ -104,6 +105,85 @@ pub struct Manifest {
     /// Observation keys `sgwam serve` reads for this bundle (docs/serve.md); absent: the defaults.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub serve_keys: Option<ServeKeys>,
+    /// How camera frames become VAE input (docs/bundle.md §2); absent (manifests written before
+    /// the field existed): `VaeFrame::default()`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vae_frame: Option<VaeFrame>,
+}
+
+/// The VAE's input resolution and resize rule, as diffusers' LTX-Video pipelines prepare a
+/// conditioning frame: `VideoProcessor(vae_scale_factor=32).preprocess(image, height, width,
+/// resize_mode)` with `VaeImageProcessor`'s `resample` filter (`policy/camera.rs`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VaeFrame {
+    /// Rows of the frame the VAE encodes: a positive multiple of the VAE's spatial compression (32).
+    pub height: usize,
+    /// Columns, likewise.
+    pub width: usize,
+    /// The Pillow filter (`VaeImageProcessor(resample=…)`, default `lanczos`).
+    #[serde(default = "default_resample", with = "filter_name")]
+    pub resample: Filter,
+    /// `preprocess(…, resize_mode=…)`, default `default` (stretch to height × width).
+    #[serde(default)]
+    pub resize_mode: ResizeMode,
+}
+
+fn default_resample() -> Filter {
+    Filter::Lanczos
+}
+
+impl Default for VaeFrame {
+    /// 256 × 256, Lanczos, stretched: the frame size of every preset (and of the end-to-end
+    /// golden); SG-WAM's paper names none.
+    fn default() -> Self {
+        VaeFrame { height: 256, width: 256, resample: Filter::Lanczos, resize_mode: ResizeMode::Default }
+    }
+}
+
+/// diffusers' `VaeImageProcessor.resize` modes for PIL images.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ResizeMode {
+    /// Resize to exactly height × width; the aspect ratio is not kept (what the LTX pipelines do).
+    #[default]
+    Default,
+    /// Keep the aspect ratio, cover height × width, cut the overflow around the centre.
+    Crop,
+    /// Keep the aspect ratio, fit inside height × width, centre, and fill the margins with
+    /// bands resampled from the resized image's edge rows (or columns).
+    Fill,
+}
+
+impl ResizeMode {
+    pub fn name(self) -> &'static str {
+        match self {
+            ResizeMode::Default => "default",
+            ResizeMode::Crop => "crop",
+            ResizeMode::Fill => "fill",
+        }
+    }
+}
+
+/// `resample` as its diffusers name; an unknown one is an error that names the field.
+mod filter_name {
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    use crate::pil_resize::Filter;
+
+    pub fn serialize<S: Serializer>(f: &Filter, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(f.name())
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Filter, D::Error> {
+        let name = String::deserialize(d)?;
+        Filter::parse(&name).ok_or_else(|| {
+            serde::de::Error::custom(format!(
+                "vae_frame.resample {name:?} is not a supported filter (known: {})",
+                Filter::ALL.map(|f| f.name()).join(", ")
+            ))
+        })
+    }
 }
 
 /// Which openpi observation keys hold each camera's image, the state and the instruction

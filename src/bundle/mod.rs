@@ -21,7 +21,7 @@ pub mod writer;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-pub use manifest::{Component, ComponentEntry, Manifest, FORMAT_VERSION, MANIFEST_FILE};
+pub use manifest::{Component, ComponentEntry, Manifest, ResizeMode, VaeFrame, FORMAT_VERSION, MANIFEST_FILE};
 pub use presets::ComponentSpec;
 pub use stats::{NormMode, NormStats, Normalization};
 
@@ -101,6 +101,8 @@ pub struct Bundle {
     pub sampler: SamplerDefaults,
     /// The video schedule of `joint` mode (`components.wam.scheduler`, default LTX-Video 0.9.1).
     pub scheduler: FlowMatchConfig,
+    /// How camera frames become VAE input (`vae_frame`, default `VaeFrame::default()`).
+    pub vae_frame: VaeFrame,
 }
 
 impl std::fmt::Debug for Bundle {
@@ -413,6 +415,9 @@ impl Bundle {
             }
         }
 
+        let vae_frame = manifest.vae_frame.unwrap_or_default();
+        problems.extend(bounds::vae_frame_problems(MANIFEST_FILE, &vae_frame));
+
         // cross-component widths
         let cfg = |c: Component| manifest.component(c).map(|e| &e.config);
         let cross = [
@@ -478,7 +483,7 @@ impl Bundle {
         if !problems.is_empty() {
             return Err(validate::problems_error(&format!("bundle {d}"), &problems));
         }
-        Ok(Bundle { dir: dir.to_path_buf(), manifest, weights, dims, sampler, scheduler })
+        Ok(Bundle { dir: dir.to_path_buf(), manifest, weights, dims, sampler, scheduler, vae_frame })
     }
 
     /// Checks the loaded tensors against `expected` lists (components absent from the map are
