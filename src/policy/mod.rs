@@ -16,6 +16,7 @@
 
 pub mod bench;
 pub mod builtin;
+pub mod camera;
 pub mod fast;
 pub mod foresight;
 pub mod guard;
@@ -156,31 +157,6 @@ pub struct Policy {
     joint: HashMap<WamKey, JointMode>,
 }
 
-/// Frames go to the VAE at the nearest multiple of 32 per side, at most 256.
-fn vae_side(n: usize) -> usize {
-    (((n as f64 / 32.0).round() as usize).max(1) * 32).min(256)
-}
-
-/// `img` resized to h × w (bilinear), as a [3, h, w] plane in [−1, 1].
-fn vae_frame(img: &RgbImage, h: usize, w: usize) -> Result<Vec<f32>> {
-    let bad = || Error::Input(format!("image of {}×{} has {} bytes", img.h, img.w, img.data.len()));
-    let src = image::ImageBuffer::<image::Rgb<u8>, &[u8]>::from_raw(img.w as u32, img.h as u32, &img.data[..]).ok_or_else(bad)?;
-    let resized;
-    let data: &[u8] = if img.h == h && img.w == w {
-        &img.data
-    } else {
-        resized = image::imageops::resize(&src, w as u32, h as u32, image::imageops::FilterType::Triangle).into_raw();
-        &resized
-    };
-    let mut frame = vec![0f32; 3 * h * w];
-    for (i, px) in data.chunks_exact(3).enumerate() {
-        for ch in 0..3 {
-            frame[ch * h * w + i] = px[ch] as f32 / 127.5 - 1.0;
-        }
-    }
-    Ok(frame)
-}
-
 /// The compiled value of `key`, built by `make` on first use.
 fn cached<K: Eq + Hash, V>(map: &mut HashMap<K, V>, key: K, make: impl FnOnce() -> Result<V>) -> Result<&mut V> {
     Ok(match map.entry(key) {
@@ -247,6 +223,7 @@ impl Policy {
         let t5 = TextEncoder::from_parts(t5_cfg, bundle.store(Component::TextEncoder).clone(), t5_tok)?;
         let vae_cfg: LtxVaeConfig = parse(bundle.config(Component::Vae), "bundle vae config")?;
         let vae = LtxVae::from_store(vae_cfg, bundle.store(Component::Vae).clone())?;
+        camera::check_fits(&bundle.vae_frame, &vae)?;
         if bundle.dims.action_dim != wam.action_expert.action_dim || bundle.dims.state_dim != wam.action_expert.state_dim {
             bail!(Weights, "bundle: dims {:?} disagree with the wam config", bundle.dims);
         }
@@ -469,13 +446,13 @@ impl Policy {
     /// VAE stage: each view's frame → normalized conditioning latents packed [V, N0, C], and the
     /// frame size they were encoded at.
     fn encode_frames(&mut self, images: &[&RgbImage]) -> Result<(Tensor, [usize; 2])> {
-        let (vh, vw) = (vae_side(images[0].h), vae_side(images[0].w));
+        let (vh, vw) = (self.bundle.vae_frame.height, self.bundle.vae_frame.width);
         let fdims = [1, vh, vw];
         let enc =
             cached(&mut self.encoders, fdims, || VaeEncoder::new(&self.vae, self.backend.as_ref(), fdims, &EncodeOptions::default()))?;
         let mut packed = vec![];
         for im in images {
-            let z = enc.encode(&Tensor::new(&[1, 3, 1, vh, vw], vae_frame(im, vh, vw)?)?)?;
+            let z = enc.encode(&Tensor::new(&[1, 3, 1, vh, vw], camera::vae_input(im, &self.bundle.vae_frame)?)?)?;
             packed.extend_from_slice(pack_latents(&z)?.f32()?);
         }
         let (v, c) = (images.len(), self.vae.latent_channels());
