@@ -25,7 +25,7 @@ use sgwam::tensor::{compare, Tensor};
 const GOLDEN: &str = "kernels_tests/golden/e2e/tiny";
 
 /// CRC-32 (IEEE, as zlib.crc32).
-fn crc32(bytes: &[u8]) -> u32 {
+pub(crate) fn crc32(bytes: &[u8]) -> u32 {
     let mut table = [0u32; 256];
     for (i, t) in table.iter_mut().enumerate() {
         let mut c = i as u32;
