@@ -84,6 +84,10 @@ fn setup(tag: &str) -> Case {
     let mpath = case.dir.join("sgwam.json");
     let mut m: Value = serde_json::from_str(&std::fs::read_to_string(&mpath).unwrap()).unwrap();
     m["normalization"] = case.meta["normalization"].clone();
+    // The golden's VAE frames are its 256×256 camera images, unresized (the tiny preset's own
+    // vae_frame is smaller).
+    let side = &case.meta["image_size"];
+    m["vae_frame"] = serde_json::json!({"height": side[0], "width": side[1], "resample": "lanczos", "resize_mode": "default"});
     std::fs::write(&mpath, serde_json::to_string_pretty(&m).unwrap()).unwrap();
     case
 }

@@ -143,10 +143,11 @@ fn device_loop_counters() {
                 let (ha, g) = (c.horizon * c.action_dim, if w == 1.0 { 1 } else { 2 });
                 let down = match mode {
                     Mode::Fast => ha * 4,
-                    // The loop reads back the future latents and the actions.
+                    // The loop reads back the future latents (on the bundle's vae_frame grid) and the actions.
                     Mode::Joint => {
                         let lat = |k: &str| p.bundle.config(Component::Vae)[k].as_u64().unwrap() as usize;
-                        (obs.images.len() * (64 / 32) * (96 / 32) * lat("latent_channels") + ha) * 4
+                        let f = p.bundle.vae_frame;
+                        (obs.images.len() * (f.height / 32) * (f.width / 32) * lat("latent_channels") + ha) * 4
                     }
                 };
                 assert_eq!(d.bytes_downloaded, down as u64, "{mode}: one readback of the final chunk");

@@ -207,7 +207,7 @@ fn vae_frame_matches_diffusers_video_processor() {
 fn vae_frame_latents_match_diffusers_on_both_backends() {
     use sgwam::backend::cpu::CpuBackend;
     use sgwam::backend::Backend;
-    use sgwam::bundle::{Bundle, Component, LoadOptions};
+    use sgwam::bundle::{Bundle, Component, LoadOptions, VaeFrame};
     use sgwam::model::ltx_vae::{LtxVae, LtxVaeConfig};
     let (g, meta) = vae_frame_golden();
     let img = golden_frame(&g, &meta);
@@ -234,7 +234,9 @@ fn vae_frame_latents_match_diffusers_on_both_backends() {
         bundle.store(Component::Vae).clone(),
     )
     .unwrap();
-    let f = bundle.vae_frame;
+    // The golden is made at the default frame (sgwam-2b's), not the tiny preset's own.
+    let f: VaeFrame = serde_json::from_value(meta["vae_frame"].clone()).unwrap();
+    assert_eq!(f, VaeFrame::default());
     let x = sgwam::tensor::Tensor::new(&[1, 3, 1, f.height, f.width], sgwam::policy::camera::vae_input(&img, &f).unwrap()).unwrap();
     let want = g.f32("default.latents").unwrap();
     let backends: [(&dyn Backend, &str, f64); 2] = [(&CpuBackend, "cpu", 1e-4), (crate::harness::gpu(), "wgpu", 1e-3)];

@@ -7,7 +7,7 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use super::manifest::{Component, ComponentEntry, Manifest, VaeFrame, FORMAT_VERSION};
+use super::manifest::{Component, ComponentEntry, Manifest, FORMAT_VERSION};
 use super::presets::ComponentSpec;
 use super::stats::{NormStats, Normalization};
 use super::writer::{encode_f32, plan_shards, prepare_out_dir, shard_names, write_json, write_manifest, SafetensorsWriter, TensorMeta};
@@ -344,7 +344,7 @@ pub fn write_random_bundle(out: &Path, specs: &[ComponentSpec], opts: &InitOptio
         normalization: Normalization { action: NormStats::identity(a), state: NormStats::identity(s) },
         cameras: opts.cameras.clone(),
         serve_keys: None,
-        vae_frame: Some(VaeFrame::default()),
+        vae_frame: Some(super::presets::vae_frame(&opts.preset)),
     };
     write_manifest(out, &manifest)?;
     Ok(manifest)

@@ -134,8 +134,8 @@ fn default_resample() -> Filter {
 }
 
 impl Default for VaeFrame {
-    /// 256 × 256, Lanczos, stretched: the frame size of every preset (and of the end-to-end
-    /// golden); SG-WAM's paper names none.
+    /// 256 × 256, Lanczos, stretched: `sgwam-2b`'s frame (and the end-to-end golden's); SG-WAM's
+    /// paper names none. `presets::vae_frame` gives each preset's.
     fn default() -> Self {
         VaeFrame { height: 256, width: 256, resample: Filter::Lanczos, resize_mode: ResizeMode::Default }
     }

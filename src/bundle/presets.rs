@@ -5,7 +5,7 @@
 
 use serde_json::{json, Value};
 
-use super::manifest::Component;
+use super::manifest::{Component, VaeFrame};
 use super::synthetic_tokenizer::{byte_level_tokenizer, QWEN3_5_SPLIT};
 use super::ParamList;
 use crate::bail;
@@ -290,6 +290,16 @@ pub fn ltx_scheduler_config() -> Value {
         "base_image_seq_len": 1024, "max_image_seq_len": 4096, "shift_terminal": 0.1, "invert_sigmas": false,
         "use_karras_sigmas": false, "use_exponential_sigmas": false, "use_beta_sigmas": false, "time_shift_type": "exponential"
     })
+}
+
+/// The `vae_frame` a preset's bundle is written with: 256 × 256 for `sgwam-2b` (and any other
+/// name: `VaeFrame::default()`); 64 × 96 for `tiny` and `small`, the frame size their policy
+/// tests feed (a 2 × 3 latent grid per view keeps those cheap on a CPU adapter).
+pub fn vae_frame(preset: &str) -> VaeFrame {
+    match preset {
+        "tiny" | "small" => VaeFrame { height: 64, width: 96, ..VaeFrame::default() },
+        _ => VaeFrame::default(),
+    }
 }
 
 /// Configs of a preset (`tiny`, `small`, `sgwam-2b`).

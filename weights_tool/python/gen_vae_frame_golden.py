@@ -13,7 +13,7 @@ Writes kernels_tests/golden/preprocess/vae_frame.safetensors with
   input_png            u8 [n]           the 480x640 RGB frame as PNG bytes (smooth gradients, hard-edged
                                         blocks, 1-pixel lines, a checkerboard, a patch of seeded noise)
   default.pixel_values f32 [1,3,H,W]    VideoProcessor(vae_scale_factor=32).preprocess(frame, height=H,
-                                        width=W) at the bundle's vae_frame (256x256): PIL Lanczos to HxW
+                                        width=W) at the default vae_frame (256x256): PIL Lanczos to HxW
                                         (resize_mode "default": stretched), /255 in float32, 2x - 1
   default.latents      f32 [1,C,1,h,w]  AutoencoderKLLTXVideo(bundle vae config + weights).encode of
                                         default.pixel_values[:, :, None]: posterior mode (mean),
@@ -114,9 +114,8 @@ def main():
     manifest = json.loads((bundle / "sgwam.json").read_text())
     src = manifest["components"]["vae"].get("source", "")
     assert src.startswith("random init, seed "), f"not a random-init bundle: {src!r}"
-    frame_cfg = manifest.get("vae_frame", {"height": 256, "width": 256, "resample": "lanczos", "resize_mode": "default"})
-    assert (frame_cfg["height"], frame_cfg["width"], frame_cfg["resample"], frame_cfg["resize_mode"]) == (
-        VAE_H, VAE_W, "lanczos", "default"), frame_cfg
+    # The default vae_frame (sgwam-2b's; the tiny preset's own is 64x96): only the VAE weights come from the bundle.
+    frame_cfg = {"height": VAE_H, "width": VAE_W, "resample": "lanczos", "resize_mode": "default"}
 
     frame = make_frame(args.frame_seed)
     buf = io.BytesIO()
