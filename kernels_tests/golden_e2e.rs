@@ -32,7 +32,7 @@ const GOLDEN: &str = "kernels_tests/golden/e2e/tiny";
 const GOLDEN_JOINT: &str = "kernels_tests/golden/e2e/tiny_joint";
 
 /// CRC-32 (IEEE, as zlib.crc32).
-fn crc32(bytes: &[u8]) -> u32 {
+pub(crate) fn crc32(bytes: &[u8]) -> u32 {
     let mut table = [0u32; 256];
     for (i, t) in table.iter_mut().enumerate() {
         let mut c = i as u32;
@@ -93,6 +93,10 @@ fn setup(golden: &str, tag: &str) -> Case {
     let mpath = case.dir.join("sgwam.json");
     let mut m: Value = serde_json::from_str(&std::fs::read_to_string(&mpath).unwrap()).unwrap();
     m["normalization"] = case.meta["normalization"].clone();
+    // The golden's VAE frames are its 256×256 camera images, unresized (the tiny preset's own
+    // vae_frame is smaller).
+    let side = &case.meta["image_size"];
+    m["vae_frame"] = serde_json::json!({"height": side[0], "width": side[1], "resample": "lanczos", "resize_mode": "default"});
     if let Some(o) = case.meta.get("manifest_overrides").and_then(|o| o.as_object()) {
         for (path, value) in o {
             let mut node = &mut m;

@@ -344,6 +344,7 @@ pub fn write_random_bundle(out: &Path, specs: &[ComponentSpec], opts: &InitOptio
         normalization: Normalization { action: NormStats::identity(a), state: NormStats::identity(s) },
         cameras: opts.cameras.clone(),
         serve_keys: None,
+        vae_frame: Some(super::presets::vae_frame(&opts.preset)),
     };
     write_manifest(out, &manifest)?;
     Ok(manifest)

@@ -21,8 +21,9 @@ pub struct ComponentMemory {
 }
 
 impl Policy {
-    /// The memory table: planner (the Qwen3.5 trunk and the SG-WAM heads it runs), text
-    /// encoder, VAE, world-action model (the heads excluded).
+    /// The memory table by bundle component: planner (the Qwen3.5 trunk, with the weights it
+    /// derives at load), text encoder, VAE, world-action model (with the SG-WAM heads, which
+    /// the planner stage runs but the WAM component stores).
     pub fn memory_report(&self) -> Vec<ComponentMemory> {
         let be = self.backend.as_ref();
         let planner: HashSet<u64> = self.planner_weights.iter().map(|(_, w)| w.uid).collect();
@@ -37,7 +38,7 @@ impl Policy {
             ComponentMemory {
                 component: "planner",
                 disk_bytes: store_bytes(self.bundle.store(Component::Planner)),
-                device_bytes: be.device_weight_bytes(&|u| planner.contains(&u)),
+                device_bytes: be.device_weight_bytes(&|u| planner.contains(&u) && !wam.contains(&u)),
                 peak_activation_bytes: peak("planner"),
             },
             ComponentMemory {
@@ -55,7 +56,7 @@ impl Policy {
             ComponentMemory {
                 component: "wam",
                 disk_bytes: store_bytes(self.bundle.store(Component::Wam)),
-                device_bytes: be.device_weight_bytes(&|u| wam.contains(&u) && !planner.contains(&u)),
+                device_bytes: be.device_weight_bytes(&|u| wam.contains(&u)),
                 peak_activation_bytes: peak("fast.").max(peak("joint.")),
             },
         ]
