@@ -108,7 +108,7 @@ pub fn preset_bundle(preset: &str) -> Result<PathBuf> {
         .map(PathBuf::from)
         .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache")))
         .unwrap_or_else(std::env::temp_dir);
-    let dir = base.join("sgwam").join(format!("bench-{preset}-v{}", env!("CARGO_PKG_VERSION")));
+    let dir = base.join("sgwam").join(format!("bench-{preset}-v{}-r{}", env!("CARGO_PKG_VERSION"), super::builtin::CACHED_BUNDLE_REVISION));
     if dir.join(crate::bundle::manifest::MANIFEST_FILE).is_file() {
         return Ok(dir);
     }

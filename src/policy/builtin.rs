@@ -7,13 +7,18 @@ use std::path::PathBuf;
 use crate::error::Result;
 use crate::rgb_image::RgbImage;
 
+/// Bumped whenever what `weights_tool init` writes for a preset changes, so that the cached
+/// built-in and bench bundles of an older sgwam are written anew instead of silently used
+/// (2: the manifest's `vae_frame`, without which tiny would encode 256 × 256 frames).
+pub const CACHED_BUNDLE_REVISION: u32 = 2;
+
 /// The built-in tiny bundle, written once (random init, seed 0) under the user's cache dir.
 pub fn tiny_bundle() -> Result<PathBuf> {
     let base = std::env::var_os("XDG_CACHE_HOME")
         .map(PathBuf::from)
         .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache")))
         .unwrap_or_else(std::env::temp_dir);
-    let dir = base.join("sgwam").join(format!("builtin-tiny-v{}", env!("CARGO_PKG_VERSION")));
+    let dir = base.join("sgwam").join(format!("builtin-tiny-v{}-r{CACHED_BUNDLE_REVISION}", env!("CARGO_PKG_VERSION")));
     if dir.join(crate::bundle::manifest::MANIFEST_FILE).is_file() {
         return Ok(dir);
     }
