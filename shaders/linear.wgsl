@@ -3,6 +3,12 @@
 // f32 one word per value, f16/bf16 two values per word (low half first).
 // A weight larger than one binding is split into column chunks; each chunk is
 // one dispatch writing columns [n0, n0 + nc) of y.
+//
+// Blocked sums (issue #15): every kernel sums KB = 32 values of k into a fresh
+// block sum and adds that to the running total, so no f32 sum is longer than
+// KB + K/KB additions (at K = 10240, T5-XXL's wo, a single running sum had ~4x
+// the rounding error of PyTorch's blocked GEMM).
+const KB: u32 = 32u;
 
 // W_DTYPE, load_w4, load_w1: shaders/weights.wgsl; LinearParams: shaders/linear_params.wgsl.
 
@@ -42,8 +48,13 @@ fn linear_naive(@builtin(global_invocation_id) gid: vec3<u32>) {
     let row = gid.y;
     if (c >= P.nc || row >= P.m) { return; }
     var acc = 0.0;
-    for (var k = 0u; k < K; k = k + 1u) {
-        acc = acc + X[row * K + k] * load_w1(k, c, ldw);
+    for (var k0 = 0u; k0 < K; k0 = k0 + KB) {
+        let k1 = min(k0 + KB, K);
+        var t = 0.0;
+        for (var k = k0; k < k1; k = k + 1u) {
+            t = t + X[row * K + k] * load_w1(k, c, ldw);
+        }
+        acc = acc + t;
     }
     store(row, c, acc);
 }
@@ -62,8 +73,10 @@ fn linear_tiled(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
     let c0 = wid.x * TILE;
     let tx = lid % 16u;
     let ty = lid / 16u;
+    // acc: the running sums; t: the block sums of KB = 2 BK values of k.
     var acc: array<vec4<f32>, 4>;
-    for (var i = 0u; i < 4u; i = i + 1u) { acc[i] = vec4<f32>(0.0); }
+    var t: array<vec4<f32>, 4>;
+    for (var i = 0u; i < 4u; i = i + 1u) { acc[i] = vec4<f32>(0.0); t[i] = vec4<f32>(0.0); }
     for (var k0 = 0u; k0 < K; k0 = k0 + BK) {
         // x tile: 64 rows × 16 k, 4 values per invocation.
         for (var t = 0u; t < 4u; t = t + 1u) {
@@ -89,10 +102,13 @@ fn linear_tiled(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
         for (var kk = 0u; kk < BK; kk = kk + 1u) {
             let a = vec4<f32>(AS[kk][ty * 4u], AS[kk][ty * 4u + 1u], AS[kk][ty * 4u + 2u], AS[kk][ty * 4u + 3u]);
             let b = vec4<f32>(BS[kk][tx * 4u], BS[kk][tx * 4u + 1u], BS[kk][tx * 4u + 2u], BS[kk][tx * 4u + 3u]);
-            acc[0] = acc[0] + a.x * b;
-            acc[1] = acc[1] + a.y * b;
-            acc[2] = acc[2] + a.z * b;
-            acc[3] = acc[3] + a.w * b;
+            t[0] = t[0] + a.x * b;
+            t[1] = t[1] + a.y * b;
+            t[2] = t[2] + a.z * b;
+            t[3] = t[3] + a.w * b;
+        }
+        if ((k0 + BK) % KB == 0u || k0 + BK >= K) {
+            for (var i = 0u; i < 4u; i = i + 1u) { acc[i] = acc[i] + t[i]; t[i] = vec4<f32>(0.0); }
         }
         workgroupBarrier();
     }
@@ -115,10 +131,15 @@ fn matmul_naive(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_work
     let b = bm / M;
     let m = bm % M;
     var acc = 0.0;
-    for (var k = 0u; k < K; k = k + 1u) {
-        var bv: f32;
-        if (tb != 0u) { bv = R[b * N * K + n * K + k]; } else { bv = R[b * K * N + k * N + n]; }
-        acc = acc + X[b * M * K + m * K + k] * bv;
+    for (var k0 = 0u; k0 < K; k0 = k0 + KB) {
+        let k1 = min(k0 + KB, K);
+        var t = 0.0;
+        for (var k = k0; k < k1; k = k + 1u) {
+            var bv: f32;
+            if (tb != 0u) { bv = R[b * N * K + n * K + k]; } else { bv = R[b * K * N + k * N + n]; }
+            t = t + X[b * M * K + m * K + k] * bv;
+        }
+        acc = acc + t;
     }
     Y[bm * N + n] = acc;
 }

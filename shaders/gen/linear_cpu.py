@@ -43,6 +43,13 @@ HEADER = """\
 // (K % 32) and subgroups of another size take the
 // plain path (every lane loads its own x). Needs K % 4 == 0; weights [K, ldw]
 // with ldw % 8 == 0.
+//
+// Blocked sums: each block of 32 values of k is summed into fresh block sums
+// (ta, tb) that are then added to the accumulators (a, b), so no f32 sum runs
+// longer than 32 + K/32 additions instead of K (at K = 10240 about 4x less
+// rounding error, issue #15). The accumulators are not touched inside a block,
+// so the block sums take their registers while it runs (the accumulators wait
+// on the stack: one load and store per block).
 
 override W_DTYPE: u32 = 0u; // 0 f32, 1 f16, 2 bf16
 
@@ -98,12 +105,24 @@ def unpack_h16(p, ind):
 
 
 def accumulate(p, ind, r, s, h16):
-    """Row r's accumulators += x values s (a vec4 over k) times the block's weights."""
+    """Row r's block sums += x values s (a vec4 over k) times the block's weights."""
     if h16:
-        p(f"{ind}a{r} = {fma4(f'a{r}', s, 'l')};")
-        p(f"{ind}b{r} = {fma4(f'b{r}', s, 'h')};")
+        p(f"{ind}ta{r} = {fma4(f'ta{r}', s, 'l')};")
+        p(f"{ind}tb{r} = {fma4(f'tb{r}', s, 'h')};")
     else:
-        p(f"{ind}a{r} = {fma4(f'a{r}', s, 'w')};")
+        p(f"{ind}ta{r} = {fma4(f'ta{r}', s, 'w')};")
+
+
+def open_block(p, ind, rows, h16):
+    """Fresh block sums: the K loop sums 32 values of k into them, then adds them to the
+    accumulators (see BLOCKED_SUMS)."""
+    for r in range(rows):
+        p(f"{ind}var ta{r} = vec4<f32>(0.0);" + (f" var tb{r} = vec4<f32>(0.0);" if h16 else ""))
+
+
+def close_block(p, ind, rows, h16):
+    for r in range(rows):
+        p(f"{ind}a{r} = a{r} + ta{r};" + (f" b{r} = b{r} + tb{r};" if h16 else ""))
 
 
 def kernel(dtype, rows):
@@ -149,16 +168,23 @@ def kernel(dtype, rows):
     p("            let xo = kb * 8u + lane;")
     for r in range(rows):
         p(f"            let v{r} = X4[x{r} + xo];")
+    open_block(p, "            ", rows, h16)
     for l in range(8):
         p(f"            // k = 32 kb + {4 * l} .. {4 * l + 3}: lane {l}'s x values")
         body("            ", lambda r, l=l: f"subgroupBroadcast(v{r}, {l}u)", f"(kb * 8u + {l}u) * 4u * lw + wc")
+    close_block(p, "            ", rows, h16)
     p("        }")
     p("        k0 = nb * 8u;")
     p("    }")
-    p("    for (var k = k0; k < k4; k = k + 1u) {")
+    p("    for (var kb = k0; kb < k4; kb = kb + 8u) {")
+    p("        let ke = min(kb + 8u, k4);")
+    open_block(p, "        ", rows, h16)
+    p("        for (var k = kb; k < ke; k = k + 1u) {")
     for r in range(rows):
-        p(f"        let t{r} = X4[x{r} + k];")
-    body("        ", lambda r: f"t{r}", "k * 4u * lw + wc")
+        p(f"            let t{r} = X4[x{r} + k];")
+    body("            ", lambda r: f"t{r}", "k * 4u * lw + wc")
+    p("        }")
+    close_block(p, "        ", rows, h16)
     p("    }")
     for r in range(rows):
         p(f"    store4(r0 + {r}u, c, a{r});" + (f" store4(r0 + {r}u, c + 4u, b{r});" if h16 else ""))
@@ -182,7 +208,8 @@ TEX_HEADER = """\
 // workgroup's 64 rows of texels stay in L2 while the grid's x (row blocks,
 // the fastest dimension) runs over them. Both textures are zero-padded (x to
 // K4p = ceil(K/32)*8 texels and a multiple of R rows, the weights to 32*K4p/8
-// texels and 64-texel rows), so no load needs a bounds check.
+// texels and 64-texel rows), so no load needs a bounds check. Blocked sums as
+// in linear_cpu_sg.wgsl: each 32 values of k go into fresh block sums first.
 
 override W_DTYPE: u32 = 0u; // 0 f32, 1 f16, 2 bf16
 
@@ -252,6 +279,7 @@ def tex_kernel(dtype, rows):
     p("        let xo = i32(kb * 8u + lane);")
     for r in range(rows):
         p(f"        let v{r} = textureLoad(XT, vec2<i32>(xo, x{r}));")
+    open_block(p, "        ", rows, h16)
     for l in range(8):
         p(f"        // k = 32 kb + {4 * l} .. {4 * l + 3}: lane {l}'s x values")
         p(f"        {{ let kk = i32(kb * 32u + {4 * l}u);")
@@ -266,6 +294,7 @@ def tex_kernel(dtype, rows):
             p(f"          let s{r} = subgroupBroadcast(v{r}, {l}u);")
             accumulate(p, "          ", r, f"s{r}", h16)
         p("        }")
+    close_block(p, "        ", rows, h16)
     p("    }")
     for r in range(rows):
         p(f"    store4(r0 + {r}u, q * {cols}u, a{r});" + (f" store4(r0 + {r}u, q * 8u + 4u, b{r});" if h16 else ""))
