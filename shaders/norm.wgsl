@@ -2,6 +2,10 @@
 // LayerNorm (with/without affine), softmax, and the AdaLN modulate
 // norm(x)(1 + scale) + shift fused with its norm. `_wg` variants: one
 // workgroup per row (GPUs); `_row`: one invocation per row (CPU adapters).
+// The `_row` sums go in blocks of RB values, each summed fresh and then added
+// to the row's total (issue #15): one running f32 sum of the 4096 squares of a
+// T5-XXL row had 15x the error of the workgroup tree (max_rel 1.2e-6).
+const RB: u32 = 64u;
 
 @group(0) @binding(1) var<storage, read> X: array<f32>;
 @group(0) @binding(2) var<storage, read> WT: array<f32>;
@@ -49,7 +53,11 @@ fn rms_row(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
     let g = RMS.group;
     let o = row * g;
     var ss = 0.0;
-    for (var i = 0u; i < g; i = i + 1u) { let v = X[o + i]; ss = ss + v * v; }
+    for (var i0 = 0u; i0 < g; i0 = i0 + RB) {
+        var t = 0.0;
+        for (var i = i0; i < min(i0 + RB, g); i = i + 1u) { let v = X[o + i]; t = t + v * v; }
+        ss = ss + t;
+    }
     let r = inverseSqrt(ss / f32(g) + RMS.eps);
     for (var i = 0u; i < g; i = i + 1u) { Y[o + i] = X[o + i] * r * rms_scale(i); }
 }
@@ -92,10 +100,18 @@ fn ln_row(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups
     let d = LN.d;
     let o = row * d;
     var s = 0.0;
-    for (var i = 0u; i < d; i = i + 1u) { s = s + X[o + i]; }
+    for (var i0 = 0u; i0 < d; i0 = i0 + RB) {
+        var t = 0.0;
+        for (var i = i0; i < min(i0 + RB, d); i = i + 1u) { t = t + X[o + i]; }
+        s = s + t;
+    }
     let mean = s / f32(d);
     var v = 0.0;
-    for (var i = 0u; i < d; i = i + 1u) { let t = X[o + i] - mean; v = v + t * t; }
+    for (var i0 = 0u; i0 < d; i0 = i0 + RB) {
+        var t = 0.0;
+        for (var i = i0; i < min(i0 + RB, d); i = i + 1u) { let e = X[o + i] - mean; t = t + e * e; }
+        v = v + t;
+    }
     let r = inverseSqrt(v / f32(d) + LN.eps);
     for (var i = 0u; i < d; i = i + 1u) { Y[o + i] = ln_out(i, (X[o + i] - mean) * r); }
 }
@@ -133,7 +149,11 @@ fn softmax_row(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workg
     var m = -3.0e38;
     for (var i = 0u; i < d; i = i + 1u) { m = max(m, X[o + i]); }
     var s = 0.0;
-    for (var i = 0u; i < d; i = i + 1u) { s = s + exp(X[o + i] - m); }
+    for (var i0 = 0u; i0 < d; i0 = i0 + RB) {
+        var t = 0.0;
+        for (var i = i0; i < min(i0 + RB, d); i = i + 1u) { t = t + exp(X[o + i] - m); }
+        s = s + t;
+    }
     let inv = 1.0 / s;
     for (var i = 0u; i < d; i = i + 1u) { Y[o + i] = exp(X[o + i] - m) * inv; }
 }
@@ -191,11 +211,19 @@ fn modulate_row(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_work
     var mean = 0.0;
     if (MOD.norm_kind == 1u) {
         var s = 0.0;
-        for (var i = 0u; i < d; i = i + 1u) { s = s + X[o + i]; }
+        for (var i0 = 0u; i0 < d; i0 = i0 + RB) {
+            var t = 0.0;
+            for (var i = i0; i < min(i0 + RB, d); i = i + 1u) { t = t + X[o + i]; }
+            s = s + t;
+        }
         mean = s / f32(d);
     }
     var v = 0.0;
-    for (var i = 0u; i < d; i = i + 1u) { let t = X[o + i] - mean; v = v + t * t; }
+    for (var i0 = 0u; i0 < d; i0 = i0 + RB) {
+        var t = 0.0;
+        for (var i = i0; i < min(i0 + RB, d); i = i + 1u) { let e = X[o + i] - mean; t = t + e * e; }
+        v = v + t;
+    }
     let r = inverseSqrt(v / f32(d) + MOD.eps);
     for (var i = 0u; i < d; i = i + 1u) { Y[o + i] = mod_out(row, i, (X[o + i] - mean) * r); }
 }
