@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 
 use crate::bail;
 use crate::error::{Error, Result};
-use crate::tensor::{compare, ErrorStats, Tensor};
+use crate::tensor::{compare, compare_f64, ErrorStats, Tensor};
 use crate::weights::WeightStore;
 
 /// One golden file, memory-mapped.
@@ -71,6 +71,15 @@ impl Golden {
         Tensor::new(shape, self.store.get(name)?.to_f32()?)
     }
 
+    /// A floating tensor as f64 values: F64 exactly (the float64 references), f32/f16/bf16 widened.
+    pub fn f64s(&self, name: &str) -> Result<(Vec<usize>, Vec<f64>)> {
+        let (dt, shape, b) = self.entry(name)?;
+        if dt == "F64" {
+            return Ok((shape.clone(), b.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect()));
+        }
+        Ok((shape.clone(), self.f32(name)?.f32()?.iter().map(|&x| x as f64).collect()))
+    }
+
     /// An integer tensor (i64/i32/u8/bool) as i64 values.
     pub fn ints(&self, name: &str) -> Result<(Vec<usize>, Vec<i64>)> {
         let (dt, shape, b) = self.entry(name)?;
@@ -110,11 +119,29 @@ pub struct Row {
     pub stats: ErrorStats,
     /// NaN/Inf in the output or in the golden: the row fails whatever the error.
     pub non_finite: Option<String>,
+    /// Rows against a float64 reference: PyTorch's own f32 error against the same reference.
+    /// Such a row passes when it is within `BASELINE_FACTOR` times that error (max_rel and
+    /// √nmse), whatever the report's tolerance.
+    pub baseline: Option<ErrorStats>,
 }
+
+/// How far a backend may be from a float64 reference, in multiples of PyTorch f32's own error.
+pub const BASELINE_FACTOR: f64 = 2.0;
 
 impl Row {
     pub fn ok(&self, tol: f64) -> bool {
-        self.non_finite.is_none() && !self.stats.non_finite && self.stats.max_rel <= tol
+        if self.non_finite.is_some() || self.stats.non_finite {
+            return false;
+        }
+        match &self.baseline {
+            Some(b) => self.stats.max_rel <= BASELINE_FACTOR * b.max_rel && self.stats.nmse <= BASELINE_FACTOR.powi(2) * b.nmse,
+            None => self.stats.max_rel <= tol,
+        }
+    }
+
+    /// This row's error in multiples of PyTorch f32's (max_rel, √nmse), for rows with a baseline.
+    pub fn vs_baseline(&self) -> Option<(f64, f64)> {
+        self.baseline.map(|b| (self.stats.max_rel / b.max_rel, (self.stats.nmse / b.nmse).sqrt()))
     }
 }
 
@@ -163,7 +190,49 @@ impl Report {
         }
         let stats =
             if why.is_empty() { compare(got, w) } else { ErrorStats { max_rel: f64::INFINITY, nmse: f64::INFINITY, non_finite: true } };
-        self.rows.push(Row { output: output.into(), stats, non_finite: (!why.is_empty()).then(|| why.join("; ")) });
+        self.rows.push(Row { output: output.into(), stats, non_finite: (!why.is_empty()).then(|| why.join("; ")), baseline: None });
+        Ok(())
+    }
+
+    /// Compares `got` with a float64 reference `want` (shape `want_shape`), next to PyTorch's
+    /// f32 output `torch_f32` against the same reference: the row holds within
+    /// `BASELINE_FACTOR`× PyTorch's error (see `Row::baseline`). A non-finite value anywhere
+    /// fails the row.
+    pub fn compare_vs_f64(
+        &mut self,
+        output: &str,
+        got: &[f32],
+        got_shape: &[usize],
+        want: &[f64],
+        want_shape: &[usize],
+        torch_f32: &[f32],
+    ) -> Result<()> {
+        if got_shape != want_shape {
+            bail!(Shape, "output {output}: shape {got_shape:?}, golden has {want_shape:?}");
+        }
+        if got.len() != want.len() || torch_f32.len() != want.len() {
+            bail!(Shape, "output {output}: {} values, PyTorch's f32 {}, the float64 reference {}", got.len(), torch_f32.len(), want.len());
+        }
+        let mut why = vec![];
+        if let Some(i) = want.iter().position(|x| !x.is_finite()) {
+            why.push(format!("the float64 reference has a non-finite value ({}) at flat index {i}: a broken golden file", want[i]));
+        }
+        if let Some((n, i, x)) = non_finite(torch_f32) {
+            why.push(format!("PyTorch's f32 output has {n} non-finite value(s), the first ({x}) at flat index {i}"));
+        }
+        if let Some((n, i, x)) = non_finite(got) {
+            why.push(format!("the output has {n} non-finite value(s), the first ({x}) at flat index {i}"));
+        }
+        let (stats, baseline) = (compare_f64(got, want), compare_f64(torch_f32, want));
+        if why.is_empty() && !(baseline.max_rel > 0.0 && baseline.nmse > 0.0) {
+            why.push("PyTorch's f32 output equals the float64 reference exactly: not an f32 forward".into());
+        }
+        self.rows.push(Row {
+            output: output.into(),
+            stats,
+            non_finite: (!why.is_empty()).then(|| why.join("; ")),
+            baseline: Some(baseline),
+        });
         Ok(())
     }
 
@@ -186,7 +255,14 @@ impl Report {
             .filter(|r| !r.ok(self.tol))
             .map(|r| match &r.non_finite {
                 Some(why) => format!("{}: {why}", r.output),
-                None => format!("{}: max relative error {:.3e} above tolerance {:.0e}", r.output, r.stats.max_rel, self.tol),
+                None => match (r.baseline, r.vs_baseline()) {
+                    (Some(b), Some((xm, xn))) => format!(
+                        "{}: max_rel {:.3e} / nmse {:.3e} are {xm:.2}× / {xn:.2}× PyTorch f32's ({:.3e} / {:.3e}) against the float64 \
+                         reference, above {BASELINE_FACTOR}×",
+                        r.output, r.stats.max_rel, r.stats.nmse, b.max_rel, b.nmse
+                    ),
+                    _ => format!("{}: max relative error {:.3e} above tolerance {:.0e}", r.output, r.stats.max_rel, self.tol),
+                },
             })
             .collect();
         format!("{}: {}", self.component, bad.join("; "))
@@ -201,6 +277,12 @@ impl Report {
                 None => "FAIL".to_string(),
             };
             println!("  {:<28} max_rel {:.3e}  nmse {:.3e}  {verdict}", r.output, r.stats.max_rel, r.stats.nmse);
+            if let (Some(b), Some((xm, xn))) = (r.baseline, r.vs_baseline()) {
+                println!(
+                    "  {:<28} max_rel {:.3e}  nmse {:.3e}  (this backend: {xm:.2}× / {xn:.2}× of it; bound {BASELINE_FACTOR}×)",
+                    "  pytorch f32 vs float64", b.max_rel, b.nmse
+                );
+            }
         }
         println!("{}", if self.passed() { "PASS" } else { "FAIL" });
     }

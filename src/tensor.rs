@@ -138,18 +138,29 @@ pub struct ErrorStats {
 /// zero error (`f64::max` would silently drop it).
 pub fn compare(got: &[f32], want: &[f32]) -> ErrorStats {
     assert_eq!(got.len(), want.len(), "compare: length mismatch");
+    compare_iter(got.iter().zip(want).map(|(&g, &w)| (g as f64, w as f64)))
+}
+
+/// As `compare`, against a float64 reference (a golden's `*_f64` output), without rounding
+/// the reference to f32 first.
+pub fn compare_f64(got: &[f32], want: &[f64]) -> ErrorStats {
+    assert_eq!(got.len(), want.len(), "compare_f64: length mismatch");
+    compare_iter(got.iter().zip(want).map(|(&g, &w)| (g as f64, w)))
+}
+
+fn compare_iter(pairs: impl Iterator<Item = (f64, f64)>) -> ErrorStats {
     let (mut max_diff, mut max_ref, mut se, mut sr) = (0f64, 0f64, 0f64, 0f64);
     let mut non_finite = false;
-    for (&g, &w) in got.iter().zip(want) {
+    for (g, w) in pairs {
         if !g.is_finite() || !w.is_finite() {
             non_finite = true;
             continue;
         }
-        let d = (g as f64 - w as f64).abs();
+        let d = (g - w).abs();
         max_diff = max_diff.max(d);
-        max_ref = max_ref.max((w as f64).abs());
+        max_ref = max_ref.max(w.abs());
         se += d * d;
-        sr += (w as f64) * (w as f64);
+        sr += w * w;
     }
     let max_rel = if max_ref > 0.0 { max_diff / max_ref } else { max_diff };
     let nmse = if sr > 0.0 { se / sr } else { se };

@@ -1,7 +1,10 @@
 //! `sgwam verify --component t5`: the T5 encoder on a golden's `input_ids`
 //! (with its `attention_mask` inside T5 iff the golden's `used_mask` = 1),
 //! compared with `last_hidden_state`; the host-side relative position buckets
-//! are compared with `relative_position_bucket` when the golden has them.
+//! are compared with `relative_position_bucket` when the golden has them. A golden
+//! with `last_hidden_state_f64` (a float64 forward, `gen_t5.py --f64-reference`)
+//! adds a row against it, printed next to PyTorch f32's own error against it: that
+//! row holds within `golden::BASELINE_FACTOR`× PyTorch's error.
 
 use std::path::Path;
 
@@ -45,6 +48,11 @@ pub fn verify(checkpoint: &Path, golden: &Path, backend: &dyn Backend, tol: f64)
     }
     let out = backend.compile(&graph, &weights)?.run(&inputs)?;
     let got = out.get(t5::OUTPUT).ok_or_else(|| Error::Device(format!("t5: no {} output", t5::OUTPUT)))?;
-    report.compare("last_hidden_state", got, &g.f32("last_hidden_state")?)?;
+    let torch_f32 = g.f32("last_hidden_state")?;
+    report.compare("last_hidden_state", got, &torch_f32)?;
+    if g.has("last_hidden_state_f64") {
+        let (shape, want) = g.f64s("last_hidden_state_f64")?;
+        report.compare_vs_f64("last_hidden_state vs float64", got.f32()?, &got.shape, &want, &shape, torch_f32.f32()?)?;
+    }
     Ok(report)
 }
