@@ -11,7 +11,7 @@ use sgwam::backend::wgpu::{Variants, WgpuBackend};
 use sgwam::backend::Backend;
 use sgwam::graph::{Graph, GraphBuilder};
 use sgwam::tensor::Tensors;
-use sgwam::tensor::{compare, DType, Rng, Tensor};
+use sgwam::tensor::{compare, DType, ErrorStats, Rng, Tensor};
 use sgwam::weights::WeightStore;
 
 /// Tolerances (max |a − b| / max |b| against the f64-accumulating CPU reference).
@@ -109,6 +109,39 @@ impl Case {
         }
         assert!(!report.is_empty(), "{}: no kernel variant ran", self.name);
         println!("{}: {}", self.name, report.iter().map(|(v, e)| format!("[{v}] {e:.1e}")).collect::<Vec<_>>().join(", "));
+        report
+    }
+}
+
+impl Case {
+    /// Every variant's error against the CPU reference (the worst output's max_rel and nmse),
+    /// with the output poisoned first; asserts nothing (the precision cases state their own
+    /// bounds on both numbers). A non-finite result comes back as infinite errors.
+    pub fn errors(&self) -> Vec<(String, ErrorStats)> {
+        let want = CpuBackend
+            .compile(&self.graph, &self.weights)
+            .and_then(|mut e| e.run(&self.inputs))
+            .unwrap_or_else(|e| panic!("{}: cpu: {e}", self.name));
+        let mut report = vec![];
+        for v in variants() {
+            let be = gpu().with_variants(v);
+            let mut exec =
+                be.compile_exec(&self.graph, &self.weights).unwrap_or_else(|e| panic!("{} [{}]: compile: {e}", self.name, v.describe()));
+            exec.poison();
+            let got = sgwam::backend::Executable::run(&mut exec, &self.inputs)
+                .unwrap_or_else(|e| panic!("{} [{}]: run: {e}", self.name, v.describe()));
+            let mut worst = ErrorStats::default();
+            for (k, w) in &want {
+                let s = compare(got[k].f32().unwrap(), w.f32().unwrap());
+                worst = ErrorStats {
+                    max_rel: worst.max_rel.max(s.max_rel),
+                    nmse: worst.nmse.max(s.nmse),
+                    non_finite: worst.non_finite || s.non_finite,
+                };
+            }
+            report.push((v.describe(), worst));
+        }
+        assert!(!report.is_empty(), "{}: no kernel variant ran", self.name);
         report
     }
 }

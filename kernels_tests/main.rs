@@ -19,6 +19,7 @@ mod ops_conv3d;
 mod ops_cpu_sg;
 mod ops_deltanet;
 mod ops_joint_attention;
+mod ops_precision;
 mod policy;
 mod preprocess;
 mod sampler;
