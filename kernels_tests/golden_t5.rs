@@ -291,3 +291,50 @@ fn t5_cache_lru_order() {
     assert!(c.get("b").is_none());
     assert_eq!(c.misses, 1);
 }
+
+/// The full-width golden (T5-XXL widths, bf16 weights, 128 tokens; not committed: GBs, see
+/// docs/golden/t5.md for the command that writes it): the CPU reference and every wgpu
+/// variant named in SGWAM_T5_FULL_VARIANTS (default: all the device supports; on lavapipe the
+/// Naive and Gpu tilings take hours at these widths, their linears sum in the same order as
+/// the others, see ops_precision.rs) against the golden's float64 output, each within
+/// `golden::BASELINE_FACTOR`× PyTorch f32's own error against it.
+#[test]
+#[ignore = "needs SGWAM_T5_FULL_GOLDEN=<dir written by gen_t5.py --xxl-widths --f64-reference>; minutes per variant"]
+fn t5_full_width_golden_vs_float64() {
+    let d = PathBuf::from(std::env::var("SGWAM_T5_FULL_GOLDEN").expect("SGWAM_T5_FULL_GOLDEN: the full-width golden's directory"));
+    let golden = d.join("golden.safetensors");
+    let want: Option<Vec<String>> =
+        std::env::var("SGWAM_T5_FULL_VARIANTS").ok().map(|s| s.split(';').map(|v| v.trim().to_string()).collect());
+    let mut table = vec![];
+    let mut run = |name: String, be: &dyn Backend| {
+        let t = std::time::Instant::now();
+        let r = sgwam::verify::verify("t5", &d, &golden, be, Some(1e-3)).unwrap_or_else(|e| panic!("{name}: {e}"));
+        r.print();
+        let row = r.rows.iter().find(|r| r.output == "last_hidden_state vs float64").expect("the golden has last_hidden_state_f64");
+        let torch = r.rows.iter().find(|r| r.output == "last_hidden_state").unwrap();
+        table.push((name, row.stats, row.baseline.unwrap(), torch.stats.max_rel, row.ok(r.tol), t.elapsed().as_secs_f64()));
+    };
+    run("cpu reference".into(), &CpuBackend);
+    for v in crate::harness::variants() {
+        if want.as_ref().is_some_and(|w| !w.iter().any(|x| *x == v.describe())) {
+            continue;
+        }
+        run(format!("wgpu {}", v.describe()), &crate::harness::gpu().with_variants(v));
+    }
+    println!("\n| backend | max_rel vs f64 | nmse vs f64 | × PyTorch f32 (max_rel / √nmse) | max_rel vs PyTorch f32 | s |");
+    for (name, s, b, vs_torch, _, secs) in &table {
+        println!(
+            "| {name} | {:.3e} | {:.3e} | {:.2} / {:.2} | {vs_torch:.3e} | {secs:.0} |",
+            s.max_rel,
+            s.nmse,
+            s.max_rel / b.max_rel,
+            (s.nmse / b.nmse).sqrt()
+        );
+    }
+    let b = table[0].2;
+    println!("| PyTorch f32 | {:.3e} | {:.3e} | 1 / 1 | 0 | |", b.max_rel, b.nmse);
+    assert!(table.len() >= 2, "no wgpu variant ran (SGWAM_T5_FULL_VARIANTS = {want:?})");
+    for (name, s, b, _, ok, _) in &table {
+        assert!(ok, "{name}: max_rel {:.3e} nmse {:.3e} vs PyTorch f32's {:.3e} / {:.3e}: above 2×", s.max_rel, s.nmse, b.max_rel, b.nmse);
+    }
+}

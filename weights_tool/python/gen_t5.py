@@ -8,11 +8,18 @@ re-randomizes every parameter, runs it in float32 and writes
   OUT/config.json, OUT/model.safetensors   (save_pretrained layout)
   OUT/golden.safetensors                   (inputs + expected output)
 
-See docs/golden/t5.md. Example:
+With --f64-reference the golden also carries `last_hidden_state_f64`: the
+same forward in float64 (an explicit re-implementation, layer by layer, from
+the saved weights), so a reader can state every backend's error and PyTorch's
+own f32 error against one reference. See docs/golden/t5.md. Examples:
   python gen_t5.py --out kernels_tests/golden/t5/tiny_nomask --no-use-mask --seed 1
+  python gen_t5.py --out /work/goldens-big/t5_xxl_l4 --xxl-widths --num-layers 4 \
+      --save-dtype bfloat16 --no-use-mask --f64-reference --seed 15
 """
 import argparse
+import gc
 import json
+import math
 import os
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -43,7 +50,17 @@ def parse_args():
                    help="pass attention_mask into T5 (Lightricks) or not (diffusers LTXPipeline)")
     p.add_argument("--save-dtype", choices=["float32", "bfloat16", "float16"], default="float32",
                    help="dtype of the saved weights; the golden is computed in f32 from the saved (rounded) weights")
-    return p.parse_args()
+    p.add_argument("--xxl-widths", action="store_true",
+                   help="T5-XXL widths: d_model 4096, d_kv 64, 64 heads, d_ff 10240, vocab 32128, L 128, "
+                        "24 real tokens (overrides those flags; --num-layers stays yours)")
+    p.add_argument("--f64-reference", action="store_true",
+                   help="also save last_hidden_state_f64, the forward in float64 (weights widened exactly)")
+    p.add_argument("--f64-threads", type=int, default=1, help="torch threads for the float64 forward only")
+    p.add_argument("--golden-name", default="golden.safetensors", help="file name of the golden in OUT")
+    a = p.parse_args()
+    if a.xxl_widths:
+        a.d_model, a.d_kv, a.num_heads, a.d_ff, a.vocab_size, a.seq_len, a.num_real = 4096, 64, 64, 10240, 32128, 128, 24
+    return a
 
 
 @torch.no_grad()
@@ -70,6 +87,44 @@ def rerandomize(model, d_model, d_kv, d_ff, gen):
             normal(p, d_ff ** -0.5)
         else:
             raise RuntimeError(f"unhandled parameter {name}")
+
+
+@torch.no_grad()
+def forward_f64(model, cfg, ids, mask, use_mask, buckets):
+    """The encoder in float64, following docs/golden/t5.md's walkthrough: every
+    weight widened (exactly) one layer at a time, every op in f64 (transformers'
+    own modules cast the norm variance and the softmax to f32, so running the
+    model in double would not give an f64 reference)."""
+    enc = model.encoder
+    f64 = lambda t: t.detach().to(torch.float64)
+    L, H, dk, eps = ids.shape[1], cfg.num_heads, cfg.d_kv, cfg.layer_norm_epsilon
+    x = f64(enc.embed_tokens.weight[ids[0]])  # [L, d]
+    bias = f64(enc.block[0].layer[0].SelfAttention.relative_attention_bias.weight)[buckets].permute(2, 0, 1)  # [H, L, L]
+    if use_mask:
+        bias = bias.masked_fill((mask[0] == 0)[None, None, :], float("-inf"))
+
+    def rms(x, w):
+        return f64(w) * (x * torch.rsqrt(x.pow(2).mean(-1, keepdim=True) + eps))
+
+    def heads(t):
+        return t.view(L, H, dk).transpose(0, 1)  # [H, L, dk]
+
+    for blk in enc.block:
+        att, ff = blk.layer[0].SelfAttention, blk.layer[1].DenseReluDense
+        h = rms(x, blk.layer[0].layer_norm.weight)
+        q, k, v = (heads(h @ f64(m.weight).T) for m in (att.q, att.k, att.v))
+        p = torch.softmax(q @ k.transpose(1, 2) + bias, dim=-1)  # no 1/sqrt(d_kv)
+        x = x + (p @ v).transpose(0, 1).reshape(L, H * dk) @ f64(att.o.weight).T
+        h = rms(x, blk.layer[1].layer_norm.weight)
+        u = h @ f64(ff.wi_0.weight).T
+        g = 0.5 * u * (1.0 + torch.tanh(math.sqrt(2.0 / math.pi) * (u + 0.044715 * u.pow(3))))
+        x = x + (g * (h @ f64(ff.wi_1.weight).T)) @ f64(ff.wo.weight).T
+    return rms(x, enc.final_layer_norm.weight)[None].contiguous()
+
+
+def max_rel_nmse(got, want):
+    d = got.to(torch.float64) - want
+    return (d.abs().max() / want.abs().max()).item(), (d.pow(2).sum() / want.pow(2).sum()).item()
 
 
 def main():
@@ -110,25 +165,45 @@ def main():
         model.config._attn_implementation = "sdpa"
         out2 = model(input_ids=ids, attention_mask=mask if a.use_mask else None).last_hidden_state
         model.config._attn_implementation = "eager"
-        assert torch.allclose(out, out2, atol=1e-5, rtol=1e-5), (out - out2).abs().max()
+        # (absolute 1e-5 at tiny widths; at XXL widths both are f32 forwards ~2e-5 apart relative)
+        sdpa_rel = ((out - out2).abs().max() / out.abs().max()).item()
+        assert torch.allclose(out, out2, atol=1e-5, rtol=1e-5) or sdpa_rel < 1e-4, (out - out2).abs().max()
         att = model.encoder.block[0].layer[0].SelfAttention
         ctx = torch.arange(L)[:, None]
         mem = torch.arange(L)[None, :]
         buckets = att._relative_position_bucket(mem - ctx, bidirectional=True,
                                                 num_buckets=a.num_buckets, max_distance=a.max_distance)
+    ref64 = None
+    if a.f64_reference:
+        torch.set_num_threads(a.f64_threads)
+        ref64 = forward_f64(model, cfg, ids, mask, a.use_mask, buckets)
+        torch.set_num_threads(1)
+        mr, nm = max_rel_nmse(out, ref64)
+        print(f"pytorch f32 vs float64: max_rel {mr:.3e} nmse {nm:.3e}")
+        assert mr < 1e-3, "the float64 forward disagrees with transformers' f32 one: not the same model"
 
     os.makedirs(a.out, exist_ok=True)
-    model.save_pretrained(a.out, safe_serialization=True)
-    if sd != torch.float32:
-        from safetensors.torch import load_file
-        w = load_file(os.path.join(a.out, "model.safetensors"))
-        save_file({k: v.to(sd).contiguous() for k, v in w.items()}, os.path.join(a.out, "model.safetensors"),
-                  metadata={"format": "pt"})
-    # round trip: the saved checkpoint must reproduce the golden
+    if sd == torch.float32:
+        model.save_pretrained(a.out, safe_serialization=True)
+    else:
+        # save_pretrained's layout (the tied encoder.embed_tokens.weight left out) in the saved
+        # dtype, written directly: no f32 copy on disk or in memory (XXL widths are GBs).
+        model.config.architectures = [type(model).__name__]  # as save_pretrained records it
+        model.config.save_pretrained(a.out)
+        w = {k: v.to(sd).contiguous() for k, v in model.state_dict().items() if k != "encoder.embed_tokens.weight"}
+        save_file(w, os.path.join(a.out, "model.safetensors"), metadata={"format": "pt"})
+        del w
+    # round trip: the saved checkpoint must reproduce the golden (the original model freed
+    # first, so that two f32 copies of a wide model never coexist)
+    del model
+    gc.collect()
     re = T5EncoderModel.from_pretrained(a.out, dtype=torch.float32).eval()
     with torch.no_grad():
         out3 = re(input_ids=ids, attention_mask=mask if a.use_mask else None).last_hidden_state
-    assert torch.equal(out3, out) or torch.allclose(out3, out, atol=1e-6), (out3 - out).abs().max()
+    # (bitwise or 1e-6 absolute at tiny widths; at XXL widths MKL's f32 GEMM differs by ~1e-6 relative
+    # between two loads of the same weights, a memory-layout effect)
+    rt_rel = ((out3 - out).abs().max() / out.abs().max()).item()
+    assert torch.equal(out3, out) or torch.allclose(out3, out, atol=1e-6) or rt_rel < 1e-5, (out3 - out).abs().max()
     golden = {
         "input_ids": ids,
         "attention_mask": mask,
@@ -138,8 +213,11 @@ def main():
     }
     info = {"generator": "weights_tool/python/gen_t5.py", "seed": a.seed, "used_mask": int(a.use_mask),
             "note": "attention_mask is always saved; it was passed to T5 only if used_mask=1"}
+    if ref64 is not None:
+        golden["last_hidden_state_f64"] = ref64
+        info["f64_reference"] = "last_hidden_state_f64: forward_f64 in gen_t5.py (torch float64, weights widened exactly)"
     # one metadata key: safetensors writes the metadata map in hash order
-    save_file(golden, os.path.join(a.out, "golden.safetensors"), metadata={"info": json.dumps(info, sort_keys=True)})
+    save_file(golden, os.path.join(a.out, a.golden_name), metadata={"info": json.dumps(info, sort_keys=True)})
     rms = out.pow(2).mean().sqrt().item()
     print(f"wrote {a.out}: L={L} used_mask={int(a.use_mask)} out rms={rms:.4f} "
           f"max bucket={int(buckets.max())} min bucket={int(buckets.min())}")
