@@ -187,10 +187,12 @@ def main():
         model.save_pretrained(a.out, safe_serialization=True)
     else:
         # save_pretrained's layout (the tied encoder.embed_tokens.weight left out) in the saved
-        # dtype, written directly: no f32 copy on disk or in memory (XXL widths are GBs).
+        # dtype, written directly: no f32 copy on disk, and the model converted in place so no
+        # second copy in memory either (XXL widths are GBs).
         model.config.architectures = [type(model).__name__]  # as save_pretrained records it
         model.config.save_pretrained(a.out)
-        w = {k: v.to(sd).contiguous() for k, v in model.state_dict().items() if k != "encoder.embed_tokens.weight"}
+        model.to(sd)
+        w = {k: v.contiguous() for k, v in model.state_dict().items() if k != "encoder.embed_tokens.weight"}
         save_file(w, os.path.join(a.out, "model.safetensors"), metadata={"format": "pt"})
         del w
     # round trip: the saved checkpoint must reproduce the golden (the original model freed
