@@ -317,7 +317,13 @@ fn evicted_text_encoder_frees_its_device_weights_and_changes_nothing() {
     let obs = observation(&keep, 5);
     let o = InferOptions { seed: Some(2), ..Default::default() };
     let a = keep.infer(&obs, &o).unwrap();
+    // The stage hook announces each stage as it starts, in the order the chunk times them.
+    let started = std::sync::Arc::new(std::sync::Mutex::new(Vec::<String>::new()));
+    let log = started.clone();
+    evict.on_stage(move |s| log.lock().unwrap().push(s.to_string()));
     let b = evict.infer(&obs, &o).unwrap();
+    let timed: Vec<String> = b.timings.iter().map(|(k, _)| k.to_string()).collect();
+    assert_eq!(*started.lock().unwrap(), timed, "the stage hook and the stage timings disagree");
     assert_eq!(a.actions, b.actions, "evicting the text encoder after use changed the actions");
     let text_bytes = |p: &Policy| p.memory_report().iter().find(|m| m.component == "text_encoder").unwrap().device_bytes;
     assert!(text_bytes(&keep).unwrap() > 0, "the kept text encoder holds no device weights");

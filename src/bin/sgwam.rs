@@ -246,6 +246,11 @@ fn run(device: Option<&str>, args: RunArgs) -> sgwam::Result<()> {
     let t = std::time::Instant::now();
     let mut policy = Policy::load(&dir, be)?.with_text_encoder_residency(text_encoder);
     let load_ms = t.elapsed().as_secs_f64() * 1e3;
+    // A full-size bundle's stages run for minutes on a CPU adapter: say which one is running.
+    if policy.memory_report().iter().map(|m| m.disk_bytes).sum::<u64>() > 1 << 30 {
+        let t0 = std::time::Instant::now();
+        policy.on_stage(move |s| eprintln!("sgwam: {s} stage (at {:.1} s)", t0.elapsed().as_secs_f64()));
+    }
     let cams = policy.bundle.cameras().to_vec();
     let mut obs_images = vec![];
     if images.is_empty() {

@@ -166,6 +166,7 @@ pub struct Policy {
     joint: HashMap<WamKey, JointMode>,
     /// Whether the text encoder's device copy goes after each new instruction (`residency`).
     evict_text_encoder: bool,
+    on_stage: Option<StageHook>,
 }
 
 /// Bytes of a store's tensors as stored (on disk, for a bundle's).
@@ -197,14 +198,25 @@ impl Mark {
     }
 }
 
+/// Called with each stage's name as it starts (`Policy::on_stage`).
+pub type StageHook = std::sync::Arc<dyn Fn(&str) + Send + Sync>;
+
 /// Each stage's wall time and device work, in order.
 #[derive(Default)]
 struct Stages {
     timings: Vec<(&'static str, f64)>,
     counters: Vec<(&'static str, DeviceCounters)>,
+    on_stage: Option<StageHook>,
 }
 
 impl Stages {
+    /// The start of stage `name`, announced to the hook.
+    fn begin(&self, be: &dyn Backend, name: &str) -> Mark {
+        if let Some(f) = &self.on_stage {
+            f(name);
+        }
+        Mark::now(be)
+    }
     fn end(&mut self, be: &dyn Backend, name: &'static str, start: Mark) {
         self.timings.push((name, ms(start.t)));
         if let (Some(b), Some(a)) = (start.counters, be.device_counters()) {
@@ -268,6 +280,7 @@ impl Policy {
             fast: HashMap::new(),
             joint: HashMap::new(),
             evict_text_encoder: false,
+            on_stage: None,
         }
         .with_text_encoder_residency(TextEncoderResidency::Auto))
     }
@@ -278,6 +291,12 @@ impl Policy {
         let weight_bytes: u64 = Component::ALL.iter().map(|&c| store_bytes(self.bundle.store(c))).sum();
         self.evict_text_encoder = r.evicts(weight_bytes, self.backend.shares_host_memory(), residency::host_memory_bytes());
         self
+    }
+
+    /// Calls `f` with each stage's name (planner, text, vae, video, actions, joint, decode) as it
+    /// starts: a full-size stage on a CPU adapter runs for minutes, and a CLI should say which.
+    pub fn on_stage(&mut self, f: impl Fn(&str) + Send + Sync + 'static) {
+        self.on_stage = Some(std::sync::Arc::new(f));
     }
 
     /// Whether the text encoder is evicted after each new instruction.
@@ -371,13 +390,13 @@ impl Policy {
         let run = self.resolve(opts)?;
         let state = self.bundle.normalize_state(&obs.state)?;
         let images = self.views_in_bundle_order(obs);
-        let mut stages = Stages::default();
+        let mut stages = Stages { on_stage: self.on_stage.clone(), ..Stages::default() };
 
-        let t = Mark::now(self.backend.as_ref());
+        let t = stages.begin(self.backend.as_ref(), "planner");
         let pl = self.plan(&images, &obs.instruction)?;
         stages.end(self.backend.as_ref(), "planner", t);
 
-        let t = Mark::now(self.backend.as_ref());
+        let t = stages.begin(self.backend.as_ref(), "text");
         let (text, mask) = self.t5.encode(self.backend.as_ref(), &obs.instruction)?;
         let text = TextContext { mask: mask.f32()?.to_vec(), embeds: text };
         if self.evict_text_encoder {
@@ -385,7 +404,7 @@ impl Policy {
         }
         stages.end(self.backend.as_ref(), "text", t);
 
-        let t = Mark::now(self.backend.as_ref());
+        let t = stages.begin(self.backend.as_ref(), "vae");
         let (cond, frame) = self.encode_frames(&images)?;
         stages.end(self.backend.as_ref(), "vae", t);
 
@@ -515,7 +534,7 @@ impl Policy {
         let lat = self.vae.latent_dims([1, vh, vw])?;
         let cfg_on = run.guidance_scale != 1.0;
         let spec = self.wam_spec(ctx, lat, false);
-        let t = Mark::now(self.backend.as_ref());
+        let t = stages.begin(self.backend.as_ref(), "video");
         let c0 = self.backend.device_counters();
         let f = cached(&mut self.fast, WamKey { views: spec.views, grid: lat, cfg_on }, || {
             FastMode::new(self.backend.as_ref(), &self.wam, self.bundle.store(Component::Wam), &spec, cfg_on)
@@ -530,7 +549,7 @@ impl Policy {
         })?;
         let be = self.backend.as_ref();
         stages.end(be, "video", t);
-        let t = Mark::now(be);
+        let t = stages.begin(be, "actions");
         let (noise, sigmas, w) = (run.action_noise.clone(), &run.action_sigmas, run.guidance_scale);
         let out = match run.sampler_loop {
             SamplerLoop::Host => f.sample(be, &ctx.state, noise, sigmas, w, false)?,
@@ -556,7 +575,7 @@ impl Policy {
         let cfg_on = run.guidance_scale != 1.0;
         let spec = self.wam_spec(ctx, lat, true);
         let c_lat = self.vae.latent_channels();
-        let t = Mark::now(self.backend.as_ref());
+        let t = stages.begin(self.backend.as_ref(), "joint");
         let j = cached(&mut self.joint, WamKey { views: spec.views, grid: lat, cfg_on }, || {
             JointMode::new(self.backend.as_ref(), &self.wam, self.bundle.store(Component::Wam), &spec, cfg_on)
         })?;
@@ -592,7 +611,7 @@ impl Policy {
         };
         stages.end(be, "joint", t);
         let video = if opts.decode_video {
-            let t = Mark::now(self.backend.as_ref());
+            let t = stages.begin(self.backend.as_ref(), "decode");
             let v = self.decode_future(&out.video_latents, lat)?;
             stages.end(self.backend.as_ref(), "decode", t);
             Some(v)
