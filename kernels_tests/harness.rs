@@ -76,48 +76,9 @@ impl Case {
         Case { name: name.to_string(), weights, graph, inputs, tol }
     }
 
-    /// Runs the case on every variant; returns the worst error per variant, and prints which
-    /// variants ran (`cargo test -- --nocapture` shows it).
-    pub fn check(&self) -> Vec<(String, f64)> {
-        let want = CpuBackend
-            .compile(&self.graph, &self.weights)
-            .and_then(|mut e| e.run(&self.inputs))
-            .unwrap_or_else(|e| panic!("{}: cpu: {e}", self.name));
-        let mut report = vec![];
-        for v in variants() {
-            let be = gpu().with_variants(v);
-            let mut exec =
-                be.compile_exec(&self.graph, &self.weights).unwrap_or_else(|e| panic!("{} [{}]: compile: {e}", self.name, v.describe()));
-            exec.poison();
-            let got = sgwam::backend::Executable::run(&mut exec, &self.inputs)
-                .unwrap_or_else(|e| panic!("{} [{}]: run: {e}", self.name, v.describe()));
-            let mut worst = 0f64;
-            for (k, w) in &want {
-                let s = compare(got[k].f32().unwrap(), w.f32().unwrap());
-                assert!(
-                    !s.non_finite && s.max_rel <= self.tol,
-                    "{} [{}] output {k}: max rel error {:.3e} (nmse {:.3e}) > tol {:.1e}",
-                    self.name,
-                    v.describe(),
-                    s.max_rel,
-                    s.nmse,
-                    self.tol
-                );
-                worst = worst.max(s.max_rel);
-            }
-            report.push((v.describe(), worst));
-        }
-        assert!(!report.is_empty(), "{}: no kernel variant ran", self.name);
-        println!("{}: {}", self.name, report.iter().map(|(v, e)| format!("[{v}] {e:.1e}")).collect::<Vec<_>>().join(", "));
-        report
-    }
-}
-
-impl Case {
-    /// Every variant's error against the CPU reference (the worst output's max_rel and nmse),
-    /// with the output poisoned first; asserts nothing (the precision cases state their own
-    /// bounds on both numbers). A non-finite result comes back as infinite errors.
-    pub fn errors(&self) -> Vec<(String, ErrorStats)> {
+    /// The CPU reference's outputs, then every variant's (compiled, poisoned, run), each with
+    /// the worst statistics over the outputs and the output with the largest max_rel.
+    fn per_variant(&self) -> Vec<(Variants, ErrorStats, String)> {
         let want = CpuBackend
             .compile(&self.graph, &self.weights)
             .and_then(|mut e| e.run(&self.inputs))
@@ -131,18 +92,49 @@ impl Case {
             let got = sgwam::backend::Executable::run(&mut exec, &self.inputs)
                 .unwrap_or_else(|e| panic!("{} [{}]: run: {e}", self.name, v.describe()));
             let mut worst = ErrorStats::default();
+            let mut worst_output = String::new();
             for (k, w) in &want {
                 let s = compare(got[k].f32().unwrap(), w.f32().unwrap());
+                if worst_output.is_empty() || s.non_finite || s.max_rel > worst.max_rel {
+                    worst_output = k.clone();
+                }
                 worst = ErrorStats {
                     max_rel: worst.max_rel.max(s.max_rel),
                     nmse: worst.nmse.max(s.nmse),
                     non_finite: worst.non_finite || s.non_finite,
                 };
             }
-            report.push((v.describe(), worst));
+            report.push((v, worst, worst_output));
         }
         assert!(!report.is_empty(), "{}: no kernel variant ran", self.name);
         report
+    }
+
+    /// Runs the case on every variant; returns the worst error per variant, and prints which
+    /// variants ran (`cargo test -- --nocapture` shows it).
+    pub fn check(&self) -> Vec<(String, f64)> {
+        let mut report = vec![];
+        for (v, s, k) in self.per_variant() {
+            assert!(
+                !s.non_finite && s.max_rel <= self.tol,
+                "{} [{}] output {k}: max rel error {:.3e} (nmse {:.3e}) > tol {:.1e}",
+                self.name,
+                v.describe(),
+                s.max_rel,
+                s.nmse,
+                self.tol
+            );
+            report.push((v.describe(), s.max_rel));
+        }
+        println!("{}: {}", self.name, report.iter().map(|(v, e)| format!("[{v}] {e:.1e}")).collect::<Vec<_>>().join(", "));
+        report
+    }
+
+    /// Every variant's error against the CPU reference (the worst output's max_rel and nmse),
+    /// with the output poisoned first; asserts nothing (the precision cases state their own
+    /// bounds on both numbers). A non-finite result comes back as infinite errors.
+    pub fn errors(&self) -> Vec<(String, ErrorStats)> {
+        self.per_variant().into_iter().map(|(v, s, _)| (v.describe(), s)).collect()
     }
 }
 
