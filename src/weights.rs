@@ -259,6 +259,10 @@ impl WeightStore {
     pub fn len(&self) -> usize {
         self.map.len()
     }
+    /// Bytes of all tensors as stored (on disk, for a bundle's).
+    pub fn nbytes(&self) -> u64 {
+        self.map.values().map(|w| w.nbytes() as u64).sum()
+    }
     pub fn is_empty(&self) -> bool {
         self.map.is_empty()
     }

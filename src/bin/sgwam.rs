@@ -247,7 +247,7 @@ fn run(device: Option<&str>, args: RunArgs) -> sgwam::Result<()> {
     let mut policy = Policy::load(&dir, be)?.with_text_encoder_residency(text_encoder);
     let load_ms = t.elapsed().as_secs_f64() * 1e3;
     // A full-size bundle's stages run for minutes on a CPU adapter: say which one is running.
-    if policy.memory_report().iter().map(|m| m.disk_bytes).sum::<u64>() > 1 << 30 {
+    if policy.weight_bytes() > 1 << 30 {
         let t0 = std::time::Instant::now();
         policy.on_stage(move |s| eprintln!("sgwam: {s} stage (at {:.1} s)", t0.elapsed().as_secs_f64()));
     }
@@ -341,12 +341,7 @@ fn run(device: Option<&str>, args: RunArgs) -> sgwam::Result<()> {
             "per_step": chunk.per_step,
             "denoise": chunk.denoise,
             "per_chunk": chunk.per_chunk,
-            "memory": memory.iter().map(|m| serde_json::json!({
-                "component": m.component,
-                "disk_bytes": m.disk_bytes,
-                "device_bytes": m.device_bytes,
-                "peak_activation_bytes": m.peak_activation_bytes,
-            })).collect::<Vec<_>>(),
+            "memory": memory,
         });
         std::fs::write(&p, serde_json::to_string_pretty(&json).unwrap()).map_err(|e| sgwam::Error::io(&p, e))?;
         sgwam::npy::write_f32(&npy, &[chunk.horizon, chunk.action_dim], &chunk.actions)?;

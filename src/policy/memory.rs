@@ -5,7 +5,7 @@
 
 use std::collections::HashSet;
 
-use super::{guard, store_bytes, Policy};
+use super::{guard, Policy};
 use crate::bundle::Component;
 
 /// One row of the memory table.
@@ -37,25 +37,25 @@ impl Policy {
         vec![
             ComponentMemory {
                 component: "planner",
-                disk_bytes: store_bytes(self.bundle.store(Component::Planner)),
+                disk_bytes: self.bundle.store(Component::Planner).nbytes(),
                 device_bytes: be.device_weight_bytes(&|u| planner.contains(&u) && !wam.contains(&u)),
                 peak_activation_bytes: peak("planner"),
             },
             ComponentMemory {
                 component: "text_encoder",
-                disk_bytes: store_bytes(self.bundle.store(Component::TextEncoder)),
+                disk_bytes: self.bundle.store(Component::TextEncoder).nbytes(),
                 device_bytes: be.device_weight_bytes(&|u| text.contains(&u)),
                 peak_activation_bytes: text_peak,
             },
             ComponentMemory {
                 component: "vae",
-                disk_bytes: store_bytes(self.bundle.store(Component::Vae)),
+                disk_bytes: self.bundle.store(Component::Vae).nbytes(),
                 device_bytes: be.device_weight_bytes(&|u| vae.contains(&u)),
                 peak_activation_bytes: vae_peak.unwrap_or(0),
             },
             ComponentMemory {
                 component: "wam",
-                disk_bytes: store_bytes(self.bundle.store(Component::Wam)),
+                disk_bytes: self.bundle.store(Component::Wam).nbytes(),
                 device_bytes: be.device_weight_bytes(&|u| wam.contains(&u)),
                 peak_activation_bytes: peak("fast.").max(peak("joint.")),
             },
@@ -76,8 +76,17 @@ pub fn format_memory_table(rows: &[ComponentMemory]) -> String {
 
 /// This process's peak resident set (`VmHWM` of /proc/self/status), where the OS says.
 pub fn peak_rss_bytes() -> Option<u64> {
-    let status = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
-    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    proc_kib_field("/proc/self/status", "VmHWM:")
+}
+
+/// Physical memory of this machine (`MemTotal` of /proc/meminfo), where the OS says.
+pub fn host_memory_bytes() -> Option<u64> {
+    proc_kib_field("/proc/meminfo", "MemTotal:")
+}
+
+/// A `KEY: N kB` line of a /proc file, in bytes.
+fn proc_kib_field(path: &str, key: &str) -> Option<u64> {
+    let text = std::fs::read_to_string(path).ok()?;
+    let kib: u64 = text.lines().find(|l| l.starts_with(key))?.split_whitespace().nth(1)?.parse().ok()?;
     Some(kib * 1024)
 }

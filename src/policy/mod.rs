@@ -169,11 +169,6 @@ pub struct Policy {
     on_stage: Option<StageHook>,
 }
 
-/// Bytes of a store's tensors as stored (on disk, for a bundle's).
-fn store_bytes(store: &WeightStore) -> u64 {
-    store.iter().map(|(_, w)| w.nbytes() as u64).sum()
-}
-
 /// The compiled value of `key`, built by `make` on first use.
 fn cached<K: Eq + Hash, V>(map: &mut HashMap<K, V>, key: K, make: impl FnOnce() -> Result<V>) -> Result<&mut V> {
     Ok(match map.entry(key) {
@@ -288,9 +283,13 @@ impl Policy {
     /// Sets when the text encoder's device weights are evicted (see `residency`); `Auto` decides
     /// from the bundle's weight bytes, the device and the host's memory.
     pub fn with_text_encoder_residency(mut self, r: TextEncoderResidency) -> Policy {
-        let weight_bytes: u64 = Component::ALL.iter().map(|&c| store_bytes(self.bundle.store(c))).sum();
-        self.evict_text_encoder = r.evicts(weight_bytes, self.backend.shares_host_memory(), residency::host_memory_bytes());
+        self.evict_text_encoder = r.evicts(self.weight_bytes(), self.backend.shares_host_memory(), memory::host_memory_bytes());
         self
+    }
+
+    /// The bundle's weights as stored, all components.
+    pub fn weight_bytes(&self) -> u64 {
+        Component::ALL.iter().map(|&c| self.bundle.store(c).nbytes()).sum()
     }
 
     /// Calls `f` with each stage's name (planner, text, vae, video, actions, joint, decode) as it

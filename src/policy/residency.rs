@@ -43,14 +43,6 @@ impl TextEncoderResidency {
     }
 }
 
-/// Physical memory of this machine (`MemTotal` of /proc/meminfo), where the OS says.
-pub fn host_memory_bytes() -> Option<u64> {
-    let info = std::fs::read_to_string("/proc/meminfo").ok()?;
-    let line = info.lines().find(|l| l.starts_with("MemTotal:"))?;
-    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
-    Some(kib * 1024)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
