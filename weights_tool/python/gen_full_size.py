@@ -186,22 +186,11 @@ def t5_config(a):
 
 
 def t5_init(name, shape, a, gen):
-    """gen_t5.py's scales: norms U(0.5, 1.5), embedding and rel. bias N(0, 1),
-    q N(0, (d·d_kv)^-1/2), k/v/wi N(0, d^-1/2), o/wo N(0, fan_in^-1/2). f32 draw, bf16 value."""
-    d = a.d_model
-    if "layer_norm" in name:
-        x = 0.5 + torch.rand(shape, generator=gen)
-    elif name == "shared.weight" or "relative_attention_bias" in name:
-        x = torch.randn(shape, generator=gen)
-    elif name.endswith(".q.weight"):
-        x = torch.randn(shape, generator=gen) * (d * a.d_kv) ** -0.5
-    elif name.endswith((".k.weight", ".v.weight", ".wi_0.weight", ".wi_1.weight")):
-        x = torch.randn(shape, generator=gen) * d ** -0.5
-    elif name.endswith((".o.weight", ".wo.weight")):
-        x = torch.randn(shape, generator=gen) * shape[1] ** -0.5
-    else:
-        raise RuntimeError(f"unhandled parameter {name}")
-    return x.to(BF16)
+    """gen_t5.py's init rule (norms U(0.5, 1.5), embedding and rel. bias N(0, 1),
+    q N(0, (d·d_kv)^-1/2), k/v/wi N(0, d^-1/2), o/wo N(0, fan_in^-1/2)): f32 draw, bf16 value."""
+    from gen_t5 import init_param
+
+    return init_param(name, shape, a.d_model, a.d_kv, gen).to(BF16)
 
 
 @torch.no_grad()
@@ -216,12 +205,10 @@ def gen_t5(a):
     shard = lambda i: f"model-{i + 1:05d}-of-{nshard:05d}.safetensors"
     weight_map, total = {}, 0
 
+    from gen_t5 import prompt_ids
+
     L = a.seq_len
-    ids = torch.zeros(1, L, dtype=torch.int64)
-    ids[0, : a.num_real] = torch.randint(2, a.vocab_size, (a.num_real,), generator=gen)
-    ids[0, a.num_real] = 1  # EOS
-    mask = torch.zeros(1, L, dtype=torch.int64)
-    mask[0, : a.num_real + 1] = 1
+    ids, mask = prompt_ids(gen, L, a.num_real, a.vocab_size)
 
     # shard 0: embedding + final norm
     emb = t5_init("shared.weight", (a.vocab_size, a.d_model), a, gen)

@@ -63,30 +63,38 @@ def parse_args():
     return a
 
 
-@torch.no_grad()
-def rerandomize(model, d_model, d_kv, d_ff, gen):
-    def normal(t, std):
-        t.copy_(torch.randn(t.shape, generator=gen) * std)
+def init_param(name, shape, d_model, d_kv, gen):
+    """A fresh f32 draw for T5 parameter `name` (also gen_full_size.py's streamed T5-XXL)."""
+    def normal(std):
+        return torch.randn(shape, generator=gen) * std
 
+    if "layer_norm" in name:  # T5LayerNorm weight (RMS scale)
+        return 0.5 + torch.rand(shape, generator=gen)  # U(0.5, 1.5)
+    if name in ("shared.weight", "encoder.embed_tokens.weight") or "relative_attention_bias" in name:
+        return normal(1.0)
+    if name.endswith(".q.weight"):
+        return normal((d_model * d_kv) ** -0.5)  # logits O(1) without 1/sqrt(d_kv)
+    if name.endswith((".k.weight", ".v.weight", ".wi_0.weight", ".wi_1.weight")):
+        return normal(d_model ** -0.5)
+    if name.endswith((".o.weight", ".wo.weight")):
+        return normal(shape[1] ** -0.5)  # fan in
+    raise RuntimeError(f"unhandled parameter {name}")
+
+
+@torch.no_grad()
+def rerandomize(model, d_model, d_kv, gen):
     for name, p in model.named_parameters():
-        if "layer_norm" in name:  # T5LayerNorm weight (RMS scale)
-            p.copy_(0.5 + torch.rand(p.shape, generator=gen))  # U(0.5, 1.5)
-        elif name in ("shared.weight", "encoder.embed_tokens.weight"):
-            normal(p, 1.0)
-        elif "relative_attention_bias" in name:
-            normal(p, 1.0)
-        elif name.endswith(".q.weight"):
-            normal(p, (d_model * d_kv) ** -0.5)  # logits O(1) without 1/sqrt(d_kv)
-        elif name.endswith((".k.weight", ".v.weight")):
-            normal(p, d_model ** -0.5)
-        elif name.endswith(".o.weight"):
-            normal(p, p.shape[1] ** -0.5)
-        elif name.endswith((".wi_0.weight", ".wi_1.weight")):
-            normal(p, d_model ** -0.5)
-        elif name.endswith(".wo.weight"):
-            normal(p, d_ff ** -0.5)
-        else:
-            raise RuntimeError(f"unhandled parameter {name}")
+        p.copy_(init_param(name, p.shape, d_model, d_kv, gen))
+
+
+def prompt_ids(gen, seq_len, num_real, vocab_size):
+    """[1, L] ids: num_real random tokens, EOS, pads; and the mask of the real ones plus EOS."""
+    ids = torch.zeros(1, seq_len, dtype=torch.int64)
+    ids[0, :num_real] = torch.randint(2, vocab_size, (num_real,), generator=gen)
+    ids[0, num_real] = 1  # EOS
+    mask = torch.zeros(1, seq_len, dtype=torch.int64)
+    mask[0, : num_real + 1] = 1
+    return ids, mask
 
 
 @torch.no_grad()
@@ -145,7 +153,7 @@ def main():
     )
     model = T5EncoderModel(cfg).eval()
     model.config._attn_implementation = "eager"  # reference math (sdpa gives the same numbers)
-    rerandomize(model, a.d_model, a.d_kv, a.d_ff, gen)
+    rerandomize(model, a.d_model, a.d_kv, gen)
     sd = getattr(torch, a.save_dtype)
     if sd != torch.float32:  # round weights to the saved dtype, compute in f32
         with torch.no_grad():
@@ -153,11 +161,7 @@ def main():
                 p.copy_(p.to(sd).to(torch.float32))
 
     L = a.seq_len
-    ids = torch.zeros(1, L, dtype=torch.int64)
-    ids[0, : a.num_real] = torch.randint(2, a.vocab_size, (a.num_real,), generator=gen)
-    ids[0, a.num_real] = 1  # EOS
-    mask = torch.zeros(1, L, dtype=torch.int64)
-    mask[0, : a.num_real + 1] = 1
+    ids, mask = prompt_ids(gen, L, a.num_real, a.vocab_size)
 
     with torch.no_grad():
         out = model(input_ids=ids, attention_mask=mask if a.use_mask else None).last_hidden_state
