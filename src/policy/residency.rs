@@ -1,7 +1,7 @@
 //! Which components keep their device weights between calls. The text encoder (T5-XXL: 9.5 GB
 //! of `sgwam-2b`'s 20.2 GB) runs once per new instruction and its output is cached by string, so
 //! where memory is short it is evicted after each use and uploaded again for the next new
-//! instruction; everything else stays resident. docs/bundle.md §memory has the policy.
+//! instruction; everything else stays resident. docs/bundle.md §11 has the policy.
 
 use crate::error::{Error, Result};
 
