@@ -35,6 +35,11 @@ struct AttentionParams {
 
 const NEG: f32 = -3.0e38;
 
+// head_dim / 4 for attn_row4, fixed per pipeline: the loops over the head dims get a constant
+// trip count, so the compiler unrolls them and keeps q and acc in registers (llvmpipe spills a
+// private array indexed by a loop counter to memory and gathers from it per lane).
+override ATT_D4: u32 = 64u;
+
 // Offset of key/value row j (over both segments) for batch b, kv head kh.
 fn kv_off(b: u32, j: u32, kh: u32) -> u32 {
     let L1 = P.l1; let Hkv = P.n_kv_heads; let d = P.head_dim;
@@ -188,7 +193,7 @@ fn attn_row4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
     let Lq = P.lq; let H = P.n_heads; let Hkv = P.n_kv_heads; let d = P.head_dim;
     let scale = P.scale;
     let Lt = P.l1 + P.l2;
-    let d4 = d / 4u;
+    let d4 = ATT_D4;
     let h = wid.y % H;
     let b = wid.y / H;
     let i = min(wid.x * 64u + lid, Lq - 1u);

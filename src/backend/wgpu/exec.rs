@@ -124,6 +124,7 @@ impl WgpuExec {
             dummy: &dummy,
             out: vec![],
             x_textures: Default::default(),
+            attn_textures: Default::default(),
             scratch: vec![],
         };
         for (i, node) in g.nodes.iter().enumerate() {
@@ -137,7 +138,8 @@ impl WgpuExec {
         }
         let dispatches = cx.out;
         keep.extend(cx.scratch);
-        let textures: Vec<wgpu::Texture> = cx.x_textures.into_values().map(|t| t.texture).collect();
+        let textures: Vec<wgpu::Texture> =
+            cx.x_textures.into_values().map(|t| t.texture).chain(cx.attn_textures.into_values().map(|(t, _)| t)).collect();
         let texture_bytes: u64 = textures.iter().map(pool::texture_bytes).sum();
         let recorded = record(be, &dispatches, &mut keep)?;
         let inputs = g

@@ -21,6 +21,8 @@ pub enum Family {
     /// Register-blocked linear for CPU adapters (vec4 bindings).
     LinearCpu,
     Attention,
+    /// `Attention` plus the CPU-adapter kernel reading K and V from storage textures.
+    AttentionTex,
     Norm,
     Elementwise,
     Rope,
@@ -43,6 +45,9 @@ impl Family {
             Family::Linear => include_str!("../../../shaders/linear.wgsl"),
             Family::LinearCpu => include_str!("../../../shaders/linear_cpu.wgsl"),
             Family::Attention => include_str!("../../../shaders/attention.wgsl"),
+            Family::AttentionTex => {
+                concat!(include_str!("../../../shaders/attention.wgsl"), include_str!("../../../shaders/attention_tex.wgsl"))
+            }
             Family::Norm => include_str!("../../../shaders/norm.wgsl"),
             Family::Elementwise => include_str!("../../../shaders/elementwise.wgsl"),
             Family::Rope => include_str!("../../../shaders/rope.wgsl"),
@@ -66,7 +71,7 @@ impl Family {
     }
     /// Families whose kernels reduce across a workgroup.
     fn reduces(self) -> bool {
-        matches!(self, Family::Attention | Family::Norm)
+        matches!(self, Family::Attention | Family::AttentionTex | Family::Norm)
     }
 }
 
@@ -137,6 +142,7 @@ entries! {
     AttnWg = Attention "attn_wg" attention::AttentionParams;
     AttnRow = Attention "attn_row" attention::AttentionParams;
     AttnRow4 = Attention "attn_row4" attention::AttentionParams;
+    AttnTex4 = AttentionTex "attn_tex4" attention::AttentionParams;
     RmsWg = Norm "rms_wg" norm::RmsNormParams;
     RmsRow = Norm "rms_row" norm::RmsNormParams;
     LnWg = Norm "ln_wg" norm::LayerNormParams;

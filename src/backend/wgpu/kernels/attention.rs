@@ -1,8 +1,10 @@
 //! Fused attention: one dispatch, keys/values read in place from one or two segments.
 
+use super::linear::LinearTexParams;
 use super::params::{kernel_params, u};
 use super::{Loc, LowerCx, Params};
 use crate::backend::wgpu::pipelines::{Entry, KernelKey};
+use crate::backend::wgpu::pool;
 use crate::backend::wgpu::variants::Tiling;
 use crate::error::Result;
 use crate::graph::{AttnCfg, MaskKind};
@@ -75,6 +77,19 @@ pub fn lower(cx: &mut LowerCx, cfg: &AttnCfg, shapes: &[&[usize]], ins: &[&Loc],
     let iters_row = lt * (2 * d + 1) + 2 * d;
     let iters_row4 = lt * (d / 2 + 1) + d;
     let iters_wg = lt.div_ceil(64) * (d + 64 + 32) + 8;
+    if cx.variants.tiling == Tiling::Cpu && cx.variants.textures && cfg.head_dim.is_multiple_of(4) && cx.fits_loop_budget(iters_row4) {
+        if let Some(views) = pack_kv_textures(cx, cfg, b, l1, l2, ins)? {
+            if b * cfg.n_heads > cx.max_groups as usize {
+                crate::bail!(Device, "attention: batch × heads = {} exceeds the workgroup grid limit", b * cfg.n_heads);
+            }
+            let key = KernelKey::new(Entry::AttnTex4).with("ATT_D4", u(cfg.head_dim / 4));
+            let tex = views.into_iter().enumerate().map(|(s, v)| (9 + s as u32, v)).collect();
+            // K and V come from the textures; their buffers are not bindings of this kernel.
+            let binds = binds.into_iter().filter(|(i, _)| !(2..=5).contains(i)).collect();
+            cx.push_tex(key, binds, tex, params, [lq.div_ceil(8) as u32, (b * cfg.n_heads) as u32, 1]);
+            return Ok(());
+        }
+    }
     let wg = || (KernelKey::new(Entry::AttnWg).subgroups(cx.variants.use_subgroups()), cx.grid(rows));
     let row = |entry: Entry| -> Result<(KernelKey, [u32; 3])> {
         if b * cfg.n_heads > cx.max_groups as usize {
@@ -84,7 +99,10 @@ pub fn lower(cx: &mut LowerCx, cfg: &AttnCfg, shapes: &[&[usize]], ins: &[&Loc],
     };
     let (key, groups) = match cx.variants.tiling {
         Tiling::Gpu if cx.fits_loop_budget(iters_wg) => wg(),
-        Tiling::Cpu if cfg.head_dim.is_multiple_of(4) && cx.fits_loop_budget(iters_row4) => row(Entry::AttnRow4)?,
+        Tiling::Cpu if cfg.head_dim.is_multiple_of(4) && cx.fits_loop_budget(iters_row4) => {
+            let (key, groups) = row(Entry::AttnRow4)?;
+            (key.with("ATT_D4", u(cfg.head_dim / 4)), groups)
+        }
         Tiling::Cpu | Tiling::Naive if cx.fits_loop_budget(iters_row) => row(Entry::AttnRow)?,
         Tiling::Cpu | Tiling::Naive if cx.fits_loop_budget(iters_wg) => wg(),
         _ => crate::bail!(
@@ -95,4 +113,54 @@ pub fn lower(cx: &mut LowerCx, cfg: &AttnCfg, shapes: &[&[usize]], ins: &[&Loc],
     };
     cx.push(key, binds, params, groups);
     Ok(())
+}
+
+/// Packs K and V of each segment into rgba32float textures for `attn_tex4` (pack_x of the texture
+/// linears: texel (t, row) = values 4t..4t+3 of the row); views in binding order K1 V1 K2 V2, the
+/// second segment's bound to the first's when absent. None where a texture would exceed the
+/// device's 2-D size or the pack's grid: the buffer kernels serve those.
+fn pack_kv_textures(
+    cx: &mut LowerCx,
+    cfg: &AttnCfg,
+    b: usize,
+    l1: usize,
+    l2: usize,
+    ins: &[&Loc],
+) -> Result<Option<Vec<wgpu::TextureView>>> {
+    let width = cfg.n_kv_heads * cfg.head_dim / 4;
+    let max_dim = cx.gpu.limits.max_texture_dimension_2d as usize;
+    let rows_ok = |l: usize| b * l <= max_dim && b * l <= cx.max_groups as usize;
+    if width > max_dim || !rows_ok(l1) || (cfg.two_segments && !rows_ok(l2)) {
+        return Ok(None);
+    }
+    let mut segs = vec![(ins[1].buf().clone(), l1, 0u8), (ins[2].buf().clone(), l1, 1u8)];
+    if cfg.two_segments {
+        segs.push((ins[3].buf().clone(), l2, 2));
+        segs.push((ins[4].buf().clone(), l2, 3));
+    }
+    let mut views = vec![];
+    for (src, l, slot) in segs {
+        let rows = b * l;
+        let (_, view) = cx.attn_textures.entry((width, rows, slot)).or_insert_with(|| {
+            let t =
+                pool::create_texture(&cx.gpu.device, &cx.gpu.counters, width, rows, wgpu::TextureFormat::Rgba32Float, "sgwam.kv_texture");
+            let v = t.create_view(&Default::default());
+            (t, v)
+        });
+        let view = view.clone();
+        let p = LinearTexParams { m: u(rows), k: u(4 * width), n: 0, n0: 0, nc: 0, k4p: u(width), has_bias: 0, has_res: 0, mp: u(rows) };
+        cx.push_tex(
+            KernelKey::new(Entry::PackX),
+            vec![(7, src)],
+            vec![(8, view.clone())],
+            Params::of(&p),
+            [width.div_ceil(64) as u32, rows as u32, 1],
+        );
+        views.push(view);
+    }
+    if !cfg.two_segments {
+        views.push(views[0].clone());
+        views.push(views[1].clone());
+    }
+    Ok(Some(views))
 }

@@ -76,6 +76,9 @@ pub struct LowerCx<'a> {
     pub out: Vec<Dispatch>,
     /// x textures of the texture linears by (width, height) in texels.
     pub x_textures: HashMap<(usize, usize), XTexture>,
+    /// K and V textures of the texture attention by (width, height, which of K1 V1 K2 V2):
+    /// every attention packs its own right before it runs, so nodes of one shape share them.
+    pub attn_textures: HashMap<(usize, usize, u8), (wgpu::Texture, wgpu::TextureView)>,
     /// Buffers a kernel needs between its own dispatches (the delta rule's carried state):
     /// kept alive by the executable.
     pub scratch: Vec<wgpu::Buffer>,
