@@ -228,6 +228,13 @@ fn cases(quick: bool) -> Vec<BenchCase> {
         v.push(linear_case(37, 1024, 4096, DType::BF16, false));
     }
     v.push(linear_case(64, 256, 512, DType::F32, true));
+    // Few rows: the action expert at batch 1 (9 tokens) with tiny widths (launch-bound) and
+    // with 1024 → 4096, and one row (a single query).
+    v.push(linear_case(9, 64, 128, DType::BF16, true));
+    v.push(linear_case(9, 1024, 4096, DType::BF16, true));
+    if !quick {
+        v.push(linear_case(1, 1024, 4096, DType::BF16, true));
+    }
     for lk in if quick { vec![128, 512] } else { vec![128, 512, 2048] } {
         v.push(attention_case(32, 64, if lk <= 512 { lk } else { 64 }, lk, false));
     }

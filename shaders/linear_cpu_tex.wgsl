@@ -90,6 +90,10 @@ fn linear_tex_f32_r16(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invo
         @builtin(subgroup_invocation_id) lane: u32) {
     let q = wid.y * 64u + li;
     let qi = i32(q);
+    // A subgroup whose columns all lie past nc (n below the workgroup's columns: the
+    // small linears) leaves at once instead of running the block on the texture padding;
+    // the condition is uniform across the subgroup, so no lane is missing from a broadcast.
+    if (subgroupAll(q * 4u >= P.nc)) { return; }
     let r0 = wid.x * 16u;
     let x0 = i32(r0 + 0u);
     let x1 = i32(r0 + 1u);
@@ -495,6 +499,10 @@ fn linear_tex_f32_r24(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invo
         @builtin(subgroup_invocation_id) lane: u32) {
     let q = wid.y * 64u + li;
     let qi = i32(q);
+    // A subgroup whose columns all lie past nc (n below the workgroup's columns: the
+    // small linears) leaves at once instead of running the block on the texture padding;
+    // the condition is uniform across the subgroup, so no lane is missing from a broadcast.
+    if (subgroupAll(q * 4u >= P.nc)) { return; }
     let r0 = wid.x * 24u;
     let x0 = i32(r0 + 0u);
     let x1 = i32(r0 + 1u);
@@ -1076,6 +1084,10 @@ fn linear_tex_h16_r8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invoc
         @builtin(subgroup_invocation_id) lane: u32) {
     let q = wid.y * 64u + li;
     let qi = i32(q);
+    // A subgroup whose columns all lie past nc (n below the workgroup's columns: the
+    // small linears) leaves at once instead of running the block on the texture padding;
+    // the condition is uniform across the subgroup, so no lane is missing from a broadcast.
+    if (subgroupAll(q * 8u >= P.nc)) { return; }
     let r0 = wid.x * 8u;
     let x0 = i32(r0 + 0u);
     let x1 = i32(r0 + 1u);
@@ -1385,6 +1397,10 @@ fn linear_tex_h16_r12(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invo
         @builtin(subgroup_invocation_id) lane: u32) {
     let q = wid.y * 64u + li;
     let qi = i32(q);
+    // A subgroup whose columns all lie past nc (n below the workgroup's columns: the
+    // small linears) leaves at once instead of running the block on the texture padding;
+    // the condition is uniform across the subgroup, so no lane is missing from a broadcast.
+    if (subgroupAll(q * 8u >= P.nc)) { return; }
     let r0 = wid.x * 12u;
     let x0 = i32(r0 + 0u);
     let x1 = i32(r0 + 1u);

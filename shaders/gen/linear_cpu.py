@@ -269,6 +269,10 @@ def tex_kernel(dtype, rows):
     p("        @builtin(subgroup_invocation_id) lane: u32) {")
     p("    let q = wid.y * 64u + li;")
     p("    let qi = i32(q);")
+    p("    // A subgroup whose columns all lie past nc (n below the workgroup's columns: the")
+    p("    // small linears) leaves at once instead of running the block on the texture padding;")
+    p("    // the condition is uniform across the subgroup, so no lane is missing from a broadcast.")
+    p(f"    if (subgroupAll(q * {cols}u >= P.nc)) {{ return; }}")
     p(f"    let r0 = wid.x * {rows}u;")
     for r in range(rows):
         p(f"    let x{r} = i32(r0 + {r}u);")

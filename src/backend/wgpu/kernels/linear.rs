@@ -76,9 +76,13 @@ const CPU_SG_H16: [(Entry, usize, f64); 3] =
 const CPU_TEX_F32: [(Entry, usize, f64); 2] = [(Entry::LinearTexF32R16, 16, 1.15), (Entry::LinearTexF32R24, 24, 1.0)];
 const CPU_TEX_H16: [(Entry, usize, f64); 2] = [(Entry::LinearTexH16R8, 8, 1.3), (Entry::LinearTexH16R12, 12, 1.0)];
 
-/// Fewest rows of x for which a linear takes the texture kernels: below it the
-/// buffer kernels' small row blocks waste less, and x is not worth packing.
-pub const TEX_MIN_ROWS: usize = 16;
+/// Fewest rows of x for which a linear takes the texture kernels. Every row
+/// count does: the weight texel loads outweigh the pack of x and the padding
+/// rows of the smallest block (lavapipe, bf16, texture / buffer kernel time:
+/// 1x1024x4096 1.6 / 7.2 ms, 9x1024x4096 2.5 / 13.3 ms, 9x64x128 0.24 /
+/// 0.37 ms per run; it had been 16 rows, which left the action expert's 9-row
+/// linears on the buffer kernels).
+pub const TEX_MIN_ROWS: usize = 1;
 
 /// Rows of the x texture are padded to a multiple of this (every row block of
 /// the texture kernels divides it), so that one texture serves every block.
