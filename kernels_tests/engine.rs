@@ -259,3 +259,43 @@ fn device_outputs_feed_another_graph_without_transfer() {
     let want = CpuBackend.compile(&gb, &ws).unwrap().run(&all).unwrap();
     assert!(compare(got["o"].f32().unwrap(), want["o"].f32().unwrap()).max_rel < TOL_F32);
 }
+
+#[test]
+fn profiled_run_times_every_dispatch_and_changes_no_output() {
+    let ws = block_weights(64, 160);
+    let g = block(&ws, 64, 160);
+    let be = &own_device();
+    let profile = sgwam::backend::KernelProfile::default();
+    let mut exec = be.compile_exec(&g, &ws).unwrap();
+    if !be.profile_kernels(Some(profile.clone())) {
+        // Without TIMESTAMP_QUERY the profile is refused: runs stay one submission, untimed.
+        let before = exec.counters();
+        exec.run(&x_input(64, 3)).unwrap();
+        assert_eq!((exec.counters() - before).submits, 1);
+        assert!(profile.take().is_empty());
+        return;
+    }
+    be.profile_kernels(None);
+    let plain = exec.run(&x_input(64, 3)).unwrap();
+    be.profile_kernels(Some(profile.clone()));
+    profile.set_section("block");
+    let before = exec.counters();
+    let profiled = exec.run(&x_input(64, 3)).unwrap();
+    let used = exec.counters() - before;
+    be.profile_kernels(None);
+    let rows = profile.take();
+    eprintln!("{}", sgwam::backend::profile::format_profile(&rows, 1));
+    for name in ["y", "z"] {
+        assert_eq!(plain[name], profiled[name], "profiling changed output {name}");
+    }
+    let timed: u64 = rows.iter().map(|r| r.dispatches).sum();
+    assert_eq!(timed as usize, exec.stats.dispatches, "every dispatch is timed once");
+    assert_eq!(used.dispatches, timed);
+    assert!(rows.iter().all(|r| r.section == "block"));
+    assert!(rows.iter().any(|r| r.op == "linear") && rows.iter().any(|r| r.op == "rms_norm"), "rows name their ops: {rows:?}");
+    assert!(rows.iter().map(|r| r.ns).sum::<u64>() > 0, "the timestamps measured something");
+    // Off again: the next run is one submission.
+    let before = exec.counters();
+    exec.run(&x_input(64, 4)).unwrap();
+    assert_eq!((exec.counters() - before).submits, 1);
+}

@@ -5,9 +5,11 @@
 pub mod counters;
 pub mod cpu;
 pub mod linked;
+pub mod profile;
 pub mod wgpu;
 
 pub use counters::{DeviceCounters, MemoryStats};
+pub use profile::{KernelProfile, KernelTime};
 
 use crate::error::Result;
 use crate::graph::{Graph, Op};
@@ -60,6 +62,11 @@ pub trait Backend {
     /// Makes graph runs measure their device time (`DeviceCounters::gpu_ns`) where the device
     /// can; returns whether it can. Costs a small readback per run, so it is off by default.
     fn time_device(&self, _on: bool) -> bool {
+        false
+    }
+    /// Installs `profile` (None: removes it): while one is installed, graph runs time each
+    /// dispatch and add it there (see `profile`). Returns whether this backend can.
+    fn profile_kernels(&self, _profile: Option<KernelProfile>) -> bool {
         false
     }
 }

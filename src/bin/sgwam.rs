@@ -146,6 +146,10 @@ enum Cmd {
         /// Also time the CPU reference on the same bundle and observation (same process).
         #[arg(long)]
         vs_cpu: bool,
+        /// After the timed calls, run them again with every dispatch timed on its own (adapters
+        /// with timestamp queries) and print device time per stage, op and kernel.
+        #[arg(long)]
+        profile: bool,
         /// One JSON object on stdout instead of the table.
         #[arg(long)]
         json: bool,
@@ -437,7 +441,7 @@ fn main() -> ExitCode {
         Cmd::Info { dir } => info(&dir),
         Cmd::Graph { bundle, mode, cfg, json } => graph(bundle, mode, cfg, json),
         Cmd::Devices => devices(),
-        Cmd::Bench { bundle, preset, mode, steps, cfg, iters, sampler_loop, backend: kind, vs_cpu, json } => (|| {
+        Cmd::Bench { bundle, preset, mode, steps, cfg, iters, sampler_loop, backend: kind, vs_cpu, profile, json } => (|| {
             let dir = match bundle {
                 Some(d) => d,
                 None => sgwam::policy::bench::preset_bundle(&preset)?,
@@ -448,8 +452,12 @@ fn main() -> ExitCode {
                 guidance_scale: cfg,
                 sampler_loop: sampler_loop.map(|l| l.parse()).transpose()?,
                 iters,
+                profile,
             };
             let report = sgwam::policy::bench::bench(&dir, backend(kind, cli.device.as_deref())?, &opts, vs_cpu)?;
+            if profile && report.kernels.is_none() {
+                eprintln!("sgwam bench: --profile: this backend cannot time single dispatches (a wgpu adapter with TIMESTAMP_QUERY can); no kernel table");
+            }
             if json {
                 println!("{}", serde_json::to_string_pretty(&report).map_err(|e| sgwam::Error::Input(format!("bench json: {e}")))?);
             } else {

@@ -25,6 +25,8 @@ pub struct BenchOptions {
     pub sampler_loop: Option<SamplerLoop>,
     /// Timed inferences after the warm-up.
     pub iters: usize,
+    /// Then as many again with each dispatch timed (`Backend::profile_kernels`).
+    pub profile: bool,
 }
 
 /// One stage over the timed inferences.
@@ -86,6 +88,9 @@ pub struct BenchReport {
     pub peak_rss_bytes: Option<u64>,
     /// Median total of the CPU reference on the same bundle and observation, when asked for.
     pub cpu_reference: Option<CpuReference>,
+    /// Device time per stage, op and kernel over the profiled calls (summed over `iters` calls),
+    /// when asked for and the backend can time dispatches.
+    pub kernels: Option<Vec<crate::backend::KernelTime>>,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -243,6 +248,7 @@ pub fn bench(dir: &Path, backend: Box<dyn Backend>, opts: &BenchOptions, cpu_ref
         samples.add(&last, timed_device);
     }
     let stages = samples.stats();
+    let kernels = if opts.profile { profile_calls(&mut policy, &obs, &o, opts.iters)? } else { None };
     let cpu = if cpu_reference {
         let mut cpu = Policy::load(dir, Box::new(crate::backend::cpu::CpuBackend))?;
         let co = InferOptions { sampler_loop: None, ..o.clone() };
@@ -272,7 +278,30 @@ pub fn bench(dir: &Path, backend: Box<dyn Backend>, opts: &BenchOptions, cpu_ref
         text_encoder_evicted: policy.evicts_text_encoder(),
         peak_rss_bytes: super::memory::peak_rss_bytes(),
         cpu_reference: cpu,
+        kernels,
     })
+}
+
+/// `iters` more calls with each dispatch timed, attributed to the stage running it; None where
+/// the backend cannot time dispatches. Separate from the timed calls: profiling serializes the
+/// dispatches, so it changes what it measures.
+fn profile_calls(
+    policy: &mut Policy,
+    obs: &Observation,
+    o: &InferOptions,
+    iters: usize,
+) -> Result<Option<Vec<crate::backend::KernelTime>>> {
+    let profile = crate::backend::KernelProfile::default();
+    if !policy.backend.profile_kernels(Some(profile.clone())) {
+        return Ok(None);
+    }
+    let hook = profile.clone();
+    policy.on_stage(move |stage| hook.set_section(stage));
+    let r = (0..iters).try_for_each(|_| policy.infer(obs, o).map(drop));
+    policy.backend.profile_kernels(None);
+    policy.clear_on_stage();
+    r?;
+    Ok(Some(profile.take()))
 }
 
 impl BenchReport {
@@ -326,6 +355,10 @@ impl BenchReport {
         if let Some(c) = &self.cpu_reference {
             let r: Vec<String> = c.speedup.iter().map(|(k, v)| format!("{k} {v:.2}×")).collect();
             println!("vs the CPU reference (cpu time / this time): {}", r.join(", "));
+        }
+        if let Some(k) = &self.kernels {
+            println!("device time per call by stage, op and kernel (each dispatch timed alone, {} calls):", self.iters);
+            print!("{}", crate::backend::profile::format_profile(k, self.iters));
         }
     }
 }

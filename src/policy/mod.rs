@@ -298,6 +298,11 @@ impl Policy {
         self.on_stage = Some(std::sync::Arc::new(f));
     }
 
+    /// Removes the `on_stage` hook.
+    pub fn clear_on_stage(&mut self) {
+        self.on_stage = None;
+    }
+
     /// Whether the text encoder is evicted after each new instruction.
     pub fn evicts_text_encoder(&self) -> bool {
         self.evict_text_encoder

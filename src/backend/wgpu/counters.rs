@@ -3,7 +3,9 @@
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering::Relaxed};
 
-use crate::backend::DeviceCounters;
+use std::sync::Mutex;
+
+use crate::backend::{DeviceCounters, KernelProfile};
 
 #[derive(Default, Debug)]
 pub struct Counters {
@@ -23,6 +25,8 @@ pub struct Counters {
     pub largest_plan_bytes: AtomicU64,
     /// Graph runs write timestamps (`Backend::time_device`).
     pub timing: AtomicBool,
+    /// Where graph runs time each dispatch (`Backend::profile_kernels`).
+    pub profile: Mutex<Option<KernelProfile>>,
 }
 
 impl Counters {
@@ -55,5 +59,8 @@ impl Counters {
     }
     pub fn timing(&self) -> bool {
         self.timing.load(Relaxed)
+    }
+    pub fn profile(&self) -> Option<KernelProfile> {
+        self.profile.lock().unwrap().clone()
     }
 }

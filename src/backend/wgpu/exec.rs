@@ -24,7 +24,14 @@ struct Recorded {
     pipeline: Arc<wgpu::ComputePipeline>,
     bind_group: wgpu::BindGroup,
     groups: [u32; 3],
+    /// The graph op it lowers and its kernel entry, for the kernel profile.
+    op: &'static str,
+    kernel: &'static str,
 }
+
+/// Dispatches timed per submission while profiling: two timestamps each, within wgpu's
+/// 4096-query limit of a query set.
+const PROFILE_BATCH: usize = 2048;
 
 struct Output {
     name: String,
@@ -127,6 +134,7 @@ impl WgpuExec {
             attn_textures: Default::default(),
             scratch: vec![],
         };
+        let mut ops = vec![];
         for (i, node) in g.nodes.iter().enumerate() {
             if node.op.is_leaf() || matches!(node.op, Op::Reshape) {
                 continue;
@@ -135,13 +143,14 @@ impl WgpuExec {
             let ins: Vec<&Loc> = node.inputs.iter().map(|&j| locs[j].as_ref().expect("inputs placed")).collect();
             let out = locs[i].as_ref().expect("computed values have a slot").buf().clone();
             kernels::lower(&mut cx, node, &shapes, &ins, &out)?;
+            ops.resize(cx.out.len(), node.op.kind());
         }
         let dispatches = cx.out;
         keep.extend(cx.scratch);
         let textures: Vec<wgpu::Texture> =
             cx.x_textures.into_values().map(|t| t.texture).chain(cx.attn_textures.into_values().map(|(t, _)| t)).collect();
         let texture_bytes: u64 = textures.iter().map(pool::texture_bytes).sum();
-        let recorded = record(be, &dispatches, &mut keep)?;
+        let recorded = record(be, &dispatches, &ops, &mut keep)?;
         let inputs = g
             .nodes
             .iter()
@@ -239,6 +248,20 @@ impl Executable for WgpuExec {
             }
             Counters::add(&gpu.counters.bytes_uploaded, bytes.len() as u64);
         }
+        if let Some(profile) = gpu.counters.profile() {
+            self.run_profiled(&profile)?;
+        } else {
+            self.submit_pass()?;
+        }
+        self.read_outputs()
+    }
+}
+
+impl WgpuExec {
+    /// Encodes the recorded dispatches in one compute pass, copies the outputs to their staging
+    /// buffers, submits once and waits.
+    fn submit_pass(&mut self) -> Result<()> {
+        let gpu = self.backend.gpu.clone();
         let mut enc = gpu.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("sgwam.run") });
         let timed = self.timestamps.as_ref().filter(|_| gpu.counters.timing());
         {
@@ -283,6 +306,98 @@ impl Executable for WgpuExec {
             let ns = ticks[1].saturating_sub(ticks[0]) as f64 * gpu.queue.get_timestamp_period() as f64;
             Counters::add(&gpu.counters.gpu_ns, ns as u64);
         }
+        Ok(())
+    }
+
+    /// As `submit_pass`, but each dispatch in a pass of its own with timestamps at both ends,
+    /// submitted `PROFILE_BATCH` at a time; each one's time goes to `profile`.
+    fn run_profiled(&mut self, profile: &crate::backend::KernelProfile) -> Result<()> {
+        let gpu = self.backend.gpu.clone();
+        let n = self.recorded.len().min(PROFILE_BATCH).max(1);
+        let queries = gpu.device.create_query_set(&wgpu::QuerySetDescriptor {
+            label: Some("sgwam.profile"),
+            ty: wgpu::QueryType::Timestamp,
+            count: 2 * n as u32,
+        });
+        let bytes = 16 * n as u64;
+        let resolve = gpu.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("sgwam.profile.resolve"),
+            size: bytes,
+            usage: wgpu::BufferUsages::QUERY_RESOLVE | wgpu::BufferUsages::COPY_SRC,
+            mapped_at_creation: false,
+        });
+        let staging = gpu.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("sgwam.profile.staging"),
+            size: bytes,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let period = gpu.queue.get_timestamp_period() as f64;
+        let batches: Vec<&[Recorded]> = if self.recorded.is_empty() { vec![&[]] } else { self.recorded.chunks(PROFILE_BATCH).collect() };
+        let last = batches.len() - 1;
+        for (b, batch) in batches.into_iter().enumerate() {
+            let mut enc = gpu.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("sgwam.profile") });
+            for (j, r) in batch.iter().enumerate() {
+                let timestamp_writes = Some(wgpu::ComputePassTimestampWrites {
+                    query_set: &queries,
+                    beginning_of_pass_write_index: Some(2 * j as u32),
+                    end_of_pass_write_index: Some(2 * j as u32 + 1),
+                });
+                let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some(r.kernel), timestamp_writes });
+                pass.set_pipeline(&r.pipeline);
+                pass.set_bind_group(0, &r.bind_group, &[]);
+                pass.dispatch_workgroups(r.groups[0], r.groups[1], r.groups[2]);
+            }
+            if b == last {
+                for o in &self.outputs {
+                    enc.copy_buffer_to_buffer(&o.src, 0, &o.staging, 0, o.bytes.next_multiple_of(4));
+                }
+            }
+            let used = 2 * batch.len() as u32;
+            if used > 0 {
+                enc.resolve_query_set(&queries, 0..used, &resolve, 0);
+                enc.copy_buffer_to_buffer(&resolve, 0, &staging, 0, 8 * used as u64);
+            }
+            gpu.queue.submit([enc.finish()]);
+            Counters::add(&gpu.counters.dispatches, batch.len() as u64);
+            Counters::add(&gpu.counters.submits, 1);
+            if b == last {
+                for o in &self.outputs {
+                    o.staging.slice(..).map_async(wgpu::MapMode::Read, |_| {});
+                }
+            }
+            if used > 0 {
+                staging.slice(..8 * used as u64).map_async(wgpu::MapMode::Read, |_| {});
+            }
+            gpu.device
+                .poll(wgpu::PollType::Wait { submission_index: None, timeout: None })
+                .map_err(|e| Error::Device(format!("waiting for a profiled graph run: {e}")))?;
+            gpu.check_fault("running a profiled graph")?;
+            if used > 0 {
+                let ticks: Vec<u64> = {
+                    let view = staging
+                        .get_mapped_range(..8 * used as u64)
+                        .map_err(|e| Error::Device(format!("reading the profile timestamps: {e:?}")))?;
+                    bytemuck::pod_collect_to_vec(&view[..])
+                };
+                staging.unmap();
+                let mut sum = 0u64;
+                for (j, r) in batch.iter().enumerate() {
+                    let ns = (ticks[2 * j + 1].saturating_sub(ticks[2 * j]) as f64 * period) as u64;
+                    profile.add(r.op, r.kernel, ns);
+                    sum += ns;
+                }
+                if gpu.counters.timing() {
+                    Counters::add(&gpu.counters.gpu_ns, sum);
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// The outputs from their mapped staging buffers (after `submit_pass` or `run_profiled`).
+    fn read_outputs(&mut self) -> Result<Tensors> {
+        let gpu = self.backend.gpu.clone();
         let mut outs = Tensors::new();
         for o in &self.outputs {
             let t = {
@@ -391,7 +506,7 @@ fn place_nodes(
 
 /// Records the dispatches: one 256-byte parameter block each in one uniform buffer (written
 /// once), the pipeline, and a bind group per dispatch.
-fn record(be: &WgpuBackend, dispatches: &[kernels::Dispatch], keep: &mut Vec<wgpu::Buffer>) -> Result<Vec<Recorded>> {
+fn record(be: &WgpuBackend, dispatches: &[kernels::Dispatch], ops: &[&'static str], keep: &mut Vec<wgpu::Buffer>) -> Result<Vec<Recorded>> {
     let gpu = &be.gpu;
     let align = (gpu.limits.min_uniform_buffer_offset_alignment as u64).max(256);
     let params_buf = pool::create(
@@ -433,7 +548,7 @@ fn record(be: &WgpuBackend, dispatches: &[kernels::Dispatch], keep: &mut Vec<wgp
             gpu.device.create_bind_group(&wgpu::BindGroupDescriptor { label: Some(d.key.entry.name()), layout: &layout, entries: &entries })
         })?;
         Counters::add(&gpu.counters.bind_groups_created, 1);
-        recorded.push(Recorded { pipeline, bind_group, groups: d.groups });
+        recorded.push(Recorded { pipeline, bind_group, groups: d.groups, op: ops[i], kernel: d.key.entry.name() });
     }
     Ok(recorded)
 }

@@ -150,4 +150,9 @@ impl Backend for WgpuBackend {
         self.gpu.counters.timing.store(on && can, std::sync::atomic::Ordering::Relaxed);
         can
     }
+    fn profile_kernels(&self, profile: Option<crate::backend::KernelProfile>) -> bool {
+        let can = self.gpu.features.contains(wgpu::Features::TIMESTAMP_QUERY);
+        *self.gpu.counters.profile.lock().unwrap() = profile.filter(|_| can);
+        can
+    }
 }
