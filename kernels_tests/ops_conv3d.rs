@@ -114,6 +114,13 @@ fn conv3d_strides_and_pointwise() {
 }
 
 #[test]
+fn conv3d_many_pixels_go_in_chunks() {
+    // 14 400 output pixels × K = 48·27: the CPU adapters' im2col texture (64 MiB at most, and
+    // within the texture height) takes them in two chunks; residual rows must follow.
+    conv_case(ConvCase { pad_t: [1, 1], residual: true, ..base(2, 90, 80, 48, 12) });
+}
+
+#[test]
 fn conv3d_band_pads() {
     // Row bands read their neighbours' rows instead of zero padding: asymmetric pads.
     conv_case(ConvCase { pad_h: [0, 1], ..base(2, 7, 6, 5, 6) });

@@ -88,6 +88,8 @@ fn gated_delta_rule_past_the_loop_budget_splits_into_segments() {
     b.output("y", y);
     let graph = b.finish();
     let exec = g.compile_exec(&graph, &ws).unwrap();
-    // 250 tokens per recurrence dispatch fit 65535 iterations at dk 128: 16 segments.
-    assert_eq!(exec.stats.dispatches, 16, "recurrence segments on {}", g.gpu.adapter.name);
+    // 250 tokens per recurrence dispatch fit 65535 iterations at dk 128: 16 segments (after one
+    // pack of QKV into a texture where the variant reads q and k from one).
+    let pack = usize::from(g.variants.textures);
+    assert_eq!(exec.stats.dispatches, 16 + pack, "recurrence segments on {} ({})", g.gpu.adapter.name, g.variants.describe());
 }

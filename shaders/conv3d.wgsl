@@ -37,6 +37,9 @@ struct Conv3dParams {
     m: u32,
     // kt·kh·kw
     taps: u32,
+    // conv_im2col only: the first output pixel of the chunk, texels per texture row
+    m0: u32,
+    k4p: u32,
 }
 
 @group(0) @binding(0) var<uniform> P: Conv3dParams;

@@ -272,3 +272,70 @@ fn gdr_seq(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
         for (var d = 0u; d < dk; d = d + 1u) { STATE[st + d] = s[d]; }
     }
 }
+
+// ---- sequential recurrence for CPU adapters ------------------------------------
+// gdr_seq with the key dims four at a time and their count the pipeline
+// constant GDR_DK4 (= dk / 4): the loops get a constant trip count, so the
+// compiler unrolls them and keeps the state column in registers (llvmpipe
+// spills a private array indexed by a loop counter and gathers from it lane by
+// lane), and q and k load as vec4 (llvmpipe costs a vec4 load about what a
+// scalar one costs). Needs dk % 4 == 0 and a row width C % 4 == 0; QKV4 is
+// the QKV buffer bound again as vec4s.
+override GDR_DK4: u32 = 32u;
+@group(0) @binding(8) var<storage, read> QKV4: array<vec4<f32>>;
+
+@compute @workgroup_size(64)
+fn gdr_seq4(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let Bn = P.batch; let L = P.len; let nk = P.n_k_heads; let nv = P.n_v_heads; let dk = P.k_dim; let dv = P.v_dim;
+    let flat = gid.x + gid.y * nwg.x * 64u;
+    if (flat >= Bn * nv * dv) { return; }
+    let j = flat % dv;
+    let h = (flat / dv) % nv;
+    let bi = flat / (dv * nv);
+    let kh = h / (nv / nk);
+    let C = 2u * nk * dk + nv * dv;
+    let d4 = GDR_DK4;
+    let vo = 2u * nk * dk + h * dv + j;
+    let qscale = 1.0 / sqrt(f32(dk));
+    var s: array<vec4<f32>, 64>;
+    let st = state_at(bi, h, j);
+    for (var e = 0u; e < d4; e = e + 1u) {
+        var v = vec4<f32>(0.0);
+        if (P.t0 > 0u) { let a = st + 4u * e; v = vec4<f32>(STATE[a], STATE[a + 1u], STATE[a + 2u], STATE[a + 3u]); }
+        s[e] = v;
+    }
+    for (var t = P.t0; t < P.t1; t = t + 1u) {
+        let bt = bi * L + t;
+        let r = bt * C;
+        let q4 = r / 4u + kh * d4;
+        let k4 = r / 4u + nk * d4 + kh * d4;
+        let beta = gate_beta(bt, h);
+        let decay = exp(gate_g(bt, h));
+        var sq = vec4<f32>(0.0);
+        var sk = vec4<f32>(0.0);
+        var ks = vec4<f32>(0.0);
+        for (var e = 0u; e < d4; e = e + 1u) {
+            let qv = QKV4[q4 + e];
+            let kv = QKV4[k4 + e];
+            sq = sq + qv * qv;
+            sk = sk + kv * kv;
+            s[e] = s[e] * decay;
+            ks = ks + s[e] * kv;
+        }
+        let rq = qscale / sqrt(sq.x + sq.y + sq.z + sq.w + 1e-6);
+        let rk = 1.0 / sqrt(sk.x + sk.y + sk.z + sk.w + 1e-6);
+        let delta = beta * (QKV[r + vo] - (ks.x + ks.y + ks.z + ks.w) * rk);
+        var o = vec4<f32>(0.0);
+        for (var e = 0u; e < d4; e = e + 1u) {
+            s[e] = s[e] + QKV4[k4 + e] * (rk * delta);
+            o = o + s[e] * QKV4[q4 + e];
+        }
+        O[bt * nv * dv + h * dv + j] = (o.x + o.y + o.z + o.w) * rq;
+    }
+    if (P.t1 < L) {
+        for (var e = 0u; e < d4; e = e + 1u) {
+            let a = st + 4u * e;
+            STATE[a] = s[e].x; STATE[a + 1u] = s[e].y; STATE[a + 2u] = s[e].z; STATE[a + 3u] = s[e].w;
+        }
+    }
+}

@@ -35,6 +35,8 @@ override W_DTYPE: u32 = 0u; // 0 f32, 1 f16, 2 bf16
 @group(0) @binding(4) var<storage, read> R: array<f32>;
 @group(0) @binding(5) var<storage, read_write> Y: array<f32>;
 
+fn y_row(row: u32) -> u32 { return row; }
+
 fn store4(row: u32, c: u32, v: vec4<f32>) {
     let M = P.m; let N = P.n; let n0 = P.n0; let nc = P.nc;
     if (row >= M) { return; }
@@ -42,7 +44,7 @@ fn store4(row: u32, c: u32, v: vec4<f32>) {
         if (c + j < nc) {
             var o = v[j];
             if (P.has_bias != 0u) { o = o + B[n0 + c + j]; }
-            let idx = row * N + n0 + c + j;
+            let idx = y_row(row) * N + n0 + c + j;
             if (P.has_res != 0u) { o = o + R[idx]; }
             Y[idx] = o;
         }

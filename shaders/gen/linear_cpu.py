@@ -61,6 +61,8 @@ override W_DTYPE: u32 = 0u; // 0 f32, 1 f16, 2 bf16
 @group(0) @binding(3) var<storage, read> B: array<f32>;
 @group(0) @binding(4) var<storage, read> R: array<f32>;
 @group(0) @binding(5) var<storage, read_write> Y: array<f32>;
+
+fn y_row(row: u32) -> u32 { return row; }
 """
 
 # Stores and unpacking, shared by both files (each names its parameters P).
@@ -72,7 +74,7 @@ fn store4(row: u32, c: u32, v: vec4<f32>) {
         if (c + j < nc) {
             var o = v[j];
             if (P.has_bias != 0u) { o = o + B[n0 + c + j]; }
-            let idx = row * N + n0 + c + j;
+            let idx = y_row(row) * N + n0 + c + j;
             if (P.has_res != 0u) { o = o + R[idx]; }
             Y[idx] = o;
         }
@@ -208,7 +210,8 @@ TEX_HEADER = """\
 // workgroup's 64 rows of texels stay in L2 while the grid's x (row blocks,
 // the fastest dimension) runs over them. Both textures are zero-padded (x to
 // K4p = ceil(K/32)*8 texels and a multiple of R rows, the weights to 32*K4p/8
-// texels and 64-texel rows), so no load needs a bounds check. Blocked sums as
+// texels and a multiple of 8 rows of texels: a subgroup whose rows all lie
+// past n leaves first), so no load needs a bounds check. Blocked sums as
 // in linear_cpu_sg.wgsl: each 32 values of k go into fresh block sums first.
 
 override W_DTYPE: u32 = 0u; // 0 f32, 1 f16, 2 bf16
@@ -226,6 +229,8 @@ struct LinearTexParams {
     has_bias: u32,
     has_res: u32,
     mp: u32,
+    // Row of y that row 0 of x's texture writes (a chunk of a conv3d's output pixels).
+    row0: u32,
 }
 
 @group(0) @binding(0) var<uniform> P: LinearTexParams;
@@ -238,6 +243,8 @@ struct LinearTexParams {
 @group(0) @binding(5) var<storage, read_write> Y: array<f32>;
 @group(0) @binding(7) var<storage, read> XS: array<f32>;
 @group(0) @binding(8) var XO: texture_storage_2d<rgba32float, write>;
+
+fn y_row(row: u32) -> u32 { return P.row0 + row; }
 
 // x [M, K] into its texture: texel (t, m) = x[m][4t .. 4t + 3], zeros past K
 // and past M (up to the texture's K4p x Mp). Grid: (ceil(K4p/64), Mp).

@@ -131,7 +131,7 @@ impl WgpuExec {
             dummy: &dummy,
             out: vec![],
             x_textures: Default::default(),
-            attn_textures: Default::default(),
+            packed_textures: Default::default(),
             scratch: vec![],
         };
         let mut ops = vec![];
@@ -148,7 +148,7 @@ impl WgpuExec {
         let dispatches = cx.out;
         keep.extend(cx.scratch);
         let textures: Vec<wgpu::Texture> =
-            cx.x_textures.into_values().map(|t| t.texture).chain(cx.attn_textures.into_values().map(|(t, _)| t)).collect();
+            cx.x_textures.into_values().map(|t| t.texture).chain(cx.packed_textures.into_values().map(|(t, _)| t)).collect();
         let texture_bytes: u64 = textures.iter().map(pool::texture_bytes).sum();
         let recorded = record(be, &dispatches, &ops, &mut keep)?;
         let inputs = g

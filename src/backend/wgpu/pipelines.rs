@@ -29,7 +29,11 @@ pub enum Family {
     Copy,
     Conv1d,
     DeltaNet,
+    /// `DeltaNet` plus the CPU adapters' delta rule reading q and k from a texture.
+    DeltaNetTex,
     Conv3d,
+    /// `Conv3d` plus the CPU adapters' im2col into a texture for the texture linears.
+    Conv3dTex,
     Space,
     /// CPU-adapter linear sharing x through subgroup broadcasts (needs `Features::SUBGROUP`).
     LinearCpuSg,
@@ -54,7 +58,11 @@ impl Family {
             Family::Copy => include_str!("../../../shaders/copy.wgsl"),
             Family::Conv1d => include_str!("../../../shaders/conv1d.wgsl"),
             Family::DeltaNet => include_str!("../../../shaders/deltanet.wgsl"),
+            Family::DeltaNetTex => {
+                concat!(include_str!("../../../shaders/deltanet.wgsl"), include_str!("../../../shaders/deltanet_tex.wgsl"))
+            }
             Family::Conv3d => include_str!("../../../shaders/conv3d.wgsl"),
+            Family::Conv3dTex => concat!(include_str!("../../../shaders/conv3d.wgsl"), include_str!("../../../shaders/conv3d_tex.wgsl")),
             Family::Space => include_str!("../../../shaders/space.wgsl"),
             Family::LinearCpuSg => include_str!("../../../shaders/linear_cpu_sg.wgsl"),
             Family::LinearCpuTex => include_str!("../../../shaders/linear_cpu_tex.wgsl"),
@@ -67,7 +75,16 @@ impl Family {
     }
     /// Families that read packed linear weights (`shaders/weights.wgsl`).
     fn reads_packed_weights(self) -> bool {
-        matches!(self, Family::Linear | Family::Conv3d)
+        matches!(self, Family::Linear | Family::Conv3d | Family::Conv3dTex)
+    }
+    /// The family whose source this one appends to (its entry points are that family's too).
+    pub(crate) fn extends(self) -> Option<Family> {
+        match self {
+            Family::AttentionTex => Some(Family::Attention),
+            Family::DeltaNetTex => Some(Family::DeltaNet),
+            Family::Conv3dTex => Some(Family::Conv3d),
+            _ => None,
+        }
     }
     /// Families whose kernels reduce across a workgroup.
     fn reduces(self) -> bool {
@@ -162,12 +179,15 @@ entries! {
     Conv1dCausal = Conv1d "conv1d_causal" conv1d::CausalConv1dParams;
     GdrChunk = DeltaNet "gdr_chunk" deltanet::GatedDeltaParams;
     GdrSeq = DeltaNet "gdr_seq" deltanet::GatedDeltaParams;
+    GdrSeq4 = DeltaNet "gdr_seq4" deltanet::GatedDeltaParams;
+    GdrTex4 = DeltaNetTex "gdr_tex4" deltanet::GatedDeltaParams;
     ConvNaive = Conv3d "conv_naive" conv3d::Conv3dParams;
     ConvRb1 = Conv3d "conv_rb1" conv3d::Conv3dParams;
     ConvRb2 = Conv3d "conv_rb2" conv3d::Conv3dParams;
     ConvRb4 = Conv3d "conv_rb4" conv3d::Conv3dParams;
     ConvRb8 = Conv3d "conv_rb8" conv3d::Conv3dParams;
     ConvTiled = Conv3d "conv_tiled" conv3d::Conv3dParams;
+    ConvIm2col = Conv3dTex "conv_im2col" conv3d::Conv3dParams;
     SpaceToDepth = Space "s2d" conv3d::SpaceToDepthParams;
     DepthToSpace = Space "d2s" conv3d::DepthToSpaceParams;
     EulerStep = Sampler "euler_step" sampler::EulerStepParams;

@@ -155,8 +155,9 @@ pub fn tex_width(k: usize) -> usize {
 
 /// A linear weight [N, K] as `Layout::LinearTex` textures: texel (k, q) holds
 /// columns q·c .. q·c + c - 1 (c = 16 bytes / element size) at row k, rows of
-/// texels padded to 64 (one workgroup's columns) and k to `tex_width`, with
-/// zeros, so that the kernels read no texel out of bounds. Columns beyond
+/// texels padded to 8 (one subgroup's lanes: the texture linears need
+/// subgroups of 8, and a subgroup wholly past n leaves before it loads) and k
+/// to `tex_width`, with zeros, so that the kernels read no texel out of bounds. Columns beyond
 /// the device's texture height go to further textures. Uploaded in bands of
 /// 64 texel rows so that the host copy stays small.
 pub fn upload_linear_tex(gpu: &Gpu, name: &str, w: &Weight) -> Result<GpuWeight> {
@@ -175,11 +176,12 @@ pub fn upload_linear_tex(gpu: &Gpu, name: &str, w: &Weight) -> Result<GpuWeight>
     let mut n0 = 0;
     while n0 < n {
         let nc = (rows_per * cpt).min(n - n0);
-        let height = nc.div_ceil(cpt).next_multiple_of(64);
+        let height = nc.div_ceil(cpt).next_multiple_of(8);
         let texture = pool::create_texture(&gpu.device, &gpu.counters, width, height, format, name);
         for band in (0..height).step_by(64) {
-            let mut t = vec![0u8; 64 * width * 16];
-            for q in 0..64 {
+            let band_rows = 64.min(height - band);
+            let mut t = vec![0u8; band_rows * width * 16];
+            for q in 0..band_rows {
                 for j in 0..cpt {
                     let c = (band + q) * cpt + j;
                     if c >= nc {
@@ -200,8 +202,8 @@ pub fn upload_linear_tex(gpu: &Gpu, name: &str, w: &Weight) -> Result<GpuWeight>
                     aspect: wgpu::TextureAspect::All,
                 },
                 &t,
-                wgpu::TexelCopyBufferLayout { offset: 0, bytes_per_row: Some((width * 16) as u32), rows_per_image: Some(64) },
-                wgpu::Extent3d { width: width as u32, height: 64, depth_or_array_layers: 1 },
+                wgpu::TexelCopyBufferLayout { offset: 0, bytes_per_row: Some((width * 16) as u32), rows_per_image: Some(band_rows as u32) },
+                wgpu::Extent3d { width: width as u32, height: band_rows as u32, depth_or_array_layers: 1 },
             );
             super::counters::Counters::add(&gpu.counters.bytes_uploaded, t.len() as u64);
             gpu.staged(t.len() as u64);

@@ -1,10 +1,8 @@
 //! Fused attention: one dispatch, keys/values read in place from one or two segments.
 
-use super::linear::LinearTexParams;
 use super::params::{kernel_params, u};
 use super::{Loc, LowerCx, Params};
 use crate::backend::wgpu::pipelines::{Entry, KernelKey};
-use crate::backend::wgpu::pool;
 use crate::backend::wgpu::variants::Tiling;
 use crate::error::Result;
 use crate::graph::{AttnCfg, MaskKind};
@@ -140,23 +138,7 @@ fn pack_kv_textures(
     }
     let mut views = vec![];
     for (src, l, slot) in segs {
-        let rows = b * l;
-        let (_, view) = cx.attn_textures.entry((width, rows, slot)).or_insert_with(|| {
-            let t =
-                pool::create_texture(&cx.gpu.device, &cx.gpu.counters, width, rows, wgpu::TextureFormat::Rgba32Float, "sgwam.kv_texture");
-            let v = t.create_view(&Default::default());
-            (t, v)
-        });
-        let view = view.clone();
-        let p = LinearTexParams { m: u(rows), k: u(4 * width), n: 0, n0: 0, nc: 0, k4p: u(width), has_bias: 0, has_res: 0, mp: u(rows) };
-        cx.push_tex(
-            KernelKey::new(Entry::PackX),
-            vec![(7, src)],
-            vec![(8, view.clone())],
-            Params::of(&p),
-            [width.div_ceil(64) as u32, rows as u32, 1],
-        );
-        views.push(view);
+        views.push(cx.pack_texture(src, 4 * width, width, b * l, slot));
     }
     if !cfg.two_segments {
         views.push(views[0].clone());

@@ -1,14 +1,16 @@
 //! 3-D convolution (one dispatch per weight chunk) and the space/depth
 //! rearrangements of the LTX-Video VAE, over channels-last activations.
 
-use super::linear::dtype_code;
+use super::linear::{cpu_tex_rows, dtype_code, LinearTexParams, TEX_ROW_PAD};
 use super::params::{kernel_params, u};
-use super::{Loc, LowerCx, Params};
+use super::{Loc, LowerCx, Params, XTexture};
 use crate::backend::wgpu::pipelines::{Entry, KernelKey};
-use crate::backend::wgpu::upload::Layout;
+use crate::backend::wgpu::pool;
+use crate::backend::wgpu::upload::{self, GpuWeight, Layout};
 use crate::backend::wgpu::variants::Tiling;
 use crate::error::Result;
 use crate::graph::{Conv3dCfg, Node, Op};
+use crate::tensor::DType;
 
 kernel_params! {
     /// x [f, h, w, cin] to y [fo, ho, wo, cout] (m = fo·ho·wo pixels) with a
@@ -39,6 +41,9 @@ kernel_params! {
         has_res: u32,
         m: u32,
         taps: u32,
+        /// conv_im2col only: the chunk's first output pixel, texels per texture row.
+        m0: u32,
+        k4p: u32,
     }
 
     /// n output values [fo, ho, wo, co] from x [f, h, w, c]: each output channel
@@ -91,6 +96,7 @@ fn fold(cx: &LowerCx, name: &str, gx: usize, rows: usize) -> Result<[u32; 3]> {
 pub fn lower_conv(cx: &mut LowerCx, node: &Node, cfg: &Conv3dCfg, shapes: &[&[usize]], ins: &[&Loc], out: &wgpu::Buffer) -> Result<()> {
     let w = match ins[1] {
         Loc::Weight(w) if w.layout == Layout::Linear => w,
+        Loc::Weight(w) if w.layout == Layout::LinearTex => return lower_conv_tex(cx, node, cfg, shapes, ins, w, out),
         _ => crate::bail!(Unsupported, "{}: the wgpu conv3d needs its kernel as a checkpoint weight", node.name),
     };
     let xs = shapes[0];
@@ -133,6 +139,8 @@ pub fn lower_conv(cx: &mut LowerCx, node: &Node, cfg: &Conv3dCfg, shapes: &[&[us
             has_res: cfg.residual.into(),
             m: u(m),
             taps: u(taps),
+            m0: 0,
+            k4p: 0,
         });
         let groups = match cx.variants.tiling {
             Tiling::Naive => cx.grid((m * ch.count).div_ceil(64)),
@@ -141,6 +149,102 @@ pub fn lower_conv(cx: &mut LowerCx, node: &Node, cfg: &Conv3dCfg, shapes: &[&[us
         };
         let binds = vec![(1, ins[0].buf().clone()), (2, ch.buf.clone()), (3, b.clone()), (4, r.clone()), (5, out.clone())];
         cx.push(key, binds, p, groups);
+    }
+    Ok(())
+}
+
+/// Largest im2col texture of one conv3d chunk: bounds the device memory a chunk of a
+/// full-size VAE layer takes (at 512 channels × 27 taps, 1200 output pixels).
+const IM2COL_BYTES: usize = 64 << 20;
+
+/// Conv3d on the texture linears (CPU adapters, `shaders/conv3d_tex.wgsl`): per chunk of
+/// output pixels, conv_im2col fills the x texture and a texture linear per weight texture
+/// writes the chunk's rows of y (bias and residual in its store).
+fn lower_conv_tex(
+    cx: &mut LowerCx,
+    node: &Node,
+    cfg: &Conv3dCfg,
+    shapes: &[&[usize]],
+    ins: &[&Loc],
+    w: &GpuWeight,
+    out: &wgpu::Buffer,
+) -> Result<()> {
+    let xs = shapes[0];
+    let (fo, ho, wo, cout) = (node.shape[0], node.shape[1], node.shape[2], node.shape[3]);
+    let m = fo * ho * wo;
+    let taps = cfg.kernel.iter().product::<usize>();
+    let k = xs[3] * taps;
+    let k4p = upload::tex_width(k) / 4;
+    let max_rows = (IM2COL_BYTES / (k4p * 16)).min(cx.gpu.limits.max_texture_dimension_2d as usize).min(cx.max_groups as usize);
+    let chunk = m.next_multiple_of(TEX_ROW_PAD).min(max_rows / TEX_ROW_PAD * TEX_ROW_PAD);
+    if chunk == 0 || k4p.div_ceil(64) > cx.max_groups as usize {
+        crate::bail!(Device, "{}: conv3d over K = {k} values per pixel exceeds the device's texture or grid limits", node.name);
+    }
+    let xt = cx.x_textures.entry((k4p, chunk)).or_insert_with(|| {
+        let texture =
+            pool::create_texture(&cx.gpu.device, &cx.gpu.counters, k4p, chunk, wgpu::TextureFormat::Rgba32Float, "sgwam.x_texture");
+        XTexture { view: texture.create_view(&Default::default()), texture, holds: None }
+    });
+    // The texture now holds im2col columns, no linear's x.
+    xt.holds = None;
+    let view = xt.view.clone();
+    let b = if cfg.bias { ins[2].buf().clone() } else { cx.dummy.clone() };
+    let r = if cfg.residual { ins[ins.len() - 1].buf().clone() } else { cx.dummy.clone() };
+    let (cols, wbind) = if w.dtype == DType::F32 { (4, 2) } else { (8, 6) };
+    for m0 in (0..m).step_by(chunk) {
+        let rows = chunk.min(m - m0);
+        let p = Conv3dParams {
+            f: u(xs[0]),
+            h: u(xs[1]),
+            w: u(xs[2]),
+            cin: u(xs[3]),
+            fo: u(fo),
+            ho: u(ho),
+            wo: u(wo),
+            cout: u(cout),
+            kt: u(cfg.kernel[0]),
+            kh: u(cfg.kernel[1]),
+            kw: u(cfg.kernel[2]),
+            stride_t: u(cfg.stride[0]),
+            stride_h: u(cfg.stride[1]),
+            stride_w: u(cfg.stride[2]),
+            pad_t: u(cfg.pad_t[0]),
+            pad_h: u(cfg.pad_h[0]),
+            pad_w: u(cfg.pad_w[0]),
+            n0: 0,
+            nc: u(cout),
+            ldw: 0,
+            has_bias: cfg.bias.into(),
+            has_res: cfg.residual.into(),
+            m: u(m),
+            taps: u(taps),
+            m0: u(m0),
+            k4p: u(k4p),
+        };
+        let groups = [k4p.div_ceil(64) as u32, chunk as u32, 1];
+        cx.push_tex(KernelKey::new(Entry::ConvIm2col), vec![(1, ins[0].buf().clone())], vec![(8, view.clone())], Params::of(&p), groups);
+        let (entry, block) = cpu_tex_rows(w.dtype, rows);
+        for ch in &w.tex {
+            let p = LinearTexParams {
+                m: u(rows),
+                k: u(k),
+                n: u(cout),
+                n0: u(ch.start),
+                nc: u(ch.count),
+                k4p: u(k4p),
+                has_bias: cfg.bias.into(),
+                has_res: cfg.residual.into(),
+                mp: u(chunk),
+                row0: u(m0),
+            };
+            let groups = [rows.div_ceil(block) as u32, ch.count.div_ceil(64 * cols) as u32, 1];
+            if groups[1] > cx.max_groups {
+                crate::bail!(Device, "{}: conv3d grid {groups:?} exceeds the device's workgroup limit", node.name);
+            }
+            let key = KernelKey::new(entry).with("W_DTYPE", dtype_code(w.dtype));
+            let binds = vec![(3, b.clone()), (4, r.clone()), (5, out.clone())];
+            cx.push_tex(key, binds, vec![(1, view.clone()), (wbind, ch.view.clone())], Params::of(&p), groups);
+        }
     }
     Ok(())
 }

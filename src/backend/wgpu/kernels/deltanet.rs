@@ -73,6 +73,13 @@ pub fn lower(cx: &mut LowerCx, cfg: &DeltaCfg, shapes: &[&[usize]], ins: &[&Loc]
             cx.loop_budget
         );
     }
+    // CPU adapters: the vec4 form, where q and k rows are whole vec4s.
+    let width = 2 * cfg.n_k_heads * cfg.k_dim + cfg.n_v_heads * cfg.v_dim;
+    let seq4 = !chunked && cx.variants.tiling == Tiling::Cpu && cfg.k_dim.is_multiple_of(4) && width.is_multiple_of(4);
+    // With textures, q and k come from QKV packed into one (gdr_tex4), where it fits.
+    let max_dim = cx.gpu.limits.max_texture_dimension_2d as usize;
+    let tex = seq4 && cx.variants.textures && width / 4 <= max_dim && b * l <= max_dim.min(cx.max_groups as usize);
+    let qkv_texture = if tex { Some(cx.pack_texture(ins[0].buf().clone(), width, width / 4, b * l, 4)) } else { None };
     let segments = l.div_ceil(segment).max(1);
     // The state carried between segments: [B, nv, dv, dk] f32, only where there are several.
     let state = if segments > 1 {
@@ -107,7 +114,16 @@ pub fn lower(cx: &mut LowerCx, cfg: &DeltaCfg, shapes: &[&[usize]], ins: &[&Loc]
             cx.push(KernelKey::new(Entry::GdrChunk), binds.clone(), params, g);
         } else {
             let g = cx.grid((b * cfg.n_v_heads * cfg.v_dim).div_ceil(64));
-            cx.push(KernelKey::new(Entry::GdrSeq), binds.clone(), params, g);
+            if let Some(view) = &qkv_texture {
+                let key = KernelKey::new(Entry::GdrTex4).with("GDR_DK4", u(cfg.k_dim / 4));
+                cx.push_tex(key, binds.clone(), vec![(9, view.clone())], params, g);
+            } else if seq4 {
+                let key = KernelKey::new(Entry::GdrSeq4).with("GDR_DK4", u(cfg.k_dim / 4));
+                let binds = binds.iter().cloned().chain([(8, ins[0].buf().clone())]).collect();
+                cx.push(key, binds, params, g);
+            } else {
+                cx.push(KernelKey::new(Entry::GdrSeq), binds.clone(), params, g);
+            }
         }
     }
     Ok(())

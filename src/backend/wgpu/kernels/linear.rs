@@ -38,6 +38,8 @@ kernel_params! {
         has_bias: u32,
         has_res: u32,
         mp: u32,
+        /// The row of y that row 0 of x's texture writes (conv3d output chunks).
+        row0: u32,
     }
 
     /// Batched matmul C[b] [m, n] = A[b] [m, k] × B[b] ([k, n], or [n, k] when trans_b).
@@ -86,20 +88,25 @@ pub const TEX_MIN_ROWS: usize = 1;
 
 /// Rows of the x texture are padded to a multiple of this (every row block of
 /// the texture kernels divides it), so that one texture serves every block.
-const TEX_ROW_PAD: usize = 48;
+pub const TEX_ROW_PAD: usize = 48;
 
 /// Whether weight node `w` of `g` goes to the device as textures for the
 /// texture linears: the variant asks for them (variants set by hand included,
-/// so the adapter is asked again), the weight is 2-D with K fitting a texture
-/// row, and every consumer is a linear with at least `TEX_MIN_ROWS` rows that
-/// fit a texture.
+/// so the adapter is asked again), K (the values per output column) fits a
+/// texture row, and every consumer is a linear with rows that fit a texture
+/// or a conv3d (whose output pixels go through the texture in chunks).
 pub fn takes_textures(gpu: &Gpu, v: Variants, g: &Graph, w: usize) -> bool {
     if !(v.textures && v.subgroups && v.tiling == Tiling::Cpu && gpu.adapter.supports_texture_linears()) {
         return false;
     }
-    let &[n, k] = g.nodes[w].shape.as_slice() else { return false };
+    let shape = &g.nodes[w].shape;
+    let n = shape.first().copied().unwrap_or(0);
+    if n == 0 {
+        return false;
+    }
+    let k = shape.iter().product::<usize>() / n;
     let max_dim = gpu.limits.max_texture_dimension_2d as usize;
-    if n == 0 || upload::tex_width(k) > max_dim {
+    if upload::tex_width(k) > max_dim {
         return false;
     }
     let mut any = false;
@@ -107,9 +114,15 @@ pub fn takes_textures(gpu: &Gpu, v: Variants, g: &Graph, w: usize) -> bool {
         if !node.inputs.contains(&w) {
             continue;
         }
-        let linear = matches!(node.op, Op::Linear { .. }) && node.inputs[1] == w && node.inputs[0] != w;
-        let m = node.shape.iter().product::<usize>() / n;
-        if !linear || m < TEX_MIN_ROWS || m.next_multiple_of(TEX_ROW_PAD) > max_dim {
+        let ok = match node.op {
+            Op::Linear { .. } if shape.len() == 2 && node.inputs[1] == w && node.inputs[0] != w => {
+                let m = node.shape.iter().product::<usize>() / n;
+                m >= TEX_MIN_ROWS && m.next_multiple_of(TEX_ROW_PAD) <= max_dim
+            }
+            Op::Conv3d(_) => node.inputs[1] == w && node.inputs[0] != w,
+            _ => false,
+        };
+        if !ok {
             return false;
         }
         any = true;
@@ -136,6 +149,11 @@ fn cpu_table(textures: bool, dt: DType) -> &'static [(Entry, usize, f64)] {
         (true, true) => &CPU_TEX_F32,
         (true, false) => &CPU_TEX_H16,
     }
+}
+
+/// The texture linear entry and its row block for m rows of x and weights of dtype `dt`.
+pub fn cpu_tex_rows(dt: DType, m: usize) -> (Entry, usize) {
+    cpu_sg_rows(cpu_table(true, dt), m)
 }
 
 /// The row block with the least estimated cost for m rows (padding included).
@@ -222,6 +240,7 @@ fn lower_linear_tex(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&
         has_bias: bias.into(),
         has_res: residual.into(),
         mp: u(mp),
+        row0: 0,
     };
     if xt.holds != Some(x_value) {
         xt.holds = Some(x_value);

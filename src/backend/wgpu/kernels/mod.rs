@@ -22,11 +22,14 @@ use std::sync::Arc;
 
 pub use self::params::Params;
 use super::device::Gpu;
-use super::pipelines::KernelKey;
+use super::pipelines::{Entry, KernelKey};
+use super::pool;
 use super::upload::GpuWeight;
 use super::variants::Variants;
 use crate::error::Result;
 use crate::graph::{Node, Op};
+use linear::LinearTexParams;
+use params::u;
 
 pub struct Dispatch {
     pub key: KernelKey,
@@ -76,9 +79,10 @@ pub struct LowerCx<'a> {
     pub out: Vec<Dispatch>,
     /// x textures of the texture linears by (width, height) in texels.
     pub x_textures: HashMap<(usize, usize), XTexture>,
-    /// K and V textures of the texture attention by (width, height, which of K1 V1 K2 V2):
-    /// every attention packs its own right before it runs, so nodes of one shape share them.
-    pub attn_textures: HashMap<(usize, usize, u8), (wgpu::Texture, wgpu::TextureView)>,
+    /// Operands that CPU-adapter kernels read as textures, packed right before each use, by
+    /// (width, height, slot): K1 V1 K2 V2 of the texture attention (slots 0-3), QKV of the
+    /// texture delta rule (4). Nodes of one shape share them.
+    pub packed_textures: HashMap<(usize, usize, u8), (wgpu::Texture, wgpu::TextureView)>,
     /// Buffers a kernel needs between its own dispatches (the delta rule's carried state):
     /// kept alive by the executable.
     pub scratch: Vec<wgpu::Buffer>,
@@ -101,6 +105,27 @@ impl LowerCx<'_> {
     pub fn push(&mut self, key: KernelKey, binds: Vec<(u32, wgpu::Buffer)>, params: Params, groups: [u32; 3]) {
         self.push_tex(key, binds, vec![], params, groups);
     }
+    /// The packed texture of (width, rows, slot), made on first use, and a pack_x of `src`
+    /// ([rows, 4·width] f32, or fewer columns: `k` values a row) into it.
+    pub fn pack_texture(&mut self, src: wgpu::Buffer, k: usize, width: usize, rows: usize, slot: u8) -> wgpu::TextureView {
+        let (gpu, counters) = (&self.gpu.device, &self.gpu.counters);
+        let (_, view) = self.packed_textures.entry((width, rows, slot)).or_insert_with(|| {
+            let t = pool::create_texture(gpu, counters, width, rows, wgpu::TextureFormat::Rgba32Float, "sgwam.packed_texture");
+            let v = t.create_view(&Default::default());
+            (t, v)
+        });
+        let view = view.clone();
+        let p = LinearTexParams { m: u(rows), k: u(k), n: 0, n0: 0, nc: 0, k4p: u(width), has_bias: 0, has_res: 0, mp: u(rows), row0: 0 };
+        self.push_tex(
+            KernelKey::new(Entry::PackX),
+            vec![(7, src)],
+            vec![(8, view.clone())],
+            Params::of(&p),
+            [width.div_ceil(64) as u32, rows as u32, 1],
+        );
+        view
+    }
+
     pub fn push_tex(
         &mut self,
         key: KernelKey,
