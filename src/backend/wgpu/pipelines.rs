@@ -77,6 +77,7 @@ impl Family {
     fn reads_packed_weights(self) -> bool {
         matches!(self, Family::Linear | Family::Conv3d | Family::Conv3dTex)
     }
+    #[cfg(test)]
     /// The family whose source this one appends to (its entry points are that family's too).
     pub(crate) fn extends(self) -> Option<Family> {
         match self {

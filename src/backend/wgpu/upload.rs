@@ -159,7 +159,8 @@ pub fn tex_width(k: usize) -> usize {
 /// subgroups of 8, and a subgroup wholly past n leaves before it loads) and k
 /// to `tex_width`, with zeros, so that the kernels read no texel out of bounds. Columns beyond
 /// the device's texture height go to further textures. Uploaded in bands of
-/// 64 texel rows so that the host copy stays small.
+/// 64 texel rows so that the host copy stays small. A conv kernel's k runs
+/// tap-major (tap·Cin + ci, see shaders/conv3d_tex.wgsl).
 pub fn upload_linear_tex(gpu: &Gpu, name: &str, w: &Weight) -> Result<GpuWeight> {
     let (n, k) = (w.shape[0], w.numel() / w.shape[0].max(1));
     let es = w.dtype.size();
@@ -171,6 +172,10 @@ pub fn upload_linear_tex(gpu: &Gpu, name: &str, w: &Weight) -> Result<GpuWeight>
     }
     let format = if w.dtype == DType::F32 { wgpu::TextureFormat::Rgba32Float } else { wgpu::TextureFormat::Rgba32Uint };
     let rows_per = max_dim / 64 * 64;
+    // A conv kernel [N, Cin, kt, kh, kw] goes tap-major (k = tap·Cin + ci, conv_im2col's order)
+    // instead of the checkpoint's ci·taps + tap.
+    let (cin, taps) = if w.shape.len() == 5 { (w.shape[1], w.shape[2..].iter().product::<usize>()) } else { (k, 1) };
+    let tex_k = |kk: usize| (kk % taps) * cin + kk / taps;
     let bytes = w.bytes()?;
     let mut tex = vec![];
     let mut n0 = 0;
@@ -189,7 +194,7 @@ pub fn upload_linear_tex(gpu: &Gpu, name: &str, w: &Weight) -> Result<GpuWeight>
                     }
                     let src = &bytes[(n0 + c) * k * es..(n0 + c + 1) * k * es];
                     for kk in 0..k {
-                        let o = (q * width + kk) * 16 + j * es;
+                        let o = (q * width + tex_k(kk)) * 16 + j * es;
                         t[o..o + es].copy_from_slice(&src[kk * es..(kk + 1) * es]);
                     }
                 }

@@ -222,7 +222,14 @@ fn lower_conv_tex(
             k4p: u(k4p),
         };
         let groups = [k4p.div_ceil(64) as u32, chunk as u32, 1];
-        cx.push_tex(KernelKey::new(Entry::ConvIm2col), vec![(1, ins[0].buf().clone())], vec![(8, view.clone())], Params::of(&p), groups);
+        let key = KernelKey::new(Entry::ConvIm2col)
+            .with("IC_CIN", u(xs[3]))
+            .with("IC_KH", u(cfg.kernel[1]))
+            .with("IC_KW", u(cfg.kernel[2]))
+            .with("IC_HO", u(ho))
+            .with("IC_WO", u(wo));
+        let x = ins[0].buf().clone();
+        cx.push_tex(key, vec![(1, x.clone()), (9, x)], vec![(8, view.clone())], Params::of(&p), groups);
         let (entry, block) = cpu_tex_rows(w.dtype, rows);
         for ch in &w.tex {
             let p = LinearTexParams {
