@@ -262,6 +262,19 @@ fn pack_x(@builtin(global_invocation_id) gid: vec3<u32>) {
     }
     textureStore(XO, vec2<i32>(i32(t), i32(m)), v);
 }
+
+// pack_x where K % 4 == 0: x read as vec4s (llvmpipe loads a vec4 for about
+// the cost of one scalar).
+@group(0) @binding(10) var<storage, read> XS4: array<vec4<f32>>;
+@compute @workgroup_size(64)
+fn pack_x4(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let M = P.m; let K4 = P.k / 4u; let K4p = P.k4p;
+    let t = gid.x; let m = gid.y;
+    if (t >= K4p) { return; }
+    var v = vec4<f32>(0.0);
+    if (m < M && t < K4) { v = XS4[m * K4 + t]; }
+    textureStore(XO, vec2<i32>(i32(t), i32(m)), v);
+}
 """
 
 

@@ -153,6 +153,7 @@ entries! {
     LinearSgH16R16 = LinearCpuSg "linear_sg_h16_r16" linear::LinearParams;
     /// x into the texture that the texture linears read.
     PackX = LinearCpuTex "pack_x" linear::LinearTexParams;
+    PackX4 = LinearCpuTex "pack_x4" linear::LinearTexParams;
     LinearTexF32R16 = LinearCpuTex "linear_tex_f32_r16" linear::LinearTexParams;
     LinearTexF32R24 = LinearCpuTex "linear_tex_f32_r24" linear::LinearTexParams;
     LinearTexH16R8 = LinearCpuTex "linear_tex_h16_r8" linear::LinearTexParams;

@@ -244,13 +244,7 @@ fn lower_linear_tex(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&
     };
     if xt.holds != Some(x_value) {
         xt.holds = Some(x_value);
-        cx.push_tex(
-            KernelKey::new(Entry::PackX),
-            vec![(7, ins[0].buf().clone())],
-            vec![(8, xview.clone())],
-            Params::of(&params),
-            [k4p.div_ceil(64) as u32, mp as u32, 1],
-        );
+        cx.push_pack_x(ins[0].buf().clone(), xview.clone(), params);
     }
     let b = if bias { ins[2].buf().clone() } else { cx.dummy.clone() };
     let r = if residual { ins[ins.len() - 1].buf().clone() } else { cx.dummy.clone() };

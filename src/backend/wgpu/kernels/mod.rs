@@ -116,14 +116,16 @@ impl LowerCx<'_> {
         });
         let view = view.clone();
         let p = LinearTexParams { m: u(rows), k: u(k), n: 0, n0: 0, nc: 0, k4p: u(width), has_bias: 0, has_res: 0, mp: u(rows), row0: 0 };
-        self.push_tex(
-            KernelKey::new(Entry::PackX),
-            vec![(7, src)],
-            vec![(8, view.clone())],
-            Params::of(&p),
-            [width.div_ceil(64) as u32, rows as u32, 1],
-        );
+        self.push_pack_x(src, view.clone(), p);
         view
+    }
+
+    /// pack_x of x [p.m, p.k] (`src`) into the k4p × mp texture `view`: pack_x4 (vec4 loads)
+    /// where k % 4 == 0.
+    pub fn push_pack_x(&mut self, src: wgpu::Buffer, view: wgpu::TextureView, p: LinearTexParams) {
+        let (entry, binding) = if p.k.is_multiple_of(4) { (Entry::PackX4, 10) } else { (Entry::PackX, 7) };
+        let groups = [p.k4p.div_ceil(64), p.mp, 1];
+        self.push_tex(KernelKey::new(entry), vec![(binding, src)], vec![(8, view)], Params::of(&p), groups);
     }
 
     pub fn push_tex(
