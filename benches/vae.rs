@@ -10,7 +10,9 @@
 //! 0.9.1 / 0.9.5 layouts (shapes only, not run).
 //!
 //! `cargo bench --bench vae -- --warm-up-time 1 --measurement-time 2`
-//! (`SGWAM_VAE_BENCH_QUICK=1` skips the one-shot decode runs of the report).
+//! (`SGWAM_VAE_BENCH_QUICK=1` skips the one-shot decode runs of the report;
+//! `SGWAM_VAE_BENCH_FULL=1` first times the published 0.9.1 encode of 9 frames
+//! at 256 × 256 on wgpu, the shape of `benches/torch_compare.py --full-vae`).
 
 use std::path::Path;
 use std::time::Instant;
@@ -243,8 +245,50 @@ fn bench_conv(c: &mut Criterion, gpu: &WgpuBackend) {
     grp.finish();
 }
 
+/// `SGWAM_VAE_BENCH_FULL=1`: the published 0.9.1 encoder (random bf16 weights) on 9 frames of
+/// 256 × 256 on wgpu, the shape `benches/torch_compare.py --full-vae` times in PyTorch: compile,
+/// a first run, then `SGWAM_VAE_BENCH_RUNS` (2) timed runs; the median.
+fn full_encode(gpu: &WgpuBackend) {
+    let t = Instant::now();
+    let vae = LtxVae::random(LtxVaeConfig::ltx_091(), 5, DType::BF16).expect("0.9.1 VAE");
+    let init_s = t.elapsed().as_secs_f64();
+    let g = vae.encoder_graph([9, 256, 256], gpu.gpu.max_binding()).unwrap();
+    let ins = inputs_for(&g, &frames(&[1, 3, 9, 256, 256], 9), true);
+    let t = Instant::now();
+    let mut e = gpu.compile_exec(&g.graph, &vae.weights).unwrap();
+    let compile_s = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let first = e.run(&ins).unwrap();
+    let first_s = t.elapsed().as_secs_f64();
+    for (name, v) in &first {
+        assert!(v.f32().unwrap().iter().all(|x| x.is_finite()), "0.9.1 encode output {name} is not finite");
+    }
+    let runs: usize = std::env::var("SGWAM_VAE_BENCH_RUNS").ok().and_then(|v| v.parse().ok()).unwrap_or(2);
+    let mut times: Vec<f64> = (0..runs)
+        .map(|_| {
+            let t = Instant::now();
+            e.run(&ins).unwrap();
+            t.elapsed().as_secs_f64()
+        })
+        .collect();
+    times.sort_by(f64::total_cmp);
+    let med = times.get(times.len() / 2).copied().unwrap_or(first_s);
+    println!(
+        "published 0.9.1 encode 9×256×256 on {}: random init {init_s:.1} s, compile + upload {compile_s:.1} s, first run {first_s:.2} s, \
+         median of {runs} warm runs {med:.2} s ({:.2} conv GFLOP/s), {} dispatches, activations {:.0} MiB + weights {:.0} MiB",
+        gpu.name(),
+        conv_flops(&g.graph) / med / 1e9,
+        e.stats.dispatches,
+        e.stats.peak_activation_bytes as f64 / MIB,
+        e.stats.weight_bytes as f64 / MIB
+    );
+}
+
 fn bench(c: &mut Criterion) {
     let gpu = WgpuBackend::open(None).expect("a wgpu adapter");
+    if std::env::var("SGWAM_VAE_BENCH_FULL").is_ok() {
+        full_encode(&gpu);
+    }
     report(&gpu);
     bench_conv(c, &gpu);
     let mut grp = c.benchmark_group("ltx_vae_encode_256");

@@ -112,14 +112,21 @@ fn weight_over_the_binding_limit_is_split() {
     let g = b.finish();
     let mut ins = Tensors::new();
     ins.insert("x".into(), Tensor::new(&[m, k], rng.normal_vec(m * k, 1.0)).unwrap());
-    let mut exec = gpu().compile_exec(&g, &ws).unwrap();
-    assert!(exec.stats.dispatches >= 3, "expected one dispatch per chunk, got {}", exec.stats.dispatches);
-    exec.poison();
-    let got = exec.run(&ins).unwrap();
     let want = CpuBackend.compile(&g, &ws).unwrap().run(&ins).unwrap();
-    let s = compare(got["y"].f32().unwrap(), want["y"].f32().unwrap());
-    eprintln!("300 MiB linear: {} dispatches, max rel {:.2e}", exec.stats.dispatches, s.max_rel);
-    assert!(s.max_rel < TOL_F32, "{s:?}");
+    // The buffer kernels split the weight into binding-sized column chunks; the texture linears
+    // (CPU adapters) hold it in textures, which the binding limit does not bound.
+    let buffers = gpu().with_variants(sgwam::backend::wgpu::Variants { textures: false, ..gpu().variants });
+    for be in [&buffers, gpu()] {
+        let mut exec = be.compile_exec(&g, &ws).unwrap();
+        if !be.variants.textures {
+            assert!(exec.stats.dispatches >= 3, "expected one dispatch per chunk, got {}", exec.stats.dispatches);
+        }
+        exec.poison();
+        let got = exec.run(&ins).unwrap();
+        let s = compare(got["y"].f32().unwrap(), want["y"].f32().unwrap());
+        eprintln!("300 MiB linear [{}]: {} dispatches, max rel {:.2e}", be.variants.describe(), exec.stats.dispatches, s.max_rel);
+        assert!(s.max_rel < TOL_F32, "{s:?}");
+    }
 }
 
 #[test]
