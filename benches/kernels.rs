@@ -84,6 +84,34 @@ fn attention_case(h: usize, d: usize, lq: usize, lk: usize, causal: bool) -> Ben
     }
 }
 
+/// A causal 3×3×3 conv3d of the LTX VAE encoder (bf16 kernel, bias) over x [f, h, w, c] → c_out.
+fn conv3d_case(f: usize, h: usize, w: usize, c: usize, c_out: usize) -> BenchCase {
+    let mut rng = Rng::new(4);
+    let mut ws = WeightStore::new();
+    ws.insert_as("c.weight", DType::BF16, &[c_out, c, 3, 3, 3], &rng.normal_vec(c_out * c * 27, 0.02));
+    ws.insert_f32("c.bias", &[c_out], rng.normal_vec(c_out, 0.1));
+    let mut ins = Tensors::new();
+    let cfg = Conv3dCfg { kernel: [3, 3, 3], stride: [1, 1, 1], pad_t: [2, 0], pad_h: [1, 1], pad_w: [1, 1], bias: true, residual: false };
+    let graph = {
+        let mut b = GraphBuilder::new(&ws);
+        let x = input(&mut b, &mut ins, &mut rng, "x", &[f, h, w, c]);
+        let y = b.conv3d(x, "c", c_out, cfg, None).unwrap();
+        b.output("y", y);
+        b.finish()
+    };
+    let m = f * h * w;
+    BenchCase {
+        name: format!("conv3d {f}x{h}x{w}x{c}->{c_out} k3"),
+        flops: 2.0 * (m * c * 27 * c_out) as f64,
+        bytes: (2 * c_out * c * 27 + 4 * m * (c + c_out)) as f64,
+        weights: ws,
+        graph,
+        inputs: ins,
+        gemm: None,
+        cpu_ref: true,
+    }
+}
+
 fn norm_case(rows: usize, d: usize) -> BenchCase {
     let mut rng = Rng::new(3);
     let mut ws = WeightStore::new();
@@ -239,6 +267,8 @@ fn cases(quick: bool) -> Vec<BenchCase> {
         v.push(attention_case(32, 64, if lk <= 512 { lk } else { 64 }, lk, false));
     }
     v.push(attention_case(16, 64, 37, 37 + 512, false));
+    // The 0.9.1 VAE's first block (128 channels) on one frame of 64 × 64.
+    v.push(conv3d_case(1, 64, 64, 128, 128));
     v.push(norm_case(256, 2048));
     v.push(sampler_case(2, 704, 128));
     v

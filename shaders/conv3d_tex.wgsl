@@ -55,3 +55,32 @@ fn conv_im2col(@builtin(global_invocation_id) gid: vec3<u32>) {
     }
     textureStore(XO, vec2<i32>(i32(t), i32(r)), v);
 }
+
+// conv_im2col with x itself read from a texture (Cin % 4 == 0): pack_x lays x
+// [F, H, W, Cin] out as texel (xw·Cin/4 + c/4, f·H + y) once per conv, so the
+// 27 reads of each input value (one per tap) are texel loads instead of
+// lane-by-lane buffer loads.
+@group(0) @binding(10) var XIN: texture_storage_2d<rgba32float, read>;
+
+@compute @workgroup_size(64)
+fn conv_im2col_tex(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let t = gid.x; let r = gid.y;
+    if (t >= P.k4p) { return; }
+    let K = IC_CIN * P.taps;
+    let m = P.m0 + r;
+    var v = vec4<f32>(0.0);
+    if (m < P.m && 4u * t < K) {
+        let k = 4u * t;
+        let tap = k / IC_CIN;
+        let p = vec3<u32>(m / (IC_HO * IC_WO), (m / IC_WO) % IC_HO, m % IC_WO);
+        let d = vec3<u32>(tap / (IC_KH * IC_KW), (tap / IC_KW) % IC_KH, tap % IC_KW);
+        let f = clamp(i32(p.x * P.stride_t + d.x) - i32(P.pad_t), 0, i32(P.f) - 1);
+        let y = i32(p.y * P.stride_h + d.y) - i32(P.pad_h);
+        let x = i32(p.z * P.stride_w + d.z) - i32(P.pad_w);
+        if (y >= 0 && y < i32(P.h) && x >= 0 && x < i32(P.w)) {
+            let c4 = i32((k % IC_CIN) / 4u);
+            v = textureLoad(XIN, vec2<i32>(x * i32(IC_CIN / 4u) + c4, f * i32(P.h) + y));
+        }
+    }
+    textureStore(XO, vec2<i32>(i32(t), i32(r)), v);
+}

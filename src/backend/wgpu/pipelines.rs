@@ -190,6 +190,7 @@ entries! {
     ConvRb8 = Conv3d "conv_rb8" conv3d::Conv3dParams;
     ConvTiled = Conv3d "conv_tiled" conv3d::Conv3dParams;
     ConvIm2col = Conv3dTex "conv_im2col" conv3d::Conv3dParams;
+    ConvIm2colTex = Conv3dTex "conv_im2col_tex" conv3d::Conv3dParams;
     SpaceToDepth = Space "s2d" conv3d::SpaceToDepthParams;
     DepthToSpace = Space "d2s" conv3d::DepthToSpaceParams;
     EulerStep = Sampler "euler_step" sampler::EulerStepParams;

@@ -191,6 +191,12 @@ fn lower_conv_tex(
     let b = if cfg.bias { ins[2].buf().clone() } else { cx.dummy.clone() };
     let r = if cfg.residual { ins[ins.len() - 1].buf().clone() } else { cx.dummy.clone() };
     let (cols, wbind) = if w.dtype == DType::F32 { (4, 2) } else { (8, 6) };
+    // x itself as a texture (texel (xw·Cin/4 + c/4, f·H + y)) where it fits: each input value is
+    // then loaded from the buffer once, not once per tap.
+    let (f, h, wd, cin) = (xs[0], xs[1], xs[2], xs[3]);
+    let max_dim = cx.gpu.limits.max_texture_dimension_2d as usize;
+    let x_tex = cin.is_multiple_of(4) && wd * cin / 4 <= max_dim && f * h <= max_dim.min(cx.max_groups as usize);
+    let x_view = if x_tex { Some(cx.pack_texture(ins[0].buf().clone(), wd * cin, wd * cin / 4, f * h, 5)) } else { None };
     for m0 in (0..m).step_by(chunk) {
         let rows = chunk.min(m - m0);
         let p = Conv3dParams {
@@ -228,8 +234,13 @@ fn lower_conv_tex(
             .with("IC_KW", u(cfg.kernel[2]))
             .with("IC_HO", u(ho))
             .with("IC_WO", u(wo));
-        let x = ins[0].buf().clone();
-        cx.push_tex(key, vec![(1, x.clone()), (9, x)], vec![(8, view.clone())], Params::of(&p), groups);
+        if let Some(xv) = &x_view {
+            let key = KernelKey { entry: Entry::ConvIm2colTex, ..key };
+            cx.push_tex(key, vec![], vec![(8, view.clone()), (10, xv.clone())], Params::of(&p), groups);
+        } else {
+            let x = ins[0].buf().clone();
+            cx.push_tex(key, vec![(1, x.clone()), (9, x)], vec![(8, view.clone())], Params::of(&p), groups);
+        }
         let (entry, block) = cpu_tex_rows(w.dtype, rows);
         for ch in &w.tex {
             let p = LinearTexParams {
