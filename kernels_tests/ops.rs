@@ -176,6 +176,10 @@ fn rms_norm_forms() {
         (3, 96, 32, false, true),
         (9, 130, 130, false, false),
         (2, 2048, 256, true, true),
+        // Whole vec4s without a scale, and rows that leave part of the last subgroup-per-row
+        // workgroup idle (the CPU adapters' rms_sg4).
+        (4, 128, 128, false, false),
+        (11, 40, 8, false, true),
     ] {
         let name = format!("rms_norm {rows}x{d} group{group} plus_one{plus_one} affine{affine}");
         let mut ws = WeightStore::new();

@@ -143,7 +143,8 @@ enum Cmd {
         /// auto, wgpu or cpu.
         #[arg(long, default_value = "auto")]
         backend: BackendChoice,
-        /// Also time the CPU reference on the same bundle and observation (same process).
+        /// Also time the CPU reference on the same bundle and observation (same process), one call
+        /// right after each timed call; its ratios are medians over those back-to-back pairs.
         #[arg(long)]
         vs_cpu: bool,
         /// After the timed calls, run them again with every dispatch timed on its own (adapters

@@ -96,7 +96,8 @@ pub struct BenchReport {
 #[derive(Clone, Debug, Serialize)]
 pub struct CpuReference {
     pub stages_median_ms: BTreeMap<String, f64>,
-    /// CPU time / this backend's time, per stage (> 1: this backend is faster).
+    /// CPU time / this backend's time, per stage (> 1: this backend is faster): the median of
+    /// the ratios of calls taken back to back.
     pub speedup: BTreeMap<String, f64>,
 }
 
@@ -214,18 +215,46 @@ fn infer_options(o: &BenchOptions) -> InferOptions {
     }
 }
 
-/// Median wall time per stage of `iters` warm calls of `policy` (after one warm-up call).
-fn stage_medians(policy: &mut Policy, obs: &Observation, o: &InferOptions, iters: usize) -> Result<BTreeMap<String, f64>> {
-    policy.warm_up(obs, o)?;
-    let mut s = Samples::default();
-    for _ in 0..iters {
-        s.add(&policy.infer(obs, o)?, false);
+/// The total of each stage's wall time in one call, and "total".
+fn stage_times(chunk: &super::ActionChunk) -> BTreeMap<String, f64> {
+    let mut m: BTreeMap<String, f64> = chunk.timings.iter().map(|(k, v)| (k.to_string(), *v)).collect();
+    m.insert("total".into(), chunk.timings.iter().map(|(_, v)| v).sum());
+    m
+}
+
+/// The CPU reference's calls paired with this backend's: each CPU call runs right after a timed
+/// call, and per stage the ratio is the median of the per-pair ratios (the machine's speed drifts,
+/// a pair taken back to back sees the same speed).
+struct CpuPairs {
+    policy: Policy,
+    opts: InferOptions,
+    cpu: BTreeMap<String, Vec<f64>>,
+    ratio: BTreeMap<String, Vec<f64>>,
+}
+
+impl CpuPairs {
+    fn pair(&mut self, obs: &Observation, this: &super::ActionChunk) -> Result<()> {
+        let c = stage_times(&self.policy.infer(obs, &self.opts)?);
+        let t = stage_times(this);
+        for (k, cv) in c {
+            if let Some(tv) = t.get(&k) {
+                self.ratio.entry(k.clone()).or_default().push(cv / tv);
+            }
+            self.cpu.entry(k).or_default().push(cv);
+        }
+        Ok(())
     }
-    Ok(s.stats().into_iter().map(|(k, v)| (k, v.median_ms)).collect())
+    fn report(self) -> CpuReference {
+        let med = |v: &Vec<f64>| percentile(&sorted(v.clone()), 0.5);
+        CpuReference {
+            stages_median_ms: self.cpu.iter().map(|(k, v)| (k.clone(), med(v))).collect(),
+            speedup: self.ratio.iter().map(|(k, v)| (k.clone(), med(v))).collect(),
+        }
+    }
 }
 
 /// Loads `dir` on `backend`, warms up and times `opts.iters` calls; with `cpu_reference` also
-/// the CPU reference backend's medians over the same calls.
+/// the CPU reference backend, one call right after each timed call (`CpuPairs`).
 pub fn bench(dir: &Path, backend: Box<dyn Backend>, opts: &BenchOptions, cpu_reference: bool) -> Result<BenchReport> {
     if opts.iters == 0 {
         bail!(Input, "bench: --iters must be at least 1");
@@ -241,23 +270,26 @@ pub fn bench(dir: &Path, backend: Box<dyn Backend>, opts: &BenchOptions, cpu_ref
     let first = policy.warm_up(&obs, &o)?;
     let warm_up_ms = t.elapsed().as_secs_f64() * 1e3;
     let compiled = policy.backend.device_counters().unwrap_or_default() - c0;
+    let mut pairs = if cpu_reference {
+        let mut cpu = Policy::load(dir, Box::new(crate::backend::cpu::CpuBackend))?;
+        let co = InferOptions { sampler_loop: None, ..o.clone() };
+        cpu.warm_up(&obs, &co)?;
+        Some(CpuPairs { policy: cpu, opts: co, cpu: BTreeMap::new(), ratio: BTreeMap::new() })
+    } else {
+        None
+    };
     let mut samples = Samples::default();
     let mut last = first;
     for _ in 0..opts.iters {
         last = policy.infer(&obs, &o)?;
         samples.add(&last, timed_device);
+        if let Some(p) = pairs.as_mut() {
+            p.pair(&obs, &last)?;
+        }
     }
     let stages = samples.stats();
     let kernels = if opts.profile { profile_calls(&mut policy, &obs, &o, opts.iters)? } else { None };
-    let cpu = if cpu_reference {
-        let mut cpu = Policy::load(dir, Box::new(crate::backend::cpu::CpuBackend))?;
-        let co = InferOptions { sampler_loop: None, ..o.clone() };
-        let med = stage_medians(&mut cpu, &obs, &co, opts.iters.clamp(1, 3))?;
-        let speedup = med.iter().filter_map(|(k, c)| stages.get(k).map(|s| (k.clone(), c / s.median_ms))).collect();
-        Some(CpuReference { stages_median_ms: med, speedup })
-    } else {
-        None
-    };
+    let cpu = pairs.map(CpuPairs::report);
     Ok(BenchReport {
         device: policy.backend_name(),
         bundle: dir.display().to_string(),
@@ -354,7 +386,7 @@ impl BenchReport {
         }
         if let Some(c) = &self.cpu_reference {
             let r: Vec<String> = c.speedup.iter().map(|(k, v)| format!("{k} {v:.2}×")).collect();
-            println!("vs the CPU reference (cpu time / this time): {}", r.join(", "));
+            println!("vs the CPU reference (cpu time / this time, median over back-to-back pairs): {}", r.join(", "));
         }
         if let Some(k) = &self.kernels {
             println!("device time per call by stage, op and kernel (each dispatch timed alone, {} calls):", self.iters);

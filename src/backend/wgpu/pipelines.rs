@@ -24,6 +24,8 @@ pub enum Family {
     /// `Attention` plus the CPU-adapter kernel reading K and V from storage textures.
     AttentionTex,
     Norm,
+    /// `Norm` plus the subgroup-per-row RMSNorm of CPU adapters with subgroups of 8.
+    NormSg,
     Elementwise,
     Rope,
     Copy,
@@ -53,6 +55,7 @@ impl Family {
                 concat!(include_str!("../../../shaders/attention.wgsl"), include_str!("../../../shaders/attention_tex.wgsl"))
             }
             Family::Norm => include_str!("../../../shaders/norm.wgsl"),
+            Family::NormSg => concat!(include_str!("../../../shaders/norm.wgsl"), include_str!("../../../shaders/norm_sg.wgsl")),
             Family::Elementwise => include_str!("../../../shaders/elementwise.wgsl"),
             Family::Rope => include_str!("../../../shaders/rope.wgsl"),
             Family::Copy => include_str!("../../../shaders/copy.wgsl"),
@@ -84,12 +87,13 @@ impl Family {
             Family::AttentionTex => Some(Family::Attention),
             Family::DeltaNetTex => Some(Family::DeltaNet),
             Family::Conv3dTex => Some(Family::Conv3d),
+            Family::NormSg => Some(Family::Norm),
             _ => None,
         }
     }
     /// Families whose kernels reduce across a workgroup.
     fn reduces(self) -> bool {
-        matches!(self, Family::Attention | Family::AttentionTex | Family::Norm)
+        matches!(self, Family::Attention | Family::AttentionTex | Family::Norm | Family::NormSg)
     }
 }
 
@@ -164,6 +168,7 @@ entries! {
     AttnTex4 = AttentionTex "attn_tex4" attention::AttentionParams;
     RmsWg = Norm "rms_wg" norm::RmsNormParams;
     RmsRow = Norm "rms_row" norm::RmsNormParams;
+    RmsSg4 = NormSg "rms_sg4" norm::RmsNormParams;
     LnWg = Norm "ln_wg" norm::LayerNormParams;
     LnRow = Norm "ln_row" norm::LayerNormParams;
     SoftmaxWg = Norm "softmax_wg" norm::SoftmaxParams;

@@ -1,0 +1,32 @@
+// RMSNorm for CPU adapters with subgroups of 8 (appended to norm.wgsl). rms_row
+// gives each invocation a row, so the lanes of every load are rows apart:
+// llvmpipe gathers them one by one. Here a subgroup takes a row (8 rows a
+// workgroup of 64; llvmpipe's subgroups are 8 consecutive invocations) and
+// lane l reads vec4s l, l + 8, ...: a vec4 load costs llvmpipe about what a
+// scalar one does, and subgroupAdd sums the squares. Needs group % 4 == 0.
+
+@group(0) @binding(7) var<storage, read> X4: array<vec4<f32>>;
+@group(0) @binding(8) var<storage, read> WT4: array<vec4<f32>>;
+@group(0) @binding(9) var<storage, read_write> Y4: array<vec4<f32>>;
+
+// Grid: ceil(rows / 8) workgroups (folded as flat_group reads them).
+@compute @workgroup_size(64)
+fn rms_sg4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+           @builtin(local_invocation_index) lid: u32, @builtin(subgroup_invocation_id) lane: u32) {
+    let row = flat_group(wid, nwg) * 8u + lid / 8u;
+    // The same row for the whole subgroup: it leaves or stays as one.
+    if (row >= RMS.rows) { return; }
+    let g4 = RMS.group / 4u;
+    let o = row * g4;
+    var ss = vec4<f32>(0.0);
+    for (var i = lane; i < g4; i = i + 8u) { let v = X4[o + i]; ss = ss + v * v; }
+    let r = inverseSqrt(subgroupAdd(ss.x + ss.y + ss.z + ss.w) / f32(RMS.group) + RMS.eps);
+    for (var i = lane; i < g4; i = i + 8u) {
+        var s = vec4<f32>(1.0);
+        if (RMS.affine != 0u) {
+            s = WT4[i];
+            if (RMS.plus_one != 0u) { s = s + 1.0; }
+        }
+        Y4[o + i] = X4[o + i] * r * s;
+    }
+}
