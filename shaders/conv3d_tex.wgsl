@@ -1,5 +1,5 @@
 // Conv3d on CPU adapters as implicit GEMM on the texture linears (appended to
-// conv3d.wgsl: its parameters and tap_base). llvmpipe loads a storage buffer
+// conv3d.wgsl: its parameters). llvmpipe loads a storage buffer
 // lane by lane, so conv_rb spends its time loading x and the weights per
 // output channel group; instead conv_im2col gathers each (output pixel, k)
 // value once into an rgba32float texture laid out as pack_x's x texture
@@ -22,11 +22,22 @@ override IC_WO: u32 = 1u;
 // X again, as vec4s.
 @group(0) @binding(9) var<storage, read> X4: array<vec4<f32>>;
 
-// Element index of channel 0 of the input pixel that output pixel m reads at tap, or -1.
-fn im2col_base(m: u32, tap: u32) -> i32 {
+// The input pixel (frame, row, column) that output pixel m reads at tap, the frame clamped
+// (replicate padding); w = 0 where the row or column falls on zero padding.
+fn im2col_src(m: u32, tap: u32) -> vec4<i32> {
     let p = vec3<u32>(m / (IC_HO * IC_WO), (m / IC_WO) % IC_HO, m % IC_WO);
     let d = vec3<u32>(tap / (IC_KH * IC_KW), (tap / IC_KW) % IC_KH, tap % IC_KW);
-    return tap_base(p, d);
+    let f = clamp(i32(p.x * P.stride_t + d.x) - i32(P.pad_t), 0, i32(P.f) - 1);
+    let y = i32(p.y * P.stride_h + d.y) - i32(P.pad_h);
+    let x = i32(p.z * P.stride_w + d.z) - i32(P.pad_w);
+    return vec4<i32>(f, y, x, select(0, 1, y >= 0 && y < i32(P.h) && x >= 0 && x < i32(P.w)));
+}
+
+// Element index of channel 0 of that input pixel, or -1.
+fn im2col_base(m: u32, tap: u32) -> i32 {
+    let s = im2col_src(m, tap);
+    if (s.w == 0) { return -1; }
+    return ((s.x * i32(P.h) + s.y) * i32(P.w) + s.z) * i32(IC_CIN);
 }
 
 // Grid: (ceil(k4p / 64), rows of the texture); zeros past K, past the last
@@ -71,15 +82,10 @@ fn conv_im2col_tex(@builtin(global_invocation_id) gid: vec3<u32>) {
     var v = vec4<f32>(0.0);
     if (m < P.m && 4u * t < K) {
         let k = 4u * t;
-        let tap = k / IC_CIN;
-        let p = vec3<u32>(m / (IC_HO * IC_WO), (m / IC_WO) % IC_HO, m % IC_WO);
-        let d = vec3<u32>(tap / (IC_KH * IC_KW), (tap / IC_KW) % IC_KH, tap % IC_KW);
-        let f = clamp(i32(p.x * P.stride_t + d.x) - i32(P.pad_t), 0, i32(P.f) - 1);
-        let y = i32(p.y * P.stride_h + d.y) - i32(P.pad_h);
-        let x = i32(p.z * P.stride_w + d.z) - i32(P.pad_w);
-        if (y >= 0 && y < i32(P.h) && x >= 0 && x < i32(P.w)) {
+        let src = im2col_src(m, k / IC_CIN);
+        if (src.w != 0) {
             let c4 = i32((k % IC_CIN) / 4u);
-            v = textureLoad(XIN, vec2<i32>(x * i32(IC_CIN / 4u) + c4, f * i32(P.h) + y));
+            v = textureLoad(XIN, vec2<i32>(src.z * i32(IC_CIN / 4u) + c4, src.x * i32(P.h) + src.y));
         }
     }
     textureStore(XO, vec2<i32>(i32(t), i32(r)), v);

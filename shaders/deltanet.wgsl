@@ -220,16 +220,33 @@ fn gdr_chunk(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg
 }
 
 // ---- sequential recurrence (no workgroup memory) ------------------------------
+// The state column an invocation of the sequential kernels owns: value dim j of v head h in
+// batch bi, whose q and k come from k head kh; C is the width of a QKV row.
+struct SeqLane { j: u32, h: u32, bi: u32, kh: u32, C: u32 }
+fn seq_lane(flat: u32) -> SeqLane {
+    let nk = P.n_k_heads; let nv = P.n_v_heads; let dv = P.v_dim;
+    let h = (flat / dv) % nv;
+    return SeqLane(flat % dv, h, flat / (dv * nv), h / (nv / nk), 2u * nk * P.k_dim + nv * dv);
+}
+
+// The vec4 kernels' carried state: 4 key dims of the column at st, from 4e.
+fn state4_load(st: u32, e: u32) -> vec4<f32> {
+    if (P.t0 == 0u) { return vec4<f32>(0.0); }
+    let a = st + 4u * e;
+    return vec4<f32>(STATE[a], STATE[a + 1u], STATE[a + 2u], STATE[a + 3u]);
+}
+fn state4_store(st: u32, e: u32, v: vec4<f32>) {
+    let a = st + 4u * e;
+    STATE[a] = v.x; STATE[a + 1u] = v.y; STATE[a + 2u] = v.z; STATE[a + 3u] = v.w;
+}
+
 @compute @workgroup_size(64)
 fn gdr_seq(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let Bn = P.batch; let L = P.len; let nk = P.n_k_heads; let nv = P.n_v_heads; let dk = P.k_dim; let dv = P.v_dim;
     let flat = gid.x + gid.y * nwg.x * 64u;
-    if (flat >= Bn * nv * dv) { return; }
-    let j = flat % dv;
-    let h = (flat / dv) % nv;
-    let bi = flat / (dv * nv);
-    let kh = h / (nv / nk);
-    let C = 2u * nk * dk + nv * dv;
+    if (flat >= P.batch * P.n_v_heads * P.v_dim) { return; }
+    let ln = seq_lane(flat);
+    let L = P.len; let nk = P.n_k_heads; let nv = P.n_v_heads; let dk = P.k_dim; let dv = P.v_dim;
+    let j = ln.j; let h = ln.h; let bi = ln.bi; let kh = ln.kh; let C = ln.C;
     let qo = kh * dk;
     let ko = nk * dk + kh * dk;
     let vo = 2u * nk * dk + h * dv + j;
@@ -286,24 +303,17 @@ override GDR_DK4: u32 = 32u;
 
 @compute @workgroup_size(64)
 fn gdr_seq4(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let Bn = P.batch; let L = P.len; let nk = P.n_k_heads; let nv = P.n_v_heads; let dk = P.k_dim; let dv = P.v_dim;
     let flat = gid.x + gid.y * nwg.x * 64u;
-    if (flat >= Bn * nv * dv) { return; }
-    let j = flat % dv;
-    let h = (flat / dv) % nv;
-    let bi = flat / (dv * nv);
-    let kh = h / (nv / nk);
-    let C = 2u * nk * dk + nv * dv;
+    if (flat >= P.batch * P.n_v_heads * P.v_dim) { return; }
+    let ln = seq_lane(flat);
+    let L = P.len; let nk = P.n_k_heads; let nv = P.n_v_heads; let dk = P.k_dim; let dv = P.v_dim;
+    let j = ln.j; let h = ln.h; let bi = ln.bi; let kh = ln.kh; let C = ln.C;
     let d4 = GDR_DK4;
     let vo = 2u * nk * dk + h * dv + j;
     let qscale = 1.0 / sqrt(f32(dk));
     var s: array<vec4<f32>, 64>;
     let st = state_at(bi, h, j);
-    for (var e = 0u; e < d4; e = e + 1u) {
-        var v = vec4<f32>(0.0);
-        if (P.t0 > 0u) { let a = st + 4u * e; v = vec4<f32>(STATE[a], STATE[a + 1u], STATE[a + 2u], STATE[a + 3u]); }
-        s[e] = v;
-    }
+    for (var e = 0u; e < d4; e = e + 1u) { s[e] = state4_load(st, e); }
     for (var t = P.t0; t < P.t1; t = t + 1u) {
         let bt = bi * L + t;
         let r = bt * C;
@@ -333,9 +343,6 @@ fn gdr_seq4(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgrou
         O[bt * nv * dv + h * dv + j] = (o.x + o.y + o.z + o.w) * rq;
     }
     if (P.t1 < L) {
-        for (var e = 0u; e < d4; e = e + 1u) {
-            let a = st + 4u * e;
-            STATE[a] = s[e].x; STATE[a + 1u] = s[e].y; STATE[a + 2u] = s[e].z; STATE[a + 3u] = s[e].w;
-        }
+        for (var e = 0u; e < d4; e = e + 1u) { state4_store(st, e, s[e]); }
     }
 }

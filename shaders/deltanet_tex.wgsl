@@ -10,14 +10,11 @@
 
 @compute @workgroup_size(64)
 fn gdr_tex4(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let Bn = P.batch; let L = P.len; let nk = P.n_k_heads; let nv = P.n_v_heads; let dk = P.k_dim; let dv = P.v_dim;
     let flat = gid.x + gid.y * nwg.x * 64u;
-    if (flat >= Bn * nv * dv) { return; }
-    let j = flat % dv;
-    let h = (flat / dv) % nv;
-    let bi = flat / (dv * nv);
-    let kh = h / (nv / nk);
-    let C = 2u * nk * dk + nv * dv;
+    if (flat >= P.batch * P.n_v_heads * P.v_dim) { return; }
+    let ln = seq_lane(flat);
+    let L = P.len; let nk = P.n_k_heads; let nv = P.n_v_heads; let dk = P.k_dim; let dv = P.v_dim;
+    let j = ln.j; let h = ln.h; let bi = ln.bi; let kh = ln.kh; let C = ln.C;
     let d4 = GDR_DK4;
     let vo = 2u * nk * dk + h * dv + j;
     let q4 = i32(kh * d4);
@@ -25,11 +22,7 @@ fn gdr_tex4(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgrou
     let qscale = 1.0 / sqrt(f32(dk));
     var s: array<vec4<f32>, 64>;
     let st = state_at(bi, h, j);
-    for (var e = 0u; e < d4; e = e + 1u) {
-        var v = vec4<f32>(0.0);
-        if (P.t0 > 0u) { let a = st + 4u * e; v = vec4<f32>(STATE[a], STATE[a + 1u], STATE[a + 2u], STATE[a + 3u]); }
-        s[e] = v;
-    }
+    for (var e = 0u; e < d4; e = e + 1u) { s[e] = state4_load(st, e); }
     for (var t = P.t0; t < P.t1; t = t + 1u) {
         let bt = bi * L + t;
         let row = i32(bt);
@@ -57,9 +50,6 @@ fn gdr_tex4(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgrou
         O[bt * nv * dv + h * dv + j] = (o.x + o.y + o.z + o.w) * rq;
     }
     if (P.t1 < L) {
-        for (var e = 0u; e < d4; e = e + 1u) {
-            let a = st + 4u * e;
-            STATE[a] = s[e].x; STATE[a + 1u] = s[e].y; STATE[a + 2u] = s[e].z; STATE[a + 3u] = s[e].w;
-        }
+        for (var e = 0u; e < d4; e = e + 1u) { state4_store(st, e, s[e]); }
     }
 }

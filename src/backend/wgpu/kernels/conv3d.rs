@@ -83,6 +83,41 @@ kernel_params! {
     }
 }
 
+impl Conv3dParams {
+    /// The shapes, kernel, strides, pads and flags of a conv of x `xs` to y `ys`, writing every
+    /// output channel (n0 = 0, nc = cout; ldw, m0, k4p zero: each kernel sets its own).
+    fn of(cfg: &Conv3dCfg, xs: &[usize], ys: &[usize]) -> Self {
+        Conv3dParams {
+            f: u(xs[0]),
+            h: u(xs[1]),
+            w: u(xs[2]),
+            cin: u(xs[3]),
+            fo: u(ys[0]),
+            ho: u(ys[1]),
+            wo: u(ys[2]),
+            cout: u(ys[3]),
+            kt: u(cfg.kernel[0]),
+            kh: u(cfg.kernel[1]),
+            kw: u(cfg.kernel[2]),
+            stride_t: u(cfg.stride[0]),
+            stride_h: u(cfg.stride[1]),
+            stride_w: u(cfg.stride[2]),
+            pad_t: u(cfg.pad_t[0]),
+            pad_h: u(cfg.pad_h[0]),
+            pad_w: u(cfg.pad_w[0]),
+            n0: 0,
+            nc: u(ys[3]),
+            ldw: 0,
+            has_bias: cfg.bias.into(),
+            has_res: cfg.residual.into(),
+            m: u(ys[0] * ys[1] * ys[2]),
+            taps: u(cfg.kernel.iter().product::<usize>()),
+            m0: 0,
+            k4p: 0,
+        }
+    }
+}
+
 /// A grid of (gx, rows) workgroups with rows folded into z over the per-dimension limit.
 fn fold(cx: &LowerCx, name: &str, gx: usize, rows: usize) -> Result<[u32; 3]> {
     let m = cx.max_groups as usize;
@@ -100,9 +135,7 @@ pub fn lower_conv(cx: &mut LowerCx, node: &Node, cfg: &Conv3dCfg, shapes: &[&[us
         _ => crate::bail!(Unsupported, "{}: the wgpu conv3d needs its kernel as a checkpoint weight", node.name),
     };
     let xs = shapes[0];
-    let (fo, ho, wo, cout) = (node.shape[0], node.shape[1], node.shape[2], node.shape[3]);
-    let m = fo * ho * wo;
-    let taps = cfg.kernel.iter().product::<usize>();
+    let m = node.shape[0] * node.shape[1] * node.shape[2];
     let b = if cfg.bias { ins[2].buf().clone() } else { cx.dummy.clone() };
     let r = if cfg.residual { ins[ins.len() - 1].buf().clone() } else { cx.dummy.clone() };
     for ch in &w.chunks {
@@ -114,34 +147,7 @@ pub fn lower_conv(cx: &mut LowerCx, node: &Node, cfg: &Conv3dCfg, shapes: &[&[us
             Tiling::Gpu => Entry::ConvTiled,
         };
         let key = KernelKey::new(entry).with("W_DTYPE", dtype_code(w.dtype));
-        let p = Params::of(&Conv3dParams {
-            f: u(xs[0]),
-            h: u(xs[1]),
-            w: u(xs[2]),
-            cin: u(xs[3]),
-            fo: u(fo),
-            ho: u(ho),
-            wo: u(wo),
-            cout: u(cout),
-            kt: u(cfg.kernel[0]),
-            kh: u(cfg.kernel[1]),
-            kw: u(cfg.kernel[2]),
-            stride_t: u(cfg.stride[0]),
-            stride_h: u(cfg.stride[1]),
-            stride_w: u(cfg.stride[2]),
-            pad_t: u(cfg.pad_t[0]),
-            pad_h: u(cfg.pad_h[0]),
-            pad_w: u(cfg.pad_w[0]),
-            n0: u(ch.start),
-            nc: u(ch.count),
-            ldw: u(ch.ldw),
-            has_bias: cfg.bias.into(),
-            has_res: cfg.residual.into(),
-            m: u(m),
-            taps: u(taps),
-            m0: 0,
-            k4p: 0,
-        });
+        let p = Params::of(&Conv3dParams { n0: u(ch.start), nc: u(ch.count), ldw: u(ch.ldw), ..Conv3dParams::of(cfg, xs, &node.shape) });
         let groups = match cx.variants.tiling {
             Tiling::Naive => cx.grid((m * ch.count).div_ceil(64)),
             Tiling::Cpu => fold(cx, &node.name, ch.count.div_ceil(4).div_ceil(wx), m.div_ceil(4).div_ceil(64 / wx))?,
@@ -199,34 +205,7 @@ fn lower_conv_tex(
     let x_view = if x_tex { Some(cx.pack_texture(ins[0].buf().clone(), wd * cin, wd * cin / 4, f * h, 5)) } else { None };
     for m0 in (0..m).step_by(chunk) {
         let rows = chunk.min(m - m0);
-        let p = Conv3dParams {
-            f: u(xs[0]),
-            h: u(xs[1]),
-            w: u(xs[2]),
-            cin: u(xs[3]),
-            fo: u(fo),
-            ho: u(ho),
-            wo: u(wo),
-            cout: u(cout),
-            kt: u(cfg.kernel[0]),
-            kh: u(cfg.kernel[1]),
-            kw: u(cfg.kernel[2]),
-            stride_t: u(cfg.stride[0]),
-            stride_h: u(cfg.stride[1]),
-            stride_w: u(cfg.stride[2]),
-            pad_t: u(cfg.pad_t[0]),
-            pad_h: u(cfg.pad_h[0]),
-            pad_w: u(cfg.pad_w[0]),
-            n0: 0,
-            nc: u(cout),
-            ldw: 0,
-            has_bias: cfg.bias.into(),
-            has_res: cfg.residual.into(),
-            m: u(m),
-            taps: u(taps),
-            m0: u(m0),
-            k4p: u(k4p),
-        };
+        let p = Conv3dParams { m0: u(m0), k4p: u(k4p), ..Conv3dParams::of(cfg, xs, &node.shape) };
         let groups = [k4p.div_ceil(64) as u32, chunk as u32, 1];
         let key = KernelKey::new(Entry::ConvIm2col)
             .with("IC_CIN", u(xs[3]))
