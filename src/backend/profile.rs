@@ -54,7 +54,7 @@ impl KernelProfile {
             .into_iter()
             .map(|((section, op, kernel), (dispatches, ns))| KernelTime { section, op: op.into(), kernel: kernel.into(), dispatches, ns })
             .collect();
-        v.sort_by(|a, b| b.ns.cmp(&a.ns));
+        v.sort_by_key(|r| std::cmp::Reverse(r.ns));
         v
     }
 }
@@ -69,7 +69,7 @@ pub fn format_profile(rows: &[KernelTime], per: usize) -> String {
     }
     let mut out = format!("{:<9} {:<18} {:<28} {:>10} {:>10} {:>7}\n", "section", "op", "kernel", "dispatches", "ms", "share");
     let mut sections: Vec<(&str, u64)> = totals.into_iter().collect();
-    sections.sort_by(|a, b| b.1.cmp(&a.1));
+    sections.sort_by_key(|s| std::cmp::Reverse(s.1));
     for (section, total) in sections {
         for r in rows.iter().filter(|r| r.section == section) {
             out += &format!(

@@ -313,7 +313,7 @@ impl WgpuExec {
     /// submitted `PROFILE_BATCH` at a time; each one's time goes to `profile`.
     fn run_profiled(&mut self, profile: &crate::backend::KernelProfile) -> Result<()> {
         let gpu = self.backend.gpu.clone();
-        let n = self.recorded.len().min(PROFILE_BATCH).max(1);
+        let n = self.recorded.len().clamp(1, PROFILE_BATCH);
         let queries = gpu.device.create_query_set(&wgpu::QuerySetDescriptor {
             label: Some("sgwam.profile"),
             ty: wgpu::QueryType::Timestamp,
