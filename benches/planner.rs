@@ -4,6 +4,9 @@
 //! width 256) on wgpu. Reports dispatches, submits and creations per forward.
 //!
 //!     cargo bench --bench planner -- --warm-up-time 1 --measurement-time 2
+//!
+//! `SGWAM_PLANNER_BUNDLE=DIR` first times the full-size planner of a sgwam-2b bundle on the
+//! shape of `benches/torch_compare.py --full-planner` (90 tokens, one 256 × 256 image).
 
 use std::path::Path;
 use std::time::Instant;
@@ -140,6 +143,59 @@ fn mid() -> Setup {
     Setup { name: "mid_h512_l8_vit256x4".into(), weights, graph, inputs, tokens: ids.len() }
 }
 
+/// `SGWAM_PLANNER_BUNDLE=DIR` (a `weights_tool init --preset sgwam-2b` bundle): the planner's
+/// trunk (vision tower + language model, no heads) with the bundle's config and bf16 weights, on
+/// one 256 × 256 image (64 image tokens) in a sequence of 90 tokens: the shape
+/// `benches/torch_compare.py --full-planner` times in PyTorch (random ids fill the text, as there).
+/// Compile + upload, a first forward, then the median of `SGWAM_PLANNER_RUNS` (2) warm ones.
+fn full_planner(gpu: &WgpuBackend, dir: &Path) {
+    use sgwam::bundle::{Bundle, Component, LoadOptions};
+    let bundle = Bundle::load(dir, &LoadOptions { check_finite: false, ..Default::default() }).expect("the planner bundle");
+    let cfg = Qwen35Config::from_json(bundle.config(Component::Planner), "sgwam.json planner config").expect("planner config");
+    let mut weights = bundle.store(Component::Planner).clone();
+    prepare_weights(&mut weights, &cfg).unwrap();
+    let side = 256;
+    let p = cfg.vision.patch_size;
+    let grids = [[1, side / p, side / p]];
+    let m = cfg.vision.spatial_merge_size;
+    let pads = grids[0][1] * grids[0][2] / (m * m);
+    let mut rng = Rng::new(7);
+    let mut ids = vec![cfg.vision_start_token_id];
+    ids.extend(std::iter::repeat_n(cfg.image_token_id, pads));
+    ids.push(cfg.vision_end_token_id);
+    while ids.len() < 90 {
+        ids.push(rng.below(1000) as i32 + 1000);
+    }
+    let graph = build_graph(&weights, &cfg, &ids, &grids);
+    let n = grids[0][1] * grids[0][2];
+    let mut inputs = Tensors::new();
+    inputs.insert(INPUT_IDS.into(), Tensor::new_i32(&[1, ids.len()], ids.clone()).unwrap());
+    inputs.insert(PIXEL_VALUES.into(), Tensor::new(&[n, cfg.vision.patch_dim()], rng.normal_vec(n * cfg.vision.patch_dim(), 0.5)).unwrap());
+    let t = Instant::now();
+    let mut exec = gpu.compile_exec(&graph, &weights).unwrap();
+    let compile_s = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let out = exec.run(&inputs).unwrap();
+    let first_s = t.elapsed().as_secs_f64();
+    assert!(out["last_hidden_state"].f32().unwrap().iter().all(|x| x.is_finite()), "full-size planner output is not finite");
+    let runs: usize = std::env::var("SGWAM_PLANNER_RUNS").ok().and_then(|v| v.parse().ok()).unwrap_or(2);
+    let mut times: Vec<f64> = (0..runs)
+        .map(|_| {
+            let t = Instant::now();
+            exec.run(&inputs).unwrap();
+            t.elapsed().as_secs_f64()
+        })
+        .collect();
+    times.sort_by(f64::total_cmp);
+    eprintln!(
+        "full-size planner ({} tokens, {pads} image tokens) on {}: compile + upload {compile_s:.1} s, first forward {first_s:.2} s, median of {runs} warm {:.2} s, {} dispatches",
+        ids.len(),
+        gpu.name(),
+        times.get(times.len() / 2).copied().unwrap_or(first_s),
+        exec.stats.dispatches
+    );
+}
+
 fn report(s: &Setup, exec: &mut WgpuExec) {
     exec.run(&s.inputs).unwrap();
     let c0 = exec.counters();
@@ -170,6 +226,9 @@ fn mean_secs(exec: &mut dyn Executable, inputs: &Tensors, n: usize) -> f64 {
 
 fn bench(c: &mut Criterion) {
     let gpu = WgpuBackend::open(None).expect("a wgpu adapter");
+    if let Ok(dir) = std::env::var("SGWAM_PLANNER_BUNDLE") {
+        full_planner(&gpu, Path::new(&dir));
+    }
     let mut group = c.benchmark_group("planner");
     group.sample_size(10);
     let t = tiny();
