@@ -126,9 +126,7 @@ fn pack_kv_textures(
     ins: &[&Loc],
 ) -> Result<Option<Vec<wgpu::TextureView>>> {
     let width = cfg.n_kv_heads * cfg.head_dim / 4;
-    let max_dim = cx.gpu.limits.max_texture_dimension_2d as usize;
-    let rows_ok = |l: usize| b * l <= max_dim && b * l <= cx.max_groups as usize;
-    if width > max_dim || !rows_ok(l1) || (cfg.two_segments && !rows_ok(l2)) {
+    if !cx.fits_packed_texture(width, b * l1) || (cfg.two_segments && !cx.fits_packed_texture(width, b * l2)) {
         return Ok(None);
     }
     let mut segs = vec![(ins[1].buf().clone(), l1, 0u8), (ins[2].buf().clone(), l1, 1u8)];

@@ -1,16 +1,14 @@
 //! 3-D convolution (one dispatch per weight chunk) and the space/depth
 //! rearrangements of the LTX-Video VAE, over channels-last activations.
 
-use super::linear::{cpu_tex_rows, dtype_code, LinearTexParams, TEX_ROW_PAD};
+use super::linear::{dtype_code, push_weight_textures, LinearTexParams, TEX_ROW_PAD};
 use super::params::{kernel_params, u};
-use super::{Loc, LowerCx, Params, XTexture};
+use super::{Loc, LowerCx, Params};
 use crate::backend::wgpu::pipelines::{Entry, KernelKey};
-use crate::backend::wgpu::pool;
 use crate::backend::wgpu::upload::{self, GpuWeight, Layout};
 use crate::backend::wgpu::variants::Tiling;
 use crate::error::Result;
 use crate::graph::{Conv3dCfg, Node, Op};
-use crate::tensor::DType;
 
 kernel_params! {
     /// x [f, h, w, cin] to y [fo, ho, wo, cout] (m = fo·ho·wo pixels) with a
@@ -186,62 +184,46 @@ fn lower_conv_tex(
     if chunk == 0 || k4p.div_ceil(64) > cx.max_groups as usize {
         crate::bail!(Device, "{}: conv3d over K = {k} values per pixel exceeds the device's texture or grid limits", node.name);
     }
-    let xt = cx.x_textures.entry((k4p, chunk)).or_insert_with(|| {
-        let texture =
-            pool::create_texture(&cx.gpu.device, &cx.gpu.counters, k4p, chunk, wgpu::TextureFormat::Rgba32Float, "sgwam.x_texture");
-        XTexture { view: texture.create_view(&Default::default()), texture, holds: None }
-    });
+    let xt = cx.x_texture(k4p, chunk);
     // The texture now holds im2col columns, no linear's x.
     xt.holds = None;
     let view = xt.view.clone();
     let b = if cfg.bias { ins[2].buf().clone() } else { cx.dummy.clone() };
     let r = if cfg.residual { ins[ins.len() - 1].buf().clone() } else { cx.dummy.clone() };
-    let (cols, wbind) = if w.dtype == DType::F32 { (4, 2) } else { (8, 6) };
     // x itself as a texture (texel (xw·Cin/4 + c/4, f·H + y)) where it fits: each input value is
     // then loaded from the buffer once, not once per tap.
     let (f, h, wd, cin) = (xs[0], xs[1], xs[2], xs[3]);
-    let max_dim = cx.gpu.limits.max_texture_dimension_2d as usize;
-    let x_tex = cin.is_multiple_of(4) && wd * cin / 4 <= max_dim && f * h <= max_dim.min(cx.max_groups as usize);
+    let x_tex = cin.is_multiple_of(4) && cx.fits_packed_texture(wd * cin / 4, f * h);
     let x_view = if x_tex { Some(cx.pack_texture(ins[0].buf().clone(), wd * cin, wd * cin / 4, f * h, 5)) } else { None };
+    let key = KernelKey::new(if x_tex { Entry::ConvIm2colTex } else { Entry::ConvIm2col })
+        .with("IC_CIN", u(cin))
+        .with("IC_KH", u(cfg.kernel[1]))
+        .with("IC_KW", u(cfg.kernel[2]))
+        .with("IC_HO", u(ho))
+        .with("IC_WO", u(wo));
+    let base = Conv3dParams { k4p: u(k4p), ..Conv3dParams::of(cfg, xs, &node.shape) };
     for m0 in (0..m).step_by(chunk) {
-        let rows = chunk.min(m - m0);
-        let p = Conv3dParams { m0: u(m0), k4p: u(k4p), ..Conv3dParams::of(cfg, xs, &node.shape) };
+        let p = Params::of(&Conv3dParams { m0: u(m0), ..base });
         let groups = [k4p.div_ceil(64) as u32, chunk as u32, 1];
-        let key = KernelKey::new(Entry::ConvIm2col)
-            .with("IC_CIN", u(xs[3]))
-            .with("IC_KH", u(cfg.kernel[1]))
-            .with("IC_KW", u(cfg.kernel[2]))
-            .with("IC_HO", u(ho))
-            .with("IC_WO", u(wo));
         if let Some(xv) = &x_view {
-            let key = KernelKey { entry: Entry::ConvIm2colTex, ..key };
-            cx.push_tex(key, vec![], vec![(8, view.clone()), (10, xv.clone())], Params::of(&p), groups);
+            cx.push_tex(key.clone(), vec![], vec![(8, view.clone()), (10, xv.clone())], p, groups);
         } else {
             let x = ins[0].buf().clone();
-            cx.push_tex(key, vec![(1, x.clone()), (9, x)], vec![(8, view.clone())], Params::of(&p), groups);
+            cx.push_tex(key.clone(), vec![(1, x.clone()), (9, x)], vec![(8, view.clone())], p, groups);
         }
-        let (entry, block) = cpu_tex_rows(w.dtype, rows);
-        for ch in &w.tex {
-            let p = LinearTexParams {
-                m: u(rows),
-                k: u(k),
-                n: u(cout),
-                n0: u(ch.start),
-                nc: u(ch.count),
-                k4p: u(k4p),
-                has_bias: cfg.bias.into(),
-                has_res: cfg.residual.into(),
-                mp: u(chunk),
-                row0: u(m0),
-            };
-            let groups = [rows.div_ceil(block) as u32, ch.count.div_ceil(64 * cols) as u32, 1];
-            if groups[1] > cx.max_groups {
-                crate::bail!(Device, "{}: conv3d grid {groups:?} exceeds the device's workgroup limit", node.name);
-            }
-            let key = KernelKey::new(entry).with("W_DTYPE", dtype_code(w.dtype));
-            let binds = vec![(3, b.clone()), (4, r.clone()), (5, out.clone())];
-            cx.push_tex(key, binds, vec![(1, view.clone()), (wbind, ch.view.clone())], Params::of(&p), groups);
-        }
+        let lp = LinearTexParams {
+            m: u(chunk.min(m - m0)),
+            k: u(k),
+            n: u(cout),
+            n0: 0,
+            nc: 0,
+            k4p: u(k4p),
+            has_bias: cfg.bias.into(),
+            has_res: cfg.residual.into(),
+            mp: u(chunk),
+            row0: u(m0),
+        };
+        push_weight_textures(cx, &node.name, w, &view, lp, [b.clone(), r.clone(), out.clone()])?;
     }
     Ok(())
 }

@@ -77,8 +77,7 @@ pub fn lower(cx: &mut LowerCx, cfg: &DeltaCfg, shapes: &[&[usize]], ins: &[&Loc]
     let width = 2 * cfg.n_k_heads * cfg.k_dim + cfg.n_v_heads * cfg.v_dim;
     let seq4 = !chunked && cx.variants.tiling == Tiling::Cpu && cfg.k_dim.is_multiple_of(4) && width.is_multiple_of(4);
     // With textures, q and k come from QKV packed into one (gdr_tex4), where it fits.
-    let max_dim = cx.gpu.limits.max_texture_dimension_2d as usize;
-    let tex = seq4 && cx.variants.textures && width / 4 <= max_dim && b * l <= max_dim.min(cx.max_groups as usize);
+    let tex = seq4 && cx.variants.textures && cx.fits_packed_texture(width / 4, b * l);
     let qkv_texture = if tex { Some(cx.pack_texture(ins[0].buf().clone(), width, width / 4, b * l, 4)) } else { None };
     let segments = l.div_ceil(segment).max(1);
     // The state carried between segments: [B, nv, dv, dk] f32, only where there are several.

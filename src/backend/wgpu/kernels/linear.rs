@@ -1,10 +1,9 @@
 //! Linear (one dispatch per weight chunk) and batched matmul.
 
 use super::params::{kernel_params, u};
-use super::{Loc, LowerCx, Params, XTexture};
+use super::{Loc, LowerCx, Params};
 use crate::backend::wgpu::device::Gpu;
 use crate::backend::wgpu::pipelines::{Entry, KernelKey};
-use crate::backend::wgpu::pool;
 use crate::backend::wgpu::upload::{self, GpuWeight, Layout};
 use crate::backend::wgpu::variants::{Tiling, Variants};
 use crate::error::Result;
@@ -151,11 +150,6 @@ fn cpu_table(textures: bool, dt: DType) -> &'static [(Entry, usize, f64)] {
     }
 }
 
-/// The texture linear entry and its row block for m rows of x and weights of dtype `dt`.
-pub fn cpu_tex_rows(dt: DType, m: usize) -> (Entry, usize) {
-    cpu_sg_rows(cpu_table(true, dt), m)
-}
-
 /// The row block with the least estimated cost for m rows (padding included).
 fn cpu_sg_rows(table: &[(Entry, usize, f64)], m: usize) -> (Entry, usize) {
     let cost = |&(_, r, c): &(Entry, usize, f64)| (m.div_ceil(r) * r) as f64 * c;
@@ -224,10 +218,7 @@ fn lower_linear_tex(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&
     let k4p = upload::tex_width(k) / 4;
     let mp = m.next_multiple_of(TEX_ROW_PAD);
     let x_value = node.inputs[0];
-    let xt = cx.x_textures.entry((k4p, mp)).or_insert_with(|| {
-        let texture = pool::create_texture(&cx.gpu.device, &cx.gpu.counters, k4p, mp, wgpu::TextureFormat::Rgba32Float, "sgwam.x_texture");
-        XTexture { view: texture.create_view(&Default::default()), texture, holds: None }
-    });
+    let xt = cx.x_texture(k4p, mp);
     let xview = xt.view.clone();
     // pack_x reads m, k, k4p and mp; each weight texture sets its columns n0, nc.
     let params = LinearTexParams {
@@ -248,17 +239,33 @@ fn lower_linear_tex(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&
     }
     let b = if bias { ins[2].buf().clone() } else { cx.dummy.clone() };
     let r = if residual { ins[ins.len() - 1].buf().clone() } else { cx.dummy.clone() };
+    push_weight_textures(cx, &node.name, w, &xview, params, [b, r, out.clone()])
+}
+
+/// One texture linear per weight texture of `w`: y rows p.row0 .. p.row0 + p.m from the packed x
+/// `xview` (p gives m, k, n, k4p, mp, row0 and the flags; each texture sets its columns n0, nc),
+/// bias, residual and y in `bro`.
+pub fn push_weight_textures(
+    cx: &mut LowerCx,
+    name: &str,
+    w: &GpuWeight,
+    xview: &wgpu::TextureView,
+    p: LinearTexParams,
+    bro: [wgpu::Buffer; 3],
+) -> Result<()> {
+    let m = p.m as usize;
     let (entry, rows) = cpu_sg_rows(cpu_table(true, w.dtype), m);
     let (cols, wbind) = if w.dtype == DType::F32 { (4, 2) } else { (8, 6) };
+    let key = KernelKey::new(entry).with("W_DTYPE", dtype_code(w.dtype));
+    let [b, r, out] = bro;
     for ch in &w.tex {
-        let key = KernelKey::new(entry).with("W_DTYPE", dtype_code(w.dtype));
-        let p = Params::of(&LinearTexParams { n0: u(ch.start), nc: u(ch.count), ..params });
         let groups = [m.div_ceil(rows) as u32, ch.count.div_ceil(64 * cols) as u32, 1];
         if groups[1] > cx.max_groups {
-            crate::bail!(Device, "{}: linear grid {groups:?} exceeds the device's workgroup limit", node.name);
+            crate::bail!(Device, "{name}: linear grid {groups:?} exceeds the device's workgroup limit");
         }
+        let params = Params::of(&LinearTexParams { n0: u(ch.start), nc: u(ch.count), ..p });
         let binds = vec![(3, b.clone()), (4, r.clone()), (5, out.clone())];
-        cx.push_tex(key, binds, vec![(1, xview.clone()), (wbind, ch.view.clone())], p, groups);
+        cx.push_tex(key.clone(), binds, vec![(1, xview.clone()), (wbind, ch.view.clone())], params, groups);
     }
     Ok(())
 }

@@ -105,6 +105,22 @@ impl LowerCx<'_> {
     pub fn push(&mut self, key: KernelKey, binds: Vec<(u32, wgpu::Buffer)>, params: Params, groups: [u32; 3]) {
         self.push_tex(key, binds, vec![], params, groups);
     }
+    /// The x texture of the texture linears of k4p × mp texels, made on first use.
+    pub fn x_texture(&mut self, k4p: usize, mp: usize) -> &mut XTexture {
+        let (gpu, counters) = (&self.gpu.device, &self.gpu.counters);
+        self.x_textures.entry((k4p, mp)).or_insert_with(|| {
+            let texture = pool::create_texture(gpu, counters, k4p, mp, wgpu::TextureFormat::Rgba32Float, "sgwam.x_texture");
+            XTexture { view: texture.create_view(&Default::default()), texture, holds: None }
+        })
+    }
+
+    /// Whether a packed texture of width × rows texels fits the device: its 2-D size, and the
+    /// pack's grid (one workgroup row per texture row).
+    pub fn fits_packed_texture(&self, width: usize, rows: usize) -> bool {
+        let max_dim = self.gpu.limits.max_texture_dimension_2d as usize;
+        width <= max_dim && rows <= max_dim && rows <= self.max_groups as usize
+    }
+
     /// The packed texture of (width, rows, slot), made on first use, and a pack_x of `src`
     /// ([rows, 4·width] f32, or fewer columns: `k` values a row) into it.
     pub fn pack_texture(&mut self, src: wgpu::Buffer, k: usize, width: usize, rows: usize, slot: u8) -> wgpu::TextureView {
