@@ -9,7 +9,7 @@ pub mod profile;
 pub mod wgpu;
 
 pub use counters::{DeviceCounters, MemoryStats};
-pub use profile::{KernelProfile, KernelTime};
+pub use profile::{BlockTime, KernelProfile, KernelTime};
 
 use crate::error::Result;
 use crate::graph::{Graph, Op};

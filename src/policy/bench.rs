@@ -91,6 +91,9 @@ pub struct BenchReport {
     /// Device time per stage, op and kernel over the profiled calls (summed over `iters` calls),
     /// when asked for and the backend can time dispatches.
     pub kernels: Option<Vec<crate::backend::KernelTime>>,
+    /// With `profile`: dispatches and device time per block (a DiT block, an action-expert
+    /// block, a Qwen3.5 layer), summed over the profiled calls.
+    pub blocks: Option<Vec<crate::backend::BlockTime>>,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -288,7 +291,10 @@ pub fn bench(dir: &Path, backend: Box<dyn Backend>, opts: &BenchOptions, cpu_ref
         }
     }
     let stages = samples.stats();
-    let kernels = if opts.profile { profile_calls(&mut policy, &obs, &o, opts.iters)? } else { None };
+    let (kernels, blocks) = match opts.profile {
+        true => profile_calls(&mut policy, &obs, &o, opts.iters)?.unzip(),
+        false => (None, None),
+    };
     let cpu = pairs.map(CpuPairs::report);
     Ok(BenchReport {
         device: policy.backend_name(),
@@ -311,6 +317,7 @@ pub fn bench(dir: &Path, backend: Box<dyn Backend>, opts: &BenchOptions, cpu_ref
         peak_rss_bytes: super::memory::peak_rss_bytes(),
         cpu_reference: cpu,
         kernels,
+        blocks,
     })
 }
 
@@ -322,7 +329,7 @@ fn profile_calls(
     obs: &Observation,
     o: &InferOptions,
     iters: usize,
-) -> Result<Option<Vec<crate::backend::KernelTime>>> {
+) -> Result<Option<(Vec<crate::backend::KernelTime>, Vec<crate::backend::BlockTime>)>> {
     let profile = crate::backend::KernelProfile::default();
     if !policy.backend.profile_kernels(Some(profile.clone())) {
         return Ok(None);
@@ -333,7 +340,7 @@ fn profile_calls(
     policy.backend.profile_kernels(None);
     policy.clear_on_stage();
     r?;
-    Ok(Some(profile.take()))
+    Ok(Some((profile.take(), profile.take_blocks())))
 }
 
 impl BenchReport {
@@ -391,6 +398,10 @@ impl BenchReport {
         if let Some(k) = &self.kernels {
             println!("device time per call by stage, op and kernel (each dispatch timed alone, {} calls):", self.iters);
             print!("{}", crate::backend::profile::format_profile(k, self.iters));
+        }
+        if let Some(b) = &self.blocks {
+            println!("dispatches and device time per block ({} calls):", self.iters);
+            print!("{}", crate::backend::profile::format_blocks(b, self.iters));
         }
     }
 }

@@ -27,6 +27,8 @@ struct Recorded {
     /// The graph op it lowers and its kernel entry, for the kernel profile.
     op: &'static str,
     kernel: &'static str,
+    /// The node's scoped name, for the profile's per-block table.
+    node: Arc<str>,
 }
 
 /// Dispatches timed per submission while profiling: two timestamps each, within wgpu's
@@ -143,7 +145,8 @@ impl WgpuExec {
             let ins: Vec<&Loc> = node.inputs.iter().map(|&j| locs[j].as_ref().expect("inputs placed")).collect();
             let out = locs[i].as_ref().expect("computed values have a slot").buf().clone();
             kernels::lower(&mut cx, node, &shapes, &ins, &out)?;
-            ops.resize(cx.out.len(), node.op.kind());
+            let name: Arc<str> = node.name.as_str().into();
+            ops.resize(cx.out.len(), (node.op.kind(), name));
         }
         let dispatches = cx.out;
         keep.extend(cx.scratch);
@@ -384,7 +387,7 @@ impl WgpuExec {
                 let mut sum = 0u64;
                 for (j, r) in batch.iter().enumerate() {
                     let ns = (ticks[2 * j + 1].saturating_sub(ticks[2 * j]) as f64 * period) as u64;
-                    profile.add(r.op, r.kernel, ns);
+                    profile.add(r.op, r.kernel, &r.node, ns);
                     sum += ns;
                 }
                 if gpu.counters.timing() {
@@ -506,7 +509,7 @@ fn place_nodes(
 
 /// Records the dispatches: one 256-byte parameter block each in one uniform buffer (written
 /// once), the pipeline, and a bind group per dispatch.
-fn record(be: &WgpuBackend, dispatches: &[kernels::Dispatch], ops: &[&'static str], keep: &mut Vec<wgpu::Buffer>) -> Result<Vec<Recorded>> {
+fn record(be: &WgpuBackend, dispatches: &[kernels::Dispatch], ops: &[(&'static str, Arc<str>)], keep: &mut Vec<wgpu::Buffer>) -> Result<Vec<Recorded>> {
     let gpu = &be.gpu;
     let align = (gpu.limits.min_uniform_buffer_offset_alignment as u64).max(256);
     let params_buf = pool::create(
@@ -548,7 +551,8 @@ fn record(be: &WgpuBackend, dispatches: &[kernels::Dispatch], ops: &[&'static st
             gpu.device.create_bind_group(&wgpu::BindGroupDescriptor { label: Some(d.key.entry.name()), layout: &layout, entries: &entries })
         })?;
         Counters::add(&gpu.counters.bind_groups_created, 1);
-        recorded.push(Recorded { pipeline, bind_group, groups: d.groups, op: ops[i], kernel: d.key.entry.name() });
+        let (op, node) = ops[i].clone();
+        recorded.push(Recorded { pipeline, bind_group, groups: d.groups, op, kernel: d.key.entry.name(), node });
     }
     Ok(recorded)
 }

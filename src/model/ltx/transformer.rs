@@ -198,10 +198,12 @@ impl LtxConfig {
     pub fn block_pre(&self, b: &mut GraphBuilder, i: usize, x: Var, s: &VideoStream) -> Result<BlockPre> {
         let d = self.dim();
         let p = format!("transformer_blocks.{i}");
-        let m = ada_values(b, &format!("{p}.scale_shift_table"), s.temb, 6, d)?;
-        let n = b.modulate(x, m[1], m[0], NormKind::Rms, self.norm_eps as f32)?;
-        let (q, k, v) = self_qkv(b, &format!("{p}.attn1"), n, d, Some((s.cos, s.sin, s.rope)))?;
-        Ok(BlockPre { q, k, v, g1: m[2], sh2: m[3], sc2: m[4], g2: m[5] })
+        b.scoped(&p, |b| {
+            let m = ada_values(b, &format!("{p}.scale_shift_table"), s.temb, 6, d)?;
+            let n = b.modulate(x, m[1], m[0], NormKind::Rms, self.norm_eps as f32)?;
+            let (q, k, v) = self_qkv(b, &format!("{p}.attn1"), n, d, Some((s.cos, s.sin, s.rope)))?;
+            Ok(BlockPre { q, k, v, g1: m[2], sh2: m[3], sc2: m[4], g2: m[5] })
+        })
     }
 
     /// `transformer_blocks.{i}` second half: gated self-attention output, text cross-attention
@@ -235,15 +237,30 @@ impl LtxConfig {
         guidance: Option<Context>,
         guidance_gate: Option<Var>,
     ) -> Result<Var> {
-        let (d, h, hd) = (self.dim(), self.num_attention_heads, self.attention_head_dim);
         let p = format!("transformer_blocks.{i}");
-        let o =
-            b.scoped(&format!("{p}.attn1"), |b| b.attention(pre.q, pre.k, pre.v, None, None, attn_cfg(h, hd, MaskKind::None, false)))?;
+        b.scoped(&p, |b| self.block_post_body(b, &p, x, pre, s, text, guidance, guidance_gate))
+    }
+
+    /// `block_post_ctx` inside its block's name scope.
+    #[allow(clippy::too_many_arguments)]
+    fn block_post_body(
+        &self,
+        b: &mut GraphBuilder,
+        p: &str,
+        x: Var,
+        pre: &BlockPre,
+        s: &VideoStream,
+        text: Context,
+        guidance: Option<Context>,
+        guidance_gate: Option<Var>,
+    ) -> Result<Var> {
+        let (d, h, hd) = (self.dim(), self.num_attention_heads, self.attention_head_dim);
+        let o = b.scoped("attn1", |b| b.attention(pre.q, pre.k, pre.v, None, None, attn_cfg(h, hd, MaskKind::None, false)))?;
         let a = b.linear(o, &format!("{p}.attn1.to_out.0"), d, true)?;
         let x = b.gated_residual(x, pre.g1, a)?;
         let cross = |b: &mut GraphBuilder, name: &str, ctx: Context, bias: Option<Var>, res: Option<Var>| -> Result<Var> {
             let pre = format!("{p}.{name}");
-            b.scoped(&pre, |b| {
+            b.scoped(name, |b| {
                 let kv = match ctx {
                     Context::Raw(c) => cross_kv(b, &pre, c, d)?,
                     Context::Projected(kv) => kv,

@@ -109,10 +109,12 @@ pub fn layers(b: &mut GraphBuilder, cfg: &WamConfig, s: &ActionStream, video_kv:
 pub fn block_pre(b: &mut GraphBuilder, cfg: &WamConfig, i: usize, x: Var, s: &ActionStream) -> Result<BlockPre> {
     let (da, d) = (cfg.action_expert.hidden_size, cfg.dim());
     let p = format!("action_expert.transformer_blocks.{i}");
-    let m = ada_values(b, &format!("{p}.scale_shift_table"), s.temb, 6, da)?;
-    let n = b.modulate(x, m[1], m[0], NormKind::Rms, cfg.action_expert.norm_eps as f32)?;
-    let (q, k, v) = self_qkv(b, &format!("{p}.attn1"), n, d, Some((s.cos, s.sin, s.rope)))?;
-    Ok(BlockPre { q, k, v, g1: m[2], sh2: m[3], sc2: m[4], g2: m[5] })
+    b.scoped(&p, |b| {
+        let m = ada_values(b, &format!("{p}.scale_shift_table"), s.temb, 6, da)?;
+        let n = b.modulate(x, m[1], m[0], NormKind::Rms, cfg.action_expert.norm_eps as f32)?;
+        let (q, k, v) = self_qkv(b, &format!("{p}.attn1"), n, d, Some((s.cos, s.sin, s.rope)))?;
+        Ok(BlockPre { q, k, v, g1: m[2], sh2: m[3], sc2: m[4], g2: m[5] })
+    })
 }
 
 /// Joint attention of the action queries `q_a` [B, 1+H, D]: one softmax over
@@ -130,12 +132,14 @@ pub fn block_post(b: &mut GraphBuilder, cfg: &WamConfig, i: usize, x: Var, pre: 
     let a = &cfg.action_expert;
     let da = a.hidden_size;
     let p = format!("action_expert.transformer_blocks.{i}");
-    let o = b.scoped(&format!("{p}.attn1"), |b| joint_attention(b, cfg, pre.q, k_video, v_video, pre.k, pre.v))?;
-    let o = b.linear(o, &format!("{p}.attn1.to_out.0"), da, true)?;
-    let x = b.gated_residual(x, pre.g1, o)?;
-    let n2 = b.modulate(x, pre.sc2, pre.sh2, NormKind::Rms, a.norm_eps as f32)?;
-    let f = feed_forward(b, &format!("{p}.ff"), n2, da, a.ffn_mult * da)?;
-    b.gated_residual(x, pre.g2, f)
+    b.scoped(&p, |b| {
+        let o = b.scoped("attn1", |b| joint_attention(b, cfg, pre.q, k_video, v_video, pre.k, pre.v))?;
+        let o = b.linear(o, &format!("{p}.attn1.to_out.0"), da, true)?;
+        let x = b.gated_residual(x, pre.g1, o)?;
+        let n2 = b.modulate(x, pre.sc2, pre.sh2, NormKind::Rms, a.norm_eps as f32)?;
+        let f = feed_forward(b, &format!("{p}.ff"), n2, da, a.ffn_mult * da)?;
+        b.gated_residual(x, pre.g2, f)
+    })
 }
 
 /// Output head: `(shift, scale) = action_expert.scale_shift_table + e`, LayerNorm₀, `action_out`;
