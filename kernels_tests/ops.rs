@@ -234,6 +234,38 @@ fn modulate_and_gated_residual() {
     }
 }
 
+/// `ada_values`' rows read in place (`backend/wgpu/views.rs`): temb [B, T, 6·d] plus the table,
+/// six slices feeding modulate (RMS and LayerNorm), gated_residual and, for one row, a binary (so
+/// that row stays a copy). Per-step AdaLN (T = 1), per-token (T > 1, joint mode) and a width off
+/// every tile.
+#[test]
+fn ada_rows_read_in_place_by_modulate_and_gated_residual() {
+    for &(bn, t, d) in &[(1, 1, 64), (2, 5, 24), (1, 7, 130), (2, 1, 8)] {
+        let name = format!("ada rows b{bn} t{t} d{d}");
+        let mut ws = WeightStore::new();
+        let mut rng = Rng::new(hash(&name) ^ 11);
+        rand_weight(&mut ws, &mut rng, "blk.scale_shift_table", &[6, d], DType::F32, 0.5);
+        let case = Case::build(&name, TOL_F32, ws, |b, ins, rng| {
+            let x = rand_input(b, ins, rng, "x", &[bn, t, d], 2.0);
+            let temb = rand_input(b, ins, rng, "temb", &[bn, t, 6 * d], 0.5);
+            let y = rand_input(b, ins, rng, "y", &[bn, t, d], 1.0);
+            let m = sgwam::model::ltx::timestep::ada_values(b, "blk.scale_shift_table", temb, 6, d).unwrap();
+            let n1 = b.modulate(x, m[1], m[0], NormKind::Rms, 1e-6).unwrap();
+            let r1 = b.gated_residual(x, m[2], n1).unwrap();
+            let n2 = b.modulate(r1, m[4], m[3], NormKind::Layer, 1e-6).unwrap();
+            let r2 = b.gated_residual(y, m[5], n2).unwrap();
+            let z = b.add(r2, m[5]).unwrap();
+            b.output("r1", r1);
+            b.output("z", z);
+        });
+        case.check();
+        // The add, the one copied slice (m[5]), 2 modulates, 2 gated residuals, the add: the
+        // other five slices run no dispatch.
+        let exec = gpu().compile_exec(&case.graph, &case.weights).unwrap();
+        assert_eq!(exec.stats.dispatches, 7, "{name}: five of six slices are views");
+    }
+}
+
 #[test]
 fn rope_variants() {
     // (pairing, batch, len, heads, head_dim, offset, rot dims, batched tables)

@@ -120,13 +120,15 @@ fn binary(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: v
     }
 }
 
-// x + g ⊙ y, x [B, len, d], g [B|1, len|1, d] read by batch/row strides.
+// x + g ⊙ y, x [B, len, d], g [B|1, len|1, d] read at an offset by batch/row strides.
 struct GatedResidualParams {
     n: u32,
     len: u32,
     d: u32,
     gate_stride_b: u32,
     gate_stride_r: u32,
+    // g's element offset in its buffer (a row of the stacked AdaLN values, read in place)
+    gate_offset: u32,
 }
 @group(0) @binding(0) var<uniform> GR: GatedResidualParams;
 
@@ -139,5 +141,5 @@ fn gated_residual(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups
     let c = i % D;
     let b = row / GR.len;
     let r = row % GR.len;
-    Y[i] = A[i] + G[b * GR.gate_stride_b + r * GR.gate_stride_r + c] * BV[i];
+    Y[i] = A[i] + G[GR.gate_offset + b * GR.gate_stride_b + r * GR.gate_stride_r + c] * BV[i];
 }

@@ -171,14 +171,17 @@ struct ModulateParams {
     scale_stride_r: u32,
     shift_stride_b: u32,
     shift_stride_r: u32,
+    // element offsets (rows of the stacked AdaLN values, read in place)
+    scale_offset: u32,
+    shift_offset: u32,
 }
 @group(0) @binding(0) var<uniform> MOD: ModulateParams;
 
 fn mod_out(row: u32, i: u32, v: f32) -> f32 {
     let b = row / MOD.len;
     let r = row % MOD.len;
-    let sc = SC[b * MOD.scale_stride_b + r * MOD.scale_stride_r + i];
-    let sh = SH[b * MOD.shift_stride_b + r * MOD.shift_stride_r + i];
+    let sc = SC[MOD.scale_offset + b * MOD.scale_stride_b + r * MOD.scale_stride_r + i];
+    let sh = SH[MOD.shift_offset + b * MOD.shift_stride_b + r * MOD.shift_stride_r + i];
     return v * (1.0 + sc) + sh;
 }
 

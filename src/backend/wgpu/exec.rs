@@ -10,6 +10,7 @@ use super::kernels::{self, Loc, LowerCx};
 use super::plan::{self, MemoryPlan};
 use super::pool;
 use super::upload::{self, GpuWeight, Layout};
+use super::views::Views;
 use super::WgpuBackend;
 use crate::backend::DeviceCounters;
 use crate::backend::{check_inputs_except, Executable};
@@ -117,13 +118,14 @@ impl WgpuExec {
     pub fn compile_with(be: &WgpuBackend, g: &Graph, weights: &WeightStore, opts: &CompileOptions) -> Result<WgpuExec> {
         let gpu = &be.gpu;
         let external = external_inputs(g, opts)?;
-        let mp: MemoryPlan = plan::plan_except(g, &external);
+        let views = Views::find(g);
+        let mp: MemoryPlan = plan::plan_except(g, &external, &views.alias_of());
         check_slot_sizes(g, &mp, gpu.max_binding())?;
         let slots: Vec<wgpu::Buffer> = mp.slot_bytes.iter().map(|&b| be.pool.acquire(&gpu.device, b)).collect();
         let mut keep = vec![];
         let dummy = pool::create(&gpu.device, &gpu.counters, 16, pool::USAGE, "sgwam.dummy");
         keep.push(dummy.clone());
-        let (locs, held) = place_nodes(be, g, weights, opts, &external, &mp, &slots, &mut keep)?;
+        let (locs, held) = place_nodes(be, g, weights, opts, &external, &views, &mp, &slots, &mut keep)?;
         // Lowering.
         let mut cx = LowerCx {
             gpu,
@@ -131,6 +133,7 @@ impl WgpuExec {
             max_groups: gpu.limits.max_compute_workgroups_per_dimension,
             loop_budget: gpu.loop_budget(),
             dummy: &dummy,
+            views: &views,
             out: vec![],
             x_textures: Default::default(),
             packed_textures: Default::default(),
@@ -138,7 +141,7 @@ impl WgpuExec {
         };
         let mut ops = vec![];
         for (i, node) in g.nodes.iter().enumerate() {
-            if node.op.is_leaf() || matches!(node.op, Op::Reshape) {
+            if node.op.is_leaf() || matches!(node.op, Op::Reshape) || views.is_elided(i) {
                 continue;
             }
             let shapes: Vec<&[usize]> = node.inputs.iter().map(|&j| g.nodes[j].shape.as_slice()).collect();
@@ -465,6 +468,7 @@ fn place_nodes(
     weights: &WeightStore,
     opts: &CompileOptions,
     external: &[usize],
+    views: &Views,
     mp: &MemoryPlan,
     slots: &[wgpu::Buffer],
     keep: &mut Vec<wgpu::Buffer>,
@@ -499,6 +503,8 @@ fn place_nodes(
             Op::Input { name } if external.contains(&i) => {
                 opts.bound_inputs.iter().find(|(n, _)| n == name).map(|(_, b)| Loc::Buf(b.clone()))
             }
+            // An elided slice reads its root in place (`views.rs`).
+            _ if views.is_elided(i) => locs[views.root(i)].clone(),
             // A reshape aliases its input, weights and constants included.
             Op::Reshape => locs[node.inputs[0]].clone(),
             _ => mp.slot_of[i].map(|s| Loc::Buf(slots[s].clone())),
@@ -509,7 +515,12 @@ fn place_nodes(
 
 /// Records the dispatches: one 256-byte parameter block each in one uniform buffer (written
 /// once), the pipeline, and a bind group per dispatch.
-fn record(be: &WgpuBackend, dispatches: &[kernels::Dispatch], ops: &[(&'static str, Arc<str>)], keep: &mut Vec<wgpu::Buffer>) -> Result<Vec<Recorded>> {
+fn record(
+    be: &WgpuBackend,
+    dispatches: &[kernels::Dispatch],
+    ops: &[(&'static str, Arc<str>)],
+    keep: &mut Vec<wgpu::Buffer>,
+) -> Result<Vec<Recorded>> {
     let gpu = &be.gpu;
     let align = (gpu.limits.min_uniform_buffer_offset_alignment as u64).max(256);
     let params_buf = pool::create(

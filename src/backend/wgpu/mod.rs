@@ -11,6 +11,7 @@ pub mod plan;
 pub mod pool;
 pub mod upload;
 pub mod variants;
+pub mod views;
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};

@@ -19,16 +19,21 @@ impl MemoryPlan {
 }
 
 pub fn plan(g: &Graph) -> MemoryPlan {
-    plan_except(g, &[])
+    plan_except(g, &[], &[])
 }
 
-/// As `plan`, leaving the nodes in `external` (inputs bound to outside buffers) without a slot.
-pub fn plan_except(g: &Graph, external: &[usize]) -> MemoryPlan {
+/// As `plan`, leaving the nodes in `external` (inputs bound to outside buffers) without a slot;
+/// `alias_of[i] = Some(j)`: node i is read in place from node j's buffer (an elided slice,
+/// `views.rs`), like a reshape.
+pub fn plan_except(g: &Graph, external: &[usize], alias_of: &[Option<usize>]) -> MemoryPlan {
     let n = g.nodes.len();
     let last = g.last_uses();
     let mut root: Vec<usize> = (0..n).collect();
+    let alias = |i: usize| alias_of.get(i).copied().flatten();
     for (i, node) in g.nodes.iter().enumerate() {
-        if matches!(node.op, Op::Reshape) {
+        if let Some(j) = alias(i) {
+            root[i] = root[j];
+        } else if matches!(node.op, Op::Reshape) {
             root[i] = root[node.inputs[0]];
         }
     }
@@ -46,6 +51,7 @@ pub fn plan_except(g: &Graph, external: &[usize]) -> MemoryPlan {
         }
         match node.op {
             Op::Weight { .. } | Op::Constant { .. } => continue,
+            _ if alias(i).is_some() => slot_of[i] = slot_of[root[i]],
             Op::Reshape => {
                 slot_of[i] = slot_of[root[i]];
             }

@@ -1,6 +1,5 @@
 //! Flat elementwise ops.
 
-use super::norm::row_strides;
 use super::params::{axes, kernel_params, u};
 use super::{Loc, LowerCx, Params};
 use crate::backend::wgpu::pipelines::{Entry, KernelKey};
@@ -34,13 +33,15 @@ kernel_params! {
         b_strides: [[u32; 4]; 2],
     }
 
-    /// x + g ⊙ y over x [B, len, d], g read by batch/row strides (`row_strides`).
+    /// x + g ⊙ y over x [B, len, d], g read at an offset by batch/row strides (`Views::row`).
     pub struct GatedResidualParams {
         n: u32,
         len: u32,
         d: u32,
         gate_stride_b: u32,
         gate_stride_r: u32,
+        /// Element offset of g in its buffer (a row view).
+        gate_offset: u32,
     }
 }
 
@@ -92,8 +93,15 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
         }
         Op::GatedResidual => {
             let xs = shapes[0];
-            let (gb, gr) = row_strides(shapes[1]);
-            let p = GatedResidualParams { n: u(n), len: u(xs[1]), d: u(xs[2]), gate_stride_b: u(gb), gate_stride_r: u(gr) };
+            let g = cx.views.row(node.inputs[1], shapes[1]);
+            let p = GatedResidualParams {
+                n: u(n),
+                len: u(xs[1]),
+                d: u(xs[2]),
+                gate_stride_b: u(g.stride_b),
+                gate_stride_r: u(g.stride_r),
+                gate_offset: u(g.offset),
+            };
             (Entry::GatedResidual, Params::of(&p), vec![(1, a), (4, ins[1].buf().clone()), (2, ins[2].buf().clone()), (3, o)])
         }
         _ => unreachable!(),

@@ -76,6 +76,8 @@ pub struct LowerCx<'a> {
     pub loop_budget: Option<u64>,
     /// A small buffer bound where a kernel's optional input is absent.
     pub dummy: &'a wgpu::Buffer,
+    /// Slices read in place by their consumers (`views.rs`).
+    pub views: &'a super::views::Views,
     pub out: Vec<Dispatch>,
     /// x textures of the texture linears by (width, height) in texels.
     pub x_textures: HashMap<(usize, usize), XTexture>,

@@ -31,7 +31,8 @@ kernel_params! {
     }
 
     /// AdaLN modulate norm(x)(1 + scale) + shift over x [batch, len, d]; scale
-    /// and shift by batch/row strides (`row_strides`); norm_kind 0 RMSNorm, 1 LayerNorm.
+    /// and shift at an offset, by batch/row strides (`Views::row`); norm_kind 0 RMSNorm,
+    /// 1 LayerNorm.
     pub struct ModulateParams {
         batch: u32,
         len: u32,
@@ -42,13 +43,10 @@ kernel_params! {
         scale_stride_r: u32,
         shift_stride_b: u32,
         shift_stride_r: u32,
+        /// Element offsets of scale and shift in their buffers (row views).
+        scale_offset: u32,
+        shift_offset: u32,
     }
-}
-
-/// Strides (batch, row) of a [B|1, R|1, D] operand; 0 where broadcast.
-pub fn row_strides(s: &[usize]) -> (usize, usize) {
-    let (b, r, d) = (s[0], s[1], s[2]);
-    (if b == 1 { 0 } else { r * d }, if r == 1 { 0 } else { d })
 }
 
 pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], out: &wgpu::Buffer) -> Result<()> {
@@ -89,8 +87,8 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
         }
         Op::Modulate { norm, eps } => {
             let xs = shapes[0];
-            let (sb, sr) = row_strides(shapes[1]);
-            let (hb, hr) = row_strides(shapes[2]);
+            let sc = cx.views.row(node.inputs[1], shapes[1]);
+            let sh = cx.views.row(node.inputs[2], shapes[2]);
             let norm_kind = match norm {
                 NormKind::Rms => 0,
                 NormKind::Layer => 1,
@@ -101,10 +99,12 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
                 d: u(xs[2]),
                 eps: *eps,
                 norm_kind,
-                scale_stride_b: u(sb),
-                scale_stride_r: u(sr),
-                shift_stride_b: u(hb),
-                shift_stride_r: u(hr),
+                scale_stride_b: u(sc.stride_b),
+                scale_stride_r: u(sc.stride_r),
+                shift_stride_b: u(sh.stride_b),
+                shift_stride_r: u(sh.stride_r),
+                scale_offset: u(sc.offset),
+                shift_offset: u(sh.offset),
             };
             let binds = vec![(1, x), (5, ins[1].buf().clone()), (6, ins[2].buf().clone()), (3, out.clone())];
             ((Entry::ModulateWg, Entry::ModulateRow), Params::of(&p), xs[0] * xs[1], binds)

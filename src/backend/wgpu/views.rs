@@ -1,0 +1,209 @@
+//! Row views: slices of the stacked AdaLN values read in place.
+//!
+//! `ada_values` adds the `[n, d]` modulation table to temb seen as `[B, T, n, d]` and slices out
+//! row j of each token; the output head does the same with 2 rows. The modulate and
+//! gated-residual kernels already read their scale, shift and gate operands by (batch, row)
+//! strides, so a slice (and the reshapes around it) that feeds only those operands needs no
+//! copy: the consumer reads the sum at an element offset with the sum's strides. Each such slice
+//! costs a dispatch per block otherwise (6 per DiT or action-expert block, per step).
+//!
+//! The memory plan treats an elided slice as an alias of the value it views, so that value lives
+//! as long as the slice's consumers.
+
+use crate::graph::{Graph, Op};
+
+/// Where an elided node's values lie in its root's buffer: element offset and a stride per axis
+/// of the node's shape.
+#[derive(Clone, Debug, PartialEq, Eq)]
+struct Strided {
+    root: usize,
+    offset: usize,
+    shape: Vec<usize>,
+    strides: Vec<usize>,
+}
+
+/// A `[B|1, R|1, D]` operand read in place: element offset and (batch, row) strides, 0 where
+/// the axis broadcasts.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct RowView {
+    pub offset: usize,
+    pub stride_b: usize,
+    pub stride_r: usize,
+}
+
+/// The graph's elided slices and reshapes, per node.
+#[derive(Clone, Debug, Default)]
+pub struct Views {
+    elided: Vec<Option<Strided>>,
+}
+
+impl Views {
+    /// Finds them: slices and reshapes of views whose every consumer is a modulate scale/shift,
+    /// a gated-residual gate, or another elided node, whose last axis stays contiguous.
+    pub fn find(g: &Graph) -> Views {
+        let n = g.nodes.len();
+        // Strided form of every slice / reshape reachable from a buffer value.
+        let mut strided: Vec<Option<Strided>> = vec![None; n];
+        let mut in_buffer = vec![false; n];
+        for (i, node) in g.nodes.iter().enumerate() {
+            in_buffer[i] = match node.op {
+                Op::Weight { .. } => false,
+                Op::Reshape => in_buffer[node.inputs[0]],
+                _ => true,
+            };
+            let src = |j: usize| strided[j].clone().unwrap_or_else(|| contiguous(j, &g.nodes[j].shape));
+            strided[i] = match &node.op {
+                Op::Slice { axis, start, .. } if in_buffer[node.inputs[0]] => {
+                    let mut s = src(node.inputs[0]);
+                    s.offset += start * s.strides[*axis];
+                    s.shape = node.shape.clone();
+                    Some(s)
+                }
+                Op::Reshape => strided[node.inputs[0]].as_ref().and_then(|s| squeeze_reshape(s, &node.shape)),
+                _ => None,
+            };
+        }
+        let outputs: Vec<usize> = g.outputs.iter().map(|&(_, o)| o).collect();
+        let mut consumers: Vec<Vec<usize>> = vec![vec![]; n];
+        for (c, node) in g.nodes.iter().enumerate() {
+            for &j in &node.inputs {
+                consumers[j].push(c);
+            }
+        }
+        let mut elided: Vec<Option<Strided>> = vec![None; n];
+        for i in (0..n).rev() {
+            let Some(s) = &strided[i] else { continue };
+            if outputs.contains(&i) || consumers[i].is_empty() {
+                continue;
+            }
+            let rows_ok = s.shape.len() == 3 && s.strides[2] == 1;
+            let ok = consumers[i].iter().all(|&c| {
+                let node = &g.nodes[c];
+                let at: Vec<usize> = (0..node.inputs.len()).filter(|&k| node.inputs[k] == i).collect();
+                match node.op {
+                    Op::Modulate { .. } => rows_ok && at.iter().all(|&k| k >= 1),
+                    Op::GatedResidual => rows_ok && at == [1],
+                    Op::Reshape | Op::Slice { .. } => elided[c].is_some(),
+                    _ => false,
+                }
+            });
+            if ok {
+                elided[i] = Some(s.clone());
+            }
+        }
+        Views { elided }
+    }
+
+    /// Whether node `i` needs no dispatch and no memory of its own.
+    pub fn is_elided(&self, i: usize) -> bool {
+        self.elided.get(i).is_some_and(|s| s.is_some())
+    }
+
+    /// For the memory plan: the node each elided node reads (None where not elided).
+    pub fn alias_of(&self) -> Vec<Option<usize>> {
+        self.elided.iter().map(|s| s.as_ref().map(|s| s.root)).collect()
+    }
+
+    /// The node whose buffer holds node `i`'s values: its root where elided, else itself.
+    pub fn root(&self, i: usize) -> usize {
+        self.elided.get(i).and_then(|s| s.as_ref()).map_or(i, |s| s.root)
+    }
+
+    /// How a modulate or gated-residual kernel reads operand node `i` of shape `[B|1, R|1, D]`.
+    pub fn row(&self, i: usize, shape: &[usize]) -> RowView {
+        match self.elided.get(i).and_then(|s| s.as_ref()) {
+            Some(s) => RowView {
+                offset: s.offset,
+                stride_b: if s.shape[0] == 1 { 0 } else { s.strides[0] },
+                stride_r: if s.shape[1] == 1 { 0 } else { s.strides[1] },
+            },
+            None => {
+                let (b, r, d) = (shape[0], shape[1], shape[2]);
+                RowView { offset: 0, stride_b: if b == 1 { 0 } else { r * d }, stride_r: if r == 1 { 0 } else { d } }
+            }
+        }
+    }
+}
+
+fn contiguous(root: usize, shape: &[usize]) -> Strided {
+    let mut strides = vec![1; shape.len()];
+    for a in (0..shape.len().saturating_sub(1)).rev() {
+        strides[a] = strides[a + 1] * shape[a + 1];
+    }
+    Strided { root, offset: 0, shape: shape.to_vec(), strides }
+}
+
+/// A reshape of a strided value that only drops or inserts axes of size 1 keeps the strides of
+/// the others (size-1 axes are never stepped along); any other reshape would need a copy.
+fn squeeze_reshape(s: &Strided, to: &[usize]) -> Option<Strided> {
+    let kept: Vec<(usize, usize)> = s.shape.iter().zip(&s.strides).filter(|(&d, _)| d != 1).map(|(&d, &st)| (d, st)).collect();
+    let to_kept: Vec<usize> = to.iter().copied().filter(|&d| d != 1).collect();
+    if kept.iter().map(|k| k.0).ne(to_kept.iter().copied()) {
+        return None;
+    }
+    let mut it = kept.iter();
+    let strides = to.iter().map(|&d| if d == 1 { 0 } else { it.next().expect("same non-unit axes").1 }).collect();
+    Some(Strided { root: s.root, offset: s.offset, shape: to.to_vec(), strides })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::graph::{GraphBuilder, NormKind};
+    use crate::tensor::DType;
+
+    /// ada_values' pattern: temb [B, T, 3·d] + table [3, d], three slices feeding modulate and
+    /// gated_residual; one slice also feeds a binary, so it must stay a copy.
+    fn graph(b_: usize, t: usize) -> (Graph, [usize; 3]) {
+        #![allow(clippy::many_single_char_names)]
+        let d = 8;
+        let store = crate::weights::WeightStore::new();
+        let mut b = GraphBuilder::new(&store);
+        let x = b.input("x", &[b_, t, d], DType::F32);
+        let temb = b.input("temb", &[b_, t, 3 * d], DType::F32);
+        let table = b.input("table", &[3, d], DType::F32);
+        let t4 = b.reshape(temb, &[b_, t, 3, d]).unwrap();
+        let sum = b.add(t4, table).unwrap();
+        let m: Vec<_> = (0..3)
+            .map(|j| {
+                let s = b.slice(sum, 2, j, 1).unwrap();
+                b.reshape(s, &[b_, t, d]).unwrap()
+            })
+            .collect();
+        let y = b.modulate(x, m[1], m[0], NormKind::Rms, 1e-6).unwrap();
+        let y = b.gated_residual(x, m[2], y).unwrap();
+        let z = b.add(y, m[2]).unwrap();
+        b.output("z", z);
+        let g = b.finish();
+        let id = |v: crate::graph::Var| v.0;
+        (g, [id(m[0]), id(m[1]), id(m[2])])
+    }
+
+    #[test]
+    fn slices_feeding_only_modulation_operands_are_read_in_place() {
+        for (b_, t) in [(1, 1), (2, 5), (1, 4)] {
+            let (g, m) = graph(b_, t);
+            let v = Views::find(&g);
+            assert!(v.is_elided(m[0]) && v.is_elided(m[1]), "shift and scale rows are views");
+            assert!(!v.is_elided(m[2]), "the gate also feeds a binary: copied");
+            let slice0 = g.nodes[m[0]].inputs[0];
+            assert!(v.is_elided(slice0), "the slice under the reshape too");
+            let sum = g.nodes[slice0].inputs[0];
+            assert_eq!(v.root(m[1]), sum);
+            let d = 8;
+            let row = v.row(m[1], &g.nodes[m[1]].shape);
+            let want = RowView { offset: d, stride_b: if b_ == 1 { 0 } else { t * 3 * d }, stride_r: if t == 1 { 0 } else { 3 * d } };
+            assert_eq!(row, want, "B {b_}, T {t}");
+            // Not elided: plain row strides of its own buffer.
+            assert_eq!(v.row(m[2], &[b_, t, d]).offset, 0);
+        }
+    }
+
+    #[test]
+    fn reshapes_that_move_data_are_not_views() {
+        let s = contiguous(0, &[2, 3, 4]);
+        assert_eq!(squeeze_reshape(&s, &[2, 1, 3, 4]).unwrap().strides, vec![12, 0, 4, 1]);
+        assert!(squeeze_reshape(&s, &[6, 4]).is_none(), "merging axes needs contiguity");
+        assert!(squeeze_reshape(&s, &[2, 12]).is_none());
+    }
+}
