@@ -235,8 +235,8 @@ fn modulate_and_gated_residual() {
 }
 
 /// `ada_values`' rows read in place (`backend/wgpu/views.rs`): temb [B, T, 6·d] plus the table,
-/// six slices feeding modulate (RMS and LayerNorm), gated_residual and, for one row, a binary (so
-/// that row stays a copy). Per-step AdaLN (T = 1), per-token (T > 1, joint mode) and a width off
+/// six slices feeding modulate (RMS and LayerNorm), gated_residual, a broadcast binary and, for
+/// one row, a unary (so that row stays a copy). Per-step AdaLN (T = 1), per-token (T > 1, joint mode) and a width off
 /// every tile.
 #[test]
 fn ada_rows_read_in_place_by_modulate_and_gated_residual() {
@@ -255,14 +255,16 @@ fn ada_rows_read_in_place_by_modulate_and_gated_residual() {
             let n2 = b.modulate(r1, m[4], m[3], NormKind::Layer, 1e-6).unwrap();
             let r2 = b.gated_residual(y, m[5], n2).unwrap();
             let z = b.add(r2, m[5]).unwrap();
+            let s = b.unary(m[4], Unary::Silu);
+            let z = b.binary(s, z, Binary::Mul).unwrap();
             b.output("r1", r1);
             b.output("z", z);
         });
         case.check();
-        // The add, the one copied slice (m[5]), 2 modulates, 2 gated residuals, the add: the
-        // other five slices run no dispatch.
+        // The ada add, the one copied slice (m[4], for the unary), 2 modulates, 2 gated
+        // residuals, the add, the unary, the mul: the other five slices run no dispatch.
         let exec = gpu().compile_exec(&case.graph, &case.weights).unwrap();
-        assert_eq!(exec.stats.dispatches, 7, "{name}: five of six slices are views");
+        assert_eq!(exec.stats.dispatches, 9, "{name}: five of six slices are views");
     }
 }
 

@@ -87,10 +87,15 @@ struct BinaryParams {
     // 0 add, 1 sub, 2 mul, 3 div
     op: u32,
     rank: u32,
-    _pad0: u32,
+    // element offsets of the operands in their buffers (views read in place)
+    a_offset: u32,
     shape: array<vec4<u32>, 2>,
     a_strides: array<vec4<u32>, 2>,
     b_strides: array<vec4<u32>, 2>,
+    b_offset: u32,
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
 }
 @group(0) @binding(0) var<uniform> BIN: BinaryParams;
 
@@ -100,8 +105,8 @@ fn binary(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: v
     if (i >= BIN.n) { return; }
     let rank = BIN.rank;
     var rem = i;
-    var ia = 0u;
-    var ib = 0u;
+    var ia = BIN.a_offset;
+    var ib = BIN.b_offset;
     for (var d = 0u; d < rank; d = d + 1u) {
         let ax = rank - 1u - d;
         let n = BIN.shape[ax >> 2u][ax & 3u];

@@ -1,11 +1,13 @@
-//! Row views: slices of the stacked AdaLN values read in place.
+//! Views: slices read in place by the kernels that take strided operands.
 //!
 //! `ada_values` adds the `[n, d]` modulation table to temb seen as `[B, T, n, d]` and slices out
-//! row j of each token; the output head does the same with 2 rows. The modulate and
-//! gated-residual kernels already read their scale, shift and gate operands by (batch, row)
-//! strides, so a slice (and the reshapes around it) that feeds only those operands needs no
-//! copy: the consumer reads the sum at an element offset with the sum's strides. Each such slice
-//! costs a dispatch per block otherwise (6 per DiT or action-expert block, per step).
+//! row j of each token; the output head does the same with 2 rows; the denoising loop slices
+//! each step's timestep embedding out of all steps' (`denoise.rs`). The modulate and
+//! gated-residual kernels read their scale, shift and gate operands by (batch, row) strides, and
+//! the broadcast binary reads both operands by a stride per axis, so a slice (and the reshapes
+//! around it) that feeds only those operands needs no copy: the consumer reads the sliced value
+//! at an element offset with its strides. Each such slice costs a dispatch otherwise (6 per DiT
+//! or action-expert block, per step).
 //!
 //! The memory plan treats an elided slice as an alias of the value it views, so that value lives
 //! as long as the slice's consumers.
@@ -38,8 +40,9 @@ pub struct Views {
 }
 
 impl Views {
-    /// Finds them: slices and reshapes of views whose every consumer is a modulate scale/shift,
-    /// a gated-residual gate, or another elided node, whose last axis stays contiguous.
+    /// Finds them: slices and reshapes of views whose every consumer is a modulate scale/shift
+    /// or a gated-residual gate (with the last axis contiguous), a broadcast binary, or another
+    /// elided node.
     pub fn find(g: &Graph) -> Views {
         let n = g.nodes.len();
         // Strided form of every slice / reshape reachable from a buffer value.
@@ -59,7 +62,10 @@ impl Views {
                     s.shape = node.shape.clone();
                     Some(s)
                 }
-                Op::Reshape => strided[node.inputs[0]].as_ref().and_then(|s| squeeze_reshape(s, &node.shape)),
+                Op::Reshape => strided[node.inputs[0]].as_ref().and_then(|s| {
+                    let strides = reshape_strides(&s.shape, &s.strides, &node.shape)?;
+                    Some(Strided { shape: node.shape.clone(), strides, ..s.clone() })
+                }),
                 _ => None,
             };
         }
@@ -83,6 +89,7 @@ impl Views {
                 match node.op {
                     Op::Modulate { .. } => rows_ok && at.iter().all(|&k| k >= 1),
                     Op::GatedResidual => rows_ok && at == [1],
+                    Op::Binary(_) => true,
                     Op::Reshape | Op::Slice { .. } => elided[c].is_some(),
                     _ => false,
                 }
@@ -123,6 +130,22 @@ impl Views {
             }
         }
     }
+
+    /// How a broadcast binary producing `out` reads operand node `i` of shape `shape`: element
+    /// offset and a stride per axis of `out` (0 where broadcast).
+    pub fn broadcast(&self, i: usize, shape: &[usize], out: &[usize]) -> (usize, Vec<usize>) {
+        match self.elided.get(i).and_then(|s| s.as_ref()) {
+            Some(s) => {
+                let mut strides = vec![0; out.len()];
+                let lead = out.len() - shape.len();
+                for (a, (&n, &st)) in s.shape.iter().zip(&s.strides).enumerate() {
+                    strides[lead + a] = if n == 1 { 0 } else { st };
+                }
+                (s.offset, strides)
+            }
+            None => (0, crate::graph::builder::broadcast_strides(shape, out)),
+        }
+    }
 }
 
 fn contiguous(root: usize, shape: &[usize]) -> Strided {
@@ -133,17 +156,42 @@ fn contiguous(root: usize, shape: &[usize]) -> Strided {
     Strided { root, offset: 0, shape: shape.to_vec(), strides }
 }
 
-/// A reshape of a strided value that only drops or inserts axes of size 1 keeps the strides of
-/// the others (size-1 axes are never stepped along); any other reshape would need a copy.
-fn squeeze_reshape(s: &Strided, to: &[usize]) -> Option<Strided> {
-    let kept: Vec<(usize, usize)> = s.shape.iter().zip(&s.strides).filter(|(&d, _)| d != 1).map(|(&d, &st)| (d, st)).collect();
-    let to_kept: Vec<usize> = to.iter().copied().filter(|&d| d != 1).collect();
-    if kept.iter().map(|k| k.0).ne(to_kept.iter().copied()) {
-        return None;
+/// Strides of a reshape of a strided value to `to` without moving data, where there are: each
+/// run of old axes that are laid out as one contiguous block (in the strided sense) may be split
+/// or merged freely; a reshape across runs would need a copy (None). Size-1 axes get stride 0.
+fn reshape_strides(shape: &[usize], strides: &[usize], to: &[usize]) -> Option<Vec<usize>> {
+    // Old axes of size 1 never step: drop them, then group the rest into runs where axis a
+    // steps by (size of a + 1) × stride of a + 1.
+    let axes: Vec<(usize, usize)> = shape.iter().zip(strides).filter(|(&n, _)| n != 1).map(|(&n, &st)| (n, st)).collect();
+    let mut runs: Vec<(usize, usize)> = vec![]; // (elements, stride of the innermost axis)
+    for &(n, st) in axes.iter().rev() {
+        match runs.last_mut() {
+            Some((m, inner)) if st == *m * *inner => *m *= n,
+            _ => runs.push((n, st)),
+        }
     }
-    let mut it = kept.iter();
-    let strides = to.iter().map(|&d| if d == 1 { 0 } else { it.next().expect("same non-unit axes").1 }).collect();
-    Some(Strided { root: s.root, offset: s.offset, shape: to.to_vec(), strides })
+    runs.reverse();
+    let mut out = vec![0; to.len()];
+    let mut run = runs.len();
+    let mut left = 1; // elements of the current run not yet covered by new axes
+    let mut step = 0; // stride of the next new axis within the current run
+    for a in (0..to.len()).rev() {
+        let n = to[a];
+        if n == 1 {
+            continue;
+        }
+        if left == 1 {
+            run = run.checked_sub(1)?;
+            (left, step) = runs[run];
+        }
+        if !left.is_multiple_of(n) {
+            return None;
+        }
+        out[a] = step;
+        step *= n;
+        left /= n;
+    }
+    (left == 1 && run == 0 || runs.is_empty()).then_some(out)
 }
 
 #[cfg(test)]
@@ -153,7 +201,7 @@ mod tests {
     use crate::tensor::DType;
 
     /// ada_values' pattern: temb [B, T, 3·d] + table [3, d], three slices feeding modulate and
-    /// gated_residual; one slice also feeds a binary, so it must stay a copy.
+    /// gated_residual and a binary; one slice also feeds a unary, so it must stay a copy.
     fn graph(b_: usize, t: usize) -> (Graph, [usize; 3]) {
         #![allow(clippy::many_single_char_names)]
         let d = 8;
@@ -173,6 +221,9 @@ mod tests {
         let y = b.modulate(x, m[1], m[0], NormKind::Rms, 1e-6).unwrap();
         let y = b.gated_residual(x, m[2], y).unwrap();
         let z = b.add(y, m[2]).unwrap();
+        let z = b.add(z, m[0]).unwrap();
+        let u = b.unary(m[2], crate::graph::Unary::Silu);
+        let z = b.add(z, u).unwrap();
         b.output("z", z);
         let g = b.finish();
         let id = |v: crate::graph::Var| v.0;
@@ -185,7 +236,7 @@ mod tests {
             let (g, m) = graph(b_, t);
             let v = Views::find(&g);
             assert!(v.is_elided(m[0]) && v.is_elided(m[1]), "shift and scale rows are views");
-            assert!(!v.is_elided(m[2]), "the gate also feeds a binary: copied");
+            assert!(!v.is_elided(m[2]), "the gate also feeds a unary: copied");
             let slice0 = g.nodes[m[0]].inputs[0];
             assert!(v.is_elided(slice0), "the slice under the reshape too");
             let sum = g.nodes[slice0].inputs[0];
@@ -201,9 +252,18 @@ mod tests {
 
     #[test]
     fn reshapes_that_move_data_are_not_views() {
-        let s = contiguous(0, &[2, 3, 4]);
-        assert_eq!(squeeze_reshape(&s, &[2, 1, 3, 4]).unwrap().strides, vec![12, 0, 4, 1]);
-        assert!(squeeze_reshape(&s, &[6, 4]).is_none(), "merging axes needs contiguity");
-        assert!(squeeze_reshape(&s, &[2, 12]).is_none());
+        let c = contiguous(0, &[2, 3, 4]);
+        let r = |shape: &[usize], strides: &[usize], to: &[usize]| reshape_strides(shape, strides, to);
+        assert_eq!(r(&c.shape, &c.strides, &[2, 1, 3, 4]), Some(vec![12, 0, 4, 1]));
+        assert_eq!(r(&c.shape, &c.strides, &[6, 4]), Some(vec![4, 1]), "a contiguous value reshapes freely");
+        assert_eq!(r(&c.shape, &c.strides, &[24]), Some(vec![1]));
+        // Row 1 of [2, 3, 4] along axis 1: [2, 1, 4] with strides [12, 4, 1] → two runs of 4.
+        assert_eq!(r(&[2, 1, 4], &[12, 4, 1], &[2, 4]), Some(vec![12, 1]));
+        assert_eq!(r(&[2, 1, 4], &[12, 4, 1], &[2, 2, 2]), Some(vec![12, 2, 1]), "splitting within a run");
+        assert_eq!(r(&[2, 1, 4], &[12, 4, 1], &[8]), None, "merging across runs moves data");
+        assert_eq!(r(&[2, 1, 4], &[12, 4, 1], &[4, 2]), None);
+        // Step 3 of [10, 1, 6·d] → [1, 1, 6, d]: the split of the contiguous last axis.
+        assert_eq!(r(&[1, 1, 48], &[48, 48, 1], &[1, 1, 6, 8]), Some(vec![0, 0, 8, 1]));
+        assert_eq!(r(&[1, 1], &[5, 5], &[1]), Some(vec![0]), "all size-1");
     }
 }

@@ -6,7 +6,7 @@ use crate::bail;
 use crate::error::Result;
 use crate::graph::{GraphBuilder, MaskKind, NormKind, RopeCfg, Var};
 use crate::model::ltx::rope::{action_rope, action_rope_cfg};
-use crate::model::ltx::timestep::{ada_values, time_embed};
+use crate::model::ltx::timestep::{ada_values, sinusoid_of_step, time_embed};
 use crate::model::ltx::transformer::{attn_cfg, feed_forward, output_head, self_qkv, BlockPre};
 
 use super::WamConfig;
@@ -51,33 +51,67 @@ pub fn prep_fixed(b: &mut GraphBuilder, cfg: &WamConfig, state: Var) -> Result<A
     Ok(ActionFixed { state: s, cos, sin, rope: action_rope_cfg(h, hd) })
 }
 
+/// The embedded action timestep: `e` [B, 1, D_a] and its 6·D_a projection `temb`.
+#[derive(Clone, Copy, Debug)]
+pub struct TimeEmbed {
+    pub e: Var,
+    pub temb: Var,
+}
+
+/// `time_embed` of `tsin` [B, 1, 256].
+pub fn time_embed_of(b: &mut GraphBuilder, cfg: &WamConfig, tsin: Var) -> Result<TimeEmbed> {
+    let da = cfg.action_expert.hidden_size;
+    let (e, temb) = b.scoped("action_expert.time_embed", |b| time_embed(b, tsin, "action_expert.time_embed", da))?;
+    Ok(TimeEmbed { e, temb })
+}
+
+/// The action timestep embedding of every step of a denoising loop at once: it depends on the
+/// σ table only, so its MLP runs as one batch of `steps` rows per chunk instead of once per step.
+/// `sigmas` [steps + 1], `freqs` the sinusoid's frequencies → [steps, 1, ·]; [`TimeEmbed::step`]
+/// takes one step's rows (read in place where the backend can).
+pub fn time_embed_steps(b: &mut GraphBuilder, cfg: &WamConfig, sigmas: Var, freqs: Var, steps: usize) -> Result<TimeEmbed> {
+    let ts: Vec<Var> = (0..steps).map(|i| sinusoid_of_step(b, sigmas, freqs, i, [1, 1], 0)).collect::<Result<_>>()?;
+    let ts = if steps == 1 { ts[0] } else { b.scoped("action_expert.time_embed", |b| b.concat(&ts, 0))? };
+    time_embed_of(b, cfg, ts)
+}
+
+impl TimeEmbed {
+    /// Row `step` of a [`time_embed_steps`] embedding, as [1, 1, ·].
+    pub fn step(&self, b: &mut GraphBuilder, step: usize) -> Result<TimeEmbed> {
+        Ok(TimeEmbed { e: b.slice(self.e, 0, step, 1)?, temb: b.slice(self.temb, 0, step, 1)? })
+    }
+}
+
 /// One step's action stream over the fixed part: `action_in` of `actions` [B, H, A] after the
-/// state token, `time_embed` of `tsin` [B, 1, 256].
-pub fn prep_step(b: &mut GraphBuilder, cfg: &WamConfig, fixed: &ActionFixed, actions: Var, tsin: Var) -> Result<ActionStream> {
+/// state token, with the step's embedded timestep `t` ([B, 1, ·]).
+pub fn prep_step(b: &mut GraphBuilder, cfg: &WamConfig, fixed: &ActionFixed, actions: Var, t: TimeEmbed) -> Result<ActionStream> {
     let a = &cfg.action_expert;
     let da = a.hidden_size;
     let bs = b.shape(fixed.state)[0];
-    if b.shape(actions) != [bs, a.action_horizon, a.action_dim] || b.shape(tsin)[..2] != [bs, 1] {
+    if b.shape(actions) != [bs, a.action_horizon, a.action_dim] || b.shape(t.e) != [bs, 1, da] {
         bail!(
             Shape,
-            "action expert: actions {:?}, timestep {:?} do not fit [{bs}, {}, {}], [{bs}, 1, 256]",
+            "action expert: actions {:?}, embedded timestep {:?} do not fit [{bs}, {}, {}], [{bs}, 1, {da}]",
             b.shape(actions),
-            b.shape(tsin),
+            b.shape(t.e),
             a.action_horizon,
             a.action_dim
         );
     }
-    let t = b.linear(actions, "action_expert.action_in", da, true)?;
-    let x = b.concat(&[fixed.state, t], 1)?;
-    let (e, temb) = b.scoped("action_expert.time_embed", |b| time_embed(b, tsin, "action_expert.time_embed", da))?;
-    Ok(ActionStream { x, e, temb, cos: fixed.cos, sin: fixed.sin, rope: fixed.rope })
+    let x = b.linear(actions, "action_expert.action_in", da, true)?;
+    let x = b.concat(&[fixed.state, x], 1)?;
+    Ok(ActionStream { x, e: t.e, temb: t.temb, cos: fixed.cos, sin: fixed.sin, rope: fixed.rope })
 }
 
 /// `state_in`, `action_in`, `time_embed`, the 1D rope. `state` [B, S], `actions` [B, H, A],
 /// `tsin` [B, 1, 256].
 pub fn prep(b: &mut GraphBuilder, cfg: &WamConfig, state: Var, actions: Var, tsin: Var) -> Result<ActionStream> {
     let fixed = prep_fixed(b, cfg, state)?;
-    prep_step(b, cfg, &fixed, actions, tsin)
+    if b.shape(tsin).len() != 3 || b.shape(tsin)[..2] != [b.shape(fixed.state)[0], 1] {
+        bail!(Shape, "action expert: timestep {:?} does not fit [{}, 1, 256]", b.shape(tsin), b.shape(fixed.state)[0]);
+    }
+    let t = time_embed_of(b, cfg, tsin)?;
+    prep_step(b, cfg, &fixed, actions, t)
 }
 
 /// The stream as one batch of `branches` (CFG: the guided and the unguided pass): the tokens

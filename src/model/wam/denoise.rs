@@ -1,6 +1,7 @@
 //! The denoising loops as graphs: all N flow-matching steps of a chunk unrolled into one graph,
-//! so a chunk is one submission on a device. Each step embeds its timestep from the σ table
-//! (a graph input, uploaded once per chunk), runs the model as one batch over the CFG branches,
+//! so a chunk is one submission on a device. The timesteps are embedded from the σ table (a graph
+//! input, uploaded once per chunk): the action stream's for all steps as one batch up front, the
+//! video stream's (per token) in each step. Each step runs the model as one batch over the CFG branches,
 //! and applies the Euler update with the CFG combine in the graph; weights are shared by the
 //! steps (one weight node per tensor). `sampler.rs` is the host loop these mirror, step for step:
 //! the same inputs to the model, the same f32 update.
@@ -45,10 +46,11 @@ pub fn build_fast_loop_graph(cfg: &WamConfig, weights: &WeightStore, spec: &WamS
     let w = cfg_on.then(|| b.input(names::CFG_SCALE, &[1], DType::F32));
     let freqs = sinusoid_freqs_constant(&mut b)?;
     let fixed = ae::prep_fixed(&mut b, cfg, state)?;
+    let temb = ae::time_embed_steps(&mut b, cfg, sig, freqs, steps)?;
     for step in 0..steps {
         x = b.scoped(&format!("step{step}"), |b| {
-            let ts = sinusoid_of_step(b, sig, freqs, step, [1, 1], 0)?;
-            let s = ae::prep_step(b, cfg, &fixed, x, ts)?;
+            let t = temb.step(b, step)?;
+            let s = ae::prep_step(b, cfg, &fixed, x, t)?;
             let s = ae::branches(b, &s, branches)?;
             let v = ae::layers(b, cfg, &s, &kv)?;
             b.euler_step(x, v, sig, w, step)
@@ -90,6 +92,7 @@ pub fn build_joint_loop_graph(cfg: &WamConfig, weights: &WeightStore, spec: &Wam
     let w = cfg_on.then(|| b.input(names::CFG_SCALE, &[1], DType::F32));
     let freqs = sinusoid_freqs_constant(&mut b)?;
     let fixed = ae::prep_fixed(&mut b, cfg, state)?;
+    let atemb = ae::time_embed_steps(&mut b, cfg, asig, freqs, steps)?;
     let mut video: Option<VideoStream> = None;
     for step in 0..steps {
         (xv, xa) = b.scoped(&format!("step{step}"), |b| {
@@ -106,8 +109,8 @@ pub fn build_joint_loop_graph(cfg: &WamConfig, weights: &WeightStore, spec: &Wam
                 }
             };
             video.get_or_insert(s);
-            let tsa = sinusoid_of_step(b, asig, freqs, step, [1, 1], 0)?;
-            let sa = ae::prep_step(b, cfg, &fixed, xa, tsa)?;
+            let ta = atemb.step(b, step)?;
+            let sa = ae::prep_step(b, cfg, &fixed, xa, ta)?;
             let (s, gate) = video_branches(b, &s, branches)?;
             let sa = ae::branches(b, &sa, branches)?;
             let (vs, av) = joint_layers(b, cfg, &s, &sa, &contexts, false, gate)?;

@@ -4,7 +4,6 @@ use super::params::{axes, kernel_params, u};
 use super::{Loc, LowerCx, Params};
 use crate::backend::wgpu::pipelines::{Entry, KernelKey};
 use crate::error::Result;
-use crate::graph::builder::broadcast_strides;
 use crate::graph::{Binary, Node, Op, Unary};
 
 kernel_params! {
@@ -22,15 +21,19 @@ kernel_params! {
     }
 
     /// Broadcast binary of rank ≤ 6 (op 0 add, 1 sub, 2 mul, 3 div): the out
-    /// shape and each operand's strides per axis.
+    /// shape, and each operand's element offset and strides per axis (views read in place).
     pub struct BinaryParams {
         n: u32,
         op: u32,
         rank: u32,
-        _pad0: u32,
+        a_offset: u32,
         shape: [[u32; 4]; 2],
         a_strides: [[u32; 4]; 2],
         b_strides: [[u32; 4]; 2],
+        b_offset: u32,
+        _pad0: u32,
+        _pad1: u32,
+        _pad2: u32,
     }
 
     /// x + g ⊙ y over x [B, len, d], g read at an offset by batch/row strides (`Views::row`).
@@ -80,14 +83,18 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
                 Binary::Mul => 2,
                 Binary::Div => 3,
             };
+            let (a_offset, a_strides) = cx.views.broadcast(node.inputs[0], shapes[0], &node.shape);
+            let (b_offset, b_strides) = cx.views.broadcast(node.inputs[1], shapes[1], &node.shape);
             let p = BinaryParams {
                 n: u(n),
                 op,
                 rank: u(rank),
-                _pad0: 0,
+                a_offset: u(a_offset),
                 shape: axes(&node.shape, 1),
-                a_strides: axes(&broadcast_strides(shapes[0], &node.shape), 0),
-                b_strides: axes(&broadcast_strides(shapes[1], &node.shape), 0),
+                a_strides: axes(&a_strides, 0),
+                b_strides: axes(&b_strides, 0),
+                b_offset: u(b_offset),
+                ..Default::default()
             };
             (Entry::Binary, Params::of(&p), vec![(1, a), (2, ins[1].buf().clone()), (3, o)])
         }
