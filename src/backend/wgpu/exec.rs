@@ -133,10 +133,12 @@ impl WgpuExec {
             max_groups: gpu.limits.max_compute_workgroups_per_dimension,
             loop_budget: gpu.loop_budget(),
             dummy: &dummy,
+            graph: g,
             views: &views,
             out: vec![],
             x_textures: Default::default(),
             packed_textures: Default::default(),
+            input_textures: Default::default(),
             scratch: vec![],
         };
         let mut ops = vec![];
@@ -153,8 +155,12 @@ impl WgpuExec {
         }
         let dispatches = cx.out;
         keep.extend(cx.scratch);
-        let textures: Vec<wgpu::Texture> =
-            cx.x_textures.into_values().map(|t| t.texture).chain(cx.packed_textures.into_values().map(|(t, _)| t)).collect();
+        let textures: Vec<wgpu::Texture> = cx
+            .x_textures
+            .into_values()
+            .map(|t| t.texture)
+            .chain(cx.packed_textures.into_values().chain(cx.input_textures.into_values()).map(|(t, _)| t))
+            .collect();
         let texture_bytes: u64 = textures.iter().map(pool::texture_bytes).sum();
         let recorded = record(be, &dispatches, &ops, &mut keep)?;
         let inputs = g

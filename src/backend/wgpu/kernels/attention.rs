@@ -5,7 +5,7 @@ use super::{Loc, LowerCx, Params};
 use crate::backend::wgpu::pipelines::{Entry, KernelKey};
 use crate::backend::wgpu::variants::Tiling;
 use crate::error::Result;
-use crate::graph::{AttnCfg, MaskKind};
+use crate::graph::{AttnCfg, MaskKind, Node};
 
 kernel_params! {
     /// q [batch, lq, n_heads·head_dim]; keys/values in segments of l1 and l2
@@ -26,7 +26,7 @@ kernel_params! {
     }
 }
 
-pub fn lower(cx: &mut LowerCx, cfg: &AttnCfg, shapes: &[&[usize]], ins: &[&Loc], out: &wgpu::Buffer) -> Result<()> {
+pub fn lower(cx: &mut LowerCx, cfg: &AttnCfg, node: &Node, shapes: &[&[usize]], ins: &[&Loc], out: &wgpu::Buffer) -> Result<()> {
     if cfg.head_dim > 256 {
         crate::bail!(Unsupported, "attention head_dim {} > 256", cfg.head_dim);
     }
@@ -76,7 +76,7 @@ pub fn lower(cx: &mut LowerCx, cfg: &AttnCfg, shapes: &[&[usize]], ins: &[&Loc],
     let iters_row4 = lt * (d / 2 + 1) + d;
     let iters_wg = lt.div_ceil(64) * (d + 64 + 32) + 8;
     if cx.variants.tiling == Tiling::Cpu && cx.variants.textures && cfg.head_dim.is_multiple_of(4) && cx.fits_loop_budget(iters_row4) {
-        if let Some(views) = pack_kv_textures(cx, cfg, b, l1, l2, ins)? {
+        if let Some(views) = pack_kv_textures(cx, cfg, node, b, l1, l2, ins)? {
             if b * cfg.n_heads > cx.max_groups as usize {
                 crate::bail!(Device, "attention: batch × heads = {} exceeds the workgroup grid limit", b * cfg.n_heads);
             }
@@ -115,11 +115,14 @@ pub fn lower(cx: &mut LowerCx, cfg: &AttnCfg, shapes: &[&[usize]], ins: &[&Loc],
 
 /// Packs K and V of each segment into rgba32float textures for `attn_tex4` (pack_x of the texture
 /// linears: texel (t, row) = values 4t..4t+3 of the row); views in binding order K1 V1 K2 V2, the
-/// second segment's bound to the first's when absent. None where a texture would exceed the
-/// device's 2-D size or the pack's grid: the buffer kernels serve those.
+/// second segment's bound to the first's when absent. K and V that are graph inputs (the cached
+/// video K/V every action step reads) are packed once per run, not per attention. None where a
+/// texture would exceed the device's 2-D size or the pack's grid: the buffer kernels serve those.
+#[allow(clippy::too_many_arguments)]
 fn pack_kv_textures(
     cx: &mut LowerCx,
     cfg: &AttnCfg,
+    node: &Node,
     b: usize,
     l1: usize,
     l2: usize,
@@ -129,14 +132,18 @@ fn pack_kv_textures(
     if !cx.fits_packed_texture(width, b * l1) || (cfg.two_segments && !cx.fits_packed_texture(width, b * l2)) {
         return Ok(None);
     }
-    let mut segs = vec![(ins[1].buf().clone(), l1, 0u8), (ins[2].buf().clone(), l1, 1u8)];
+    let mut segs = vec![(1, l1, 0u8), (2, l1, 1u8)];
     if cfg.two_segments {
-        segs.push((ins[3].buf().clone(), l2, 2));
-        segs.push((ins[4].buf().clone(), l2, 3));
+        segs.push((3, l2, 2));
+        segs.push((4, l2, 3));
     }
     let mut views = vec![];
-    for (src, l, slot) in segs {
-        views.push(cx.pack_texture(src, 4 * width, width, b * l, slot));
+    for (at, l, slot) in segs {
+        let src = ins[at].buf().clone();
+        views.push(match cx.input_root(node.inputs[at]) {
+            Some(input) => cx.pack_input_texture(input, src, 4 * width, width, b * l),
+            None => cx.pack_texture(src, 4 * width, width, b * l, slot),
+        });
     }
     if !cfg.two_segments {
         views.push(views[0].clone());

@@ -27,7 +27,7 @@ use super::pool;
 use super::upload::GpuWeight;
 use super::variants::Variants;
 use crate::error::Result;
-use crate::graph::{Node, Op};
+use crate::graph::{Graph, Node, Op};
 use linear::LinearTexParams;
 use params::u;
 
@@ -76,6 +76,8 @@ pub struct LowerCx<'a> {
     pub loop_budget: Option<u64>,
     /// A small buffer bound where a kernel's optional input is absent.
     pub dummy: &'a wgpu::Buffer,
+    /// The graph being lowered.
+    pub graph: &'a Graph,
     /// Slices read in place by their consumers (`views.rs`).
     pub views: &'a super::views::Views,
     pub out: Vec<Dispatch>,
@@ -85,6 +87,10 @@ pub struct LowerCx<'a> {
     /// (width, height, slot): K1 V1 K2 V2 of the texture attention (slots 0-3), QKV of the
     /// texture delta rule (4). Nodes of one shape share them.
     pub packed_textures: HashMap<(usize, usize, u8), (wgpu::Texture, wgpu::TextureView)>,
+    /// Graph inputs packed into textures of their own, by node: inputs do not change during a
+    /// run, so they are packed once, at their first use (the action steps' video K/V).
+    /// By (node, width, rows).
+    pub input_textures: HashMap<(usize, usize, usize), (wgpu::Texture, wgpu::TextureView)>,
     /// Buffers a kernel needs between its own dispatches (the delta rule's carried state):
     /// kept alive by the executable.
     pub scratch: Vec<wgpu::Buffer>,
@@ -138,6 +144,38 @@ impl LowerCx<'_> {
         view
     }
 
+    /// The graph input whose buffer node `i` is (itself, or through reshapes), if any.
+    pub fn input_root(&self, mut i: usize) -> Option<usize> {
+        loop {
+            match self.graph.nodes[i].op {
+                Op::Input { .. } => return Some(i),
+                Op::Reshape => i = self.graph.nodes[i].inputs[0],
+                _ => return None,
+            }
+        }
+    }
+
+    /// As `pack_texture` for graph input `node`, in a texture of its own, packed at its first
+    /// use only.
+    pub fn pack_input_texture(&mut self, node: usize, src: wgpu::Buffer, k: usize, width: usize, rows: usize) -> wgpu::TextureView {
+        if let Some((_, view)) = self.input_textures.get(&(node, width, rows)) {
+            return view.clone();
+        }
+        let t = pool::create_texture(
+            &self.gpu.device,
+            &self.gpu.counters,
+            width,
+            rows,
+            wgpu::TextureFormat::Rgba32Float,
+            "sgwam.input_texture",
+        );
+        let view = t.create_view(&Default::default());
+        self.input_textures.insert((node, width, rows), (t, view.clone()));
+        let p = LinearTexParams { m: u(rows), k: u(k), n: 0, n0: 0, nc: 0, k4p: u(width), has_bias: 0, has_res: 0, mp: u(rows), row0: 0 };
+        self.push_pack_x(src, view.clone(), p);
+        view
+    }
+
     /// pack_x of x [p.m, p.k] (`src`) into the k4p × mp texture `view`: pack_x4 (vec4 loads)
     /// where k % 4 == 0.
     pub fn push_pack_x(&mut self, src: wgpu::Buffer, view: wgpu::TextureView, p: LinearTexParams) {
@@ -165,7 +203,7 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
     match &node.op {
         Op::Linear { .. } => linear::lower_linear(cx, node, shapes, ins, out),
         Op::MatMul { trans_b } => linear::lower_matmul(cx, *trans_b, shapes, ins, out),
-        Op::Attention(cfg) => attention::lower(cx, cfg, shapes, ins, out),
+        Op::Attention(cfg) => attention::lower(cx, cfg, node, shapes, ins, out),
         Op::Softmax | Op::RmsNorm { .. } | Op::LayerNorm { .. } | Op::Modulate { .. } => norm::lower(cx, node, shapes, ins, out),
         Op::Unary(_) | Op::Glu(_) | Op::Binary(_) | Op::Affine { .. } | Op::GatedResidual => elementwise::lower(cx, node, shapes, ins, out),
         Op::Rope(cfg) => rope::lower(cx, cfg, shapes, ins, out),
