@@ -234,6 +234,43 @@ fn modulate_and_gated_residual() {
     }
 }
 
+/// An activation folded into the linear that produces its input (`backend/wgpu/epilogue.rs`):
+/// every linear path (row blocks, subgroups, textures, GPU tiles) applies it after the bias.
+/// The fused graph runs as many dispatches as the linear alone.
+#[test]
+fn linear_with_a_fused_activation() {
+    let acts = [Unary::Silu, Unary::GeluTanh, Unary::GeluErf, Unary::Relu];
+    for (i, &(m, k, n)) in [(1, 64, 8), (9, 64, 384), (37, 96, 130), (130, 33, 200)].iter().enumerate() {
+        for (j, dt) in [DType::F32, DType::BF16].into_iter().enumerate() {
+            // Each activation on every shape once over the two dtypes.
+            for act in [acts[(i + 2 * j) % 4], acts[(i + 2 * j + 1) % 4]] {
+                let name = format!("linear+{act:?} m{m} k{k} n{n} {}", dt.name());
+                let mut ws = WeightStore::new();
+                let mut rng = Rng::new(hash(&name) ^ 13);
+                rand_weight(&mut ws, &mut rng, "l.weight", &[n, k], dt, 2.0 / (k as f32).sqrt());
+                rand_weight(&mut ws, &mut rng, "l.bias", &[n], DType::F32, 0.5);
+                let tol = if dt == DType::F32 { TOL_F32 } else { TOL_16 };
+                let build = |fused: bool| {
+                    Case::build(&name, tol, ws.clone(), |b, ins, rng| {
+                        let x = rand_input(b, ins, rng, "x", &[m, k], 1.0);
+                        let y = b.linear(x, "l", n, true).unwrap();
+                        let y = if fused { b.unary(y, act) } else { y };
+                        b.output("y", y);
+                    })
+                };
+                let case = build(true);
+                case.check();
+                for v in variants() {
+                    let be = gpu().with_variants(v);
+                    let fused = be.compile_exec(&case.graph, &case.weights).unwrap().stats.dispatches;
+                    let alone = be.compile_exec(&build(false).graph, &case.weights).unwrap().stats.dispatches;
+                    assert_eq!(fused, alone, "{name} [{}]: the activation runs no dispatch of its own", v.describe());
+                }
+            }
+        }
+    }
+}
+
 /// `ada_values`' rows read in place (`backend/wgpu/views.rs`): temb [B, T, 6·d] plus the table,
 /// six slices feeding modulate (RMS and LayerNorm), gated_residual, a broadcast binary and, for
 /// one row, a unary (so that row stays a copy). Per-step AdaLN (T = 1), per-token (T > 1, joint mode) and a width off

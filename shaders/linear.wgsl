@@ -29,12 +29,13 @@ struct MatmulParams {
 @group(0) @binding(4) var<storage, read> R: array<f32>;
 @group(0) @binding(5) var<storage, read_write> Y: array<f32>;
 
-// Adds bias and residual, stores one value if in range.
+// Adds bias, the fused activation and residual, stores one value if in range.
 fn store(row: u32, c: u32, v: f32) {
     let M = P.m; let N = P.n; let n0 = P.n0; let nc = P.nc;
     if (row >= M || c >= nc) { return; }
     var o = v;
     if (P.has_bias != 0u) { o = o + B[n0 + c]; }
+    if (P.act != 0u) { o = act(P.act - 1u, o); }
     let idx = row * N + n0 + c;
     if (P.has_res != 0u) { o = o + R[idx]; }
     Y[idx] = o;

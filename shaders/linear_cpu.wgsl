@@ -23,6 +23,7 @@ fn store(row: u32, c: u32, v: f32) {
     if (row >= M || c >= nc) { return; }
     var o = v;
     if (P.has_bias != 0u) { o = o + B[n0 + c]; }
+    if (P.act != 0u) { o = act(P.act - 1u, o); }
     let idx = row * N + n0 + c;
     if (P.has_res != 0u) { o = o + R[idx]; }
     Y[idx] = o;

@@ -44,6 +44,7 @@ fn store4(row: u32, c: u32, v: vec4<f32>) {
         if (c + j < nc) {
             var o = v[j];
             if (P.has_bias != 0u) { o = o + B[n0 + c + j]; }
+            if (P.act != 0u) { o = act(P.act - 1u, o); }
             let idx = y_row(row) * N + n0 + c + j;
             if (P.has_res != 0u) { o = o + R[idx]; }
             Y[idx] = o;

@@ -74,6 +74,7 @@ fn store4(row: u32, c: u32, v: vec4<f32>) {
         if (c + j < nc) {
             var o = v[j];
             if (P.has_bias != 0u) { o = o + B[n0 + c + j]; }
+            if (P.act != 0u) { o = act(P.act - 1u, o); }
             let idx = y_row(row) * N + n0 + c + j;
             if (P.has_res != 0u) { o = o + R[idx]; }
             Y[idx] = o;
@@ -218,7 +219,8 @@ override W_DTYPE: u32 = 0u; // 0 f32, 1 f16, 2 bf16
 
 // `LinearTexParams` in src/backend/wgpu/kernels/linear.rs: y [m, n] (+ bias)
 // (+ residual) from x [m, k], packed into a k4p × mp texture, and a weight
-// texture that writes columns [n0, n0 + nc) of y. Flags are 0 or 1.
+// texture that writes columns [n0, n0 + nc) of y. Flags are 0 or 1; act as in
+// LinearParams (shaders/linear_params.wgsl).
 struct LinearTexParams {
     m: u32,
     k: u32,
@@ -231,6 +233,7 @@ struct LinearTexParams {
     mp: u32,
     // Row of y that row 0 of x's texture writes (a chunk of a conv3d's output pixels).
     row0: u32,
+    act: u32,
 }
 
 @group(0) @binding(0) var<uniform> P: LinearTexParams;

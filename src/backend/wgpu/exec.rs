@@ -6,6 +6,7 @@
 use std::sync::Arc;
 
 use super::counters::Counters;
+use super::epilogue::Epilogues;
 use super::kernels::{self, Loc, LowerCx};
 use super::plan::{self, MemoryPlan};
 use super::pool;
@@ -119,13 +120,15 @@ impl WgpuExec {
         let gpu = &be.gpu;
         let external = external_inputs(g, opts)?;
         let views = Views::find(g);
-        let mp: MemoryPlan = plan::plan_except(g, &external, &views.alias_of());
+        let epilogues = Epilogues::find(g);
+        let alias_of: Vec<Option<usize>> = views.alias_of().into_iter().enumerate().map(|(i, v)| v.or(epilogues.folded_into(i))).collect();
+        let mp: MemoryPlan = plan::plan_except(g, &external, &alias_of);
         check_slot_sizes(g, &mp, gpu.max_binding())?;
         let slots: Vec<wgpu::Buffer> = mp.slot_bytes.iter().map(|&b| be.pool.acquire(&gpu.device, b)).collect();
         let mut keep = vec![];
         let dummy = pool::create(&gpu.device, &gpu.counters, 16, pool::USAGE, "sgwam.dummy");
         keep.push(dummy.clone());
-        let (locs, held) = place_nodes(be, g, weights, opts, &external, &views, &mp, &slots, &mut keep)?;
+        let (locs, held) = place_nodes(be, g, weights, opts, &external, &alias_of, &mp, &slots, &mut keep)?;
         // Lowering.
         let mut cx = LowerCx {
             gpu,
@@ -135,6 +138,8 @@ impl WgpuExec {
             dummy: &dummy,
             graph: g,
             views: &views,
+            epilogues: &epilogues,
+            current: 0,
             out: vec![],
             x_textures: Default::default(),
             packed_textures: Default::default(),
@@ -143,12 +148,13 @@ impl WgpuExec {
         };
         let mut ops = vec![];
         for (i, node) in g.nodes.iter().enumerate() {
-            if node.op.is_leaf() || matches!(node.op, Op::Reshape) || views.is_elided(i) {
+            if node.op.is_leaf() || matches!(node.op, Op::Reshape) || views.is_elided(i) || epilogues.folded_into(i).is_some() {
                 continue;
             }
             let shapes: Vec<&[usize]> = node.inputs.iter().map(|&j| g.nodes[j].shape.as_slice()).collect();
             let ins: Vec<&Loc> = node.inputs.iter().map(|&j| locs[j].as_ref().expect("inputs placed")).collect();
             let out = locs[i].as_ref().expect("computed values have a slot").buf().clone();
+            cx.current = i;
             kernels::lower(&mut cx, node, &shapes, &ins, &out)?;
             let name: Arc<str> = node.name.as_str().into();
             ops.resize(cx.out.len(), (node.op.kind(), name));
@@ -474,7 +480,7 @@ fn place_nodes(
     weights: &WeightStore,
     opts: &CompileOptions,
     external: &[usize],
-    views: &Views,
+    alias_of: &[Option<usize>],
     mp: &MemoryPlan,
     slots: &[wgpu::Buffer],
     keep: &mut Vec<wgpu::Buffer>,
@@ -509,8 +515,9 @@ fn place_nodes(
             Op::Input { name } if external.contains(&i) => {
                 opts.bound_inputs.iter().find(|(n, _)| n == name).map(|(_, b)| Loc::Buf(b.clone()))
             }
-            // An elided slice reads its root in place (`views.rs`).
-            _ if views.is_elided(i) => locs[views.root(i)].clone(),
+            // An elided slice reads its root in place (`views.rs`); a folded activation is its
+            // linear's output (`epilogue.rs`).
+            _ if alias_of[i].is_some() => locs[alias_of[i].unwrap()].clone(),
             // A reshape aliases its input, weights and constants included.
             Op::Reshape => locs[node.inputs[0]].clone(),
             _ => mp.slot_of[i].map(|s| Loc::Buf(slots[s].clone())),

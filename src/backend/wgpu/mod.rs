@@ -4,6 +4,7 @@
 
 pub mod counters;
 pub mod device;
+pub mod epilogue;
 pub mod exec;
 pub mod kernels;
 pub mod pipelines;

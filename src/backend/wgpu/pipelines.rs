@@ -73,6 +73,11 @@ impl Family {
         }
     }
     /// Families whose kernels read `LinearParams` (`shaders/linear_params.wgsl`).
+    /// Families that apply activations (`shaders/activation.wgsl`): the unary kernels, and the
+    /// linears' fused epilogue.
+    fn applies_activations(self) -> bool {
+        matches!(self, Family::Elementwise | Family::Linear | Family::LinearCpu | Family::LinearCpuSg | Family::LinearCpuTex)
+    }
     fn reads_linear_params(self) -> bool {
         matches!(self, Family::Linear | Family::LinearCpu | Family::LinearCpuSg)
     }
@@ -98,6 +103,7 @@ impl Family {
 }
 
 const COMMON: &str = include_str!("../../../shaders/common.wgsl");
+const ACTIVATION: &str = include_str!("../../../shaders/activation.wgsl");
 const LINEAR_PARAMS: &str = include_str!("../../../shaders/linear_params.wgsl");
 const WEIGHTS: &str = include_str!("../../../shaders/weights.wgsl");
 const REDUCE_SHARED: &str = include_str!("../../../shaders/reduce_shared.wgsl");
@@ -238,6 +244,9 @@ pub fn module_source(family: Family, subgroups: bool) -> String {
     // directive) once the device has `Features::SUBGROUP`.
     let mut s = String::new();
     s.push_str(COMMON);
+    if family.applies_activations() {
+        s.push_str(ACTIVATION);
+    }
     if family.reads_linear_params() {
         s.push_str(LINEAR_PARAMS);
     }

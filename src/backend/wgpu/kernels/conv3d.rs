@@ -222,6 +222,7 @@ fn lower_conv_tex(
             has_res: cfg.residual.into(),
             mp: u(chunk),
             row0: u(m0),
+            act: 0,
         };
         push_weight_textures(cx, &node.name, w, &view, lp, [b.clone(), r.clone(), out.clone()])?;
     }

@@ -23,6 +23,9 @@ kernel_params! {
         ldw: u32,
         has_bias: u32,
         has_res: u32,
+        /// 0, or 1 + the `unary_code` of an activation applied after the bias (a fused
+        /// epilogue: `epilogue.rs`).
+        act: u32,
     }
 
     /// The texture linears and `pack_x` (`shaders/linear_cpu_tex.wgsl`): as
@@ -39,6 +42,8 @@ kernel_params! {
         mp: u32,
         /// The row of y that row 0 of x's texture writes (conv3d output chunks).
         row0: u32,
+        /// As `LinearParams::act`.
+        act: u32,
     }
 
     /// Batched matmul C[b] [m, n] = A[b] [m, k] × B[b] ([k, n], or [n, k] when trans_b).
@@ -197,6 +202,7 @@ pub fn lower_linear(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&
             ldw: u(ch.ldw),
             has_bias: bias.into(),
             has_res: residual.into(),
+            act: cx.epilogues.act_param(cx.current),
         });
         let gx = ch.count.div_ceil(per_group.0);
         let gy = m.div_ceil(per_group.1);
@@ -218,6 +224,7 @@ fn lower_linear_tex(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&
     let k4p = upload::tex_width(k) / 4;
     let mp = m.next_multiple_of(TEX_ROW_PAD);
     let x_value = node.inputs[0];
+    let act = cx.epilogues.act_param(cx.current);
     let xt = cx.x_texture(k4p, mp);
     let xview = xt.view.clone();
     // pack_x reads m, k, k4p and mp; each weight texture sets its columns n0, nc.
@@ -232,6 +239,7 @@ fn lower_linear_tex(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&
         has_res: residual.into(),
         mp: u(mp),
         row0: 0,
+        act,
     };
     if xt.holds != Some(x_value) {
         xt.holds = Some(x_value);

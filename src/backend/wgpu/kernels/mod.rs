@@ -80,6 +80,10 @@ pub struct LowerCx<'a> {
     pub graph: &'a Graph,
     /// Slices read in place by their consumers (`views.rs`).
     pub views: &'a super::views::Views,
+    /// Activations folded into the linears that produce their inputs (`epilogue.rs`).
+    pub epilogues: &'a super::epilogue::Epilogues,
+    /// The node being lowered.
+    pub current: usize,
     pub out: Vec<Dispatch>,
     /// x textures of the texture linears by (width, height) in texels.
     pub x_textures: HashMap<(usize, usize), XTexture>,
@@ -139,7 +143,19 @@ impl LowerCx<'_> {
             (t, v)
         });
         let view = view.clone();
-        let p = LinearTexParams { m: u(rows), k: u(k), n: 0, n0: 0, nc: 0, k4p: u(width), has_bias: 0, has_res: 0, mp: u(rows), row0: 0 };
+        let p = LinearTexParams {
+            m: u(rows),
+            k: u(k),
+            n: 0,
+            n0: 0,
+            nc: 0,
+            k4p: u(width),
+            has_bias: 0,
+            has_res: 0,
+            mp: u(rows),
+            row0: 0,
+            act: 0,
+        };
         self.push_pack_x(src, view.clone(), p);
         view
     }
@@ -171,7 +187,19 @@ impl LowerCx<'_> {
         );
         let view = t.create_view(&Default::default());
         self.input_textures.insert((node, width, rows), (t, view.clone()));
-        let p = LinearTexParams { m: u(rows), k: u(k), n: 0, n0: 0, nc: 0, k4p: u(width), has_bias: 0, has_res: 0, mp: u(rows), row0: 0 };
+        let p = LinearTexParams {
+            m: u(rows),
+            k: u(k),
+            n: 0,
+            n0: 0,
+            nc: 0,
+            k4p: u(width),
+            has_bias: 0,
+            has_res: 0,
+            mp: u(rows),
+            row0: 0,
+            act: 0,
+        };
         self.push_pack_x(src, view.clone(), p);
         view
     }
