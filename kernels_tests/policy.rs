@@ -341,3 +341,27 @@ fn evicted_text_encoder_frees_its_device_weights_and_changes_nothing() {
     let cpu = Policy::load(&dir, Box::new(CpuBackend)).unwrap();
     assert!(cpu.memory_report().iter().all(|m| m.device_bytes.is_none()));
 }
+
+/// `sgwam info --memory` loads the bundle on the device, runs one inference and prints every
+/// component's bytes on disk, on the device and its peak activations, as the bundle's own sizes.
+#[test]
+fn info_memory_reports_every_component() {
+    let dir = tiny_bundle("info");
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_sgwam")).args(["info", dir.to_str().unwrap(), "--memory"]).output().unwrap();
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{out}\n{}", String::from_utf8_lossy(&o.stderr));
+    let b = sgwam::bundle::Bundle::open(&dir).unwrap();
+    for (name, c) in
+        [("planner", Component::Planner), ("text_encoder", Component::TextEncoder), ("vae", Component::Vae), ("wam", Component::Wam)]
+    {
+        let row =
+            out.lines().rev().find(|l| l.split_whitespace().next() == Some(name)).unwrap_or_else(|| panic!("no {name} row in\n{out}"));
+        let cols: Vec<f64> = row.split_whitespace().skip(1).map(|v| v.parse().unwrap()).collect();
+        assert_eq!(cols.len(), 3, "{row}");
+        let disk = b.store(c).nbytes() as f64 / 1048576.0;
+        assert!((cols[0] - disk).abs() <= 0.05, "{name}: disk {} MiB vs the bundle's {disk:.2}", cols[0]);
+        assert!(cols[1] > 0.0 && cols[2] > 0.0, "{name}: device and activation bytes are measured: {row}");
+    }
+    assert!(out.contains("peak RSS"), "{out}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -155,8 +155,18 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
-    /// Summarize a bundle: components, parameter counts, dtypes, views, statistics.
-    Info { dir: PathBuf },
+    /// Summarize a bundle: components, parameter counts, dtypes, bytes on disk, views, sampler.
+    Info {
+        dir: PathBuf,
+        /// Also load it on a backend and run one inference on the built-in test images, then
+        /// print per component the bytes on disk, on the device and the peak activation bytes,
+        /// and the process's peak RSS (for sgwam-2b on a CPU adapter this takes minutes).
+        #[arg(long)]
+        memory: bool,
+        /// The backend `--memory` loads on.
+        #[arg(long, default_value = "wgpu")]
+        backend: BackendChoice,
+    },
     /// List GPU adapters with backend, type, features, key limits and chosen kernel variants.
     Devices,
     /// Run one component on a golden file's inputs and print each output's error.
@@ -399,7 +409,7 @@ fn graph(bundle: Option<PathBuf>, mode: Option<String>, cfg: Option<f32>, json: 
     Ok(())
 }
 
-fn info(dir: &std::path::Path) -> sgwam::Result<()> {
+fn info(dir: &std::path::Path, memory: Option<BackendChoice>, device: Option<&str>) -> sgwam::Result<()> {
     let b = sgwam::bundle::Bundle::open(dir)?;
     println!("bundle {} ({:?})", dir.display(), b.dims);
     for c in sgwam::bundle::manifest::Component::ALL {
@@ -408,10 +418,32 @@ fn info(dir: &std::path::Path) -> sgwam::Result<()> {
         for (_, w) in store.iter() {
             *dtypes.entry(w.dtype.name()).or_insert(0usize) += w.numel();
         }
-        println!("  {:<13} {:>12} parameters in {:>4} tensors  {:?}", c.name(), b.param_count(c), store.len(), dtypes);
+        println!(
+            "  {:<13} {:>12} parameters in {:>4} tensors, {:>9.1} MiB  {:?}",
+            c.name(),
+            b.param_count(c),
+            store.len(),
+            store.nbytes() as f64 / 1048576.0,
+            dtypes
+        );
     }
     println!("  views: {}", b.cameras().join(", "));
     println!("  sampler: {:?}", b.sampler);
+    let Some(kind) = memory else { return Ok(()) };
+    drop(b);
+    let be = backend(kind, device)?;
+    eprintln!("sgwam info: loading on {} and running one inference on the built-in test images", be.name());
+    let mut policy = sgwam::policy::Policy::load(dir, be)?;
+    let obs = sgwam::policy::bench::test_observation(&policy);
+    policy.warm_up(&obs, &sgwam::policy::InferOptions { seed: Some(0), ..Default::default() })?;
+    print!(
+        "memory per component (text encoder {} after use):\n{}",
+        if policy.evicts_text_encoder() { "evicted" } else { "kept" },
+        sgwam::policy::memory::format_memory_table(&policy.memory_report())
+    );
+    if let Some(r) = sgwam::policy::memory::peak_rss_bytes() {
+        println!("peak RSS {:.1} MiB", r as f64 / 1048576.0);
+    }
     Ok(())
 }
 
@@ -439,7 +471,7 @@ fn main() -> ExitCode {
     let r = match cli.cmd {
         Cmd::Run(args) => run(cli.device.as_deref(), args),
         Cmd::Serve(args) => serve(cli.device.as_deref(), args),
-        Cmd::Info { dir } => info(&dir),
+        Cmd::Info { dir, memory, backend: kind } => info(&dir, memory.then_some(kind), cli.device.as_deref()),
         Cmd::Graph { bundle, mode, cfg, json } => graph(bundle, mode, cfg, json),
         Cmd::Devices => devices(),
         Cmd::Bench { bundle, preset, mode, steps, cfg, iters, sampler_loop, backend: kind, vs_cpu, profile, json } => (|| {
