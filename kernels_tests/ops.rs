@@ -271,6 +271,57 @@ fn linear_with_a_fused_activation() {
     }
 }
 
+/// A gated residual `x + g ⊙ linear(h)` folded into the linear (`backend/wgpu/epilogue.rs`), on
+/// every linear path: the gate broadcast per batch (AdaLN per step), per token (joint mode) and
+/// as a row of the stacked AdaLN values read in place, after a fused activation too. The fused
+/// graph runs as many dispatches as the linear alone (plus the ada add and its unread rows).
+#[test]
+fn linear_with_a_fused_gated_residual() {
+    for &(bn, t, k, n, per_token, ada, act) in &[
+        (1, 9, 64, 64, false, true, false),
+        (2, 5, 32, 40, true, false, false),
+        (1, 37, 96, 130, false, false, true),
+        (2, 70, 64, 48, true, true, true),
+    ] {
+        for dt in [DType::F32, DType::BF16] {
+            let name = format!("linear+gated b{bn} t{t} k{k} n{n} per_token{per_token} ada{ada} act{act} {}", dt.name());
+            let mut ws = WeightStore::new();
+            let mut rng = Rng::new(hash(&name) ^ 17);
+            rand_weight(&mut ws, &mut rng, "l.weight", &[n, k], dt, 1.0 / (k as f32).sqrt());
+            rand_weight(&mut ws, &mut rng, "l.bias", &[n], DType::F32, 0.5);
+            rand_weight(&mut ws, &mut rng, "blk.scale_shift_table", &[6, n], DType::F32, 0.5);
+            let tol = if dt == DType::F32 { TOL_F32 } else { TOL_16 };
+            let build = |fused: bool| {
+                Case::build(&name, tol, ws.clone(), |b, ins, rng| {
+                    let x = rand_input(b, ins, rng, "x", &[bn, t, n], 1.0);
+                    let h = rand_input(b, ins, rng, "h", &[bn, t, k], 1.0);
+                    let gr = if per_token { t } else { 1 };
+                    let g = if ada {
+                        let temb = rand_input(b, ins, rng, "temb", &[bn, gr, 6 * n], 0.5);
+                        sgwam::model::ltx::timestep::ada_values(b, "blk.scale_shift_table", temb, 6, n).unwrap()[2]
+                    } else {
+                        rand_input(b, ins, rng, "g", &[if per_token { bn } else { 1 }, gr, n], 0.5)
+                    };
+                    let l = b.linear(h, "l", n, true).unwrap();
+                    let l = if act { b.unary(l, Unary::GeluTanh) } else { l };
+                    let y = if fused { b.gated_residual(x, g, l).unwrap() } else { l };
+                    b.output("y", y);
+                })
+            };
+            let case = build(true);
+            case.check();
+            for v in variants() {
+                let be = gpu().with_variants(v);
+                let fused = be.compile_exec(&case.graph, &case.weights).unwrap().stats.dispatches;
+                let alone = be.compile_exec(&build(false).graph, &case.weights).unwrap().stats.dispatches;
+                // Without the gated residual, the gate row is a slice nobody reads: still copied.
+                let alone = alone - usize::from(ada);
+                assert_eq!(fused, alone, "{name} [{}]: the gated residual runs no dispatch of its own", v.describe());
+            }
+        }
+    }
+}
+
 /// `ada_values`' rows read in place (`backend/wgpu/views.rs`): temb [B, T, 6·d] plus the table,
 /// six slices feeding modulate (RMS and LayerNorm), gated_residual, a broadcast binary and, for
 /// one row, a unary (so that row stays a copy). Per-step AdaLN (T = 1), per-token (T > 1, joint mode) and a width off

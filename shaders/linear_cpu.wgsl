@@ -17,6 +17,7 @@ override W_DTYPE: u32 = 0u; // 0 f32, 1 f16, 2 bf16
 @group(0) @binding(3) var<storage, read> B: array<f32>;
 @group(0) @binding(4) var<storage, read> R: array<f32>;
 @group(0) @binding(5) var<storage, read_write> Y: array<f32>;
+@group(0) @binding(11) var<storage, read> GATE: array<f32>;
 
 fn store(row: u32, c: u32, v: f32) {
     let M = P.m; let N = P.n; let n0 = P.n0; let nc = P.nc;
@@ -25,7 +26,10 @@ fn store(row: u32, c: u32, v: f32) {
     if (P.has_bias != 0u) { o = o + B[n0 + c]; }
     if (P.act != 0u) { o = act(P.act - 1u, o); }
     let idx = row * N + n0 + c;
-    if (P.has_res != 0u) { o = o + R[idx]; }
+    if (P.gate != 0u) {
+        let g = P.gate_offset + (row / P.gate_len) * P.gate_stride_b + (row % P.gate_len) * P.gate_stride_r + n0 + c;
+        o = R[idx] + GATE[g] * o;
+    } else if (P.has_res != 0u) { o = o + R[idx]; }
     Y[idx] = o;
 }
 

@@ -13,4 +13,11 @@ struct LinearParams {
     has_bias: u32,
     has_res: u32,
     act: u32,
+    // Gated residual (gate = 1): y = R + G[row's gate row] ⊙ y instead of y + R, G read at
+    // gate_offset by (batch, row) strides over rows of gate_len (a fused epilogue).
+    gate: u32,
+    gate_len: u32,
+    gate_stride_b: u32,
+    gate_stride_r: u32,
+    gate_offset: u32,
 }

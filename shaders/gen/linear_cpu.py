@@ -61,6 +61,7 @@ override W_DTYPE: u32 = 0u; // 0 f32, 1 f16, 2 bf16
 @group(0) @binding(3) var<storage, read> B: array<f32>;
 @group(0) @binding(4) var<storage, read> R: array<f32>;
 @group(0) @binding(5) var<storage, read_write> Y: array<f32>;
+@group(0) @binding(11) var<storage, read> GATE: array<f32>;
 
 fn y_row(row: u32) -> u32 { return row; }
 """
@@ -75,8 +76,12 @@ fn store4(row: u32, c: u32, v: vec4<f32>) {
             var o = v[j];
             if (P.has_bias != 0u) { o = o + B[n0 + c + j]; }
             if (P.act != 0u) { o = act(P.act - 1u, o); }
-            let idx = y_row(row) * N + n0 + c + j;
-            if (P.has_res != 0u) { o = o + R[idx]; }
+            let yr = y_row(row);
+            let idx = yr * N + n0 + c + j;
+            if (P.gate != 0u) {
+                let g = P.gate_offset + (yr / P.gate_len) * P.gate_stride_b + (yr % P.gate_len) * P.gate_stride_r + n0 + c + j;
+                o = R[idx] + GATE[g] * o;
+            } else if (P.has_res != 0u) { o = o + R[idx]; }
             Y[idx] = o;
         }
     }
@@ -234,6 +239,13 @@ struct LinearTexParams {
     // Row of y that row 0 of x's texture writes (a chunk of a conv3d's output pixels).
     row0: u32,
     act: u32,
+    // Gated residual (gate = 1): y = R + G[row's gate row] ⊙ y instead of y + R, G read at
+    // gate_offset by (batch, row) strides over rows of gate_len (a fused epilogue).
+    gate: u32,
+    gate_len: u32,
+    gate_stride_b: u32,
+    gate_stride_r: u32,
+    gate_offset: u32,
 }
 
 @group(0) @binding(0) var<uniform> P: LinearTexParams;
@@ -244,6 +256,7 @@ struct LinearTexParams {
 @group(0) @binding(3) var<storage, read> B: array<f32>;
 @group(0) @binding(4) var<storage, read> R: array<f32>;
 @group(0) @binding(5) var<storage, read_write> Y: array<f32>;
+@group(0) @binding(11) var<storage, read> GATE: array<f32>;
 @group(0) @binding(7) var<storage, read> XS: array<f32>;
 @group(0) @binding(8) var XO: texture_storage_2d<rgba32float, write>;
 

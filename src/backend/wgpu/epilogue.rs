@@ -1,20 +1,32 @@
-//! Fused epilogues: an activation folded into the linear that produces its input.
+//! Fused epilogues: an activation or a gated residual folded into the linear that produces its
+//! input.
 //!
 //! A linear without a residual whose one consumer is an activation (the DiT and action-expert
 //! FFN's GELU, the timestep MLP's SiLU, the vision tower's MLP) applies it as it stores each
-//! value, after the bias: one dispatch and one round trip through memory fewer. The activation
-//! node then runs nothing and aliases the linear's buffer in the memory plan. The linears call
-//! the same `act` as the unary kernel (`shaders/activation.wgsl`), so results do not change.
+//! value, after the bias; one whose one consumer is the `y` of a gated residual `x + g ⊙ y` (the
+//! DiT and action-expert blocks' attention output and FFN, AdaLN-gated) stores `x + g ⊙ y`
+//! instead. One dispatch and one round trip through memory fewer each. The folded node then runs
+//! nothing and aliases the linear's buffer in the memory plan. The linears compute exactly what
+//! the unfused kernels do (the same `act` of `shaders/activation.wgsl`, the same `x + g·y`).
 
 use crate::graph::{Graph, Op, Unary};
 
 use super::kernels::elementwise::unary_code;
 
+/// A gated residual folded into a linear: its `x` and gate `g` nodes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Gate {
+    pub x: usize,
+    pub g: usize,
+}
+
 #[derive(Clone, Debug, Default)]
 pub struct Epilogues {
     /// Per linear node: the activation it applies.
     act: Vec<Option<Unary>>,
-    /// Per activation node folded into its linear: that linear.
+    /// Per linear node: the gated residual it applies.
+    gate: Vec<Option<Gate>>,
+    /// Per node folded into a linear (an activation, a gated residual): that linear.
     folded_into: Vec<Option<usize>>,
 }
 
@@ -29,17 +41,33 @@ impl Epilogues {
         }
         let outputs: Vec<usize> = g.outputs.iter().map(|&(_, o)| o).collect();
         let mut act = vec![None; n];
+        let mut gate = vec![None; n];
         let mut folded_into = vec![None; n];
+        let sole_linear = |j: usize| matches!(g.nodes[j].op, Op::Linear { residual: false, .. }) && uses[j] == 1 && !outputs.contains(&j);
         for (i, node) in g.nodes.iter().enumerate() {
-            let Op::Unary(u) = node.op else { continue };
-            let j = node.inputs[0];
-            let fits = matches!(g.nodes[j].op, Op::Linear { residual: false, .. }) && uses[j] == 1 && !outputs.contains(&j);
-            if fits {
-                act[j] = Some(u);
-                folded_into[i] = Some(j);
+            match node.op {
+                Op::Unary(u) if sole_linear(node.inputs[0]) => {
+                    act[node.inputs[0]] = Some(u);
+                    folded_into[i] = Some(node.inputs[0]);
+                }
+                // x and g must exist when the linear runs: made before it.
+                // y is the linear, or an activation folded into it that only this reads.
+                Op::GatedResidual => {
+                    let (x, gt, y) = (node.inputs[0], node.inputs[1], node.inputs[2]);
+                    let lin = match folded_into[y] {
+                        Some(l) if uses[y] == 1 && !outputs.contains(&y) => Some(l),
+                        Some(_) => None,
+                        None => sole_linear(y).then_some(y),
+                    };
+                    if let Some(l) = lin.filter(|&l| x < l && gt < l && gate[l].is_none()) {
+                        gate[l] = Some(Gate { x, g: gt });
+                        folded_into[i] = Some(l);
+                    }
+                }
+                _ => {}
             }
         }
-        Epilogues { act, folded_into }
+        Epilogues { act, gate, folded_into }
     }
 
     /// The linear's `act` parameter: 0, or 1 + the activation's code.
@@ -47,7 +75,12 @@ impl Epilogues {
         self.act.get(linear).copied().flatten().map_or(0, |u| 1 + unary_code(u))
     }
 
-    /// The linear activation node `i` is folded into, if it is.
+    /// The gated residual linear `linear` applies, if any.
+    pub fn gate(&self, linear: usize) -> Option<Gate> {
+        self.gate.get(linear).copied().flatten()
+    }
+
+    /// The linear node `i` (an activation, a gated residual) is folded into, if it is.
     pub fn folded_into(&self, i: usize) -> Option<usize> {
         self.folded_into.get(i).copied().flatten()
     }
@@ -75,12 +108,21 @@ mod tests {
         let s2 = b.binary(l, s1, crate::graph::Binary::Add).unwrap();
         let c = b.linear_res(s2, "c", 8, false, Some(x)).unwrap();
         let s3 = b.unary(c, Unary::Silu); // a residual linear: no
-        b.output("y", s3);
+        let gt = b.input("g", &[1, 1, 8], DType::F32);
+        let x3 = b.reshape(s3, &[1, 2, 8]).unwrap();
+        let d = b.linear(x3, "a", 8, false).unwrap();
+        let r = b.gated_residual(x3, gt, d).unwrap(); // folds: x3 and g come first
+        let d2 = b.linear(r, "b", 8, false).unwrap();
+        let late = b.input("late", &[1, 2, 8], DType::F32);
+        let r2 = b.gated_residual(late, gt, d2).unwrap(); // x made after the linear: no
+        b.output("y", r2);
         let g = b.finish();
         let e = Epilogues::find(&g);
         assert_eq!(e.folded_into(ga.0), Some(a.0));
         assert_eq!(e.act_param(a.0), 1 + unary_code(Unary::GeluTanh));
         assert_eq!((e.folded_into(s1.0), e.act_param(l.0)), (None, 0));
         assert_eq!((e.folded_into(s3.0), e.act_param(c.0)), (None, 0));
+        assert_eq!((e.folded_into(r.0), e.gate(d.0)), (Some(d.0), Some(Gate { x: x3.0, g: gt.0 })));
+        assert_eq!((e.folded_into(r2.0), e.gate(d2.0)), (None, None));
     }
 }

@@ -140,6 +140,7 @@ impl WgpuExec {
             views: &views,
             epilogues: &epilogues,
             current: 0,
+            locs: &locs,
             out: vec![],
             x_textures: Default::default(),
             packed_textures: Default::default(),

@@ -222,9 +222,9 @@ fn lower_conv_tex(
             has_res: cfg.residual.into(),
             mp: u(chunk),
             row0: u(m0),
-            act: 0,
+            ..Default::default()
         };
-        push_weight_textures(cx, &node.name, w, &view, lp, [b.clone(), r.clone(), out.clone()])?;
+        push_weight_textures(cx, &node.name, w, &view, lp, [b.clone(), r.clone(), out.clone(), cx.dummy.clone()])?;
     }
     Ok(())
 }

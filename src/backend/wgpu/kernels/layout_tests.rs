@@ -135,10 +135,25 @@ fn params_bytes_are_the_struct_fields() {
     // Params::of copies the struct's bytes to the front of the block, the rest stays zero.
     use crate::backend::wgpu::kernels::linear::LinearParams;
     use crate::backend::wgpu::kernels::params::{KernelParams, Params};
-    let p = LinearParams { m: 3, k: 5, n: 7, n0: 11, nc: 13, ldw: 17, has_bias: 1, has_res: 0, act: 19 };
+    let p = LinearParams {
+        m: 3,
+        k: 5,
+        n: 7,
+        n0: 11,
+        nc: 13,
+        ldw: 17,
+        has_bias: 1,
+        has_res: 0,
+        act: 19,
+        gate: 1,
+        gate_len: 23,
+        gate_stride_b: 29,
+        gate_stride_r: 31,
+        gate_offset: 37,
+    };
     let words = Params::of(&p).words;
     let offsets: Vec<usize> = LinearParams::LAYOUT.fields.iter().map(|f| f.offset / 4).collect();
-    assert_eq!(offsets, (0..9).collect::<Vec<_>>());
-    assert_eq!(words[..9], [3, 5, 7, 11, 13, 17, 1, 0, 19]);
-    assert!(words[9..].iter().all(|&w| w == 0));
+    assert_eq!(offsets, (0..14).collect::<Vec<_>>());
+    assert_eq!(words[..14], [3, 5, 7, 11, 13, 17, 1, 0, 19, 1, 23, 29, 31, 37]);
+    assert!(words[14..].iter().all(|&w| w == 0));
 }

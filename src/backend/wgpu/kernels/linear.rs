@@ -26,6 +26,13 @@ kernel_params! {
         /// 0, or 1 + the `unary_code` of an activation applied after the bias (a fused
         /// epilogue: `epilogue.rs`).
         act: u32,
+        /// 1: y = residual + gate ⊙ y (a fused gated residual, `epilogue.rs`), the gate read at
+        /// gate_offset by (batch, row) strides over rows of gate_len.
+        gate: u32,
+        gate_len: u32,
+        gate_stride_b: u32,
+        gate_stride_r: u32,
+        gate_offset: u32,
     }
 
     /// The texture linears and `pack_x` (`shaders/linear_cpu_tex.wgsl`): as
@@ -44,6 +51,13 @@ kernel_params! {
         row0: u32,
         /// As `LinearParams::act`.
         act: u32,
+        /// 1: y = residual + gate ⊙ y (a fused gated residual, `epilogue.rs`), the gate read at
+        /// gate_offset by (batch, row) strides over rows of gate_len.
+        gate: u32,
+        gate_len: u32,
+        gate_stride_b: u32,
+        gate_stride_r: u32,
+        gate_offset: u32,
     }
 
     /// Batched matmul C[b] [m, n] = A[b] [m, k] × B[b] ([k, n], or [n, k] when trans_b).
@@ -172,7 +186,7 @@ pub fn lower_linear(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&
     let (n, k) = (w.shape[0], w.shape[1]);
     let m = shapes[0].iter().product::<usize>() / k;
     let b = if bias { ins[2].buf().clone() } else { cx.dummy.clone() };
-    let r = if residual { ins[ins.len() - 1].buf().clone() } else { cx.dummy.clone() };
+    let ep = Epilogue::of(cx, residual.then(|| ins[ins.len() - 1].buf().clone()));
     // The CPU-adapter kernels read x as vec4 rows, so they need K % 4 == 0; with
     // subgroups they share x loads across the subgroup (any subgroup size works,
     // sizes other than 8 take the kernel's plain path).
@@ -202,14 +216,20 @@ pub fn lower_linear(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&
             ldw: u(ch.ldw),
             has_bias: bias.into(),
             has_res: residual.into(),
-            act: cx.epilogues.act_param(cx.current),
+            act: ep.act,
+            gate: ep.gate[0],
+            gate_len: ep.gate[1],
+            gate_stride_b: ep.gate[2],
+            gate_stride_r: ep.gate[3],
+            gate_offset: ep.gate[4],
         });
         let gx = ch.count.div_ceil(per_group.0);
         let gy = m.div_ceil(per_group.1);
         if gx > cx.max_groups as usize || gy > cx.max_groups as usize {
             crate::bail!(Device, "{}: linear grid {gx}×{gy} exceeds the device's workgroup limit", node.name);
         }
-        let binds = vec![(1, ins[0].buf().clone()), (2, ch.buf.clone()), (3, b.clone()), (4, r.clone()), (5, out.clone())];
+        let binds =
+            vec![(1, ins[0].buf().clone()), (2, ch.buf.clone()), (3, b.clone()), (4, ep.r.clone()), (5, out.clone()), (11, ep.g.clone())];
         cx.push(key, binds, params, [gx as u32, gy as u32, 1]);
     }
     Ok(())
@@ -224,7 +244,7 @@ fn lower_linear_tex(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&
     let k4p = upload::tex_width(k) / 4;
     let mp = m.next_multiple_of(TEX_ROW_PAD);
     let x_value = node.inputs[0];
-    let act = cx.epilogues.act_param(cx.current);
+    let ep = Epilogue::of(cx, residual.then(|| ins[ins.len() - 1].buf().clone()));
     let xt = cx.x_texture(k4p, mp);
     let xview = xt.view.clone();
     // pack_x reads m, k, k4p and mp; each weight texture sets its columns n0, nc.
@@ -239,40 +259,71 @@ fn lower_linear_tex(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&
         has_res: residual.into(),
         mp: u(mp),
         row0: 0,
-        act,
+        act: ep.act,
+        gate: ep.gate[0],
+        gate_len: ep.gate[1],
+        gate_stride_b: ep.gate[2],
+        gate_stride_r: ep.gate[3],
+        gate_offset: ep.gate[4],
     };
     if xt.holds != Some(x_value) {
         xt.holds = Some(x_value);
         cx.push_pack_x(ins[0].buf().clone(), xview.clone(), params);
     }
     let b = if bias { ins[2].buf().clone() } else { cx.dummy.clone() };
-    let r = if residual { ins[ins.len() - 1].buf().clone() } else { cx.dummy.clone() };
-    push_weight_textures(cx, &node.name, w, &xview, params, [b, r, out.clone()])
+    push_weight_textures(cx, &node.name, w, &xview, params, [b, ep.r, out.clone(), ep.g])
+}
+
+/// The linear being lowered's fused epilogue (`epilogue.rs`): its `act` parameter, the buffer its
+/// residual binding reads (the op's residual, or a folded gated residual's x), the gate buffer
+/// and the gate fields `[gate, gate_len, gate_stride_b, gate_stride_r, gate_offset]`.
+struct Epilogue {
+    act: u32,
+    r: wgpu::Buffer,
+    g: wgpu::Buffer,
+    gate: [u32; 5],
+}
+
+impl Epilogue {
+    fn of(cx: &LowerCx, residual: Option<wgpu::Buffer>) -> Epilogue {
+        let act = cx.epilogues.act_param(cx.current);
+        let Some(gate) = cx.epilogues.gate(cx.current) else {
+            return Epilogue { act, r: residual.unwrap_or_else(|| cx.dummy.clone()), g: cx.dummy.clone(), gate: [0; 5] };
+        };
+        let (xs, gs) = (&cx.graph.nodes[gate.x].shape, &cx.graph.nodes[gate.g].shape);
+        let v = cx.views.row(gate.g, gs);
+        Epilogue {
+            act,
+            r: cx.loc(gate.x).buf().clone(),
+            g: cx.loc(gate.g).buf().clone(),
+            gate: [1, u(xs[1]), u(v.stride_b), u(v.stride_r), u(v.offset)],
+        }
+    }
 }
 
 /// One texture linear per weight texture of `w`: y rows p.row0 .. p.row0 + p.m from the packed x
 /// `xview` (p gives m, k, n, k4p, mp, row0 and the flags; each texture sets its columns n0, nc),
-/// bias, residual and y in `bro`.
+/// bias, residual, y and gate in `bro`.
 pub fn push_weight_textures(
     cx: &mut LowerCx,
     name: &str,
     w: &GpuWeight,
     xview: &wgpu::TextureView,
     p: LinearTexParams,
-    bro: [wgpu::Buffer; 3],
+    bro: [wgpu::Buffer; 4],
 ) -> Result<()> {
     let m = p.m as usize;
     let (entry, rows) = cpu_sg_rows(cpu_table(true, w.dtype), m);
     let (cols, wbind) = if w.dtype == DType::F32 { (4, 2) } else { (8, 6) };
     let key = KernelKey::new(entry).with("W_DTYPE", dtype_code(w.dtype));
-    let [b, r, out] = bro;
+    let [b, r, out, g] = bro;
     for ch in &w.tex {
         let groups = [m.div_ceil(rows) as u32, ch.count.div_ceil(64 * cols) as u32, 1];
         if groups[1] > cx.max_groups {
             crate::bail!(Device, "{name}: linear grid {groups:?} exceeds the device's workgroup limit");
         }
         let params = Params::of(&LinearTexParams { n0: u(ch.start), nc: u(ch.count), ..p });
-        let binds = vec![(3, b.clone()), (4, r.clone()), (5, out.clone())];
+        let binds = vec![(3, b.clone()), (4, r.clone()), (5, out.clone()), (11, g.clone())];
         cx.push_tex(key.clone(), binds, vec![(1, xview.clone()), (wbind, ch.view.clone())], params, groups);
     }
     Ok(())

@@ -84,6 +84,8 @@ pub struct LowerCx<'a> {
     pub epilogues: &'a super::epilogue::Epilogues,
     /// The node being lowered.
     pub current: usize,
+    /// Where every node's value lives.
+    pub locs: &'a [Option<Loc>],
     pub out: Vec<Dispatch>,
     /// x textures of the texture linears by (width, height) in texels.
     pub x_textures: HashMap<(usize, usize), XTexture>,
@@ -154,10 +156,15 @@ impl LowerCx<'_> {
             has_res: 0,
             mp: u(rows),
             row0: 0,
-            act: 0,
+            ..Default::default()
         };
         self.push_pack_x(src, view.clone(), p);
         view
+    }
+
+    /// Where node `i`'s value lives (a node made before the one being lowered).
+    pub fn loc(&self, i: usize) -> &Loc {
+        self.locs[i].as_ref().expect("a node made earlier is placed")
     }
 
     /// The graph input whose buffer node `i` is (itself, or through reshapes), if any.
@@ -198,7 +205,7 @@ impl LowerCx<'_> {
             has_res: 0,
             mp: u(rows),
             row0: 0,
-            act: 0,
+            ..Default::default()
         };
         self.push_pack_x(src, view.clone(), p);
         view
