@@ -36,9 +36,9 @@ fn store(row: u32, c: u32, v: f32) {
     if (row >= M || c >= nc) { return; }
     var o = v;
     if (P.has_bias != 0u) { o = o + B[n0 + c]; }
-    if (P.act != 0u) { o = act(P.act - 1u, o); }
+    if (EPI_ACT != 0u) { o = act(EPI_ACT - 1u, o); }
     let idx = row * N + n0 + c;
-    if (P.gate != 0u) {
+    if (EPI_GATE != 0u) {
         let g = P.gate_offset + (row / P.gate_len) * P.gate_stride_b + (row % P.gate_len) * P.gate_stride_r + n0 + c;
         o = R[idx] + GATE[g] * o;
     } else if (P.has_res != 0u) { o = o + R[idx]; }

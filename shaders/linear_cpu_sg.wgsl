@@ -45,10 +45,10 @@ fn store4(row: u32, c: u32, v: vec4<f32>) {
         if (c + j < nc) {
             var o = v[j];
             if (P.has_bias != 0u) { o = o + B[n0 + c + j]; }
-            if (P.act != 0u) { o = act(P.act - 1u, o); }
+            if (EPI_ACT != 0u) { o = act(EPI_ACT - 1u, o); }
             let yr = y_row(row);
             let idx = yr * N + n0 + c + j;
-            if (P.gate != 0u) {
+            if (EPI_GATE != 0u) {
                 let g = P.gate_offset + (yr / P.gate_len) * P.gate_stride_b + (yr % P.gate_len) * P.gate_stride_r + n0 + c + j;
                 o = R[idx] + GATE[g] * o;
             } else if (P.has_res != 0u) { o = o + R[idx]; }

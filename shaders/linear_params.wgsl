@@ -1,8 +1,12 @@
 // Parameters of the linears of shaders/linear.wgsl, linear_cpu.wgsl and
 // linear_cpu_sg.wgsl (`LinearParams` in src/backend/wgpu/kernels/linear.rs):
 // y [m, n] (+ bias) (+ residual) from x [m, k] and a [k, ldw] weight chunk
-// that writes columns [n0, n0 + nc) of y. Flags are 0 or 1; act is 0, or 1 + an
-// activation code of shaders/activation.wgsl applied after the bias (a fused epilogue).
+// that writes columns [n0, n0 + nc) of y. Flags are 0 or 1.
+// The fused epilogue (src/backend/wgpu/epilogue.rs), as pipeline constants so that a linear
+// without one compiles none of it: EPI_ACT 0, or 1 + an activation code of activation.wgsl
+// applied after the bias; EPI_GATE 1: y = R + GATE[gate row] ⊙ y instead of y + R.
+override EPI_ACT: u32 = 0u;
+override EPI_GATE: u32 = 0u;
 struct LinearParams {
     m: u32,
     k: u32,
@@ -12,10 +16,8 @@ struct LinearParams {
     ldw: u32,
     has_bias: u32,
     has_res: u32,
-    act: u32,
-    // Gated residual (gate = 1): y = R + G[row's gate row] ⊙ y instead of y + R, G read at
-    // gate_offset by (batch, row) strides over rows of gate_len (a fused epilogue).
-    gate: u32,
+    // The fused gated residual's gate (EPI_GATE): read at gate_offset by (batch, row)
+    // strides over rows of gate_len.
     gate_len: u32,
     gate_stride_b: u32,
     gate_stride_r: u32,

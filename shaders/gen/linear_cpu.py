@@ -75,10 +75,10 @@ fn store4(row: u32, c: u32, v: vec4<f32>) {
         if (c + j < nc) {
             var o = v[j];
             if (P.has_bias != 0u) { o = o + B[n0 + c + j]; }
-            if (P.act != 0u) { o = act(P.act - 1u, o); }
+            if (EPI_ACT != 0u) { o = act(EPI_ACT - 1u, o); }
             let yr = y_row(row);
             let idx = yr * N + n0 + c + j;
-            if (P.gate != 0u) {
+            if (EPI_GATE != 0u) {
                 let g = P.gate_offset + (yr / P.gate_len) * P.gate_stride_b + (yr % P.gate_len) * P.gate_stride_r + n0 + c + j;
                 o = R[idx] + GATE[g] * o;
             } else if (P.has_res != 0u) { o = o + R[idx]; }
@@ -224,8 +224,12 @@ override W_DTYPE: u32 = 0u; // 0 f32, 1 f16, 2 bf16
 
 // `LinearTexParams` in src/backend/wgpu/kernels/linear.rs: y [m, n] (+ bias)
 // (+ residual) from x [m, k], packed into a k4p × mp texture, and a weight
-// texture that writes columns [n0, n0 + nc) of y. Flags are 0 or 1; act as in
-// LinearParams (shaders/linear_params.wgsl).
+// texture that writes columns [n0, n0 + nc) of y. Flags are 0 or 1.
+// The fused epilogue (src/backend/wgpu/epilogue.rs), as pipeline constants so that a linear
+// without one compiles none of it: EPI_ACT 0, or 1 + an activation code of activation.wgsl
+// applied after the bias; EPI_GATE 1: y = R + GATE[gate row] ⊙ y instead of y + R.
+override EPI_ACT: u32 = 0u;
+override EPI_GATE: u32 = 0u;
 struct LinearTexParams {
     m: u32,
     k: u32,
@@ -238,10 +242,8 @@ struct LinearTexParams {
     mp: u32,
     // Row of y that row 0 of x's texture writes (a chunk of a conv3d's output pixels).
     row0: u32,
-    act: u32,
-    // Gated residual (gate = 1): y = R + G[row's gate row] ⊙ y instead of y + R, G read at
-    // gate_offset by (batch, row) strides over rows of gate_len (a fused epilogue).
-    gate: u32,
+    // The fused gated residual's gate (EPI_GATE): read at gate_offset by (batch, row)
+    // strides over rows of gate_len.
     gate_len: u32,
     gate_stride_b: u32,
     gate_stride_r: u32,

@@ -144,8 +144,6 @@ fn params_bytes_are_the_struct_fields() {
         ldw: 17,
         has_bias: 1,
         has_res: 0,
-        act: 19,
-        gate: 1,
         gate_len: 23,
         gate_stride_b: 29,
         gate_stride_r: 31,
@@ -153,7 +151,7 @@ fn params_bytes_are_the_struct_fields() {
     };
     let words = Params::of(&p).words;
     let offsets: Vec<usize> = LinearParams::LAYOUT.fields.iter().map(|f| f.offset / 4).collect();
-    assert_eq!(offsets, (0..14).collect::<Vec<_>>());
-    assert_eq!(words[..14], [3, 5, 7, 11, 13, 17, 1, 0, 19, 1, 23, 29, 31, 37]);
-    assert!(words[14..].iter().all(|&w| w == 0));
+    assert_eq!(offsets, (0..12).collect::<Vec<_>>());
+    assert_eq!(words[..12], [3, 5, 7, 11, 13, 17, 1, 0, 23, 29, 31, 37]);
+    assert!(words[12..].iter().all(|&w| w == 0));
 }
