@@ -41,16 +41,20 @@ fn y_row(row: u32) -> u32 { return row; }
 fn store4(row: u32, c: u32, v: vec4<f32>) {
     let M = P.m; let N = P.n; let n0 = P.n0; let nc = P.nc;
     if (row >= M) { return; }
+    let yr = y_row(row);
+    // The gate row of this output row, once for its columns (CPUs divide lane by lane).
+    var g0 = 0u;
+    if (EPI_GATE != 0u) {
+        g0 = P.gate_offset + (yr / P.gate_len) * P.gate_stride_b + (yr % P.gate_len) * P.gate_stride_r + n0 + c;
+    }
     for (var j = 0u; j < 4u; j = j + 1u) {
         if (c + j < nc) {
             var o = v[j];
             if (P.has_bias != 0u) { o = o + B[n0 + c + j]; }
             if (EPI_ACT != 0u) { o = act(EPI_ACT - 1u, o); }
-            let yr = y_row(row);
             let idx = yr * N + n0 + c + j;
             if (EPI_GATE != 0u) {
-                let g = P.gate_offset + (yr / P.gate_len) * P.gate_stride_b + (yr % P.gate_len) * P.gate_stride_r + n0 + c + j;
-                o = R[idx] + GATE[g] * o;
+                o = R[idx] + GATE[g0 + j] * o;
             } else if (P.has_res != 0u) { o = o + R[idx]; }
             Y[idx] = o;
         }
