@@ -234,6 +234,16 @@ fn modulate_and_gated_residual() {
     }
 }
 
+/// On every variant, `fused` runs as many dispatches as `unfused` less `fewer`: the op folded into
+/// a linear's epilogue runs none of its own.
+fn assert_folded(fused: &Case, unfused: &Case, fewer: usize) {
+    for v in variants() {
+        let be = gpu().with_variants(v);
+        let n = |c: &Case| be.compile_exec(&c.graph, &c.weights).unwrap().stats.dispatches;
+        assert_eq!(n(fused), n(unfused) - fewer, "{} [{}]: the folded op runs no dispatch of its own", fused.name, v.describe());
+    }
+}
+
 /// An activation folded into the linear that produces its input (`backend/wgpu/epilogue.rs`):
 /// every linear path (row blocks, subgroups, textures, GPU tiles) applies it after the bias.
 /// The fused graph runs as many dispatches as the linear alone.
@@ -260,12 +270,7 @@ fn linear_with_a_fused_activation() {
                 };
                 let case = build(true);
                 case.check();
-                for v in variants() {
-                    let be = gpu().with_variants(v);
-                    let fused = be.compile_exec(&case.graph, &case.weights).unwrap().stats.dispatches;
-                    let alone = be.compile_exec(&build(false).graph, &case.weights).unwrap().stats.dispatches;
-                    assert_eq!(fused, alone, "{name} [{}]: the activation runs no dispatch of its own", v.describe());
-                }
+                assert_folded(&case, &build(false), 0);
             }
         }
     }
@@ -310,14 +315,8 @@ fn linear_with_a_fused_gated_residual() {
             };
             let case = build(true);
             case.check();
-            for v in variants() {
-                let be = gpu().with_variants(v);
-                let fused = be.compile_exec(&case.graph, &case.weights).unwrap().stats.dispatches;
-                let alone = be.compile_exec(&build(false).graph, &case.weights).unwrap().stats.dispatches;
-                // Without the gated residual, the gate row is a slice nobody reads: still copied.
-                let alone = alone - usize::from(ada);
-                assert_eq!(fused, alone, "{name} [{}]: the gated residual runs no dispatch of its own", v.describe());
-            }
+            // Without the gated residual, the gate row is a slice nobody reads: still copied.
+            assert_folded(&case, &build(false), usize::from(ada));
         }
     }
 }

@@ -238,49 +238,36 @@ impl LtxConfig {
         guidance_gate: Option<Var>,
     ) -> Result<Var> {
         let p = format!("transformer_blocks.{i}");
-        b.scoped(&p, |b| self.block_post_body(b, &p, x, pre, s, text, guidance, guidance_gate))
-    }
-
-    /// `block_post_ctx` inside its block's name scope.
-    #[allow(clippy::too_many_arguments)]
-    fn block_post_body(
-        &self,
-        b: &mut GraphBuilder,
-        p: &str,
-        x: Var,
-        pre: &BlockPre,
-        s: &VideoStream,
-        text: Context,
-        guidance: Option<Context>,
-        guidance_gate: Option<Var>,
-    ) -> Result<Var> {
+        let p = p.as_str();
         let (d, h, hd) = (self.dim(), self.num_attention_heads, self.attention_head_dim);
-        let o = b.scoped("attn1", |b| b.attention(pre.q, pre.k, pre.v, None, None, attn_cfg(h, hd, MaskKind::None, false)))?;
-        let a = b.linear(o, &format!("{p}.attn1.to_out.0"), d, true)?;
-        let x = b.gated_residual(x, pre.g1, a)?;
-        let cross = |b: &mut GraphBuilder, name: &str, ctx: Context, bias: Option<Var>, res: Option<Var>| -> Result<Var> {
-            let pre = format!("{p}.{name}");
-            b.scoped(name, |b| {
-                let kv = match ctx {
-                    Context::Raw(c) => cross_kv(b, &pre, c, d)?,
-                    Context::Projected(kv) => kv,
-                };
-                cross_attention_kv(b, &pre, x, kv, bias, h, hd, res)
-            })
-        };
-        let mut y = cross(b, "attn2", text, Some(s.bias), Some(x))?;
-        if let Some(z) = guidance {
-            y = match guidance_gate {
-                None => cross(b, "attn_guid", z, None, Some(y))?,
-                Some(g) => {
-                    let o = cross(b, "attn_guid", z, None, None)?;
-                    b.gated_residual(y, g, o)?
-                }
+        b.scoped(p, |b| {
+            let o = b.scoped("attn1", |b| b.attention(pre.q, pre.k, pre.v, None, None, attn_cfg(h, hd, MaskKind::None, false)))?;
+            let a = b.linear(o, &format!("{p}.attn1.to_out.0"), d, true)?;
+            let x = b.gated_residual(x, pre.g1, a)?;
+            let cross = |b: &mut GraphBuilder, name: &str, ctx: Context, bias: Option<Var>, res: Option<Var>| -> Result<Var> {
+                let pre = format!("{p}.{name}");
+                b.scoped(name, |b| {
+                    let kv = match ctx {
+                        Context::Raw(c) => cross_kv(b, &pre, c, d)?,
+                        Context::Projected(kv) => kv,
+                    };
+                    cross_attention_kv(b, &pre, x, kv, bias, h, hd, res)
+                })
             };
-        }
-        let n2 = b.modulate(y, pre.sc2, pre.sh2, NormKind::Rms, self.norm_eps as f32)?;
-        let f = feed_forward(b, &format!("{p}.ff"), n2, d, 4 * d)?;
-        b.gated_residual(y, pre.g2, f)
+            let mut y = cross(b, "attn2", text, Some(s.bias), Some(x))?;
+            if let Some(z) = guidance {
+                y = match guidance_gate {
+                    None => cross(b, "attn_guid", z, None, Some(y))?,
+                    Some(g) => {
+                        let o = cross(b, "attn_guid", z, None, None)?;
+                        b.gated_residual(y, g, o)?
+                    }
+                };
+            }
+            let n2 = b.modulate(y, pre.sc2, pre.sh2, NormKind::Rms, self.norm_eps as f32)?;
+            let f = feed_forward(b, &format!("{p}.ff"), n2, d, 4 * d)?;
+            b.gated_residual(y, pre.g2, f)
+        })
     }
 
     /// `proj_in`, `time_embed`, `caption_projection`, the text bias and the rope tables.

@@ -145,20 +145,7 @@ impl LowerCx<'_> {
             (t, v)
         });
         let view = view.clone();
-        let p = LinearTexParams {
-            m: u(rows),
-            k: u(k),
-            n: 0,
-            n0: 0,
-            nc: 0,
-            k4p: u(width),
-            has_bias: 0,
-            has_res: 0,
-            mp: u(rows),
-            row0: 0,
-            ..Default::default()
-        };
-        self.push_pack_x(src, view.clone(), p);
+        self.push_pack_rows(src, view.clone(), k, width, rows);
         view
     }
 
@@ -194,21 +181,14 @@ impl LowerCx<'_> {
         );
         let view = t.create_view(&Default::default());
         self.input_textures.insert((node, width, rows), (t, view.clone()));
-        let p = LinearTexParams {
-            m: u(rows),
-            k: u(k),
-            n: 0,
-            n0: 0,
-            nc: 0,
-            k4p: u(width),
-            has_bias: 0,
-            has_res: 0,
-            mp: u(rows),
-            row0: 0,
-            ..Default::default()
-        };
-        self.push_pack_x(src, view.clone(), p);
+        self.push_pack_rows(src, view.clone(), k, width, rows);
         view
+    }
+
+    /// pack_x of `src` ([rows, k] f32) into the width × rows texture `view`.
+    fn push_pack_rows(&mut self, src: wgpu::Buffer, view: wgpu::TextureView, k: usize, width: usize, rows: usize) {
+        let p = LinearTexParams { m: u(rows), k: u(k), k4p: u(width), mp: u(rows), ..Default::default() };
+        self.push_pack_x(src, view, p);
     }
 
     /// pack_x of x [p.m, p.k] (`src`) into the k4p × mp texture `view`: pack_x4 (vec4 loads)
