@@ -8,6 +8,8 @@
 //! `SGWAM_PLANNER_BUNDLE=DIR` first times the full-size planner of a sgwam-2b bundle on the
 //! shape of `benches/torch_compare.py --full-planner` (90 tokens, one 256 × 256 image).
 
+mod common;
+
 use std::path::Path;
 use std::time::Instant;
 
@@ -178,20 +180,12 @@ fn full_planner(gpu: &WgpuBackend, dir: &Path) {
     let out = exec.run(&inputs).unwrap();
     let first_s = t.elapsed().as_secs_f64();
     assert!(out["last_hidden_state"].f32().unwrap().iter().all(|x| x.is_finite()), "full-size planner output is not finite");
-    let runs: usize = std::env::var("SGWAM_PLANNER_RUNS").ok().and_then(|v| v.parse().ok()).unwrap_or(2);
-    let mut times: Vec<f64> = (0..runs)
-        .map(|_| {
-            let t = Instant::now();
-            exec.run(&inputs).unwrap();
-            t.elapsed().as_secs_f64()
-        })
-        .collect();
-    times.sort_by(f64::total_cmp);
+    let (runs, med) = common::median_warm_runs("SGWAM_PLANNER_RUNS", first_s, || drop(exec.run(&inputs).unwrap()));
     eprintln!(
         "full-size planner ({} tokens, {pads} image tokens) on {}: compile + upload {compile_s:.1} s, first forward {first_s:.2} s, median of {runs} warm {:.2} s, {} dispatches",
         ids.len(),
         gpu.name(),
-        times.get(times.len() / 2).copied().unwrap_or(first_s),
+        med,
         exec.stats.dispatches
     );
 }

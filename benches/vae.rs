@@ -14,6 +14,8 @@
 //! `SGWAM_VAE_BENCH_FULL=1` first times the published 0.9.1 encode of 9 frames
 //! at 256 × 256 on wgpu, the shape of `benches/torch_compare.py --full-vae`).
 
+mod common;
+
 use std::path::Path;
 use std::time::Instant;
 
@@ -263,16 +265,7 @@ fn full_encode(gpu: &WgpuBackend) {
     for (name, v) in &first {
         assert!(v.f32().unwrap().iter().all(|x| x.is_finite()), "0.9.1 encode output {name} is not finite");
     }
-    let runs: usize = std::env::var("SGWAM_VAE_BENCH_RUNS").ok().and_then(|v| v.parse().ok()).unwrap_or(2);
-    let mut times: Vec<f64> = (0..runs)
-        .map(|_| {
-            let t = Instant::now();
-            e.run(&ins).unwrap();
-            t.elapsed().as_secs_f64()
-        })
-        .collect();
-    times.sort_by(f64::total_cmp);
-    let med = times.get(times.len() / 2).copied().unwrap_or(first_s);
+    let (runs, med) = common::median_warm_runs("SGWAM_VAE_BENCH_RUNS", first_s, || drop(e.run(&ins).unwrap()));
     println!(
         "published 0.9.1 encode 9×256×256 on {}: random init {init_s:.1} s, compile + upload {compile_s:.1} s, first run {first_s:.2} s, \
          median of {runs} warm runs {med:.2} s ({:.2} conv GFLOP/s), {} dispatches, activations {:.0} MiB + weights {:.0} MiB",
