@@ -149,7 +149,8 @@ impl WgpuExec {
         };
         let mut ops = vec![];
         for (i, node) in g.nodes.iter().enumerate() {
-            if node.op.is_leaf() || matches!(node.op, Op::Reshape) || views.is_elided(i) || epilogues.folded_into(i).is_some() {
+            // Aliases (elided slices, folded ops) run nothing of their own.
+            if node.op.is_leaf() || matches!(node.op, Op::Reshape) || alias_of[i].is_some() {
                 continue;
             }
             let shapes: Vec<&[usize]> = node.inputs.iter().map(|&j| g.nodes[j].shape.as_slice()).collect();

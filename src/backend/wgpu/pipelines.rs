@@ -72,12 +72,12 @@ impl Family {
             Family::Sampler => include_str!("../../../shaders/sampler.wgsl"),
         }
     }
-    /// Families whose kernels read `LinearParams` (`shaders/linear_params.wgsl`).
     /// Families that apply activations (`shaders/activation.wgsl`): the unary kernels, and the
     /// linears' fused epilogue.
     fn applies_activations(self) -> bool {
         matches!(self, Family::Elementwise | Family::Linear | Family::LinearCpu | Family::LinearCpuSg | Family::LinearCpuTex)
     }
+    /// Families whose kernels read `LinearParams` (`shaders/linear_params.wgsl`).
     fn reads_linear_params(self) -> bool {
         matches!(self, Family::Linear | Family::LinearCpu | Family::LinearCpuSg)
     }
@@ -225,6 +225,11 @@ impl KernelKey {
     }
     pub fn with(mut self, name: &'static str, v: u32) -> Self {
         self.consts.push((name, v));
+        self
+    }
+    /// `with` for each of `consts`.
+    pub fn with_all(mut self, consts: &[(&'static str, u32)]) -> Self {
+        self.consts.extend_from_slice(consts);
         self
     }
     pub fn subgroups(mut self, on: bool) -> Self {

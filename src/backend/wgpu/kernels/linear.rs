@@ -198,7 +198,7 @@ pub fn lower_linear(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&
         Tiling::Gpu => (Entry::LinearTiled, (64, 64)),
     };
     for ch in &w.chunks {
-        let key = ep.key(KernelKey::new(entry).with("W_DTYPE", dtype_code(w.dtype)));
+        let key = KernelKey::new(entry).with("W_DTYPE", dtype_code(w.dtype)).with_all(&ep.consts());
         let params = Params::of(&LinearParams {
             m: u(m),
             k: u(k),
@@ -208,10 +208,10 @@ pub fn lower_linear(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&
             ldw: u(ch.ldw),
             has_bias: bias.into(),
             has_res: residual.into(),
-            gate_len: ep.gate.unwrap_or_default()[0],
-            gate_stride_b: ep.gate.unwrap_or_default()[1],
-            gate_stride_r: ep.gate.unwrap_or_default()[2],
-            gate_offset: ep.gate.unwrap_or_default()[3],
+            gate_len: ep.gate[0],
+            gate_stride_b: ep.gate[1],
+            gate_stride_r: ep.gate[2],
+            gate_offset: ep.gate[3],
         });
         let gx = ch.count.div_ceil(per_group.0);
         let gy = m.div_ceil(per_group.1);
@@ -249,10 +249,10 @@ fn lower_linear_tex(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&
         has_res: residual.into(),
         mp: u(mp),
         row0: 0,
-        gate_len: ep.gate.unwrap_or_default()[0],
-        gate_stride_b: ep.gate.unwrap_or_default()[1],
-        gate_stride_r: ep.gate.unwrap_or_default()[2],
-        gate_offset: ep.gate.unwrap_or_default()[3],
+        gate_len: ep.gate[0],
+        gate_stride_b: ep.gate[1],
+        gate_stride_r: ep.gate[2],
+        gate_offset: ep.gate[3],
     };
     if xt.holds != Some(x_value) {
         xt.holds = Some(x_value);
@@ -260,25 +260,26 @@ fn lower_linear_tex(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&
     }
     let b = if bias { ins[2].buf().clone() } else { cx.dummy.clone() };
     let consts = ep.consts();
-    push_weight_textures(cx, &node.name, w, &xview, params, [b, ep.r, out.clone(), ep.g], consts)
+    push_weight_textures(cx, &node.name, w, &xview, params, [b, ep.r, out.clone(), ep.g], &consts)
 }
 
 /// The linear being lowered's fused epilogue (`epilogue.rs`): the `EPI_ACT` constant, the buffer
 /// its residual binding reads (the op's residual, or a folded gated residual's x), the gate
-/// buffer and the gate fields `[gate_len, gate_stride_b, gate_stride_r, gate_offset]` (with
-/// `EPI_GATE` = 1 where there is a gate).
+/// buffer, whether there is a gate (`EPI_GATE`) and its fields `[gate_len, gate_stride_b,
+/// gate_stride_r, gate_offset]` (zeros without one).
 struct Epilogue {
     act: u32,
     r: wgpu::Buffer,
     g: wgpu::Buffer,
-    gate: Option<[u32; 4]>,
+    gated: bool,
+    gate: [u32; 4],
 }
 
 impl Epilogue {
     fn of(cx: &LowerCx, residual: Option<wgpu::Buffer>) -> Epilogue {
         let act = cx.epilogues.act_param(cx.current);
         let Some(gate) = cx.epilogues.gate(cx.current) else {
-            return Epilogue { act, r: residual.unwrap_or_else(|| cx.dummy.clone()), g: cx.dummy.clone(), gate: None };
+            return Epilogue { act, r: residual.unwrap_or_else(|| cx.dummy.clone()), g: cx.dummy.clone(), gated: false, gate: [0; 4] };
         };
         let (xs, gs) = (&cx.graph.nodes[gate.x].shape, &cx.graph.nodes[gate.g].shape);
         let v = cx.views.row(gate.g, gs);
@@ -286,7 +287,8 @@ impl Epilogue {
             act,
             r: cx.loc(gate.x).buf().clone(),
             g: cx.loc(gate.g).buf().clone(),
-            gate: Some([u(xs[1]), u(v.stride_b), u(v.stride_r), u(v.offset)]),
+            gated: true,
+            gate: [u(xs[1]), u(v.stride_b), u(v.stride_r), u(v.offset)],
         }
     }
     /// The pipeline constants: set only where there is an epilogue, so that plain linears share
@@ -296,13 +298,10 @@ impl Epilogue {
         if self.act != 0 {
             c.push(("EPI_ACT", self.act));
         }
-        if self.gate.is_some() {
+        if self.gated {
             c.push(("EPI_GATE", 1));
         }
         c
-    }
-    fn key(&self, key: KernelKey) -> KernelKey {
-        self.consts().into_iter().fold(key, |k, (n, v)| k.with(n, v))
     }
 }
 
@@ -316,12 +315,12 @@ pub fn push_weight_textures(
     xview: &wgpu::TextureView,
     p: LinearTexParams,
     bro: [wgpu::Buffer; 4],
-    consts: Vec<(&'static str, u32)>,
+    consts: &[(&'static str, u32)],
 ) -> Result<()> {
     let m = p.m as usize;
     let (entry, rows) = cpu_sg_rows(cpu_table(true, w.dtype), m);
     let (cols, wbind) = if w.dtype == DType::F32 { (4, 2) } else { (8, 6) };
-    let key = consts.into_iter().fold(KernelKey::new(entry).with("W_DTYPE", dtype_code(w.dtype)), |k, (n, v)| k.with(n, v));
+    let key = KernelKey::new(entry).with("W_DTYPE", dtype_code(w.dtype)).with_all(consts);
     let [b, r, out, g] = bro;
     for ch in &w.tex {
         let groups = [m.div_ceil(rows) as u32, ch.count.div_ceil(64 * cols) as u32, 1];

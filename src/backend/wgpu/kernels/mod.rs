@@ -80,7 +80,8 @@ pub struct LowerCx<'a> {
     pub graph: &'a Graph,
     /// Slices read in place by their consumers (`views.rs`).
     pub views: &'a super::views::Views,
-    /// Activations folded into the linears that produce their inputs (`epilogue.rs`).
+    /// Activations and gated residuals folded into the linears that produce their inputs
+    /// (`epilogue.rs`).
     pub epilogues: &'a super::epilogue::Epilogues,
     /// The node being lowered.
     pub current: usize,
@@ -93,9 +94,9 @@ pub struct LowerCx<'a> {
     /// (width, height, slot): K1 V1 K2 V2 of the texture attention (slots 0-3), QKV of the
     /// texture delta rule (4). Nodes of one shape share them.
     pub packed_textures: HashMap<(usize, usize, u8), (wgpu::Texture, wgpu::TextureView)>,
-    /// Graph inputs packed into textures of their own, by node: inputs do not change during a
-    /// run, so they are packed once, at their first use (the action steps' video K/V).
-    /// By (node, width, rows).
+    /// Graph inputs packed into textures of their own, by (node, width, rows): inputs do not
+    /// change during a run, so they are packed once, at their first use (the action steps'
+    /// video K/V).
     pub input_textures: HashMap<(usize, usize, usize), (wgpu::Texture, wgpu::TextureView)>,
     /// Buffers a kernel needs between its own dispatches (the delta rule's carried state):
     /// kept alive by the executable.

@@ -54,24 +54,19 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
     let d = *shapes[0].last().unwrap();
     let n: usize = shapes[0].iter().product();
     let dummy = cx.dummy.clone();
-    // CPU adapters with subgroups of 8: a subgroup per RMSNorm row, vec4 loads.
-    if let Op::RmsNorm { eps, plus_one, group, affine } = &node.op {
-        let sg8 = cx.variants.tiling == Tiling::Cpu && cx.variants.subgroups && cx.gpu.adapter.subgroup_size == (8, 8);
-        if sg8 && group.is_multiple_of(4) {
-            let w = if *affine { ins[1].buf().clone() } else { dummy };
-            let rows = n / group;
-            let p = RmsNormParams { rows: u(rows), group: u(*group), eps: *eps, plus_one: (*plus_one).into(), affine: (*affine).into() };
-            let key = KernelKey::new(Entry::RmsSg4).subgroups(true);
-            cx.push(key, vec![(7, x), (8, w), (9, out.clone())], Params::of(&p), cx.grid(rows.div_ceil(8)));
-            return Ok(());
-        }
-    }
     // (workgroup-per-row entry, invocation-per-row entry)
     let ((wg, row), params, rows, binds) = match &node.op {
         Op::RmsNorm { eps, plus_one, group, affine } => {
             let w = if *affine { ins[1].buf().clone() } else { dummy };
             let rows = n / group;
             let p = RmsNormParams { rows: u(rows), group: u(*group), eps: *eps, plus_one: (*plus_one).into(), affine: (*affine).into() };
+            // CPU adapters with subgroups of 8: a subgroup per row, vec4 loads.
+            let sg8 = cx.variants.tiling == Tiling::Cpu && cx.variants.subgroups && cx.gpu.adapter.subgroup_size == (8, 8);
+            if sg8 && group.is_multiple_of(4) {
+                let key = KernelKey::new(Entry::RmsSg4).subgroups(true);
+                cx.push(key, vec![(7, x), (8, w), (9, out.clone())], Params::of(&p), cx.grid(rows.div_ceil(8)));
+                return Ok(());
+            }
             ((Entry::RmsWg, Entry::RmsRow), Params::of(&p), rows, vec![(1, x), (2, w), (3, out.clone())])
         }
         Op::LayerNorm { eps, affine } => {
