@@ -321,6 +321,48 @@ fn linear_with_a_fused_gated_residual() {
     }
 }
 
+/// A GLU `act(gate) ⊙ up` folded into the up projection (`backend/wgpu/epilogue.rs`), as the
+/// Qwen3.5 SwiGLU MLP and T5's gated GELU build it: the gate a linear made first, or a graph
+/// input; with and without bias; on every linear path. The fused graph runs as many dispatches
+/// as the two linears alone.
+#[test]
+fn linear_with_a_fused_glu() {
+    for &(m, k, n, act, gate_input) in &[
+        (1, 64, 96, Unary::Silu, false),
+        (9, 32, 40, Unary::GeluTanh, false),
+        (37, 96, 130, Unary::Silu, true),
+        (130, 64, 200, Unary::GeluTanh, false),
+    ] {
+        for dt in [DType::F32, DType::BF16] {
+            let name = format!("linear+glu {act:?} m{m} k{k} n{n} gate_input{gate_input} {}", dt.name());
+            let mut ws = WeightStore::new();
+            let mut rng = Rng::new(hash(&name) ^ 19);
+            for l in ["gate", "up"] {
+                rand_weight(&mut ws, &mut rng, &format!("{l}.weight"), &[n, k], dt, 1.5 / (k as f32).sqrt());
+                rand_weight(&mut ws, &mut rng, &format!("{l}.bias"), &[n], DType::F32, 0.5);
+            }
+            let tol = if dt == DType::F32 { TOL_F32 } else { TOL_16 };
+            let build = |fused: bool| {
+                Case::build(&name, tol, ws.clone(), |b, ins, rng| {
+                    let x = rand_input(b, ins, rng, "x", &[m, k], 1.0);
+                    let g = if gate_input { rand_input(b, ins, rng, "g", &[m, n], 1.5) } else { b.linear(x, "gate", n, true).unwrap() };
+                    let u = b.linear(x, "up", n, !gate_input).unwrap();
+                    if fused {
+                        let y = b.glu(g, u, act).unwrap();
+                        b.output("y", y);
+                    } else {
+                        b.output("g", g);
+                        b.output("u", u);
+                    }
+                })
+            };
+            let case = build(true);
+            case.check();
+            assert_folded(&case, &build(false), 0);
+        }
+    }
+}
+
 /// `ada_values`' rows read in place (`backend/wgpu/views.rs`): temb [B, T, 6·d] plus the table,
 /// six slices feeding modulate (RMS and LayerNorm), gated_residual, a broadcast binary and, for
 /// one row, a unary (so that row stays a copy). Per-step AdaLN (T = 1), per-token (T > 1, joint mode) and a width off

@@ -26,7 +26,9 @@ fn store(row: u32, c: u32, v: f32) {
     if (P.has_bias != 0u) { o = o + B[n0 + c]; }
     if (EPI_ACT != 0u) { o = act(EPI_ACT - 1u, o); }
     let idx = row * N + n0 + c;
-    if (EPI_GATE != 0u) {
+    if (EPI_GLU != 0u) {
+        o = act(EPI_GLU - 1u, R[idx]) * o;
+    } else if (EPI_GATE != 0u) {
         let g = P.gate_offset + (row / P.gate_len) * P.gate_stride_b + (row % P.gate_len) * P.gate_stride_r + n0 + c;
         o = R[idx] + GATE[g] * o;
     } else if (P.has_res != 0u) { o = o + R[idx]; }

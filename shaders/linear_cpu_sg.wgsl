@@ -53,7 +53,9 @@ fn store4(row: u32, c: u32, v: vec4<f32>) {
             if (P.has_bias != 0u) { o = o + B[n0 + c + j]; }
             if (EPI_ACT != 0u) { o = act(EPI_ACT - 1u, o); }
             let idx = yr * N + n0 + c + j;
-            if (EPI_GATE != 0u) {
+            if (EPI_GLU != 0u) {
+                o = act(EPI_GLU - 1u, R[idx]) * o;
+            } else if (EPI_GATE != 0u) {
                 o = R[idx] + GATE[g0 + j] * o;
             } else if (P.has_res != 0u) { o = o + R[idx]; }
             Y[idx] = o;

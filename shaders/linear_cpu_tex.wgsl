@@ -24,9 +24,11 @@ override W_DTYPE: u32 = 0u; // 0 f32, 1 f16, 2 bf16
 // texture that writes columns [n0, n0 + nc) of y. Flags are 0 or 1.
 // The fused epilogue (src/backend/wgpu/epilogue.rs), as pipeline constants so that a linear
 // without one compiles none of it: EPI_ACT 0, or 1 + an activation code of activation.wgsl
-// applied after the bias; EPI_GATE 1: y = R + GATE[gate row] ⊙ y instead of y + R.
+// applied after the bias; EPI_GATE 1: y = R + GATE[gate row] ⊙ y instead of y + R; EPI_GLU 0,
+// or 1 + the activation code of a GLU: y = act(R) ⊙ y (R holds the GLU's a).
 override EPI_ACT: u32 = 0u;
 override EPI_GATE: u32 = 0u;
+override EPI_GLU: u32 = 0u;
 struct LinearTexParams {
     m: u32,
     k: u32,
@@ -106,7 +108,9 @@ fn store4(row: u32, c: u32, v: vec4<f32>) {
             if (P.has_bias != 0u) { o = o + B[n0 + c + j]; }
             if (EPI_ACT != 0u) { o = act(EPI_ACT - 1u, o); }
             let idx = yr * N + n0 + c + j;
-            if (EPI_GATE != 0u) {
+            if (EPI_GLU != 0u) {
+                o = act(EPI_GLU - 1u, R[idx]) * o;
+            } else if (EPI_GATE != 0u) {
                 o = R[idx] + GATE[g0 + j] * o;
             } else if (P.has_res != 0u) { o = o + R[idx]; }
             Y[idx] = o;

@@ -4,9 +4,11 @@
 // that writes columns [n0, n0 + nc) of y. Flags are 0 or 1.
 // The fused epilogue (src/backend/wgpu/epilogue.rs), as pipeline constants so that a linear
 // without one compiles none of it: EPI_ACT 0, or 1 + an activation code of activation.wgsl
-// applied after the bias; EPI_GATE 1: y = R + GATE[gate row] ⊙ y instead of y + R.
+// applied after the bias; EPI_GATE 1: y = R + GATE[gate row] ⊙ y instead of y + R; EPI_GLU 0,
+// or 1 + the activation code of a GLU: y = act(R) ⊙ y (R holds the GLU's a).
 override EPI_ACT: u32 = 0u;
 override EPI_GATE: u32 = 0u;
+override EPI_GLU: u32 = 0u;
 struct LinearParams {
     m: u32,
     k: u32,

@@ -1,11 +1,13 @@
-//! Fused epilogues: an activation or a gated residual folded into the linear that produces its
-//! input.
+//! Fused epilogues: an activation, a gated residual or a GLU folded into the linear that
+//! produces its input.
 //!
 //! A linear without a residual whose one consumer is an activation (the DiT and action-expert
 //! FFN's GELU, the timestep MLP's SiLU, the vision tower's MLP) applies it as it stores each
 //! value, after the bias; one whose one consumer is the `y` of a gated residual `x + g ⊙ y` (the
 //! DiT and action-expert blocks' attention output and FFN, AdaLN-gated) stores `x + g ⊙ y`
-//! instead. One dispatch and one round trip through memory fewer each. The folded node then runs
+//! instead; one whose one consumer is the `b` of a GLU `act(a) ⊙ b` with `a` made before it (the
+//! Qwen3.5 SwiGLU MLP's up projection, T5's gated-GELU `wi_1`) stores `act(a) ⊙ y`. One dispatch
+//! and one round trip through memory fewer each. The folded node then runs
 //! nothing and aliases the linear's buffer in the memory plan. The linears compute exactly what
 //! the unfused kernels do (the same `act` of `shaders/activation.wgsl`, the same `x + g·y`).
 
@@ -20,18 +22,29 @@ pub struct Gate {
     pub g: usize,
 }
 
+/// A GLU folded into the linear that makes its `b`: the node `a` and the activation applied to it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct GluGate {
+    pub a: usize,
+    pub act: Unary,
+}
+
 #[derive(Clone, Debug, Default)]
 pub struct Epilogues {
     /// Per linear node: the activation it applies.
     act: Vec<Option<Unary>>,
     /// Per linear node: the gated residual it applies.
     gate: Vec<Option<Gate>>,
+    /// Per linear node: the GLU it applies.
+    glu: Vec<Option<GluGate>>,
     /// Per node folded into a linear (an activation, a gated residual): that linear.
     folded_into: Vec<Option<usize>>,
 }
 
 impl Epilogues {
-    pub fn find(g: &Graph) -> Epilogues {
+    /// `is_view(i)`: node i is read in place from another node's buffer (`views.rs`); a GLU's `a`
+    /// is read at the linear's own output index, so it must be a plain buffer of its own.
+    pub fn find(g: &Graph, is_view: impl Fn(usize) -> bool) -> Epilogues {
         let n = g.nodes.len();
         let mut uses = vec![0usize; n];
         for node in &g.nodes {
@@ -42,6 +55,7 @@ impl Epilogues {
         let outputs: Vec<usize> = g.outputs.iter().map(|&(_, o)| o).collect();
         let mut act = vec![None; n];
         let mut gate = vec![None; n];
+        let mut glu = vec![None; n];
         let mut folded_into = vec![None; n];
         let sole_linear = |j: usize| matches!(g.nodes[j].op, Op::Linear { residual: false, .. }) && uses[j] == 1 && !outputs.contains(&j);
         for (i, node) in g.nodes.iter().enumerate() {
@@ -64,10 +78,20 @@ impl Epilogues {
                         folded_into[i] = Some(l);
                     }
                 }
+                // a must exist when the linear runs, hold the output's shape in a buffer of its
+                // own (not a weight, which is laid out for linears, nor a view).
+                Op::Glu(u) => {
+                    let (a, y) = (node.inputs[0], node.inputs[1]);
+                    let plain = !matches!(g.nodes[a].op, Op::Weight { .. }) && !is_view(a);
+                    if sole_linear(y) && a < y && plain && g.nodes[a].shape == node.shape {
+                        glu[y] = Some(GluGate { a, act: u });
+                        folded_into[i] = Some(y);
+                    }
+                }
                 _ => {}
             }
         }
-        Epilogues { act, gate, folded_into }
+        Epilogues { act, gate, glu, folded_into }
     }
 
     /// The linear's `act` parameter: 0, or 1 + the activation's code.
@@ -78,6 +102,17 @@ impl Epilogues {
     /// The gated residual linear `linear` applies, if any.
     pub fn gate(&self, linear: usize) -> Option<Gate> {
         self.gate.get(linear).copied().flatten()
+    }
+
+    /// The GLU linear `linear` applies, if any.
+    pub fn glu(&self, linear: usize) -> Option<GluGate> {
+        self.glu.get(linear).copied().flatten()
+    }
+
+    /// The `EPI_GLU` constant of linear `linear`: 0, or 1 + the code of the activation applied to
+    /// the GLU's `a`.
+    pub fn glu_param(&self, linear: usize) -> u32 {
+        self.glu(linear).map_or(0, |g| 1 + unary_code(g.act))
     }
 
     /// The linear node `i` (an activation, a gated residual) is folded into, if it is.
@@ -117,12 +152,39 @@ mod tests {
         let r2 = b.gated_residual(late, gt, d2).unwrap(); // x made after the linear: no
         b.output("y", r2);
         let g = b.finish();
-        let e = Epilogues::find(&g);
+        let e = Epilogues::find(&g, |_| false);
         assert_eq!(e.folded_into(ga.0), Some(a.0));
         assert_eq!(e.act_param(a.0), 1 + unary_code(Unary::GeluTanh));
         assert_eq!((e.folded_into(s1.0), e.act_param(l.0)), (None, 0));
         assert_eq!((e.folded_into(s3.0), e.act_param(c.0)), (None, 0));
         assert_eq!((e.folded_into(r.0), e.gate(d.0)), (Some(d.0), Some(Gate { x: x3.0, g: gt.0 })));
         assert_eq!((e.folded_into(r2.0), e.gate(d2.0)), (None, None));
+    }
+    #[test]
+    fn a_glu_folds_into_the_linear_that_makes_its_b() {
+        let mut ws = WeightStore::new();
+        for name in ["gate", "up"] {
+            ws.insert_f32(&format!("{name}.weight"), &[8, 8], vec![0.5; 64]);
+        }
+        let mut b = GraphBuilder::new(&ws);
+        let x = b.input("x", &[2, 8], DType::F32);
+        let g = b.linear(x, "gate", 8, false).unwrap();
+        let u = b.linear(x, "up", 8, false).unwrap();
+        let y = b.glu(g, u, Unary::Silu).unwrap(); // folds into up: g made first
+        let u2 = b.linear(y, "up", 8, false).unwrap();
+        let g2 = b.linear(y, "gate", 8, false).unwrap();
+        let y2 = b.glu(g2, u2, Unary::Silu).unwrap(); // a made after the linear: no
+        let u3 = b.linear(y2, "up", 8, false).unwrap();
+        let y3 = b.glu(x, u3, Unary::GeluTanh).unwrap(); // a is a view: no
+        let u4 = b.linear(y3, "up", 8, false).unwrap();
+        let y4 = b.glu(y3, u4, Unary::GeluTanh).unwrap(); // folds: a is a plain value
+        b.output("y", y4);
+        let graph = b.finish();
+        let e = Epilogues::find(&graph, |i| i == x.0);
+        assert_eq!((e.folded_into(y.0), e.glu(u.0)), (Some(u.0), Some(GluGate { a: g.0, act: Unary::Silu })));
+        assert_eq!(e.glu_param(u.0), 1 + unary_code(Unary::Silu));
+        assert_eq!((e.folded_into(y2.0), e.glu(u2.0), e.glu_param(u2.0)), (None, None, 0));
+        assert_eq!((e.folded_into(y3.0), e.glu(u3.0)), (None, None));
+        assert_eq!((e.folded_into(y4.0), e.glu(u4.0)), (Some(u4.0), Some(GluGate { a: y3.0, act: Unary::GeluTanh })));
     }
 }

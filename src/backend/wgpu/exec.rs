@@ -120,7 +120,7 @@ impl WgpuExec {
         let gpu = &be.gpu;
         let external = external_inputs(g, opts)?;
         let views = Views::find(g);
-        let epilogues = Epilogues::find(g);
+        let epilogues = Epilogues::find(g, |i| views.is_elided(i));
         let alias_of: Vec<Option<usize>> = views.alias_of().into_iter().enumerate().map(|(i, v)| v.or(epilogues.folded_into(i))).collect();
         let mp: MemoryPlan = plan::plan_except(g, &external, &alias_of);
         check_slot_sizes(g, &mp, gpu.max_binding())?;

@@ -263,12 +263,13 @@ fn lower_linear_tex(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&
     push_weight_textures(cx, &node.name, w, &xview, params, [b, ep.r, out.clone(), ep.g], &consts)
 }
 
-/// The linear being lowered's fused epilogue (`epilogue.rs`): the `EPI_ACT` constant, the buffer
-/// its residual binding reads (the op's residual, or a folded gated residual's x), the gate
-/// buffer, whether there is a gate (`EPI_GATE`) and its fields `[gate_len, gate_stride_b,
-/// gate_stride_r, gate_offset]` (zeros without one).
+/// The linear being lowered's fused epilogue (`epilogue.rs`): the `EPI_ACT` and `EPI_GLU`
+/// constants, the buffer its residual binding reads (the op's residual, a folded gated
+/// residual's x, or a folded GLU's a), the gate buffer, whether there is a gate (`EPI_GATE`) and
+/// its fields `[gate_len, gate_stride_b, gate_stride_r, gate_offset]` (zeros without one).
 struct Epilogue {
     act: u32,
+    glu: u32,
     r: wgpu::Buffer,
     g: wgpu::Buffer,
     gated: bool,
@@ -278,13 +279,19 @@ struct Epilogue {
 impl Epilogue {
     fn of(cx: &LowerCx, residual: Option<wgpu::Buffer>) -> Epilogue {
         let act = cx.epilogues.act_param(cx.current);
+        if let Some(glu) = cx.epilogues.glu(cx.current) {
+            let r = cx.loc(glu.a).buf().clone();
+            return Epilogue { act, glu: cx.epilogues.glu_param(cx.current), r, g: cx.dummy.clone(), gated: false, gate: [0; 4] };
+        }
         let Some(gate) = cx.epilogues.gate(cx.current) else {
-            return Epilogue { act, r: residual.unwrap_or_else(|| cx.dummy.clone()), g: cx.dummy.clone(), gated: false, gate: [0; 4] };
+            let r = residual.unwrap_or_else(|| cx.dummy.clone());
+            return Epilogue { act, glu: 0, r, g: cx.dummy.clone(), gated: false, gate: [0; 4] };
         };
         let (xs, gs) = (&cx.graph.nodes[gate.x].shape, &cx.graph.nodes[gate.g].shape);
         let v = cx.views.row(gate.g, gs);
         Epilogue {
             act,
+            glu: 0,
             r: cx.loc(gate.x).buf().clone(),
             g: cx.loc(gate.g).buf().clone(),
             gated: true,
@@ -297,6 +304,9 @@ impl Epilogue {
         let mut c = vec![];
         if self.act != 0 {
             c.push(("EPI_ACT", self.act));
+        }
+        if self.glu != 0 {
+            c.push(("EPI_GLU", self.glu));
         }
         if self.gated {
             c.push(("EPI_GATE", 1));
