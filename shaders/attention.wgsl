@@ -76,6 +76,17 @@ fn bias(b: u32, h: u32, i: u32, j: u32) -> f32 {
     return 0.0;
 }
 
+// The keys a block of queries up to i_last can see: all of them, or with the causal mask those up
+// to i_last's own position (every later key scores NEG for every query of the block, so the loop
+// stops there; what it skips added exactly nothing).
+fn key_end(i_last: u32) -> u32 {
+    let Lt = P.l1 + P.l2;
+    if (P.causal == 0u) { return Lt; }
+    let e = i_last + 1u + Lt;
+    if (e <= P.lq) { return 0u; }
+    return min(Lt, e - P.lq);
+}
+
 // GPU variant: one workgroup of 64 per (batch, head, query). Each pass scores
 // 64 keys (one per invocation), updates the running max and sum, and every
 // invocation accumulates its slice of the output dims (d ≤ 256).
@@ -88,7 +99,6 @@ fn attn_wg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: 
     /*SG_INIT*/
     let Bn = P.batch; let Lq = P.lq; let H = P.n_heads; let Hkv = P.n_kv_heads; let d = P.head_dim;
     let scale = P.scale;
-    let Lt = P.l1 + P.l2;
     let flat = flat_group(wid, nwg);
     if (flat >= Bn * H * Lq) { return; }
     let i = flat % Lq;
@@ -101,10 +111,11 @@ fn attn_wg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: 
     var m = NEG;
     var l = 0.0;
     var acc = array<f32, 4>(0.0, 0.0, 0.0, 0.0);
-    for (var j0 = 0u; j0 < Lt; j0 = j0 + 64u) {
+    let je = key_end(i);
+    for (var j0 = 0u; j0 < je; j0 = j0 + 64u) {
         let j = j0 + lid;
         var s = NEG;
-        if (j < Lt) {
+        if (j < je) {
             let bj = bias(b, h, i, j);
             if (bj > NEG) {
                 let ko = kv_off(b, j, kh);
@@ -123,7 +134,7 @@ fn attn_wg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: 
         let ls = wg_sum(p, lid);
         l = l * corr + ls;
         for (var u = 0u; u < 4u; u = u + 1u) { acc[u] = acc[u] * corr; }
-        let nj = min(64u, Lt - j0);
+        let nj = min(64u, je - j0);
         for (var jj = 0u; jj < nj; jj = jj + 1u) {
             let pj = PS[jj];
             if (pj != 0.0) {
@@ -153,7 +164,6 @@ fn attn_wg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: 
 fn attn_row(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let Lq = P.lq; let H = P.n_heads; let Hkv = P.n_kv_heads; let d = P.head_dim;
     let scale = P.scale;
-    let Lt = P.l1 + P.l2;
     let h = wid.y % H;
     let b = wid.y / H;
     let i = min(wid.x * 64u + lid, Lq - 1u);
@@ -164,7 +174,8 @@ fn attn_row(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_ind
     for (var t = 0u; t < d; t = t + 1u) { q[t] = Q[qo + t] * scale; acc[t] = 0.0; }
     var m = NEG;
     var l = 0.0;
-    for (var j = 0u; j < Lt; j = j + 1u) {
+    let je = key_end(min(wid.x * 64u + 63u, Lq - 1u));
+    for (var j = 0u; j < je; j = j + 1u) {
         let ko = kv_off(b, j, kh);
         var dot = 0.0;
         for (var t = 0u; t < d; t = t + 1u) { dot = dot + q[t] * k_at(b, j, ko + t); }
@@ -192,7 +203,6 @@ fn attn_row(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_ind
 fn attn_row4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let Lq = P.lq; let H = P.n_heads; let Hkv = P.n_kv_heads; let d = P.head_dim;
     let scale = P.scale;
-    let Lt = P.l1 + P.l2;
     let d4 = ATT_D4;
     let h = wid.y % H;
     let b = wid.y / H;
@@ -208,7 +218,8 @@ fn attn_row4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
     }
     var m = NEG;
     var l = 0.0;
-    for (var j = 0u; j < Lt; j = j + 1u) {
+    let je = key_end(min(wid.x * 64u + 63u, Lq - 1u));
+    for (var j = 0u; j < je; j = j + 1u) {
         let ko = kv_off(b, j, kh);
         var dot4 = vec4<f32>(0.0);
         for (var t = 0u; t < d4; t = t + 1u) {

@@ -171,7 +171,7 @@ entries! {
     AttnWg = Attention "attn_wg" attention::AttentionParams;
     AttnRow = Attention "attn_row" attention::AttentionParams;
     AttnRow4 = Attention "attn_row4" attention::AttentionParams;
-    AttnTex4 = AttentionTex "attn_tex4" attention::AttentionParams;
+    AttnTexSg8 = AttentionTex "attn_tex_sg8" attention::AttentionParams;
     RmsWg = Norm "rms_wg" norm::RmsNormParams;
     RmsRow = Norm "rms_row" norm::RmsNormParams;
     RmsSg4 = NormSg "rms_sg4" norm::RmsNormParams;

@@ -75,12 +75,16 @@ pub fn lower(cx: &mut LowerCx, cfg: &AttnCfg, node: &Node, shapes: &[&[usize]], 
     let iters_row = lt * (2 * d + 1) + 2 * d;
     let iters_row4 = lt * (d / 2 + 1) + d;
     let iters_wg = lt.div_ceil(64) * (d + 64 + 32) + 8;
-    if cx.variants.tiling == Tiling::Cpu && cx.variants.textures && cfg.head_dim.is_multiple_of(4) && cx.fits_loop_budget(iters_row4) {
+    let iters_sg8 = lt.div_ceil(8) * (d / 2 + 1) + d;
+    // The texture kernel shares each K/V texel load across a subgroup of exactly 8.
+    let sg8 = cx.variants.subgroups && cx.gpu.adapter.subgroup_size == (8, 8);
+    let tex = cx.variants.tiling == Tiling::Cpu && cx.variants.textures && sg8 && cfg.head_dim.is_multiple_of(4);
+    if tex && cx.fits_loop_budget(iters_sg8) {
         if let Some(views) = pack_kv_textures(cx, cfg, node, b, l1, l2, ins)? {
             if b * cfg.n_heads > cx.max_groups as usize {
                 crate::bail!(Device, "attention: batch × heads = {} exceeds the workgroup grid limit", b * cfg.n_heads);
             }
-            let key = KernelKey::new(Entry::AttnTex4).with("ATT_D4", u(cfg.head_dim / 4));
+            let key = KernelKey::new(Entry::AttnTexSg8).with("ATT_D4", u(cfg.head_dim / 4));
             let tex = views.into_iter().enumerate().map(|(s, v)| (9 + s as u32, v)).collect();
             // K and V come from the textures; their buffers are not bindings of this kernel.
             let binds = binds.into_iter().filter(|(i, _)| !(2..=5).contains(i)).collect();
@@ -113,7 +117,7 @@ pub fn lower(cx: &mut LowerCx, cfg: &AttnCfg, node: &Node, shapes: &[&[usize]], 
     Ok(())
 }
 
-/// Packs K and V of each segment into rgba32float textures for `attn_tex4` (pack_x of the texture
+/// Packs K and V of each segment into rgba32float textures for `attn_tex_sg8` (pack_x of the texture
 /// linears: texel (t, row) = values 4t..4t+3 of the row); views in binding order K1 V1 K2 V2, the
 /// second segment's bound to the first's when absent. K and V that are graph inputs (the cached
 /// video K/V every action step reads) are packed once per run, not per attention. None where a
