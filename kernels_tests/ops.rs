@@ -363,6 +363,37 @@ fn linear_with_a_fused_glu() {
     }
 }
 
+/// An activation folded into the RMSNorm that produces its input (`backend/wgpu/epilogue.rs`), as
+/// the LTX VAE's norm → SiLU: per row and per head group, w and 1 + w, with and without affine,
+/// on every norm kernel (subgroup rows, invocation rows, workgroup rows). The fused graph runs as
+/// many dispatches as the norm alone.
+#[test]
+fn rms_norm_with_a_fused_activation() {
+    for &(rows, d, group, plus_one, affine, act) in &[
+        (5, 64, 64, false, true, Unary::Silu),
+        (33, 96, 32, true, true, Unary::GeluTanh),
+        (7, 30, 30, false, false, Unary::Silu),
+        (130, 128, 128, false, true, Unary::Relu),
+    ] {
+        let name = format!("rms_norm+{act:?} {rows}x{d} group{group} plus_one{plus_one} affine{affine}");
+        let mut ws = WeightStore::new();
+        let mut rng = Rng::new(hash(&name) ^ 23);
+        rand_weight(&mut ws, &mut rng, "n.weight", &[group], DType::F32, 0.5);
+        let build = |fused: bool| {
+            Case::build(&name, TOL_F32, ws.clone(), |b, ins, rng| {
+                let x = rand_input(b, ins, rng, "x", &[rows, d], 2.0);
+                let w = if affine { Some(b.weight("n.weight", &[group]).unwrap()) } else { None };
+                let y = b.rms_norm(x, w, group, 1e-6, plus_one).unwrap();
+                let y = if fused { b.unary(y, act) } else { y };
+                b.output("y", y);
+            })
+        };
+        let case = build(true);
+        case.check();
+        assert_folded(&case, &build(false), 0);
+    }
+}
+
 /// `ada_values`' rows read in place (`backend/wgpu/views.rs`): temb [B, T, 6·d] plus the table,
 /// six slices feeding modulate (RMS and LayerNorm), gated_residual, a broadcast binary and, for
 /// one row, a unary (so that row stays a copy). Per-step AdaLN (T = 1), per-token (T > 1, joint mode) and a width off

@@ -26,6 +26,15 @@ struct RmsNormParams {
 }
 @group(0) @binding(0) var<uniform> RMS: RmsNormParams;
 
+// A fused activation (src/backend/wgpu/epilogue.rs) applied to each stored value: 0 none, or
+// 1 + an activation code of activation.wgsl (the VAE's norm → SiLU), a pipeline constant so that
+// a norm without one compiles none of it.
+override NORM_ACT: u32 = 0u;
+fn norm_act(v: f32) -> f32 {
+    if (NORM_ACT != 0u) { return act(NORM_ACT - 1u, v); }
+    return v;
+}
+
 fn rms_scale(i: u32) -> f32 {
     if (RMS.affine == 0u) { return 1.0; }
     if (RMS.plus_one != 0u) { return 1.0 + WT[i]; }
@@ -43,7 +52,7 @@ fn rms_wg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: v
     var ss = 0.0;
     for (var i = lid; i < g; i = i + WG) { let v = X[o + i]; ss = ss + v * v; }
     let r = inverseSqrt(wg_sum(ss, lid) / f32(g) + RMS.eps);
-    for (var i = lid; i < g; i = i + WG) { Y[o + i] = X[o + i] * r * rms_scale(i); }
+    for (var i = lid; i < g; i = i + WG) { Y[o + i] = norm_act(X[o + i] * r * rms_scale(i)); }
 }
 
 @compute @workgroup_size(64)
@@ -59,7 +68,7 @@ fn rms_row(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
         ss = ss + t;
     }
     let r = inverseSqrt(ss / f32(g) + RMS.eps);
-    for (var i = 0u; i < g; i = i + 1u) { Y[o + i] = X[o + i] * r * rms_scale(i); }
+    for (var i = 0u; i < g; i = i + 1u) { Y[o + i] = norm_act(X[o + i] * r * rms_scale(i)); }
 }
 
 // ---- LayerNorm ----------------------------------------------------------------

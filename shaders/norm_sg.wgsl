@@ -27,6 +27,8 @@ fn rms_sg4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: 
             s = WT4[i];
             if (RMS.plus_one != 0u) { s = s + 1.0; }
         }
-        Y4[o + i] = X4[o + i] * r * s;
+        var y = X4[o + i] * r * s;
+        if (NORM_ACT != 0u) { y = vec4<f32>(norm_act(y.x), norm_act(y.y), norm_act(y.z), norm_act(y.w)); }
+        Y4[o + i] = y;
     }
 }

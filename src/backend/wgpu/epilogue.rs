@@ -6,10 +6,11 @@
 //! value, after the bias; one whose one consumer is the `y` of a gated residual `x + g ⊙ y` (the
 //! DiT and action-expert blocks' attention output and FFN, AdaLN-gated) stores `x + g ⊙ y`
 //! instead; one whose one consumer is the `b` of a GLU `act(a) ⊙ b` with `a` made before it (the
-//! Qwen3.5 SwiGLU MLP's up projection, T5's gated-GELU `wi_1`) stores `act(a) ⊙ y`. One dispatch
-//! and one round trip through memory fewer each. The folded node then runs
-//! nothing and aliases the linear's buffer in the memory plan. The linears compute exactly what
-//! the unfused kernels do (the same `act` of `shaders/activation.wgsl`, the same `x + g·y`).
+//! Qwen3.5 SwiGLU MLP's up projection, T5's gated-GELU `wi_1`) stores `act(a) ⊙ y`. An RMSNorm
+//! whose one consumer is an activation (the LTX VAE's norm → SiLU before each conv) applies it
+//! too. One dispatch and one round trip through memory fewer each. The folded node then runs
+//! nothing and aliases the producer's buffer in the memory plan. The kernels compute exactly what
+//! the unfused ones do (the same `act` of `shaders/activation.wgsl`, the same `x + g·y`).
 
 use crate::graph::{Graph, Op, Unary};
 
@@ -31,7 +32,7 @@ pub struct GluGate {
 
 #[derive(Clone, Debug, Default)]
 pub struct Epilogues {
-    /// Per linear node: the activation it applies.
+    /// Per linear or RMSNorm node: the activation it applies.
     act: Vec<Option<Unary>>,
     /// Per linear node: the gated residual it applies.
     gate: Vec<Option<Gate>>,
@@ -57,10 +58,12 @@ impl Epilogues {
         let mut gate = vec![None; n];
         let mut glu = vec![None; n];
         let mut folded_into = vec![None; n];
-        let sole_linear = |j: usize| matches!(g.nodes[j].op, Op::Linear { residual: false, .. }) && uses[j] == 1 && !outputs.contains(&j);
+        let sole = |j: usize| uses[j] == 1 && !outputs.contains(&j);
+        let sole_linear = |j: usize| matches!(g.nodes[j].op, Op::Linear { residual: false, .. }) && sole(j);
+        let sole_rms = |j: usize| matches!(g.nodes[j].op, Op::RmsNorm { .. }) && sole(j);
         for (i, node) in g.nodes.iter().enumerate() {
             match node.op {
-                Op::Unary(u) if sole_linear(node.inputs[0]) => {
+                Op::Unary(u) if sole_linear(node.inputs[0]) || sole_rms(node.inputs[0]) => {
                     act[node.inputs[0]] = Some(u);
                     folded_into[i] = Some(node.inputs[0]);
                 }
@@ -69,7 +72,7 @@ impl Epilogues {
                 Op::GatedResidual => {
                     let (x, gt, y) = (node.inputs[0], node.inputs[1], node.inputs[2]);
                     let lin = match folded_into[y] {
-                        Some(l) if uses[y] == 1 && !outputs.contains(&y) => Some(l),
+                        Some(l) if sole(y) && matches!(g.nodes[l].op, Op::Linear { .. }) => Some(l),
                         Some(_) => None,
                         None => sole_linear(y).then_some(y),
                     };
@@ -94,7 +97,8 @@ impl Epilogues {
         Epilogues { act, gate, glu, folded_into }
     }
 
-    /// The linear's `act` parameter: 0, or 1 + the activation's code.
+    /// The `EPI_ACT` / `NORM_ACT` constant of a linear or RMSNorm node: 0, or 1 + the code of the
+    /// activation it applies.
     pub fn act_param(&self, linear: usize) -> u32 {
         self.act.get(linear).copied().flatten().map_or(0, |u| 1 + unary_code(u))
     }

@@ -75,7 +75,16 @@ impl Family {
     /// Families that apply activations (`shaders/activation.wgsl`): the unary kernels, and the
     /// linears' fused epilogue.
     fn applies_activations(self) -> bool {
-        matches!(self, Family::Elementwise | Family::Linear | Family::LinearCpu | Family::LinearCpuSg | Family::LinearCpuTex)
+        matches!(
+            self,
+            Family::Elementwise
+                | Family::Linear
+                | Family::LinearCpu
+                | Family::LinearCpuSg
+                | Family::LinearCpuTex
+                | Family::Norm
+                | Family::NormSg
+        )
     }
     /// Families whose kernels read `LinearParams` (`shaders/linear_params.wgsl`).
     fn reads_linear_params(self) -> bool {

@@ -63,7 +63,7 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
             // CPU adapters with subgroups of 8: a subgroup per row, vec4 loads.
             let sg8 = cx.variants.tiling == Tiling::Cpu && cx.variants.subgroups && cx.gpu.adapter.subgroup_size == (8, 8);
             if sg8 && group.is_multiple_of(4) {
-                let key = KernelKey::new(Entry::RmsSg4).subgroups(true);
+                let key = with_act(cx, KernelKey::new(Entry::RmsSg4).subgroups(true));
                 cx.push(key, vec![(7, x), (8, w), (9, out.clone())], Params::of(&p), cx.grid(rows.div_ceil(8)));
                 return Ok(());
             }
@@ -110,6 +110,15 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
         Tiling::Gpu => (KernelKey::new(wg).subgroups(cx.variants.use_subgroups()), cx.grid(rows)),
         Tiling::Cpu | Tiling::Naive => (KernelKey::new(row), cx.grid(rows.div_ceil(64))),
     };
-    cx.push(key, binds, params, groups);
+    cx.push(with_act(cx, key), binds, params, groups);
     Ok(())
+}
+
+/// The norm's fused activation (`epilogue.rs`) as the `NORM_ACT` constant, set only where there
+/// is one (only RMSNorm takes one).
+fn with_act(cx: &LowerCx, key: KernelKey) -> KernelKey {
+    match cx.epilogues.act_param(cx.current) {
+        0 => key,
+        a => key.with("NORM_ACT", a),
+    }
 }
