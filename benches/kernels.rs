@@ -137,6 +137,33 @@ fn norm_case(rows: usize, d: usize) -> BenchCase {
     }
 }
 
+/// Gated DeltaNet's short causal conv (4 taps, SiLU) over the q/k/v channels of a Qwen3.5-2B
+/// linear-attention layer (16 × 128 × 2 + 16 × 128) for a prompt of `len` tokens.
+fn conv1d_case(len: usize, c: usize) -> BenchCase {
+    let mut rng = Rng::new(7);
+    let mut ws = WeightStore::new();
+    ws.insert_f32("w", &[c, 1, 4], rng.normal_vec(4 * c, 0.5));
+    let mut ins = Tensors::new();
+    let graph = {
+        let mut b = GraphBuilder::new(&ws);
+        let x = input(&mut b, &mut ins, &mut rng, "x", &[1, len, c]);
+        let w = b.weight("w", &[c, 1, 4]).unwrap();
+        let y = b.causal_conv1d(x, w, true).unwrap();
+        b.output("y", y);
+        b.finish()
+    };
+    BenchCase {
+        name: format!("causal_conv1d l{len} c{c}"),
+        flops: 8.0 * (len * c) as f64,
+        bytes: 8.0 * (len * c) as f64,
+        weights: ws,
+        graph,
+        inputs: ins,
+        gemm: None,
+        cpu_ref: true,
+    }
+}
+
 /// The sampler's loop tail at joint mode's shape (future latents [V, N_f, C] with a CFG velocity
 /// [2V, N_f, C]): the per-token timestep sinusoid of the step and the Euler step with the CFG
 /// combine, the two kernels the device loop adds per step.
@@ -270,6 +297,7 @@ fn cases(quick: bool) -> Vec<BenchCase> {
     // The 0.9.1 VAE's first block (128 channels) on one frame of 64 × 64.
     v.push(conv3d_case(1, 64, 64, 128, 128));
     v.push(norm_case(256, 2048));
+    v.push(conv1d_case(600, 6144));
     v.push(sampler_case(2, 704, 128));
     v
 }

@@ -1,5 +1,6 @@
 //! Causal depthwise conv1d (Gated DeltaNet's short conv): odd channel counts,
-//! length 1, lengths shorter than the kernel, kernels stored [C, 1, K] in 16 bits.
+//! length 1, lengths shorter than the kernel, kernels stored [C, 1, K] in 16 bits, channels in
+//! fours (the vec4 kernel).
 
 use crate::harness::*;
 use sgwam::tensor::{DType, Rng};
@@ -16,6 +17,10 @@ fn causal_conv1d_shapes_and_dtypes() {
         (3, 5, 7, 3, false, DType::F16),
         (1, 70, 96, 4, true, DType::F32),
         (2, 130, 257, 4, true, DType::BF16),
+        // C % 4 == 0 (the vec4 kernel): shorter than the kernel in a batch of 2, and more than
+        // one workgroup of 64 × 4 channels.
+        (2, 3, 8, 4, false, DType::F32),
+        (2, 40, 520, 3, true, DType::BF16),
     ];
     for &(bn, l, c, k, silu, dt) in &cases {
         let name = format!("causal_conv1d b{bn} l{l} c{c} k{k} silu{silu} {}", dt.name());

@@ -40,3 +40,41 @@ fn conv1d_causal(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups)
     if (P.silu != 0u) { acc = acc / (1.0 + exp(-acc)); }
     Y[i] = acc;
 }
+
+@group(0) @binding(4) var<storage, read> X4: array<vec4<f32>>;
+@group(0) @binding(5) var<storage, read_write> Y4: array<vec4<f32>>;
+@group(0) @binding(6) var<storage, read> W4: array<vec4<f32>>;
+
+// conv1d_causal for C % 4 == 0: an invocation per 4 channels of one time step, the step the
+// workgroup's (row = b·L + t from the grid's y), so the index arithmetic is uniform across the
+// lanes (llvmpipe divides lane by lane) and x and y move as vec4s. Same sums in the same order.
+// Grid: (ceil(C / 4 / 64), B·L).
+@compute @workgroup_size(64)
+fn conv1d_causal4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let C4 = P.channels / 4u; let K = P.k;
+    let c4 = wid.x * 64u + lid;
+    let row = wid.y;
+    if (c4 >= C4) { return; }
+    let t = row % P.len;
+    let c = 4u * c4;
+    var acc = vec4<f32>(0.0);
+    if (K == 4u) {
+        // Qwen3.5's 4 taps: the 4 channels' taps as 4 vec4 loads (a vec4 costs llvmpipe about
+        // what a scalar does), taken apart per tap with constant indices, the taps written out
+        // in the loop's order (a loop over j indexed the vec4s per lane and ran ~2x slower).
+        let w0 = W4[c]; let w1 = W4[c + 1u]; let w2 = W4[c + 2u]; let w3 = W4[c + 3u];
+        if (t >= 3u) { acc = acc + vec4<f32>(w0.x, w1.x, w2.x, w3.x) * X4[(row - 3u) * C4 + c4]; }
+        if (t >= 2u) { acc = acc + vec4<f32>(w0.y, w1.y, w2.y, w3.y) * X4[(row - 2u) * C4 + c4]; }
+        if (t >= 1u) { acc = acc + vec4<f32>(w0.z, w1.z, w2.z, w3.z) * X4[(row - 1u) * C4 + c4]; }
+        acc = acc + vec4<f32>(w0.w, w1.w, w2.w, w3.w) * X4[row * C4 + c4];
+    } else {
+        for (var j = 0u; j < K; j = j + 1u) {
+            if (t + j + 1u >= K) {
+                let w = vec4<f32>(W[c * K + j], W[(c + 1u) * K + j], W[(c + 2u) * K + j], W[(c + 3u) * K + j]);
+                acc = acc + w * X4[(row + j + 1u - K) * C4 + c4];
+            }
+        }
+    }
+    if (P.silu != 0u) { acc = acc / (1.0 + exp(-acc)); }
+    Y4[row * C4 + c4] = acc;
+}

@@ -199,6 +199,7 @@ entries! {
     CopyStrided = Copy "copy_strided" copy::StridedCopyParams;
     Gather = Copy "gather" copy::GatherParams;
     Conv1dCausal = Conv1d "conv1d_causal" conv1d::CausalConv1dParams;
+    Conv1dCausal4 = Conv1d "conv1d_causal4" conv1d::CausalConv1dParams;
     GdrChunk = DeltaNet "gdr_chunk" deltanet::GatedDeltaParams;
     GdrSeq = DeltaNet "gdr_seq" deltanet::GatedDeltaParams;
     GdrSeq4 = DeltaNet "gdr_seq4" deltanet::GatedDeltaParams;
