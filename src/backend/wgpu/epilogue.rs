@@ -38,7 +38,8 @@ pub struct Epilogues {
     gate: Vec<Option<Gate>>,
     /// Per linear node: the GLU it applies.
     glu: Vec<Option<GluGate>>,
-    /// Per node folded into a linear (an activation, a gated residual): that linear.
+    /// Per node folded into its producer (an activation, a gated residual, a GLU): that linear or
+    /// RMSNorm.
     folded_into: Vec<Option<usize>>,
 }
 
@@ -99,8 +100,8 @@ impl Epilogues {
 
     /// The `EPI_ACT` / `NORM_ACT` constant of a linear or RMSNorm node: 0, or 1 + the code of the
     /// activation it applies.
-    pub fn act_param(&self, linear: usize) -> u32 {
-        self.act.get(linear).copied().flatten().map_or(0, |u| 1 + unary_code(u))
+    pub fn act_param(&self, node: usize) -> u32 {
+        self.act.get(node).copied().flatten().map_or(0, |u| 1 + unary_code(u))
     }
 
     /// The gated residual linear `linear` applies, if any.
@@ -119,7 +120,8 @@ impl Epilogues {
         self.glu(linear).map_or(0, |g| 1 + unary_code(g.act))
     }
 
-    /// The linear node `i` (an activation, a gated residual) is folded into, if it is.
+    /// The linear or RMSNorm node `i` (an activation, a gated residual, a GLU) is folded into, if
+    /// it is.
     pub fn folded_into(&self, i: usize) -> Option<usize> {
         self.folded_into.get(i).copied().flatten()
     }

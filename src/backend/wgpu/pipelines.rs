@@ -73,7 +73,7 @@ impl Family {
         }
     }
     /// Families that apply activations (`shaders/activation.wgsl`): the unary kernels, and the
-    /// linears' fused epilogue.
+    /// fused epilogues of the linears and the norms.
     fn applies_activations(self) -> bool {
         matches!(
             self,

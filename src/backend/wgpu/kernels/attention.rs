@@ -77,8 +77,7 @@ pub fn lower(cx: &mut LowerCx, cfg: &AttnCfg, node: &Node, shapes: &[&[usize]], 
     let iters_wg = lt.div_ceil(64) * (d + 64 + 32) + 8;
     let iters_sg8 = lt.div_ceil(8) * (d / 2 + 1) + d;
     // The texture kernel shares each K/V texel load across a subgroup of exactly 8.
-    let sg8 = cx.variants.subgroups && cx.gpu.adapter.subgroup_size == (8, 8);
-    let tex = cx.variants.tiling == Tiling::Cpu && cx.variants.textures && sg8 && cfg.head_dim.is_multiple_of(4);
+    let tex = cx.cpu_subgroups_of_8() && cx.variants.textures && cfg.head_dim.is_multiple_of(4);
     if tex && cx.fits_loop_budget(iters_sg8) {
         if let Some(views) = pack_kv_textures(cx, cfg, node, b, l1, l2, ins)? {
             if b * cfg.n_heads > cx.max_groups as usize {

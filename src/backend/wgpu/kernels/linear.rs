@@ -278,25 +278,27 @@ struct Epilogue {
 
 impl Epilogue {
     fn of(cx: &LowerCx, residual: Option<wgpu::Buffer>) -> Epilogue {
-        let act = cx.epilogues.act_param(cx.current);
-        if let Some(glu) = cx.epilogues.glu(cx.current) {
-            let r = cx.loc(glu.a).buf().clone();
-            return Epilogue { act, glu: cx.epilogues.glu_param(cx.current), r, g: cx.dummy.clone(), gated: false, gate: [0; 4] };
-        }
-        let Some(gate) = cx.epilogues.gate(cx.current) else {
-            let r = residual.unwrap_or_else(|| cx.dummy.clone());
-            return Epilogue { act, glu: 0, r, g: cx.dummy.clone(), gated: false, gate: [0; 4] };
+        let (e, i) = (cx.epilogues, cx.current);
+        let mut ep = Epilogue {
+            act: e.act_param(i),
+            glu: e.glu_param(i),
+            r: residual.unwrap_or_else(|| cx.dummy.clone()),
+            g: cx.dummy.clone(),
+            gated: false,
+            gate: [0; 4],
         };
-        let (xs, gs) = (&cx.graph.nodes[gate.x].shape, &cx.graph.nodes[gate.g].shape);
-        let v = cx.views.row(gate.g, gs);
-        Epilogue {
-            act,
-            glu: 0,
-            r: cx.loc(gate.x).buf().clone(),
-            g: cx.loc(gate.g).buf().clone(),
-            gated: true,
-            gate: [u(xs[1]), u(v.stride_b), u(v.stride_r), u(v.offset)],
+        // A folded GLU (on a linear without residual) reads its a through the residual binding.
+        if let Some(glu) = e.glu(i) {
+            ep.r = cx.loc(glu.a).buf().clone();
+        } else if let Some(gate) = e.gate(i) {
+            let (xs, gs) = (&cx.graph.nodes[gate.x].shape, &cx.graph.nodes[gate.g].shape);
+            let v = cx.views.row(gate.g, gs);
+            ep.r = cx.loc(gate.x).buf().clone();
+            ep.g = cx.loc(gate.g).buf().clone();
+            ep.gated = true;
+            ep.gate = [u(xs[1]), u(v.stride_b), u(v.stride_r), u(v.offset)];
         }
+        ep
     }
     /// The pipeline constants: set only where there is an epilogue, so that plain linears share
     /// their pipelines with the conv3d chunks.

@@ -80,8 +80,8 @@ pub struct LowerCx<'a> {
     pub graph: &'a Graph,
     /// Slices read in place by their consumers (`views.rs`).
     pub views: &'a super::views::Views,
-    /// Activations and gated residuals folded into the linears that produce their inputs
-    /// (`epilogue.rs`).
+    /// Activations, gated residuals and GLUs folded into the linears (activations also into the
+    /// RMSNorms) that produce their inputs (`epilogue.rs`).
     pub epilogues: &'a super::epilogue::Epilogues,
     /// The node being lowered.
     pub current: usize,
@@ -104,6 +104,11 @@ pub struct LowerCx<'a> {
 }
 
 impl LowerCx<'_> {
+    /// The CPU-adapter kernels built on subgroups of exactly 8 (llvmpipe's): the Cpu tiling with
+    /// subgroups on, on an adapter whose subgroups are 8 lanes.
+    pub fn cpu_subgroups_of_8(&self) -> bool {
+        self.variants.tiling == super::variants::Tiling::Cpu && self.variants.subgroups && self.gpu.adapter.subgroup_size == (8, 8)
+    }
     /// Whether a kernel running `iterations` loop iterations per invocation fits the driver's cap.
     pub fn fits_loop_budget(&self, iterations: u64) -> bool {
         self.loop_budget.is_none_or(|budget| iterations <= budget)

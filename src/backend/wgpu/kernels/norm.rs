@@ -61,8 +61,7 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
             let rows = n / group;
             let p = RmsNormParams { rows: u(rows), group: u(*group), eps: *eps, plus_one: (*plus_one).into(), affine: (*affine).into() };
             // CPU adapters with subgroups of 8: a subgroup per row, vec4 loads.
-            let sg8 = cx.variants.tiling == Tiling::Cpu && cx.variants.subgroups && cx.gpu.adapter.subgroup_size == (8, 8);
-            if sg8 && group.is_multiple_of(4) {
+            if cx.cpu_subgroups_of_8() && group.is_multiple_of(4) {
                 let key = with_act(cx, KernelKey::new(Entry::RmsSg4).subgroups(true));
                 cx.push(key, vec![(7, x), (8, w), (9, out.clone())], Params::of(&p), cx.grid(rows.div_ceil(8)));
                 return Ok(());
