@@ -283,6 +283,8 @@ fn cases(quick: bool) -> Vec<BenchCase> {
         v.push(linear_case(37, 1024, 4096, DType::BF16, false));
     }
     v.push(linear_case(64, 256, 512, DType::F32, true));
+    // Narrow: the tiny planner's Qwen3.5 MLP (2 × 312 tokens, 64 → 128), few columns per row.
+    v.push(linear_case(624, 64, 128, DType::BF16, true));
     // Few rows: the action expert at batch 1 (9 tokens) with tiny widths (launch-bound) and
     // with 1024 → 4096, and one row (a single query).
     v.push(linear_case(9, 64, 128, DType::BF16, true));

@@ -29,6 +29,10 @@ override W_DTYPE: u32 = 0u; // 0 f32, 1 f16, 2 bf16
 override EPI_ACT: u32 = 0u;
 override EPI_GATE: u32 = 0u;
 override EPI_GLU: u32 = 0u;
+// Lanes per row group (8, 16, 32 or 64): the lowering takes the fewest lanes that cover the
+// weight texture's columns, so a narrow linear runs 64 / QL row blocks per workgroup instead of
+// one block and idle lanes.
+override QL: u32 = 64u;
 struct LinearTexParams {
     m: u32,
     k: u32,
@@ -127,17 +131,19 @@ fn h16x8(w: vec4<u32>, hi: bool) -> vec4<f32> {
     return unpack_h16x4(a, b, W_DTYPE);
 }
 
-// 16 rows x 4 columns per invocation. Grid: (Mp/16, ceil(nc/256)).
+// 16 rows x 4 columns per invocation; the workgroup's 64 lanes are 64 / QL row
+// groups of QL lanes. Grid: (ceil(Mp / (16 * 64 / QL)), ceil(nc / (QL * 4))).
 @compute @workgroup_size(64)
 fn linear_tex_f32_r16(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) li: u32,
         @builtin(subgroup_invocation_id) lane: u32) {
-    let q = wid.y * 64u + li;
+    let q = wid.y * QL + li % QL;
     let qi = i32(q);
+    let r0 = (wid.x * (64u / QL) + li / QL) * 16u;
     // A subgroup whose columns all lie past nc (n below the workgroup's columns: the
-    // small linears) leaves at once instead of running the block on the texture padding;
-    // the condition is uniform across the subgroup, so no lane is missing from a broadcast.
-    if (subgroupAll(q * 4u >= P.nc)) { return; }
-    let r0 = wid.x * 16u;
+    // small linears), or whose rows lie past the texture, leaves at once instead of running
+    // the block on padding; QL is a multiple of the subgroup size, so the condition is
+    // uniform across the subgroup and no lane is missing from a broadcast.
+    if (subgroupAll(q * 4u >= P.nc) || r0 >= P.mp) { return; }
     let x0 = i32(r0 + 0u);
     let x1 = i32(r0 + 1u);
     let x2 = i32(r0 + 2u);
@@ -536,17 +542,19 @@ fn linear_tex_f32_r16(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invo
     store4(r0 + 15u, q * 4u, a15);
 }
 
-// 24 rows x 4 columns per invocation. Grid: (Mp/24, ceil(nc/256)).
+// 24 rows x 4 columns per invocation; the workgroup's 64 lanes are 64 / QL row
+// groups of QL lanes. Grid: (ceil(Mp / (24 * 64 / QL)), ceil(nc / (QL * 4))).
 @compute @workgroup_size(64)
 fn linear_tex_f32_r24(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) li: u32,
         @builtin(subgroup_invocation_id) lane: u32) {
-    let q = wid.y * 64u + li;
+    let q = wid.y * QL + li % QL;
     let qi = i32(q);
+    let r0 = (wid.x * (64u / QL) + li / QL) * 24u;
     // A subgroup whose columns all lie past nc (n below the workgroup's columns: the
-    // small linears) leaves at once instead of running the block on the texture padding;
-    // the condition is uniform across the subgroup, so no lane is missing from a broadcast.
-    if (subgroupAll(q * 4u >= P.nc)) { return; }
-    let r0 = wid.x * 24u;
+    // small linears), or whose rows lie past the texture, leaves at once instead of running
+    // the block on padding; QL is a multiple of the subgroup size, so the condition is
+    // uniform across the subgroup and no lane is missing from a broadcast.
+    if (subgroupAll(q * 4u >= P.nc) || r0 >= P.mp) { return; }
     let x0 = i32(r0 + 0u);
     let x1 = i32(r0 + 1u);
     let x2 = i32(r0 + 2u);
@@ -1121,17 +1129,19 @@ fn linear_tex_f32_r24(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invo
     store4(r0 + 23u, q * 4u, a23);
 }
 
-// 8 rows x 8 columns per invocation. Grid: (Mp/8, ceil(nc/512)).
+// 8 rows x 8 columns per invocation; the workgroup's 64 lanes are 64 / QL row
+// groups of QL lanes. Grid: (ceil(Mp / (8 * 64 / QL)), ceil(nc / (QL * 8))).
 @compute @workgroup_size(64)
 fn linear_tex_h16_r8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) li: u32,
         @builtin(subgroup_invocation_id) lane: u32) {
-    let q = wid.y * 64u + li;
+    let q = wid.y * QL + li % QL;
     let qi = i32(q);
+    let r0 = (wid.x * (64u / QL) + li / QL) * 8u;
     // A subgroup whose columns all lie past nc (n below the workgroup's columns: the
-    // small linears) leaves at once instead of running the block on the texture padding;
-    // the condition is uniform across the subgroup, so no lane is missing from a broadcast.
-    if (subgroupAll(q * 8u >= P.nc)) { return; }
-    let r0 = wid.x * 8u;
+    // small linears), or whose rows lie past the texture, leaves at once instead of running
+    // the block on padding; QL is a multiple of the subgroup size, so the condition is
+    // uniform across the subgroup and no lane is missing from a broadcast.
+    if (subgroupAll(q * 8u >= P.nc) || r0 >= P.mp) { return; }
     let x0 = i32(r0 + 0u);
     let x1 = i32(r0 + 1u);
     let x2 = i32(r0 + 2u);
@@ -1434,17 +1444,19 @@ fn linear_tex_h16_r8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invoc
     store4(r0 + 7u, q * 8u, a7); store4(r0 + 7u, q * 8u + 4u, b7);
 }
 
-// 12 rows x 8 columns per invocation. Grid: (Mp/12, ceil(nc/512)).
+// 12 rows x 8 columns per invocation; the workgroup's 64 lanes are 64 / QL row
+// groups of QL lanes. Grid: (ceil(Mp / (12 * 64 / QL)), ceil(nc / (QL * 8))).
 @compute @workgroup_size(64)
 fn linear_tex_h16_r12(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) li: u32,
         @builtin(subgroup_invocation_id) lane: u32) {
-    let q = wid.y * 64u + li;
+    let q = wid.y * QL + li % QL;
     let qi = i32(q);
+    let r0 = (wid.x * (64u / QL) + li / QL) * 12u;
     // A subgroup whose columns all lie past nc (n below the workgroup's columns: the
-    // small linears) leaves at once instead of running the block on the texture padding;
-    // the condition is uniform across the subgroup, so no lane is missing from a broadcast.
-    if (subgroupAll(q * 8u >= P.nc)) { return; }
-    let r0 = wid.x * 12u;
+    // small linears), or whose rows lie past the texture, leaves at once instead of running
+    // the block on padding; QL is a multiple of the subgroup size, so the condition is
+    // uniform across the subgroup and no lane is missing from a broadcast.
+    if (subgroupAll(q * 8u >= P.nc) || r0 >= P.mp) { return; }
     let x0 = i32(r0 + 0u);
     let x1 = i32(r0 + 1u);
     let x2 = i32(r0 + 2u);

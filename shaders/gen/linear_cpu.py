@@ -238,6 +238,10 @@ override W_DTYPE: u32 = 0u; // 0 f32, 1 f16, 2 bf16
 override EPI_ACT: u32 = 0u;
 override EPI_GATE: u32 = 0u;
 override EPI_GLU: u32 = 0u;
+// Lanes per row group (8, 16, 32 or 64): the lowering takes the fewest lanes that cover the
+// weight texture's columns, so a narrow linear runs 64 / QL row blocks per workgroup instead of
+// one block and idle lanes.
+override QL: u32 = 64u;
 struct LinearTexParams {
     m: u32,
     k: u32,
@@ -309,17 +313,19 @@ def tex_kernel(dtype, rows):
     cols = 8 if h16 else 4
     o = []
     p = o.append
-    p(f"// {rows} rows x {cols} columns per invocation. Grid: (Mp/{rows}, ceil(nc/{64 * cols})).")
+    p(f"// {rows} rows x {cols} columns per invocation; the workgroup's 64 lanes are 64 / QL row")
+    p(f"// groups of QL lanes. Grid: (ceil(Mp / ({rows} * 64 / QL)), ceil(nc / (QL * {cols}))).")
     p("@compute @workgroup_size(64)")
     p(f"fn linear_tex_{dtype}_r{rows}(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) li: u32,")
     p("        @builtin(subgroup_invocation_id) lane: u32) {")
-    p("    let q = wid.y * 64u + li;")
+    p("    let q = wid.y * QL + li % QL;")
     p("    let qi = i32(q);")
+    p(f"    let r0 = (wid.x * (64u / QL) + li / QL) * {rows}u;")
     p("    // A subgroup whose columns all lie past nc (n below the workgroup's columns: the")
-    p("    // small linears) leaves at once instead of running the block on the texture padding;")
-    p("    // the condition is uniform across the subgroup, so no lane is missing from a broadcast.")
-    p(f"    if (subgroupAll(q * {cols}u >= P.nc)) {{ return; }}")
-    p(f"    let r0 = wid.x * {rows}u;")
+    p("    // small linears), or whose rows lie past the texture, leaves at once instead of running")
+    p("    // the block on padding; QL is a multiple of the subgroup size, so the condition is")
+    p("    // uniform across the subgroup and no lane is missing from a broadcast.")
+    p(f"    if (subgroupAll(q * {cols}u >= P.nc) || r0 >= P.mp) {{ return; }}")
     for r in range(rows):
         p(f"    let x{r} = i32(r0 + {r}u);")
     for r in range(rows):

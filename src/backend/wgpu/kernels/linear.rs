@@ -332,10 +332,11 @@ pub fn push_weight_textures(
     let m = p.m as usize;
     let (entry, rows) = cpu_sg_rows(cpu_table(true, w.dtype), m);
     let (cols, wbind) = if w.dtype == DType::F32 { (4, 2) } else { (8, 6) };
-    let key = KernelKey::new(entry).with("W_DTYPE", dtype_code(w.dtype)).with_all(consts);
     let [b, r, out, g] = bro;
     for ch in &w.tex {
-        let groups = [m.div_ceil(rows) as u32, ch.count.div_ceil(64 * cols) as u32, 1];
+        let ql = lanes_per_row_group(ch.count.div_ceil(cols));
+        let key = KernelKey::new(entry).with("W_DTYPE", dtype_code(w.dtype)).with_all(consts).with("QL", ql as u32);
+        let groups = [m.div_ceil(rows * (64 / ql)) as u32, ch.count.div_ceil(ql * cols) as u32, 1];
         if groups[1] > cx.max_groups {
             crate::bail!(Device, "{name}: linear grid {groups:?} exceeds the device's workgroup limit");
         }
@@ -344,6 +345,14 @@ pub fn push_weight_textures(
         cx.push_tex(key.clone(), binds, vec![(1, xview.clone()), (wbind, ch.view.clone())], params, groups);
     }
     Ok(())
+}
+
+/// The lanes per row group of a texture linear whose weight texture needs `lanes` lanes (one per
+/// column group): the fewest of 8, 16, 32 and 64 that cover them. Texture linears run only with
+/// subgroups of 8 (`supports_texture_linears`), so a subgroup never spans two row groups: its x
+/// broadcasts share one row block.
+fn lanes_per_row_group(lanes: usize) -> usize {
+    [8, 16, 32, 64].into_iter().find(|&l| l >= lanes).unwrap_or(64)
 }
 
 pub fn lower_matmul(cx: &mut LowerCx, trans_b: bool, shapes: &[&[usize]], ins: &[&Loc], out: &wgpu::Buffer) -> Result<()> {
