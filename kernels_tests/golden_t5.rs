@@ -293,8 +293,9 @@ fn t5_cache_lru_order() {
 }
 
 /// The full-width golden (T5-XXL widths, bf16 weights, 128 tokens; not committed: GBs, see
-/// docs/golden/t5.md for the command that writes it): the CPU reference and every wgpu
-/// variant named in SGWAM_T5_FULL_VARIANTS (default: all the device supports; on lavapipe the
+/// docs/golden/t5.md for the command that writes it, or gen_full_size.py t5 --f64-reference for
+/// all 24 layers): the CPU reference and every wgpu variant named in SGWAM_T5_FULL_VARIANTS
+/// (`;`-separated, "cpu" for the reference; default: all the device supports; on lavapipe the
 /// Naive and Gpu tilings take hours at these widths, their linears sum in the same order as
 /// the others, see ops_precision.rs) against the golden's float64 output, each within
 /// `golden::BASELINE_FACTOR`× PyTorch f32's own error against it.
@@ -314,7 +315,11 @@ fn t5_full_width_golden_vs_float64() {
         let torch = r.rows.iter().find(|r| r.output == "last_hidden_state").unwrap();
         table.push((name, row.stats, row.baseline.unwrap(), torch.stats.max_rel, row.ok(r.tol), t.elapsed().as_secs_f64()));
     };
-    run("cpu reference".into(), &CpuBackend);
+    // "cpu" in the list selects the CPU reference (always run without a list): at 24 layers its
+    // f32 copy of the weights (19 GB) does not fit beside the test's other memory.
+    if want.as_ref().is_none_or(|w| w.iter().any(|x| x == "cpu")) {
+        run("cpu reference".into(), &CpuBackend);
+    }
     for v in crate::harness::variants() {
         if want.as_ref().is_some_and(|w| !w.iter().any(|x| *x == v.describe())) {
             continue;
@@ -333,7 +338,7 @@ fn t5_full_width_golden_vs_float64() {
     }
     let b = table[0].2;
     println!("| PyTorch f32 | {:.3e} | {:.3e} | 1 / 1 | 0 | |", b.max_rel, b.nmse);
-    assert!(table.len() >= 2, "no wgpu variant ran (SGWAM_T5_FULL_VARIANTS = {want:?})");
+    assert!(table.iter().any(|r| r.0.starts_with("wgpu")), "no wgpu variant ran (SGWAM_T5_FULL_VARIANTS = {want:?})");
     for (name, s, b, _, ok, _) in &table {
         assert!(ok, "{name}: max_rel {:.3e} nmse {:.3e} vs PyTorch f32's {:.3e} / {:.3e}: above 2×", s.max_rel, s.nmse, b.max_rel, b.nmse);
     }

@@ -197,6 +197,8 @@ def t5_init(name, shape, a, gen):
 def gen_t5(a):
     from transformers.models.t5.modeling_t5 import T5Block, T5LayerNorm
 
+    from gen_t5 import bias_f64, block_f64, max_rel_nmse, rms_f64
+
     cfg = t5_config(a)
     gen = torch.Generator().manual_seed(a.seed)
     os.makedirs(a.out, exist_ok=True)
@@ -220,6 +222,7 @@ def gen_t5(a):
         weight_map[k] = shard(0)
         total += v.numel() * 2
     x = emb[ids].float()  # [1, L, d]; no sqrt(d) scaling
+    x64 = emb[ids[0]].to(torch.float64) if a.f64_reference else None  # [L, d]
     del emb, first
     log(f"t5: embedding {a.vocab_size} x {a.d_model} written")
 
@@ -245,6 +248,9 @@ def gen_t5(a):
             buckets = blk.layer[0].SelfAttention._relative_position_bucket(
                 torch.arange(L)[None, :] - torch.arange(L)[:, None], bidirectional=True,
                 num_buckets=32, max_distance=128)
+            bias64 = bias_f64(blk, buckets) if a.f64_reference else None
+        if x64 is not None:  # the same block in float64 on its own running state
+            x64 = block_f64(x64, blk, bias64, a.num_heads, a.d_kv, 1e-6)
         del blk, sd
         gc.collect()
         log(f"t5: block {i} done, hidden rms {x.pow(2).mean().sqrt():.4f}")
@@ -264,6 +270,13 @@ def gen_t5(a):
     info = {"generator": "weights_tool/python/gen_full_size.py t5", "seed": a.seed, "used_mask": 0,
             "weights": "bf16", "compute": "f32, streamed one T5Block at a time",
             "note": "attention_mask is always saved; it was not passed to T5 (used_mask=0)"}
+    if x64 is not None:
+        ref64 = rms_f64(x64, fin, 1e-6)[None].contiguous()
+        mr, nm = max_rel_nmse(out, ref64)
+        log(f"t5: pytorch f32 vs float64: max_rel {mr:.3e} nmse {nm:.3e}")
+        assert mr < 1e-3, "the float64 forward disagrees with transformers' f32 one: not the same model"
+        golden["last_hidden_state_f64"] = ref64
+        info["f64_reference"] = "last_hidden_state_f64: gen_t5.block_f64 per streamed block (torch float64, weights widened exactly)"
     save_file(golden, os.path.join(a.out, "golden.safetensors"), metadata={"info": json.dumps(info, sort_keys=True)})
     log(f"t5: last_hidden_state {tuple(out.shape)} rms {out.pow(2).mean().sqrt():.4f}; {total / 1e9:.2f} GB of bf16 weights")
 
@@ -276,6 +289,13 @@ def gen_t5(a):
         err = (out2 - out).abs().max().item()
         log(f"t5 --check: T5EncoderModel.from_pretrained vs streamed: max |diff| {err:.3e}")
         assert torch.allclose(out2, out, atol=1e-5, rtol=1e-5), err
+        if x64 is not None:  # and the streamed float64 reference equals gen_t5.py's whole-model one
+            from gen_t5 import forward_f64
+
+            r64 = forward_f64(re, re.config, ids, mask, False, buckets)
+            err64 = (r64 - ref64).abs().max().item()
+            log(f"t5 --check: gen_t5.forward_f64 of the loaded model vs streamed float64: max |diff| {err64:.3e}")
+            assert err64 < 1e-12, err64
 
 
 # ----------------------------------------------------------------------------------------- vae
@@ -386,6 +406,8 @@ def main():
     s.add_argument("--seq-len", type=int, default=128)
     s.add_argument("--num-real", type=int, default=40, help="real tokens, then EOS, then pads")
     s.add_argument("--check", action="store_true", help="compare with T5EncoderModel.from_pretrained (small configs)")
+    s.add_argument("--f64-reference", action="store_true",
+                   help="also save last_hidden_state_f64: every streamed block run again in float64")
     s = sub.add_parser("vae")
     s.add_argument("out")
     s.add_argument("--seed", type=int, default=13)

@@ -97,6 +97,39 @@ def prompt_ids(gen, seq_len, num_real, vocab_size):
     return ids, mask
 
 
+def rms_f64(x, w, eps):
+    """T5LayerNorm in float64: w * x / sqrt(mean(x^2) + eps), no mean subtraction."""
+    return w.detach().to(torch.float64) * (x * torch.rsqrt(x.pow(2).mean(-1, keepdim=True) + eps))
+
+
+def bias_f64(blk0, buckets, mask=None):
+    """Layer 0's relative attention bias as [H, L, L] float64 (shared by every layer);
+    with `mask`, keys that are pads get -inf."""
+    w = blk0.layer[0].SelfAttention.relative_attention_bias.weight.detach().to(torch.float64)
+    bias = w[buckets].permute(2, 0, 1)
+    if mask is not None:
+        bias = bias.masked_fill((mask[0] == 0)[None, None, :], float("-inf"))
+    return bias
+
+
+@torch.no_grad()
+def block_f64(x, blk, bias, num_heads, d_kv, eps):
+    """One transformers `T5Block` (self-attention + gated-GELU FF) applied to x [L, d] in
+    float64, its weights widened exactly (also gen_full_size.py's streamed T5-XXL)."""
+    f64 = lambda t: t.detach().to(torch.float64)
+    L = x.shape[0]
+    heads = lambda t: t.view(L, num_heads, d_kv).transpose(0, 1)  # [H, L, dk]
+    att, ff = blk.layer[0].SelfAttention, blk.layer[1].DenseReluDense
+    h = rms_f64(x, blk.layer[0].layer_norm.weight, eps)
+    q, k, v = (heads(h @ f64(m.weight).T) for m in (att.q, att.k, att.v))
+    p = torch.softmax(q @ k.transpose(1, 2) + bias, dim=-1)  # no 1/sqrt(d_kv)
+    x = x + (p @ v).transpose(0, 1).reshape(L, num_heads * d_kv) @ f64(att.o.weight).T
+    h = rms_f64(x, blk.layer[1].layer_norm.weight, eps)
+    u = h @ f64(ff.wi_0.weight).T
+    g = 0.5 * u * (1.0 + torch.tanh(math.sqrt(2.0 / math.pi) * (u + 0.044715 * u.pow(3))))
+    return x + (g * (h @ f64(ff.wi_1.weight).T)) @ f64(ff.wo.weight).T
+
+
 @torch.no_grad()
 def forward_f64(model, cfg, ids, mask, use_mask, buckets):
     """The encoder in float64, following docs/golden/t5.md's walkthrough: every
@@ -104,30 +137,11 @@ def forward_f64(model, cfg, ids, mask, use_mask, buckets):
     own modules cast the norm variance and the softmax to f32, so running the
     model in double would not give an f64 reference)."""
     enc = model.encoder
-    f64 = lambda t: t.detach().to(torch.float64)
-    L, H, dk, eps = ids.shape[1], cfg.num_heads, cfg.d_kv, cfg.layer_norm_epsilon
-    x = f64(enc.embed_tokens.weight[ids[0]])  # [L, d]
-    bias = f64(enc.block[0].layer[0].SelfAttention.relative_attention_bias.weight)[buckets].permute(2, 0, 1)  # [H, L, L]
-    if use_mask:
-        bias = bias.masked_fill((mask[0] == 0)[None, None, :], float("-inf"))
-
-    def rms(x, w):
-        return f64(w) * (x * torch.rsqrt(x.pow(2).mean(-1, keepdim=True) + eps))
-
-    def heads(t):
-        return t.view(L, H, dk).transpose(0, 1)  # [H, L, dk]
-
+    x = enc.embed_tokens.weight[ids[0]].detach().to(torch.float64)  # [L, d]
+    bias = bias_f64(enc.block[0], buckets, mask if use_mask else None)
     for blk in enc.block:
-        att, ff = blk.layer[0].SelfAttention, blk.layer[1].DenseReluDense
-        h = rms(x, blk.layer[0].layer_norm.weight)
-        q, k, v = (heads(h @ f64(m.weight).T) for m in (att.q, att.k, att.v))
-        p = torch.softmax(q @ k.transpose(1, 2) + bias, dim=-1)  # no 1/sqrt(d_kv)
-        x = x + (p @ v).transpose(0, 1).reshape(L, H * dk) @ f64(att.o.weight).T
-        h = rms(x, blk.layer[1].layer_norm.weight)
-        u = h @ f64(ff.wi_0.weight).T
-        g = 0.5 * u * (1.0 + torch.tanh(math.sqrt(2.0 / math.pi) * (u + 0.044715 * u.pow(3))))
-        x = x + (g * (h @ f64(ff.wi_1.weight).T)) @ f64(ff.wo.weight).T
-    return rms(x, enc.final_layer_norm.weight)[None].contiguous()
+        x = block_f64(x, blk, bias, cfg.num_heads, cfg.d_kv, cfg.layer_norm_epsilon)
+    return rms_f64(x, enc.final_layer_norm.weight, cfg.layer_norm_epsilon)[None].contiguous()
 
 
 def max_rel_nmse(got, want):
