@@ -9,7 +9,7 @@
 
 use crate::harness::*;
 use sgwam::backend::cpu::CpuBackend;
-use sgwam::backend::wgpu::kernels::linear::{cpu_entries, cpu_entry};
+use sgwam::backend::wgpu::kernels::linear::{cpu_entries, cpu_entry, reads_x_buffer};
 use sgwam::backend::wgpu::{Tiling, Variants};
 use sgwam::backend::{Backend, Executable};
 use sgwam::tensor::{compare, DType, Rng};
@@ -124,31 +124,41 @@ fn linear_cpu_texture_variant() {
     // zero-padded), N across several 64-lane column groups and off the 4/8
     // columns, M off the row blocks; every block must be picked by some M.
     assert_texture_linears_here();
-    let shapes = [(16, 64, 1), (17, 36, 33), (37, 160, 300), (60, 66, 20), (130, 40, 9), (24, 33, 12), (48, 100, 517), (20, 5, 70)];
-    for case in linear_cases(true, &shapes) {
-        check_tex(&case, 2);
+    // Small x is read from its buffer (no pack: 1 dispatch), the rest packed (2); both occur,
+    // with K % 4 == 0 on each (K % 4 != 0 always packs).
+    let shapes =
+        [(16, 64, 1), (17, 36, 33), (37, 160, 300), (60, 66, 20), (130, 40, 9), (24, 33, 12), (48, 100, 517), (20, 5, 70), (96, 128, 200)];
+    let packs = |&(m, k, n): &(usize, usize, usize)| usize::from(!reads_x_buffer(m, k, n));
+    assert!(shapes.iter().any(|s| packs(s) == 0), "no shape reads x from its buffer");
+    assert!(shapes.iter().any(|s| packs(s) == 1 && s.1 % 4 == 0), "no shape with K % 4 == 0 packs x");
+    for (case, shape) in linear_cases(true, &shapes).iter().zip(shapes.iter().flat_map(|s| [s; 6])) {
+        check_tex(case, 1 + packs(shape));
     }
 }
 
 #[test]
 fn linear_cpu_texture_shares_packs_and_splits_tall_weights() {
     // q/k/v-style: three linears on one x pack it once (4 dispatches), and a
-    // fourth on another value repacks; a weight taller than one texture
-    // (N / 4 texel rows over the device's texture height) is split.
+    // fourth on another value repacks (x large enough to be packed); a weight
+    // taller than one texture (N / 4 texel rows over the device's texture height) is split.
     assert_texture_linears_here();
-    let (m, k) = (20, 40);
+    let (m, k) = (300, 140);
+    let (nq, nk, nv, no) = (56, 52, 52, 48);
+    for (kin, n) in [(k, nq), (k, nk), (k, nv), (nq + nk + nv, no)] {
+        assert!(!reads_x_buffer(m, kin, n), "{m} x {kin} -> {n} would read x from its buffer: no pack to share");
+    }
     let mut ws = WeightStore::new();
     let mut rng = Rng::new(5);
-    for (name, n, kin) in [("q", 24, k), ("k", 16, k), ("v", 16, k), ("o", 40, 56)] {
+    for (name, n, kin) in [("q", nq, k), ("k", nk, k), ("v", nv, k), ("o", no, nq + nk + nv)] {
         rand_weight(&mut ws, &mut rng, &format!("{name}.weight"), &[n, kin], DType::F32, 0.2);
     }
     let case = Case::build("linear cpu-tex shared pack", TOL_F32, ws, |b, ins, rng| {
         let x = rand_input(b, ins, rng, "x", &[m, k], 1.0);
-        let q = b.linear(x, "q", 24, false).unwrap();
-        let kk = b.linear(x, "k", 16, false).unwrap();
-        let v = b.linear(x, "v", 16, false).unwrap();
+        let q = b.linear(x, "q", nq, false).unwrap();
+        let kk = b.linear(x, "k", nk, false).unwrap();
+        let v = b.linear(x, "v", nv, false).unwrap();
         let qkv = b.concat(&[q, kk, v], 1).unwrap();
-        let o = b.linear(qkv, "o", 40, false).unwrap();
+        let o = b.linear(qkv, "o", no, false).unwrap();
         b.output("o", o);
     });
     // 4 linears + 2 packs + the concat's copies.
@@ -157,13 +167,13 @@ fn linear_cpu_texture_shares_packs_and_splits_tall_weights() {
         cpu_adapter().with_variants(v).compile_exec(&case.graph, &case.weights).unwrap().stats.dispatches - 4
     };
     check_tex(&case, 6 + concat_dispatches);
-    // Both x values ([20, 40] and [20, 56]) pack into one 16 × 48-texel texture,
-    // counted with the activations.
+    // Both x values ([300, 140] and [300, 160]) pack into one 40 × 336-texel texture
+    // (K to 32-multiples / 4, M to TEX_ROW_PAD), counted with the activations.
     let peak = |textures| {
         let v = Variants { tiling: Tiling::Cpu, subgroups: true, f16: true, textures };
         cpu_adapter().with_variants(v).compile_exec(&case.graph, &case.weights).unwrap().stats.peak_activation_bytes
     };
-    assert_eq!(peak(true) - peak(false), 16 * 48 * 16, "x texture bytes in the plan's peak");
+    assert_eq!(peak(true) - peak(false), 40 * 336 * 16, "x texture bytes in the plan's peak");
 
     let max_dim = cpu_adapter().gpu.limits.max_texture_dimension_2d as usize;
     let n = 4 * max_dim + 37;

@@ -33,6 +33,9 @@ override EPI_GLU: u32 = 0u;
 // weight texture's columns, so a narrow linear runs 64 / QL row blocks per workgroup instead of
 // one block and idle lanes.
 override QL: u32 = 64u;
+// 1: x is read from its buffer (XS4, binding 10) instead of the packed texture, for x small
+// enough that the pack's dispatch costs more than llvmpipe's lane-by-lane buffer loads.
+override X_BUF: u32 = 0u;
 struct LinearTexParams {
     m: u32,
     k: u32,
@@ -95,6 +98,17 @@ fn pack_x4(@builtin(global_invocation_id) gid: vec3<u32>) {
     var v = vec4<f32>(0.0);
     if (m < M && t < K4) { v = XS4[m * K4 + t]; }
     textureStore(XO, vec2<i32>(i32(t), i32(m)), v);
+}
+
+// Texel (t, row) of x: x[row][4t .. 4t + 3], zeros past K and past M, from the packed texture
+// or (X_BUF) straight from x's buffer (K % 4 == 0 there).
+fn x_texel(t: i32, row: i32) -> vec4<f32> {
+    if (X_BUF != 0u) {
+        let K4 = P.k / 4u;
+        if (u32(row) < P.m && u32(t) < K4) { return XS4[u32(row) * K4 + u32(t)]; }
+        return vec4<f32>(0.0);
+    }
+    return textureLoad(XT, vec2<i32>(t, row));
 }
 
 fn store4(row: u32, c: u32, v: vec4<f32>) {
@@ -179,22 +193,22 @@ fn linear_tex_f32_r16(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invo
     let nb = P.k4p / 8u;
     for (var kb = 0u; kb < nb; kb = kb + 1u) {
         let xo = i32(kb * 8u + lane);
-        let v0 = textureLoad(XT, vec2<i32>(xo, x0));
-        let v1 = textureLoad(XT, vec2<i32>(xo, x1));
-        let v2 = textureLoad(XT, vec2<i32>(xo, x2));
-        let v3 = textureLoad(XT, vec2<i32>(xo, x3));
-        let v4 = textureLoad(XT, vec2<i32>(xo, x4));
-        let v5 = textureLoad(XT, vec2<i32>(xo, x5));
-        let v6 = textureLoad(XT, vec2<i32>(xo, x6));
-        let v7 = textureLoad(XT, vec2<i32>(xo, x7));
-        let v8 = textureLoad(XT, vec2<i32>(xo, x8));
-        let v9 = textureLoad(XT, vec2<i32>(xo, x9));
-        let v10 = textureLoad(XT, vec2<i32>(xo, x10));
-        let v11 = textureLoad(XT, vec2<i32>(xo, x11));
-        let v12 = textureLoad(XT, vec2<i32>(xo, x12));
-        let v13 = textureLoad(XT, vec2<i32>(xo, x13));
-        let v14 = textureLoad(XT, vec2<i32>(xo, x14));
-        let v15 = textureLoad(XT, vec2<i32>(xo, x15));
+        let v0 = x_texel(xo, x0);
+        let v1 = x_texel(xo, x1);
+        let v2 = x_texel(xo, x2);
+        let v3 = x_texel(xo, x3);
+        let v4 = x_texel(xo, x4);
+        let v5 = x_texel(xo, x5);
+        let v6 = x_texel(xo, x6);
+        let v7 = x_texel(xo, x7);
+        let v8 = x_texel(xo, x8);
+        let v9 = x_texel(xo, x9);
+        let v10 = x_texel(xo, x10);
+        let v11 = x_texel(xo, x11);
+        let v12 = x_texel(xo, x12);
+        let v13 = x_texel(xo, x13);
+        let v14 = x_texel(xo, x14);
+        let v15 = x_texel(xo, x15);
         var ta0 = vec4<f32>(0.0);
         var ta1 = vec4<f32>(0.0);
         var ta2 = vec4<f32>(0.0);
@@ -606,30 +620,30 @@ fn linear_tex_f32_r24(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invo
     let nb = P.k4p / 8u;
     for (var kb = 0u; kb < nb; kb = kb + 1u) {
         let xo = i32(kb * 8u + lane);
-        let v0 = textureLoad(XT, vec2<i32>(xo, x0));
-        let v1 = textureLoad(XT, vec2<i32>(xo, x1));
-        let v2 = textureLoad(XT, vec2<i32>(xo, x2));
-        let v3 = textureLoad(XT, vec2<i32>(xo, x3));
-        let v4 = textureLoad(XT, vec2<i32>(xo, x4));
-        let v5 = textureLoad(XT, vec2<i32>(xo, x5));
-        let v6 = textureLoad(XT, vec2<i32>(xo, x6));
-        let v7 = textureLoad(XT, vec2<i32>(xo, x7));
-        let v8 = textureLoad(XT, vec2<i32>(xo, x8));
-        let v9 = textureLoad(XT, vec2<i32>(xo, x9));
-        let v10 = textureLoad(XT, vec2<i32>(xo, x10));
-        let v11 = textureLoad(XT, vec2<i32>(xo, x11));
-        let v12 = textureLoad(XT, vec2<i32>(xo, x12));
-        let v13 = textureLoad(XT, vec2<i32>(xo, x13));
-        let v14 = textureLoad(XT, vec2<i32>(xo, x14));
-        let v15 = textureLoad(XT, vec2<i32>(xo, x15));
-        let v16 = textureLoad(XT, vec2<i32>(xo, x16));
-        let v17 = textureLoad(XT, vec2<i32>(xo, x17));
-        let v18 = textureLoad(XT, vec2<i32>(xo, x18));
-        let v19 = textureLoad(XT, vec2<i32>(xo, x19));
-        let v20 = textureLoad(XT, vec2<i32>(xo, x20));
-        let v21 = textureLoad(XT, vec2<i32>(xo, x21));
-        let v22 = textureLoad(XT, vec2<i32>(xo, x22));
-        let v23 = textureLoad(XT, vec2<i32>(xo, x23));
+        let v0 = x_texel(xo, x0);
+        let v1 = x_texel(xo, x1);
+        let v2 = x_texel(xo, x2);
+        let v3 = x_texel(xo, x3);
+        let v4 = x_texel(xo, x4);
+        let v5 = x_texel(xo, x5);
+        let v6 = x_texel(xo, x6);
+        let v7 = x_texel(xo, x7);
+        let v8 = x_texel(xo, x8);
+        let v9 = x_texel(xo, x9);
+        let v10 = x_texel(xo, x10);
+        let v11 = x_texel(xo, x11);
+        let v12 = x_texel(xo, x12);
+        let v13 = x_texel(xo, x13);
+        let v14 = x_texel(xo, x14);
+        let v15 = x_texel(xo, x15);
+        let v16 = x_texel(xo, x16);
+        let v17 = x_texel(xo, x17);
+        let v18 = x_texel(xo, x18);
+        let v19 = x_texel(xo, x19);
+        let v20 = x_texel(xo, x20);
+        let v21 = x_texel(xo, x21);
+        let v22 = x_texel(xo, x22);
+        let v23 = x_texel(xo, x23);
         var ta0 = vec4<f32>(0.0);
         var ta1 = vec4<f32>(0.0);
         var ta2 = vec4<f32>(0.0);
@@ -1161,14 +1175,14 @@ fn linear_tex_h16_r8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invoc
     let nb = P.k4p / 8u;
     for (var kb = 0u; kb < nb; kb = kb + 1u) {
         let xo = i32(kb * 8u + lane);
-        let v0 = textureLoad(XT, vec2<i32>(xo, x0));
-        let v1 = textureLoad(XT, vec2<i32>(xo, x1));
-        let v2 = textureLoad(XT, vec2<i32>(xo, x2));
-        let v3 = textureLoad(XT, vec2<i32>(xo, x3));
-        let v4 = textureLoad(XT, vec2<i32>(xo, x4));
-        let v5 = textureLoad(XT, vec2<i32>(xo, x5));
-        let v6 = textureLoad(XT, vec2<i32>(xo, x6));
-        let v7 = textureLoad(XT, vec2<i32>(xo, x7));
+        let v0 = x_texel(xo, x0);
+        let v1 = x_texel(xo, x1);
+        let v2 = x_texel(xo, x2);
+        let v3 = x_texel(xo, x3);
+        let v4 = x_texel(xo, x4);
+        let v5 = x_texel(xo, x5);
+        let v6 = x_texel(xo, x6);
+        let v7 = x_texel(xo, x7);
         var ta0 = vec4<f32>(0.0); var tb0 = vec4<f32>(0.0);
         var ta1 = vec4<f32>(0.0); var tb1 = vec4<f32>(0.0);
         var ta2 = vec4<f32>(0.0); var tb2 = vec4<f32>(0.0);
@@ -1484,18 +1498,18 @@ fn linear_tex_h16_r12(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invo
     let nb = P.k4p / 8u;
     for (var kb = 0u; kb < nb; kb = kb + 1u) {
         let xo = i32(kb * 8u + lane);
-        let v0 = textureLoad(XT, vec2<i32>(xo, x0));
-        let v1 = textureLoad(XT, vec2<i32>(xo, x1));
-        let v2 = textureLoad(XT, vec2<i32>(xo, x2));
-        let v3 = textureLoad(XT, vec2<i32>(xo, x3));
-        let v4 = textureLoad(XT, vec2<i32>(xo, x4));
-        let v5 = textureLoad(XT, vec2<i32>(xo, x5));
-        let v6 = textureLoad(XT, vec2<i32>(xo, x6));
-        let v7 = textureLoad(XT, vec2<i32>(xo, x7));
-        let v8 = textureLoad(XT, vec2<i32>(xo, x8));
-        let v9 = textureLoad(XT, vec2<i32>(xo, x9));
-        let v10 = textureLoad(XT, vec2<i32>(xo, x10));
-        let v11 = textureLoad(XT, vec2<i32>(xo, x11));
+        let v0 = x_texel(xo, x0);
+        let v1 = x_texel(xo, x1);
+        let v2 = x_texel(xo, x2);
+        let v3 = x_texel(xo, x3);
+        let v4 = x_texel(xo, x4);
+        let v5 = x_texel(xo, x5);
+        let v6 = x_texel(xo, x6);
+        let v7 = x_texel(xo, x7);
+        let v8 = x_texel(xo, x8);
+        let v9 = x_texel(xo, x9);
+        let v10 = x_texel(xo, x10);
+        let v11 = x_texel(xo, x11);
         var ta0 = vec4<f32>(0.0); var tb0 = vec4<f32>(0.0);
         var ta1 = vec4<f32>(0.0); var tb1 = vec4<f32>(0.0);
         var ta2 = vec4<f32>(0.0); var tb2 = vec4<f32>(0.0);

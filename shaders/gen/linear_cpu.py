@@ -242,6 +242,9 @@ override EPI_GLU: u32 = 0u;
 // weight texture's columns, so a narrow linear runs 64 / QL row blocks per workgroup instead of
 // one block and idle lanes.
 override QL: u32 = 64u;
+// 1: x is read from its buffer (XS4, binding 10) instead of the packed texture, for x small
+// enough that the pack's dispatch costs more than llvmpipe's lane-by-lane buffer loads.
+override X_BUF: u32 = 0u;
 struct LinearTexParams {
     m: u32,
     k: u32,
@@ -305,6 +308,17 @@ fn pack_x4(@builtin(global_invocation_id) gid: vec3<u32>) {
     if (m < M && t < K4) { v = XS4[m * K4 + t]; }
     textureStore(XO, vec2<i32>(i32(t), i32(m)), v);
 }
+
+// Texel (t, row) of x: x[row][4t .. 4t + 3], zeros past K and past M, from the packed texture
+// or (X_BUF) straight from x's buffer (K % 4 == 0 there).
+fn x_texel(t: i32, row: i32) -> vec4<f32> {
+    if (X_BUF != 0u) {
+        let K4 = P.k / 4u;
+        if (u32(row) < P.m && u32(t) < K4) { return XS4[u32(row) * K4 + u32(t)]; }
+        return vec4<f32>(0.0);
+    }
+    return textureLoad(XT, vec2<i32>(t, row));
+}
 """
 
 
@@ -334,7 +348,7 @@ def tex_kernel(dtype, rows):
     p("    for (var kb = 0u; kb < nb; kb = kb + 1u) {")
     p("        let xo = i32(kb * 8u + lane);")
     for r in range(rows):
-        p(f"        let v{r} = textureLoad(XT, vec2<i32>(xo, x{r}));")
+        p(f"        let v{r} = x_texel(xo, x{r});")
     open_block(p, "        ", rows, h16)
     for l in range(8):
         p(f"        // k = 32 kb + {4 * l} .. {4 * l + 3}: lane {l}'s x values")

@@ -224,7 +224,7 @@ fn lower_conv_tex(
             row0: u(m0),
             ..Default::default()
         };
-        push_weight_textures(cx, &node.name, w, &view, lp, [b.clone(), r.clone(), out.clone(), cx.dummy.clone()], &[])?;
+        push_weight_textures(cx, &node.name, w, &view, None, lp, [b.clone(), r.clone(), out.clone(), cx.dummy.clone()], &[])?;
     }
     Ok(())
 }

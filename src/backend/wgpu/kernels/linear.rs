@@ -235,8 +235,9 @@ fn lower_linear_tex(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&
     let mp = m.next_multiple_of(TEX_ROW_PAD);
     let x_value = node.inputs[0];
     let ep = Epilogue::of(cx, residual.then(|| ins[ins.len() - 1].buf().clone()));
-    let xt = cx.x_texture(k4p, mp);
-    let xview = xt.view.clone();
+    // (An x read from its buffer binds a 1 × 1 stand-in: the entry names the texture.)
+    let x_buf = reads_x_buffer(m, k, n);
+    let xview = if x_buf { cx.x_texture(1, 1) } else { cx.x_texture(k4p, mp) }.view.clone();
     // pack_x reads m, k, k4p and mp; each weight texture sets its columns n0, nc.
     let params = LinearTexParams {
         m: u(m),
@@ -254,14 +255,31 @@ fn lower_linear_tex(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&
         gate_stride_r: ep.gate[2],
         gate_offset: ep.gate[3],
     };
+    let b = if bias { ins[2].buf().clone() } else { cx.dummy.clone() };
+    let mut consts = ep.consts();
+    let bro = [b, ep.r, out.clone(), ep.g];
+    if x_buf {
+        consts.push(("X_BUF", 1));
+        return push_weight_textures(cx, &node.name, w, &xview, Some(ins[0].buf().clone()), params, bro, &consts);
+    }
+    let xt = cx.x_texture(k4p, mp);
     if xt.holds != Some(x_value) {
         xt.holds = Some(x_value);
         cx.push_pack_x(ins[0].buf().clone(), xview.clone(), params);
     }
-    let b = if bias { ins[2].buf().clone() } else { cx.dummy.clone() };
-    let consts = ep.consts();
-    push_weight_textures(cx, &node.name, w, &xview, params, [b, ep.r, out.clone(), ep.g], &consts)
+    push_weight_textures(cx, &node.name, w, &xview, None, params, bro, &consts)
 }
+
+/// Whether a texture linear of m × k → n reads x from its buffer instead of a packed texture:
+/// where the pack's dispatch (~30–50 µs on lavapipe, whatever its size) costs more than the
+/// kernel's slower x loads (llvmpipe loads a storage buffer lane by lane: about m·n·k / 2048
+/// buffer loads of a few dozen cycles each). K % 4 == 0 (x read as vec4 rows).
+pub fn reads_x_buffer(m: usize, k: usize, n: usize) -> bool {
+    k % 4 == 0 && m * k * n <= X_BUF_MAX_MACS
+}
+
+/// The largest m·k·n whose texture linear reads x from its buffer (`reads_x_buffer`).
+const X_BUF_MAX_MACS: usize = 1 << 21;
 
 /// The linear being lowered's fused epilogue (`epilogue.rs`): the `EPI_ACT` and `EPI_GLU`
 /// constants, the buffer its residual binding reads (the op's residual, a folded gated
@@ -318,13 +336,16 @@ impl Epilogue {
 }
 
 /// One texture linear per weight texture of `w`: y rows p.row0 .. p.row0 + p.m from the packed x
-/// `xview` (p gives m, k, n, k4p, mp, row0 and the flags; each texture sets its columns n0, nc),
-/// bias, residual, y and gate in `bro`.
+/// `xview`, or from x's buffer `x_buf` (with the `X_BUF` constant in `consts`; p gives m, k, n,
+/// k4p, mp, row0 and the flags; each texture sets its columns n0, nc), bias, residual, y and gate
+/// in `bro`.
+#[allow(clippy::too_many_arguments)]
 pub fn push_weight_textures(
     cx: &mut LowerCx,
     name: &str,
     w: &GpuWeight,
     xview: &wgpu::TextureView,
+    x_buf: Option<wgpu::Buffer>,
     p: LinearTexParams,
     bro: [wgpu::Buffer; 4],
     consts: &[(&'static str, u32)],
@@ -341,7 +362,8 @@ pub fn push_weight_textures(
             crate::bail!(Device, "{name}: linear grid {groups:?} exceeds the device's workgroup limit");
         }
         let params = Params::of(&LinearTexParams { n0: u(ch.start), nc: u(ch.count), ..p });
-        let binds = vec![(3, b.clone()), (4, r.clone()), (5, out.clone()), (11, g.clone())];
+        let xb = x_buf.clone().unwrap_or_else(|| cx.dummy.clone());
+        let binds = vec![(3, b.clone()), (4, r.clone()), (5, out.clone()), (11, g.clone()), (10, xb)];
         cx.push_tex(key.clone(), binds, vec![(1, xview.clone()), (wbind, ch.view.clone())], params, groups);
     }
     Ok(())
