@@ -275,7 +275,7 @@ fn lower_linear_tex(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&
 /// kernel's slower x loads (llvmpipe loads a storage buffer lane by lane: about m·n·k / 2048
 /// buffer loads of a few dozen cycles each). K % 4 == 0 (x read as vec4 rows).
 pub fn reads_x_buffer(m: usize, k: usize, n: usize) -> bool {
-    k % 4 == 0 && m * k * n <= X_BUF_MAX_MACS
+    k.is_multiple_of(4) && m * k * n <= X_BUF_MAX_MACS
 }
 
 /// The largest m·k·n whose texture linear reads x from its buffer (`reads_x_buffer`).
