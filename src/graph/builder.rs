@@ -19,6 +19,8 @@ pub struct GraphBuilder<'w> {
     weights: &'w WeightStore,
     scope: Vec<String>,
     weight_nodes: HashMap<(String, bool), NodeId>,
+    /// Values built once per graph by [`GraphBuilder::once`], by key.
+    once: HashMap<String, Var>,
     /// In recording mode, weights missing from the store are listed here
     /// (name, shape) instead of failing: how `weights_tool init` learns every
     /// parameter a model needs from the model code itself.
@@ -27,7 +29,14 @@ pub struct GraphBuilder<'w> {
 
 impl<'w> GraphBuilder<'w> {
     pub fn new(weights: &'w WeightStore) -> Self {
-        GraphBuilder { graph: Graph::default(), weights, scope: vec![], weight_nodes: HashMap::new(), recording: None }
+        GraphBuilder {
+            graph: Graph::default(),
+            weights,
+            scope: vec![],
+            weight_nodes: HashMap::new(),
+            once: HashMap::new(),
+            recording: None,
+        }
     }
 
     /// A builder that records the weights it is asked for (see `recorded`).
@@ -54,6 +63,18 @@ impl<'w> GraphBuilder<'w> {
         let r = f(self);
         self.scope.pop();
         r
+    }
+
+    /// The value `f` builds, built on the first call with `key` only: later calls return that
+    /// node. For a value an unrolled loop reads in every iteration but that depends on no
+    /// iteration (the key names what it is made of, node ids included).
+    pub fn once(&mut self, key: String, f: impl FnOnce(&mut Self) -> Result<Var>) -> Result<Var> {
+        if let Some(&v) = self.once.get(&key) {
+            return Ok(v);
+        }
+        let v = f(self)?;
+        self.once.insert(key, v);
+        Ok(v)
     }
 
     fn scoped_name(&self, leaf: &str) -> String {

@@ -6,7 +6,7 @@ use crate::bail;
 use crate::error::Result;
 use crate::graph::{GraphBuilder, MaskKind, NormKind, RopeCfg, Var};
 use crate::model::ltx::rope::{action_rope, action_rope_cfg};
-use crate::model::ltx::timestep::{ada_values, sinusoid_of_step, time_embed};
+use crate::model::ltx::timestep::{ada_values, ada_values_of_step, sinusoid_of_step, time_embed};
 use crate::model::ltx::transformer::{attn_cfg, feed_forward, output_head, self_qkv, BlockPre};
 
 use super::WamConfig;
@@ -16,9 +16,11 @@ use super::WamConfig;
 pub struct ActionStream {
     /// Tokens [B, 1 + H, D_a] (state first).
     pub x: Var,
-    /// Embedded action timestep [B, 1, D_a] and its 6·D_a projection.
+    /// Embedded action timestep [B, 1, D_a] and its 6·D_a projection; with `temb_step`, `temb`
+    /// is every step's [steps, 1, 6·D_a] and this stream is step `temb_step`'s.
     pub e: Var,
     pub temb: Var,
+    pub temb_step: Option<usize>,
     pub cos: Var,
     pub sin: Var,
     pub rope: RopeCfg,
@@ -51,18 +53,20 @@ pub fn prep_fixed(b: &mut GraphBuilder, cfg: &WamConfig, state: Var) -> Result<A
     Ok(ActionFixed { state: s, cos, sin, rope: action_rope_cfg(h, hd) })
 }
 
-/// The embedded action timestep: `e` [B, 1, D_a] and its 6·D_a projection `temb`.
+/// The embedded action timestep: `e` [B, 1, D_a] and its 6·D_a projection `temb`; with `step`,
+/// one step's `e` and every step's `temb` ([`TimeEmbed::step`]).
 #[derive(Clone, Copy, Debug)]
 pub struct TimeEmbed {
     pub e: Var,
     pub temb: Var,
+    pub step: Option<usize>,
 }
 
 /// `time_embed` of `tsin` [B, 1, 256].
 pub fn time_embed_of(b: &mut GraphBuilder, cfg: &WamConfig, tsin: Var) -> Result<TimeEmbed> {
     let da = cfg.action_expert.hidden_size;
     let (e, temb) = b.scoped("action_expert.time_embed", |b| time_embed(b, tsin, "action_expert.time_embed", da))?;
-    Ok(TimeEmbed { e, temb })
+    Ok(TimeEmbed { e, temb, step: None })
 }
 
 /// The action timestep embedding of every step of a denoising loop at once: it depends on the
@@ -76,9 +80,11 @@ pub fn time_embed_steps(b: &mut GraphBuilder, cfg: &WamConfig, sigmas: Var, freq
 }
 
 impl TimeEmbed {
-    /// Row `step` of a [`time_embed_steps`] embedding, as [1, 1, ·].
+    /// Step `step` of a [`time_embed_steps`] embedding: its row of `e` as [1, 1, ·], and `temb`
+    /// whole, so that each block adds its modulation table to all steps' rows once per chunk
+    /// ([`ada_values_of_step`]).
     pub fn step(&self, b: &mut GraphBuilder, step: usize) -> Result<TimeEmbed> {
-        Ok(TimeEmbed { e: b.slice(self.e, 0, step, 1)?, temb: b.slice(self.temb, 0, step, 1)? })
+        Ok(TimeEmbed { e: b.slice(self.e, 0, step, 1)?, temb: self.temb, step: Some(step) })
     }
 }
 
@@ -100,7 +106,7 @@ pub fn prep_step(b: &mut GraphBuilder, cfg: &WamConfig, fixed: &ActionFixed, act
     }
     let x = b.linear(actions, "action_expert.action_in", da, true)?;
     let x = b.concat(&[fixed.state, x], 1)?;
-    Ok(ActionStream { x, e: t.e, temb: t.temb, cos: fixed.cos, sin: fixed.sin, rope: fixed.rope })
+    Ok(ActionStream { x, e: t.e, temb: t.temb, temb_step: t.step, cos: fixed.cos, sin: fixed.sin, rope: fixed.rope })
 }
 
 /// `state_in`, `action_in`, `time_embed`, the 1D rope. `state` [B, S], `actions` [B, H, A],
@@ -144,7 +150,11 @@ pub fn block_pre(b: &mut GraphBuilder, cfg: &WamConfig, i: usize, x: Var, s: &Ac
     let (da, d) = (cfg.action_expert.hidden_size, cfg.dim());
     let p = format!("action_expert.transformer_blocks.{i}");
     b.scoped(&p, |b| {
-        let m = ada_values(b, &format!("{p}.scale_shift_table"), s.temb, 6, da)?;
+        let table = format!("{p}.scale_shift_table");
+        let m = match s.temb_step {
+            None => ada_values(b, &table, s.temb, 6, da)?,
+            Some(step) => ada_values_of_step(b, &table, s.temb, step, 6, da)?,
+        };
         let n = b.modulate(x, m[1], m[0], NormKind::Rms, cfg.action_expert.norm_eps as f32)?;
         let (q, k, v) = self_qkv(b, &format!("{p}.attn1"), n, d, Some((s.cos, s.sin, s.rope)))?;
         Ok(BlockPre { q, k, v, g1: m[2], sh2: m[3], sc2: m[4], g2: m[5] })

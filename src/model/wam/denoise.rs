@@ -1,7 +1,8 @@
 //! The denoising loops as graphs: all N flow-matching steps of a chunk unrolled into one graph,
 //! so a chunk is one submission on a device. The timesteps are embedded from the σ table (a graph
-//! input, uploaded once per chunk): the action stream's for all steps as one batch up front, the
-//! video stream's (per token) in each step. Each step runs the model as one batch over the CFG branches,
+//! input, uploaded once per chunk): the action stream's for all steps as one batch up front (and
+//! each action block's modulation table added to all steps' rows at once), the video stream's
+//! (per token) in each step. Each step runs the model as one batch over the CFG branches,
 //! and applies the Euler update with the CFG combine in the graph; weights are shared by the
 //! steps (one weight node per tensor). `sampler.rs` is the host loop these mirror, step for step:
 //! the same inputs to the model, the same f32 update.
