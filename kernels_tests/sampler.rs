@@ -439,6 +439,23 @@ fn timestep_sinusoid_kernel_conforms() {
             })
             .check();
         }
+        // Every step of the table in one op (row b = step first + b), from step 0 and from 1.
+        for first in [0, 1] {
+            let steps = sig.len() - 1 - first;
+            let name = format!("timestep_sinusoid_steps {tag} first{first} steps{steps}");
+            Case::build(&name, 1e-6, WeightStore::new(), |b, ins, _| {
+                let s = sigma_input(b, ins, &sig);
+                let f = sgwam::model::ltx::timestep::sinusoid_freqs_constant(b).unwrap();
+                let y = b.timestep_sinusoid_steps(s, f, first, steps, TIMESTEP_SCALE).unwrap();
+                b.output("t", y);
+                // Row by row, the same values as the single-step op.
+                for i in 0..steps {
+                    let one = b.timestep_sinusoid(s, f, first + i, TIMESTEP_SCALE, [1, 1], 0).unwrap();
+                    b.output(&format!("t{i}"), one);
+                }
+            })
+            .check();
+        }
     }
 }
 
@@ -467,6 +484,8 @@ fn sampler_ops_on_the_cpu_are_the_host_sampler_bit_for_bit() {
         let t = b.timestep_sinusoid(s, f, step, TIMESTEP_SCALE, [2, 3], 1).unwrap();
         b.output(&format!("t{step}"), t);
     }
+    let all = b.timestep_sinusoid_steps(s, f, 0, 10, TIMESTEP_SCALE).unwrap();
+    b.output("t_steps", all);
     let g = b.finish();
     let mut ins = Tensors::new();
     ins.insert("sigmas".into(), Tensor::new(&[11], sig.clone()).unwrap());
@@ -488,6 +507,10 @@ fn sampler_ops_on_the_cpu_are_the_host_sampler_bit_for_bit() {
         assert_eq!(out[&format!("t{step}")].f32().unwrap(), want.as_slice(), "sinusoid of step {step}");
         assert_eq!(out[&format!("t{step}")].shape, [2, 3, SINUSOID_DIM]);
     }
+    // Every step in one op: row i is the host sinusoid of σ[i]·1000.
+    let all: Vec<f32> = (0..10).flat_map(|i| sinusoid(&[sig[i] * TIMESTEP_SCALE])).collect();
+    assert_eq!(out["t_steps"].f32().unwrap(), all.as_slice(), "sinusoids of all steps");
+    assert_eq!(out["t_steps"].shape, [10, 1, SINUSOID_DIM]);
 }
 
 /// The builder refuses what the kernels cannot run, naming the node.
@@ -515,4 +538,11 @@ fn sampler_op_shapes_are_checked() {
     assert!(e.contains("clean"), "{e}");
     let t = b.timestep_sinusoid(s, f, 4, 1000.0, [2, 3], 1).unwrap();
     assert_eq!(b.shape(t), [2, 3, 256]);
+    // Every step at once: the σ table [5] has steps 0..5.
+    let all = b.timestep_sinusoid_steps(s, f, 0, 5, 1000.0).unwrap();
+    assert_eq!(b.shape(all), [5, 1, 256]);
+    let e = b.timestep_sinusoid_steps(s, f, 1, 5, 1000.0).unwrap_err().to_string();
+    assert!(e.contains("past the σ table"), "{e}");
+    let e = b.timestep_sinusoid_steps(s, f, 0, 0, 1000.0).unwrap_err().to_string();
+    assert!(e.contains("past the σ table"), "{e}");
 }

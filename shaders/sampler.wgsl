@@ -20,6 +20,8 @@ struct TimestepSinusoidParams {
     clean: u32,
     tokens: u32,
     h: u32,
+    // 1: row b takes σ[step + b] (every step of a loop in one dispatch)
+    row_steps: u32,
 }
 
 @group(0) @binding(1) var<storage, read> X: array<f32>;
@@ -66,8 +68,8 @@ fn cos_sin(a: f32) -> vec2<f32> {
     }
 }
 
-// Y [rows, T, 2h]: [cos(t·f) | sin(t·f)] with t = σ[step]·scale, 0 on the first `clean`
-// tokens of each row. One invocation per (row, token, k < h).
+// Y [rows, T, 2h]: [cos(t·f) | sin(t·f)] with t = σ[step]·scale (σ[step + row] with
+// row_steps), 0 on the first `clean` tokens of each row. One invocation per (row, token, k < h).
 @group(0) @binding(0) var<uniform> PT: TimestepSinusoidParams;
 @compute @workgroup_size(256)
 fn timestep_sinusoid(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
@@ -76,7 +78,9 @@ fn timestep_sinusoid(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgro
     let h = PT.h;
     let k = i % h;
     let row = i / h;
-    var t = SIGMA[PT.step] * PT.scale;
+    var s = PT.step;
+    if (PT.row_steps != 0u) { s = s + row / PT.tokens; }
+    var t = SIGMA[s] * PT.scale;
     if (row % PT.tokens < PT.clean) { t = 0.0; }
     let cs = cos_sin(t * FREQ[k]);
     Y[row * 2u * h + k] = cs.x;

@@ -642,7 +642,26 @@ impl<'w> GraphBuilder<'w> {
         if rows == 0 || tokens == 0 || clean > tokens || !scale.is_finite() {
             bail!(Shape, "{name}: {rows} rows of {tokens} tokens with {clean} clean, scale {scale}");
         }
-        Ok(self.push(Op::TimestepSinusoid { step, scale, clean }, vec![sigmas, freqs], vec![rows, tokens, 2 * fs[0]], DType::F32))
+        let op = Op::TimestepSinusoid { step, scale, clean, row_steps: false };
+        Ok(self.push(op, vec![sigmas, freqs], vec![rows, tokens, 2 * fs[0]], DType::F32))
+    }
+
+    /// The timestep sinusoids of steps `first .. first + steps`, one row each: `[steps, 1, 2h]`,
+    /// row b that of `σ[first + b]` (`Op::TimestepSinusoid` with `row_steps`).
+    pub fn timestep_sinusoid_steps(&mut self, sigmas: Var, freqs: Var, first: usize, steps: usize, scale: f32) -> Result<Var> {
+        let name = self.scoped_name("timestep_sinusoid");
+        let (ss, fs) = (self.shape(sigmas).to_vec(), self.shape(freqs).to_vec());
+        if ss.len() != 1 || steps == 0 || ss[0] < first + steps {
+            bail!(Shape, "{name}: steps {first}..{} are past the σ table {ss:?}", first + steps);
+        }
+        if fs.len() != 1 || fs[0] == 0 {
+            bail!(Shape, "{name}: frequencies {fs:?}, expected [h] with h > 0");
+        }
+        if !scale.is_finite() {
+            bail!(Shape, "{name}: scale {scale}");
+        }
+        let op = Op::TimestepSinusoid { step: first, scale, clean: 0, row_steps: true };
+        Ok(self.push(op, vec![sigmas, freqs], vec![steps, 1, 2 * fs[0]], DType::F32))
     }
 }
 

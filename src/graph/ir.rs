@@ -255,13 +255,15 @@ pub enum Op {
         step: usize,
         cfg: bool,
     },
-    /// The timestep sinusoid computed from the σ table: `t = σ[step]·scale`, 0 for the first
-    /// `clean` tokens of every row (joint mode's conditioning frame), then
-    /// `[cos(t·f_0..h) | sin(t·f_0..h)]`; inputs σ [S] and the frequencies f [h] → [B, T, 2h].
+    /// The timestep sinusoid computed from the σ table: `t = σ[step]·scale` (with `row_steps`,
+    /// row b takes `σ[step + b]`: every step of a loop at once), 0 for the first `clean` tokens of
+    /// every row (joint mode's conditioning frame), then `[cos(t·f_0..h) | sin(t·f_0..h)]`;
+    /// inputs σ [S] and the frequencies f [h] → [B, T, 2h].
     TimestepSinusoid {
         step: usize,
         scale: f32,
         clean: usize,
+        row_steps: bool,
     },
 }
 

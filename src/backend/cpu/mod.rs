@@ -175,9 +175,10 @@ impl Executable for CpuExec {
                     let w = if *cfg { Some(fin(3)[0]) } else { None };
                     Val::F(Arc::new(sampler::euler_step(fin(0), fin(1), fin(2), w, *step)))
                 }
-                Op::TimestepSinusoid { step, scale, clean } => {
+                Op::TimestepSinusoid { step, scale, clean, row_steps } => {
                     let (rows, tokens) = (node.shape[0], node.shape[1]);
-                    Val::F(Arc::new(sampler::timestep_sinusoid(fin(0), fin(1), *step, *scale, *clean, rows, tokens)))
+                    let s = sampler::Sinusoid { step: *step, scale: *scale, clean: *clean, row_steps: *row_steps };
+                    Val::F(Arc::new(sampler::timestep_sinusoid(fin(0), fin(1), s, rows, tokens)))
                 }
             };
             vals[i] = Some(out);

@@ -21,13 +21,23 @@ pub fn euler_step(x: &[f32], v: &[f32], sigmas: &[f32], w: Option<f32>, step: us
         .collect()
 }
 
-/// `[cos(t·f) | sin(t·f)]` per token of `rows × tokens`, `t = σ[step]·scale` (f32) except the
-/// first `clean` tokens of each row (t = 0); the cosine and sine of the f32 argument are taken in
-/// f64 and rounded once.
-pub fn timestep_sinusoid(sigmas: &[f32], freqs: &[f32], step: usize, scale: f32, clean: usize, rows: usize, tokens: usize) -> Vec<f32> {
-    let t_noisy = sigmas[step] * scale;
+/// `Op::TimestepSinusoid`'s fields.
+#[derive(Clone, Copy, Debug)]
+pub struct Sinusoid {
+    pub step: usize,
+    pub scale: f32,
+    pub clean: usize,
+    pub row_steps: bool,
+}
+
+/// `[cos(t·f) | sin(t·f)]` per token of `rows × tokens`, `t = σ[step]·scale` (f32; row b
+/// `σ[step + b]·scale` with `row_steps`) except the first `clean` tokens of each row (t = 0);
+/// the cosine and sine of the f32 argument are taken in f64 and rounded once.
+pub fn timestep_sinusoid(sigmas: &[f32], freqs: &[f32], s: Sinusoid, rows: usize, tokens: usize) -> Vec<f32> {
     let mut out = Vec::with_capacity(rows * tokens * 2 * freqs.len());
-    for _ in 0..rows {
+    for row in 0..rows {
+        let t_noisy = sigmas[s.step + if s.row_steps { row } else { 0 }] * s.scale;
+        let clean = s.clean;
         for j in 0..tokens {
             let t = if j < clean { 0.0 } else { t_noisy };
             out.extend(freqs.iter().map(|&f| ((t * f) as f64).cos() as f32));

@@ -6,7 +6,7 @@ use crate::bail;
 use crate::error::Result;
 use crate::graph::{GraphBuilder, MaskKind, NormKind, RopeCfg, Var};
 use crate::model::ltx::rope::{action_rope, action_rope_cfg};
-use crate::model::ltx::timestep::{ada_values, ada_values_of_step, sinusoid_of_step, time_embed};
+use crate::model::ltx::timestep::{ada_values, ada_values_of_step, time_embed, TIMESTEP_SCALE};
 use crate::model::ltx::transformer::{attn_cfg, feed_forward, output_head, self_qkv, BlockPre};
 
 use super::WamConfig;
@@ -74,8 +74,7 @@ pub fn time_embed_of(b: &mut GraphBuilder, cfg: &WamConfig, tsin: Var) -> Result
 /// `sigmas` [steps + 1], `freqs` the sinusoid's frequencies → [steps, 1, ·]; [`TimeEmbed::step`]
 /// takes one step's rows (read in place where the backend can).
 pub fn time_embed_steps(b: &mut GraphBuilder, cfg: &WamConfig, sigmas: Var, freqs: Var, steps: usize) -> Result<TimeEmbed> {
-    let ts: Vec<Var> = (0..steps).map(|i| sinusoid_of_step(b, sigmas, freqs, i, [1, 1], 0)).collect::<Result<_>>()?;
-    let ts = if steps == 1 { ts[0] } else { b.scoped("action_expert.time_embed", |b| b.concat(&ts, 0))? };
+    let ts = b.scoped("action_expert.time_embed", |b| b.timestep_sinusoid_steps(sigmas, freqs, 0, steps, TIMESTEP_SCALE))?;
     time_embed_of(b, cfg, ts)
 }
 

@@ -25,6 +25,7 @@ kernel_params! {
         clean: u32,
         tokens: u32,
         h: u32,
+        row_steps: u32,
     }
 }
 
@@ -39,10 +40,18 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
             let groups = cx.grid(n.div_ceil(256));
             cx.push(KernelKey::new(Entry::EulerStep), binds, p, groups);
         }
-        Op::TimestepSinusoid { step, scale, clean } => {
+        Op::TimestepSinusoid { step, scale, clean, row_steps } => {
             let (rows, tokens, h) = (node.shape[0], node.shape[1], shapes[1][0]);
             let n = rows * tokens * h;
-            let p = Params::of(&TimestepSinusoidParams { n: u(n), step: u(step), scale, clean: u(clean), tokens: u(tokens), h: u(h) });
+            let p = Params::of(&TimestepSinusoidParams {
+                n: u(n),
+                step: u(step),
+                scale,
+                clean: u(clean),
+                tokens: u(tokens),
+                h: u(h),
+                row_steps: row_steps.into(),
+            });
             let binds = vec![(3, buf(0)), (6, buf(1)), (5, out.clone())];
             let groups = cx.grid(n.div_ceil(256));
             cx.push(KernelKey::new(Entry::TimestepSinusoid), binds, p, groups);
