@@ -309,8 +309,8 @@ fn print_table(gpu: &WgpuBackend, quick: bool) {
     let naive = Variants { tiling: Tiling::Naive, ..default };
     println!("\nsgwam kernel table on {} (default variants: {})", gpu.gpu.adapter.name, default.describe());
     println!(
-        "{:<34} {:>10} {:>9} {:>9} {:>10} {:>10} {:>10} {:>8}",
-        "case", "ms/run", "GFLOP/s", "GB/s", "x naive", "x cpu-ref", "x sgemm", "disp"
+        "{:<34} {:>10} {:>9} {:>9} {:>10} {:>10} {:>10} {:>8} {:>9} {:>10}",
+        "case", "ms/run", "GFLOP/s", "GB/s", "x naive", "x cpu-ref", "x sgemm", "disp", "dev ms", "dev x cpu"
     );
     // `SGWAM_BENCH_ONLY=substr` keeps the cases whose name contains it.
     let only = std::env::var("SGWAM_BENCH_ONLY").unwrap_or_default();
@@ -336,8 +336,12 @@ fn print_table(gpu: &WgpuBackend, quick: bool) {
         };
         let s = t.as_secs_f64();
         let fmt_ratio = |o: Option<Duration>| o.map(|o| format!("{:.2}", o.as_secs_f64() / s)).unwrap_or_else(|| "-".into());
+        // Device time of the default variant's pass alone (timestamps, where the adapter has them):
+        // the run above also writes the inputs and reads the outputs back, which is most of a
+        // small kernel's time on lavapipe.
+        let dev = device_time(gpu, &mut exec, &c.inputs);
         println!(
-            "{:<34} {:>10.3} {:>9.2} {:>9.2} {:>10} {:>10} {:>10} {:>8}",
+            "{:<34} {:>10.3} {:>9.2} {:>9.2} {:>10} {:>10} {:>10} {:>8} {:>9} {:>10}",
             c.name,
             s * 1e3,
             c.flops / s / 1e9,
@@ -345,13 +349,33 @@ fn print_table(gpu: &WgpuBackend, quick: bool) {
             fmt_ratio(Some(tn)),
             fmt_ratio(tc),
             tg.map(|r| format!("{r:.2}")).unwrap_or_else(|| "-".into()),
-            disp
+            disp,
+            dev.map(|d| format!("{:.3}", d * 1e3)).unwrap_or_else(|| "-".into()),
+            dev.zip(tc).map(|(d, tc)| format!("{:.2}", tc.as_secs_f64() / d)).unwrap_or_else(|| "-".into()),
         );
     }
     println!(
         "(ratios > 1: the wgpu default variant is faster; x sgemm = matrixmultiply time / wgpu time, single-threaded sgemm, \
-         the median over runs taken alternately)\n"
+         the median over runs taken alternately; dev ms = the pass's device time (timestamps), dev x cpu = CPU reference \
+         time / that: the kernels without the input upload and the readback)\n"
     );
+}
+
+/// The median device time (s) of `exec`'s pass over a few runs, where the adapter has timestamps.
+fn device_time(gpu: &WgpuBackend, exec: &mut impl Executable, inputs: &Tensors) -> Option<f64> {
+    if !gpu.time_device(true) {
+        return None;
+    }
+    let mut ns: Vec<u64> = (0..5)
+        .map(|_| {
+            let before = gpu.device_counters().unwrap().gpu_ns;
+            drop(exec.run(inputs).unwrap());
+            gpu.device_counters().unwrap().gpu_ns - before
+        })
+        .collect();
+    gpu.time_device(false);
+    ns.sort();
+    Some(ns[ns.len() / 2] as f64 * 1e-9)
 }
 
 fn criterion_benches(c: &mut Criterion) {
