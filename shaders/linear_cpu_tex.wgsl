@@ -29,13 +29,6 @@ override W_DTYPE: u32 = 0u; // 0 f32, 1 f16, 2 bf16
 override EPI_ACT: u32 = 0u;
 override EPI_GATE: u32 = 0u;
 override EPI_GLU: u32 = 0u;
-// Lanes per row group (8, 16, 32 or 64): the lowering takes the fewest lanes that cover the
-// weight texture's columns, so a narrow linear runs 64 / QL row blocks per workgroup instead of
-// one block and idle lanes.
-override QL: u32 = 64u;
-// 1: x is read from its buffer (XS4, binding 10) instead of the packed texture, for x small
-// enough that the pack's dispatch costs more than llvmpipe's lane-by-lane buffer loads.
-override X_BUF: u32 = 0u;
 struct LinearTexParams {
     m: u32,
     k: u32,
@@ -54,6 +47,14 @@ struct LinearTexParams {
     gate_stride_b: u32,
     gate_stride_r: u32,
     gate_offset: u32,
+    // log2 of the lanes per row group QL (8, 16, 32 or 64): the lowering takes the fewest lanes
+    // that cover the weight texture's columns, so a narrow linear runs 64 / QL row blocks per
+    // workgroup instead of one block and idle lanes. Parameters, not pipeline constants: each
+    // value would be another compile of these large kernels.
+    ql_log2: u32,
+    // 1: x is read from its buffer (XS4, binding 10) instead of the packed texture, for x small
+    // enough that the pack's dispatch costs more than llvmpipe's lane-by-lane buffer loads.
+    x_buf: u32,
 }
 
 @group(0) @binding(0) var<uniform> P: LinearTexParams;
@@ -101,9 +102,9 @@ fn pack_x4(@builtin(global_invocation_id) gid: vec3<u32>) {
 }
 
 // Texel (t, row) of x: x[row][4t .. 4t + 3], zeros past K and past M, from the packed texture
-// or (X_BUF) straight from x's buffer (K % 4 == 0 there).
+// or (x_buf) straight from x's buffer (K % 4 == 0 there).
 fn x_texel(t: i32, row: i32) -> vec4<f32> {
-    if (X_BUF != 0u) {
+    if (P.x_buf != 0u) {
         let K4 = P.k / 4u;
         if (u32(row) < P.m && u32(t) < K4) { return XS4[u32(row) * K4 + u32(t)]; }
         return vec4<f32>(0.0);
@@ -150,9 +151,9 @@ fn h16x8(w: vec4<u32>, hi: bool) -> vec4<f32> {
 @compute @workgroup_size(64)
 fn linear_tex_f32_r16(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) li: u32,
         @builtin(subgroup_invocation_id) lane: u32) {
-    let q = wid.y * QL + li % QL;
+    let q = (wid.y << P.ql_log2) + (li & ((1u << P.ql_log2) - 1u));
     let qi = i32(q);
-    let r0 = (wid.x * (64u / QL) + li / QL) * 16u;
+    let r0 = ((wid.x << (6u - P.ql_log2)) + (li >> P.ql_log2)) * 16u;
     // A subgroup whose columns all lie past nc (n below the workgroup's columns: the
     // small linears), or whose rows lie past the texture, leaves at once instead of running
     // the block on padding; QL is a multiple of the subgroup size, so the condition is
@@ -561,9 +562,9 @@ fn linear_tex_f32_r16(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invo
 @compute @workgroup_size(64)
 fn linear_tex_f32_r24(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) li: u32,
         @builtin(subgroup_invocation_id) lane: u32) {
-    let q = wid.y * QL + li % QL;
+    let q = (wid.y << P.ql_log2) + (li & ((1u << P.ql_log2) - 1u));
     let qi = i32(q);
-    let r0 = (wid.x * (64u / QL) + li / QL) * 24u;
+    let r0 = ((wid.x << (6u - P.ql_log2)) + (li >> P.ql_log2)) * 24u;
     // A subgroup whose columns all lie past nc (n below the workgroup's columns: the
     // small linears), or whose rows lie past the texture, leaves at once instead of running
     // the block on padding; QL is a multiple of the subgroup size, so the condition is
@@ -1148,9 +1149,9 @@ fn linear_tex_f32_r24(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invo
 @compute @workgroup_size(64)
 fn linear_tex_h16_r8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) li: u32,
         @builtin(subgroup_invocation_id) lane: u32) {
-    let q = wid.y * QL + li % QL;
+    let q = (wid.y << P.ql_log2) + (li & ((1u << P.ql_log2) - 1u));
     let qi = i32(q);
-    let r0 = (wid.x * (64u / QL) + li / QL) * 8u;
+    let r0 = ((wid.x << (6u - P.ql_log2)) + (li >> P.ql_log2)) * 8u;
     // A subgroup whose columns all lie past nc (n below the workgroup's columns: the
     // small linears), or whose rows lie past the texture, leaves at once instead of running
     // the block on padding; QL is a multiple of the subgroup size, so the condition is
@@ -1463,9 +1464,9 @@ fn linear_tex_h16_r8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invoc
 @compute @workgroup_size(64)
 fn linear_tex_h16_r12(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) li: u32,
         @builtin(subgroup_invocation_id) lane: u32) {
-    let q = wid.y * QL + li % QL;
+    let q = (wid.y << P.ql_log2) + (li & ((1u << P.ql_log2) - 1u));
     let qi = i32(q);
-    let r0 = (wid.x * (64u / QL) + li / QL) * 12u;
+    let r0 = ((wid.x << (6u - P.ql_log2)) + (li >> P.ql_log2)) * 12u;
     // A subgroup whose columns all lie past nc (n below the workgroup's columns: the
     // small linears), or whose rows lie past the texture, leaves at once instead of running
     // the block on padding; QL is a multiple of the subgroup size, so the condition is

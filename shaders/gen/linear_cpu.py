@@ -238,13 +238,6 @@ override W_DTYPE: u32 = 0u; // 0 f32, 1 f16, 2 bf16
 override EPI_ACT: u32 = 0u;
 override EPI_GATE: u32 = 0u;
 override EPI_GLU: u32 = 0u;
-// Lanes per row group (8, 16, 32 or 64): the lowering takes the fewest lanes that cover the
-// weight texture's columns, so a narrow linear runs 64 / QL row blocks per workgroup instead of
-// one block and idle lanes.
-override QL: u32 = 64u;
-// 1: x is read from its buffer (XS4, binding 10) instead of the packed texture, for x small
-// enough that the pack's dispatch costs more than llvmpipe's lane-by-lane buffer loads.
-override X_BUF: u32 = 0u;
 struct LinearTexParams {
     m: u32,
     k: u32,
@@ -263,6 +256,14 @@ struct LinearTexParams {
     gate_stride_b: u32,
     gate_stride_r: u32,
     gate_offset: u32,
+    // log2 of the lanes per row group QL (8, 16, 32 or 64): the lowering takes the fewest lanes
+    // that cover the weight texture's columns, so a narrow linear runs 64 / QL row blocks per
+    // workgroup instead of one block and idle lanes. Parameters, not pipeline constants: each
+    // value would be another compile of these large kernels.
+    ql_log2: u32,
+    // 1: x is read from its buffer (XS4, binding 10) instead of the packed texture, for x small
+    // enough that the pack's dispatch costs more than llvmpipe's lane-by-lane buffer loads.
+    x_buf: u32,
 }
 
 @group(0) @binding(0) var<uniform> P: LinearTexParams;
@@ -310,9 +311,9 @@ fn pack_x4(@builtin(global_invocation_id) gid: vec3<u32>) {
 }
 
 // Texel (t, row) of x: x[row][4t .. 4t + 3], zeros past K and past M, from the packed texture
-// or (X_BUF) straight from x's buffer (K % 4 == 0 there).
+// or (x_buf) straight from x's buffer (K % 4 == 0 there).
 fn x_texel(t: i32, row: i32) -> vec4<f32> {
-    if (X_BUF != 0u) {
+    if (P.x_buf != 0u) {
         let K4 = P.k / 4u;
         if (u32(row) < P.m && u32(t) < K4) { return XS4[u32(row) * K4 + u32(t)]; }
         return vec4<f32>(0.0);
@@ -332,9 +333,9 @@ def tex_kernel(dtype, rows):
     p("@compute @workgroup_size(64)")
     p(f"fn linear_tex_{dtype}_r{rows}(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) li: u32,")
     p("        @builtin(subgroup_invocation_id) lane: u32) {")
-    p("    let q = wid.y * QL + li % QL;")
+    p("    let q = (wid.y << P.ql_log2) + (li & ((1u << P.ql_log2) - 1u));")
     p("    let qi = i32(q);")
-    p(f"    let r0 = (wid.x * (64u / QL) + li / QL) * {rows}u;")
+    p(f"    let r0 = ((wid.x << (6u - P.ql_log2)) + (li >> P.ql_log2)) * {rows}u;")
     p("    // A subgroup whose columns all lie past nc (n below the workgroup's columns: the")
     p("    // small linears), or whose rows lie past the texture, leaves at once instead of running")
     p("    // the block on padding; QL is a multiple of the subgroup size, so the condition is")

@@ -50,6 +50,10 @@ kernel_params! {
         gate_stride_b: u32,
         gate_stride_r: u32,
         gate_offset: u32,
+        /// log2 of the lanes per row group (set by `push_weight_textures`).
+        ql_log2: u32,
+        /// 1: x is read from its buffer, not the texture (set by `push_weight_textures`).
+        x_buf: u32,
     }
 
     /// Batched matmul C[b] [m, n] = A[b] [m, k] × B[b] ([k, n], or [n, k] when trans_b).
@@ -254,12 +258,12 @@ fn lower_linear_tex(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&
         gate_stride_b: ep.gate[1],
         gate_stride_r: ep.gate[2],
         gate_offset: ep.gate[3],
+        ..Default::default()
     };
     let b = if bias { ins[2].buf().clone() } else { cx.dummy.clone() };
-    let mut consts = ep.consts();
+    let consts = ep.consts();
     let bro = [b, ep.r, out.clone(), ep.g];
     if x_buf {
-        consts.push(("X_BUF", 1));
         return push_weight_textures(cx, &node.name, w, &xview, Some(ins[0].buf().clone()), params, bro, &consts);
     }
     let xt = cx.x_texture(k4p, mp);
@@ -336,9 +340,8 @@ impl Epilogue {
 }
 
 /// One texture linear per weight texture of `w`: y rows p.row0 .. p.row0 + p.m from the packed x
-/// `xview`, or from x's buffer `x_buf` (with the `X_BUF` constant in `consts`; p gives m, k, n,
-/// k4p, mp, row0 and the flags; each texture sets its columns n0, nc), bias, residual, y and gate
-/// in `bro`.
+/// `xview`, or from x's buffer `x_buf` (p gives m, k, n, k4p, mp, row0 and the flags; each texture
+/// sets its columns n0, nc and its lanes per row group), bias, residual, y and gate in `bro`.
 #[allow(clippy::too_many_arguments)]
 pub fn push_weight_textures(
     cx: &mut LowerCx,
@@ -353,15 +356,21 @@ pub fn push_weight_textures(
     let m = p.m as usize;
     let (entry, rows) = cpu_sg_rows(cpu_table(true, w.dtype), m);
     let (cols, wbind) = if w.dtype == DType::F32 { (4, 2) } else { (8, 6) };
+    let key = KernelKey::new(entry).with("W_DTYPE", dtype_code(w.dtype)).with_all(consts);
     let [b, r, out, g] = bro;
     for ch in &w.tex {
         let ql = lanes_per_row_group(ch.count.div_ceil(cols));
-        let key = KernelKey::new(entry).with("W_DTYPE", dtype_code(w.dtype)).with_all(consts).with("QL", ql as u32);
         let groups = [m.div_ceil(rows * (64 / ql)) as u32, ch.count.div_ceil(ql * cols) as u32, 1];
         if groups[1] > cx.max_groups {
             crate::bail!(Device, "{name}: linear grid {groups:?} exceeds the device's workgroup limit");
         }
-        let params = Params::of(&LinearTexParams { n0: u(ch.start), nc: u(ch.count), ..p });
+        let params = Params::of(&LinearTexParams {
+            n0: u(ch.start),
+            nc: u(ch.count),
+            ql_log2: ql.trailing_zeros(),
+            x_buf: x_buf.is_some().into(),
+            ..p
+        });
         let xb = x_buf.clone().unwrap_or_else(|| cx.dummy.clone());
         let binds = vec![(3, b.clone()), (4, r.clone()), (5, out.clone()), (11, g.clone()), (10, xb)];
         cx.push_tex(key.clone(), binds, vec![(1, xview.clone()), (wbind, ch.view.clone())], params, groups);
