@@ -258,13 +258,15 @@ struct LinearTexParams {
     gate_offset: u32,
     // log2 of the lanes per row group QL (8, 16, 32 or 64): the lowering takes the fewest lanes
     // that cover the weight texture's columns, so a narrow linear runs 64 / QL row blocks per
-    // workgroup instead of one block and idle lanes. Parameters, not pipeline constants: each
+    // workgroup instead of one block and idle lanes. A parameter, not a pipeline constant: each
     // value would be another compile of these large kernels.
     ql_log2: u32,
-    // 1: x is read from its buffer (XS4, binding 10) instead of the packed texture, for x small
-    // enough that the pack's dispatch costs more than llvmpipe's lane-by-lane buffer loads.
-    x_buf: u32,
 }
+
+// 1: x is read from its buffer (XS4, binding 10) instead of the packed texture, for x small
+// enough that the pack's dispatch costs more than llvmpipe's lane-by-lane buffer loads. A
+// pipeline constant: llvmpipe runs both sides of a branch on a parameter under a lane mask.
+override X_BUF: u32 = 0u;
 
 @group(0) @binding(0) var<uniform> P: LinearTexParams;
 
@@ -311,9 +313,9 @@ fn pack_x4(@builtin(global_invocation_id) gid: vec3<u32>) {
 }
 
 // Texel (t, row) of x: x[row][4t .. 4t + 3], zeros past K and past M, from the packed texture
-// or (x_buf) straight from x's buffer (K % 4 == 0 there).
+// or (X_BUF) straight from x's buffer (K % 4 == 0 there).
 fn x_texel(t: i32, row: i32) -> vec4<f32> {
-    if (P.x_buf != 0u) {
+    if (X_BUF != 0u) {
         let K4 = P.k / 4u;
         if (u32(row) < P.m && u32(t) < K4) { return XS4[u32(row) * K4 + u32(t)]; }
         return vec4<f32>(0.0);

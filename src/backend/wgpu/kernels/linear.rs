@@ -52,8 +52,6 @@ kernel_params! {
         gate_offset: u32,
         /// log2 of the lanes per row group (set by `push_weight_textures`).
         ql_log2: u32,
-        /// 1: x is read from its buffer, not the texture (set by `push_weight_textures`).
-        x_buf: u32,
     }
 
     /// Batched matmul C[b] [m, n] = A[b] [m, k] × B[b] ([k, n], or [n, k] when trans_b).
@@ -356,7 +354,10 @@ pub fn push_weight_textures(
     let m = p.m as usize;
     let (entry, rows) = cpu_sg_rows(cpu_table(true, w.dtype), m);
     let (cols, wbind) = if w.dtype == DType::F32 { (4, 2) } else { (8, 6) };
-    let key = KernelKey::new(entry).with("W_DTYPE", dtype_code(w.dtype)).with_all(consts);
+    let mut key = KernelKey::new(entry).with("W_DTYPE", dtype_code(w.dtype)).with_all(consts);
+    if x_buf.is_some() {
+        key = key.with("X_BUF", 1);
+    }
     let [b, r, out, g] = bro;
     for ch in &w.tex {
         let ql = lanes_per_row_group(ch.count.div_ceil(cols));
@@ -364,13 +365,7 @@ pub fn push_weight_textures(
         if groups[1] > cx.max_groups {
             crate::bail!(Device, "{name}: linear grid {groups:?} exceeds the device's workgroup limit");
         }
-        let params = Params::of(&LinearTexParams {
-            n0: u(ch.start),
-            nc: u(ch.count),
-            ql_log2: ql.trailing_zeros(),
-            x_buf: x_buf.is_some().into(),
-            ..p
-        });
+        let params = Params::of(&LinearTexParams { n0: u(ch.start), nc: u(ch.count), ql_log2: ql.trailing_zeros(), ..p });
         let xb = x_buf.clone().unwrap_or_else(|| cx.dummy.clone());
         let binds = vec![(3, b.clone()), (4, r.clone()), (5, out.clone()), (11, g.clone()), (10, xb)];
         cx.push_tex(key.clone(), binds, vec![(1, xview.clone()), (wbind, ch.view.clone())], params, groups);
