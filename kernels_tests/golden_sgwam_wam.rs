@@ -221,3 +221,45 @@ fn sgwam_2b_graphs_build_shape_only() {
         g.nodes.len()
     );
 }
+
+/// The device loops' hoisted AdaLN add (`ada_values_of_step`): one table add for all steps of a
+/// chunk, and each step's rows equal those of `ada_values` on that step's row, bit for bit (CPU
+/// reference).
+#[test]
+fn ada_values_of_step_adds_the_table_once_and_equals_the_per_step_rows() {
+    use sgwam::graph::Op;
+    use sgwam::model::ltx::timestep::{ada_values, ada_values_of_step};
+    use sgwam::tensor::DType;
+    let (steps, n, d) = (3, 6, 4);
+    let mut rng = Rng::new(7);
+    let mut draw = |len: usize| (0..len).map(|_| rng.normal()).collect::<Vec<f32>>();
+    let mut ws = WeightStore::new();
+    ws.insert_f32("table", &[n, d], draw(n * d));
+    let temb: Vec<f32> = draw(steps * n * d);
+    let mut b = GraphBuilder::new(&ws);
+    let t = b.input("temb", &[steps, 1, n * d], DType::F32);
+    for step in 0..steps {
+        let hoisted = ada_values_of_step(&mut b, "table", t, step, n, d).unwrap();
+        let row = b.slice(t, 0, step, 1).unwrap();
+        let plain = ada_values(&mut b, "table", row, n, d).unwrap();
+        for (j, (h, p)) in hoisted.into_iter().zip(plain).enumerate() {
+            assert_eq!(b.shape(h), b.shape(p));
+            b.output(&format!("hoisted.{step}.{j}"), h);
+            b.output(&format!("plain.{step}.{j}"), p);
+        }
+    }
+    assert!(ada_values_of_step(&mut b, "table", t, steps, n, d).is_err(), "a step past the table is an error");
+    let g = b.finish();
+    // One add for the hoisted rows of all steps, one per step for the plain ones.
+    let adds = g.nodes.iter().filter(|n| matches!(n.op, Op::Binary(_))).count();
+    assert_eq!(adds, 1 + steps);
+    let mut inputs = Tensors::new();
+    inputs.insert("temb".into(), Tensor::new(&[steps, 1, n * d], temb).unwrap());
+    let out = CpuBackend.compile(&g, &ws).unwrap().run(&inputs).unwrap();
+    for step in 0..steps {
+        for j in 0..n {
+            let (h, p) = (&out[&format!("hoisted.{step}.{j}")], &out[&format!("plain.{step}.{j}")]);
+            assert_eq!(h.f32().unwrap(), p.f32().unwrap(), "step {step} row {j}");
+        }
+    }
+}

@@ -632,36 +632,40 @@ impl<'w> GraphBuilder<'w> {
         clean: usize,
     ) -> Result<Var> {
         let name = self.scoped_name("timestep_sinusoid");
-        let (ss, fs) = (self.shape(sigmas).to_vec(), self.shape(freqs).to_vec());
+        let ss = self.shape(sigmas).to_vec();
         if ss.len() != 1 || ss[0] <= step {
             bail!(Shape, "{name}: step {step} is past the σ table {ss:?}");
         }
-        if fs.len() != 1 || fs[0] == 0 {
-            bail!(Shape, "{name}: frequencies {fs:?}, expected [h] with h > 0");
-        }
+        let h = self.sinusoid_freqs(&name, freqs)?;
         if rows == 0 || tokens == 0 || clean > tokens || !scale.is_finite() {
             bail!(Shape, "{name}: {rows} rows of {tokens} tokens with {clean} clean, scale {scale}");
         }
         let op = Op::TimestepSinusoid { step, scale, clean, row_steps: false };
-        Ok(self.push(op, vec![sigmas, freqs], vec![rows, tokens, 2 * fs[0]], DType::F32))
+        Ok(self.push(op, vec![sigmas, freqs], vec![rows, tokens, 2 * h], DType::F32))
+    }
+
+    /// h of the sinusoid frequencies `freqs` [h], h > 0.
+    fn sinusoid_freqs(&self, name: &str, freqs: Var) -> Result<usize> {
+        match self.shape(freqs) {
+            &[h] if h > 0 => Ok(h),
+            fs => bail!(Shape, "{name}: frequencies {fs:?}, expected [h] with h > 0"),
+        }
     }
 
     /// The timestep sinusoids of steps `first .. first + steps`, one row each: `[steps, 1, 2h]`,
     /// row b that of `σ[first + b]` (`Op::TimestepSinusoid` with `row_steps`).
     pub fn timestep_sinusoid_steps(&mut self, sigmas: Var, freqs: Var, first: usize, steps: usize, scale: f32) -> Result<Var> {
         let name = self.scoped_name("timestep_sinusoid");
-        let (ss, fs) = (self.shape(sigmas).to_vec(), self.shape(freqs).to_vec());
+        let ss = self.shape(sigmas).to_vec();
         if ss.len() != 1 || steps == 0 || ss[0] < first + steps {
             bail!(Shape, "{name}: steps {first}..{} are past the σ table {ss:?}", first + steps);
         }
-        if fs.len() != 1 || fs[0] == 0 {
-            bail!(Shape, "{name}: frequencies {fs:?}, expected [h] with h > 0");
-        }
+        let h = self.sinusoid_freqs(&name, freqs)?;
         if !scale.is_finite() {
             bail!(Shape, "{name}: scale {scale}");
         }
         let op = Op::TimestepSinusoid { step: first, scale, clean: 0, row_steps: true };
-        Ok(self.push(op, vec![sigmas, freqs], vec![steps, 1, 2 * fs[0]], DType::F32))
+        Ok(self.push(op, vec![sigmas, freqs], vec![steps, 1, 2 * h], DType::F32))
     }
 }
 

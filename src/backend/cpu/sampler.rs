@@ -37,9 +37,8 @@ pub fn timestep_sinusoid(sigmas: &[f32], freqs: &[f32], s: Sinusoid, rows: usize
     let mut out = Vec::with_capacity(rows * tokens * 2 * freqs.len());
     for row in 0..rows {
         let t_noisy = sigmas[s.step + if s.row_steps { row } else { 0 }] * s.scale;
-        let clean = s.clean;
         for j in 0..tokens {
-            let t = if j < clean { 0.0 } else { t_noisy };
+            let t = if j < s.clean { 0.0 } else { t_noisy };
             out.extend(freqs.iter().map(|&f| ((t * f) as f64).cos() as f32));
             out.extend(freqs.iter().map(|&f| ((t * f) as f64).sin() as f32));
         }
