@@ -137,6 +137,31 @@ fn norm_case(rows: usize, d: usize) -> BenchCase {
     }
 }
 
+/// One dispatch that does almost nothing (SiLU of 64 values): the device's floor for any single
+/// kernel, which the launch-bound cases (the 9-row linear) sit close to.
+fn launch_case() -> BenchCase {
+    let mut rng = Rng::new(11);
+    let ws = WeightStore::new();
+    let mut ins = Tensors::new();
+    let graph = {
+        let mut b = GraphBuilder::new(&ws);
+        let x = input(&mut b, &mut ins, &mut rng, "x", &[8, 8]);
+        let y = b.unary(x, Unary::Silu);
+        b.output("y", y);
+        b.finish()
+    };
+    BenchCase {
+        name: "launch floor: silu 8x8".into(),
+        flops: 64.0,
+        bytes: 512.0,
+        weights: ws,
+        graph,
+        inputs: ins,
+        gemm: None,
+        cpu_ref: true,
+    }
+}
+
 /// Gated DeltaNet's short causal conv (4 taps, SiLU) over the q/k/v channels of a Qwen3.5-2B
 /// linear-attention layer (16 × 128 × 2 + 16 × 128) for a prompt of `len` tokens.
 fn conv1d_case(len: usize, c: usize) -> BenchCase {
@@ -301,6 +326,7 @@ fn cases(quick: bool) -> Vec<BenchCase> {
     v.push(norm_case(256, 2048));
     v.push(conv1d_case(600, 6144));
     v.push(sampler_case(2, 704, 128));
+    v.push(launch_case());
     v
 }
 

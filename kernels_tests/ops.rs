@@ -180,6 +180,11 @@ fn rms_norm_forms() {
         // workgroup idle (the CPU adapters' rms_sg4).
         (4, 128, 128, false, false),
         (11, 40, 8, false, true),
+        // Groups of 64 and more (rows copied into a texture on CPU adapters: rms_sg4_tex), with
+        // w, 1 + w and no scale, and rows that leave part of a workgroup idle.
+        (13, 192, 64, true, true),
+        (6, 512, 512, false, true),
+        (3, 256, 256, false, false),
     ] {
         let name = format!("rms_norm {rows}x{d} group{group} plus_one{plus_one} affine{affine}");
         let mut ws = WeightStore::new();
@@ -189,6 +194,23 @@ fn rms_norm_forms() {
             let x = rand_input(b, ins, rng, "x", &[rows, d], 2.0);
             let w = if affine { Some(b.weight("w", &[group]).unwrap()) } else { None };
             let y = b.rms_norm(x, w, group, 1e-6, plus_one).unwrap();
+            b.output("y", y);
+        }));
+    }
+}
+
+/// RMSNorm whose scale is a graph input or a computed value, not a weight: CPU adapters copy a
+/// weight's scale into its texture once, an input's once per run and a computed one before each
+/// use; all three must read the values of this run.
+#[test]
+fn rms_norm_scale_from_an_input_or_computed() {
+    for computed in [false, true] {
+        let name = format!("rms_norm scale computed{computed}");
+        run(Case::build(&name, TOL_F32, WeightStore::new(), |b, ins, rng| {
+            let x = rand_input(b, ins, rng, "x", &[7, 256], 2.0);
+            let w = rand_input(b, ins, rng, "w", &[256], 1.0);
+            let w = if computed { b.unary(w, Unary::Silu) } else { w };
+            let y = b.rms_norm(x, Some(w), 256, 1e-6, false).unwrap();
             b.output("y", y);
         }));
     }
@@ -374,6 +396,7 @@ fn rms_norm_with_a_fused_activation() {
         (33, 96, 32, true, true, Unary::GeluTanh),
         (7, 30, 30, false, false, Unary::Silu),
         (130, 128, 128, false, true, Unary::Relu),
+        (9, 256, 256, true, true, Unary::Silu),
     ] {
         let name = format!("rms_norm+{act:?} {rows}x{d} group{group} plus_one{plus_one} affine{affine}");
         let mut ws = WeightStore::new();

@@ -24,7 +24,7 @@ fn check_cpu_sg(case: &Case) {
         g.gpu.adapter.name
     );
     for f16 in [false, true] {
-        check_variant(case, Variants { tiling: Tiling::Cpu, subgroups: true, f16, textures: false }, None);
+        check_variant(case, Variants { tiling: Tiling::Cpu, subgroups: true, f16, textures: false, copies: false }, None);
     }
 }
 
@@ -124,13 +124,15 @@ fn linear_cpu_texture_variant() {
     // zero-padded), N across several 64-lane column groups and off the 4/8
     // columns, M off the row blocks; every block must be picked by some M.
     assert_texture_linears_here();
-    // Small x is read from its buffer (no pack: 1 dispatch), the rest packed (2); both occur,
-    // with K % 4 == 0 on each (K % 4 != 0 always packs).
+    // Small x is read from its buffer (no pack: 1 dispatch), the rest packed or copied (2); all
+    // occur, with K % 4 == 0 on each (K % 4 != 0 always packs).
     let shapes =
         [(16, 64, 1), (17, 36, 33), (37, 160, 300), (60, 66, 20), (130, 40, 9), (24, 33, 12), (48, 100, 517), (20, 5, 70), (96, 128, 200)];
     let packs = |&(m, k, n): &(usize, usize, usize)| usize::from(!reads_x_buffer(m, k, n));
     assert!(shapes.iter().any(|s| packs(s) == 0), "no shape reads x from its buffer");
-    assert!(shapes.iter().any(|s| packs(s) == 1 && s.1 % 4 == 0), "no shape with K % 4 == 0 packs x");
+    assert!(shapes.iter().any(|s| packs(s) == 1 && s.1 % 4 == 0 && s.1 % 64 != 0), "no shape with K % 4 == 0 packs x");
+    // Rows of K % 64 == 0 values go into the texture by a device copy instead (one command too).
+    assert!(shapes.iter().any(|s| packs(s) == 1 && s.1 % 64 == 0), "no shape copies x into its texture");
     for (case, shape) in linear_cases(true, &shapes).iter().zip(shapes.iter().flat_map(|s| [s; 6])) {
         check_tex(case, 1 + packs(shape));
     }
@@ -163,14 +165,14 @@ fn linear_cpu_texture_shares_packs_and_splits_tall_weights() {
     });
     // 4 linears + 2 packs + the concat's copies.
     let concat_dispatches = {
-        let v = Variants { tiling: Tiling::Cpu, subgroups: true, f16: true, textures: false };
+        let v = Variants { tiling: Tiling::Cpu, subgroups: true, f16: true, textures: false, copies: false };
         cpu_adapter().with_variants(v).compile_exec(&case.graph, &case.weights).unwrap().stats.dispatches - 4
     };
     check_tex(&case, 6 + concat_dispatches);
     // Both x values ([300, 140] and [300, 160]) pack into one 40 × 336-texel texture
     // (K to 32-multiples / 4, M to TEX_ROW_PAD), counted with the activations.
     let peak = |textures| {
-        let v = Variants { tiling: Tiling::Cpu, subgroups: true, f16: true, textures };
+        let v = Variants { tiling: Tiling::Cpu, subgroups: true, f16: true, textures, copies: textures };
         cpu_adapter().with_variants(v).compile_exec(&case.graph, &case.weights).unwrap().stats.peak_activation_bytes
     };
     assert_eq!(peak(true) - peak(false), 40 * 336 * 16, "x texture bytes in the plan's peak");
@@ -200,5 +202,5 @@ fn assert_texture_linears_here() {
 
 /// `case` on the texture variant, taking `dispatches` dispatches.
 fn check_tex(case: &Case, dispatches: usize) {
-    check_variant(case, Variants { tiling: Tiling::Cpu, subgroups: true, f16: true, textures: true }, Some(dispatches));
+    check_variant(case, Variants { tiling: Tiling::Cpu, subgroups: true, f16: true, textures: true, copies: true }, Some(dispatches));
 }

@@ -439,6 +439,17 @@ fn timestep_sinusoid_kernel_conforms() {
             })
             .check();
         }
+        // 6 frequencies (h % 4 != 0: the one-pair-an-invocation kernel; 128 takes the 4-pair one).
+        let name = format!("timestep_sinusoid {tag} h6");
+        Case::build(&name, 1e-6, WeightStore::new(), |b, ins, rng| {
+            let s = sigma_input(b, ins, &sig);
+            let f = b.constant("f", &[6], (0..6).map(|_| rng.uniform()).collect()).unwrap();
+            for step in 0..sig.len() - 1 {
+                let y = b.timestep_sinusoid(s, f, step, TIMESTEP_SCALE, [2, 3], 1).unwrap();
+                b.output(&format!("t{step}"), y);
+            }
+        })
+        .check();
         // Every step of the table in one op (row b = step first + b), from step 0 and from 1.
         for first in [0, 1] {
             let steps = sig.len() - 1 - first;

@@ -78,3 +78,31 @@ fn conv1d_causal4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocati
     if (P.silu != 0u) { acc = acc / (1.0 + exp(-acc)); }
     Y4[row * C4 + c4] = acc;
 }
+
+@group(0) @binding(7) var XT: texture_storage_2d<rgba32float, read>;
+@group(0) @binding(8) var WT4: texture_storage_2d<rgba32float, read>;
+
+// conv1d_causal4 for 4 taps with x (texel (c4, row)) and w (texel c = channel c's taps, row 0)
+// in textures that device copies filled: llvmpipe loads a texel for all lanes at once and a
+// storage buffer lane by lane. A tap before t = 0 reads a row of the same sequence that it then
+// leaves out by a select, not a branch: llvmpipe runs a branch on t under a lane mask.
+// Grid: (ceil(C / 4 / 64), B·L).
+@compute @workgroup_size(64)
+fn conv1d_causal4_tex(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let C4 = P.channels / 4u;
+    let c4 = wid.x * 64u + lid;
+    let row = wid.y;
+    if (c4 >= C4) { return; }
+    let t = row % P.len;
+    let c = 4u * c4;
+    let w0 = textureLoad(WT4, vec2<u32>(c, 0u)); let w1 = textureLoad(WT4, vec2<u32>(c + 1u, 0u));
+    let w2 = textureLoad(WT4, vec2<u32>(c + 2u, 0u)); let w3 = textureLoad(WT4, vec2<u32>(c + 3u, 0u));
+    let zero = vec4<f32>(0.0);
+    var acc = zero;
+    acc = acc + select(zero, vec4<f32>(w0.x, w1.x, w2.x, w3.x) * textureLoad(XT, vec2<u32>(c4, row - min(t, 3u))), t >= 3u);
+    acc = acc + select(zero, vec4<f32>(w0.y, w1.y, w2.y, w3.y) * textureLoad(XT, vec2<u32>(c4, row - min(t, 2u))), t >= 2u);
+    acc = acc + select(zero, vec4<f32>(w0.z, w1.z, w2.z, w3.z) * textureLoad(XT, vec2<u32>(c4, row - min(t, 1u))), t >= 1u);
+    acc = acc + vec4<f32>(w0.w, w1.w, w2.w, w3.w) * textureLoad(XT, vec2<u32>(c4, row));
+    if (P.silu != 0u) { acc = acc / (1.0 + exp(-acc)); }
+    Y4[row * C4 + c4] = acc;
+}

@@ -32,3 +32,31 @@ fn rms_sg4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: 
         Y4[o + i] = y;
     }
 }
+
+// rms_sg4 reading x and w from textures that a device copy filled from their buffers (texel
+// (i, row) = values 4i .. 4i + 3 of the row; w is row 0 of its own): llvmpipe loads a texel for
+// all 8 lanes at once, a storage buffer lane by lane. Needs group % 64 == 0 (the copy's rows).
+@group(0) @binding(10) var XT: texture_storage_2d<rgba32float, read>;
+@group(0) @binding(11) var WTT: texture_storage_2d<rgba32float, read>;
+
+@compute @workgroup_size(64)
+fn rms_sg4_tex(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+               @builtin(local_invocation_index) lid: u32, @builtin(subgroup_invocation_id) lane: u32) {
+    let row = flat_group(wid, nwg) * 8u + lid / 8u;
+    if (row >= RMS.rows) { return; }
+    let g4 = RMS.group / 4u;
+    let o = row * g4;
+    var ss = vec4<f32>(0.0);
+    for (var i = lane; i < g4; i = i + 8u) { let v = textureLoad(XT, vec2<u32>(i, row)); ss = ss + v * v; }
+    let r = inverseSqrt(subgroupAdd(ss.x + ss.y + ss.z + ss.w) / f32(RMS.group) + RMS.eps);
+    for (var i = lane; i < g4; i = i + 8u) {
+        // Loaded whatever `affine` (without it WTT is XT, in bounds at (i, 0)) and selected:
+        // llvmpipe runs a branch on a parameter under a lane mask, where a texel load costs
+        // more than twice as much.
+        let w = textureLoad(WTT, vec2<u32>(i, 0u)) + f32(RMS.plus_one);
+        let s = select(vec4<f32>(1.0), w, RMS.affine != 0u);
+        var y = textureLoad(XT, vec2<u32>(i, row)) * r * s;
+        if (NORM_ACT != 0u) { y = vec4<f32>(norm_act(y.x), norm_act(y.y), norm_act(y.z), norm_act(y.w)); }
+        Y4[o + i] = y;
+    }
+}

@@ -86,3 +86,44 @@ fn timestep_sinusoid(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgro
     Y[row * 2u * h + k] = cs.x;
     Y[row * 2u * h + h + k] = cs.y;
 }
+
+@group(0) @binding(7) var<storage, read> X4: array<vec4<f32>>;
+@group(0) @binding(8) var<storage, read> V4: array<vec4<f32>>;
+@group(0) @binding(9) var<storage, read_write> Y4: array<vec4<f32>>;
+@group(0) @binding(10) var<storage, read> FREQ4: array<vec4<f32>>;
+
+// euler_step for n % 4 == 0, 4 values an invocation: the same sums per value, with a quarter
+// of the loads (llvmpipe loads a vec4 lane by lane for about what a scalar costs, and the σ and
+// w loads, the same address for every lane, as often as any other).
+@compute @workgroup_size(256)
+fn euler_step4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let i = flat_group(wid, nwg) * 256u + lid;
+    let n4 = PE.n / 4u;
+    if (i >= n4) { return; }
+    let s = PE.step;
+    let dt = SIGMA[s + 1u] - SIGMA[s];
+    var v = V4[i];
+    if (PE.cfg == 1u) {
+        let u = V4[n4 + i];
+        v = u + W[0] * (v - u);
+    }
+    Y4[i] = X4[i] + dt * v;
+}
+
+// timestep_sinusoid for h % 4 == 0, 4 frequencies an invocation (vec4 loads and stores).
+@compute @workgroup_size(256)
+fn timestep_sinusoid4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let i = flat_group(wid, nwg) * 256u + lid;
+    if (i >= PT.n / 4u) { return; }
+    let h4 = PT.h / 4u;
+    let k4 = i % h4;
+    let row = i / h4;
+    var s = PT.step;
+    if (PT.row_steps != 0u) { s = s + row / PT.tokens; }
+    var t = SIGMA[s] * PT.scale;
+    if (row % PT.tokens < PT.clean) { t = 0.0; }
+    let f = FREQ4[k4];
+    let c0 = cos_sin(t * f.x); let c1 = cos_sin(t * f.y); let c2 = cos_sin(t * f.z); let c3 = cos_sin(t * f.w);
+    Y4[row * 2u * h4 + k4] = vec4<f32>(c0.x, c1.x, c2.x, c3.x);
+    Y4[row * 2u * h4 + h4 + k4] = vec4<f32>(c0.y, c1.y, c2.y, c3.y);
+}

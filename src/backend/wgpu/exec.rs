@@ -23,14 +23,45 @@ use crate::tensor::{DType, Tensor};
 use crate::weights::WeightStore;
 
 struct Recorded {
-    pipeline: Arc<wgpu::ComputePipeline>,
-    bind_group: wgpu::BindGroup,
-    groups: [u32; 3],
+    step: Step,
     /// The graph op it lowers and its kernel entry, for the kernel profile.
     op: &'static str,
     kernel: &'static str,
     /// The node's scoped name, for the profile's per-block table.
     node: Arc<str>,
+}
+
+/// A recorded command: a dispatch with its bind group, or a buffer-to-texture copy (outside any
+/// compute pass).
+enum Step {
+    Dispatch { pipeline: Arc<wgpu::ComputePipeline>, bind_group: wgpu::BindGroup, groups: [u32; 3] },
+    Copy(kernels::TextureCopy),
+}
+
+impl Step {
+    /// Encodes a copy (`Step::Copy`); dispatches go through `dispatch`.
+    fn copy(&self, enc: &mut wgpu::CommandEncoder) {
+        if let Step::Copy(c) = self {
+            enc.copy_buffer_to_texture(
+                wgpu::TexelCopyBufferInfo {
+                    buffer: &c.src,
+                    layout: wgpu::TexelCopyBufferLayout { offset: 0, bytes_per_row: Some(c.width * 16), rows_per_image: None },
+                },
+                c.texture.as_image_copy(),
+                wgpu::Extent3d { width: c.width, height: c.rows, depth_or_array_layers: 1 },
+            );
+        }
+    }
+    fn dispatch(&self, pass: &mut wgpu::ComputePass) {
+        if let Step::Dispatch { pipeline, bind_group, groups } = self {
+            pass.set_pipeline(pipeline);
+            pass.set_bind_group(0, bind_group, &[]);
+            pass.dispatch_workgroups(groups[0], groups[1], groups[2]);
+        }
+    }
+    fn is_copy(&self) -> bool {
+        matches!(self, Step::Copy(_))
+    }
 }
 
 /// Dispatches timed per submission while profiling: two timestamps each, within wgpu's
@@ -145,6 +176,7 @@ impl WgpuExec {
             x_textures: Default::default(),
             packed_textures: Default::default(),
             input_textures: Default::default(),
+            setup: vec![],
             scratch: vec![],
         };
         let mut ops = vec![];
@@ -163,6 +195,13 @@ impl WgpuExec {
         }
         let dispatches = cx.out;
         keep.extend(cx.scratch);
+        if !cx.setup.is_empty() {
+            let mut enc = gpu.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("sgwam.setup") });
+            for c in cx.setup {
+                Step::Copy(c).copy(&mut enc);
+            }
+            gpu.queue.submit([enc.finish()]);
+        }
         let textures: Vec<wgpu::Texture> = cx
             .x_textures
             .into_values()
@@ -170,7 +209,7 @@ impl WgpuExec {
             .chain(cx.packed_textures.into_values().chain(cx.input_textures.into_values()).map(|(t, _)| t))
             .collect();
         let texture_bytes: u64 = textures.iter().map(pool::texture_bytes).sum();
-        let recorded = record(be, &dispatches, &ops, &mut keep)?;
+        let recorded = record(be, dispatches, &ops, &mut keep)?;
         let inputs = g
             .nodes
             .iter()
@@ -290,12 +329,7 @@ impl WgpuExec {
                 beginning_of_pass_write_index: Some(0),
                 end_of_pass_write_index: Some(1),
             });
-            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("sgwam.graph"), timestamp_writes });
-            for r in &self.recorded {
-                pass.set_pipeline(&r.pipeline);
-                pass.set_bind_group(0, &r.bind_group, &[]);
-                pass.dispatch_workgroups(r.groups[0], r.groups[1], r.groups[2]);
-            }
+            encode_passes(&mut enc, &self.recorded, timestamp_writes);
         }
         for o in &self.outputs {
             enc.copy_buffer_to_buffer(&o.src, 0, &o.staging, 0, o.bytes.next_multiple_of(4));
@@ -358,15 +392,31 @@ impl WgpuExec {
         for (b, batch) in batches.into_iter().enumerate() {
             let mut enc = gpu.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("sgwam.profile") });
             for (j, r) in batch.iter().enumerate() {
+                // A copy gets an empty pass on each side: its time is the gap between them.
+                if r.step.is_copy() {
+                    let ts = |w: u32| wgpu::ComputePassTimestampWrites {
+                        query_set: &queries,
+                        beginning_of_pass_write_index: Some(w),
+                        end_of_pass_write_index: None,
+                    };
+                    drop(enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                        label: Some(r.kernel),
+                        timestamp_writes: Some(ts(2 * j as u32)),
+                    }));
+                    r.step.copy(&mut enc);
+                    drop(enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                        label: Some(r.kernel),
+                        timestamp_writes: Some(ts(2 * j as u32 + 1)),
+                    }));
+                    continue;
+                }
                 let timestamp_writes = Some(wgpu::ComputePassTimestampWrites {
                     query_set: &queries,
                     beginning_of_pass_write_index: Some(2 * j as u32),
                     end_of_pass_write_index: Some(2 * j as u32 + 1),
                 });
                 let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some(r.kernel), timestamp_writes });
-                pass.set_pipeline(&r.pipeline);
-                pass.set_bind_group(0, &r.bind_group, &[]);
-                pass.dispatch_workgroups(r.groups[0], r.groups[1], r.groups[2]);
+                r.step.dispatch(&mut pass);
             }
             if b == last {
                 for o in &self.outputs {
@@ -528,25 +578,53 @@ fn place_nodes(
     Ok((locs, held))
 }
 
-/// Records the dispatches: one 256-byte parameter block each in one uniform buffer (written
-/// once), the pipeline, and a bind group per dispatch.
+/// Encodes the recorded commands: runs of dispatches in compute passes, with the copies between
+/// them; the first pass writes the start timestamp and the last the end one.
+fn encode_passes(enc: &mut wgpu::CommandEncoder, recorded: &[Recorded], timestamps: Option<wgpu::ComputePassTimestampWrites>) {
+    let runs: Vec<&[Recorded]> = recorded.split(|r| r.step.is_copy()).collect();
+    let last = runs.len() - 1;
+    let mut copies = recorded.iter().filter(|r| r.step.is_copy());
+    for (i, run) in runs.iter().enumerate() {
+        if i > 0 {
+            copies.next().expect("one copy between runs").step.copy(enc);
+        }
+        // Empty runs (copies back to back) need no pass, except to carry a timestamp.
+        let ts = timestamps.as_ref().filter(|_| i == 0 || i == last).map(|t| wgpu::ComputePassTimestampWrites {
+            query_set: t.query_set,
+            beginning_of_pass_write_index: if i == 0 { t.beginning_of_pass_write_index } else { None },
+            end_of_pass_write_index: if i == last { t.end_of_pass_write_index } else { None },
+        });
+        if run.is_empty() && ts.is_none() {
+            continue;
+        }
+        let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("sgwam.graph"), timestamp_writes: ts });
+        for r in *run {
+            r.step.dispatch(&mut pass);
+        }
+    }
+}
+
+/// Records the commands: for each dispatch one 256-byte parameter block in one uniform buffer
+/// (written once), the pipeline, and a bind group; copies as they are.
 fn record(
     be: &WgpuBackend,
-    dispatches: &[kernels::Dispatch],
+    commands: Vec<kernels::Command>,
     ops: &[(&'static str, Arc<str>)],
     keep: &mut Vec<wgpu::Buffer>,
 ) -> Result<Vec<Recorded>> {
     let gpu = &be.gpu;
     let align = (gpu.limits.min_uniform_buffer_offset_alignment as u64).max(256);
+    let n_dispatch = commands.iter().filter(|c| matches!(c, kernels::Command::Dispatch(_))).count();
     let params_buf = pool::create(
         &gpu.device,
         &gpu.counters,
-        (dispatches.len() as u64).max(1) * align,
+        (n_dispatch as u64).max(1) * align,
         wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
         "sgwam.params",
     );
-    let mut pbytes = vec![0u8; dispatches.len() * align as usize];
-    for (i, d) in dispatches.iter().enumerate() {
+    let mut pbytes = vec![0u8; n_dispatch * align as usize];
+    let dispatches = commands.iter().filter_map(|c| if let kernels::Command::Dispatch(d) = c { Some(d) } else { None });
+    for (i, d) in dispatches.enumerate() {
         let o = i * align as usize;
         pbytes[o..o + 256].copy_from_slice(bytemuck::cast_slice(&d.params.words));
     }
@@ -555,18 +633,28 @@ fn record(
         Counters::add(&gpu.counters.bytes_uploaded, pbytes.len() as u64);
     }
     keep.push(params_buf.clone());
-    let mut recorded = Vec::with_capacity(dispatches.len());
-    for (i, d) in dispatches.iter().enumerate() {
+    let mut recorded = Vec::with_capacity(commands.len());
+    let mut block = 0u64;
+    for (i, c) in commands.into_iter().enumerate() {
+        let (op, node) = ops[i].clone();
+        let d = match c {
+            kernels::Command::Copy(copy) => {
+                recorded.push(Recorded { step: Step::Copy(copy), op, kernel: "copy_to_texture", node });
+                continue;
+            }
+            kernels::Command::Dispatch(d) => d,
+        };
         let pipeline = be.pipelines.get(gpu, &d.key)?;
         let layout = pipeline.get_bind_group_layout(0);
         let mut entries = vec![wgpu::BindGroupEntry {
             binding: 0,
             resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
                 buffer: &params_buf,
-                offset: i as u64 * align,
+                offset: block * align,
                 size: std::num::NonZeroU64::new(256),
             }),
         }];
+        block += 1;
         for (b, buf) in &d.binds {
             entries.push(wgpu::BindGroupEntry { binding: *b, resource: buf.as_entire_binding() });
         }
@@ -577,8 +665,7 @@ fn record(
             gpu.device.create_bind_group(&wgpu::BindGroupDescriptor { label: Some(d.key.entry.name()), layout: &layout, entries: &entries })
         })?;
         Counters::add(&gpu.counters.bind_groups_created, 1);
-        let (op, node) = ops[i].clone();
-        recorded.push(Recorded { pipeline, bind_group, groups: d.groups, op, kernel: d.key.entry.name(), node });
+        recorded.push(Recorded { step: Step::Dispatch { pipeline, bind_group, groups: d.groups }, op, kernel: d.key.entry.name(), node });
     }
     Ok(recorded)
 }

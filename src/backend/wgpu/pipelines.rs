@@ -184,6 +184,8 @@ entries! {
     RmsWg = Norm "rms_wg" norm::RmsNormParams;
     RmsRow = Norm "rms_row" norm::RmsNormParams;
     RmsSg4 = NormSg "rms_sg4" norm::RmsNormParams;
+    /// rms_sg4 with x and w read from textures (filled by device copies).
+    RmsSg4Tex = NormSg "rms_sg4_tex" norm::RmsNormParams;
     LnWg = Norm "ln_wg" norm::LayerNormParams;
     LnRow = Norm "ln_row" norm::LayerNormParams;
     SoftmaxWg = Norm "softmax_wg" norm::SoftmaxParams;
@@ -200,6 +202,8 @@ entries! {
     Gather = Copy "gather" copy::GatherParams;
     Conv1dCausal = Conv1d "conv1d_causal" conv1d::CausalConv1dParams;
     Conv1dCausal4 = Conv1d "conv1d_causal4" conv1d::CausalConv1dParams;
+    /// conv1d_causal4 for 4 taps with x and w read from textures (filled by device copies).
+    Conv1dCausal4Tex = Conv1d "conv1d_causal4_tex" conv1d::CausalConv1dParams;
     GdrChunk = DeltaNet "gdr_chunk" deltanet::GatedDeltaParams;
     GdrSeq = DeltaNet "gdr_seq" deltanet::GatedDeltaParams;
     GdrSeq4 = DeltaNet "gdr_seq4" deltanet::GatedDeltaParams;
@@ -216,6 +220,9 @@ entries! {
     DepthToSpace = Space "d2s" conv3d::DepthToSpaceParams;
     EulerStep = Sampler "euler_step" sampler::EulerStepParams;
     TimestepSinusoid = Sampler "timestep_sinusoid" sampler::TimestepSinusoidParams;
+    /// The two above, 4 values an invocation (n % 4 == 0, h % 4 == 0).
+    EulerStep4 = Sampler "euler_step4" sampler::EulerStepParams;
+    TimestepSinusoid4 = Sampler "timestep_sinusoid4" sampler::TimestepSinusoidParams;
 }
 
 #[derive(Clone, Debug, PartialEq, Eq, Hash)]

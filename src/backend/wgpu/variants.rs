@@ -4,7 +4,7 @@
 //! blocked kernels without shared memory; GPUs get shared-memory tiles.
 //! Every variant is tested; env vars force the fallbacks:
 //! `SGWAM_KERNELS=gpu|cpu|naive`, `SGWAM_NO_SUBGROUPS=1`, `SGWAM_NO_F16=1`,
-//! `SGWAM_NO_TEXTURES=1`.
+//! `SGWAM_NO_TEXTURES=1`, `SGWAM_NO_TEXTURE_COPIES=1`.
 
 use super::device::AdapterSummary;
 
@@ -30,6 +30,10 @@ pub struct Variants {
     /// textures (llvmpipe loads a texel for all lanes at once, a storage
     /// buffer lane by lane); needs subgroups of 8, see `kernels::linear`.
     pub textures: bool,
+    /// With `textures`: operands whose rows are texture rows exactly go into their textures by a
+    /// device copy (lavapipe: a memcpy) instead of a pack dispatch, which loads the storage
+    /// buffer lane by lane; see `LowerCx::copies_rows`.
+    pub copies: bool,
 }
 
 fn env_on(k: &str) -> bool {
@@ -46,11 +50,13 @@ impl Variants {
             _ => Tiling::Gpu,
         };
         let subgroups = features.contains(wgpu::Features::SUBGROUP) && !env_on("SGWAM_NO_SUBGROUPS");
+        let textures = tiling == Tiling::Cpu && subgroups && a.supports_texture_linears() && !env_on("SGWAM_NO_TEXTURES");
         Variants {
             tiling,
             subgroups,
             f16: features.contains(wgpu::Features::SHADER_F16) && !env_on("SGWAM_NO_F16"),
-            textures: tiling == Tiling::Cpu && subgroups && a.supports_texture_linears() && !env_on("SGWAM_NO_TEXTURES"),
+            textures,
+            copies: textures && !env_on("SGWAM_NO_TEXTURE_COPIES"),
         }
     }
 
@@ -59,34 +65,35 @@ impl Variants {
         let sg = features.contains(wgpu::Features::SUBGROUP) && !env_on("SGWAM_NO_SUBGROUPS");
         let f16 = features.contains(wgpu::Features::SHADER_F16) && !env_on("SGWAM_NO_F16");
         let mut v = vec![
-            Variants { tiling: Tiling::Cpu, subgroups: false, f16: false, textures: false },
-            Variants { tiling: Tiling::Gpu, subgroups: false, f16: false, textures: false },
-            Variants { tiling: Tiling::Naive, subgroups: false, f16: false, textures: false },
+            Variants { tiling: Tiling::Cpu, subgroups: false, f16: false, textures: false, copies: false },
+            Variants { tiling: Tiling::Gpu, subgroups: false, f16: false, textures: false, copies: false },
+            Variants { tiling: Tiling::Naive, subgroups: false, f16: false, textures: false, copies: false },
         ];
         if sg {
-            v.push(Variants { tiling: Tiling::Gpu, subgroups: true, f16: false, textures: false });
+            v.push(Variants { tiling: Tiling::Gpu, subgroups: true, f16: false, textures: false, copies: false });
         }
         if f16 {
-            v.push(Variants { tiling: Tiling::Gpu, subgroups: sg, f16: true, textures: false });
+            v.push(Variants { tiling: Tiling::Gpu, subgroups: sg, f16: true, textures: false, copies: false });
         }
         // What a CPU adapter (lavapipe) runs by default, with and without the
         // texture linears (which take effect only with subgroups of 8).
         if sg || f16 {
-            v.push(Variants { tiling: Tiling::Cpu, subgroups: sg, f16, textures: false });
+            v.push(Variants { tiling: Tiling::Cpu, subgroups: sg, f16, textures: false, copies: false });
         }
         if sg && !env_on("SGWAM_NO_TEXTURES") {
-            v.push(Variants { tiling: Tiling::Cpu, subgroups: sg, f16, textures: true });
+            v.push(Variants { tiling: Tiling::Cpu, subgroups: sg, f16, textures: true, copies: !env_on("SGWAM_NO_TEXTURE_COPIES") });
         }
         v
     }
 
     pub fn describe(&self) -> String {
         format!(
-            "tiling={:?} subgroups={} f16={} textures={}",
+            "tiling={:?} subgroups={} f16={} textures={}{}",
             self.tiling,
             if self.subgroups { "on" } else { "off" },
             if self.f16 { "on" } else { "off" },
-            if self.textures { "on" } else { "off" }
+            if self.textures { "on" } else { "off" },
+            if self.textures && !self.copies { " copies=off" } else { "" }
         )
     }
 

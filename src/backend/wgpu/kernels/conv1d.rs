@@ -1,10 +1,12 @@
 //! Causal depthwise conv1d: one dispatch, one invocation per output value, or per 4 channels of a
-//! time step where the channels allow it.
+//! time step where the channels allow it (reading x and w from textures on CPU adapters, where
+//! device copies can fill them).
 
 use super::params::{kernel_params, u};
 use super::{Loc, LowerCx, Params};
 use crate::backend::wgpu::pipelines::{Entry, KernelKey};
 use crate::error::Result;
+use crate::graph::Node;
 
 kernel_params! {
     /// x [B, len, channels] (n = B·len·channels values), k taps; silu 0 or 1.
@@ -17,14 +19,31 @@ kernel_params! {
     }
 }
 
-pub fn lower(cx: &mut LowerCx, silu: bool, shapes: &[&[usize]], ins: &[&Loc], out: &wgpu::Buffer) -> Result<()> {
+/// The `LowerCx::packed_textures` slot of the conv's x texture.
+const X_SLOT: u8 = 7;
+
+pub fn lower(cx: &mut LowerCx, node: &Node, silu: bool, shapes: &[&[usize]], ins: &[&Loc], out: &wgpu::Buffer) -> Result<()> {
     let xs = shapes[0];
     let (l, c) = (xs[1], xs[2]);
     let k = *shapes[1].last().unwrap();
     let n: usize = xs.iter().product();
     let params = Params::of(&CausalConv1dParams { n: u(n), len: u(l), channels: u(c), k: u(k), silu: silu.into() });
     let rows = n / c;
-    if c.is_multiple_of(4) && rows <= cx.max_groups as usize && (c / 4).div_ceil(64) <= cx.max_groups as usize {
+    let grid_fits = rows <= cx.max_groups as usize && (c / 4).div_ceil(64) <= cx.max_groups as usize;
+    // x [rows, C] as C/4 texels a row, w [C, 4] as one texel a channel.
+    let tex = k == 4
+        && cx.copies_rows(c, c / 4)
+        && cx.copies_rows(4 * c, c)
+        && cx.fits_packed_texture(c / 4, rows)
+        && cx.fits_packed_texture(c, 1);
+    if c.is_multiple_of(4) && grid_fits && tex {
+        let xt = cx.pack_texture(ins[0].buf().clone(), c, c / 4, rows, X_SLOT);
+        let wt = cx.operand_texture(node.inputs[1], ins[1].buf().clone(), 4 * c, c, 1, super::OPERAND_SLOT);
+        let groups = [(c / 4).div_ceil(64) as u32, rows as u32, 1];
+        cx.push_tex(KernelKey::new(Entry::Conv1dCausal4Tex), vec![(5, out.clone())], vec![(7, xt), (8, wt)], params, groups);
+        return Ok(());
+    }
+    if c.is_multiple_of(4) && grid_fits {
         let w = ins[1].buf().clone();
         // w as f32s (binding 2) and as vec4s for 4 taps (binding 6; C % 4 == 0 keeps it whole).
         let binds = vec![(4, ins[0].buf().clone()), (2, w.clone()), (6, w), (5, out.clone())];

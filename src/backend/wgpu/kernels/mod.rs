@@ -41,6 +41,23 @@ pub struct Dispatch {
     pub groups: [u32; 3],
 }
 
+/// A device copy of `rows` rows of `width` texels from the start of `src` into the top left of
+/// `texture` (`LowerCx::copy_rows`): where the layouts match it replaces a pack dispatch, whose
+/// storage-buffer loads llvmpipe runs lane by lane, with what lavapipe does as a memcpy.
+pub struct TextureCopy {
+    pub src: wgpu::Buffer,
+    pub texture: wgpu::Texture,
+    pub width: u32,
+    pub rows: u32,
+}
+
+/// What a lowering records: a dispatch, or a copy between dispatches (which ends the compute
+/// pass; the executor opens the next).
+pub enum Command {
+    Dispatch(Box<Dispatch>),
+    Copy(TextureCopy),
+}
+
 /// Where a node's value lives.
 #[derive(Clone)]
 pub enum Loc {
@@ -67,6 +84,9 @@ pub struct XTexture {
     pub holds: Option<usize>,
 }
 
+/// The `LowerCx::packed_textures` slot of `operand_texture`'s computed operands.
+pub const OPERAND_SLOT: u8 = 8;
+
 pub struct LowerCx<'a> {
     pub gpu: &'a Gpu,
     pub variants: Variants,
@@ -87,17 +107,21 @@ pub struct LowerCx<'a> {
     pub current: usize,
     /// Where every node's value lives.
     pub locs: &'a [Option<Loc>],
-    pub out: Vec<Dispatch>,
+    pub out: Vec<Command>,
     /// x textures of the texture linears by (width, height) in texels.
     pub x_textures: HashMap<(usize, usize), XTexture>,
     /// Operands that CPU-adapter kernels read as textures, packed right before each use, by
     /// (width, height, slot): K1 V1 K2 V2 of the texture attention (slots 0-3), QKV of the
-    /// texture delta rule (4). Nodes of one shape share them.
+    /// texture delta rule (4), conv3d x (5), the row kernels' input (6), conv1d x (7), the computed operands of
+    /// `operand_texture` (8). Nodes of one shape share
+    /// them.
     pub packed_textures: HashMap<(usize, usize, u8), (wgpu::Texture, wgpu::TextureView)>,
-    /// Graph inputs packed into textures of their own, by (node, width, rows): inputs do not
-    /// change during a run, so they are packed once, at their first use (the action steps'
-    /// video K/V).
+    /// Graph inputs and weights packed into textures of their own, by (node, width, rows): they
+    /// do not change during a run, so inputs are packed once, at their first use (the action
+    /// steps' video K/V), and weights once at compile time (`weight_texture`).
     pub input_textures: HashMap<(usize, usize, usize), (wgpu::Texture, wgpu::TextureView)>,
+    /// Copies run once, when the graph is compiled (weights into their textures).
+    pub setup: Vec<TextureCopy>,
     /// Buffers a kernel needs between its own dispatches (the delta rule's carried state):
     /// kept alive by the executable.
     pub scratch: Vec<wgpu::Buffer>,
@@ -141,18 +165,38 @@ impl LowerCx<'_> {
         width <= max_dim && rows <= max_dim && rows <= self.max_groups as usize
     }
 
-    /// The packed texture of (width, rows, slot), made on first use, and a pack_x of `src`
-    /// ([rows, 4·width] f32, or fewer columns: `k` values a row) into it.
+    /// The packed texture of (width, rows, slot), made on first use, and a pack of `src`
+    /// ([rows, 4·width] f32, or fewer columns: `k` values a row) into it: a copy where the rows
+    /// match (`copies_rows`), else a pack_x.
     pub fn pack_texture(&mut self, src: wgpu::Buffer, k: usize, width: usize, rows: usize, slot: u8) -> wgpu::TextureView {
         let (gpu, counters) = (&self.gpu.device, &self.gpu.counters);
-        let (_, view) = self.packed_textures.entry((width, rows, slot)).or_insert_with(|| {
+        let (texture, view) = self.packed_textures.entry((width, rows, slot)).or_insert_with(|| {
             let t = pool::create_texture(gpu, counters, width, rows, wgpu::TextureFormat::Rgba32Float, "sgwam.packed_texture");
             let v = t.create_view(&Default::default());
             (t, v)
         });
-        let view = view.clone();
-        self.push_pack_rows(src, view.clone(), k, width, rows);
+        let (texture, view) = (texture.clone(), view.clone());
+        if self.copies_rows(k, width) {
+            self.copy_rows(src, texture, width, rows);
+        } else {
+            self.push_pack_rows(src, view.clone(), k, width, rows);
+        }
         view
+    }
+
+    /// Whether rows of `k` f32 values go into a texture `width` texels wide by a device copy
+    /// instead of a pack dispatch: a row is a texture row exactly (no padding texels to zero) and
+    /// its bytes meet the copy's row alignment. CPU adapters only (the texture kernels).
+    pub fn copies_rows(&self, k: usize, width: usize) -> bool {
+        self.variants.textures
+            && self.variants.copies
+            && k == 4 * width
+            && (k * 4).is_multiple_of(wgpu::COPY_BYTES_PER_ROW_ALIGNMENT as usize)
+    }
+
+    /// A copy of `rows` rows of `width` texels from the start of `src` into `texture`.
+    pub fn copy_rows(&mut self, src: wgpu::Buffer, texture: wgpu::Texture, width: usize, rows: usize) {
+        self.out.push(Command::Copy(TextureCopy { src, texture, width: u(width), rows: u(rows) }));
     }
 
     /// Where node `i`'s value lives (a node made before the one being lowered).
@@ -171,8 +215,8 @@ impl LowerCx<'_> {
         }
     }
 
-    /// As `pack_texture` for graph input `node`, in a texture of its own, packed at its first
-    /// use only.
+    /// As `pack_texture` for graph input `node`, in a texture of its own, packed at its first use
+    /// only.
     pub fn pack_input_texture(&mut self, node: usize, src: wgpu::Buffer, k: usize, width: usize, rows: usize) -> wgpu::TextureView {
         if let Some((_, view)) = self.input_textures.get(&(node, width, rows)) {
             return view.clone();
@@ -186,8 +230,42 @@ impl LowerCx<'_> {
             "sgwam.input_texture",
         );
         let view = t.create_view(&Default::default());
-        self.input_textures.insert((node, width, rows), (t, view.clone()));
-        self.push_pack_rows(src, view.clone(), k, width, rows);
+        self.input_textures.insert((node, width, rows), (t.clone(), view.clone()));
+        if self.copies_rows(k, width) {
+            self.copy_rows(src, t, width, rows);
+        } else {
+            self.push_pack_rows(src, view.clone(), k, width, rows);
+        }
+        view
+    }
+
+    /// The texture of an operand that a kernel reads whole (a norm's or conv's weights): copied
+    /// once at compile time for a weight, once per run for a graph input, else before each use
+    /// (in the packed texture of `slot`). `copies_rows(k, width)` must hold.
+    pub fn operand_texture(&mut self, node: usize, src: wgpu::Buffer, k: usize, width: usize, rows: usize, slot: u8) -> wgpu::TextureView {
+        let mut root = node;
+        while matches!(self.graph.nodes[root].op, Op::Reshape) {
+            root = self.graph.nodes[root].inputs[0];
+        }
+        match self.graph.nodes[root].op {
+            Op::Weight { .. } | Op::Constant { .. } => self.weight_texture(root, src, k, width, rows),
+            Op::Input { .. } => self.pack_input_texture(root, src, k, width, rows),
+            _ => self.pack_texture(src, k, width, rows, slot),
+        }
+    }
+
+    /// A weight's rows (`k` = 4·width values each, `copies_rows`) in a texture of their own,
+    /// copied once when the graph is compiled (`setup`), not on every run.
+    fn weight_texture(&mut self, node: usize, src: wgpu::Buffer, k: usize, width: usize, rows: usize) -> wgpu::TextureView {
+        debug_assert!(self.copies_rows(k, width), "a weight texture is filled by a copy");
+        if let Some((_, view)) = self.input_textures.get(&(node, width, rows)) {
+            return view.clone();
+        }
+        let (device, counters) = (&self.gpu.device, &self.gpu.counters);
+        let t = pool::create_texture(device, counters, width, rows, wgpu::TextureFormat::Rgba32Float, "sgwam.weight_texture");
+        let view = t.create_view(&Default::default());
+        self.input_textures.insert((node, width, rows), (t.clone(), view.clone()));
+        self.setup.push(TextureCopy { src, texture: t, width: u(width), rows: u(rows) });
         view
     }
 
@@ -215,7 +293,7 @@ impl LowerCx<'_> {
     ) {
         // A lowering bug, not bad input: the entry would read another struct's bytes.
         assert_eq!(key.entry.params().name, params.layout.name, "parameters of {:?}", key.entry);
-        self.out.push(Dispatch { key, binds, textures, params, groups });
+        self.out.push(Command::Dispatch(Box::new(Dispatch { key, binds, textures, params, groups })));
     }
 }
 
@@ -229,7 +307,7 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
         Op::Unary(_) | Op::Glu(_) | Op::Binary(_) | Op::Affine { .. } | Op::GatedResidual => elementwise::lower(cx, node, shapes, ins, out),
         Op::Rope(cfg) => rope::lower(cx, cfg, shapes, ins, out),
         Op::Gather | Op::Permute { .. } | Op::Slice { .. } | Op::Concat { .. } => copy::lower(cx, node, shapes, ins, out),
-        Op::CausalConv1d { silu } => conv1d::lower(cx, *silu, shapes, ins, out),
+        Op::CausalConv1d { silu } => conv1d::lower(cx, node, *silu, shapes, ins, out),
         Op::GatedDeltaRule(cfg) => deltanet::lower(cx, cfg, shapes, ins, out),
         Op::Conv3d(cfg) => conv3d::lower_conv(cx, node, cfg, shapes, ins, out),
         Op::SpaceToDepth { .. } | Op::DepthToSpace { .. } => conv3d::lower_space(cx, node, shapes, ins, out),

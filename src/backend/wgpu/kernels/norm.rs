@@ -1,7 +1,7 @@
 //! Row reductions: RMSNorm, LayerNorm, softmax, fused AdaLN modulate.
 
 use super::params::{kernel_params, u};
-use super::{Loc, LowerCx, Params};
+use super::{Loc, LowerCx, Params, OPERAND_SLOT};
 use crate::backend::wgpu::pipelines::{Entry, KernelKey};
 use crate::backend::wgpu::variants::Tiling;
 use crate::error::Result;
@@ -49,6 +49,9 @@ kernel_params! {
     }
 }
 
+/// The `LowerCx::packed_textures` slot of the row kernels' texture input.
+const ROW_INPUT_SLOT: u8 = 6;
+
 pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], out: &wgpu::Buffer) -> Result<()> {
     let x = ins[0].buf().clone();
     let d = *shapes[0].last().unwrap();
@@ -60,7 +63,19 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
             let w = if *affine { ins[1].buf().clone() } else { dummy };
             let rows = n / group;
             let p = RmsNormParams { rows: u(rows), group: u(*group), eps: *eps, plus_one: (*plus_one).into(), affine: (*affine).into() };
-            // CPU adapters with subgroups of 8: a subgroup per row, vec4 loads.
+            // CPU adapters with subgroups of 8: a subgroup per row, vec4 loads; from textures
+            // where x's rows can be copied into one.
+            let width = group / 4;
+            if cx.cpu_subgroups_of_8() && cx.copies_rows(*group, width) && cx.fits_packed_texture(width, rows) {
+                let xt = cx.pack_texture(x, *group, width, rows, ROW_INPUT_SLOT);
+                let wt = match affine {
+                    true => cx.operand_texture(node.inputs[1], w, *group, width, 1, OPERAND_SLOT),
+                    false => xt.clone(),
+                };
+                let key = with_act(cx, KernelKey::new(Entry::RmsSg4Tex).subgroups(true));
+                cx.push_tex(key, vec![(9, out.clone())], vec![(10, xt), (11, wt)], Params::of(&p), cx.grid(rows.div_ceil(8)));
+                return Ok(());
+            }
             if cx.cpu_subgroups_of_8() && group.is_multiple_of(4) {
                 let key = with_act(cx, KernelKey::new(Entry::RmsSg4).subgroups(true));
                 cx.push(key, vec![(7, x), (8, w), (9, out.clone())], Params::of(&p), cx.grid(rows.div_ceil(8)));

@@ -1,6 +1,6 @@
 //! The flow-matching sampler's kernels (`shaders/sampler.wgsl`): the Euler step fused with the
 //! CFG combine, and the timestep sinusoid from the σ table. Both are flat, one invocation per
-//! output value (per cos/sin pair for the sinusoid).
+//! output value (per cos/sin pair for the sinusoid), or per 4 where the sizes allow.
 
 use super::params::{kernel_params, u};
 use super::{Loc, LowerCx, Params};
@@ -36,6 +36,11 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
             let n: usize = node.shape.iter().product();
             let w = if cfg { buf(3) } else { cx.dummy.clone() };
             let p = Params::of(&EulerStepParams { n: u(n), step: u(step), cfg: cfg.into() });
+            if n.is_multiple_of(4) {
+                let binds = vec![(7, buf(0)), (8, buf(1)), (3, buf(2)), (4, w), (9, out.clone())];
+                cx.push(KernelKey::new(Entry::EulerStep4), binds, p, cx.grid((n / 4).div_ceil(256)));
+                return Ok(());
+            }
             let binds = vec![(1, buf(0)), (2, buf(1)), (3, buf(2)), (4, w), (5, out.clone())];
             let groups = cx.grid(n.div_ceil(256));
             cx.push(KernelKey::new(Entry::EulerStep), binds, p, groups);
@@ -52,6 +57,11 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
                 h: u(h),
                 row_steps: row_steps.into(),
             });
+            if h.is_multiple_of(4) {
+                let binds = vec![(3, buf(0)), (10, buf(1)), (9, out.clone())];
+                cx.push(KernelKey::new(Entry::TimestepSinusoid4), binds, p, cx.grid((n / 4).div_ceil(256)));
+                return Ok(());
+            }
             let binds = vec![(3, buf(0)), (6, buf(1)), (5, out.clone())];
             let groups = cx.grid(n.div_ceil(256));
             cx.push(KernelKey::new(Entry::TimestepSinusoid), binds, p, groups);
