@@ -180,11 +180,12 @@ fn rms_norm_forms() {
         // workgroup idle (the CPU adapters' rms_sg4).
         (4, 128, 128, false, false),
         (11, 40, 8, false, true),
-        // Groups of 64 and more (rows copied into a texture on CPU adapters: rms_sg4_tex), with
-        // w, 1 + w and no scale, and rows that leave part of a workgroup idle.
-        (13, 192, 64, true, true),
-        (6, 512, 512, false, true),
-        (3, 256, 256, false, false),
+        // Groups of 64 and more and at least 16K values (rows copied into a texture on CPU
+        // adapters: rms_sg4_tex), with w, 1 + w and no scale, and rows that leave part of a
+        // workgroup idle.
+        (100, 192, 64, true, true),
+        (40, 512, 512, false, true),
+        (66, 256, 256, false, false),
     ] {
         let name = format!("rms_norm {rows}x{d} group{group} plus_one{plus_one} affine{affine}");
         let mut ws = WeightStore::new();
@@ -207,7 +208,7 @@ fn rms_norm_scale_from_an_input_or_computed() {
     for computed in [false, true] {
         let name = format!("rms_norm scale computed{computed}");
         run(Case::build(&name, TOL_F32, WeightStore::new(), |b, ins, rng| {
-            let x = rand_input(b, ins, rng, "x", &[7, 256], 2.0);
+            let x = rand_input(b, ins, rng, "x", &[70, 256], 2.0);
             let w = rand_input(b, ins, rng, "w", &[256], 1.0);
             let w = if computed { b.unary(w, Unary::Silu) } else { w };
             let y = b.rms_norm(x, Some(w), 256, 1e-6, false).unwrap();
@@ -218,7 +219,9 @@ fn rms_norm_scale_from_an_input_or_computed() {
 
 #[test]
 fn layer_norm_forms() {
-    for &(rows, d, affine) in &[(1, 1, false), (4, 65, true), (3, 1024, false), (17, 96, true)] {
+    // d % 64 == 0 and 16K values: x (and w, b) read from copied textures on CPU adapters
+    // (ln_sg4_tex).
+    for &(rows, d, affine) in &[(1, 1, false), (4, 65, true), (3, 1024, false), (17, 96, true), (70, 256, true), (300, 64, true)] {
         let name = format!("layer_norm {rows}x{d} affine{affine}");
         let mut ws = WeightStore::new();
         let mut rng = Rng::new(hash(&name));
@@ -237,7 +240,8 @@ fn layer_norm_forms() {
 
 #[test]
 fn modulate_and_gated_residual() {
-    for &(bn, r, d, per_token) in &[(1, 1, 8, false), (2, 37, 64, false), (1, 19, 96, true), (3, 5, 130, true)] {
+    // d % 64 == 0 and 16K values: x read from a copied texture on CPU adapters (modulate_sg4_tex).
+    for &(bn, r, d, per_token) in &[(1, 1, 8, false), (2, 37, 64, false), (1, 19, 96, true), (3, 5, 130, true), (2, 45, 192, true)] {
         for norm in [NormKind::Rms, NormKind::Layer] {
             let name = format!("modulate b{bn} r{r} d{d} per_token{per_token} {norm:?}");
             run(Case::build(&name, TOL_F32, WeightStore::new(), |b, ins, rng| {
@@ -396,7 +400,7 @@ fn rms_norm_with_a_fused_activation() {
         (33, 96, 32, true, true, Unary::GeluTanh),
         (7, 30, 30, false, false, Unary::Silu),
         (130, 128, 128, false, true, Unary::Relu),
-        (9, 256, 256, true, true, Unary::Silu),
+        (65, 256, 256, true, true, Unary::Silu),
     ] {
         let name = format!("rms_norm+{act:?} {rows}x{d} group{group} plus_one{plus_one} affine{affine}");
         let mut ws = WeightStore::new();
@@ -423,7 +427,7 @@ fn rms_norm_with_a_fused_activation() {
 /// every tile.
 #[test]
 fn ada_rows_read_in_place_by_modulate_and_gated_residual() {
-    for &(bn, t, d) in &[(1, 1, 64), (2, 5, 24), (1, 7, 130), (2, 1, 8)] {
+    for &(bn, t, d) in &[(1, 1, 64), (2, 5, 24), (1, 7, 130), (2, 1, 8), (2, 65, 128)] {
         let name = format!("ada rows b{bn} t{t} d{d}");
         let mut ws = WeightStore::new();
         let mut rng = Rng::new(hash(&name) ^ 11);
@@ -447,7 +451,8 @@ fn ada_rows_read_in_place_by_modulate_and_gated_residual() {
         // The ada add, the one copied slice (m[4], for the unary), 2 modulates, 2 gated
         // residuals, the add, the unary, the mul: the other five slices run no dispatch.
         let exec = gpu().compile_exec(&case.graph, &case.weights).unwrap();
-        assert_eq!(exec.stats.dispatches, 9, "{name}: five of six slices are views");
+        // (CPU adapters copy x of a modulate into a texture where its rows allow: not counted.)
+        assert_eq!(exec.stats.dispatches - exec.stats.copies, 9, "{name}: five of six slices are views");
     }
 }
 

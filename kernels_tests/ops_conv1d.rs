@@ -21,10 +21,10 @@ fn causal_conv1d_shapes_and_dtypes() {
         // one workgroup of 64 × 4 channels.
         (2, 3, 8, 4, false, DType::F32),
         (2, 40, 520, 3, true, DType::BF16),
-        // C % 64 == 0 with 4 taps (x and w copied into textures on CPU adapters:
-        // conv1d_causal4_tex), sequences shorter and longer than the kernel, batches of 2 and 3.
-        (2, 2, 64, 4, false, DType::F32),
-        (3, 9, 320, 4, true, DType::BF16),
+        // C % 64 == 0 with 4 taps and 16K values (x and w copied into textures on CPU adapters:
+        // conv1d_causal4_tex), in batches of 2 and 3.
+        (2, 130, 64, 4, false, DType::F32),
+        (3, 20, 320, 4, true, DType::BF16),
     ];
     for &(bn, l, c, k, silu, dt) in &cases {
         let name = format!("causal_conv1d b{bn} l{l} c{c} k{k} silu{silu} {}", dt.name());

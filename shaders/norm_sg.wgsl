@@ -60,3 +60,62 @@ fn rms_sg4_tex(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) n
         Y4[o + i] = y;
     }
 }
+
+// ---- AdaLN modulate and LayerNorm from a copied x texture (CPU adapters) ----------
+// A subgroup per row as rms_sg4_tex. LayerNorm's mean is a pipeline constant's choice (ROW_LN:
+// 1 LayerNorm, 0 RMSNorm), not a parameter: llvmpipe would run both sides under a lane mask.
+override ROW_LN: u32 = 0u;
+
+// (mean, 1 / σ) of row `row` of XT (d4 texels): the mean 0 for RMSNorm.
+fn row_stats(row: u32, d4: u32, lane: u32, eps: f32) -> vec2<f32> {
+    let d = f32(4u * d4);
+    var mean = 0.0;
+    if (ROW_LN != 0u) {
+        var s = vec4<f32>(0.0);
+        for (var i = lane; i < d4; i = i + 8u) { s = s + textureLoad(XT, vec2<u32>(i, row)); }
+        mean = subgroupAdd(s.x + s.y + s.z + s.w) / d;
+    }
+    var v = vec4<f32>(0.0);
+    for (var i = lane; i < d4; i = i + 8u) { let t = textureLoad(XT, vec2<u32>(i, row)) - mean; v = v + t * t; }
+    return vec2<f32>(mean, inverseSqrt(subgroupAdd(v.x + v.y + v.z + v.w) / d + eps));
+}
+
+@group(0) @binding(12) var<storage, read> SC4: array<vec4<f32>>;
+@group(0) @binding(13) var<storage, read> SH4: array<vec4<f32>>;
+
+// norm(x)(1 + scale) + shift (`modulate_row`'s sums and products), scale and shift as vec4s
+// (offsets and strides % 4 == 0). Grid: ceil(batch · len / 8) workgroups.
+@compute @workgroup_size(64)
+fn modulate_sg4_tex(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                    @builtin(local_invocation_index) lid: u32, @builtin(subgroup_invocation_id) lane: u32) {
+    let row = flat_group(wid, nwg) * 8u + lid / 8u;
+    if (row >= MOD.batch * MOD.len) { return; }
+    let d4 = MOD.d / 4u;
+    let st = row_stats(row, d4, lane, MOD.eps);
+    let b = row / MOD.len;
+    let r = row % MOD.len;
+    let sc0 = (MOD.scale_offset + b * MOD.scale_stride_b + r * MOD.scale_stride_r) / 4u;
+    let sh0 = (MOD.shift_offset + b * MOD.shift_stride_b + r * MOD.shift_stride_r) / 4u;
+    for (var i = lane; i < d4; i = i + 8u) {
+        let v = (textureLoad(XT, vec2<u32>(i, row)) - st.x) * st.y;
+        Y4[row * d4 + i] = v * (1.0 + SC4[sc0 + i]) + SH4[sh0 + i];
+    }
+}
+
+// LayerNorm (`ln_row`'s sums and products), w and b from their textures (row 0; XT stands in
+// without affine: loaded and not selected).
+@compute @workgroup_size(64)
+fn ln_sg4_tex(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+              @builtin(local_invocation_index) lid: u32, @builtin(subgroup_invocation_id) lane: u32) {
+    let row = flat_group(wid, nwg) * 8u + lid / 8u;
+    if (row >= LN.rows) { return; }
+    let d4 = LN.d / 4u;
+    let st = row_stats(row, d4, lane, LN.eps);
+    for (var i = lane; i < d4; i = i + 8u) {
+        let v = (textureLoad(XT, vec2<u32>(i, row)) - st.x) * st.y;
+        let w = textureLoad(WTT, vec2<u32>(i, 0u));
+        let bb = textureLoad(BTT, vec2<u32>(i, 0u));
+        Y4[row * d4 + i] = select(v, v * w + bb, LN.affine != 0u);
+    }
+}
+@group(0) @binding(14) var BTT: texture_storage_2d<rgba32float, read>;

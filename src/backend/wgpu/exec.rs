@@ -90,7 +90,10 @@ pub struct CompileOptions {
 /// What a compiled plan holds, for reports and benches.
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct PlanStats {
+    /// Commands a run records: kernel dispatches and the `copies` among them.
     pub dispatches: usize,
+    /// Buffer-to-texture copies (`kernels::Command::Copy`), each also counted in `dispatches`.
+    pub copies: usize,
     pub activation_slots: usize,
     /// Activation slots at their peak plus the x textures of the texture linears.
     pub peak_activation_bytes: u64,
@@ -241,6 +244,7 @@ impl WgpuExec {
         gpu.check_fault("compiling a graph")?;
         let stats = PlanStats {
             dispatches: recorded.len(),
+            copies: recorded.iter().filter(|r| r.step.is_copy()).count(),
             activation_slots: slots.len(),
             peak_activation_bytes: mp.peak_bytes() + texture_bytes,
             weight_bytes: held.iter().map(|w| w.bytes()).sum(),

@@ -186,6 +186,9 @@ entries! {
     RmsSg4 = NormSg "rms_sg4" norm::RmsNormParams;
     /// rms_sg4 with x and w read from textures (filled by device copies).
     RmsSg4Tex = NormSg "rms_sg4_tex" norm::RmsNormParams;
+    /// AdaLN modulate and LayerNorm with x (and LayerNorm's w, b) read from textures.
+    ModulateSg4Tex = NormSg "modulate_sg4_tex" norm::ModulateParams;
+    LnSg4Tex = NormSg "ln_sg4_tex" norm::LayerNormParams;
     LnWg = Norm "ln_wg" norm::LayerNormParams;
     LnRow = Norm "ln_row" norm::LayerNormParams;
     SoftmaxWg = Norm "softmax_wg" norm::SoftmaxParams;

@@ -33,6 +33,7 @@ pub fn lower(cx: &mut LowerCx, node: &Node, silu: bool, shapes: &[&[usize]], ins
     // x [rows, C] as C/4 texels a row, w [C, 4] as one texel a channel.
     let tex = k == 4
         && cx.copies_rows(c, c / 4)
+        && cx.worth_copying(rows * c)
         && cx.copies_rows(4 * c, c)
         && cx.fits_packed_texture(c / 4, rows)
         && cx.fits_packed_texture(c, 1);

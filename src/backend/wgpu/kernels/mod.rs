@@ -84,6 +84,9 @@ pub struct XTexture {
     pub holds: Option<usize>,
 }
 
+/// The fewest values a row kernel copies into a texture (`LowerCx::worth_copying`).
+const ROW_COPY_MIN_VALUES: usize = 16 * 1024;
+
 /// The `LowerCx::packed_textures` slot of `operand_texture`'s computed operands.
 pub const OPERAND_SLOT: u8 = 8;
 
@@ -113,7 +116,7 @@ pub struct LowerCx<'a> {
     /// Operands that CPU-adapter kernels read as textures, packed right before each use, by
     /// (width, height, slot): K1 V1 K2 V2 of the texture attention (slots 0-3), QKV of the
     /// texture delta rule (4), conv3d x (5), the row kernels' input (6), conv1d x (7), the computed operands of
-    /// `operand_texture` (8). Nodes of one shape share
+    /// `operand_texture` (8, 9). Nodes of one shape share
     /// them.
     pub packed_textures: HashMap<(usize, usize, u8), (wgpu::Texture, wgpu::TextureView)>,
     /// Graph inputs and weights packed into textures of their own, by (node, width, rows): they
@@ -192,6 +195,14 @@ impl LowerCx<'_> {
             && self.variants.copies
             && k == 4 * width
             && (k * 4).is_multiple_of(wgpu::COPY_BYTES_PER_ROW_ALIGNMENT as usize)
+    }
+
+    /// Whether a kernel that can read a buffer of `values` f32s should read a copy of it in a
+    /// texture instead, where it need not (the row kernels): the copy ends the compute pass, and
+    /// a pass costs lavapipe ~30 µs, what the lane-by-lane loads of ~16K values cost. Packs that
+    /// the copy replaces (`pack_texture`) are dispatches anyway and always copy.
+    pub fn worth_copying(&self, values: usize) -> bool {
+        values >= ROW_COPY_MIN_VALUES
     }
 
     /// A copy of `rows` rows of `width` texels from the start of `src` into `texture`.

@@ -66,8 +66,7 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
             // CPU adapters with subgroups of 8: a subgroup per row, vec4 loads; from textures
             // where x's rows can be copied into one.
             let width = group / 4;
-            if cx.cpu_subgroups_of_8() && cx.copies_rows(*group, width) && cx.fits_packed_texture(width, rows) {
-                let xt = cx.pack_texture(x, *group, width, rows, ROW_INPUT_SLOT);
+            if let Some(xt) = row_texture(cx, x.clone(), *group, rows) {
                 let wt = match affine {
                     true => cx.operand_texture(node.inputs[1], w, *group, width, 1, OPERAND_SLOT),
                     false => xt.clone(),
@@ -87,6 +86,19 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
             let (w, b) = if *affine { (ins[1].buf().clone(), ins[2].buf().clone()) } else { (dummy.clone(), dummy) };
             let rows = n / d;
             let p = LayerNormParams { rows: u(rows), d: u(d), eps: *eps, affine: (*affine).into() };
+            if let Some(xt) = row_texture(cx, x.clone(), d, rows) {
+                let (wt, bt) = match affine {
+                    true => (
+                        cx.operand_texture(node.inputs[1], w, d, d / 4, 1, OPERAND_SLOT),
+                        cx.operand_texture(node.inputs[2], b, d, d / 4, 1, OPERAND_SLOT + 1),
+                    ),
+                    false => (xt.clone(), xt.clone()),
+                };
+                let key = KernelKey::new(Entry::LnSg4Tex).subgroups(true).with("ROW_LN", 1);
+                let textures = vec![(10, xt), (11, wt), (14, bt)];
+                cx.push_tex(key, vec![(9, out.clone())], textures, Params::of(&p), cx.grid(rows.div_ceil(8)));
+                return Ok(());
+            }
             ((Entry::LnWg, Entry::LnRow), Params::of(&p), rows, vec![(1, x), (2, w), (4, b), (3, out.clone())])
         }
         Op::Softmax => {
@@ -115,8 +127,16 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
                 scale_offset: u(sc.offset),
                 shift_offset: u(sh.offset),
             };
+            let rows = xs[0] * xs[1];
+            let vec4s = [sc.offset, sc.stride_b, sc.stride_r, sh.offset, sh.stride_b, sh.stride_r].iter().all(|v| v % 4 == 0);
+            if let Some(xt) = row_texture(cx, x.clone(), xs[2], rows).filter(|_| vec4s) {
+                let key = KernelKey::new(Entry::ModulateSg4Tex).subgroups(true).with("ROW_LN", norm_kind);
+                let binds = vec![(12, ins[1].buf().clone()), (13, ins[2].buf().clone()), (9, out.clone())];
+                cx.push_tex(key, binds, vec![(10, xt)], Params::of(&p), cx.grid(rows.div_ceil(8)));
+                return Ok(());
+            }
             let binds = vec![(1, x), (5, ins[1].buf().clone()), (6, ins[2].buf().clone()), (3, out.clone())];
-            ((Entry::ModulateWg, Entry::ModulateRow), Params::of(&p), xs[0] * xs[1], binds)
+            ((Entry::ModulateWg, Entry::ModulateRow), Params::of(&p), rows, binds)
         }
         _ => unreachable!(),
     };
@@ -126,6 +146,14 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
     };
     cx.push(with_act(cx, key), binds, params, groups);
     Ok(())
+}
+
+/// On CPU adapters with subgroups of 8, x [rows, d] copied into the row kernels' texture, where
+/// its rows can be (`LowerCx::copies_rows`), it is worth it (`LowerCx::worth_copying`) and it fits;
+/// None elsewhere.
+fn row_texture(cx: &mut LowerCx, x: wgpu::Buffer, d: usize, rows: usize) -> Option<wgpu::TextureView> {
+    let fits = cx.cpu_subgroups_of_8() && cx.copies_rows(d, d / 4) && cx.worth_copying(rows * d) && cx.fits_packed_texture(d / 4, rows);
+    fits.then(|| cx.pack_texture(x, d, d / 4, rows, ROW_INPUT_SLOT))
 }
 
 /// The norm's fused activation (`epilogue.rs`) as the `NORM_ACT` constant, set only where there
