@@ -68,6 +68,15 @@ fn cos_sin(a: f32) -> vec2<f32> {
     }
 }
 
+// t of output row `row` (a (row, token) pair): σ[step]·scale (σ[step + row / tokens] with
+// row_steps), 0 on the first `clean` tokens of each row.
+fn sinusoid_t(row: u32) -> f32 {
+    var s = PT.step;
+    if (PT.row_steps != 0u) { s = s + row / PT.tokens; }
+    if (row % PT.tokens < PT.clean) { return 0.0; }
+    return SIGMA[s] * PT.scale;
+}
+
 // Y [rows, T, 2h]: [cos(t·f) | sin(t·f)] with t = σ[step]·scale (σ[step + row] with
 // row_steps), 0 on the first `clean` tokens of each row. One invocation per (row, token, k < h).
 @group(0) @binding(0) var<uniform> PT: TimestepSinusoidParams;
@@ -78,11 +87,7 @@ fn timestep_sinusoid(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgro
     let h = PT.h;
     let k = i % h;
     let row = i / h;
-    var s = PT.step;
-    if (PT.row_steps != 0u) { s = s + row / PT.tokens; }
-    var t = SIGMA[s] * PT.scale;
-    if (row % PT.tokens < PT.clean) { t = 0.0; }
-    let cs = cos_sin(t * FREQ[k]);
+    let cs = cos_sin(sinusoid_t(row) * FREQ[k]);
     Y[row * 2u * h + k] = cs.x;
     Y[row * 2u * h + h + k] = cs.y;
 }
@@ -118,10 +123,7 @@ fn timestep_sinusoid4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgr
     let h4 = PT.h / 4u;
     let k4 = i % h4;
     let row = i / h4;
-    var s = PT.step;
-    if (PT.row_steps != 0u) { s = s + row / PT.tokens; }
-    var t = SIGMA[s] * PT.scale;
-    if (row % PT.tokens < PT.clean) { t = 0.0; }
+    let t = sinusoid_t(row);
     let f = FREQ4[k4];
     let c0 = cos_sin(t * f.x); let c1 = cos_sin(t * f.y); let c2 = cos_sin(t * f.z); let c3 = cos_sin(t * f.w);
     Y4[row * 2u * h4 + k4] = vec4<f32>(c0.x, c1.x, c2.x, c3.x);
