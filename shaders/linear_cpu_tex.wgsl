@@ -157,10 +157,11 @@ fn linear_tex_f32_r16(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invo
     let qi = i32(q);
     let r0 = ((wid.x << (6u - P.ql_log2)) + (li >> P.ql_log2)) * 16u;
     // A subgroup whose columns all lie past nc (n below the workgroup's columns: the
-    // small linears), or whose rows lie past the texture, leaves at once instead of running
-    // the block on padding; QL is a multiple of the subgroup size, so the condition is
-    // uniform across the subgroup and no lane is missing from a broadcast.
-    if (subgroupAll(q * 4u >= P.nc) || r0 >= P.mp) { return; }
+    // small linears), or whose rows all lie past m (they would store nothing: the texture's
+    // padding rows), leaves at once instead of running the block; QL is a multiple of the
+    // subgroup size, so the condition is uniform across the subgroup and no lane is
+    // missing from a broadcast.
+    if (subgroupAll(q * 4u >= P.nc) || r0 >= P.m) { return; }
     let x0 = i32(r0 + 0u);
     let x1 = i32(r0 + 1u);
     let x2 = i32(r0 + 2u);
@@ -568,10 +569,11 @@ fn linear_tex_f32_r24(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invo
     let qi = i32(q);
     let r0 = ((wid.x << (6u - P.ql_log2)) + (li >> P.ql_log2)) * 24u;
     // A subgroup whose columns all lie past nc (n below the workgroup's columns: the
-    // small linears), or whose rows lie past the texture, leaves at once instead of running
-    // the block on padding; QL is a multiple of the subgroup size, so the condition is
-    // uniform across the subgroup and no lane is missing from a broadcast.
-    if (subgroupAll(q * 4u >= P.nc) || r0 >= P.mp) { return; }
+    // small linears), or whose rows all lie past m (they would store nothing: the texture's
+    // padding rows), leaves at once instead of running the block; QL is a multiple of the
+    // subgroup size, so the condition is uniform across the subgroup and no lane is
+    // missing from a broadcast.
+    if (subgroupAll(q * 4u >= P.nc) || r0 >= P.m) { return; }
     let x0 = i32(r0 + 0u);
     let x1 = i32(r0 + 1u);
     let x2 = i32(r0 + 2u);
@@ -1155,10 +1157,11 @@ fn linear_tex_h16_r8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invoc
     let qi = i32(q);
     let r0 = ((wid.x << (6u - P.ql_log2)) + (li >> P.ql_log2)) * 8u;
     // A subgroup whose columns all lie past nc (n below the workgroup's columns: the
-    // small linears), or whose rows lie past the texture, leaves at once instead of running
-    // the block on padding; QL is a multiple of the subgroup size, so the condition is
-    // uniform across the subgroup and no lane is missing from a broadcast.
-    if (subgroupAll(q * 8u >= P.nc) || r0 >= P.mp) { return; }
+    // small linears), or whose rows all lie past m (they would store nothing: the texture's
+    // padding rows), leaves at once instead of running the block; QL is a multiple of the
+    // subgroup size, so the condition is uniform across the subgroup and no lane is
+    // missing from a broadcast.
+    if (subgroupAll(q * 8u >= P.nc) || r0 >= P.m) { return; }
     let x0 = i32(r0 + 0u);
     let x1 = i32(r0 + 1u);
     let x2 = i32(r0 + 2u);
@@ -1470,10 +1473,11 @@ fn linear_tex_h16_r12(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invo
     let qi = i32(q);
     let r0 = ((wid.x << (6u - P.ql_log2)) + (li >> P.ql_log2)) * 12u;
     // A subgroup whose columns all lie past nc (n below the workgroup's columns: the
-    // small linears), or whose rows lie past the texture, leaves at once instead of running
-    // the block on padding; QL is a multiple of the subgroup size, so the condition is
-    // uniform across the subgroup and no lane is missing from a broadcast.
-    if (subgroupAll(q * 8u >= P.nc) || r0 >= P.mp) { return; }
+    // small linears), or whose rows all lie past m (they would store nothing: the texture's
+    // padding rows), leaves at once instead of running the block; QL is a multiple of the
+    // subgroup size, so the condition is uniform across the subgroup and no lane is
+    // missing from a broadcast.
+    if (subgroupAll(q * 8u >= P.nc) || r0 >= P.m) { return; }
     let x0 = i32(r0 + 0u);
     let x1 = i32(r0 + 1u);
     let x2 = i32(r0 + 2u);

@@ -339,10 +339,11 @@ def tex_kernel(dtype, rows):
     p("    let qi = i32(q);")
     p(f"    let r0 = ((wid.x << (6u - P.ql_log2)) + (li >> P.ql_log2)) * {rows}u;")
     p("    // A subgroup whose columns all lie past nc (n below the workgroup's columns: the")
-    p("    // small linears), or whose rows lie past the texture, leaves at once instead of running")
-    p("    // the block on padding; QL is a multiple of the subgroup size, so the condition is")
-    p("    // uniform across the subgroup and no lane is missing from a broadcast.")
-    p(f"    if (subgroupAll(q * {cols}u >= P.nc) || r0 >= P.mp) {{ return; }}")
+    p("    // small linears), or whose rows all lie past m (they would store nothing: the texture's")
+    p("    // padding rows), leaves at once instead of running the block; QL is a multiple of the")
+    p("    // subgroup size, so the condition is uniform across the subgroup and no lane is")
+    p("    // missing from a broadcast.")
+    p(f"    if (subgroupAll(q * {cols}u >= P.nc) || r0 >= P.m) {{ return; }}")
     for r in range(rows):
         p(f"    let x{r} = i32(r0 + {r}u);")
     for r in range(rows):
