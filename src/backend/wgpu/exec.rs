@@ -1,7 +1,8 @@
 //! A compiled graph on a device: record once, replay. Compile uploads
 //! weights, plans memory, lowers nodes to dispatches and builds every bind
-//! group; a run writes the inputs, encodes the recorded dispatches in one
-//! compute pass, submits once and reads the outputs back.
+//! group; a run writes the inputs, encodes the recorded commands (dispatches in
+//! compute passes, split only where a buffer-to-texture copy runs), submits once
+//! and reads the outputs back.
 
 use std::sync::Arc;
 
@@ -321,7 +322,7 @@ impl Executable for WgpuExec {
 }
 
 impl WgpuExec {
-    /// Encodes the recorded dispatches in one compute pass, copies the outputs to their staging
+    /// Encodes the recorded commands (`encode_passes`), copies the outputs to their staging
     /// buffers, submits once and waits.
     fn submit_pass(&mut self) -> Result<()> {
         let gpu = self.backend.gpu.clone();
