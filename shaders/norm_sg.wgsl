@@ -46,9 +46,8 @@ fn rms_sg4_tex(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) n
     if (row >= RMS.rows) { return; }
     let g4 = RMS.group / 4u;
     let o = row * g4;
-    var ss = vec4<f32>(0.0);
-    for (var i = lane; i < g4; i = i + 8u) { let v = textureLoad(XT, vec2<u32>(i, row)); ss = ss + v * v; }
-    let r = inverseSqrt(subgroupAdd(ss.x + ss.y + ss.z + ss.w) / f32(RMS.group) + RMS.eps);
+    // ROW_LN is 0 here: the mean is 0 and .y is 1 / rms.
+    let r = row_stats(row, g4, lane, RMS.eps).y;
     for (var i = lane; i < g4; i = i + 8u) {
         // Loaded whatever `affine` (without it WTT is XT, in bounds at (i, 0)) and selected:
         // llvmpipe runs a branch on a parameter under a lane mask, where a texel load costs

@@ -267,13 +267,8 @@ fn lower_linear_tex(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&
     let xt = cx.x_texture(k4p, mp);
     if xt.holds != Some(x_value) {
         xt.holds = Some(x_value);
-        // A copy leaves rows m..mp as they were: they only feed output rows that are not stored.
         let texture = xt.texture.clone();
-        if cx.copies_rows(k, k4p) {
-            cx.copy_rows(ins[0].buf().clone(), texture, k4p, m);
-        } else {
-            cx.push_pack_x(ins[0].buf().clone(), xview.clone(), params);
-        }
+        cx.fill_texture(ins[0].buf().clone(), texture, xview.clone(), params);
     }
     push_weight_textures(cx, &node.name, w, &xview, None, params, bro, &consts)
 }

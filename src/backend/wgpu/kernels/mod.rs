@@ -179,11 +179,7 @@ impl LowerCx<'_> {
             (t, v)
         });
         let (texture, view) = (texture.clone(), view.clone());
-        if self.copies_rows(k, width) {
-            self.copy_rows(src, texture, width, rows);
-        } else {
-            self.push_pack_rows(src, view.clone(), k, width, rows);
-        }
+        self.fill_rows(src, texture, view.clone(), k, width, rows);
         view
     }
 
@@ -206,7 +202,7 @@ impl LowerCx<'_> {
     }
 
     /// A copy of `rows` rows of `width` texels from the start of `src` into `texture`.
-    pub fn copy_rows(&mut self, src: wgpu::Buffer, texture: wgpu::Texture, width: usize, rows: usize) {
+    fn copy_rows(&mut self, src: wgpu::Buffer, texture: wgpu::Texture, width: usize, rows: usize) {
         self.out.push(Command::Copy(TextureCopy { src, texture, width: u(width), rows: u(rows) }));
     }
 
@@ -229,23 +225,9 @@ impl LowerCx<'_> {
     /// As `pack_texture` for graph input `node`, in a texture of its own, packed at its first use
     /// only.
     pub fn pack_input_texture(&mut self, node: usize, src: wgpu::Buffer, k: usize, width: usize, rows: usize) -> wgpu::TextureView {
-        if let Some((_, view)) = self.input_textures.get(&(node, width, rows)) {
-            return view.clone();
-        }
-        let t = pool::create_texture(
-            &self.gpu.device,
-            &self.gpu.counters,
-            width,
-            rows,
-            wgpu::TextureFormat::Rgba32Float,
-            "sgwam.input_texture",
-        );
-        let view = t.create_view(&Default::default());
-        self.input_textures.insert((node, width, rows), (t.clone(), view.clone()));
-        if self.copies_rows(k, width) {
-            self.copy_rows(src, t, width, rows);
-        } else {
-            self.push_pack_rows(src, view.clone(), k, width, rows);
+        let (texture, view, made) = self.node_texture(node, width, rows, "sgwam.input_texture");
+        if made {
+            self.fill_rows(src, texture, view.clone(), k, width, rows);
         }
         view
     }
@@ -269,26 +251,45 @@ impl LowerCx<'_> {
     /// copied once when the graph is compiled (`setup`), not on every run.
     fn weight_texture(&mut self, node: usize, src: wgpu::Buffer, k: usize, width: usize, rows: usize) -> wgpu::TextureView {
         debug_assert!(self.copies_rows(k, width), "a weight texture is filled by a copy");
-        if let Some((_, view)) = self.input_textures.get(&(node, width, rows)) {
-            return view.clone();
+        let (texture, view, made) = self.node_texture(node, width, rows, "sgwam.weight_texture");
+        if made {
+            self.setup.push(TextureCopy { src, texture, width: u(width), rows: u(rows) });
         }
-        let (device, counters) = (&self.gpu.device, &self.gpu.counters);
-        let t = pool::create_texture(device, counters, width, rows, wgpu::TextureFormat::Rgba32Float, "sgwam.weight_texture");
-        let view = t.create_view(&Default::default());
-        self.input_textures.insert((node, width, rows), (t.clone(), view.clone()));
-        self.setup.push(TextureCopy { src, texture: t, width: u(width), rows: u(rows) });
         view
     }
 
-    /// pack_x of `src` ([rows, k] f32) into the width × rows texture `view`.
-    fn push_pack_rows(&mut self, src: wgpu::Buffer, view: wgpu::TextureView, k: usize, width: usize, rows: usize) {
+    /// The texture of its own (`input_textures`) of graph input or weight `node`, width × rows
+    /// texels, and whether this call made it (and so must fill it).
+    fn node_texture(&mut self, node: usize, width: usize, rows: usize, label: &str) -> (wgpu::Texture, wgpu::TextureView, bool) {
+        if let Some((t, v)) = self.input_textures.get(&(node, width, rows)) {
+            return (t.clone(), v.clone(), false);
+        }
+        let t = pool::create_texture(&self.gpu.device, &self.gpu.counters, width, rows, wgpu::TextureFormat::Rgba32Float, label);
+        let v = t.create_view(&Default::default());
+        self.input_textures.insert((node, width, rows), (t.clone(), v.clone()));
+        (t, v, true)
+    }
+
+    /// `src` ([rows, k] f32) into the width × rows texture (`texture`, `view`): `fill_texture`.
+    fn fill_rows(&mut self, src: wgpu::Buffer, texture: wgpu::Texture, view: wgpu::TextureView, k: usize, width: usize, rows: usize) {
         let p = LinearTexParams { m: u(rows), k: u(k), k4p: u(width), mp: u(rows), ..Default::default() };
-        self.push_pack_x(src, view, p);
+        self.fill_texture(src, texture, view, p);
+    }
+
+    /// x [p.m, p.k] (`src`) into the k4p × mp texture (`texture`, `view`): by a device copy where
+    /// its rows are texture rows (`copies_rows`; rows m..mp keep what they held, which feeds only
+    /// output rows that are never stored), else by pack_x (zeros past k and m).
+    pub fn fill_texture(&mut self, src: wgpu::Buffer, texture: wgpu::Texture, view: wgpu::TextureView, p: LinearTexParams) {
+        if self.copies_rows(p.k as usize, p.k4p as usize) {
+            self.copy_rows(src, texture, p.k4p as usize, p.m as usize);
+        } else {
+            self.push_pack_x(src, view, p);
+        }
     }
 
     /// pack_x of x [p.m, p.k] (`src`) into the k4p × mp texture `view`: pack_x4 (vec4 loads)
     /// where k % 4 == 0.
-    pub fn push_pack_x(&mut self, src: wgpu::Buffer, view: wgpu::TextureView, p: LinearTexParams) {
+    fn push_pack_x(&mut self, src: wgpu::Buffer, view: wgpu::TextureView, p: LinearTexParams) {
         let (entry, binding) = if p.k.is_multiple_of(4) { (Entry::PackX4, 10) } else { (Entry::PackX, 7) };
         let groups = [p.k4p.div_ceil(64), p.mp, 1];
         self.push_tex(KernelKey::new(entry), vec![(binding, src)], vec![(8, view)], Params::of(&p), groups);
