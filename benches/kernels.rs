@@ -387,6 +387,42 @@ fn print_table(gpu: &WgpuBackend, quick: bool) {
     );
 }
 
+/// The GPU tiling's two attention kernels on the same shapes, one after the other: the flash
+/// kernel (`attn_flash`, 64 queries a workgroup) against one workgroup per query (`attn_wg`), the
+/// kernel it replaces from 64 queries on. Printed on every adapter; on a CPU adapter these are not
+/// the kernels it runs (and they are not tuned to it).
+fn print_gpu_attention(gpu: &WgpuBackend, quick: bool) {
+    let gpu_tiling = Variants { tiling: Tiling::Gpu, ..gpu.variants };
+    let only = std::env::var("SGWAM_BENCH_ONLY").unwrap_or_default();
+    let shapes: &[(usize, usize, usize, bool)] =
+        if quick { &[(128, 128, 64, false)] } else { &[(128, 128, 64, false), (512, 512, 64, true), (256, 256, 128, false)] };
+    let cases: Vec<_> = shapes
+        .iter()
+        .map(|&(lq, lk, d, causal)| attention_case(2048 / d / 2, d, lq, lk, causal))
+        .filter(|c| c.name.contains(only.as_str()))
+        .collect();
+    if cases.is_empty() {
+        return;
+    }
+    println!(
+        "GPU-tiling attention on {}: attn_flash against attn_wg (device ms where timestamps exist, else wall ms)",
+        gpu.gpu.adapter.name
+    );
+    println!("{:<34} {:>10} {:>10} {:>10}", "case", "flash ms", "wg ms", "x wg");
+    for c in cases {
+        let mut time = |flash: bool| {
+            let be = gpu.with_variants(Variants { flash, ..gpu_tiling });
+            let mut exec = be.compile_exec(&c.graph, &c.weights).unwrap();
+            drop(exec.run(&c.inputs).unwrap());
+            device_time(&be, &mut exec, &c.inputs)
+                .unwrap_or_else(|| median_time(|| drop(exec.run(&c.inputs).unwrap()), 3, Duration::from_secs(3)).as_secs_f64())
+        };
+        let (tf, tw) = (time(true), time(false));
+        println!("{:<34} {:>10.3} {:>10.3} {:>10.2}", c.name, tf * 1e3, tw * 1e3, tw / tf);
+    }
+    println!();
+}
+
 /// The median device time (s) of `exec`'s pass over a few runs, where the adapter has timestamps.
 fn device_time(gpu: &WgpuBackend, exec: &mut impl Executable, inputs: &Tensors) -> Option<f64> {
     if !gpu.time_device(true) {
@@ -408,6 +444,7 @@ fn criterion_benches(c: &mut Criterion) {
     let quick = std::env::var("SGWAM_BENCH_QUICK").is_ok();
     let gpu = WgpuBackend::open(None).expect("a wgpu adapter");
     print_table(&gpu, quick);
+    print_gpu_attention(&gpu, quick);
     let mut g = c.benchmark_group("kernels");
     g.sample_size(10).measurement_time(Duration::from_secs(3)).warm_up_time(Duration::from_millis(500));
     for case in cases(true) {

@@ -143,6 +143,37 @@ fn attention_long_keys_fit_the_loop_budget() {
     attn_case(AttnCase { b: 1, lq: 9, lk: 1200, lk2: 31, h: 2, hk: 2, d: 30, causal: false, mask: MaskKind::None });
 }
 
+/// The GPU tiling's flash kernel (`attn_flash`: 64 queries a workgroup, K/V tiles of 32 keys or
+/// fewer in workgroup memory): query counts past one and two blocks, key counts that end inside a
+/// tile, causal blocks whose key range ends mid-tile, cached prefixes, masks, GQA, two segments.
+/// The GPU-tiling variants run these on every adapter, lavapipe included.
+#[test]
+fn attention_flash_query_blocks() {
+    attn_case(AttnCase { b: 2, lq: 130, lk: 130, lk2: 0, h: 4, hk: 2, d: 32, causal: true, mask: MaskKind::None });
+    attn_case(AttnCase { b: 1, lq: 64, lk: 200, lk2: 0, h: 2, hk: 2, d: 16, causal: false, mask: MaskKind::Keys });
+    // A causal block over a cached prefix of 21 keys: the block's last query sees 21 + 70 keys.
+    attn_case(AttnCase { b: 1, lq: 70, lk: 91, lk2: 0, h: 2, hk: 1, d: 64, causal: true, mask: MaskKind::None });
+    attn_case(AttnCase { b: 2, lq: 65, lk: 77, lk2: 0, h: 3, hk: 3, d: 128, causal: false, mask: MaskKind::Full });
+    attn_case(AttnCase { b: 2, lq: 100, lk: 45, lk2: 30, h: 2, hk: 1, d: 64, causal: false, mask: MaskKind::Keys });
+    attn_case(AttnCase { b: 1, lq: 96, lk: 33, lk2: 0, h: 2, hk: 2, d: 80, causal: false, mask: MaskKind::None });
+}
+
+/// Which GPU-tiling attention kernel the cases of this file take: both, so that neither goes
+/// untested (the selection in `kernels::attention::gpu_entry`).
+#[test]
+fn attention_gpu_cases_cover_flash_and_per_query() {
+    use sgwam::backend::wgpu::kernels::attention::{gpu_entry, FLASH_MAX_HEAD_DIM, FLASH_MIN_QUERIES, FLASH_WORKGROUP_BYTES};
+    let storage = gpu().gpu.adapter.max_workgroup_storage;
+    assert!(storage >= FLASH_WORKGROUP_BYTES, "WebGPU guarantees 16 KiB of workgroup memory; this adapter has {storage}");
+    // (lq, d) of the cases above: flash from 64 queries with d ≤ 128, per query otherwise.
+    let cases = [(37, 64), (37, 256), (1, 32), (70, 64), (150, 128), (300, 128), (130, 32), (64, 16), (96, 80), (13, 64)];
+    let names: std::collections::BTreeSet<_> = cases.iter().map(|&(lq, d)| gpu_entry(true, lq, d, storage).name()).collect();
+    assert_eq!(names.into_iter().collect::<Vec<_>>(), ["attn_flash", "attn_wg"]);
+    assert_eq!(gpu_entry(true, FLASH_MIN_QUERIES - 1, 64, storage).name(), "attn_wg");
+    assert_eq!(gpu_entry(true, FLASH_MIN_QUERIES, FLASH_MAX_HEAD_DIM + 4, storage).name(), "attn_wg");
+    assert_eq!(gpu_entry(false, 300, 64, storage).name(), "attn_wg");
+}
+
 #[test]
 fn attention_cross_and_masks() {
     attn_case(AttnCase { b: 2, lq: 13, lk: 29, lk2: 0, h: 4, hk: 4, d: 64, causal: false, mask: MaskKind::Keys });

@@ -112,6 +112,8 @@ fn head_bias_batched_gqa_causal_scaled() {
 fn head_bias_two_segments() {
     bias_case(BiasCase { b: 1, lq: 9, lk: 31, lk2: 9, h: 4, hk: 4, d: 16, ..base() });
     bias_case(BiasCase { b: 2, lq: 37, lk: 67, lk2: 37, h: 2, hk: 1, d: 64, batched: true, keys: true, unscaled: false, ..base() });
+    // Past one query block (the GPU tiling's attn_flash).
+    bias_case(BiasCase { b: 1, lq: 70, lk: 50, lk2: 30, h: 2, hk: 1, d: 32, batched: true, keys: true, unscaled: false, ..base() });
 }
 
 /// The builder names the node and the expected shape when a bias or key mask does not fit.

@@ -24,7 +24,7 @@ fn check_cpu_sg(case: &Case) {
         g.gpu.adapter.name
     );
     for f16 in [false, true] {
-        check_variant(case, Variants { tiling: Tiling::Cpu, subgroups: true, f16, textures: false, copies: false }, None);
+        check_variant(case, Variants { tiling: Tiling::Cpu, subgroups: true, f16, textures: false, copies: false, flash: true }, None);
     }
 }
 
@@ -165,14 +165,14 @@ fn linear_cpu_texture_shares_packs_and_splits_tall_weights() {
     });
     // 4 linears + 2 packs + the concat's copies.
     let concat_dispatches = {
-        let v = Variants { tiling: Tiling::Cpu, subgroups: true, f16: true, textures: false, copies: false };
+        let v = Variants { tiling: Tiling::Cpu, subgroups: true, f16: true, textures: false, copies: false, flash: true };
         cpu_adapter().with_variants(v).compile_exec(&case.graph, &case.weights).unwrap().stats.dispatches - 4
     };
     check_tex(&case, 6 + concat_dispatches);
     // Both x values ([300, 140] and [300, 160]) pack into one 40 × 336-texel texture
     // (K to 32-multiples / 4, M to TEX_ROW_PAD), counted with the activations.
     let peak = |textures| {
-        let v = Variants { tiling: Tiling::Cpu, subgroups: true, f16: true, textures, copies: textures };
+        let v = Variants { tiling: Tiling::Cpu, subgroups: true, f16: true, textures, copies: textures, flash: true };
         cpu_adapter().with_variants(v).compile_exec(&case.graph, &case.weights).unwrap().stats.peak_activation_bytes
     };
     assert_eq!(peak(true) - peak(false), 40 * 336 * 16, "x texture bytes in the plan's peak");
@@ -202,5 +202,9 @@ fn assert_texture_linears_here() {
 
 /// `case` on the texture variant, taking `dispatches` dispatches.
 fn check_tex(case: &Case, dispatches: usize) {
-    check_variant(case, Variants { tiling: Tiling::Cpu, subgroups: true, f16: true, textures: true, copies: true }, Some(dispatches));
+    check_variant(
+        case,
+        Variants { tiling: Tiling::Cpu, subgroups: true, f16: true, textures: true, copies: true, flash: true },
+        Some(dispatches),
+    );
 }

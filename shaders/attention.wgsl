@@ -156,6 +156,89 @@ fn attn_wg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: 
     }
 }
 
+// GPU variant, flash style for d ≤ 128 (d % 4 == 0): a workgroup of 64 invocations takes 64
+// consecutive queries of one (batch, head), one query per invocation with its q and its output
+// accumulator in registers. Keys and values go through workgroup memory ATT_BK rows at a time,
+// loaded by the whole workgroup together, so each K/V row is read from global memory once per
+// 64 queries (attn_wg reads it once per query). Invocations past the last query keep loading
+// and reach every barrier; they only store nothing.
+override ATT_BK: u32 = 32u;
+var<workgroup> KT: array<vec4<f32>, 512>;
+var<workgroup> VT: array<vec4<f32>, 512>;
+
+@compute @workgroup_size(64)
+fn attn_flash(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let Lq = P.lq; let H = P.n_heads; let Hkv = P.n_kv_heads; let d = P.head_dim;
+    let d4 = ATT_D4;
+    let bk = ATT_BK;
+    let h = wid.y % H;
+    let b = wid.y / H;
+    let i = min(wid.x * 64u + lid, Lq - 1u);
+    let kh = h / (H / Hkv);
+    let qo = (b * Lq + i) * H * d + h * d;
+    var q: array<vec4<f32>, 32>;
+    var acc: array<vec4<f32>, 32>;
+    for (var t = 0u; t < d4; t = t + 1u) {
+        let e = qo + 4u * t;
+        q[t] = vec4<f32>(Q[e], Q[e + 1u], Q[e + 2u], Q[e + 3u]) * P.scale;
+        acc[t] = vec4<f32>(0.0);
+    }
+    var m = NEG;
+    var l = 0.0;
+    let je = key_end(min(wid.x * 64u + 63u, Lq - 1u));
+    for (var j0 = 0u; j0 < je; j0 = j0 + bk) {
+        // The tile: rows j0 .. j0 + bk of K and V (zeros past the keys this block sees).
+        for (var f = lid; f < bk * d4; f = f + 64u) {
+            let j = j0 + f / d4;
+            var kv = vec4<f32>(0.0);
+            var vv = vec4<f32>(0.0);
+            if (j < je) {
+                let e = kv_off(b, j, kh) + 4u * (f % d4);
+                kv = vec4<f32>(k_at(b, j, e), k_at(b, j, e + 1u), k_at(b, j, e + 2u), k_at(b, j, e + 3u));
+                vv = vec4<f32>(v_at(b, j, e), v_at(b, j, e + 1u), v_at(b, j, e + 2u), v_at(b, j, e + 3u));
+            }
+            KT[f] = kv;
+            VT[f] = vv;
+        }
+        workgroupBarrier();
+        // Scores of the tile, its running max, then the probabilities against that max.
+        let nk = min(bk, je - j0);
+        var p: array<f32, 32>;
+        var mt = m;
+        for (var jj = 0u; jj < bk; jj = jj + 1u) {
+            var s = NEG;
+            if (jj < nk) {
+                let bj = bias(b, h, i, j0 + jj);
+                if (bj > NEG) {
+                    var dot4 = vec4<f32>(0.0);
+                    for (var t = 0u; t < d4; t = t + 1u) { dot4 = dot4 + q[t] * KT[jj * d4 + t]; }
+                    s = dot4.x + dot4.y + dot4.z + dot4.w + bj;
+                }
+            }
+            p[jj] = s;
+            mt = max(mt, s);
+        }
+        let corr = select(0.0, exp(m - mt), m > NEG);
+        l = l * corr;
+        for (var t = 0u; t < d4; t = t + 1u) { acc[t] = acc[t] * corr; }
+        for (var jj = 0u; jj < bk; jj = jj + 1u) {
+            let pj = select(0.0, exp(p[jj] - mt), p[jj] > NEG);
+            l = l + pj;
+            for (var t = 0u; t < d4; t = t + 1u) { acc[t] = acc[t] + pj * VT[jj * d4 + t]; }
+        }
+        m = mt;
+        workgroupBarrier();
+    }
+    let inv = select(0.0, 1.0 / l, l > 0.0);
+    if (wid.x * 64u + lid < Lq) {
+        for (var t = 0u; t < d4; t = t + 1u) {
+            let e = qo + 4u * t;
+            let o = acc[t] * inv;
+            O[e] = o.x; O[e + 1u] = o.y; O[e + 2u] = o.z; O[e + 3u] = o.w;
+        }
+    }
+}
+
 // CPU variant: one invocation per query, a workgroup = 64 consecutive queries
 // of one (batch, head), the whole online softmax in registers, no workgroup
 // memory or barriers. Key/value rows depend only on the workgroup, so their

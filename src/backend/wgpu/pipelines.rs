@@ -178,6 +178,8 @@ entries! {
     LinearTexH16R8 = LinearCpuTex "linear_tex_h16_r8" linear::LinearTexParams;
     LinearTexH16R12 = LinearCpuTex "linear_tex_h16_r12" linear::LinearTexParams;
     AttnWg = Attention "attn_wg" attention::AttentionParams;
+    /// Flash attention for GPUs: 64 queries a workgroup, K/V tiles in workgroup memory.
+    AttnFlash = Attention "attn_flash" attention::AttentionParams;
     AttnRow = Attention "attn_row" attention::AttentionParams;
     AttnRow4 = Attention "attn_row4" attention::AttentionParams;
     AttnTexSg8 = AttentionTex "attn_tex_sg8" attention::AttentionParams;

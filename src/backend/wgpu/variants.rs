@@ -4,7 +4,7 @@
 //! blocked kernels without shared memory; GPUs get shared-memory tiles.
 //! Every variant is tested; env vars force the fallbacks:
 //! `SGWAM_KERNELS=gpu|cpu|naive`, `SGWAM_NO_SUBGROUPS=1`, `SGWAM_NO_F16=1`,
-//! `SGWAM_NO_TEXTURES=1`, `SGWAM_NO_TEXTURE_COPIES=1`.
+//! `SGWAM_NO_TEXTURES=1`, `SGWAM_NO_TEXTURE_COPIES=1`, `SGWAM_NO_FLASH_ATTENTION=1`.
 
 use super::device::AdapterSummary;
 
@@ -34,6 +34,10 @@ pub struct Variants {
     /// device copy (lavapipe: a memcpy) instead of a pack dispatch, which loads the storage
     /// buffer lane by lane; see `LowerCx::copies_rows`.
     pub copies: bool,
+    /// With `Tiling::Gpu`: attention over 64 or more queries with d ≤ 128 takes the query-tiled
+    /// flash kernel (`attn_flash`: each K/V tile read once per 64 queries) instead of one
+    /// workgroup per query (`attn_wg`); see `kernels::attention::gpu_entry`.
+    pub flash: bool,
 }
 
 fn env_on(k: &str) -> bool {
@@ -57,6 +61,7 @@ impl Variants {
             f16: features.contains(wgpu::Features::SHADER_F16) && !env_on("SGWAM_NO_F16"),
             textures,
             copies: textures && !env_on("SGWAM_NO_TEXTURE_COPIES"),
+            flash: !env_on("SGWAM_NO_FLASH_ATTENTION"),
         }
     }
 
@@ -64,36 +69,38 @@ impl Variants {
     pub fn all_supported(features: wgpu::Features) -> Vec<Variants> {
         let sg = features.contains(wgpu::Features::SUBGROUP) && !env_on("SGWAM_NO_SUBGROUPS");
         let f16 = features.contains(wgpu::Features::SHADER_F16) && !env_on("SGWAM_NO_F16");
+        let flash = !env_on("SGWAM_NO_FLASH_ATTENTION");
         let mut v = vec![
-            Variants { tiling: Tiling::Cpu, subgroups: false, f16: false, textures: false, copies: false },
-            Variants { tiling: Tiling::Gpu, subgroups: false, f16: false, textures: false, copies: false },
-            Variants { tiling: Tiling::Naive, subgroups: false, f16: false, textures: false, copies: false },
+            Variants { tiling: Tiling::Cpu, subgroups: false, f16: false, textures: false, copies: false, flash },
+            Variants { tiling: Tiling::Gpu, subgroups: false, f16: false, textures: false, copies: false, flash },
+            Variants { tiling: Tiling::Naive, subgroups: false, f16: false, textures: false, copies: false, flash },
         ];
         if sg {
-            v.push(Variants { tiling: Tiling::Gpu, subgroups: true, f16: false, textures: false, copies: false });
+            v.push(Variants { tiling: Tiling::Gpu, subgroups: true, f16: false, textures: false, copies: false, flash });
         }
         if f16 {
-            v.push(Variants { tiling: Tiling::Gpu, subgroups: sg, f16: true, textures: false, copies: false });
+            v.push(Variants { tiling: Tiling::Gpu, subgroups: sg, f16: true, textures: false, copies: false, flash });
         }
         // What a CPU adapter (lavapipe) runs by default, with and without the
         // texture linears (which take effect only with subgroups of 8).
         if sg || f16 {
-            v.push(Variants { tiling: Tiling::Cpu, subgroups: sg, f16, textures: false, copies: false });
+            v.push(Variants { tiling: Tiling::Cpu, subgroups: sg, f16, textures: false, copies: false, flash });
         }
         if sg && !env_on("SGWAM_NO_TEXTURES") {
-            v.push(Variants { tiling: Tiling::Cpu, subgroups: sg, f16, textures: true, copies: !env_on("SGWAM_NO_TEXTURE_COPIES") });
+            v.push(Variants { tiling: Tiling::Cpu, subgroups: sg, f16, textures: true, copies: !env_on("SGWAM_NO_TEXTURE_COPIES"), flash });
         }
         v
     }
 
     pub fn describe(&self) -> String {
         format!(
-            "tiling={:?} subgroups={} f16={} textures={}{}",
+            "tiling={:?} subgroups={} f16={} textures={}{}{}",
             self.tiling,
             if self.subgroups { "on" } else { "off" },
             if self.f16 { "on" } else { "off" },
             if self.textures { "on" } else { "off" },
-            if self.textures && !self.copies { " copies=off" } else { "" }
+            if self.textures && !self.copies { " copies=off" } else { "" },
+            if self.tiling == Tiling::Gpu && !self.flash { " flash=off" } else { "" }
         )
     }
 

@@ -76,6 +76,8 @@ pub fn lower(cx: &mut LowerCx, cfg: &AttnCfg, node: &Node, shapes: &[&[usize]], 
     let iters_row4 = lt * (d / 2 + 1) + d;
     let iters_wg = lt.div_ceil(64) * (d + 64 + 32) + 8;
     let iters_sg8 = lt.div_ceil(8) * (d / 2 + 1) + d;
+    let bk = flash_keys_per_tile(cfg.head_dim / 4) as u64;
+    let iters_flash = lt.div_ceil(bk) * (bk * (d / 2 + 2) + bk * d / 256 + d / 4 + 2) + d;
     // The texture kernel shares each K/V texel load across a subgroup of exactly 8.
     let tex = cx.cpu_subgroups_of_8() && cx.variants.textures && cfg.head_dim.is_multiple_of(4);
     if tex && cx.fits_loop_budget(iters_sg8) {
@@ -98,7 +100,13 @@ pub fn lower(cx: &mut LowerCx, cfg: &AttnCfg, node: &Node, shapes: &[&[usize]], 
         }
         Ok((KernelKey::new(entry), [lq.div_ceil(64) as u32, (b * cfg.n_heads) as u32, 1]))
     };
+    let flash = gpu_entry(cx.variants.flash, lq, cfg.head_dim, cx.gpu.adapter.max_workgroup_storage) == Entry::AttnFlash;
     let (key, groups) = match cx.variants.tiling {
+        Tiling::Gpu if flash && cx.fits_loop_budget(iters_flash) => {
+            let (key, groups) = row(Entry::AttnFlash)?;
+            let d4 = cfg.head_dim / 4;
+            (key.with("ATT_D4", u(d4)).with("ATT_BK", u(flash_keys_per_tile(d4))), groups)
+        }
         Tiling::Gpu if cx.fits_loop_budget(iters_wg) => wg(),
         Tiling::Cpu if cfg.head_dim.is_multiple_of(4) && cx.fits_loop_budget(iters_row4) => {
             let (key, groups) = row(Entry::AttnRow4)?;
@@ -114,6 +122,37 @@ pub fn lower(cx: &mut LowerCx, cfg: &AttnCfg, node: &Node, shapes: &[&[usize]], 
     };
     cx.push(key, binds, params, groups);
     Ok(())
+}
+
+/// Fewest queries for which the GPU tiling takes `attn_flash`: a workgroup holds 64 queries, so
+/// shorter query sequences (the action expert's 37, a decode step's 1) would leave most of its
+/// invocations idle and run one workgroup per head, where `attn_wg`'s workgroup per query fills
+/// the GPU.
+pub const FLASH_MIN_QUERIES: usize = 64;
+
+/// Largest head_dim for `attn_flash`: one invocation keeps its query's q and output in 2·d
+/// registers (d = 128: 256 floats); beyond that they spill, and `attn_wg` (the head dims spread
+/// over a workgroup) serves.
+pub const FLASH_MAX_HEAD_DIM: usize = 128;
+
+/// Workgroup memory `attn_flash` needs: K and V tiles of 512 vec4s each.
+pub const FLASH_WORKGROUP_BYTES: u32 = 2 * 512 * 16;
+
+/// The GPU tiling's attention kernel for `lq` queries of head_dim `d` on an adapter with
+/// `storage` bytes of workgroup memory, `flash` as the variant allows it (public for the
+/// conformance suite's coverage check).
+pub fn gpu_entry(flash: bool, lq: usize, d: usize, storage: u32) -> Entry {
+    if flash && lq >= FLASH_MIN_QUERIES && d.is_multiple_of(4) && d <= FLASH_MAX_HEAD_DIM && storage >= FLASH_WORKGROUP_BYTES {
+        Entry::AttnFlash
+    } else {
+        Entry::AttnWg
+    }
+}
+
+/// Keys per K/V tile of `attn_flash` for d4 = head_dim / 4: as many as fill its 512-vec4 tiles,
+/// at most 32 (each invocation keeps a tile's scores in registers).
+pub fn flash_keys_per_tile(d4: usize) -> usize {
+    (512 / d4.max(1)).min(32)
 }
 
 /// Packs K and V of each segment into rgba32float textures for `attn_tex_sg8` (pack_x of the texture
