@@ -452,6 +452,75 @@ fn rms_norm_with_a_fused_activation() {
     }
 }
 
+/// An interleaved rope folded into the RMSNorm that makes its x (`backend/wgpu/epilogue.rs`), as
+/// the LTX DiT's and the action expert's qk-norm → rope: a norm over the whole row or per head,
+/// several heads, a leading pass-through offset, batched tables, w and 1 + w, below and above the
+/// row kernels' texture threshold (16K values, copied x), on every norm kernel. The fused graph
+/// runs as many dispatches as the norm alone; rotate-half pairing, and a norm with another
+/// reader, keep their own rope dispatch.
+#[test]
+fn rms_norm_with_a_fused_rope() {
+    // (batch, len, heads, head_dim, norm group, offset, rot dims, batched tables, plus_one)
+    let cases = [
+        (2, 9, 2, 32, 64, 0, 32, false, false),    // the action expert: norm over D, 1D rope
+        (1, 30, 1, 64, 64, 4, 60, false, true),    // LTX video: leading dims pass through
+        (2, 7, 4, 16, 16, 2, 12, true, false),     // per-head norm, partial rotation
+        (2, 40, 1, 256, 256, 2, 254, true, false), // 20480 values: x through a copied texture
+        (1, 65, 2, 128, 256, 0, 128, false, true), // 16640 values, norm over two heads
+    ];
+    for &(bn, l, h, d, group, off, rot, batched, plus_one) in &cases {
+        let name = format!("rms_norm+rope b{bn} l{l} h{h} d{d} group{group} off{off} rot{rot} batched{batched} plus_one{plus_one}");
+        let mut ws = WeightStore::new();
+        let mut rng = Rng::new(hash(&name) ^ 29);
+        rand_weight(&mut ws, &mut rng, "n.weight", &[group], DType::F32, 0.5);
+        let build = |pairing: RopePairing, fused: bool| {
+            Case::build(&name, TOL_F32, ws.clone(), |b, ins, rng| {
+                let cb = if batched { bn } else { 1 };
+                let ang: Vec<f32> = (0..cb * l * rot / 2).map(|_| rng.uniform() * 100.0).collect();
+                ins.insert("cos".into(), Tensor::new(&[cb, l, rot / 2], ang.iter().map(|a| a.cos()).collect()).unwrap());
+                ins.insert("sin".into(), Tensor::new(&[cb, l, rot / 2], ang.iter().map(|a| a.sin()).collect()).unwrap());
+                let c = b.input("cos", &[cb, l, rot / 2], DType::F32);
+                let s = b.input("sin", &[cb, l, rot / 2], DType::F32);
+                let x = rand_input(b, ins, rng, "x", &[bn, l, h * d], 2.0);
+                let w = b.weight("n.weight", &[group]).unwrap();
+                let y = b.rms_norm(x, Some(w), group, 1e-6, plus_one).unwrap();
+                let cfg = RopeCfg { pairing, n_heads: h, head_dim: d, rot_offset: off, rot_dims: rot };
+                let y = if fused { b.rope(y, c, s, cfg).unwrap() } else { y };
+                b.output("y", y);
+            })
+        };
+        let case = build(RopePairing::Interleaved, true);
+        case.check();
+        assert_folded(&case, &build(RopePairing::Interleaved, false), 0);
+        // Rotate-half pairs lie half a head apart: the rope runs on its own.
+        let half = build(RopePairing::Half, true);
+        half.check();
+        let unfused = build(RopePairing::Half, false);
+        for v in variants() {
+            let be = gpu().with_variants(v);
+            let n = |c: &Case| be.compile_exec(&c.graph, &c.weights).unwrap().stats.dispatches;
+            assert_eq!(n(&half), n(&unfused) + 1, "{} [{}]: a rotate-half rope is not folded", half.name, v.describe());
+        }
+    }
+    // The norm's output also read by the graph: the rope runs on its own.
+    let case = Case::build("rms_norm+rope, norm also an output", TOL_F32, WeightStore::new(), |b, ins, rng| {
+        let ang: Vec<f32> = (0..9 * 16).map(|_| rng.uniform() * 100.0).collect();
+        ins.insert("cos".into(), Tensor::new(&[1, 9, 16], ang.iter().map(|a| a.cos()).collect()).unwrap());
+        ins.insert("sin".into(), Tensor::new(&[1, 9, 16], ang.iter().map(|a| a.sin()).collect()).unwrap());
+        let c = b.input("cos", &[1, 9, 16], DType::F32);
+        let s = b.input("sin", &[1, 9, 16], DType::F32);
+        let x = rand_input(b, ins, rng, "x", &[1, 9, 64], 2.0);
+        let n = b.rms_norm(x, None, 64, 1e-6, false).unwrap();
+        let cfg = RopeCfg { pairing: RopePairing::Interleaved, n_heads: 2, head_dim: 32, rot_offset: 0, rot_dims: 32 };
+        let y = b.rope(n, c, s, cfg).unwrap();
+        b.output("n", n);
+        b.output("y", y);
+    });
+    case.check();
+    let exec = gpu().compile_exec(&case.graph, &case.weights).unwrap();
+    assert_eq!(exec.stats.dispatches - exec.stats.copies, 2, "the norm and its rope: two dispatches");
+}
+
 /// `ada_values`' rows read in place (`backend/wgpu/views.rs`): temb [B, T, 6·d] plus the table,
 /// six slices feeding modulate (RMS and LayerNorm), gated_residual, a broadcast binary and, for
 /// one row, a unary (so that row stays a copy). Per-step AdaLN (T = 1), per-token (T > 1, joint mode) and a width off

@@ -23,8 +23,44 @@ struct RmsNormParams {
     eps: f32,
     plus_one: u32,
     affine: u32,
+    // A folded interleaved rope (NORM_ROPE): rope.wgsl's head_dim, n_heads·head_dim, len,
+    // rot_offset, rot / 2 and batched.
+    rope_head_dim: u32,
+    rope_row: u32,
+    rope_len: u32,
+    rope_offset: u32,
+    rope_half: u32,
+    rope_batched: u32,
 }
 @group(0) @binding(0) var<uniform> RMS: RmsNormParams;
+@group(0) @binding(15) var<storage, read> RCOS: array<f32>;
+@group(0) @binding(16) var<storage, read> RSIN: array<f32>;
+
+// A fused interleaved rope (src/backend/wgpu/epilogue.rs: the LTX DiT's and the action expert's
+// qk-norm → rope): 1 where the norm's output goes through rope.wgsl's rotation before it is
+// stored. Pairs (2i, 2i + 1) of a head never straddle a norm row (the fold needs even groups,
+// head dims and offsets), so each invocation rotates pairs it normalised itself.
+override NORM_ROPE: u32 = 0u;
+
+// The rotated pair (a, b) at flat indices (e, e + 1) of the rope's x, e even (rope.wgsl's
+// formulas; dims outside the rotated range pass through).
+fn norm_rope(e: u32, a: f32, b: f32) -> vec2<f32> {
+    let t = e % RMS.rope_head_dim;
+    let off = RMS.rope_offset; let half = RMS.rope_half;
+    if (t < off || t >= off + 2u * half) { return vec2<f32>(a, b); }
+    let pair = (t - off) / 2u;
+    var row = e / RMS.rope_row;
+    if (RMS.rope_batched == 0u) { row = row % RMS.rope_len; }
+    let c = RCOS[row * half + pair];
+    let s = RSIN[row * half + pair];
+    return vec2<f32>(a * c - b * s, b * c + a * s);
+}
+
+// A vec4 of the norm's output at flat index e (e % 4 == 0) through the fused rope.
+fn norm_rope4(e: u32, y: vec4<f32>) -> vec4<f32> {
+    if (NORM_ROPE == 0u) { return y; }
+    return vec4<f32>(norm_rope(e, y.x, y.y), norm_rope(e + 2u, y.z, y.w));
+}
 
 // A fused activation (src/backend/wgpu/epilogue.rs) applied to each stored value: 0 none, or
 // 1 + an activation code of activation.wgsl (the VAE's norm → SiLU), a pipeline constant so that
@@ -52,6 +88,13 @@ fn rms_wg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: v
     var ss = 0.0;
     for (var i = lid; i < g; i = i + WG) { let v = X[o + i]; ss = ss + v * v; }
     let r = inverseSqrt(wg_sum(ss, lid) / f32(g) + RMS.eps);
+    if (NORM_ROPE != 0u) {
+        for (var i = 2u * lid; i < g; i = i + 2u * WG) {
+            let y = norm_rope(o + i, X[o + i] * r * rms_scale(i), X[o + i + 1u] * r * rms_scale(i + 1u));
+            Y[o + i] = y.x; Y[o + i + 1u] = y.y;
+        }
+        return;
+    }
     for (var i = lid; i < g; i = i + WG) { Y[o + i] = norm_act(X[o + i] * r * rms_scale(i)); }
 }
 
@@ -68,6 +111,13 @@ fn rms_row(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
         ss = ss + t;
     }
     let r = inverseSqrt(ss / f32(g) + RMS.eps);
+    if (NORM_ROPE != 0u) {
+        for (var i = 0u; i < g; i = i + 2u) {
+            let y = norm_rope(o + i, X[o + i] * r * rms_scale(i), X[o + i + 1u] * r * rms_scale(i + 1u));
+            Y[o + i] = y.x; Y[o + i + 1u] = y.y;
+        }
+        return;
+    }
     for (var i = 0u; i < g; i = i + 1u) { Y[o + i] = norm_act(X[o + i] * r * rms_scale(i)); }
 }
 

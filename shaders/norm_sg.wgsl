@@ -29,7 +29,7 @@ fn rms_sg4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: 
         }
         var y = X4[o + i] * r * s;
         if (NORM_ACT != 0u) { y = vec4<f32>(norm_act(y.x), norm_act(y.y), norm_act(y.z), norm_act(y.w)); }
-        Y4[o + i] = y;
+        Y4[o + i] = norm_rope4(4u * (o + i), y);
     }
 }
 
@@ -56,7 +56,7 @@ fn rms_sg4_tex(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) n
         let s = select(vec4<f32>(1.0), w, RMS.affine != 0u);
         var y = textureLoad(XT, vec2<u32>(i, row)) * r * s;
         if (NORM_ACT != 0u) { y = vec4<f32>(norm_act(y.x), norm_act(y.y), norm_act(y.z), norm_act(y.w)); }
-        Y4[o + i] = y;
+        Y4[o + i] = norm_rope4(4u * (o + i), y);
     }
 }
 

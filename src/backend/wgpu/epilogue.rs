@@ -8,11 +8,13 @@
 //! instead; one whose one consumer is the `b` of a GLU `act(a) ⊙ b` with `a` made before it (the
 //! Qwen3.5 SwiGLU MLP's up projection, T5's gated-GELU `wi_1`) stores `act(a) ⊙ y`. An RMSNorm
 //! whose one consumer is an activation (the LTX VAE's norm → SiLU before each conv) applies it
-//! too. One dispatch and one round trip through memory fewer each. The folded node then runs
+//! too, and so does one whose one consumer is an interleaved rope (the LTX DiT's and the action
+//! expert's qk-norm → rope: pairs (2i, 2i + 1) sit side by side in the norm's row, so the norm
+//! rotates what it normalised). One dispatch and one round trip through memory fewer each. The folded node then runs
 //! nothing and aliases the producer's buffer in the memory plan. The kernels compute exactly what
 //! the unfused ones do (the same `act` of `shaders/activation.wgsl`, the same `x + g·y`).
 
-use crate::graph::{Graph, Op, Unary};
+use crate::graph::{Graph, Op, RopeCfg, RopePairing, Unary};
 
 use super::kernels::elementwise::unary_code;
 
@@ -30,6 +32,14 @@ pub struct GluGate {
     pub act: Unary,
 }
 
+/// An interleaved rope folded into the RMSNorm that makes its x: its cos and sin tables and cfg.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RopeFold {
+    pub cos: usize,
+    pub sin: usize,
+    pub cfg: RopeCfg,
+}
+
 #[derive(Clone, Debug, Default)]
 pub struct Epilogues {
     /// Per linear or RMSNorm node: the activation it applies.
@@ -38,6 +48,8 @@ pub struct Epilogues {
     gate: Vec<Option<Gate>>,
     /// Per linear node: the GLU it applies.
     glu: Vec<Option<GluGate>>,
+    /// Per RMSNorm node: the rope it applies.
+    rope: Vec<Option<RopeFold>>,
     /// Per node folded into its producer (an activation, a gated residual, a GLU): that linear or
     /// RMSNorm.
     folded_into: Vec<Option<usize>>,
@@ -58,6 +70,7 @@ impl Epilogues {
         let mut act = vec![None; n];
         let mut gate = vec![None; n];
         let mut glu = vec![None; n];
+        let mut rope = vec![None; n];
         let mut folded_into = vec![None; n];
         let sole = |j: usize| uses[j] == 1 && !outputs.contains(&j);
         let sole_linear = |j: usize| matches!(g.nodes[j].op, Op::Linear { residual: false, .. }) && sole(j);
@@ -92,10 +105,27 @@ impl Epilogues {
                         folded_into[i] = Some(y);
                     }
                 }
+                // The tables must exist when the norm runs and be buffers of their own (read from
+                // their start); the pairs must not straddle a norm row or a vec4 of the
+                // subgroup kernels: even offsets, head dims and groups of 4.
+                Op::Rope(cfg) => {
+                    let (x, cos, sin) = (node.inputs[0], node.inputs[1], node.inputs[2]);
+                    let aligned = match g.nodes[x].op {
+                        Op::RmsNorm { group, .. } => {
+                            group.is_multiple_of(4) && cfg.head_dim.is_multiple_of(4) && cfg.rot_offset.is_multiple_of(2)
+                        }
+                        _ => false,
+                    };
+                    let tables = cos < x && sin < x && !is_view(cos) && !is_view(sin);
+                    if cfg.pairing == RopePairing::Interleaved && sole_rms(x) && aligned && tables && act[x].is_none() {
+                        rope[x] = Some(RopeFold { cos, sin, cfg });
+                        folded_into[i] = Some(x);
+                    }
+                }
                 _ => {}
             }
         }
-        Epilogues { act, gate, glu, folded_into }
+        Epilogues { act, gate, glu, rope, folded_into }
     }
 
     /// The `EPI_ACT` / `NORM_ACT` constant of a linear or RMSNorm node: 0, or 1 + the code of the
@@ -120,8 +150,13 @@ impl Epilogues {
         self.glu(linear).map_or(0, |g| 1 + unary_code(g.act))
     }
 
-    /// The linear or RMSNorm node `i` (an activation, a gated residual, a GLU) is folded into, if
-    /// it is.
+    /// The rope RMSNorm `norm` applies, if any.
+    pub fn rope(&self, norm: usize) -> Option<RopeFold> {
+        self.rope.get(norm).copied().flatten()
+    }
+
+    /// The linear or RMSNorm node `i` (an activation, a gated residual, a GLU, a rope) is folded
+    /// into, if it is.
     pub fn folded_into(&self, i: usize) -> Option<usize> {
         self.folded_into.get(i).copied().flatten()
     }
@@ -166,6 +201,40 @@ mod tests {
         assert_eq!((e.folded_into(r.0), e.gate(d.0)), (Some(d.0), Some(Gate { x: x3.0, g: gt.0 })));
         assert_eq!((e.folded_into(r2.0), e.gate(d2.0)), (None, None));
     }
+    #[test]
+    fn an_interleaved_rope_folds_into_the_rms_norm_it_alone_reads() {
+        let ws = WeightStore::new();
+        let mut b = GraphBuilder::new(&ws);
+        let (cos, sin) = (b.input("cos", &[1, 3, 8], DType::F32), b.input("sin", &[1, 3, 8], DType::F32));
+        let (cos7, sin7) = (b.input("cos7", &[1, 3, 7], DType::F32), b.input("sin7", &[1, 3, 7], DType::F32));
+        let x = b.input("x", &[1, 3, 32], DType::F32);
+        let cfg = |pairing, rot_offset| RopeCfg { pairing, n_heads: 2, head_dim: 16, rot_offset, rot_dims: 16 - rot_offset };
+        let n1 = b.rms_norm(x, None, 32, 1e-6, false).unwrap();
+        let r1 = b.rope(n1, cos, sin, cfg(RopePairing::Interleaved, 0)).unwrap(); // folds
+        let n2 = b.rms_norm(r1, None, 32, 1e-6, false).unwrap();
+        let r2 = b.rope(n2, cos, sin, cfg(RopePairing::Half, 0)).unwrap(); // rotate half: no
+        let n3 = b.rms_norm(r2, None, 32, 1e-6, false).unwrap();
+        let r3 = b.rope(n3, cos, sin, cfg(RopePairing::Interleaved, 0)).unwrap(); // n3 read twice: no
+        let s3 = b.add(r3, n3).unwrap();
+        let n4 = b.rms_norm(s3, None, 32, 1e-6, false).unwrap();
+        let late = b.input("late", &[1, 3, 8], DType::F32);
+        let r4 = b.rope(n4, late, sin, cfg(RopePairing::Interleaved, 0)).unwrap(); // cos made after: no
+        let n5 = b.rms_norm(r4, None, 32, 1e-6, false).unwrap();
+        let r5 = b.rope(n5, cos7, sin7, cfg(RopePairing::Interleaved, 2)).unwrap(); // even offset: folds
+        b.output("y", r5);
+        let g = b.finish();
+        let e = Epilogues::find(&g, |_| false);
+        assert_eq!(e.folded_into(r1.0), Some(n1.0));
+        assert_eq!(e.rope(n1.0), Some(RopeFold { cos: cos.0, sin: sin.0, cfg: cfg(RopePairing::Interleaved, 0) }));
+        for (r, n) in [(r2, n2), (r3, n3), (r4, n4)] {
+            assert_eq!((e.folded_into(r.0), e.rope(n.0)), (None, None));
+        }
+        assert_eq!(e.folded_into(r5.0), Some(n5.0));
+        // A view's tables are read at an offset the norm does not know: no.
+        let e = Epilogues::find(&g, |i| i == cos.0);
+        assert_eq!((e.folded_into(r1.0), e.rope(n1.0)), (None, None));
+    }
+
     #[test]
     fn a_glu_folds_into_the_linear_that_makes_its_b() {
         let mut ws = WeightStore::new();

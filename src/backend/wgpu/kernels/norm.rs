@@ -16,6 +16,14 @@ kernel_params! {
         eps: f32,
         plus_one: u32,
         affine: u32,
+        /// A folded interleaved rope (`epilogue.rs`, the `NORM_ROPE` constant): `RopeParams`'
+        /// head_dim, n_heads·head_dim, len, rot_offset, half_rot and batched; zeros without one.
+        rope_head_dim: u32,
+        rope_row: u32,
+        rope_len: u32,
+        rope_offset: u32,
+        rope_half: u32,
+        rope_batched: u32,
     }
 
     pub struct LayerNormParams {
@@ -60,9 +68,31 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
     // (workgroup-per-row entry, invocation-per-row entry)
     let ((wg, row), params, rows, binds) = match &node.op {
         Op::RmsNorm { eps, plus_one, group, affine } => {
-            let w = if *affine { ins[1].buf().clone() } else { dummy };
+            let w = if *affine { ins[1].buf().clone() } else { dummy.clone() };
             let rows = n / group;
-            let p = RmsNormParams { rows: u(rows), group: u(*group), eps: *eps, plus_one: (*plus_one).into(), affine: (*affine).into() };
+            let mut p = RmsNormParams {
+                rows: u(rows),
+                group: u(*group),
+                eps: *eps,
+                plus_one: (*plus_one).into(),
+                affine: (*affine).into(),
+                ..Default::default()
+            };
+            // A folded rope reads its cos/sin tables at bindings 15 and 16 (the stand-in without).
+            let (cos, sin) = match cx.epilogues.rope(cx.current) {
+                Some(r) => {
+                    let cs = &cx.graph.nodes[r.cos].shape;
+                    p.rope_head_dim = u(r.cfg.head_dim);
+                    p.rope_row = u(r.cfg.n_heads * r.cfg.head_dim);
+                    p.rope_len = u(shapes[0][1]);
+                    p.rope_offset = u(r.cfg.rot_offset);
+                    p.rope_half = u(r.cfg.rot_dims / 2);
+                    p.rope_batched = (cs[0] > 1).into();
+                    (cx.loc(r.cos).buf().clone(), cx.loc(r.sin).buf().clone())
+                }
+                None => (dummy.clone(), dummy),
+            };
+            let tables = [(15, cos), (16, sin)];
             // CPU adapters with subgroups of 8: a subgroup per row, vec4 loads; from textures
             // where x's rows can be copied into one.
             let width = group / 4;
@@ -72,15 +102,17 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
                     false => xt.clone(),
                 };
                 let key = with_act(cx, KernelKey::new(Entry::RmsSg4Tex).subgroups(true));
-                cx.push_tex(key, vec![(9, out.clone())], vec![(10, xt), (11, wt)], Params::of(&p), cx.grid(rows.div_ceil(8)));
+                let binds = [vec![(9, out.clone())], tables.to_vec()].concat();
+                cx.push_tex(key, binds, vec![(10, xt), (11, wt)], Params::of(&p), cx.grid(rows.div_ceil(8)));
                 return Ok(());
             }
             if cx.cpu_subgroups_of_8() && group.is_multiple_of(4) {
                 let key = with_act(cx, KernelKey::new(Entry::RmsSg4).subgroups(true));
-                cx.push(key, vec![(7, x), (8, w), (9, out.clone())], Params::of(&p), cx.grid(rows.div_ceil(8)));
+                let binds = [vec![(7, x), (8, w), (9, out.clone())], tables.to_vec()].concat();
+                cx.push(key, binds, Params::of(&p), cx.grid(rows.div_ceil(8)));
                 return Ok(());
             }
-            ((Entry::RmsWg, Entry::RmsRow), Params::of(&p), rows, vec![(1, x), (2, w), (3, out.clone())])
+            ((Entry::RmsWg, Entry::RmsRow), Params::of(&p), rows, [vec![(1, x), (2, w), (3, out.clone())], tables.to_vec()].concat())
         }
         Op::LayerNorm { eps, affine } => {
             let (w, b) = if *affine { (ins[1].buf().clone(), ins[2].buf().clone()) } else { (dummy.clone(), dummy) };
@@ -156,11 +188,15 @@ fn row_texture(cx: &mut LowerCx, x: wgpu::Buffer, d: usize, rows: usize) -> Opti
     fits.then(|| cx.pack_texture(x, d, d / 4, rows, ROW_INPUT_SLOT))
 }
 
-/// The norm's fused activation (`epilogue.rs`) as the `NORM_ACT` constant, set only where there
-/// is one (only RMSNorm takes one).
+/// The norm's fused epilogue (`epilogue.rs`) as pipeline constants, set only where there is one
+/// (only RMSNorm takes one): an activation (`NORM_ACT`) or an interleaved rope (`NORM_ROPE`).
 fn with_act(cx: &LowerCx, key: KernelKey) -> KernelKey {
-    match cx.epilogues.act_param(cx.current) {
+    let key = match cx.epilogues.act_param(cx.current) {
         0 => key,
         a => key.with("NORM_ACT", a),
+    };
+    match cx.epilogues.rope(cx.current) {
+        Some(_) => key.with("NORM_ROPE", 1),
+        None => key,
     }
 }
