@@ -64,6 +64,16 @@ fn rms_sg4_tex(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) n
 // A subgroup per row as rms_sg4_tex. LayerNorm's mean is a pipeline constant's choice (ROW_LN:
 // 1 LayerNorm, 0 RMSNorm), not a parameter: llvmpipe would run both sides under a lane mask.
 override ROW_LN: u32 = 0u;
+// Where the subgroup-row kernels below read x: 1 the copied texture XT, 0 the storage buffer X4
+// (modulate_sg4 below the copy threshold: its rows are still one subgroup's vec4 loads, not
+// modulate_row's one invocation per row). A pipeline constant, so each pipeline has one path.
+override ROW_TEX: u32 = 1u;
+
+// Texel i (values 4i .. 4i + 3) of row `row` of x, d4 texels a row.
+fn row_x4(i: u32, row: u32, d4: u32) -> vec4<f32> {
+    if (ROW_TEX != 0u) { return textureLoad(XT, vec2<u32>(i, row)); }
+    return X4[row * d4 + i];
+}
 
 // (mean, 1 / σ) of row `row` of XT (d4 texels): the mean 0 for RMSNorm.
 fn row_stats(row: u32, d4: u32, lane: u32, eps: f32) -> vec2<f32> {
@@ -71,11 +81,11 @@ fn row_stats(row: u32, d4: u32, lane: u32, eps: f32) -> vec2<f32> {
     var mean = 0.0;
     if (ROW_LN != 0u) {
         var s = vec4<f32>(0.0);
-        for (var i = lane; i < d4; i = i + 8u) { s = s + textureLoad(XT, vec2<u32>(i, row)); }
+        for (var i = lane; i < d4; i = i + 8u) { s = s + row_x4(i, row, d4); }
         mean = subgroupAdd(s.x + s.y + s.z + s.w) / d;
     }
     var v = vec4<f32>(0.0);
-    for (var i = lane; i < d4; i = i + 8u) { let t = textureLoad(XT, vec2<u32>(i, row)) - mean; v = v + t * t; }
+    for (var i = lane; i < d4; i = i + 8u) { let t = row_x4(i, row, d4) - mean; v = v + t * t; }
     return vec2<f32>(mean, inverseSqrt(subgroupAdd(v.x + v.y + v.z + v.w) / d + eps));
 }
 
@@ -83,9 +93,10 @@ fn row_stats(row: u32, d4: u32, lane: u32, eps: f32) -> vec2<f32> {
 @group(0) @binding(13) var<storage, read> SH4: array<vec4<f32>>;
 
 // norm(x)(1 + scale) + shift (`modulate_row`'s sums and products), scale and shift as vec4s
-// (offsets and strides % 4 == 0). Grid: ceil(batch · len / 8) workgroups.
+// (offsets and strides % 4 == 0), x from the copied texture or its buffer (ROW_TEX; the other
+// binding gets a stand-in). Grid: ceil(batch · len / 8) workgroups.
 @compute @workgroup_size(64)
-fn modulate_sg4_tex(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+fn modulate_sg4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
                     @builtin(local_invocation_index) lid: u32, @builtin(subgroup_invocation_id) lane: u32) {
     let row = flat_group(wid, nwg) * 8u + lid / 8u;
     if (row >= MOD.batch * MOD.len) { return; }
@@ -96,7 +107,7 @@ fn modulate_sg4_tex(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgrou
     let sc0 = (MOD.scale_offset + b * MOD.scale_stride_b + r * MOD.scale_stride_r) / 4u;
     let sh0 = (MOD.shift_offset + b * MOD.shift_stride_b + r * MOD.shift_stride_r) / 4u;
     for (var i = lane; i < d4; i = i + 8u) {
-        let v = (textureLoad(XT, vec2<u32>(i, row)) - st.x) * st.y;
+        let v = (row_x4(i, row, d4) - st.x) * st.y;
         Y4[row * d4 + i] = v * (1.0 + SC4[sc0 + i]) + SH4[sh0 + i];
     }
 }

@@ -188,8 +188,9 @@ entries! {
     RmsSg4 = NormSg "rms_sg4" norm::RmsNormParams;
     /// rms_sg4 with x and w read from textures (filled by device copies).
     RmsSg4Tex = NormSg "rms_sg4_tex" norm::RmsNormParams;
-    /// AdaLN modulate and LayerNorm with x (and LayerNorm's w, b) read from textures.
-    ModulateSg4Tex = NormSg "modulate_sg4_tex" norm::ModulateParams;
+    /// AdaLN modulate, a subgroup per row, x from a copied texture or (`ROW_TEX` = 0) its buffer.
+    ModulateSg4 = NormSg "modulate_sg4" norm::ModulateParams;
+    /// LayerNorm with x, w and b read from textures.
     LnSg4Tex = NormSg "ln_sg4_tex" norm::LayerNormParams;
     LnWg = Norm "ln_wg" norm::LayerNormParams;
     LnRow = Norm "ln_row" norm::LayerNormParams;

@@ -102,7 +102,8 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
                     false => xt.clone(),
                 };
                 let key = with_act(cx, KernelKey::new(Entry::RmsSg4Tex).subgroups(true));
-                let binds = [vec![(9, out.clone())], tables.to_vec()].concat();
+                // (row_stats names x's buffer too, for ROW_TEX = 0: the stand-in.)
+                let binds = [vec![(9, out.clone()), (7, cx.dummy.clone())], tables.to_vec()].concat();
                 cx.push_tex(key, binds, vec![(10, xt), (11, wt)], Params::of(&p), cx.grid(rows.div_ceil(8)));
                 return Ok(());
             }
@@ -128,7 +129,7 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
                 };
                 let key = KernelKey::new(Entry::LnSg4Tex).subgroups(true).with("ROW_LN", 1);
                 let textures = vec![(10, xt), (11, wt), (14, bt)];
-                cx.push_tex(key, vec![(9, out.clone())], textures, Params::of(&p), cx.grid(rows.div_ceil(8)));
+                cx.push_tex(key, vec![(9, out.clone()), (7, cx.dummy.clone())], textures, Params::of(&p), cx.grid(rows.div_ceil(8)));
                 return Ok(());
             }
             ((Entry::LnWg, Entry::LnRow), Params::of(&p), rows, vec![(1, x), (2, w), (4, b), (3, out.clone())])
@@ -161,10 +162,16 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
             };
             let rows = xs[0] * xs[1];
             let vec4s = [sc.offset, sc.stride_b, sc.stride_r, sh.offset, sh.stride_b, sh.stride_r].iter().all(|v| v % 4 == 0);
-            if let Some(xt) = row_texture(cx, x.clone(), xs[2], rows).filter(|_| vec4s) {
-                let key = KernelKey::new(Entry::ModulateSg4Tex).subgroups(true).with("ROW_LN", norm_kind);
-                let binds = vec![(12, ins[1].buf().clone()), (13, ins[2].buf().clone()), (9, out.clone())];
-                cx.push_tex(key, binds, vec![(10, xt)], Params::of(&p), cx.grid(rows.div_ceil(8)));
+            // CPU adapters with subgroups of 8: a subgroup per row, x from a copied texture where
+            // that is worth it, else from its buffer (ROW_TEX = 0; a 1 × 1 stand-in texture).
+            if cx.cpu_subgroups_of_8() && vec4s && xs[2].is_multiple_of(4) {
+                let key = KernelKey::new(Entry::ModulateSg4).subgroups(true).with("ROW_LN", norm_kind);
+                let (xt, x4, tex) = match row_texture(cx, x.clone(), xs[2], rows) {
+                    Some(xt) => (xt, dummy.clone(), 1),
+                    None => (cx.x_texture(1, 1).view.clone(), x.clone(), 0),
+                };
+                let binds = vec![(7, x4), (12, ins[1].buf().clone()), (13, ins[2].buf().clone()), (9, out.clone())];
+                cx.push_tex(key.with("ROW_TEX", tex), binds, vec![(10, xt)], Params::of(&p), cx.grid(rows.div_ceil(8)));
                 return Ok(());
             }
             let binds = vec![(1, x), (5, ins[1].buf().clone()), (6, ins[2].buf().clone()), (3, out.clone())];
