@@ -410,7 +410,7 @@ fn print_gpu_attention(gpu: &WgpuBackend, quick: bool) {
     );
     println!("{:<34} {:>10} {:>10} {:>10}", "case", "flash ms", "wg ms", "x wg");
     for c in cases {
-        let mut time = |flash: bool| {
+        let time = |flash: bool| {
             let be = gpu.with_variants(Variants { flash, ..gpu_tiling });
             let mut exec = be.compile_exec(&c.graph, &c.weights).unwrap();
             drop(exec.run(&c.inputs).unwrap());
