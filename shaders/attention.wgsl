@@ -55,6 +55,17 @@ fn v_at(b: u32, j: u32, e: u32) -> f32 {
     return V2[e];
 }
 
+// Row qo of Q (query i of head h, batch b) and values 4t .. 4t + 3 of it, and of O's same row.
+fn q_off(b: u32, i: u32, h: u32) -> u32 { return (b * P.lq + i) * P.n_heads * P.head_dim + h * P.head_dim; }
+fn q4(qo: u32, t: u32) -> vec4<f32> {
+    let e = qo + 4u * t;
+    return vec4<f32>(Q[e], Q[e + 1u], Q[e + 2u], Q[e + 3u]);
+}
+fn store_o4(qo: u32, t: u32, o: vec4<f32>) {
+    let e = qo + 4u * t;
+    O[e] = o.x; O[e + 1u] = o.y; O[e + 2u] = o.z; O[e + 3u] = o.w;
+}
+
 // Additive bias of (query i, key j) for head h, NEG when the key is not visible.
 fn bias(b: u32, h: u32, i: u32, j: u32) -> f32 {
     let Lq = P.lq; let Lt = P.l1 + P.l2;
@@ -105,7 +116,7 @@ fn attn_wg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: 
     let h = (flat / Lq) % H;
     let b = flat / (Lq * H);
     let kh = h / (H / Hkv);
-    let qo = (b * Lq + i) * H * d + h * d;
+    let qo = q_off(b, i, h);
     for (var t = lid; t < d; t = t + 64u) { QS[t] = Q[qo + t] * scale; }
     workgroupBarrier();
     var m = NEG;
@@ -175,12 +186,11 @@ fn attn_flash(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_i
     let b = wid.y / H;
     let i = min(wid.x * 64u + lid, Lq - 1u);
     let kh = h / (H / Hkv);
-    let qo = (b * Lq + i) * H * d + h * d;
+    let qo = q_off(b, i, h);
     var q: array<vec4<f32>, 32>;
     var acc: array<vec4<f32>, 32>;
     for (var t = 0u; t < d4; t = t + 1u) {
-        let e = qo + 4u * t;
-        q[t] = vec4<f32>(Q[e], Q[e + 1u], Q[e + 2u], Q[e + 3u]) * P.scale;
+        q[t] = q4(qo, t) * P.scale;
         acc[t] = vec4<f32>(0.0);
     }
     var m = NEG;
@@ -231,11 +241,7 @@ fn attn_flash(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_i
     }
     let inv = select(0.0, 1.0 / l, l > 0.0);
     if (wid.x * 64u + lid < Lq) {
-        for (var t = 0u; t < d4; t = t + 1u) {
-            let e = qo + 4u * t;
-            let o = acc[t] * inv;
-            O[e] = o.x; O[e + 1u] = o.y; O[e + 2u] = o.z; O[e + 3u] = o.w;
-        }
+        for (var t = 0u; t < d4; t = t + 1u) { store_o4(qo, t, acc[t] * inv); }
     }
 }
 
@@ -251,7 +257,7 @@ fn attn_row(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_ind
     let b = wid.y / H;
     let i = min(wid.x * 64u + lid, Lq - 1u);
     let kh = h / (H / Hkv);
-    let qo = (b * Lq + i) * H * d + h * d;
+    let qo = q_off(b, i, h);
     var q: array<f32, 256>;
     var acc: array<f32, 256>;
     for (var t = 0u; t < d; t = t + 1u) { q[t] = Q[qo + t] * scale; acc[t] = 0.0; }
@@ -291,12 +297,11 @@ fn attn_row4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
     let b = wid.y / H;
     let i = min(wid.x * 64u + lid, Lq - 1u);
     let kh = h / (H / Hkv);
-    let qo = (b * Lq + i) * H * d + h * d;
+    let qo = q_off(b, i, h);
     var q: array<vec4<f32>, 64>;
     var acc: array<vec4<f32>, 64>;
     for (var t = 0u; t < d4; t = t + 1u) {
-        let e = qo + 4u * t;
-        q[t] = vec4<f32>(Q[e], Q[e + 1u], Q[e + 2u], Q[e + 3u]) * scale;
+        q[t] = q4(qo, t) * scale;
         acc[t] = vec4<f32>(0.0);
     }
     var m = NEG;
@@ -324,10 +329,6 @@ fn attn_row4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
     }
     let inv = select(0.0, 1.0 / l, l > 0.0);
     if (wid.x * 64u + lid < Lq) {
-        for (var t = 0u; t < d4; t = t + 1u) {
-            let e = qo + 4u * t;
-            let o = acc[t] * inv;
-            O[e] = o.x; O[e + 1u] = o.y; O[e + 2u] = o.z; O[e + 3u] = o.w;
-        }
+        for (var t = 0u; t < d4; t = t + 1u) { store_o4(qo, t, acc[t] * inv); }
     }
 }

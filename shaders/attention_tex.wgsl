@@ -49,12 +49,11 @@ fn attn_tex_sg8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
     let i = min(wid.x * 8u + lid, Lq - 1u);
     let kh = h / (H / Hkv);
     let c0 = i32(kh * d4);
-    let qo = (b * Lq + i) * H * d + h * d;
+    let qo = q_off(b, i, h);
     var q: array<vec4<f32>, 64>;
     var acc: array<vec4<f32>, 64>;
     for (var t = 0u; t < d4; t = t + 1u) {
-        let e = qo + 4u * t;
-        q[t] = vec4<f32>(Q[e], Q[e + 1u], Q[e + 2u], Q[e + 3u]) * scale;
+        q[t] = q4(qo, t) * scale;
         acc[t] = vec4<f32>(0.0);
     }
     var m = NEG;
@@ -106,10 +105,6 @@ fn attn_tex_sg8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
     }
     let inv = select(0.0, 1.0 / l, l > 0.0);
     if (wid.x * 8u + lid < Lq) {
-        for (var t = 0u; t < d4; t = t + 1u) {
-            let e = qo + 4u * t;
-            let o = acc[t] * inv;
-            O[e] = o.x; O[e + 1u] = o.y; O[e + 2u] = o.z; O[e + 3u] = o.w;
-        }
+        for (var t = 0u; t < d4; t = t + 1u) { store_o4(qo, t, acc[t] * inv); }
     }
 }
