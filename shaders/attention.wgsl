@@ -66,6 +66,17 @@ fn store_o4(qo: u32, t: u32, o: vec4<f32>) {
     O[e] = o.x; O[e + 1u] = o.y; O[e + 2u] = o.z; O[e + 3u] = o.w;
 }
 
+// The query an invocation of the per-query kernels takes: workgroup (x, y) holds `per`
+// consecutive queries of (batch, head) y, with i clamped to the last query (the padding
+// invocations compute it again and store nothing); kh its kv head, qo its row of Q and O.
+struct QueryAt { b: u32, h: u32, i: u32, kh: u32, qo: u32 }
+fn query_at(wid: vec3<u32>, lid: u32, per: u32) -> QueryAt {
+    let h = wid.y % P.n_heads;
+    let b = wid.y / P.n_heads;
+    let i = min(wid.x * per + lid, P.lq - 1u);
+    return QueryAt(b, h, i, h / (P.n_heads / P.n_kv_heads), q_off(b, i, h));
+}
+
 // Additive bias of (query i, key j) for head h, NEG when the key is not visible.
 fn bias(b: u32, h: u32, i: u32, j: u32) -> f32 {
     let Lq = P.lq; let Lt = P.l1 + P.l2;
@@ -182,11 +193,8 @@ fn attn_flash(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_i
     let Lq = P.lq; let H = P.n_heads; let Hkv = P.n_kv_heads; let d = P.head_dim;
     let d4 = ATT_D4;
     let bk = ATT_BK;
-    let h = wid.y % H;
-    let b = wid.y / H;
-    let i = min(wid.x * 64u + lid, Lq - 1u);
-    let kh = h / (H / Hkv);
-    let qo = q_off(b, i, h);
+    let qa = query_at(wid, lid, 64u);
+    let b = qa.b; let h = qa.h; let i = qa.i; let kh = qa.kh; let qo = qa.qo;
     var q: array<vec4<f32>, 32>;
     var acc: array<vec4<f32>, 32>;
     for (var t = 0u; t < d4; t = t + 1u) {
@@ -253,11 +261,8 @@ fn attn_flash(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_i
 fn attn_row(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let Lq = P.lq; let H = P.n_heads; let Hkv = P.n_kv_heads; let d = P.head_dim;
     let scale = P.scale;
-    let h = wid.y % H;
-    let b = wid.y / H;
-    let i = min(wid.x * 64u + lid, Lq - 1u);
-    let kh = h / (H / Hkv);
-    let qo = q_off(b, i, h);
+    let qa = query_at(wid, lid, 64u);
+    let b = qa.b; let h = qa.h; let i = qa.i; let kh = qa.kh; let qo = qa.qo;
     var q: array<f32, 256>;
     var acc: array<f32, 256>;
     for (var t = 0u; t < d; t = t + 1u) { q[t] = Q[qo + t] * scale; acc[t] = 0.0; }
@@ -293,11 +298,8 @@ fn attn_row4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
     let Lq = P.lq; let H = P.n_heads; let Hkv = P.n_kv_heads; let d = P.head_dim;
     let scale = P.scale;
     let d4 = ATT_D4;
-    let h = wid.y % H;
-    let b = wid.y / H;
-    let i = min(wid.x * 64u + lid, Lq - 1u);
-    let kh = h / (H / Hkv);
-    let qo = q_off(b, i, h);
+    let qa = query_at(wid, lid, 64u);
+    let b = qa.b; let h = qa.h; let i = qa.i; let kh = qa.kh; let qo = qa.qo;
     var q: array<vec4<f32>, 64>;
     var acc: array<vec4<f32>, 64>;
     for (var t = 0u; t < d4; t = t + 1u) {

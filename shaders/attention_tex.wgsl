@@ -44,12 +44,9 @@ fn attn_tex_sg8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
     let scale = P.scale;
     let Lt = P.l1 + P.l2;
     let d4 = ATT_D4;
-    let h = wid.y % H;
-    let b = wid.y / H;
-    let i = min(wid.x * 8u + lid, Lq - 1u);
-    let kh = h / (H / Hkv);
+    let qa = query_at(wid, lid, 8u);
+    let b = qa.b; let h = qa.h; let i = qa.i; let kh = qa.kh; let qo = qa.qo;
     let c0 = i32(kh * d4);
-    let qo = q_off(b, i, h);
     var q: array<vec4<f32>, 64>;
     var acc: array<vec4<f32>, 64>;
     for (var t = 0u; t < d4; t = t + 1u) {
