@@ -137,6 +137,31 @@ fn norm_case(rows: usize, d: usize) -> BenchCase {
     }
 }
 
+/// A channel slice of a fused projection (the delta rule's q of Qwen3.5-2B's [len, 6144] q/k/v
+/// split: channels 2048 .. 4096): one strided copy, in vec4s where the strides allow.
+fn slice_case(len: usize, c: usize) -> BenchCase {
+    let mut rng = Rng::new(12);
+    let ws = WeightStore::new();
+    let mut ins = Tensors::new();
+    let graph = {
+        let mut b = GraphBuilder::new(&ws);
+        let x = input(&mut b, &mut ins, &mut rng, "x", &[1, len, c]);
+        let y = b.slice(x, 2, c / 3, c / 3).unwrap();
+        b.output("y", y);
+        b.finish()
+    };
+    BenchCase {
+        name: format!("slice {len}x{c} [c/3, 2c/3)"),
+        flops: 0.0,
+        bytes: 8.0 * (len * c / 3) as f64,
+        weights: ws,
+        graph,
+        inputs: ins,
+        gemm: None,
+        cpu_ref: true,
+    }
+}
+
 /// One dispatch that does almost nothing (SiLU of 64 values): the device's floor for any single
 /// kernel, which the launch-bound cases (the 9-row linear) sit close to.
 fn launch_case() -> BenchCase {
@@ -324,6 +349,7 @@ fn cases(quick: bool) -> Vec<BenchCase> {
     // The 0.9.1 VAE's first block (128 channels) on one frame of 64 × 64.
     v.push(conv3d_case(1, 64, 64, 128, 128));
     v.push(norm_case(256, 2048));
+    v.push(slice_case(256, 6144));
     v.push(conv1d_case(600, 6144));
     v.push(sampler_case(2, 704, 128));
     v.push(launch_case());

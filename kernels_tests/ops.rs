@@ -668,6 +668,23 @@ fn permute_slice_concat() {
         b.output("c", c);
         b.output("c2", c2);
     }));
+    // Innermost axes of multiples of 4 (the models' channel slices and concats): copied in vec4s
+    // where both sides keep it contiguous and every stride and offset allows, else value by value
+    // (a slice starting at 2, a permute that moves the innermost axis).
+    run(Case::build("slice, concat and permute in vec4s", 0.0, WeightStore::new(), |b, ins, rng| {
+        let x = rand_input(b, ins, rng, "x", &[3, 10, 12], 1.0);
+        let y = rand_input(b, ins, rng, "y", &[3, 4, 12], 1.0);
+        let s1 = b.slice(x, 2, 4, 8).unwrap(); // vec4s: offset 4
+        let s2 = b.slice(x, 2, 2, 8).unwrap(); // offset 2: values
+        let s3 = b.slice(x, 1, 3, 5).unwrap(); // vec4s: rows
+        let c = b.concat(&[s3, y, x], 1).unwrap(); // vec4s
+        let c2 = b.concat(&[s1, x, s2], 2).unwrap(); // vec4s at destination offsets 0, 8, 20
+        let p = b.permute(x, &[1, 0, 2]).unwrap(); // vec4s
+        let p2 = b.permute(x, &[2, 0, 1]).unwrap(); // values
+        for (name, v) in [("s2", s2), ("c", c), ("c2", c2), ("p", p), ("p2", p2)] {
+            b.output(name, v);
+        }
+    }));
 }
 
 #[test]

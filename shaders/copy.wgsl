@@ -18,10 +18,8 @@ struct StridedCopyParams {
 }
 @group(0) @binding(0) var<uniform> CP: StridedCopyParams;
 
-@compute @workgroup_size(256)
-fn copy_strided(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
-    let i = flat_group(wid, nwg) * 256u + lid;
-    if (i >= CP.n) { return; }
+// (source, destination) index of element i of the copy.
+fn strided_at(i: u32) -> vec2<u32> {
     let rank = CP.rank;
     var rem = i;
     var s = CP.src_offset;
@@ -34,7 +32,30 @@ fn copy_strided(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) 
         s = s + ix * CP.src_strides[ax >> 2u][ax & 3u];
         o = o + ix * CP.dst_strides[ax >> 2u][ax & 3u];
     }
-    DST[o] = SRC[s];
+    return vec2<u32>(s, o);
+}
+
+@compute @workgroup_size(256)
+fn copy_strided(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let i = flat_group(wid, nwg) * 256u + lid;
+    if (i >= CP.n) { return; }
+    let so = strided_at(i);
+    DST[so.y] = SRC[so.x];
+}
+
+// copy_strided in vec4s: the lowering divides the innermost axis (contiguous on both sides),
+// every other stride and the offsets by 4 where all of them allow it. A quarter of the index
+// arithmetic and of the loads (llvmpipe loads a storage buffer lane by lane, a vec4 costing
+// about what a scalar does), 16-byte accesses on GPUs.
+@group(0) @binding(4) var<storage, read> SRC4: array<vec4<u32>>;
+@group(0) @binding(5) var<storage, read_write> DST4: array<vec4<u32>>;
+
+@compute @workgroup_size(256)
+fn copy_strided4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let i = flat_group(wid, nwg) * 256u + lid;
+    if (i >= CP.n) { return; }
+    let so = strided_at(i);
+    DST4[so.y] = SRC4[so.x];
 }
 
 // Rows [row0, row0 + rows) of a table chunk; ids outside are left to other chunks.

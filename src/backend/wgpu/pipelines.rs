@@ -205,6 +205,8 @@ entries! {
     GatedResidual = Elementwise "gated_residual" elementwise::GatedResidualParams;
     Rope = Rope "rope" rope::RopeParams;
     CopyStrided = Copy "copy_strided" copy::StridedCopyParams;
+    /// copy_strided over vec4s (innermost axis contiguous, strides and offsets % 4 == 0).
+    CopyStrided4 = Copy "copy_strided4" copy::StridedCopyParams;
     Gather = Copy "gather" copy::GatherParams;
     Conv1dCausal = Conv1d "conv1d_causal" conv1d::CausalConv1dParams;
     Conv1dCausal4 = Conv1d "conv1d_causal4" conv1d::CausalConv1dParams;

@@ -44,24 +44,60 @@ impl<'a> Strided<'a> {
     }
 }
 
-/// One strided copy of `shape` elements from src to dst.
+/// One strided copy of `shape` elements from src to dst: in vec4s where the innermost axis is
+/// contiguous on both sides and it, every other stride and both offsets are multiples of 4 (the
+/// channel slices and concats of the models), else value by value.
 fn strided(cx: &mut LowerCx, shape: &[usize], src: Strided, dst: Strided) -> Result<()> {
     if shape.len() > 6 {
         crate::bail!(Unsupported, "copy of rank {} > 6", shape.len());
     }
+    let (entry, shape, src_strides, dst_strides, src_offset, dst_offset, binds) = match in_vec4s(shape, &src, &dst) {
+        Some((shape4, ss, ds)) => {
+            (Entry::CopyStrided4, shape4, ss, ds, src.offset / 4, dst.offset / 4, vec![(4, src.buf.clone()), (5, dst.buf.clone())])
+        }
+        None => (
+            Entry::CopyStrided,
+            shape.to_vec(),
+            src.strides.to_vec(),
+            dst.strides.to_vec(),
+            src.offset,
+            dst.offset,
+            vec![(1, src.buf.clone()), (3, dst.buf.clone())],
+        ),
+    };
     let n: usize = shape.iter().product();
     let p = Params::of(&StridedCopyParams {
         n: u(n),
         rank: u(shape.len()),
-        src_offset: u(src.offset),
-        dst_offset: u(dst.offset),
-        shape: axes(shape, 1),
-        src_strides: axes(src.strides, 0),
-        dst_strides: axes(dst.strides, 0),
+        src_offset: u(src_offset),
+        dst_offset: u(dst_offset),
+        shape: axes(&shape, 1),
+        src_strides: axes(&src_strides, 0),
+        dst_strides: axes(&dst_strides, 0),
     });
     let groups = cx.grid(n.div_ceil(256));
-    cx.push(KernelKey::new(Entry::CopyStrided), vec![(1, src.buf.clone()), (3, dst.buf.clone())], p, groups);
+    cx.push(KernelKey::new(entry), binds, p, groups);
     Ok(())
+}
+
+/// The copy's shape and strides counted in vec4s, where it can be done in them (`strided`).
+fn in_vec4s(shape: &[usize], src: &Strided, dst: &Strided) -> Option<(Vec<usize>, Vec<usize>, Vec<usize>)> {
+    let r = shape.len();
+    let inner = r.checked_sub(1)?;
+    let fours = |v: &[usize]| v.iter().all(|x| x % 4 == 0);
+    let ok = shape[inner] % 4 == 0
+        && src.strides[inner] == 1
+        && dst.strides[inner] == 1
+        && fours(&src.strides[..inner])
+        && fours(&dst.strides[..inner])
+        && fours(&[src.offset, dst.offset]);
+    if !ok {
+        return None;
+    }
+    let quarter = |v: &[usize]| -> Vec<usize> { v.iter().enumerate().map(|(a, &x)| if a == inner { x } else { x / 4 }).collect() };
+    let mut shape4 = shape.to_vec();
+    shape4[inner] /= 4;
+    Some((shape4, quarter(src.strides), quarter(dst.strides)))
 }
 
 pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], out: &wgpu::Buffer) -> Result<()> {
