@@ -84,8 +84,8 @@ fn strided(cx: &mut LowerCx, shape: &[usize], src: Strided, dst: Strided) -> Res
 fn in_vec4s(shape: &[usize], src: &Strided, dst: &Strided) -> Option<(Vec<usize>, Vec<usize>, Vec<usize>)> {
     let r = shape.len();
     let inner = r.checked_sub(1)?;
-    let fours = |v: &[usize]| v.iter().all(|x| x % 4 == 0);
-    let ok = shape[inner] % 4 == 0
+    let fours = |v: &[usize]| v.iter().all(|x| x.is_multiple_of(4));
+    let ok = shape[inner].is_multiple_of(4)
         && src.strides[inner] == 1
         && dst.strides[inner] == 1
         && fours(&src.strides[..inner])
