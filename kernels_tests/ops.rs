@@ -212,7 +212,7 @@ fn rms_norm_forms() {
         (4, 128, 128, false, false),
         (11, 40, 8, false, true),
         // Groups of 64 and more and at least 16K values (rows copied into a texture on CPU
-        // adapters: rms_sg4_tex), with w, 1 + w and no scale, and rows that leave part of a
+        // adapters: rms_sg4 with ROW_TEX = 1), with w, 1 + w and no scale, and rows that leave part of a
         // workgroup idle.
         (100, 192, 64, true, true),
         (40, 512, 512, false, true),
@@ -271,7 +271,7 @@ fn layer_norm_forms() {
 
 #[test]
 fn modulate_and_gated_residual() {
-    // d % 64 == 0 and 16K values: x read from a copied texture on CPU adapters (modulate_sg4_tex).
+    // d % 64 == 0 and 16K values: x read from a copied texture on CPU adapters (modulate_sg4 with ROW_TEX = 1).
     for &(bn, r, d, per_token) in &[(1, 1, 8, false), (2, 37, 64, false), (1, 19, 96, true), (3, 5, 130, true), (2, 45, 192, true)] {
         for norm in [NormKind::Rms, NormKind::Layer] {
             let name = format!("modulate b{bn} r{r} d{d} per_token{per_token} {norm:?}");

@@ -9,6 +9,19 @@
 @group(0) @binding(8) var<storage, read> WT4: array<vec4<f32>>;
 @group(0) @binding(9) var<storage, read_write> Y4: array<vec4<f32>>;
 
+// x and w from textures that a device copy filled from their buffers (texel (i, row) = values
+// 4i .. 4i + 3 of the row; w is row 0 of its own), or (ROW_TEX = 0) from the buffers X4 and WT4:
+// llvmpipe loads a texel for all 8 lanes at once, a storage buffer lane by lane. The texture path
+// needs group % 64 == 0 (the copy's rows).
+@group(0) @binding(10) var XT: texture_storage_2d<rgba32float, read>;
+@group(0) @binding(11) var WTT: texture_storage_2d<rgba32float, read>;
+
+// Texel i of w (see row_x4).
+fn row_w4(i: u32) -> vec4<f32> {
+    if (ROW_TEX != 0u) { return textureLoad(WTT, vec2<u32>(i, 0u)); }
+    return WT4[i];
+}
+
 // Grid: ceil(rows / 8) workgroups (folded as flat_group reads them).
 @compute @workgroup_size(64)
 fn rms_sg4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
@@ -18,53 +31,25 @@ fn rms_sg4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: 
     if (row >= RMS.rows) { return; }
     let g4 = RMS.group / 4u;
     let o = row * g4;
-    var ss = vec4<f32>(0.0);
-    for (var i = lane; i < g4; i = i + 8u) { let v = X4[o + i]; ss = ss + v * v; }
-    let r = inverseSqrt(subgroupAdd(ss.x + ss.y + ss.z + ss.w) / f32(RMS.group) + RMS.eps);
-    for (var i = lane; i < g4; i = i + 8u) {
-        var s = vec4<f32>(1.0);
-        if (RMS.affine != 0u) {
-            s = WT4[i];
-            if (RMS.plus_one != 0u) { s = s + 1.0; }
-        }
-        var y = X4[o + i] * r * s;
-        if (NORM_ACT != 0u) { y = vec4<f32>(norm_act(y.x), norm_act(y.y), norm_act(y.z), norm_act(y.w)); }
-        Y4[o + i] = norm_rope4(4u * (o + i), y);
-    }
-}
-
-// rms_sg4 reading x and w from textures that a device copy filled from their buffers (texel
-// (i, row) = values 4i .. 4i + 3 of the row; w is row 0 of its own): llvmpipe loads a texel for
-// all 8 lanes at once, a storage buffer lane by lane. Needs group % 64 == 0 (the copy's rows).
-@group(0) @binding(10) var XT: texture_storage_2d<rgba32float, read>;
-@group(0) @binding(11) var WTT: texture_storage_2d<rgba32float, read>;
-
-@compute @workgroup_size(64)
-fn rms_sg4_tex(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
-               @builtin(local_invocation_index) lid: u32, @builtin(subgroup_invocation_id) lane: u32) {
-    let row = flat_group(wid, nwg) * 8u + lid / 8u;
-    if (row >= RMS.rows) { return; }
-    let g4 = RMS.group / 4u;
-    let o = row * g4;
     // ROW_LN is 0 here: the mean is 0 and .y is 1 / rms.
     let r = row_stats(row, g4, lane, RMS.eps).y;
     for (var i = lane; i < g4; i = i + 8u) {
-        // Loaded whatever `affine` (without it WTT is XT, in bounds at (i, 0)) and selected:
-        // llvmpipe runs a branch on a parameter under a lane mask, where a texel load costs
-        // more than twice as much.
-        let w = textureLoad(WTT, vec2<u32>(i, 0u)) + f32(RMS.plus_one);
+        // Loaded whatever `affine` (without it w is a stand-in, read in bounds or clamped) and
+        // selected: llvmpipe runs a branch on a parameter under a lane mask, where a texel load
+        // costs more than twice as much.
+        let w = row_w4(i) + f32(RMS.plus_one);
         let s = select(vec4<f32>(1.0), w, RMS.affine != 0u);
-        var y = textureLoad(XT, vec2<u32>(i, row)) * r * s;
+        var y = row_x4(i, row, g4) * r * s;
         if (NORM_ACT != 0u) { y = vec4<f32>(norm_act(y.x), norm_act(y.y), norm_act(y.z), norm_act(y.w)); }
         Y4[o + i] = norm_rope4(4u * (o + i), y);
     }
 }
 
 // ---- AdaLN modulate and LayerNorm from a copied x texture (CPU adapters) ----------
-// A subgroup per row as rms_sg4_tex. LayerNorm's mean is a pipeline constant's choice (ROW_LN:
+// A subgroup per row as rms_sg4. LayerNorm's mean is a pipeline constant's choice (ROW_LN:
 // 1 LayerNorm, 0 RMSNorm), not a parameter: llvmpipe would run both sides under a lane mask.
 override ROW_LN: u32 = 0u;
-// Where the subgroup-row kernels below read x: 1 the copied texture XT, 0 the storage buffer X4
+// Where the subgroup-row kernels read x (and rms_sg4 its w): 1 the copied textures, 0 the buffers
 // (modulate_sg4 below the copy threshold: its rows are still one subgroup's vec4 loads, not
 // modulate_row's one invocation per row). A pipeline constant, so each pipeline has one path.
 override ROW_TEX: u32 = 1u;

@@ -185,9 +185,8 @@ entries! {
     AttnTexSg8 = AttentionTex "attn_tex_sg8" attention::AttentionParams;
     RmsWg = Norm "rms_wg" norm::RmsNormParams;
     RmsRow = Norm "rms_row" norm::RmsNormParams;
+    /// RMSNorm, a subgroup per row, x and w from copied textures or (`ROW_TEX` = 0) their buffers.
     RmsSg4 = NormSg "rms_sg4" norm::RmsNormParams;
-    /// rms_sg4 with x and w read from textures (filled by device copies).
-    RmsSg4Tex = NormSg "rms_sg4_tex" norm::RmsNormParams;
     /// AdaLN modulate, a subgroup per row, x from a copied texture or (`ROW_TEX` = 0) its buffer.
     ModulateSg4 = NormSg "modulate_sg4" norm::ModulateParams;
     /// LayerNorm with x, w and b read from textures.

@@ -90,27 +90,29 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
                     p.rope_batched = (cs[0] > 1).into();
                     (cx.loc(r.cos).buf().clone(), cx.loc(r.sin).buf().clone())
                 }
-                None => (dummy.clone(), dummy),
+                None => (dummy.clone(), dummy.clone()),
             };
             let tables = [(15, cos), (16, sin)];
-            // CPU adapters with subgroups of 8: a subgroup per row, vec4 loads; from textures
-            // where x's rows can be copied into one.
-            let width = group / 4;
-            if let Some(xt) = row_texture(cx, x.clone(), *group, rows) {
-                let wt = match affine {
-                    true => cx.operand_texture(node.inputs[1], w, *group, width, 1, OPERAND_SLOT),
-                    false => xt.clone(),
-                };
-                let key = with_act(cx, KernelKey::new(Entry::RmsSg4Tex).subgroups(true));
-                // (row_stats names x's buffer too, for ROW_TEX = 0: the stand-in.)
-                let binds = [vec![(9, out.clone()), (7, cx.dummy.clone())], tables.to_vec()].concat();
-                cx.push_tex(key, binds, vec![(10, xt), (11, wt)], Params::of(&p), cx.grid(rows.div_ceil(8)));
-                return Ok(());
-            }
+            // CPU adapters with subgroups of 8: a subgroup per row, vec4 loads; x and w from
+            // textures where x's rows can be copied into one (ROW_TEX = 1), else from their
+            // buffers (the other pair of bindings gets stand-ins).
             if cx.cpu_subgroups_of_8() && group.is_multiple_of(4) {
-                let key = with_act(cx, KernelKey::new(Entry::RmsSg4).subgroups(true));
-                let binds = [vec![(7, x), (8, w), (9, out.clone())], tables.to_vec()].concat();
-                cx.push(key, binds, Params::of(&p), cx.grid(rows.div_ceil(8)));
+                let (x4, w4, xt, wt, tex) = match row_texture(cx, x.clone(), *group, rows) {
+                    Some(xt) => {
+                        let wt = match affine {
+                            true => cx.operand_texture(node.inputs[1], w, *group, group / 4, 1, OPERAND_SLOT),
+                            false => xt.clone(),
+                        };
+                        (dummy.clone(), dummy, xt, wt, 1)
+                    }
+                    None => {
+                        let stand_in = cx.x_texture(1, 1).view.clone();
+                        (x, w, stand_in.clone(), stand_in, 0)
+                    }
+                };
+                let key = with_epilogue(cx, KernelKey::new(Entry::RmsSg4).subgroups(true)).with("ROW_TEX", tex);
+                let binds = [vec![(7, x4), (8, w4), (9, out.clone())], tables.to_vec()].concat();
+                cx.push_tex(key, binds, vec![(10, xt), (11, wt)], Params::of(&p), cx.grid(rows.div_ceil(8)));
                 return Ok(());
             }
             ((Entry::RmsWg, Entry::RmsRow), Params::of(&p), rows, [vec![(1, x), (2, w), (3, out.clone())], tables.to_vec()].concat())
@@ -183,7 +185,7 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
         Tiling::Gpu => (KernelKey::new(wg).subgroups(cx.variants.use_subgroups()), cx.grid(rows)),
         Tiling::Cpu | Tiling::Naive => (KernelKey::new(row), cx.grid(rows.div_ceil(64))),
     };
-    cx.push(with_act(cx, key), binds, params, groups);
+    cx.push(with_epilogue(cx, key), binds, params, groups);
     Ok(())
 }
 
@@ -197,7 +199,7 @@ fn row_texture(cx: &mut LowerCx, x: wgpu::Buffer, d: usize, rows: usize) -> Opti
 
 /// The norm's fused epilogue (`epilogue.rs`) as pipeline constants, set only where there is one
 /// (only RMSNorm takes one): an activation (`NORM_ACT`) or an interleaved rope (`NORM_ROPE`).
-fn with_act(cx: &LowerCx, key: KernelKey) -> KernelKey {
+fn with_epilogue(cx: &LowerCx, key: KernelKey) -> KernelKey {
     let key = match cx.epilogues.act_param(cx.current) {
         0 => key,
         a => key.with("NORM_ACT", a),
