@@ -424,7 +424,7 @@ fn print_gpu_attention(gpu: &WgpuBackend, quick: bool) {
         if quick { &[(128, 128, 64, false)] } else { &[(128, 128, 64, false), (512, 512, 64, true), (256, 256, 128, false)] };
     let cases: Vec<_> = shapes
         .iter()
-        .map(|&(lq, lk, d, causal)| attention_case(2048 / d / 2, d, lq, lk, causal))
+        .map(|&(lq, lk, d, causal)| attention_case(1024 / d, d, lq, lk, causal)) // 16 heads at d = 64
         .filter(|c| c.name.contains(only.as_str()))
         .collect();
     if cases.is_empty() {

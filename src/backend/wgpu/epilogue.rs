@@ -117,7 +117,7 @@ impl Epilogues {
                         _ => false,
                     };
                     let tables = cos < x && sin < x && !is_view(cos) && !is_view(sin);
-                    if cfg.pairing == RopePairing::Interleaved && sole_rms(x) && aligned && tables && act[x].is_none() {
+                    if cfg.pairing == RopePairing::Interleaved && sole_rms(x) && aligned && tables {
                         rope[x] = Some(RopeFold { cos, sin, cfg });
                         folded_into[i] = Some(x);
                     }

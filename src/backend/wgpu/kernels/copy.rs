@@ -46,58 +46,47 @@ impl<'a> Strided<'a> {
 
 /// One strided copy of `shape` elements from src to dst: in vec4s where the innermost axis is
 /// contiguous on both sides and it, every other stride and both offsets are multiples of 4 (the
-/// channel slices and concats of the models), else value by value.
+/// channel slices and concats of the models), else value by value. The vec4 copy is the same copy
+/// counted in units of 4 values: the innermost extent, the other strides and the offsets / 4.
 fn strided(cx: &mut LowerCx, shape: &[usize], src: Strided, dst: Strided) -> Result<()> {
     if shape.len() > 6 {
         crate::bail!(Unsupported, "copy of rank {} > 6", shape.len());
     }
-    let (entry, shape, src_strides, dst_strides, src_offset, dst_offset, binds) = match in_vec4s(shape, &src, &dst) {
-        Some((shape4, ss, ds)) => {
-            (Entry::CopyStrided4, shape4, ss, ds, src.offset / 4, dst.offset / 4, vec![(4, src.buf.clone()), (5, dst.buf.clone())])
-        }
-        None => (
-            Entry::CopyStrided,
-            shape.to_vec(),
-            src.strides.to_vec(),
-            dst.strides.to_vec(),
-            src.offset,
-            dst.offset,
-            vec![(1, src.buf.clone()), (3, dst.buf.clone())],
-        ),
+    let (entry, unit, binds) = match in_vec4s(shape, &src, &dst) {
+        true => (Entry::CopyStrided4, 4, vec![(4, src.buf.clone()), (5, dst.buf.clone())]),
+        false => (Entry::CopyStrided, 1, vec![(1, src.buf.clone()), (3, dst.buf.clone())]),
     };
+    let inner = shape.len().saturating_sub(1);
+    let in_units = |v: &[usize]| -> Vec<usize> { v.iter().enumerate().map(|(a, &x)| if a == inner { x } else { x / unit }).collect() };
+    let mut shape = shape.to_vec();
+    if let Some(last) = shape.last_mut() {
+        *last /= unit;
+    }
     let n: usize = shape.iter().product();
     let p = Params::of(&StridedCopyParams {
         n: u(n),
         rank: u(shape.len()),
-        src_offset: u(src_offset),
-        dst_offset: u(dst_offset),
+        src_offset: u(src.offset / unit),
+        dst_offset: u(dst.offset / unit),
         shape: axes(&shape, 1),
-        src_strides: axes(&src_strides, 0),
-        dst_strides: axes(&dst_strides, 0),
+        src_strides: axes(&in_units(src.strides), 0),
+        dst_strides: axes(&in_units(dst.strides), 0),
     });
     let groups = cx.grid(n.div_ceil(256));
     cx.push(KernelKey::new(entry), binds, p, groups);
     Ok(())
 }
 
-/// The copy's shape and strides counted in vec4s, where it can be done in them (`strided`).
-fn in_vec4s(shape: &[usize], src: &Strided, dst: &Strided) -> Option<(Vec<usize>, Vec<usize>, Vec<usize>)> {
-    let r = shape.len();
-    let inner = r.checked_sub(1)?;
+/// Whether the copy can go in vec4s (`strided`).
+fn in_vec4s(shape: &[usize], src: &Strided, dst: &Strided) -> bool {
+    let Some(inner) = shape.len().checked_sub(1) else { return false };
     let fours = |v: &[usize]| v.iter().all(|x| x.is_multiple_of(4));
-    let ok = shape[inner].is_multiple_of(4)
+    shape[inner].is_multiple_of(4)
         && src.strides[inner] == 1
         && dst.strides[inner] == 1
         && fours(&src.strides[..inner])
         && fours(&dst.strides[..inner])
-        && fours(&[src.offset, dst.offset]);
-    if !ok {
-        return None;
-    }
-    let quarter = |v: &[usize]| -> Vec<usize> { v.iter().enumerate().map(|(a, &x)| if a == inner { x } else { x / 4 }).collect() };
-    let mut shape4 = shape.to_vec();
-    shape4[inner] /= 4;
-    Some((shape4, quarter(src.strides), quarter(dst.strides)))
+        && fours(&[src.offset, dst.offset])
 }
 
 pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], out: &wgpu::Buffer) -> Result<()> {
