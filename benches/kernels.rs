@@ -138,7 +138,8 @@ fn norm_case(rows: usize, d: usize) -> BenchCase {
 }
 
 /// A channel slice of a fused projection (the delta rule's q of Qwen3.5-2B's [len, 6144] q/k/v
-/// split: channels 2048 .. 4096): one strided copy, in vec4s where the strides allow.
+/// split: channels 2048 .. 4096): one strided copy, in vec4s where the strides allow, or (CPU
+/// adapters) one buffer copy per row.
 fn slice_case(len: usize, c: usize) -> BenchCase {
     let mut rng = Rng::new(12);
     let ws = WeightStore::new();
@@ -154,6 +155,31 @@ fn slice_case(len: usize, c: usize) -> BenchCase {
         name: format!("slice {len}x{c} [c/3, 2c/3)"),
         flops: 0.0,
         bytes: 8.0 * (len * c / 3) as f64,
+        weights: ws,
+        graph,
+        inputs: ins,
+        gemm: None,
+        cpu_ref: true,
+    }
+}
+
+/// The head permute of an attention's q ([len, heads, d] -> [heads, len, d]): a vec4 copy with
+/// both outer axes on the grid (`copy_rows4`).
+fn permute_case(len: usize, heads: usize, d: usize) -> BenchCase {
+    let mut rng = Rng::new(13);
+    let ws = WeightStore::new();
+    let mut ins = Tensors::new();
+    let graph = {
+        let mut b = GraphBuilder::new(&ws);
+        let x = input(&mut b, &mut ins, &mut rng, "x", &[1, len, heads, d]);
+        let y = b.permute(x, &[0, 2, 1, 3]).unwrap();
+        b.output("y", y);
+        b.finish()
+    };
+    BenchCase {
+        name: format!("permute {len}x{heads}x{d} -> heads first"),
+        flops: 0.0,
+        bytes: 8.0 * (len * heads * d) as f64,
         weights: ws,
         graph,
         inputs: ins,
@@ -350,6 +376,7 @@ fn cases(quick: bool) -> Vec<BenchCase> {
     v.push(conv3d_case(1, 64, 64, 128, 128));
     v.push(norm_case(256, 2048));
     v.push(slice_case(256, 6144));
+    v.push(permute_case(256, 16, 128));
     v.push(conv1d_case(600, 6144));
     v.push(sampler_case(2, 704, 128));
     v.push(launch_case());

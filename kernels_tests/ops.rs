@@ -2,6 +2,7 @@
 //! non-multiples of every tile), each with its tolerance.
 
 use crate::harness::*;
+use sgwam::backend::wgpu::Variants;
 use sgwam::graph::*;
 use sgwam::tensor::{DType, Rng, Tensor};
 use sgwam::weights::WeightStore;
@@ -685,6 +686,39 @@ fn permute_slice_concat() {
             b.output(name, v);
         }
     }));
+}
+
+/// Copies over collapsed axes (size-1 axes dropped, axes both sides step over as one merged):
+/// long contiguous blocks (buffer copies where the adapter takes them), vec4 copies of rank ≤ 3
+/// with their outer axes on the grid and an innermost run past one 64-lane group, a rank-5 vec4
+/// permute and a value-by-value one.
+#[test]
+fn copies_over_collapsed_axes() {
+    let case = Case::build("copies over collapsed axes", 0.0, WeightStore::new(), |b, ins, rng| {
+        let x = rand_input(b, ins, rng, "x", &[3, 40, 300], 1.0);
+        let y = rand_input(b, ins, rng, "y", &[2, 64, 128], 1.0);
+        let z = rand_input(b, ins, rng, "z", &[3, 5, 7, 304], 1.0);
+        let w = rand_input(b, ins, rng, "w", &[2, 3, 4, 5, 8], 1.0);
+        let rows = b.slice(x, 2, 20, 272).unwrap(); // 120 blocks of 272
+        let whole = b.concat(&[y, y], 0).unwrap(); // one block each
+        let grid = b.permute(z, &[1, 0, 2, 3]).unwrap(); // [5, 3, 7·304] in vec4s: 532 a run
+        let rank5 = b.permute(w, &[2, 0, 3, 1, 4]).unwrap(); // no axes merge
+        let values = b.permute(z, &[0, 1, 3, 2]).unwrap(); // innermost axis moved
+        for (name, v) in [("rows", rows), ("whole", whole), ("grid", grid), ("rank5", rank5), ("values", values)] {
+            b.output(name, v);
+        }
+    });
+    case.check();
+    // Where the adapter copies buffers (CPU adapters), the slice is 120 copies and the concat 2.
+    let be = cpu_adapter();
+    let copying = Variants::all_supported(be.gpu.features).into_iter().find(|v| v.copies).expect("a CPU adapter copies buffers");
+    let n = |v: Variants| {
+        let e = be.with_variants(v).compile_exec(&case.graph, &case.weights).unwrap();
+        (e.stats.dispatches - e.stats.copies, e.stats.copies)
+    };
+    assert_eq!(n(copying), (3, 122), "[{}]: the slice and the concat as buffer copies", copying.describe());
+    let plain = Variants { copies: false, ..copying };
+    assert_eq!(n(plain), (6, 0), "[{}]: one dispatch per copy", plain.describe());
 }
 
 #[test]

@@ -15,6 +15,11 @@ struct StridedCopyParams {
     shape: array<vec4<u32>, 2>,
     src_strides: array<vec4<u32>, 2>,
     dst_strides: array<vec4<u32>, 2>,
+    // copy_rows4: log2 of the lanes per innermost run (a power of two up to 64).
+    lanes_log2: u32,
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
 }
 @group(0) @binding(0) var<uniform> CP: StridedCopyParams;
 
@@ -56,6 +61,21 @@ fn copy_strided4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups)
     if (i >= CP.n) { return; }
     let so = strided_at(i);
     DST4[so.y] = SRC4[so.x];
+}
+
+// copy_strided4 without a division per value: the innermost axis (contiguous on both sides)
+// along x, the next two along the grid's y and z, so each value's place comes from its workgroup
+// id and two multiplies. A run shorter than 64 lanes shares a workgroup with the next rows
+// (2^lanes_log2 lanes a run, the lowering's choice); shape and strides padded to rank 3.
+@compute @workgroup_size(64)
+fn copy_rows4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let lanes = 1u << CP.lanes_log2;
+    let x = wid.x * lanes + (lid & (lanes - 1u));
+    let y = (wid.y << (6u - CP.lanes_log2)) + (lid >> CP.lanes_log2);
+    if (x >= CP.shape[0][2] || y >= CP.shape[0][1]) { return; }
+    let s = CP.src_offset + wid.z * CP.src_strides[0][0] + y * CP.src_strides[0][1] + x;
+    let o = CP.dst_offset + wid.z * CP.dst_strides[0][0] + y * CP.dst_strides[0][1] + x;
+    DST4[o] = SRC4[s];
 }
 
 // Rows [row0, row0 + rows) of a table chunk; ids outside are left to other chunks.

@@ -32,16 +32,20 @@ struct Recorded {
     node: Arc<str>,
 }
 
-/// A recorded command: a dispatch with its bind group, or a buffer-to-texture copy (outside any
-/// compute pass).
+/// A recorded command: a dispatch with its bind group, or a buffer-to-texture or buffer-to-buffer
+/// copy (outside any compute pass).
 enum Step {
     Dispatch { pipeline: Arc<wgpu::ComputePipeline>, bind_group: wgpu::BindGroup, groups: [u32; 3] },
     Copy(kernels::TextureCopy),
+    BufferCopy(kernels::BufferCopy),
 }
 
 impl Step {
     /// Encodes a copy (`Step::Copy`); dispatches go through `dispatch`.
     fn copy(&self, enc: &mut wgpu::CommandEncoder) {
+        if let Step::BufferCopy(c) = self {
+            enc.copy_buffer_to_buffer(&c.src, c.src_offset, &c.dst, c.dst_offset, c.bytes);
+        }
         if let Step::Copy(c) = self {
             enc.copy_buffer_to_texture(
                 wgpu::TexelCopyBufferInfo {
@@ -61,7 +65,7 @@ impl Step {
         }
     }
     fn is_copy(&self) -> bool {
-        matches!(self, Step::Copy(_))
+        matches!(self, Step::Copy(_) | Step::BufferCopy(_))
     }
 }
 
@@ -93,7 +97,8 @@ pub struct CompileOptions {
 pub struct PlanStats {
     /// Commands a run records: kernel dispatches and the `copies` among them.
     pub dispatches: usize,
-    /// Buffer-to-texture copies (`kernels::Command::Copy`), each also counted in `dispatches`.
+    /// Device copies (buffer to texture, `kernels::Command::Copy`, and buffer to buffer,
+    /// `kernels::Command::BufferCopy`), each also counted in `dispatches`.
     pub copies: usize,
     pub activation_slots: usize,
     /// Activation slots at their peak plus the x textures of the texture linears.
@@ -645,6 +650,10 @@ fn record(
         let d = match c {
             kernels::Command::Copy(copy) => {
                 recorded.push(Recorded { step: Step::Copy(copy), op, kernel: "copy_to_texture", node });
+                continue;
+            }
+            kernels::Command::BufferCopy(copy) => {
+                recorded.push(Recorded { step: Step::BufferCopy(copy), op, kernel: "copy_buffer", node });
                 continue;
             }
             kernels::Command::Dispatch(d) => d,

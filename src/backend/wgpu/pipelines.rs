@@ -206,6 +206,8 @@ entries! {
     CopyStrided = Copy "copy_strided" copy::StridedCopyParams;
     /// copy_strided over vec4s (innermost axis contiguous, strides and offsets % 4 == 0).
     CopyStrided4 = Copy "copy_strided4" copy::StridedCopyParams;
+    /// copy_strided4 of rank ≤ 3 with the outer two axes on the grid's z and y.
+    CopyRows4 = Copy "copy_rows4" copy::StridedCopyParams;
     Gather = Copy "gather" copy::GatherParams;
     Conv1dCausal = Conv1d "conv1d_causal" conv1d::CausalConv1dParams;
     Conv1dCausal4 = Conv1d "conv1d_causal4" conv1d::CausalConv1dParams;

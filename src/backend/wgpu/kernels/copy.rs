@@ -19,6 +19,10 @@ kernel_params! {
         shape: [[u32; 4]; 2],
         src_strides: [[u32; 4]; 2],
         dst_strides: [[u32; 4]; 2],
+        lanes_log2: u32,
+        _pad0: u32,
+        _pad1: u32,
+        _pad2: u32,
     }
 
     /// n_ids rows of d values from table rows [row0, row0 + rows) of one chunk (`dtype_code`).
@@ -44,37 +48,101 @@ impl<'a> Strided<'a> {
     }
 }
 
-/// One strided copy of `shape` elements from src to dst: in vec4s where the innermost axis is
-/// contiguous on both sides and it, every other stride and both offsets are multiples of 4 (the
-/// channel slices and concats of the models), else value by value. The vec4 copy is the same copy
-/// counted in units of 4 values: the innermost extent, the other strides and the offsets / 4.
+/// One strided copy of `shape` elements from src to dst, over the fewest axes that describe it
+/// (`collapse`). Where it is a few long contiguous blocks and the adapter copies buffers faster
+/// than a dispatch moves values (`LowerCx::copies_blocks`), a buffer copy each. Else a dispatch:
+/// in vec4s where the innermost axis is contiguous on both sides and it, every other stride and
+/// both offsets are multiples of 4 (the channel slices and concats of the models), else value by
+/// value; the vec4 copy is the same copy counted in units of 4 values (the innermost extent, the
+/// other strides and the offsets / 4). A vec4 copy of rank ≤ 3 puts its outer axes on the grid
+/// (`copy_rows4`: no division per value); the others find each value's place by dividing its
+/// index (`copy_strided`, `copy_strided4`).
 fn strided(cx: &mut LowerCx, shape: &[usize], src: Strided, dst: Strided) -> Result<()> {
+    let (shape, ss, ds) = collapse(shape, src.strides, dst.strides);
+    let (src, dst) = (Strided::new(src.buf, &ss, src.offset), Strided::new(dst.buf, &ds, dst.offset));
     if shape.len() > 6 {
         crate::bail!(Unsupported, "copy of rank {} > 6", shape.len());
     }
-    let (entry, unit, binds) = match in_vec4s(shape, &src, &dst) {
-        true => (Entry::CopyStrided4, 4, vec![(4, src.buf.clone()), (5, dst.buf.clone())]),
-        false => (Entry::CopyStrided, 1, vec![(1, src.buf.clone()), (3, dst.buf.clone())]),
-    };
-    let inner = shape.len().saturating_sub(1);
-    let in_units = |v: &[usize]| -> Vec<usize> { v.iter().enumerate().map(|(a, &x)| if a == inner { x } else { x / unit }).collect() };
-    let mut shape = shape.to_vec();
-    if let Some(last) = shape.last_mut() {
-        *last /= unit;
+    if let Some((blocks, len)) = contiguous_blocks(&shape, &src, &dst).filter(|&(b, l)| cx.copies_blocks(b, l)) {
+        let (s0, d0) = if blocks > 1 { (src.strides[0], dst.strides[0]) } else { (0, 0) };
+        for b in 0..blocks {
+            cx.copy_block(src.buf, 4 * (src.offset + b * s0), dst.buf, 4 * (dst.offset + b * d0), 4 * len);
+        }
+        return Ok(());
     }
+    let unit = if in_vec4s(&shape, &src, &dst) { 4 } else { 1 };
+    let inner = shape.len() - 1;
+    let in_units = |v: &[usize]| -> Vec<usize> { v.iter().enumerate().map(|(a, &x)| if a == inner { x } else { x / unit }).collect() };
+    let (mut shape, mut sst, mut dst_st) = (shape.clone(), in_units(src.strides), in_units(dst.strides));
+    shape[inner] /= unit;
     let n: usize = shape.iter().product();
+    // copy_rows4 (vec4s, rank ≤ 3 padded to 3): 2^lanes_log2 lanes a run, the fewest that cover
+    // it up to 64, and a workgroup over the 64 / lanes runs of consecutive rows.
+    let lanes_log2 = shape[inner].next_power_of_two().trailing_zeros().min(6);
+    let mut rows4 = unit == 4 && shape.len() <= 3;
+    while rows4 && shape.len() < 3 {
+        shape.insert(0, 1);
+        sst.insert(0, 0);
+        dst_st.insert(0, 0);
+    }
+    let grid = match shape[..] {
+        [z, y, x] => [x.div_ceil(1 << lanes_log2), y.div_ceil(1 << (6 - lanes_log2)), z],
+        _ => [0; 3],
+    };
+    rows4 &= grid.iter().all(|&g| g <= cx.max_groups as usize);
+    let (entry, binds, groups) = match (rows4, unit) {
+        (true, _) => (Entry::CopyRows4, [(4, src.buf), (5, dst.buf)], grid.map(u)),
+        (false, 4) => (Entry::CopyStrided4, [(4, src.buf), (5, dst.buf)], cx.grid(n.div_ceil(256))),
+        _ => (Entry::CopyStrided, [(1, src.buf), (3, dst.buf)], cx.grid(n.div_ceil(256))),
+    };
     let p = Params::of(&StridedCopyParams {
         n: u(n),
         rank: u(shape.len()),
         src_offset: u(src.offset / unit),
         dst_offset: u(dst.offset / unit),
         shape: axes(&shape, 1),
-        src_strides: axes(&in_units(src.strides), 0),
-        dst_strides: axes(&in_units(dst.strides), 0),
+        src_strides: axes(&sst, 0),
+        dst_strides: axes(&dst_st, 0),
+        lanes_log2,
+        ..Default::default()
     });
-    let groups = cx.grid(n.div_ceil(256));
+    let binds = binds.into_iter().map(|(b, buf)| (b, buf.clone())).collect();
     cx.push(KernelKey::new(entry), binds, p, groups);
     Ok(())
+}
+
+/// The same copy over fewer axes: size-1 axes dropped, and each axis merged into the next where
+/// both sides step over it as over one longer axis (the division per axis is what costs).
+fn collapse(shape: &[usize], src: &[usize], dst: &[usize]) -> (Vec<usize>, Vec<usize>, Vec<usize>) {
+    let (mut sh, mut ss, mut ds): (Vec<usize>, Vec<usize>, Vec<usize>) = (vec![], vec![], vec![]);
+    for a in (0..shape.len()).rev() {
+        if shape[a] == 1 {
+            continue;
+        }
+        match (sh.first(), ss.first(), ds.first()) {
+            (Some(&n), Some(&s), Some(&d)) if src[a] == n * s && dst[a] == n * d => sh[0] *= shape[a],
+            _ => {
+                sh.insert(0, shape[a]);
+                ss.insert(0, src[a]);
+                ds.insert(0, dst[a]);
+            }
+        }
+    }
+    if sh.is_empty() {
+        // One value (or an empty shape): a rank-1 copy of one.
+        return (vec![shape.iter().product()], vec![1], vec![1]);
+    }
+    (sh, ss, ds)
+}
+
+/// (blocks, values each) where a collapsed copy is contiguous blocks on both sides: one block,
+/// or rows whose innermost axis has stride 1 on both.
+fn contiguous_blocks(shape: &[usize], src: &Strided, dst: &Strided) -> Option<(usize, usize)> {
+    match shape.len() {
+        1 if src.strides[0] == 1 && dst.strides[0] == 1 => Some((1, shape[0])),
+        2 if src.strides[1] == 1 && dst.strides[1] == 1 => Some((shape[0], shape[1])),
+        _ => None,
+    }
 }
 
 /// Whether the copy can go in vec4s (`strided`).

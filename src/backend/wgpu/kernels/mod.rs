@@ -51,11 +51,22 @@ pub struct TextureCopy {
     pub rows: u32,
 }
 
+/// A device copy of `bytes` from `src` at `src_offset` to `dst` at `dst_offset`: one contiguous
+/// block of a strided copy (`copy::strided`), which lavapipe does as a memcpy.
+pub struct BufferCopy {
+    pub src: wgpu::Buffer,
+    pub src_offset: u64,
+    pub dst: wgpu::Buffer,
+    pub dst_offset: u64,
+    pub bytes: u64,
+}
+
 /// What a lowering records: a dispatch, or a copy between dispatches (which ends the compute
 /// pass; the executor opens the next).
 pub enum Command {
     Dispatch(Box<Dispatch>),
     Copy(TextureCopy),
+    BufferCopy(BufferCopy),
 }
 
 /// Where a node's value lives.
@@ -86,6 +97,11 @@ pub struct XTexture {
 
 /// The fewest values a row kernel copies into a texture (`LowerCx::worth_copying`).
 const ROW_COPY_MIN_VALUES: usize = 16 * 1024;
+
+/// The most buffer copies one strided copy becomes, and the fewest f32s each copies
+/// (`LowerCx::copies_blocks`).
+const MAX_COPY_BLOCKS: usize = 1024;
+const MIN_COPY_BLOCK: usize = 256;
 
 /// The `LowerCx::packed_textures` slot of `operand_texture`'s computed operands.
 pub const OPERAND_SLOT: u8 = 8;
@@ -199,6 +215,25 @@ impl LowerCx<'_> {
     /// the copy replaces (`pack_texture`) are dispatches anyway and always copy.
     pub fn worth_copying(&self, values: usize) -> bool {
         values >= ROW_COPY_MIN_VALUES
+    }
+
+    /// Whether a strided copy of `blocks` contiguous blocks of `len` f32s goes as that many buffer
+    /// copies instead of a copy dispatch: CPU adapters (a memcpy each, where the dispatch loads and
+    /// stores lane by lane) with blocks long enough to pay for a command and enough values in all
+    /// to pay for the compute pass the copies end (`worth_copying`).
+    pub fn copies_blocks(&self, blocks: usize, len: usize) -> bool {
+        self.variants.copies && blocks <= MAX_COPY_BLOCKS && len >= MIN_COPY_BLOCK && self.worth_copying(blocks * len)
+    }
+
+    /// Copies `bytes` from `src` at `src_offset` to `dst` at `dst_offset` (`copies_blocks`).
+    pub fn copy_block(&mut self, src: &wgpu::Buffer, src_offset: usize, dst: &wgpu::Buffer, dst_offset: usize, bytes: usize) {
+        self.out.push(Command::BufferCopy(BufferCopy {
+            src: src.clone(),
+            src_offset: src_offset as u64,
+            dst: dst.clone(),
+            dst_offset: dst_offset as u64,
+            bytes: bytes as u64,
+        }));
     }
 
     /// A copy of `rows` rows of `width` texels from the start of `src` into `texture`.
