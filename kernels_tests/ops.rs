@@ -551,9 +551,11 @@ fn ada_rows_read_in_place_by_modulate_and_gated_residual() {
         case.check();
         // The ada add, the one copied slice (m[4], for the unary), 2 modulates, 2 gated
         // residuals, the add, the unary, the mul: the other five slices run no dispatch.
-        let exec = gpu().compile_exec(&case.graph, &case.weights).unwrap();
-        // (CPU adapters copy x of a modulate into a texture where its rows allow: not counted.)
-        assert_eq!(exec.stats.dispatches - exec.stats.copies, 9, "{name}: five of six slices are views");
+        // Without device copies (CPU adapters copy x of a modulate into a texture where its rows
+        // allow, and the copied slice's rows by the copy engine), so that every copy is a dispatch.
+        let exec = gpu().with_variants(Variants { copies: false, ..gpu().variants }).compile_exec(&case.graph, &case.weights).unwrap();
+        assert_eq!(exec.stats.copies, 0);
+        assert_eq!(exec.stats.dispatches, 9, "{name}: five of six slices are views");
     }
 }
 
@@ -689,36 +691,39 @@ fn permute_slice_concat() {
 }
 
 /// Copies over collapsed axes (size-1 axes dropped, axes both sides step over as one merged):
-/// long contiguous blocks (buffer copies where the adapter takes them), vec4 copies of rank ≤ 3
-/// with their outer axes on the grid and an innermost run past one 64-lane group, a rank-5 vec4
-/// permute and a value-by-value one.
+/// contiguous blocks (the device's copies where the adapter takes them: one block, or rows whose
+/// pitches allow), vec4 copies of rank ≤ 3 with their outer axes on the grid and an innermost run
+/// past one 64-lane group, a rank-5 vec4 permute and a value-by-value one.
 #[test]
 fn copies_over_collapsed_axes() {
     let case = Case::build("copies over collapsed axes", 0.0, WeightStore::new(), |b, ins, rng| {
-        let x = rand_input(b, ins, rng, "x", &[3, 40, 300], 1.0);
+        let x = rand_input(b, ins, rng, "x", &[3, 40, 320], 1.0);
+        let u = rand_input(b, ins, rng, "u", &[3, 40, 300], 1.0);
         let y = rand_input(b, ins, rng, "y", &[2, 64, 128], 1.0);
         let z = rand_input(b, ins, rng, "z", &[3, 5, 7, 304], 1.0);
         let w = rand_input(b, ins, rng, "w", &[2, 3, 4, 5, 8], 1.0);
-        let rows = b.slice(x, 2, 20, 272).unwrap(); // 120 blocks of 272
+        let rows = b.slice(x, 2, 64, 256).unwrap(); // 120 rows of 256, pitches of 320 and 256
+        let unaligned = b.slice(u, 2, 20, 272).unwrap(); // a pitch of 300: a dispatch
         let whole = b.concat(&[y, y], 0).unwrap(); // one block each
         let grid = b.permute(z, &[1, 0, 2, 3]).unwrap(); // [5, 3, 7·304] in vec4s: 532 a run
         let rank5 = b.permute(w, &[2, 0, 3, 1, 4]).unwrap(); // no axes merge
         let values = b.permute(z, &[0, 1, 3, 2]).unwrap(); // innermost axis moved
-        for (name, v) in [("rows", rows), ("whole", whole), ("grid", grid), ("rank5", rank5), ("values", values)] {
+        for (name, v) in [("rows", rows), ("unaligned", unaligned), ("whole", whole), ("grid", grid), ("rank5", rank5), ("values", values)]
+        {
             b.output(name, v);
         }
     });
     case.check();
-    // Where the adapter copies buffers (CPU adapters), the slice is 120 copies and the concat 2.
+    // Where the adapter copies (CPU adapters), the aligned slice is one copy and the concat two.
     let be = cpu_adapter();
-    let copying = Variants::all_supported(be.gpu.features).into_iter().find(|v| v.copies).expect("a CPU adapter copies buffers");
+    let copying = Variants::all_supported(be.gpu.features).into_iter().find(|v| v.copies).expect("a CPU adapter copies");
     let n = |v: Variants| {
         let e = be.with_variants(v).compile_exec(&case.graph, &case.weights).unwrap();
         (e.stats.dispatches - e.stats.copies, e.stats.copies)
     };
-    assert_eq!(n(copying), (3, 122), "[{}]: the slice and the concat as buffer copies", copying.describe());
+    assert_eq!(n(copying), (4, 3), "[{}]: the aligned slice and the concat as device copies", copying.describe());
     let plain = Variants { copies: false, ..copying };
-    assert_eq!(n(plain), (6, 0), "[{}]: one dispatch per copy", plain.describe());
+    assert_eq!(n(plain), (7, 0), "[{}]: one dispatch per copy", plain.describe());
 }
 
 #[test]

@@ -37,14 +37,24 @@ struct Recorded {
 enum Step {
     Dispatch { pipeline: Arc<wgpu::ComputePipeline>, bind_group: wgpu::BindGroup, groups: [u32; 3] },
     Copy(kernels::TextureCopy),
-    BufferCopy(kernels::BufferCopy),
+    Blocks(kernels::BlockCopy),
 }
 
 impl Step {
     /// Encodes a copy (`Step::Copy`); dispatches go through `dispatch`.
     fn copy(&self, enc: &mut wgpu::CommandEncoder) {
-        if let Step::BufferCopy(c) = self {
-            enc.copy_buffer_to_buffer(&c.src, c.src_offset, &c.dst, c.dst_offset, c.bytes);
+        if let Step::Blocks(c) = self {
+            let Some(t) = &c.bounce else {
+                enc.copy_buffer_to_buffer(&c.src, c.src_offset, &c.dst, c.dst_offset, c.row_bytes as u64);
+                return;
+            };
+            let rows = |buffer, offset, pitch| wgpu::TexelCopyBufferInfo {
+                buffer,
+                layout: wgpu::TexelCopyBufferLayout { offset, bytes_per_row: Some(pitch), rows_per_image: None },
+            };
+            let size = wgpu::Extent3d { width: c.row_bytes / 16, height: c.rows, depth_or_array_layers: 1 };
+            enc.copy_buffer_to_texture(rows(&c.src, c.src_offset, c.src_pitch), t.as_image_copy(), size);
+            enc.copy_texture_to_buffer(t.as_image_copy(), rows(&c.dst, c.dst_offset, c.dst_pitch), size);
         }
         if let Step::Copy(c) = self {
             enc.copy_buffer_to_texture(
@@ -65,7 +75,7 @@ impl Step {
         }
     }
     fn is_copy(&self) -> bool {
-        matches!(self, Step::Copy(_) | Step::BufferCopy(_))
+        matches!(self, Step::Copy(_) | Step::Blocks(_))
     }
 }
 
@@ -97,8 +107,8 @@ pub struct CompileOptions {
 pub struct PlanStats {
     /// Commands a run records: kernel dispatches and the `copies` among them.
     pub dispatches: usize,
-    /// Device copies (buffer to texture, `kernels::Command::Copy`, and buffer to buffer,
-    /// `kernels::Command::BufferCopy`), each also counted in `dispatches`.
+    /// Device copies (buffer to texture, `kernels::Command::Copy`, and strided block copies,
+    /// `kernels::Command::Blocks`), each also counted in `dispatches`.
     pub copies: usize,
     pub activation_slots: usize,
     /// Activation slots at their peak plus the x textures of the texture linears.
@@ -652,8 +662,8 @@ fn record(
                 recorded.push(Recorded { step: Step::Copy(copy), op, kernel: "copy_to_texture", node });
                 continue;
             }
-            kernels::Command::BufferCopy(copy) => {
-                recorded.push(Recorded { step: Step::BufferCopy(copy), op, kernel: "copy_buffer", node });
+            kernels::Command::Blocks(copy) => {
+                recorded.push(Recorded { step: Step::Blocks(copy), op, kernel: "copy_blocks", node });
                 continue;
             }
             kernels::Command::Dispatch(d) => d,

@@ -49,8 +49,8 @@ impl<'a> Strided<'a> {
 }
 
 /// One strided copy of `shape` elements from src to dst, over the fewest axes that describe it
-/// (`collapse`). Where it is a few long contiguous blocks and the adapter copies buffers faster
-/// than a dispatch moves values (`LowerCx::copies_blocks`), a buffer copy each. Else a dispatch:
+/// (`collapse`). Where it is contiguous blocks (one, or rows) that the adapter copies faster
+/// than a dispatch moves values, the device's copies (`LowerCx::copy_blocks`). Else a dispatch:
 /// in vec4s where the innermost axis is contiguous on both sides and it, every other stride and
 /// both offsets are multiples of 4 (the channel slices and concats of the models), else value by
 /// value; the vec4 copy is the same copy counted in units of 4 values (the innermost extent, the
@@ -63,12 +63,11 @@ fn strided(cx: &mut LowerCx, shape: &[usize], src: Strided, dst: Strided) -> Res
     if shape.len() > 6 {
         crate::bail!(Unsupported, "copy of rank {} > 6", shape.len());
     }
-    if let Some((blocks, len)) = contiguous_blocks(&shape, &src, &dst).filter(|&(b, l)| cx.copies_blocks(b, l)) {
-        let (s0, d0) = if blocks > 1 { (src.strides[0], dst.strides[0]) } else { (0, 0) };
-        for b in 0..blocks {
-            cx.copy_block(src.buf, 4 * (src.offset + b * s0), dst.buf, 4 * (dst.offset + b * d0), 4 * len);
+    if let Some((rows, len)) = contiguous_blocks(&shape, &src, &dst) {
+        let (ss, ds) = if rows > 1 { (src.strides[0], dst.strides[0]) } else { (len, len) };
+        if cx.copy_blocks(src.buf, src.offset, ss, dst.buf, dst.offset, ds, len, rows) {
+            return Ok(());
         }
-        return Ok(());
     }
     let unit = if in_vec4s(&shape, &src, &dst) { 4 } else { 1 };
     let inner = shape.len() - 1;

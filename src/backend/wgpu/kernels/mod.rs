@@ -51,14 +51,20 @@ pub struct TextureCopy {
     pub rows: u32,
 }
 
-/// A device copy of `bytes` from `src` at `src_offset` to `dst` at `dst_offset`: one contiguous
-/// block of a strided copy (`copy::strided`), which lavapipe does as a memcpy.
-pub struct BufferCopy {
+/// `rows` rows of `row_bytes` from `src` (at `src_offset`, `src_pitch` bytes apart) to `dst` (at
+/// `dst_offset`, `dst_pitch` apart) by the device's copies, not a dispatch (`copy::strided` on
+/// CPU adapters, which do them as memcpys): one buffer copy for one row, else two through
+/// `bounce` (buffer to texture, texture to buffer: WebGPU's only copies with a row pitch).
+pub struct BlockCopy {
     pub src: wgpu::Buffer,
     pub src_offset: u64,
+    pub src_pitch: u32,
     pub dst: wgpu::Buffer,
     pub dst_offset: u64,
-    pub bytes: u64,
+    pub dst_pitch: u32,
+    pub row_bytes: u32,
+    pub rows: u32,
+    pub bounce: Option<wgpu::Texture>,
 }
 
 /// What a lowering records: a dispatch, or a copy between dispatches (which ends the compute
@@ -66,7 +72,7 @@ pub struct BufferCopy {
 pub enum Command {
     Dispatch(Box<Dispatch>),
     Copy(TextureCopy),
-    BufferCopy(BufferCopy),
+    Blocks(BlockCopy),
 }
 
 /// Where a node's value lives.
@@ -98,10 +104,8 @@ pub struct XTexture {
 /// The fewest values a row kernel copies into a texture (`LowerCx::worth_copying`).
 const ROW_COPY_MIN_VALUES: usize = 16 * 1024;
 
-/// The most buffer copies one strided copy becomes, and the fewest f32s each copies
-/// (`LowerCx::copies_blocks`).
-const MAX_COPY_BLOCKS: usize = 1024;
-const MIN_COPY_BLOCK: usize = 256;
+/// The `LowerCx::packed_textures` slot of the textures that block copies pass through.
+const BOUNCE_SLOT: u8 = 10;
 
 /// The `LowerCx::packed_textures` slot of `operand_texture`'s computed operands.
 pub const OPERAND_SLOT: u8 = 8;
@@ -132,7 +136,7 @@ pub struct LowerCx<'a> {
     /// Operands that CPU-adapter kernels read as textures, packed right before each use, by
     /// (width, height, slot): K1 V1 K2 V2 of the texture attention (slots 0-3), QKV of the
     /// texture delta rule (4), conv3d x (5), the row kernels' input (6), conv1d x (7), the computed operands of
-    /// `operand_texture` (8, 9). Nodes of one shape share
+    /// `operand_texture` (8, 9), the block copies' bounce (10). Nodes of one shape share
     /// them.
     pub packed_textures: HashMap<(usize, usize, u8), (wgpu::Texture, wgpu::TextureView)>,
     /// Graph inputs and weights packed into textures of their own, by (node, width, rows): they
@@ -217,23 +221,62 @@ impl LowerCx<'_> {
         values >= ROW_COPY_MIN_VALUES
     }
 
-    /// Whether a strided copy of `blocks` contiguous blocks of `len` f32s goes as that many buffer
-    /// copies instead of a copy dispatch: CPU adapters (a memcpy each, where the dispatch loads and
-    /// stores lane by lane) with blocks long enough to pay for a command and enough values in all
-    /// to pay for the compute pass the copies end (`worth_copying`).
-    pub fn copies_blocks(&self, blocks: usize, len: usize) -> bool {
-        self.variants.copies && blocks <= MAX_COPY_BLOCKS && len >= MIN_COPY_BLOCK && self.worth_copying(blocks * len)
-    }
-
-    /// Copies `bytes` from `src` at `src_offset` to `dst` at `dst_offset` (`copies_blocks`).
-    pub fn copy_block(&mut self, src: &wgpu::Buffer, src_offset: usize, dst: &wgpu::Buffer, dst_offset: usize, bytes: usize) {
-        self.out.push(Command::BufferCopy(BufferCopy {
+    /// Copies `rows` blocks of `len` f32s from `src` (at `src_offset`, `src_stride` apart) to `dst`
+    /// (at `dst_offset`, `dst_stride` apart; offsets and strides in values) by the device's copies
+    /// (`BlockCopy`), where that is the faster way: CPU adapters (a memcpy, where a dispatch
+    /// loads and stores lane by lane), enough values to pay for the compute pass the copy ends
+    /// (`worth_copying`), and rows whose pitches and offsets meet the texture copies' alignment.
+    /// False where it records nothing.
+    #[allow(clippy::too_many_arguments)]
+    pub fn copy_blocks(
+        &mut self,
+        src: &wgpu::Buffer,
+        src_offset: usize,
+        src_stride: usize,
+        dst: &wgpu::Buffer,
+        dst_offset: usize,
+        dst_stride: usize,
+        len: usize,
+        rows: usize,
+    ) -> bool {
+        if !self.variants.copies || !self.worth_copying(rows * len) {
+            return false;
+        }
+        let pitch = wgpu::COPY_BYTES_PER_ROW_ALIGNMENT as usize / 4;
+        let max_dim = self.gpu.limits.max_texture_dimension_2d as usize;
+        let bounce = rows > 1;
+        if bounce
+            && !(len.is_multiple_of(4)
+                && src_stride.is_multiple_of(pitch)
+                && dst_stride.is_multiple_of(pitch)
+                && src_offset.is_multiple_of(4)
+                && dst_offset.is_multiple_of(4)
+                && len / 4 <= max_dim
+                && rows <= max_dim)
+        {
+            return false;
+        }
+        let bounce = bounce.then(|| {
+            let (gpu, counters) = (&self.gpu.device, &self.gpu.counters);
+            let (t, _) = self.packed_textures.entry((len / 4, rows, BOUNCE_SLOT)).or_insert_with(|| {
+                let t = pool::create_texture(gpu, counters, len / 4, rows, wgpu::TextureFormat::Rgba32Float, "sgwam.bounce_texture");
+                let v = t.create_view(&Default::default());
+                (t, v)
+            });
+            t.clone()
+        });
+        self.out.push(Command::Blocks(BlockCopy {
             src: src.clone(),
-            src_offset: src_offset as u64,
+            src_offset: 4 * src_offset as u64,
+            src_pitch: u(4 * src_stride),
             dst: dst.clone(),
-            dst_offset: dst_offset as u64,
-            bytes: bytes as u64,
+            dst_offset: 4 * dst_offset as u64,
+            dst_pitch: u(4 * dst_stride),
+            row_bytes: u(4 * len),
+            rows: u(rows),
+            bounce,
         }));
+        true
     }
 
     /// A copy of `rows` rows of `width` texels from the start of `src` into `texture`.
