@@ -453,6 +453,49 @@ fn rms_norm_with_a_fused_activation() {
     }
 }
 
+/// A GLU act(a) ⊙ norm(x) folded into the RMSNorm that makes its b (`backend/wgpu/epilogue.rs`),
+/// as Qwen3.5's Gated DeltaNet output (per-head norm, then ⊙ silu(z)): per-head and whole-row
+/// norms, w and 1 + w, below and above the row kernels' texture threshold (16K values, copied x),
+/// on every norm kernel. The fused graph runs as many dispatches as the norm alone; a norm read
+/// by another op too keeps its GLU dispatch.
+#[test]
+fn rms_norm_with_a_fused_glu() {
+    for &(rows, d, group, plus_one, affine, act) in &[
+        (9, 64, 16, false, true, Unary::Silu),
+        (33, 96, 96, true, true, Unary::Sigmoid),
+        (7, 30, 30, false, false, Unary::Silu),
+        (130, 256, 128, false, true, Unary::Silu),
+    ] {
+        let name = format!("rms_norm+glu {act:?} {rows}x{d} group{group} plus_one{plus_one} affine{affine}");
+        let mut ws = WeightStore::new();
+        let mut rng = Rng::new(hash(&name) ^ 29);
+        rand_weight(&mut ws, &mut rng, "n.weight", &[group], DType::F32, 0.5);
+        let build = |glu: bool, shared: bool| {
+            Case::build(&name, TOL_F32, ws.clone(), |b, ins, rng| {
+                let z = rand_input(b, ins, rng, "z", &[rows, d], 2.0);
+                let x = rand_input(b, ins, rng, "x", &[rows, d], 2.0);
+                let z = b.unary(z, Unary::Relu); // a computed a, not an input
+                let w = if affine { Some(b.weight("n.weight", &[group]).unwrap()) } else { None };
+                let n = b.rms_norm(x, w, group, 1e-6, plus_one).unwrap();
+                let y = if glu { b.glu(z, n, act).unwrap() } else { n };
+                b.output("y", y);
+                if shared {
+                    b.output("n", n);
+                }
+            })
+        };
+        let (case, shared, unfused) = (build(true, false), build(true, true), build(false, false));
+        case.check();
+        shared.check();
+        assert_folded(&case, &unfused, 0);
+        for v in variants() {
+            let be = gpu().with_variants(v);
+            let n = |c: &Case| be.compile_exec(&c.graph, &c.weights).unwrap().stats.dispatches;
+            assert_eq!(n(&shared), n(&unfused) + 1, "{} [{}]: a norm read twice keeps its GLU", shared.name, v.describe());
+        }
+    }
+}
+
 /// An interleaved rope folded into the RMSNorm that makes its x (`backend/wgpu/epilogue.rs`), as
 /// the LTX DiT's and the action expert's qk-norm → rope: a norm over the whole row or per head,
 /// several heads, a leading pass-through offset, batched tables, w and 1 + w, below and above the

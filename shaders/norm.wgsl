@@ -71,6 +71,16 @@ fn norm_act(v: f32) -> f32 {
     return v;
 }
 
+// A folded GLU (epilogue.rs: Qwen3.5's Gated DeltaNet, norm(o) ⊙ silu(z)): 0 none, or 1 + the
+// activation code applied to its `a`, read at the norm's own output index (binding 17; 18 as
+// vec4s for rms_sg4). A pipeline constant as NORM_ACT.
+override NORM_GLU: u32 = 0u;
+@group(0) @binding(17) var<storage, read> NGA: array<f32>;
+fn norm_glu(e: u32, v: f32) -> f32 {
+    if (NORM_GLU != 0u) { return act(NORM_GLU - 1u, NGA[e]) * v; }
+    return v;
+}
+
 fn rms_scale(i: u32) -> f32 {
     if (RMS.affine == 0u) { return 1.0; }
     if (RMS.plus_one != 0u) { return 1.0 + WT[i]; }
@@ -95,7 +105,7 @@ fn rms_wg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: v
         }
         return;
     }
-    for (var i = lid; i < g; i = i + WG) { Y[o + i] = norm_act(X[o + i] * r * rms_scale(i)); }
+    for (var i = lid; i < g; i = i + WG) { Y[o + i] = norm_glu(o + i, norm_act(X[o + i] * r * rms_scale(i))); }
 }
 
 @compute @workgroup_size(64)
@@ -118,7 +128,7 @@ fn rms_row(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
         }
         return;
     }
-    for (var i = 0u; i < g; i = i + 1u) { Y[o + i] = norm_act(X[o + i] * r * rms_scale(i)); }
+    for (var i = 0u; i < g; i = i + 1u) { Y[o + i] = norm_glu(o + i, norm_act(X[o + i] * r * rms_scale(i))); }
 }
 
 // ---- LayerNorm ----------------------------------------------------------------

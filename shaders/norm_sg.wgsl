@@ -8,6 +8,8 @@
 @group(0) @binding(7) var<storage, read> X4: array<vec4<f32>>;
 @group(0) @binding(8) var<storage, read> WT4: array<vec4<f32>>;
 @group(0) @binding(9) var<storage, read_write> Y4: array<vec4<f32>>;
+// rms_sg4's folded GLU `a` (NORM_GLU, norm.wgsl) as vec4s.
+@group(0) @binding(18) var<storage, read> NGA4: array<vec4<f32>>;
 
 // x and w from textures that a device copy filled from their buffers (texel (i, row) = values
 // 4i .. 4i + 3 of the row; w is row 0 of its own), or (ROW_TEX = 0) from the buffers X4 and WT4:
@@ -41,6 +43,11 @@ fn rms_sg4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: 
         let s = select(vec4<f32>(1.0), w, RMS.affine != 0u);
         var y = row_x4(i, row, g4) * r * s;
         if (NORM_ACT != 0u) { y = vec4<f32>(norm_act(y.x), norm_act(y.y), norm_act(y.z), norm_act(y.w)); }
+        if (NORM_GLU != 0u) {
+            let a = NGA4[o + i];
+            let c = NORM_GLU - 1u;
+            y = y * vec4<f32>(act(c, a.x), act(c, a.y), act(c, a.z), act(c, a.w));
+        }
         Y4[o + i] = norm_rope4(4u * (o + i), y);
     }
 }

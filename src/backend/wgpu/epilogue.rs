@@ -8,7 +8,8 @@
 //! instead; one whose one consumer is the `b` of a GLU `act(a) ⊙ b` with `a` made before it (the
 //! Qwen3.5 SwiGLU MLP's up projection, T5's gated-GELU `wi_1`) stores `act(a) ⊙ y`. An RMSNorm
 //! whose one consumer is an activation (the LTX VAE's norm → SiLU before each conv) applies it
-//! too, and so does one whose one consumer is an interleaved rope (the LTX DiT's and the action
+//! too, and so does one whose one consumer is the `b` of a GLU (Qwen3.5's Gated DeltaNet output,
+//! norm(o) ⊙ silu(z)) or an interleaved rope (the LTX DiT's and the action
 //! expert's qk-norm → rope: pairs (2i, 2i + 1) sit side by side in the norm's row, so the norm
 //! rotates what it normalised). One dispatch and one round trip through memory fewer each. The folded node then runs
 //! nothing and aliases the producer's buffer in the memory plan. The kernels compute exactly what
@@ -25,7 +26,8 @@ pub struct Gate {
     pub g: usize,
 }
 
-/// A GLU folded into the linear that makes its `b`: the node `a` and the activation applied to it.
+/// A GLU folded into the linear or RMSNorm that makes its `b`: the node `a` and the activation
+/// applied to it.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct GluGate {
     pub a: usize,
@@ -46,7 +48,7 @@ pub struct Epilogues {
     act: Vec<Option<Unary>>,
     /// Per linear node: the gated residual it applies.
     gate: Vec<Option<Gate>>,
-    /// Per linear node: the GLU it applies.
+    /// Per linear or RMSNorm node: the GLU it applies.
     glu: Vec<Option<GluGate>>,
     /// Per RMSNorm node: the rope it applies.
     rope: Vec<Option<RopeFold>>,
@@ -97,10 +99,11 @@ impl Epilogues {
                 }
                 // a must exist when the linear runs, hold the output's shape in a buffer of its
                 // own (not a weight, which is laid out for linears, nor a view).
+                // The producer is a linear, or an RMSNorm (Qwen3.5's Gated DeltaNet: norm(o) ⊙ silu(z)).
                 Op::Glu(u) => {
                     let (a, y) = (node.inputs[0], node.inputs[1]);
                     let plain = !matches!(g.nodes[a].op, Op::Weight { .. }) && !is_view(a);
-                    if sole_linear(y) && a < y && plain && g.nodes[a].shape == node.shape {
+                    if (sole_linear(y) || sole_rms(y)) && a < y && plain && g.nodes[a].shape == node.shape {
                         glu[y] = Some(GluGate { a, act: u });
                         folded_into[i] = Some(y);
                     }
@@ -139,13 +142,13 @@ impl Epilogues {
         self.gate.get(linear).copied().flatten()
     }
 
-    /// The GLU linear `linear` applies, if any.
+    /// The GLU linear or RMSNorm `linear` applies, if any.
     pub fn glu(&self, linear: usize) -> Option<GluGate> {
         self.glu.get(linear).copied().flatten()
     }
 
-    /// The `EPI_GLU` constant of linear `linear`: 0, or 1 + the code of the activation applied to
-    /// the GLU's `a`.
+    /// The `EPI_GLU` / `NORM_GLU` constant of linear or RMSNorm `linear`: 0, or 1 + the code of
+    /// the activation applied to the GLU's `a`.
     pub fn glu_param(&self, linear: usize) -> u32 {
         self.glu(linear).map_or(0, |g| 1 + unary_code(g.act))
     }
@@ -200,6 +203,26 @@ mod tests {
         assert_eq!((e.folded_into(s3.0), e.act_param(c.0)), (None, 0));
         assert_eq!((e.folded_into(r.0), e.gate(d.0)), (Some(d.0), Some(Gate { x: x3.0, g: gt.0 })));
         assert_eq!((e.folded_into(r2.0), e.gate(d2.0)), (None, None));
+    }
+    #[test]
+    fn a_glu_folds_into_the_rms_norm_that_makes_its_b() {
+        let ws = WeightStore::new();
+        let mut b = GraphBuilder::new(&ws);
+        let (x, z) = (b.input("x", &[3, 16], DType::F32), b.input("z", &[3, 16], DType::F32));
+        let n1 = b.rms_norm(x, None, 8, 1e-6, false).unwrap();
+        let g1 = b.glu(z, n1, Unary::Silu).unwrap(); // folds: z made first
+        let n2 = b.rms_norm(g1, None, 8, 1e-6, false).unwrap();
+        let late = b.unary(x, Unary::Relu);
+        let g2 = b.glu(late, n2, Unary::Silu).unwrap(); // a made after the norm: no
+        let n3 = b.rms_norm(g2, None, 16, 1e-6, false).unwrap();
+        let g3 = b.glu(z, n3, Unary::Sigmoid).unwrap(); // n3 read twice: no
+        let y = b.binary(g3, n3, crate::graph::Binary::Add).unwrap();
+        b.output("y", y);
+        let g = b.finish();
+        let e = Epilogues::find(&g, |_| false);
+        assert_eq!((e.folded_into(g1.0), e.glu_param(n1.0)), (Some(n1.0), 1 + unary_code(Unary::Silu)));
+        assert_eq!((e.folded_into(g2.0), e.glu_param(n2.0)), (None, 0));
+        assert_eq!((e.folded_into(g3.0), e.glu_param(n3.0)), (None, 0));
     }
     #[test]
     fn an_interleaved_rope_folds_into_the_rms_norm_it_alone_reads() {

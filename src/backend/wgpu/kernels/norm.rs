@@ -93,6 +93,8 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
                 None => (dummy.clone(), dummy.clone()),
             };
             let tables = [(15, cos), (16, sin)];
+            // A folded GLU reads its a at binding 17 (18 as vec4s; the stand-in without).
+            let glu_a = cx.epilogues.glu(cx.current).map_or(dummy.clone(), |g| cx.loc(g.a).buf().clone());
             // CPU adapters with subgroups of 8: a subgroup per row, vec4 loads; x and w from
             // textures where x's rows can be copied into one (ROW_TEX = 1), else from their
             // buffers (the other pair of bindings gets stand-ins).
@@ -111,11 +113,16 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
                     }
                 };
                 let key = with_epilogue(cx, KernelKey::new(Entry::RmsSg4).subgroups(true)).with("ROW_TEX", tex);
-                let binds = [vec![(7, x4), (8, w4), (9, out.clone())], tables.to_vec()].concat();
+                let binds = [vec![(7, x4), (8, w4), (9, out.clone()), (18, glu_a)], tables.to_vec()].concat();
                 cx.push_tex(key, binds, vec![(10, xt), (11, wt)], Params::of(&p), cx.grid(rows.div_ceil(8)));
                 return Ok(());
             }
-            ((Entry::RmsWg, Entry::RmsRow), Params::of(&p), rows, [vec![(1, x), (2, w), (3, out.clone())], tables.to_vec()].concat())
+            (
+                (Entry::RmsWg, Entry::RmsRow),
+                Params::of(&p),
+                rows,
+                [vec![(1, x), (2, w), (3, out.clone()), (17, glu_a)], tables.to_vec()].concat(),
+            )
         }
         Op::LayerNorm { eps, affine } => {
             let (w, b) = if *affine { (ins[1].buf().clone(), ins[2].buf().clone()) } else { (dummy.clone(), dummy) };
@@ -198,11 +205,16 @@ fn row_texture(cx: &mut LowerCx, x: wgpu::Buffer, d: usize, rows: usize) -> Opti
 }
 
 /// The norm's fused epilogue (`epilogue.rs`) as pipeline constants, set only where there is one
-/// (only RMSNorm takes one): an activation (`NORM_ACT`) or an interleaved rope (`NORM_ROPE`).
+/// (only RMSNorm takes one): an activation (`NORM_ACT`), a GLU (`NORM_GLU`) or an interleaved
+/// rope (`NORM_ROPE`).
 fn with_epilogue(cx: &LowerCx, key: KernelKey) -> KernelKey {
     let key = match cx.epilogues.act_param(cx.current) {
         0 => key,
         a => key.with("NORM_ACT", a),
+    };
+    let key = match cx.epilogues.glu_param(cx.current) {
+        0 => key,
+        a => key.with("NORM_GLU", a),
     };
     match cx.epilogues.rope(cx.current) {
         Some(_) => key.with("NORM_ROPE", 1),
