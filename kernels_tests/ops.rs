@@ -496,12 +496,13 @@ fn rms_norm_with_a_fused_glu() {
     }
 }
 
-/// An interleaved rope folded into the RMSNorm that makes its x (`backend/wgpu/epilogue.rs`), as
-/// the LTX DiT's and the action expert's qk-norm → rope: a norm over the whole row or per head,
-/// several heads, a leading pass-through offset, batched tables, w and 1 + w, below and above the
-/// row kernels' texture threshold (16K values, copied x), on every norm kernel. The fused graph
-/// runs as many dispatches as the norm alone; rotate-half pairing, and a norm with another
-/// reader, keep their own rope dispatch.
+/// A rope folded into the RMSNorm that makes its x (`backend/wgpu/epilogue.rs`): interleaved, as
+/// the LTX DiT's and the action expert's qk-norm → rope, and rotate-half, as Qwen3.5's q/k-norm
+/// → partial rope: a norm over the whole row or per head, several heads, a leading pass-through
+/// offset, batched tables, w and 1 + w, below and above the row kernels' texture threshold (16K
+/// values, copied x), on every norm kernel. The fused graph runs as many dispatches as the norm
+/// alone; a rotate-half rope whose pairs would split a vec4 or a norm row, and a norm with
+/// another reader, keep their own rope dispatch.
 #[test]
 fn rms_norm_with_a_fused_rope() {
     // (batch, len, heads, head_dim, norm group, offset, rot dims, batched tables, plus_one)
@@ -511,6 +512,8 @@ fn rms_norm_with_a_fused_rope() {
         (2, 7, 4, 16, 16, 2, 12, true, false),     // per-head norm, partial rotation
         (2, 40, 1, 256, 256, 2, 254, true, false), // 20480 values: x through a copied texture
         (1, 65, 2, 128, 256, 0, 128, false, true), // 16640 values, norm over two heads
+        (1, 70, 2, 256, 256, 0, 64, false, true),  // Qwen3.5: per-head q-norm (1 + w), 64 of 256 rotated
+        (2, 9, 4, 32, 32, 8, 16, true, false),     // per-head norm, an offset, batched tables
     ];
     for &(bn, l, h, d, group, off, rot, batched, plus_one) in &cases {
         let name = format!("rms_norm+rope b{bn} l{l} h{h} d{d} group{group} off{off} rot{rot} batched{batched} plus_one{plus_one}");
@@ -536,14 +539,19 @@ fn rms_norm_with_a_fused_rope() {
         let case = build(RopePairing::Interleaved, true);
         case.check();
         assert_folded(&case, &build(RopePairing::Interleaved, false), 0);
-        // Rotate-half pairs lie half a head apart: the rope runs on its own.
+        // Rotate-half pairs lie rot/2 apart: folded where norm rows hold whole heads and a vec4
+        // and its partner's lie in one half (offsets, head dims and rot/2 of multiples of 4).
         let half = build(RopePairing::Half, true);
         half.check();
         let unfused = build(RopePairing::Half, false);
+        if group % d == 0 && d % 4 == 0 && off % 4 == 0 && rot % 8 == 0 {
+            assert_folded(&half, &unfused, 0);
+            continue;
+        }
         for v in variants() {
             let be = gpu().with_variants(v);
             let n = |c: &Case| be.compile_exec(&c.graph, &c.weights).unwrap().stats.dispatches;
-            assert_eq!(n(&half), n(&unfused) + 1, "{} [{}]: a rotate-half rope is not folded", half.name, v.describe());
+            assert_eq!(n(&half), n(&unfused) + 1, "{} [{}]: this rotate-half rope is not folded", half.name, v.describe());
         }
     }
     // The norm's output also read by the graph: the rope runs on its own.

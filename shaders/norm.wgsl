@@ -23,7 +23,7 @@ struct RmsNormParams {
     eps: f32,
     plus_one: u32,
     affine: u32,
-    // A folded interleaved rope (NORM_ROPE): rope.wgsl's head_dim, n_heads·head_dim, len,
+    // A folded rope (NORM_ROPE): rope.wgsl's head_dim, n_heads·head_dim, len,
     // rot_offset, rot / 2 and batched.
     rope_head_dim: u32,
     rope_row: u32,
@@ -39,7 +39,9 @@ struct RmsNormParams {
 // A fused interleaved rope (src/backend/wgpu/epilogue.rs: the LTX DiT's and the action expert's
 // qk-norm → rope): 1 where the norm's output goes through rope.wgsl's rotation before it is
 // stored. Pairs (2i, 2i + 1) of a head never straddle a norm row (the fold needs even groups,
-// head dims and offsets), so each invocation rotates pairs it normalised itself.
+// head dims and offsets), so each invocation rotates pairs it normalised itself. 2: the
+// rotate-half pairing (i, i + rot/2) of Qwen3.5's q/k-norm → rope, where each norm row holds
+// whole heads: every value is rotated with its partner, which the invocation normalises again.
 override NORM_ROPE: u32 = 0u;
 
 // The rotated pair (a, b) at flat indices (e, e + 1) of the rope's x, e even (rope.wgsl's
@@ -56,10 +58,45 @@ fn norm_rope(e: u32, a: f32, b: f32) -> vec2<f32> {
     return vec2<f32>(a * c - b * s, b * c + a * s);
 }
 
-// A vec4 of the norm's output at flat index e (e % 4 == 0) through the fused rope.
+// A vec4 of the norm's output at flat index e (e % 4 == 0) through the fused interleaved rope.
 fn norm_rope4(e: u32, y: vec4<f32>) -> vec4<f32> {
-    if (NORM_ROPE == 0u) { return y; }
+    if (NORM_ROPE != 1u) { return y; }
     return vec4<f32>(norm_rope(e, y.x, y.y), norm_rope(e + 2u, y.z, y.w));
+}
+
+// The rotate-half pairing at flat index e of the rope's x (NORM_ROPE = 2): whether e is rotated,
+// the offset of its partner from e (+ rot/2 in the first half, − rot/2 in the second; as a
+// signed step) and the cos/sin index of its pair (rope.wgsl's formulas).
+struct HalfPair {
+    rotated: bool,
+    first: bool,
+    // Index into RCOS/RSIN.
+    at: u32,
+}
+fn half_pair(e: u32) -> HalfPair {
+    let t = e % RMS.rope_head_dim;
+    let off = RMS.rope_offset; let half = RMS.rope_half;
+    if (t < off || t >= off + 2u * half) { return HalfPair(false, false, 0u); }
+    let first = t - off < half;
+    let pair = select(t - off - half, t - off, first);
+    var row = e / RMS.rope_row;
+    if (RMS.rope_batched == 0u) { row = row % RMS.rope_len; }
+    return HalfPair(true, first, row * half + pair);
+}
+// The partner's flat index of a rotated e.
+fn half_partner(e: u32, h: HalfPair) -> u32 { return select(e - RMS.rope_half, e + RMS.rope_half, h.first); }
+// y rotated with its partner's normalised value yp.
+fn half_rotate(h: HalfPair, y: f32, yp: f32) -> f32 {
+    let c = RCOS[h.at]; let s = RSIN[h.at];
+    return select(y * c + yp * s, y * c - yp * s, h.first);
+}
+// The value at row offset i of the norm (row start o, 1/rms r) through the rotate-half rope.
+fn norm_rope_half(o: u32, i: u32, r: f32) -> f32 {
+    let y = X[o + i] * r * rms_scale(i);
+    let h = half_pair(o + i);
+    if (!h.rotated) { return y; }
+    let p = half_partner(o + i, h) - o;
+    return half_rotate(h, y, X[o + p] * r * rms_scale(p));
 }
 
 // A fused activation (src/backend/wgpu/epilogue.rs) applied to each stored value: 0 none, or
@@ -98,6 +135,10 @@ fn rms_wg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: v
     var ss = 0.0;
     for (var i = lid; i < g; i = i + WG) { let v = X[o + i]; ss = ss + v * v; }
     let r = inverseSqrt(wg_sum(ss, lid) / f32(g) + RMS.eps);
+    if (NORM_ROPE == 2u) {
+        for (var i = lid; i < g; i = i + WG) { Y[o + i] = norm_rope_half(o, i, r); }
+        return;
+    }
     if (NORM_ROPE != 0u) {
         for (var i = 2u * lid; i < g; i = i + 2u * WG) {
             let y = norm_rope(o + i, X[o + i] * r * rms_scale(i), X[o + i + 1u] * r * rms_scale(i + 1u));
@@ -121,6 +162,10 @@ fn rms_row(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
         ss = ss + t;
     }
     let r = inverseSqrt(ss / f32(g) + RMS.eps);
+    if (NORM_ROPE == 2u) {
+        for (var i = 0u; i < g; i = i + 1u) { Y[o + i] = norm_rope_half(o, i, r); }
+        return;
+    }
     if (NORM_ROPE != 0u) {
         for (var i = 0u; i < g; i = i + 2u) {
             let y = norm_rope(o + i, X[o + i] * r * rms_scale(i), X[o + i + 1u] * r * rms_scale(i + 1u));

@@ -24,6 +24,13 @@ fn row_w4(i: u32) -> vec4<f32> {
     return WT4[i];
 }
 
+// w (or 1 + w) of texel i where affine, else 1: loaded whatever `affine` (without it w is a
+// stand-in, read in bounds or clamped) and selected: llvmpipe runs a branch on a parameter under
+// a lane mask, where a texel load costs more than twice as much.
+fn rms_s4(i: u32) -> vec4<f32> {
+    return select(vec4<f32>(1.0), row_w4(i) + f32(RMS.plus_one), RMS.affine != 0u);
+}
+
 // Grid: ceil(rows / 8) workgroups (folded as flat_group reads them).
 @compute @workgroup_size(64)
 fn rms_sg4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
@@ -36,12 +43,19 @@ fn rms_sg4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: 
     // ROW_LN is 0 here: the mean is 0 and .y is 1 / rms.
     let r = row_stats(row, g4, lane, RMS.eps).y;
     for (var i = lane; i < g4; i = i + 8u) {
-        // Loaded whatever `affine` (without it w is a stand-in, read in bounds or clamped) and
-        // selected: llvmpipe runs a branch on a parameter under a lane mask, where a texel load
-        // costs more than twice as much.
-        let w = row_w4(i) + f32(RMS.plus_one);
-        let s = select(vec4<f32>(1.0), w, RMS.affine != 0u);
-        var y = row_x4(i, row, g4) * r * s;
+        var y = row_x4(i, row, g4) * r * rms_s4(i);
+        if (NORM_ROPE == 2u) {
+            // Rotate-half: the vec4 and its partner (rot/2 values away, a multiple of 4, in the
+            // same row) lie in one half of the rotated range or outside it together.
+            let h = half_pair(4u * (o + i));
+            if (h.rotated) {
+                let p = (half_partner(4u * (o + i), h) - 4u * o) / 4u;
+                let yp = row_x4(p, row, g4) * r * rms_s4(p);
+                let c = vec4<f32>(RCOS[h.at], RCOS[h.at + 1u], RCOS[h.at + 2u], RCOS[h.at + 3u]);
+                let sn = vec4<f32>(RSIN[h.at], RSIN[h.at + 1u], RSIN[h.at + 2u], RSIN[h.at + 3u]);
+                y = select(y * c + yp * sn, y * c - yp * sn, h.first);
+            }
+        }
         if (NORM_ACT != 0u) { y = vec4<f32>(norm_act(y.x), norm_act(y.y), norm_act(y.z), norm_act(y.w)); }
         if (NORM_GLU != 0u) {
             let a = NGA4[o + i];

@@ -9,9 +9,10 @@
 //! Qwen3.5 SwiGLU MLP's up projection, T5's gated-GELU `wi_1`) stores `act(a) ⊙ y`. An RMSNorm
 //! whose one consumer is an activation (the LTX VAE's norm → SiLU before each conv) applies it
 //! too, and so does one whose one consumer is the `b` of a GLU (Qwen3.5's Gated DeltaNet output,
-//! norm(o) ⊙ silu(z)) or an interleaved rope (the LTX DiT's and the action
-//! expert's qk-norm → rope: pairs (2i, 2i + 1) sit side by side in the norm's row, so the norm
-//! rotates what it normalised). One dispatch and one round trip through memory fewer each. The folded node then runs
+//! norm(o) ⊙ silu(z)) or a rope: interleaved (the LTX DiT's and the action expert's qk-norm →
+//! rope: pairs (2i, 2i + 1) sit side by side in the norm's row, so the norm rotates what it
+//! normalised) or rotate-half (Qwen3.5's q/k-norm → rope: the partner rot/2 away in the same
+//! norm row, normalised again by the invocation that needs it). One dispatch and one round trip through memory fewer each. The folded node then runs
 //! nothing and aliases the producer's buffer in the memory plan. The kernels compute exactly what
 //! the unfused ones do (the same `act` of `shaders/activation.wgsl`, the same `x + g·y`).
 
@@ -34,7 +35,7 @@ pub struct GluGate {
     pub act: Unary,
 }
 
-/// An interleaved rope folded into the RMSNorm that makes its x: its cos and sin tables and cfg.
+/// A rope folded into the RMSNorm that makes its x: its cos and sin tables and cfg.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct RopeFold {
     pub cos: usize,
@@ -110,17 +111,24 @@ impl Epilogues {
                 }
                 // The tables must exist when the norm runs and be buffers of their own (read from
                 // their start); the pairs must not straddle a norm row or a vec4 of the
-                // subgroup kernels: even offsets, head dims and groups of 4.
+                // subgroup kernels. Interleaved: even offsets, head dims and groups of 4.
+                // Rotate-half (a partner rot/2 away): norm rows of whole heads, and offsets,
+                // head dims and rot/2 of multiples of 4, so that a vec4 and its partner's lie
+                // in one half together.
                 Op::Rope(cfg) => {
                     let (x, cos, sin) = (node.inputs[0], node.inputs[1], node.inputs[2]);
-                    let aligned = match g.nodes[x].op {
-                        Op::RmsNorm { group, .. } => {
-                            group.is_multiple_of(4) && cfg.head_dim.is_multiple_of(4) && cfg.rot_offset.is_multiple_of(2)
+                    let (hd, off) = (cfg.head_dim, cfg.rot_offset);
+                    let aligned = match (&g.nodes[x].op, cfg.pairing) {
+                        (Op::RmsNorm { group, .. }, RopePairing::Interleaved) => {
+                            group.is_multiple_of(4) && hd.is_multiple_of(4) && off.is_multiple_of(2)
+                        }
+                        (Op::RmsNorm { group, .. }, RopePairing::Half) => {
+                            group.is_multiple_of(hd) && hd.is_multiple_of(4) && off.is_multiple_of(4) && cfg.rot_dims.is_multiple_of(8)
                         }
                         _ => false,
                     };
                     let tables = cos < x && sin < x && !is_view(cos) && !is_view(sin);
-                    if cfg.pairing == RopePairing::Interleaved && sole_rms(x) && aligned && tables {
+                    if sole_rms(x) && aligned && tables {
                         rope[x] = Some(RopeFold { cos, sin, cfg });
                         folded_into[i] = Some(x);
                     }
@@ -225,7 +233,7 @@ mod tests {
         assert_eq!((e.folded_into(g3.0), e.glu_param(n3.0)), (None, 0));
     }
     #[test]
-    fn an_interleaved_rope_folds_into_the_rms_norm_it_alone_reads() {
+    fn a_rope_folds_into_the_rms_norm_it_alone_reads() {
         let ws = WeightStore::new();
         let mut b = GraphBuilder::new(&ws);
         let (cos, sin) = (b.input("cos", &[1, 3, 8], DType::F32), b.input("sin", &[1, 3, 8], DType::F32));
@@ -235,7 +243,7 @@ mod tests {
         let n1 = b.rms_norm(x, None, 32, 1e-6, false).unwrap();
         let r1 = b.rope(n1, cos, sin, cfg(RopePairing::Interleaved, 0)).unwrap(); // folds
         let n2 = b.rms_norm(r1, None, 32, 1e-6, false).unwrap();
-        let r2 = b.rope(n2, cos, sin, cfg(RopePairing::Half, 0)).unwrap(); // rotate half: no
+        let r2 = b.rope(n2, cos, sin, cfg(RopePairing::Half, 0)).unwrap(); // rotate half, rows of whole heads: folds
         let n3 = b.rms_norm(r2, None, 32, 1e-6, false).unwrap();
         let r3 = b.rope(n3, cos, sin, cfg(RopePairing::Interleaved, 0)).unwrap(); // n3 read twice: no
         let s3 = b.add(r3, n3).unwrap();
@@ -244,14 +252,19 @@ mod tests {
         let r4 = b.rope(n4, late, sin, cfg(RopePairing::Interleaved, 0)).unwrap(); // cos made after: no
         let n5 = b.rms_norm(r4, None, 32, 1e-6, false).unwrap();
         let r5 = b.rope(n5, cos7, sin7, cfg(RopePairing::Interleaved, 2)).unwrap(); // even offset: folds
-        b.output("y", r5);
+        let n6 = b.rms_norm(r5, None, 32, 1e-6, false).unwrap();
+        let r6 = b.rope(n6, cos7, sin7, cfg(RopePairing::Half, 2)).unwrap(); // rotate half, offset 2: no
+        let n7 = b.rms_norm(r6, None, 8, 1e-6, false).unwrap();
+        let r7 = b.rope(n7, cos, sin, cfg(RopePairing::Half, 0)).unwrap(); // rows of half a head: no
+        b.output("y", r7);
         let g = b.finish();
         let e = Epilogues::find(&g, |_| false);
         assert_eq!(e.folded_into(r1.0), Some(n1.0));
         assert_eq!(e.rope(n1.0), Some(RopeFold { cos: cos.0, sin: sin.0, cfg: cfg(RopePairing::Interleaved, 0) }));
-        for (r, n) in [(r2, n2), (r3, n3), (r4, n4)] {
+        for (r, n) in [(r3, n3), (r4, n4), (r6, n6), (r7, n7)] {
             assert_eq!((e.folded_into(r.0), e.rope(n.0)), (None, None));
         }
+        assert_eq!(e.folded_into(r2.0), Some(n2.0));
         assert_eq!(e.folded_into(r5.0), Some(n5.0));
         // A view's tables are read at an offset the norm does not know: no.
         let e = Epilogues::find(&g, |i| i == cos.0);

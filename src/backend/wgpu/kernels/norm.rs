@@ -5,7 +5,7 @@ use super::{Loc, LowerCx, Params, OPERAND_SLOT};
 use crate::backend::wgpu::pipelines::{Entry, KernelKey};
 use crate::backend::wgpu::variants::Tiling;
 use crate::error::Result;
-use crate::graph::{Node, NormKind, Op};
+use crate::graph::{Node, NormKind, Op, RopePairing};
 
 kernel_params! {
     /// RMSNorm over rows of `group` values, scaled by w (or 1 + w where
@@ -16,7 +16,7 @@ kernel_params! {
         eps: f32,
         plus_one: u32,
         affine: u32,
-        /// A folded interleaved rope (`epilogue.rs`, the `NORM_ROPE` constant): `RopeParams`'
+        /// A folded rope (`epilogue.rs`, the `NORM_ROPE` constant): `RopeParams`'
         /// head_dim, n_heads·head_dim, len, rot_offset, half_rot and batched; zeros without one.
         rope_head_dim: u32,
         rope_row: u32,
@@ -205,8 +205,8 @@ fn row_texture(cx: &mut LowerCx, x: wgpu::Buffer, d: usize, rows: usize) -> Opti
 }
 
 /// The norm's fused epilogue (`epilogue.rs`) as pipeline constants, set only where there is one
-/// (only RMSNorm takes one): an activation (`NORM_ACT`), a GLU (`NORM_GLU`) or an interleaved
-/// rope (`NORM_ROPE`).
+/// (only RMSNorm takes one): an activation (`NORM_ACT`), a GLU (`NORM_GLU`) or a rope
+/// (`NORM_ROPE`: 1 interleaved, 2 rotate-half).
 fn with_epilogue(cx: &LowerCx, key: KernelKey) -> KernelKey {
     let key = match cx.epilogues.act_param(cx.current) {
         0 => key,
@@ -216,8 +216,9 @@ fn with_epilogue(cx: &LowerCx, key: KernelKey) -> KernelKey {
         0 => key,
         a => key.with("NORM_GLU", a),
     };
-    match cx.epilogues.rope(cx.current) {
-        Some(_) => key.with("NORM_ROPE", 1),
+    match cx.epilogues.rope(cx.current).map(|r| r.cfg.pairing) {
+        Some(RopePairing::Interleaved) => key.with("NORM_ROPE", 1),
+        Some(RopePairing::Half) => key.with("NORM_ROPE", 2),
         None => key,
     }
 }
