@@ -159,6 +159,57 @@ fn attention_flash_query_blocks() {
     attn_case(AttnCase { b: 1, lq: 96, lk: 33, lk2: 0, h: 2, hk: 2, d: 80, causal: false, mask: MaskKind::None });
 }
 
+/// A GLU act(a) ⊙ attention folded into the attention (`backend/wgpu/epilogue.rs`), as Qwen3.5's
+/// gated attention o ⊙ sigmoid(gate): every attention kernel (per query, per query in vec4s,
+/// workgroup per query, flash, the CPU adapters' texture kernel) with GQA, causal, two segments
+/// and head dims off the vec4s. The fused graph runs as many dispatches as the attention alone;
+/// an attention read by another op too keeps its GLU dispatch.
+#[test]
+fn attention_with_a_fused_glu() {
+    // (batch, lq, lk, lk2, heads, kv heads, d, causal)
+    for &(bn, lq, lk, lk2, h, hk, d, causal) in
+        &[(1, 37, 37, 0, 4, 2, 64, true), (2, 70, 70, 0, 2, 1, 64, true), (1, 9, 20, 9, 2, 2, 30, false), (1, 40, 40, 0, 4, 1, 256, true)]
+    {
+        let name = format!("attention+glu b{bn} lq{lq} lk{lk}+{lk2} h{h}/{hk} d{d} causal{causal}");
+        let build = |glu: bool, shared: bool| {
+            Case::build(&name, TOL_F32, WeightStore::new(), |b, ins, rng| {
+                let q = rand_input(b, ins, rng, "q", &[bn, lq, h * d], 1.0);
+                let k = rand_input(b, ins, rng, "k", &[bn, lk, hk * d], 1.0);
+                let v = rand_input(b, ins, rng, "v", &[bn, lk, hk * d], 1.0);
+                let gate = rand_input(b, ins, rng, "gate", &[bn, lq, h * d], 2.0);
+                let gate = b.unary(gate, Unary::Relu); // a computed a, not an input
+                let kv2 = (lk2 > 0).then(|| {
+                    (rand_input(b, ins, rng, "k2", &[bn, lk2, hk * d], 1.0), rand_input(b, ins, rng, "v2", &[bn, lk2, hk * d], 1.0))
+                });
+                let cfg = AttnCfg {
+                    n_heads: h,
+                    n_kv_heads: hk,
+                    head_dim: d,
+                    scale: 1.0 / (d as f32).sqrt(),
+                    causal,
+                    mask: MaskKind::None,
+                    two_segments: lk2 > 0,
+                };
+                let o = b.attention(q, k, v, kv2, None, cfg).unwrap();
+                let y = if glu { b.glu(gate, o, Unary::Sigmoid).unwrap() } else { o };
+                b.output("y", y);
+                if shared {
+                    b.output("o", o);
+                }
+            })
+        };
+        let (case, shared, unfused) = (build(true, false), build(true, true), build(false, false));
+        case.check();
+        shared.check();
+        assert_folded(&case, &unfused, 0);
+        for v in variants() {
+            let be = gpu().with_variants(v);
+            let n = |c: &Case| be.compile_exec(&c.graph, &c.weights).unwrap().stats.dispatches;
+            assert_eq!(n(&shared), n(&unfused) + 1, "{} [{}]: an attention read twice keeps its GLU", shared.name, v.describe());
+        }
+    }
+}
+
 /// Which GPU-tiling attention kernel the cases of this file take: both, so that neither goes
 /// untested (the selection in `kernels::attention::gpu_entry`).
 #[test]

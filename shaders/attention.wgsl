@@ -35,6 +35,16 @@ struct AttentionParams {
 
 const NEG: f32 = -3.0e38;
 
+// A folded GLU (src/backend/wgpu/epilogue.rs: Qwen3.5's gated attention, o ⊙ sigmoid(gate)):
+// 0 none, or 1 + the activation code applied to its `a`, read at the output's own index
+// (binding 13). A pipeline constant, so that an attention without one compiles none of it.
+override ATT_GLU: u32 = 0u;
+@group(0) @binding(13) var<storage, read> AGLU: array<f32>;
+fn out_at(e: u32, v: f32) -> f32 {
+    if (ATT_GLU != 0u) { return act(ATT_GLU - 1u, AGLU[e]) * v; }
+    return v;
+}
+
 // head_dim / 4 for attn_row4, fixed per pipeline: the loops over the head dims get a constant
 // trip count, so the compiler unrolls them and keeps q and acc in registers (llvmpipe spills a
 // private array indexed by a loop counter to memory and gathers from it per lane).
@@ -63,7 +73,7 @@ fn q4(qo: u32, t: u32) -> vec4<f32> {
 }
 fn store_o4(qo: u32, t: u32, o: vec4<f32>) {
     let e = qo + 4u * t;
-    O[e] = o.x; O[e + 1u] = o.y; O[e + 2u] = o.z; O[e + 3u] = o.w;
+    O[e] = out_at(e, o.x); O[e + 1u] = out_at(e + 1u, o.y); O[e + 2u] = out_at(e + 2u, o.z); O[e + 3u] = out_at(e + 3u, o.w);
 }
 
 // The query an invocation of the per-query kernels takes: workgroup (x, y) holds `per`
@@ -174,7 +184,7 @@ fn attn_wg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: 
     if (l > 0.0) { inv = 1.0 / l; }
     for (var u = 0u; u < 4u; u = u + 1u) {
         let t = lid + 64u * u;
-        if (t < d) { O[qo + t] = acc[u] * inv; }
+        if (t < d) { O[qo + t] = out_at(qo + t, acc[u] * inv); }
     }
 }
 
@@ -285,7 +295,7 @@ fn attn_row(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_ind
     }
     let inv = select(0.0, 1.0 / l, l > 0.0);
     if (wid.x * 64u + lid < Lq) {
-        for (var t = 0u; t < d; t = t + 1u) { O[qo + t] = acc[t] * inv; }
+        for (var t = 0u; t < d; t = t + 1u) { O[qo + t] = out_at(qo + t, acc[t] * inv); }
     }
 }
 

@@ -12,7 +12,9 @@
 //! norm(o) ⊙ silu(z)) or a rope: interleaved (the LTX DiT's and the action expert's qk-norm →
 //! rope: pairs (2i, 2i + 1) sit side by side in the norm's row, so the norm rotates what it
 //! normalised) or rotate-half (Qwen3.5's q/k-norm → rope: the partner rot/2 away in the same
-//! norm row, normalised again by the invocation that needs it). One dispatch and one round trip through memory fewer each. The folded node then runs
+//! norm row, normalised again by the invocation that needs it). An attention whose one consumer
+//! is the `b` of a GLU (Qwen3.5's gated attention, o ⊙ sigmoid(gate)) applies it as it stores
+//! its output. One dispatch and one round trip through memory fewer each. The folded node then runs
 //! nothing and aliases the producer's buffer in the memory plan. The kernels compute exactly what
 //! the unfused ones do (the same `act` of `shaders/activation.wgsl`, the same `x + g·y`).
 
@@ -27,8 +29,8 @@ pub struct Gate {
     pub g: usize,
 }
 
-/// A GLU folded into the linear or RMSNorm that makes its `b`: the node `a` and the activation
-/// applied to it.
+/// A GLU folded into the linear, RMSNorm or attention that makes its `b`: the node `a` and the
+/// activation applied to it.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct GluGate {
     pub a: usize,
@@ -49,7 +51,7 @@ pub struct Epilogues {
     act: Vec<Option<Unary>>,
     /// Per linear node: the gated residual it applies.
     gate: Vec<Option<Gate>>,
-    /// Per linear or RMSNorm node: the GLU it applies.
+    /// Per linear, RMSNorm or attention node: the GLU it applies.
     glu: Vec<Option<GluGate>>,
     /// Per RMSNorm node: the rope it applies.
     rope: Vec<Option<RopeFold>>,
@@ -100,11 +102,13 @@ impl Epilogues {
                 }
                 // a must exist when the linear runs, hold the output's shape in a buffer of its
                 // own (not a weight, which is laid out for linears, nor a view).
-                // The producer is a linear, or an RMSNorm (Qwen3.5's Gated DeltaNet: norm(o) ⊙ silu(z)).
+                // The producer is a linear, an RMSNorm (Qwen3.5's Gated DeltaNet: norm(o) ⊙ silu(z))
+                // or an attention (Qwen3.5's gated attention: o ⊙ sigmoid(gate)).
                 Op::Glu(u) => {
                     let (a, y) = (node.inputs[0], node.inputs[1]);
                     let plain = !matches!(g.nodes[a].op, Op::Weight { .. }) && !is_view(a);
-                    if (sole_linear(y) || sole_rms(y)) && a < y && plain && g.nodes[a].shape == node.shape {
+                    let producer = sole_linear(y) || sole_rms(y) || (matches!(g.nodes[y].op, Op::Attention(_)) && sole(y));
+                    if producer && a < y && plain && g.nodes[a].shape == node.shape {
                         glu[y] = Some(GluGate { a, act: u });
                         folded_into[i] = Some(y);
                     }
@@ -150,13 +154,13 @@ impl Epilogues {
         self.gate.get(linear).copied().flatten()
     }
 
-    /// The GLU linear or RMSNorm `linear` applies, if any.
+    /// The GLU linear, RMSNorm or attention `linear` applies, if any.
     pub fn glu(&self, linear: usize) -> Option<GluGate> {
         self.glu.get(linear).copied().flatten()
     }
 
-    /// The `EPI_GLU` / `NORM_GLU` constant of linear or RMSNorm `linear`: 0, or 1 + the code of
-    /// the activation applied to the GLU's `a`.
+    /// The `EPI_GLU` / `NORM_GLU` / `ATT_GLU` constant of linear, RMSNorm or attention `linear`:
+    /// 0, or 1 + the code of the activation applied to the GLU's `a`.
     pub fn glu_param(&self, linear: usize) -> u32 {
         self.glu(linear).map_or(0, |g| 1 + unary_code(g.act))
     }
@@ -213,7 +217,7 @@ mod tests {
         assert_eq!((e.folded_into(r2.0), e.gate(d2.0)), (None, None));
     }
     #[test]
-    fn a_glu_folds_into_the_rms_norm_that_makes_its_b() {
+    fn a_glu_folds_into_the_rms_norm_or_attention_that_makes_its_b() {
         let ws = WeightStore::new();
         let mut b = GraphBuilder::new(&ws);
         let (x, z) = (b.input("x", &[3, 16], DType::F32), b.input("z", &[3, 16], DType::F32));
@@ -225,9 +229,27 @@ mod tests {
         let n3 = b.rms_norm(g2, None, 16, 1e-6, false).unwrap();
         let g3 = b.glu(z, n3, Unary::Sigmoid).unwrap(); // n3 read twice: no
         let y = b.binary(g3, n3, crate::graph::Binary::Add).unwrap();
-        b.output("y", y);
+        let q = b.reshape(y, &[1, 3, 16]).unwrap();
+        let cfg = crate::graph::AttnCfg {
+            n_heads: 2,
+            n_kv_heads: 2,
+            head_dim: 8,
+            scale: 0.5,
+            causal: true,
+            mask: crate::graph::MaskKind::None,
+            two_segments: false,
+        };
+        let o = b.attention(q, q, q, None, None, cfg).unwrap();
+        let z3 = b.reshape(z, &[1, 3, 16]).unwrap();
+        let z3 = b.unary(z3, Unary::Relu);
+        let g4 = b.glu(z3, o, Unary::Sigmoid).unwrap(); // no: z3 made after the attention
+        let o2 = b.attention(g4, g4, g4, None, None, cfg).unwrap();
+        let g5 = b.glu(z3, o2, Unary::Sigmoid).unwrap(); // folds
+        b.output("y", g5);
         let g = b.finish();
         let e = Epilogues::find(&g, |_| false);
+        assert_eq!((e.folded_into(g4.0), e.glu_param(o.0)), (None, 0));
+        assert_eq!((e.folded_into(g5.0), e.glu_param(o2.0)), (Some(o2.0), 1 + unary_code(Unary::Sigmoid)));
         assert_eq!((e.folded_into(g1.0), e.glu_param(n1.0)), (Some(n1.0), 1 + unary_code(Unary::Silu)));
         assert_eq!((e.folded_into(g2.0), e.glu_param(n2.0)), (None, 0));
         assert_eq!((e.folded_into(g3.0), e.glu_param(n3.0)), (None, 0));

@@ -73,11 +73,13 @@ impl Family {
         }
     }
     /// Families that apply activations (`shaders/activation.wgsl`): the unary kernels, and the
-    /// fused epilogues of the linears and the norms.
+    /// fused epilogues of the linears, the norms and the attentions.
     fn applies_activations(self) -> bool {
         matches!(
             self,
             Family::Elementwise
+                | Family::Attention
+                | Family::AttentionTex
                 | Family::Linear
                 | Family::LinearCpu
                 | Family::LinearCpuSg

@@ -67,7 +67,14 @@ pub fn lower(cx: &mut LowerCx, cfg: &AttnCfg, node: &Node, shapes: &[&[usize]], 
         (6, mask),
         (7, out.clone()),
         (8, kmask),
+        // A folded GLU's a (`epilogue.rs`; the stand-in without).
+        (13, cx.epilogues.glu(cx.current).map_or(cx.dummy.clone(), |g| cx.loc(g.a).buf().clone())),
     ];
+    let glu_code = cx.epilogues.glu_param(cx.current);
+    let glu = |key: KernelKey| match glu_code {
+        0 => key,
+        a => key.with("ATT_GLU", a),
+    };
     let rows = b * cfg.n_heads * lq;
     // Loop iterations one invocation runs (an upper estimate), per variant: a CPU adapter whose
     // driver ends loops after a shared budget (gallivm) must not get a kernel that exceeds it.
@@ -89,7 +96,7 @@ pub fn lower(cx: &mut LowerCx, cfg: &AttnCfg, node: &Node, shapes: &[&[usize]], 
             let tex = views.into_iter().enumerate().map(|(s, v)| (9 + s as u32, v)).collect();
             // K and V come from the textures; their buffers are not bindings of this kernel.
             let binds = binds.into_iter().filter(|(i, _)| !(2..=5).contains(i)).collect();
-            cx.push_tex(key, binds, tex, params, [lq.div_ceil(8) as u32, (b * cfg.n_heads) as u32, 1]);
+            cx.push_tex(glu(key), binds, tex, params, [lq.div_ceil(8) as u32, (b * cfg.n_heads) as u32, 1]);
             return Ok(());
         }
     }
@@ -120,7 +127,7 @@ pub fn lower(cx: &mut LowerCx, cfg: &AttnCfg, node: &Node, shapes: &[&[usize]], 
             cx.loop_budget
         ),
     };
-    cx.push(key, binds, params, groups);
+    cx.push(glu(key), binds, params, groups);
     Ok(())
 }
 
