@@ -32,7 +32,8 @@ pub struct Variants {
     pub textures: bool,
     /// With `textures`: operands whose rows are texture rows exactly go into their textures by a
     /// device copy (lavapipe: a memcpy) instead of a pack dispatch, which loads the storage
-    /// buffer lane by lane; see `LowerCx::copies_rows`.
+    /// buffer lane by lane; see `LowerCx::copies_rows`), and strided copies of contiguous
+    /// blocks are device copies instead of copy dispatches (`LowerCx::copy_blocks`).
     pub copies: bool,
     /// With `Tiling::Gpu`: attention over 64 or more queries with d ≤ 128 takes the query-tiled
     /// flash kernel (`attn_flash`: each K/V tile read once per 64 queries) instead of one
