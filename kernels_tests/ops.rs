@@ -198,15 +198,7 @@ fn attention_with_a_fused_glu() {
                 }
             })
         };
-        let (case, shared, unfused) = (build(true, false), build(true, true), build(false, false));
-        case.check();
-        shared.check();
-        assert_folded(&case, &unfused, 0);
-        for v in variants() {
-            let be = gpu().with_variants(v);
-            let n = |c: &Case| be.compile_exec(&c.graph, &c.weights).unwrap().stats.dispatches;
-            assert_eq!(n(&shared), n(&unfused) + 1, "{} [{}]: an attention read twice keeps its GLU", shared.name, v.describe());
-        }
+        check_glu_fold(build);
     }
 }
 
@@ -351,6 +343,26 @@ fn assert_folded(fused: &Case, unfused: &Case, fewer: usize) {
         let n = |c: &Case| be.compile_exec(&c.graph, &c.weights).unwrap().stats.dispatches;
         assert_eq!(n(fused), n(unfused) - fewer, "{} [{}]: the folded op runs no dispatch of its own", fused.name, v.describe());
     }
+}
+
+/// The op `kept` adds to `unfused` is not folded: one dispatch more on every variant.
+fn assert_kept(kept: &Case, unfused: &Case) {
+    for v in variants() {
+        let be = gpu().with_variants(v);
+        let n = |c: &Case| be.compile_exec(&c.graph, &c.weights).unwrap().stats.dispatches;
+        assert_eq!(n(kept), n(unfused) + 1, "{} [{}]: this op keeps its own dispatch", kept.name, v.describe());
+    }
+}
+
+/// `build(glu, shared)`: a producer with (`glu`) or without a GLU after it, its output also a
+/// graph output where `shared`. Both GLU graphs match the CPU reference; the GLU folds into the
+/// producer, except where the producer is read twice.
+fn check_glu_fold(build: impl Fn(bool, bool) -> Case) {
+    let (case, shared, unfused) = (build(true, false), build(true, true), build(false, false));
+    case.check();
+    shared.check();
+    assert_folded(&case, &unfused, 0);
+    assert_kept(&shared, &unfused);
 }
 
 /// An activation folded into the linear that produces its input (`backend/wgpu/epilogue.rs`):
@@ -535,15 +547,7 @@ fn rms_norm_with_a_fused_glu() {
                 }
             })
         };
-        let (case, shared, unfused) = (build(true, false), build(true, true), build(false, false));
-        case.check();
-        shared.check();
-        assert_folded(&case, &unfused, 0);
-        for v in variants() {
-            let be = gpu().with_variants(v);
-            let n = |c: &Case| be.compile_exec(&c.graph, &c.weights).unwrap().stats.dispatches;
-            assert_eq!(n(&shared), n(&unfused) + 1, "{} [{}]: a norm read twice keeps its GLU", shared.name, v.describe());
-        }
+        check_glu_fold(build);
     }
 }
 
@@ -599,11 +603,7 @@ fn rms_norm_with_a_fused_rope() {
             assert_folded(&half, &unfused, 0);
             continue;
         }
-        for v in variants() {
-            let be = gpu().with_variants(v);
-            let n = |c: &Case| be.compile_exec(&c.graph, &c.weights).unwrap().stats.dispatches;
-            assert_eq!(n(&half), n(&unfused) + 1, "{} [{}]: this rotate-half rope is not folded", half.name, v.describe());
-        }
+        assert_kept(&half, &unfused);
     }
     // The norm's output also read by the graph: the rope runs on its own.
     let case = Case::build("rms_norm+rope, norm also an output", TOL_F32, WeightStore::new(), |b, ins, rng| {
