@@ -828,6 +828,31 @@ fn copies_over_collapsed_axes() {
     assert_eq!(n(plain), (7, 0), "[{}]: one dispatch per copy", plain.describe());
 }
 
+/// Values of weights and constants alone (`backend::fold`: Qwen3.5's vision position embedding,
+/// interpolation constants times a weight table) are computed once at compile: the device runs
+/// only what reads an input, and matches the reference.
+#[test]
+fn constant_subgraphs_fold_at_compile() {
+    let mut ws = WeightStore::new();
+    let mut rng = Rng::new(hash("constant subgraphs fold"));
+    rand_weight(&mut ws, &mut rng, "table", &[1, 48, 96], DType::BF16, 1.0);
+    let interp: Vec<f32> = (0..16 * 48).map(|_| rng.normal()).collect();
+    let case = Case::build("constant subgraphs fold", TOL_F32, ws, |b, ins, rng| {
+        let c = b.constant("interp", &[1, 16, 48], interp.clone()).unwrap();
+        let t = b.weight("table", &[1, 48, 96]).unwrap();
+        let pe = b.matmul(c, t, false).unwrap(); // [1, 16, 96], from constants alone
+        let pe = b.unary(pe, Unary::Silu);
+        let x = rand_input(b, ins, rng, "x", &[1, 16, 96], 1.0);
+        let y = b.add(x, pe).unwrap();
+        b.output("y", y);
+    });
+    case.check();
+    for v in variants() {
+        let e = gpu().with_variants(v).compile_exec(&case.graph, &case.weights).unwrap();
+        assert_eq!(e.stats.dispatches - e.stats.copies, 1, "[{}]: the matmul and SiLU of constants run at compile", v.describe());
+    }
+}
+
 #[test]
 fn attention_large_logits_need_the_running_max() {
     // Logits of a few hundred (q, k of std 6, d 64: q·k/8 has std ~36): exp

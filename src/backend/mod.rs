@@ -4,6 +4,7 @@
 
 pub mod counters;
 pub mod cpu;
+pub mod fold;
 pub mod linked;
 pub mod profile;
 pub mod wgpu;
