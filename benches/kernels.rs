@@ -137,80 +137,47 @@ fn norm_case(rows: usize, d: usize) -> BenchCase {
     }
 }
 
-/// A channel slice of a fused projection (the delta rule's q of Qwen3.5-2B's [len, 6144] q/k/v
-/// split: channels 2048 .. 4096): one strided copy, in vec4s where the strides allow, or (CPU
-/// adapters) one buffer copy per row.
-fn slice_case(len: usize, c: usize) -> BenchCase {
-    let mut rng = Rng::new(12);
+/// A case of one weightless op on one input x of `shape` (seeded by `seed`): `op` makes y.
+fn one_op_case(
+    name: String,
+    seed: u64,
+    shape: &[usize],
+    flops: f64,
+    bytes: f64,
+    op: impl FnOnce(&mut GraphBuilder, Var) -> Var,
+) -> BenchCase {
+    let mut rng = Rng::new(seed);
     let ws = WeightStore::new();
     let mut ins = Tensors::new();
     let graph = {
         let mut b = GraphBuilder::new(&ws);
-        let x = input(&mut b, &mut ins, &mut rng, "x", &[1, len, c]);
-        let y = b.slice(x, 2, c / 3, c / 3).unwrap();
+        let x = input(&mut b, &mut ins, &mut rng, "x", shape);
+        let y = op(&mut b, x);
         b.output("y", y);
         b.finish()
     };
-    BenchCase {
-        name: format!("slice {len}x{c} [c/3, 2c/3)"),
-        flops: 0.0,
-        bytes: 8.0 * (len * c / 3) as f64,
-        weights: ws,
-        graph,
-        inputs: ins,
-        gemm: None,
-        cpu_ref: true,
-    }
+    BenchCase { name, flops, bytes, weights: ws, graph, inputs: ins, gemm: None, cpu_ref: true }
+}
+
+/// A channel slice of a fused projection (the delta rule's q of Qwen3.5-2B's [len, 6144] q/k/v
+/// split: channels 2048 .. 4096): one strided copy, in vec4s where the strides allow, or (CPU
+/// adapters) one block copy through a texture.
+fn slice_case(len: usize, c: usize) -> BenchCase {
+    let name = format!("slice {len}x{c} [c/3, 2c/3)");
+    one_op_case(name, 12, &[1, len, c], 0.0, 8.0 * (len * c / 3) as f64, |b, x| b.slice(x, 2, c / 3, c / 3).unwrap())
 }
 
 /// The head permute of an attention's q ([len, heads, d] -> [heads, len, d]): a vec4 copy with
 /// both outer axes on the grid (`copy_rows4`).
 fn permute_case(len: usize, heads: usize, d: usize) -> BenchCase {
-    let mut rng = Rng::new(13);
-    let ws = WeightStore::new();
-    let mut ins = Tensors::new();
-    let graph = {
-        let mut b = GraphBuilder::new(&ws);
-        let x = input(&mut b, &mut ins, &mut rng, "x", &[1, len, heads, d]);
-        let y = b.permute(x, &[0, 2, 1, 3]).unwrap();
-        b.output("y", y);
-        b.finish()
-    };
-    BenchCase {
-        name: format!("permute {len}x{heads}x{d} -> heads first"),
-        flops: 0.0,
-        bytes: 8.0 * (len * heads * d) as f64,
-        weights: ws,
-        graph,
-        inputs: ins,
-        gemm: None,
-        cpu_ref: true,
-    }
+    let name = format!("permute {len}x{heads}x{d} -> heads first");
+    one_op_case(name, 13, &[1, len, heads, d], 0.0, 8.0 * (len * heads * d) as f64, |b, x| b.permute(x, &[0, 2, 1, 3]).unwrap())
 }
 
 /// One dispatch that does almost nothing (SiLU of 64 values): the device's floor for any single
 /// kernel, which the launch-bound cases (the 9-row linear) sit close to.
 fn launch_case() -> BenchCase {
-    let mut rng = Rng::new(11);
-    let ws = WeightStore::new();
-    let mut ins = Tensors::new();
-    let graph = {
-        let mut b = GraphBuilder::new(&ws);
-        let x = input(&mut b, &mut ins, &mut rng, "x", &[8, 8]);
-        let y = b.unary(x, Unary::Silu);
-        b.output("y", y);
-        b.finish()
-    };
-    BenchCase {
-        name: "launch floor: silu 8x8".into(),
-        flops: 64.0,
-        bytes: 512.0,
-        weights: ws,
-        graph,
-        inputs: ins,
-        gemm: None,
-        cpu_ref: true,
-    }
+    one_op_case("launch floor: silu 8x8".into(), 11, &[8, 8], 64.0, 512.0, |b, x| b.unary(x, Unary::Silu))
 }
 
 /// Gated DeltaNet's short causal conv (4 taps, SiLU) over the q/k/v channels of a Qwen3.5-2B
