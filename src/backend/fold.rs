@@ -36,11 +36,11 @@ pub fn fold_constants(g: &Graph, weights: &WeightStore, max_bytes: usize) -> Res
         computes[i] = konst[i] && !node.op.is_leaf() && (!matches!(node.op, Op::Reshape) || node.inputs.iter().any(|&j| computes[j]));
     }
     let outputs: Vec<usize> = g.outputs.iter().map(|&(_, o)| o).collect();
+    // Read by a node that is not constant itself (leaves read nothing).
     let mut read_outside = vec![false; n];
-    for node in g.nodes.iter().filter(|nd| !matches!(nd.op, Op::Weight { .. } | Op::Constant { .. })) {
-        let inside = !node.inputs.is_empty() && node.inputs.iter().all(|&j| konst[j]);
+    for (i, node) in g.nodes.iter().enumerate() {
         for &j in &node.inputs {
-            read_outside[j] |= !inside;
+            read_outside[j] |= !konst[i];
         }
     }
     let frontier: Vec<usize> =

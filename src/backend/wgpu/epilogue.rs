@@ -55,8 +55,8 @@ pub struct Epilogues {
     glu: Vec<Option<GluGate>>,
     /// Per RMSNorm node: the rope it applies.
     rope: Vec<Option<RopeFold>>,
-    /// Per node folded into its producer (an activation, a gated residual, a GLU): that linear or
-    /// RMSNorm.
+    /// Per node folded into its producer (an activation, a gated residual, a GLU, a rope): that
+    /// linear, RMSNorm or attention.
     folded_into: Vec<Option<usize>>,
 }
 
@@ -170,8 +170,8 @@ impl Epilogues {
         self.rope.get(norm).copied().flatten()
     }
 
-    /// The linear or RMSNorm node `i` (an activation, a gated residual, a GLU, a rope) is folded
-    /// into, if it is.
+    /// The linear, RMSNorm or attention node `i` (an activation, a gated residual, a GLU, a rope)
+    /// is folded into, if it is.
     pub fn folded_into(&self, i: usize) -> Option<usize> {
         self.folded_into.get(i).copied().flatten()
     }

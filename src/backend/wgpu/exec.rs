@@ -41,30 +41,25 @@ enum Step {
 }
 
 impl Step {
-    /// Encodes a copy (`Step::Copy`); dispatches go through `dispatch`.
+    /// Encodes a copy (`Step::Copy`, `Step::Blocks`); dispatches go through `dispatch`.
     fn copy(&self, enc: &mut wgpu::CommandEncoder) {
-        if let Step::Blocks(c) = self {
-            let Some(t) = &c.bounce else {
-                enc.copy_buffer_to_buffer(&c.src, c.src_offset, &c.dst, c.dst_offset, c.row_bytes as u64);
-                return;
-            };
-            let rows = |buffer, offset, pitch| wgpu::TexelCopyBufferInfo {
-                buffer,
-                layout: wgpu::TexelCopyBufferLayout { offset, bytes_per_row: Some(pitch), rows_per_image: None },
-            };
-            let size = wgpu::Extent3d { width: c.row_bytes / 16, height: c.rows, depth_or_array_layers: 1 };
-            enc.copy_buffer_to_texture(rows(&c.src, c.src_offset, c.src_pitch), t.as_image_copy(), size);
-            enc.copy_texture_to_buffer(t.as_image_copy(), rows(&c.dst, c.dst_offset, c.dst_pitch), size);
-        }
-        if let Step::Copy(c) = self {
-            enc.copy_buffer_to_texture(
-                wgpu::TexelCopyBufferInfo {
-                    buffer: &c.src,
-                    layout: wgpu::TexelCopyBufferLayout { offset: 0, bytes_per_row: Some(c.width * 16), rows_per_image: None },
-                },
-                c.texture.as_image_copy(),
-                wgpu::Extent3d { width: c.width, height: c.rows, depth_or_array_layers: 1 },
-            );
+        // `bytes_per_row`-apart rows of a buffer from `offset`.
+        let rows = |buffer, offset, bytes_per_row| wgpu::TexelCopyBufferInfo {
+            buffer,
+            layout: wgpu::TexelCopyBufferLayout { offset, bytes_per_row: Some(bytes_per_row), rows_per_image: None },
+        };
+        let extent = |width, height| wgpu::Extent3d { width, height, depth_or_array_layers: 1 };
+        match self {
+            Step::Copy(c) => enc.copy_buffer_to_texture(rows(&c.src, 0, c.width * 16), c.texture.as_image_copy(), extent(c.width, c.rows)),
+            Step::Blocks(c) => match &c.bounce {
+                None => enc.copy_buffer_to_buffer(&c.src, c.src_offset, &c.dst, c.dst_offset, c.row_bytes as u64),
+                Some(t) => {
+                    let size = extent(c.row_bytes / 16, c.rows);
+                    enc.copy_buffer_to_texture(rows(&c.src, c.src_offset, c.src_pitch), t.as_image_copy(), size);
+                    enc.copy_texture_to_buffer(t.as_image_copy(), rows(&c.dst, c.dst_offset, c.dst_pitch), size);
+                }
+            },
+            Step::Dispatch { .. } => {}
         }
     }
     fn dispatch(&self, pass: &mut wgpu::ComputePass) {

@@ -64,8 +64,8 @@ fn strided(cx: &mut LowerCx, shape: &[usize], src: Strided, dst: Strided) -> Res
         crate::bail!(Unsupported, "copy of rank {} > 6", shape.len());
     }
     if let Some((rows, len)) = contiguous_blocks(&shape, &src, &dst) {
-        let (ss, ds) = if rows > 1 { (src.strides[0], dst.strides[0]) } else { (len, len) };
-        if cx.copy_blocks(src.buf, src.offset, ss, dst.buf, dst.offset, ds, len, rows) {
+        let (src_stride, dst_stride) = if rows > 1 { (src.strides[0], dst.strides[0]) } else { (len, len) };
+        if cx.copy_blocks(src.buf, src.offset, src_stride, dst.buf, dst.offset, dst_stride, len, rows) {
             return Ok(());
         }
     }

@@ -181,24 +181,34 @@ impl LowerCx<'_> {
         })
     }
 
+    /// Whether a texture of width × rows texels fits the device's 2-D size.
+    fn fits_texture(&self, width: usize, rows: usize) -> bool {
+        let max_dim = self.gpu.limits.max_texture_dimension_2d as usize;
+        width <= max_dim && rows <= max_dim
+    }
+
     /// Whether a packed texture of width × rows texels fits the device: its 2-D size, and the
     /// pack's grid (one workgroup row per texture row).
     pub fn fits_packed_texture(&self, width: usize, rows: usize) -> bool {
-        let max_dim = self.gpu.limits.max_texture_dimension_2d as usize;
-        width <= max_dim && rows <= max_dim && rows <= self.max_groups as usize
+        self.fits_texture(width, rows) && rows <= self.max_groups as usize
+    }
+
+    /// The packed texture of (width, rows, slot) and its view, made on first use.
+    fn packed_texture(&mut self, width: usize, rows: usize, slot: u8) -> (wgpu::Texture, wgpu::TextureView) {
+        let (gpu, counters) = (&self.gpu.device, &self.gpu.counters);
+        let (t, v) = self.packed_textures.entry((width, rows, slot)).or_insert_with(|| {
+            let t = pool::create_texture(gpu, counters, width, rows, wgpu::TextureFormat::Rgba32Float, "sgwam.packed_texture");
+            let v = t.create_view(&Default::default());
+            (t, v)
+        });
+        (t.clone(), v.clone())
     }
 
     /// The packed texture of (width, rows, slot), made on first use, and a pack of `src`
     /// ([rows, 4·width] f32, or fewer columns: `k` values a row) into it: a copy where the rows
     /// match (`copies_rows`), else a pack_x.
     pub fn pack_texture(&mut self, src: wgpu::Buffer, k: usize, width: usize, rows: usize, slot: u8) -> wgpu::TextureView {
-        let (gpu, counters) = (&self.gpu.device, &self.gpu.counters);
-        let (texture, view) = self.packed_textures.entry((width, rows, slot)).or_insert_with(|| {
-            let t = pool::create_texture(gpu, counters, width, rows, wgpu::TextureFormat::Rgba32Float, "sgwam.packed_texture");
-            let v = t.create_view(&Default::default());
-            (t, v)
-        });
-        let (texture, view) = (texture.clone(), view.clone());
+        let (texture, view) = self.packed_texture(width, rows, slot);
         self.fill_rows(src, texture, view.clone(), k, width, rows);
         view
     }
@@ -243,7 +253,6 @@ impl LowerCx<'_> {
             return false;
         }
         let pitch = wgpu::COPY_BYTES_PER_ROW_ALIGNMENT as usize / 4;
-        let max_dim = self.gpu.limits.max_texture_dimension_2d as usize;
         let bounce = rows > 1;
         if bounce
             && !(len.is_multiple_of(4)
@@ -251,20 +260,11 @@ impl LowerCx<'_> {
                 && dst_stride.is_multiple_of(pitch)
                 && src_offset.is_multiple_of(4)
                 && dst_offset.is_multiple_of(4)
-                && len / 4 <= max_dim
-                && rows <= max_dim)
+                && self.fits_texture(len / 4, rows))
         {
             return false;
         }
-        let bounce = bounce.then(|| {
-            let (gpu, counters) = (&self.gpu.device, &self.gpu.counters);
-            let (t, _) = self.packed_textures.entry((len / 4, rows, BOUNCE_SLOT)).or_insert_with(|| {
-                let t = pool::create_texture(gpu, counters, len / 4, rows, wgpu::TextureFormat::Rgba32Float, "sgwam.bounce_texture");
-                let v = t.create_view(&Default::default());
-                (t, v)
-            });
-            t.clone()
-        });
+        let bounce = bounce.then(|| self.packed_texture(len / 4, rows, BOUNCE_SLOT).0);
         self.out.push(Command::Blocks(BlockCopy {
             src: src.clone(),
             src_offset: 4 * src_offset as u64,
