@@ -50,12 +50,18 @@ fn norm_rope(e: u32, a: f32, b: f32) -> vec2<f32> {
     let t = e % RMS.rope_head_dim;
     let off = RMS.rope_offset; let half = RMS.rope_half;
     if (t < off || t >= off + 2u * half) { return vec2<f32>(a, b); }
-    let pair = (t - off) / 2u;
+    let at = rope_at(e, (t - off) / 2u);
+    let c = RCOS[at];
+    let s = RSIN[at];
+    return vec2<f32>(a * c - b * s, b * c + a * s);
+}
+
+// The RCOS/RSIN index of pair `pair` of the token that flat index e of the rope's x belongs to
+// (rope.wgsl's table rows: per batch row, or shared by the batch).
+fn rope_at(e: u32, pair: u32) -> u32 {
     var row = e / RMS.rope_row;
     if (RMS.rope_batched == 0u) { row = row % RMS.rope_len; }
-    let c = RCOS[row * half + pair];
-    let s = RSIN[row * half + pair];
-    return vec2<f32>(a * c - b * s, b * c + a * s);
+    return row * RMS.rope_half + pair;
 }
 
 // A vec4 of the norm's output at flat index e (e % 4 == 0) through the fused interleaved rope.
@@ -65,8 +71,8 @@ fn norm_rope4(e: u32, y: vec4<f32>) -> vec4<f32> {
 }
 
 // The rotate-half pairing at flat index e of the rope's x (NORM_ROPE = 2): whether e is rotated,
-// the offset of its partner from e (+ rot/2 in the first half, − rot/2 in the second; as a
-// signed step) and the cos/sin index of its pair (rope.wgsl's formulas).
+// whether it is in the first half (its partner rot/2 after it, else before: `half_partner`) and
+// the cos/sin index of its pair (rope.wgsl's formulas).
 struct HalfPair {
     rotated: bool,
     first: bool,
@@ -78,10 +84,7 @@ fn half_pair(e: u32) -> HalfPair {
     let off = RMS.rope_offset; let half = RMS.rope_half;
     if (t < off || t >= off + 2u * half) { return HalfPair(false, false, 0u); }
     let first = t - off < half;
-    let pair = select(t - off - half, t - off, first);
-    var row = e / RMS.rope_row;
-    if (RMS.rope_batched == 0u) { row = row % RMS.rope_len; }
-    return HalfPair(true, first, row * half + pair);
+    return HalfPair(true, first, rope_at(e, select(t - off - half, t - off, first)));
 }
 // The partner's flat index of a rotated e.
 fn half_partner(e: u32, h: HalfPair) -> u32 { return select(e - RMS.rope_half, e + RMS.rope_half, h.first); }
