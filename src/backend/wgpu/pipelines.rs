@@ -255,6 +255,15 @@ impl KernelKey {
         self.consts.push((name, v));
         self
     }
+    /// `with` where v is not 0: for constants whose 0 default means "off", so that a kernel
+    /// without the feature keeps the plain pipeline (the fused epilogues).
+    pub fn with_set(self, name: &'static str, v: u32) -> Self {
+        if v == 0 {
+            self
+        } else {
+            self.with(name, v)
+        }
+    }
     /// `with` for each of `consts`.
     pub fn with_all(mut self, consts: &[(&'static str, u32)]) -> Self {
         self.consts.extend_from_slice(consts);

@@ -68,13 +68,10 @@ pub fn lower(cx: &mut LowerCx, cfg: &AttnCfg, node: &Node, shapes: &[&[usize]], 
         (7, out.clone()),
         (8, kmask),
         // A folded GLU's a (`epilogue.rs`; the stand-in without).
-        (13, cx.epilogues.glu(cx.current).map_or(cx.dummy.clone(), |g| cx.loc(g.a).buf().clone())),
+        (13, cx.glu_a()),
     ];
     let glu_code = cx.epilogues.glu_param(cx.current);
-    let glu = |key: KernelKey| match glu_code {
-        0 => key,
-        a => key.with("ATT_GLU", a),
-    };
+    let glu = |key: KernelKey| key.with_set("ATT_GLU", glu_code);
     let rows = b * cfg.n_heads * lq;
     // Loop iterations one invocation runs (an upper estimate), per variant: a CPU adapter whose
     // driver ends loops after a shared budget (gallivm) must not get a kernel that exceeds it.

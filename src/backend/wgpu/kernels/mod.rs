@@ -284,6 +284,12 @@ impl LowerCx<'_> {
         self.out.push(Command::Copy(TextureCopy { src, texture, width: u(width), rows: u(rows) }));
     }
 
+    /// The buffer of the `a` of the GLU folded into the node being lowered (`epilogue.rs`), or
+    /// the stand-in where there is none (the binding is in every layout).
+    pub fn glu_a(&self) -> wgpu::Buffer {
+        self.epilogues.glu(self.current).map_or_else(|| self.dummy.clone(), |g| self.loc(g.a).buf().clone())
+    }
+
     /// Where node `i`'s value lives (a node made before the one being lowered).
     pub fn loc(&self, i: usize) -> &Loc {
         self.locs[i].as_ref().expect("a node made earlier is placed")

@@ -94,7 +94,7 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
             };
             let tables = [(15, cos), (16, sin)];
             // A folded GLU reads its a at binding 17 (18 as vec4s; the stand-in without).
-            let glu_a = cx.epilogues.glu(cx.current).map_or(dummy.clone(), |g| cx.loc(g.a).buf().clone());
+            let glu_a = cx.glu_a();
             // CPU adapters with subgroups of 8: a subgroup per row, vec4 loads; x and w from
             // textures where x's rows can be copied into one (ROW_TEX = 1), else from their
             // buffers (the other pair of bindings gets stand-ins).
@@ -208,17 +208,12 @@ fn row_texture(cx: &mut LowerCx, x: wgpu::Buffer, d: usize, rows: usize) -> Opti
 /// (only RMSNorm takes one): an activation (`NORM_ACT`), a GLU (`NORM_GLU`) or a rope
 /// (`NORM_ROPE`: 1 interleaved, 2 rotate-half).
 fn with_epilogue(cx: &LowerCx, key: KernelKey) -> KernelKey {
-    let key = match cx.epilogues.act_param(cx.current) {
-        0 => key,
-        a => key.with("NORM_ACT", a),
+    let rope = match cx.epilogues.rope(cx.current).map(|r| r.cfg.pairing) {
+        Some(RopePairing::Interleaved) => 1,
+        Some(RopePairing::Half) => 2,
+        None => 0,
     };
-    let key = match cx.epilogues.glu_param(cx.current) {
-        0 => key,
-        a => key.with("NORM_GLU", a),
-    };
-    match cx.epilogues.rope(cx.current).map(|r| r.cfg.pairing) {
-        Some(RopePairing::Interleaved) => key.with("NORM_ROPE", 1),
-        Some(RopePairing::Half) => key.with("NORM_ROPE", 2),
-        None => key,
-    }
+    key.with_set("NORM_ACT", cx.epilogues.act_param(cx.current))
+        .with_set("NORM_GLU", cx.epilogues.glu_param(cx.current))
+        .with_set("NORM_ROPE", rope)
 }
