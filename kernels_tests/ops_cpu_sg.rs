@@ -78,7 +78,7 @@ fn linear_cpu_subgroup_variant() {
 /// checks that some m selects every row block of the buffer (or texture) file.
 fn linear_cases(textures: bool, shapes: &[(usize, usize, usize)]) -> Vec<Case> {
     for dt in [DType::F32, DType::F16] {
-        let hit: std::collections::BTreeSet<&str> = shapes.iter().map(|s| cpu_entry(textures, dt, s.0)).collect();
+        let hit: std::collections::BTreeSet<&str> = shapes.iter().map(|s| cpu_entry(textures, dt, s.0, s.1, s.2)).collect();
         for e in cpu_entries(textures, dt) {
             assert!(hit.contains(e), "no conformance shape selects {e} ({} weights): add an M for it", dt.name());
         }
@@ -126,8 +126,22 @@ fn linear_cpu_texture_variant() {
     assert_texture_linears_here();
     // Small x is read from its buffer (no pack: 1 dispatch), the rest packed or copied (2); all
     // occur, with K % 4 == 0 on each (K % 4 != 0 always packs).
-    let shapes =
-        [(16, 64, 1), (17, 36, 33), (37, 160, 300), (60, 66, 20), (130, 40, 9), (24, 33, 12), (48, 100, 517), (20, 5, 70), (96, 128, 200)];
+    // The 16-bit blocks are chosen by work per row as well as by M: the small blocks launch
+    // faster, so (6, 250, 260) takes 2 rows, (13, 500, 520) 8 and (35, 500, 400) 12.
+    let shapes = [
+        (16, 64, 1),
+        (17, 36, 33),
+        (37, 160, 300),
+        (60, 66, 20),
+        (130, 40, 9),
+        (24, 33, 12),
+        (48, 100, 517),
+        (20, 5, 70),
+        (96, 128, 200),
+        (6, 250, 260),
+        (13, 500, 520),
+        (35, 500, 400),
+    ];
     let packs = |&(m, k, n): &(usize, usize, usize)| usize::from(!reads_x_buffer(m, k, n));
     assert!(shapes.iter().any(|s| packs(s) == 0), "no shape reads x from its buffer");
     assert!(shapes.iter().any(|s| packs(s) == 1 && s.1 % 4 == 0 && s.1 % 64 != 0), "no shape with K % 4 == 0 packs x");

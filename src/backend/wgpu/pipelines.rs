@@ -177,6 +177,9 @@ entries! {
     PackX4 = LinearCpuTex "pack_x4" linear::LinearTexParams;
     LinearTexF32R16 = LinearCpuTex "linear_tex_f32_r16" linear::LinearTexParams;
     LinearTexF32R24 = LinearCpuTex "linear_tex_f32_r24" linear::LinearTexParams;
+    LinearTexH16R1 = LinearCpuTex "linear_tex_h16_r1" linear::LinearTexParams;
+    LinearTexH16R2 = LinearCpuTex "linear_tex_h16_r2" linear::LinearTexParams;
+    LinearTexH16R4 = LinearCpuTex "linear_tex_h16_r4" linear::LinearTexParams;
     LinearTexH16R8 = LinearCpuTex "linear_tex_h16_r8" linear::LinearTexParams;
     LinearTexH16R12 = LinearCpuTex "linear_tex_h16_r12" linear::LinearTexParams;
     AttnWg = Attention "attn_wg" attention::AttentionParams;
