@@ -148,6 +148,236 @@ fn h16x8(w: vec4<u32>, hi: bool) -> vec4<f32> {
     return unpack_h16x4(a, b, W_DTYPE);
 }
 
+// 1 rows x 4 columns per invocation; the workgroup's 64 lanes are 64 / QL row
+// groups of QL lanes. Grid: (ceil(Mp / (1 * 64 / QL)), ceil(nc / (QL * 4))).
+@compute @workgroup_size(64)
+fn linear_tex_f32_r1(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) li: u32,
+        @builtin(subgroup_invocation_id) lane: u32) {
+    let q = (wid.y << P.ql_log2) + (li & ((1u << P.ql_log2) - 1u));
+    let qi = i32(q);
+    let r0 = ((wid.x << (6u - P.ql_log2)) + (li >> P.ql_log2)) * 1u;
+    // A subgroup whose columns all lie past nc (n below the workgroup's columns: the
+    // small linears), or whose rows all lie past m (they would store nothing: the texture's
+    // padding rows), leaves at once instead of running the block; QL is a multiple of the
+    // subgroup size, so the condition is uniform across the subgroup and no lane is
+    // missing from a broadcast.
+    if (subgroupAll(q * 4u >= P.nc) || r0 >= P.m) { return; }
+    let x0 = i32(r0 + 0u);
+    var a0 = vec4<f32>(0.0);
+    let nb = P.k4p / 8u;
+    for (var kb = 0u; kb < nb; kb = kb + 1u) {
+        let xo = i32(kb * 8u + lane);
+        let v0 = x_texel(xo, x0);
+        var ta0 = vec4<f32>(0.0);
+        // k = 32 kb + 0 .. 3: lane 0's x values
+        { let kk = i32(kb * 32u + 0u);
+          let w0 = textureLoad(WT, vec2<i32>(kk, qi)); let w1 = textureLoad(WT, vec2<i32>(kk + 1, qi));
+          let w2 = textureLoad(WT, vec2<i32>(kk + 2, qi)); let w3 = textureLoad(WT, vec2<i32>(kk + 3, qi));
+          let s0 = subgroupBroadcast(v0, 0u);
+          ta0 = fma(vec4(s0.w), w3, fma(vec4(s0.z), w2, fma(vec4(s0.y), w1, fma(vec4(s0.x), w0, ta0))));
+        }
+        // k = 32 kb + 4 .. 7: lane 1's x values
+        { let kk = i32(kb * 32u + 4u);
+          let w0 = textureLoad(WT, vec2<i32>(kk, qi)); let w1 = textureLoad(WT, vec2<i32>(kk + 1, qi));
+          let w2 = textureLoad(WT, vec2<i32>(kk + 2, qi)); let w3 = textureLoad(WT, vec2<i32>(kk + 3, qi));
+          let s0 = subgroupBroadcast(v0, 1u);
+          ta0 = fma(vec4(s0.w), w3, fma(vec4(s0.z), w2, fma(vec4(s0.y), w1, fma(vec4(s0.x), w0, ta0))));
+        }
+        // k = 32 kb + 8 .. 11: lane 2's x values
+        { let kk = i32(kb * 32u + 8u);
+          let w0 = textureLoad(WT, vec2<i32>(kk, qi)); let w1 = textureLoad(WT, vec2<i32>(kk + 1, qi));
+          let w2 = textureLoad(WT, vec2<i32>(kk + 2, qi)); let w3 = textureLoad(WT, vec2<i32>(kk + 3, qi));
+          let s0 = subgroupBroadcast(v0, 2u);
+          ta0 = fma(vec4(s0.w), w3, fma(vec4(s0.z), w2, fma(vec4(s0.y), w1, fma(vec4(s0.x), w0, ta0))));
+        }
+        // k = 32 kb + 12 .. 15: lane 3's x values
+        { let kk = i32(kb * 32u + 12u);
+          let w0 = textureLoad(WT, vec2<i32>(kk, qi)); let w1 = textureLoad(WT, vec2<i32>(kk + 1, qi));
+          let w2 = textureLoad(WT, vec2<i32>(kk + 2, qi)); let w3 = textureLoad(WT, vec2<i32>(kk + 3, qi));
+          let s0 = subgroupBroadcast(v0, 3u);
+          ta0 = fma(vec4(s0.w), w3, fma(vec4(s0.z), w2, fma(vec4(s0.y), w1, fma(vec4(s0.x), w0, ta0))));
+        }
+        // k = 32 kb + 16 .. 19: lane 4's x values
+        { let kk = i32(kb * 32u + 16u);
+          let w0 = textureLoad(WT, vec2<i32>(kk, qi)); let w1 = textureLoad(WT, vec2<i32>(kk + 1, qi));
+          let w2 = textureLoad(WT, vec2<i32>(kk + 2, qi)); let w3 = textureLoad(WT, vec2<i32>(kk + 3, qi));
+          let s0 = subgroupBroadcast(v0, 4u);
+          ta0 = fma(vec4(s0.w), w3, fma(vec4(s0.z), w2, fma(vec4(s0.y), w1, fma(vec4(s0.x), w0, ta0))));
+        }
+        // k = 32 kb + 20 .. 23: lane 5's x values
+        { let kk = i32(kb * 32u + 20u);
+          let w0 = textureLoad(WT, vec2<i32>(kk, qi)); let w1 = textureLoad(WT, vec2<i32>(kk + 1, qi));
+          let w2 = textureLoad(WT, vec2<i32>(kk + 2, qi)); let w3 = textureLoad(WT, vec2<i32>(kk + 3, qi));
+          let s0 = subgroupBroadcast(v0, 5u);
+          ta0 = fma(vec4(s0.w), w3, fma(vec4(s0.z), w2, fma(vec4(s0.y), w1, fma(vec4(s0.x), w0, ta0))));
+        }
+        // k = 32 kb + 24 .. 27: lane 6's x values
+        { let kk = i32(kb * 32u + 24u);
+          let w0 = textureLoad(WT, vec2<i32>(kk, qi)); let w1 = textureLoad(WT, vec2<i32>(kk + 1, qi));
+          let w2 = textureLoad(WT, vec2<i32>(kk + 2, qi)); let w3 = textureLoad(WT, vec2<i32>(kk + 3, qi));
+          let s0 = subgroupBroadcast(v0, 6u);
+          ta0 = fma(vec4(s0.w), w3, fma(vec4(s0.z), w2, fma(vec4(s0.y), w1, fma(vec4(s0.x), w0, ta0))));
+        }
+        // k = 32 kb + 28 .. 31: lane 7's x values
+        { let kk = i32(kb * 32u + 28u);
+          let w0 = textureLoad(WT, vec2<i32>(kk, qi)); let w1 = textureLoad(WT, vec2<i32>(kk + 1, qi));
+          let w2 = textureLoad(WT, vec2<i32>(kk + 2, qi)); let w3 = textureLoad(WT, vec2<i32>(kk + 3, qi));
+          let s0 = subgroupBroadcast(v0, 7u);
+          ta0 = fma(vec4(s0.w), w3, fma(vec4(s0.z), w2, fma(vec4(s0.y), w1, fma(vec4(s0.x), w0, ta0))));
+        }
+        a0 = a0 + ta0;
+    }
+    store4(r0 + 0u, q * 4u, a0);
+}
+
+// 4 rows x 4 columns per invocation; the workgroup's 64 lanes are 64 / QL row
+// groups of QL lanes. Grid: (ceil(Mp / (4 * 64 / QL)), ceil(nc / (QL * 4))).
+@compute @workgroup_size(64)
+fn linear_tex_f32_r4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) li: u32,
+        @builtin(subgroup_invocation_id) lane: u32) {
+    let q = (wid.y << P.ql_log2) + (li & ((1u << P.ql_log2) - 1u));
+    let qi = i32(q);
+    let r0 = ((wid.x << (6u - P.ql_log2)) + (li >> P.ql_log2)) * 4u;
+    // A subgroup whose columns all lie past nc (n below the workgroup's columns: the
+    // small linears), or whose rows all lie past m (they would store nothing: the texture's
+    // padding rows), leaves at once instead of running the block; QL is a multiple of the
+    // subgroup size, so the condition is uniform across the subgroup and no lane is
+    // missing from a broadcast.
+    if (subgroupAll(q * 4u >= P.nc) || r0 >= P.m) { return; }
+    let x0 = i32(r0 + 0u);
+    let x1 = i32(r0 + 1u);
+    let x2 = i32(r0 + 2u);
+    let x3 = i32(r0 + 3u);
+    var a0 = vec4<f32>(0.0);
+    var a1 = vec4<f32>(0.0);
+    var a2 = vec4<f32>(0.0);
+    var a3 = vec4<f32>(0.0);
+    let nb = P.k4p / 8u;
+    for (var kb = 0u; kb < nb; kb = kb + 1u) {
+        let xo = i32(kb * 8u + lane);
+        let v0 = x_texel(xo, x0);
+        let v1 = x_texel(xo, x1);
+        let v2 = x_texel(xo, x2);
+        let v3 = x_texel(xo, x3);
+        var ta0 = vec4<f32>(0.0);
+        var ta1 = vec4<f32>(0.0);
+        var ta2 = vec4<f32>(0.0);
+        var ta3 = vec4<f32>(0.0);
+        // k = 32 kb + 0 .. 3: lane 0's x values
+        { let kk = i32(kb * 32u + 0u);
+          let w0 = textureLoad(WT, vec2<i32>(kk, qi)); let w1 = textureLoad(WT, vec2<i32>(kk + 1, qi));
+          let w2 = textureLoad(WT, vec2<i32>(kk + 2, qi)); let w3 = textureLoad(WT, vec2<i32>(kk + 3, qi));
+          let s0 = subgroupBroadcast(v0, 0u);
+          ta0 = fma(vec4(s0.w), w3, fma(vec4(s0.z), w2, fma(vec4(s0.y), w1, fma(vec4(s0.x), w0, ta0))));
+          let s1 = subgroupBroadcast(v1, 0u);
+          ta1 = fma(vec4(s1.w), w3, fma(vec4(s1.z), w2, fma(vec4(s1.y), w1, fma(vec4(s1.x), w0, ta1))));
+          let s2 = subgroupBroadcast(v2, 0u);
+          ta2 = fma(vec4(s2.w), w3, fma(vec4(s2.z), w2, fma(vec4(s2.y), w1, fma(vec4(s2.x), w0, ta2))));
+          let s3 = subgroupBroadcast(v3, 0u);
+          ta3 = fma(vec4(s3.w), w3, fma(vec4(s3.z), w2, fma(vec4(s3.y), w1, fma(vec4(s3.x), w0, ta3))));
+        }
+        // k = 32 kb + 4 .. 7: lane 1's x values
+        { let kk = i32(kb * 32u + 4u);
+          let w0 = textureLoad(WT, vec2<i32>(kk, qi)); let w1 = textureLoad(WT, vec2<i32>(kk + 1, qi));
+          let w2 = textureLoad(WT, vec2<i32>(kk + 2, qi)); let w3 = textureLoad(WT, vec2<i32>(kk + 3, qi));
+          let s0 = subgroupBroadcast(v0, 1u);
+          ta0 = fma(vec4(s0.w), w3, fma(vec4(s0.z), w2, fma(vec4(s0.y), w1, fma(vec4(s0.x), w0, ta0))));
+          let s1 = subgroupBroadcast(v1, 1u);
+          ta1 = fma(vec4(s1.w), w3, fma(vec4(s1.z), w2, fma(vec4(s1.y), w1, fma(vec4(s1.x), w0, ta1))));
+          let s2 = subgroupBroadcast(v2, 1u);
+          ta2 = fma(vec4(s2.w), w3, fma(vec4(s2.z), w2, fma(vec4(s2.y), w1, fma(vec4(s2.x), w0, ta2))));
+          let s3 = subgroupBroadcast(v3, 1u);
+          ta3 = fma(vec4(s3.w), w3, fma(vec4(s3.z), w2, fma(vec4(s3.y), w1, fma(vec4(s3.x), w0, ta3))));
+        }
+        // k = 32 kb + 8 .. 11: lane 2's x values
+        { let kk = i32(kb * 32u + 8u);
+          let w0 = textureLoad(WT, vec2<i32>(kk, qi)); let w1 = textureLoad(WT, vec2<i32>(kk + 1, qi));
+          let w2 = textureLoad(WT, vec2<i32>(kk + 2, qi)); let w3 = textureLoad(WT, vec2<i32>(kk + 3, qi));
+          let s0 = subgroupBroadcast(v0, 2u);
+          ta0 = fma(vec4(s0.w), w3, fma(vec4(s0.z), w2, fma(vec4(s0.y), w1, fma(vec4(s0.x), w0, ta0))));
+          let s1 = subgroupBroadcast(v1, 2u);
+          ta1 = fma(vec4(s1.w), w3, fma(vec4(s1.z), w2, fma(vec4(s1.y), w1, fma(vec4(s1.x), w0, ta1))));
+          let s2 = subgroupBroadcast(v2, 2u);
+          ta2 = fma(vec4(s2.w), w3, fma(vec4(s2.z), w2, fma(vec4(s2.y), w1, fma(vec4(s2.x), w0, ta2))));
+          let s3 = subgroupBroadcast(v3, 2u);
+          ta3 = fma(vec4(s3.w), w3, fma(vec4(s3.z), w2, fma(vec4(s3.y), w1, fma(vec4(s3.x), w0, ta3))));
+        }
+        // k = 32 kb + 12 .. 15: lane 3's x values
+        { let kk = i32(kb * 32u + 12u);
+          let w0 = textureLoad(WT, vec2<i32>(kk, qi)); let w1 = textureLoad(WT, vec2<i32>(kk + 1, qi));
+          let w2 = textureLoad(WT, vec2<i32>(kk + 2, qi)); let w3 = textureLoad(WT, vec2<i32>(kk + 3, qi));
+          let s0 = subgroupBroadcast(v0, 3u);
+          ta0 = fma(vec4(s0.w), w3, fma(vec4(s0.z), w2, fma(vec4(s0.y), w1, fma(vec4(s0.x), w0, ta0))));
+          let s1 = subgroupBroadcast(v1, 3u);
+          ta1 = fma(vec4(s1.w), w3, fma(vec4(s1.z), w2, fma(vec4(s1.y), w1, fma(vec4(s1.x), w0, ta1))));
+          let s2 = subgroupBroadcast(v2, 3u);
+          ta2 = fma(vec4(s2.w), w3, fma(vec4(s2.z), w2, fma(vec4(s2.y), w1, fma(vec4(s2.x), w0, ta2))));
+          let s3 = subgroupBroadcast(v3, 3u);
+          ta3 = fma(vec4(s3.w), w3, fma(vec4(s3.z), w2, fma(vec4(s3.y), w1, fma(vec4(s3.x), w0, ta3))));
+        }
+        // k = 32 kb + 16 .. 19: lane 4's x values
+        { let kk = i32(kb * 32u + 16u);
+          let w0 = textureLoad(WT, vec2<i32>(kk, qi)); let w1 = textureLoad(WT, vec2<i32>(kk + 1, qi));
+          let w2 = textureLoad(WT, vec2<i32>(kk + 2, qi)); let w3 = textureLoad(WT, vec2<i32>(kk + 3, qi));
+          let s0 = subgroupBroadcast(v0, 4u);
+          ta0 = fma(vec4(s0.w), w3, fma(vec4(s0.z), w2, fma(vec4(s0.y), w1, fma(vec4(s0.x), w0, ta0))));
+          let s1 = subgroupBroadcast(v1, 4u);
+          ta1 = fma(vec4(s1.w), w3, fma(vec4(s1.z), w2, fma(vec4(s1.y), w1, fma(vec4(s1.x), w0, ta1))));
+          let s2 = subgroupBroadcast(v2, 4u);
+          ta2 = fma(vec4(s2.w), w3, fma(vec4(s2.z), w2, fma(vec4(s2.y), w1, fma(vec4(s2.x), w0, ta2))));
+          let s3 = subgroupBroadcast(v3, 4u);
+          ta3 = fma(vec4(s3.w), w3, fma(vec4(s3.z), w2, fma(vec4(s3.y), w1, fma(vec4(s3.x), w0, ta3))));
+        }
+        // k = 32 kb + 20 .. 23: lane 5's x values
+        { let kk = i32(kb * 32u + 20u);
+          let w0 = textureLoad(WT, vec2<i32>(kk, qi)); let w1 = textureLoad(WT, vec2<i32>(kk + 1, qi));
+          let w2 = textureLoad(WT, vec2<i32>(kk + 2, qi)); let w3 = textureLoad(WT, vec2<i32>(kk + 3, qi));
+          let s0 = subgroupBroadcast(v0, 5u);
+          ta0 = fma(vec4(s0.w), w3, fma(vec4(s0.z), w2, fma(vec4(s0.y), w1, fma(vec4(s0.x), w0, ta0))));
+          let s1 = subgroupBroadcast(v1, 5u);
+          ta1 = fma(vec4(s1.w), w3, fma(vec4(s1.z), w2, fma(vec4(s1.y), w1, fma(vec4(s1.x), w0, ta1))));
+          let s2 = subgroupBroadcast(v2, 5u);
+          ta2 = fma(vec4(s2.w), w3, fma(vec4(s2.z), w2, fma(vec4(s2.y), w1, fma(vec4(s2.x), w0, ta2))));
+          let s3 = subgroupBroadcast(v3, 5u);
+          ta3 = fma(vec4(s3.w), w3, fma(vec4(s3.z), w2, fma(vec4(s3.y), w1, fma(vec4(s3.x), w0, ta3))));
+        }
+        // k = 32 kb + 24 .. 27: lane 6's x values
+        { let kk = i32(kb * 32u + 24u);
+          let w0 = textureLoad(WT, vec2<i32>(kk, qi)); let w1 = textureLoad(WT, vec2<i32>(kk + 1, qi));
+          let w2 = textureLoad(WT, vec2<i32>(kk + 2, qi)); let w3 = textureLoad(WT, vec2<i32>(kk + 3, qi));
+          let s0 = subgroupBroadcast(v0, 6u);
+          ta0 = fma(vec4(s0.w), w3, fma(vec4(s0.z), w2, fma(vec4(s0.y), w1, fma(vec4(s0.x), w0, ta0))));
+          let s1 = subgroupBroadcast(v1, 6u);
+          ta1 = fma(vec4(s1.w), w3, fma(vec4(s1.z), w2, fma(vec4(s1.y), w1, fma(vec4(s1.x), w0, ta1))));
+          let s2 = subgroupBroadcast(v2, 6u);
+          ta2 = fma(vec4(s2.w), w3, fma(vec4(s2.z), w2, fma(vec4(s2.y), w1, fma(vec4(s2.x), w0, ta2))));
+          let s3 = subgroupBroadcast(v3, 6u);
+          ta3 = fma(vec4(s3.w), w3, fma(vec4(s3.z), w2, fma(vec4(s3.y), w1, fma(vec4(s3.x), w0, ta3))));
+        }
+        // k = 32 kb + 28 .. 31: lane 7's x values
+        { let kk = i32(kb * 32u + 28u);
+          let w0 = textureLoad(WT, vec2<i32>(kk, qi)); let w1 = textureLoad(WT, vec2<i32>(kk + 1, qi));
+          let w2 = textureLoad(WT, vec2<i32>(kk + 2, qi)); let w3 = textureLoad(WT, vec2<i32>(kk + 3, qi));
+          let s0 = subgroupBroadcast(v0, 7u);
+          ta0 = fma(vec4(s0.w), w3, fma(vec4(s0.z), w2, fma(vec4(s0.y), w1, fma(vec4(s0.x), w0, ta0))));
+          let s1 = subgroupBroadcast(v1, 7u);
+          ta1 = fma(vec4(s1.w), w3, fma(vec4(s1.z), w2, fma(vec4(s1.y), w1, fma(vec4(s1.x), w0, ta1))));
+          let s2 = subgroupBroadcast(v2, 7u);
+          ta2 = fma(vec4(s2.w), w3, fma(vec4(s2.z), w2, fma(vec4(s2.y), w1, fma(vec4(s2.x), w0, ta2))));
+          let s3 = subgroupBroadcast(v3, 7u);
+          ta3 = fma(vec4(s3.w), w3, fma(vec4(s3.z), w2, fma(vec4(s3.y), w1, fma(vec4(s3.x), w0, ta3))));
+        }
+        a0 = a0 + ta0;
+        a1 = a1 + ta1;
+        a2 = a2 + ta2;
+        a3 = a3 + ta3;
+    }
+    store4(r0 + 0u, q * 4u, a0);
+    store4(r0 + 1u, q * 4u, a1);
+    store4(r0 + 2u, q * 4u, a2);
+    store4(r0 + 3u, q * 4u, a3);
+}
+
 // 16 rows x 4 columns per invocation; the workgroup's 64 lanes are 64 / QL row
 // groups of QL lanes. Grid: (ceil(Mp / (16 * 64 / QL)), ceil(nc / (QL * 4))).
 @compute @workgroup_size(64)

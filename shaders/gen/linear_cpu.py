@@ -21,7 +21,7 @@ import sys
 
 F32_ROWS = [1, 4, 16, 32]
 H16_ROWS = [1, 4, 16]
-TEX_F32_ROWS = [16, 24]
+TEX_F32_ROWS = [1, 4, 16, 24]
 TEX_H16_ROWS = [1, 2, 4, 8, 12]
 
 HEADER = """\

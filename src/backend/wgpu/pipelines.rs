@@ -175,6 +175,8 @@ entries! {
     /// x into the texture that the texture linears read.
     PackX = LinearCpuTex "pack_x" linear::LinearTexParams;
     PackX4 = LinearCpuTex "pack_x4" linear::LinearTexParams;
+    LinearTexF32R1 = LinearCpuTex "linear_tex_f32_r1" linear::LinearTexParams;
+    LinearTexF32R4 = LinearCpuTex "linear_tex_f32_r4" linear::LinearTexParams;
     LinearTexF32R16 = LinearCpuTex "linear_tex_f32_r16" linear::LinearTexParams;
     LinearTexF32R24 = LinearCpuTex "linear_tex_f32_r24" linear::LinearTexParams;
     LinearTexH16R1 = LinearCpuTex "linear_tex_h16_r1" linear::LinearTexParams;

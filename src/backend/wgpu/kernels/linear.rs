@@ -73,24 +73,25 @@ pub fn dtype_code(d: DType) -> u32 {
 }
 
 /// One row block of the CPU-adapter linears (shaders/gen/linear_cpu.py): its entry, the rows of
-/// x one invocation computes, the relative cost of one row (per multiply-add) and a fixed cost
-/// per dispatch. Bigger blocks load each weight once for more rows (loads dominate on llvmpipe)
+/// x one invocation computes, the cost of one multiply-add of a row (ns) and a fixed cost per
+/// dispatch (µs). Bigger blocks load each weight once for more rows (loads dominate on llvmpipe)
 /// but compute the padding rows of the last block too, and their larger code costs more to
 /// launch.
 struct RowBlock {
     entry: Entry,
     rows: usize,
-    row_cost: f64,
+    mac_ns: f64,
     fixed_us: f64,
 }
 
-const fn block(entry: Entry, rows: usize, row_cost: f64, fixed_us: f64) -> RowBlock {
-    RowBlock { entry, rows, row_cost, fixed_us }
+const fn block(entry: Entry, rows: usize, mac_ns: f64, fixed_us: f64) -> RowBlock {
+    RowBlock { entry, rows, mac_ns, fixed_us }
 }
 
-/// Row blocks of `shaders/linear_cpu_sg.wgsl`. Costs per row measured at 256×2048×6144 f32
-/// (CPU-seconds: R = 32 0.6-0.7, R = 16 1.0-1.2), the small blocks estimated from loads per FMA;
-/// no fixed costs measured (the texture linears replaced these where they run).
+/// Row blocks of `shaders/linear_cpu_sg.wgsl`. Relative costs per row measured at 256×2048×6144
+/// f32 (CPU-seconds: R = 32 0.6-0.7, R = 16 1.0-1.2), the small blocks estimated from loads per
+/// FMA; no fixed costs measured (the texture linears replaced these where they run), so only the
+/// ratios matter.
 const CPU_SG_F32: [RowBlock; 4] = [
     block(Entry::LinearSgF32R1, 1, 10.0, 0.0),
     block(Entry::LinearSgF32R4, 4, 3.0, 0.0),
@@ -100,30 +101,36 @@ const CPU_SG_F32: [RowBlock; 4] = [
 const CPU_SG_H16: [RowBlock; 3] =
     [block(Entry::LinearSgH16R1, 1, 10.0, 0.0), block(Entry::LinearSgH16R4, 4, 3.0, 0.0), block(Entry::LinearSgH16R16, 16, 1.0, 0.0)];
 
-/// Row blocks of `shaders/linear_cpu_tex.wgsl` (same generator). f32: costs per row from
-/// 256×2048×6144 runs on lavapipe (R = 24 about 0.15 s, R = 16 ~15 % slower per row; R = 8, ~60 %
-/// slower, never won from M = 16 on and is not generated).
-const CPU_TEX_F32: [RowBlock; 2] = [block(Entry::LinearTexF32R16, 16, 1.15, 0.0), block(Entry::LinearTexF32R24, 24, 1.0, 0.0)];
-/// 16-bit (8 columns a lane), from device times on lavapipe (2 cores, 2026-12-24, the median of
-/// 9 alternating rounds): 256×2048×6144 took 142 ms at R = 12 (264 rows with the padding) and
-/// R = 8, 169 ms at 4, 210 ms at 2 and 270 ms at 1, so per row 1.0, 1.05, 1.22, 1.52 and 1.96
-/// (64×2048×6144 and 96×1024×1024 put R = 8 6-7 % behind R = 12 per row too). A 9×64×8 linear,
-/// whose work is nothing, took 0.105, 0.082, 0.062, 0.053 and 0.048 ms at R = 12, 8, 4, 2, 1
-/// against a 64-value SiLU's 0.035 ms: the bigger blocks' code costs up to 70 µs a dispatch
-/// before any work. So few rows take small blocks (a 9×64×128 linear: 0.112 ms at R = 12,
-/// 0.057 ms at R = 1; 1×1024×4096: 1.58 against 0.43 ms), and the action expert's 9×1024×4096
-/// keeps R = 12 (2.24 ms; 2.58 at R = 2, 3.18 at R = 1).
+/// Row blocks of `shaders/linear_cpu_tex.wgsl` (same generator), from device times on lavapipe
+/// (2 cores, 2026-12-24, the median of 9 alternating rounds of one process; all in
+/// benches/results/lavapipe-2026-12-24b/row_blocks_sweep.txt). The cost of a multiply-add comes
+/// from 256×2048×6144 (the padding rows counted); the fixed cost from a 9×64×8 linear, whose
+/// work is nothing, less a 64-value SiLU's time: the bigger blocks' code costs up to 70 µs (16-bit)
+/// and 128 µs (f32) a dispatch before any work. So few rows take small blocks, and many rows the
+/// big ones.
+///
+/// 16-bit weights (8 columns a lane): 256×2048×6144 took 142 ms at R = 12 and R = 8, 169 ms at 4,
+/// 210 ms at 2 and 270 ms at 1 (64×2048×6144 and 96×1024×1024 put R = 8 6-7 % behind R = 12 per
+/// row too); 9×64×8 0.105, 0.082, 0.062, 0.053 and 0.048 ms against the SiLU's 0.035. A 9×64×128
+/// linear took 0.112 ms at R = 12 and 0.057 ms at R = 1, 1×1024×4096 1.58 against 0.43 ms, and the
+/// action expert's 9×1024×4096 keeps R = 12 (2.24 ms; 2.58 at R = 2, 3.18 at R = 1).
 const CPU_TEX_H16: [RowBlock; 5] = [
-    block(Entry::LinearTexH16R1, 1, 1.96, 13.0),
-    block(Entry::LinearTexH16R2, 2, 1.52, 18.0),
-    block(Entry::LinearTexH16R4, 4, 1.22, 27.0),
-    block(Entry::LinearTexH16R8, 8, 1.05, 47.0),
-    block(Entry::LinearTexH16R12, 12, 1.0, 70.0),
+    block(Entry::LinearTexH16R1, 1, 0.084, 13.0),
+    block(Entry::LinearTexH16R2, 2, 0.065, 18.0),
+    block(Entry::LinearTexH16R4, 4, 0.0525, 27.0),
+    block(Entry::LinearTexH16R8, 8, 0.045, 47.0),
+    block(Entry::LinearTexH16R12, 12, 0.043, 70.0),
 ];
-
-/// The cost of one multiply-add at row cost 1.0, in µs: lavapipe's R = 12 16-bit texture linear at
-/// 256×2048×6144 (142 ms for 264 × 2048 × 6144 multiply-adds), in the unit of the fixed costs.
-const US_PER_MAC: f64 = 0.043e-3;
+/// f32 weights (4 columns a lane): 256×2048×6144 took 240 ms at R = 24, 259 at 16, 289 at 4 and
+/// 570 at 1; 9×64×8 0.191, 0.143, 0.085 and 0.080 ms against the SiLU's 0.063 (a slower hour than
+/// the 16-bit sweep). 9×64×128 took 0.158 ms at R = 16 (the old choice) and 0.085 at R = 1,
+/// 1×1024×4096 5.9 against 1.05 ms. (R = 8 was not faster per row than R = 4 and is not generated.)
+const CPU_TEX_F32: [RowBlock; 4] = [
+    block(Entry::LinearTexF32R1, 1, 0.177, 17.0),
+    block(Entry::LinearTexF32R4, 4, 0.090, 22.0),
+    block(Entry::LinearTexF32R16, 16, 0.0805, 80.0),
+    block(Entry::LinearTexF32R24, 24, 0.0723, 128.0),
+];
 
 /// Fewest rows of x for which a linear takes the texture kernels. Every row
 /// count does: the weight texel loads outweigh the pack of x and the padding
@@ -201,7 +208,7 @@ fn cpu_table(textures: bool, dt: DType) -> &'static [RowBlock] {
 /// The row block with the least estimated cost for m rows (padding included) of `macs_per_row`
 /// multiply-adds each: its entry and rows.
 fn cpu_rows(table: &[RowBlock], m: usize, macs_per_row: usize) -> (Entry, usize) {
-    let cost = |b: &RowBlock| b.fixed_us + (m.div_ceil(b.rows) * b.rows * macs_per_row) as f64 * b.row_cost * US_PER_MAC;
+    let cost = |b: &RowBlock| b.fixed_us + (m.div_ceil(b.rows) * b.rows * macs_per_row) as f64 * b.mac_ns * 1e-3;
     let best = table.iter().min_by(|a, b| cost(a).total_cmp(&cost(b))).expect("a non-empty table");
     (best.entry, best.rows)
 }
@@ -445,6 +452,10 @@ mod tests {
         assert_eq!(rows(9, 1024, 4096), 12);
         assert_eq!(rows(256, 2048, 6144), 12);
         assert_eq!(rows(64, 2048, 6144), 8);
+        let rows32 = |m: usize, k: usize, n: usize| cpu_rows(&CPU_TEX_F32, m, k * n).1;
+        assert_eq!(rows32(9, 64, 128), 1);
+        assert_eq!(rows32(1, 1024, 4096), 1);
+        assert_eq!(rows32(256, 2048, 6144), 24);
         // Without fixed costs the buffer tables choose by padded rows alone, as before.
         assert_eq!(cpu_rows(&CPU_SG_H16, 9, 64 * 128).1, 16);
         assert_eq!(cpu_rows(&CPU_SG_F32, 40, 64 * 128).1, 32);
