@@ -3,7 +3,8 @@
 //! reference backend, to the naive WGSL variant, and for linear to a blocked
 //! CPU sgemm from `matrixmultiply`), then criterion groups for the same cases.
 //! `SGWAM_BENCH_QUICK=1` runs a reduced set; `SGWAM_BENCH_ONLY=linear` the cases
-//! whose name contains the string.
+//! whose name contains the string; `SGWAM_BENCH_ROW_BLOCKS=MxKxN,...` times the texture
+//! linears' row blocks instead (`print_row_blocks`).
 
 use std::time::{Duration, Instant};
 
@@ -443,6 +444,56 @@ fn print_gpu_attention(gpu: &WgpuBackend, quick: bool) {
     println!();
 }
 
+/// `SGWAM_BENCH_ROW_BLOCKS=MxKxN,...` (`SGWAM_BENCH_ROW_BLOCKS_DTYPE=f32`, else bf16): the
+/// device time of each shape's texture linear on every row block (`SGWAM_TEX_ROW_BLOCK`), and of a
+/// 64-value SiLU (the launch floor), the median of 9 rounds that alternate them; the data behind
+/// the row-block costs in `kernels/linear.rs`, to measure them again on another CPU.
+fn print_row_blocks(gpu: &WgpuBackend, spec: &str) {
+    let dt = if std::env::var("SGWAM_BENCH_ROW_BLOCKS_DTYPE").as_deref() == Ok("f32") { DType::F32 } else { DType::BF16 };
+    let blocks = sgwam::backend::wgpu::kernels::linear::texture_row_blocks(dt);
+    println!(
+        "\ntexture linear row blocks on {} ({} weights), device ms, the median of 9 alternating rounds",
+        gpu.gpu.adapter.name,
+        dt.name()
+    );
+    let head: String = blocks.iter().map(|r| format!("{:>9}", format!("R{r}"))).collect();
+    println!("{:<20} {:>9}{head} {:>9}", "m x k x n", "cpu ref", "floor");
+    let floor = one_op_case("launch floor".into(), 11, &[8, 8], 64.0, 512.0, |b, x| b.unary(x, Unary::Silu));
+    let mut floor_exec = gpu.compile_exec(&floor.graph, &floor.weights).unwrap();
+    for shape in spec.split(',') {
+        let dims: Vec<usize> = shape.trim().split('x').filter_map(|d| d.parse().ok()).collect();
+        let [m, k, n] = dims[..] else { panic!("SGWAM_BENCH_ROW_BLOCKS: {shape:?} is not MxKxN") };
+        let c = linear_case(m, k, n, dt, true);
+        let mut execs: Vec<_> = blocks
+            .iter()
+            .map(|r| {
+                std::env::set_var("SGWAM_TEX_ROW_BLOCK", r.to_string());
+                gpu.compile_exec(&c.graph, &c.weights).unwrap()
+            })
+            .collect();
+        std::env::remove_var("SGWAM_TEX_ROW_BLOCK");
+        let mut t = vec![vec![]; blocks.len() + 1];
+        for _ in 0..9 {
+            for (ti, e) in t.iter_mut().zip(execs.iter_mut()) {
+                ti.push(device_time(gpu, e, &c.inputs).expect("the row-block sweep needs timestamps"));
+            }
+            t[blocks.len()].push(device_time(gpu, &mut floor_exec, &floor.inputs).unwrap());
+        }
+        let mut cpu = CpuBackend.compile(&c.graph, &c.weights).unwrap();
+        let cpu_s = median_time(|| drop(cpu.run(&c.inputs).unwrap()), 20, Duration::from_millis(500)).as_secs_f64();
+        let mut ms: Vec<f64> = t
+            .iter_mut()
+            .map(|v| {
+                v.sort_by(f64::total_cmp);
+                v[v.len() / 2] * 1e3
+            })
+            .collect();
+        let fl = ms.pop().unwrap();
+        let cols: String = ms.iter().map(|v| format!("{v:>9.3}")).collect();
+        println!("{:<20} {:>9.3}{cols} {fl:>9.3}", format!("{m}x{k}x{n}"), cpu_s * 1e3);
+    }
+}
+
 /// The median device time (s) of `exec`'s pass over a few runs, where the adapter has timestamps.
 fn device_time(gpu: &WgpuBackend, exec: &mut impl Executable, inputs: &Tensors) -> Option<f64> {
     if !gpu.time_device(true) {
@@ -463,6 +514,10 @@ fn device_time(gpu: &WgpuBackend, exec: &mut impl Executable, inputs: &Tensors) 
 fn criterion_benches(c: &mut Criterion) {
     let quick = std::env::var("SGWAM_BENCH_QUICK").is_ok();
     let gpu = WgpuBackend::open(None).expect("a wgpu adapter");
+    if let Ok(spec) = std::env::var("SGWAM_BENCH_ROW_BLOCKS") {
+        print_row_blocks(&gpu, &spec);
+        return;
+    }
     print_table(&gpu, quick);
     print_gpu_attention(&gpu, quick);
     let mut g = c.benchmark_group("kernels");

@@ -213,6 +213,26 @@ fn cpu_rows(table: &[RowBlock], m: usize, macs_per_row: usize) -> (Entry, usize)
     (best.entry, best.rows)
 }
 
+/// The texture linears' row blocks for weights of dtype `dt` (what `SGWAM_TEX_ROW_BLOCK` takes).
+pub fn texture_row_blocks(dt: DType) -> Vec<usize> {
+    cpu_table(true, dt).iter().map(|b| b.rows).collect()
+}
+
+/// `SGWAM_TEX_ROW_BLOCK=R`: every texture linear compiled from now on takes the R-row block
+/// instead of the cost's choice (for measuring the costs on another machine: the kernel bench's
+/// `SGWAM_BENCH_ROW_BLOCKS`). An R the table lacks is an error naming the blocks it has.
+fn forced_row_block(table: &'static [RowBlock]) -> Result<Option<&'static RowBlock>> {
+    let Ok(v) = std::env::var("SGWAM_TEX_ROW_BLOCK") else { return Ok(None) };
+    let found = v.trim().parse::<usize>().ok().and_then(|r| table.iter().find(|b| b.rows == r));
+    match found {
+        Some(b) => Ok(Some(b)),
+        None => {
+            let rows: Vec<usize> = table.iter().map(|b| b.rows).collect();
+            crate::bail!(Unsupported, "SGWAM_TEX_ROW_BLOCK={v}: this dtype's texture linears have row blocks {rows:?}")
+        }
+    }
+}
+
 pub fn lower_linear(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], out: &wgpu::Buffer) -> Result<()> {
     let Op::Linear { bias, residual } = node.op else { unreachable!() };
     let w = match ins[1] {
@@ -400,7 +420,11 @@ pub fn push_weight_textures(
     let [b, r, out, g] = bro;
     for ch in &w.tex {
         // The row block for this texture's columns (a tall weight's last texture may be narrow).
-        let (entry, rows) = cpu_rows(cpu_table(true, w.dtype), m, p.k as usize * ch.count);
+        let table = cpu_table(true, w.dtype);
+        let (entry, rows) = match forced_row_block(table)? {
+            Some(b) => (b.entry, b.rows),
+            None => cpu_rows(table, m, p.k as usize * ch.count),
+        };
         let mut key = KernelKey::new(entry).with("W_DTYPE", dtype_code(w.dtype)).with_all(consts);
         if x_buf.is_some() {
             key = key.with("X_BUF", 1);
