@@ -458,7 +458,7 @@ fn print_row_blocks(gpu: &WgpuBackend, spec: &str) {
     );
     let head: String = blocks.iter().map(|r| format!("{:>9}", format!("R{r}"))).collect();
     println!("{:<20} {:>9}{head} {:>9}", "m x k x n", "cpu ref", "floor");
-    let floor = one_op_case("launch floor".into(), 11, &[8, 8], 64.0, 512.0, |b, x| b.unary(x, Unary::Silu));
+    let floor = launch_case();
     let mut floor_exec = gpu.compile_exec(&floor.graph, &floor.weights).unwrap();
     for shape in spec.split(',') {
         let dims: Vec<usize> = shape.trim().split('x').filter_map(|d| d.parse().ok()).collect();

@@ -49,17 +49,7 @@ pub fn fold_constants(g: &Graph, weights: &WeightStore, max_bytes: usize) -> Res
         return Ok(None);
     }
     // The sub-graph that makes them, in the same order.
-    let mut needed = vec![false; n];
-    for &f in &frontier {
-        needed[f] = true;
-    }
-    for i in (0..n).rev() {
-        if needed[i] {
-            for &j in &g.nodes[i].inputs {
-                needed[j] = true;
-            }
-        }
-    }
+    let needed = with_inputs(g, (0..n).map(|i| frontier.contains(&i)).collect());
     let held: usize = frontier.iter().map(|&f| bytes(f)).sum();
     if held > max_bytes || (0..n).any(|i| needed[i] && !g.nodes[i].op.is_leaf() && bytes(i) > MAX_FOLD_VALUE_BYTES) {
         return Ok(None);
@@ -72,19 +62,21 @@ pub fn fold_constants(g: &Graph, weights: &WeightStore, max_bytes: usize) -> Res
         folded.nodes[f] = Node { op: Op::Constant { data: Arc::new(data) }, inputs: vec![], ..g.nodes[f].clone() };
     }
     // Keep what the outputs read, and every graph input.
-    let mut live = vec![false; n];
-    for &o in &outputs {
-        live[o] = true;
-    }
-    for i in (0..n).rev() {
-        if live[i] || matches!(folded.nodes[i].op, Op::Input { .. }) {
-            live[i] = true;
-            for &j in &folded.nodes[i].inputs {
-                live[j] = true;
+    let live = with_inputs(&folded, (0..n).map(|i| outputs.contains(&i) || matches!(folded.nodes[i].op, Op::Input { .. })).collect());
+    Ok(Some(keep_nodes(&folded, &live, folded.outputs.clone())))
+}
+
+/// `mark` with every node that a marked node reads, directly or through others, marked too
+/// (a node comes after its inputs).
+fn with_inputs(g: &Graph, mut mark: Vec<bool>) -> Vec<bool> {
+    for i in (0..g.nodes.len()).rev() {
+        if mark[i] {
+            for &j in &g.nodes[i].inputs {
+                mark[j] = true;
             }
         }
     }
-    Ok(Some(keep_nodes(&folded, &live, folded.outputs.clone())))
+    mark
 }
 
 /// The nodes of `g` where `keep` (closed under inputs), renumbered in order, with `outputs`

@@ -418,17 +418,12 @@ pub fn push_weight_textures(
     let m = p.m as usize;
     let (cols, wbind) = if w.dtype == DType::F32 { (4, 2) } else { (8, 6) };
     let [b, r, out, g] = bro;
+    let table = cpu_table(true, w.dtype);
+    let forced = forced_row_block(table)?;
     for ch in &w.tex {
         // The row block for this texture's columns (a tall weight's last texture may be narrow).
-        let table = cpu_table(true, w.dtype);
-        let (entry, rows) = match forced_row_block(table)? {
-            Some(b) => (b.entry, b.rows),
-            None => cpu_rows(table, m, p.k as usize * ch.count),
-        };
-        let mut key = KernelKey::new(entry).with("W_DTYPE", dtype_code(w.dtype)).with_all(consts);
-        if x_buf.is_some() {
-            key = key.with("X_BUF", 1);
-        }
+        let (entry, rows) = forced.map_or_else(|| cpu_rows(table, m, p.k as usize * ch.count), |b| (b.entry, b.rows));
+        let key = KernelKey::new(entry).with("W_DTYPE", dtype_code(w.dtype)).with_all(consts).with_set("X_BUF", x_buf.is_some().into());
         let ql = lanes_per_row_group(ch.count.div_ceil(cols));
         let groups = [m.div_ceil(rows * (64 / ql)) as u32, ch.count.div_ceil(ql * cols) as u32, 1];
         if groups[1] > cx.max_groups {
