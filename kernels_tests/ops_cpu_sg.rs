@@ -127,8 +127,8 @@ fn linear_cpu_texture_variant() {
     // Small x is read from its buffer (no pack: 1 dispatch), the rest packed or copied (2); all
     // occur, with K % 4 == 0 on each (K % 4 != 0 always packs).
     // The blocks are chosen by work per row as well as by M: the small blocks launch faster, so
-    // 16-bit weights take 2 rows at (6, 250, 260), 8 at (13, 500, 520) and 12 at (35, 500, 400),
-    // and f32 16 at (64, 500, 512) and 24 at (72, 500, 512).
+    // 16-bit weights take 2 rows at (6, 400, 260), 8 at (13, 500, 520), 12 at (35, 500, 400) and
+    // 16 at (64, 1024, 512), and f32 16 at (64, 500, 512) and 24 at (72, 500, 512).
     let shapes = [
         (16, 64, 1),
         (17, 36, 33),
@@ -139,11 +139,12 @@ fn linear_cpu_texture_variant() {
         (48, 100, 517),
         (20, 5, 70),
         (96, 128, 200),
-        (6, 250, 260),
+        (6, 400, 260),
         (13, 500, 520),
         (35, 500, 400),
         (64, 500, 512),
         (72, 500, 512),
+        (64, 1024, 512),
     ];
     let packs = |&(m, k, n): &(usize, usize, usize)| usize::from(!reads_x_buffer(m, k, n));
     assert!(shapes.iter().any(|s| packs(s) == 0), "no shape reads x from its buffer");

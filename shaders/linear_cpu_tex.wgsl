@@ -16,6 +16,18 @@
 // texels and a multiple of 8 rows of texels: a subgroup whose rows all lie
 // past n leaves first), so no load needs a bounds check. Blocked sums as
 // in linear_cpu_sg.wgsl: each 32 values of k go into fresh block sums first.
+//
+// Blocks of ROW_MAJOR_ROWS rows or more run each block of 32 k row-major: all of
+// its weight texels first, then one row after another, so only one row's block
+// sums are live (they stay in registers, and the unpacked weights are read from
+// the stack as operands of the multiplies). llvmpipe lowers fma to a multiply
+// and an add (NIR's lower_ffma32), and on the 2-core VM (Zen 3) every block ran
+// at 11-13 bytes of machine code a cycle (the JIT code dumped with gdb, timed by
+// the row-block sweep), so the time follows the code's size: the k-major order spilled every row's sums once per
+// 4 values of k (72 KB of code per block of k at R = 12, against 64 KB
+// row-major), and 256x2048x6144 took 129 ms at R = 12 against 104-111 ms
+// row-major (R = 12 or 16). The small blocks keep the k-major order, which is
+// faster for them (their sums fit in registers either way).
 
 override W_DTYPE: u32 = 0u; // 0 f32, 1 f16, 2 bf16
 
@@ -443,334 +455,462 @@ fn linear_tex_f32_r16(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invo
         let v13 = x_texel(xo, x13);
         let v14 = x_texel(xo, x14);
         let v15 = x_texel(xo, x15);
-        var ta0 = vec4<f32>(0.0);
-        var ta1 = vec4<f32>(0.0);
-        var ta2 = vec4<f32>(0.0);
-        var ta3 = vec4<f32>(0.0);
-        var ta4 = vec4<f32>(0.0);
-        var ta5 = vec4<f32>(0.0);
-        var ta6 = vec4<f32>(0.0);
-        var ta7 = vec4<f32>(0.0);
-        var ta8 = vec4<f32>(0.0);
-        var ta9 = vec4<f32>(0.0);
-        var ta10 = vec4<f32>(0.0);
-        var ta11 = vec4<f32>(0.0);
-        var ta12 = vec4<f32>(0.0);
-        var ta13 = vec4<f32>(0.0);
-        var ta14 = vec4<f32>(0.0);
-        var ta15 = vec4<f32>(0.0);
-        // k = 32 kb + 0 .. 3: lane 0's x values
-        { let kk = i32(kb * 32u + 0u);
-          let w0 = textureLoad(WT, vec2<i32>(kk, qi)); let w1 = textureLoad(WT, vec2<i32>(kk + 1, qi));
-          let w2 = textureLoad(WT, vec2<i32>(kk + 2, qi)); let w3 = textureLoad(WT, vec2<i32>(kk + 3, qi));
-          let s0 = subgroupBroadcast(v0, 0u);
-          ta0 = fma(vec4(s0.w), w3, fma(vec4(s0.z), w2, fma(vec4(s0.y), w1, fma(vec4(s0.x), w0, ta0))));
-          let s1 = subgroupBroadcast(v1, 0u);
-          ta1 = fma(vec4(s1.w), w3, fma(vec4(s1.z), w2, fma(vec4(s1.y), w1, fma(vec4(s1.x), w0, ta1))));
-          let s2 = subgroupBroadcast(v2, 0u);
-          ta2 = fma(vec4(s2.w), w3, fma(vec4(s2.z), w2, fma(vec4(s2.y), w1, fma(vec4(s2.x), w0, ta2))));
-          let s3 = subgroupBroadcast(v3, 0u);
-          ta3 = fma(vec4(s3.w), w3, fma(vec4(s3.z), w2, fma(vec4(s3.y), w1, fma(vec4(s3.x), w0, ta3))));
-          let s4 = subgroupBroadcast(v4, 0u);
-          ta4 = fma(vec4(s4.w), w3, fma(vec4(s4.z), w2, fma(vec4(s4.y), w1, fma(vec4(s4.x), w0, ta4))));
-          let s5 = subgroupBroadcast(v5, 0u);
-          ta5 = fma(vec4(s5.w), w3, fma(vec4(s5.z), w2, fma(vec4(s5.y), w1, fma(vec4(s5.x), w0, ta5))));
-          let s6 = subgroupBroadcast(v6, 0u);
-          ta6 = fma(vec4(s6.w), w3, fma(vec4(s6.z), w2, fma(vec4(s6.y), w1, fma(vec4(s6.x), w0, ta6))));
-          let s7 = subgroupBroadcast(v7, 0u);
-          ta7 = fma(vec4(s7.w), w3, fma(vec4(s7.z), w2, fma(vec4(s7.y), w1, fma(vec4(s7.x), w0, ta7))));
-          let s8 = subgroupBroadcast(v8, 0u);
-          ta8 = fma(vec4(s8.w), w3, fma(vec4(s8.z), w2, fma(vec4(s8.y), w1, fma(vec4(s8.x), w0, ta8))));
-          let s9 = subgroupBroadcast(v9, 0u);
-          ta9 = fma(vec4(s9.w), w3, fma(vec4(s9.z), w2, fma(vec4(s9.y), w1, fma(vec4(s9.x), w0, ta9))));
-          let s10 = subgroupBroadcast(v10, 0u);
-          ta10 = fma(vec4(s10.w), w3, fma(vec4(s10.z), w2, fma(vec4(s10.y), w1, fma(vec4(s10.x), w0, ta10))));
-          let s11 = subgroupBroadcast(v11, 0u);
-          ta11 = fma(vec4(s11.w), w3, fma(vec4(s11.z), w2, fma(vec4(s11.y), w1, fma(vec4(s11.x), w0, ta11))));
-          let s12 = subgroupBroadcast(v12, 0u);
-          ta12 = fma(vec4(s12.w), w3, fma(vec4(s12.z), w2, fma(vec4(s12.y), w1, fma(vec4(s12.x), w0, ta12))));
-          let s13 = subgroupBroadcast(v13, 0u);
-          ta13 = fma(vec4(s13.w), w3, fma(vec4(s13.z), w2, fma(vec4(s13.y), w1, fma(vec4(s13.x), w0, ta13))));
-          let s14 = subgroupBroadcast(v14, 0u);
-          ta14 = fma(vec4(s14.w), w3, fma(vec4(s14.z), w2, fma(vec4(s14.y), w1, fma(vec4(s14.x), w0, ta14))));
-          let s15 = subgroupBroadcast(v15, 0u);
-          ta15 = fma(vec4(s15.w), w3, fma(vec4(s15.z), w2, fma(vec4(s15.y), w1, fma(vec4(s15.x), w0, ta15))));
-        }
-        // k = 32 kb + 4 .. 7: lane 1's x values
-        { let kk = i32(kb * 32u + 4u);
-          let w0 = textureLoad(WT, vec2<i32>(kk, qi)); let w1 = textureLoad(WT, vec2<i32>(kk + 1, qi));
-          let w2 = textureLoad(WT, vec2<i32>(kk + 2, qi)); let w3 = textureLoad(WT, vec2<i32>(kk + 3, qi));
-          let s0 = subgroupBroadcast(v0, 1u);
-          ta0 = fma(vec4(s0.w), w3, fma(vec4(s0.z), w2, fma(vec4(s0.y), w1, fma(vec4(s0.x), w0, ta0))));
-          let s1 = subgroupBroadcast(v1, 1u);
-          ta1 = fma(vec4(s1.w), w3, fma(vec4(s1.z), w2, fma(vec4(s1.y), w1, fma(vec4(s1.x), w0, ta1))));
-          let s2 = subgroupBroadcast(v2, 1u);
-          ta2 = fma(vec4(s2.w), w3, fma(vec4(s2.z), w2, fma(vec4(s2.y), w1, fma(vec4(s2.x), w0, ta2))));
-          let s3 = subgroupBroadcast(v3, 1u);
-          ta3 = fma(vec4(s3.w), w3, fma(vec4(s3.z), w2, fma(vec4(s3.y), w1, fma(vec4(s3.x), w0, ta3))));
-          let s4 = subgroupBroadcast(v4, 1u);
-          ta4 = fma(vec4(s4.w), w3, fma(vec4(s4.z), w2, fma(vec4(s4.y), w1, fma(vec4(s4.x), w0, ta4))));
-          let s5 = subgroupBroadcast(v5, 1u);
-          ta5 = fma(vec4(s5.w), w3, fma(vec4(s5.z), w2, fma(vec4(s5.y), w1, fma(vec4(s5.x), w0, ta5))));
-          let s6 = subgroupBroadcast(v6, 1u);
-          ta6 = fma(vec4(s6.w), w3, fma(vec4(s6.z), w2, fma(vec4(s6.y), w1, fma(vec4(s6.x), w0, ta6))));
-          let s7 = subgroupBroadcast(v7, 1u);
-          ta7 = fma(vec4(s7.w), w3, fma(vec4(s7.z), w2, fma(vec4(s7.y), w1, fma(vec4(s7.x), w0, ta7))));
-          let s8 = subgroupBroadcast(v8, 1u);
-          ta8 = fma(vec4(s8.w), w3, fma(vec4(s8.z), w2, fma(vec4(s8.y), w1, fma(vec4(s8.x), w0, ta8))));
-          let s9 = subgroupBroadcast(v9, 1u);
-          ta9 = fma(vec4(s9.w), w3, fma(vec4(s9.z), w2, fma(vec4(s9.y), w1, fma(vec4(s9.x), w0, ta9))));
-          let s10 = subgroupBroadcast(v10, 1u);
-          ta10 = fma(vec4(s10.w), w3, fma(vec4(s10.z), w2, fma(vec4(s10.y), w1, fma(vec4(s10.x), w0, ta10))));
-          let s11 = subgroupBroadcast(v11, 1u);
-          ta11 = fma(vec4(s11.w), w3, fma(vec4(s11.z), w2, fma(vec4(s11.y), w1, fma(vec4(s11.x), w0, ta11))));
-          let s12 = subgroupBroadcast(v12, 1u);
-          ta12 = fma(vec4(s12.w), w3, fma(vec4(s12.z), w2, fma(vec4(s12.y), w1, fma(vec4(s12.x), w0, ta12))));
-          let s13 = subgroupBroadcast(v13, 1u);
-          ta13 = fma(vec4(s13.w), w3, fma(vec4(s13.z), w2, fma(vec4(s13.y), w1, fma(vec4(s13.x), w0, ta13))));
-          let s14 = subgroupBroadcast(v14, 1u);
-          ta14 = fma(vec4(s14.w), w3, fma(vec4(s14.z), w2, fma(vec4(s14.y), w1, fma(vec4(s14.x), w0, ta14))));
-          let s15 = subgroupBroadcast(v15, 1u);
-          ta15 = fma(vec4(s15.w), w3, fma(vec4(s15.z), w2, fma(vec4(s15.y), w1, fma(vec4(s15.x), w0, ta15))));
-        }
-        // k = 32 kb + 8 .. 11: lane 2's x values
-        { let kk = i32(kb * 32u + 8u);
-          let w0 = textureLoad(WT, vec2<i32>(kk, qi)); let w1 = textureLoad(WT, vec2<i32>(kk + 1, qi));
-          let w2 = textureLoad(WT, vec2<i32>(kk + 2, qi)); let w3 = textureLoad(WT, vec2<i32>(kk + 3, qi));
-          let s0 = subgroupBroadcast(v0, 2u);
-          ta0 = fma(vec4(s0.w), w3, fma(vec4(s0.z), w2, fma(vec4(s0.y), w1, fma(vec4(s0.x), w0, ta0))));
-          let s1 = subgroupBroadcast(v1, 2u);
-          ta1 = fma(vec4(s1.w), w3, fma(vec4(s1.z), w2, fma(vec4(s1.y), w1, fma(vec4(s1.x), w0, ta1))));
-          let s2 = subgroupBroadcast(v2, 2u);
-          ta2 = fma(vec4(s2.w), w3, fma(vec4(s2.z), w2, fma(vec4(s2.y), w1, fma(vec4(s2.x), w0, ta2))));
-          let s3 = subgroupBroadcast(v3, 2u);
-          ta3 = fma(vec4(s3.w), w3, fma(vec4(s3.z), w2, fma(vec4(s3.y), w1, fma(vec4(s3.x), w0, ta3))));
-          let s4 = subgroupBroadcast(v4, 2u);
-          ta4 = fma(vec4(s4.w), w3, fma(vec4(s4.z), w2, fma(vec4(s4.y), w1, fma(vec4(s4.x), w0, ta4))));
-          let s5 = subgroupBroadcast(v5, 2u);
-          ta5 = fma(vec4(s5.w), w3, fma(vec4(s5.z), w2, fma(vec4(s5.y), w1, fma(vec4(s5.x), w0, ta5))));
-          let s6 = subgroupBroadcast(v6, 2u);
-          ta6 = fma(vec4(s6.w), w3, fma(vec4(s6.z), w2, fma(vec4(s6.y), w1, fma(vec4(s6.x), w0, ta6))));
-          let s7 = subgroupBroadcast(v7, 2u);
-          ta7 = fma(vec4(s7.w), w3, fma(vec4(s7.z), w2, fma(vec4(s7.y), w1, fma(vec4(s7.x), w0, ta7))));
-          let s8 = subgroupBroadcast(v8, 2u);
-          ta8 = fma(vec4(s8.w), w3, fma(vec4(s8.z), w2, fma(vec4(s8.y), w1, fma(vec4(s8.x), w0, ta8))));
-          let s9 = subgroupBroadcast(v9, 2u);
-          ta9 = fma(vec4(s9.w), w3, fma(vec4(s9.z), w2, fma(vec4(s9.y), w1, fma(vec4(s9.x), w0, ta9))));
-          let s10 = subgroupBroadcast(v10, 2u);
-          ta10 = fma(vec4(s10.w), w3, fma(vec4(s10.z), w2, fma(vec4(s10.y), w1, fma(vec4(s10.x), w0, ta10))));
-          let s11 = subgroupBroadcast(v11, 2u);
-          ta11 = fma(vec4(s11.w), w3, fma(vec4(s11.z), w2, fma(vec4(s11.y), w1, fma(vec4(s11.x), w0, ta11))));
-          let s12 = subgroupBroadcast(v12, 2u);
-          ta12 = fma(vec4(s12.w), w3, fma(vec4(s12.z), w2, fma(vec4(s12.y), w1, fma(vec4(s12.x), w0, ta12))));
-          let s13 = subgroupBroadcast(v13, 2u);
-          ta13 = fma(vec4(s13.w), w3, fma(vec4(s13.z), w2, fma(vec4(s13.y), w1, fma(vec4(s13.x), w0, ta13))));
-          let s14 = subgroupBroadcast(v14, 2u);
-          ta14 = fma(vec4(s14.w), w3, fma(vec4(s14.z), w2, fma(vec4(s14.y), w1, fma(vec4(s14.x), w0, ta14))));
-          let s15 = subgroupBroadcast(v15, 2u);
-          ta15 = fma(vec4(s15.w), w3, fma(vec4(s15.z), w2, fma(vec4(s15.y), w1, fma(vec4(s15.x), w0, ta15))));
-        }
-        // k = 32 kb + 12 .. 15: lane 3's x values
-        { let kk = i32(kb * 32u + 12u);
-          let w0 = textureLoad(WT, vec2<i32>(kk, qi)); let w1 = textureLoad(WT, vec2<i32>(kk + 1, qi));
-          let w2 = textureLoad(WT, vec2<i32>(kk + 2, qi)); let w3 = textureLoad(WT, vec2<i32>(kk + 3, qi));
-          let s0 = subgroupBroadcast(v0, 3u);
-          ta0 = fma(vec4(s0.w), w3, fma(vec4(s0.z), w2, fma(vec4(s0.y), w1, fma(vec4(s0.x), w0, ta0))));
-          let s1 = subgroupBroadcast(v1, 3u);
-          ta1 = fma(vec4(s1.w), w3, fma(vec4(s1.z), w2, fma(vec4(s1.y), w1, fma(vec4(s1.x), w0, ta1))));
-          let s2 = subgroupBroadcast(v2, 3u);
-          ta2 = fma(vec4(s2.w), w3, fma(vec4(s2.z), w2, fma(vec4(s2.y), w1, fma(vec4(s2.x), w0, ta2))));
-          let s3 = subgroupBroadcast(v3, 3u);
-          ta3 = fma(vec4(s3.w), w3, fma(vec4(s3.z), w2, fma(vec4(s3.y), w1, fma(vec4(s3.x), w0, ta3))));
-          let s4 = subgroupBroadcast(v4, 3u);
-          ta4 = fma(vec4(s4.w), w3, fma(vec4(s4.z), w2, fma(vec4(s4.y), w1, fma(vec4(s4.x), w0, ta4))));
-          let s5 = subgroupBroadcast(v5, 3u);
-          ta5 = fma(vec4(s5.w), w3, fma(vec4(s5.z), w2, fma(vec4(s5.y), w1, fma(vec4(s5.x), w0, ta5))));
-          let s6 = subgroupBroadcast(v6, 3u);
-          ta6 = fma(vec4(s6.w), w3, fma(vec4(s6.z), w2, fma(vec4(s6.y), w1, fma(vec4(s6.x), w0, ta6))));
-          let s7 = subgroupBroadcast(v7, 3u);
-          ta7 = fma(vec4(s7.w), w3, fma(vec4(s7.z), w2, fma(vec4(s7.y), w1, fma(vec4(s7.x), w0, ta7))));
-          let s8 = subgroupBroadcast(v8, 3u);
-          ta8 = fma(vec4(s8.w), w3, fma(vec4(s8.z), w2, fma(vec4(s8.y), w1, fma(vec4(s8.x), w0, ta8))));
-          let s9 = subgroupBroadcast(v9, 3u);
-          ta9 = fma(vec4(s9.w), w3, fma(vec4(s9.z), w2, fma(vec4(s9.y), w1, fma(vec4(s9.x), w0, ta9))));
-          let s10 = subgroupBroadcast(v10, 3u);
-          ta10 = fma(vec4(s10.w), w3, fma(vec4(s10.z), w2, fma(vec4(s10.y), w1, fma(vec4(s10.x), w0, ta10))));
-          let s11 = subgroupBroadcast(v11, 3u);
-          ta11 = fma(vec4(s11.w), w3, fma(vec4(s11.z), w2, fma(vec4(s11.y), w1, fma(vec4(s11.x), w0, ta11))));
-          let s12 = subgroupBroadcast(v12, 3u);
-          ta12 = fma(vec4(s12.w), w3, fma(vec4(s12.z), w2, fma(vec4(s12.y), w1, fma(vec4(s12.x), w0, ta12))));
-          let s13 = subgroupBroadcast(v13, 3u);
-          ta13 = fma(vec4(s13.w), w3, fma(vec4(s13.z), w2, fma(vec4(s13.y), w1, fma(vec4(s13.x), w0, ta13))));
-          let s14 = subgroupBroadcast(v14, 3u);
-          ta14 = fma(vec4(s14.w), w3, fma(vec4(s14.z), w2, fma(vec4(s14.y), w1, fma(vec4(s14.x), w0, ta14))));
-          let s15 = subgroupBroadcast(v15, 3u);
-          ta15 = fma(vec4(s15.w), w3, fma(vec4(s15.z), w2, fma(vec4(s15.y), w1, fma(vec4(s15.x), w0, ta15))));
-        }
-        // k = 32 kb + 16 .. 19: lane 4's x values
-        { let kk = i32(kb * 32u + 16u);
-          let w0 = textureLoad(WT, vec2<i32>(kk, qi)); let w1 = textureLoad(WT, vec2<i32>(kk + 1, qi));
-          let w2 = textureLoad(WT, vec2<i32>(kk + 2, qi)); let w3 = textureLoad(WT, vec2<i32>(kk + 3, qi));
-          let s0 = subgroupBroadcast(v0, 4u);
-          ta0 = fma(vec4(s0.w), w3, fma(vec4(s0.z), w2, fma(vec4(s0.y), w1, fma(vec4(s0.x), w0, ta0))));
-          let s1 = subgroupBroadcast(v1, 4u);
-          ta1 = fma(vec4(s1.w), w3, fma(vec4(s1.z), w2, fma(vec4(s1.y), w1, fma(vec4(s1.x), w0, ta1))));
-          let s2 = subgroupBroadcast(v2, 4u);
-          ta2 = fma(vec4(s2.w), w3, fma(vec4(s2.z), w2, fma(vec4(s2.y), w1, fma(vec4(s2.x), w0, ta2))));
-          let s3 = subgroupBroadcast(v3, 4u);
-          ta3 = fma(vec4(s3.w), w3, fma(vec4(s3.z), w2, fma(vec4(s3.y), w1, fma(vec4(s3.x), w0, ta3))));
-          let s4 = subgroupBroadcast(v4, 4u);
-          ta4 = fma(vec4(s4.w), w3, fma(vec4(s4.z), w2, fma(vec4(s4.y), w1, fma(vec4(s4.x), w0, ta4))));
-          let s5 = subgroupBroadcast(v5, 4u);
-          ta5 = fma(vec4(s5.w), w3, fma(vec4(s5.z), w2, fma(vec4(s5.y), w1, fma(vec4(s5.x), w0, ta5))));
-          let s6 = subgroupBroadcast(v6, 4u);
-          ta6 = fma(vec4(s6.w), w3, fma(vec4(s6.z), w2, fma(vec4(s6.y), w1, fma(vec4(s6.x), w0, ta6))));
-          let s7 = subgroupBroadcast(v7, 4u);
-          ta7 = fma(vec4(s7.w), w3, fma(vec4(s7.z), w2, fma(vec4(s7.y), w1, fma(vec4(s7.x), w0, ta7))));
-          let s8 = subgroupBroadcast(v8, 4u);
-          ta8 = fma(vec4(s8.w), w3, fma(vec4(s8.z), w2, fma(vec4(s8.y), w1, fma(vec4(s8.x), w0, ta8))));
-          let s9 = subgroupBroadcast(v9, 4u);
-          ta9 = fma(vec4(s9.w), w3, fma(vec4(s9.z), w2, fma(vec4(s9.y), w1, fma(vec4(s9.x), w0, ta9))));
-          let s10 = subgroupBroadcast(v10, 4u);
-          ta10 = fma(vec4(s10.w), w3, fma(vec4(s10.z), w2, fma(vec4(s10.y), w1, fma(vec4(s10.x), w0, ta10))));
-          let s11 = subgroupBroadcast(v11, 4u);
-          ta11 = fma(vec4(s11.w), w3, fma(vec4(s11.z), w2, fma(vec4(s11.y), w1, fma(vec4(s11.x), w0, ta11))));
-          let s12 = subgroupBroadcast(v12, 4u);
-          ta12 = fma(vec4(s12.w), w3, fma(vec4(s12.z), w2, fma(vec4(s12.y), w1, fma(vec4(s12.x), w0, ta12))));
-          let s13 = subgroupBroadcast(v13, 4u);
-          ta13 = fma(vec4(s13.w), w3, fma(vec4(s13.z), w2, fma(vec4(s13.y), w1, fma(vec4(s13.x), w0, ta13))));
-          let s14 = subgroupBroadcast(v14, 4u);
-          ta14 = fma(vec4(s14.w), w3, fma(vec4(s14.z), w2, fma(vec4(s14.y), w1, fma(vec4(s14.x), w0, ta14))));
-          let s15 = subgroupBroadcast(v15, 4u);
-          ta15 = fma(vec4(s15.w), w3, fma(vec4(s15.z), w2, fma(vec4(s15.y), w1, fma(vec4(s15.x), w0, ta15))));
-        }
-        // k = 32 kb + 20 .. 23: lane 5's x values
-        { let kk = i32(kb * 32u + 20u);
-          let w0 = textureLoad(WT, vec2<i32>(kk, qi)); let w1 = textureLoad(WT, vec2<i32>(kk + 1, qi));
-          let w2 = textureLoad(WT, vec2<i32>(kk + 2, qi)); let w3 = textureLoad(WT, vec2<i32>(kk + 3, qi));
-          let s0 = subgroupBroadcast(v0, 5u);
-          ta0 = fma(vec4(s0.w), w3, fma(vec4(s0.z), w2, fma(vec4(s0.y), w1, fma(vec4(s0.x), w0, ta0))));
-          let s1 = subgroupBroadcast(v1, 5u);
-          ta1 = fma(vec4(s1.w), w3, fma(vec4(s1.z), w2, fma(vec4(s1.y), w1, fma(vec4(s1.x), w0, ta1))));
-          let s2 = subgroupBroadcast(v2, 5u);
-          ta2 = fma(vec4(s2.w), w3, fma(vec4(s2.z), w2, fma(vec4(s2.y), w1, fma(vec4(s2.x), w0, ta2))));
-          let s3 = subgroupBroadcast(v3, 5u);
-          ta3 = fma(vec4(s3.w), w3, fma(vec4(s3.z), w2, fma(vec4(s3.y), w1, fma(vec4(s3.x), w0, ta3))));
-          let s4 = subgroupBroadcast(v4, 5u);
-          ta4 = fma(vec4(s4.w), w3, fma(vec4(s4.z), w2, fma(vec4(s4.y), w1, fma(vec4(s4.x), w0, ta4))));
-          let s5 = subgroupBroadcast(v5, 5u);
-          ta5 = fma(vec4(s5.w), w3, fma(vec4(s5.z), w2, fma(vec4(s5.y), w1, fma(vec4(s5.x), w0, ta5))));
-          let s6 = subgroupBroadcast(v6, 5u);
-          ta6 = fma(vec4(s6.w), w3, fma(vec4(s6.z), w2, fma(vec4(s6.y), w1, fma(vec4(s6.x), w0, ta6))));
-          let s7 = subgroupBroadcast(v7, 5u);
-          ta7 = fma(vec4(s7.w), w3, fma(vec4(s7.z), w2, fma(vec4(s7.y), w1, fma(vec4(s7.x), w0, ta7))));
-          let s8 = subgroupBroadcast(v8, 5u);
-          ta8 = fma(vec4(s8.w), w3, fma(vec4(s8.z), w2, fma(vec4(s8.y), w1, fma(vec4(s8.x), w0, ta8))));
-          let s9 = subgroupBroadcast(v9, 5u);
-          ta9 = fma(vec4(s9.w), w3, fma(vec4(s9.z), w2, fma(vec4(s9.y), w1, fma(vec4(s9.x), w0, ta9))));
-          let s10 = subgroupBroadcast(v10, 5u);
-          ta10 = fma(vec4(s10.w), w3, fma(vec4(s10.z), w2, fma(vec4(s10.y), w1, fma(vec4(s10.x), w0, ta10))));
-          let s11 = subgroupBroadcast(v11, 5u);
-          ta11 = fma(vec4(s11.w), w3, fma(vec4(s11.z), w2, fma(vec4(s11.y), w1, fma(vec4(s11.x), w0, ta11))));
-          let s12 = subgroupBroadcast(v12, 5u);
-          ta12 = fma(vec4(s12.w), w3, fma(vec4(s12.z), w2, fma(vec4(s12.y), w1, fma(vec4(s12.x), w0, ta12))));
-          let s13 = subgroupBroadcast(v13, 5u);
-          ta13 = fma(vec4(s13.w), w3, fma(vec4(s13.z), w2, fma(vec4(s13.y), w1, fma(vec4(s13.x), w0, ta13))));
-          let s14 = subgroupBroadcast(v14, 5u);
-          ta14 = fma(vec4(s14.w), w3, fma(vec4(s14.z), w2, fma(vec4(s14.y), w1, fma(vec4(s14.x), w0, ta14))));
-          let s15 = subgroupBroadcast(v15, 5u);
-          ta15 = fma(vec4(s15.w), w3, fma(vec4(s15.z), w2, fma(vec4(s15.y), w1, fma(vec4(s15.x), w0, ta15))));
-        }
-        // k = 32 kb + 24 .. 27: lane 6's x values
-        { let kk = i32(kb * 32u + 24u);
-          let w0 = textureLoad(WT, vec2<i32>(kk, qi)); let w1 = textureLoad(WT, vec2<i32>(kk + 1, qi));
-          let w2 = textureLoad(WT, vec2<i32>(kk + 2, qi)); let w3 = textureLoad(WT, vec2<i32>(kk + 3, qi));
-          let s0 = subgroupBroadcast(v0, 6u);
-          ta0 = fma(vec4(s0.w), w3, fma(vec4(s0.z), w2, fma(vec4(s0.y), w1, fma(vec4(s0.x), w0, ta0))));
-          let s1 = subgroupBroadcast(v1, 6u);
-          ta1 = fma(vec4(s1.w), w3, fma(vec4(s1.z), w2, fma(vec4(s1.y), w1, fma(vec4(s1.x), w0, ta1))));
-          let s2 = subgroupBroadcast(v2, 6u);
-          ta2 = fma(vec4(s2.w), w3, fma(vec4(s2.z), w2, fma(vec4(s2.y), w1, fma(vec4(s2.x), w0, ta2))));
-          let s3 = subgroupBroadcast(v3, 6u);
-          ta3 = fma(vec4(s3.w), w3, fma(vec4(s3.z), w2, fma(vec4(s3.y), w1, fma(vec4(s3.x), w0, ta3))));
-          let s4 = subgroupBroadcast(v4, 6u);
-          ta4 = fma(vec4(s4.w), w3, fma(vec4(s4.z), w2, fma(vec4(s4.y), w1, fma(vec4(s4.x), w0, ta4))));
-          let s5 = subgroupBroadcast(v5, 6u);
-          ta5 = fma(vec4(s5.w), w3, fma(vec4(s5.z), w2, fma(vec4(s5.y), w1, fma(vec4(s5.x), w0, ta5))));
-          let s6 = subgroupBroadcast(v6, 6u);
-          ta6 = fma(vec4(s6.w), w3, fma(vec4(s6.z), w2, fma(vec4(s6.y), w1, fma(vec4(s6.x), w0, ta6))));
-          let s7 = subgroupBroadcast(v7, 6u);
-          ta7 = fma(vec4(s7.w), w3, fma(vec4(s7.z), w2, fma(vec4(s7.y), w1, fma(vec4(s7.x), w0, ta7))));
-          let s8 = subgroupBroadcast(v8, 6u);
-          ta8 = fma(vec4(s8.w), w3, fma(vec4(s8.z), w2, fma(vec4(s8.y), w1, fma(vec4(s8.x), w0, ta8))));
-          let s9 = subgroupBroadcast(v9, 6u);
-          ta9 = fma(vec4(s9.w), w3, fma(vec4(s9.z), w2, fma(vec4(s9.y), w1, fma(vec4(s9.x), w0, ta9))));
-          let s10 = subgroupBroadcast(v10, 6u);
-          ta10 = fma(vec4(s10.w), w3, fma(vec4(s10.z), w2, fma(vec4(s10.y), w1, fma(vec4(s10.x), w0, ta10))));
-          let s11 = subgroupBroadcast(v11, 6u);
-          ta11 = fma(vec4(s11.w), w3, fma(vec4(s11.z), w2, fma(vec4(s11.y), w1, fma(vec4(s11.x), w0, ta11))));
-          let s12 = subgroupBroadcast(v12, 6u);
-          ta12 = fma(vec4(s12.w), w3, fma(vec4(s12.z), w2, fma(vec4(s12.y), w1, fma(vec4(s12.x), w0, ta12))));
-          let s13 = subgroupBroadcast(v13, 6u);
-          ta13 = fma(vec4(s13.w), w3, fma(vec4(s13.z), w2, fma(vec4(s13.y), w1, fma(vec4(s13.x), w0, ta13))));
-          let s14 = subgroupBroadcast(v14, 6u);
-          ta14 = fma(vec4(s14.w), w3, fma(vec4(s14.z), w2, fma(vec4(s14.y), w1, fma(vec4(s14.x), w0, ta14))));
-          let s15 = subgroupBroadcast(v15, 6u);
-          ta15 = fma(vec4(s15.w), w3, fma(vec4(s15.z), w2, fma(vec4(s15.y), w1, fma(vec4(s15.x), w0, ta15))));
-        }
-        // k = 32 kb + 28 .. 31: lane 7's x values
-        { let kk = i32(kb * 32u + 28u);
-          let w0 = textureLoad(WT, vec2<i32>(kk, qi)); let w1 = textureLoad(WT, vec2<i32>(kk + 1, qi));
-          let w2 = textureLoad(WT, vec2<i32>(kk + 2, qi)); let w3 = textureLoad(WT, vec2<i32>(kk + 3, qi));
-          let s0 = subgroupBroadcast(v0, 7u);
-          ta0 = fma(vec4(s0.w), w3, fma(vec4(s0.z), w2, fma(vec4(s0.y), w1, fma(vec4(s0.x), w0, ta0))));
-          let s1 = subgroupBroadcast(v1, 7u);
-          ta1 = fma(vec4(s1.w), w3, fma(vec4(s1.z), w2, fma(vec4(s1.y), w1, fma(vec4(s1.x), w0, ta1))));
-          let s2 = subgroupBroadcast(v2, 7u);
-          ta2 = fma(vec4(s2.w), w3, fma(vec4(s2.z), w2, fma(vec4(s2.y), w1, fma(vec4(s2.x), w0, ta2))));
-          let s3 = subgroupBroadcast(v3, 7u);
-          ta3 = fma(vec4(s3.w), w3, fma(vec4(s3.z), w2, fma(vec4(s3.y), w1, fma(vec4(s3.x), w0, ta3))));
-          let s4 = subgroupBroadcast(v4, 7u);
-          ta4 = fma(vec4(s4.w), w3, fma(vec4(s4.z), w2, fma(vec4(s4.y), w1, fma(vec4(s4.x), w0, ta4))));
-          let s5 = subgroupBroadcast(v5, 7u);
-          ta5 = fma(vec4(s5.w), w3, fma(vec4(s5.z), w2, fma(vec4(s5.y), w1, fma(vec4(s5.x), w0, ta5))));
-          let s6 = subgroupBroadcast(v6, 7u);
-          ta6 = fma(vec4(s6.w), w3, fma(vec4(s6.z), w2, fma(vec4(s6.y), w1, fma(vec4(s6.x), w0, ta6))));
-          let s7 = subgroupBroadcast(v7, 7u);
-          ta7 = fma(vec4(s7.w), w3, fma(vec4(s7.z), w2, fma(vec4(s7.y), w1, fma(vec4(s7.x), w0, ta7))));
-          let s8 = subgroupBroadcast(v8, 7u);
-          ta8 = fma(vec4(s8.w), w3, fma(vec4(s8.z), w2, fma(vec4(s8.y), w1, fma(vec4(s8.x), w0, ta8))));
-          let s9 = subgroupBroadcast(v9, 7u);
-          ta9 = fma(vec4(s9.w), w3, fma(vec4(s9.z), w2, fma(vec4(s9.y), w1, fma(vec4(s9.x), w0, ta9))));
-          let s10 = subgroupBroadcast(v10, 7u);
-          ta10 = fma(vec4(s10.w), w3, fma(vec4(s10.z), w2, fma(vec4(s10.y), w1, fma(vec4(s10.x), w0, ta10))));
-          let s11 = subgroupBroadcast(v11, 7u);
-          ta11 = fma(vec4(s11.w), w3, fma(vec4(s11.z), w2, fma(vec4(s11.y), w1, fma(vec4(s11.x), w0, ta11))));
-          let s12 = subgroupBroadcast(v12, 7u);
-          ta12 = fma(vec4(s12.w), w3, fma(vec4(s12.z), w2, fma(vec4(s12.y), w1, fma(vec4(s12.x), w0, ta12))));
-          let s13 = subgroupBroadcast(v13, 7u);
-          ta13 = fma(vec4(s13.w), w3, fma(vec4(s13.z), w2, fma(vec4(s13.y), w1, fma(vec4(s13.x), w0, ta13))));
-          let s14 = subgroupBroadcast(v14, 7u);
-          ta14 = fma(vec4(s14.w), w3, fma(vec4(s14.z), w2, fma(vec4(s14.y), w1, fma(vec4(s14.x), w0, ta14))));
-          let s15 = subgroupBroadcast(v15, 7u);
-          ta15 = fma(vec4(s15.w), w3, fma(vec4(s15.z), w2, fma(vec4(s15.y), w1, fma(vec4(s15.x), w0, ta15))));
-        }
-        a0 = a0 + ta0;
-        a1 = a1 + ta1;
-        a2 = a2 + ta2;
-        a3 = a3 + ta3;
-        a4 = a4 + ta4;
-        a5 = a5 + ta5;
-        a6 = a6 + ta6;
-        a7 = a7 + ta7;
-        a8 = a8 + ta8;
-        a9 = a9 + ta9;
-        a10 = a10 + ta10;
-        a11 = a11 + ta11;
-        a12 = a12 + ta12;
-        a13 = a13 + ta13;
-        a14 = a14 + ta14;
-        a15 = a15 + ta15;
+        let kk0 = i32(kb * 32u + 0u);
+        let l0_0 = textureLoad(WT, vec2<i32>(kk0 + 0, qi));
+        let l0_1 = textureLoad(WT, vec2<i32>(kk0 + 1, qi));
+        let l0_2 = textureLoad(WT, vec2<i32>(kk0 + 2, qi));
+        let l0_3 = textureLoad(WT, vec2<i32>(kk0 + 3, qi));
+        let kk1 = i32(kb * 32u + 4u);
+        let l1_0 = textureLoad(WT, vec2<i32>(kk1 + 0, qi));
+        let l1_1 = textureLoad(WT, vec2<i32>(kk1 + 1, qi));
+        let l1_2 = textureLoad(WT, vec2<i32>(kk1 + 2, qi));
+        let l1_3 = textureLoad(WT, vec2<i32>(kk1 + 3, qi));
+        let kk2 = i32(kb * 32u + 8u);
+        let l2_0 = textureLoad(WT, vec2<i32>(kk2 + 0, qi));
+        let l2_1 = textureLoad(WT, vec2<i32>(kk2 + 1, qi));
+        let l2_2 = textureLoad(WT, vec2<i32>(kk2 + 2, qi));
+        let l2_3 = textureLoad(WT, vec2<i32>(kk2 + 3, qi));
+        let kk3 = i32(kb * 32u + 12u);
+        let l3_0 = textureLoad(WT, vec2<i32>(kk3 + 0, qi));
+        let l3_1 = textureLoad(WT, vec2<i32>(kk3 + 1, qi));
+        let l3_2 = textureLoad(WT, vec2<i32>(kk3 + 2, qi));
+        let l3_3 = textureLoad(WT, vec2<i32>(kk3 + 3, qi));
+        let kk4 = i32(kb * 32u + 16u);
+        let l4_0 = textureLoad(WT, vec2<i32>(kk4 + 0, qi));
+        let l4_1 = textureLoad(WT, vec2<i32>(kk4 + 1, qi));
+        let l4_2 = textureLoad(WT, vec2<i32>(kk4 + 2, qi));
+        let l4_3 = textureLoad(WT, vec2<i32>(kk4 + 3, qi));
+        let kk5 = i32(kb * 32u + 20u);
+        let l5_0 = textureLoad(WT, vec2<i32>(kk5 + 0, qi));
+        let l5_1 = textureLoad(WT, vec2<i32>(kk5 + 1, qi));
+        let l5_2 = textureLoad(WT, vec2<i32>(kk5 + 2, qi));
+        let l5_3 = textureLoad(WT, vec2<i32>(kk5 + 3, qi));
+        let kk6 = i32(kb * 32u + 24u);
+        let l6_0 = textureLoad(WT, vec2<i32>(kk6 + 0, qi));
+        let l6_1 = textureLoad(WT, vec2<i32>(kk6 + 1, qi));
+        let l6_2 = textureLoad(WT, vec2<i32>(kk6 + 2, qi));
+        let l6_3 = textureLoad(WT, vec2<i32>(kk6 + 3, qi));
+        let kk7 = i32(kb * 32u + 28u);
+        let l7_0 = textureLoad(WT, vec2<i32>(kk7 + 0, qi));
+        let l7_1 = textureLoad(WT, vec2<i32>(kk7 + 1, qi));
+        let l7_2 = textureLoad(WT, vec2<i32>(kk7 + 2, qi));
+        let l7_3 = textureLoad(WT, vec2<i32>(kk7 + 3, qi));
+        { var ta = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v0, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+          }
+          { let s = subgroupBroadcast(v0, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+          }
+          { let s = subgroupBroadcast(v0, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+          }
+          { let s = subgroupBroadcast(v0, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+          }
+          { let s = subgroupBroadcast(v0, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+          }
+          { let s = subgroupBroadcast(v0, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+          }
+          { let s = subgroupBroadcast(v0, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+          }
+          { let s = subgroupBroadcast(v0, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+          }
+          a0 = a0 + ta; }
+        { var ta = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v1, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+          }
+          { let s = subgroupBroadcast(v1, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+          }
+          { let s = subgroupBroadcast(v1, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+          }
+          { let s = subgroupBroadcast(v1, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+          }
+          { let s = subgroupBroadcast(v1, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+          }
+          { let s = subgroupBroadcast(v1, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+          }
+          { let s = subgroupBroadcast(v1, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+          }
+          { let s = subgroupBroadcast(v1, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+          }
+          a1 = a1 + ta; }
+        { var ta = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v2, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+          }
+          { let s = subgroupBroadcast(v2, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+          }
+          { let s = subgroupBroadcast(v2, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+          }
+          { let s = subgroupBroadcast(v2, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+          }
+          { let s = subgroupBroadcast(v2, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+          }
+          { let s = subgroupBroadcast(v2, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+          }
+          { let s = subgroupBroadcast(v2, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+          }
+          { let s = subgroupBroadcast(v2, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+          }
+          a2 = a2 + ta; }
+        { var ta = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v3, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+          }
+          { let s = subgroupBroadcast(v3, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+          }
+          { let s = subgroupBroadcast(v3, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+          }
+          { let s = subgroupBroadcast(v3, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+          }
+          { let s = subgroupBroadcast(v3, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+          }
+          { let s = subgroupBroadcast(v3, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+          }
+          { let s = subgroupBroadcast(v3, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+          }
+          { let s = subgroupBroadcast(v3, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+          }
+          a3 = a3 + ta; }
+        { var ta = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v4, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+          }
+          { let s = subgroupBroadcast(v4, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+          }
+          { let s = subgroupBroadcast(v4, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+          }
+          { let s = subgroupBroadcast(v4, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+          }
+          { let s = subgroupBroadcast(v4, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+          }
+          { let s = subgroupBroadcast(v4, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+          }
+          { let s = subgroupBroadcast(v4, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+          }
+          { let s = subgroupBroadcast(v4, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+          }
+          a4 = a4 + ta; }
+        { var ta = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v5, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+          }
+          { let s = subgroupBroadcast(v5, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+          }
+          { let s = subgroupBroadcast(v5, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+          }
+          { let s = subgroupBroadcast(v5, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+          }
+          { let s = subgroupBroadcast(v5, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+          }
+          { let s = subgroupBroadcast(v5, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+          }
+          { let s = subgroupBroadcast(v5, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+          }
+          { let s = subgroupBroadcast(v5, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+          }
+          a5 = a5 + ta; }
+        { var ta = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v6, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+          }
+          { let s = subgroupBroadcast(v6, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+          }
+          { let s = subgroupBroadcast(v6, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+          }
+          { let s = subgroupBroadcast(v6, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+          }
+          { let s = subgroupBroadcast(v6, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+          }
+          { let s = subgroupBroadcast(v6, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+          }
+          { let s = subgroupBroadcast(v6, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+          }
+          { let s = subgroupBroadcast(v6, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+          }
+          a6 = a6 + ta; }
+        { var ta = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v7, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+          }
+          { let s = subgroupBroadcast(v7, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+          }
+          { let s = subgroupBroadcast(v7, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+          }
+          { let s = subgroupBroadcast(v7, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+          }
+          { let s = subgroupBroadcast(v7, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+          }
+          { let s = subgroupBroadcast(v7, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+          }
+          { let s = subgroupBroadcast(v7, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+          }
+          { let s = subgroupBroadcast(v7, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+          }
+          a7 = a7 + ta; }
+        { var ta = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v8, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+          }
+          { let s = subgroupBroadcast(v8, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+          }
+          { let s = subgroupBroadcast(v8, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+          }
+          { let s = subgroupBroadcast(v8, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+          }
+          { let s = subgroupBroadcast(v8, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+          }
+          { let s = subgroupBroadcast(v8, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+          }
+          { let s = subgroupBroadcast(v8, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+          }
+          { let s = subgroupBroadcast(v8, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+          }
+          a8 = a8 + ta; }
+        { var ta = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v9, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+          }
+          { let s = subgroupBroadcast(v9, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+          }
+          { let s = subgroupBroadcast(v9, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+          }
+          { let s = subgroupBroadcast(v9, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+          }
+          { let s = subgroupBroadcast(v9, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+          }
+          { let s = subgroupBroadcast(v9, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+          }
+          { let s = subgroupBroadcast(v9, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+          }
+          { let s = subgroupBroadcast(v9, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+          }
+          a9 = a9 + ta; }
+        { var ta = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v10, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+          }
+          { let s = subgroupBroadcast(v10, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+          }
+          { let s = subgroupBroadcast(v10, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+          }
+          { let s = subgroupBroadcast(v10, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+          }
+          { let s = subgroupBroadcast(v10, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+          }
+          { let s = subgroupBroadcast(v10, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+          }
+          { let s = subgroupBroadcast(v10, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+          }
+          { let s = subgroupBroadcast(v10, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+          }
+          a10 = a10 + ta; }
+        { var ta = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v11, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+          }
+          { let s = subgroupBroadcast(v11, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+          }
+          { let s = subgroupBroadcast(v11, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+          }
+          { let s = subgroupBroadcast(v11, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+          }
+          { let s = subgroupBroadcast(v11, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+          }
+          { let s = subgroupBroadcast(v11, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+          }
+          { let s = subgroupBroadcast(v11, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+          }
+          { let s = subgroupBroadcast(v11, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+          }
+          a11 = a11 + ta; }
+        { var ta = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v12, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+          }
+          { let s = subgroupBroadcast(v12, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+          }
+          { let s = subgroupBroadcast(v12, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+          }
+          { let s = subgroupBroadcast(v12, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+          }
+          { let s = subgroupBroadcast(v12, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+          }
+          { let s = subgroupBroadcast(v12, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+          }
+          { let s = subgroupBroadcast(v12, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+          }
+          { let s = subgroupBroadcast(v12, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+          }
+          a12 = a12 + ta; }
+        { var ta = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v13, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+          }
+          { let s = subgroupBroadcast(v13, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+          }
+          { let s = subgroupBroadcast(v13, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+          }
+          { let s = subgroupBroadcast(v13, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+          }
+          { let s = subgroupBroadcast(v13, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+          }
+          { let s = subgroupBroadcast(v13, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+          }
+          { let s = subgroupBroadcast(v13, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+          }
+          { let s = subgroupBroadcast(v13, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+          }
+          a13 = a13 + ta; }
+        { var ta = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v14, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+          }
+          { let s = subgroupBroadcast(v14, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+          }
+          { let s = subgroupBroadcast(v14, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+          }
+          { let s = subgroupBroadcast(v14, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+          }
+          { let s = subgroupBroadcast(v14, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+          }
+          { let s = subgroupBroadcast(v14, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+          }
+          { let s = subgroupBroadcast(v14, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+          }
+          { let s = subgroupBroadcast(v14, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+          }
+          a14 = a14 + ta; }
+        { var ta = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v15, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+          }
+          { let s = subgroupBroadcast(v15, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+          }
+          { let s = subgroupBroadcast(v15, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+          }
+          { let s = subgroupBroadcast(v15, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+          }
+          { let s = subgroupBroadcast(v15, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+          }
+          { let s = subgroupBroadcast(v15, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+          }
+          { let s = subgroupBroadcast(v15, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+          }
+          { let s = subgroupBroadcast(v15, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+          }
+          a15 = a15 + ta; }
     }
     store4(r0 + 0u, q * 4u, a0);
     store4(r0 + 1u, q * 4u, a1);
@@ -879,478 +1019,670 @@ fn linear_tex_f32_r24(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invo
         let v21 = x_texel(xo, x21);
         let v22 = x_texel(xo, x22);
         let v23 = x_texel(xo, x23);
-        var ta0 = vec4<f32>(0.0);
-        var ta1 = vec4<f32>(0.0);
-        var ta2 = vec4<f32>(0.0);
-        var ta3 = vec4<f32>(0.0);
-        var ta4 = vec4<f32>(0.0);
-        var ta5 = vec4<f32>(0.0);
-        var ta6 = vec4<f32>(0.0);
-        var ta7 = vec4<f32>(0.0);
-        var ta8 = vec4<f32>(0.0);
-        var ta9 = vec4<f32>(0.0);
-        var ta10 = vec4<f32>(0.0);
-        var ta11 = vec4<f32>(0.0);
-        var ta12 = vec4<f32>(0.0);
-        var ta13 = vec4<f32>(0.0);
-        var ta14 = vec4<f32>(0.0);
-        var ta15 = vec4<f32>(0.0);
-        var ta16 = vec4<f32>(0.0);
-        var ta17 = vec4<f32>(0.0);
-        var ta18 = vec4<f32>(0.0);
-        var ta19 = vec4<f32>(0.0);
-        var ta20 = vec4<f32>(0.0);
-        var ta21 = vec4<f32>(0.0);
-        var ta22 = vec4<f32>(0.0);
-        var ta23 = vec4<f32>(0.0);
-        // k = 32 kb + 0 .. 3: lane 0's x values
-        { let kk = i32(kb * 32u + 0u);
-          let w0 = textureLoad(WT, vec2<i32>(kk, qi)); let w1 = textureLoad(WT, vec2<i32>(kk + 1, qi));
-          let w2 = textureLoad(WT, vec2<i32>(kk + 2, qi)); let w3 = textureLoad(WT, vec2<i32>(kk + 3, qi));
-          let s0 = subgroupBroadcast(v0, 0u);
-          ta0 = fma(vec4(s0.w), w3, fma(vec4(s0.z), w2, fma(vec4(s0.y), w1, fma(vec4(s0.x), w0, ta0))));
-          let s1 = subgroupBroadcast(v1, 0u);
-          ta1 = fma(vec4(s1.w), w3, fma(vec4(s1.z), w2, fma(vec4(s1.y), w1, fma(vec4(s1.x), w0, ta1))));
-          let s2 = subgroupBroadcast(v2, 0u);
-          ta2 = fma(vec4(s2.w), w3, fma(vec4(s2.z), w2, fma(vec4(s2.y), w1, fma(vec4(s2.x), w0, ta2))));
-          let s3 = subgroupBroadcast(v3, 0u);
-          ta3 = fma(vec4(s3.w), w3, fma(vec4(s3.z), w2, fma(vec4(s3.y), w1, fma(vec4(s3.x), w0, ta3))));
-          let s4 = subgroupBroadcast(v4, 0u);
-          ta4 = fma(vec4(s4.w), w3, fma(vec4(s4.z), w2, fma(vec4(s4.y), w1, fma(vec4(s4.x), w0, ta4))));
-          let s5 = subgroupBroadcast(v5, 0u);
-          ta5 = fma(vec4(s5.w), w3, fma(vec4(s5.z), w2, fma(vec4(s5.y), w1, fma(vec4(s5.x), w0, ta5))));
-          let s6 = subgroupBroadcast(v6, 0u);
-          ta6 = fma(vec4(s6.w), w3, fma(vec4(s6.z), w2, fma(vec4(s6.y), w1, fma(vec4(s6.x), w0, ta6))));
-          let s7 = subgroupBroadcast(v7, 0u);
-          ta7 = fma(vec4(s7.w), w3, fma(vec4(s7.z), w2, fma(vec4(s7.y), w1, fma(vec4(s7.x), w0, ta7))));
-          let s8 = subgroupBroadcast(v8, 0u);
-          ta8 = fma(vec4(s8.w), w3, fma(vec4(s8.z), w2, fma(vec4(s8.y), w1, fma(vec4(s8.x), w0, ta8))));
-          let s9 = subgroupBroadcast(v9, 0u);
-          ta9 = fma(vec4(s9.w), w3, fma(vec4(s9.z), w2, fma(vec4(s9.y), w1, fma(vec4(s9.x), w0, ta9))));
-          let s10 = subgroupBroadcast(v10, 0u);
-          ta10 = fma(vec4(s10.w), w3, fma(vec4(s10.z), w2, fma(vec4(s10.y), w1, fma(vec4(s10.x), w0, ta10))));
-          let s11 = subgroupBroadcast(v11, 0u);
-          ta11 = fma(vec4(s11.w), w3, fma(vec4(s11.z), w2, fma(vec4(s11.y), w1, fma(vec4(s11.x), w0, ta11))));
-          let s12 = subgroupBroadcast(v12, 0u);
-          ta12 = fma(vec4(s12.w), w3, fma(vec4(s12.z), w2, fma(vec4(s12.y), w1, fma(vec4(s12.x), w0, ta12))));
-          let s13 = subgroupBroadcast(v13, 0u);
-          ta13 = fma(vec4(s13.w), w3, fma(vec4(s13.z), w2, fma(vec4(s13.y), w1, fma(vec4(s13.x), w0, ta13))));
-          let s14 = subgroupBroadcast(v14, 0u);
-          ta14 = fma(vec4(s14.w), w3, fma(vec4(s14.z), w2, fma(vec4(s14.y), w1, fma(vec4(s14.x), w0, ta14))));
-          let s15 = subgroupBroadcast(v15, 0u);
-          ta15 = fma(vec4(s15.w), w3, fma(vec4(s15.z), w2, fma(vec4(s15.y), w1, fma(vec4(s15.x), w0, ta15))));
-          let s16 = subgroupBroadcast(v16, 0u);
-          ta16 = fma(vec4(s16.w), w3, fma(vec4(s16.z), w2, fma(vec4(s16.y), w1, fma(vec4(s16.x), w0, ta16))));
-          let s17 = subgroupBroadcast(v17, 0u);
-          ta17 = fma(vec4(s17.w), w3, fma(vec4(s17.z), w2, fma(vec4(s17.y), w1, fma(vec4(s17.x), w0, ta17))));
-          let s18 = subgroupBroadcast(v18, 0u);
-          ta18 = fma(vec4(s18.w), w3, fma(vec4(s18.z), w2, fma(vec4(s18.y), w1, fma(vec4(s18.x), w0, ta18))));
-          let s19 = subgroupBroadcast(v19, 0u);
-          ta19 = fma(vec4(s19.w), w3, fma(vec4(s19.z), w2, fma(vec4(s19.y), w1, fma(vec4(s19.x), w0, ta19))));
-          let s20 = subgroupBroadcast(v20, 0u);
-          ta20 = fma(vec4(s20.w), w3, fma(vec4(s20.z), w2, fma(vec4(s20.y), w1, fma(vec4(s20.x), w0, ta20))));
-          let s21 = subgroupBroadcast(v21, 0u);
-          ta21 = fma(vec4(s21.w), w3, fma(vec4(s21.z), w2, fma(vec4(s21.y), w1, fma(vec4(s21.x), w0, ta21))));
-          let s22 = subgroupBroadcast(v22, 0u);
-          ta22 = fma(vec4(s22.w), w3, fma(vec4(s22.z), w2, fma(vec4(s22.y), w1, fma(vec4(s22.x), w0, ta22))));
-          let s23 = subgroupBroadcast(v23, 0u);
-          ta23 = fma(vec4(s23.w), w3, fma(vec4(s23.z), w2, fma(vec4(s23.y), w1, fma(vec4(s23.x), w0, ta23))));
-        }
-        // k = 32 kb + 4 .. 7: lane 1's x values
-        { let kk = i32(kb * 32u + 4u);
-          let w0 = textureLoad(WT, vec2<i32>(kk, qi)); let w1 = textureLoad(WT, vec2<i32>(kk + 1, qi));
-          let w2 = textureLoad(WT, vec2<i32>(kk + 2, qi)); let w3 = textureLoad(WT, vec2<i32>(kk + 3, qi));
-          let s0 = subgroupBroadcast(v0, 1u);
-          ta0 = fma(vec4(s0.w), w3, fma(vec4(s0.z), w2, fma(vec4(s0.y), w1, fma(vec4(s0.x), w0, ta0))));
-          let s1 = subgroupBroadcast(v1, 1u);
-          ta1 = fma(vec4(s1.w), w3, fma(vec4(s1.z), w2, fma(vec4(s1.y), w1, fma(vec4(s1.x), w0, ta1))));
-          let s2 = subgroupBroadcast(v2, 1u);
-          ta2 = fma(vec4(s2.w), w3, fma(vec4(s2.z), w2, fma(vec4(s2.y), w1, fma(vec4(s2.x), w0, ta2))));
-          let s3 = subgroupBroadcast(v3, 1u);
-          ta3 = fma(vec4(s3.w), w3, fma(vec4(s3.z), w2, fma(vec4(s3.y), w1, fma(vec4(s3.x), w0, ta3))));
-          let s4 = subgroupBroadcast(v4, 1u);
-          ta4 = fma(vec4(s4.w), w3, fma(vec4(s4.z), w2, fma(vec4(s4.y), w1, fma(vec4(s4.x), w0, ta4))));
-          let s5 = subgroupBroadcast(v5, 1u);
-          ta5 = fma(vec4(s5.w), w3, fma(vec4(s5.z), w2, fma(vec4(s5.y), w1, fma(vec4(s5.x), w0, ta5))));
-          let s6 = subgroupBroadcast(v6, 1u);
-          ta6 = fma(vec4(s6.w), w3, fma(vec4(s6.z), w2, fma(vec4(s6.y), w1, fma(vec4(s6.x), w0, ta6))));
-          let s7 = subgroupBroadcast(v7, 1u);
-          ta7 = fma(vec4(s7.w), w3, fma(vec4(s7.z), w2, fma(vec4(s7.y), w1, fma(vec4(s7.x), w0, ta7))));
-          let s8 = subgroupBroadcast(v8, 1u);
-          ta8 = fma(vec4(s8.w), w3, fma(vec4(s8.z), w2, fma(vec4(s8.y), w1, fma(vec4(s8.x), w0, ta8))));
-          let s9 = subgroupBroadcast(v9, 1u);
-          ta9 = fma(vec4(s9.w), w3, fma(vec4(s9.z), w2, fma(vec4(s9.y), w1, fma(vec4(s9.x), w0, ta9))));
-          let s10 = subgroupBroadcast(v10, 1u);
-          ta10 = fma(vec4(s10.w), w3, fma(vec4(s10.z), w2, fma(vec4(s10.y), w1, fma(vec4(s10.x), w0, ta10))));
-          let s11 = subgroupBroadcast(v11, 1u);
-          ta11 = fma(vec4(s11.w), w3, fma(vec4(s11.z), w2, fma(vec4(s11.y), w1, fma(vec4(s11.x), w0, ta11))));
-          let s12 = subgroupBroadcast(v12, 1u);
-          ta12 = fma(vec4(s12.w), w3, fma(vec4(s12.z), w2, fma(vec4(s12.y), w1, fma(vec4(s12.x), w0, ta12))));
-          let s13 = subgroupBroadcast(v13, 1u);
-          ta13 = fma(vec4(s13.w), w3, fma(vec4(s13.z), w2, fma(vec4(s13.y), w1, fma(vec4(s13.x), w0, ta13))));
-          let s14 = subgroupBroadcast(v14, 1u);
-          ta14 = fma(vec4(s14.w), w3, fma(vec4(s14.z), w2, fma(vec4(s14.y), w1, fma(vec4(s14.x), w0, ta14))));
-          let s15 = subgroupBroadcast(v15, 1u);
-          ta15 = fma(vec4(s15.w), w3, fma(vec4(s15.z), w2, fma(vec4(s15.y), w1, fma(vec4(s15.x), w0, ta15))));
-          let s16 = subgroupBroadcast(v16, 1u);
-          ta16 = fma(vec4(s16.w), w3, fma(vec4(s16.z), w2, fma(vec4(s16.y), w1, fma(vec4(s16.x), w0, ta16))));
-          let s17 = subgroupBroadcast(v17, 1u);
-          ta17 = fma(vec4(s17.w), w3, fma(vec4(s17.z), w2, fma(vec4(s17.y), w1, fma(vec4(s17.x), w0, ta17))));
-          let s18 = subgroupBroadcast(v18, 1u);
-          ta18 = fma(vec4(s18.w), w3, fma(vec4(s18.z), w2, fma(vec4(s18.y), w1, fma(vec4(s18.x), w0, ta18))));
-          let s19 = subgroupBroadcast(v19, 1u);
-          ta19 = fma(vec4(s19.w), w3, fma(vec4(s19.z), w2, fma(vec4(s19.y), w1, fma(vec4(s19.x), w0, ta19))));
-          let s20 = subgroupBroadcast(v20, 1u);
-          ta20 = fma(vec4(s20.w), w3, fma(vec4(s20.z), w2, fma(vec4(s20.y), w1, fma(vec4(s20.x), w0, ta20))));
-          let s21 = subgroupBroadcast(v21, 1u);
-          ta21 = fma(vec4(s21.w), w3, fma(vec4(s21.z), w2, fma(vec4(s21.y), w1, fma(vec4(s21.x), w0, ta21))));
-          let s22 = subgroupBroadcast(v22, 1u);
-          ta22 = fma(vec4(s22.w), w3, fma(vec4(s22.z), w2, fma(vec4(s22.y), w1, fma(vec4(s22.x), w0, ta22))));
-          let s23 = subgroupBroadcast(v23, 1u);
-          ta23 = fma(vec4(s23.w), w3, fma(vec4(s23.z), w2, fma(vec4(s23.y), w1, fma(vec4(s23.x), w0, ta23))));
-        }
-        // k = 32 kb + 8 .. 11: lane 2's x values
-        { let kk = i32(kb * 32u + 8u);
-          let w0 = textureLoad(WT, vec2<i32>(kk, qi)); let w1 = textureLoad(WT, vec2<i32>(kk + 1, qi));
-          let w2 = textureLoad(WT, vec2<i32>(kk + 2, qi)); let w3 = textureLoad(WT, vec2<i32>(kk + 3, qi));
-          let s0 = subgroupBroadcast(v0, 2u);
-          ta0 = fma(vec4(s0.w), w3, fma(vec4(s0.z), w2, fma(vec4(s0.y), w1, fma(vec4(s0.x), w0, ta0))));
-          let s1 = subgroupBroadcast(v1, 2u);
-          ta1 = fma(vec4(s1.w), w3, fma(vec4(s1.z), w2, fma(vec4(s1.y), w1, fma(vec4(s1.x), w0, ta1))));
-          let s2 = subgroupBroadcast(v2, 2u);
-          ta2 = fma(vec4(s2.w), w3, fma(vec4(s2.z), w2, fma(vec4(s2.y), w1, fma(vec4(s2.x), w0, ta2))));
-          let s3 = subgroupBroadcast(v3, 2u);
-          ta3 = fma(vec4(s3.w), w3, fma(vec4(s3.z), w2, fma(vec4(s3.y), w1, fma(vec4(s3.x), w0, ta3))));
-          let s4 = subgroupBroadcast(v4, 2u);
-          ta4 = fma(vec4(s4.w), w3, fma(vec4(s4.z), w2, fma(vec4(s4.y), w1, fma(vec4(s4.x), w0, ta4))));
-          let s5 = subgroupBroadcast(v5, 2u);
-          ta5 = fma(vec4(s5.w), w3, fma(vec4(s5.z), w2, fma(vec4(s5.y), w1, fma(vec4(s5.x), w0, ta5))));
-          let s6 = subgroupBroadcast(v6, 2u);
-          ta6 = fma(vec4(s6.w), w3, fma(vec4(s6.z), w2, fma(vec4(s6.y), w1, fma(vec4(s6.x), w0, ta6))));
-          let s7 = subgroupBroadcast(v7, 2u);
-          ta7 = fma(vec4(s7.w), w3, fma(vec4(s7.z), w2, fma(vec4(s7.y), w1, fma(vec4(s7.x), w0, ta7))));
-          let s8 = subgroupBroadcast(v8, 2u);
-          ta8 = fma(vec4(s8.w), w3, fma(vec4(s8.z), w2, fma(vec4(s8.y), w1, fma(vec4(s8.x), w0, ta8))));
-          let s9 = subgroupBroadcast(v9, 2u);
-          ta9 = fma(vec4(s9.w), w3, fma(vec4(s9.z), w2, fma(vec4(s9.y), w1, fma(vec4(s9.x), w0, ta9))));
-          let s10 = subgroupBroadcast(v10, 2u);
-          ta10 = fma(vec4(s10.w), w3, fma(vec4(s10.z), w2, fma(vec4(s10.y), w1, fma(vec4(s10.x), w0, ta10))));
-          let s11 = subgroupBroadcast(v11, 2u);
-          ta11 = fma(vec4(s11.w), w3, fma(vec4(s11.z), w2, fma(vec4(s11.y), w1, fma(vec4(s11.x), w0, ta11))));
-          let s12 = subgroupBroadcast(v12, 2u);
-          ta12 = fma(vec4(s12.w), w3, fma(vec4(s12.z), w2, fma(vec4(s12.y), w1, fma(vec4(s12.x), w0, ta12))));
-          let s13 = subgroupBroadcast(v13, 2u);
-          ta13 = fma(vec4(s13.w), w3, fma(vec4(s13.z), w2, fma(vec4(s13.y), w1, fma(vec4(s13.x), w0, ta13))));
-          let s14 = subgroupBroadcast(v14, 2u);
-          ta14 = fma(vec4(s14.w), w3, fma(vec4(s14.z), w2, fma(vec4(s14.y), w1, fma(vec4(s14.x), w0, ta14))));
-          let s15 = subgroupBroadcast(v15, 2u);
-          ta15 = fma(vec4(s15.w), w3, fma(vec4(s15.z), w2, fma(vec4(s15.y), w1, fma(vec4(s15.x), w0, ta15))));
-          let s16 = subgroupBroadcast(v16, 2u);
-          ta16 = fma(vec4(s16.w), w3, fma(vec4(s16.z), w2, fma(vec4(s16.y), w1, fma(vec4(s16.x), w0, ta16))));
-          let s17 = subgroupBroadcast(v17, 2u);
-          ta17 = fma(vec4(s17.w), w3, fma(vec4(s17.z), w2, fma(vec4(s17.y), w1, fma(vec4(s17.x), w0, ta17))));
-          let s18 = subgroupBroadcast(v18, 2u);
-          ta18 = fma(vec4(s18.w), w3, fma(vec4(s18.z), w2, fma(vec4(s18.y), w1, fma(vec4(s18.x), w0, ta18))));
-          let s19 = subgroupBroadcast(v19, 2u);
-          ta19 = fma(vec4(s19.w), w3, fma(vec4(s19.z), w2, fma(vec4(s19.y), w1, fma(vec4(s19.x), w0, ta19))));
-          let s20 = subgroupBroadcast(v20, 2u);
-          ta20 = fma(vec4(s20.w), w3, fma(vec4(s20.z), w2, fma(vec4(s20.y), w1, fma(vec4(s20.x), w0, ta20))));
-          let s21 = subgroupBroadcast(v21, 2u);
-          ta21 = fma(vec4(s21.w), w3, fma(vec4(s21.z), w2, fma(vec4(s21.y), w1, fma(vec4(s21.x), w0, ta21))));
-          let s22 = subgroupBroadcast(v22, 2u);
-          ta22 = fma(vec4(s22.w), w3, fma(vec4(s22.z), w2, fma(vec4(s22.y), w1, fma(vec4(s22.x), w0, ta22))));
-          let s23 = subgroupBroadcast(v23, 2u);
-          ta23 = fma(vec4(s23.w), w3, fma(vec4(s23.z), w2, fma(vec4(s23.y), w1, fma(vec4(s23.x), w0, ta23))));
-        }
-        // k = 32 kb + 12 .. 15: lane 3's x values
-        { let kk = i32(kb * 32u + 12u);
-          let w0 = textureLoad(WT, vec2<i32>(kk, qi)); let w1 = textureLoad(WT, vec2<i32>(kk + 1, qi));
-          let w2 = textureLoad(WT, vec2<i32>(kk + 2, qi)); let w3 = textureLoad(WT, vec2<i32>(kk + 3, qi));
-          let s0 = subgroupBroadcast(v0, 3u);
-          ta0 = fma(vec4(s0.w), w3, fma(vec4(s0.z), w2, fma(vec4(s0.y), w1, fma(vec4(s0.x), w0, ta0))));
-          let s1 = subgroupBroadcast(v1, 3u);
-          ta1 = fma(vec4(s1.w), w3, fma(vec4(s1.z), w2, fma(vec4(s1.y), w1, fma(vec4(s1.x), w0, ta1))));
-          let s2 = subgroupBroadcast(v2, 3u);
-          ta2 = fma(vec4(s2.w), w3, fma(vec4(s2.z), w2, fma(vec4(s2.y), w1, fma(vec4(s2.x), w0, ta2))));
-          let s3 = subgroupBroadcast(v3, 3u);
-          ta3 = fma(vec4(s3.w), w3, fma(vec4(s3.z), w2, fma(vec4(s3.y), w1, fma(vec4(s3.x), w0, ta3))));
-          let s4 = subgroupBroadcast(v4, 3u);
-          ta4 = fma(vec4(s4.w), w3, fma(vec4(s4.z), w2, fma(vec4(s4.y), w1, fma(vec4(s4.x), w0, ta4))));
-          let s5 = subgroupBroadcast(v5, 3u);
-          ta5 = fma(vec4(s5.w), w3, fma(vec4(s5.z), w2, fma(vec4(s5.y), w1, fma(vec4(s5.x), w0, ta5))));
-          let s6 = subgroupBroadcast(v6, 3u);
-          ta6 = fma(vec4(s6.w), w3, fma(vec4(s6.z), w2, fma(vec4(s6.y), w1, fma(vec4(s6.x), w0, ta6))));
-          let s7 = subgroupBroadcast(v7, 3u);
-          ta7 = fma(vec4(s7.w), w3, fma(vec4(s7.z), w2, fma(vec4(s7.y), w1, fma(vec4(s7.x), w0, ta7))));
-          let s8 = subgroupBroadcast(v8, 3u);
-          ta8 = fma(vec4(s8.w), w3, fma(vec4(s8.z), w2, fma(vec4(s8.y), w1, fma(vec4(s8.x), w0, ta8))));
-          let s9 = subgroupBroadcast(v9, 3u);
-          ta9 = fma(vec4(s9.w), w3, fma(vec4(s9.z), w2, fma(vec4(s9.y), w1, fma(vec4(s9.x), w0, ta9))));
-          let s10 = subgroupBroadcast(v10, 3u);
-          ta10 = fma(vec4(s10.w), w3, fma(vec4(s10.z), w2, fma(vec4(s10.y), w1, fma(vec4(s10.x), w0, ta10))));
-          let s11 = subgroupBroadcast(v11, 3u);
-          ta11 = fma(vec4(s11.w), w3, fma(vec4(s11.z), w2, fma(vec4(s11.y), w1, fma(vec4(s11.x), w0, ta11))));
-          let s12 = subgroupBroadcast(v12, 3u);
-          ta12 = fma(vec4(s12.w), w3, fma(vec4(s12.z), w2, fma(vec4(s12.y), w1, fma(vec4(s12.x), w0, ta12))));
-          let s13 = subgroupBroadcast(v13, 3u);
-          ta13 = fma(vec4(s13.w), w3, fma(vec4(s13.z), w2, fma(vec4(s13.y), w1, fma(vec4(s13.x), w0, ta13))));
-          let s14 = subgroupBroadcast(v14, 3u);
-          ta14 = fma(vec4(s14.w), w3, fma(vec4(s14.z), w2, fma(vec4(s14.y), w1, fma(vec4(s14.x), w0, ta14))));
-          let s15 = subgroupBroadcast(v15, 3u);
-          ta15 = fma(vec4(s15.w), w3, fma(vec4(s15.z), w2, fma(vec4(s15.y), w1, fma(vec4(s15.x), w0, ta15))));
-          let s16 = subgroupBroadcast(v16, 3u);
-          ta16 = fma(vec4(s16.w), w3, fma(vec4(s16.z), w2, fma(vec4(s16.y), w1, fma(vec4(s16.x), w0, ta16))));
-          let s17 = subgroupBroadcast(v17, 3u);
-          ta17 = fma(vec4(s17.w), w3, fma(vec4(s17.z), w2, fma(vec4(s17.y), w1, fma(vec4(s17.x), w0, ta17))));
-          let s18 = subgroupBroadcast(v18, 3u);
-          ta18 = fma(vec4(s18.w), w3, fma(vec4(s18.z), w2, fma(vec4(s18.y), w1, fma(vec4(s18.x), w0, ta18))));
-          let s19 = subgroupBroadcast(v19, 3u);
-          ta19 = fma(vec4(s19.w), w3, fma(vec4(s19.z), w2, fma(vec4(s19.y), w1, fma(vec4(s19.x), w0, ta19))));
-          let s20 = subgroupBroadcast(v20, 3u);
-          ta20 = fma(vec4(s20.w), w3, fma(vec4(s20.z), w2, fma(vec4(s20.y), w1, fma(vec4(s20.x), w0, ta20))));
-          let s21 = subgroupBroadcast(v21, 3u);
-          ta21 = fma(vec4(s21.w), w3, fma(vec4(s21.z), w2, fma(vec4(s21.y), w1, fma(vec4(s21.x), w0, ta21))));
-          let s22 = subgroupBroadcast(v22, 3u);
-          ta22 = fma(vec4(s22.w), w3, fma(vec4(s22.z), w2, fma(vec4(s22.y), w1, fma(vec4(s22.x), w0, ta22))));
-          let s23 = subgroupBroadcast(v23, 3u);
-          ta23 = fma(vec4(s23.w), w3, fma(vec4(s23.z), w2, fma(vec4(s23.y), w1, fma(vec4(s23.x), w0, ta23))));
-        }
-        // k = 32 kb + 16 .. 19: lane 4's x values
-        { let kk = i32(kb * 32u + 16u);
-          let w0 = textureLoad(WT, vec2<i32>(kk, qi)); let w1 = textureLoad(WT, vec2<i32>(kk + 1, qi));
-          let w2 = textureLoad(WT, vec2<i32>(kk + 2, qi)); let w3 = textureLoad(WT, vec2<i32>(kk + 3, qi));
-          let s0 = subgroupBroadcast(v0, 4u);
-          ta0 = fma(vec4(s0.w), w3, fma(vec4(s0.z), w2, fma(vec4(s0.y), w1, fma(vec4(s0.x), w0, ta0))));
-          let s1 = subgroupBroadcast(v1, 4u);
-          ta1 = fma(vec4(s1.w), w3, fma(vec4(s1.z), w2, fma(vec4(s1.y), w1, fma(vec4(s1.x), w0, ta1))));
-          let s2 = subgroupBroadcast(v2, 4u);
-          ta2 = fma(vec4(s2.w), w3, fma(vec4(s2.z), w2, fma(vec4(s2.y), w1, fma(vec4(s2.x), w0, ta2))));
-          let s3 = subgroupBroadcast(v3, 4u);
-          ta3 = fma(vec4(s3.w), w3, fma(vec4(s3.z), w2, fma(vec4(s3.y), w1, fma(vec4(s3.x), w0, ta3))));
-          let s4 = subgroupBroadcast(v4, 4u);
-          ta4 = fma(vec4(s4.w), w3, fma(vec4(s4.z), w2, fma(vec4(s4.y), w1, fma(vec4(s4.x), w0, ta4))));
-          let s5 = subgroupBroadcast(v5, 4u);
-          ta5 = fma(vec4(s5.w), w3, fma(vec4(s5.z), w2, fma(vec4(s5.y), w1, fma(vec4(s5.x), w0, ta5))));
-          let s6 = subgroupBroadcast(v6, 4u);
-          ta6 = fma(vec4(s6.w), w3, fma(vec4(s6.z), w2, fma(vec4(s6.y), w1, fma(vec4(s6.x), w0, ta6))));
-          let s7 = subgroupBroadcast(v7, 4u);
-          ta7 = fma(vec4(s7.w), w3, fma(vec4(s7.z), w2, fma(vec4(s7.y), w1, fma(vec4(s7.x), w0, ta7))));
-          let s8 = subgroupBroadcast(v8, 4u);
-          ta8 = fma(vec4(s8.w), w3, fma(vec4(s8.z), w2, fma(vec4(s8.y), w1, fma(vec4(s8.x), w0, ta8))));
-          let s9 = subgroupBroadcast(v9, 4u);
-          ta9 = fma(vec4(s9.w), w3, fma(vec4(s9.z), w2, fma(vec4(s9.y), w1, fma(vec4(s9.x), w0, ta9))));
-          let s10 = subgroupBroadcast(v10, 4u);
-          ta10 = fma(vec4(s10.w), w3, fma(vec4(s10.z), w2, fma(vec4(s10.y), w1, fma(vec4(s10.x), w0, ta10))));
-          let s11 = subgroupBroadcast(v11, 4u);
-          ta11 = fma(vec4(s11.w), w3, fma(vec4(s11.z), w2, fma(vec4(s11.y), w1, fma(vec4(s11.x), w0, ta11))));
-          let s12 = subgroupBroadcast(v12, 4u);
-          ta12 = fma(vec4(s12.w), w3, fma(vec4(s12.z), w2, fma(vec4(s12.y), w1, fma(vec4(s12.x), w0, ta12))));
-          let s13 = subgroupBroadcast(v13, 4u);
-          ta13 = fma(vec4(s13.w), w3, fma(vec4(s13.z), w2, fma(vec4(s13.y), w1, fma(vec4(s13.x), w0, ta13))));
-          let s14 = subgroupBroadcast(v14, 4u);
-          ta14 = fma(vec4(s14.w), w3, fma(vec4(s14.z), w2, fma(vec4(s14.y), w1, fma(vec4(s14.x), w0, ta14))));
-          let s15 = subgroupBroadcast(v15, 4u);
-          ta15 = fma(vec4(s15.w), w3, fma(vec4(s15.z), w2, fma(vec4(s15.y), w1, fma(vec4(s15.x), w0, ta15))));
-          let s16 = subgroupBroadcast(v16, 4u);
-          ta16 = fma(vec4(s16.w), w3, fma(vec4(s16.z), w2, fma(vec4(s16.y), w1, fma(vec4(s16.x), w0, ta16))));
-          let s17 = subgroupBroadcast(v17, 4u);
-          ta17 = fma(vec4(s17.w), w3, fma(vec4(s17.z), w2, fma(vec4(s17.y), w1, fma(vec4(s17.x), w0, ta17))));
-          let s18 = subgroupBroadcast(v18, 4u);
-          ta18 = fma(vec4(s18.w), w3, fma(vec4(s18.z), w2, fma(vec4(s18.y), w1, fma(vec4(s18.x), w0, ta18))));
-          let s19 = subgroupBroadcast(v19, 4u);
-          ta19 = fma(vec4(s19.w), w3, fma(vec4(s19.z), w2, fma(vec4(s19.y), w1, fma(vec4(s19.x), w0, ta19))));
-          let s20 = subgroupBroadcast(v20, 4u);
-          ta20 = fma(vec4(s20.w), w3, fma(vec4(s20.z), w2, fma(vec4(s20.y), w1, fma(vec4(s20.x), w0, ta20))));
-          let s21 = subgroupBroadcast(v21, 4u);
-          ta21 = fma(vec4(s21.w), w3, fma(vec4(s21.z), w2, fma(vec4(s21.y), w1, fma(vec4(s21.x), w0, ta21))));
-          let s22 = subgroupBroadcast(v22, 4u);
-          ta22 = fma(vec4(s22.w), w3, fma(vec4(s22.z), w2, fma(vec4(s22.y), w1, fma(vec4(s22.x), w0, ta22))));
-          let s23 = subgroupBroadcast(v23, 4u);
-          ta23 = fma(vec4(s23.w), w3, fma(vec4(s23.z), w2, fma(vec4(s23.y), w1, fma(vec4(s23.x), w0, ta23))));
-        }
-        // k = 32 kb + 20 .. 23: lane 5's x values
-        { let kk = i32(kb * 32u + 20u);
-          let w0 = textureLoad(WT, vec2<i32>(kk, qi)); let w1 = textureLoad(WT, vec2<i32>(kk + 1, qi));
-          let w2 = textureLoad(WT, vec2<i32>(kk + 2, qi)); let w3 = textureLoad(WT, vec2<i32>(kk + 3, qi));
-          let s0 = subgroupBroadcast(v0, 5u);
-          ta0 = fma(vec4(s0.w), w3, fma(vec4(s0.z), w2, fma(vec4(s0.y), w1, fma(vec4(s0.x), w0, ta0))));
-          let s1 = subgroupBroadcast(v1, 5u);
-          ta1 = fma(vec4(s1.w), w3, fma(vec4(s1.z), w2, fma(vec4(s1.y), w1, fma(vec4(s1.x), w0, ta1))));
-          let s2 = subgroupBroadcast(v2, 5u);
-          ta2 = fma(vec4(s2.w), w3, fma(vec4(s2.z), w2, fma(vec4(s2.y), w1, fma(vec4(s2.x), w0, ta2))));
-          let s3 = subgroupBroadcast(v3, 5u);
-          ta3 = fma(vec4(s3.w), w3, fma(vec4(s3.z), w2, fma(vec4(s3.y), w1, fma(vec4(s3.x), w0, ta3))));
-          let s4 = subgroupBroadcast(v4, 5u);
-          ta4 = fma(vec4(s4.w), w3, fma(vec4(s4.z), w2, fma(vec4(s4.y), w1, fma(vec4(s4.x), w0, ta4))));
-          let s5 = subgroupBroadcast(v5, 5u);
-          ta5 = fma(vec4(s5.w), w3, fma(vec4(s5.z), w2, fma(vec4(s5.y), w1, fma(vec4(s5.x), w0, ta5))));
-          let s6 = subgroupBroadcast(v6, 5u);
-          ta6 = fma(vec4(s6.w), w3, fma(vec4(s6.z), w2, fma(vec4(s6.y), w1, fma(vec4(s6.x), w0, ta6))));
-          let s7 = subgroupBroadcast(v7, 5u);
-          ta7 = fma(vec4(s7.w), w3, fma(vec4(s7.z), w2, fma(vec4(s7.y), w1, fma(vec4(s7.x), w0, ta7))));
-          let s8 = subgroupBroadcast(v8, 5u);
-          ta8 = fma(vec4(s8.w), w3, fma(vec4(s8.z), w2, fma(vec4(s8.y), w1, fma(vec4(s8.x), w0, ta8))));
-          let s9 = subgroupBroadcast(v9, 5u);
-          ta9 = fma(vec4(s9.w), w3, fma(vec4(s9.z), w2, fma(vec4(s9.y), w1, fma(vec4(s9.x), w0, ta9))));
-          let s10 = subgroupBroadcast(v10, 5u);
-          ta10 = fma(vec4(s10.w), w3, fma(vec4(s10.z), w2, fma(vec4(s10.y), w1, fma(vec4(s10.x), w0, ta10))));
-          let s11 = subgroupBroadcast(v11, 5u);
-          ta11 = fma(vec4(s11.w), w3, fma(vec4(s11.z), w2, fma(vec4(s11.y), w1, fma(vec4(s11.x), w0, ta11))));
-          let s12 = subgroupBroadcast(v12, 5u);
-          ta12 = fma(vec4(s12.w), w3, fma(vec4(s12.z), w2, fma(vec4(s12.y), w1, fma(vec4(s12.x), w0, ta12))));
-          let s13 = subgroupBroadcast(v13, 5u);
-          ta13 = fma(vec4(s13.w), w3, fma(vec4(s13.z), w2, fma(vec4(s13.y), w1, fma(vec4(s13.x), w0, ta13))));
-          let s14 = subgroupBroadcast(v14, 5u);
-          ta14 = fma(vec4(s14.w), w3, fma(vec4(s14.z), w2, fma(vec4(s14.y), w1, fma(vec4(s14.x), w0, ta14))));
-          let s15 = subgroupBroadcast(v15, 5u);
-          ta15 = fma(vec4(s15.w), w3, fma(vec4(s15.z), w2, fma(vec4(s15.y), w1, fma(vec4(s15.x), w0, ta15))));
-          let s16 = subgroupBroadcast(v16, 5u);
-          ta16 = fma(vec4(s16.w), w3, fma(vec4(s16.z), w2, fma(vec4(s16.y), w1, fma(vec4(s16.x), w0, ta16))));
-          let s17 = subgroupBroadcast(v17, 5u);
-          ta17 = fma(vec4(s17.w), w3, fma(vec4(s17.z), w2, fma(vec4(s17.y), w1, fma(vec4(s17.x), w0, ta17))));
-          let s18 = subgroupBroadcast(v18, 5u);
-          ta18 = fma(vec4(s18.w), w3, fma(vec4(s18.z), w2, fma(vec4(s18.y), w1, fma(vec4(s18.x), w0, ta18))));
-          let s19 = subgroupBroadcast(v19, 5u);
-          ta19 = fma(vec4(s19.w), w3, fma(vec4(s19.z), w2, fma(vec4(s19.y), w1, fma(vec4(s19.x), w0, ta19))));
-          let s20 = subgroupBroadcast(v20, 5u);
-          ta20 = fma(vec4(s20.w), w3, fma(vec4(s20.z), w2, fma(vec4(s20.y), w1, fma(vec4(s20.x), w0, ta20))));
-          let s21 = subgroupBroadcast(v21, 5u);
-          ta21 = fma(vec4(s21.w), w3, fma(vec4(s21.z), w2, fma(vec4(s21.y), w1, fma(vec4(s21.x), w0, ta21))));
-          let s22 = subgroupBroadcast(v22, 5u);
-          ta22 = fma(vec4(s22.w), w3, fma(vec4(s22.z), w2, fma(vec4(s22.y), w1, fma(vec4(s22.x), w0, ta22))));
-          let s23 = subgroupBroadcast(v23, 5u);
-          ta23 = fma(vec4(s23.w), w3, fma(vec4(s23.z), w2, fma(vec4(s23.y), w1, fma(vec4(s23.x), w0, ta23))));
-        }
-        // k = 32 kb + 24 .. 27: lane 6's x values
-        { let kk = i32(kb * 32u + 24u);
-          let w0 = textureLoad(WT, vec2<i32>(kk, qi)); let w1 = textureLoad(WT, vec2<i32>(kk + 1, qi));
-          let w2 = textureLoad(WT, vec2<i32>(kk + 2, qi)); let w3 = textureLoad(WT, vec2<i32>(kk + 3, qi));
-          let s0 = subgroupBroadcast(v0, 6u);
-          ta0 = fma(vec4(s0.w), w3, fma(vec4(s0.z), w2, fma(vec4(s0.y), w1, fma(vec4(s0.x), w0, ta0))));
-          let s1 = subgroupBroadcast(v1, 6u);
-          ta1 = fma(vec4(s1.w), w3, fma(vec4(s1.z), w2, fma(vec4(s1.y), w1, fma(vec4(s1.x), w0, ta1))));
-          let s2 = subgroupBroadcast(v2, 6u);
-          ta2 = fma(vec4(s2.w), w3, fma(vec4(s2.z), w2, fma(vec4(s2.y), w1, fma(vec4(s2.x), w0, ta2))));
-          let s3 = subgroupBroadcast(v3, 6u);
-          ta3 = fma(vec4(s3.w), w3, fma(vec4(s3.z), w2, fma(vec4(s3.y), w1, fma(vec4(s3.x), w0, ta3))));
-          let s4 = subgroupBroadcast(v4, 6u);
-          ta4 = fma(vec4(s4.w), w3, fma(vec4(s4.z), w2, fma(vec4(s4.y), w1, fma(vec4(s4.x), w0, ta4))));
-          let s5 = subgroupBroadcast(v5, 6u);
-          ta5 = fma(vec4(s5.w), w3, fma(vec4(s5.z), w2, fma(vec4(s5.y), w1, fma(vec4(s5.x), w0, ta5))));
-          let s6 = subgroupBroadcast(v6, 6u);
-          ta6 = fma(vec4(s6.w), w3, fma(vec4(s6.z), w2, fma(vec4(s6.y), w1, fma(vec4(s6.x), w0, ta6))));
-          let s7 = subgroupBroadcast(v7, 6u);
-          ta7 = fma(vec4(s7.w), w3, fma(vec4(s7.z), w2, fma(vec4(s7.y), w1, fma(vec4(s7.x), w0, ta7))));
-          let s8 = subgroupBroadcast(v8, 6u);
-          ta8 = fma(vec4(s8.w), w3, fma(vec4(s8.z), w2, fma(vec4(s8.y), w1, fma(vec4(s8.x), w0, ta8))));
-          let s9 = subgroupBroadcast(v9, 6u);
-          ta9 = fma(vec4(s9.w), w3, fma(vec4(s9.z), w2, fma(vec4(s9.y), w1, fma(vec4(s9.x), w0, ta9))));
-          let s10 = subgroupBroadcast(v10, 6u);
-          ta10 = fma(vec4(s10.w), w3, fma(vec4(s10.z), w2, fma(vec4(s10.y), w1, fma(vec4(s10.x), w0, ta10))));
-          let s11 = subgroupBroadcast(v11, 6u);
-          ta11 = fma(vec4(s11.w), w3, fma(vec4(s11.z), w2, fma(vec4(s11.y), w1, fma(vec4(s11.x), w0, ta11))));
-          let s12 = subgroupBroadcast(v12, 6u);
-          ta12 = fma(vec4(s12.w), w3, fma(vec4(s12.z), w2, fma(vec4(s12.y), w1, fma(vec4(s12.x), w0, ta12))));
-          let s13 = subgroupBroadcast(v13, 6u);
-          ta13 = fma(vec4(s13.w), w3, fma(vec4(s13.z), w2, fma(vec4(s13.y), w1, fma(vec4(s13.x), w0, ta13))));
-          let s14 = subgroupBroadcast(v14, 6u);
-          ta14 = fma(vec4(s14.w), w3, fma(vec4(s14.z), w2, fma(vec4(s14.y), w1, fma(vec4(s14.x), w0, ta14))));
-          let s15 = subgroupBroadcast(v15, 6u);
-          ta15 = fma(vec4(s15.w), w3, fma(vec4(s15.z), w2, fma(vec4(s15.y), w1, fma(vec4(s15.x), w0, ta15))));
-          let s16 = subgroupBroadcast(v16, 6u);
-          ta16 = fma(vec4(s16.w), w3, fma(vec4(s16.z), w2, fma(vec4(s16.y), w1, fma(vec4(s16.x), w0, ta16))));
-          let s17 = subgroupBroadcast(v17, 6u);
-          ta17 = fma(vec4(s17.w), w3, fma(vec4(s17.z), w2, fma(vec4(s17.y), w1, fma(vec4(s17.x), w0, ta17))));
-          let s18 = subgroupBroadcast(v18, 6u);
-          ta18 = fma(vec4(s18.w), w3, fma(vec4(s18.z), w2, fma(vec4(s18.y), w1, fma(vec4(s18.x), w0, ta18))));
-          let s19 = subgroupBroadcast(v19, 6u);
-          ta19 = fma(vec4(s19.w), w3, fma(vec4(s19.z), w2, fma(vec4(s19.y), w1, fma(vec4(s19.x), w0, ta19))));
-          let s20 = subgroupBroadcast(v20, 6u);
-          ta20 = fma(vec4(s20.w), w3, fma(vec4(s20.z), w2, fma(vec4(s20.y), w1, fma(vec4(s20.x), w0, ta20))));
-          let s21 = subgroupBroadcast(v21, 6u);
-          ta21 = fma(vec4(s21.w), w3, fma(vec4(s21.z), w2, fma(vec4(s21.y), w1, fma(vec4(s21.x), w0, ta21))));
-          let s22 = subgroupBroadcast(v22, 6u);
-          ta22 = fma(vec4(s22.w), w3, fma(vec4(s22.z), w2, fma(vec4(s22.y), w1, fma(vec4(s22.x), w0, ta22))));
-          let s23 = subgroupBroadcast(v23, 6u);
-          ta23 = fma(vec4(s23.w), w3, fma(vec4(s23.z), w2, fma(vec4(s23.y), w1, fma(vec4(s23.x), w0, ta23))));
-        }
-        // k = 32 kb + 28 .. 31: lane 7's x values
-        { let kk = i32(kb * 32u + 28u);
-          let w0 = textureLoad(WT, vec2<i32>(kk, qi)); let w1 = textureLoad(WT, vec2<i32>(kk + 1, qi));
-          let w2 = textureLoad(WT, vec2<i32>(kk + 2, qi)); let w3 = textureLoad(WT, vec2<i32>(kk + 3, qi));
-          let s0 = subgroupBroadcast(v0, 7u);
-          ta0 = fma(vec4(s0.w), w3, fma(vec4(s0.z), w2, fma(vec4(s0.y), w1, fma(vec4(s0.x), w0, ta0))));
-          let s1 = subgroupBroadcast(v1, 7u);
-          ta1 = fma(vec4(s1.w), w3, fma(vec4(s1.z), w2, fma(vec4(s1.y), w1, fma(vec4(s1.x), w0, ta1))));
-          let s2 = subgroupBroadcast(v2, 7u);
-          ta2 = fma(vec4(s2.w), w3, fma(vec4(s2.z), w2, fma(vec4(s2.y), w1, fma(vec4(s2.x), w0, ta2))));
-          let s3 = subgroupBroadcast(v3, 7u);
-          ta3 = fma(vec4(s3.w), w3, fma(vec4(s3.z), w2, fma(vec4(s3.y), w1, fma(vec4(s3.x), w0, ta3))));
-          let s4 = subgroupBroadcast(v4, 7u);
-          ta4 = fma(vec4(s4.w), w3, fma(vec4(s4.z), w2, fma(vec4(s4.y), w1, fma(vec4(s4.x), w0, ta4))));
-          let s5 = subgroupBroadcast(v5, 7u);
-          ta5 = fma(vec4(s5.w), w3, fma(vec4(s5.z), w2, fma(vec4(s5.y), w1, fma(vec4(s5.x), w0, ta5))));
-          let s6 = subgroupBroadcast(v6, 7u);
-          ta6 = fma(vec4(s6.w), w3, fma(vec4(s6.z), w2, fma(vec4(s6.y), w1, fma(vec4(s6.x), w0, ta6))));
-          let s7 = subgroupBroadcast(v7, 7u);
-          ta7 = fma(vec4(s7.w), w3, fma(vec4(s7.z), w2, fma(vec4(s7.y), w1, fma(vec4(s7.x), w0, ta7))));
-          let s8 = subgroupBroadcast(v8, 7u);
-          ta8 = fma(vec4(s8.w), w3, fma(vec4(s8.z), w2, fma(vec4(s8.y), w1, fma(vec4(s8.x), w0, ta8))));
-          let s9 = subgroupBroadcast(v9, 7u);
-          ta9 = fma(vec4(s9.w), w3, fma(vec4(s9.z), w2, fma(vec4(s9.y), w1, fma(vec4(s9.x), w0, ta9))));
-          let s10 = subgroupBroadcast(v10, 7u);
-          ta10 = fma(vec4(s10.w), w3, fma(vec4(s10.z), w2, fma(vec4(s10.y), w1, fma(vec4(s10.x), w0, ta10))));
-          let s11 = subgroupBroadcast(v11, 7u);
-          ta11 = fma(vec4(s11.w), w3, fma(vec4(s11.z), w2, fma(vec4(s11.y), w1, fma(vec4(s11.x), w0, ta11))));
-          let s12 = subgroupBroadcast(v12, 7u);
-          ta12 = fma(vec4(s12.w), w3, fma(vec4(s12.z), w2, fma(vec4(s12.y), w1, fma(vec4(s12.x), w0, ta12))));
-          let s13 = subgroupBroadcast(v13, 7u);
-          ta13 = fma(vec4(s13.w), w3, fma(vec4(s13.z), w2, fma(vec4(s13.y), w1, fma(vec4(s13.x), w0, ta13))));
-          let s14 = subgroupBroadcast(v14, 7u);
-          ta14 = fma(vec4(s14.w), w3, fma(vec4(s14.z), w2, fma(vec4(s14.y), w1, fma(vec4(s14.x), w0, ta14))));
-          let s15 = subgroupBroadcast(v15, 7u);
-          ta15 = fma(vec4(s15.w), w3, fma(vec4(s15.z), w2, fma(vec4(s15.y), w1, fma(vec4(s15.x), w0, ta15))));
-          let s16 = subgroupBroadcast(v16, 7u);
-          ta16 = fma(vec4(s16.w), w3, fma(vec4(s16.z), w2, fma(vec4(s16.y), w1, fma(vec4(s16.x), w0, ta16))));
-          let s17 = subgroupBroadcast(v17, 7u);
-          ta17 = fma(vec4(s17.w), w3, fma(vec4(s17.z), w2, fma(vec4(s17.y), w1, fma(vec4(s17.x), w0, ta17))));
-          let s18 = subgroupBroadcast(v18, 7u);
-          ta18 = fma(vec4(s18.w), w3, fma(vec4(s18.z), w2, fma(vec4(s18.y), w1, fma(vec4(s18.x), w0, ta18))));
-          let s19 = subgroupBroadcast(v19, 7u);
-          ta19 = fma(vec4(s19.w), w3, fma(vec4(s19.z), w2, fma(vec4(s19.y), w1, fma(vec4(s19.x), w0, ta19))));
-          let s20 = subgroupBroadcast(v20, 7u);
-          ta20 = fma(vec4(s20.w), w3, fma(vec4(s20.z), w2, fma(vec4(s20.y), w1, fma(vec4(s20.x), w0, ta20))));
-          let s21 = subgroupBroadcast(v21, 7u);
-          ta21 = fma(vec4(s21.w), w3, fma(vec4(s21.z), w2, fma(vec4(s21.y), w1, fma(vec4(s21.x), w0, ta21))));
-          let s22 = subgroupBroadcast(v22, 7u);
-          ta22 = fma(vec4(s22.w), w3, fma(vec4(s22.z), w2, fma(vec4(s22.y), w1, fma(vec4(s22.x), w0, ta22))));
-          let s23 = subgroupBroadcast(v23, 7u);
-          ta23 = fma(vec4(s23.w), w3, fma(vec4(s23.z), w2, fma(vec4(s23.y), w1, fma(vec4(s23.x), w0, ta23))));
-        }
-        a0 = a0 + ta0;
-        a1 = a1 + ta1;
-        a2 = a2 + ta2;
-        a3 = a3 + ta3;
-        a4 = a4 + ta4;
-        a5 = a5 + ta5;
-        a6 = a6 + ta6;
-        a7 = a7 + ta7;
-        a8 = a8 + ta8;
-        a9 = a9 + ta9;
-        a10 = a10 + ta10;
-        a11 = a11 + ta11;
-        a12 = a12 + ta12;
-        a13 = a13 + ta13;
-        a14 = a14 + ta14;
-        a15 = a15 + ta15;
-        a16 = a16 + ta16;
-        a17 = a17 + ta17;
-        a18 = a18 + ta18;
-        a19 = a19 + ta19;
-        a20 = a20 + ta20;
-        a21 = a21 + ta21;
-        a22 = a22 + ta22;
-        a23 = a23 + ta23;
+        let kk0 = i32(kb * 32u + 0u);
+        let l0_0 = textureLoad(WT, vec2<i32>(kk0 + 0, qi));
+        let l0_1 = textureLoad(WT, vec2<i32>(kk0 + 1, qi));
+        let l0_2 = textureLoad(WT, vec2<i32>(kk0 + 2, qi));
+        let l0_3 = textureLoad(WT, vec2<i32>(kk0 + 3, qi));
+        let kk1 = i32(kb * 32u + 4u);
+        let l1_0 = textureLoad(WT, vec2<i32>(kk1 + 0, qi));
+        let l1_1 = textureLoad(WT, vec2<i32>(kk1 + 1, qi));
+        let l1_2 = textureLoad(WT, vec2<i32>(kk1 + 2, qi));
+        let l1_3 = textureLoad(WT, vec2<i32>(kk1 + 3, qi));
+        let kk2 = i32(kb * 32u + 8u);
+        let l2_0 = textureLoad(WT, vec2<i32>(kk2 + 0, qi));
+        let l2_1 = textureLoad(WT, vec2<i32>(kk2 + 1, qi));
+        let l2_2 = textureLoad(WT, vec2<i32>(kk2 + 2, qi));
+        let l2_3 = textureLoad(WT, vec2<i32>(kk2 + 3, qi));
+        let kk3 = i32(kb * 32u + 12u);
+        let l3_0 = textureLoad(WT, vec2<i32>(kk3 + 0, qi));
+        let l3_1 = textureLoad(WT, vec2<i32>(kk3 + 1, qi));
+        let l3_2 = textureLoad(WT, vec2<i32>(kk3 + 2, qi));
+        let l3_3 = textureLoad(WT, vec2<i32>(kk3 + 3, qi));
+        let kk4 = i32(kb * 32u + 16u);
+        let l4_0 = textureLoad(WT, vec2<i32>(kk4 + 0, qi));
+        let l4_1 = textureLoad(WT, vec2<i32>(kk4 + 1, qi));
+        let l4_2 = textureLoad(WT, vec2<i32>(kk4 + 2, qi));
+        let l4_3 = textureLoad(WT, vec2<i32>(kk4 + 3, qi));
+        let kk5 = i32(kb * 32u + 20u);
+        let l5_0 = textureLoad(WT, vec2<i32>(kk5 + 0, qi));
+        let l5_1 = textureLoad(WT, vec2<i32>(kk5 + 1, qi));
+        let l5_2 = textureLoad(WT, vec2<i32>(kk5 + 2, qi));
+        let l5_3 = textureLoad(WT, vec2<i32>(kk5 + 3, qi));
+        let kk6 = i32(kb * 32u + 24u);
+        let l6_0 = textureLoad(WT, vec2<i32>(kk6 + 0, qi));
+        let l6_1 = textureLoad(WT, vec2<i32>(kk6 + 1, qi));
+        let l6_2 = textureLoad(WT, vec2<i32>(kk6 + 2, qi));
+        let l6_3 = textureLoad(WT, vec2<i32>(kk6 + 3, qi));
+        let kk7 = i32(kb * 32u + 28u);
+        let l7_0 = textureLoad(WT, vec2<i32>(kk7 + 0, qi));
+        let l7_1 = textureLoad(WT, vec2<i32>(kk7 + 1, qi));
+        let l7_2 = textureLoad(WT, vec2<i32>(kk7 + 2, qi));
+        let l7_3 = textureLoad(WT, vec2<i32>(kk7 + 3, qi));
+        { var ta = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v0, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+          }
+          { let s = subgroupBroadcast(v0, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+          }
+          { let s = subgroupBroadcast(v0, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+          }
+          { let s = subgroupBroadcast(v0, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+          }
+          { let s = subgroupBroadcast(v0, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+          }
+          { let s = subgroupBroadcast(v0, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+          }
+          { let s = subgroupBroadcast(v0, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+          }
+          { let s = subgroupBroadcast(v0, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+          }
+          a0 = a0 + ta; }
+        { var ta = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v1, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+          }
+          { let s = subgroupBroadcast(v1, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+          }
+          { let s = subgroupBroadcast(v1, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+          }
+          { let s = subgroupBroadcast(v1, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+          }
+          { let s = subgroupBroadcast(v1, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+          }
+          { let s = subgroupBroadcast(v1, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+          }
+          { let s = subgroupBroadcast(v1, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+          }
+          { let s = subgroupBroadcast(v1, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+          }
+          a1 = a1 + ta; }
+        { var ta = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v2, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+          }
+          { let s = subgroupBroadcast(v2, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+          }
+          { let s = subgroupBroadcast(v2, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+          }
+          { let s = subgroupBroadcast(v2, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+          }
+          { let s = subgroupBroadcast(v2, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+          }
+          { let s = subgroupBroadcast(v2, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+          }
+          { let s = subgroupBroadcast(v2, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+          }
+          { let s = subgroupBroadcast(v2, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+          }
+          a2 = a2 + ta; }
+        { var ta = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v3, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+          }
+          { let s = subgroupBroadcast(v3, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+          }
+          { let s = subgroupBroadcast(v3, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+          }
+          { let s = subgroupBroadcast(v3, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+          }
+          { let s = subgroupBroadcast(v3, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+          }
+          { let s = subgroupBroadcast(v3, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+          }
+          { let s = subgroupBroadcast(v3, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+          }
+          { let s = subgroupBroadcast(v3, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+          }
+          a3 = a3 + ta; }
+        { var ta = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v4, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+          }
+          { let s = subgroupBroadcast(v4, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+          }
+          { let s = subgroupBroadcast(v4, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+          }
+          { let s = subgroupBroadcast(v4, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+          }
+          { let s = subgroupBroadcast(v4, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+          }
+          { let s = subgroupBroadcast(v4, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+          }
+          { let s = subgroupBroadcast(v4, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+          }
+          { let s = subgroupBroadcast(v4, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+          }
+          a4 = a4 + ta; }
+        { var ta = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v5, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+          }
+          { let s = subgroupBroadcast(v5, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+          }
+          { let s = subgroupBroadcast(v5, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+          }
+          { let s = subgroupBroadcast(v5, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+          }
+          { let s = subgroupBroadcast(v5, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+          }
+          { let s = subgroupBroadcast(v5, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+          }
+          { let s = subgroupBroadcast(v5, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+          }
+          { let s = subgroupBroadcast(v5, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+          }
+          a5 = a5 + ta; }
+        { var ta = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v6, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+          }
+          { let s = subgroupBroadcast(v6, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+          }
+          { let s = subgroupBroadcast(v6, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+          }
+          { let s = subgroupBroadcast(v6, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+          }
+          { let s = subgroupBroadcast(v6, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+          }
+          { let s = subgroupBroadcast(v6, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+          }
+          { let s = subgroupBroadcast(v6, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+          }
+          { let s = subgroupBroadcast(v6, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+          }
+          a6 = a6 + ta; }
+        { var ta = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v7, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+          }
+          { let s = subgroupBroadcast(v7, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+          }
+          { let s = subgroupBroadcast(v7, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+          }
+          { let s = subgroupBroadcast(v7, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+          }
+          { let s = subgroupBroadcast(v7, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+          }
+          { let s = subgroupBroadcast(v7, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+          }
+          { let s = subgroupBroadcast(v7, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+          }
+          { let s = subgroupBroadcast(v7, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+          }
+          a7 = a7 + ta; }
+        { var ta = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v8, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+          }
+          { let s = subgroupBroadcast(v8, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+          }
+          { let s = subgroupBroadcast(v8, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+          }
+          { let s = subgroupBroadcast(v8, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+          }
+          { let s = subgroupBroadcast(v8, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+          }
+          { let s = subgroupBroadcast(v8, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+          }
+          { let s = subgroupBroadcast(v8, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+          }
+          { let s = subgroupBroadcast(v8, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+          }
+          a8 = a8 + ta; }
+        { var ta = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v9, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+          }
+          { let s = subgroupBroadcast(v9, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+          }
+          { let s = subgroupBroadcast(v9, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+          }
+          { let s = subgroupBroadcast(v9, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+          }
+          { let s = subgroupBroadcast(v9, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+          }
+          { let s = subgroupBroadcast(v9, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+          }
+          { let s = subgroupBroadcast(v9, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+          }
+          { let s = subgroupBroadcast(v9, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+          }
+          a9 = a9 + ta; }
+        { var ta = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v10, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+          }
+          { let s = subgroupBroadcast(v10, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+          }
+          { let s = subgroupBroadcast(v10, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+          }
+          { let s = subgroupBroadcast(v10, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+          }
+          { let s = subgroupBroadcast(v10, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+          }
+          { let s = subgroupBroadcast(v10, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+          }
+          { let s = subgroupBroadcast(v10, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+          }
+          { let s = subgroupBroadcast(v10, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+          }
+          a10 = a10 + ta; }
+        { var ta = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v11, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+          }
+          { let s = subgroupBroadcast(v11, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+          }
+          { let s = subgroupBroadcast(v11, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+          }
+          { let s = subgroupBroadcast(v11, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+          }
+          { let s = subgroupBroadcast(v11, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+          }
+          { let s = subgroupBroadcast(v11, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+          }
+          { let s = subgroupBroadcast(v11, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+          }
+          { let s = subgroupBroadcast(v11, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+          }
+          a11 = a11 + ta; }
+        { var ta = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v12, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+          }
+          { let s = subgroupBroadcast(v12, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+          }
+          { let s = subgroupBroadcast(v12, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+          }
+          { let s = subgroupBroadcast(v12, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+          }
+          { let s = subgroupBroadcast(v12, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+          }
+          { let s = subgroupBroadcast(v12, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+          }
+          { let s = subgroupBroadcast(v12, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+          }
+          { let s = subgroupBroadcast(v12, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+          }
+          a12 = a12 + ta; }
+        { var ta = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v13, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+          }
+          { let s = subgroupBroadcast(v13, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+          }
+          { let s = subgroupBroadcast(v13, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+          }
+          { let s = subgroupBroadcast(v13, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+          }
+          { let s = subgroupBroadcast(v13, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+          }
+          { let s = subgroupBroadcast(v13, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+          }
+          { let s = subgroupBroadcast(v13, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+          }
+          { let s = subgroupBroadcast(v13, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+          }
+          a13 = a13 + ta; }
+        { var ta = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v14, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+          }
+          { let s = subgroupBroadcast(v14, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+          }
+          { let s = subgroupBroadcast(v14, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+          }
+          { let s = subgroupBroadcast(v14, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+          }
+          { let s = subgroupBroadcast(v14, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+          }
+          { let s = subgroupBroadcast(v14, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+          }
+          { let s = subgroupBroadcast(v14, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+          }
+          { let s = subgroupBroadcast(v14, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+          }
+          a14 = a14 + ta; }
+        { var ta = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v15, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+          }
+          { let s = subgroupBroadcast(v15, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+          }
+          { let s = subgroupBroadcast(v15, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+          }
+          { let s = subgroupBroadcast(v15, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+          }
+          { let s = subgroupBroadcast(v15, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+          }
+          { let s = subgroupBroadcast(v15, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+          }
+          { let s = subgroupBroadcast(v15, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+          }
+          { let s = subgroupBroadcast(v15, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+          }
+          a15 = a15 + ta; }
+        { var ta = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v16, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+          }
+          { let s = subgroupBroadcast(v16, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+          }
+          { let s = subgroupBroadcast(v16, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+          }
+          { let s = subgroupBroadcast(v16, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+          }
+          { let s = subgroupBroadcast(v16, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+          }
+          { let s = subgroupBroadcast(v16, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+          }
+          { let s = subgroupBroadcast(v16, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+          }
+          { let s = subgroupBroadcast(v16, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+          }
+          a16 = a16 + ta; }
+        { var ta = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v17, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+          }
+          { let s = subgroupBroadcast(v17, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+          }
+          { let s = subgroupBroadcast(v17, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+          }
+          { let s = subgroupBroadcast(v17, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+          }
+          { let s = subgroupBroadcast(v17, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+          }
+          { let s = subgroupBroadcast(v17, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+          }
+          { let s = subgroupBroadcast(v17, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+          }
+          { let s = subgroupBroadcast(v17, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+          }
+          a17 = a17 + ta; }
+        { var ta = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v18, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+          }
+          { let s = subgroupBroadcast(v18, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+          }
+          { let s = subgroupBroadcast(v18, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+          }
+          { let s = subgroupBroadcast(v18, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+          }
+          { let s = subgroupBroadcast(v18, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+          }
+          { let s = subgroupBroadcast(v18, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+          }
+          { let s = subgroupBroadcast(v18, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+          }
+          { let s = subgroupBroadcast(v18, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+          }
+          a18 = a18 + ta; }
+        { var ta = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v19, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+          }
+          { let s = subgroupBroadcast(v19, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+          }
+          { let s = subgroupBroadcast(v19, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+          }
+          { let s = subgroupBroadcast(v19, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+          }
+          { let s = subgroupBroadcast(v19, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+          }
+          { let s = subgroupBroadcast(v19, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+          }
+          { let s = subgroupBroadcast(v19, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+          }
+          { let s = subgroupBroadcast(v19, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+          }
+          a19 = a19 + ta; }
+        { var ta = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v20, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+          }
+          { let s = subgroupBroadcast(v20, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+          }
+          { let s = subgroupBroadcast(v20, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+          }
+          { let s = subgroupBroadcast(v20, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+          }
+          { let s = subgroupBroadcast(v20, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+          }
+          { let s = subgroupBroadcast(v20, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+          }
+          { let s = subgroupBroadcast(v20, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+          }
+          { let s = subgroupBroadcast(v20, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+          }
+          a20 = a20 + ta; }
+        { var ta = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v21, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+          }
+          { let s = subgroupBroadcast(v21, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+          }
+          { let s = subgroupBroadcast(v21, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+          }
+          { let s = subgroupBroadcast(v21, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+          }
+          { let s = subgroupBroadcast(v21, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+          }
+          { let s = subgroupBroadcast(v21, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+          }
+          { let s = subgroupBroadcast(v21, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+          }
+          { let s = subgroupBroadcast(v21, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+          }
+          a21 = a21 + ta; }
+        { var ta = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v22, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+          }
+          { let s = subgroupBroadcast(v22, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+          }
+          { let s = subgroupBroadcast(v22, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+          }
+          { let s = subgroupBroadcast(v22, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+          }
+          { let s = subgroupBroadcast(v22, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+          }
+          { let s = subgroupBroadcast(v22, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+          }
+          { let s = subgroupBroadcast(v22, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+          }
+          { let s = subgroupBroadcast(v22, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+          }
+          a22 = a22 + ta; }
+        { var ta = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v23, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+          }
+          { let s = subgroupBroadcast(v23, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+          }
+          { let s = subgroupBroadcast(v23, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+          }
+          { let s = subgroupBroadcast(v23, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+          }
+          { let s = subgroupBroadcast(v23, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+          }
+          { let s = subgroupBroadcast(v23, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+          }
+          { let s = subgroupBroadcast(v23, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+          }
+          { let s = subgroupBroadcast(v23, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+          }
+          a23 = a23 + ta; }
     }
     store4(r0 + 0u, q * 4u, a0);
     store4(r0 + 1u, q * 4u, a1);
@@ -1857,270 +2189,318 @@ fn linear_tex_h16_r8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invoc
         let v5 = x_texel(xo, x5);
         let v6 = x_texel(xo, x6);
         let v7 = x_texel(xo, x7);
-        var ta0 = vec4<f32>(0.0); var tb0 = vec4<f32>(0.0);
-        var ta1 = vec4<f32>(0.0); var tb1 = vec4<f32>(0.0);
-        var ta2 = vec4<f32>(0.0); var tb2 = vec4<f32>(0.0);
-        var ta3 = vec4<f32>(0.0); var tb3 = vec4<f32>(0.0);
-        var ta4 = vec4<f32>(0.0); var tb4 = vec4<f32>(0.0);
-        var ta5 = vec4<f32>(0.0); var tb5 = vec4<f32>(0.0);
-        var ta6 = vec4<f32>(0.0); var tb6 = vec4<f32>(0.0);
-        var ta7 = vec4<f32>(0.0); var tb7 = vec4<f32>(0.0);
-        // k = 32 kb + 0 .. 3: lane 0's x values
-        { let kk = i32(kb * 32u + 0u);
-          let q0 = textureLoad(WH, vec2<i32>(kk, qi)); let q1 = textureLoad(WH, vec2<i32>(kk + 1, qi));
-          let q2 = textureLoad(WH, vec2<i32>(kk + 2, qi)); let q3 = textureLoad(WH, vec2<i32>(kk + 3, qi));
-          let l0 = h16x8(q0, false); let l1 = h16x8(q1, false); let l2 = h16x8(q2, false); let l3 = h16x8(q3, false);
-          let h0 = h16x8(q0, true); let h1 = h16x8(q1, true); let h2 = h16x8(q2, true); let h3 = h16x8(q3, true);
-          let s0 = subgroupBroadcast(v0, 0u);
-          ta0 = fma(vec4(s0.w), l3, fma(vec4(s0.z), l2, fma(vec4(s0.y), l1, fma(vec4(s0.x), l0, ta0))));
-          tb0 = fma(vec4(s0.w), h3, fma(vec4(s0.z), h2, fma(vec4(s0.y), h1, fma(vec4(s0.x), h0, tb0))));
-          let s1 = subgroupBroadcast(v1, 0u);
-          ta1 = fma(vec4(s1.w), l3, fma(vec4(s1.z), l2, fma(vec4(s1.y), l1, fma(vec4(s1.x), l0, ta1))));
-          tb1 = fma(vec4(s1.w), h3, fma(vec4(s1.z), h2, fma(vec4(s1.y), h1, fma(vec4(s1.x), h0, tb1))));
-          let s2 = subgroupBroadcast(v2, 0u);
-          ta2 = fma(vec4(s2.w), l3, fma(vec4(s2.z), l2, fma(vec4(s2.y), l1, fma(vec4(s2.x), l0, ta2))));
-          tb2 = fma(vec4(s2.w), h3, fma(vec4(s2.z), h2, fma(vec4(s2.y), h1, fma(vec4(s2.x), h0, tb2))));
-          let s3 = subgroupBroadcast(v3, 0u);
-          ta3 = fma(vec4(s3.w), l3, fma(vec4(s3.z), l2, fma(vec4(s3.y), l1, fma(vec4(s3.x), l0, ta3))));
-          tb3 = fma(vec4(s3.w), h3, fma(vec4(s3.z), h2, fma(vec4(s3.y), h1, fma(vec4(s3.x), h0, tb3))));
-          let s4 = subgroupBroadcast(v4, 0u);
-          ta4 = fma(vec4(s4.w), l3, fma(vec4(s4.z), l2, fma(vec4(s4.y), l1, fma(vec4(s4.x), l0, ta4))));
-          tb4 = fma(vec4(s4.w), h3, fma(vec4(s4.z), h2, fma(vec4(s4.y), h1, fma(vec4(s4.x), h0, tb4))));
-          let s5 = subgroupBroadcast(v5, 0u);
-          ta5 = fma(vec4(s5.w), l3, fma(vec4(s5.z), l2, fma(vec4(s5.y), l1, fma(vec4(s5.x), l0, ta5))));
-          tb5 = fma(vec4(s5.w), h3, fma(vec4(s5.z), h2, fma(vec4(s5.y), h1, fma(vec4(s5.x), h0, tb5))));
-          let s6 = subgroupBroadcast(v6, 0u);
-          ta6 = fma(vec4(s6.w), l3, fma(vec4(s6.z), l2, fma(vec4(s6.y), l1, fma(vec4(s6.x), l0, ta6))));
-          tb6 = fma(vec4(s6.w), h3, fma(vec4(s6.z), h2, fma(vec4(s6.y), h1, fma(vec4(s6.x), h0, tb6))));
-          let s7 = subgroupBroadcast(v7, 0u);
-          ta7 = fma(vec4(s7.w), l3, fma(vec4(s7.z), l2, fma(vec4(s7.y), l1, fma(vec4(s7.x), l0, ta7))));
-          tb7 = fma(vec4(s7.w), h3, fma(vec4(s7.z), h2, fma(vec4(s7.y), h1, fma(vec4(s7.x), h0, tb7))));
-        }
-        // k = 32 kb + 4 .. 7: lane 1's x values
-        { let kk = i32(kb * 32u + 4u);
-          let q0 = textureLoad(WH, vec2<i32>(kk, qi)); let q1 = textureLoad(WH, vec2<i32>(kk + 1, qi));
-          let q2 = textureLoad(WH, vec2<i32>(kk + 2, qi)); let q3 = textureLoad(WH, vec2<i32>(kk + 3, qi));
-          let l0 = h16x8(q0, false); let l1 = h16x8(q1, false); let l2 = h16x8(q2, false); let l3 = h16x8(q3, false);
-          let h0 = h16x8(q0, true); let h1 = h16x8(q1, true); let h2 = h16x8(q2, true); let h3 = h16x8(q3, true);
-          let s0 = subgroupBroadcast(v0, 1u);
-          ta0 = fma(vec4(s0.w), l3, fma(vec4(s0.z), l2, fma(vec4(s0.y), l1, fma(vec4(s0.x), l0, ta0))));
-          tb0 = fma(vec4(s0.w), h3, fma(vec4(s0.z), h2, fma(vec4(s0.y), h1, fma(vec4(s0.x), h0, tb0))));
-          let s1 = subgroupBroadcast(v1, 1u);
-          ta1 = fma(vec4(s1.w), l3, fma(vec4(s1.z), l2, fma(vec4(s1.y), l1, fma(vec4(s1.x), l0, ta1))));
-          tb1 = fma(vec4(s1.w), h3, fma(vec4(s1.z), h2, fma(vec4(s1.y), h1, fma(vec4(s1.x), h0, tb1))));
-          let s2 = subgroupBroadcast(v2, 1u);
-          ta2 = fma(vec4(s2.w), l3, fma(vec4(s2.z), l2, fma(vec4(s2.y), l1, fma(vec4(s2.x), l0, ta2))));
-          tb2 = fma(vec4(s2.w), h3, fma(vec4(s2.z), h2, fma(vec4(s2.y), h1, fma(vec4(s2.x), h0, tb2))));
-          let s3 = subgroupBroadcast(v3, 1u);
-          ta3 = fma(vec4(s3.w), l3, fma(vec4(s3.z), l2, fma(vec4(s3.y), l1, fma(vec4(s3.x), l0, ta3))));
-          tb3 = fma(vec4(s3.w), h3, fma(vec4(s3.z), h2, fma(vec4(s3.y), h1, fma(vec4(s3.x), h0, tb3))));
-          let s4 = subgroupBroadcast(v4, 1u);
-          ta4 = fma(vec4(s4.w), l3, fma(vec4(s4.z), l2, fma(vec4(s4.y), l1, fma(vec4(s4.x), l0, ta4))));
-          tb4 = fma(vec4(s4.w), h3, fma(vec4(s4.z), h2, fma(vec4(s4.y), h1, fma(vec4(s4.x), h0, tb4))));
-          let s5 = subgroupBroadcast(v5, 1u);
-          ta5 = fma(vec4(s5.w), l3, fma(vec4(s5.z), l2, fma(vec4(s5.y), l1, fma(vec4(s5.x), l0, ta5))));
-          tb5 = fma(vec4(s5.w), h3, fma(vec4(s5.z), h2, fma(vec4(s5.y), h1, fma(vec4(s5.x), h0, tb5))));
-          let s6 = subgroupBroadcast(v6, 1u);
-          ta6 = fma(vec4(s6.w), l3, fma(vec4(s6.z), l2, fma(vec4(s6.y), l1, fma(vec4(s6.x), l0, ta6))));
-          tb6 = fma(vec4(s6.w), h3, fma(vec4(s6.z), h2, fma(vec4(s6.y), h1, fma(vec4(s6.x), h0, tb6))));
-          let s7 = subgroupBroadcast(v7, 1u);
-          ta7 = fma(vec4(s7.w), l3, fma(vec4(s7.z), l2, fma(vec4(s7.y), l1, fma(vec4(s7.x), l0, ta7))));
-          tb7 = fma(vec4(s7.w), h3, fma(vec4(s7.z), h2, fma(vec4(s7.y), h1, fma(vec4(s7.x), h0, tb7))));
-        }
-        // k = 32 kb + 8 .. 11: lane 2's x values
-        { let kk = i32(kb * 32u + 8u);
-          let q0 = textureLoad(WH, vec2<i32>(kk, qi)); let q1 = textureLoad(WH, vec2<i32>(kk + 1, qi));
-          let q2 = textureLoad(WH, vec2<i32>(kk + 2, qi)); let q3 = textureLoad(WH, vec2<i32>(kk + 3, qi));
-          let l0 = h16x8(q0, false); let l1 = h16x8(q1, false); let l2 = h16x8(q2, false); let l3 = h16x8(q3, false);
-          let h0 = h16x8(q0, true); let h1 = h16x8(q1, true); let h2 = h16x8(q2, true); let h3 = h16x8(q3, true);
-          let s0 = subgroupBroadcast(v0, 2u);
-          ta0 = fma(vec4(s0.w), l3, fma(vec4(s0.z), l2, fma(vec4(s0.y), l1, fma(vec4(s0.x), l0, ta0))));
-          tb0 = fma(vec4(s0.w), h3, fma(vec4(s0.z), h2, fma(vec4(s0.y), h1, fma(vec4(s0.x), h0, tb0))));
-          let s1 = subgroupBroadcast(v1, 2u);
-          ta1 = fma(vec4(s1.w), l3, fma(vec4(s1.z), l2, fma(vec4(s1.y), l1, fma(vec4(s1.x), l0, ta1))));
-          tb1 = fma(vec4(s1.w), h3, fma(vec4(s1.z), h2, fma(vec4(s1.y), h1, fma(vec4(s1.x), h0, tb1))));
-          let s2 = subgroupBroadcast(v2, 2u);
-          ta2 = fma(vec4(s2.w), l3, fma(vec4(s2.z), l2, fma(vec4(s2.y), l1, fma(vec4(s2.x), l0, ta2))));
-          tb2 = fma(vec4(s2.w), h3, fma(vec4(s2.z), h2, fma(vec4(s2.y), h1, fma(vec4(s2.x), h0, tb2))));
-          let s3 = subgroupBroadcast(v3, 2u);
-          ta3 = fma(vec4(s3.w), l3, fma(vec4(s3.z), l2, fma(vec4(s3.y), l1, fma(vec4(s3.x), l0, ta3))));
-          tb3 = fma(vec4(s3.w), h3, fma(vec4(s3.z), h2, fma(vec4(s3.y), h1, fma(vec4(s3.x), h0, tb3))));
-          let s4 = subgroupBroadcast(v4, 2u);
-          ta4 = fma(vec4(s4.w), l3, fma(vec4(s4.z), l2, fma(vec4(s4.y), l1, fma(vec4(s4.x), l0, ta4))));
-          tb4 = fma(vec4(s4.w), h3, fma(vec4(s4.z), h2, fma(vec4(s4.y), h1, fma(vec4(s4.x), h0, tb4))));
-          let s5 = subgroupBroadcast(v5, 2u);
-          ta5 = fma(vec4(s5.w), l3, fma(vec4(s5.z), l2, fma(vec4(s5.y), l1, fma(vec4(s5.x), l0, ta5))));
-          tb5 = fma(vec4(s5.w), h3, fma(vec4(s5.z), h2, fma(vec4(s5.y), h1, fma(vec4(s5.x), h0, tb5))));
-          let s6 = subgroupBroadcast(v6, 2u);
-          ta6 = fma(vec4(s6.w), l3, fma(vec4(s6.z), l2, fma(vec4(s6.y), l1, fma(vec4(s6.x), l0, ta6))));
-          tb6 = fma(vec4(s6.w), h3, fma(vec4(s6.z), h2, fma(vec4(s6.y), h1, fma(vec4(s6.x), h0, tb6))));
-          let s7 = subgroupBroadcast(v7, 2u);
-          ta7 = fma(vec4(s7.w), l3, fma(vec4(s7.z), l2, fma(vec4(s7.y), l1, fma(vec4(s7.x), l0, ta7))));
-          tb7 = fma(vec4(s7.w), h3, fma(vec4(s7.z), h2, fma(vec4(s7.y), h1, fma(vec4(s7.x), h0, tb7))));
-        }
-        // k = 32 kb + 12 .. 15: lane 3's x values
-        { let kk = i32(kb * 32u + 12u);
-          let q0 = textureLoad(WH, vec2<i32>(kk, qi)); let q1 = textureLoad(WH, vec2<i32>(kk + 1, qi));
-          let q2 = textureLoad(WH, vec2<i32>(kk + 2, qi)); let q3 = textureLoad(WH, vec2<i32>(kk + 3, qi));
-          let l0 = h16x8(q0, false); let l1 = h16x8(q1, false); let l2 = h16x8(q2, false); let l3 = h16x8(q3, false);
-          let h0 = h16x8(q0, true); let h1 = h16x8(q1, true); let h2 = h16x8(q2, true); let h3 = h16x8(q3, true);
-          let s0 = subgroupBroadcast(v0, 3u);
-          ta0 = fma(vec4(s0.w), l3, fma(vec4(s0.z), l2, fma(vec4(s0.y), l1, fma(vec4(s0.x), l0, ta0))));
-          tb0 = fma(vec4(s0.w), h3, fma(vec4(s0.z), h2, fma(vec4(s0.y), h1, fma(vec4(s0.x), h0, tb0))));
-          let s1 = subgroupBroadcast(v1, 3u);
-          ta1 = fma(vec4(s1.w), l3, fma(vec4(s1.z), l2, fma(vec4(s1.y), l1, fma(vec4(s1.x), l0, ta1))));
-          tb1 = fma(vec4(s1.w), h3, fma(vec4(s1.z), h2, fma(vec4(s1.y), h1, fma(vec4(s1.x), h0, tb1))));
-          let s2 = subgroupBroadcast(v2, 3u);
-          ta2 = fma(vec4(s2.w), l3, fma(vec4(s2.z), l2, fma(vec4(s2.y), l1, fma(vec4(s2.x), l0, ta2))));
-          tb2 = fma(vec4(s2.w), h3, fma(vec4(s2.z), h2, fma(vec4(s2.y), h1, fma(vec4(s2.x), h0, tb2))));
-          let s3 = subgroupBroadcast(v3, 3u);
-          ta3 = fma(vec4(s3.w), l3, fma(vec4(s3.z), l2, fma(vec4(s3.y), l1, fma(vec4(s3.x), l0, ta3))));
-          tb3 = fma(vec4(s3.w), h3, fma(vec4(s3.z), h2, fma(vec4(s3.y), h1, fma(vec4(s3.x), h0, tb3))));
-          let s4 = subgroupBroadcast(v4, 3u);
-          ta4 = fma(vec4(s4.w), l3, fma(vec4(s4.z), l2, fma(vec4(s4.y), l1, fma(vec4(s4.x), l0, ta4))));
-          tb4 = fma(vec4(s4.w), h3, fma(vec4(s4.z), h2, fma(vec4(s4.y), h1, fma(vec4(s4.x), h0, tb4))));
-          let s5 = subgroupBroadcast(v5, 3u);
-          ta5 = fma(vec4(s5.w), l3, fma(vec4(s5.z), l2, fma(vec4(s5.y), l1, fma(vec4(s5.x), l0, ta5))));
-          tb5 = fma(vec4(s5.w), h3, fma(vec4(s5.z), h2, fma(vec4(s5.y), h1, fma(vec4(s5.x), h0, tb5))));
-          let s6 = subgroupBroadcast(v6, 3u);
-          ta6 = fma(vec4(s6.w), l3, fma(vec4(s6.z), l2, fma(vec4(s6.y), l1, fma(vec4(s6.x), l0, ta6))));
-          tb6 = fma(vec4(s6.w), h3, fma(vec4(s6.z), h2, fma(vec4(s6.y), h1, fma(vec4(s6.x), h0, tb6))));
-          let s7 = subgroupBroadcast(v7, 3u);
-          ta7 = fma(vec4(s7.w), l3, fma(vec4(s7.z), l2, fma(vec4(s7.y), l1, fma(vec4(s7.x), l0, ta7))));
-          tb7 = fma(vec4(s7.w), h3, fma(vec4(s7.z), h2, fma(vec4(s7.y), h1, fma(vec4(s7.x), h0, tb7))));
-        }
-        // k = 32 kb + 16 .. 19: lane 4's x values
-        { let kk = i32(kb * 32u + 16u);
-          let q0 = textureLoad(WH, vec2<i32>(kk, qi)); let q1 = textureLoad(WH, vec2<i32>(kk + 1, qi));
-          let q2 = textureLoad(WH, vec2<i32>(kk + 2, qi)); let q3 = textureLoad(WH, vec2<i32>(kk + 3, qi));
-          let l0 = h16x8(q0, false); let l1 = h16x8(q1, false); let l2 = h16x8(q2, false); let l3 = h16x8(q3, false);
-          let h0 = h16x8(q0, true); let h1 = h16x8(q1, true); let h2 = h16x8(q2, true); let h3 = h16x8(q3, true);
-          let s0 = subgroupBroadcast(v0, 4u);
-          ta0 = fma(vec4(s0.w), l3, fma(vec4(s0.z), l2, fma(vec4(s0.y), l1, fma(vec4(s0.x), l0, ta0))));
-          tb0 = fma(vec4(s0.w), h3, fma(vec4(s0.z), h2, fma(vec4(s0.y), h1, fma(vec4(s0.x), h0, tb0))));
-          let s1 = subgroupBroadcast(v1, 4u);
-          ta1 = fma(vec4(s1.w), l3, fma(vec4(s1.z), l2, fma(vec4(s1.y), l1, fma(vec4(s1.x), l0, ta1))));
-          tb1 = fma(vec4(s1.w), h3, fma(vec4(s1.z), h2, fma(vec4(s1.y), h1, fma(vec4(s1.x), h0, tb1))));
-          let s2 = subgroupBroadcast(v2, 4u);
-          ta2 = fma(vec4(s2.w), l3, fma(vec4(s2.z), l2, fma(vec4(s2.y), l1, fma(vec4(s2.x), l0, ta2))));
-          tb2 = fma(vec4(s2.w), h3, fma(vec4(s2.z), h2, fma(vec4(s2.y), h1, fma(vec4(s2.x), h0, tb2))));
-          let s3 = subgroupBroadcast(v3, 4u);
-          ta3 = fma(vec4(s3.w), l3, fma(vec4(s3.z), l2, fma(vec4(s3.y), l1, fma(vec4(s3.x), l0, ta3))));
-          tb3 = fma(vec4(s3.w), h3, fma(vec4(s3.z), h2, fma(vec4(s3.y), h1, fma(vec4(s3.x), h0, tb3))));
-          let s4 = subgroupBroadcast(v4, 4u);
-          ta4 = fma(vec4(s4.w), l3, fma(vec4(s4.z), l2, fma(vec4(s4.y), l1, fma(vec4(s4.x), l0, ta4))));
-          tb4 = fma(vec4(s4.w), h3, fma(vec4(s4.z), h2, fma(vec4(s4.y), h1, fma(vec4(s4.x), h0, tb4))));
-          let s5 = subgroupBroadcast(v5, 4u);
-          ta5 = fma(vec4(s5.w), l3, fma(vec4(s5.z), l2, fma(vec4(s5.y), l1, fma(vec4(s5.x), l0, ta5))));
-          tb5 = fma(vec4(s5.w), h3, fma(vec4(s5.z), h2, fma(vec4(s5.y), h1, fma(vec4(s5.x), h0, tb5))));
-          let s6 = subgroupBroadcast(v6, 4u);
-          ta6 = fma(vec4(s6.w), l3, fma(vec4(s6.z), l2, fma(vec4(s6.y), l1, fma(vec4(s6.x), l0, ta6))));
-          tb6 = fma(vec4(s6.w), h3, fma(vec4(s6.z), h2, fma(vec4(s6.y), h1, fma(vec4(s6.x), h0, tb6))));
-          let s7 = subgroupBroadcast(v7, 4u);
-          ta7 = fma(vec4(s7.w), l3, fma(vec4(s7.z), l2, fma(vec4(s7.y), l1, fma(vec4(s7.x), l0, ta7))));
-          tb7 = fma(vec4(s7.w), h3, fma(vec4(s7.z), h2, fma(vec4(s7.y), h1, fma(vec4(s7.x), h0, tb7))));
-        }
-        // k = 32 kb + 20 .. 23: lane 5's x values
-        { let kk = i32(kb * 32u + 20u);
-          let q0 = textureLoad(WH, vec2<i32>(kk, qi)); let q1 = textureLoad(WH, vec2<i32>(kk + 1, qi));
-          let q2 = textureLoad(WH, vec2<i32>(kk + 2, qi)); let q3 = textureLoad(WH, vec2<i32>(kk + 3, qi));
-          let l0 = h16x8(q0, false); let l1 = h16x8(q1, false); let l2 = h16x8(q2, false); let l3 = h16x8(q3, false);
-          let h0 = h16x8(q0, true); let h1 = h16x8(q1, true); let h2 = h16x8(q2, true); let h3 = h16x8(q3, true);
-          let s0 = subgroupBroadcast(v0, 5u);
-          ta0 = fma(vec4(s0.w), l3, fma(vec4(s0.z), l2, fma(vec4(s0.y), l1, fma(vec4(s0.x), l0, ta0))));
-          tb0 = fma(vec4(s0.w), h3, fma(vec4(s0.z), h2, fma(vec4(s0.y), h1, fma(vec4(s0.x), h0, tb0))));
-          let s1 = subgroupBroadcast(v1, 5u);
-          ta1 = fma(vec4(s1.w), l3, fma(vec4(s1.z), l2, fma(vec4(s1.y), l1, fma(vec4(s1.x), l0, ta1))));
-          tb1 = fma(vec4(s1.w), h3, fma(vec4(s1.z), h2, fma(vec4(s1.y), h1, fma(vec4(s1.x), h0, tb1))));
-          let s2 = subgroupBroadcast(v2, 5u);
-          ta2 = fma(vec4(s2.w), l3, fma(vec4(s2.z), l2, fma(vec4(s2.y), l1, fma(vec4(s2.x), l0, ta2))));
-          tb2 = fma(vec4(s2.w), h3, fma(vec4(s2.z), h2, fma(vec4(s2.y), h1, fma(vec4(s2.x), h0, tb2))));
-          let s3 = subgroupBroadcast(v3, 5u);
-          ta3 = fma(vec4(s3.w), l3, fma(vec4(s3.z), l2, fma(vec4(s3.y), l1, fma(vec4(s3.x), l0, ta3))));
-          tb3 = fma(vec4(s3.w), h3, fma(vec4(s3.z), h2, fma(vec4(s3.y), h1, fma(vec4(s3.x), h0, tb3))));
-          let s4 = subgroupBroadcast(v4, 5u);
-          ta4 = fma(vec4(s4.w), l3, fma(vec4(s4.z), l2, fma(vec4(s4.y), l1, fma(vec4(s4.x), l0, ta4))));
-          tb4 = fma(vec4(s4.w), h3, fma(vec4(s4.z), h2, fma(vec4(s4.y), h1, fma(vec4(s4.x), h0, tb4))));
-          let s5 = subgroupBroadcast(v5, 5u);
-          ta5 = fma(vec4(s5.w), l3, fma(vec4(s5.z), l2, fma(vec4(s5.y), l1, fma(vec4(s5.x), l0, ta5))));
-          tb5 = fma(vec4(s5.w), h3, fma(vec4(s5.z), h2, fma(vec4(s5.y), h1, fma(vec4(s5.x), h0, tb5))));
-          let s6 = subgroupBroadcast(v6, 5u);
-          ta6 = fma(vec4(s6.w), l3, fma(vec4(s6.z), l2, fma(vec4(s6.y), l1, fma(vec4(s6.x), l0, ta6))));
-          tb6 = fma(vec4(s6.w), h3, fma(vec4(s6.z), h2, fma(vec4(s6.y), h1, fma(vec4(s6.x), h0, tb6))));
-          let s7 = subgroupBroadcast(v7, 5u);
-          ta7 = fma(vec4(s7.w), l3, fma(vec4(s7.z), l2, fma(vec4(s7.y), l1, fma(vec4(s7.x), l0, ta7))));
-          tb7 = fma(vec4(s7.w), h3, fma(vec4(s7.z), h2, fma(vec4(s7.y), h1, fma(vec4(s7.x), h0, tb7))));
-        }
-        // k = 32 kb + 24 .. 27: lane 6's x values
-        { let kk = i32(kb * 32u + 24u);
-          let q0 = textureLoad(WH, vec2<i32>(kk, qi)); let q1 = textureLoad(WH, vec2<i32>(kk + 1, qi));
-          let q2 = textureLoad(WH, vec2<i32>(kk + 2, qi)); let q3 = textureLoad(WH, vec2<i32>(kk + 3, qi));
-          let l0 = h16x8(q0, false); let l1 = h16x8(q1, false); let l2 = h16x8(q2, false); let l3 = h16x8(q3, false);
-          let h0 = h16x8(q0, true); let h1 = h16x8(q1, true); let h2 = h16x8(q2, true); let h3 = h16x8(q3, true);
-          let s0 = subgroupBroadcast(v0, 6u);
-          ta0 = fma(vec4(s0.w), l3, fma(vec4(s0.z), l2, fma(vec4(s0.y), l1, fma(vec4(s0.x), l0, ta0))));
-          tb0 = fma(vec4(s0.w), h3, fma(vec4(s0.z), h2, fma(vec4(s0.y), h1, fma(vec4(s0.x), h0, tb0))));
-          let s1 = subgroupBroadcast(v1, 6u);
-          ta1 = fma(vec4(s1.w), l3, fma(vec4(s1.z), l2, fma(vec4(s1.y), l1, fma(vec4(s1.x), l0, ta1))));
-          tb1 = fma(vec4(s1.w), h3, fma(vec4(s1.z), h2, fma(vec4(s1.y), h1, fma(vec4(s1.x), h0, tb1))));
-          let s2 = subgroupBroadcast(v2, 6u);
-          ta2 = fma(vec4(s2.w), l3, fma(vec4(s2.z), l2, fma(vec4(s2.y), l1, fma(vec4(s2.x), l0, ta2))));
-          tb2 = fma(vec4(s2.w), h3, fma(vec4(s2.z), h2, fma(vec4(s2.y), h1, fma(vec4(s2.x), h0, tb2))));
-          let s3 = subgroupBroadcast(v3, 6u);
-          ta3 = fma(vec4(s3.w), l3, fma(vec4(s3.z), l2, fma(vec4(s3.y), l1, fma(vec4(s3.x), l0, ta3))));
-          tb3 = fma(vec4(s3.w), h3, fma(vec4(s3.z), h2, fma(vec4(s3.y), h1, fma(vec4(s3.x), h0, tb3))));
-          let s4 = subgroupBroadcast(v4, 6u);
-          ta4 = fma(vec4(s4.w), l3, fma(vec4(s4.z), l2, fma(vec4(s4.y), l1, fma(vec4(s4.x), l0, ta4))));
-          tb4 = fma(vec4(s4.w), h3, fma(vec4(s4.z), h2, fma(vec4(s4.y), h1, fma(vec4(s4.x), h0, tb4))));
-          let s5 = subgroupBroadcast(v5, 6u);
-          ta5 = fma(vec4(s5.w), l3, fma(vec4(s5.z), l2, fma(vec4(s5.y), l1, fma(vec4(s5.x), l0, ta5))));
-          tb5 = fma(vec4(s5.w), h3, fma(vec4(s5.z), h2, fma(vec4(s5.y), h1, fma(vec4(s5.x), h0, tb5))));
-          let s6 = subgroupBroadcast(v6, 6u);
-          ta6 = fma(vec4(s6.w), l3, fma(vec4(s6.z), l2, fma(vec4(s6.y), l1, fma(vec4(s6.x), l0, ta6))));
-          tb6 = fma(vec4(s6.w), h3, fma(vec4(s6.z), h2, fma(vec4(s6.y), h1, fma(vec4(s6.x), h0, tb6))));
-          let s7 = subgroupBroadcast(v7, 6u);
-          ta7 = fma(vec4(s7.w), l3, fma(vec4(s7.z), l2, fma(vec4(s7.y), l1, fma(vec4(s7.x), l0, ta7))));
-          tb7 = fma(vec4(s7.w), h3, fma(vec4(s7.z), h2, fma(vec4(s7.y), h1, fma(vec4(s7.x), h0, tb7))));
-        }
-        // k = 32 kb + 28 .. 31: lane 7's x values
-        { let kk = i32(kb * 32u + 28u);
-          let q0 = textureLoad(WH, vec2<i32>(kk, qi)); let q1 = textureLoad(WH, vec2<i32>(kk + 1, qi));
-          let q2 = textureLoad(WH, vec2<i32>(kk + 2, qi)); let q3 = textureLoad(WH, vec2<i32>(kk + 3, qi));
-          let l0 = h16x8(q0, false); let l1 = h16x8(q1, false); let l2 = h16x8(q2, false); let l3 = h16x8(q3, false);
-          let h0 = h16x8(q0, true); let h1 = h16x8(q1, true); let h2 = h16x8(q2, true); let h3 = h16x8(q3, true);
-          let s0 = subgroupBroadcast(v0, 7u);
-          ta0 = fma(vec4(s0.w), l3, fma(vec4(s0.z), l2, fma(vec4(s0.y), l1, fma(vec4(s0.x), l0, ta0))));
-          tb0 = fma(vec4(s0.w), h3, fma(vec4(s0.z), h2, fma(vec4(s0.y), h1, fma(vec4(s0.x), h0, tb0))));
-          let s1 = subgroupBroadcast(v1, 7u);
-          ta1 = fma(vec4(s1.w), l3, fma(vec4(s1.z), l2, fma(vec4(s1.y), l1, fma(vec4(s1.x), l0, ta1))));
-          tb1 = fma(vec4(s1.w), h3, fma(vec4(s1.z), h2, fma(vec4(s1.y), h1, fma(vec4(s1.x), h0, tb1))));
-          let s2 = subgroupBroadcast(v2, 7u);
-          ta2 = fma(vec4(s2.w), l3, fma(vec4(s2.z), l2, fma(vec4(s2.y), l1, fma(vec4(s2.x), l0, ta2))));
-          tb2 = fma(vec4(s2.w), h3, fma(vec4(s2.z), h2, fma(vec4(s2.y), h1, fma(vec4(s2.x), h0, tb2))));
-          let s3 = subgroupBroadcast(v3, 7u);
-          ta3 = fma(vec4(s3.w), l3, fma(vec4(s3.z), l2, fma(vec4(s3.y), l1, fma(vec4(s3.x), l0, ta3))));
-          tb3 = fma(vec4(s3.w), h3, fma(vec4(s3.z), h2, fma(vec4(s3.y), h1, fma(vec4(s3.x), h0, tb3))));
-          let s4 = subgroupBroadcast(v4, 7u);
-          ta4 = fma(vec4(s4.w), l3, fma(vec4(s4.z), l2, fma(vec4(s4.y), l1, fma(vec4(s4.x), l0, ta4))));
-          tb4 = fma(vec4(s4.w), h3, fma(vec4(s4.z), h2, fma(vec4(s4.y), h1, fma(vec4(s4.x), h0, tb4))));
-          let s5 = subgroupBroadcast(v5, 7u);
-          ta5 = fma(vec4(s5.w), l3, fma(vec4(s5.z), l2, fma(vec4(s5.y), l1, fma(vec4(s5.x), l0, ta5))));
-          tb5 = fma(vec4(s5.w), h3, fma(vec4(s5.z), h2, fma(vec4(s5.y), h1, fma(vec4(s5.x), h0, tb5))));
-          let s6 = subgroupBroadcast(v6, 7u);
-          ta6 = fma(vec4(s6.w), l3, fma(vec4(s6.z), l2, fma(vec4(s6.y), l1, fma(vec4(s6.x), l0, ta6))));
-          tb6 = fma(vec4(s6.w), h3, fma(vec4(s6.z), h2, fma(vec4(s6.y), h1, fma(vec4(s6.x), h0, tb6))));
-          let s7 = subgroupBroadcast(v7, 7u);
-          ta7 = fma(vec4(s7.w), l3, fma(vec4(s7.z), l2, fma(vec4(s7.y), l1, fma(vec4(s7.x), l0, ta7))));
-          tb7 = fma(vec4(s7.w), h3, fma(vec4(s7.z), h2, fma(vec4(s7.y), h1, fma(vec4(s7.x), h0, tb7))));
-        }
-        a0 = a0 + ta0; b0 = b0 + tb0;
-        a1 = a1 + ta1; b1 = b1 + tb1;
-        a2 = a2 + ta2; b2 = b2 + tb2;
-        a3 = a3 + ta3; b3 = b3 + tb3;
-        a4 = a4 + ta4; b4 = b4 + tb4;
-        a5 = a5 + ta5; b5 = b5 + tb5;
-        a6 = a6 + ta6; b6 = b6 + tb6;
-        a7 = a7 + ta7; b7 = b7 + tb7;
+        let kk0 = i32(kb * 32u + 0u);
+        let q0_0 = textureLoad(WH, vec2<i32>(kk0 + 0, qi)); let l0_0 = h16x8(q0_0, false); let h0_0 = h16x8(q0_0, true);
+        let q0_1 = textureLoad(WH, vec2<i32>(kk0 + 1, qi)); let l0_1 = h16x8(q0_1, false); let h0_1 = h16x8(q0_1, true);
+        let q0_2 = textureLoad(WH, vec2<i32>(kk0 + 2, qi)); let l0_2 = h16x8(q0_2, false); let h0_2 = h16x8(q0_2, true);
+        let q0_3 = textureLoad(WH, vec2<i32>(kk0 + 3, qi)); let l0_3 = h16x8(q0_3, false); let h0_3 = h16x8(q0_3, true);
+        let kk1 = i32(kb * 32u + 4u);
+        let q1_0 = textureLoad(WH, vec2<i32>(kk1 + 0, qi)); let l1_0 = h16x8(q1_0, false); let h1_0 = h16x8(q1_0, true);
+        let q1_1 = textureLoad(WH, vec2<i32>(kk1 + 1, qi)); let l1_1 = h16x8(q1_1, false); let h1_1 = h16x8(q1_1, true);
+        let q1_2 = textureLoad(WH, vec2<i32>(kk1 + 2, qi)); let l1_2 = h16x8(q1_2, false); let h1_2 = h16x8(q1_2, true);
+        let q1_3 = textureLoad(WH, vec2<i32>(kk1 + 3, qi)); let l1_3 = h16x8(q1_3, false); let h1_3 = h16x8(q1_3, true);
+        let kk2 = i32(kb * 32u + 8u);
+        let q2_0 = textureLoad(WH, vec2<i32>(kk2 + 0, qi)); let l2_0 = h16x8(q2_0, false); let h2_0 = h16x8(q2_0, true);
+        let q2_1 = textureLoad(WH, vec2<i32>(kk2 + 1, qi)); let l2_1 = h16x8(q2_1, false); let h2_1 = h16x8(q2_1, true);
+        let q2_2 = textureLoad(WH, vec2<i32>(kk2 + 2, qi)); let l2_2 = h16x8(q2_2, false); let h2_2 = h16x8(q2_2, true);
+        let q2_3 = textureLoad(WH, vec2<i32>(kk2 + 3, qi)); let l2_3 = h16x8(q2_3, false); let h2_3 = h16x8(q2_3, true);
+        let kk3 = i32(kb * 32u + 12u);
+        let q3_0 = textureLoad(WH, vec2<i32>(kk3 + 0, qi)); let l3_0 = h16x8(q3_0, false); let h3_0 = h16x8(q3_0, true);
+        let q3_1 = textureLoad(WH, vec2<i32>(kk3 + 1, qi)); let l3_1 = h16x8(q3_1, false); let h3_1 = h16x8(q3_1, true);
+        let q3_2 = textureLoad(WH, vec2<i32>(kk3 + 2, qi)); let l3_2 = h16x8(q3_2, false); let h3_2 = h16x8(q3_2, true);
+        let q3_3 = textureLoad(WH, vec2<i32>(kk3 + 3, qi)); let l3_3 = h16x8(q3_3, false); let h3_3 = h16x8(q3_3, true);
+        let kk4 = i32(kb * 32u + 16u);
+        let q4_0 = textureLoad(WH, vec2<i32>(kk4 + 0, qi)); let l4_0 = h16x8(q4_0, false); let h4_0 = h16x8(q4_0, true);
+        let q4_1 = textureLoad(WH, vec2<i32>(kk4 + 1, qi)); let l4_1 = h16x8(q4_1, false); let h4_1 = h16x8(q4_1, true);
+        let q4_2 = textureLoad(WH, vec2<i32>(kk4 + 2, qi)); let l4_2 = h16x8(q4_2, false); let h4_2 = h16x8(q4_2, true);
+        let q4_3 = textureLoad(WH, vec2<i32>(kk4 + 3, qi)); let l4_3 = h16x8(q4_3, false); let h4_3 = h16x8(q4_3, true);
+        let kk5 = i32(kb * 32u + 20u);
+        let q5_0 = textureLoad(WH, vec2<i32>(kk5 + 0, qi)); let l5_0 = h16x8(q5_0, false); let h5_0 = h16x8(q5_0, true);
+        let q5_1 = textureLoad(WH, vec2<i32>(kk5 + 1, qi)); let l5_1 = h16x8(q5_1, false); let h5_1 = h16x8(q5_1, true);
+        let q5_2 = textureLoad(WH, vec2<i32>(kk5 + 2, qi)); let l5_2 = h16x8(q5_2, false); let h5_2 = h16x8(q5_2, true);
+        let q5_3 = textureLoad(WH, vec2<i32>(kk5 + 3, qi)); let l5_3 = h16x8(q5_3, false); let h5_3 = h16x8(q5_3, true);
+        let kk6 = i32(kb * 32u + 24u);
+        let q6_0 = textureLoad(WH, vec2<i32>(kk6 + 0, qi)); let l6_0 = h16x8(q6_0, false); let h6_0 = h16x8(q6_0, true);
+        let q6_1 = textureLoad(WH, vec2<i32>(kk6 + 1, qi)); let l6_1 = h16x8(q6_1, false); let h6_1 = h16x8(q6_1, true);
+        let q6_2 = textureLoad(WH, vec2<i32>(kk6 + 2, qi)); let l6_2 = h16x8(q6_2, false); let h6_2 = h16x8(q6_2, true);
+        let q6_3 = textureLoad(WH, vec2<i32>(kk6 + 3, qi)); let l6_3 = h16x8(q6_3, false); let h6_3 = h16x8(q6_3, true);
+        let kk7 = i32(kb * 32u + 28u);
+        let q7_0 = textureLoad(WH, vec2<i32>(kk7 + 0, qi)); let l7_0 = h16x8(q7_0, false); let h7_0 = h16x8(q7_0, true);
+        let q7_1 = textureLoad(WH, vec2<i32>(kk7 + 1, qi)); let l7_1 = h16x8(q7_1, false); let h7_1 = h16x8(q7_1, true);
+        let q7_2 = textureLoad(WH, vec2<i32>(kk7 + 2, qi)); let l7_2 = h16x8(q7_2, false); let h7_2 = h16x8(q7_2, true);
+        let q7_3 = textureLoad(WH, vec2<i32>(kk7 + 3, qi)); let l7_3 = h16x8(q7_3, false); let h7_3 = h16x8(q7_3, true);
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v0, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v0, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v0, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v0, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v0, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v0, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v0, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v0, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a0 = a0 + ta; b0 = b0 + tb; }
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v1, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v1, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v1, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v1, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v1, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v1, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v1, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v1, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a1 = a1 + ta; b1 = b1 + tb; }
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v2, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v2, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v2, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v2, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v2, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v2, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v2, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v2, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a2 = a2 + ta; b2 = b2 + tb; }
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v3, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v3, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v3, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v3, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v3, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v3, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v3, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v3, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a3 = a3 + ta; b3 = b3 + tb; }
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v4, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v4, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v4, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v4, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v4, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v4, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v4, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v4, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a4 = a4 + ta; b4 = b4 + tb; }
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v5, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v5, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v5, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v5, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v5, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v5, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v5, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v5, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a5 = a5 + ta; b5 = b5 + tb; }
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v6, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v6, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v6, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v6, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v6, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v6, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v6, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v6, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a6 = a6 + ta; b6 = b6 + tb; }
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v7, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v7, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v7, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v7, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v7, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v7, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v7, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v7, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a7 = a7 + ta; b7 = b7 + tb; }
     }
     store4(r0 + 0u, q * 8u, a0); store4(r0 + 0u, q * 8u + 4u, b0);
     store4(r0 + 1u, q * 8u, a1); store4(r0 + 1u, q * 8u + 4u, b1);
@@ -2185,374 +2565,454 @@ fn linear_tex_h16_r12(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invo
         let v9 = x_texel(xo, x9);
         let v10 = x_texel(xo, x10);
         let v11 = x_texel(xo, x11);
-        var ta0 = vec4<f32>(0.0); var tb0 = vec4<f32>(0.0);
-        var ta1 = vec4<f32>(0.0); var tb1 = vec4<f32>(0.0);
-        var ta2 = vec4<f32>(0.0); var tb2 = vec4<f32>(0.0);
-        var ta3 = vec4<f32>(0.0); var tb3 = vec4<f32>(0.0);
-        var ta4 = vec4<f32>(0.0); var tb4 = vec4<f32>(0.0);
-        var ta5 = vec4<f32>(0.0); var tb5 = vec4<f32>(0.0);
-        var ta6 = vec4<f32>(0.0); var tb6 = vec4<f32>(0.0);
-        var ta7 = vec4<f32>(0.0); var tb7 = vec4<f32>(0.0);
-        var ta8 = vec4<f32>(0.0); var tb8 = vec4<f32>(0.0);
-        var ta9 = vec4<f32>(0.0); var tb9 = vec4<f32>(0.0);
-        var ta10 = vec4<f32>(0.0); var tb10 = vec4<f32>(0.0);
-        var ta11 = vec4<f32>(0.0); var tb11 = vec4<f32>(0.0);
-        // k = 32 kb + 0 .. 3: lane 0's x values
-        { let kk = i32(kb * 32u + 0u);
-          let q0 = textureLoad(WH, vec2<i32>(kk, qi)); let q1 = textureLoad(WH, vec2<i32>(kk + 1, qi));
-          let q2 = textureLoad(WH, vec2<i32>(kk + 2, qi)); let q3 = textureLoad(WH, vec2<i32>(kk + 3, qi));
-          let l0 = h16x8(q0, false); let l1 = h16x8(q1, false); let l2 = h16x8(q2, false); let l3 = h16x8(q3, false);
-          let h0 = h16x8(q0, true); let h1 = h16x8(q1, true); let h2 = h16x8(q2, true); let h3 = h16x8(q3, true);
-          let s0 = subgroupBroadcast(v0, 0u);
-          ta0 = fma(vec4(s0.w), l3, fma(vec4(s0.z), l2, fma(vec4(s0.y), l1, fma(vec4(s0.x), l0, ta0))));
-          tb0 = fma(vec4(s0.w), h3, fma(vec4(s0.z), h2, fma(vec4(s0.y), h1, fma(vec4(s0.x), h0, tb0))));
-          let s1 = subgroupBroadcast(v1, 0u);
-          ta1 = fma(vec4(s1.w), l3, fma(vec4(s1.z), l2, fma(vec4(s1.y), l1, fma(vec4(s1.x), l0, ta1))));
-          tb1 = fma(vec4(s1.w), h3, fma(vec4(s1.z), h2, fma(vec4(s1.y), h1, fma(vec4(s1.x), h0, tb1))));
-          let s2 = subgroupBroadcast(v2, 0u);
-          ta2 = fma(vec4(s2.w), l3, fma(vec4(s2.z), l2, fma(vec4(s2.y), l1, fma(vec4(s2.x), l0, ta2))));
-          tb2 = fma(vec4(s2.w), h3, fma(vec4(s2.z), h2, fma(vec4(s2.y), h1, fma(vec4(s2.x), h0, tb2))));
-          let s3 = subgroupBroadcast(v3, 0u);
-          ta3 = fma(vec4(s3.w), l3, fma(vec4(s3.z), l2, fma(vec4(s3.y), l1, fma(vec4(s3.x), l0, ta3))));
-          tb3 = fma(vec4(s3.w), h3, fma(vec4(s3.z), h2, fma(vec4(s3.y), h1, fma(vec4(s3.x), h0, tb3))));
-          let s4 = subgroupBroadcast(v4, 0u);
-          ta4 = fma(vec4(s4.w), l3, fma(vec4(s4.z), l2, fma(vec4(s4.y), l1, fma(vec4(s4.x), l0, ta4))));
-          tb4 = fma(vec4(s4.w), h3, fma(vec4(s4.z), h2, fma(vec4(s4.y), h1, fma(vec4(s4.x), h0, tb4))));
-          let s5 = subgroupBroadcast(v5, 0u);
-          ta5 = fma(vec4(s5.w), l3, fma(vec4(s5.z), l2, fma(vec4(s5.y), l1, fma(vec4(s5.x), l0, ta5))));
-          tb5 = fma(vec4(s5.w), h3, fma(vec4(s5.z), h2, fma(vec4(s5.y), h1, fma(vec4(s5.x), h0, tb5))));
-          let s6 = subgroupBroadcast(v6, 0u);
-          ta6 = fma(vec4(s6.w), l3, fma(vec4(s6.z), l2, fma(vec4(s6.y), l1, fma(vec4(s6.x), l0, ta6))));
-          tb6 = fma(vec4(s6.w), h3, fma(vec4(s6.z), h2, fma(vec4(s6.y), h1, fma(vec4(s6.x), h0, tb6))));
-          let s7 = subgroupBroadcast(v7, 0u);
-          ta7 = fma(vec4(s7.w), l3, fma(vec4(s7.z), l2, fma(vec4(s7.y), l1, fma(vec4(s7.x), l0, ta7))));
-          tb7 = fma(vec4(s7.w), h3, fma(vec4(s7.z), h2, fma(vec4(s7.y), h1, fma(vec4(s7.x), h0, tb7))));
-          let s8 = subgroupBroadcast(v8, 0u);
-          ta8 = fma(vec4(s8.w), l3, fma(vec4(s8.z), l2, fma(vec4(s8.y), l1, fma(vec4(s8.x), l0, ta8))));
-          tb8 = fma(vec4(s8.w), h3, fma(vec4(s8.z), h2, fma(vec4(s8.y), h1, fma(vec4(s8.x), h0, tb8))));
-          let s9 = subgroupBroadcast(v9, 0u);
-          ta9 = fma(vec4(s9.w), l3, fma(vec4(s9.z), l2, fma(vec4(s9.y), l1, fma(vec4(s9.x), l0, ta9))));
-          tb9 = fma(vec4(s9.w), h3, fma(vec4(s9.z), h2, fma(vec4(s9.y), h1, fma(vec4(s9.x), h0, tb9))));
-          let s10 = subgroupBroadcast(v10, 0u);
-          ta10 = fma(vec4(s10.w), l3, fma(vec4(s10.z), l2, fma(vec4(s10.y), l1, fma(vec4(s10.x), l0, ta10))));
-          tb10 = fma(vec4(s10.w), h3, fma(vec4(s10.z), h2, fma(vec4(s10.y), h1, fma(vec4(s10.x), h0, tb10))));
-          let s11 = subgroupBroadcast(v11, 0u);
-          ta11 = fma(vec4(s11.w), l3, fma(vec4(s11.z), l2, fma(vec4(s11.y), l1, fma(vec4(s11.x), l0, ta11))));
-          tb11 = fma(vec4(s11.w), h3, fma(vec4(s11.z), h2, fma(vec4(s11.y), h1, fma(vec4(s11.x), h0, tb11))));
-        }
-        // k = 32 kb + 4 .. 7: lane 1's x values
-        { let kk = i32(kb * 32u + 4u);
-          let q0 = textureLoad(WH, vec2<i32>(kk, qi)); let q1 = textureLoad(WH, vec2<i32>(kk + 1, qi));
-          let q2 = textureLoad(WH, vec2<i32>(kk + 2, qi)); let q3 = textureLoad(WH, vec2<i32>(kk + 3, qi));
-          let l0 = h16x8(q0, false); let l1 = h16x8(q1, false); let l2 = h16x8(q2, false); let l3 = h16x8(q3, false);
-          let h0 = h16x8(q0, true); let h1 = h16x8(q1, true); let h2 = h16x8(q2, true); let h3 = h16x8(q3, true);
-          let s0 = subgroupBroadcast(v0, 1u);
-          ta0 = fma(vec4(s0.w), l3, fma(vec4(s0.z), l2, fma(vec4(s0.y), l1, fma(vec4(s0.x), l0, ta0))));
-          tb0 = fma(vec4(s0.w), h3, fma(vec4(s0.z), h2, fma(vec4(s0.y), h1, fma(vec4(s0.x), h0, tb0))));
-          let s1 = subgroupBroadcast(v1, 1u);
-          ta1 = fma(vec4(s1.w), l3, fma(vec4(s1.z), l2, fma(vec4(s1.y), l1, fma(vec4(s1.x), l0, ta1))));
-          tb1 = fma(vec4(s1.w), h3, fma(vec4(s1.z), h2, fma(vec4(s1.y), h1, fma(vec4(s1.x), h0, tb1))));
-          let s2 = subgroupBroadcast(v2, 1u);
-          ta2 = fma(vec4(s2.w), l3, fma(vec4(s2.z), l2, fma(vec4(s2.y), l1, fma(vec4(s2.x), l0, ta2))));
-          tb2 = fma(vec4(s2.w), h3, fma(vec4(s2.z), h2, fma(vec4(s2.y), h1, fma(vec4(s2.x), h0, tb2))));
-          let s3 = subgroupBroadcast(v3, 1u);
-          ta3 = fma(vec4(s3.w), l3, fma(vec4(s3.z), l2, fma(vec4(s3.y), l1, fma(vec4(s3.x), l0, ta3))));
-          tb3 = fma(vec4(s3.w), h3, fma(vec4(s3.z), h2, fma(vec4(s3.y), h1, fma(vec4(s3.x), h0, tb3))));
-          let s4 = subgroupBroadcast(v4, 1u);
-          ta4 = fma(vec4(s4.w), l3, fma(vec4(s4.z), l2, fma(vec4(s4.y), l1, fma(vec4(s4.x), l0, ta4))));
-          tb4 = fma(vec4(s4.w), h3, fma(vec4(s4.z), h2, fma(vec4(s4.y), h1, fma(vec4(s4.x), h0, tb4))));
-          let s5 = subgroupBroadcast(v5, 1u);
-          ta5 = fma(vec4(s5.w), l3, fma(vec4(s5.z), l2, fma(vec4(s5.y), l1, fma(vec4(s5.x), l0, ta5))));
-          tb5 = fma(vec4(s5.w), h3, fma(vec4(s5.z), h2, fma(vec4(s5.y), h1, fma(vec4(s5.x), h0, tb5))));
-          let s6 = subgroupBroadcast(v6, 1u);
-          ta6 = fma(vec4(s6.w), l3, fma(vec4(s6.z), l2, fma(vec4(s6.y), l1, fma(vec4(s6.x), l0, ta6))));
-          tb6 = fma(vec4(s6.w), h3, fma(vec4(s6.z), h2, fma(vec4(s6.y), h1, fma(vec4(s6.x), h0, tb6))));
-          let s7 = subgroupBroadcast(v7, 1u);
-          ta7 = fma(vec4(s7.w), l3, fma(vec4(s7.z), l2, fma(vec4(s7.y), l1, fma(vec4(s7.x), l0, ta7))));
-          tb7 = fma(vec4(s7.w), h3, fma(vec4(s7.z), h2, fma(vec4(s7.y), h1, fma(vec4(s7.x), h0, tb7))));
-          let s8 = subgroupBroadcast(v8, 1u);
-          ta8 = fma(vec4(s8.w), l3, fma(vec4(s8.z), l2, fma(vec4(s8.y), l1, fma(vec4(s8.x), l0, ta8))));
-          tb8 = fma(vec4(s8.w), h3, fma(vec4(s8.z), h2, fma(vec4(s8.y), h1, fma(vec4(s8.x), h0, tb8))));
-          let s9 = subgroupBroadcast(v9, 1u);
-          ta9 = fma(vec4(s9.w), l3, fma(vec4(s9.z), l2, fma(vec4(s9.y), l1, fma(vec4(s9.x), l0, ta9))));
-          tb9 = fma(vec4(s9.w), h3, fma(vec4(s9.z), h2, fma(vec4(s9.y), h1, fma(vec4(s9.x), h0, tb9))));
-          let s10 = subgroupBroadcast(v10, 1u);
-          ta10 = fma(vec4(s10.w), l3, fma(vec4(s10.z), l2, fma(vec4(s10.y), l1, fma(vec4(s10.x), l0, ta10))));
-          tb10 = fma(vec4(s10.w), h3, fma(vec4(s10.z), h2, fma(vec4(s10.y), h1, fma(vec4(s10.x), h0, tb10))));
-          let s11 = subgroupBroadcast(v11, 1u);
-          ta11 = fma(vec4(s11.w), l3, fma(vec4(s11.z), l2, fma(vec4(s11.y), l1, fma(vec4(s11.x), l0, ta11))));
-          tb11 = fma(vec4(s11.w), h3, fma(vec4(s11.z), h2, fma(vec4(s11.y), h1, fma(vec4(s11.x), h0, tb11))));
-        }
-        // k = 32 kb + 8 .. 11: lane 2's x values
-        { let kk = i32(kb * 32u + 8u);
-          let q0 = textureLoad(WH, vec2<i32>(kk, qi)); let q1 = textureLoad(WH, vec2<i32>(kk + 1, qi));
-          let q2 = textureLoad(WH, vec2<i32>(kk + 2, qi)); let q3 = textureLoad(WH, vec2<i32>(kk + 3, qi));
-          let l0 = h16x8(q0, false); let l1 = h16x8(q1, false); let l2 = h16x8(q2, false); let l3 = h16x8(q3, false);
-          let h0 = h16x8(q0, true); let h1 = h16x8(q1, true); let h2 = h16x8(q2, true); let h3 = h16x8(q3, true);
-          let s0 = subgroupBroadcast(v0, 2u);
-          ta0 = fma(vec4(s0.w), l3, fma(vec4(s0.z), l2, fma(vec4(s0.y), l1, fma(vec4(s0.x), l0, ta0))));
-          tb0 = fma(vec4(s0.w), h3, fma(vec4(s0.z), h2, fma(vec4(s0.y), h1, fma(vec4(s0.x), h0, tb0))));
-          let s1 = subgroupBroadcast(v1, 2u);
-          ta1 = fma(vec4(s1.w), l3, fma(vec4(s1.z), l2, fma(vec4(s1.y), l1, fma(vec4(s1.x), l0, ta1))));
-          tb1 = fma(vec4(s1.w), h3, fma(vec4(s1.z), h2, fma(vec4(s1.y), h1, fma(vec4(s1.x), h0, tb1))));
-          let s2 = subgroupBroadcast(v2, 2u);
-          ta2 = fma(vec4(s2.w), l3, fma(vec4(s2.z), l2, fma(vec4(s2.y), l1, fma(vec4(s2.x), l0, ta2))));
-          tb2 = fma(vec4(s2.w), h3, fma(vec4(s2.z), h2, fma(vec4(s2.y), h1, fma(vec4(s2.x), h0, tb2))));
-          let s3 = subgroupBroadcast(v3, 2u);
-          ta3 = fma(vec4(s3.w), l3, fma(vec4(s3.z), l2, fma(vec4(s3.y), l1, fma(vec4(s3.x), l0, ta3))));
-          tb3 = fma(vec4(s3.w), h3, fma(vec4(s3.z), h2, fma(vec4(s3.y), h1, fma(vec4(s3.x), h0, tb3))));
-          let s4 = subgroupBroadcast(v4, 2u);
-          ta4 = fma(vec4(s4.w), l3, fma(vec4(s4.z), l2, fma(vec4(s4.y), l1, fma(vec4(s4.x), l0, ta4))));
-          tb4 = fma(vec4(s4.w), h3, fma(vec4(s4.z), h2, fma(vec4(s4.y), h1, fma(vec4(s4.x), h0, tb4))));
-          let s5 = subgroupBroadcast(v5, 2u);
-          ta5 = fma(vec4(s5.w), l3, fma(vec4(s5.z), l2, fma(vec4(s5.y), l1, fma(vec4(s5.x), l0, ta5))));
-          tb5 = fma(vec4(s5.w), h3, fma(vec4(s5.z), h2, fma(vec4(s5.y), h1, fma(vec4(s5.x), h0, tb5))));
-          let s6 = subgroupBroadcast(v6, 2u);
-          ta6 = fma(vec4(s6.w), l3, fma(vec4(s6.z), l2, fma(vec4(s6.y), l1, fma(vec4(s6.x), l0, ta6))));
-          tb6 = fma(vec4(s6.w), h3, fma(vec4(s6.z), h2, fma(vec4(s6.y), h1, fma(vec4(s6.x), h0, tb6))));
-          let s7 = subgroupBroadcast(v7, 2u);
-          ta7 = fma(vec4(s7.w), l3, fma(vec4(s7.z), l2, fma(vec4(s7.y), l1, fma(vec4(s7.x), l0, ta7))));
-          tb7 = fma(vec4(s7.w), h3, fma(vec4(s7.z), h2, fma(vec4(s7.y), h1, fma(vec4(s7.x), h0, tb7))));
-          let s8 = subgroupBroadcast(v8, 2u);
-          ta8 = fma(vec4(s8.w), l3, fma(vec4(s8.z), l2, fma(vec4(s8.y), l1, fma(vec4(s8.x), l0, ta8))));
-          tb8 = fma(vec4(s8.w), h3, fma(vec4(s8.z), h2, fma(vec4(s8.y), h1, fma(vec4(s8.x), h0, tb8))));
-          let s9 = subgroupBroadcast(v9, 2u);
-          ta9 = fma(vec4(s9.w), l3, fma(vec4(s9.z), l2, fma(vec4(s9.y), l1, fma(vec4(s9.x), l0, ta9))));
-          tb9 = fma(vec4(s9.w), h3, fma(vec4(s9.z), h2, fma(vec4(s9.y), h1, fma(vec4(s9.x), h0, tb9))));
-          let s10 = subgroupBroadcast(v10, 2u);
-          ta10 = fma(vec4(s10.w), l3, fma(vec4(s10.z), l2, fma(vec4(s10.y), l1, fma(vec4(s10.x), l0, ta10))));
-          tb10 = fma(vec4(s10.w), h3, fma(vec4(s10.z), h2, fma(vec4(s10.y), h1, fma(vec4(s10.x), h0, tb10))));
-          let s11 = subgroupBroadcast(v11, 2u);
-          ta11 = fma(vec4(s11.w), l3, fma(vec4(s11.z), l2, fma(vec4(s11.y), l1, fma(vec4(s11.x), l0, ta11))));
-          tb11 = fma(vec4(s11.w), h3, fma(vec4(s11.z), h2, fma(vec4(s11.y), h1, fma(vec4(s11.x), h0, tb11))));
-        }
-        // k = 32 kb + 12 .. 15: lane 3's x values
-        { let kk = i32(kb * 32u + 12u);
-          let q0 = textureLoad(WH, vec2<i32>(kk, qi)); let q1 = textureLoad(WH, vec2<i32>(kk + 1, qi));
-          let q2 = textureLoad(WH, vec2<i32>(kk + 2, qi)); let q3 = textureLoad(WH, vec2<i32>(kk + 3, qi));
-          let l0 = h16x8(q0, false); let l1 = h16x8(q1, false); let l2 = h16x8(q2, false); let l3 = h16x8(q3, false);
-          let h0 = h16x8(q0, true); let h1 = h16x8(q1, true); let h2 = h16x8(q2, true); let h3 = h16x8(q3, true);
-          let s0 = subgroupBroadcast(v0, 3u);
-          ta0 = fma(vec4(s0.w), l3, fma(vec4(s0.z), l2, fma(vec4(s0.y), l1, fma(vec4(s0.x), l0, ta0))));
-          tb0 = fma(vec4(s0.w), h3, fma(vec4(s0.z), h2, fma(vec4(s0.y), h1, fma(vec4(s0.x), h0, tb0))));
-          let s1 = subgroupBroadcast(v1, 3u);
-          ta1 = fma(vec4(s1.w), l3, fma(vec4(s1.z), l2, fma(vec4(s1.y), l1, fma(vec4(s1.x), l0, ta1))));
-          tb1 = fma(vec4(s1.w), h3, fma(vec4(s1.z), h2, fma(vec4(s1.y), h1, fma(vec4(s1.x), h0, tb1))));
-          let s2 = subgroupBroadcast(v2, 3u);
-          ta2 = fma(vec4(s2.w), l3, fma(vec4(s2.z), l2, fma(vec4(s2.y), l1, fma(vec4(s2.x), l0, ta2))));
-          tb2 = fma(vec4(s2.w), h3, fma(vec4(s2.z), h2, fma(vec4(s2.y), h1, fma(vec4(s2.x), h0, tb2))));
-          let s3 = subgroupBroadcast(v3, 3u);
-          ta3 = fma(vec4(s3.w), l3, fma(vec4(s3.z), l2, fma(vec4(s3.y), l1, fma(vec4(s3.x), l0, ta3))));
-          tb3 = fma(vec4(s3.w), h3, fma(vec4(s3.z), h2, fma(vec4(s3.y), h1, fma(vec4(s3.x), h0, tb3))));
-          let s4 = subgroupBroadcast(v4, 3u);
-          ta4 = fma(vec4(s4.w), l3, fma(vec4(s4.z), l2, fma(vec4(s4.y), l1, fma(vec4(s4.x), l0, ta4))));
-          tb4 = fma(vec4(s4.w), h3, fma(vec4(s4.z), h2, fma(vec4(s4.y), h1, fma(vec4(s4.x), h0, tb4))));
-          let s5 = subgroupBroadcast(v5, 3u);
-          ta5 = fma(vec4(s5.w), l3, fma(vec4(s5.z), l2, fma(vec4(s5.y), l1, fma(vec4(s5.x), l0, ta5))));
-          tb5 = fma(vec4(s5.w), h3, fma(vec4(s5.z), h2, fma(vec4(s5.y), h1, fma(vec4(s5.x), h0, tb5))));
-          let s6 = subgroupBroadcast(v6, 3u);
-          ta6 = fma(vec4(s6.w), l3, fma(vec4(s6.z), l2, fma(vec4(s6.y), l1, fma(vec4(s6.x), l0, ta6))));
-          tb6 = fma(vec4(s6.w), h3, fma(vec4(s6.z), h2, fma(vec4(s6.y), h1, fma(vec4(s6.x), h0, tb6))));
-          let s7 = subgroupBroadcast(v7, 3u);
-          ta7 = fma(vec4(s7.w), l3, fma(vec4(s7.z), l2, fma(vec4(s7.y), l1, fma(vec4(s7.x), l0, ta7))));
-          tb7 = fma(vec4(s7.w), h3, fma(vec4(s7.z), h2, fma(vec4(s7.y), h1, fma(vec4(s7.x), h0, tb7))));
-          let s8 = subgroupBroadcast(v8, 3u);
-          ta8 = fma(vec4(s8.w), l3, fma(vec4(s8.z), l2, fma(vec4(s8.y), l1, fma(vec4(s8.x), l0, ta8))));
-          tb8 = fma(vec4(s8.w), h3, fma(vec4(s8.z), h2, fma(vec4(s8.y), h1, fma(vec4(s8.x), h0, tb8))));
-          let s9 = subgroupBroadcast(v9, 3u);
-          ta9 = fma(vec4(s9.w), l3, fma(vec4(s9.z), l2, fma(vec4(s9.y), l1, fma(vec4(s9.x), l0, ta9))));
-          tb9 = fma(vec4(s9.w), h3, fma(vec4(s9.z), h2, fma(vec4(s9.y), h1, fma(vec4(s9.x), h0, tb9))));
-          let s10 = subgroupBroadcast(v10, 3u);
-          ta10 = fma(vec4(s10.w), l3, fma(vec4(s10.z), l2, fma(vec4(s10.y), l1, fma(vec4(s10.x), l0, ta10))));
-          tb10 = fma(vec4(s10.w), h3, fma(vec4(s10.z), h2, fma(vec4(s10.y), h1, fma(vec4(s10.x), h0, tb10))));
-          let s11 = subgroupBroadcast(v11, 3u);
-          ta11 = fma(vec4(s11.w), l3, fma(vec4(s11.z), l2, fma(vec4(s11.y), l1, fma(vec4(s11.x), l0, ta11))));
-          tb11 = fma(vec4(s11.w), h3, fma(vec4(s11.z), h2, fma(vec4(s11.y), h1, fma(vec4(s11.x), h0, tb11))));
-        }
-        // k = 32 kb + 16 .. 19: lane 4's x values
-        { let kk = i32(kb * 32u + 16u);
-          let q0 = textureLoad(WH, vec2<i32>(kk, qi)); let q1 = textureLoad(WH, vec2<i32>(kk + 1, qi));
-          let q2 = textureLoad(WH, vec2<i32>(kk + 2, qi)); let q3 = textureLoad(WH, vec2<i32>(kk + 3, qi));
-          let l0 = h16x8(q0, false); let l1 = h16x8(q1, false); let l2 = h16x8(q2, false); let l3 = h16x8(q3, false);
-          let h0 = h16x8(q0, true); let h1 = h16x8(q1, true); let h2 = h16x8(q2, true); let h3 = h16x8(q3, true);
-          let s0 = subgroupBroadcast(v0, 4u);
-          ta0 = fma(vec4(s0.w), l3, fma(vec4(s0.z), l2, fma(vec4(s0.y), l1, fma(vec4(s0.x), l0, ta0))));
-          tb0 = fma(vec4(s0.w), h3, fma(vec4(s0.z), h2, fma(vec4(s0.y), h1, fma(vec4(s0.x), h0, tb0))));
-          let s1 = subgroupBroadcast(v1, 4u);
-          ta1 = fma(vec4(s1.w), l3, fma(vec4(s1.z), l2, fma(vec4(s1.y), l1, fma(vec4(s1.x), l0, ta1))));
-          tb1 = fma(vec4(s1.w), h3, fma(vec4(s1.z), h2, fma(vec4(s1.y), h1, fma(vec4(s1.x), h0, tb1))));
-          let s2 = subgroupBroadcast(v2, 4u);
-          ta2 = fma(vec4(s2.w), l3, fma(vec4(s2.z), l2, fma(vec4(s2.y), l1, fma(vec4(s2.x), l0, ta2))));
-          tb2 = fma(vec4(s2.w), h3, fma(vec4(s2.z), h2, fma(vec4(s2.y), h1, fma(vec4(s2.x), h0, tb2))));
-          let s3 = subgroupBroadcast(v3, 4u);
-          ta3 = fma(vec4(s3.w), l3, fma(vec4(s3.z), l2, fma(vec4(s3.y), l1, fma(vec4(s3.x), l0, ta3))));
-          tb3 = fma(vec4(s3.w), h3, fma(vec4(s3.z), h2, fma(vec4(s3.y), h1, fma(vec4(s3.x), h0, tb3))));
-          let s4 = subgroupBroadcast(v4, 4u);
-          ta4 = fma(vec4(s4.w), l3, fma(vec4(s4.z), l2, fma(vec4(s4.y), l1, fma(vec4(s4.x), l0, ta4))));
-          tb4 = fma(vec4(s4.w), h3, fma(vec4(s4.z), h2, fma(vec4(s4.y), h1, fma(vec4(s4.x), h0, tb4))));
-          let s5 = subgroupBroadcast(v5, 4u);
-          ta5 = fma(vec4(s5.w), l3, fma(vec4(s5.z), l2, fma(vec4(s5.y), l1, fma(vec4(s5.x), l0, ta5))));
-          tb5 = fma(vec4(s5.w), h3, fma(vec4(s5.z), h2, fma(vec4(s5.y), h1, fma(vec4(s5.x), h0, tb5))));
-          let s6 = subgroupBroadcast(v6, 4u);
-          ta6 = fma(vec4(s6.w), l3, fma(vec4(s6.z), l2, fma(vec4(s6.y), l1, fma(vec4(s6.x), l0, ta6))));
-          tb6 = fma(vec4(s6.w), h3, fma(vec4(s6.z), h2, fma(vec4(s6.y), h1, fma(vec4(s6.x), h0, tb6))));
-          let s7 = subgroupBroadcast(v7, 4u);
-          ta7 = fma(vec4(s7.w), l3, fma(vec4(s7.z), l2, fma(vec4(s7.y), l1, fma(vec4(s7.x), l0, ta7))));
-          tb7 = fma(vec4(s7.w), h3, fma(vec4(s7.z), h2, fma(vec4(s7.y), h1, fma(vec4(s7.x), h0, tb7))));
-          let s8 = subgroupBroadcast(v8, 4u);
-          ta8 = fma(vec4(s8.w), l3, fma(vec4(s8.z), l2, fma(vec4(s8.y), l1, fma(vec4(s8.x), l0, ta8))));
-          tb8 = fma(vec4(s8.w), h3, fma(vec4(s8.z), h2, fma(vec4(s8.y), h1, fma(vec4(s8.x), h0, tb8))));
-          let s9 = subgroupBroadcast(v9, 4u);
-          ta9 = fma(vec4(s9.w), l3, fma(vec4(s9.z), l2, fma(vec4(s9.y), l1, fma(vec4(s9.x), l0, ta9))));
-          tb9 = fma(vec4(s9.w), h3, fma(vec4(s9.z), h2, fma(vec4(s9.y), h1, fma(vec4(s9.x), h0, tb9))));
-          let s10 = subgroupBroadcast(v10, 4u);
-          ta10 = fma(vec4(s10.w), l3, fma(vec4(s10.z), l2, fma(vec4(s10.y), l1, fma(vec4(s10.x), l0, ta10))));
-          tb10 = fma(vec4(s10.w), h3, fma(vec4(s10.z), h2, fma(vec4(s10.y), h1, fma(vec4(s10.x), h0, tb10))));
-          let s11 = subgroupBroadcast(v11, 4u);
-          ta11 = fma(vec4(s11.w), l3, fma(vec4(s11.z), l2, fma(vec4(s11.y), l1, fma(vec4(s11.x), l0, ta11))));
-          tb11 = fma(vec4(s11.w), h3, fma(vec4(s11.z), h2, fma(vec4(s11.y), h1, fma(vec4(s11.x), h0, tb11))));
-        }
-        // k = 32 kb + 20 .. 23: lane 5's x values
-        { let kk = i32(kb * 32u + 20u);
-          let q0 = textureLoad(WH, vec2<i32>(kk, qi)); let q1 = textureLoad(WH, vec2<i32>(kk + 1, qi));
-          let q2 = textureLoad(WH, vec2<i32>(kk + 2, qi)); let q3 = textureLoad(WH, vec2<i32>(kk + 3, qi));
-          let l0 = h16x8(q0, false); let l1 = h16x8(q1, false); let l2 = h16x8(q2, false); let l3 = h16x8(q3, false);
-          let h0 = h16x8(q0, true); let h1 = h16x8(q1, true); let h2 = h16x8(q2, true); let h3 = h16x8(q3, true);
-          let s0 = subgroupBroadcast(v0, 5u);
-          ta0 = fma(vec4(s0.w), l3, fma(vec4(s0.z), l2, fma(vec4(s0.y), l1, fma(vec4(s0.x), l0, ta0))));
-          tb0 = fma(vec4(s0.w), h3, fma(vec4(s0.z), h2, fma(vec4(s0.y), h1, fma(vec4(s0.x), h0, tb0))));
-          let s1 = subgroupBroadcast(v1, 5u);
-          ta1 = fma(vec4(s1.w), l3, fma(vec4(s1.z), l2, fma(vec4(s1.y), l1, fma(vec4(s1.x), l0, ta1))));
-          tb1 = fma(vec4(s1.w), h3, fma(vec4(s1.z), h2, fma(vec4(s1.y), h1, fma(vec4(s1.x), h0, tb1))));
-          let s2 = subgroupBroadcast(v2, 5u);
-          ta2 = fma(vec4(s2.w), l3, fma(vec4(s2.z), l2, fma(vec4(s2.y), l1, fma(vec4(s2.x), l0, ta2))));
-          tb2 = fma(vec4(s2.w), h3, fma(vec4(s2.z), h2, fma(vec4(s2.y), h1, fma(vec4(s2.x), h0, tb2))));
-          let s3 = subgroupBroadcast(v3, 5u);
-          ta3 = fma(vec4(s3.w), l3, fma(vec4(s3.z), l2, fma(vec4(s3.y), l1, fma(vec4(s3.x), l0, ta3))));
-          tb3 = fma(vec4(s3.w), h3, fma(vec4(s3.z), h2, fma(vec4(s3.y), h1, fma(vec4(s3.x), h0, tb3))));
-          let s4 = subgroupBroadcast(v4, 5u);
-          ta4 = fma(vec4(s4.w), l3, fma(vec4(s4.z), l2, fma(vec4(s4.y), l1, fma(vec4(s4.x), l0, ta4))));
-          tb4 = fma(vec4(s4.w), h3, fma(vec4(s4.z), h2, fma(vec4(s4.y), h1, fma(vec4(s4.x), h0, tb4))));
-          let s5 = subgroupBroadcast(v5, 5u);
-          ta5 = fma(vec4(s5.w), l3, fma(vec4(s5.z), l2, fma(vec4(s5.y), l1, fma(vec4(s5.x), l0, ta5))));
-          tb5 = fma(vec4(s5.w), h3, fma(vec4(s5.z), h2, fma(vec4(s5.y), h1, fma(vec4(s5.x), h0, tb5))));
-          let s6 = subgroupBroadcast(v6, 5u);
-          ta6 = fma(vec4(s6.w), l3, fma(vec4(s6.z), l2, fma(vec4(s6.y), l1, fma(vec4(s6.x), l0, ta6))));
-          tb6 = fma(vec4(s6.w), h3, fma(vec4(s6.z), h2, fma(vec4(s6.y), h1, fma(vec4(s6.x), h0, tb6))));
-          let s7 = subgroupBroadcast(v7, 5u);
-          ta7 = fma(vec4(s7.w), l3, fma(vec4(s7.z), l2, fma(vec4(s7.y), l1, fma(vec4(s7.x), l0, ta7))));
-          tb7 = fma(vec4(s7.w), h3, fma(vec4(s7.z), h2, fma(vec4(s7.y), h1, fma(vec4(s7.x), h0, tb7))));
-          let s8 = subgroupBroadcast(v8, 5u);
-          ta8 = fma(vec4(s8.w), l3, fma(vec4(s8.z), l2, fma(vec4(s8.y), l1, fma(vec4(s8.x), l0, ta8))));
-          tb8 = fma(vec4(s8.w), h3, fma(vec4(s8.z), h2, fma(vec4(s8.y), h1, fma(vec4(s8.x), h0, tb8))));
-          let s9 = subgroupBroadcast(v9, 5u);
-          ta9 = fma(vec4(s9.w), l3, fma(vec4(s9.z), l2, fma(vec4(s9.y), l1, fma(vec4(s9.x), l0, ta9))));
-          tb9 = fma(vec4(s9.w), h3, fma(vec4(s9.z), h2, fma(vec4(s9.y), h1, fma(vec4(s9.x), h0, tb9))));
-          let s10 = subgroupBroadcast(v10, 5u);
-          ta10 = fma(vec4(s10.w), l3, fma(vec4(s10.z), l2, fma(vec4(s10.y), l1, fma(vec4(s10.x), l0, ta10))));
-          tb10 = fma(vec4(s10.w), h3, fma(vec4(s10.z), h2, fma(vec4(s10.y), h1, fma(vec4(s10.x), h0, tb10))));
-          let s11 = subgroupBroadcast(v11, 5u);
-          ta11 = fma(vec4(s11.w), l3, fma(vec4(s11.z), l2, fma(vec4(s11.y), l1, fma(vec4(s11.x), l0, ta11))));
-          tb11 = fma(vec4(s11.w), h3, fma(vec4(s11.z), h2, fma(vec4(s11.y), h1, fma(vec4(s11.x), h0, tb11))));
-        }
-        // k = 32 kb + 24 .. 27: lane 6's x values
-        { let kk = i32(kb * 32u + 24u);
-          let q0 = textureLoad(WH, vec2<i32>(kk, qi)); let q1 = textureLoad(WH, vec2<i32>(kk + 1, qi));
-          let q2 = textureLoad(WH, vec2<i32>(kk + 2, qi)); let q3 = textureLoad(WH, vec2<i32>(kk + 3, qi));
-          let l0 = h16x8(q0, false); let l1 = h16x8(q1, false); let l2 = h16x8(q2, false); let l3 = h16x8(q3, false);
-          let h0 = h16x8(q0, true); let h1 = h16x8(q1, true); let h2 = h16x8(q2, true); let h3 = h16x8(q3, true);
-          let s0 = subgroupBroadcast(v0, 6u);
-          ta0 = fma(vec4(s0.w), l3, fma(vec4(s0.z), l2, fma(vec4(s0.y), l1, fma(vec4(s0.x), l0, ta0))));
-          tb0 = fma(vec4(s0.w), h3, fma(vec4(s0.z), h2, fma(vec4(s0.y), h1, fma(vec4(s0.x), h0, tb0))));
-          let s1 = subgroupBroadcast(v1, 6u);
-          ta1 = fma(vec4(s1.w), l3, fma(vec4(s1.z), l2, fma(vec4(s1.y), l1, fma(vec4(s1.x), l0, ta1))));
-          tb1 = fma(vec4(s1.w), h3, fma(vec4(s1.z), h2, fma(vec4(s1.y), h1, fma(vec4(s1.x), h0, tb1))));
-          let s2 = subgroupBroadcast(v2, 6u);
-          ta2 = fma(vec4(s2.w), l3, fma(vec4(s2.z), l2, fma(vec4(s2.y), l1, fma(vec4(s2.x), l0, ta2))));
-          tb2 = fma(vec4(s2.w), h3, fma(vec4(s2.z), h2, fma(vec4(s2.y), h1, fma(vec4(s2.x), h0, tb2))));
-          let s3 = subgroupBroadcast(v3, 6u);
-          ta3 = fma(vec4(s3.w), l3, fma(vec4(s3.z), l2, fma(vec4(s3.y), l1, fma(vec4(s3.x), l0, ta3))));
-          tb3 = fma(vec4(s3.w), h3, fma(vec4(s3.z), h2, fma(vec4(s3.y), h1, fma(vec4(s3.x), h0, tb3))));
-          let s4 = subgroupBroadcast(v4, 6u);
-          ta4 = fma(vec4(s4.w), l3, fma(vec4(s4.z), l2, fma(vec4(s4.y), l1, fma(vec4(s4.x), l0, ta4))));
-          tb4 = fma(vec4(s4.w), h3, fma(vec4(s4.z), h2, fma(vec4(s4.y), h1, fma(vec4(s4.x), h0, tb4))));
-          let s5 = subgroupBroadcast(v5, 6u);
-          ta5 = fma(vec4(s5.w), l3, fma(vec4(s5.z), l2, fma(vec4(s5.y), l1, fma(vec4(s5.x), l0, ta5))));
-          tb5 = fma(vec4(s5.w), h3, fma(vec4(s5.z), h2, fma(vec4(s5.y), h1, fma(vec4(s5.x), h0, tb5))));
-          let s6 = subgroupBroadcast(v6, 6u);
-          ta6 = fma(vec4(s6.w), l3, fma(vec4(s6.z), l2, fma(vec4(s6.y), l1, fma(vec4(s6.x), l0, ta6))));
-          tb6 = fma(vec4(s6.w), h3, fma(vec4(s6.z), h2, fma(vec4(s6.y), h1, fma(vec4(s6.x), h0, tb6))));
-          let s7 = subgroupBroadcast(v7, 6u);
-          ta7 = fma(vec4(s7.w), l3, fma(vec4(s7.z), l2, fma(vec4(s7.y), l1, fma(vec4(s7.x), l0, ta7))));
-          tb7 = fma(vec4(s7.w), h3, fma(vec4(s7.z), h2, fma(vec4(s7.y), h1, fma(vec4(s7.x), h0, tb7))));
-          let s8 = subgroupBroadcast(v8, 6u);
-          ta8 = fma(vec4(s8.w), l3, fma(vec4(s8.z), l2, fma(vec4(s8.y), l1, fma(vec4(s8.x), l0, ta8))));
-          tb8 = fma(vec4(s8.w), h3, fma(vec4(s8.z), h2, fma(vec4(s8.y), h1, fma(vec4(s8.x), h0, tb8))));
-          let s9 = subgroupBroadcast(v9, 6u);
-          ta9 = fma(vec4(s9.w), l3, fma(vec4(s9.z), l2, fma(vec4(s9.y), l1, fma(vec4(s9.x), l0, ta9))));
-          tb9 = fma(vec4(s9.w), h3, fma(vec4(s9.z), h2, fma(vec4(s9.y), h1, fma(vec4(s9.x), h0, tb9))));
-          let s10 = subgroupBroadcast(v10, 6u);
-          ta10 = fma(vec4(s10.w), l3, fma(vec4(s10.z), l2, fma(vec4(s10.y), l1, fma(vec4(s10.x), l0, ta10))));
-          tb10 = fma(vec4(s10.w), h3, fma(vec4(s10.z), h2, fma(vec4(s10.y), h1, fma(vec4(s10.x), h0, tb10))));
-          let s11 = subgroupBroadcast(v11, 6u);
-          ta11 = fma(vec4(s11.w), l3, fma(vec4(s11.z), l2, fma(vec4(s11.y), l1, fma(vec4(s11.x), l0, ta11))));
-          tb11 = fma(vec4(s11.w), h3, fma(vec4(s11.z), h2, fma(vec4(s11.y), h1, fma(vec4(s11.x), h0, tb11))));
-        }
-        // k = 32 kb + 28 .. 31: lane 7's x values
-        { let kk = i32(kb * 32u + 28u);
-          let q0 = textureLoad(WH, vec2<i32>(kk, qi)); let q1 = textureLoad(WH, vec2<i32>(kk + 1, qi));
-          let q2 = textureLoad(WH, vec2<i32>(kk + 2, qi)); let q3 = textureLoad(WH, vec2<i32>(kk + 3, qi));
-          let l0 = h16x8(q0, false); let l1 = h16x8(q1, false); let l2 = h16x8(q2, false); let l3 = h16x8(q3, false);
-          let h0 = h16x8(q0, true); let h1 = h16x8(q1, true); let h2 = h16x8(q2, true); let h3 = h16x8(q3, true);
-          let s0 = subgroupBroadcast(v0, 7u);
-          ta0 = fma(vec4(s0.w), l3, fma(vec4(s0.z), l2, fma(vec4(s0.y), l1, fma(vec4(s0.x), l0, ta0))));
-          tb0 = fma(vec4(s0.w), h3, fma(vec4(s0.z), h2, fma(vec4(s0.y), h1, fma(vec4(s0.x), h0, tb0))));
-          let s1 = subgroupBroadcast(v1, 7u);
-          ta1 = fma(vec4(s1.w), l3, fma(vec4(s1.z), l2, fma(vec4(s1.y), l1, fma(vec4(s1.x), l0, ta1))));
-          tb1 = fma(vec4(s1.w), h3, fma(vec4(s1.z), h2, fma(vec4(s1.y), h1, fma(vec4(s1.x), h0, tb1))));
-          let s2 = subgroupBroadcast(v2, 7u);
-          ta2 = fma(vec4(s2.w), l3, fma(vec4(s2.z), l2, fma(vec4(s2.y), l1, fma(vec4(s2.x), l0, ta2))));
-          tb2 = fma(vec4(s2.w), h3, fma(vec4(s2.z), h2, fma(vec4(s2.y), h1, fma(vec4(s2.x), h0, tb2))));
-          let s3 = subgroupBroadcast(v3, 7u);
-          ta3 = fma(vec4(s3.w), l3, fma(vec4(s3.z), l2, fma(vec4(s3.y), l1, fma(vec4(s3.x), l0, ta3))));
-          tb3 = fma(vec4(s3.w), h3, fma(vec4(s3.z), h2, fma(vec4(s3.y), h1, fma(vec4(s3.x), h0, tb3))));
-          let s4 = subgroupBroadcast(v4, 7u);
-          ta4 = fma(vec4(s4.w), l3, fma(vec4(s4.z), l2, fma(vec4(s4.y), l1, fma(vec4(s4.x), l0, ta4))));
-          tb4 = fma(vec4(s4.w), h3, fma(vec4(s4.z), h2, fma(vec4(s4.y), h1, fma(vec4(s4.x), h0, tb4))));
-          let s5 = subgroupBroadcast(v5, 7u);
-          ta5 = fma(vec4(s5.w), l3, fma(vec4(s5.z), l2, fma(vec4(s5.y), l1, fma(vec4(s5.x), l0, ta5))));
-          tb5 = fma(vec4(s5.w), h3, fma(vec4(s5.z), h2, fma(vec4(s5.y), h1, fma(vec4(s5.x), h0, tb5))));
-          let s6 = subgroupBroadcast(v6, 7u);
-          ta6 = fma(vec4(s6.w), l3, fma(vec4(s6.z), l2, fma(vec4(s6.y), l1, fma(vec4(s6.x), l0, ta6))));
-          tb6 = fma(vec4(s6.w), h3, fma(vec4(s6.z), h2, fma(vec4(s6.y), h1, fma(vec4(s6.x), h0, tb6))));
-          let s7 = subgroupBroadcast(v7, 7u);
-          ta7 = fma(vec4(s7.w), l3, fma(vec4(s7.z), l2, fma(vec4(s7.y), l1, fma(vec4(s7.x), l0, ta7))));
-          tb7 = fma(vec4(s7.w), h3, fma(vec4(s7.z), h2, fma(vec4(s7.y), h1, fma(vec4(s7.x), h0, tb7))));
-          let s8 = subgroupBroadcast(v8, 7u);
-          ta8 = fma(vec4(s8.w), l3, fma(vec4(s8.z), l2, fma(vec4(s8.y), l1, fma(vec4(s8.x), l0, ta8))));
-          tb8 = fma(vec4(s8.w), h3, fma(vec4(s8.z), h2, fma(vec4(s8.y), h1, fma(vec4(s8.x), h0, tb8))));
-          let s9 = subgroupBroadcast(v9, 7u);
-          ta9 = fma(vec4(s9.w), l3, fma(vec4(s9.z), l2, fma(vec4(s9.y), l1, fma(vec4(s9.x), l0, ta9))));
-          tb9 = fma(vec4(s9.w), h3, fma(vec4(s9.z), h2, fma(vec4(s9.y), h1, fma(vec4(s9.x), h0, tb9))));
-          let s10 = subgroupBroadcast(v10, 7u);
-          ta10 = fma(vec4(s10.w), l3, fma(vec4(s10.z), l2, fma(vec4(s10.y), l1, fma(vec4(s10.x), l0, ta10))));
-          tb10 = fma(vec4(s10.w), h3, fma(vec4(s10.z), h2, fma(vec4(s10.y), h1, fma(vec4(s10.x), h0, tb10))));
-          let s11 = subgroupBroadcast(v11, 7u);
-          ta11 = fma(vec4(s11.w), l3, fma(vec4(s11.z), l2, fma(vec4(s11.y), l1, fma(vec4(s11.x), l0, ta11))));
-          tb11 = fma(vec4(s11.w), h3, fma(vec4(s11.z), h2, fma(vec4(s11.y), h1, fma(vec4(s11.x), h0, tb11))));
-        }
-        a0 = a0 + ta0; b0 = b0 + tb0;
-        a1 = a1 + ta1; b1 = b1 + tb1;
-        a2 = a2 + ta2; b2 = b2 + tb2;
-        a3 = a3 + ta3; b3 = b3 + tb3;
-        a4 = a4 + ta4; b4 = b4 + tb4;
-        a5 = a5 + ta5; b5 = b5 + tb5;
-        a6 = a6 + ta6; b6 = b6 + tb6;
-        a7 = a7 + ta7; b7 = b7 + tb7;
-        a8 = a8 + ta8; b8 = b8 + tb8;
-        a9 = a9 + ta9; b9 = b9 + tb9;
-        a10 = a10 + ta10; b10 = b10 + tb10;
-        a11 = a11 + ta11; b11 = b11 + tb11;
+        let kk0 = i32(kb * 32u + 0u);
+        let q0_0 = textureLoad(WH, vec2<i32>(kk0 + 0, qi)); let l0_0 = h16x8(q0_0, false); let h0_0 = h16x8(q0_0, true);
+        let q0_1 = textureLoad(WH, vec2<i32>(kk0 + 1, qi)); let l0_1 = h16x8(q0_1, false); let h0_1 = h16x8(q0_1, true);
+        let q0_2 = textureLoad(WH, vec2<i32>(kk0 + 2, qi)); let l0_2 = h16x8(q0_2, false); let h0_2 = h16x8(q0_2, true);
+        let q0_3 = textureLoad(WH, vec2<i32>(kk0 + 3, qi)); let l0_3 = h16x8(q0_3, false); let h0_3 = h16x8(q0_3, true);
+        let kk1 = i32(kb * 32u + 4u);
+        let q1_0 = textureLoad(WH, vec2<i32>(kk1 + 0, qi)); let l1_0 = h16x8(q1_0, false); let h1_0 = h16x8(q1_0, true);
+        let q1_1 = textureLoad(WH, vec2<i32>(kk1 + 1, qi)); let l1_1 = h16x8(q1_1, false); let h1_1 = h16x8(q1_1, true);
+        let q1_2 = textureLoad(WH, vec2<i32>(kk1 + 2, qi)); let l1_2 = h16x8(q1_2, false); let h1_2 = h16x8(q1_2, true);
+        let q1_3 = textureLoad(WH, vec2<i32>(kk1 + 3, qi)); let l1_3 = h16x8(q1_3, false); let h1_3 = h16x8(q1_3, true);
+        let kk2 = i32(kb * 32u + 8u);
+        let q2_0 = textureLoad(WH, vec2<i32>(kk2 + 0, qi)); let l2_0 = h16x8(q2_0, false); let h2_0 = h16x8(q2_0, true);
+        let q2_1 = textureLoad(WH, vec2<i32>(kk2 + 1, qi)); let l2_1 = h16x8(q2_1, false); let h2_1 = h16x8(q2_1, true);
+        let q2_2 = textureLoad(WH, vec2<i32>(kk2 + 2, qi)); let l2_2 = h16x8(q2_2, false); let h2_2 = h16x8(q2_2, true);
+        let q2_3 = textureLoad(WH, vec2<i32>(kk2 + 3, qi)); let l2_3 = h16x8(q2_3, false); let h2_3 = h16x8(q2_3, true);
+        let kk3 = i32(kb * 32u + 12u);
+        let q3_0 = textureLoad(WH, vec2<i32>(kk3 + 0, qi)); let l3_0 = h16x8(q3_0, false); let h3_0 = h16x8(q3_0, true);
+        let q3_1 = textureLoad(WH, vec2<i32>(kk3 + 1, qi)); let l3_1 = h16x8(q3_1, false); let h3_1 = h16x8(q3_1, true);
+        let q3_2 = textureLoad(WH, vec2<i32>(kk3 + 2, qi)); let l3_2 = h16x8(q3_2, false); let h3_2 = h16x8(q3_2, true);
+        let q3_3 = textureLoad(WH, vec2<i32>(kk3 + 3, qi)); let l3_3 = h16x8(q3_3, false); let h3_3 = h16x8(q3_3, true);
+        let kk4 = i32(kb * 32u + 16u);
+        let q4_0 = textureLoad(WH, vec2<i32>(kk4 + 0, qi)); let l4_0 = h16x8(q4_0, false); let h4_0 = h16x8(q4_0, true);
+        let q4_1 = textureLoad(WH, vec2<i32>(kk4 + 1, qi)); let l4_1 = h16x8(q4_1, false); let h4_1 = h16x8(q4_1, true);
+        let q4_2 = textureLoad(WH, vec2<i32>(kk4 + 2, qi)); let l4_2 = h16x8(q4_2, false); let h4_2 = h16x8(q4_2, true);
+        let q4_3 = textureLoad(WH, vec2<i32>(kk4 + 3, qi)); let l4_3 = h16x8(q4_3, false); let h4_3 = h16x8(q4_3, true);
+        let kk5 = i32(kb * 32u + 20u);
+        let q5_0 = textureLoad(WH, vec2<i32>(kk5 + 0, qi)); let l5_0 = h16x8(q5_0, false); let h5_0 = h16x8(q5_0, true);
+        let q5_1 = textureLoad(WH, vec2<i32>(kk5 + 1, qi)); let l5_1 = h16x8(q5_1, false); let h5_1 = h16x8(q5_1, true);
+        let q5_2 = textureLoad(WH, vec2<i32>(kk5 + 2, qi)); let l5_2 = h16x8(q5_2, false); let h5_2 = h16x8(q5_2, true);
+        let q5_3 = textureLoad(WH, vec2<i32>(kk5 + 3, qi)); let l5_3 = h16x8(q5_3, false); let h5_3 = h16x8(q5_3, true);
+        let kk6 = i32(kb * 32u + 24u);
+        let q6_0 = textureLoad(WH, vec2<i32>(kk6 + 0, qi)); let l6_0 = h16x8(q6_0, false); let h6_0 = h16x8(q6_0, true);
+        let q6_1 = textureLoad(WH, vec2<i32>(kk6 + 1, qi)); let l6_1 = h16x8(q6_1, false); let h6_1 = h16x8(q6_1, true);
+        let q6_2 = textureLoad(WH, vec2<i32>(kk6 + 2, qi)); let l6_2 = h16x8(q6_2, false); let h6_2 = h16x8(q6_2, true);
+        let q6_3 = textureLoad(WH, vec2<i32>(kk6 + 3, qi)); let l6_3 = h16x8(q6_3, false); let h6_3 = h16x8(q6_3, true);
+        let kk7 = i32(kb * 32u + 28u);
+        let q7_0 = textureLoad(WH, vec2<i32>(kk7 + 0, qi)); let l7_0 = h16x8(q7_0, false); let h7_0 = h16x8(q7_0, true);
+        let q7_1 = textureLoad(WH, vec2<i32>(kk7 + 1, qi)); let l7_1 = h16x8(q7_1, false); let h7_1 = h16x8(q7_1, true);
+        let q7_2 = textureLoad(WH, vec2<i32>(kk7 + 2, qi)); let l7_2 = h16x8(q7_2, false); let h7_2 = h16x8(q7_2, true);
+        let q7_3 = textureLoad(WH, vec2<i32>(kk7 + 3, qi)); let l7_3 = h16x8(q7_3, false); let h7_3 = h16x8(q7_3, true);
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v0, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v0, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v0, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v0, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v0, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v0, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v0, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v0, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a0 = a0 + ta; b0 = b0 + tb; }
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v1, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v1, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v1, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v1, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v1, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v1, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v1, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v1, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a1 = a1 + ta; b1 = b1 + tb; }
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v2, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v2, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v2, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v2, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v2, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v2, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v2, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v2, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a2 = a2 + ta; b2 = b2 + tb; }
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v3, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v3, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v3, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v3, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v3, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v3, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v3, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v3, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a3 = a3 + ta; b3 = b3 + tb; }
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v4, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v4, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v4, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v4, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v4, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v4, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v4, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v4, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a4 = a4 + ta; b4 = b4 + tb; }
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v5, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v5, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v5, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v5, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v5, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v5, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v5, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v5, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a5 = a5 + ta; b5 = b5 + tb; }
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v6, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v6, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v6, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v6, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v6, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v6, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v6, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v6, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a6 = a6 + ta; b6 = b6 + tb; }
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v7, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v7, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v7, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v7, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v7, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v7, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v7, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v7, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a7 = a7 + ta; b7 = b7 + tb; }
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v8, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v8, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v8, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v8, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v8, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v8, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v8, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v8, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a8 = a8 + ta; b8 = b8 + tb; }
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v9, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v9, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v9, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v9, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v9, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v9, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v9, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v9, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a9 = a9 + ta; b9 = b9 + tb; }
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v10, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v10, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v10, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v10, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v10, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v10, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v10, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v10, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a10 = a10 + ta; b10 = b10 + tb; }
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v11, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v11, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v11, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v11, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v11, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v11, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v11, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v11, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a11 = a11 + ta; b11 = b11 + tb; }
     }
     store4(r0 + 0u, q * 8u, a0); store4(r0 + 0u, q * 8u + 4u, b0);
     store4(r0 + 1u, q * 8u, a1); store4(r0 + 1u, q * 8u + 4u, b1);
@@ -2566,4 +3026,672 @@ fn linear_tex_h16_r12(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invo
     store4(r0 + 9u, q * 8u, a9); store4(r0 + 9u, q * 8u + 4u, b9);
     store4(r0 + 10u, q * 8u, a10); store4(r0 + 10u, q * 8u + 4u, b10);
     store4(r0 + 11u, q * 8u, a11); store4(r0 + 11u, q * 8u + 4u, b11);
+}
+
+// 16 rows x 8 columns per invocation; the workgroup's 64 lanes are 64 / QL row
+// groups of QL lanes. Grid: (ceil(Mp / (16 * 64 / QL)), ceil(nc / (QL * 8))).
+@compute @workgroup_size(64)
+fn linear_tex_h16_r16(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) li: u32,
+        @builtin(subgroup_invocation_id) lane: u32) {
+    let q = (wid.y << P.ql_log2) + (li & ((1u << P.ql_log2) - 1u));
+    let qi = i32(q);
+    let r0 = ((wid.x << (6u - P.ql_log2)) + (li >> P.ql_log2)) * 16u;
+    // A subgroup whose columns all lie past nc (n below the workgroup's columns: the
+    // small linears), or whose rows all lie past m (they would store nothing: the texture's
+    // padding rows), leaves at once instead of running the block; QL is a multiple of the
+    // subgroup size, so the condition is uniform across the subgroup and no lane is
+    // missing from a broadcast.
+    if (subgroupAll(q * 8u >= P.nc) || r0 >= P.m) { return; }
+    let x0 = i32(r0 + 0u);
+    let x1 = i32(r0 + 1u);
+    let x2 = i32(r0 + 2u);
+    let x3 = i32(r0 + 3u);
+    let x4 = i32(r0 + 4u);
+    let x5 = i32(r0 + 5u);
+    let x6 = i32(r0 + 6u);
+    let x7 = i32(r0 + 7u);
+    let x8 = i32(r0 + 8u);
+    let x9 = i32(r0 + 9u);
+    let x10 = i32(r0 + 10u);
+    let x11 = i32(r0 + 11u);
+    let x12 = i32(r0 + 12u);
+    let x13 = i32(r0 + 13u);
+    let x14 = i32(r0 + 14u);
+    let x15 = i32(r0 + 15u);
+    var a0 = vec4<f32>(0.0); var b0 = vec4<f32>(0.0);
+    var a1 = vec4<f32>(0.0); var b1 = vec4<f32>(0.0);
+    var a2 = vec4<f32>(0.0); var b2 = vec4<f32>(0.0);
+    var a3 = vec4<f32>(0.0); var b3 = vec4<f32>(0.0);
+    var a4 = vec4<f32>(0.0); var b4 = vec4<f32>(0.0);
+    var a5 = vec4<f32>(0.0); var b5 = vec4<f32>(0.0);
+    var a6 = vec4<f32>(0.0); var b6 = vec4<f32>(0.0);
+    var a7 = vec4<f32>(0.0); var b7 = vec4<f32>(0.0);
+    var a8 = vec4<f32>(0.0); var b8 = vec4<f32>(0.0);
+    var a9 = vec4<f32>(0.0); var b9 = vec4<f32>(0.0);
+    var a10 = vec4<f32>(0.0); var b10 = vec4<f32>(0.0);
+    var a11 = vec4<f32>(0.0); var b11 = vec4<f32>(0.0);
+    var a12 = vec4<f32>(0.0); var b12 = vec4<f32>(0.0);
+    var a13 = vec4<f32>(0.0); var b13 = vec4<f32>(0.0);
+    var a14 = vec4<f32>(0.0); var b14 = vec4<f32>(0.0);
+    var a15 = vec4<f32>(0.0); var b15 = vec4<f32>(0.0);
+    let nb = P.k4p / 8u;
+    for (var kb = 0u; kb < nb; kb = kb + 1u) {
+        let xo = i32(kb * 8u + lane);
+        let v0 = x_texel(xo, x0);
+        let v1 = x_texel(xo, x1);
+        let v2 = x_texel(xo, x2);
+        let v3 = x_texel(xo, x3);
+        let v4 = x_texel(xo, x4);
+        let v5 = x_texel(xo, x5);
+        let v6 = x_texel(xo, x6);
+        let v7 = x_texel(xo, x7);
+        let v8 = x_texel(xo, x8);
+        let v9 = x_texel(xo, x9);
+        let v10 = x_texel(xo, x10);
+        let v11 = x_texel(xo, x11);
+        let v12 = x_texel(xo, x12);
+        let v13 = x_texel(xo, x13);
+        let v14 = x_texel(xo, x14);
+        let v15 = x_texel(xo, x15);
+        let kk0 = i32(kb * 32u + 0u);
+        let q0_0 = textureLoad(WH, vec2<i32>(kk0 + 0, qi)); let l0_0 = h16x8(q0_0, false); let h0_0 = h16x8(q0_0, true);
+        let q0_1 = textureLoad(WH, vec2<i32>(kk0 + 1, qi)); let l0_1 = h16x8(q0_1, false); let h0_1 = h16x8(q0_1, true);
+        let q0_2 = textureLoad(WH, vec2<i32>(kk0 + 2, qi)); let l0_2 = h16x8(q0_2, false); let h0_2 = h16x8(q0_2, true);
+        let q0_3 = textureLoad(WH, vec2<i32>(kk0 + 3, qi)); let l0_3 = h16x8(q0_3, false); let h0_3 = h16x8(q0_3, true);
+        let kk1 = i32(kb * 32u + 4u);
+        let q1_0 = textureLoad(WH, vec2<i32>(kk1 + 0, qi)); let l1_0 = h16x8(q1_0, false); let h1_0 = h16x8(q1_0, true);
+        let q1_1 = textureLoad(WH, vec2<i32>(kk1 + 1, qi)); let l1_1 = h16x8(q1_1, false); let h1_1 = h16x8(q1_1, true);
+        let q1_2 = textureLoad(WH, vec2<i32>(kk1 + 2, qi)); let l1_2 = h16x8(q1_2, false); let h1_2 = h16x8(q1_2, true);
+        let q1_3 = textureLoad(WH, vec2<i32>(kk1 + 3, qi)); let l1_3 = h16x8(q1_3, false); let h1_3 = h16x8(q1_3, true);
+        let kk2 = i32(kb * 32u + 8u);
+        let q2_0 = textureLoad(WH, vec2<i32>(kk2 + 0, qi)); let l2_0 = h16x8(q2_0, false); let h2_0 = h16x8(q2_0, true);
+        let q2_1 = textureLoad(WH, vec2<i32>(kk2 + 1, qi)); let l2_1 = h16x8(q2_1, false); let h2_1 = h16x8(q2_1, true);
+        let q2_2 = textureLoad(WH, vec2<i32>(kk2 + 2, qi)); let l2_2 = h16x8(q2_2, false); let h2_2 = h16x8(q2_2, true);
+        let q2_3 = textureLoad(WH, vec2<i32>(kk2 + 3, qi)); let l2_3 = h16x8(q2_3, false); let h2_3 = h16x8(q2_3, true);
+        let kk3 = i32(kb * 32u + 12u);
+        let q3_0 = textureLoad(WH, vec2<i32>(kk3 + 0, qi)); let l3_0 = h16x8(q3_0, false); let h3_0 = h16x8(q3_0, true);
+        let q3_1 = textureLoad(WH, vec2<i32>(kk3 + 1, qi)); let l3_1 = h16x8(q3_1, false); let h3_1 = h16x8(q3_1, true);
+        let q3_2 = textureLoad(WH, vec2<i32>(kk3 + 2, qi)); let l3_2 = h16x8(q3_2, false); let h3_2 = h16x8(q3_2, true);
+        let q3_3 = textureLoad(WH, vec2<i32>(kk3 + 3, qi)); let l3_3 = h16x8(q3_3, false); let h3_3 = h16x8(q3_3, true);
+        let kk4 = i32(kb * 32u + 16u);
+        let q4_0 = textureLoad(WH, vec2<i32>(kk4 + 0, qi)); let l4_0 = h16x8(q4_0, false); let h4_0 = h16x8(q4_0, true);
+        let q4_1 = textureLoad(WH, vec2<i32>(kk4 + 1, qi)); let l4_1 = h16x8(q4_1, false); let h4_1 = h16x8(q4_1, true);
+        let q4_2 = textureLoad(WH, vec2<i32>(kk4 + 2, qi)); let l4_2 = h16x8(q4_2, false); let h4_2 = h16x8(q4_2, true);
+        let q4_3 = textureLoad(WH, vec2<i32>(kk4 + 3, qi)); let l4_3 = h16x8(q4_3, false); let h4_3 = h16x8(q4_3, true);
+        let kk5 = i32(kb * 32u + 20u);
+        let q5_0 = textureLoad(WH, vec2<i32>(kk5 + 0, qi)); let l5_0 = h16x8(q5_0, false); let h5_0 = h16x8(q5_0, true);
+        let q5_1 = textureLoad(WH, vec2<i32>(kk5 + 1, qi)); let l5_1 = h16x8(q5_1, false); let h5_1 = h16x8(q5_1, true);
+        let q5_2 = textureLoad(WH, vec2<i32>(kk5 + 2, qi)); let l5_2 = h16x8(q5_2, false); let h5_2 = h16x8(q5_2, true);
+        let q5_3 = textureLoad(WH, vec2<i32>(kk5 + 3, qi)); let l5_3 = h16x8(q5_3, false); let h5_3 = h16x8(q5_3, true);
+        let kk6 = i32(kb * 32u + 24u);
+        let q6_0 = textureLoad(WH, vec2<i32>(kk6 + 0, qi)); let l6_0 = h16x8(q6_0, false); let h6_0 = h16x8(q6_0, true);
+        let q6_1 = textureLoad(WH, vec2<i32>(kk6 + 1, qi)); let l6_1 = h16x8(q6_1, false); let h6_1 = h16x8(q6_1, true);
+        let q6_2 = textureLoad(WH, vec2<i32>(kk6 + 2, qi)); let l6_2 = h16x8(q6_2, false); let h6_2 = h16x8(q6_2, true);
+        let q6_3 = textureLoad(WH, vec2<i32>(kk6 + 3, qi)); let l6_3 = h16x8(q6_3, false); let h6_3 = h16x8(q6_3, true);
+        let kk7 = i32(kb * 32u + 28u);
+        let q7_0 = textureLoad(WH, vec2<i32>(kk7 + 0, qi)); let l7_0 = h16x8(q7_0, false); let h7_0 = h16x8(q7_0, true);
+        let q7_1 = textureLoad(WH, vec2<i32>(kk7 + 1, qi)); let l7_1 = h16x8(q7_1, false); let h7_1 = h16x8(q7_1, true);
+        let q7_2 = textureLoad(WH, vec2<i32>(kk7 + 2, qi)); let l7_2 = h16x8(q7_2, false); let h7_2 = h16x8(q7_2, true);
+        let q7_3 = textureLoad(WH, vec2<i32>(kk7 + 3, qi)); let l7_3 = h16x8(q7_3, false); let h7_3 = h16x8(q7_3, true);
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v0, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v0, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v0, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v0, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v0, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v0, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v0, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v0, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a0 = a0 + ta; b0 = b0 + tb; }
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v1, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v1, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v1, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v1, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v1, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v1, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v1, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v1, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a1 = a1 + ta; b1 = b1 + tb; }
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v2, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v2, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v2, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v2, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v2, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v2, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v2, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v2, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a2 = a2 + ta; b2 = b2 + tb; }
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v3, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v3, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v3, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v3, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v3, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v3, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v3, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v3, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a3 = a3 + ta; b3 = b3 + tb; }
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v4, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v4, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v4, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v4, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v4, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v4, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v4, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v4, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a4 = a4 + ta; b4 = b4 + tb; }
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v5, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v5, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v5, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v5, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v5, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v5, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v5, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v5, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a5 = a5 + ta; b5 = b5 + tb; }
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v6, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v6, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v6, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v6, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v6, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v6, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v6, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v6, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a6 = a6 + ta; b6 = b6 + tb; }
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v7, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v7, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v7, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v7, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v7, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v7, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v7, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v7, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a7 = a7 + ta; b7 = b7 + tb; }
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v8, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v8, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v8, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v8, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v8, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v8, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v8, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v8, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a8 = a8 + ta; b8 = b8 + tb; }
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v9, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v9, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v9, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v9, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v9, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v9, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v9, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v9, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a9 = a9 + ta; b9 = b9 + tb; }
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v10, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v10, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v10, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v10, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v10, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v10, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v10, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v10, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a10 = a10 + ta; b10 = b10 + tb; }
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v11, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v11, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v11, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v11, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v11, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v11, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v11, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v11, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a11 = a11 + ta; b11 = b11 + tb; }
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v12, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v12, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v12, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v12, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v12, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v12, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v12, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v12, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a12 = a12 + ta; b12 = b12 + tb; }
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v13, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v13, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v13, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v13, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v13, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v13, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v13, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v13, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a13 = a13 + ta; b13 = b13 + tb; }
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v14, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v14, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v14, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v14, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v14, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v14, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v14, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v14, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a14 = a14 + ta; b14 = b14 + tb; }
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v15, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v15, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v15, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v15, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v15, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v15, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v15, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v15, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a15 = a15 + ta; b15 = b15 + tb; }
+    }
+    store4(r0 + 0u, q * 8u, a0); store4(r0 + 0u, q * 8u + 4u, b0);
+    store4(r0 + 1u, q * 8u, a1); store4(r0 + 1u, q * 8u + 4u, b1);
+    store4(r0 + 2u, q * 8u, a2); store4(r0 + 2u, q * 8u + 4u, b2);
+    store4(r0 + 3u, q * 8u, a3); store4(r0 + 3u, q * 8u + 4u, b3);
+    store4(r0 + 4u, q * 8u, a4); store4(r0 + 4u, q * 8u + 4u, b4);
+    store4(r0 + 5u, q * 8u, a5); store4(r0 + 5u, q * 8u + 4u, b5);
+    store4(r0 + 6u, q * 8u, a6); store4(r0 + 6u, q * 8u + 4u, b6);
+    store4(r0 + 7u, q * 8u, a7); store4(r0 + 7u, q * 8u + 4u, b7);
+    store4(r0 + 8u, q * 8u, a8); store4(r0 + 8u, q * 8u + 4u, b8);
+    store4(r0 + 9u, q * 8u, a9); store4(r0 + 9u, q * 8u + 4u, b9);
+    store4(r0 + 10u, q * 8u, a10); store4(r0 + 10u, q * 8u + 4u, b10);
+    store4(r0 + 11u, q * 8u, a11); store4(r0 + 11u, q * 8u + 4u, b11);
+    store4(r0 + 12u, q * 8u, a12); store4(r0 + 12u, q * 8u + 4u, b12);
+    store4(r0 + 13u, q * 8u, a13); store4(r0 + 13u, q * 8u + 4u, b13);
+    store4(r0 + 14u, q * 8u, a14); store4(r0 + 14u, q * 8u + 4u, b14);
+    store4(r0 + 15u, q * 8u, a15); store4(r0 + 15u, q * 8u + 4u, b15);
 }

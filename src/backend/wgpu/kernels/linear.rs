@@ -102,34 +102,34 @@ const CPU_SG_H16: [RowBlock; 3] =
     [block(Entry::LinearSgH16R1, 1, 10.0, 0.0), block(Entry::LinearSgH16R4, 4, 3.0, 0.0), block(Entry::LinearSgH16R16, 16, 1.0, 0.0)];
 
 /// Row blocks of `shaders/linear_cpu_tex.wgsl` (same generator), from device times on lavapipe
-/// (2 cores, 2026-12-24, the median of 9 alternating rounds of one process; all in
-/// benches/results/lavapipe-2026-12-24b/row_blocks_sweep.txt). The cost of a multiply-add comes
-/// from 256×2048×6144 (the padding rows counted); the fixed cost from a 9×64×8 linear, whose
-/// work is nothing, less a 64-value SiLU's time: the bigger blocks' code costs up to 70 µs (16-bit)
-/// and 128 µs (f32) a dispatch before any work. So few rows take small blocks, and many rows the
-/// big ones.
+/// (2 cores, 2026-12-24 afternoon, the median of 9 alternating rounds of one process:
+/// `SGWAM_BENCH_ROW_BLOCKS`, in benches/results/lavapipe-2026-12-24c/row_blocks_sweep.txt). The
+/// cost of a multiply-add comes from 256×2048×6144 (the padding rows counted); the fixed cost from
+/// a 9×64×8 linear, whose work is nothing, less the launch floor (a 64-value SiLU): the bigger
+/// blocks' code costs up to 136 µs a dispatch before any work. So few rows take small blocks, and
+/// many rows the big ones.
 ///
-/// 16-bit weights (8 columns a lane): 256×2048×6144 took 142 ms at R = 12 and R = 8, 169 ms at 4,
-/// 210 ms at 2 and 270 ms at 1 (64×2048×6144 and 96×1024×1024 put R = 8 6-7 % behind R = 12 per
-/// row too); 9×64×8 0.105, 0.082, 0.062, 0.053 and 0.048 ms against the SiLU's 0.035. A 9×64×128
-/// linear took 0.112 ms at R = 12 and 0.057 ms at R = 1, 1×1024×4096 1.58 against 0.43 ms, and the
-/// action expert's 9×1024×4096 keeps R = 12 (2.24 ms; 2.58 at R = 2, 3.18 at R = 1).
-const CPU_TEX_H16: [RowBlock; 5] = [
-    block(Entry::LinearTexH16R1, 1, 0.084, 13.0),
-    block(Entry::LinearTexH16R2, 2, 0.065, 18.0),
-    block(Entry::LinearTexH16R4, 4, 0.0525, 27.0),
-    block(Entry::LinearTexH16R8, 8, 0.045, 47.0),
-    block(Entry::LinearTexH16R12, 12, 0.043, 70.0),
+/// 16-bit weights (8 columns a lane): 256×2048×6144 took 109 ms at R = 16, 111 at 12, 119 at 8,
+/// 144 at 4, 178 at 2 and 239 at 1; 9×64×8 0.171, 0.143, 0.110, 0.078, 0.061 and 0.053 ms against
+/// the floor's 0.035. The action expert's 9×1024×4096 takes R = 12 (1.88 ms; 2.44-2.98 at the
+/// others), 64×2048×6144 R = 16 (27.3 ms, 30.0 at 8), 1×1024×4096 R = 1 (0.41 ms, 1.82 at 12).
+const CPU_TEX_H16: [RowBlock; 6] = [
+    block(Entry::LinearTexH16R1, 1, 0.0741, 18.0),
+    block(Entry::LinearTexH16R2, 2, 0.0554, 26.0),
+    block(Entry::LinearTexH16R4, 4, 0.0448, 43.0),
+    block(Entry::LinearTexH16R8, 8, 0.0369, 75.0),
+    block(Entry::LinearTexH16R12, 12, 0.0334, 108.0),
+    block(Entry::LinearTexH16R16, 16, 0.0337, 136.0),
 ];
-/// f32 weights (4 columns a lane): 256×2048×6144 took 240 ms at R = 24, 259 at 16, 289 at 4 and
-/// 570 at 1; 9×64×8 0.191, 0.143, 0.085 and 0.080 ms against the SiLU's 0.063 (a slower hour than
-/// the 16-bit sweep). 9×64×128 took 0.158 ms at R = 16 (the old choice) and 0.085 at R = 1,
-/// 1×1024×4096 5.9 against 1.05 ms. (R = 8 was not faster per row than R = 4 and is not generated.)
+/// f32 weights (4 columns a lane): 256×2048×6144 took 119 ms at R = 24, 121 at 16, 175 at 4 and
+/// 358 at 1; 9×64×8 0.109, 0.093, 0.064 and 0.061 ms against the floor's 0.047. 9×1024×4096 takes
+/// R = 16 (2.86 ms, 2.98 at 4), 1×1024×4096 R = 1 (0.62 ms, 2.71 at 16), 64×2048×6144 R = 16
+/// (30.9 ms, 32.9 at 24). (R = 8 was not faster per row than R = 4 and is not generated.)
 const CPU_TEX_F32: [RowBlock; 4] = [
-    block(Entry::LinearTexF32R1, 1, 0.177, 17.0),
-    block(Entry::LinearTexF32R4, 4, 0.090, 22.0),
-    block(Entry::LinearTexF32R16, 16, 0.0805, 80.0),
-    block(Entry::LinearTexF32R24, 24, 0.0723, 128.0),
+    block(Entry::LinearTexF32R1, 1, 0.111, 14.0),
+    block(Entry::LinearTexF32R4, 4, 0.0543, 17.0),
+    block(Entry::LinearTexF32R16, 16, 0.0376, 46.0),
+    block(Entry::LinearTexF32R24, 24, 0.0359, 62.0),
 ];
 
 /// Fewest rows of x for which a linear takes the texture kernels. Every row
@@ -469,11 +469,13 @@ mod tests {
         assert_eq!(rows(9, 64, 128), 1);
         assert_eq!(rows(1, 1024, 4096), 1);
         assert_eq!(rows(9, 1024, 4096), 12);
-        assert_eq!(rows(256, 2048, 6144), 12);
-        assert_eq!(rows(64, 2048, 6144), 8);
+        assert_eq!(rows(256, 2048, 6144), 16);
+        assert_eq!(rows(64, 2048, 6144), 16);
         let rows32 = |m: usize, k: usize, n: usize| cpu_rows(&CPU_TEX_F32, m, k * n).1;
         assert_eq!(rows32(9, 64, 128), 1);
         assert_eq!(rows32(1, 1024, 4096), 1);
+        assert_eq!(rows32(9, 1024, 4096), 16);
+        assert_eq!(rows32(64, 2048, 6144), 16);
         assert_eq!(rows32(256, 2048, 6144), 24);
         // Without fixed costs the buffer tables choose by padded rows alone, as before.
         assert_eq!(cpu_rows(&CPU_SG_H16, 9, 64 * 128).1, 16);
