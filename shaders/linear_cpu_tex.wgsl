@@ -456,459 +456,459 @@ fn linear_tex_f32_r16(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invo
         let v14 = x_texel(xo, x14);
         let v15 = x_texel(xo, x15);
         let kk0 = i32(kb * 32u + 0u);
-        let l0_0 = textureLoad(WT, vec2<i32>(kk0 + 0, qi));
-        let l0_1 = textureLoad(WT, vec2<i32>(kk0 + 1, qi));
-        let l0_2 = textureLoad(WT, vec2<i32>(kk0 + 2, qi));
-        let l0_3 = textureLoad(WT, vec2<i32>(kk0 + 3, qi));
+        let w0_0 = textureLoad(WT, vec2<i32>(kk0 + 0, qi));
+        let w0_1 = textureLoad(WT, vec2<i32>(kk0 + 1, qi));
+        let w0_2 = textureLoad(WT, vec2<i32>(kk0 + 2, qi));
+        let w0_3 = textureLoad(WT, vec2<i32>(kk0 + 3, qi));
         let kk1 = i32(kb * 32u + 4u);
-        let l1_0 = textureLoad(WT, vec2<i32>(kk1 + 0, qi));
-        let l1_1 = textureLoad(WT, vec2<i32>(kk1 + 1, qi));
-        let l1_2 = textureLoad(WT, vec2<i32>(kk1 + 2, qi));
-        let l1_3 = textureLoad(WT, vec2<i32>(kk1 + 3, qi));
+        let w1_0 = textureLoad(WT, vec2<i32>(kk1 + 0, qi));
+        let w1_1 = textureLoad(WT, vec2<i32>(kk1 + 1, qi));
+        let w1_2 = textureLoad(WT, vec2<i32>(kk1 + 2, qi));
+        let w1_3 = textureLoad(WT, vec2<i32>(kk1 + 3, qi));
         let kk2 = i32(kb * 32u + 8u);
-        let l2_0 = textureLoad(WT, vec2<i32>(kk2 + 0, qi));
-        let l2_1 = textureLoad(WT, vec2<i32>(kk2 + 1, qi));
-        let l2_2 = textureLoad(WT, vec2<i32>(kk2 + 2, qi));
-        let l2_3 = textureLoad(WT, vec2<i32>(kk2 + 3, qi));
+        let w2_0 = textureLoad(WT, vec2<i32>(kk2 + 0, qi));
+        let w2_1 = textureLoad(WT, vec2<i32>(kk2 + 1, qi));
+        let w2_2 = textureLoad(WT, vec2<i32>(kk2 + 2, qi));
+        let w2_3 = textureLoad(WT, vec2<i32>(kk2 + 3, qi));
         let kk3 = i32(kb * 32u + 12u);
-        let l3_0 = textureLoad(WT, vec2<i32>(kk3 + 0, qi));
-        let l3_1 = textureLoad(WT, vec2<i32>(kk3 + 1, qi));
-        let l3_2 = textureLoad(WT, vec2<i32>(kk3 + 2, qi));
-        let l3_3 = textureLoad(WT, vec2<i32>(kk3 + 3, qi));
+        let w3_0 = textureLoad(WT, vec2<i32>(kk3 + 0, qi));
+        let w3_1 = textureLoad(WT, vec2<i32>(kk3 + 1, qi));
+        let w3_2 = textureLoad(WT, vec2<i32>(kk3 + 2, qi));
+        let w3_3 = textureLoad(WT, vec2<i32>(kk3 + 3, qi));
         let kk4 = i32(kb * 32u + 16u);
-        let l4_0 = textureLoad(WT, vec2<i32>(kk4 + 0, qi));
-        let l4_1 = textureLoad(WT, vec2<i32>(kk4 + 1, qi));
-        let l4_2 = textureLoad(WT, vec2<i32>(kk4 + 2, qi));
-        let l4_3 = textureLoad(WT, vec2<i32>(kk4 + 3, qi));
+        let w4_0 = textureLoad(WT, vec2<i32>(kk4 + 0, qi));
+        let w4_1 = textureLoad(WT, vec2<i32>(kk4 + 1, qi));
+        let w4_2 = textureLoad(WT, vec2<i32>(kk4 + 2, qi));
+        let w4_3 = textureLoad(WT, vec2<i32>(kk4 + 3, qi));
         let kk5 = i32(kb * 32u + 20u);
-        let l5_0 = textureLoad(WT, vec2<i32>(kk5 + 0, qi));
-        let l5_1 = textureLoad(WT, vec2<i32>(kk5 + 1, qi));
-        let l5_2 = textureLoad(WT, vec2<i32>(kk5 + 2, qi));
-        let l5_3 = textureLoad(WT, vec2<i32>(kk5 + 3, qi));
+        let w5_0 = textureLoad(WT, vec2<i32>(kk5 + 0, qi));
+        let w5_1 = textureLoad(WT, vec2<i32>(kk5 + 1, qi));
+        let w5_2 = textureLoad(WT, vec2<i32>(kk5 + 2, qi));
+        let w5_3 = textureLoad(WT, vec2<i32>(kk5 + 3, qi));
         let kk6 = i32(kb * 32u + 24u);
-        let l6_0 = textureLoad(WT, vec2<i32>(kk6 + 0, qi));
-        let l6_1 = textureLoad(WT, vec2<i32>(kk6 + 1, qi));
-        let l6_2 = textureLoad(WT, vec2<i32>(kk6 + 2, qi));
-        let l6_3 = textureLoad(WT, vec2<i32>(kk6 + 3, qi));
+        let w6_0 = textureLoad(WT, vec2<i32>(kk6 + 0, qi));
+        let w6_1 = textureLoad(WT, vec2<i32>(kk6 + 1, qi));
+        let w6_2 = textureLoad(WT, vec2<i32>(kk6 + 2, qi));
+        let w6_3 = textureLoad(WT, vec2<i32>(kk6 + 3, qi));
         let kk7 = i32(kb * 32u + 28u);
-        let l7_0 = textureLoad(WT, vec2<i32>(kk7 + 0, qi));
-        let l7_1 = textureLoad(WT, vec2<i32>(kk7 + 1, qi));
-        let l7_2 = textureLoad(WT, vec2<i32>(kk7 + 2, qi));
-        let l7_3 = textureLoad(WT, vec2<i32>(kk7 + 3, qi));
+        let w7_0 = textureLoad(WT, vec2<i32>(kk7 + 0, qi));
+        let w7_1 = textureLoad(WT, vec2<i32>(kk7 + 1, qi));
+        let w7_2 = textureLoad(WT, vec2<i32>(kk7 + 2, qi));
+        let w7_3 = textureLoad(WT, vec2<i32>(kk7 + 3, qi));
         { var ta = vec4<f32>(0.0);
           { let s = subgroupBroadcast(v0, 0u);
-            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            ta = fma(vec4(s.w), w0_3, fma(vec4(s.z), w0_2, fma(vec4(s.y), w0_1, fma(vec4(s.x), w0_0, ta))));
           }
           { let s = subgroupBroadcast(v0, 1u);
-            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            ta = fma(vec4(s.w), w1_3, fma(vec4(s.z), w1_2, fma(vec4(s.y), w1_1, fma(vec4(s.x), w1_0, ta))));
           }
           { let s = subgroupBroadcast(v0, 2u);
-            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            ta = fma(vec4(s.w), w2_3, fma(vec4(s.z), w2_2, fma(vec4(s.y), w2_1, fma(vec4(s.x), w2_0, ta))));
           }
           { let s = subgroupBroadcast(v0, 3u);
-            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            ta = fma(vec4(s.w), w3_3, fma(vec4(s.z), w3_2, fma(vec4(s.y), w3_1, fma(vec4(s.x), w3_0, ta))));
           }
           { let s = subgroupBroadcast(v0, 4u);
-            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            ta = fma(vec4(s.w), w4_3, fma(vec4(s.z), w4_2, fma(vec4(s.y), w4_1, fma(vec4(s.x), w4_0, ta))));
           }
           { let s = subgroupBroadcast(v0, 5u);
-            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            ta = fma(vec4(s.w), w5_3, fma(vec4(s.z), w5_2, fma(vec4(s.y), w5_1, fma(vec4(s.x), w5_0, ta))));
           }
           { let s = subgroupBroadcast(v0, 6u);
-            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            ta = fma(vec4(s.w), w6_3, fma(vec4(s.z), w6_2, fma(vec4(s.y), w6_1, fma(vec4(s.x), w6_0, ta))));
           }
           { let s = subgroupBroadcast(v0, 7u);
-            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            ta = fma(vec4(s.w), w7_3, fma(vec4(s.z), w7_2, fma(vec4(s.y), w7_1, fma(vec4(s.x), w7_0, ta))));
           }
           a0 = a0 + ta; }
         { var ta = vec4<f32>(0.0);
           { let s = subgroupBroadcast(v1, 0u);
-            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            ta = fma(vec4(s.w), w0_3, fma(vec4(s.z), w0_2, fma(vec4(s.y), w0_1, fma(vec4(s.x), w0_0, ta))));
           }
           { let s = subgroupBroadcast(v1, 1u);
-            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            ta = fma(vec4(s.w), w1_3, fma(vec4(s.z), w1_2, fma(vec4(s.y), w1_1, fma(vec4(s.x), w1_0, ta))));
           }
           { let s = subgroupBroadcast(v1, 2u);
-            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            ta = fma(vec4(s.w), w2_3, fma(vec4(s.z), w2_2, fma(vec4(s.y), w2_1, fma(vec4(s.x), w2_0, ta))));
           }
           { let s = subgroupBroadcast(v1, 3u);
-            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            ta = fma(vec4(s.w), w3_3, fma(vec4(s.z), w3_2, fma(vec4(s.y), w3_1, fma(vec4(s.x), w3_0, ta))));
           }
           { let s = subgroupBroadcast(v1, 4u);
-            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            ta = fma(vec4(s.w), w4_3, fma(vec4(s.z), w4_2, fma(vec4(s.y), w4_1, fma(vec4(s.x), w4_0, ta))));
           }
           { let s = subgroupBroadcast(v1, 5u);
-            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            ta = fma(vec4(s.w), w5_3, fma(vec4(s.z), w5_2, fma(vec4(s.y), w5_1, fma(vec4(s.x), w5_0, ta))));
           }
           { let s = subgroupBroadcast(v1, 6u);
-            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            ta = fma(vec4(s.w), w6_3, fma(vec4(s.z), w6_2, fma(vec4(s.y), w6_1, fma(vec4(s.x), w6_0, ta))));
           }
           { let s = subgroupBroadcast(v1, 7u);
-            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            ta = fma(vec4(s.w), w7_3, fma(vec4(s.z), w7_2, fma(vec4(s.y), w7_1, fma(vec4(s.x), w7_0, ta))));
           }
           a1 = a1 + ta; }
         { var ta = vec4<f32>(0.0);
           { let s = subgroupBroadcast(v2, 0u);
-            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            ta = fma(vec4(s.w), w0_3, fma(vec4(s.z), w0_2, fma(vec4(s.y), w0_1, fma(vec4(s.x), w0_0, ta))));
           }
           { let s = subgroupBroadcast(v2, 1u);
-            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            ta = fma(vec4(s.w), w1_3, fma(vec4(s.z), w1_2, fma(vec4(s.y), w1_1, fma(vec4(s.x), w1_0, ta))));
           }
           { let s = subgroupBroadcast(v2, 2u);
-            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            ta = fma(vec4(s.w), w2_3, fma(vec4(s.z), w2_2, fma(vec4(s.y), w2_1, fma(vec4(s.x), w2_0, ta))));
           }
           { let s = subgroupBroadcast(v2, 3u);
-            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            ta = fma(vec4(s.w), w3_3, fma(vec4(s.z), w3_2, fma(vec4(s.y), w3_1, fma(vec4(s.x), w3_0, ta))));
           }
           { let s = subgroupBroadcast(v2, 4u);
-            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            ta = fma(vec4(s.w), w4_3, fma(vec4(s.z), w4_2, fma(vec4(s.y), w4_1, fma(vec4(s.x), w4_0, ta))));
           }
           { let s = subgroupBroadcast(v2, 5u);
-            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            ta = fma(vec4(s.w), w5_3, fma(vec4(s.z), w5_2, fma(vec4(s.y), w5_1, fma(vec4(s.x), w5_0, ta))));
           }
           { let s = subgroupBroadcast(v2, 6u);
-            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            ta = fma(vec4(s.w), w6_3, fma(vec4(s.z), w6_2, fma(vec4(s.y), w6_1, fma(vec4(s.x), w6_0, ta))));
           }
           { let s = subgroupBroadcast(v2, 7u);
-            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            ta = fma(vec4(s.w), w7_3, fma(vec4(s.z), w7_2, fma(vec4(s.y), w7_1, fma(vec4(s.x), w7_0, ta))));
           }
           a2 = a2 + ta; }
         { var ta = vec4<f32>(0.0);
           { let s = subgroupBroadcast(v3, 0u);
-            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            ta = fma(vec4(s.w), w0_3, fma(vec4(s.z), w0_2, fma(vec4(s.y), w0_1, fma(vec4(s.x), w0_0, ta))));
           }
           { let s = subgroupBroadcast(v3, 1u);
-            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            ta = fma(vec4(s.w), w1_3, fma(vec4(s.z), w1_2, fma(vec4(s.y), w1_1, fma(vec4(s.x), w1_0, ta))));
           }
           { let s = subgroupBroadcast(v3, 2u);
-            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            ta = fma(vec4(s.w), w2_3, fma(vec4(s.z), w2_2, fma(vec4(s.y), w2_1, fma(vec4(s.x), w2_0, ta))));
           }
           { let s = subgroupBroadcast(v3, 3u);
-            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            ta = fma(vec4(s.w), w3_3, fma(vec4(s.z), w3_2, fma(vec4(s.y), w3_1, fma(vec4(s.x), w3_0, ta))));
           }
           { let s = subgroupBroadcast(v3, 4u);
-            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            ta = fma(vec4(s.w), w4_3, fma(vec4(s.z), w4_2, fma(vec4(s.y), w4_1, fma(vec4(s.x), w4_0, ta))));
           }
           { let s = subgroupBroadcast(v3, 5u);
-            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            ta = fma(vec4(s.w), w5_3, fma(vec4(s.z), w5_2, fma(vec4(s.y), w5_1, fma(vec4(s.x), w5_0, ta))));
           }
           { let s = subgroupBroadcast(v3, 6u);
-            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            ta = fma(vec4(s.w), w6_3, fma(vec4(s.z), w6_2, fma(vec4(s.y), w6_1, fma(vec4(s.x), w6_0, ta))));
           }
           { let s = subgroupBroadcast(v3, 7u);
-            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            ta = fma(vec4(s.w), w7_3, fma(vec4(s.z), w7_2, fma(vec4(s.y), w7_1, fma(vec4(s.x), w7_0, ta))));
           }
           a3 = a3 + ta; }
         { var ta = vec4<f32>(0.0);
           { let s = subgroupBroadcast(v4, 0u);
-            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            ta = fma(vec4(s.w), w0_3, fma(vec4(s.z), w0_2, fma(vec4(s.y), w0_1, fma(vec4(s.x), w0_0, ta))));
           }
           { let s = subgroupBroadcast(v4, 1u);
-            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            ta = fma(vec4(s.w), w1_3, fma(vec4(s.z), w1_2, fma(vec4(s.y), w1_1, fma(vec4(s.x), w1_0, ta))));
           }
           { let s = subgroupBroadcast(v4, 2u);
-            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            ta = fma(vec4(s.w), w2_3, fma(vec4(s.z), w2_2, fma(vec4(s.y), w2_1, fma(vec4(s.x), w2_0, ta))));
           }
           { let s = subgroupBroadcast(v4, 3u);
-            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            ta = fma(vec4(s.w), w3_3, fma(vec4(s.z), w3_2, fma(vec4(s.y), w3_1, fma(vec4(s.x), w3_0, ta))));
           }
           { let s = subgroupBroadcast(v4, 4u);
-            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            ta = fma(vec4(s.w), w4_3, fma(vec4(s.z), w4_2, fma(vec4(s.y), w4_1, fma(vec4(s.x), w4_0, ta))));
           }
           { let s = subgroupBroadcast(v4, 5u);
-            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            ta = fma(vec4(s.w), w5_3, fma(vec4(s.z), w5_2, fma(vec4(s.y), w5_1, fma(vec4(s.x), w5_0, ta))));
           }
           { let s = subgroupBroadcast(v4, 6u);
-            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            ta = fma(vec4(s.w), w6_3, fma(vec4(s.z), w6_2, fma(vec4(s.y), w6_1, fma(vec4(s.x), w6_0, ta))));
           }
           { let s = subgroupBroadcast(v4, 7u);
-            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            ta = fma(vec4(s.w), w7_3, fma(vec4(s.z), w7_2, fma(vec4(s.y), w7_1, fma(vec4(s.x), w7_0, ta))));
           }
           a4 = a4 + ta; }
         { var ta = vec4<f32>(0.0);
           { let s = subgroupBroadcast(v5, 0u);
-            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            ta = fma(vec4(s.w), w0_3, fma(vec4(s.z), w0_2, fma(vec4(s.y), w0_1, fma(vec4(s.x), w0_0, ta))));
           }
           { let s = subgroupBroadcast(v5, 1u);
-            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            ta = fma(vec4(s.w), w1_3, fma(vec4(s.z), w1_2, fma(vec4(s.y), w1_1, fma(vec4(s.x), w1_0, ta))));
           }
           { let s = subgroupBroadcast(v5, 2u);
-            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            ta = fma(vec4(s.w), w2_3, fma(vec4(s.z), w2_2, fma(vec4(s.y), w2_1, fma(vec4(s.x), w2_0, ta))));
           }
           { let s = subgroupBroadcast(v5, 3u);
-            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            ta = fma(vec4(s.w), w3_3, fma(vec4(s.z), w3_2, fma(vec4(s.y), w3_1, fma(vec4(s.x), w3_0, ta))));
           }
           { let s = subgroupBroadcast(v5, 4u);
-            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            ta = fma(vec4(s.w), w4_3, fma(vec4(s.z), w4_2, fma(vec4(s.y), w4_1, fma(vec4(s.x), w4_0, ta))));
           }
           { let s = subgroupBroadcast(v5, 5u);
-            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            ta = fma(vec4(s.w), w5_3, fma(vec4(s.z), w5_2, fma(vec4(s.y), w5_1, fma(vec4(s.x), w5_0, ta))));
           }
           { let s = subgroupBroadcast(v5, 6u);
-            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            ta = fma(vec4(s.w), w6_3, fma(vec4(s.z), w6_2, fma(vec4(s.y), w6_1, fma(vec4(s.x), w6_0, ta))));
           }
           { let s = subgroupBroadcast(v5, 7u);
-            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            ta = fma(vec4(s.w), w7_3, fma(vec4(s.z), w7_2, fma(vec4(s.y), w7_1, fma(vec4(s.x), w7_0, ta))));
           }
           a5 = a5 + ta; }
         { var ta = vec4<f32>(0.0);
           { let s = subgroupBroadcast(v6, 0u);
-            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            ta = fma(vec4(s.w), w0_3, fma(vec4(s.z), w0_2, fma(vec4(s.y), w0_1, fma(vec4(s.x), w0_0, ta))));
           }
           { let s = subgroupBroadcast(v6, 1u);
-            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            ta = fma(vec4(s.w), w1_3, fma(vec4(s.z), w1_2, fma(vec4(s.y), w1_1, fma(vec4(s.x), w1_0, ta))));
           }
           { let s = subgroupBroadcast(v6, 2u);
-            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            ta = fma(vec4(s.w), w2_3, fma(vec4(s.z), w2_2, fma(vec4(s.y), w2_1, fma(vec4(s.x), w2_0, ta))));
           }
           { let s = subgroupBroadcast(v6, 3u);
-            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            ta = fma(vec4(s.w), w3_3, fma(vec4(s.z), w3_2, fma(vec4(s.y), w3_1, fma(vec4(s.x), w3_0, ta))));
           }
           { let s = subgroupBroadcast(v6, 4u);
-            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            ta = fma(vec4(s.w), w4_3, fma(vec4(s.z), w4_2, fma(vec4(s.y), w4_1, fma(vec4(s.x), w4_0, ta))));
           }
           { let s = subgroupBroadcast(v6, 5u);
-            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            ta = fma(vec4(s.w), w5_3, fma(vec4(s.z), w5_2, fma(vec4(s.y), w5_1, fma(vec4(s.x), w5_0, ta))));
           }
           { let s = subgroupBroadcast(v6, 6u);
-            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            ta = fma(vec4(s.w), w6_3, fma(vec4(s.z), w6_2, fma(vec4(s.y), w6_1, fma(vec4(s.x), w6_0, ta))));
           }
           { let s = subgroupBroadcast(v6, 7u);
-            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            ta = fma(vec4(s.w), w7_3, fma(vec4(s.z), w7_2, fma(vec4(s.y), w7_1, fma(vec4(s.x), w7_0, ta))));
           }
           a6 = a6 + ta; }
         { var ta = vec4<f32>(0.0);
           { let s = subgroupBroadcast(v7, 0u);
-            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            ta = fma(vec4(s.w), w0_3, fma(vec4(s.z), w0_2, fma(vec4(s.y), w0_1, fma(vec4(s.x), w0_0, ta))));
           }
           { let s = subgroupBroadcast(v7, 1u);
-            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            ta = fma(vec4(s.w), w1_3, fma(vec4(s.z), w1_2, fma(vec4(s.y), w1_1, fma(vec4(s.x), w1_0, ta))));
           }
           { let s = subgroupBroadcast(v7, 2u);
-            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            ta = fma(vec4(s.w), w2_3, fma(vec4(s.z), w2_2, fma(vec4(s.y), w2_1, fma(vec4(s.x), w2_0, ta))));
           }
           { let s = subgroupBroadcast(v7, 3u);
-            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            ta = fma(vec4(s.w), w3_3, fma(vec4(s.z), w3_2, fma(vec4(s.y), w3_1, fma(vec4(s.x), w3_0, ta))));
           }
           { let s = subgroupBroadcast(v7, 4u);
-            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            ta = fma(vec4(s.w), w4_3, fma(vec4(s.z), w4_2, fma(vec4(s.y), w4_1, fma(vec4(s.x), w4_0, ta))));
           }
           { let s = subgroupBroadcast(v7, 5u);
-            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            ta = fma(vec4(s.w), w5_3, fma(vec4(s.z), w5_2, fma(vec4(s.y), w5_1, fma(vec4(s.x), w5_0, ta))));
           }
           { let s = subgroupBroadcast(v7, 6u);
-            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            ta = fma(vec4(s.w), w6_3, fma(vec4(s.z), w6_2, fma(vec4(s.y), w6_1, fma(vec4(s.x), w6_0, ta))));
           }
           { let s = subgroupBroadcast(v7, 7u);
-            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            ta = fma(vec4(s.w), w7_3, fma(vec4(s.z), w7_2, fma(vec4(s.y), w7_1, fma(vec4(s.x), w7_0, ta))));
           }
           a7 = a7 + ta; }
         { var ta = vec4<f32>(0.0);
           { let s = subgroupBroadcast(v8, 0u);
-            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            ta = fma(vec4(s.w), w0_3, fma(vec4(s.z), w0_2, fma(vec4(s.y), w0_1, fma(vec4(s.x), w0_0, ta))));
           }
           { let s = subgroupBroadcast(v8, 1u);
-            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            ta = fma(vec4(s.w), w1_3, fma(vec4(s.z), w1_2, fma(vec4(s.y), w1_1, fma(vec4(s.x), w1_0, ta))));
           }
           { let s = subgroupBroadcast(v8, 2u);
-            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            ta = fma(vec4(s.w), w2_3, fma(vec4(s.z), w2_2, fma(vec4(s.y), w2_1, fma(vec4(s.x), w2_0, ta))));
           }
           { let s = subgroupBroadcast(v8, 3u);
-            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            ta = fma(vec4(s.w), w3_3, fma(vec4(s.z), w3_2, fma(vec4(s.y), w3_1, fma(vec4(s.x), w3_0, ta))));
           }
           { let s = subgroupBroadcast(v8, 4u);
-            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            ta = fma(vec4(s.w), w4_3, fma(vec4(s.z), w4_2, fma(vec4(s.y), w4_1, fma(vec4(s.x), w4_0, ta))));
           }
           { let s = subgroupBroadcast(v8, 5u);
-            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            ta = fma(vec4(s.w), w5_3, fma(vec4(s.z), w5_2, fma(vec4(s.y), w5_1, fma(vec4(s.x), w5_0, ta))));
           }
           { let s = subgroupBroadcast(v8, 6u);
-            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            ta = fma(vec4(s.w), w6_3, fma(vec4(s.z), w6_2, fma(vec4(s.y), w6_1, fma(vec4(s.x), w6_0, ta))));
           }
           { let s = subgroupBroadcast(v8, 7u);
-            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            ta = fma(vec4(s.w), w7_3, fma(vec4(s.z), w7_2, fma(vec4(s.y), w7_1, fma(vec4(s.x), w7_0, ta))));
           }
           a8 = a8 + ta; }
         { var ta = vec4<f32>(0.0);
           { let s = subgroupBroadcast(v9, 0u);
-            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            ta = fma(vec4(s.w), w0_3, fma(vec4(s.z), w0_2, fma(vec4(s.y), w0_1, fma(vec4(s.x), w0_0, ta))));
           }
           { let s = subgroupBroadcast(v9, 1u);
-            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            ta = fma(vec4(s.w), w1_3, fma(vec4(s.z), w1_2, fma(vec4(s.y), w1_1, fma(vec4(s.x), w1_0, ta))));
           }
           { let s = subgroupBroadcast(v9, 2u);
-            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            ta = fma(vec4(s.w), w2_3, fma(vec4(s.z), w2_2, fma(vec4(s.y), w2_1, fma(vec4(s.x), w2_0, ta))));
           }
           { let s = subgroupBroadcast(v9, 3u);
-            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            ta = fma(vec4(s.w), w3_3, fma(vec4(s.z), w3_2, fma(vec4(s.y), w3_1, fma(vec4(s.x), w3_0, ta))));
           }
           { let s = subgroupBroadcast(v9, 4u);
-            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            ta = fma(vec4(s.w), w4_3, fma(vec4(s.z), w4_2, fma(vec4(s.y), w4_1, fma(vec4(s.x), w4_0, ta))));
           }
           { let s = subgroupBroadcast(v9, 5u);
-            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            ta = fma(vec4(s.w), w5_3, fma(vec4(s.z), w5_2, fma(vec4(s.y), w5_1, fma(vec4(s.x), w5_0, ta))));
           }
           { let s = subgroupBroadcast(v9, 6u);
-            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            ta = fma(vec4(s.w), w6_3, fma(vec4(s.z), w6_2, fma(vec4(s.y), w6_1, fma(vec4(s.x), w6_0, ta))));
           }
           { let s = subgroupBroadcast(v9, 7u);
-            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            ta = fma(vec4(s.w), w7_3, fma(vec4(s.z), w7_2, fma(vec4(s.y), w7_1, fma(vec4(s.x), w7_0, ta))));
           }
           a9 = a9 + ta; }
         { var ta = vec4<f32>(0.0);
           { let s = subgroupBroadcast(v10, 0u);
-            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            ta = fma(vec4(s.w), w0_3, fma(vec4(s.z), w0_2, fma(vec4(s.y), w0_1, fma(vec4(s.x), w0_0, ta))));
           }
           { let s = subgroupBroadcast(v10, 1u);
-            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            ta = fma(vec4(s.w), w1_3, fma(vec4(s.z), w1_2, fma(vec4(s.y), w1_1, fma(vec4(s.x), w1_0, ta))));
           }
           { let s = subgroupBroadcast(v10, 2u);
-            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            ta = fma(vec4(s.w), w2_3, fma(vec4(s.z), w2_2, fma(vec4(s.y), w2_1, fma(vec4(s.x), w2_0, ta))));
           }
           { let s = subgroupBroadcast(v10, 3u);
-            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            ta = fma(vec4(s.w), w3_3, fma(vec4(s.z), w3_2, fma(vec4(s.y), w3_1, fma(vec4(s.x), w3_0, ta))));
           }
           { let s = subgroupBroadcast(v10, 4u);
-            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            ta = fma(vec4(s.w), w4_3, fma(vec4(s.z), w4_2, fma(vec4(s.y), w4_1, fma(vec4(s.x), w4_0, ta))));
           }
           { let s = subgroupBroadcast(v10, 5u);
-            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            ta = fma(vec4(s.w), w5_3, fma(vec4(s.z), w5_2, fma(vec4(s.y), w5_1, fma(vec4(s.x), w5_0, ta))));
           }
           { let s = subgroupBroadcast(v10, 6u);
-            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            ta = fma(vec4(s.w), w6_3, fma(vec4(s.z), w6_2, fma(vec4(s.y), w6_1, fma(vec4(s.x), w6_0, ta))));
           }
           { let s = subgroupBroadcast(v10, 7u);
-            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            ta = fma(vec4(s.w), w7_3, fma(vec4(s.z), w7_2, fma(vec4(s.y), w7_1, fma(vec4(s.x), w7_0, ta))));
           }
           a10 = a10 + ta; }
         { var ta = vec4<f32>(0.0);
           { let s = subgroupBroadcast(v11, 0u);
-            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            ta = fma(vec4(s.w), w0_3, fma(vec4(s.z), w0_2, fma(vec4(s.y), w0_1, fma(vec4(s.x), w0_0, ta))));
           }
           { let s = subgroupBroadcast(v11, 1u);
-            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            ta = fma(vec4(s.w), w1_3, fma(vec4(s.z), w1_2, fma(vec4(s.y), w1_1, fma(vec4(s.x), w1_0, ta))));
           }
           { let s = subgroupBroadcast(v11, 2u);
-            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            ta = fma(vec4(s.w), w2_3, fma(vec4(s.z), w2_2, fma(vec4(s.y), w2_1, fma(vec4(s.x), w2_0, ta))));
           }
           { let s = subgroupBroadcast(v11, 3u);
-            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            ta = fma(vec4(s.w), w3_3, fma(vec4(s.z), w3_2, fma(vec4(s.y), w3_1, fma(vec4(s.x), w3_0, ta))));
           }
           { let s = subgroupBroadcast(v11, 4u);
-            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            ta = fma(vec4(s.w), w4_3, fma(vec4(s.z), w4_2, fma(vec4(s.y), w4_1, fma(vec4(s.x), w4_0, ta))));
           }
           { let s = subgroupBroadcast(v11, 5u);
-            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            ta = fma(vec4(s.w), w5_3, fma(vec4(s.z), w5_2, fma(vec4(s.y), w5_1, fma(vec4(s.x), w5_0, ta))));
           }
           { let s = subgroupBroadcast(v11, 6u);
-            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            ta = fma(vec4(s.w), w6_3, fma(vec4(s.z), w6_2, fma(vec4(s.y), w6_1, fma(vec4(s.x), w6_0, ta))));
           }
           { let s = subgroupBroadcast(v11, 7u);
-            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            ta = fma(vec4(s.w), w7_3, fma(vec4(s.z), w7_2, fma(vec4(s.y), w7_1, fma(vec4(s.x), w7_0, ta))));
           }
           a11 = a11 + ta; }
         { var ta = vec4<f32>(0.0);
           { let s = subgroupBroadcast(v12, 0u);
-            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            ta = fma(vec4(s.w), w0_3, fma(vec4(s.z), w0_2, fma(vec4(s.y), w0_1, fma(vec4(s.x), w0_0, ta))));
           }
           { let s = subgroupBroadcast(v12, 1u);
-            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            ta = fma(vec4(s.w), w1_3, fma(vec4(s.z), w1_2, fma(vec4(s.y), w1_1, fma(vec4(s.x), w1_0, ta))));
           }
           { let s = subgroupBroadcast(v12, 2u);
-            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            ta = fma(vec4(s.w), w2_3, fma(vec4(s.z), w2_2, fma(vec4(s.y), w2_1, fma(vec4(s.x), w2_0, ta))));
           }
           { let s = subgroupBroadcast(v12, 3u);
-            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            ta = fma(vec4(s.w), w3_3, fma(vec4(s.z), w3_2, fma(vec4(s.y), w3_1, fma(vec4(s.x), w3_0, ta))));
           }
           { let s = subgroupBroadcast(v12, 4u);
-            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            ta = fma(vec4(s.w), w4_3, fma(vec4(s.z), w4_2, fma(vec4(s.y), w4_1, fma(vec4(s.x), w4_0, ta))));
           }
           { let s = subgroupBroadcast(v12, 5u);
-            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            ta = fma(vec4(s.w), w5_3, fma(vec4(s.z), w5_2, fma(vec4(s.y), w5_1, fma(vec4(s.x), w5_0, ta))));
           }
           { let s = subgroupBroadcast(v12, 6u);
-            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            ta = fma(vec4(s.w), w6_3, fma(vec4(s.z), w6_2, fma(vec4(s.y), w6_1, fma(vec4(s.x), w6_0, ta))));
           }
           { let s = subgroupBroadcast(v12, 7u);
-            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            ta = fma(vec4(s.w), w7_3, fma(vec4(s.z), w7_2, fma(vec4(s.y), w7_1, fma(vec4(s.x), w7_0, ta))));
           }
           a12 = a12 + ta; }
         { var ta = vec4<f32>(0.0);
           { let s = subgroupBroadcast(v13, 0u);
-            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            ta = fma(vec4(s.w), w0_3, fma(vec4(s.z), w0_2, fma(vec4(s.y), w0_1, fma(vec4(s.x), w0_0, ta))));
           }
           { let s = subgroupBroadcast(v13, 1u);
-            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            ta = fma(vec4(s.w), w1_3, fma(vec4(s.z), w1_2, fma(vec4(s.y), w1_1, fma(vec4(s.x), w1_0, ta))));
           }
           { let s = subgroupBroadcast(v13, 2u);
-            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            ta = fma(vec4(s.w), w2_3, fma(vec4(s.z), w2_2, fma(vec4(s.y), w2_1, fma(vec4(s.x), w2_0, ta))));
           }
           { let s = subgroupBroadcast(v13, 3u);
-            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            ta = fma(vec4(s.w), w3_3, fma(vec4(s.z), w3_2, fma(vec4(s.y), w3_1, fma(vec4(s.x), w3_0, ta))));
           }
           { let s = subgroupBroadcast(v13, 4u);
-            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            ta = fma(vec4(s.w), w4_3, fma(vec4(s.z), w4_2, fma(vec4(s.y), w4_1, fma(vec4(s.x), w4_0, ta))));
           }
           { let s = subgroupBroadcast(v13, 5u);
-            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            ta = fma(vec4(s.w), w5_3, fma(vec4(s.z), w5_2, fma(vec4(s.y), w5_1, fma(vec4(s.x), w5_0, ta))));
           }
           { let s = subgroupBroadcast(v13, 6u);
-            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            ta = fma(vec4(s.w), w6_3, fma(vec4(s.z), w6_2, fma(vec4(s.y), w6_1, fma(vec4(s.x), w6_0, ta))));
           }
           { let s = subgroupBroadcast(v13, 7u);
-            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            ta = fma(vec4(s.w), w7_3, fma(vec4(s.z), w7_2, fma(vec4(s.y), w7_1, fma(vec4(s.x), w7_0, ta))));
           }
           a13 = a13 + ta; }
         { var ta = vec4<f32>(0.0);
           { let s = subgroupBroadcast(v14, 0u);
-            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            ta = fma(vec4(s.w), w0_3, fma(vec4(s.z), w0_2, fma(vec4(s.y), w0_1, fma(vec4(s.x), w0_0, ta))));
           }
           { let s = subgroupBroadcast(v14, 1u);
-            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            ta = fma(vec4(s.w), w1_3, fma(vec4(s.z), w1_2, fma(vec4(s.y), w1_1, fma(vec4(s.x), w1_0, ta))));
           }
           { let s = subgroupBroadcast(v14, 2u);
-            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            ta = fma(vec4(s.w), w2_3, fma(vec4(s.z), w2_2, fma(vec4(s.y), w2_1, fma(vec4(s.x), w2_0, ta))));
           }
           { let s = subgroupBroadcast(v14, 3u);
-            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            ta = fma(vec4(s.w), w3_3, fma(vec4(s.z), w3_2, fma(vec4(s.y), w3_1, fma(vec4(s.x), w3_0, ta))));
           }
           { let s = subgroupBroadcast(v14, 4u);
-            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            ta = fma(vec4(s.w), w4_3, fma(vec4(s.z), w4_2, fma(vec4(s.y), w4_1, fma(vec4(s.x), w4_0, ta))));
           }
           { let s = subgroupBroadcast(v14, 5u);
-            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            ta = fma(vec4(s.w), w5_3, fma(vec4(s.z), w5_2, fma(vec4(s.y), w5_1, fma(vec4(s.x), w5_0, ta))));
           }
           { let s = subgroupBroadcast(v14, 6u);
-            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            ta = fma(vec4(s.w), w6_3, fma(vec4(s.z), w6_2, fma(vec4(s.y), w6_1, fma(vec4(s.x), w6_0, ta))));
           }
           { let s = subgroupBroadcast(v14, 7u);
-            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            ta = fma(vec4(s.w), w7_3, fma(vec4(s.z), w7_2, fma(vec4(s.y), w7_1, fma(vec4(s.x), w7_0, ta))));
           }
           a14 = a14 + ta; }
         { var ta = vec4<f32>(0.0);
           { let s = subgroupBroadcast(v15, 0u);
-            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            ta = fma(vec4(s.w), w0_3, fma(vec4(s.z), w0_2, fma(vec4(s.y), w0_1, fma(vec4(s.x), w0_0, ta))));
           }
           { let s = subgroupBroadcast(v15, 1u);
-            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            ta = fma(vec4(s.w), w1_3, fma(vec4(s.z), w1_2, fma(vec4(s.y), w1_1, fma(vec4(s.x), w1_0, ta))));
           }
           { let s = subgroupBroadcast(v15, 2u);
-            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            ta = fma(vec4(s.w), w2_3, fma(vec4(s.z), w2_2, fma(vec4(s.y), w2_1, fma(vec4(s.x), w2_0, ta))));
           }
           { let s = subgroupBroadcast(v15, 3u);
-            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            ta = fma(vec4(s.w), w3_3, fma(vec4(s.z), w3_2, fma(vec4(s.y), w3_1, fma(vec4(s.x), w3_0, ta))));
           }
           { let s = subgroupBroadcast(v15, 4u);
-            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            ta = fma(vec4(s.w), w4_3, fma(vec4(s.z), w4_2, fma(vec4(s.y), w4_1, fma(vec4(s.x), w4_0, ta))));
           }
           { let s = subgroupBroadcast(v15, 5u);
-            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            ta = fma(vec4(s.w), w5_3, fma(vec4(s.z), w5_2, fma(vec4(s.y), w5_1, fma(vec4(s.x), w5_0, ta))));
           }
           { let s = subgroupBroadcast(v15, 6u);
-            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            ta = fma(vec4(s.w), w6_3, fma(vec4(s.z), w6_2, fma(vec4(s.y), w6_1, fma(vec4(s.x), w6_0, ta))));
           }
           { let s = subgroupBroadcast(v15, 7u);
-            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            ta = fma(vec4(s.w), w7_3, fma(vec4(s.z), w7_2, fma(vec4(s.y), w7_1, fma(vec4(s.x), w7_0, ta))));
           }
           a15 = a15 + ta; }
     }
@@ -1020,667 +1020,667 @@ fn linear_tex_f32_r24(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invo
         let v22 = x_texel(xo, x22);
         let v23 = x_texel(xo, x23);
         let kk0 = i32(kb * 32u + 0u);
-        let l0_0 = textureLoad(WT, vec2<i32>(kk0 + 0, qi));
-        let l0_1 = textureLoad(WT, vec2<i32>(kk0 + 1, qi));
-        let l0_2 = textureLoad(WT, vec2<i32>(kk0 + 2, qi));
-        let l0_3 = textureLoad(WT, vec2<i32>(kk0 + 3, qi));
+        let w0_0 = textureLoad(WT, vec2<i32>(kk0 + 0, qi));
+        let w0_1 = textureLoad(WT, vec2<i32>(kk0 + 1, qi));
+        let w0_2 = textureLoad(WT, vec2<i32>(kk0 + 2, qi));
+        let w0_3 = textureLoad(WT, vec2<i32>(kk0 + 3, qi));
         let kk1 = i32(kb * 32u + 4u);
-        let l1_0 = textureLoad(WT, vec2<i32>(kk1 + 0, qi));
-        let l1_1 = textureLoad(WT, vec2<i32>(kk1 + 1, qi));
-        let l1_2 = textureLoad(WT, vec2<i32>(kk1 + 2, qi));
-        let l1_3 = textureLoad(WT, vec2<i32>(kk1 + 3, qi));
+        let w1_0 = textureLoad(WT, vec2<i32>(kk1 + 0, qi));
+        let w1_1 = textureLoad(WT, vec2<i32>(kk1 + 1, qi));
+        let w1_2 = textureLoad(WT, vec2<i32>(kk1 + 2, qi));
+        let w1_3 = textureLoad(WT, vec2<i32>(kk1 + 3, qi));
         let kk2 = i32(kb * 32u + 8u);
-        let l2_0 = textureLoad(WT, vec2<i32>(kk2 + 0, qi));
-        let l2_1 = textureLoad(WT, vec2<i32>(kk2 + 1, qi));
-        let l2_2 = textureLoad(WT, vec2<i32>(kk2 + 2, qi));
-        let l2_3 = textureLoad(WT, vec2<i32>(kk2 + 3, qi));
+        let w2_0 = textureLoad(WT, vec2<i32>(kk2 + 0, qi));
+        let w2_1 = textureLoad(WT, vec2<i32>(kk2 + 1, qi));
+        let w2_2 = textureLoad(WT, vec2<i32>(kk2 + 2, qi));
+        let w2_3 = textureLoad(WT, vec2<i32>(kk2 + 3, qi));
         let kk3 = i32(kb * 32u + 12u);
-        let l3_0 = textureLoad(WT, vec2<i32>(kk3 + 0, qi));
-        let l3_1 = textureLoad(WT, vec2<i32>(kk3 + 1, qi));
-        let l3_2 = textureLoad(WT, vec2<i32>(kk3 + 2, qi));
-        let l3_3 = textureLoad(WT, vec2<i32>(kk3 + 3, qi));
+        let w3_0 = textureLoad(WT, vec2<i32>(kk3 + 0, qi));
+        let w3_1 = textureLoad(WT, vec2<i32>(kk3 + 1, qi));
+        let w3_2 = textureLoad(WT, vec2<i32>(kk3 + 2, qi));
+        let w3_3 = textureLoad(WT, vec2<i32>(kk3 + 3, qi));
         let kk4 = i32(kb * 32u + 16u);
-        let l4_0 = textureLoad(WT, vec2<i32>(kk4 + 0, qi));
-        let l4_1 = textureLoad(WT, vec2<i32>(kk4 + 1, qi));
-        let l4_2 = textureLoad(WT, vec2<i32>(kk4 + 2, qi));
-        let l4_3 = textureLoad(WT, vec2<i32>(kk4 + 3, qi));
+        let w4_0 = textureLoad(WT, vec2<i32>(kk4 + 0, qi));
+        let w4_1 = textureLoad(WT, vec2<i32>(kk4 + 1, qi));
+        let w4_2 = textureLoad(WT, vec2<i32>(kk4 + 2, qi));
+        let w4_3 = textureLoad(WT, vec2<i32>(kk4 + 3, qi));
         let kk5 = i32(kb * 32u + 20u);
-        let l5_0 = textureLoad(WT, vec2<i32>(kk5 + 0, qi));
-        let l5_1 = textureLoad(WT, vec2<i32>(kk5 + 1, qi));
-        let l5_2 = textureLoad(WT, vec2<i32>(kk5 + 2, qi));
-        let l5_3 = textureLoad(WT, vec2<i32>(kk5 + 3, qi));
+        let w5_0 = textureLoad(WT, vec2<i32>(kk5 + 0, qi));
+        let w5_1 = textureLoad(WT, vec2<i32>(kk5 + 1, qi));
+        let w5_2 = textureLoad(WT, vec2<i32>(kk5 + 2, qi));
+        let w5_3 = textureLoad(WT, vec2<i32>(kk5 + 3, qi));
         let kk6 = i32(kb * 32u + 24u);
-        let l6_0 = textureLoad(WT, vec2<i32>(kk6 + 0, qi));
-        let l6_1 = textureLoad(WT, vec2<i32>(kk6 + 1, qi));
-        let l6_2 = textureLoad(WT, vec2<i32>(kk6 + 2, qi));
-        let l6_3 = textureLoad(WT, vec2<i32>(kk6 + 3, qi));
+        let w6_0 = textureLoad(WT, vec2<i32>(kk6 + 0, qi));
+        let w6_1 = textureLoad(WT, vec2<i32>(kk6 + 1, qi));
+        let w6_2 = textureLoad(WT, vec2<i32>(kk6 + 2, qi));
+        let w6_3 = textureLoad(WT, vec2<i32>(kk6 + 3, qi));
         let kk7 = i32(kb * 32u + 28u);
-        let l7_0 = textureLoad(WT, vec2<i32>(kk7 + 0, qi));
-        let l7_1 = textureLoad(WT, vec2<i32>(kk7 + 1, qi));
-        let l7_2 = textureLoad(WT, vec2<i32>(kk7 + 2, qi));
-        let l7_3 = textureLoad(WT, vec2<i32>(kk7 + 3, qi));
+        let w7_0 = textureLoad(WT, vec2<i32>(kk7 + 0, qi));
+        let w7_1 = textureLoad(WT, vec2<i32>(kk7 + 1, qi));
+        let w7_2 = textureLoad(WT, vec2<i32>(kk7 + 2, qi));
+        let w7_3 = textureLoad(WT, vec2<i32>(kk7 + 3, qi));
         { var ta = vec4<f32>(0.0);
           { let s = subgroupBroadcast(v0, 0u);
-            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            ta = fma(vec4(s.w), w0_3, fma(vec4(s.z), w0_2, fma(vec4(s.y), w0_1, fma(vec4(s.x), w0_0, ta))));
           }
           { let s = subgroupBroadcast(v0, 1u);
-            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            ta = fma(vec4(s.w), w1_3, fma(vec4(s.z), w1_2, fma(vec4(s.y), w1_1, fma(vec4(s.x), w1_0, ta))));
           }
           { let s = subgroupBroadcast(v0, 2u);
-            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            ta = fma(vec4(s.w), w2_3, fma(vec4(s.z), w2_2, fma(vec4(s.y), w2_1, fma(vec4(s.x), w2_0, ta))));
           }
           { let s = subgroupBroadcast(v0, 3u);
-            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            ta = fma(vec4(s.w), w3_3, fma(vec4(s.z), w3_2, fma(vec4(s.y), w3_1, fma(vec4(s.x), w3_0, ta))));
           }
           { let s = subgroupBroadcast(v0, 4u);
-            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            ta = fma(vec4(s.w), w4_3, fma(vec4(s.z), w4_2, fma(vec4(s.y), w4_1, fma(vec4(s.x), w4_0, ta))));
           }
           { let s = subgroupBroadcast(v0, 5u);
-            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            ta = fma(vec4(s.w), w5_3, fma(vec4(s.z), w5_2, fma(vec4(s.y), w5_1, fma(vec4(s.x), w5_0, ta))));
           }
           { let s = subgroupBroadcast(v0, 6u);
-            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            ta = fma(vec4(s.w), w6_3, fma(vec4(s.z), w6_2, fma(vec4(s.y), w6_1, fma(vec4(s.x), w6_0, ta))));
           }
           { let s = subgroupBroadcast(v0, 7u);
-            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            ta = fma(vec4(s.w), w7_3, fma(vec4(s.z), w7_2, fma(vec4(s.y), w7_1, fma(vec4(s.x), w7_0, ta))));
           }
           a0 = a0 + ta; }
         { var ta = vec4<f32>(0.0);
           { let s = subgroupBroadcast(v1, 0u);
-            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            ta = fma(vec4(s.w), w0_3, fma(vec4(s.z), w0_2, fma(vec4(s.y), w0_1, fma(vec4(s.x), w0_0, ta))));
           }
           { let s = subgroupBroadcast(v1, 1u);
-            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            ta = fma(vec4(s.w), w1_3, fma(vec4(s.z), w1_2, fma(vec4(s.y), w1_1, fma(vec4(s.x), w1_0, ta))));
           }
           { let s = subgroupBroadcast(v1, 2u);
-            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            ta = fma(vec4(s.w), w2_3, fma(vec4(s.z), w2_2, fma(vec4(s.y), w2_1, fma(vec4(s.x), w2_0, ta))));
           }
           { let s = subgroupBroadcast(v1, 3u);
-            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            ta = fma(vec4(s.w), w3_3, fma(vec4(s.z), w3_2, fma(vec4(s.y), w3_1, fma(vec4(s.x), w3_0, ta))));
           }
           { let s = subgroupBroadcast(v1, 4u);
-            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            ta = fma(vec4(s.w), w4_3, fma(vec4(s.z), w4_2, fma(vec4(s.y), w4_1, fma(vec4(s.x), w4_0, ta))));
           }
           { let s = subgroupBroadcast(v1, 5u);
-            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            ta = fma(vec4(s.w), w5_3, fma(vec4(s.z), w5_2, fma(vec4(s.y), w5_1, fma(vec4(s.x), w5_0, ta))));
           }
           { let s = subgroupBroadcast(v1, 6u);
-            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            ta = fma(vec4(s.w), w6_3, fma(vec4(s.z), w6_2, fma(vec4(s.y), w6_1, fma(vec4(s.x), w6_0, ta))));
           }
           { let s = subgroupBroadcast(v1, 7u);
-            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            ta = fma(vec4(s.w), w7_3, fma(vec4(s.z), w7_2, fma(vec4(s.y), w7_1, fma(vec4(s.x), w7_0, ta))));
           }
           a1 = a1 + ta; }
         { var ta = vec4<f32>(0.0);
           { let s = subgroupBroadcast(v2, 0u);
-            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            ta = fma(vec4(s.w), w0_3, fma(vec4(s.z), w0_2, fma(vec4(s.y), w0_1, fma(vec4(s.x), w0_0, ta))));
           }
           { let s = subgroupBroadcast(v2, 1u);
-            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            ta = fma(vec4(s.w), w1_3, fma(vec4(s.z), w1_2, fma(vec4(s.y), w1_1, fma(vec4(s.x), w1_0, ta))));
           }
           { let s = subgroupBroadcast(v2, 2u);
-            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            ta = fma(vec4(s.w), w2_3, fma(vec4(s.z), w2_2, fma(vec4(s.y), w2_1, fma(vec4(s.x), w2_0, ta))));
           }
           { let s = subgroupBroadcast(v2, 3u);
-            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            ta = fma(vec4(s.w), w3_3, fma(vec4(s.z), w3_2, fma(vec4(s.y), w3_1, fma(vec4(s.x), w3_0, ta))));
           }
           { let s = subgroupBroadcast(v2, 4u);
-            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            ta = fma(vec4(s.w), w4_3, fma(vec4(s.z), w4_2, fma(vec4(s.y), w4_1, fma(vec4(s.x), w4_0, ta))));
           }
           { let s = subgroupBroadcast(v2, 5u);
-            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            ta = fma(vec4(s.w), w5_3, fma(vec4(s.z), w5_2, fma(vec4(s.y), w5_1, fma(vec4(s.x), w5_0, ta))));
           }
           { let s = subgroupBroadcast(v2, 6u);
-            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            ta = fma(vec4(s.w), w6_3, fma(vec4(s.z), w6_2, fma(vec4(s.y), w6_1, fma(vec4(s.x), w6_0, ta))));
           }
           { let s = subgroupBroadcast(v2, 7u);
-            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            ta = fma(vec4(s.w), w7_3, fma(vec4(s.z), w7_2, fma(vec4(s.y), w7_1, fma(vec4(s.x), w7_0, ta))));
           }
           a2 = a2 + ta; }
         { var ta = vec4<f32>(0.0);
           { let s = subgroupBroadcast(v3, 0u);
-            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            ta = fma(vec4(s.w), w0_3, fma(vec4(s.z), w0_2, fma(vec4(s.y), w0_1, fma(vec4(s.x), w0_0, ta))));
           }
           { let s = subgroupBroadcast(v3, 1u);
-            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            ta = fma(vec4(s.w), w1_3, fma(vec4(s.z), w1_2, fma(vec4(s.y), w1_1, fma(vec4(s.x), w1_0, ta))));
           }
           { let s = subgroupBroadcast(v3, 2u);
-            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            ta = fma(vec4(s.w), w2_3, fma(vec4(s.z), w2_2, fma(vec4(s.y), w2_1, fma(vec4(s.x), w2_0, ta))));
           }
           { let s = subgroupBroadcast(v3, 3u);
-            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            ta = fma(vec4(s.w), w3_3, fma(vec4(s.z), w3_2, fma(vec4(s.y), w3_1, fma(vec4(s.x), w3_0, ta))));
           }
           { let s = subgroupBroadcast(v3, 4u);
-            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            ta = fma(vec4(s.w), w4_3, fma(vec4(s.z), w4_2, fma(vec4(s.y), w4_1, fma(vec4(s.x), w4_0, ta))));
           }
           { let s = subgroupBroadcast(v3, 5u);
-            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            ta = fma(vec4(s.w), w5_3, fma(vec4(s.z), w5_2, fma(vec4(s.y), w5_1, fma(vec4(s.x), w5_0, ta))));
           }
           { let s = subgroupBroadcast(v3, 6u);
-            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            ta = fma(vec4(s.w), w6_3, fma(vec4(s.z), w6_2, fma(vec4(s.y), w6_1, fma(vec4(s.x), w6_0, ta))));
           }
           { let s = subgroupBroadcast(v3, 7u);
-            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            ta = fma(vec4(s.w), w7_3, fma(vec4(s.z), w7_2, fma(vec4(s.y), w7_1, fma(vec4(s.x), w7_0, ta))));
           }
           a3 = a3 + ta; }
         { var ta = vec4<f32>(0.0);
           { let s = subgroupBroadcast(v4, 0u);
-            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            ta = fma(vec4(s.w), w0_3, fma(vec4(s.z), w0_2, fma(vec4(s.y), w0_1, fma(vec4(s.x), w0_0, ta))));
           }
           { let s = subgroupBroadcast(v4, 1u);
-            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            ta = fma(vec4(s.w), w1_3, fma(vec4(s.z), w1_2, fma(vec4(s.y), w1_1, fma(vec4(s.x), w1_0, ta))));
           }
           { let s = subgroupBroadcast(v4, 2u);
-            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            ta = fma(vec4(s.w), w2_3, fma(vec4(s.z), w2_2, fma(vec4(s.y), w2_1, fma(vec4(s.x), w2_0, ta))));
           }
           { let s = subgroupBroadcast(v4, 3u);
-            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            ta = fma(vec4(s.w), w3_3, fma(vec4(s.z), w3_2, fma(vec4(s.y), w3_1, fma(vec4(s.x), w3_0, ta))));
           }
           { let s = subgroupBroadcast(v4, 4u);
-            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            ta = fma(vec4(s.w), w4_3, fma(vec4(s.z), w4_2, fma(vec4(s.y), w4_1, fma(vec4(s.x), w4_0, ta))));
           }
           { let s = subgroupBroadcast(v4, 5u);
-            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            ta = fma(vec4(s.w), w5_3, fma(vec4(s.z), w5_2, fma(vec4(s.y), w5_1, fma(vec4(s.x), w5_0, ta))));
           }
           { let s = subgroupBroadcast(v4, 6u);
-            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            ta = fma(vec4(s.w), w6_3, fma(vec4(s.z), w6_2, fma(vec4(s.y), w6_1, fma(vec4(s.x), w6_0, ta))));
           }
           { let s = subgroupBroadcast(v4, 7u);
-            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            ta = fma(vec4(s.w), w7_3, fma(vec4(s.z), w7_2, fma(vec4(s.y), w7_1, fma(vec4(s.x), w7_0, ta))));
           }
           a4 = a4 + ta; }
         { var ta = vec4<f32>(0.0);
           { let s = subgroupBroadcast(v5, 0u);
-            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            ta = fma(vec4(s.w), w0_3, fma(vec4(s.z), w0_2, fma(vec4(s.y), w0_1, fma(vec4(s.x), w0_0, ta))));
           }
           { let s = subgroupBroadcast(v5, 1u);
-            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            ta = fma(vec4(s.w), w1_3, fma(vec4(s.z), w1_2, fma(vec4(s.y), w1_1, fma(vec4(s.x), w1_0, ta))));
           }
           { let s = subgroupBroadcast(v5, 2u);
-            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            ta = fma(vec4(s.w), w2_3, fma(vec4(s.z), w2_2, fma(vec4(s.y), w2_1, fma(vec4(s.x), w2_0, ta))));
           }
           { let s = subgroupBroadcast(v5, 3u);
-            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            ta = fma(vec4(s.w), w3_3, fma(vec4(s.z), w3_2, fma(vec4(s.y), w3_1, fma(vec4(s.x), w3_0, ta))));
           }
           { let s = subgroupBroadcast(v5, 4u);
-            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            ta = fma(vec4(s.w), w4_3, fma(vec4(s.z), w4_2, fma(vec4(s.y), w4_1, fma(vec4(s.x), w4_0, ta))));
           }
           { let s = subgroupBroadcast(v5, 5u);
-            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            ta = fma(vec4(s.w), w5_3, fma(vec4(s.z), w5_2, fma(vec4(s.y), w5_1, fma(vec4(s.x), w5_0, ta))));
           }
           { let s = subgroupBroadcast(v5, 6u);
-            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            ta = fma(vec4(s.w), w6_3, fma(vec4(s.z), w6_2, fma(vec4(s.y), w6_1, fma(vec4(s.x), w6_0, ta))));
           }
           { let s = subgroupBroadcast(v5, 7u);
-            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            ta = fma(vec4(s.w), w7_3, fma(vec4(s.z), w7_2, fma(vec4(s.y), w7_1, fma(vec4(s.x), w7_0, ta))));
           }
           a5 = a5 + ta; }
         { var ta = vec4<f32>(0.0);
           { let s = subgroupBroadcast(v6, 0u);
-            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            ta = fma(vec4(s.w), w0_3, fma(vec4(s.z), w0_2, fma(vec4(s.y), w0_1, fma(vec4(s.x), w0_0, ta))));
           }
           { let s = subgroupBroadcast(v6, 1u);
-            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            ta = fma(vec4(s.w), w1_3, fma(vec4(s.z), w1_2, fma(vec4(s.y), w1_1, fma(vec4(s.x), w1_0, ta))));
           }
           { let s = subgroupBroadcast(v6, 2u);
-            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            ta = fma(vec4(s.w), w2_3, fma(vec4(s.z), w2_2, fma(vec4(s.y), w2_1, fma(vec4(s.x), w2_0, ta))));
           }
           { let s = subgroupBroadcast(v6, 3u);
-            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            ta = fma(vec4(s.w), w3_3, fma(vec4(s.z), w3_2, fma(vec4(s.y), w3_1, fma(vec4(s.x), w3_0, ta))));
           }
           { let s = subgroupBroadcast(v6, 4u);
-            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            ta = fma(vec4(s.w), w4_3, fma(vec4(s.z), w4_2, fma(vec4(s.y), w4_1, fma(vec4(s.x), w4_0, ta))));
           }
           { let s = subgroupBroadcast(v6, 5u);
-            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            ta = fma(vec4(s.w), w5_3, fma(vec4(s.z), w5_2, fma(vec4(s.y), w5_1, fma(vec4(s.x), w5_0, ta))));
           }
           { let s = subgroupBroadcast(v6, 6u);
-            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            ta = fma(vec4(s.w), w6_3, fma(vec4(s.z), w6_2, fma(vec4(s.y), w6_1, fma(vec4(s.x), w6_0, ta))));
           }
           { let s = subgroupBroadcast(v6, 7u);
-            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            ta = fma(vec4(s.w), w7_3, fma(vec4(s.z), w7_2, fma(vec4(s.y), w7_1, fma(vec4(s.x), w7_0, ta))));
           }
           a6 = a6 + ta; }
         { var ta = vec4<f32>(0.0);
           { let s = subgroupBroadcast(v7, 0u);
-            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            ta = fma(vec4(s.w), w0_3, fma(vec4(s.z), w0_2, fma(vec4(s.y), w0_1, fma(vec4(s.x), w0_0, ta))));
           }
           { let s = subgroupBroadcast(v7, 1u);
-            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            ta = fma(vec4(s.w), w1_3, fma(vec4(s.z), w1_2, fma(vec4(s.y), w1_1, fma(vec4(s.x), w1_0, ta))));
           }
           { let s = subgroupBroadcast(v7, 2u);
-            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            ta = fma(vec4(s.w), w2_3, fma(vec4(s.z), w2_2, fma(vec4(s.y), w2_1, fma(vec4(s.x), w2_0, ta))));
           }
           { let s = subgroupBroadcast(v7, 3u);
-            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            ta = fma(vec4(s.w), w3_3, fma(vec4(s.z), w3_2, fma(vec4(s.y), w3_1, fma(vec4(s.x), w3_0, ta))));
           }
           { let s = subgroupBroadcast(v7, 4u);
-            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            ta = fma(vec4(s.w), w4_3, fma(vec4(s.z), w4_2, fma(vec4(s.y), w4_1, fma(vec4(s.x), w4_0, ta))));
           }
           { let s = subgroupBroadcast(v7, 5u);
-            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            ta = fma(vec4(s.w), w5_3, fma(vec4(s.z), w5_2, fma(vec4(s.y), w5_1, fma(vec4(s.x), w5_0, ta))));
           }
           { let s = subgroupBroadcast(v7, 6u);
-            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            ta = fma(vec4(s.w), w6_3, fma(vec4(s.z), w6_2, fma(vec4(s.y), w6_1, fma(vec4(s.x), w6_0, ta))));
           }
           { let s = subgroupBroadcast(v7, 7u);
-            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            ta = fma(vec4(s.w), w7_3, fma(vec4(s.z), w7_2, fma(vec4(s.y), w7_1, fma(vec4(s.x), w7_0, ta))));
           }
           a7 = a7 + ta; }
         { var ta = vec4<f32>(0.0);
           { let s = subgroupBroadcast(v8, 0u);
-            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            ta = fma(vec4(s.w), w0_3, fma(vec4(s.z), w0_2, fma(vec4(s.y), w0_1, fma(vec4(s.x), w0_0, ta))));
           }
           { let s = subgroupBroadcast(v8, 1u);
-            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            ta = fma(vec4(s.w), w1_3, fma(vec4(s.z), w1_2, fma(vec4(s.y), w1_1, fma(vec4(s.x), w1_0, ta))));
           }
           { let s = subgroupBroadcast(v8, 2u);
-            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            ta = fma(vec4(s.w), w2_3, fma(vec4(s.z), w2_2, fma(vec4(s.y), w2_1, fma(vec4(s.x), w2_0, ta))));
           }
           { let s = subgroupBroadcast(v8, 3u);
-            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            ta = fma(vec4(s.w), w3_3, fma(vec4(s.z), w3_2, fma(vec4(s.y), w3_1, fma(vec4(s.x), w3_0, ta))));
           }
           { let s = subgroupBroadcast(v8, 4u);
-            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            ta = fma(vec4(s.w), w4_3, fma(vec4(s.z), w4_2, fma(vec4(s.y), w4_1, fma(vec4(s.x), w4_0, ta))));
           }
           { let s = subgroupBroadcast(v8, 5u);
-            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            ta = fma(vec4(s.w), w5_3, fma(vec4(s.z), w5_2, fma(vec4(s.y), w5_1, fma(vec4(s.x), w5_0, ta))));
           }
           { let s = subgroupBroadcast(v8, 6u);
-            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            ta = fma(vec4(s.w), w6_3, fma(vec4(s.z), w6_2, fma(vec4(s.y), w6_1, fma(vec4(s.x), w6_0, ta))));
           }
           { let s = subgroupBroadcast(v8, 7u);
-            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            ta = fma(vec4(s.w), w7_3, fma(vec4(s.z), w7_2, fma(vec4(s.y), w7_1, fma(vec4(s.x), w7_0, ta))));
           }
           a8 = a8 + ta; }
         { var ta = vec4<f32>(0.0);
           { let s = subgroupBroadcast(v9, 0u);
-            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            ta = fma(vec4(s.w), w0_3, fma(vec4(s.z), w0_2, fma(vec4(s.y), w0_1, fma(vec4(s.x), w0_0, ta))));
           }
           { let s = subgroupBroadcast(v9, 1u);
-            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            ta = fma(vec4(s.w), w1_3, fma(vec4(s.z), w1_2, fma(vec4(s.y), w1_1, fma(vec4(s.x), w1_0, ta))));
           }
           { let s = subgroupBroadcast(v9, 2u);
-            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            ta = fma(vec4(s.w), w2_3, fma(vec4(s.z), w2_2, fma(vec4(s.y), w2_1, fma(vec4(s.x), w2_0, ta))));
           }
           { let s = subgroupBroadcast(v9, 3u);
-            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            ta = fma(vec4(s.w), w3_3, fma(vec4(s.z), w3_2, fma(vec4(s.y), w3_1, fma(vec4(s.x), w3_0, ta))));
           }
           { let s = subgroupBroadcast(v9, 4u);
-            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            ta = fma(vec4(s.w), w4_3, fma(vec4(s.z), w4_2, fma(vec4(s.y), w4_1, fma(vec4(s.x), w4_0, ta))));
           }
           { let s = subgroupBroadcast(v9, 5u);
-            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            ta = fma(vec4(s.w), w5_3, fma(vec4(s.z), w5_2, fma(vec4(s.y), w5_1, fma(vec4(s.x), w5_0, ta))));
           }
           { let s = subgroupBroadcast(v9, 6u);
-            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            ta = fma(vec4(s.w), w6_3, fma(vec4(s.z), w6_2, fma(vec4(s.y), w6_1, fma(vec4(s.x), w6_0, ta))));
           }
           { let s = subgroupBroadcast(v9, 7u);
-            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            ta = fma(vec4(s.w), w7_3, fma(vec4(s.z), w7_2, fma(vec4(s.y), w7_1, fma(vec4(s.x), w7_0, ta))));
           }
           a9 = a9 + ta; }
         { var ta = vec4<f32>(0.0);
           { let s = subgroupBroadcast(v10, 0u);
-            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            ta = fma(vec4(s.w), w0_3, fma(vec4(s.z), w0_2, fma(vec4(s.y), w0_1, fma(vec4(s.x), w0_0, ta))));
           }
           { let s = subgroupBroadcast(v10, 1u);
-            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            ta = fma(vec4(s.w), w1_3, fma(vec4(s.z), w1_2, fma(vec4(s.y), w1_1, fma(vec4(s.x), w1_0, ta))));
           }
           { let s = subgroupBroadcast(v10, 2u);
-            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            ta = fma(vec4(s.w), w2_3, fma(vec4(s.z), w2_2, fma(vec4(s.y), w2_1, fma(vec4(s.x), w2_0, ta))));
           }
           { let s = subgroupBroadcast(v10, 3u);
-            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            ta = fma(vec4(s.w), w3_3, fma(vec4(s.z), w3_2, fma(vec4(s.y), w3_1, fma(vec4(s.x), w3_0, ta))));
           }
           { let s = subgroupBroadcast(v10, 4u);
-            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            ta = fma(vec4(s.w), w4_3, fma(vec4(s.z), w4_2, fma(vec4(s.y), w4_1, fma(vec4(s.x), w4_0, ta))));
           }
           { let s = subgroupBroadcast(v10, 5u);
-            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            ta = fma(vec4(s.w), w5_3, fma(vec4(s.z), w5_2, fma(vec4(s.y), w5_1, fma(vec4(s.x), w5_0, ta))));
           }
           { let s = subgroupBroadcast(v10, 6u);
-            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            ta = fma(vec4(s.w), w6_3, fma(vec4(s.z), w6_2, fma(vec4(s.y), w6_1, fma(vec4(s.x), w6_0, ta))));
           }
           { let s = subgroupBroadcast(v10, 7u);
-            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            ta = fma(vec4(s.w), w7_3, fma(vec4(s.z), w7_2, fma(vec4(s.y), w7_1, fma(vec4(s.x), w7_0, ta))));
           }
           a10 = a10 + ta; }
         { var ta = vec4<f32>(0.0);
           { let s = subgroupBroadcast(v11, 0u);
-            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            ta = fma(vec4(s.w), w0_3, fma(vec4(s.z), w0_2, fma(vec4(s.y), w0_1, fma(vec4(s.x), w0_0, ta))));
           }
           { let s = subgroupBroadcast(v11, 1u);
-            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            ta = fma(vec4(s.w), w1_3, fma(vec4(s.z), w1_2, fma(vec4(s.y), w1_1, fma(vec4(s.x), w1_0, ta))));
           }
           { let s = subgroupBroadcast(v11, 2u);
-            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            ta = fma(vec4(s.w), w2_3, fma(vec4(s.z), w2_2, fma(vec4(s.y), w2_1, fma(vec4(s.x), w2_0, ta))));
           }
           { let s = subgroupBroadcast(v11, 3u);
-            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            ta = fma(vec4(s.w), w3_3, fma(vec4(s.z), w3_2, fma(vec4(s.y), w3_1, fma(vec4(s.x), w3_0, ta))));
           }
           { let s = subgroupBroadcast(v11, 4u);
-            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            ta = fma(vec4(s.w), w4_3, fma(vec4(s.z), w4_2, fma(vec4(s.y), w4_1, fma(vec4(s.x), w4_0, ta))));
           }
           { let s = subgroupBroadcast(v11, 5u);
-            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            ta = fma(vec4(s.w), w5_3, fma(vec4(s.z), w5_2, fma(vec4(s.y), w5_1, fma(vec4(s.x), w5_0, ta))));
           }
           { let s = subgroupBroadcast(v11, 6u);
-            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            ta = fma(vec4(s.w), w6_3, fma(vec4(s.z), w6_2, fma(vec4(s.y), w6_1, fma(vec4(s.x), w6_0, ta))));
           }
           { let s = subgroupBroadcast(v11, 7u);
-            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            ta = fma(vec4(s.w), w7_3, fma(vec4(s.z), w7_2, fma(vec4(s.y), w7_1, fma(vec4(s.x), w7_0, ta))));
           }
           a11 = a11 + ta; }
         { var ta = vec4<f32>(0.0);
           { let s = subgroupBroadcast(v12, 0u);
-            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            ta = fma(vec4(s.w), w0_3, fma(vec4(s.z), w0_2, fma(vec4(s.y), w0_1, fma(vec4(s.x), w0_0, ta))));
           }
           { let s = subgroupBroadcast(v12, 1u);
-            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            ta = fma(vec4(s.w), w1_3, fma(vec4(s.z), w1_2, fma(vec4(s.y), w1_1, fma(vec4(s.x), w1_0, ta))));
           }
           { let s = subgroupBroadcast(v12, 2u);
-            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            ta = fma(vec4(s.w), w2_3, fma(vec4(s.z), w2_2, fma(vec4(s.y), w2_1, fma(vec4(s.x), w2_0, ta))));
           }
           { let s = subgroupBroadcast(v12, 3u);
-            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            ta = fma(vec4(s.w), w3_3, fma(vec4(s.z), w3_2, fma(vec4(s.y), w3_1, fma(vec4(s.x), w3_0, ta))));
           }
           { let s = subgroupBroadcast(v12, 4u);
-            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            ta = fma(vec4(s.w), w4_3, fma(vec4(s.z), w4_2, fma(vec4(s.y), w4_1, fma(vec4(s.x), w4_0, ta))));
           }
           { let s = subgroupBroadcast(v12, 5u);
-            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            ta = fma(vec4(s.w), w5_3, fma(vec4(s.z), w5_2, fma(vec4(s.y), w5_1, fma(vec4(s.x), w5_0, ta))));
           }
           { let s = subgroupBroadcast(v12, 6u);
-            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            ta = fma(vec4(s.w), w6_3, fma(vec4(s.z), w6_2, fma(vec4(s.y), w6_1, fma(vec4(s.x), w6_0, ta))));
           }
           { let s = subgroupBroadcast(v12, 7u);
-            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            ta = fma(vec4(s.w), w7_3, fma(vec4(s.z), w7_2, fma(vec4(s.y), w7_1, fma(vec4(s.x), w7_0, ta))));
           }
           a12 = a12 + ta; }
         { var ta = vec4<f32>(0.0);
           { let s = subgroupBroadcast(v13, 0u);
-            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            ta = fma(vec4(s.w), w0_3, fma(vec4(s.z), w0_2, fma(vec4(s.y), w0_1, fma(vec4(s.x), w0_0, ta))));
           }
           { let s = subgroupBroadcast(v13, 1u);
-            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            ta = fma(vec4(s.w), w1_3, fma(vec4(s.z), w1_2, fma(vec4(s.y), w1_1, fma(vec4(s.x), w1_0, ta))));
           }
           { let s = subgroupBroadcast(v13, 2u);
-            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            ta = fma(vec4(s.w), w2_3, fma(vec4(s.z), w2_2, fma(vec4(s.y), w2_1, fma(vec4(s.x), w2_0, ta))));
           }
           { let s = subgroupBroadcast(v13, 3u);
-            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            ta = fma(vec4(s.w), w3_3, fma(vec4(s.z), w3_2, fma(vec4(s.y), w3_1, fma(vec4(s.x), w3_0, ta))));
           }
           { let s = subgroupBroadcast(v13, 4u);
-            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            ta = fma(vec4(s.w), w4_3, fma(vec4(s.z), w4_2, fma(vec4(s.y), w4_1, fma(vec4(s.x), w4_0, ta))));
           }
           { let s = subgroupBroadcast(v13, 5u);
-            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            ta = fma(vec4(s.w), w5_3, fma(vec4(s.z), w5_2, fma(vec4(s.y), w5_1, fma(vec4(s.x), w5_0, ta))));
           }
           { let s = subgroupBroadcast(v13, 6u);
-            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            ta = fma(vec4(s.w), w6_3, fma(vec4(s.z), w6_2, fma(vec4(s.y), w6_1, fma(vec4(s.x), w6_0, ta))));
           }
           { let s = subgroupBroadcast(v13, 7u);
-            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            ta = fma(vec4(s.w), w7_3, fma(vec4(s.z), w7_2, fma(vec4(s.y), w7_1, fma(vec4(s.x), w7_0, ta))));
           }
           a13 = a13 + ta; }
         { var ta = vec4<f32>(0.0);
           { let s = subgroupBroadcast(v14, 0u);
-            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            ta = fma(vec4(s.w), w0_3, fma(vec4(s.z), w0_2, fma(vec4(s.y), w0_1, fma(vec4(s.x), w0_0, ta))));
           }
           { let s = subgroupBroadcast(v14, 1u);
-            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            ta = fma(vec4(s.w), w1_3, fma(vec4(s.z), w1_2, fma(vec4(s.y), w1_1, fma(vec4(s.x), w1_0, ta))));
           }
           { let s = subgroupBroadcast(v14, 2u);
-            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            ta = fma(vec4(s.w), w2_3, fma(vec4(s.z), w2_2, fma(vec4(s.y), w2_1, fma(vec4(s.x), w2_0, ta))));
           }
           { let s = subgroupBroadcast(v14, 3u);
-            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            ta = fma(vec4(s.w), w3_3, fma(vec4(s.z), w3_2, fma(vec4(s.y), w3_1, fma(vec4(s.x), w3_0, ta))));
           }
           { let s = subgroupBroadcast(v14, 4u);
-            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            ta = fma(vec4(s.w), w4_3, fma(vec4(s.z), w4_2, fma(vec4(s.y), w4_1, fma(vec4(s.x), w4_0, ta))));
           }
           { let s = subgroupBroadcast(v14, 5u);
-            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            ta = fma(vec4(s.w), w5_3, fma(vec4(s.z), w5_2, fma(vec4(s.y), w5_1, fma(vec4(s.x), w5_0, ta))));
           }
           { let s = subgroupBroadcast(v14, 6u);
-            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            ta = fma(vec4(s.w), w6_3, fma(vec4(s.z), w6_2, fma(vec4(s.y), w6_1, fma(vec4(s.x), w6_0, ta))));
           }
           { let s = subgroupBroadcast(v14, 7u);
-            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            ta = fma(vec4(s.w), w7_3, fma(vec4(s.z), w7_2, fma(vec4(s.y), w7_1, fma(vec4(s.x), w7_0, ta))));
           }
           a14 = a14 + ta; }
         { var ta = vec4<f32>(0.0);
           { let s = subgroupBroadcast(v15, 0u);
-            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            ta = fma(vec4(s.w), w0_3, fma(vec4(s.z), w0_2, fma(vec4(s.y), w0_1, fma(vec4(s.x), w0_0, ta))));
           }
           { let s = subgroupBroadcast(v15, 1u);
-            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            ta = fma(vec4(s.w), w1_3, fma(vec4(s.z), w1_2, fma(vec4(s.y), w1_1, fma(vec4(s.x), w1_0, ta))));
           }
           { let s = subgroupBroadcast(v15, 2u);
-            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            ta = fma(vec4(s.w), w2_3, fma(vec4(s.z), w2_2, fma(vec4(s.y), w2_1, fma(vec4(s.x), w2_0, ta))));
           }
           { let s = subgroupBroadcast(v15, 3u);
-            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            ta = fma(vec4(s.w), w3_3, fma(vec4(s.z), w3_2, fma(vec4(s.y), w3_1, fma(vec4(s.x), w3_0, ta))));
           }
           { let s = subgroupBroadcast(v15, 4u);
-            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            ta = fma(vec4(s.w), w4_3, fma(vec4(s.z), w4_2, fma(vec4(s.y), w4_1, fma(vec4(s.x), w4_0, ta))));
           }
           { let s = subgroupBroadcast(v15, 5u);
-            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            ta = fma(vec4(s.w), w5_3, fma(vec4(s.z), w5_2, fma(vec4(s.y), w5_1, fma(vec4(s.x), w5_0, ta))));
           }
           { let s = subgroupBroadcast(v15, 6u);
-            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            ta = fma(vec4(s.w), w6_3, fma(vec4(s.z), w6_2, fma(vec4(s.y), w6_1, fma(vec4(s.x), w6_0, ta))));
           }
           { let s = subgroupBroadcast(v15, 7u);
-            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            ta = fma(vec4(s.w), w7_3, fma(vec4(s.z), w7_2, fma(vec4(s.y), w7_1, fma(vec4(s.x), w7_0, ta))));
           }
           a15 = a15 + ta; }
         { var ta = vec4<f32>(0.0);
           { let s = subgroupBroadcast(v16, 0u);
-            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            ta = fma(vec4(s.w), w0_3, fma(vec4(s.z), w0_2, fma(vec4(s.y), w0_1, fma(vec4(s.x), w0_0, ta))));
           }
           { let s = subgroupBroadcast(v16, 1u);
-            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            ta = fma(vec4(s.w), w1_3, fma(vec4(s.z), w1_2, fma(vec4(s.y), w1_1, fma(vec4(s.x), w1_0, ta))));
           }
           { let s = subgroupBroadcast(v16, 2u);
-            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            ta = fma(vec4(s.w), w2_3, fma(vec4(s.z), w2_2, fma(vec4(s.y), w2_1, fma(vec4(s.x), w2_0, ta))));
           }
           { let s = subgroupBroadcast(v16, 3u);
-            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            ta = fma(vec4(s.w), w3_3, fma(vec4(s.z), w3_2, fma(vec4(s.y), w3_1, fma(vec4(s.x), w3_0, ta))));
           }
           { let s = subgroupBroadcast(v16, 4u);
-            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            ta = fma(vec4(s.w), w4_3, fma(vec4(s.z), w4_2, fma(vec4(s.y), w4_1, fma(vec4(s.x), w4_0, ta))));
           }
           { let s = subgroupBroadcast(v16, 5u);
-            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            ta = fma(vec4(s.w), w5_3, fma(vec4(s.z), w5_2, fma(vec4(s.y), w5_1, fma(vec4(s.x), w5_0, ta))));
           }
           { let s = subgroupBroadcast(v16, 6u);
-            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            ta = fma(vec4(s.w), w6_3, fma(vec4(s.z), w6_2, fma(vec4(s.y), w6_1, fma(vec4(s.x), w6_0, ta))));
           }
           { let s = subgroupBroadcast(v16, 7u);
-            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            ta = fma(vec4(s.w), w7_3, fma(vec4(s.z), w7_2, fma(vec4(s.y), w7_1, fma(vec4(s.x), w7_0, ta))));
           }
           a16 = a16 + ta; }
         { var ta = vec4<f32>(0.0);
           { let s = subgroupBroadcast(v17, 0u);
-            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            ta = fma(vec4(s.w), w0_3, fma(vec4(s.z), w0_2, fma(vec4(s.y), w0_1, fma(vec4(s.x), w0_0, ta))));
           }
           { let s = subgroupBroadcast(v17, 1u);
-            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            ta = fma(vec4(s.w), w1_3, fma(vec4(s.z), w1_2, fma(vec4(s.y), w1_1, fma(vec4(s.x), w1_0, ta))));
           }
           { let s = subgroupBroadcast(v17, 2u);
-            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            ta = fma(vec4(s.w), w2_3, fma(vec4(s.z), w2_2, fma(vec4(s.y), w2_1, fma(vec4(s.x), w2_0, ta))));
           }
           { let s = subgroupBroadcast(v17, 3u);
-            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            ta = fma(vec4(s.w), w3_3, fma(vec4(s.z), w3_2, fma(vec4(s.y), w3_1, fma(vec4(s.x), w3_0, ta))));
           }
           { let s = subgroupBroadcast(v17, 4u);
-            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            ta = fma(vec4(s.w), w4_3, fma(vec4(s.z), w4_2, fma(vec4(s.y), w4_1, fma(vec4(s.x), w4_0, ta))));
           }
           { let s = subgroupBroadcast(v17, 5u);
-            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            ta = fma(vec4(s.w), w5_3, fma(vec4(s.z), w5_2, fma(vec4(s.y), w5_1, fma(vec4(s.x), w5_0, ta))));
           }
           { let s = subgroupBroadcast(v17, 6u);
-            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            ta = fma(vec4(s.w), w6_3, fma(vec4(s.z), w6_2, fma(vec4(s.y), w6_1, fma(vec4(s.x), w6_0, ta))));
           }
           { let s = subgroupBroadcast(v17, 7u);
-            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            ta = fma(vec4(s.w), w7_3, fma(vec4(s.z), w7_2, fma(vec4(s.y), w7_1, fma(vec4(s.x), w7_0, ta))));
           }
           a17 = a17 + ta; }
         { var ta = vec4<f32>(0.0);
           { let s = subgroupBroadcast(v18, 0u);
-            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            ta = fma(vec4(s.w), w0_3, fma(vec4(s.z), w0_2, fma(vec4(s.y), w0_1, fma(vec4(s.x), w0_0, ta))));
           }
           { let s = subgroupBroadcast(v18, 1u);
-            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            ta = fma(vec4(s.w), w1_3, fma(vec4(s.z), w1_2, fma(vec4(s.y), w1_1, fma(vec4(s.x), w1_0, ta))));
           }
           { let s = subgroupBroadcast(v18, 2u);
-            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            ta = fma(vec4(s.w), w2_3, fma(vec4(s.z), w2_2, fma(vec4(s.y), w2_1, fma(vec4(s.x), w2_0, ta))));
           }
           { let s = subgroupBroadcast(v18, 3u);
-            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            ta = fma(vec4(s.w), w3_3, fma(vec4(s.z), w3_2, fma(vec4(s.y), w3_1, fma(vec4(s.x), w3_0, ta))));
           }
           { let s = subgroupBroadcast(v18, 4u);
-            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            ta = fma(vec4(s.w), w4_3, fma(vec4(s.z), w4_2, fma(vec4(s.y), w4_1, fma(vec4(s.x), w4_0, ta))));
           }
           { let s = subgroupBroadcast(v18, 5u);
-            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            ta = fma(vec4(s.w), w5_3, fma(vec4(s.z), w5_2, fma(vec4(s.y), w5_1, fma(vec4(s.x), w5_0, ta))));
           }
           { let s = subgroupBroadcast(v18, 6u);
-            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            ta = fma(vec4(s.w), w6_3, fma(vec4(s.z), w6_2, fma(vec4(s.y), w6_1, fma(vec4(s.x), w6_0, ta))));
           }
           { let s = subgroupBroadcast(v18, 7u);
-            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            ta = fma(vec4(s.w), w7_3, fma(vec4(s.z), w7_2, fma(vec4(s.y), w7_1, fma(vec4(s.x), w7_0, ta))));
           }
           a18 = a18 + ta; }
         { var ta = vec4<f32>(0.0);
           { let s = subgroupBroadcast(v19, 0u);
-            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            ta = fma(vec4(s.w), w0_3, fma(vec4(s.z), w0_2, fma(vec4(s.y), w0_1, fma(vec4(s.x), w0_0, ta))));
           }
           { let s = subgroupBroadcast(v19, 1u);
-            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            ta = fma(vec4(s.w), w1_3, fma(vec4(s.z), w1_2, fma(vec4(s.y), w1_1, fma(vec4(s.x), w1_0, ta))));
           }
           { let s = subgroupBroadcast(v19, 2u);
-            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            ta = fma(vec4(s.w), w2_3, fma(vec4(s.z), w2_2, fma(vec4(s.y), w2_1, fma(vec4(s.x), w2_0, ta))));
           }
           { let s = subgroupBroadcast(v19, 3u);
-            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            ta = fma(vec4(s.w), w3_3, fma(vec4(s.z), w3_2, fma(vec4(s.y), w3_1, fma(vec4(s.x), w3_0, ta))));
           }
           { let s = subgroupBroadcast(v19, 4u);
-            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            ta = fma(vec4(s.w), w4_3, fma(vec4(s.z), w4_2, fma(vec4(s.y), w4_1, fma(vec4(s.x), w4_0, ta))));
           }
           { let s = subgroupBroadcast(v19, 5u);
-            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            ta = fma(vec4(s.w), w5_3, fma(vec4(s.z), w5_2, fma(vec4(s.y), w5_1, fma(vec4(s.x), w5_0, ta))));
           }
           { let s = subgroupBroadcast(v19, 6u);
-            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            ta = fma(vec4(s.w), w6_3, fma(vec4(s.z), w6_2, fma(vec4(s.y), w6_1, fma(vec4(s.x), w6_0, ta))));
           }
           { let s = subgroupBroadcast(v19, 7u);
-            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            ta = fma(vec4(s.w), w7_3, fma(vec4(s.z), w7_2, fma(vec4(s.y), w7_1, fma(vec4(s.x), w7_0, ta))));
           }
           a19 = a19 + ta; }
         { var ta = vec4<f32>(0.0);
           { let s = subgroupBroadcast(v20, 0u);
-            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            ta = fma(vec4(s.w), w0_3, fma(vec4(s.z), w0_2, fma(vec4(s.y), w0_1, fma(vec4(s.x), w0_0, ta))));
           }
           { let s = subgroupBroadcast(v20, 1u);
-            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            ta = fma(vec4(s.w), w1_3, fma(vec4(s.z), w1_2, fma(vec4(s.y), w1_1, fma(vec4(s.x), w1_0, ta))));
           }
           { let s = subgroupBroadcast(v20, 2u);
-            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            ta = fma(vec4(s.w), w2_3, fma(vec4(s.z), w2_2, fma(vec4(s.y), w2_1, fma(vec4(s.x), w2_0, ta))));
           }
           { let s = subgroupBroadcast(v20, 3u);
-            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            ta = fma(vec4(s.w), w3_3, fma(vec4(s.z), w3_2, fma(vec4(s.y), w3_1, fma(vec4(s.x), w3_0, ta))));
           }
           { let s = subgroupBroadcast(v20, 4u);
-            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            ta = fma(vec4(s.w), w4_3, fma(vec4(s.z), w4_2, fma(vec4(s.y), w4_1, fma(vec4(s.x), w4_0, ta))));
           }
           { let s = subgroupBroadcast(v20, 5u);
-            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            ta = fma(vec4(s.w), w5_3, fma(vec4(s.z), w5_2, fma(vec4(s.y), w5_1, fma(vec4(s.x), w5_0, ta))));
           }
           { let s = subgroupBroadcast(v20, 6u);
-            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            ta = fma(vec4(s.w), w6_3, fma(vec4(s.z), w6_2, fma(vec4(s.y), w6_1, fma(vec4(s.x), w6_0, ta))));
           }
           { let s = subgroupBroadcast(v20, 7u);
-            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            ta = fma(vec4(s.w), w7_3, fma(vec4(s.z), w7_2, fma(vec4(s.y), w7_1, fma(vec4(s.x), w7_0, ta))));
           }
           a20 = a20 + ta; }
         { var ta = vec4<f32>(0.0);
           { let s = subgroupBroadcast(v21, 0u);
-            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            ta = fma(vec4(s.w), w0_3, fma(vec4(s.z), w0_2, fma(vec4(s.y), w0_1, fma(vec4(s.x), w0_0, ta))));
           }
           { let s = subgroupBroadcast(v21, 1u);
-            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            ta = fma(vec4(s.w), w1_3, fma(vec4(s.z), w1_2, fma(vec4(s.y), w1_1, fma(vec4(s.x), w1_0, ta))));
           }
           { let s = subgroupBroadcast(v21, 2u);
-            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            ta = fma(vec4(s.w), w2_3, fma(vec4(s.z), w2_2, fma(vec4(s.y), w2_1, fma(vec4(s.x), w2_0, ta))));
           }
           { let s = subgroupBroadcast(v21, 3u);
-            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            ta = fma(vec4(s.w), w3_3, fma(vec4(s.z), w3_2, fma(vec4(s.y), w3_1, fma(vec4(s.x), w3_0, ta))));
           }
           { let s = subgroupBroadcast(v21, 4u);
-            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            ta = fma(vec4(s.w), w4_3, fma(vec4(s.z), w4_2, fma(vec4(s.y), w4_1, fma(vec4(s.x), w4_0, ta))));
           }
           { let s = subgroupBroadcast(v21, 5u);
-            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            ta = fma(vec4(s.w), w5_3, fma(vec4(s.z), w5_2, fma(vec4(s.y), w5_1, fma(vec4(s.x), w5_0, ta))));
           }
           { let s = subgroupBroadcast(v21, 6u);
-            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            ta = fma(vec4(s.w), w6_3, fma(vec4(s.z), w6_2, fma(vec4(s.y), w6_1, fma(vec4(s.x), w6_0, ta))));
           }
           { let s = subgroupBroadcast(v21, 7u);
-            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            ta = fma(vec4(s.w), w7_3, fma(vec4(s.z), w7_2, fma(vec4(s.y), w7_1, fma(vec4(s.x), w7_0, ta))));
           }
           a21 = a21 + ta; }
         { var ta = vec4<f32>(0.0);
           { let s = subgroupBroadcast(v22, 0u);
-            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            ta = fma(vec4(s.w), w0_3, fma(vec4(s.z), w0_2, fma(vec4(s.y), w0_1, fma(vec4(s.x), w0_0, ta))));
           }
           { let s = subgroupBroadcast(v22, 1u);
-            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            ta = fma(vec4(s.w), w1_3, fma(vec4(s.z), w1_2, fma(vec4(s.y), w1_1, fma(vec4(s.x), w1_0, ta))));
           }
           { let s = subgroupBroadcast(v22, 2u);
-            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            ta = fma(vec4(s.w), w2_3, fma(vec4(s.z), w2_2, fma(vec4(s.y), w2_1, fma(vec4(s.x), w2_0, ta))));
           }
           { let s = subgroupBroadcast(v22, 3u);
-            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            ta = fma(vec4(s.w), w3_3, fma(vec4(s.z), w3_2, fma(vec4(s.y), w3_1, fma(vec4(s.x), w3_0, ta))));
           }
           { let s = subgroupBroadcast(v22, 4u);
-            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            ta = fma(vec4(s.w), w4_3, fma(vec4(s.z), w4_2, fma(vec4(s.y), w4_1, fma(vec4(s.x), w4_0, ta))));
           }
           { let s = subgroupBroadcast(v22, 5u);
-            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            ta = fma(vec4(s.w), w5_3, fma(vec4(s.z), w5_2, fma(vec4(s.y), w5_1, fma(vec4(s.x), w5_0, ta))));
           }
           { let s = subgroupBroadcast(v22, 6u);
-            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            ta = fma(vec4(s.w), w6_3, fma(vec4(s.z), w6_2, fma(vec4(s.y), w6_1, fma(vec4(s.x), w6_0, ta))));
           }
           { let s = subgroupBroadcast(v22, 7u);
-            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            ta = fma(vec4(s.w), w7_3, fma(vec4(s.z), w7_2, fma(vec4(s.y), w7_1, fma(vec4(s.x), w7_0, ta))));
           }
           a22 = a22 + ta; }
         { var ta = vec4<f32>(0.0);
           { let s = subgroupBroadcast(v23, 0u);
-            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            ta = fma(vec4(s.w), w0_3, fma(vec4(s.z), w0_2, fma(vec4(s.y), w0_1, fma(vec4(s.x), w0_0, ta))));
           }
           { let s = subgroupBroadcast(v23, 1u);
-            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            ta = fma(vec4(s.w), w1_3, fma(vec4(s.z), w1_2, fma(vec4(s.y), w1_1, fma(vec4(s.x), w1_0, ta))));
           }
           { let s = subgroupBroadcast(v23, 2u);
-            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            ta = fma(vec4(s.w), w2_3, fma(vec4(s.z), w2_2, fma(vec4(s.y), w2_1, fma(vec4(s.x), w2_0, ta))));
           }
           { let s = subgroupBroadcast(v23, 3u);
-            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            ta = fma(vec4(s.w), w3_3, fma(vec4(s.z), w3_2, fma(vec4(s.y), w3_1, fma(vec4(s.x), w3_0, ta))));
           }
           { let s = subgroupBroadcast(v23, 4u);
-            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            ta = fma(vec4(s.w), w4_3, fma(vec4(s.z), w4_2, fma(vec4(s.y), w4_1, fma(vec4(s.x), w4_0, ta))));
           }
           { let s = subgroupBroadcast(v23, 5u);
-            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            ta = fma(vec4(s.w), w5_3, fma(vec4(s.z), w5_2, fma(vec4(s.y), w5_1, fma(vec4(s.x), w5_0, ta))));
           }
           { let s = subgroupBroadcast(v23, 6u);
-            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            ta = fma(vec4(s.w), w6_3, fma(vec4(s.z), w6_2, fma(vec4(s.y), w6_1, fma(vec4(s.x), w6_0, ta))));
           }
           { let s = subgroupBroadcast(v23, 7u);
-            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            ta = fma(vec4(s.w), w7_3, fma(vec4(s.z), w7_2, fma(vec4(s.y), w7_1, fma(vec4(s.x), w7_0, ta))));
           }
           a23 = a23 + ta; }
     }

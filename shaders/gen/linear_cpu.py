@@ -120,13 +120,14 @@ def unpack_h16(p, ind):
     p(f"{ind}let h0 = h16x8(q0, true); let h1 = h16x8(q1, true); let h2 = h16x8(q2, true); let h3 = h16x8(q3, true);")
 
 
-def accumulate(p, ind, r, s, h16):
-    """Row r's block sums += x values s (a vec4 over k) times the block's weights."""
+def accumulate(p, ind, r, s, h16, w=""):
+    """Row r's block sums (ta{r}, tb{r}) += x values s (a vec4 over k) times the weights of 4
+    values of k: l{w}0..3 and h{w}0..3 (16-bit), or w{w}0..3 (f32)."""
     if h16:
-        p(f"{ind}ta{r} = {fma4(f'ta{r}', s, 'l')};")
-        p(f"{ind}tb{r} = {fma4(f'tb{r}', s, 'h')};")
+        p(f"{ind}ta{r} = {fma4(f'ta{r}', s, f'l{w}')};")
+        p(f"{ind}tb{r} = {fma4(f'tb{r}', s, f'h{w}')};")
     else:
-        p(f"{ind}ta{r} = {fma4(f'ta{r}', s, 'w')};")
+        p(f"{ind}ta{r} = {fma4(f'ta{r}', s, f'w{w}')};")
 
 
 def open_block(p, ind, rows, h16):
@@ -376,37 +377,31 @@ def tex_kernel(dtype, rows):
                     p(f"        let q{l}_{i} = textureLoad(WH, vec2<i32>(kk{l} + {i}, qi));"
                       f" let l{l}_{i} = h16x8(q{l}_{i}, false); let h{l}_{i} = h16x8(q{l}_{i}, true);")
                 else:
-                    p(f"        let l{l}_{i} = textureLoad(WT, vec2<i32>(kk{l} + {i}, qi));")
+                    p(f"        let w{l}_{i} = textureLoad(WT, vec2<i32>(kk{l} + {i}, qi));")
         for r in range(rows):
             p("        { var ta = vec4<f32>(0.0);" + (" var tb = vec4<f32>(0.0);" if h16 else ""))
             for l in range(8):
                 p(f"          {{ let s = subgroupBroadcast(v{r}, {l}u);")
-                p(f"            ta = {fma4('ta', 's', f'l{l}_')};")
-                if h16:
-                    p(f"            tb = {fma4('tb', 's', f'h{l}_')};")
+                accumulate(p, "            ", "", "s", h16, f"{l}_")
                 p("          }")
             p(f"          a{r} = a{r} + ta;" + (f" b{r} = b{r} + tb;" if h16 else "") + " }")
-        p("    }")
-        for r in range(rows):
-            p(f"    store4(r0 + {r}u, q * {cols}u, a{r});" + (f" store4(r0 + {r}u, q * 8u + 4u, b{r});" if h16 else ""))
-        p("}")
-        return "\n".join(o) + "\n"
-    open_block(p, "        ", rows, h16)
-    for l in range(8):
-        p(f"        // k = 32 kb + {4 * l} .. {4 * l + 3}: lane {l}'s x values")
-        p(f"        {{ let kk = i32(kb * 32u + {4 * l}u);")
-        if h16:
-            p("          let q0 = textureLoad(WH, vec2<i32>(kk, qi)); let q1 = textureLoad(WH, vec2<i32>(kk + 1, qi));")
-            p("          let q2 = textureLoad(WH, vec2<i32>(kk + 2, qi)); let q3 = textureLoad(WH, vec2<i32>(kk + 3, qi));")
-            unpack_h16(p, "          ")
-        else:
-            p("          let w0 = textureLoad(WT, vec2<i32>(kk, qi)); let w1 = textureLoad(WT, vec2<i32>(kk + 1, qi));")
-            p("          let w2 = textureLoad(WT, vec2<i32>(kk + 2, qi)); let w3 = textureLoad(WT, vec2<i32>(kk + 3, qi));")
-        for r in range(rows):
-            p(f"          let s{r} = subgroupBroadcast(v{r}, {l}u);")
-            accumulate(p, "          ", r, f"s{r}", h16)
-        p("        }")
-    close_block(p, "        ", rows, h16)
+    else:
+        open_block(p, "        ", rows, h16)
+        for l in range(8):
+            p(f"        // k = 32 kb + {4 * l} .. {4 * l + 3}: lane {l}'s x values")
+            p(f"        {{ let kk = i32(kb * 32u + {4 * l}u);")
+            if h16:
+                p("          let q0 = textureLoad(WH, vec2<i32>(kk, qi)); let q1 = textureLoad(WH, vec2<i32>(kk + 1, qi));")
+                p("          let q2 = textureLoad(WH, vec2<i32>(kk + 2, qi)); let q3 = textureLoad(WH, vec2<i32>(kk + 3, qi));")
+                unpack_h16(p, "          ")
+            else:
+                p("          let w0 = textureLoad(WT, vec2<i32>(kk, qi)); let w1 = textureLoad(WT, vec2<i32>(kk + 1, qi));")
+                p("          let w2 = textureLoad(WT, vec2<i32>(kk + 2, qi)); let w3 = textureLoad(WT, vec2<i32>(kk + 3, qi));")
+            for r in range(rows):
+                p(f"          let s{r} = subgroupBroadcast(v{r}, {l}u);")
+                accumulate(p, "          ", r, f"s{r}", h16)
+            p("        }")
+        close_block(p, "        ", rows, h16)
     p("    }")
     for r in range(rows):
         p(f"    store4(r0 + {r}u, q * {cols}u, a{r});" + (f" store4(r0 + {r}u, q * 8u + 4u, b{r});" if h16 else ""))
