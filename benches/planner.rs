@@ -6,7 +6,8 @@
 //!     cargo bench --bench planner -- --warm-up-time 1 --measurement-time 2
 //!
 //! `SGWAM_PLANNER_BUNDLE=DIR` first times the full-size planner of a sgwam-2b bundle on the
-//! shape of `benches/torch_compare.py --full-planner` (90 tokens, one 256 × 256 image).
+//! shape of `benches/torch_compare.py --full-planner` (90 tokens, one 256 × 256 image);
+//! `SGWAM_PLANNER_PROFILE=1` adds a forward with every dispatch timed, by op and kernel.
 
 mod common;
 
@@ -188,6 +189,18 @@ fn full_planner(gpu: &WgpuBackend, dir: &Path) {
         med,
         exec.stats.dispatches
     );
+    // SGWAM_PLANNER_PROFILE=1: one more forward with each dispatch timed alone, by op and kernel.
+    if std::env::var("SGWAM_PLANNER_PROFILE").is_ok_and(|v| v == "1") {
+        let profile = sgwam::backend::KernelProfile::default();
+        if gpu.profile_kernels(Some(profile.clone())) {
+            profile.set_section("planner");
+            exec.run(&inputs).unwrap();
+            gpu.profile_kernels(None);
+            eprint!("{}", sgwam::backend::profile::format_profile(&profile.take(), 1));
+        } else {
+            eprintln!("SGWAM_PLANNER_PROFILE: {} cannot time dispatches", gpu.name());
+        }
+    }
 }
 
 fn report(s: &Setup, exec: &mut WgpuExec) {

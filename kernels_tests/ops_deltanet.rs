@@ -64,32 +64,63 @@ fn gated_delta_rule_long_sequence_fits_the_loop_budget() {
     gdr_case(1, 300, DeltaCfg { n_k_heads: 1, n_v_heads: 1, k_dim: 128, v_dim: 16 });
 }
 
+/// The dispatches a gated delta rule of `l` tokens compiles to on `g`.
+fn gdr_dispatches(g: &sgwam::backend::wgpu::WgpuBackend, l: usize, cfg: DeltaCfg) -> usize {
+    let nv = cfg.n_v_heads;
+    let mut ws = WeightStore::new();
+    ws.insert_f32("A_log", &[nv], (0..nv).map(|i| 0.5 - 0.3 * i as f32).collect());
+    ws.insert_f32("dt_bias", &[nv], (0..nv).map(|i| 0.1 + 0.1 * i as f32).collect());
+    let mut b = sgwam::graph::GraphBuilder::new(&ws);
+    let qkv = b.input("qkv", &[1, l, cfg.channels()], DType::F32);
+    let a = b.input("a", &[1, l, nv], DType::F32);
+    let bb = b.input("b", &[1, l, nv], DType::F32);
+    let al = b.weight("A_log", &[nv]).unwrap();
+    let dt = b.weight("dt_bias", &[nv]).unwrap();
+    let y = b.gated_delta_rule(qkv, a, bb, al, dt, cfg).unwrap();
+    b.output("y", y);
+    let graph = b.finish();
+    g.compile_exec(&graph, &ws).unwrap().stats.dispatches
+}
+
 /// Far past the loop budget (4000 tokens × dk 128 is ~1M iterations for the recurrence, ~560k
 /// for the chunked form): the sequence is split into dispatches that carry the state, on every
-/// tiling, and still matches the reference — never refused, never cut short.
+/// tiling, and still matches the reference — never refused, never cut short. The value dim 12
+/// (not whole subgroups of 8 columns) keeps llvmpipe on gdr_tex4, whose loops run per key dim.
 #[test]
 fn gated_delta_rule_past_the_loop_budget_splits_into_segments() {
-    let cfg = DeltaCfg { n_k_heads: 1, n_v_heads: 2, k_dim: 128, v_dim: 8 };
+    let cfg = DeltaCfg { n_k_heads: 1, n_v_heads: 2, k_dim: 128, v_dim: 12 };
     gdr_case(1, 4000, cfg);
     // On llvmpipe (the CPU adapter) the split is visible in the dispatch count.
     let g = cpu_adapter();
     assert!(g.gpu.loop_budget().is_some(), "the CPU adapter {} reports no loop budget", g.gpu.adapter.name);
-    let mut ws = WeightStore::new();
-    ws.insert_f32("A_log", &[2], vec![0.5, -0.3]);
-    ws.insert_f32("dt_bias", &[2], vec![0.1, 0.2]);
-    let mut b = sgwam::graph::GraphBuilder::new(&ws);
-    let l = 4000;
-    let qkv = b.input("qkv", &[1, l, cfg.channels()], DType::F32);
-    let a = b.input("a", &[1, l, 2], DType::F32);
-    let bb = b.input("b", &[1, l, 2], DType::F32);
-    let al = b.weight("A_log", &[2]).unwrap();
-    let dt = b.weight("dt_bias", &[2]).unwrap();
-    let y = b.gated_delta_rule(qkv, a, bb, al, dt, cfg).unwrap();
-    b.output("y", y);
-    let graph = b.finish();
-    let exec = g.compile_exec(&graph, &ws).unwrap();
     // 250 tokens per recurrence dispatch fit 65535 iterations at dk 128: 16 segments (after one
     // pack of QKV into a texture where the variant reads q and k from one).
     let pack = usize::from(g.variants.textures);
-    assert_eq!(exec.stats.dispatches, 16 + pack, "recurrence segments on {} ({})", g.gpu.adapter.name, g.variants.describe());
+    assert_eq!(gdr_dispatches(g, 4000, cfg), 16 + pack, "recurrence segments on {} ({})", g.gpu.adapter.name, g.variants.describe());
+}
+
+/// gdr_sg8 (llvmpipe with subgroups and textures, whole subgroups of value columns) loops only
+/// over the tokens, so 10000 tokens run in one dispatch (after the pack of QKV), where gdr_tex4
+/// would need 6 at dk 16, and still match the reference on every variant. (Its own split,
+/// past 65471 tokens, is out of reach on llvmpipe: QKV's texture holds at most the adapter's
+/// largest 2-D texture in rows, 16384 there, and longer sequences take gdr_seq4.)
+#[test]
+fn gated_delta_rule_subgroup_kernel_runs_long_sequences_in_one_dispatch() {
+    let cfg = DeltaCfg { n_k_heads: 1, n_v_heads: 1, k_dim: 16, v_dim: 8 };
+    gdr_case(1, 10_000, cfg);
+    let g = cpu_adapter();
+    if g.variants.textures && g.variants.subgroups {
+        assert_eq!(gdr_dispatches(g, 10_000, cfg), 1 + 1, "gdr_sg8 and the pack on {} ({})", g.gpu.adapter.name, g.variants.describe());
+    }
+}
+
+#[test]
+fn deltanet_sg_shader_matches_its_generator() {
+    // shaders/deltanet_sg.wgsl is generated; an edit by hand (or a generator change without
+    // regenerating) fails here.
+    let root = env!("CARGO_MANIFEST_DIR");
+    match std::process::Command::new("python3").arg("shaders/gen/deltanet_cpu.py").arg("--check").current_dir(root).output() {
+        Ok(o) => assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr)),
+        Err(e) => panic!("python3 not runnable ({e}): cannot check shaders/deltanet_sg.wgsl against its generator; install python3"),
+    }
 }

@@ -33,6 +33,8 @@ pub enum Family {
     DeltaNet,
     /// `DeltaNet` plus the CPU adapters' delta rule reading q and k from a texture.
     DeltaNetTex,
+    /// `DeltaNetTex` plus the delta rule of CPU adapters with subgroups of 8 (generated).
+    DeltaNetSg,
     Conv3d,
     /// `Conv3d` plus the CPU adapters' im2col into a texture for the texture linears.
     Conv3dTex,
@@ -64,6 +66,11 @@ impl Family {
             Family::DeltaNetTex => {
                 concat!(include_str!("../../../shaders/deltanet.wgsl"), include_str!("../../../shaders/deltanet_tex.wgsl"))
             }
+            Family::DeltaNetSg => concat!(
+                include_str!("../../../shaders/deltanet.wgsl"),
+                include_str!("../../../shaders/deltanet_tex.wgsl"),
+                include_str!("../../../shaders/deltanet_sg.wgsl")
+            ),
             Family::Conv3d => include_str!("../../../shaders/conv3d.wgsl"),
             Family::Conv3dTex => concat!(include_str!("../../../shaders/conv3d.wgsl"), include_str!("../../../shaders/conv3d_tex.wgsl")),
             Family::Space => include_str!("../../../shaders/space.wgsl"),
@@ -102,6 +109,7 @@ impl Family {
         match self {
             Family::AttentionTex => Some(Family::Attention),
             Family::DeltaNetTex => Some(Family::DeltaNet),
+            Family::DeltaNetSg => Some(Family::DeltaNetTex),
             Family::Conv3dTex => Some(Family::Conv3d),
             Family::NormSg => Some(Family::Norm),
             _ => None,
@@ -225,6 +233,7 @@ entries! {
     GdrSeq = DeltaNet "gdr_seq" deltanet::GatedDeltaParams;
     GdrSeq4 = DeltaNet "gdr_seq4" deltanet::GatedDeltaParams;
     GdrTex4 = DeltaNetTex "gdr_tex4" deltanet::GatedDeltaParams;
+    GdrSg8 = DeltaNetSg "gdr_sg8" deltanet::GatedDeltaParams;
     ConvNaive = Conv3d "conv_naive" conv3d::Conv3dParams;
     ConvRb1 = Conv3d "conv_rb1" conv3d::Conv3dParams;
     ConvRb2 = Conv3d "conv_rb2" conv3d::Conv3dParams;

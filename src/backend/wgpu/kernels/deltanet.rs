@@ -1,10 +1,11 @@
 //! Gated delta rule. GPUs run the chunked WY form (`gdr_chunk`, workgroup memory, chunk 64,
 //! dk ≤ 128); CPU adapters, the naive tiling and larger key heads run the per-column recurrence
-//! (`gdr_seq`, no workgroup memory). Where the driver caps a shader's loop iterations
-//! (`Gpu::loop_budget`: gallivm silently ends them) and one dispatch over the whole sequence
-//! would exceed the cap, the sequence is split into segments, one dispatch each, that carry
-//! the recurrent state in a scratch buffer: the result is the same as one dispatch, never a
-//! kernel that stops early.
+//! (`gdr_seq`, no workgroup memory; on llvmpipe with textures `gdr_tex4`, and with subgroups of
+//! 8 and whole subgroups of value columns `gdr_sg8`, q and k shared by broadcasts). Where the
+//! driver caps a shader's loop iterations (`Gpu::loop_budget`: gallivm silently ends them) and
+//! one dispatch over the whole sequence would exceed the cap, the sequence is split into
+//! segments, one dispatch each, that carry the recurrent state in a scratch buffer: the result
+//! is the same as one dispatch, never a kernel that stops early.
 
 use super::params::{kernel_params, u};
 use super::{Loc, LowerCx, Params};
@@ -40,6 +41,12 @@ fn seq_iterations(tokens: u64, dk: u64) -> u64 {
     tokens * (2 * dk + 4) + 3 * dk + 64
 }
 
+/// Loop iterations one invocation of `gdr_sg8` runs for `tokens` tokens: its only loop is
+/// the one over tokens (the key dims are written out), plus margin for the exit tests.
+fn sg8_iterations(tokens: u64) -> u64 {
+    tokens + 64
+}
+
 /// Loop iterations one invocation of `gdr_chunk` runs for `chunks` chunks of 64 tokens.
 fn chunk_iterations(chunks: u64, dk: u64) -> u64 {
     let ch = CHUNK as u64;
@@ -56,6 +63,13 @@ pub fn lower(cx: &mut LowerCx, cfg: &DeltaCfg, shapes: &[&[usize]], ins: &[&Loc]
     let (b, l) = (shapes[0][0], shapes[0][1]);
     let dk = cfg.k_dim as u64;
     let chunked = cx.variants.tiling == Tiling::Gpu && cfg.k_dim <= CHUNK_MAX_DK;
+    // CPU adapters: the vec4 form, where q and k rows are whole vec4s.
+    let width = 2 * cfg.n_k_heads * cfg.k_dim + cfg.n_v_heads * cfg.v_dim;
+    let seq4 = !chunked && cx.variants.tiling == Tiling::Cpu && cfg.k_dim.is_multiple_of(4) && width.is_multiple_of(4);
+    // With textures, q and k come from QKV packed into one (gdr_tex4), where it fits; with
+    // subgroups of 8 and whole subgroups of value columns, shared by broadcasts (gdr_sg8).
+    let tex = seq4 && cx.variants.textures && cx.fits_packed_texture(width / 4, b * l);
+    let sg8 = tex && cx.cpu_subgroups_of_8() && cfg.v_dim.is_multiple_of(8);
     // Tokens per dispatch: all of them, or as many as fit the driver's loop budget.
     let segment = match (chunked, cx.loop_budget) {
         (_, None) => l,
@@ -63,6 +77,7 @@ pub fn lower(cx: &mut LowerCx, cfg: &DeltaCfg, shapes: &[&[usize]], ins: &[&Loc]
             let chunks = (1..=l.div_ceil(CHUNK) as u64).take_while(|&c| cx.fits_loop_budget(chunk_iterations(c, dk))).last();
             chunks.map_or(0, |c| c as usize * CHUNK)
         }
+        (false, Some(budget)) if sg8 => budget.saturating_sub(sg8_iterations(0)) as usize,
         (false, Some(budget)) => (budget.saturating_sub(seq_iterations(0, dk)) / (2 * dk + 4)) as usize,
     };
     if segment == 0 {
@@ -73,11 +88,6 @@ pub fn lower(cx: &mut LowerCx, cfg: &DeltaCfg, shapes: &[&[usize]], ins: &[&Loc]
             cx.loop_budget
         );
     }
-    // CPU adapters: the vec4 form, where q and k rows are whole vec4s.
-    let width = 2 * cfg.n_k_heads * cfg.k_dim + cfg.n_v_heads * cfg.v_dim;
-    let seq4 = !chunked && cx.variants.tiling == Tiling::Cpu && cfg.k_dim.is_multiple_of(4) && width.is_multiple_of(4);
-    // With textures, q and k come from QKV packed into one (gdr_tex4), where it fits.
-    let tex = seq4 && cx.variants.textures && cx.fits_packed_texture(width / 4, b * l);
     let qkv_texture = if tex { Some(cx.pack_texture(ins[0].buf().clone(), width, width / 4, b * l, 4)) } else { None };
     let segments = l.div_ceil(segment).max(1);
     // The state carried between segments: [B, nv, dv, dk] f32, only where there are several.
@@ -113,7 +123,10 @@ pub fn lower(cx: &mut LowerCx, cfg: &DeltaCfg, shapes: &[&[usize]], ins: &[&Loc]
             cx.push(KernelKey::new(Entry::GdrChunk), binds.clone(), params, g);
         } else {
             let g = cx.grid((b * cfg.n_v_heads * cfg.v_dim).div_ceil(64));
-            if let Some(view) = &qkv_texture {
+            if let (Some(view), true) = (&qkv_texture, sg8) {
+                let key = KernelKey::new(Entry::GdrSg8).with("GDR_DK4", u(cfg.k_dim / 4));
+                cx.push_tex(key, binds.clone(), vec![(9, view.clone())], params, g);
+            } else if let Some(view) = &qkv_texture {
                 let key = KernelKey::new(Entry::GdrTex4).with("GDR_DK4", u(cfg.k_dim / 4));
                 cx.push_tex(key, binds.clone(), vec![(9, view.clone())], params, g);
             } else if seq4 {

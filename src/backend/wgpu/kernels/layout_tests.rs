@@ -79,8 +79,9 @@ fn check_family(family: Family, subgroups: bool) -> Vec<String> {
     };
     let mut failures = vec![];
     let entries: Vec<Entry> = Entry::ALL.iter().copied().filter(|e| e.family() == family).collect();
-    // A family that appends to another also holds that one's entry points.
-    let inherited: Vec<Entry> = Entry::ALL.iter().copied().filter(|e| Some(e.family()) == family.extends()).collect();
+    // A family that appends to another also holds that one's entry points (and so on up).
+    let ancestors: Vec<Family> = std::iter::successors(family.extends(), |f| f.extends()).collect();
+    let inherited: Vec<Entry> = Entry::ALL.iter().copied().filter(|e| ancestors.contains(&e.family())).collect();
     for ep in &module.entry_points {
         if !entries.iter().chain(&inherited).any(|e| e.name() == ep.name) {
             failures.push(format!("shaders/{family:?}: entry point {} is not an `Entry`", ep.name));
