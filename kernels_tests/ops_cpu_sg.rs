@@ -128,7 +128,8 @@ fn linear_cpu_texture_variant() {
     // occur, with K % 4 == 0 on each (K % 4 != 0 always packs).
     // The blocks are chosen by work per row as well as by M: the small blocks launch faster, so
     // 16-bit weights take 2 rows at (6, 400, 260), 8 at (13, 500, 520), 12 at (35, 500, 400) and
-    // 16 at (64, 1024, 512), and f32 16 at (64, 500, 512) and 24 at (72, 500, 512).
+    // 16 at (64, 1024, 512), 15 (where 12 and 16 pad) at (90, 512, 512), and f32 16 at
+    // (64, 500, 512) and 24 at (72, 500, 512).
     let shapes = [
         (16, 64, 1),
         (17, 36, 33),
@@ -145,6 +146,7 @@ fn linear_cpu_texture_variant() {
         (64, 500, 512),
         (72, 500, 512),
         (64, 1024, 512),
+        (90, 512, 512),
     ];
     let packs = |&(m, k, n): &(usize, usize, usize)| usize::from(!reads_x_buffer(m, k, n));
     assert!(shapes.iter().any(|s| packs(s) == 0), "no shape reads x from its buffer");

@@ -3028,6 +3028,636 @@ fn linear_tex_h16_r12(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invo
     store4(r0 + 11u, q * 8u, a11); store4(r0 + 11u, q * 8u + 4u, b11);
 }
 
+// 15 rows x 8 columns per invocation; the workgroup's 64 lanes are 64 / QL row
+// groups of QL lanes. Grid: (ceil(Mp / (15 * 64 / QL)), ceil(nc / (QL * 8))).
+@compute @workgroup_size(64)
+fn linear_tex_h16_r15(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) li: u32,
+        @builtin(subgroup_invocation_id) lane: u32) {
+    let q = (wid.y << P.ql_log2) + (li & ((1u << P.ql_log2) - 1u));
+    let qi = i32(q);
+    let r0 = ((wid.x << (6u - P.ql_log2)) + (li >> P.ql_log2)) * 15u;
+    // A subgroup whose columns all lie past nc (n below the workgroup's columns: the
+    // small linears), or whose rows all lie past m (they would store nothing: the texture's
+    // padding rows), leaves at once instead of running the block; QL is a multiple of the
+    // subgroup size, so the condition is uniform across the subgroup and no lane is
+    // missing from a broadcast.
+    if (subgroupAll(q * 8u >= P.nc) || r0 >= P.m) { return; }
+    let x0 = i32(r0 + 0u);
+    let x1 = i32(r0 + 1u);
+    let x2 = i32(r0 + 2u);
+    let x3 = i32(r0 + 3u);
+    let x4 = i32(r0 + 4u);
+    let x5 = i32(r0 + 5u);
+    let x6 = i32(r0 + 6u);
+    let x7 = i32(r0 + 7u);
+    let x8 = i32(r0 + 8u);
+    let x9 = i32(r0 + 9u);
+    let x10 = i32(r0 + 10u);
+    let x11 = i32(r0 + 11u);
+    let x12 = i32(r0 + 12u);
+    let x13 = i32(r0 + 13u);
+    let x14 = i32(r0 + 14u);
+    var a0 = vec4<f32>(0.0); var b0 = vec4<f32>(0.0);
+    var a1 = vec4<f32>(0.0); var b1 = vec4<f32>(0.0);
+    var a2 = vec4<f32>(0.0); var b2 = vec4<f32>(0.0);
+    var a3 = vec4<f32>(0.0); var b3 = vec4<f32>(0.0);
+    var a4 = vec4<f32>(0.0); var b4 = vec4<f32>(0.0);
+    var a5 = vec4<f32>(0.0); var b5 = vec4<f32>(0.0);
+    var a6 = vec4<f32>(0.0); var b6 = vec4<f32>(0.0);
+    var a7 = vec4<f32>(0.0); var b7 = vec4<f32>(0.0);
+    var a8 = vec4<f32>(0.0); var b8 = vec4<f32>(0.0);
+    var a9 = vec4<f32>(0.0); var b9 = vec4<f32>(0.0);
+    var a10 = vec4<f32>(0.0); var b10 = vec4<f32>(0.0);
+    var a11 = vec4<f32>(0.0); var b11 = vec4<f32>(0.0);
+    var a12 = vec4<f32>(0.0); var b12 = vec4<f32>(0.0);
+    var a13 = vec4<f32>(0.0); var b13 = vec4<f32>(0.0);
+    var a14 = vec4<f32>(0.0); var b14 = vec4<f32>(0.0);
+    let nb = P.k4p / 8u;
+    for (var kb = 0u; kb < nb; kb = kb + 1u) {
+        let xo = i32(kb * 8u + lane);
+        let v0 = x_texel(xo, x0);
+        let v1 = x_texel(xo, x1);
+        let v2 = x_texel(xo, x2);
+        let v3 = x_texel(xo, x3);
+        let v4 = x_texel(xo, x4);
+        let v5 = x_texel(xo, x5);
+        let v6 = x_texel(xo, x6);
+        let v7 = x_texel(xo, x7);
+        let v8 = x_texel(xo, x8);
+        let v9 = x_texel(xo, x9);
+        let v10 = x_texel(xo, x10);
+        let v11 = x_texel(xo, x11);
+        let v12 = x_texel(xo, x12);
+        let v13 = x_texel(xo, x13);
+        let v14 = x_texel(xo, x14);
+        let kk0 = i32(kb * 32u + 0u);
+        let q0_0 = textureLoad(WH, vec2<i32>(kk0 + 0, qi)); let l0_0 = h16x8(q0_0, false); let h0_0 = h16x8(q0_0, true);
+        let q0_1 = textureLoad(WH, vec2<i32>(kk0 + 1, qi)); let l0_1 = h16x8(q0_1, false); let h0_1 = h16x8(q0_1, true);
+        let q0_2 = textureLoad(WH, vec2<i32>(kk0 + 2, qi)); let l0_2 = h16x8(q0_2, false); let h0_2 = h16x8(q0_2, true);
+        let q0_3 = textureLoad(WH, vec2<i32>(kk0 + 3, qi)); let l0_3 = h16x8(q0_3, false); let h0_3 = h16x8(q0_3, true);
+        let kk1 = i32(kb * 32u + 4u);
+        let q1_0 = textureLoad(WH, vec2<i32>(kk1 + 0, qi)); let l1_0 = h16x8(q1_0, false); let h1_0 = h16x8(q1_0, true);
+        let q1_1 = textureLoad(WH, vec2<i32>(kk1 + 1, qi)); let l1_1 = h16x8(q1_1, false); let h1_1 = h16x8(q1_1, true);
+        let q1_2 = textureLoad(WH, vec2<i32>(kk1 + 2, qi)); let l1_2 = h16x8(q1_2, false); let h1_2 = h16x8(q1_2, true);
+        let q1_3 = textureLoad(WH, vec2<i32>(kk1 + 3, qi)); let l1_3 = h16x8(q1_3, false); let h1_3 = h16x8(q1_3, true);
+        let kk2 = i32(kb * 32u + 8u);
+        let q2_0 = textureLoad(WH, vec2<i32>(kk2 + 0, qi)); let l2_0 = h16x8(q2_0, false); let h2_0 = h16x8(q2_0, true);
+        let q2_1 = textureLoad(WH, vec2<i32>(kk2 + 1, qi)); let l2_1 = h16x8(q2_1, false); let h2_1 = h16x8(q2_1, true);
+        let q2_2 = textureLoad(WH, vec2<i32>(kk2 + 2, qi)); let l2_2 = h16x8(q2_2, false); let h2_2 = h16x8(q2_2, true);
+        let q2_3 = textureLoad(WH, vec2<i32>(kk2 + 3, qi)); let l2_3 = h16x8(q2_3, false); let h2_3 = h16x8(q2_3, true);
+        let kk3 = i32(kb * 32u + 12u);
+        let q3_0 = textureLoad(WH, vec2<i32>(kk3 + 0, qi)); let l3_0 = h16x8(q3_0, false); let h3_0 = h16x8(q3_0, true);
+        let q3_1 = textureLoad(WH, vec2<i32>(kk3 + 1, qi)); let l3_1 = h16x8(q3_1, false); let h3_1 = h16x8(q3_1, true);
+        let q3_2 = textureLoad(WH, vec2<i32>(kk3 + 2, qi)); let l3_2 = h16x8(q3_2, false); let h3_2 = h16x8(q3_2, true);
+        let q3_3 = textureLoad(WH, vec2<i32>(kk3 + 3, qi)); let l3_3 = h16x8(q3_3, false); let h3_3 = h16x8(q3_3, true);
+        let kk4 = i32(kb * 32u + 16u);
+        let q4_0 = textureLoad(WH, vec2<i32>(kk4 + 0, qi)); let l4_0 = h16x8(q4_0, false); let h4_0 = h16x8(q4_0, true);
+        let q4_1 = textureLoad(WH, vec2<i32>(kk4 + 1, qi)); let l4_1 = h16x8(q4_1, false); let h4_1 = h16x8(q4_1, true);
+        let q4_2 = textureLoad(WH, vec2<i32>(kk4 + 2, qi)); let l4_2 = h16x8(q4_2, false); let h4_2 = h16x8(q4_2, true);
+        let q4_3 = textureLoad(WH, vec2<i32>(kk4 + 3, qi)); let l4_3 = h16x8(q4_3, false); let h4_3 = h16x8(q4_3, true);
+        let kk5 = i32(kb * 32u + 20u);
+        let q5_0 = textureLoad(WH, vec2<i32>(kk5 + 0, qi)); let l5_0 = h16x8(q5_0, false); let h5_0 = h16x8(q5_0, true);
+        let q5_1 = textureLoad(WH, vec2<i32>(kk5 + 1, qi)); let l5_1 = h16x8(q5_1, false); let h5_1 = h16x8(q5_1, true);
+        let q5_2 = textureLoad(WH, vec2<i32>(kk5 + 2, qi)); let l5_2 = h16x8(q5_2, false); let h5_2 = h16x8(q5_2, true);
+        let q5_3 = textureLoad(WH, vec2<i32>(kk5 + 3, qi)); let l5_3 = h16x8(q5_3, false); let h5_3 = h16x8(q5_3, true);
+        let kk6 = i32(kb * 32u + 24u);
+        let q6_0 = textureLoad(WH, vec2<i32>(kk6 + 0, qi)); let l6_0 = h16x8(q6_0, false); let h6_0 = h16x8(q6_0, true);
+        let q6_1 = textureLoad(WH, vec2<i32>(kk6 + 1, qi)); let l6_1 = h16x8(q6_1, false); let h6_1 = h16x8(q6_1, true);
+        let q6_2 = textureLoad(WH, vec2<i32>(kk6 + 2, qi)); let l6_2 = h16x8(q6_2, false); let h6_2 = h16x8(q6_2, true);
+        let q6_3 = textureLoad(WH, vec2<i32>(kk6 + 3, qi)); let l6_3 = h16x8(q6_3, false); let h6_3 = h16x8(q6_3, true);
+        let kk7 = i32(kb * 32u + 28u);
+        let q7_0 = textureLoad(WH, vec2<i32>(kk7 + 0, qi)); let l7_0 = h16x8(q7_0, false); let h7_0 = h16x8(q7_0, true);
+        let q7_1 = textureLoad(WH, vec2<i32>(kk7 + 1, qi)); let l7_1 = h16x8(q7_1, false); let h7_1 = h16x8(q7_1, true);
+        let q7_2 = textureLoad(WH, vec2<i32>(kk7 + 2, qi)); let l7_2 = h16x8(q7_2, false); let h7_2 = h16x8(q7_2, true);
+        let q7_3 = textureLoad(WH, vec2<i32>(kk7 + 3, qi)); let l7_3 = h16x8(q7_3, false); let h7_3 = h16x8(q7_3, true);
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v0, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v0, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v0, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v0, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v0, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v0, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v0, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v0, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a0 = a0 + ta; b0 = b0 + tb; }
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v1, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v1, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v1, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v1, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v1, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v1, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v1, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v1, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a1 = a1 + ta; b1 = b1 + tb; }
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v2, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v2, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v2, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v2, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v2, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v2, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v2, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v2, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a2 = a2 + ta; b2 = b2 + tb; }
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v3, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v3, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v3, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v3, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v3, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v3, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v3, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v3, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a3 = a3 + ta; b3 = b3 + tb; }
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v4, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v4, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v4, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v4, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v4, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v4, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v4, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v4, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a4 = a4 + ta; b4 = b4 + tb; }
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v5, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v5, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v5, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v5, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v5, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v5, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v5, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v5, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a5 = a5 + ta; b5 = b5 + tb; }
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v6, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v6, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v6, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v6, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v6, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v6, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v6, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v6, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a6 = a6 + ta; b6 = b6 + tb; }
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v7, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v7, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v7, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v7, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v7, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v7, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v7, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v7, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a7 = a7 + ta; b7 = b7 + tb; }
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v8, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v8, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v8, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v8, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v8, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v8, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v8, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v8, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a8 = a8 + ta; b8 = b8 + tb; }
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v9, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v9, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v9, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v9, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v9, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v9, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v9, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v9, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a9 = a9 + ta; b9 = b9 + tb; }
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v10, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v10, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v10, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v10, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v10, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v10, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v10, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v10, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a10 = a10 + ta; b10 = b10 + tb; }
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v11, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v11, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v11, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v11, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v11, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v11, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v11, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v11, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a11 = a11 + ta; b11 = b11 + tb; }
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v12, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v12, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v12, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v12, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v12, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v12, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v12, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v12, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a12 = a12 + ta; b12 = b12 + tb; }
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v13, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v13, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v13, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v13, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v13, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v13, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v13, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v13, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a13 = a13 + ta; b13 = b13 + tb; }
+        { var ta = vec4<f32>(0.0); var tb = vec4<f32>(0.0);
+          { let s = subgroupBroadcast(v14, 0u);
+            ta = fma(vec4(s.w), l0_3, fma(vec4(s.z), l0_2, fma(vec4(s.y), l0_1, fma(vec4(s.x), l0_0, ta))));
+            tb = fma(vec4(s.w), h0_3, fma(vec4(s.z), h0_2, fma(vec4(s.y), h0_1, fma(vec4(s.x), h0_0, tb))));
+          }
+          { let s = subgroupBroadcast(v14, 1u);
+            ta = fma(vec4(s.w), l1_3, fma(vec4(s.z), l1_2, fma(vec4(s.y), l1_1, fma(vec4(s.x), l1_0, ta))));
+            tb = fma(vec4(s.w), h1_3, fma(vec4(s.z), h1_2, fma(vec4(s.y), h1_1, fma(vec4(s.x), h1_0, tb))));
+          }
+          { let s = subgroupBroadcast(v14, 2u);
+            ta = fma(vec4(s.w), l2_3, fma(vec4(s.z), l2_2, fma(vec4(s.y), l2_1, fma(vec4(s.x), l2_0, ta))));
+            tb = fma(vec4(s.w), h2_3, fma(vec4(s.z), h2_2, fma(vec4(s.y), h2_1, fma(vec4(s.x), h2_0, tb))));
+          }
+          { let s = subgroupBroadcast(v14, 3u);
+            ta = fma(vec4(s.w), l3_3, fma(vec4(s.z), l3_2, fma(vec4(s.y), l3_1, fma(vec4(s.x), l3_0, ta))));
+            tb = fma(vec4(s.w), h3_3, fma(vec4(s.z), h3_2, fma(vec4(s.y), h3_1, fma(vec4(s.x), h3_0, tb))));
+          }
+          { let s = subgroupBroadcast(v14, 4u);
+            ta = fma(vec4(s.w), l4_3, fma(vec4(s.z), l4_2, fma(vec4(s.y), l4_1, fma(vec4(s.x), l4_0, ta))));
+            tb = fma(vec4(s.w), h4_3, fma(vec4(s.z), h4_2, fma(vec4(s.y), h4_1, fma(vec4(s.x), h4_0, tb))));
+          }
+          { let s = subgroupBroadcast(v14, 5u);
+            ta = fma(vec4(s.w), l5_3, fma(vec4(s.z), l5_2, fma(vec4(s.y), l5_1, fma(vec4(s.x), l5_0, ta))));
+            tb = fma(vec4(s.w), h5_3, fma(vec4(s.z), h5_2, fma(vec4(s.y), h5_1, fma(vec4(s.x), h5_0, tb))));
+          }
+          { let s = subgroupBroadcast(v14, 6u);
+            ta = fma(vec4(s.w), l6_3, fma(vec4(s.z), l6_2, fma(vec4(s.y), l6_1, fma(vec4(s.x), l6_0, ta))));
+            tb = fma(vec4(s.w), h6_3, fma(vec4(s.z), h6_2, fma(vec4(s.y), h6_1, fma(vec4(s.x), h6_0, tb))));
+          }
+          { let s = subgroupBroadcast(v14, 7u);
+            ta = fma(vec4(s.w), l7_3, fma(vec4(s.z), l7_2, fma(vec4(s.y), l7_1, fma(vec4(s.x), l7_0, ta))));
+            tb = fma(vec4(s.w), h7_3, fma(vec4(s.z), h7_2, fma(vec4(s.y), h7_1, fma(vec4(s.x), h7_0, tb))));
+          }
+          a14 = a14 + ta; b14 = b14 + tb; }
+    }
+    store4(r0 + 0u, q * 8u, a0); store4(r0 + 0u, q * 8u + 4u, b0);
+    store4(r0 + 1u, q * 8u, a1); store4(r0 + 1u, q * 8u + 4u, b1);
+    store4(r0 + 2u, q * 8u, a2); store4(r0 + 2u, q * 8u + 4u, b2);
+    store4(r0 + 3u, q * 8u, a3); store4(r0 + 3u, q * 8u + 4u, b3);
+    store4(r0 + 4u, q * 8u, a4); store4(r0 + 4u, q * 8u + 4u, b4);
+    store4(r0 + 5u, q * 8u, a5); store4(r0 + 5u, q * 8u + 4u, b5);
+    store4(r0 + 6u, q * 8u, a6); store4(r0 + 6u, q * 8u + 4u, b6);
+    store4(r0 + 7u, q * 8u, a7); store4(r0 + 7u, q * 8u + 4u, b7);
+    store4(r0 + 8u, q * 8u, a8); store4(r0 + 8u, q * 8u + 4u, b8);
+    store4(r0 + 9u, q * 8u, a9); store4(r0 + 9u, q * 8u + 4u, b9);
+    store4(r0 + 10u, q * 8u, a10); store4(r0 + 10u, q * 8u + 4u, b10);
+    store4(r0 + 11u, q * 8u, a11); store4(r0 + 11u, q * 8u + 4u, b11);
+    store4(r0 + 12u, q * 8u, a12); store4(r0 + 12u, q * 8u + 4u, b12);
+    store4(r0 + 13u, q * 8u, a13); store4(r0 + 13u, q * 8u + 4u, b13);
+    store4(r0 + 14u, q * 8u, a14); store4(r0 + 14u, q * 8u + 4u, b14);
+}
+
 // 16 rows x 8 columns per invocation; the workgroup's 64 lanes are 64 / QL row
 // groups of QL lanes. Grid: (ceil(Mp / (16 * 64 / QL)), ceil(nc / (QL * 8))).
 @compute @workgroup_size(64)

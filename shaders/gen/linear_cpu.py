@@ -22,7 +22,7 @@ import sys
 F32_ROWS = [1, 4, 16, 32]
 H16_ROWS = [1, 4, 16]
 TEX_F32_ROWS = [1, 4, 16, 24]
-TEX_H16_ROWS = [1, 2, 4, 8, 12, 16]
+TEX_H16_ROWS = [1, 2, 4, 8, 12, 15, 16]
 # Blocks of at least this many rows run row-major (TEX_HEADER).
 ROW_MAJOR_ROWS = 8
 

@@ -192,6 +192,7 @@ entries! {
     LinearTexH16R4 = LinearCpuTex "linear_tex_h16_r4" linear::LinearTexParams;
     LinearTexH16R8 = LinearCpuTex "linear_tex_h16_r8" linear::LinearTexParams;
     LinearTexH16R12 = LinearCpuTex "linear_tex_h16_r12" linear::LinearTexParams;
+    LinearTexH16R15 = LinearCpuTex "linear_tex_h16_r15" linear::LinearTexParams;
     LinearTexH16R16 = LinearCpuTex "linear_tex_h16_r16" linear::LinearTexParams;
     AttnWg = Attention "attn_wg" attention::AttentionParams;
     /// Flash attention for GPUs: 64 queries a workgroup, K/V tiles in workgroup memory.

@@ -113,12 +113,17 @@ const CPU_SG_H16: [RowBlock; 3] =
 /// 144 at 4, 178 at 2 and 239 at 1; 9×64×8 0.171, 0.143, 0.110, 0.078, 0.061 and 0.053 ms against
 /// the floor's 0.035. The action expert's 9×1024×4096 takes R = 12 (1.88 ms; 2.44-2.98 at the
 /// others), 64×2048×6144 R = 16 (27.3 ms, 30.0 at 8), 1×1024×4096 R = 1 (0.41 ms, 1.82 at 12).
-const CPU_TEX_H16: [RowBlock; 6] = [
+/// R = 15 (session 16, a faster hour: row_blocks_sweep_s16.txt in lavapipe-2026-12-24d) is for
+/// row counts that 12 and 16 pad: 90×2048×6144 (the full-size planner's text) took 35.3 ms at 15,
+/// 38.5 at 12 and 37.2 at 16; 256 rows stay at 16 (95.8 ms, 102.8 at 15). Its cost per
+/// multiply-add lies between theirs there; its fixed cost between theirs at 9×64×8.
+const CPU_TEX_H16: [RowBlock; 7] = [
     block(Entry::LinearTexH16R1, 1, 0.0741, 18.0),
     block(Entry::LinearTexH16R2, 2, 0.0554, 26.0),
     block(Entry::LinearTexH16R4, 4, 0.0448, 43.0),
     block(Entry::LinearTexH16R8, 8, 0.0369, 75.0),
     block(Entry::LinearTexH16R12, 12, 0.0334, 108.0),
+    block(Entry::LinearTexH16R15, 15, 0.0330, 125.0),
     block(Entry::LinearTexH16R16, 16, 0.0337, 136.0),
 ];
 /// f32 weights (4 columns a lane): 256×2048×6144 took 119 ms at R = 24, 121 at 16, 175 at 4 and
@@ -188,7 +193,8 @@ pub fn takes_textures(gpu: &Gpu, v: Variants, g: &Graph, w: usize) -> bool {
 /// the lowering picks for an m × k → n linear with weights of dtype `dt` (for the
 /// conformance suite's coverage check).
 pub fn cpu_entry(textures: bool, dt: DType, m: usize, k: usize, n: usize) -> &'static str {
-    cpu_rows(cpu_table(textures, dt), m, k * n).0.name()
+    let rows_there = if !textures || reads_x_buffer(m, k, n) { usize::MAX } else { m.next_multiple_of(TEX_ROW_PAD) };
+    cpu_rows(cpu_table(textures, dt), m, k * n, rows_there).0.name()
 }
 
 /// Every linear entry of that file for weights of dtype `dt`.
@@ -206,10 +212,15 @@ fn cpu_table(textures: bool, dt: DType) -> &'static [RowBlock] {
 }
 
 /// The row block with the least estimated cost for m rows (padding included) of `macs_per_row`
-/// multiply-adds each: its entry and rows.
-fn cpu_rows(table: &[RowBlock], m: usize, macs_per_row: usize) -> (Entry, usize) {
+/// multiply-adds each: its entry and rows. Blocks whose last one would reach past `rows_there`
+/// (the rows of x's texture; R = 15 does not divide its padding) are not taken; R = 1 always fits.
+fn cpu_rows(table: &[RowBlock], m: usize, macs_per_row: usize, rows_there: usize) -> (Entry, usize) {
     let cost = |b: &RowBlock| b.fixed_us + (m.div_ceil(b.rows) * b.rows * macs_per_row) as f64 * b.mac_ns * 1e-3;
-    let best = table.iter().min_by(|a, b| cost(a).total_cmp(&cost(b))).expect("a non-empty table");
+    let best = table
+        .iter()
+        .filter(|b| m.div_ceil(b.rows) * b.rows <= rows_there.max(m))
+        .min_by(|a, b| cost(a).total_cmp(&cost(b)))
+        .expect("a non-empty table");
     (best.entry, best.rows)
 }
 
@@ -250,11 +261,11 @@ pub fn lower_linear(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&
     let (entry, per_group): (Entry, (usize, usize)) = match cx.variants.tiling {
         Tiling::Naive => (Entry::LinearNaive, (64, 1)),
         Tiling::Cpu if k % 4 == 0 && cx.variants.subgroups && w.dtype == DType::F32 => {
-            let (entry, rows) = cpu_rows(&CPU_SG_F32, m, k * n);
+            let (entry, rows) = cpu_rows(&CPU_SG_F32, m, k * n, usize::MAX);
             (entry, (256, rows))
         }
         Tiling::Cpu if k % 4 == 0 && cx.variants.subgroups => {
-            let (entry, rows) = cpu_rows(&CPU_SG_H16, m, k * n);
+            let (entry, rows) = cpu_rows(&CPU_SG_H16, m, k * n, usize::MAX);
             (entry, (512, rows))
         }
         Tiling::Cpu if k % 4 == 0 && w.dtype == DType::F32 => (Entry::LinearRbF32, (256, 4)),
@@ -420,9 +431,19 @@ pub fn push_weight_textures(
     let [b, r, out, g] = bro;
     let table = cpu_table(true, w.dtype);
     let forced = forced_row_block(table)?;
+    // Rows of x a block may read: the texture's, or any from x's buffer (it checks m).
+    let rows_there = if x_buf.is_some() { usize::MAX } else { p.mp as usize };
+    if let Some(b) = forced.filter(|b| m.div_ceil(b.rows) * b.rows > rows_there) {
+        crate::bail!(
+            Unsupported,
+            "{name}: SGWAM_TEX_ROW_BLOCK={}: {m} rows in blocks of {} reach past x's texture of {rows_there} rows",
+            b.rows,
+            b.rows
+        );
+    }
     for ch in &w.tex {
         // The row block for this texture's columns (a tall weight's last texture may be narrow).
-        let (entry, rows) = forced.map_or_else(|| cpu_rows(table, m, p.k as usize * ch.count), |b| (b.entry, b.rows));
+        let (entry, rows) = forced.map_or_else(|| cpu_rows(table, m, p.k as usize * ch.count, rows_there), |b| (b.entry, b.rows));
         let key = KernelKey::new(entry).with("W_DTYPE", dtype_code(w.dtype)).with_all(consts).with_set("X_BUF", x_buf.is_some().into());
         let ql = lanes_per_row_group(ch.count.div_ceil(cols));
         let groups = [m.div_ceil(rows * (64 / ql)) as u32, ch.count.div_ceil(ql * cols) as u32, 1];
@@ -465,20 +486,25 @@ mod tests {
     fn few_rows_take_small_texture_blocks() {
         // The 16-bit texture linears' choices at the shapes their costs were measured on: a
         // launch-bound linear takes the smallest block, a compute-bound one the largest.
-        let rows = |m: usize, k: usize, n: usize| cpu_rows(&CPU_TEX_H16, m, k * n).1;
+        let pad = |m: usize| m.next_multiple_of(TEX_ROW_PAD);
+        let rows = |m: usize, k: usize, n: usize| cpu_rows(&CPU_TEX_H16, m, k * n, pad(m)).1;
         assert_eq!(rows(9, 64, 128), 1);
         assert_eq!(rows(1, 1024, 4096), 1);
         assert_eq!(rows(9, 1024, 4096), 12);
         assert_eq!(rows(256, 2048, 6144), 16);
         assert_eq!(rows(64, 2048, 6144), 16);
-        let rows32 = |m: usize, k: usize, n: usize| cpu_rows(&CPU_TEX_F32, m, k * n).1;
+        // 90 rows (the full-size planner's text) in 6 blocks of 15, not 8 of 12 with 6 rows padding.
+        assert_eq!(rows(90, 2048, 6144), 15);
+        // 47 rows in blocks of 15 would reach row 60, past x's texture of 48 rows.
+        assert_ne!(rows(47, 2048, 6144), 15);
+        let rows32 = |m: usize, k: usize, n: usize| cpu_rows(&CPU_TEX_F32, m, k * n, pad(m)).1;
         assert_eq!(rows32(9, 64, 128), 1);
         assert_eq!(rows32(1, 1024, 4096), 1);
         assert_eq!(rows32(9, 1024, 4096), 16);
         assert_eq!(rows32(64, 2048, 6144), 16);
         assert_eq!(rows32(256, 2048, 6144), 24);
         // Without fixed costs the buffer tables choose by padded rows alone, as before.
-        assert_eq!(cpu_rows(&CPU_SG_H16, 9, 64 * 128).1, 16);
-        assert_eq!(cpu_rows(&CPU_SG_F32, 40, 64 * 128).1, 32);
+        assert_eq!(cpu_rows(&CPU_SG_H16, 9, 64 * 128, usize::MAX).1, 16);
+        assert_eq!(cpu_rows(&CPU_SG_F32, 40, 64 * 128, usize::MAX).1, 32);
     }
 }
