@@ -107,13 +107,15 @@ fn linear_cases(textures: bool, shapes: &[(usize, usize, usize)]) -> Vec<Case> {
 }
 
 #[test]
-fn linear_cpu_sg_shader_matches_its_generator() {
-    // shaders/linear_cpu_sg.wgsl is generated; an edit by hand (or a generator
-    // change without regenerating) fails here.
+fn generated_shaders_match_their_generators() {
+    // The CPU-adapter linears, delta rule and attention (shaders/gen/) are generated; an edit by
+    // hand (or a generator change without regenerating) fails here.
     let root = env!("CARGO_MANIFEST_DIR");
-    match std::process::Command::new("python3").arg("shaders/gen/linear_cpu.py").arg("--check").current_dir(root).output() {
-        Ok(o) => assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr)),
-        Err(e) => panic!("python3 not runnable ({e}): cannot check shaders/linear_cpu_sg.wgsl against its generator; install python3"),
+    for script in ["shaders/gen/linear_cpu.py", "shaders/gen/deltanet_cpu.py", "shaders/gen/attention_cpu.py"] {
+        match std::process::Command::new("python3").arg(script).arg("--check").current_dir(root).output() {
+            Ok(o) => assert!(o.status.success(), "{script}: {}", String::from_utf8_lossy(&o.stderr)),
+            Err(e) => panic!("python3 not runnable ({e}): cannot check {script}'s shaders against it; install python3"),
+        }
     }
 }
 

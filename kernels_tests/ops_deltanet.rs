@@ -113,14 +113,3 @@ fn gated_delta_rule_subgroup_kernel_runs_long_sequences_in_one_dispatch() {
         assert_eq!(gdr_dispatches(g, 10_000, cfg), 1 + 1, "gdr_sg8 and the pack on {} ({})", g.gpu.adapter.name, g.variants.describe());
     }
 }
-
-#[test]
-fn deltanet_sg_shader_matches_its_generator() {
-    // shaders/deltanet_sg.wgsl is generated; an edit by hand (or a generator change without
-    // regenerating) fails here.
-    let root = env!("CARGO_MANIFEST_DIR");
-    match std::process::Command::new("python3").arg("shaders/gen/deltanet_cpu.py").arg("--check").current_dir(root).output() {
-        Ok(o) => assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr)),
-        Err(e) => panic!("python3 not runnable ({e}): cannot check shaders/deltanet_sg.wgsl against its generator; install python3"),
-    }
-}

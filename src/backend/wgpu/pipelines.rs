@@ -53,9 +53,11 @@ impl Family {
             Family::Linear => include_str!("../../../shaders/linear.wgsl"),
             Family::LinearCpu => include_str!("../../../shaders/linear_cpu.wgsl"),
             Family::Attention => include_str!("../../../shaders/attention.wgsl"),
-            Family::AttentionTex => {
-                concat!(include_str!("../../../shaders/attention.wgsl"), include_str!("../../../shaders/attention_tex.wgsl"))
-            }
+            Family::AttentionTex => concat!(
+                include_str!("../../../shaders/attention.wgsl"),
+                include_str!("../../../shaders/attention_tex.wgsl"),
+                include_str!("../../../shaders/attention_tex_sg8.wgsl")
+            ),
             Family::Norm => include_str!("../../../shaders/norm.wgsl"),
             Family::NormSg => concat!(include_str!("../../../shaders/norm.wgsl"), include_str!("../../../shaders/norm_sg.wgsl")),
             Family::Elementwise => include_str!("../../../shaders/elementwise.wgsl"),

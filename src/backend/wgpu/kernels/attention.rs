@@ -79,7 +79,8 @@ pub fn lower(cx: &mut LowerCx, cfg: &AttnCfg, node: &Node, shapes: &[&[usize]], 
     let iters_row = lt * (2 * d + 1) + 2 * d;
     let iters_row4 = lt * (d / 2 + 1) + d;
     let iters_wg = lt.div_ceil(64) * (d + 64 + 32) + 8;
-    let iters_sg8 = lt.div_ceil(8) * (d / 2 + 1) + d;
+    // attn_tex_sg8's only loop is over blocks of 8 keys (shaders/gen/attention_cpu.py).
+    let iters_sg8 = lt.div_ceil(8) + 64;
     let bk = flash_keys_per_tile(cfg.head_dim / 4) as u64;
     let iters_flash = lt.div_ceil(bk) * (bk * (d / 2 + 2) + bk * d / 256 + d / 4 + 2) + d;
     // The texture kernel shares each K/V texel load across a subgroup of exactly 8.
