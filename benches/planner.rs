@@ -191,14 +191,9 @@ fn full_planner(gpu: &WgpuBackend, dir: &Path) {
     );
     // SGWAM_PLANNER_PROFILE=1: one more forward with each dispatch timed alone, by op and kernel.
     if std::env::var("SGWAM_PLANNER_PROFILE").is_ok_and(|v| v == "1") {
-        let profile = sgwam::backend::KernelProfile::default();
-        if gpu.profile_kernels(Some(profile.clone())) {
-            profile.set_section("planner");
-            exec.run(&inputs).unwrap();
-            gpu.profile_kernels(None);
-            eprint!("{}", sgwam::backend::profile::format_profile(&profile.take(), 1));
-        } else {
-            eprintln!("SGWAM_PLANNER_PROFILE: {} cannot time dispatches", gpu.name());
+        match common::profiled_run(gpu, "planner", || drop(exec.run(&inputs).unwrap())) {
+            Some(table) => eprint!("{table}"),
+            None => eprintln!("SGWAM_PLANNER_PROFILE: {} cannot time dispatches", gpu.name()),
         }
     }
 }

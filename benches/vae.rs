@@ -276,12 +276,8 @@ fn full_encode(gpu: &WgpuBackend) {
         e.stats.weight_bytes as f64 / MIB
     );
     // Where the time goes: one more run with each dispatch timed (adapters with timestamps).
-    let profile = sgwam::backend::KernelProfile::default();
-    if gpu.profile_kernels(Some(profile.clone())) {
-        profile.set_section("encode");
-        e.run(&ins).unwrap();
-        gpu.profile_kernels(None);
-        print!("{}", sgwam::backend::profile::format_profile(&profile.take(), 1));
+    if let Some(table) = common::profiled_run(gpu, "encode", || drop(e.run(&ins).unwrap())) {
+        print!("{table}");
     }
 }
 

@@ -10,8 +10,7 @@ memory it reads lane by lane). Run from the repository root:
 
 The lowering (src/backend/wgpu/kernels/attention.rs) picks it."""
 
-import pathlib
-import sys
+from gen_common import write_or_check
 
 # Largest head_dim / 4 (ATT_D4; head dims up to 256).
 MAX_D4 = 64
@@ -97,15 +96,7 @@ def kernel():
 
 
 def main():
-    path = pathlib.Path(__file__).resolve().parent.parent / "attention_tex_sg8.wgsl"
-    text = kernel()
-    if "--check" in sys.argv:
-        if not path.exists() or path.read_text() != text:
-            print(f"{path} is stale: run python3 shaders/gen/attention_cpu.py", file=sys.stderr)
-            sys.exit(1)
-        return
-    path.write_text(text)
-    print(f"wrote {path} ({len(text.splitlines())} lines)")
+    write_or_check("attention_cpu.py", [("attention_tex_sg8.wgsl", kernel())])
 
 
 if __name__ == "__main__":

@@ -10,8 +10,7 @@ lane by lane). Run from the repository root:
 
 The entry point is `gdr_sg8`; the lowering (src/backend/wgpu/kernels/deltanet.rs) picks it."""
 
-import pathlib
-import sys
+from gen_common import write_or_check
 
 # Largest dk / 4 (SEQ_MAX_DK = 256 in src/backend/wgpu/kernels/deltanet.rs).
 MAX_D4 = 64
@@ -102,15 +101,7 @@ def kernel():
 
 
 def main():
-    path = pathlib.Path(__file__).resolve().parent.parent / "deltanet_sg.wgsl"
-    text = kernel()
-    if "--check" in sys.argv:
-        if not path.exists() or path.read_text() != text:
-            print(f"{path} is stale: run python3 shaders/gen/deltanet_cpu.py", file=sys.stderr)
-            sys.exit(1)
-        return
-    path.write_text(text)
-    print(f"wrote {path} ({len(text.splitlines())} lines)")
+    write_or_check("deltanet_cpu.py", [("deltanet_sg.wgsl", kernel())])
 
 
 if __name__ == "__main__":

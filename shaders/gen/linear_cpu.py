@@ -16,8 +16,7 @@ the row blocks in F32_ROWS / H16_ROWS; the lowering picks R from M
 `linear_tex_f32_r{R}` / `linear_tex_h16_r{R}` (TEX_F32_ROWS / TEX_H16_ROWS)
 and `pack_x`, which writes x into its texture."""
 
-import pathlib
-import sys
+from gen_common import write_or_check
 
 F32_ROWS = [1, 4, 16, 32]
 H16_ROWS = [1, 4, 16]
@@ -428,19 +427,7 @@ def generate_tex():
 
 
 def main():
-    shaders = pathlib.Path(__file__).resolve().parent.parent
-    stale = False
-    for name, text in [("linear_cpu_sg.wgsl", generate_sg()), ("linear_cpu_tex.wgsl", generate_tex())]:
-        path = shaders / name
-        if "--check" in sys.argv:
-            if not path.exists() or path.read_text() != text:
-                print(f"{path} is stale: run python3 shaders/gen/linear_cpu.py", file=sys.stderr)
-                stale = True
-            continue
-        path.write_text(text)
-        print(f"wrote {path} ({len(text.splitlines())} lines)")
-    if stale:
-        sys.exit(1)
+    write_or_check("linear_cpu.py", [("linear_cpu_sg.wgsl", generate_sg()), ("linear_cpu_tex.wgsl", generate_tex())])
 
 
 if __name__ == "__main__":
