@@ -31,7 +31,8 @@ torch.set_num_threads(os.cpu_count()) unless --threads. Stages, as sgwam's Polic
            warm-up call both sides serve it from the cache. The uncached T5 forward is timed too
            and printed as `t5 forward (uncached)`; sgwam bench has no such number (its warm-up
            call mixes it with pipeline compilation)
-  vae      frames to [-1, 1] + VAE encode of all views in one batch (posterior mean, normalized, packed)
+  vae      frames resized to the bundle's vae_frame and mapped to [-1, 1] by diffusers' VideoProcessor
+           (as src/policy/camera.rs) + VAE encode of all views in one batch (posterior mean, normalized, packed)
   video    fast mode: the video stream at t = 0 (guided; and unguided when cfg != 1), per-layer K/V
   actions  fast mode: N Euler steps of the action expert on the cached K/V (CFG combine)
   joint    joint mode: N steps of the full joint forward (future video latents + actions; the
@@ -172,11 +173,6 @@ def load_component(bundle, manifest, name, widen=True):
     return sd
 
 
-def vae_side(n):
-    """src/policy/mod.rs vae_side."""
-    return min(max(int(round(n / 32.0)), 1) * 32, 256)
-
-
 def normalize(x, st, inverse=False):
     x = np.asarray(x, np.float64)
     eps = st.get("eps", 0.0)
@@ -299,11 +295,14 @@ class TorchPolicy:
         return self.t5_cache[instruction]
 
     def vae_encode(self, images):
-        h, w = images[0].shape[:2]
-        vh, vw = vae_side(h), vae_side(w)
-        if (vh, vw) != (h, w):
-            raise SystemExit(f"frames of {h}x{w} would be resized to {vh}x{vw} (sgwam: bilinear); not ported here")
-        x = torch.from_numpy(np.stack(images).astype(np.float32) / 127.5 - 1.0).permute(0, 3, 1, 2)[:, :, None]
+        # As src/policy/camera.rs: each frame goes through diffusers' VideoProcessor.preprocess to
+        # the bundle's vae_frame (Pillow's resize by its resample and resize_mode, then [-1, 1]).
+        from diffusers.video_processor import VideoProcessor
+        from PIL import Image
+        vf = self.manifest["vae_frame"]
+        vp = VideoProcessor(vae_scale_factor=32, resample=vf["resample"])
+        x = torch.cat([vp.preprocess(Image.fromarray(im), height=vf["height"], width=vf["width"],
+                                     resize_mode=vf["resize_mode"]) for im in images])[:, :, None]
         z = self.vae.encode(x).latent_dist.mode()  # [V, C, 1, h, w]
         z = (z - self.vae.latents_mean.view(1, -1, 1, 1, 1)) * self.vae.config.scaling_factor / self.vae.latents_std.view(1, -1, 1, 1, 1)
         V, C, F, hh, ww = z.shape
