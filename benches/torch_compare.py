@@ -208,6 +208,7 @@ class TorchPolicy:
         from tokenizers import Tokenizer
         from transformers import T5Config, T5EncoderModel
         from diffusers import AutoencoderKLLTXVideo
+        from diffusers.video_processor import VideoProcessor
         from sgwam_ref.fusion import SGWAMHeads
         from sgwam_ref.wam import SGWAM
 
@@ -246,6 +247,10 @@ class TorchPolicy:
         vcfg = {k: v for k, v in comps["vae"]["config"].items() if not k.startswith("_")}
         self.vae = AutoencoderKLLTXVideo(**vcfg).eval().float()
         self.vae.load_state_dict(load_component(self.bundle, m, "vae"), strict=True)
+        # As src/policy/camera.rs: frames go through diffusers' VideoProcessor.preprocess to the
+        # bundle's vae_frame (Pillow's resize by its resample and resize_mode, then [-1, 1]).
+        self.vae_frame = m["vae_frame"]
+        self.vae_proc = VideoProcessor(vae_scale_factor=32, resample=self.vae_frame["resample"])
         self.sched = comps["wam"].get("scheduler")
         self.sampler = self.wcfg["sampler"]
         self.norm = m["normalization"]
@@ -295,14 +300,10 @@ class TorchPolicy:
         return self.t5_cache[instruction]
 
     def vae_encode(self, images):
-        # As src/policy/camera.rs: each frame goes through diffusers' VideoProcessor.preprocess to
-        # the bundle's vae_frame (Pillow's resize by its resample and resize_mode, then [-1, 1]).
-        from diffusers.video_processor import VideoProcessor
         from PIL import Image
-        vf = self.manifest["vae_frame"]
-        vp = VideoProcessor(vae_scale_factor=32, resample=vf["resample"])
-        x = torch.cat([vp.preprocess(Image.fromarray(im), height=vf["height"], width=vf["width"],
-                                     resize_mode=vf["resize_mode"]) for im in images])[:, :, None]
+        vf = self.vae_frame
+        x = torch.cat([self.vae_proc.preprocess(Image.fromarray(im), height=vf["height"], width=vf["width"],
+                                                resize_mode=vf["resize_mode"]) for im in images])[:, :, None]
         z = self.vae.encode(x).latent_dist.mode()  # [V, C, 1, h, w]
         z = (z - self.vae.latents_mean.view(1, -1, 1, 1, 1)) * self.vae.config.scaling_factor / self.vae.latents_std.view(1, -1, 1, 1, 1)
         V, C, F, hh, ww = z.shape

@@ -9,7 +9,9 @@ use sgwam::graph::DeltaCfg;
 use sgwam::tensor::{DType, Rng};
 use sgwam::weights::WeightStore;
 
-fn gdr_case(bn: usize, l: usize, cfg: DeltaCfg) {
+/// Checks the case on every variant and returns it (its graph and weights), for the tests that
+/// also count its dispatches.
+fn gdr_case(bn: usize, l: usize, cfg: DeltaCfg) -> Case {
     let name = format!("gated_delta_rule b{bn} l{l} nk{} nv{} dk{} dv{}", cfg.n_k_heads, cfg.n_v_heads, cfg.k_dim, cfg.v_dim);
     let nv = cfg.n_v_heads;
     let mut ws = WeightStore::new();
@@ -18,7 +20,7 @@ fn gdr_case(bn: usize, l: usize, cfg: DeltaCfg) {
     let a_log: Vec<f32> = (0..nv).map(|_| (0.01f32 + rng.uniform() * 16.0).ln()).collect();
     ws.insert_f32("A_log", &[nv], a_log);
     rand_weight(&mut ws, &mut rng, "dt_bias", &[nv], DType::F32, 1.0);
-    let r = Case::build(&name, TOL_F32, ws, |b, ins, rng| {
+    let case = Case::build(&name, TOL_F32, ws, |b, ins, rng| {
         let qkv = rand_input(b, ins, rng, "qkv", &[bn, l, cfg.channels()], 1.0);
         let a = rand_input(b, ins, rng, "a", &[bn, l, nv], 1.5);
         let bb = rand_input(b, ins, rng, "b", &[bn, l, nv], 1.5);
@@ -26,9 +28,9 @@ fn gdr_case(bn: usize, l: usize, cfg: DeltaCfg) {
         let dt = b.weight("dt_bias", &[nv]).unwrap();
         let y = b.gated_delta_rule(qkv, a, bb, al, dt, cfg).unwrap();
         b.output("y", y);
-    })
-    .check();
-    eprintln!("{name}: {r:?}");
+    });
+    eprintln!("{name}: {:?}", case.check());
+    case
 }
 
 #[test]
@@ -64,22 +66,9 @@ fn gated_delta_rule_long_sequence_fits_the_loop_budget() {
     gdr_case(1, 300, DeltaCfg { n_k_heads: 1, n_v_heads: 1, k_dim: 128, v_dim: 16 });
 }
 
-/// The dispatches a gated delta rule of `l` tokens compiles to on `g`.
-fn gdr_dispatches(g: &sgwam::backend::wgpu::WgpuBackend, l: usize, cfg: DeltaCfg) -> usize {
-    let nv = cfg.n_v_heads;
-    let mut ws = WeightStore::new();
-    ws.insert_f32("A_log", &[nv], (0..nv).map(|i| 0.5 - 0.3 * i as f32).collect());
-    ws.insert_f32("dt_bias", &[nv], (0..nv).map(|i| 0.1 + 0.1 * i as f32).collect());
-    let mut b = sgwam::graph::GraphBuilder::new(&ws);
-    let qkv = b.input("qkv", &[1, l, cfg.channels()], DType::F32);
-    let a = b.input("a", &[1, l, nv], DType::F32);
-    let bb = b.input("b", &[1, l, nv], DType::F32);
-    let al = b.weight("A_log", &[nv]).unwrap();
-    let dt = b.weight("dt_bias", &[nv]).unwrap();
-    let y = b.gated_delta_rule(qkv, a, bb, al, dt, cfg).unwrap();
-    b.output("y", y);
-    let graph = b.finish();
-    g.compile_exec(&graph, &ws).unwrap().stats.dispatches
+/// The dispatches `case` compiles to on `g`.
+fn dispatches(g: &sgwam::backend::wgpu::WgpuBackend, case: &Case) -> usize {
+    g.compile_exec(&case.graph, &case.weights).unwrap().stats.dispatches
 }
 
 /// Far past the loop budget (4000 tokens × dk 128 is ~1M iterations for the recurrence, ~560k
@@ -89,14 +78,14 @@ fn gdr_dispatches(g: &sgwam::backend::wgpu::WgpuBackend, l: usize, cfg: DeltaCfg
 #[test]
 fn gated_delta_rule_past_the_loop_budget_splits_into_segments() {
     let cfg = DeltaCfg { n_k_heads: 1, n_v_heads: 2, k_dim: 128, v_dim: 12 };
-    gdr_case(1, 4000, cfg);
+    let case = gdr_case(1, 4000, cfg);
     // On llvmpipe (the CPU adapter) the split is visible in the dispatch count.
     let g = cpu_adapter();
     assert!(g.gpu.loop_budget().is_some(), "the CPU adapter {} reports no loop budget", g.gpu.adapter.name);
     // 250 tokens per recurrence dispatch fit 65535 iterations at dk 128: 16 segments (after one
     // pack of QKV into a texture where the variant reads q and k from one).
     let pack = usize::from(g.variants.textures);
-    assert_eq!(gdr_dispatches(g, 4000, cfg), 16 + pack, "recurrence segments on {} ({})", g.gpu.adapter.name, g.variants.describe());
+    assert_eq!(dispatches(g, &case), 16 + pack, "recurrence segments on {} ({})", g.gpu.adapter.name, g.variants.describe());
 }
 
 /// gdr_sg8 (llvmpipe with subgroups and textures, whole subgroups of value columns) loops only
@@ -107,9 +96,9 @@ fn gated_delta_rule_past_the_loop_budget_splits_into_segments() {
 #[test]
 fn gated_delta_rule_subgroup_kernel_runs_long_sequences_in_one_dispatch() {
     let cfg = DeltaCfg { n_k_heads: 1, n_v_heads: 1, k_dim: 16, v_dim: 8 };
-    gdr_case(1, 10_000, cfg);
+    let case = gdr_case(1, 10_000, cfg);
     let g = cpu_adapter();
     if g.variants.textures && g.variants.subgroups {
-        assert_eq!(gdr_dispatches(g, 10_000, cfg), 1 + 1, "gdr_sg8 and the pack on {} ({})", g.gpu.adapter.name, g.variants.describe());
+        assert_eq!(dispatches(g, &case), 1 + 1, "gdr_sg8 and the pack on {} ({})", g.gpu.adapter.name, g.variants.describe());
     }
 }

@@ -123,11 +123,8 @@ pub fn lower(cx: &mut LowerCx, cfg: &DeltaCfg, shapes: &[&[usize]], ins: &[&Loc]
             cx.push(KernelKey::new(Entry::GdrChunk), binds.clone(), params, g);
         } else {
             let g = cx.grid((b * cfg.n_v_heads * cfg.v_dim).div_ceil(64));
-            if let (Some(view), true) = (&qkv_texture, sg8) {
-                let key = KernelKey::new(Entry::GdrSg8).with("GDR_DK4", u(cfg.k_dim / 4));
-                cx.push_tex(key, binds.clone(), vec![(9, view.clone())], params, g);
-            } else if let Some(view) = &qkv_texture {
-                let key = KernelKey::new(Entry::GdrTex4).with("GDR_DK4", u(cfg.k_dim / 4));
+            if let Some(view) = &qkv_texture {
+                let key = KernelKey::new(if sg8 { Entry::GdrSg8 } else { Entry::GdrTex4 }).with("GDR_DK4", u(cfg.k_dim / 4));
                 cx.push_tex(key, binds.clone(), vec![(9, view.clone())], params, g);
             } else if seq4 {
                 let key = KernelKey::new(Entry::GdrSeq4).with("GDR_DK4", u(cfg.k_dim / 4));

@@ -84,6 +84,14 @@ struct RowBlock {
     fixed_us: f64,
 }
 
+impl RowBlock {
+    /// Whether m rows in blocks of this one stay within `rows_there` rows of x (the last block's
+    /// padding rows included).
+    fn fits(&self, m: usize, rows_there: usize) -> bool {
+        m.div_ceil(self.rows) * self.rows <= rows_there
+    }
+}
+
 const fn block(entry: Entry, rows: usize, mac_ns: f64, fixed_us: f64) -> RowBlock {
     RowBlock { entry, rows, mac_ns, fixed_us }
 }
@@ -216,11 +224,7 @@ fn cpu_table(textures: bool, dt: DType) -> &'static [RowBlock] {
 /// (the rows of x's texture; R = 15 does not divide its padding) are not taken; R = 1 always fits.
 fn cpu_rows(table: &[RowBlock], m: usize, macs_per_row: usize, rows_there: usize) -> (Entry, usize) {
     let cost = |b: &RowBlock| b.fixed_us + (m.div_ceil(b.rows) * b.rows * macs_per_row) as f64 * b.mac_ns * 1e-3;
-    let best = table
-        .iter()
-        .filter(|b| m.div_ceil(b.rows) * b.rows <= rows_there.max(m))
-        .min_by(|a, b| cost(a).total_cmp(&cost(b)))
-        .expect("a non-empty table");
+    let best = table.iter().filter(|b| b.fits(m, rows_there.max(m))).min_by(|a, b| cost(a).total_cmp(&cost(b))).expect("a non-empty table");
     (best.entry, best.rows)
 }
 
@@ -433,13 +437,9 @@ pub fn push_weight_textures(
     let forced = forced_row_block(table)?;
     // Rows of x a block may read: the texture's, or any from x's buffer (it checks m).
     let rows_there = if x_buf.is_some() { usize::MAX } else { p.mp as usize };
-    if let Some(b) = forced.filter(|b| m.div_ceil(b.rows) * b.rows > rows_there) {
-        crate::bail!(
-            Unsupported,
-            "{name}: SGWAM_TEX_ROW_BLOCK={}: {m} rows in blocks of {} reach past x's texture of {rows_there} rows",
-            b.rows,
-            b.rows
-        );
+    if let Some(b) = forced.filter(|b| !b.fits(m, rows_there)) {
+        let r = b.rows;
+        crate::bail!(Unsupported, "{name}: SGWAM_TEX_ROW_BLOCK={r}: {m} rows in blocks of {r} reach past x's texture of {rows_there} rows");
     }
     for ch in &w.tex {
         // The row block for this texture's columns (a tall weight's last texture may be narrow).
