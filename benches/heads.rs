@@ -77,6 +77,8 @@ fn median_secs(mut f: impl FnMut(), n: usize) -> f64 {
 }
 
 fn main() {
+    // First: the CPU adapter's vector width (an environment variable the driver reads).
+    sgwam::backend::wgpu::device::prefer_wide_cpu_vectors();
     let mut c = Criterion::default().configure_from_args();
     let gpu = WgpuBackend::open(None).expect("the heads bench needs a wgpu adapter");
     println!("device: {}", gpu.name());

@@ -533,6 +533,8 @@ fn criterion_benches(c: &mut Criterion) {
 criterion_group!(benches, criterion_benches);
 
 fn main() {
+    // First: the CPU adapter's vector width (an environment variable the driver reads).
+    sgwam::backend::wgpu::device::prefer_wide_cpu_vectors();
     benches();
     Criterion::default().configure_from_args().final_summary();
 }

@@ -14,7 +14,7 @@ mod common;
 use std::path::Path;
 use std::time::Instant;
 
-use criterion::{criterion_group, criterion_main, Criterion, Throughput};
+use criterion::{criterion_group, Criterion, Throughput};
 use sgwam::backend::cpu::CpuBackend;
 use sgwam::backend::wgpu::{WgpuBackend, WgpuExec};
 use sgwam::backend::{Backend, Executable};
@@ -303,4 +303,10 @@ fn bench_kernels(c: &mut Criterion) {
 }
 
 criterion_group!(benches, bench, bench_kernels);
-criterion_main!(benches);
+// criterion_main!, with the CPU adapter's vector width chosen first (an environment variable the
+// driver reads, set before any thread starts).
+fn main() {
+    sgwam::backend::wgpu::device::prefer_wide_cpu_vectors();
+    benches();
+    Criterion::default().configure_from_args().final_summary();
+}

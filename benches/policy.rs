@@ -60,6 +60,8 @@ fn measure(p: &mut Policy, obs: &Observation, o: &InferOptions, runs: usize) -> 
 }
 
 fn main() {
+    // First: the CPU adapter's vector width (an environment variable the driver reads).
+    sgwam::backend::wgpu::device::prefer_wide_cpu_vectors();
     let runs: usize = std::env::var("SGWAM_BENCH_RUNS").ok().and_then(|s| s.parse().ok()).unwrap_or(3);
     let mut presets = vec!["tiny"];
     if std::env::var("SGWAM_BENCH_SMALL").is_ok_and(|v| v == "1") {

@@ -7,7 +7,7 @@
 
 use std::time::Instant;
 
-use criterion::{criterion_group, criterion_main, Criterion, Throughput};
+use criterion::{criterion_group, Criterion, Throughput};
 use sgwam::backend::cpu::CpuBackend;
 use sgwam::backend::wgpu::WgpuBackend;
 use sgwam::backend::{Backend, Executable};
@@ -93,4 +93,10 @@ fn bench(c: &mut Criterion) {
 }
 
 criterion_group!(benches, bench);
-criterion_main!(benches);
+// criterion_main!, with the CPU adapter's vector width chosen first (an environment variable the
+// driver reads, set before any thread starts).
+fn main() {
+    sgwam::backend::wgpu::device::prefer_wide_cpu_vectors();
+    benches();
+    Criterion::default().configure_from_args().final_summary();
+}

@@ -16,10 +16,12 @@ use sgwam::tensor::{compare, DType, Rng};
 use sgwam::weights::WeightStore;
 
 fn check_cpu_sg(case: &Case) {
+    // Their broadcast path runs at subgroups of 8; at other sizes (16 with 512-bit vectors) this
+    // checks the plain path they take there.
     let g = cpu_adapter();
     assert!(
-        g.gpu.features.contains(wgpu::Features::SUBGROUP) && g.gpu.adapter.subgroup_size == (8, 8),
-        "{}: the CPU adapter {} has no 8-wide subgroups, which the sg linears need",
+        g.gpu.features.contains(wgpu::Features::SUBGROUP),
+        "{}: the CPU adapter {} has no subgroups, which the sg linears need",
         case.name,
         g.gpu.adapter.name
     );
@@ -77,9 +79,11 @@ fn linear_cpu_subgroup_variant() {
 /// Every dtype, with and without bias + residual, for each (m, k, n); first
 /// checks that some m selects every row block of the buffer (or texture) file.
 fn linear_cases(textures: bool, shapes: &[(usize, usize, usize)]) -> Vec<Case> {
+    // The texture kernels' costs (so their choices) follow the adapter's subgroup size.
+    let lanes = cpu_adapter().gpu.adapter.broadcast_lanes().unwrap_or(8);
     for dt in [DType::F32, DType::F16] {
-        let hit: std::collections::BTreeSet<&str> = shapes.iter().map(|s| cpu_entry(textures, dt, s.0, s.1, s.2)).collect();
-        for e in cpu_entries(textures, dt) {
+        let hit: std::collections::BTreeSet<&str> = shapes.iter().map(|s| cpu_entry(textures, lanes, dt, s.0, s.1, s.2)).collect();
+        for e in cpu_entries(textures, lanes, dt) {
             assert!(hit.contains(e), "no conformance shape selects {e} ({} weights): add an M for it", dt.name());
         }
     }
@@ -191,13 +195,16 @@ fn linear_cpu_texture_shares_packs_and_splits_tall_weights() {
         cpu_adapter().with_variants(v).compile_exec(&case.graph, &case.weights).unwrap().stats.dispatches - 4
     };
     check_tex(&case, 6 + concat_dispatches);
-    // Both x values ([300, 140] and [300, 160]) pack into one 40 × 336-texel texture
-    // (K to 32-multiples / 4, M to TEX_ROW_PAD), counted with the activations.
+    // Both x values ([300, 140] and [300, 160]) pack into one texture of 40 × 336 texels at
+    // subgroups of 8, 48 × 336 at 16 (K to multiples of 4 · lanes, / 4; M to TEX_ROW_PAD),
+    // counted with the activations.
+    let lanes = cpu_adapter().gpu.adapter.broadcast_lanes().unwrap() as usize;
+    let k4p = 160u64.next_multiple_of(4 * lanes as u64) / 4;
     let peak = |textures| {
         let v = Variants { tiling: Tiling::Cpu, subgroups: true, f16: true, textures, copies: textures, flash: true };
         cpu_adapter().with_variants(v).compile_exec(&case.graph, &case.weights).unwrap().stats.peak_activation_bytes
     };
-    assert_eq!(peak(true) - peak(false), 40 * 336 * 16, "x texture bytes in the plan's peak");
+    assert_eq!(peak(true) - peak(false), k4p * 336 * 16, "x texture bytes in the plan's peak");
 
     let max_dim = cpu_adapter().gpu.limits.max_texture_dimension_2d as usize;
     let n = 4 * max_dim + 37;
@@ -217,7 +224,7 @@ fn assert_texture_linears_here() {
     let g = cpu_adapter();
     assert!(
         g.gpu.features.contains(wgpu::Features::SUBGROUP) && g.gpu.adapter.supports_texture_linears(),
-        "the texture linears need subgroups of 8 and read-only rgba32 storage textures: the CPU adapter {} lacks them",
+        "the texture linears need subgroups of 8 or 16 and read-only rgba32 storage textures: the CPU adapter {} lacks them",
         g.gpu.adapter.name
     );
 }

@@ -467,6 +467,8 @@ fn serve(device: Option<&str>, a: ServeArgs) -> sgwam::Result<()> {
 }
 
 fn main() -> ExitCode {
+    // Before any thread and any adapter: it sets an environment variable the driver reads.
+    sgwam::backend::wgpu::device::prefer_wide_cpu_vectors();
     let cli = Cli::parse();
     let r = match cli.cmd {
         Cmd::Run(args) => run(cli.device.as_deref(), args),

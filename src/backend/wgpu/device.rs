@@ -30,10 +30,52 @@ pub struct AdapterSummary {
 }
 
 impl AdapterSummary {
-    /// What the texture linears need of the adapter: subgroups of exactly 8 (their
-    /// broadcasts run over 8 lanes) and read-only rgba32 storage textures.
+    /// The subgroup size of the CPU-adapter kernels built on subgroup broadcasts, where the
+    /// adapter's subgroups are exactly one of the sizes they are written for: 8 (llvmpipe with
+    /// 256-bit vectors) or 16 (llvmpipe with `LP_NATIVE_VECTOR_WIDTH=512`). Their unrolled steps
+    /// over the lanes are pipeline-constant branches (`LANES`), so they cannot follow a size
+    /// chosen at run time.
+    pub fn broadcast_lanes(&self) -> Option<u32> {
+        match self.subgroup_size {
+            (8, 8) => Some(8),
+            (16, 16) => Some(16),
+            _ => None,
+        }
+    }
+    /// What the texture linears need of the adapter: subgroups of 8 or 16 (`broadcast_lanes`)
+    /// and read-only rgba32 storage textures.
     pub fn supports_texture_linears(&self) -> bool {
-        self.subgroup_size == (8, 8) && self.storage_read_textures
+        self.broadcast_lanes().is_some() && self.storage_read_textures
+    }
+}
+
+/// Asks llvmpipe (lavapipe, the CPU adapter) for 512-bit vectors where the CPU has AVX-512 and
+/// the user has not chosen: sets `LP_NATIVE_VECTOR_WIDTH=512` unless that variable is set
+/// (`LP_NATIVE_VECTOR_WIDTH=256` keeps Mesa's default). Mesa defaults to 256 bits; at 512 its
+/// subgroups are 16 lanes, which the CPU-adapter kernels are written for as well
+/// (`AdapterSummary::broadcast_lanes`), and on a CPU that executes 512-bit vectors at full width
+/// (Zen 5) each instruction does twice the work: the full-size planner ran 2x faster
+/// (docs/torch_compare.md). Returns the width it set, if it set one. GPUs are not affected.
+///
+/// It changes the process environment, so the binaries call it first thing in `main`, before any
+/// thread starts (C code such as the Vulkan driver reads the environment without Rust's lock)
+/// and before the first adapter is made (llvmpipe reads the variable once).
+pub fn prefer_wide_cpu_vectors() -> Option<u32> {
+    if std::env::var_os("LP_NATIVE_VECTOR_WIDTH").is_some() || !cpu_has_avx512() {
+        return None;
+    }
+    std::env::set_var("LP_NATIVE_VECTOR_WIDTH", "512");
+    Some(512)
+}
+
+fn cpu_has_avx512() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512f")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
     }
 }
 
@@ -143,8 +185,10 @@ impl DiskPipelineCache {
         let base = std::env::var_os("XDG_CACHE_HOME")
             .map(std::path::PathBuf::from)
             .or_else(|| std::env::var_os("HOME").map(|h| std::path::PathBuf::from(h).join(".cache")))?;
-        // The driver and its version are part of the key: FNV-1a of the driver strings.
-        let driver = format!("{} {} {}", info.driver, info.driver_info, env!("CARGO_PKG_VERSION"));
+        // The driver and its version are part of the key: FNV-1a of the driver strings, and of the
+        // adapter's name, which tells llvmpipe's vector width ("256 bits", "512 bits": code
+        // compiled for one is no use to the other).
+        let driver = format!("{} {} {} {}", info.name, info.driver, info.driver_info, env!("CARGO_PKG_VERSION"));
         let h = driver.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01b3));
         let path = base.join("sgwam").join("pipelines").join(format!("{key}-{h:016x}.bin"));
         let data = std::fs::read(&path).ok();

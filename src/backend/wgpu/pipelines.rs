@@ -41,7 +41,7 @@ pub enum Family {
     Space,
     /// CPU-adapter linear sharing x through subgroup broadcasts (needs `Features::SUBGROUP`).
     LinearCpuSg,
-    /// `LinearCpuSg`'s scheme with x and the weights in storage textures (subgroups of 8).
+    /// `LinearCpuSg`'s scheme with x and the weights in storage textures (subgroups of 8 or 16).
     LinearCpuTex,
     /// The flow-matching sampler: Euler step with the CFG combine, timestep sinusoid.
     Sampler,

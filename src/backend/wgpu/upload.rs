@@ -148,15 +148,21 @@ pub fn upload_linear(gpu: &Gpu, name: &str, w: &Weight) -> Result<GpuWeight> {
 }
 
 /// Texels along k of a `Layout::LinearTex` weight (and 4× the x texture's
-/// width): K rounded up to the kernels' blocks of 32.
-pub fn tex_width(k: usize) -> usize {
-    k.next_multiple_of(32)
+/// width): K rounded up to the kernels' blocks of 4 · `lanes` (`tex_lanes`).
+pub fn tex_width(k: usize, lanes: usize) -> usize {
+    k.next_multiple_of(4 * lanes)
+}
+
+/// The subgroup size the texture linears run at on this adapter (`broadcast_lanes`; 8 where it
+/// has none, which only the layout's padding then follows: no texture linear runs there).
+pub fn tex_lanes(gpu: &Gpu) -> usize {
+    gpu.adapter.broadcast_lanes().unwrap_or(8) as usize
 }
 
 /// A linear weight [N, K] as `Layout::LinearTex` textures: texel (k, q) holds
 /// columns q·c .. q·c + c - 1 (c = 16 bytes / element size) at row k, rows of
-/// texels padded to 8 (one subgroup's lanes: the texture linears need
-/// subgroups of 8, and a subgroup wholly past n leaves before it loads) and k
+/// texels padded to the subgroup size (`tex_lanes`: a subgroup wholly past n
+/// leaves before it loads) and k
 /// to `tex_width`, with zeros, so that the kernels read no texel out of bounds. Columns beyond
 /// the device's texture height go to further textures. Uploaded in bands of
 /// 64 texel rows so that the host copy stays small. A conv kernel's k runs
@@ -165,7 +171,8 @@ pub fn upload_linear_tex(gpu: &Gpu, name: &str, w: &Weight) -> Result<GpuWeight>
     let (n, k) = (w.shape[0], w.numel() / w.shape[0].max(1));
     let es = w.dtype.size();
     let cpt = 16 / es;
-    let width = tex_width(k);
+    let lanes = tex_lanes(gpu);
+    let width = tex_width(k, lanes);
     let max_dim = gpu.limits.max_texture_dimension_2d as usize;
     if width > max_dim {
         bail!(Device, "{name}: K = {k} exceeds the device's texture width of {max_dim}");
@@ -181,7 +188,7 @@ pub fn upload_linear_tex(gpu: &Gpu, name: &str, w: &Weight) -> Result<GpuWeight>
     let mut n0 = 0;
     while n0 < n {
         let nc = (rows_per * cpt).min(n - n0);
-        let height = nc.div_ceil(cpt).next_multiple_of(8);
+        let height = nc.div_ceil(cpt).next_multiple_of(lanes);
         let texture = pool::create_texture(&gpu.device, &gpu.counters, width, height, format, name);
         for band in (0..height).step_by(64) {
             let band_rows = 64.min(height - band);

@@ -28,7 +28,7 @@ pub struct Variants {
     pub f16: bool,
     /// CPU-adapter linears read x and the weights from read-only storage
     /// textures (llvmpipe loads a texel for all lanes at once, a storage
-    /// buffer lane by lane); needs subgroups of 8, see `kernels::linear`.
+    /// buffer lane by lane); needs subgroups of 8 or 16, see `kernels::linear`.
     pub textures: bool,
     /// With `textures`: operands whose rows are texture rows exactly go into their textures by a
     /// device copy (lavapipe: a memcpy) instead of a pack dispatch, which loads the storage
@@ -83,7 +83,7 @@ impl Variants {
             v.push(Variants { tiling: Tiling::Gpu, subgroups: sg, f16: true, textures: false, copies: false, flash });
         }
         // What a CPU adapter (lavapipe) runs by default, with and without the
-        // texture linears (which take effect only with subgroups of 8).
+        // texture linears (which take effect only with subgroups of 8 or 16).
         if sg || f16 {
             v.push(Variants { tiling: Tiling::Cpu, subgroups: sg, f16, textures: false, copies: false, flash });
         }

@@ -178,7 +178,7 @@ fn lower_conv_tex(
     let m = fo * ho * wo;
     let taps = cfg.kernel.iter().product::<usize>();
     let k = xs[3] * taps;
-    let k4p = upload::tex_width(k) / 4;
+    let k4p = upload::tex_width(k, upload::tex_lanes(cx.gpu)) / 4;
     let max_rows = (IM2COL_BYTES / (k4p * 16)).min(cx.gpu.limits.max_texture_dimension_2d as usize).min(cx.max_groups as usize);
     let chunk = m.next_multiple_of(TEX_ROW_PAD).min(max_rows / TEX_ROW_PAD * TEX_ROW_PAD);
     if chunk == 0 || k4p.div_ceil(64) > cx.max_groups as usize {

@@ -134,6 +134,21 @@ const CPU_TEX_H16: [RowBlock; 7] = [
     block(Entry::LinearTexH16R15, 15, 0.0330, 125.0),
     block(Entry::LinearTexH16R16, 16, 0.0337, 136.0),
 ];
+/// The same blocks with 16 lanes (llvmpipe with 512-bit vectors; a Zen 5 VM, session 17, with
+/// other builds running: lavapipe-2026-12-24e/row_blocks_sweep_lanes16.txt, before the row-major
+/// blocks went to halves of 8 lanes, which timed the same within that noise). 16-bit weights: 256×2048×6144 took 104 ms at R = 16, 111 at 15,
+/// 116 at 12, 122 at 8, 157 at 4, 225 at 2 and 356 at 1; 9×64×8 0.139, 0.137, 0.128, 0.114,
+/// 0.101, 0.106 and 0.105 ms against the floor's 0.075. 90×2048×6144 takes R = 15 (19.3 ms,
+/// 20.1 at 16, 21.3 at 12), 9×1024×4096 R = 12 (1.30 ms).
+const CPU_TEX16_H16: [RowBlock; 7] = [
+    block(Entry::LinearTexH16R1, 1, 0.1106, 30.0),
+    block(Entry::LinearTexH16R2, 2, 0.0699, 31.0),
+    block(Entry::LinearTexH16R4, 4, 0.0489, 26.0),
+    block(Entry::LinearTexH16R8, 8, 0.0380, 39.0),
+    block(Entry::LinearTexH16R12, 12, 0.0348, 53.0),
+    block(Entry::LinearTexH16R15, 15, 0.0328, 62.0),
+    block(Entry::LinearTexH16R16, 16, 0.0324, 64.0),
+];
 /// f32 weights (4 columns a lane): 256×2048×6144 took 119 ms at R = 24, 121 at 16, 175 at 4 and
 /// 358 at 1; 9×64×8 0.109, 0.093, 0.064 and 0.061 ms against the floor's 0.047. 9×1024×4096 takes
 /// R = 16 (2.86 ms, 2.98 at 4), 1×1024×4096 R = 1 (0.62 ms, 2.71 at 16), 64×2048×6144 R = 16
@@ -143,6 +158,14 @@ const CPU_TEX_F32: [RowBlock; 4] = [
     block(Entry::LinearTexF32R4, 4, 0.0543, 17.0),
     block(Entry::LinearTexF32R16, 16, 0.0376, 46.0),
     block(Entry::LinearTexF32R24, 24, 0.0359, 62.0),
+];
+/// f32 weights with 16 lanes (the same run): 256×2048×6144 took 59.7 ms at R = 24, 61.8 at 16,
+/// 109 at 4 and 300 at 1; 9×64×8 0.119, 0.106, 0.087 and 0.088 ms against the floor's 0.067.
+const CPU_TEX16_F32: [RowBlock; 4] = [
+    block(Entry::LinearTexF32R1, 1, 0.0933, 21.0),
+    block(Entry::LinearTexF32R4, 4, 0.0339, 20.0),
+    block(Entry::LinearTexF32R16, 16, 0.0192, 39.0),
+    block(Entry::LinearTexF32R24, 24, 0.0180, 52.0),
 ];
 
 /// Fewest rows of x for which a linear takes the texture kernels. Every row
@@ -173,7 +196,7 @@ pub fn takes_textures(gpu: &Gpu, v: Variants, g: &Graph, w: usize) -> bool {
     }
     let k = shape.iter().product::<usize>() / n;
     let max_dim = gpu.limits.max_texture_dimension_2d as usize;
-    if upload::tex_width(k) > max_dim {
+    if upload::tex_width(k, upload::tex_lanes(gpu)) > max_dim {
         return false;
     }
     let mut any = false;
@@ -197,25 +220,29 @@ pub fn takes_textures(gpu: &Gpu, v: Variants, g: &Graph, w: usize) -> bool {
     any
 }
 
-/// The entry of `linear_cpu_sg.wgsl` (or with `textures`, `linear_cpu_tex.wgsl`)
-/// the lowering picks for an m × k → n linear with weights of dtype `dt` (for the
+/// The entry of `linear_cpu_sg.wgsl` (or with `textures`, `linear_cpu_tex.wgsl` at subgroups of
+/// `lanes`) the lowering picks for an m × k → n linear with weights of dtype `dt` (for the
 /// conformance suite's coverage check).
-pub fn cpu_entry(textures: bool, dt: DType, m: usize, k: usize, n: usize) -> &'static str {
+pub fn cpu_entry(textures: bool, lanes: u32, dt: DType, m: usize, k: usize, n: usize) -> &'static str {
     let rows_there = if !textures || reads_x_buffer(m, k, n) { usize::MAX } else { m.next_multiple_of(TEX_ROW_PAD) };
-    cpu_rows(cpu_table(textures, dt), m, k * n, rows_there).0.name()
+    cpu_rows(cpu_table(textures, lanes, dt), m, k * n, rows_there).0.name()
 }
 
 /// Every linear entry of that file for weights of dtype `dt`.
-pub fn cpu_entries(textures: bool, dt: DType) -> Vec<&'static str> {
-    cpu_table(textures, dt).iter().map(|b| b.entry.name()).collect()
+pub fn cpu_entries(textures: bool, lanes: u32, dt: DType) -> Vec<&'static str> {
+    cpu_table(textures, lanes, dt).iter().map(|b| b.entry.name()).collect()
 }
 
-fn cpu_table(textures: bool, dt: DType) -> &'static [RowBlock] {
-    match (textures, dt == DType::F32) {
-        (false, true) => &CPU_SG_F32,
-        (false, false) => &CPU_SG_H16,
-        (true, true) => &CPU_TEX_F32,
-        (true, false) => &CPU_TEX_H16,
+/// The row blocks and their costs: the buffer kernels', or the texture kernels' at subgroups of
+/// `lanes` (8 or 16: the costs differ, the blocks do not).
+fn cpu_table(textures: bool, lanes: u32, dt: DType) -> &'static [RowBlock] {
+    match (textures, lanes == 16, dt == DType::F32) {
+        (false, _, true) => &CPU_SG_F32,
+        (false, _, false) => &CPU_SG_H16,
+        (true, false, true) => &CPU_TEX_F32,
+        (true, false, false) => &CPU_TEX_H16,
+        (true, true, true) => &CPU_TEX16_F32,
+        (true, true, false) => &CPU_TEX16_H16,
     }
 }
 
@@ -230,7 +257,7 @@ fn cpu_rows(table: &[RowBlock], m: usize, macs_per_row: usize, rows_there: usize
 
 /// The texture linears' row blocks for weights of dtype `dt` (what `SGWAM_TEX_ROW_BLOCK` takes).
 pub fn texture_row_blocks(dt: DType) -> Vec<usize> {
-    cpu_table(true, dt).iter().map(|b| b.rows).collect()
+    cpu_table(true, 8, dt).iter().map(|b| b.rows).collect()
 }
 
 /// `SGWAM_TEX_ROW_BLOCK=R`: every texture linear compiled from now on takes the R-row block
@@ -311,7 +338,7 @@ fn lower_linear_tex(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&
     let Op::Linear { bias, residual } = node.op else { unreachable!() };
     let (n, k) = (w.shape[0], w.shape[1]);
     let m = shapes[0].iter().product::<usize>() / k;
-    let k4p = upload::tex_width(k) / 4;
+    let k4p = upload::tex_width(k, upload::tex_lanes(cx.gpu)) / 4;
     let mp = m.next_multiple_of(TEX_ROW_PAD);
     let x_value = node.inputs[0];
     let ep = Epilogue::of(cx, residual.then(|| ins[ins.len() - 1].buf().clone()));
@@ -433,7 +460,8 @@ pub fn push_weight_textures(
     let m = p.m as usize;
     let (cols, wbind) = if w.dtype == DType::F32 { (4, 2) } else { (8, 6) };
     let [b, r, out, g] = bro;
-    let table = cpu_table(true, w.dtype);
+    let lanes = upload::tex_lanes(cx.gpu);
+    let table = cpu_table(true, lanes as u32, w.dtype);
     let forced = forced_row_block(table)?;
     // Rows of x a block may read: the texture's, or any from x's buffer (it checks m).
     let rows_there = if x_buf.is_some() { usize::MAX } else { p.mp as usize };
@@ -444,8 +472,12 @@ pub fn push_weight_textures(
     for ch in &w.tex {
         // The row block for this texture's columns (a tall weight's last texture may be narrow).
         let (entry, rows) = forced.map_or_else(|| cpu_rows(table, m, p.k as usize * ch.count, rows_there), |b| (b.entry, b.rows));
-        let key = KernelKey::new(entry).with("W_DTYPE", dtype_code(w.dtype)).with_all(consts).with_set("X_BUF", x_buf.is_some().into());
-        let ql = lanes_per_row_group(ch.count.div_ceil(cols));
+        let key = KernelKey::new(entry)
+            .with("W_DTYPE", dtype_code(w.dtype))
+            .with_all(consts)
+            .with_set("X_BUF", x_buf.is_some().into())
+            .with_set("LANES", if lanes == 8 { 0 } else { lanes as u32 });
+        let ql = lanes_per_row_group(ch.count.div_ceil(cols), lanes);
         let groups = [m.div_ceil(rows * (64 / ql)) as u32, ch.count.div_ceil(ql * cols) as u32, 1];
         if groups[1] > cx.max_groups {
             crate::bail!(Device, "{name}: linear grid {groups:?} exceeds the device's workgroup limit");
@@ -459,11 +491,10 @@ pub fn push_weight_textures(
 }
 
 /// The lanes per row group of a texture linear whose weight texture needs `lanes` lanes (one per
-/// column group): the fewest of 8, 16, 32 and 64 that cover them. Texture linears run only with
-/// subgroups of 8 (`supports_texture_linears`), so a subgroup never spans two row groups: its x
-/// broadcasts share one row block.
-fn lanes_per_row_group(lanes: usize) -> usize {
-    [8, 16, 32, 64].into_iter().find(|&l| l >= lanes).unwrap_or(64)
+/// column group): the fewest of 8, 16, 32 and 64 that cover them and a subgroup of `sg` lanes,
+/// so that a subgroup never spans two row groups: its x broadcasts share one row block.
+fn lanes_per_row_group(lanes: usize, sg: usize) -> usize {
+    [8, 16, 32, 64].into_iter().find(|&l| l >= lanes && l >= sg).unwrap_or(64)
 }
 
 pub fn lower_matmul(cx: &mut LowerCx, trans_b: bool, shapes: &[&[usize]], ins: &[&Loc], out: &wgpu::Buffer) -> Result<()> {
@@ -503,6 +534,14 @@ mod tests {
         assert_eq!(rows32(9, 1024, 4096), 16);
         assert_eq!(rows32(64, 2048, 6144), 16);
         assert_eq!(rows32(256, 2048, 6144), 24);
+        // With 16 lanes (512-bit llvmpipe): the planner's text still in blocks of 15, the action
+        // expert's 9 rows in 12, one row alone; a row group is never narrower than a subgroup.
+        let rows16 = |m: usize, k: usize, n: usize| cpu_rows(&CPU_TEX16_H16, m, k * n, pad(m)).1;
+        assert_eq!(rows16(90, 2048, 6144), 15);
+        assert_eq!(rows16(9, 1024, 4096), 12);
+        assert_eq!(rows16(1, 1024, 4096), 1);
+        assert_eq!(cpu_rows(&CPU_TEX16_F32, 256, 2048 * 6144, pad(256)).1, 24);
+        assert_eq!((lanes_per_row_group(1, 8), lanes_per_row_group(1, 16), lanes_per_row_group(20, 16)), (8, 16, 32));
         // Without fixed costs the buffer tables choose by padded rows alone, as before.
         assert_eq!(cpu_rows(&CPU_SG_H16, 9, 64 * 128, usize::MAX).1, 16);
         assert_eq!(cpu_rows(&CPU_SG_F32, 40, 64 * 128, usize::MAX).1, 32);

@@ -151,10 +151,17 @@ pub struct LowerCx<'a> {
 }
 
 impl LowerCx<'_> {
-    /// The CPU-adapter kernels built on subgroups of exactly 8 (llvmpipe's): the Cpu tiling with
-    /// subgroups on, on an adapter whose subgroups are 8 lanes.
+    /// The subgroup size of the CPU-adapter kernels built on subgroup broadcasts (llvmpipe's 8,
+    /// or 16 with 512-bit vectors), set as their `LANES` pipeline constant: the Cpu tiling with
+    /// subgroups on, on an adapter whose subgroups are one of those sizes
+    /// (`AdapterSummary::broadcast_lanes`).
+    pub fn cpu_lanes(&self) -> Option<u32> {
+        let cpu = self.variants.tiling == super::variants::Tiling::Cpu && self.variants.subgroups;
+        cpu.then(|| self.gpu.adapter.broadcast_lanes()).flatten()
+    }
+    /// The CPU-adapter kernels written for subgroups of exactly 8 alone.
     pub fn cpu_subgroups_of_8(&self) -> bool {
-        self.variants.tiling == super::variants::Tiling::Cpu && self.variants.subgroups && self.gpu.adapter.subgroup_size == (8, 8)
+        self.cpu_lanes() == Some(8)
     }
     /// Whether a kernel running `iterations` loop iterations per invocation fits the driver's cap.
     pub fn fits_loop_budget(&self, iterations: u64) -> bool {
