@@ -12,6 +12,63 @@ fn run(case: Case) {
     eprintln!("{}: {:?}", case.name, r);
 }
 
+/// Runs `case` on a CPU adapter (lavapipe) with the variants it picks for itself (lavapipe's:
+/// the Cpu tiling with subgroups and textures), checks it against the CPU reference, and returns
+/// those variants, the adapter's subgroup size for the broadcast kernels
+/// (`AdapterSummary::broadcast_lanes`: 8, or 16 with `LP_NATIVE_VECTOR_WIDTH=512`; None where
+/// the variants have no such subgroups) and the kernel entries the run dispatched, from a kernel
+/// profile. The device is this function's own (a profile on the shared one would also collect
+/// other tests' dispatches), one run at a time.
+pub fn cpu_adapter_kernels(case: &Case) -> (Variants, Option<u32>, Vec<String>) {
+    use sgwam::backend::wgpu::{Tiling, WgpuBackend};
+    use sgwam::backend::{Backend, Executable};
+    use std::sync::{Mutex, OnceLock};
+    static DEVICE: OnceLock<Mutex<WgpuBackend>> = OnceLock::new();
+    let be = DEVICE
+        .get_or_init(|| {
+            let list = sgwam::backend::wgpu::device::list_adapters();
+            let a = list.iter().find(|a| a.device_type == wgpu::DeviceType::Cpu).expect("a CPU adapter (lavapipe)");
+            Mutex::new(WgpuBackend::open(Some(&a.index.to_string())).unwrap())
+        })
+        .lock()
+        .unwrap_or_else(|e| e.into_inner());
+    let v = be.variants;
+    let lanes = be.gpu.adapter.broadcast_lanes().filter(|_| v.tiling == Tiling::Cpu && v.subgroups);
+    let want = sgwam::backend::cpu::CpuBackend.compile(&case.graph, &case.weights).and_then(|mut e| e.run(&case.inputs)).unwrap();
+    let mut exec = be.compile_exec(&case.graph, &case.weights).unwrap();
+    exec.poison();
+    let profile = sgwam::backend::KernelProfile::default();
+    assert!(be.profile_kernels(Some(profile.clone())), "{}: the CPU adapter {} times no dispatches", case.name, be.gpu.adapter.name);
+    let got = exec.run(&case.inputs);
+    be.profile_kernels(None);
+    let got = got.unwrap();
+    for (k, w) in &want {
+        let s = sgwam::tensor::compare(got[k].f32().unwrap(), w.f32().unwrap());
+        assert!(
+            !s.non_finite && s.max_rel <= case.tol,
+            "{} [CPU adapter, {}, lanes {lanes:?}] {k}: max rel {:.3e} > {:.1e}",
+            case.name,
+            v.describe(),
+            s.max_rel,
+            case.tol
+        );
+    }
+    let kernels: Vec<String> = profile.take().into_iter().map(|r| r.kernel).collect();
+    eprintln!("{} on the CPU adapter ({}, lanes {lanes:?}): {kernels:?}", case.name, v.describe());
+    (v, lanes, kernels)
+}
+
+/// Checks `case` on every variant, and on the CPU adapter that it runs the subgroup-per-row
+/// kernel `entry` (shaders/norm_sg.wgsl) where `sg(variants)` and the adapter has subgroups of 8
+/// or 16, and not otherwise.
+fn run_norm(case: Case, entry: &str, sg: impl Fn(&Variants) -> bool) {
+    let r = case.check();
+    eprintln!("{}: {:?}", case.name, r);
+    let (v, lanes, kernels) = cpu_adapter_kernels(&case);
+    let want = sg(&v) && lanes.is_some();
+    assert_eq!(kernels.iter().any(|k| k == entry), want, "{}: {entry} on the CPU adapter (lanes {lanes:?}): ran {kernels:?}", case.name);
+}
+
 #[test]
 fn linear_all_dtypes_and_shapes() {
     let shapes = [(1, 1, 1), (1, 64, 1), (3, 17, 5), (4, 32, 4), (37, 64, 130), (65, 96, 67), (130, 33, 200), (7, 300, 9)];
@@ -73,8 +130,12 @@ struct AttnCase {
 }
 
 fn attn_case(c: AttnCase) {
+    run(attn_graph(c));
+}
+
+fn attn_graph(c: AttnCase) -> Case {
     let name = format!("attention b{} lq{} lk{}+{} h{}/{} d{} causal{} mask{:?}", c.b, c.lq, c.lk, c.lk2, c.h, c.hk, c.d, c.causal, c.mask);
-    run(Case::build(&name, TOL_F32, WeightStore::new(), |b, ins, rng| {
+    Case::build(&name, TOL_F32, WeightStore::new(), |b, ins, rng| {
         let q = rand_input(b, ins, rng, "q", &[c.b, c.lq, c.h * c.d], 1.0);
         let k = rand_input(b, ins, rng, "k", &[c.b, c.lk, c.hk * c.d], 1.0);
         let v = rand_input(b, ins, rng, "v", &[c.b, c.lk, c.hk * c.d], 1.0);
@@ -120,7 +181,62 @@ fn attn_case(c: AttnCase) {
         };
         let y = b.attention(q, k, v, kv2, mask, cfg).unwrap();
         b.output("y", y);
-    }));
+    })
+}
+
+/// The CPU adapter's texture attention (`attn_tex_sg8`, shaders/gen/attention_cpu.py) at the
+/// adapter's subgroup size, its `LANES`: 8 with llvmpipe's default 256-bit vectors, 16 with
+/// `LP_NATIVE_VECTOR_WIDTH=512` (run the attention tests both ways). Query and key counts off
+/// the key blocks of 8 and 16 and on them, a single query and key, causal blocks over cached
+/// prefixes, both masks, a second segment starting inside a block, GQA, batch 2 and head dims
+/// 16 to 256: each must take attn_tex_sg8 (the kernel profile names it; a case that fell back
+/// to another kernel would test nothing here) and match the CPU reference.
+#[test]
+fn attention_cpu_texture_kernel_at_the_adapter_lanes() {
+    use sgwam::backend::cpu::CpuBackend;
+    use sgwam::backend::wgpu::{Tiling, WgpuBackend};
+    use sgwam::backend::{Backend, Executable, KernelProfile};
+    let list = sgwam::backend::wgpu::device::list_adapters();
+    let a = list.iter().find(|a| a.device_type == wgpu::DeviceType::Cpu).expect("this test needs a CPU adapter (lavapipe)");
+    // A device of its own: the kernel profile it turns on is the device's.
+    let be = WgpuBackend::open(Some(&a.index.to_string())).unwrap();
+    let lanes = match be.gpu.adapter.subgroup_size {
+        (8, 8) => 8,
+        (16, 16) => 16,
+        s => panic!("{}: subgroups of {s:?}, not the 8 or 16 attn_tex_sg8 is written for", be.gpu.adapter.name),
+    };
+    eprintln!("attn_tex_sg8 on {} with LANES = {lanes}", be.gpu.adapter.name);
+    let profile = KernelProfile::default();
+    assert!(be.profile_kernels(Some(profile.clone())), "{}: no timestamp queries for the kernel profile", be.gpu.adapter.name);
+    let v = Variants { tiling: Tiling::Cpu, subgroups: true, f16: true, textures: true, copies: true, flash: true };
+    let be = be.with_variants(v);
+    let none = MaskKind::None;
+    let cases = [
+        AttnCase { b: 1, lq: 37, lk: 37, lk2: 0, h: 4, hk: 2, d: 64, causal: true, mask: none },
+        AttnCase { b: 2, lq: 1, lk: 1, lk2: 0, h: 2, hk: 1, d: 16, causal: true, mask: none },
+        AttnCase { b: 1, lq: 16, lk: 16, lk2: 0, h: 2, hk: 2, d: 128, causal: true, mask: none },
+        AttnCase { b: 1, lq: 17, lk: 33, lk2: 0, h: 2, hk: 1, d: 256, causal: false, mask: none },
+        AttnCase { b: 1, lq: 70, lk: 91, lk2: 0, h: 2, hk: 1, d: 64, causal: true, mask: none },
+        AttnCase { b: 1, lq: 3, lk: 23, lk2: 0, h: 2, hk: 1, d: 64, causal: true, mask: none },
+        AttnCase { b: 2, lq: 13, lk: 29, lk2: 0, h: 4, hk: 4, d: 64, causal: false, mask: MaskKind::Keys },
+        AttnCase { b: 1, lq: 5, lk: 130, lk2: 0, h: 3, hk: 3, d: 48, causal: false, mask: MaskKind::Full },
+        AttnCase { b: 1, lq: 9, lk: 31, lk2: 9, h: 4, hk: 4, d: 16, causal: false, mask: none },
+        AttnCase { b: 2, lq: 37, lk: 67, lk2: 37, h: 2, hk: 2, d: 128, causal: false, mask: MaskKind::Keys },
+    ];
+    for c in cases {
+        let case = attn_graph(c);
+        let want = CpuBackend.compile(&case.graph, &case.weights).and_then(|mut e| e.run(&case.inputs)).unwrap();
+        let mut exec = be.compile_exec(&case.graph, &case.weights).unwrap();
+        exec.poison();
+        profile.take();
+        let got = exec.run(&case.inputs).unwrap();
+        // The attention's dispatches: its kernel's and the K/V packs (copy_to_texture).
+        let rows = profile.take().into_iter().filter(|r| r.op == "attention");
+        let kernels: Vec<_> = rows.filter(|r| r.kernel.starts_with("attn_")).map(|r| (r.kernel, r.dispatches)).collect();
+        assert_eq!(kernels, [("attn_tex_sg8".to_string(), 1)], "{}: the attention's kernel at LANES = {lanes}", case.name);
+        let s = sgwam::tensor::compare(got["y"].f32().unwrap(), want["y"].f32().unwrap());
+        assert!(!s.non_finite && s.max_rel <= case.tol, "{} [LANES = {lanes}]: max rel {:.3e} > {:.1e}", case.name, s.max_rel, case.tol);
+    }
 }
 
 #[test]
@@ -266,12 +382,14 @@ fn rms_norm_forms() {
         let mut ws = WeightStore::new();
         let mut rng = Rng::new(hash(&name));
         rand_weight(&mut ws, &mut rng, "w", &[group], DType::BF16, 0.5);
-        run(Case::build(&name, TOL_F32, ws, |b, ins, rng| {
+        let case = Case::build(&name, TOL_F32, ws, |b, ins, rng| {
             let x = rand_input(b, ins, rng, "x", &[rows, d], 2.0);
             let w = if affine { Some(b.weight("w", &[group]).unwrap()) } else { None };
             let y = b.rms_norm(x, w, group, 1e-6, plus_one).unwrap();
             b.output("y", y);
-        }));
+        });
+        // rms_sg4 takes every group of whole vec4s, from textures or buffers.
+        run_norm(case, "rms_sg4", |_| group % 4 == 0);
     }
 }
 
@@ -302,14 +420,16 @@ fn layer_norm_forms() {
         let mut rng = Rng::new(hash(&name));
         rand_weight(&mut ws, &mut rng, "w", &[d], DType::F32, 1.0);
         rand_weight(&mut ws, &mut rng, "b", &[d], DType::F32, 1.0);
-        run(Case::build(&name, TOL_F32, ws, |b, ins, rng| {
+        let case = Case::build(&name, TOL_F32, ws, |b, ins, rng| {
             // An offset mean checks the two-pass variance.
             let x = rand_input(b, ins, rng, "x", &[rows, d], 2.0);
             let x = b.affine(x, 1.0, 3.0);
             let wb = if affine { Some((b.weight("w", &[d]).unwrap(), b.weight("b", &[d]).unwrap())) } else { None };
             let y = b.layer_norm(x, wb, 1e-6).unwrap();
             b.output("y", y);
-        }));
+        });
+        // ln_sg4_tex reads x from its copied texture alone.
+        run_norm(case, "ln_sg4_tex", |v| v.textures && v.copies && d % 64 == 0 && rows * d >= 16 * 1024);
     }
 }
 
@@ -319,7 +439,7 @@ fn modulate_and_gated_residual() {
     for &(bn, r, d, per_token) in &[(1, 1, 8, false), (2, 37, 64, false), (1, 19, 96, true), (3, 5, 130, true), (2, 45, 192, true)] {
         for norm in [NormKind::Rms, NormKind::Layer] {
             let name = format!("modulate b{bn} r{r} d{d} per_token{per_token} {norm:?}");
-            run(Case::build(&name, TOL_F32, WeightStore::new(), |b, ins, rng| {
+            let case = Case::build(&name, TOL_F32, WeightStore::new(), |b, ins, rng| {
                 let x = rand_input(b, ins, rng, "x", &[bn, r, d], 2.0);
                 let mr = if per_token { r } else { 1 };
                 let sc = rand_input(b, ins, rng, "sc", &[bn, mr, d], 0.5);
@@ -330,7 +450,9 @@ fn modulate_and_gated_residual() {
                 let o = b.gated_residual(m, g, y).unwrap();
                 b.output("m", m);
                 b.output("o", o);
-            }));
+            });
+            // modulate_sg4 takes rows of whole vec4s (scale and shift as vec4s too).
+            run_norm(case, "modulate_sg4", |_| d % 4 == 0);
         }
     }
 }

@@ -5,6 +5,7 @@
 //! of the kernel's column tile.
 
 use crate::harness::*;
+use crate::ops::cpu_adapter_kernels;
 use sgwam::graph::DeltaCfg;
 use sgwam::tensor::{DType, Rng};
 use sgwam::weights::WeightStore;
@@ -88,17 +89,41 @@ fn gated_delta_rule_past_the_loop_budget_splits_into_segments() {
     assert_eq!(dispatches(g, &case), 16 + pack, "recurrence segments on {} ({})", g.gpu.adapter.name, g.variants.describe());
 }
 
-/// gdr_sg8 (llvmpipe with subgroups and textures, whole subgroups of value columns) loops only
-/// over the tokens, so 10000 tokens run in one dispatch (after the pack of QKV), where gdr_tex4
-/// would need 6 at dk 16, and still match the reference on every variant. (Its own split,
-/// past 65471 tokens, is out of reach on llvmpipe: QKV's texture holds at most the adapter's
-/// largest 2-D texture in rows, 16384 there, and longer sequences take gdr_seq4.)
+/// gdr_sg8 (llvmpipe with subgroups of 8 or 16 and textures, whole subgroups of value columns)
+/// loops only over the tokens, so 10000 tokens run in one dispatch (after the pack of QKV), where
+/// gdr_tex4 would need 6 at dk 16, and still match the reference on every variant; its subgroup
+/// adds and broadcasts spend none of the loop budget at either lane count (else this would be
+/// cut short). (Its own split, past 65471 tokens, is out of reach on llvmpipe: QKV's texture
+/// holds at most the adapter's largest 2-D texture in rows, 16384 there, and longer sequences
+/// take gdr_seq4.) The value dim 16 is whole subgroups at 8 lanes and at 16.
 #[test]
 fn gated_delta_rule_subgroup_kernel_runs_long_sequences_in_one_dispatch() {
-    let cfg = DeltaCfg { n_k_heads: 1, n_v_heads: 1, k_dim: 16, v_dim: 8 };
+    let cfg = DeltaCfg { n_k_heads: 1, n_v_heads: 1, k_dim: 16, v_dim: 16 };
     let case = gdr_case(1, 10_000, cfg);
     let g = cpu_adapter();
-    if g.variants.textures && g.variants.subgroups {
+    let (_, lanes, kernels) = cpu_adapter_kernels(&case);
+    if g.variants.textures && lanes.is_some() {
         assert_eq!(dispatches(g, &case), 1 + 1, "gdr_sg8 and the pack on {} ({})", g.gpu.adapter.name, g.variants.describe());
+        assert!(kernels.iter().any(|k| k == "gdr_sg8"), "gdr_sg8 at {lanes:?} lanes: ran {kernels:?}");
+    }
+}
+
+/// gdr_sg8 at the subgroup size of the CPU adapter (LANES = 8, or 16 with 512-bit vectors), over
+/// key dims whose texels fill part of one subgroup's load (dk 4, 20), just past a whole one at 16
+/// lanes (68: 17 texels), whole ones (128) and the largest (256: 64 texels, every named state
+/// variable), with more value heads than key heads and batches; the value dim 8 is whole
+/// subgroups at 8 lanes alone (at 16, gdr_tex4 runs). Each checked on every variant and on the
+/// CPU adapter, where the entry it ran is checked too.
+#[test]
+fn gated_delta_rule_subgroup_kernel_key_dims() {
+    for (bn, l, dk, dv) in [(2, 37, 4, 16), (1, 20, 20, 32), (2, 9, 68, 16), (1, 70, 128, 16), (1, 12, 256, 16), (1, 21, 32, 8)] {
+        let case = gdr_case(bn, l, DeltaCfg { n_k_heads: 1, n_v_heads: 2, k_dim: dk, v_dim: dv });
+        let (v, lanes, kernels) = cpu_adapter_kernels(&case);
+        let want = match lanes.filter(|_| v.textures) {
+            Some(n) if dv % n as usize == 0 => "gdr_sg8",
+            Some(_) => "gdr_tex4",
+            None => continue,
+        };
+        assert!(kernels.iter().any(|k| k == want), "{}: {want} at {lanes:?} lanes: ran {kernels:?}", case.name);
     }
 }

@@ -1,9 +1,13 @@
-// RMSNorm for CPU adapters with subgroups of 8 (appended to norm.wgsl). rms_row
-// gives each invocation a row, so the lanes of every load are rows apart:
-// llvmpipe gathers them one by one. Here a subgroup takes a row (8 rows a
-// workgroup of 64; llvmpipe's subgroups are 8 consecutive invocations) and
-// lane l reads vec4s l, l + 8, ...: a vec4 load costs llvmpipe about what a
-// scalar one does, and subgroupAdd sums the squares. Needs group % 4 == 0.
+// RMSNorm for CPU adapters with subgroups of LANES = 8 or 16 (appended to
+// norm.wgsl). rms_row gives each invocation a row, so the lanes of every load
+// are rows apart: llvmpipe gathers them one by one. Here a subgroup takes a row
+// (64 / LANES rows a workgroup of 64; llvmpipe's subgroups are LANES consecutive
+// invocations) and lane l reads vec4s l, l + LANES, ...: a vec4 load costs
+// llvmpipe about what a scalar one does, and subgroupAdd sums the squares. Needs
+// group % 4 == 0. The same holds for every kernel of this file.
+
+// The subgroup size (`LowerCx::cpu_lanes`): 8 (llvmpipe's default) or 16 (512-bit vectors).
+override LANES: u32 = 8u;
 
 @group(0) @binding(7) var<storage, read> X4: array<vec4<f32>>;
 @group(0) @binding(8) var<storage, read> WT4: array<vec4<f32>>;
@@ -13,7 +17,7 @@
 
 // x and w from textures that a device copy filled from their buffers (texel (i, row) = values
 // 4i .. 4i + 3 of the row; w is row 0 of its own), or (ROW_TEX = 0) from the buffers X4 and WT4:
-// llvmpipe loads a texel for all 8 lanes at once, a storage buffer lane by lane. The texture path
+// llvmpipe loads a texel for all lanes at once, a storage buffer lane by lane. The texture path
 // needs group % 64 == 0 (the copy's rows).
 @group(0) @binding(10) var XT: texture_storage_2d<rgba32float, read>;
 @group(0) @binding(11) var WTT: texture_storage_2d<rgba32float, read>;
@@ -31,18 +35,18 @@ fn rms_s4(i: u32) -> vec4<f32> {
     return select(vec4<f32>(1.0), row_w4(i) + f32(RMS.plus_one), RMS.affine != 0u);
 }
 
-// Grid: ceil(rows / 8) workgroups (folded as flat_group reads them).
+// Grid: ceil(rows / (64 / LANES)) workgroups (folded as flat_group reads them).
 @compute @workgroup_size(64)
 fn rms_sg4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
            @builtin(local_invocation_index) lid: u32, @builtin(subgroup_invocation_id) lane: u32) {
-    let row = flat_group(wid, nwg) * 8u + lid / 8u;
+    let row = flat_group(wid, nwg) * (64u / LANES) + lid / LANES;
     // The same row for the whole subgroup: it leaves or stays as one.
     if (row >= RMS.rows) { return; }
     let g4 = RMS.group / 4u;
     let o = row * g4;
     // ROW_LN is 0 here: the mean is 0 and .y is 1 / rms.
     let r = row_stats(row, g4, lane, RMS.eps).y;
-    for (var i = lane; i < g4; i = i + 8u) {
+    for (var i = lane; i < g4; i = i + LANES) {
         var y = row_x4(i, row, g4) * r * rms_s4(i);
         if (NORM_ROPE == 2u) {
             // Rotate-half: the vec4 and its partner (rot/2 values away, a multiple of 4, in the
@@ -87,11 +91,11 @@ fn row_stats(row: u32, d4: u32, lane: u32, eps: f32) -> vec2<f32> {
     var mean = 0.0;
     if (ROW_LN != 0u) {
         var s = vec4<f32>(0.0);
-        for (var i = lane; i < d4; i = i + 8u) { s = s + row_x4(i, row, d4); }
+        for (var i = lane; i < d4; i = i + LANES) { s = s + row_x4(i, row, d4); }
         mean = subgroupAdd(s.x + s.y + s.z + s.w) / d;
     }
     var v = vec4<f32>(0.0);
-    for (var i = lane; i < d4; i = i + 8u) { let t = row_x4(i, row, d4) - mean; v = v + t * t; }
+    for (var i = lane; i < d4; i = i + LANES) { let t = row_x4(i, row, d4) - mean; v = v + t * t; }
     return vec2<f32>(mean, inverseSqrt(subgroupAdd(v.x + v.y + v.z + v.w) / d + eps));
 }
 
@@ -100,11 +104,11 @@ fn row_stats(row: u32, d4: u32, lane: u32, eps: f32) -> vec2<f32> {
 
 // norm(x)(1 + scale) + shift (`modulate_row`'s sums and products), scale and shift as vec4s
 // (offsets and strides % 4 == 0), x from the copied texture or its buffer (ROW_TEX; the other
-// binding gets a stand-in). Grid: ceil(batch · len / 8) workgroups.
+// binding gets a stand-in). Grid: ceil(batch · len / (64 / LANES)) workgroups.
 @compute @workgroup_size(64)
 fn modulate_sg4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
                     @builtin(local_invocation_index) lid: u32, @builtin(subgroup_invocation_id) lane: u32) {
-    let row = flat_group(wid, nwg) * 8u + lid / 8u;
+    let row = flat_group(wid, nwg) * (64u / LANES) + lid / LANES;
     if (row >= MOD.batch * MOD.len) { return; }
     let d4 = MOD.d / 4u;
     let st = row_stats(row, d4, lane, MOD.eps);
@@ -112,7 +116,7 @@ fn modulate_sg4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) 
     let r = row % MOD.len;
     let sc0 = (MOD.scale_offset + b * MOD.scale_stride_b + r * MOD.scale_stride_r) / 4u;
     let sh0 = (MOD.shift_offset + b * MOD.shift_stride_b + r * MOD.shift_stride_r) / 4u;
-    for (var i = lane; i < d4; i = i + 8u) {
+    for (var i = lane; i < d4; i = i + LANES) {
         let v = (row_x4(i, row, d4) - st.x) * st.y;
         Y4[row * d4 + i] = v * (1.0 + SC4[sc0 + i]) + SH4[sh0 + i];
     }
@@ -123,11 +127,11 @@ fn modulate_sg4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) 
 @compute @workgroup_size(64)
 fn ln_sg4_tex(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
               @builtin(local_invocation_index) lid: u32, @builtin(subgroup_invocation_id) lane: u32) {
-    let row = flat_group(wid, nwg) * 8u + lid / 8u;
+    let row = flat_group(wid, nwg) * (64u / LANES) + lid / LANES;
     if (row >= LN.rows) { return; }
     let d4 = LN.d / 4u;
     let st = row_stats(row, d4, lane, LN.eps);
-    for (var i = lane; i < d4; i = i + 8u) {
+    for (var i = lane; i < d4; i = i + LANES) {
         let v = (textureLoad(XT, vec2<u32>(i, row)) - st.x) * st.y;
         let w = textureLoad(WTT, vec2<u32>(i, 0u));
         let bb = textureLoad(BTT, vec2<u32>(i, 0u));

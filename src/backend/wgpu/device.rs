@@ -51,7 +51,8 @@ impl AdapterSummary {
 
 /// Asks llvmpipe (lavapipe, the CPU adapter) for 512-bit vectors where the CPU has AVX-512 and
 /// the user has not chosen: sets `LP_NATIVE_VECTOR_WIDTH=512` unless that variable is set
-/// (`LP_NATIVE_VECTOR_WIDTH=256` keeps Mesa's default). Mesa defaults to 256 bits; at 512 its
+/// (`LP_NATIVE_VECTOR_WIDTH=256` keeps Mesa's default), and Mesa's shader cache to a folder of
+/// its own unless one is chosen. Mesa defaults to 256 bits; at 512 its
 /// subgroups are 16 lanes, which the CPU-adapter kernels are written for as well
 /// (`AdapterSummary::broadcast_lanes`), and on a CPU that executes 512-bit vectors at full width
 /// (Zen 5) each instruction does twice the work: the full-size planner ran 2x faster
@@ -65,6 +66,19 @@ pub fn prefer_wide_cpu_vectors() -> Option<u32> {
         return None;
     }
     std::env::set_var("LP_NATIVE_VECTOR_WIDTH", "512");
+    // Mesa 22.3's shader cache key leaves the vector width out, so code compiled at 256 bits
+    // would be loaded at 512 (a kernel forced to 8 lanes passed at 512 with the cache on and
+    // failed with it off): the wide code gets a cache folder of its own.
+    let base = std::env::var_os("XDG_CACHE_HOME")
+        .map(std::path::PathBuf::from)
+        .or_else(|| std::env::var_os("HOME").map(|h| std::path::PathBuf::from(h).join(".cache")));
+    let chosen =
+        ["MESA_SHADER_CACHE_DIR", "MESA_GLSL_CACHE_DIR", "MESA_SHADER_CACHE_DISABLE"].iter().any(|v| std::env::var_os(v).is_some());
+    match base {
+        Some(base) if !chosen => std::env::set_var("MESA_SHADER_CACHE_DIR", base.join("mesa_shader_cache_lp512")),
+        None if !chosen => std::env::set_var("MESA_SHADER_CACHE_DISABLE", "true"),
+        _ => {}
+    }
     Some(512)
 }
 

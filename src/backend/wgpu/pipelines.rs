@@ -201,6 +201,8 @@ entries! {
     AttnFlash = Attention "attn_flash" attention::AttentionParams;
     AttnRow = Attention "attn_row" attention::AttentionParams;
     AttnRow4 = Attention "attn_row4" attention::AttentionParams;
+    /// Attention for CPU adapters, K/V from textures, a workgroup one subgroup of `LANES` = 8 or 16
+    /// (the name predates 16).
     AttnTexSg8 = AttentionTex "attn_tex_sg8" attention::AttentionParams;
     RmsWg = Norm "rms_wg" norm::RmsNormParams;
     RmsRow = Norm "rms_row" norm::RmsNormParams;

@@ -79,22 +79,23 @@ pub fn lower(cx: &mut LowerCx, cfg: &AttnCfg, node: &Node, shapes: &[&[usize]], 
     let iters_row = lt * (2 * d + 1) + 2 * d;
     let iters_row4 = lt * (d / 2 + 1) + d;
     let iters_wg = lt.div_ceil(64) * (d + 64 + 32) + 8;
-    // attn_tex_sg8's only loop is over blocks of 8 keys (shaders/gen/attention_cpu.py).
-    let iters_sg8 = lt.div_ceil(8) + 64;
     let bk = flash_keys_per_tile(cfg.head_dim / 4) as u64;
     let iters_flash = lt.div_ceil(bk) * (bk * (d / 2 + 2) + bk * d / 256 + d / 4 + 2) + d;
-    // The texture kernel shares each K/V texel load across a subgroup of exactly 8.
-    let tex = cx.cpu_subgroups_of_8() && cx.variants.textures && cfg.head_dim.is_multiple_of(4);
-    if tex && cx.fits_loop_budget(iters_sg8) {
+    // The texture kernel attn_tex_sg8 shares each K/V texel load across a subgroup of exactly
+    // LANES = `cpu_lanes` (8, or 16 with llvmpipe's 512-bit vectors); its only loop is over
+    // blocks of LANES keys (shaders/gen/attention_cpu.py).
+    let iters_tex = |lanes: u32| lt.div_ceil(lanes as u64) + 64;
+    let tex = cx.variants.textures && cfg.head_dim.is_multiple_of(4);
+    if let Some(lanes) = cx.cpu_lanes().filter(|&n| tex && cx.fits_loop_budget(iters_tex(n))) {
         if let Some(views) = pack_kv_textures(cx, cfg, node, b, l1, l2, ins)? {
             if b * cfg.n_heads > cx.max_groups as usize {
                 crate::bail!(Device, "attention: batch × heads = {} exceeds the workgroup grid limit", b * cfg.n_heads);
             }
-            let key = KernelKey::new(Entry::AttnTexSg8).with("ATT_D4", u(cfg.head_dim / 4));
+            let key = KernelKey::new(Entry::AttnTexSg8).with("ATT_D4", u(cfg.head_dim / 4)).with("LANES", lanes);
             let tex = views.into_iter().enumerate().map(|(s, v)| (9 + s as u32, v)).collect();
             // K and V come from the textures; their buffers are not bindings of this kernel.
             let binds = binds.into_iter().filter(|(i, _)| !(2..=5).contains(i)).collect();
-            cx.push_tex(glu(key), binds, tex, params, [lq.div_ceil(8) as u32, (b * cfg.n_heads) as u32, 1]);
+            cx.push_tex(glu(key), binds, tex, params, [u(lq).div_ceil(lanes), (b * cfg.n_heads) as u32, 1]);
             return Ok(());
         }
     }

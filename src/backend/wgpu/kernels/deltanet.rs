@@ -1,7 +1,7 @@
 //! Gated delta rule. GPUs run the chunked WY form (`gdr_chunk`, workgroup memory, chunk 64,
 //! dk ≤ 128); CPU adapters, the naive tiling and larger key heads run the per-column recurrence
 //! (`gdr_seq`, no workgroup memory; on llvmpipe with textures `gdr_tex4`, and with subgroups of
-//! 8 and whole subgroups of value columns `gdr_sg8`, q and k shared by broadcasts). Where the
+//! 8 or 16 and whole subgroups of value columns `gdr_sg8`, q and k shared by broadcasts). Where the
 //! driver caps a shader's loop iterations (`Gpu::loop_budget`: gallivm silently ends them) and
 //! one dispatch over the whole sequence would exceed the cap, the sequence is split into
 //! segments, one dispatch each, that carry the recurrent state in a scratch buffer: the result
@@ -41,8 +41,11 @@ fn seq_iterations(tokens: u64, dk: u64) -> u64 {
     tokens * (2 * dk + 4) + 3 * dk + 64
 }
 
-/// Loop iterations one invocation of `gdr_sg8` runs for `tokens` tokens: its only loop is
-/// the one over tokens (the key dims are written out), plus margin for the exit tests.
+/// Loop iterations one invocation of `gdr_sg8` runs for `tokens` tokens, at 8 lanes or 16: its
+/// only loop is the one over tokens (the key dims are written out, and the lane count changes
+/// only which broadcasts are compiled in), plus margin for the exit tests. (llvmpipe runs
+/// subgroupAdd as a loop over the lanes in the code it generates, not a shader loop: it does
+/// not count against the cap, which the one-dispatch test at 10000 tokens shows.)
 fn sg8_iterations(tokens: u64) -> u64 {
     tokens + 64
 }
@@ -67,9 +70,11 @@ pub fn lower(cx: &mut LowerCx, cfg: &DeltaCfg, shapes: &[&[usize]], ins: &[&Loc]
     let width = 2 * cfg.n_k_heads * cfg.k_dim + cfg.n_v_heads * cfg.v_dim;
     let seq4 = !chunked && cx.variants.tiling == Tiling::Cpu && cfg.k_dim.is_multiple_of(4) && width.is_multiple_of(4);
     // With textures, q and k come from QKV packed into one (gdr_tex4), where it fits; with
-    // subgroups of 8 and whole subgroups of value columns, shared by broadcasts (gdr_sg8).
+    // subgroups of LANES = 8 or 16 and whole subgroups of value columns, shared by broadcasts
+    // (gdr_sg8 with LANES set).
     let tex = seq4 && cx.variants.textures && cx.fits_packed_texture(width / 4, b * l);
-    let sg8 = tex && cx.cpu_subgroups_of_8() && cfg.v_dim.is_multiple_of(8);
+    let sg_lanes = cx.cpu_lanes().filter(|&n| tex && cfg.v_dim.is_multiple_of(n as usize));
+    let sg8 = sg_lanes.is_some();
     // Tokens per dispatch: all of them, or as many as fit the driver's loop budget.
     let segment = match (chunked, cx.loop_budget) {
         (_, None) => l,
@@ -124,7 +129,11 @@ pub fn lower(cx: &mut LowerCx, cfg: &DeltaCfg, shapes: &[&[usize]], ins: &[&Loc]
         } else {
             let g = cx.grid((b * cfg.n_v_heads * cfg.v_dim).div_ceil(64));
             if let Some(view) = &qkv_texture {
-                let key = KernelKey::new(if sg8 { Entry::GdrSg8 } else { Entry::GdrTex4 }).with("GDR_DK4", u(cfg.k_dim / 4));
+                let key = match sg_lanes {
+                    Some(lanes) => KernelKey::new(Entry::GdrSg8).with("LANES", lanes),
+                    None => KernelKey::new(Entry::GdrTex4),
+                };
+                let key = key.with("GDR_DK4", u(cfg.k_dim / 4));
                 cx.push_tex(key, binds.clone(), vec![(9, view.clone())], params, g);
             } else if seq4 {
                 let key = KernelKey::new(Entry::GdrSeq4).with("GDR_DK4", u(cfg.k_dim / 4));

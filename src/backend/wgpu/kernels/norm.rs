@@ -60,6 +60,12 @@ kernel_params! {
 /// The `LowerCx::packed_textures` slot of the row kernels' texture input.
 const ROW_INPUT_SLOT: u8 = 6;
 
+/// Workgroups of the subgroup-per-row kernels (shaders/norm_sg.wgsl, workgroups of 64
+/// invocations, one row a subgroup of `lanes`) for `rows` rows.
+fn sg_row_groups(cx: &LowerCx, rows: usize, lanes: u32) -> [u32; 3] {
+    cx.grid(rows.div_ceil(64 / lanes as usize))
+}
+
 pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], out: &wgpu::Buffer) -> Result<()> {
     let x = ins[0].buf().clone();
     let d = *shapes[0].last().unwrap();
@@ -95,10 +101,10 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
             let tables = [(15, cos), (16, sin)];
             // A folded GLU reads its a at binding 17 (18 as vec4s; the stand-in without).
             let glu_a = cx.glu_a();
-            // CPU adapters with subgroups of 8: a subgroup per row, vec4 loads; x and w from
-            // textures where x's rows can be copied into one (ROW_TEX = 1), else from their
-            // buffers (the other pair of bindings gets stand-ins).
-            if cx.cpu_subgroups_of_8() && group.is_multiple_of(4) {
+            // CPU adapters with subgroups of LANES = 8 or 16: a subgroup per row, vec4 loads; x
+            // and w from textures where x's rows can be copied into one (ROW_TEX = 1), else from
+            // their buffers (the other pair of bindings gets stand-ins).
+            if let Some(lanes) = cx.cpu_lanes().filter(|_| group.is_multiple_of(4)) {
                 let (x4, w4, xt, wt, tex) = match row_texture(cx, x.clone(), *group, rows) {
                     Some(xt) => {
                         let wt = match affine {
@@ -112,9 +118,9 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
                         (x, w, stand_in.clone(), stand_in, 0)
                     }
                 };
-                let key = with_epilogue(cx, KernelKey::new(Entry::RmsSg4).subgroups(true)).with("ROW_TEX", tex);
+                let key = with_epilogue(cx, KernelKey::new(Entry::RmsSg4).subgroups(true)).with("ROW_TEX", tex).with("LANES", lanes);
                 let binds = [vec![(7, x4), (8, w4), (9, out.clone()), (18, glu_a)], tables.to_vec()].concat();
-                cx.push_tex(key, binds, vec![(10, xt), (11, wt)], Params::of(&p), cx.grid(rows.div_ceil(8)));
+                cx.push_tex(key, binds, vec![(10, xt), (11, wt)], Params::of(&p), sg_row_groups(cx, rows, lanes));
                 return Ok(());
             }
             (
@@ -128,7 +134,9 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
             let (w, b) = if *affine { (ins[1].buf().clone(), ins[2].buf().clone()) } else { (dummy.clone(), dummy) };
             let rows = n / d;
             let p = LayerNormParams { rows: u(rows), d: u(d), eps: *eps, affine: (*affine).into() };
-            if let Some(xt) = row_texture(cx, x.clone(), d, rows) {
+            // CPU adapters with subgroups: a subgroup per row (ln_sg4_tex), where x's rows can be
+            // copied into a texture.
+            if let Some((lanes, xt)) = cx.cpu_lanes().and_then(|lanes| Some((lanes, row_texture(cx, x.clone(), d, rows)?))) {
                 let (wt, bt) = match affine {
                     true => (
                         cx.operand_texture(node.inputs[1], w, d, d / 4, 1, OPERAND_SLOT),
@@ -136,9 +144,10 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
                     ),
                     false => (xt.clone(), xt.clone()),
                 };
-                let key = KernelKey::new(Entry::LnSg4Tex).subgroups(true).with("ROW_LN", 1);
+                let key = KernelKey::new(Entry::LnSg4Tex).subgroups(true).with("ROW_LN", 1).with("LANES", lanes);
                 let textures = vec![(10, xt), (11, wt), (14, bt)];
-                cx.push_tex(key, vec![(9, out.clone()), (7, cx.dummy.clone())], textures, Params::of(&p), cx.grid(rows.div_ceil(8)));
+                let groups = sg_row_groups(cx, rows, lanes);
+                cx.push_tex(key, vec![(9, out.clone()), (7, cx.dummy.clone())], textures, Params::of(&p), groups);
                 return Ok(());
             }
             ((Entry::LnWg, Entry::LnRow), Params::of(&p), rows, vec![(1, x), (2, w), (4, b), (3, out.clone())])
@@ -171,16 +180,17 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
             };
             let rows = xs[0] * xs[1];
             let vec4s = [sc.offset, sc.stride_b, sc.stride_r, sh.offset, sh.stride_b, sh.stride_r].iter().all(|v| v % 4 == 0);
-            // CPU adapters with subgroups of 8: a subgroup per row, x from a copied texture where
-            // that is worth it, else from its buffer (ROW_TEX = 0; a 1 × 1 stand-in texture).
-            if cx.cpu_subgroups_of_8() && vec4s && xs[2].is_multiple_of(4) {
-                let key = KernelKey::new(Entry::ModulateSg4).subgroups(true).with("ROW_LN", norm_kind);
+            // CPU adapters with subgroups of LANES = 8 or 16: a subgroup per row, x from a copied
+            // texture where that is worth it, else from its buffer (ROW_TEX = 0; a 1 × 1 stand-in
+            // texture).
+            if let Some(lanes) = cx.cpu_lanes().filter(|_| vec4s && xs[2].is_multiple_of(4)) {
+                let key = KernelKey::new(Entry::ModulateSg4).subgroups(true).with("ROW_LN", norm_kind).with("LANES", lanes);
                 let (xt, x4, tex) = match row_texture(cx, x.clone(), xs[2], rows) {
                     Some(xt) => (xt, dummy.clone(), 1),
                     None => (cx.x_texture(1, 1).view.clone(), x.clone(), 0),
                 };
                 let binds = vec![(7, x4), (12, ins[1].buf().clone()), (13, ins[2].buf().clone()), (9, out.clone())];
-                cx.push_tex(key.with("ROW_TEX", tex), binds, vec![(10, xt)], Params::of(&p), cx.grid(rows.div_ceil(8)));
+                cx.push_tex(key.with("ROW_TEX", tex), binds, vec![(10, xt)], Params::of(&p), sg_row_groups(cx, rows, lanes));
                 return Ok(());
             }
             let binds = vec![(1, x), (5, ins[1].buf().clone()), (6, ins[2].buf().clone()), (3, out.clone())];
@@ -196,11 +206,11 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
     Ok(())
 }
 
-/// On CPU adapters with subgroups of 8, x [rows, d] copied into the row kernels' texture, where
-/// its rows can be (`LowerCx::copies_rows`), it is worth it (`LowerCx::worth_copying`) and it fits;
-/// None elsewhere.
+/// On CPU adapters with the subgroup-per-row kernels (subgroups of 8 or 16, `LowerCx::cpu_lanes`),
+/// x [rows, d] copied into the row kernels' texture, where its rows can be
+/// (`LowerCx::copies_rows`), it is worth it (`LowerCx::worth_copying`) and it fits; None elsewhere.
 fn row_texture(cx: &mut LowerCx, x: wgpu::Buffer, d: usize, rows: usize) -> Option<wgpu::TextureView> {
-    let fits = cx.cpu_subgroups_of_8() && cx.copies_rows(d, d / 4) && cx.worth_copying(rows * d) && cx.fits_packed_texture(d / 4, rows);
+    let fits = cx.cpu_lanes().is_some() && cx.copies_rows(d, d / 4) && cx.worth_copying(rows * d) && cx.fits_packed_texture(d / 4, rows);
     fits.then(|| cx.pack_texture(x, d, d / 4, rows, ROW_INPUT_SLOT))
 }
 
