@@ -153,6 +153,10 @@ fn linear_cpu_texture_variant() {
         (72, 500, 512),
         (64, 1024, 512),
         (90, 512, 512),
+        // At 16 lanes (other costs): f32 R = 1 needs one long row (R = 4 launches as fast), 16-bit
+        // R = 2 two long rows (R = 4 launches faster).
+        (1, 256, 256),
+        (2, 512, 512),
     ];
     let packs = |&(m, k, n): &(usize, usize, usize)| usize::from(!reads_x_buffer(m, k, n));
     assert!(shapes.iter().any(|s| packs(s) == 0), "no shape reads x from its buffer");
