@@ -200,11 +200,10 @@ fn attention_cpu_texture_kernel_at_the_adapter_lanes() {
     let a = list.iter().find(|a| a.device_type == wgpu::DeviceType::Cpu).expect("this test needs a CPU adapter (lavapipe)");
     // A device of its own: the kernel profile it turns on is the device's.
     let be = WgpuBackend::open(Some(&a.index.to_string())).unwrap();
-    let lanes = match be.gpu.adapter.subgroup_size {
-        (8, 8) => 8,
-        (16, 16) => 16,
-        s => panic!("{}: subgroups of {s:?}, not the 8 or 16 attn_tex_sg8 is written for", be.gpu.adapter.name),
-    };
+    let lanes = be.gpu.adapter.broadcast_lanes().unwrap_or_else(|| {
+        let s = be.gpu.adapter.subgroup_size;
+        panic!("{}: subgroups of {s:?}, not the 8 or 16 attn_tex_sg8 is written for", be.gpu.adapter.name)
+    });
     eprintln!("attn_tex_sg8 on {} with LANES = {lanes}", be.gpu.adapter.name);
     let profile = KernelProfile::default();
     assert!(be.profile_kernels(Some(profile.clone())), "{}: no timestamp queries for the kernel profile", be.gpu.adapter.name);
