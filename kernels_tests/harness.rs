@@ -51,8 +51,71 @@ pub fn cpu_adapter() -> &'static WgpuBackend {
     })
 }
 
+/// The kernel variants every case runs under: all the device supports. With
+/// `SGWAM_TEST_VARIANTS=cpu-subgroups`, only the CPU tiling with subgroups, the variants whose
+/// kernels are written per subgroup width (texture linears, attention, delta rule, subgroup
+/// norms): `.ci/run`'s second pass at 512-bit llvmpipe vectors checks those again without
+/// compiling the width-independent ones a second time. Any other value is an error.
 pub fn variants() -> Vec<Variants> {
-    Variants::all_supported(gpu().gpu.features)
+    use sgwam::backend::wgpu::Tiling;
+    let all = Variants::all_supported(gpu().gpu.features);
+    match std::env::var("SGWAM_TEST_VARIANTS").as_deref() {
+        Err(_) | Ok("all") => all,
+        Ok("cpu-subgroups") => all.into_iter().filter(|v| v.tiling == Tiling::Cpu && v.subgroups).collect(),
+        Ok(other) => panic!("SGWAM_TEST_VARIANTS={other:?}: expected `all` or `cpu-subgroups`"),
+    }
+}
+
+/// Runs `case` on a CPU adapter (lavapipe) with the variants it picks for itself (lavapipe's:
+/// the Cpu tiling with subgroups and textures), checks it against the CPU reference, and returns
+/// those variants, the adapter's subgroup size for the broadcast kernels
+/// (`AdapterSummary::broadcast_lanes`: 8, or 16 with `LP_NATIVE_VECTOR_WIDTH=512`; None where
+/// the variants have no such subgroups) and the kernel entries the run dispatched, from a kernel
+/// profile (one row per section, op and entry, with its dispatches). The device is this function's own (a profile on the shared one would also collect
+/// other tests' dispatches), one run at a time.
+pub fn cpu_adapter_kernels(case: &Case) -> (Variants, Option<u32>, Vec<sgwam::backend::KernelTime>) {
+    use sgwam::backend::wgpu::{Tiling, WgpuBackend};
+    use sgwam::backend::{Backend, Executable};
+    use std::sync::{Mutex, OnceLock};
+    static DEVICE: OnceLock<Mutex<WgpuBackend>> = OnceLock::new();
+    let be = DEVICE
+        .get_or_init(|| {
+            let list = sgwam::backend::wgpu::device::list_adapters();
+            let a = list.iter().find(|a| a.device_type == wgpu::DeviceType::Cpu).expect("a CPU adapter (lavapipe)");
+            Mutex::new(WgpuBackend::open(Some(&a.index.to_string())).unwrap())
+        })
+        .lock()
+        .unwrap_or_else(|e| e.into_inner());
+    let v = be.variants;
+    let lanes = be.gpu.adapter.broadcast_lanes().filter(|_| v.tiling == Tiling::Cpu && v.subgroups);
+    let want = sgwam::backend::cpu::CpuBackend.compile(&case.graph, &case.weights).and_then(|mut e| e.run(&case.inputs)).unwrap();
+    let mut exec = be.compile_exec(&case.graph, &case.weights).unwrap();
+    exec.poison();
+    let profile = sgwam::backend::KernelProfile::default();
+    assert!(be.profile_kernels(Some(profile.clone())), "{}: the CPU adapter {} times no dispatches", case.name, be.gpu.adapter.name);
+    let got = exec.run(&case.inputs);
+    be.profile_kernels(None);
+    let got = got.unwrap();
+    for (k, w) in &want {
+        let s = sgwam::tensor::compare(got[k].f32().unwrap(), w.f32().unwrap());
+        assert!(
+            !s.non_finite && s.max_rel <= case.tol,
+            "{} [CPU adapter, {}, lanes {lanes:?}] {k}: max rel {:.3e} > {:.1e}",
+            case.name,
+            v.describe(),
+            s.max_rel,
+            case.tol
+        );
+    }
+    let rows = profile.take();
+    let kernels: Vec<&str> = rows.iter().map(|r| r.kernel.as_str()).collect();
+    eprintln!("{} on the CPU adapter ({}, lanes {lanes:?}): {kernels:?}", case.name, v.describe());
+    (v, lanes, rows)
+}
+
+/// The kernel entries in a profile's rows.
+pub fn kernel_names(rows: &[sgwam::backend::KernelTime]) -> Vec<&str> {
+    rows.iter().map(|r| r.kernel.as_str()).collect()
 }
 
 /// A case: weights and a graph built from them, plus inputs.

@@ -12,61 +12,16 @@ fn run(case: Case) {
     eprintln!("{}: {:?}", case.name, r);
 }
 
-/// Runs `case` on a CPU adapter (lavapipe) with the variants it picks for itself (lavapipe's:
-/// the Cpu tiling with subgroups and textures), checks it against the CPU reference, and returns
-/// those variants, the adapter's subgroup size for the broadcast kernels
-/// (`AdapterSummary::broadcast_lanes`: 8, or 16 with `LP_NATIVE_VECTOR_WIDTH=512`; None where
-/// the variants have no such subgroups) and the kernel entries the run dispatched, from a kernel
-/// profile. The device is this function's own (a profile on the shared one would also collect
-/// other tests' dispatches), one run at a time.
-pub fn cpu_adapter_kernels(case: &Case) -> (Variants, Option<u32>, Vec<String>) {
-    use sgwam::backend::wgpu::{Tiling, WgpuBackend};
-    use sgwam::backend::{Backend, Executable};
-    use std::sync::{Mutex, OnceLock};
-    static DEVICE: OnceLock<Mutex<WgpuBackend>> = OnceLock::new();
-    let be = DEVICE
-        .get_or_init(|| {
-            let list = sgwam::backend::wgpu::device::list_adapters();
-            let a = list.iter().find(|a| a.device_type == wgpu::DeviceType::Cpu).expect("a CPU adapter (lavapipe)");
-            Mutex::new(WgpuBackend::open(Some(&a.index.to_string())).unwrap())
-        })
-        .lock()
-        .unwrap_or_else(|e| e.into_inner());
-    let v = be.variants;
-    let lanes = be.gpu.adapter.broadcast_lanes().filter(|_| v.tiling == Tiling::Cpu && v.subgroups);
-    let want = sgwam::backend::cpu::CpuBackend.compile(&case.graph, &case.weights).and_then(|mut e| e.run(&case.inputs)).unwrap();
-    let mut exec = be.compile_exec(&case.graph, &case.weights).unwrap();
-    exec.poison();
-    let profile = sgwam::backend::KernelProfile::default();
-    assert!(be.profile_kernels(Some(profile.clone())), "{}: the CPU adapter {} times no dispatches", case.name, be.gpu.adapter.name);
-    let got = exec.run(&case.inputs);
-    be.profile_kernels(None);
-    let got = got.unwrap();
-    for (k, w) in &want {
-        let s = sgwam::tensor::compare(got[k].f32().unwrap(), w.f32().unwrap());
-        assert!(
-            !s.non_finite && s.max_rel <= case.tol,
-            "{} [CPU adapter, {}, lanes {lanes:?}] {k}: max rel {:.3e} > {:.1e}",
-            case.name,
-            v.describe(),
-            s.max_rel,
-            case.tol
-        );
-    }
-    let kernels: Vec<String> = profile.take().into_iter().map(|r| r.kernel).collect();
-    eprintln!("{} on the CPU adapter ({}, lanes {lanes:?}): {kernels:?}", case.name, v.describe());
-    (v, lanes, kernels)
-}
-
 /// Checks `case` on every variant, and on the CPU adapter that it runs the subgroup-per-row
 /// kernel `entry` (shaders/norm_sg.wgsl) where `sg(variants)` and the adapter has subgroups of 8
 /// or 16, and not otherwise.
 fn run_norm(case: Case, entry: &str, sg: impl Fn(&Variants) -> bool) {
     let r = case.check();
     eprintln!("{}: {:?}", case.name, r);
-    let (v, lanes, kernels) = cpu_adapter_kernels(&case);
+    let (v, lanes, rows) = cpu_adapter_kernels(&case);
+    let kernels = kernel_names(&rows);
     let want = sg(&v) && lanes.is_some();
-    assert_eq!(kernels.iter().any(|k| k == entry), want, "{}: {entry} on the CPU adapter (lanes {lanes:?}): ran {kernels:?}", case.name);
+    assert_eq!(kernels.contains(&entry), want, "{}: {entry} on the CPU adapter (lanes {lanes:?}): ran {kernels:?}", case.name);
 }
 
 #[test]

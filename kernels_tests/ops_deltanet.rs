@@ -5,7 +5,6 @@
 //! of the kernel's column tile.
 
 use crate::harness::*;
-use crate::ops::cpu_adapter_kernels;
 use sgwam::graph::DeltaCfg;
 use sgwam::tensor::{DType, Rng};
 use sgwam::weights::WeightStore;
@@ -101,10 +100,11 @@ fn gated_delta_rule_subgroup_kernel_runs_long_sequences_in_one_dispatch() {
     let cfg = DeltaCfg { n_k_heads: 1, n_v_heads: 1, k_dim: 16, v_dim: 16 };
     let case = gdr_case(1, 10_000, cfg);
     let g = cpu_adapter();
-    let (_, lanes, kernels) = cpu_adapter_kernels(&case);
+    let (_, lanes, rows) = cpu_adapter_kernels(&case);
+    let kernels = kernel_names(&rows);
     if g.variants.textures && lanes.is_some() {
         assert_eq!(dispatches(g, &case), 1 + 1, "gdr_sg8 and the pack on {} ({})", g.gpu.adapter.name, g.variants.describe());
-        assert!(kernels.iter().any(|k| k == "gdr_sg8"), "gdr_sg8 at {lanes:?} lanes: ran {kernels:?}");
+        assert!(kernels.contains(&"gdr_sg8"), "gdr_sg8 at {lanes:?} lanes: ran {kernels:?}");
     }
 }
 
@@ -112,18 +112,19 @@ fn gated_delta_rule_subgroup_kernel_runs_long_sequences_in_one_dispatch() {
 /// key dims whose texels fill part of one subgroup's load (dk 4, 20), just past a whole one at 16
 /// lanes (68: 17 texels), whole ones (128) and the largest (256: 64 texels, every named state
 /// variable), with more value heads than key heads and batches; the value dim 8 is whole
-/// subgroups at 8 lanes alone (at 16, gdr_tex4 runs). Each checked on every variant and on the
-/// CPU adapter, where the entry it ran is checked too.
+/// subgroups at 8 lanes alone (at 16, gdr_tex4 runs). Each checked against the CPU reference on
+/// the CPU adapter, with the entry it ran (the other variants' delta rule has its own cases).
 #[test]
 fn gated_delta_rule_subgroup_kernel_key_dims() {
     for (bn, l, dk, dv) in [(2, 37, 4, 16), (1, 20, 20, 32), (2, 9, 68, 16), (1, 70, 128, 16), (1, 12, 256, 16), (1, 21, 32, 8)] {
         let case = gdr_case(bn, l, DeltaCfg { n_k_heads: 1, n_v_heads: 2, k_dim: dk, v_dim: dv });
-        let (v, lanes, kernels) = cpu_adapter_kernels(&case);
+        let (v, lanes, rows) = cpu_adapter_kernels(&case);
+        let kernels = kernel_names(&rows);
         let want = match lanes.filter(|_| v.textures) {
             Some(n) if dv % n as usize == 0 => "gdr_sg8",
             Some(_) => "gdr_tex4",
             None => continue,
         };
-        assert!(kernels.iter().any(|k| k == want), "{}: {want} at {lanes:?} lanes: ran {kernels:?}", case.name);
+        assert!(kernels.contains(&want), "{}: {want} at {lanes:?} lanes: ran {kernels:?}", case.name);
     }
 }
