@@ -25,6 +25,11 @@ struct ConvCase {
 }
 
 fn conv_case(c: ConvCase) {
+    let case = conv_graph(c);
+    eprintln!("{}: {:?}", case.name, case.check());
+}
+
+fn conv_graph(c: ConvCase) -> Case {
     let name = format!(
         "conv3d x[{},{},{},{}] -> {} k{:?} s{:?} pt{:?} ph{:?} pw{:?} bias{} res{} {}",
         c.f,
@@ -57,7 +62,7 @@ fn conv_case(c: ConvCase) {
         residual: c.residual,
     };
     let tol = if c.dtype == DType::F32 { TOL_F32 } else { TOL_16 };
-    let case = Case::build(&name, tol, ws, |b, ins, rng| {
+    Case::build(&name, tol, ws, |b, ins, rng| {
         let x = rand_input(b, ins, rng, "x", &[c.f, c.h, c.w, c.cin], 1.0);
         let r = if c.residual {
             let [fo, ho, wo] = cfg.out_dims(c.f, c.h, c.w).unwrap();
@@ -67,8 +72,7 @@ fn conv_case(c: ConvCase) {
         };
         let y = b.conv3d(x, "c", c.cout, cfg, r).unwrap();
         b.output("y", y);
-    });
-    eprintln!("{}: {:?}", case.name, case.check());
+    })
 }
 
 fn base(f: usize, h: usize, w: usize, cin: usize, cout: usize) -> ConvCase {
@@ -115,8 +119,9 @@ fn conv3d_strides_and_pointwise() {
 
 #[test]
 fn conv3d_many_pixels_go_in_chunks() {
-    // 14 400 output pixels × K = 48·27: the CPU adapters' im2col texture (64 MiB at most, and
-    // within the texture height) takes them in two chunks; residual rows must follow.
+    // 14 400 output pixels × K = 48·27, residual rows following them (the CPU adapters' chunks
+    // of rows: conv3d_implicit_gemm_on_the_cpu_adapter and
+    // conv3d_past_the_implicit_gemm_bound_takes_im2col).
     conv_case(ConvCase { pad_t: [1, 1], residual: true, ..base(2, 90, 80, 48, 12) });
 }
 
@@ -163,6 +168,54 @@ fn space_to_depth_and_back() {
             }
         });
         eprintln!("{}: {:?}", case.name, case.check());
+    }
+}
+
+/// The CPU adapter's conv3d on the texture linears: where x's channels are whole texels
+/// (Cin % 4 == 0) the linear gathers its im2col rows from x's texture (implicit GEMM: no
+/// conv_im2col dispatch), else conv_im2col fills an im2col texture first. Channel texels per
+/// pixel below, at and past a subgroup's lanes (1, 12, 32; 2 with a 1×1×1 kernel), f32 and
+/// 16-bit kernels, strides, both time paddings, asymmetric pads, a residual, K short of the
+/// padded texture width, more pixels than one grid takes; each on every variant, then on the CPU
+/// adapter with the entries it ran.
+#[test]
+fn conv3d_implicit_gemm_on_the_cpu_adapter() {
+    let pointwise = |c: ConvCase| ConvCase { kernel: [1, 1, 1], pad_t: [0, 0], pad_h: [0, 0], pad_w: [0, 0], ..c };
+    let cases = [
+        base(2, 5, 6, 4, 8),
+        ConvCase { dtype: DType::F32, pad_t: [1, 1], ..base(3, 6, 7, 48, 12) },
+        ConvCase { stride: [2, 2, 2], ..base(5, 8, 8, 128, 16) },
+        ConvCase { dtype: DType::F16, ..pointwise(base(2, 5, 9, 8, 24)) },
+        ConvCase { pad_h: [0, 1], residual: true, stride: [1, 2, 2], ..base(2, 9, 7, 8, 20) },
+        ConvCase { dtype: DType::F32, ..base(1, 4, 5, 3, 4) },
+        // 66 560 pixels: past one grid's rows of blocks (65 535 workgroups), in two chunks.
+        ConvCase { residual: true, ..pointwise(base(1, 256, 260, 4, 4)) },
+    ];
+    for c in cases {
+        let whole_texels = c.cin % 4 == 0;
+        let case = conv_graph(c);
+        eprintln!("{}: {:?}", case.name, case.check());
+        let (v, lanes, rows) = cpu_adapter_kernels(&case);
+        let k = kernel_names(&rows);
+        if v.textures && lanes.is_some() {
+            assert!(k.iter().any(|k| k.starts_with("linear_tex_")), "{}: no texture linear on the CPU adapter: ran {k:?}", case.name);
+            let im2col = k.iter().any(|k| k.starts_with("conv_im2col"));
+            assert_eq!(im2col, !whole_texels, "{}: conv_im2col on the CPU adapter: ran {k:?}", case.name);
+        }
+    }
+}
+
+/// Past 2^20 output pixels (where the implicit GEMM's f32 divisions stop being exact) the CPU
+/// adapter's conv3d goes back to conv_im2col_tex and its chunks of rows: 1024 × 1025 pixels.
+#[test]
+fn conv3d_past_the_implicit_gemm_bound_takes_im2col() {
+    let c = ConvCase { kernel: [1, 1, 1], pad_t: [0, 0], pad_h: [0, 0], pad_w: [0, 0], residual: true, ..base(1, 1024, 1025, 4, 4) };
+    let case = conv_graph(c);
+    let (v, lanes, rows) = cpu_adapter_kernels(&case);
+    let k = kernel_names(&rows);
+    if v.textures && lanes.is_some() {
+        let n = rows.iter().filter(|r| r.kernel == "conv_im2col_tex").map(|r| r.dispatches).sum::<u64>();
+        assert!(n >= 2, "{}: conv_im2col_tex in chunks on the CPU adapter: ran {k:?}", case.name);
     }
 }
 

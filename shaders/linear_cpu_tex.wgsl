@@ -70,12 +70,35 @@ struct LinearTexParams {
     // workgroup instead of one block and idle lanes. A parameter, not a pipeline constant: each
     // value would be another compile of these large kernels.
     ql_log2: u32,
+    // X_CONV: the conv3d x [cv_f, cv_h, cv_w, 4·cv_c4] whose im2col rows (texels k = tap·cv_c4 +
+    // c, k < cv_k4) are y's output pixels [., cv_ho, cv_wo]; cv_kh × cv_kw taps a frame, strides
+    // cv_s*, front/top/left pads cv_p* (`Conv3dParams` in src/backend/wgpu/kernels/conv3d.rs).
+    cv_f: u32,
+    cv_h: u32,
+    cv_w: u32,
+    cv_c4: u32,
+    cv_k4: u32,
+    cv_ho: u32,
+    cv_wo: u32,
+    cv_kh: u32,
+    cv_kw: u32,
+    cv_st: u32,
+    cv_sh: u32,
+    cv_sw: u32,
+    cv_pt: u32,
+    cv_ph: u32,
+    cv_pw: u32,
 }
 
 // 1: x is read from its buffer (XS4, binding 10) instead of the packed texture, for x small
 // enough that the pack's dispatch costs more than llvmpipe's lane-by-lane buffer loads. A
 // pipeline constant: llvmpipe runs both sides of a branch on a parameter under a lane mask.
 override X_BUF: u32 = 0u;
+// 1: implicit GEMM for a conv3d (src/backend/wgpu/kernels/conv3d.rs): the x texture holds the
+// conv's input, texel (column·cv_c4 + c, frame·cv_h + row) = channels 4c .. 4c + 3 of one input
+// pixel, and x_texel gathers each im2col texel from it (zero padding in space, the first or last
+// frame replicated in time), so no im2col matrix is written and read back.
+override X_CONV: u32 = 0u;
 
 @group(0) @binding(0) var<uniform> P: LinearTexParams;
 
@@ -121,13 +144,58 @@ fn pack_x4(@builtin(global_invocation_id) gid: vec3<u32>) {
     textureStore(XO, vec2<i32>(i32(t), i32(m)), v);
 }
 
-// Texel (t, row) of x: x[row][4t .. 4t + 3], zeros past K and past M, from the packed texture
-// or (X_BUF) straight from x's buffer (K % 4 == 0 there).
-fn x_texel(t: i32, row: i32) -> vec4<f32> {
+// a / b for a < 2^20 without an integer division (CPUs divide integer vectors lane by lane):
+// the f32 quotient truncates to it under IEEE division (llvmpipe's), and within WGSL's 2.5 ULP it
+// is off by at most 1 there, which one step corrects.
+fn udiv(a: u32, b: u32) -> u32 {
+    var q = u32(f32(a) / f32(b));
+    let r = i32(a) - i32(q * b);
+    q = select(q, q - 1u, r < 0);
+    return select(q, q + 1u, r >= i32(b));
+}
+
+// X_CONV: the input pixel (frame, row, column) that row `row`'s output pixel reads at tap 0,
+// before the pads are clamped: once per row, outside the loop over k.
+fn conv_origin(row: u32) -> vec3<i32> {
+    if (X_CONV == 0u) { return vec3<i32>(0); }
+    let m = y_row(row);
+    let hw = P.cv_ho * P.cv_wo;
+    let fr = udiv(m, hw);
+    let px = m - fr * hw;
+    let y = udiv(px, P.cv_wo);
+    let p = vec3<u32>(fr, y, px - y * P.cv_wo) * vec3<u32>(P.cv_st, P.cv_sh, P.cv_sw);
+    return vec3<i32>(p) - vec3<i32>(i32(P.cv_pt), i32(P.cv_ph), i32(P.cv_pw));
+}
+
+// X_CONV: texel t of an im2col row: its tap's (frame, row, column) offsets and its channel
+// texel, or w = -1 past K: once per block of k, shared by the rows.
+fn conv_tap(t: u32) -> vec4<i32> {
+    if (X_CONV == 0u) { return vec4<i32>(0); }
+    let tap = udiv(t, P.cv_c4);
+    let khw = P.cv_kh * P.cv_kw;
+    let dt = udiv(tap, khw);
+    let dy = udiv(tap - dt * khw, P.cv_kw);
+    let dx = tap - dt * khw - dy * P.cv_kw;
+    return vec4<i32>(i32(dt), i32(dy), i32(dx), select(-1, i32(t - tap * P.cv_c4), t < P.cv_k4));
+}
+
+// Texel (t, row) of x: x[row][4t .. 4t + 3], zeros past K and past M, from the packed texture,
+// (X_BUF) straight from x's buffer (K % 4 == 0 there), or (X_CONV) gathered from the conv's
+// input at origin o (conv_origin) and tap d (conv_tap). Rows past M read some pixel; store4
+// drops them.
+fn x_texel(t: i32, row: i32, o: vec3<i32>, d: vec4<i32>) -> vec4<f32> {
     if (X_BUF != 0u) {
         let K4 = P.k / 4u;
         if (u32(row) < P.m && u32(t) < K4) { return XS4[u32(row) * K4 + u32(t)]; }
         return vec4<f32>(0.0);
+    }
+    if (X_CONV != 0u) {
+        let h = i32(P.cv_h); let w = i32(P.cv_w);
+        let f = clamp(o.x + d.x, 0, i32(P.cv_f) - 1);
+        let y = o.y + d.y; let x = o.z + d.z;
+        let inside = d.w >= 0 && y >= 0 && y < h && x >= 0 && x < w;
+        let c = vec2<i32>(clamp(x, 0, w - 1) * i32(P.cv_c4) + max(d.w, 0), f * h + clamp(y, 0, h - 1));
+        return select(vec4<f32>(0.0), textureLoad(XT, c), inside);
     }
     return textureLoad(XT, vec2<i32>(t, row));
 }
@@ -180,12 +248,12 @@ fn linear_tex_f32_r1(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invoc
     // subgroup size, so the condition is uniform across the subgroup and no lane is
     // missing from a broadcast.
     if (subgroupAll(q * 4u >= P.nc) || r0 >= P.m) { return; }
-    let x0 = i32(r0 + 0u);
+    let x0 = i32(r0 + 0u); let o0 = conv_origin(r0 + 0u);
     var a0 = vec4<f32>(0.0);
     let nb = P.k4p / LANES;
     for (var kb = 0u; kb < nb; kb = kb + 1u) {
-        let xo = i32(kb * LANES + lane);
-        let v0 = x_texel(xo, x0);
+        let xo = i32(kb * LANES + lane); let d = conv_tap(u32(xo));
+        let v0 = x_texel(xo, x0, o0, d);
         var ta0 = vec4<f32>(0.0);
         // k = 4 LANES kb + 0 .. 3: lane 0's x values
         { let kk = i32(kb * 4u * LANES + 0u);
@@ -318,21 +386,21 @@ fn linear_tex_f32_r4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invoc
     // subgroup size, so the condition is uniform across the subgroup and no lane is
     // missing from a broadcast.
     if (subgroupAll(q * 4u >= P.nc) || r0 >= P.m) { return; }
-    let x0 = i32(r0 + 0u);
-    let x1 = i32(r0 + 1u);
-    let x2 = i32(r0 + 2u);
-    let x3 = i32(r0 + 3u);
+    let x0 = i32(r0 + 0u); let o0 = conv_origin(r0 + 0u);
+    let x1 = i32(r0 + 1u); let o1 = conv_origin(r0 + 1u);
+    let x2 = i32(r0 + 2u); let o2 = conv_origin(r0 + 2u);
+    let x3 = i32(r0 + 3u); let o3 = conv_origin(r0 + 3u);
     var a0 = vec4<f32>(0.0);
     var a1 = vec4<f32>(0.0);
     var a2 = vec4<f32>(0.0);
     var a3 = vec4<f32>(0.0);
     let nb = P.k4p / LANES;
     for (var kb = 0u; kb < nb; kb = kb + 1u) {
-        let xo = i32(kb * LANES + lane);
-        let v0 = x_texel(xo, x0);
-        let v1 = x_texel(xo, x1);
-        let v2 = x_texel(xo, x2);
-        let v3 = x_texel(xo, x3);
+        let xo = i32(kb * LANES + lane); let d = conv_tap(u32(xo));
+        let v0 = x_texel(xo, x0, o0, d);
+        let v1 = x_texel(xo, x1, o1, d);
+        let v2 = x_texel(xo, x2, o2, d);
+        let v3 = x_texel(xo, x3, o3, d);
         var ta0 = vec4<f32>(0.0);
         var ta1 = vec4<f32>(0.0);
         var ta2 = vec4<f32>(0.0);
@@ -570,22 +638,22 @@ fn linear_tex_f32_r16(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invo
     // subgroup size, so the condition is uniform across the subgroup and no lane is
     // missing from a broadcast.
     if (subgroupAll(q * 4u >= P.nc) || r0 >= P.m) { return; }
-    let x0 = i32(r0 + 0u);
-    let x1 = i32(r0 + 1u);
-    let x2 = i32(r0 + 2u);
-    let x3 = i32(r0 + 3u);
-    let x4 = i32(r0 + 4u);
-    let x5 = i32(r0 + 5u);
-    let x6 = i32(r0 + 6u);
-    let x7 = i32(r0 + 7u);
-    let x8 = i32(r0 + 8u);
-    let x9 = i32(r0 + 9u);
-    let x10 = i32(r0 + 10u);
-    let x11 = i32(r0 + 11u);
-    let x12 = i32(r0 + 12u);
-    let x13 = i32(r0 + 13u);
-    let x14 = i32(r0 + 14u);
-    let x15 = i32(r0 + 15u);
+    let x0 = i32(r0 + 0u); let o0 = conv_origin(r0 + 0u);
+    let x1 = i32(r0 + 1u); let o1 = conv_origin(r0 + 1u);
+    let x2 = i32(r0 + 2u); let o2 = conv_origin(r0 + 2u);
+    let x3 = i32(r0 + 3u); let o3 = conv_origin(r0 + 3u);
+    let x4 = i32(r0 + 4u); let o4 = conv_origin(r0 + 4u);
+    let x5 = i32(r0 + 5u); let o5 = conv_origin(r0 + 5u);
+    let x6 = i32(r0 + 6u); let o6 = conv_origin(r0 + 6u);
+    let x7 = i32(r0 + 7u); let o7 = conv_origin(r0 + 7u);
+    let x8 = i32(r0 + 8u); let o8 = conv_origin(r0 + 8u);
+    let x9 = i32(r0 + 9u); let o9 = conv_origin(r0 + 9u);
+    let x10 = i32(r0 + 10u); let o10 = conv_origin(r0 + 10u);
+    let x11 = i32(r0 + 11u); let o11 = conv_origin(r0 + 11u);
+    let x12 = i32(r0 + 12u); let o12 = conv_origin(r0 + 12u);
+    let x13 = i32(r0 + 13u); let o13 = conv_origin(r0 + 13u);
+    let x14 = i32(r0 + 14u); let o14 = conv_origin(r0 + 14u);
+    let x15 = i32(r0 + 15u); let o15 = conv_origin(r0 + 15u);
     var a0 = vec4<f32>(0.0);
     var a1 = vec4<f32>(0.0);
     var a2 = vec4<f32>(0.0);
@@ -604,23 +672,23 @@ fn linear_tex_f32_r16(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invo
     var a15 = vec4<f32>(0.0);
     let nb = P.k4p / LANES;
     for (var kb = 0u; kb < nb; kb = kb + 1u) {
-        let xo = i32(kb * LANES + lane);
-        let v0 = x_texel(xo, x0);
-        let v1 = x_texel(xo, x1);
-        let v2 = x_texel(xo, x2);
-        let v3 = x_texel(xo, x3);
-        let v4 = x_texel(xo, x4);
-        let v5 = x_texel(xo, x5);
-        let v6 = x_texel(xo, x6);
-        let v7 = x_texel(xo, x7);
-        let v8 = x_texel(xo, x8);
-        let v9 = x_texel(xo, x9);
-        let v10 = x_texel(xo, x10);
-        let v11 = x_texel(xo, x11);
-        let v12 = x_texel(xo, x12);
-        let v13 = x_texel(xo, x13);
-        let v14 = x_texel(xo, x14);
-        let v15 = x_texel(xo, x15);
+        let xo = i32(kb * LANES + lane); let d = conv_tap(u32(xo));
+        let v0 = x_texel(xo, x0, o0, d);
+        let v1 = x_texel(xo, x1, o1, d);
+        let v2 = x_texel(xo, x2, o2, d);
+        let v3 = x_texel(xo, x3, o3, d);
+        let v4 = x_texel(xo, x4, o4, d);
+        let v5 = x_texel(xo, x5, o5, d);
+        let v6 = x_texel(xo, x6, o6, d);
+        let v7 = x_texel(xo, x7, o7, d);
+        let v8 = x_texel(xo, x8, o8, d);
+        let v9 = x_texel(xo, x9, o9, d);
+        let v10 = x_texel(xo, x10, o10, d);
+        let v11 = x_texel(xo, x11, o11, d);
+        let v12 = x_texel(xo, x12, o12, d);
+        let v13 = x_texel(xo, x13, o13, d);
+        let v14 = x_texel(xo, x14, o14, d);
+        let v15 = x_texel(xo, x15, o15, d);
         let kk0 = i32(kb * 4u * LANES + 0u);
         let w0_0 = textureLoad(WT, vec2<i32>(kk0 + 0, qi));
         let w0_1 = textureLoad(WT, vec2<i32>(kk0 + 1, qi));
@@ -1569,30 +1637,30 @@ fn linear_tex_f32_r24(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invo
     // subgroup size, so the condition is uniform across the subgroup and no lane is
     // missing from a broadcast.
     if (subgroupAll(q * 4u >= P.nc) || r0 >= P.m) { return; }
-    let x0 = i32(r0 + 0u);
-    let x1 = i32(r0 + 1u);
-    let x2 = i32(r0 + 2u);
-    let x3 = i32(r0 + 3u);
-    let x4 = i32(r0 + 4u);
-    let x5 = i32(r0 + 5u);
-    let x6 = i32(r0 + 6u);
-    let x7 = i32(r0 + 7u);
-    let x8 = i32(r0 + 8u);
-    let x9 = i32(r0 + 9u);
-    let x10 = i32(r0 + 10u);
-    let x11 = i32(r0 + 11u);
-    let x12 = i32(r0 + 12u);
-    let x13 = i32(r0 + 13u);
-    let x14 = i32(r0 + 14u);
-    let x15 = i32(r0 + 15u);
-    let x16 = i32(r0 + 16u);
-    let x17 = i32(r0 + 17u);
-    let x18 = i32(r0 + 18u);
-    let x19 = i32(r0 + 19u);
-    let x20 = i32(r0 + 20u);
-    let x21 = i32(r0 + 21u);
-    let x22 = i32(r0 + 22u);
-    let x23 = i32(r0 + 23u);
+    let x0 = i32(r0 + 0u); let o0 = conv_origin(r0 + 0u);
+    let x1 = i32(r0 + 1u); let o1 = conv_origin(r0 + 1u);
+    let x2 = i32(r0 + 2u); let o2 = conv_origin(r0 + 2u);
+    let x3 = i32(r0 + 3u); let o3 = conv_origin(r0 + 3u);
+    let x4 = i32(r0 + 4u); let o4 = conv_origin(r0 + 4u);
+    let x5 = i32(r0 + 5u); let o5 = conv_origin(r0 + 5u);
+    let x6 = i32(r0 + 6u); let o6 = conv_origin(r0 + 6u);
+    let x7 = i32(r0 + 7u); let o7 = conv_origin(r0 + 7u);
+    let x8 = i32(r0 + 8u); let o8 = conv_origin(r0 + 8u);
+    let x9 = i32(r0 + 9u); let o9 = conv_origin(r0 + 9u);
+    let x10 = i32(r0 + 10u); let o10 = conv_origin(r0 + 10u);
+    let x11 = i32(r0 + 11u); let o11 = conv_origin(r0 + 11u);
+    let x12 = i32(r0 + 12u); let o12 = conv_origin(r0 + 12u);
+    let x13 = i32(r0 + 13u); let o13 = conv_origin(r0 + 13u);
+    let x14 = i32(r0 + 14u); let o14 = conv_origin(r0 + 14u);
+    let x15 = i32(r0 + 15u); let o15 = conv_origin(r0 + 15u);
+    let x16 = i32(r0 + 16u); let o16 = conv_origin(r0 + 16u);
+    let x17 = i32(r0 + 17u); let o17 = conv_origin(r0 + 17u);
+    let x18 = i32(r0 + 18u); let o18 = conv_origin(r0 + 18u);
+    let x19 = i32(r0 + 19u); let o19 = conv_origin(r0 + 19u);
+    let x20 = i32(r0 + 20u); let o20 = conv_origin(r0 + 20u);
+    let x21 = i32(r0 + 21u); let o21 = conv_origin(r0 + 21u);
+    let x22 = i32(r0 + 22u); let o22 = conv_origin(r0 + 22u);
+    let x23 = i32(r0 + 23u); let o23 = conv_origin(r0 + 23u);
     var a0 = vec4<f32>(0.0);
     var a1 = vec4<f32>(0.0);
     var a2 = vec4<f32>(0.0);
@@ -1619,31 +1687,31 @@ fn linear_tex_f32_r24(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invo
     var a23 = vec4<f32>(0.0);
     let nb = P.k4p / LANES;
     for (var kb = 0u; kb < nb; kb = kb + 1u) {
-        let xo = i32(kb * LANES + lane);
-        let v0 = x_texel(xo, x0);
-        let v1 = x_texel(xo, x1);
-        let v2 = x_texel(xo, x2);
-        let v3 = x_texel(xo, x3);
-        let v4 = x_texel(xo, x4);
-        let v5 = x_texel(xo, x5);
-        let v6 = x_texel(xo, x6);
-        let v7 = x_texel(xo, x7);
-        let v8 = x_texel(xo, x8);
-        let v9 = x_texel(xo, x9);
-        let v10 = x_texel(xo, x10);
-        let v11 = x_texel(xo, x11);
-        let v12 = x_texel(xo, x12);
-        let v13 = x_texel(xo, x13);
-        let v14 = x_texel(xo, x14);
-        let v15 = x_texel(xo, x15);
-        let v16 = x_texel(xo, x16);
-        let v17 = x_texel(xo, x17);
-        let v18 = x_texel(xo, x18);
-        let v19 = x_texel(xo, x19);
-        let v20 = x_texel(xo, x20);
-        let v21 = x_texel(xo, x21);
-        let v22 = x_texel(xo, x22);
-        let v23 = x_texel(xo, x23);
+        let xo = i32(kb * LANES + lane); let d = conv_tap(u32(xo));
+        let v0 = x_texel(xo, x0, o0, d);
+        let v1 = x_texel(xo, x1, o1, d);
+        let v2 = x_texel(xo, x2, o2, d);
+        let v3 = x_texel(xo, x3, o3, d);
+        let v4 = x_texel(xo, x4, o4, d);
+        let v5 = x_texel(xo, x5, o5, d);
+        let v6 = x_texel(xo, x6, o6, d);
+        let v7 = x_texel(xo, x7, o7, d);
+        let v8 = x_texel(xo, x8, o8, d);
+        let v9 = x_texel(xo, x9, o9, d);
+        let v10 = x_texel(xo, x10, o10, d);
+        let v11 = x_texel(xo, x11, o11, d);
+        let v12 = x_texel(xo, x12, o12, d);
+        let v13 = x_texel(xo, x13, o13, d);
+        let v14 = x_texel(xo, x14, o14, d);
+        let v15 = x_texel(xo, x15, o15, d);
+        let v16 = x_texel(xo, x16, o16, d);
+        let v17 = x_texel(xo, x17, o17, d);
+        let v18 = x_texel(xo, x18, o18, d);
+        let v19 = x_texel(xo, x19, o19, d);
+        let v20 = x_texel(xo, x20, o20, d);
+        let v21 = x_texel(xo, x21, o21, d);
+        let v22 = x_texel(xo, x22, o22, d);
+        let v23 = x_texel(xo, x23, o23, d);
         let kk0 = i32(kb * 4u * LANES + 0u);
         let w0_0 = textureLoad(WT, vec2<i32>(kk0 + 0, qi));
         let w0_1 = textureLoad(WT, vec2<i32>(kk0 + 1, qi));
@@ -3016,12 +3084,12 @@ fn linear_tex_h16_r1(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invoc
     // subgroup size, so the condition is uniform across the subgroup and no lane is
     // missing from a broadcast.
     if (subgroupAll(q * 8u >= P.nc) || r0 >= P.m) { return; }
-    let x0 = i32(r0 + 0u);
+    let x0 = i32(r0 + 0u); let o0 = conv_origin(r0 + 0u);
     var a0 = vec4<f32>(0.0); var b0 = vec4<f32>(0.0);
     let nb = P.k4p / LANES;
     for (var kb = 0u; kb < nb; kb = kb + 1u) {
-        let xo = i32(kb * LANES + lane);
-        let v0 = x_texel(xo, x0);
+        let xo = i32(kb * LANES + lane); let d = conv_tap(u32(xo));
+        let v0 = x_texel(xo, x0, o0, d);
         var ta0 = vec4<f32>(0.0); var tb0 = vec4<f32>(0.0);
         // k = 4 LANES kb + 0 .. 3: lane 0's x values
         { let kk = i32(kb * 4u * LANES + 0u);
@@ -3202,15 +3270,15 @@ fn linear_tex_h16_r2(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invoc
     // subgroup size, so the condition is uniform across the subgroup and no lane is
     // missing from a broadcast.
     if (subgroupAll(q * 8u >= P.nc) || r0 >= P.m) { return; }
-    let x0 = i32(r0 + 0u);
-    let x1 = i32(r0 + 1u);
+    let x0 = i32(r0 + 0u); let o0 = conv_origin(r0 + 0u);
+    let x1 = i32(r0 + 1u); let o1 = conv_origin(r0 + 1u);
     var a0 = vec4<f32>(0.0); var b0 = vec4<f32>(0.0);
     var a1 = vec4<f32>(0.0); var b1 = vec4<f32>(0.0);
     let nb = P.k4p / LANES;
     for (var kb = 0u; kb < nb; kb = kb + 1u) {
-        let xo = i32(kb * LANES + lane);
-        let v0 = x_texel(xo, x0);
-        let v1 = x_texel(xo, x1);
+        let xo = i32(kb * LANES + lane); let d = conv_tap(u32(xo));
+        let v0 = x_texel(xo, x0, o0, d);
+        let v1 = x_texel(xo, x1, o1, d);
         var ta0 = vec4<f32>(0.0); var tb0 = vec4<f32>(0.0);
         var ta1 = vec4<f32>(0.0); var tb1 = vec4<f32>(0.0);
         // k = 4 LANES kb + 0 .. 3: lane 0's x values
@@ -3442,21 +3510,21 @@ fn linear_tex_h16_r4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invoc
     // subgroup size, so the condition is uniform across the subgroup and no lane is
     // missing from a broadcast.
     if (subgroupAll(q * 8u >= P.nc) || r0 >= P.m) { return; }
-    let x0 = i32(r0 + 0u);
-    let x1 = i32(r0 + 1u);
-    let x2 = i32(r0 + 2u);
-    let x3 = i32(r0 + 3u);
+    let x0 = i32(r0 + 0u); let o0 = conv_origin(r0 + 0u);
+    let x1 = i32(r0 + 1u); let o1 = conv_origin(r0 + 1u);
+    let x2 = i32(r0 + 2u); let o2 = conv_origin(r0 + 2u);
+    let x3 = i32(r0 + 3u); let o3 = conv_origin(r0 + 3u);
     var a0 = vec4<f32>(0.0); var b0 = vec4<f32>(0.0);
     var a1 = vec4<f32>(0.0); var b1 = vec4<f32>(0.0);
     var a2 = vec4<f32>(0.0); var b2 = vec4<f32>(0.0);
     var a3 = vec4<f32>(0.0); var b3 = vec4<f32>(0.0);
     let nb = P.k4p / LANES;
     for (var kb = 0u; kb < nb; kb = kb + 1u) {
-        let xo = i32(kb * LANES + lane);
-        let v0 = x_texel(xo, x0);
-        let v1 = x_texel(xo, x1);
-        let v2 = x_texel(xo, x2);
-        let v3 = x_texel(xo, x3);
+        let xo = i32(kb * LANES + lane); let d = conv_tap(u32(xo));
+        let v0 = x_texel(xo, x0, o0, d);
+        let v1 = x_texel(xo, x1, o1, d);
+        let v2 = x_texel(xo, x2, o2, d);
+        let v3 = x_texel(xo, x3, o3, d);
         var ta0 = vec4<f32>(0.0); var tb0 = vec4<f32>(0.0);
         var ta1 = vec4<f32>(0.0); var tb1 = vec4<f32>(0.0);
         var ta2 = vec4<f32>(0.0); var tb2 = vec4<f32>(0.0);
@@ -3790,14 +3858,14 @@ fn linear_tex_h16_r8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invoc
     // subgroup size, so the condition is uniform across the subgroup and no lane is
     // missing from a broadcast.
     if (subgroupAll(q * 8u >= P.nc) || r0 >= P.m) { return; }
-    let x0 = i32(r0 + 0u);
-    let x1 = i32(r0 + 1u);
-    let x2 = i32(r0 + 2u);
-    let x3 = i32(r0 + 3u);
-    let x4 = i32(r0 + 4u);
-    let x5 = i32(r0 + 5u);
-    let x6 = i32(r0 + 6u);
-    let x7 = i32(r0 + 7u);
+    let x0 = i32(r0 + 0u); let o0 = conv_origin(r0 + 0u);
+    let x1 = i32(r0 + 1u); let o1 = conv_origin(r0 + 1u);
+    let x2 = i32(r0 + 2u); let o2 = conv_origin(r0 + 2u);
+    let x3 = i32(r0 + 3u); let o3 = conv_origin(r0 + 3u);
+    let x4 = i32(r0 + 4u); let o4 = conv_origin(r0 + 4u);
+    let x5 = i32(r0 + 5u); let o5 = conv_origin(r0 + 5u);
+    let x6 = i32(r0 + 6u); let o6 = conv_origin(r0 + 6u);
+    let x7 = i32(r0 + 7u); let o7 = conv_origin(r0 + 7u);
     var a0 = vec4<f32>(0.0); var b0 = vec4<f32>(0.0);
     var a1 = vec4<f32>(0.0); var b1 = vec4<f32>(0.0);
     var a2 = vec4<f32>(0.0); var b2 = vec4<f32>(0.0);
@@ -3808,15 +3876,15 @@ fn linear_tex_h16_r8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invoc
     var a7 = vec4<f32>(0.0); var b7 = vec4<f32>(0.0);
     let nb = P.k4p / LANES;
     for (var kb = 0u; kb < nb; kb = kb + 1u) {
-        let xo = i32(kb * LANES + lane);
-        let v0 = x_texel(xo, x0);
-        let v1 = x_texel(xo, x1);
-        let v2 = x_texel(xo, x2);
-        let v3 = x_texel(xo, x3);
-        let v4 = x_texel(xo, x4);
-        let v5 = x_texel(xo, x5);
-        let v6 = x_texel(xo, x6);
-        let v7 = x_texel(xo, x7);
+        let xo = i32(kb * LANES + lane); let d = conv_tap(u32(xo));
+        let v0 = x_texel(xo, x0, o0, d);
+        let v1 = x_texel(xo, x1, o1, d);
+        let v2 = x_texel(xo, x2, o2, d);
+        let v3 = x_texel(xo, x3, o3, d);
+        let v4 = x_texel(xo, x4, o4, d);
+        let v5 = x_texel(xo, x5, o5, d);
+        let v6 = x_texel(xo, x6, o6, d);
+        let v7 = x_texel(xo, x7, o7, d);
         let kk0 = i32(kb * 4u * LANES + 0u);
         let q0_0 = textureLoad(WH, vec2<i32>(kk0 + 0, qi)); let l0_0 = h16x8(q0_0, false); let h0_0 = h16x8(q0_0, true);
         let q0_1 = textureLoad(WH, vec2<i32>(kk0 + 1, qi)); let l0_1 = h16x8(q0_1, false); let h0_1 = h16x8(q0_1, true);
@@ -4469,18 +4537,18 @@ fn linear_tex_h16_r12(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invo
     // subgroup size, so the condition is uniform across the subgroup and no lane is
     // missing from a broadcast.
     if (subgroupAll(q * 8u >= P.nc) || r0 >= P.m) { return; }
-    let x0 = i32(r0 + 0u);
-    let x1 = i32(r0 + 1u);
-    let x2 = i32(r0 + 2u);
-    let x3 = i32(r0 + 3u);
-    let x4 = i32(r0 + 4u);
-    let x5 = i32(r0 + 5u);
-    let x6 = i32(r0 + 6u);
-    let x7 = i32(r0 + 7u);
-    let x8 = i32(r0 + 8u);
-    let x9 = i32(r0 + 9u);
-    let x10 = i32(r0 + 10u);
-    let x11 = i32(r0 + 11u);
+    let x0 = i32(r0 + 0u); let o0 = conv_origin(r0 + 0u);
+    let x1 = i32(r0 + 1u); let o1 = conv_origin(r0 + 1u);
+    let x2 = i32(r0 + 2u); let o2 = conv_origin(r0 + 2u);
+    let x3 = i32(r0 + 3u); let o3 = conv_origin(r0 + 3u);
+    let x4 = i32(r0 + 4u); let o4 = conv_origin(r0 + 4u);
+    let x5 = i32(r0 + 5u); let o5 = conv_origin(r0 + 5u);
+    let x6 = i32(r0 + 6u); let o6 = conv_origin(r0 + 6u);
+    let x7 = i32(r0 + 7u); let o7 = conv_origin(r0 + 7u);
+    let x8 = i32(r0 + 8u); let o8 = conv_origin(r0 + 8u);
+    let x9 = i32(r0 + 9u); let o9 = conv_origin(r0 + 9u);
+    let x10 = i32(r0 + 10u); let o10 = conv_origin(r0 + 10u);
+    let x11 = i32(r0 + 11u); let o11 = conv_origin(r0 + 11u);
     var a0 = vec4<f32>(0.0); var b0 = vec4<f32>(0.0);
     var a1 = vec4<f32>(0.0); var b1 = vec4<f32>(0.0);
     var a2 = vec4<f32>(0.0); var b2 = vec4<f32>(0.0);
@@ -4495,19 +4563,19 @@ fn linear_tex_h16_r12(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invo
     var a11 = vec4<f32>(0.0); var b11 = vec4<f32>(0.0);
     let nb = P.k4p / LANES;
     for (var kb = 0u; kb < nb; kb = kb + 1u) {
-        let xo = i32(kb * LANES + lane);
-        let v0 = x_texel(xo, x0);
-        let v1 = x_texel(xo, x1);
-        let v2 = x_texel(xo, x2);
-        let v3 = x_texel(xo, x3);
-        let v4 = x_texel(xo, x4);
-        let v5 = x_texel(xo, x5);
-        let v6 = x_texel(xo, x6);
-        let v7 = x_texel(xo, x7);
-        let v8 = x_texel(xo, x8);
-        let v9 = x_texel(xo, x9);
-        let v10 = x_texel(xo, x10);
-        let v11 = x_texel(xo, x11);
+        let xo = i32(kb * LANES + lane); let d = conv_tap(u32(xo));
+        let v0 = x_texel(xo, x0, o0, d);
+        let v1 = x_texel(xo, x1, o1, d);
+        let v2 = x_texel(xo, x2, o2, d);
+        let v3 = x_texel(xo, x3, o3, d);
+        let v4 = x_texel(xo, x4, o4, d);
+        let v5 = x_texel(xo, x5, o5, d);
+        let v6 = x_texel(xo, x6, o6, d);
+        let v7 = x_texel(xo, x7, o7, d);
+        let v8 = x_texel(xo, x8, o8, d);
+        let v9 = x_texel(xo, x9, o9, d);
+        let v10 = x_texel(xo, x10, o10, d);
+        let v11 = x_texel(xo, x11, o11, d);
         let kk0 = i32(kb * 4u * LANES + 0u);
         let q0_0 = textureLoad(WH, vec2<i32>(kk0 + 0, qi)); let l0_0 = h16x8(q0_0, false); let h0_0 = h16x8(q0_0, true);
         let q0_1 = textureLoad(WH, vec2<i32>(kk0 + 1, qi)); let l0_1 = h16x8(q0_1, false); let h0_1 = h16x8(q0_1, true);
@@ -5436,21 +5504,21 @@ fn linear_tex_h16_r15(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invo
     // subgroup size, so the condition is uniform across the subgroup and no lane is
     // missing from a broadcast.
     if (subgroupAll(q * 8u >= P.nc) || r0 >= P.m) { return; }
-    let x0 = i32(r0 + 0u);
-    let x1 = i32(r0 + 1u);
-    let x2 = i32(r0 + 2u);
-    let x3 = i32(r0 + 3u);
-    let x4 = i32(r0 + 4u);
-    let x5 = i32(r0 + 5u);
-    let x6 = i32(r0 + 6u);
-    let x7 = i32(r0 + 7u);
-    let x8 = i32(r0 + 8u);
-    let x9 = i32(r0 + 9u);
-    let x10 = i32(r0 + 10u);
-    let x11 = i32(r0 + 11u);
-    let x12 = i32(r0 + 12u);
-    let x13 = i32(r0 + 13u);
-    let x14 = i32(r0 + 14u);
+    let x0 = i32(r0 + 0u); let o0 = conv_origin(r0 + 0u);
+    let x1 = i32(r0 + 1u); let o1 = conv_origin(r0 + 1u);
+    let x2 = i32(r0 + 2u); let o2 = conv_origin(r0 + 2u);
+    let x3 = i32(r0 + 3u); let o3 = conv_origin(r0 + 3u);
+    let x4 = i32(r0 + 4u); let o4 = conv_origin(r0 + 4u);
+    let x5 = i32(r0 + 5u); let o5 = conv_origin(r0 + 5u);
+    let x6 = i32(r0 + 6u); let o6 = conv_origin(r0 + 6u);
+    let x7 = i32(r0 + 7u); let o7 = conv_origin(r0 + 7u);
+    let x8 = i32(r0 + 8u); let o8 = conv_origin(r0 + 8u);
+    let x9 = i32(r0 + 9u); let o9 = conv_origin(r0 + 9u);
+    let x10 = i32(r0 + 10u); let o10 = conv_origin(r0 + 10u);
+    let x11 = i32(r0 + 11u); let o11 = conv_origin(r0 + 11u);
+    let x12 = i32(r0 + 12u); let o12 = conv_origin(r0 + 12u);
+    let x13 = i32(r0 + 13u); let o13 = conv_origin(r0 + 13u);
+    let x14 = i32(r0 + 14u); let o14 = conv_origin(r0 + 14u);
     var a0 = vec4<f32>(0.0); var b0 = vec4<f32>(0.0);
     var a1 = vec4<f32>(0.0); var b1 = vec4<f32>(0.0);
     var a2 = vec4<f32>(0.0); var b2 = vec4<f32>(0.0);
@@ -5468,22 +5536,22 @@ fn linear_tex_h16_r15(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invo
     var a14 = vec4<f32>(0.0); var b14 = vec4<f32>(0.0);
     let nb = P.k4p / LANES;
     for (var kb = 0u; kb < nb; kb = kb + 1u) {
-        let xo = i32(kb * LANES + lane);
-        let v0 = x_texel(xo, x0);
-        let v1 = x_texel(xo, x1);
-        let v2 = x_texel(xo, x2);
-        let v3 = x_texel(xo, x3);
-        let v4 = x_texel(xo, x4);
-        let v5 = x_texel(xo, x5);
-        let v6 = x_texel(xo, x6);
-        let v7 = x_texel(xo, x7);
-        let v8 = x_texel(xo, x8);
-        let v9 = x_texel(xo, x9);
-        let v10 = x_texel(xo, x10);
-        let v11 = x_texel(xo, x11);
-        let v12 = x_texel(xo, x12);
-        let v13 = x_texel(xo, x13);
-        let v14 = x_texel(xo, x14);
+        let xo = i32(kb * LANES + lane); let d = conv_tap(u32(xo));
+        let v0 = x_texel(xo, x0, o0, d);
+        let v1 = x_texel(xo, x1, o1, d);
+        let v2 = x_texel(xo, x2, o2, d);
+        let v3 = x_texel(xo, x3, o3, d);
+        let v4 = x_texel(xo, x4, o4, d);
+        let v5 = x_texel(xo, x5, o5, d);
+        let v6 = x_texel(xo, x6, o6, d);
+        let v7 = x_texel(xo, x7, o7, d);
+        let v8 = x_texel(xo, x8, o8, d);
+        let v9 = x_texel(xo, x9, o9, d);
+        let v10 = x_texel(xo, x10, o10, d);
+        let v11 = x_texel(xo, x11, o11, d);
+        let v12 = x_texel(xo, x12, o12, d);
+        let v13 = x_texel(xo, x13, o13, d);
+        let v14 = x_texel(xo, x14, o14, d);
         let kk0 = i32(kb * 4u * LANES + 0u);
         let q0_0 = textureLoad(WH, vec2<i32>(kk0 + 0, qi)); let l0_0 = h16x8(q0_0, false); let h0_0 = h16x8(q0_0, true);
         let q0_1 = textureLoad(WH, vec2<i32>(kk0 + 1, qi)); let l0_1 = h16x8(q0_1, false); let h0_1 = h16x8(q0_1, true);
@@ -6619,22 +6687,22 @@ fn linear_tex_h16_r16(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invo
     // subgroup size, so the condition is uniform across the subgroup and no lane is
     // missing from a broadcast.
     if (subgroupAll(q * 8u >= P.nc) || r0 >= P.m) { return; }
-    let x0 = i32(r0 + 0u);
-    let x1 = i32(r0 + 1u);
-    let x2 = i32(r0 + 2u);
-    let x3 = i32(r0 + 3u);
-    let x4 = i32(r0 + 4u);
-    let x5 = i32(r0 + 5u);
-    let x6 = i32(r0 + 6u);
-    let x7 = i32(r0 + 7u);
-    let x8 = i32(r0 + 8u);
-    let x9 = i32(r0 + 9u);
-    let x10 = i32(r0 + 10u);
-    let x11 = i32(r0 + 11u);
-    let x12 = i32(r0 + 12u);
-    let x13 = i32(r0 + 13u);
-    let x14 = i32(r0 + 14u);
-    let x15 = i32(r0 + 15u);
+    let x0 = i32(r0 + 0u); let o0 = conv_origin(r0 + 0u);
+    let x1 = i32(r0 + 1u); let o1 = conv_origin(r0 + 1u);
+    let x2 = i32(r0 + 2u); let o2 = conv_origin(r0 + 2u);
+    let x3 = i32(r0 + 3u); let o3 = conv_origin(r0 + 3u);
+    let x4 = i32(r0 + 4u); let o4 = conv_origin(r0 + 4u);
+    let x5 = i32(r0 + 5u); let o5 = conv_origin(r0 + 5u);
+    let x6 = i32(r0 + 6u); let o6 = conv_origin(r0 + 6u);
+    let x7 = i32(r0 + 7u); let o7 = conv_origin(r0 + 7u);
+    let x8 = i32(r0 + 8u); let o8 = conv_origin(r0 + 8u);
+    let x9 = i32(r0 + 9u); let o9 = conv_origin(r0 + 9u);
+    let x10 = i32(r0 + 10u); let o10 = conv_origin(r0 + 10u);
+    let x11 = i32(r0 + 11u); let o11 = conv_origin(r0 + 11u);
+    let x12 = i32(r0 + 12u); let o12 = conv_origin(r0 + 12u);
+    let x13 = i32(r0 + 13u); let o13 = conv_origin(r0 + 13u);
+    let x14 = i32(r0 + 14u); let o14 = conv_origin(r0 + 14u);
+    let x15 = i32(r0 + 15u); let o15 = conv_origin(r0 + 15u);
     var a0 = vec4<f32>(0.0); var b0 = vec4<f32>(0.0);
     var a1 = vec4<f32>(0.0); var b1 = vec4<f32>(0.0);
     var a2 = vec4<f32>(0.0); var b2 = vec4<f32>(0.0);
@@ -6653,23 +6721,23 @@ fn linear_tex_h16_r16(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invo
     var a15 = vec4<f32>(0.0); var b15 = vec4<f32>(0.0);
     let nb = P.k4p / LANES;
     for (var kb = 0u; kb < nb; kb = kb + 1u) {
-        let xo = i32(kb * LANES + lane);
-        let v0 = x_texel(xo, x0);
-        let v1 = x_texel(xo, x1);
-        let v2 = x_texel(xo, x2);
-        let v3 = x_texel(xo, x3);
-        let v4 = x_texel(xo, x4);
-        let v5 = x_texel(xo, x5);
-        let v6 = x_texel(xo, x6);
-        let v7 = x_texel(xo, x7);
-        let v8 = x_texel(xo, x8);
-        let v9 = x_texel(xo, x9);
-        let v10 = x_texel(xo, x10);
-        let v11 = x_texel(xo, x11);
-        let v12 = x_texel(xo, x12);
-        let v13 = x_texel(xo, x13);
-        let v14 = x_texel(xo, x14);
-        let v15 = x_texel(xo, x15);
+        let xo = i32(kb * LANES + lane); let d = conv_tap(u32(xo));
+        let v0 = x_texel(xo, x0, o0, d);
+        let v1 = x_texel(xo, x1, o1, d);
+        let v2 = x_texel(xo, x2, o2, d);
+        let v3 = x_texel(xo, x3, o3, d);
+        let v4 = x_texel(xo, x4, o4, d);
+        let v5 = x_texel(xo, x5, o5, d);
+        let v6 = x_texel(xo, x6, o6, d);
+        let v7 = x_texel(xo, x7, o7, d);
+        let v8 = x_texel(xo, x8, o8, d);
+        let v9 = x_texel(xo, x9, o9, d);
+        let v10 = x_texel(xo, x10, o10, d);
+        let v11 = x_texel(xo, x11, o11, d);
+        let v12 = x_texel(xo, x12, o12, d);
+        let v13 = x_texel(xo, x13, o13, d);
+        let v14 = x_texel(xo, x14, o14, d);
+        let v15 = x_texel(xo, x15, o15, d);
         let kk0 = i32(kb * 4u * LANES + 0u);
         let q0_0 = textureLoad(WH, vec2<i32>(kk0 + 0, qi)); let l0_0 = h16x8(q0_0, false); let h0_0 = h16x8(q0_0, true);
         let q0_1 = textureLoad(WH, vec2<i32>(kk0 + 1, qi)); let l0_1 = h16x8(q0_1, false); let h0_1 = h16x8(q0_1, true);

@@ -284,12 +284,35 @@ struct LinearTexParams {
     // workgroup instead of one block and idle lanes. A parameter, not a pipeline constant: each
     // value would be another compile of these large kernels.
     ql_log2: u32,
+    // X_CONV: the conv3d x [cv_f, cv_h, cv_w, 4·cv_c4] whose im2col rows (texels k = tap·cv_c4 +
+    // c, k < cv_k4) are y's output pixels [., cv_ho, cv_wo]; cv_kh × cv_kw taps a frame, strides
+    // cv_s*, front/top/left pads cv_p* (`Conv3dParams` in src/backend/wgpu/kernels/conv3d.rs).
+    cv_f: u32,
+    cv_h: u32,
+    cv_w: u32,
+    cv_c4: u32,
+    cv_k4: u32,
+    cv_ho: u32,
+    cv_wo: u32,
+    cv_kh: u32,
+    cv_kw: u32,
+    cv_st: u32,
+    cv_sh: u32,
+    cv_sw: u32,
+    cv_pt: u32,
+    cv_ph: u32,
+    cv_pw: u32,
 }
 
 // 1: x is read from its buffer (XS4, binding 10) instead of the packed texture, for x small
 // enough that the pack's dispatch costs more than llvmpipe's lane-by-lane buffer loads. A
 // pipeline constant: llvmpipe runs both sides of a branch on a parameter under a lane mask.
 override X_BUF: u32 = 0u;
+// 1: implicit GEMM for a conv3d (src/backend/wgpu/kernels/conv3d.rs): the x texture holds the
+// conv's input, texel (column·cv_c4 + c, frame·cv_h + row) = channels 4c .. 4c + 3 of one input
+// pixel, and x_texel gathers each im2col texel from it (zero padding in space, the first or last
+// frame replicated in time), so no im2col matrix is written and read back.
+override X_CONV: u32 = 0u;
 
 @group(0) @binding(0) var<uniform> P: LinearTexParams;
 
@@ -335,13 +358,58 @@ fn pack_x4(@builtin(global_invocation_id) gid: vec3<u32>) {
     textureStore(XO, vec2<i32>(i32(t), i32(m)), v);
 }
 
-// Texel (t, row) of x: x[row][4t .. 4t + 3], zeros past K and past M, from the packed texture
-// or (X_BUF) straight from x's buffer (K % 4 == 0 there).
-fn x_texel(t: i32, row: i32) -> vec4<f32> {
+// a / b for a < 2^20 without an integer division (CPUs divide integer vectors lane by lane):
+// the f32 quotient truncates to it under IEEE division (llvmpipe's), and within WGSL's 2.5 ULP it
+// is off by at most 1 there, which one step corrects.
+fn udiv(a: u32, b: u32) -> u32 {
+    var q = u32(f32(a) / f32(b));
+    let r = i32(a) - i32(q * b);
+    q = select(q, q - 1u, r < 0);
+    return select(q, q + 1u, r >= i32(b));
+}
+
+// X_CONV: the input pixel (frame, row, column) that row `row`'s output pixel reads at tap 0,
+// before the pads are clamped: once per row, outside the loop over k.
+fn conv_origin(row: u32) -> vec3<i32> {
+    if (X_CONV == 0u) { return vec3<i32>(0); }
+    let m = y_row(row);
+    let hw = P.cv_ho * P.cv_wo;
+    let fr = udiv(m, hw);
+    let px = m - fr * hw;
+    let y = udiv(px, P.cv_wo);
+    let p = vec3<u32>(fr, y, px - y * P.cv_wo) * vec3<u32>(P.cv_st, P.cv_sh, P.cv_sw);
+    return vec3<i32>(p) - vec3<i32>(i32(P.cv_pt), i32(P.cv_ph), i32(P.cv_pw));
+}
+
+// X_CONV: texel t of an im2col row: its tap's (frame, row, column) offsets and its channel
+// texel, or w = -1 past K: once per block of k, shared by the rows.
+fn conv_tap(t: u32) -> vec4<i32> {
+    if (X_CONV == 0u) { return vec4<i32>(0); }
+    let tap = udiv(t, P.cv_c4);
+    let khw = P.cv_kh * P.cv_kw;
+    let dt = udiv(tap, khw);
+    let dy = udiv(tap - dt * khw, P.cv_kw);
+    let dx = tap - dt * khw - dy * P.cv_kw;
+    return vec4<i32>(i32(dt), i32(dy), i32(dx), select(-1, i32(t - tap * P.cv_c4), t < P.cv_k4));
+}
+
+// Texel (t, row) of x: x[row][4t .. 4t + 3], zeros past K and past M, from the packed texture,
+// (X_BUF) straight from x's buffer (K % 4 == 0 there), or (X_CONV) gathered from the conv's
+// input at origin o (conv_origin) and tap d (conv_tap). Rows past M read some pixel; store4
+// drops them.
+fn x_texel(t: i32, row: i32, o: vec3<i32>, d: vec4<i32>) -> vec4<f32> {
     if (X_BUF != 0u) {
         let K4 = P.k / 4u;
         if (u32(row) < P.m && u32(t) < K4) { return XS4[u32(row) * K4 + u32(t)]; }
         return vec4<f32>(0.0);
+    }
+    if (X_CONV != 0u) {
+        let h = i32(P.cv_h); let w = i32(P.cv_w);
+        let f = clamp(o.x + d.x, 0, i32(P.cv_f) - 1);
+        let y = o.y + d.y; let x = o.z + d.z;
+        let inside = d.w >= 0 && y >= 0 && y < h && x >= 0 && x < w;
+        let c = vec2<i32>(clamp(x, 0, w - 1) * i32(P.cv_c4) + max(d.w, 0), f * h + clamp(y, 0, h - 1));
+        return select(vec4<f32>(0.0), textureLoad(XT, c), inside);
     }
     return textureLoad(XT, vec2<i32>(t, row));
 }
@@ -373,14 +441,14 @@ def tex_kernel(dtype, rows):
     p("    // missing from a broadcast.")
     p(f"    if (subgroupAll(q * {cols}u >= P.nc) || r0 >= P.m) {{ return; }}")
     for r in range(rows):
-        p(f"    let x{r} = i32(r0 + {r}u);")
+        p(f"    let x{r} = i32(r0 + {r}u); let o{r} = conv_origin(r0 + {r}u);")
     for r in range(rows):
         p(f"    var a{r} = vec4<f32>(0.0);" + (f" var b{r} = vec4<f32>(0.0);" if h16 else ""))
     p("    let nb = P.k4p / LANES;")
     p("    for (var kb = 0u; kb < nb; kb = kb + 1u) {")
-    p("        let xo = i32(kb * LANES + lane);")
+    p("        let xo = i32(kb * LANES + lane); let d = conv_tap(u32(xo));")
     for r in range(rows):
-        p(f"        let v{r} = x_texel(xo, x{r});")
+        p(f"        let v{r} = x_texel(xo, x{r}, o{r}, d);")
     if rows >= ROW_MAJOR_ROWS:
         # Row-major order (see TEX_HEADER), in halves of 8 lanes (32 values of k): a half's
         # weights first, then row by row. (All 16 lanes' unpacked weights at once, 32 KB of stack

@@ -1,7 +1,7 @@
 //! 3-D convolution (one dispatch per weight chunk) and the space/depth
 //! rearrangements of the LTX-Video VAE, over channels-last activations.
 
-use super::linear::{dtype_code, push_weight_textures, LinearTexParams, TEX_ROW_PAD};
+use super::linear::{dtype_code, push_weight_textures, LinearTexParams, XIn, TEX_ROW_PAD};
 use super::params::{kernel_params, u};
 use super::{Loc, LowerCx, Params};
 use crate::backend::wgpu::pipelines::{Entry, KernelKey};
@@ -161,9 +161,16 @@ pub fn lower_conv(cx: &mut LowerCx, node: &Node, cfg: &Conv3dCfg, shapes: &[&[us
 /// full-size VAE layer takes (at 512 channels × 27 taps, 1200 output pixels).
 const IM2COL_BYTES: usize = 64 << 20;
 
-/// Conv3d on the texture linears (CPU adapters, `shaders/conv3d_tex.wgsl`): per chunk of
-/// output pixels, conv_im2col fills the x texture and a texture linear per weight texture
-/// writes the chunk's rows of y (bias and residual in its store).
+/// Output pixels (with the row blocks' padding) up to which a conv3d on the texture linears is
+/// an implicit GEMM: the kernel's f32 divisions are exact below 2^20 (`udiv` in
+/// shaders/linear_cpu_tex.wgsl).
+const IMPLICIT_MAX_PIXELS: usize = 1 << 20;
+
+/// Conv3d on the texture linears (CPU adapters). Where x's channels are whole texels and x fits
+/// a texture, x is packed once (texel (xw·Cin/4 + c/4, f·H + y)) and a texture linear per weight
+/// texture gathers its im2col rows from it (`XIn::Conv`: implicit GEMM, no im2col matrix).
+/// Otherwise, per chunk of output pixels, conv_im2col (`shaders/conv3d_tex.wgsl`) fills the x
+/// texture and the linears write the chunk's rows of y (bias and residual in their store).
 fn lower_conv_tex(
     cx: &mut LowerCx,
     node: &Node,
@@ -179,29 +186,63 @@ fn lower_conv_tex(
     let taps = cfg.kernel.iter().product::<usize>();
     let k = xs[3] * taps;
     let k4p = upload::tex_width(k, upload::tex_lanes(cx.gpu)) / 4;
-    let max_rows = (IM2COL_BYTES / (k4p * 16)).min(cx.gpu.limits.max_texture_dimension_2d as usize).min(cx.max_groups as usize);
-    let chunk = m.next_multiple_of(TEX_ROW_PAD).min(max_rows / TEX_ROW_PAD * TEX_ROW_PAD);
-    if chunk == 0 || k4p.div_ceil(64) > cx.max_groups as usize {
-        crate::bail!(Device, "{}: conv3d over K = {k} values per pixel exceeds the device's texture or grid limits", node.name);
+    if k4p.div_ceil(64) > cx.max_groups as usize {
+        crate::bail!(Device, "{}: conv3d over K = {k} values per pixel exceeds the device's grid limits", node.name);
     }
-    let xt = cx.x_texture(k4p, chunk);
-    // The texture now holds im2col columns, no linear's x.
-    xt.holds = None;
-    let view = xt.view.clone();
     let b = if cfg.bias { ins[2].buf().clone() } else { cx.dummy.clone() };
     let r = if cfg.residual { ins[ins.len() - 1].buf().clone() } else { cx.dummy.clone() };
+    let bro = [b, r, out.clone(), cx.dummy.clone()];
+    let base = Conv3dParams { k4p: u(k4p), ..Conv3dParams::of(cfg, xs, &node.shape) };
+    let lp =
+        LinearTexParams { k: u(k), n: u(cout), k4p: u(k4p), has_bias: cfg.bias.into(), has_res: cfg.residual.into(), ..Default::default() };
     // x itself as a texture (texel (xw·Cin/4 + c/4, f·H + y)) where it fits: each input value is
     // then loaded from the buffer once, not once per tap.
     let (f, h, wd, cin) = (xs[0], xs[1], xs[2], xs[3]);
     let x_tex = cin.is_multiple_of(4) && cx.fits_packed_texture(wd * cin / 4, f * h);
     let x_view = if x_tex { Some(cx.pack_texture(ins[0].buf().clone(), wd * cin, wd * cin / 4, f * h, 5)) } else { None };
+    if let Some(xv) = x_view.as_ref().filter(|_| m.next_multiple_of(TEX_ROW_PAD) <= IMPLICIT_MAX_PIXELS) {
+        let conv = LinearTexParams {
+            cv_f: base.f,
+            cv_h: base.h,
+            cv_w: base.w,
+            cv_c4: u(cin / 4),
+            cv_k4: u(k / 4),
+            cv_ho: base.ho,
+            cv_wo: base.wo,
+            cv_kh: base.kh,
+            cv_kw: base.kw,
+            cv_st: base.stride_t,
+            cv_sh: base.stride_h,
+            cv_sw: base.stride_w,
+            cv_pt: base.pad_t,
+            cv_ph: base.pad_h,
+            cv_pw: base.pad_w,
+            ..lp
+        };
+        // Chunks of output pixels (from row0) keep a linear's grid of row blocks in the limit.
+        let chunk = (cx.max_groups as usize / TEX_ROW_PAD * TEX_ROW_PAD).max(TEX_ROW_PAD);
+        for m0 in (0..m).step_by(chunk) {
+            let rows = chunk.min(m - m0);
+            let p = LinearTexParams { m: u(rows), mp: u(rows.next_multiple_of(TEX_ROW_PAD)), row0: u(m0), ..conv };
+            push_weight_textures(cx, &node.name, w, xv, XIn::Conv, p, bro.clone(), &[])?;
+        }
+        return Ok(());
+    }
+    let max_rows = (IM2COL_BYTES / (k4p * 16)).min(cx.gpu.limits.max_texture_dimension_2d as usize).min(cx.max_groups as usize);
+    let chunk = m.next_multiple_of(TEX_ROW_PAD).min(max_rows / TEX_ROW_PAD * TEX_ROW_PAD);
+    if chunk == 0 {
+        crate::bail!(Device, "{}: conv3d over K = {k} values per pixel exceeds the device's texture limits", node.name);
+    }
+    let xt = cx.x_texture(k4p, chunk);
+    // The texture now holds im2col columns, no linear's x.
+    xt.holds = None;
+    let view = xt.view.clone();
     let key = KernelKey::new(if x_tex { Entry::ConvIm2colTex } else { Entry::ConvIm2col })
         .with("IC_CIN", u(cin))
         .with("IC_KH", u(cfg.kernel[1]))
         .with("IC_KW", u(cfg.kernel[2]))
         .with("IC_HO", u(ho))
         .with("IC_WO", u(wo));
-    let base = Conv3dParams { k4p: u(k4p), ..Conv3dParams::of(cfg, xs, &node.shape) };
     for m0 in (0..m).step_by(chunk) {
         let p = Params::of(&Conv3dParams { m0: u(m0), ..base });
         let groups = [k4p.div_ceil(64) as u32, chunk as u32, 1];
@@ -211,20 +252,8 @@ fn lower_conv_tex(
             let x = ins[0].buf().clone();
             cx.push_tex(key.clone(), vec![(1, x.clone()), (9, x)], vec![(8, view.clone())], p, groups);
         }
-        let lp = LinearTexParams {
-            m: u(chunk.min(m - m0)),
-            k: u(k),
-            n: u(cout),
-            n0: 0,
-            nc: 0,
-            k4p: u(k4p),
-            has_bias: cfg.bias.into(),
-            has_res: cfg.residual.into(),
-            mp: u(chunk),
-            row0: u(m0),
-            ..Default::default()
-        };
-        push_weight_textures(cx, &node.name, w, &view, None, lp, [b.clone(), r.clone(), out.clone(), cx.dummy.clone()], &[])?;
+        let p = LinearTexParams { m: u(chunk.min(m - m0)), mp: u(chunk), row0: u(m0), ..lp };
+        push_weight_textures(cx, &node.name, w, &view, XIn::Packed, p, bro.clone(), &[])?;
     }
     Ok(())
 }

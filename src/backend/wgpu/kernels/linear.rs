@@ -52,6 +52,24 @@ kernel_params! {
         gate_offset: u32,
         /// log2 of the lanes per row group (set by `push_weight_textures`).
         ql_log2: u32,
+        /// `XIn::Conv` (implicit GEMM): the conv3d's input [cv_f, cv_h, cv_w, 4·cv_c4], its
+        /// im2col texels per output pixel cv_k4, the output's cv_ho × cv_wo pixels a frame, the
+        /// kernel's cv_kh × cv_kw taps a frame, its strides and front/top/left pads.
+        cv_f: u32,
+        cv_h: u32,
+        cv_w: u32,
+        cv_c4: u32,
+        cv_k4: u32,
+        cv_ho: u32,
+        cv_wo: u32,
+        cv_kh: u32,
+        cv_kw: u32,
+        cv_st: u32,
+        cv_sh: u32,
+        cv_sw: u32,
+        cv_pt: u32,
+        cv_ph: u32,
+        cv_pw: u32,
     }
 
     /// Batched matmul C[b] [m, n] = A[b] [m, k] × B[b] ([k, n], or [n, k] when trans_b).
@@ -367,7 +385,7 @@ fn lower_linear_tex(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&
     let consts = ep.consts();
     let bro = [b, ep.r, out.clone(), ep.g];
     if x_buf {
-        return push_weight_textures(cx, &node.name, w, &xview, Some(ins[0].buf().clone()), params, bro, &consts);
+        return push_weight_textures(cx, &node.name, w, &xview, XIn::Buffer(ins[0].buf().clone()), params, bro, &consts);
     }
     let xt = cx.x_texture(k4p, mp);
     if xt.holds != Some(x_value) {
@@ -375,7 +393,7 @@ fn lower_linear_tex(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&
         let texture = xt.texture.clone();
         cx.fill_texture(ins[0].buf().clone(), texture, xview.clone(), params);
     }
-    push_weight_textures(cx, &node.name, w, &xview, None, params, bro, &consts)
+    push_weight_textures(cx, &node.name, w, &xview, XIn::Packed, params, bro, &consts)
 }
 
 /// Whether a texture linear of m × k → n reads x from its buffer instead of a packed texture:
@@ -443,16 +461,28 @@ impl Epilogue {
     }
 }
 
-/// One texture linear per weight texture of `w`: y rows p.row0 .. p.row0 + p.m from the packed x
-/// `xview`, or from x's buffer `x_buf` (p gives m, k, n, k4p, mp, row0 and the flags; each texture
-/// sets its columns n0, nc and its lanes per row group), bias, residual, y and gate in `bro`.
+/// Where a texture linear reads x (the `X_BUF` and `X_CONV` constants of
+/// `shaders/linear_cpu_tex.wgsl`).
+pub enum XIn {
+    /// Packed into the texture `xview`, [mp rows, k4p texels].
+    Packed,
+    /// From x's own buffer (`reads_x_buffer`); `xview` is a stand-in.
+    Buffer(wgpu::Buffer),
+    /// A conv3d's input packed in `xview` (`conv3d.rs`), its im2col rows gathered per texel:
+    /// implicit GEMM, with the conv's geometry in p's cv_* fields.
+    Conv,
+}
+
+/// One texture linear per weight texture of `w`: y rows p.row0 .. p.row0 + p.m from x (`XIn`)
+/// (p gives m, k, n, k4p, mp, row0 and the flags; each texture sets its columns n0, nc and its
+/// lanes per row group), bias, residual, y and gate in `bro`.
 #[allow(clippy::too_many_arguments)]
 pub fn push_weight_textures(
     cx: &mut LowerCx,
     name: &str,
     w: &GpuWeight,
     xview: &wgpu::TextureView,
-    x_buf: Option<wgpu::Buffer>,
+    x: XIn,
     p: LinearTexParams,
     bro: [wgpu::Buffer; 4],
     consts: &[(&'static str, u32)],
@@ -463,8 +493,9 @@ pub fn push_weight_textures(
     let lanes = upload::tex_lanes(cx.gpu);
     let table = cpu_table(true, lanes as u32, w.dtype);
     let forced = forced_row_block(table)?;
-    // Rows of x a block may read: the texture's, or any from x's buffer (it checks m).
-    let rows_there = if x_buf.is_some() { usize::MAX } else { p.mp as usize };
+    // Rows of x a block may read: the texture's, or any from x's buffer (it checks m) or a conv's
+    // input (its coordinates are clamped).
+    let rows_there = if matches!(x, XIn::Packed) { p.mp as usize } else { usize::MAX };
     if let Some(b) = forced.filter(|b| !b.fits(m, rows_there)) {
         let r = b.rows;
         crate::bail!(Unsupported, "{name}: SGWAM_TEX_ROW_BLOCK={r}: {m} rows in blocks of {r} reach past x's texture of {rows_there} rows");
@@ -475,7 +506,8 @@ pub fn push_weight_textures(
         let key = KernelKey::new(entry)
             .with("W_DTYPE", dtype_code(w.dtype))
             .with_all(consts)
-            .with_set("X_BUF", x_buf.is_some().into())
+            .with_set("X_BUF", matches!(x, XIn::Buffer(_)).into())
+            .with_set("X_CONV", matches!(x, XIn::Conv).into())
             .with_set("LANES", if lanes == 8 { 0 } else { lanes as u32 });
         let ql = lanes_per_row_group(ch.count.div_ceil(cols), lanes);
         let groups = [m.div_ceil(rows * (64 / ql)) as u32, ch.count.div_ceil(ql * cols) as u32, 1];
@@ -483,7 +515,7 @@ pub fn push_weight_textures(
             crate::bail!(Device, "{name}: linear grid {groups:?} exceeds the device's workgroup limit");
         }
         let params = Params::of(&LinearTexParams { n0: u(ch.start), nc: u(ch.count), ql_log2: ql.trailing_zeros(), ..p });
-        let xb = x_buf.clone().unwrap_or_else(|| cx.dummy.clone());
+        let xb = if let XIn::Buffer(b) = &x { b.clone() } else { cx.dummy.clone() };
         let binds = vec![(3, b.clone()), (4, r.clone()), (5, out.clone()), (11, g.clone()), (10, xb)];
         cx.push_tex(key, binds, vec![(1, xview.clone()), (wbind, ch.view.clone())], params, groups);
     }
