@@ -41,14 +41,27 @@ pub fn gpu() -> &'static WgpuBackend {
 /// a machine whose first adapter is a real GPU. None is a failure naming the fix.
 pub fn cpu_adapter() -> &'static WgpuBackend {
     static G: OnceLock<WgpuBackend> = OnceLock::new();
-    G.get_or_init(|| {
-        let list = sgwam::backend::wgpu::device::list_adapters();
-        let Some(a) = list.iter().find(|a| a.device_type == wgpu::DeviceType::Cpu) else {
-            let names: Vec<_> = list.iter().map(|a| format!("{} ({:?})", a.name, a.device_type)).collect();
-            panic!("this test needs a CPU adapter (lavapipe); adapters here: [{}]; {NO_ADAPTER_FIX}", names.join(", "));
-        };
-        WgpuBackend::open(Some(&a.index.to_string())).unwrap_or_else(|e| panic!("opening CPU adapter {}: {e}; {NO_ADAPTER_FIX}", a.name))
-    })
+    G.get_or_init(open_cpu_adapter)
+}
+
+/// A device of its own on the CPU adapter (see `cpu_adapter`), for a test whose kernel profile
+/// must hold its own dispatches alone. None is a failure naming the fix.
+pub fn open_cpu_adapter() -> WgpuBackend {
+    let list = sgwam::backend::wgpu::device::list_adapters();
+    let Some(a) = list.iter().find(|a| a.device_type == wgpu::DeviceType::Cpu) else {
+        let names: Vec<_> = list.iter().map(|a| format!("{} ({:?})", a.name, a.device_type)).collect();
+        panic!("this test needs a CPU adapter (lavapipe); adapters here: [{}]; {NO_ADAPTER_FIX}", names.join(", "));
+    };
+    WgpuBackend::open(Some(&a.index.to_string())).unwrap_or_else(|e| panic!("opening CPU adapter {}: {e}; {NO_ADAPTER_FIX}", a.name))
+}
+
+/// Asserts that every output in `want` (the CPU reference's) is matched by `got` within the
+/// case's tolerance and finite; `what` names the run (adapter, variant) in the failure.
+pub fn assert_outputs(case: &Case, what: &str, got: &Tensors, want: &Tensors) {
+    for (k, w) in want {
+        let s = compare(got[k].f32().unwrap(), w.f32().unwrap());
+        assert!(!s.non_finite && s.max_rel <= case.tol, "{} [{what}] {k}: max rel {:.3e} > {:.1e}", case.name, s.max_rel, case.tol);
+    }
 }
 
 /// The kernel variants every case runs under: all the device supports. With
@@ -71,42 +84,25 @@ pub fn variants() -> Vec<Variants> {
 /// those variants, the adapter's subgroup size for the broadcast kernels
 /// (`AdapterSummary::broadcast_lanes`: 8, or 16 with `LP_NATIVE_VECTOR_WIDTH=512`; None where
 /// the variants have no such subgroups) and the kernel entries the run dispatched, from a kernel
-/// profile (one row per section, op and entry, with its dispatches). The device is this function's own (a profile on the shared one would also collect
-/// other tests' dispatches), one run at a time.
+/// profile (one row per section, op and entry, with its dispatches). The device is this
+/// function's own (a profile on the shared one would also collect other tests' dispatches), one
+/// run at a time.
 pub fn cpu_adapter_kernels(case: &Case) -> (Variants, Option<u32>, Vec<sgwam::backend::KernelTime>) {
-    use sgwam::backend::wgpu::{Tiling, WgpuBackend};
-    use sgwam::backend::{Backend, Executable};
-    use std::sync::{Mutex, OnceLock};
+    use sgwam::backend::wgpu::Tiling;
+    use sgwam::backend::Executable;
+    use std::sync::Mutex;
     static DEVICE: OnceLock<Mutex<WgpuBackend>> = OnceLock::new();
-    let be = DEVICE
-        .get_or_init(|| {
-            let list = sgwam::backend::wgpu::device::list_adapters();
-            let a = list.iter().find(|a| a.device_type == wgpu::DeviceType::Cpu).expect("a CPU adapter (lavapipe)");
-            Mutex::new(WgpuBackend::open(Some(&a.index.to_string())).unwrap())
-        })
-        .lock()
-        .unwrap_or_else(|e| e.into_inner());
+    let be = DEVICE.get_or_init(|| Mutex::new(open_cpu_adapter())).lock().unwrap_or_else(|e| e.into_inner());
     let v = be.variants;
     let lanes = be.gpu.adapter.broadcast_lanes().filter(|_| v.tiling == Tiling::Cpu && v.subgroups);
-    let want = sgwam::backend::cpu::CpuBackend.compile(&case.graph, &case.weights).and_then(|mut e| e.run(&case.inputs)).unwrap();
+    let want = CpuBackend.compile(&case.graph, &case.weights).and_then(|mut e| e.run(&case.inputs)).unwrap();
     let mut exec = be.compile_exec(&case.graph, &case.weights).unwrap();
     exec.poison();
     let profile = sgwam::backend::KernelProfile::default();
     assert!(be.profile_kernels(Some(profile.clone())), "{}: the CPU adapter {} times no dispatches", case.name, be.gpu.adapter.name);
     let got = exec.run(&case.inputs);
     be.profile_kernels(None);
-    let got = got.unwrap();
-    for (k, w) in &want {
-        let s = sgwam::tensor::compare(got[k].f32().unwrap(), w.f32().unwrap());
-        assert!(
-            !s.non_finite && s.max_rel <= case.tol,
-            "{} [CPU adapter, {}, lanes {lanes:?}] {k}: max rel {:.3e} > {:.1e}",
-            case.name,
-            v.describe(),
-            s.max_rel,
-            case.tol
-        );
-    }
+    assert_outputs(case, &format!("CPU adapter, {}, lanes {lanes:?}", v.describe()), &got.unwrap(), &want);
     let rows = profile.take();
     let kernels: Vec<&str> = rows.iter().map(|r| r.kernel.as_str()).collect();
     eprintln!("{} on the CPU adapter ({}, lanes {lanes:?}): {kernels:?}", case.name, v.describe());

@@ -149,12 +149,10 @@ fn attn_graph(c: AttnCase) -> Case {
 #[test]
 fn attention_cpu_texture_kernel_at_the_adapter_lanes() {
     use sgwam::backend::cpu::CpuBackend;
-    use sgwam::backend::wgpu::{Tiling, WgpuBackend};
+    use sgwam::backend::wgpu::Tiling;
     use sgwam::backend::{Backend, Executable, KernelProfile};
-    let list = sgwam::backend::wgpu::device::list_adapters();
-    let a = list.iter().find(|a| a.device_type == wgpu::DeviceType::Cpu).expect("this test needs a CPU adapter (lavapipe)");
     // A device of its own: the kernel profile it turns on is the device's.
-    let be = WgpuBackend::open(Some(&a.index.to_string())).unwrap();
+    let be = open_cpu_adapter();
     let lanes = be.gpu.adapter.broadcast_lanes().unwrap_or_else(|| {
         let s = be.gpu.adapter.subgroup_size;
         panic!("{}: subgroups of {s:?}, not the 8 or 16 attn_tex_sg8 is written for", be.gpu.adapter.name)
@@ -188,8 +186,7 @@ fn attention_cpu_texture_kernel_at_the_adapter_lanes() {
         let rows = profile.take().into_iter().filter(|r| r.op == "attention");
         let kernels: Vec<_> = rows.filter(|r| r.kernel.starts_with("attn_")).map(|r| (r.kernel, r.dispatches)).collect();
         assert_eq!(kernels, [("attn_tex_sg8".to_string(), 1)], "{}: the attention's kernel at LANES = {lanes}", case.name);
-        let s = sgwam::tensor::compare(got["y"].f32().unwrap(), want["y"].f32().unwrap());
-        assert!(!s.non_finite && s.max_rel <= case.tol, "{} [LANES = {lanes}]: max rel {:.3e} > {:.1e}", case.name, s.max_rel, case.tol);
+        assert_outputs(&case, &format!("LANES = {lanes}"), &got, &want);
     }
 }
 

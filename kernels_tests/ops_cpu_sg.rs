@@ -12,7 +12,7 @@ use sgwam::backend::cpu::CpuBackend;
 use sgwam::backend::wgpu::kernels::linear::{cpu_entries, cpu_entry, reads_x_buffer};
 use sgwam::backend::wgpu::{Tiling, Variants};
 use sgwam::backend::{Backend, Executable};
-use sgwam::tensor::{compare, DType, Rng};
+use sgwam::tensor::{DType, Rng};
 use sgwam::weights::WeightStore;
 
 fn check_cpu_sg(case: &Case) {
@@ -40,17 +40,7 @@ fn check_variant(case: &Case, v: Variants, dispatches: Option<usize>) {
     }
     exec.poison();
     let got = exec.run(&case.inputs).unwrap();
-    for (k, w) in &want {
-        let s = compare(got[k].f32().unwrap(), w.f32().unwrap());
-        assert!(
-            !s.non_finite && s.max_rel <= case.tol,
-            "{} [{}] {k}: max rel {:.3e} > {:.1e}",
-            case.name,
-            v.describe(),
-            s.max_rel,
-            case.tol
-        );
-    }
+    assert_outputs(case, &v.describe(), &got, &want);
 }
 
 #[test]

@@ -284,14 +284,13 @@ struct LinearTexParams {
     // workgroup instead of one block and idle lanes. A parameter, not a pipeline constant: each
     // value would be another compile of these large kernels.
     ql_log2: u32,
-    // X_CONV: the conv3d x [cv_f, cv_h, cv_w, 4·cv_c4] whose im2col rows (texels k = tap·cv_c4 +
-    // c, k < cv_k4) are y's output pixels [., cv_ho, cv_wo]; cv_kh × cv_kw taps a frame, strides
+    // X_CONV: the conv3d x [cv_f, cv_h, cv_w, 4·cv_c4] whose im2col rows (texels t = tap·cv_c4 +
+    // c, t < k / 4) are y's output pixels [., cv_ho, cv_wo]; cv_kh × cv_kw taps a frame, strides
     // cv_s*, front/top/left pads cv_p* (`Conv3dParams` in src/backend/wgpu/kernels/conv3d.rs).
     cv_f: u32,
     cv_h: u32,
     cv_w: u32,
     cv_c4: u32,
-    cv_k4: u32,
     cv_ho: u32,
     cv_wo: u32,
     cv_kh: u32,
@@ -390,7 +389,7 @@ fn conv_tap(t: u32) -> vec4<i32> {
     let dt = udiv(tap, khw);
     let dy = udiv(tap - dt * khw, P.cv_kw);
     let dx = tap - dt * khw - dy * P.cv_kw;
-    return vec4<i32>(i32(dt), i32(dy), i32(dx), select(-1, i32(t - tap * P.cv_c4), t < P.cv_k4));
+    return vec4<i32>(i32(dt), i32(dy), i32(dx), select(-1, i32(t - tap * P.cv_c4), t < P.k / 4u));
 }
 
 // Texel (t, row) of x: x[row][4t .. 4t + 3], zeros past K and past M, from the packed texture,

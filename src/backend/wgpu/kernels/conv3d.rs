@@ -206,7 +206,6 @@ fn lower_conv_tex(
             cv_h: base.h,
             cv_w: base.w,
             cv_c4: u(cin / 4),
-            cv_k4: u(k / 4),
             cv_ho: base.ho,
             cv_wo: base.wo,
             cv_kh: base.kh,

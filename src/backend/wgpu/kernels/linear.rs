@@ -52,14 +52,13 @@ kernel_params! {
         gate_offset: u32,
         /// log2 of the lanes per row group (set by `push_weight_textures`).
         ql_log2: u32,
-        /// `XIn::Conv` (implicit GEMM): the conv3d's input [cv_f, cv_h, cv_w, 4·cv_c4], its
-        /// im2col texels per output pixel cv_k4, the output's cv_ho × cv_wo pixels a frame, the
-        /// kernel's cv_kh × cv_kw taps a frame, its strides and front/top/left pads.
+        /// `XIn::Conv` (implicit GEMM): the conv3d's input [cv_f, cv_h, cv_w, 4·cv_c4] (its
+        /// im2col rows are k = taps·4·cv_c4 values), the output's cv_ho × cv_wo pixels a frame,
+        /// the kernel's cv_kh × cv_kw taps a frame, its strides and front/top/left pads.
         cv_f: u32,
         cv_h: u32,
         cv_w: u32,
         cv_c4: u32,
-        cv_k4: u32,
         cv_ho: u32,
         cv_wo: u32,
         cv_kh: u32,
