@@ -419,6 +419,56 @@ fn euler_step_kernel_conforms() {
     }
 }
 
+/// The Euler step reads its velocity in place where it is a slice along axis 1 of a computed
+/// value (`backend/wgpu/views.rs`): the action head's rows 1..1+H of [G, 1+H, A] in fast mode,
+/// and joint mode's future latents, tokens n0.. of [G·V, N, C]. Scalar kernel where the offset or
+/// a run is off 4 (A = 7), vec4 kernel where all are multiples of 4; with and without CFG; every
+/// variant against the CPU reference at 1e-6 max-norm relative, as above. The slice runs no
+/// dispatch, except where it is also a graph output.
+#[test]
+fn euler_step_reads_a_sliced_velocity_in_place() {
+    let sig = action_sigmas(4, 5.0).unwrap();
+    // (x shape [R, L, C], rows of u per branch R, u's axis-1 length, slice start, cfg, v also an output)
+    let cases: &[([usize; 3], usize, usize, bool, bool)] = &[
+        ([1, 8, 7], 9, 1, false, false),
+        ([1, 8, 7], 9, 1, true, false),
+        ([1, 16, 4], 17, 1, true, false),
+        ([2, 8, 16], 12, 4, true, false),
+        ([1, 8, 7], 9, 1, true, true),
+    ];
+    for &(xs, len, start, cfg, v_out) in cases {
+        let name = format!("euler_step sliced v {xs:?} from {len} at {start} cfg{cfg} v_out{v_out}");
+        let g = if cfg { 2 } else { 1 };
+        let us = [g * xs[0], len, xs[2]];
+        let case = Case::build(&name, 1e-6, WeightStore::new(), |b, ins, rng| {
+            let s = sigma_input(b, ins, &sig);
+            let x = rand_input(b, ins, rng, "x", &xs, 1.0);
+            let a = rand_input(b, ins, rng, "a", &us, 1.0);
+            let c = rand_input(b, ins, rng, "c", &us, 1.0);
+            let u = b.add(a, c).unwrap();
+            let v = b.slice(u, 1, start, xs[1]).unwrap();
+            if v_out {
+                b.output("v", v);
+            }
+            let w = cfg.then(|| {
+                ins.insert("w".into(), Tensor::new(&[1], vec![1.0 + 3.0 * rng.uniform()]).unwrap());
+                b.input("w", &[1], DType::F32)
+            });
+            for step in [0, 3] {
+                let y = b.euler_step(x, v, s, w, step).unwrap();
+                b.output(&format!("x{step}"), y);
+            }
+        });
+        assert!(!case.check().is_empty());
+        // The add and two steps; the slice too where it is an output. Without device copies, so
+        // that every copy would be a dispatch.
+        let gpu = crate::harness::gpu();
+        let v = sgwam::backend::wgpu::Variants { copies: false, ..gpu.variants };
+        let exec = gpu.with_variants(v).compile_exec(&case.graph, &case.weights).unwrap();
+        assert_eq!(exec.stats.dispatches, 3 + usize::from(v_out), "{name}: dispatches");
+    }
+}
+
 /// The timestep sinusoid from the σ table, every step of each table, on every variant against
 /// the CPU reference (f64 cosine / sine of the f32 argument): one row per batch (fast mode's
 /// action timestep), and joint mode's per-token layout with a clean conditioning frame at t = 0.

@@ -8,6 +8,11 @@ struct EulerStepParams {
     step: u32,
     // 1: V holds v_c then v_u, combined with the scale W[0]
     cfg: u32,
+    // Where v's values lie in V (`v_index`): runs of v_run contiguous values, v_stride apart,
+    // from v_offset (a slice read in place, `views.rs`; else 0, n or 2n, n or 2n).
+    v_offset: u32,
+    v_run: u32,
+    v_stride: u32,
 }
 
 // `TimestepSinusoidParams` in src/backend/wgpu/kernels/sampler.rs.
@@ -35,6 +40,9 @@ struct TimestepSinusoidParams {
 
 // x + (σ[step + 1] − σ[step])·(v_u + w·(v_c − v_u)); V holds v_c [n] then, with CFG, v_u [n].
 @group(0) @binding(0) var<uniform> PE: EulerStepParams;
+
+// The index in V of value j of v (j < n: v_c; n + j: v_u).
+fn v_index(j: u32) -> u32 { return PE.v_offset + (j / PE.v_run) * PE.v_stride + j % PE.v_run; }
 @compute @workgroup_size(256)
 fn euler_step(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let i = flat_group(wid, nwg) * 256u + lid;
@@ -42,9 +50,9 @@ fn euler_step(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nw
     if (i >= n) { return; }
     let s = PE.step;
     let dt = SIGMA[s + 1u] - SIGMA[s];
-    var v = V[i];
+    var v = V[v_index(i)];
     if (PE.cfg == 1u) {
-        let u = V[n + i];
+        let u = V[v_index(n + i)];
         v = u + W[0] * (v - u);
     }
     Y[i] = X[i] + dt * v;
@@ -97,9 +105,9 @@ fn timestep_sinusoid(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgro
 @group(0) @binding(9) var<storage, read_write> Y4: array<vec4<f32>>;
 @group(0) @binding(10) var<storage, read> FREQ4: array<vec4<f32>>;
 
-// euler_step for n % 4 == 0, 4 values an invocation: the same sums per value, with a quarter
-// of the loads (llvmpipe loads a vec4 lane by lane for about what a scalar costs, and the σ and
-// w loads, the same address for every lane, as often as any other).
+// euler_step for n, v_offset, v_run and v_stride % 4 == 0, 4 values an invocation: the same sums
+// per value, with a quarter of the loads (llvmpipe loads a vec4 lane by lane for about what a
+// scalar costs, and the σ and w loads, the same address for every lane, as often as any other).
 @compute @workgroup_size(256)
 fn euler_step4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let i = flat_group(wid, nwg) * 256u + lid;
@@ -107,9 +115,9 @@ fn euler_step4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) n
     if (i >= n4) { return; }
     let s = PE.step;
     let dt = SIGMA[s + 1u] - SIGMA[s];
-    var v = V4[i];
+    var v = V4[v_index(4u * i) / 4u];
     if (PE.cfg == 1u) {
-        let u = V4[n4 + i];
+        let u = V4[v_index(4u * (n4 + i)) / 4u];
         v = u + W[0] * (v - u);
     }
     Y4[i] = X4[i] + dt * v;

@@ -7,7 +7,10 @@
 //! the broadcast binary reads both operands by a stride per axis, so a slice (and the reshapes
 //! around it) that feeds only those operands needs no copy: the consumer reads the sliced value
 //! at an element offset with its strides. Each such slice costs a dispatch otherwise (6 per DiT
-//! or action-expert block, per step).
+//! or action-expert block, per step). The Euler step reads its velocity as runs along the first
+//! axis (`RunView`), so the action head's rows 1..1+H and joint mode's future latents, sliced
+//! out of the stream each step, are read in place too (one dispatch a step in fast mode, two in
+//! joint mode).
 //!
 //! The memory plan treats an elided slice as an alias of the value it views, so that value lives
 //! as long as the slice's consumers.
@@ -33,6 +36,15 @@ pub struct RowView {
     pub stride_r: usize,
 }
 
+/// An operand read as runs of `run` contiguous values, `stride` apart, from `offset`: value j
+/// at offset + (j / run)·stride + j % run (the Euler step's velocity).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct RunView {
+    pub offset: usize,
+    pub run: usize,
+    pub stride: usize,
+}
+
 /// The graph's elided slices and reshapes, per node.
 #[derive(Clone, Debug, Default)]
 pub struct Views {
@@ -41,8 +53,8 @@ pub struct Views {
 
 impl Views {
     /// Finds them: slices and reshapes of views whose every consumer is a modulate scale/shift
-    /// or a gated-residual gate (with the last axis contiguous), a broadcast binary, or another
-    /// elided node.
+    /// or a gated-residual gate (with the last axis contiguous), a broadcast binary, an Euler
+    /// step's velocity (strided along the first axis only), or another elided node.
     pub fn find(g: &Graph) -> Views {
         let n = g.nodes.len();
         // Strided form of every slice / reshape reachable from a buffer value.
@@ -90,6 +102,7 @@ impl Views {
                     Op::Modulate { .. } => rows_ok && at.iter().all(|&k| k >= 1),
                     Op::GatedResidual => rows_ok && at == [1],
                     Op::Binary(_) => true,
+                    Op::EulerStep { .. } => at == [1] && runs_of(s).is_some(),
                     Op::Reshape | Op::Slice { .. } => elided[c].is_some(),
                     _ => false,
                 }
@@ -146,6 +159,33 @@ impl Views {
             None => (0, crate::graph::builder::broadcast_strides(shape, out)),
         }
     }
+
+    /// How an Euler step reads its velocity, node `i` of shape `shape`: in place where elided,
+    /// else the whole contiguous value as one run.
+    pub fn runs(&self, i: usize, shape: &[usize]) -> RunView {
+        let elided = self.elided.get(i).and_then(|s| s.as_ref());
+        match elided.and_then(|s| runs_of(s).map(|(run, stride)| RunView { offset: s.offset, run, stride })) {
+            Some(v) => v,
+            None => {
+                let n = shape.iter().product::<usize>();
+                RunView { offset: 0, run: n.max(1), stride: n }
+            }
+        }
+    }
+}
+
+/// A strided value as runs along its first axis, (run, stride): every later axis contiguous
+/// (size-1 axes aside), the first one at any stride. None where a later axis is strided.
+fn runs_of(s: &Strided) -> Option<(usize, usize)> {
+    let (&first, rest) = s.shape.split_first()?;
+    let mut run = 1;
+    for (a, &n) in rest.iter().enumerate().rev() {
+        if n != 1 && s.strides[a + 1] != run {
+            return None;
+        }
+        run *= n;
+    }
+    (run > 0).then_some((run, if first == 1 { run } else { s.strides[0] }))
 }
 
 fn contiguous(root: usize, shape: &[usize]) -> Strided {
@@ -248,6 +288,35 @@ mod tests {
             // Not elided: plain row strides of its own buffer.
             assert_eq!(v.row(m[2], &[b_, t, d]).offset, 0);
         }
+    }
+
+    /// The action head's pattern: rows 1..1+H of a computed [G, 1+H, A] as an Euler step's
+    /// velocity: read in place as G runs of H·A values, (1+H)·A apart, from A; not as its state
+    /// (operand 0), nor as runs when axis 2 is strided.
+    #[test]
+    fn an_euler_steps_sliced_velocity_is_read_in_place() {
+        let (h, a) = (8, 7);
+        for g_ in [1, 2] {
+            let store = crate::weights::WeightStore::new();
+            let mut b = GraphBuilder::new(&store);
+            let sig = b.input("sigmas", &[5], DType::F32);
+            let x = b.input("x", &[1, h, a], DType::F32);
+            let u = b.input("u", &[g_, 1 + h, a], DType::F32);
+            let w = b.input("w", &[1], DType::F32);
+            let u = b.unary(u, crate::graph::Unary::Silu);
+            let v = b.slice(u, 1, 1, h).unwrap();
+            let y = b.euler_step(x, v, sig, (g_ == 2).then_some(w), 0).unwrap();
+            b.output("y", y);
+            let g = b.finish();
+            let views = Views::find(&g);
+            assert!(views.is_elided(v.0), "G {g_}");
+            let want = RunView { offset: a, run: h * a, stride: if g_ == 1 { h * a } else { (1 + h) * a } };
+            assert_eq!(views.runs(v.0, &g.nodes[v.0].shape), want, "G {g_}");
+            assert_eq!(views.runs(x.0, &[1, h, a]), RunView { offset: 0, run: h * a, stride: h * a }, "not elided: one run");
+        }
+        // Strided along a later axis: no runs.
+        assert_eq!(runs_of(&Strided { root: 0, offset: 1, shape: vec![2, 3, 4], strides: vec![30, 5, 1] }), None);
+        assert_eq!(runs_of(&Strided { root: 0, offset: 1, shape: vec![2, 1, 4], strides: vec![30, 0, 1] }), Some((4, 30)));
     }
 
     #[test]

@@ -10,11 +10,15 @@ use crate::graph::{Node, Op};
 
 kernel_params! {
     /// `x + (σ[step + 1] − σ[step])·v` over n values; with `cfg` = 1, v is the CFG combine
-    /// of the guided and unguided halves of V.
+    /// of the guided and unguided halves of V. Value j of v is V[v_offset + (j / v_run)·v_stride
+    /// + j % v_run] (`Views::runs`: a slice read in place).
     pub struct EulerStepParams {
         n: u32,
         step: u32,
         cfg: u32,
+        v_offset: u32,
+        v_run: u32,
+        v_stride: u32,
     }
     /// [cos | sin] of σ[step]·scale·f over n = rows·tokens·h pairs; the first `clean`
     /// tokens of each row get t = 0.
@@ -35,8 +39,18 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
         Op::EulerStep { step, cfg } => {
             let n: usize = node.shape.iter().product();
             let w = if cfg { buf(3) } else { cx.dummy.clone() };
-            let p = Params::of(&EulerStepParams { n: u(n), step: u(step), cfg: cfg.into() });
-            if n.is_multiple_of(4) {
+            // v read in place where it is a slice (the head's action rows, joint mode's future
+            // latents): its buffer is the sliced value's.
+            let v = cx.views.runs(node.inputs[1], shapes[1]);
+            let p = Params::of(&EulerStepParams {
+                n: u(n),
+                step: u(step),
+                cfg: cfg.into(),
+                v_offset: u(v.offset),
+                v_run: u(v.run),
+                v_stride: u(v.stride),
+            });
+            if [n, v.offset, v.run, v.stride].iter().all(|x| x.is_multiple_of(4)) {
                 let binds = vec![(7, buf(0)), (8, buf(1)), (3, buf(2)), (4, w), (9, out.clone())];
                 cx.push(KernelKey::new(Entry::EulerStep4), binds, p, cx.grid((n / 4).div_ceil(256)));
                 return Ok(());
