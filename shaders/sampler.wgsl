@@ -9,7 +9,8 @@ struct EulerStepParams {
     // 1: V holds v_c then v_u, combined with the scale W[0]
     cfg: u32,
     // Where v's values lie in V (`v_index`): runs of v_run contiguous values, v_stride apart,
-    // from v_offset (a slice read in place, `views.rs`; else 0, n or 2n, n or 2n).
+    // from v_offset (a slice read in place, `views.rs`); a whole value is one run (offset 0, run
+    // and stride its size).
     v_offset: u32,
     v_run: u32,
     v_stride: u32,
