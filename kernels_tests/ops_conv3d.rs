@@ -93,6 +93,11 @@ fn base(f: usize, h: usize, w: usize, cin: usize, cout: usize) -> ConvCase {
     }
 }
 
+/// `c` as a 1×1×1 conv with no padding (the VAE's shortcut convs).
+fn pointwise(c: ConvCase) -> ConvCase {
+    ConvCase { kernel: [1, 1, 1], pad_t: [0, 0], pad_h: [0, 0], pad_w: [0, 0], ..c }
+}
+
 #[test]
 fn conv3d_causal_and_noncausal() {
     // Causal (encoder): 2 copies of frame 0 before; one-frame input.
@@ -114,7 +119,7 @@ fn conv3d_strides_and_pointwise() {
     conv_case(ConvCase { stride: [1, 2, 2], ..base(3, 7, 9, 5, 3) });
     conv_case(ConvCase { stride: [2, 1, 1], pad_t: [1, 1], ..base(5, 4, 3, 3, 5) });
     // 1×1×1 shortcut conv.
-    conv_case(ConvCase { kernel: [1, 1, 1], pad_t: [0, 0], pad_h: [0, 0], pad_w: [0, 0], ..base(3, 5, 7, 9, 17) });
+    conv_case(pointwise(base(3, 5, 7, 9, 17)));
 }
 
 #[test]
@@ -180,7 +185,6 @@ fn space_to_depth_and_back() {
 /// adapter with the entries it ran.
 #[test]
 fn conv3d_implicit_gemm_on_the_cpu_adapter() {
-    let pointwise = |c: ConvCase| ConvCase { kernel: [1, 1, 1], pad_t: [0, 0], pad_h: [0, 0], pad_w: [0, 0], ..c };
     let cases = [
         base(2, 5, 6, 4, 8),
         ConvCase { dtype: DType::F32, pad_t: [1, 1], ..base(3, 6, 7, 48, 12) },
@@ -209,7 +213,7 @@ fn conv3d_implicit_gemm_on_the_cpu_adapter() {
 /// adapter's conv3d goes back to conv_im2col_tex and its chunks of rows: 1024 × 1025 pixels.
 #[test]
 fn conv3d_past_the_implicit_gemm_bound_takes_im2col() {
-    let c = ConvCase { kernel: [1, 1, 1], pad_t: [0, 0], pad_h: [0, 0], pad_w: [0, 0], residual: true, ..base(1, 1024, 1025, 4, 4) };
+    let c = ConvCase { residual: true, ..pointwise(base(1, 1024, 1025, 4, 4)) };
     let case = conv_graph(c);
     let (v, lanes, rows) = cpu_adapter_kernels(&case);
     let k = kernel_names(&rows);

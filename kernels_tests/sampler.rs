@@ -428,7 +428,7 @@ fn euler_step_kernel_conforms() {
 #[test]
 fn euler_step_reads_a_sliced_velocity_in_place() {
     let sig = action_sigmas(4, 5.0).unwrap();
-    // (x shape [R, L, C], rows of u per branch R, u's axis-1 length, slice start, cfg, v also an output)
+    // (x's shape [R, L, C], u's axis-1 length, the slice's start along it, cfg, v also an output)
     let cases: &[([usize; 3], usize, usize, bool, bool)] = &[
         ([1, 8, 7], 9, 1, false, false),
         ([1, 8, 7], 9, 1, true, false),
