@@ -168,6 +168,24 @@ fn slice_case(len: usize, c: usize) -> BenchCase {
     one_op_case(name, 12, &[1, len, c], 0.0, 8.0 * (len * c / 3) as f64, |b, x| b.slice(x, 2, c / 3, c / 3).unwrap())
 }
 
+/// The action stream's [state ; action tokens] at sgwam-2b's width (1 + 36 rows of 1024): rebuilt
+/// every denoising step, one dispatch for both parts (`concat_rows4`).
+fn concat_case(tokens: usize, d: usize) -> BenchCase {
+    let mut rng = Rng::new(14);
+    let ws = WeightStore::new();
+    let mut ins = Tensors::new();
+    let graph = {
+        let mut b = GraphBuilder::new(&ws);
+        let state = input(&mut b, &mut ins, &mut rng, "state", &[1, 1, d]);
+        let x = input(&mut b, &mut ins, &mut rng, "x", &[1, tokens, d]);
+        let y = b.concat(&[state, x], 1).unwrap();
+        b.output("y", y);
+        b.finish()
+    };
+    let name = format!("concat [1x{d} ; {tokens}x{d}]");
+    BenchCase { name, flops: 0.0, bytes: 8.0 * ((1 + tokens) * d) as f64, weights: ws, graph, inputs: ins, gemm: None, cpu_ref: true }
+}
+
 /// The head permute of an attention's q ([len, heads, d] -> [heads, len, d]): a vec4 copy with
 /// both outer axes on the grid (`copy_rows4`).
 fn permute_case(len: usize, heads: usize, d: usize) -> BenchCase {
@@ -344,6 +362,7 @@ fn cases(quick: bool) -> Vec<BenchCase> {
     v.push(conv3d_case(1, 64, 64, 128, 128));
     v.push(norm_case(256, 2048));
     v.push(slice_case(256, 6144));
+    v.push(concat_case(36, 1024));
     v.push(permute_case(256, 16, 128));
     v.push(conv1d_case(600, 6144));
     v.push(sampler_case(2, 704, 128));

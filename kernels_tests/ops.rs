@@ -865,6 +865,38 @@ fn permute_slice_concat() {
     }));
 }
 
+/// Concats of whole-vec4 rows as one dispatch per 4 parts (`concat_rows4`): the action stream's
+/// [state ; action tokens] (1 + 8 rows of 32), a concat along the last axis of parts of unequal
+/// widths over many rows (a row's parts past one 64-lane group), a concat of 6 parts, one of them
+/// empty (two dispatches: 4 parts, then the last one after their columns), and one along the
+/// first axis (one row). Every variant against the CPU reference, and the dispatch counts where
+/// the adapter copies nothing.
+#[test]
+fn concat_is_one_dispatch_per_four_parts() {
+    let case = Case::build("concat in one dispatch", 0.0, WeightStore::new(), |b, ins, rng| {
+        let state = rand_input(b, ins, rng, "state", &[1, 1, 32], 1.0);
+        let tokens = rand_input(b, ins, rng, "tokens", &[1, 8, 32], 1.0);
+        let stream = b.concat(&[state, tokens], 1).unwrap();
+        let p: Vec<_> = [4, 300, 8].iter().enumerate().map(|(i, &w)| rand_input(b, ins, rng, &format!("p{i}"), &[3, 70, w], 1.0)).collect();
+        let wide = b.concat(&p, 2).unwrap();
+        let q: Vec<_> =
+            [2, 1, 3, 0, 5, 1].iter().enumerate().map(|(i, &r)| rand_input(b, ins, rng, &format!("q{i}"), &[2, r, 12], 1.0)).collect();
+        let six = b.concat(&q, 1).unwrap();
+        let y = rand_input(b, ins, rng, "y", &[2, 6, 8], 1.0);
+        let z = rand_input(b, ins, rng, "z", &[3, 6, 8], 1.0);
+        let batch = b.concat(&[y, z], 0).unwrap();
+        for (name, v) in [("stream", stream), ("wide", wide), ("six", six), ("batch", batch)] {
+            b.output(name, v);
+        }
+    });
+    case.check();
+    let be = cpu_adapter();
+    for v in Variants::all_supported(be.gpu.features).into_iter().filter(|v| !v.copies) {
+        let e = be.with_variants(v).compile_exec(&case.graph, &case.weights).unwrap();
+        assert_eq!((e.stats.dispatches, e.stats.copies), (1 + 1 + 2 + 1, 0), "[{}]", v.describe());
+    }
+}
+
 /// Copies over collapsed axes (size-1 axes dropped, axes both sides step over as one merged):
 /// contiguous blocks (the device's copies where the adapter takes them: one block, or rows whose
 /// pitches allow), vec4 copies of rank ≤ 3 with their outer axes on the grid and an innermost run
@@ -889,7 +921,8 @@ fn copies_over_collapsed_axes() {
         }
     });
     case.check();
-    // Where the adapter copies (CPU adapters), the aligned slice is one copy and the concat two.
+    // Where the adapter copies (CPU adapters), the aligned slice is one copy and the concat two;
+    // elsewhere the concat's two parts are one dispatch (`concat_rows4`).
     let be = cpu_adapter();
     let copying = Variants::all_supported(be.gpu.features).into_iter().find(|v| v.copies).expect("a CPU adapter copies");
     let n = |v: Variants| {
@@ -898,7 +931,7 @@ fn copies_over_collapsed_axes() {
     };
     assert_eq!(n(copying), (4, 3), "[{}]: the aligned slice and the concat as device copies", copying.describe());
     let plain = Variants { copies: false, ..copying };
-    assert_eq!(n(plain), (7, 0), "[{}]: one dispatch per copy", plain.describe());
+    assert_eq!(n(plain), (6, 0), "[{}]: one dispatch per copy, one for the concat", plain.describe());
 }
 
 /// Values of weights and constants alone (`backend::fold`: Qwen3.5's vision position embedding,

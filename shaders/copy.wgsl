@@ -78,6 +78,48 @@ fn copy_rows4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_i
     DST4[o] = SRC4[s];
 }
 
+// A concat of up to 4 parts as one dispatch, where a copy a part costs a dispatch each (the
+// action stream's [state ; action tokens] every denoising step). In vec4s: each part is
+// contiguous, `rows` rows of its width; part k fills columns [ends[k-1], ends[k]) (ends[-1] = 0)
+// of this dispatch's `cols`, at dst_offset + y·dst_stride in row y of the output. Parts past
+// the last one end at `cols`, so their bindings (a dummy) are never read. The grid as in
+// copy_rows4: 2^lanes_log2 lanes along a row, the 64 / lanes rows after it on the same workgroup.
+struct ConcatParams {
+    rows: u32,
+    cols: u32,
+    dst_stride: u32,
+    dst_offset: u32,
+    ends: vec4<u32>,
+    lanes_log2: u32,
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
+}
+@group(0) @binding(0) var<uniform> CC: ConcatParams;
+@group(0) @binding(6) var<storage, read> PART1: array<vec4<u32>>;
+@group(0) @binding(7) var<storage, read> PART2: array<vec4<u32>>;
+@group(0) @binding(8) var<storage, read> PART3: array<vec4<u32>>;
+
+@compute @workgroup_size(64)
+fn concat_rows4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let lanes = 1u << CC.lanes_log2;
+    let x = wid.x * lanes + (lid & (lanes - 1u));
+    let y = (wid.y << (6u - CC.lanes_log2)) + (lid >> CC.lanes_log2);
+    if (x >= CC.cols || y >= CC.rows) { return; }
+    let e = CC.ends;
+    var v: vec4<u32>;
+    if (x < e.x) {
+        v = SRC4[y * e.x + x];
+    } else if (x < e.y) {
+        v = PART1[y * (e.y - e.x) + x - e.x];
+    } else if (x < e.z) {
+        v = PART2[y * (e.z - e.y) + x - e.y];
+    } else {
+        v = PART3[y * (e.w - e.z) + x - e.z];
+    }
+    DST4[CC.dst_offset + y * CC.dst_stride + x] = v;
+}
+
 // Rows [row0, row0 + rows) of a table chunk; ids outside are left to other chunks.
 struct GatherParams {
     n_ids: u32,

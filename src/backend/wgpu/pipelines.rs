@@ -229,6 +229,8 @@ entries! {
     CopyStrided4 = Copy "copy_strided4" copy::StridedCopyParams;
     /// copy_strided4 of rank ≤ 3 with the outer two axes on the grid's z and y.
     CopyRows4 = Copy "copy_rows4" copy::StridedCopyParams;
+    /// A concat of up to 4 parts as one dispatch (vec4s, parts side by side in each row).
+    ConcatRows4 = Copy "concat_rows4" copy::ConcatParams;
     Gather = Copy "gather" copy::GatherParams;
     Conv1dCausal = Conv1d "conv1d_causal" conv1d::CausalConv1dParams;
     Conv1dCausal4 = Conv1d "conv1d_causal4" conv1d::CausalConv1dParams;

@@ -25,6 +25,20 @@ kernel_params! {
         _pad2: u32,
     }
 
+    /// Up to 4 contiguous parts side by side in `rows` rows of an output, in vec4s: part k in
+    /// columns [ends[k-1], ends[k]) of `cols`, row y at dst_offset + y·dst_stride.
+    pub struct ConcatParams {
+        rows: u32,
+        cols: u32,
+        dst_stride: u32,
+        dst_offset: u32,
+        ends: [u32; 4],
+        lanes_log2: u32,
+        _pad0: u32,
+        _pad1: u32,
+        _pad2: u32,
+    }
+
     /// n_ids rows of d values from table rows [row0, row0 + rows) of one chunk (`dtype_code`).
     pub struct GatherParams {
         n_ids: u32,
@@ -156,6 +170,64 @@ fn in_vec4s(shape: &[usize], src: &Strided, dst: &Strided) -> bool {
         && fours(&[src.offset, dst.offset])
 }
 
+/// The parts a `concat_rows4` dispatch reads at most (its source bindings).
+const CONCAT_PARTS: usize = 4;
+
+/// A concat along `axis` as one dispatch per 4 parts (`concat_rows4`): the output seen as
+/// `rows` = the product of the axes before `axis`, each row the parts' rows side by side. Where
+/// every part's row is whole vec4s and the grid fits; not where the adapter would copy a part
+/// by the device's copies instead (`copy_blocks`: CPU adapters, large parts), which move values
+/// faster than a dispatch there. False where it records nothing (a copy per part instead).
+fn concat_rows4(cx: &mut LowerCx, axis: usize, shape: &[usize], shapes: &[&[usize]], ins: &[&Loc], out: &wgpu::Buffer) -> bool {
+    let rows: usize = shape[..axis].iter().product();
+    let inner: usize = shape[axis + 1..].iter().product();
+    // (part, its row's vec4s), empty parts dropped.
+    let parts: Vec<(usize, usize)> = shapes.iter().enumerate().map(|(j, s)| (j, s[axis] * inner)).filter(|&(_, w)| w > 0).collect();
+    let total: usize = shape[axis] * inner;
+    if rows == 0 || parts.is_empty() || parts.iter().any(|&(_, w)| !w.is_multiple_of(4)) {
+        return false;
+    }
+    if cx.variants.copies && parts.iter().any(|&(_, w)| cx.worth_copying(rows * w)) {
+        return false;
+    }
+    let widest = parts.chunks(CONCAT_PARTS).map(|c| c.iter().map(|&(_, w)| w / 4).sum::<usize>()).max().unwrap_or(0);
+    let lanes_log2 = widest.next_power_of_two().trailing_zeros().min(6);
+    let grid = |cols: usize| [cols.div_ceil(1 << lanes_log2), rows.div_ceil(1 << (6 - lanes_log2)), 1];
+    if grid(widest).iter().any(|&g| g > cx.max_groups as usize) {
+        return false;
+    }
+    let mut col = 0; // the next part's first column of the output row, in vec4s
+    for chunk in parts.chunks(CONCAT_PARTS) {
+        let mut ends = [0u32; 4];
+        let mut binds = vec![(5, out.clone())];
+        let mut end = 0;
+        // Part 0 at SRC4's binding 4, parts 1..3 at 6..8; a missing part ends where the last does.
+        for (k, e) in ends.iter_mut().enumerate() {
+            let bind = if k == 0 { 4 } else { 5 + k as u32 };
+            match chunk.get(k) {
+                Some(&(j, w)) => {
+                    end += w / 4;
+                    binds.push((bind, ins[j].buf().clone()));
+                }
+                None => binds.push((bind, cx.dummy.clone())),
+            }
+            *e = u(end);
+        }
+        let p = Params::of(&ConcatParams {
+            rows: u(rows),
+            cols: u(end),
+            dst_stride: u(total / 4),
+            dst_offset: u(col),
+            ends,
+            lanes_log2,
+            ..Default::default()
+        });
+        cx.push(KernelKey::new(Entry::ConcatRows4), binds, p, grid(end).map(u));
+        col += end;
+    }
+    true
+}
+
 pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], out: &wgpu::Buffer) -> Result<()> {
     match &node.op {
         Op::Gather => {
@@ -190,6 +262,9 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
             strided(cx, &node.shape, Strided::new(ins[0].buf(), &st, start * st[*axis]), Strided::new(out, &ds, 0))
         }
         Op::Concat { axis } => {
+            if concat_rows4(cx, *axis, &node.shape, shapes, ins, out) {
+                return Ok(());
+            }
             let ds = contiguous_strides(&node.shape);
             let mut off = 0;
             for (j, s) in shapes.iter().enumerate() {

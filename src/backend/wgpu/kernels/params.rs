@@ -43,6 +43,10 @@ impl WgslType for u32 {
 impl WgslType for f32 {
     const WGSL: &'static str = "f32";
 }
+/// Four values (the concat's part ends).
+impl WgslType for [u32; 4] {
+    const WGSL: &'static str = "vec4<u32>";
+}
 /// Up to 8 per-axis values (shapes, strides of rank ≤ 6), indexed as `[ax >> 2u][ax & 3u]`.
 impl WgslType for [[u32; 4]; 2] {
     const WGSL: &'static str = "array<vec4<u32>, 2>";
