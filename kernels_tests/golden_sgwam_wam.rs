@@ -222,6 +222,49 @@ fn sgwam_2b_graphs_build_shape_only() {
     );
 }
 
+/// The device loops' hoisted output-head add (`output_head_of_step`): one table add for all
+/// steps of a chunk, and each step's head output equals `output_head` on that step's row of the
+/// embedded timesteps, bit for bit (CPU reference), for a batch of 2 (CFG) tokens too.
+#[test]
+fn output_head_of_step_adds_the_table_once_and_equals_the_per_step_head() {
+    use sgwam::graph::Op;
+    use sgwam::model::ltx::transformer::{output_head, output_head_of_step};
+    use sgwam::tensor::DType;
+    let (steps, t, d, out) = (3, 5, 8, 7);
+    let mut rng = Rng::new(8);
+    let mut draw = |len: usize| (0..len).map(|_| rng.normal()).collect::<Vec<f32>>();
+    let mut ws = WeightStore::new();
+    ws.insert_f32("table", &[2, d], draw(2 * d));
+    ws.insert_f32("proj.weight", &[out, d], draw(out * d));
+    ws.insert_f32("proj.bias", &[out], draw(out));
+    let (e, x) = (draw(steps * d), draw(2 * t * d));
+    let mut b = GraphBuilder::new(&ws);
+    let ev = b.input("e", &[steps, 1, d], DType::F32);
+    let xv = b.input("x", &[2, t, d], DType::F32);
+    for step in 0..steps {
+        let hoisted = output_head_of_step(&mut b, "table", ev, step, xv, "proj", out).unwrap();
+        let row = b.slice(ev, 0, step, 1).unwrap();
+        let plain = output_head(&mut b, "table", row, xv, "proj", out).unwrap();
+        assert_eq!(b.shape(hoisted), [2, t, out]);
+        assert_eq!(b.shape(hoisted), b.shape(plain));
+        b.output(&format!("hoisted.{step}"), hoisted);
+        b.output(&format!("plain.{step}"), plain);
+    }
+    assert!(output_head_of_step(&mut b, "table", ev, steps, xv, "proj", out).is_err(), "a step past the table is an error");
+    let g = b.finish();
+    let adds = g.nodes.iter().filter(|n| matches!(n.op, Op::Binary(_))).count();
+    assert_eq!(adds, 1 + steps, "one add for the hoisted heads of all steps, one per step for the plain ones");
+    let mut inputs = Tensors::new();
+    inputs.insert("e".into(), Tensor::new(&[steps, 1, d], e).unwrap());
+    inputs.insert("x".into(), Tensor::new(&[2, t, d], x).unwrap());
+    let res = CpuBackend.compile(&g, &ws).unwrap().run(&inputs).unwrap();
+    for step in 0..steps {
+        let (h, p) = (res[&format!("hoisted.{step}")].f32().unwrap(), res[&format!("plain.{step}")].f32().unwrap());
+        assert!(h.iter().all(|v| v.is_finite()), "step {step}: non-finite head output");
+        assert_eq!(h, p, "step {step}");
+    }
+}
+
 /// The device loops' hoisted AdaLN add (`ada_values_of_step`): one table add for all steps of a
 /// chunk, and each step's rows equal those of `ada_values` on that step's row, bit for bit (CPU
 /// reference).

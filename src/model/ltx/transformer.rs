@@ -162,6 +162,30 @@ pub fn output_head(b: &mut GraphBuilder, table: &str, e: Var, x: Var, proj: &str
     b.linear(h, proj, out, true)
 }
 
+/// [`output_head`] of step `step` of a denoising loop whose every step's embedded timestep is
+/// `e_steps` [steps, 1, d]: the table is added to all steps' rows once per graph (as
+/// [`ada_values_of_step`](super::timestep::ada_values_of_step) does for the blocks' tables), and
+/// each step slices its (shift, scale) rows out of the sum, where a dispatch a step added them.
+pub fn output_head_of_step(b: &mut GraphBuilder, table: &str, e_steps: Var, step: usize, x: Var, proj: &str, out: usize) -> Result<Var> {
+    let es = b.shape(e_steps).to_vec();
+    if es.len() != 3 || es[1] != 1 || step >= es[0] {
+        crate::bail!(Shape, "{table}: embedded timesteps {es:?} are not [steps > {step}, 1, d]");
+    }
+    let (steps, d) = (es[0], es[2]);
+    let ss = b.once(format!("output_head_of_step {table} {}", e_steps.0), |b| {
+        let w = b.weight(table, &[2, d])?;
+        let e4 = b.reshape(e_steps, &[steps, 1, 1, d])?;
+        b.add(e4, w)
+    })?;
+    let ss = b.slice(ss, 0, step, 1)?;
+    let shift = b.slice(ss, 2, 0, 1)?;
+    let shift = b.reshape(shift, &[1, 1, d])?;
+    let scale = b.slice(ss, 2, 1, 1)?;
+    let scale = b.reshape(scale, &[1, 1, d])?;
+    let h = b.modulate(x, scale, shift, NormKind::Layer, OUT_NORM_EPS)?;
+    b.linear(h, proj, out, true)
+}
+
 /// What the first half of a block leaves for the second: self-attention q/k/v (k after
 /// qk-norm and rope: the values SG-WAM's action expert reads) and the remaining modulation.
 #[derive(Clone, Copy, Debug)]

@@ -7,7 +7,7 @@ use crate::error::Result;
 use crate::graph::{GraphBuilder, MaskKind, NormKind, RopeCfg, Var};
 use crate::model::ltx::rope::{action_rope, action_rope_cfg};
 use crate::model::ltx::timestep::{ada_values, ada_values_of_step, time_embed, TIMESTEP_SCALE};
-use crate::model::ltx::transformer::{attn_cfg, feed_forward, output_head, self_qkv, BlockPre};
+use crate::model::ltx::transformer::{attn_cfg, feed_forward, output_head, output_head_of_step, self_qkv, BlockPre};
 
 use super::WamConfig;
 
@@ -16,8 +16,9 @@ use super::WamConfig;
 pub struct ActionStream {
     /// Tokens [B, 1 + H, D_a] (state first).
     pub x: Var,
-    /// Embedded action timestep [B, 1, D_a] and its 6·D_a projection; with `temb_step`, `temb`
-    /// is every step's [steps, 1, 6·D_a] and this stream is step `temb_step`'s.
+    /// Embedded action timestep [B, 1, D_a] and its 6·D_a projection; with `temb_step`, both are
+    /// every step's ([steps, 1, D_a], [steps, 1, 6·D_a]) and this stream is step `temb_step`'s:
+    /// the blocks and the output head add their tables to all steps' rows once per chunk.
     pub e: Var,
     pub temb: Var,
     pub temb_step: Option<usize>,
@@ -54,7 +55,7 @@ pub fn prep_fixed(b: &mut GraphBuilder, cfg: &WamConfig, state: Var) -> Result<A
 }
 
 /// The embedded action timestep: `e` [B, 1, D_a] and its 6·D_a projection `temb`; with `step`,
-/// one step's `e` and every step's `temb` ([`TimeEmbed::step`]).
+/// every step's `e` and `temb` and the step to read ([`TimeEmbed::step`]).
 #[derive(Clone, Copy, Debug)]
 pub struct TimeEmbed {
     pub e: Var,
@@ -79,24 +80,30 @@ pub fn time_embed_steps(b: &mut GraphBuilder, cfg: &WamConfig, sigmas: Var, freq
 }
 
 impl TimeEmbed {
-    /// Step `step` of a [`time_embed_steps`] embedding: its row of `e` as [1, 1, ·], and `temb`
-    /// whole, so that each block adds its modulation table to all steps' rows once per chunk
-    /// ([`ada_values_of_step`]).
+    /// Step `step` of a [`time_embed_steps`] embedding: `e` and `temb` whole, so that each
+    /// block and the output head add their tables to all steps' rows once per chunk and read
+    /// the step's rows of the sum ([`ada_values_of_step`], [`output_head_of_step`]).
     pub fn step(&self, b: &mut GraphBuilder, step: usize) -> Result<TimeEmbed> {
-        Ok(TimeEmbed { e: b.slice(self.e, 0, step, 1)?, temb: self.temb, step: Some(step) })
+        let steps = b.shape(self.e)[0];
+        if step >= steps {
+            bail!(Shape, "action expert: step {step} of a timestep embedding of {steps} steps");
+        }
+        Ok(TimeEmbed { step: Some(step), ..*self })
     }
 }
 
 /// One step's action stream over the fixed part: `action_in` of `actions` [B, H, A] after the
-/// state token, with the step's embedded timestep `t` ([B, 1, ·]).
+/// state token, with the step's embedded timestep `t` ([B, 1, ·], or every step's [steps, 1, ·]
+/// with `t.step`).
 pub fn prep_step(b: &mut GraphBuilder, cfg: &WamConfig, fixed: &ActionFixed, actions: Var, t: TimeEmbed) -> Result<ActionStream> {
     let a = &cfg.action_expert;
     let da = a.hidden_size;
     let bs = b.shape(fixed.state)[0];
-    if b.shape(actions) != [bs, a.action_horizon, a.action_dim] || b.shape(t.e) != [bs, 1, da] {
+    let rows = if t.step.is_some() { b.shape(t.e)[0] } else { bs };
+    if b.shape(actions) != [bs, a.action_horizon, a.action_dim] || b.shape(t.e) != [rows, 1, da] {
         bail!(
             Shape,
-            "action expert: actions {:?}, embedded timestep {:?} do not fit [{bs}, {}, {}], [{bs}, 1, {da}]",
+            "action expert: actions {:?}, embedded timestep {:?} do not fit [{bs}, {}, {}], [{rows}, 1, {da}]",
             b.shape(actions),
             b.shape(t.e),
             a.action_horizon,
@@ -189,6 +196,10 @@ pub fn block_post(b: &mut GraphBuilder, cfg: &WamConfig, i: usize, x: Var, pre: 
 /// the state token's row is dropped → [B, H, A].
 pub fn head(b: &mut GraphBuilder, cfg: &WamConfig, x: Var, s: &ActionStream) -> Result<Var> {
     let a = &cfg.action_expert;
-    let out = output_head(b, "action_expert.scale_shift_table", s.e, x, "action_expert.action_out", a.action_dim)?;
+    let (table, proj) = ("action_expert.scale_shift_table", "action_expert.action_out");
+    let out = match s.temb_step {
+        Some(step) => output_head_of_step(b, table, s.e, step, x, proj, a.action_dim)?,
+        None => output_head(b, table, s.e, x, proj, a.action_dim)?,
+    };
     b.slice(out, 1, 1, a.action_horizon)
 }
