@@ -183,12 +183,11 @@ fn linear_cpu_texture_shares_packs_and_splits_tall_weights() {
         let o = b.linear(qkv, "o", no, false).unwrap();
         b.output("o", o);
     });
-    // 4 linears + 2 packs + the concat's copies.
-    let concat_dispatches = {
-        let v = Variants { tiling: Tiling::Cpu, subgroups: true, f16: true, textures: false, copies: false, flash: true };
-        cpu_adapter().with_variants(v).compile_exec(&case.graph, &case.weights).unwrap().stats.dispatches - 4
-    };
-    check_tex(&case, 6 + concat_dispatches);
+    // 4 linears + 2 packs + the concat: its three parts (300 rows of 52–56 values each, enough to
+    // copy) as the device's copies here, one dispatch without them.
+    let plain = Variants { tiling: Tiling::Cpu, subgroups: true, f16: true, textures: false, copies: false, flash: true };
+    assert_eq!(cpu_adapter().with_variants(plain).compile_exec(&case.graph, &case.weights).unwrap().stats.dispatches, 4 + 1);
+    check_tex(&case, 6 + 3);
     // Both x values ([300, 140] and [300, 160]) pack into one texture of 40 × 336 texels at
     // subgroups of 8, 48 × 336 at 16 (K to multiples of 4 · lanes, / 4; M to TEX_ROW_PAD),
     // counted with the activations.
