@@ -260,6 +260,7 @@ fn attention_with_a_fused_glu() {
                 let o = b.attention(q, k, v, kv2, None, cfg).unwrap();
                 let y = if glu { b.glu(gate, o, Unary::Sigmoid).unwrap() } else { o };
                 b.output("y", y);
+                b.output("a", gate); // run in every graph, so the counts differ by the GLU alone
                 if shared {
                     b.output("o", o);
                 }
@@ -505,11 +506,15 @@ fn linear_with_a_fused_gated_residual() {
                     let l = if act { b.unary(l, Unary::GeluTanh) } else { l };
                     let y = if fused { b.gated_residual(x, g, l).unwrap() } else { l };
                     b.output("y", y);
+                    if !fused && ada {
+                        b.output("g", g);
+                    }
                 })
             };
             let case = build(true);
             case.check();
-            // Without the gated residual, the gate row is a slice nobody reads: still copied.
+            // Without the gated residual, the AdaLN gate row is an output there: a copy, where
+            // the fused linear reads it in place.
             assert_folded(&case, &build(false), usize::from(ada));
         }
     }
@@ -615,6 +620,7 @@ fn rms_norm_with_a_fused_glu() {
                 let n = b.rms_norm(x, w, group, 1e-6, plus_one).unwrap();
                 let y = if glu { b.glu(z, n, act).unwrap() } else { n };
                 b.output("y", y);
+                b.output("a", z); // run in every graph, so the counts differ by the GLU alone
                 if shared {
                     b.output("n", n);
                 }
@@ -932,6 +938,38 @@ fn copies_over_collapsed_axes() {
     assert_eq!(n(copying), (4, 3), "[{}]: the aligned slice and the concat as device copies", copying.describe());
     let plain = Variants { copies: false, ..copying };
     assert_eq!(n(plain), (6, 0), "[{}]: one dispatch per copy, one for the concat", plain.describe());
+}
+
+/// A value that no output reads (a chain of a linear, an RMSNorm and a SiLU beside the output's
+/// own linear) runs nothing on the device: the same dispatches as the graph without it, and the
+/// output still matches the reference.
+#[test]
+fn values_no_output_reads_run_nothing() {
+    let mut ws = WeightStore::new();
+    let mut rng = Rng::new(hash("values no output reads"));
+    rand_weight(&mut ws, &mut rng, "w.weight", &[48, 32], DType::F32, 0.2);
+    rand_weight(&mut ws, &mut rng, "v.weight", &[40, 32], DType::F32, 0.2);
+    rand_weight(&mut ws, &mut rng, "norm", &[40], DType::F32, 1.0);
+    let build = |dead: bool| {
+        Case::build(&format!("values no output reads (dead chain: {dead})"), TOL_F32, ws.clone(), |b, ins, rng| {
+            let x = rand_input(b, ins, rng, "x", &[2, 5, 32], 1.0);
+            let y = b.linear(x, "w", 48, false).unwrap();
+            if dead {
+                let v = b.linear(x, "v", 40, false).unwrap();
+                let w = b.weight("norm", &[40]).unwrap();
+                let n = b.rms_norm(v, Some(w), 40, 1e-6, false).unwrap();
+                let _ = b.unary(n, Unary::Silu);
+            }
+            b.output("y", y);
+        })
+    };
+    let (with, without) = (build(true), build(false));
+    with.check();
+    let be = cpu_adapter();
+    for v in Variants::all_supported(be.gpu.features) {
+        let n = |c: &Case| be.with_variants(v).compile_exec(&c.graph, &c.weights).unwrap().stats.dispatches;
+        assert_eq!(n(&with), n(&without), "[{}]", v.describe());
+    }
 }
 
 /// Values of weights and constants alone (`backend::fold`: Qwen3.5's vision position embedding,

@@ -49,12 +49,12 @@ pub fn fold_constants(g: &Graph, weights: &WeightStore, max_bytes: usize) -> Res
         return Ok(None);
     }
     // The sub-graph that makes them, in the same order.
-    let needed = with_inputs(g, (0..n).map(|i| frontier.contains(&i)).collect());
+    let needed = g.with_inputs((0..n).map(|i| frontier.contains(&i)).collect());
     let held: usize = frontier.iter().map(|&f| bytes(f)).sum();
     if held > max_bytes || (0..n).any(|i| needed[i] && !g.nodes[i].op.is_leaf() && bytes(i) > MAX_FOLD_VALUE_BYTES) {
         return Ok(None);
     }
-    let sub = keep_nodes(g, &needed, frontier.iter().map(|&f| (format!("fold#{f}"), f)).collect());
+    let sub = g.keep_nodes(&needed, frontier.iter().map(|&f| (format!("fold#{f}"), f)).collect());
     let values = CpuBackend.compile(&sub, weights)?.run(&Tensors::new())?;
     let mut folded = g.clone();
     for &f in &frontier {
@@ -62,33 +62,7 @@ pub fn fold_constants(g: &Graph, weights: &WeightStore, max_bytes: usize) -> Res
         folded.nodes[f] = Node { op: Op::Constant { data: Arc::new(data) }, inputs: vec![], ..g.nodes[f].clone() };
     }
     // Keep what the outputs read, and every graph input.
-    let live = with_inputs(&folded, (0..n).map(|i| outputs.contains(&i) || matches!(folded.nodes[i].op, Op::Input { .. })).collect());
-    Ok(Some(keep_nodes(&folded, &live, folded.outputs.clone())))
-}
-
-/// `mark` with every node that a marked node reads, directly or through others, marked too
-/// (a node comes after its inputs).
-fn with_inputs(g: &Graph, mut mark: Vec<bool>) -> Vec<bool> {
-    for i in (0..g.nodes.len()).rev() {
-        if mark[i] {
-            for &j in &g.nodes[i].inputs {
-                mark[j] = true;
-            }
-        }
-    }
-    mark
-}
-
-/// The nodes of `g` where `keep` (closed under inputs), renumbered in order, with `outputs`
-/// (indices into `g`).
-fn keep_nodes(g: &Graph, keep: &[bool], outputs: Vec<(String, usize)>) -> Graph {
-    let mut new_id = vec![usize::MAX; g.nodes.len()];
-    let mut nodes = vec![];
-    for (i, node) in g.nodes.iter().enumerate().filter(|&(i, _)| keep[i]) {
-        new_id[i] = nodes.len();
-        nodes.push(Node { inputs: node.inputs.iter().map(|&j| new_id[j]).collect(), ..node.clone() });
-    }
-    Graph { nodes, outputs: outputs.into_iter().map(|(name, o)| (name, new_id[o])).collect() }
+    Ok(Some(folded.without_dead_nodes().unwrap_or(folded)))
 }
 
 #[cfg(test)]

@@ -332,6 +332,47 @@ impl Graph {
         })
     }
 
+    /// `mark` with every node that a marked node reads, directly or through others, marked too
+    /// (a node comes after its inputs).
+    pub fn with_inputs(&self, mut mark: Vec<bool>) -> Vec<bool> {
+        for i in (0..self.nodes.len()).rev() {
+            if mark[i] {
+                for &j in &self.nodes[i].inputs {
+                    mark[j] = true;
+                }
+            }
+        }
+        mark
+    }
+
+    /// The nodes where `keep` (closed under inputs), renumbered in order, with `outputs`
+    /// (indices into `self`).
+    pub fn keep_nodes(&self, keep: &[bool], outputs: Vec<(String, NodeId)>) -> Graph {
+        let mut new_id = vec![usize::MAX; self.nodes.len()];
+        let mut nodes = vec![];
+        for (i, node) in self.nodes.iter().enumerate().filter(|&(i, _)| keep[i]) {
+            new_id[i] = nodes.len();
+            nodes.push(Node { inputs: node.inputs.iter().map(|&j| new_id[j]).collect(), ..node.clone() });
+        }
+        Graph { nodes, outputs: outputs.into_iter().map(|(name, o)| (name, new_id[o])).collect() }
+    }
+
+    /// The nodes that every run needs: what the outputs read, directly or through others, and
+    /// every graph input (a caller supplies each input the graph declares, read or not).
+    pub fn live_nodes(&self) -> Vec<bool> {
+        let outputs: Vec<NodeId> = self.outputs.iter().map(|&(_, o)| o).collect();
+        self.with_inputs((0..self.nodes.len()).map(|i| outputs.contains(&i) || matches!(self.nodes[i].op, Op::Input { .. })).collect())
+    }
+
+    /// This graph without the nodes that no output reads (`live_nodes`), renumbered in order;
+    /// None where every node is live. A model may build a value that one configuration does not
+    /// read (the last DiT block's query in the fast video pass, which only needs its K/V); a
+    /// device backend then neither runs it nor holds memory for it.
+    pub fn without_dead_nodes(&self) -> Option<Graph> {
+        let live = self.live_nodes();
+        (!live.iter().all(|&l| l)).then(|| self.keep_nodes(&live, self.outputs.clone()))
+    }
+
     /// Per node, the index of the last node that reads it (outputs live to the end).
     pub fn last_uses(&self) -> Vec<usize> {
         let mut last: Vec<usize> = (0..self.nodes.len()).collect();
@@ -370,5 +411,36 @@ impl Graph {
 
     pub fn to_json(&self) -> String {
         serde_json::to_string_pretty(self).expect("graph serializes")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use crate::graph::{GraphBuilder, Unary};
+    use crate::tensor::DType;
+    use crate::weights::WeightStore;
+
+    /// A chain that no output reads goes, renumbered; an unread graph input stays (callers supply
+    /// every declared input); a graph whose every node is live comes back as None.
+    #[test]
+    fn dead_nodes_are_dropped_and_inputs_kept() {
+        let ws = WeightStore::new();
+        let mut b = GraphBuilder::new(&ws);
+        let x = b.input("x", &[2, 4], DType::F32);
+        let unread = b.input("unread", &[3], DType::F32);
+        let dead = b.unary(x, Unary::Silu);
+        let dead = b.add(dead, x).unwrap();
+        let y = b.unary(x, Unary::GeluErf);
+        let _ = b.unary(dead, Unary::Silu);
+        b.output("y", y);
+        let g = b.finish();
+        let p = g.without_dead_nodes().expect("three dead nodes");
+        assert_eq!(p.nodes.len(), 3, "x, unread, y");
+        assert_eq!(p.nodes.iter().map(|n| n.name.as_str()).collect::<Vec<_>>(), ["x", "unread", g.nodes[y.0].name.as_str()]);
+        assert_eq!(p.outputs, [("y".to_string(), 2)]);
+        assert_eq!(p.nodes[2].inputs, [0]);
+        assert!(matches!(&p.nodes[1].op, crate::graph::Op::Input { name } if name == "unread"));
+        assert_eq!(g.nodes[unread.0].name, p.nodes[1].name);
+        assert!(p.without_dead_nodes().is_none(), "nothing left to drop");
     }
 }

@@ -32,6 +32,8 @@ impl Backend for CpuBackend {
         "cpu (reference)".into()
     }
     fn compile(&self, graph: &Graph, weights: &WeightStore) -> Result<Box<dyn Executable>> {
+        // Values no output reads are not computed (the device backend drops them too).
+        let graph = graph.without_dead_nodes().unwrap_or_else(|| graph.clone());
         // Weights are widened to f32 once, here, not on every run.
         let mut w = HashMap::new();
         for (i, n) in graph.nodes.iter().enumerate() {
@@ -45,7 +47,7 @@ impl Backend for CpuBackend {
                 _ => {}
             }
         }
-        Ok(Box::new(CpuExec { graph: graph.clone(), leaves: w }))
+        Ok(Box::new(CpuExec { graph, leaves: w }))
     }
 }
 

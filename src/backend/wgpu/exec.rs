@@ -158,13 +158,16 @@ impl WgpuExec {
         Self::compile_with(be, g, weights, &CompileOptions::default())
     }
 
-    /// Compile in stages: fold constants, bind outside inputs, plan activation memory, place every node (weights
+    /// Compile in stages: fold constants, drop values no output reads, bind outside inputs, plan activation memory, place every node (weights
     /// uploaded in the layout their consumers need), lower nodes to dispatches, record their
     /// parameters and bind groups, and set up the input and output buffers.
     pub fn compile_with(be: &WgpuBackend, g: &Graph, weights: &WeightStore, opts: &CompileOptions) -> Result<WgpuExec> {
         // Values of weights and constants alone are computed once, here (`backend::fold`).
         let folded = crate::backend::fold::fold_constants(g, weights, crate::backend::fold::MAX_FOLDED_BYTES)?;
         let g = folded.as_ref().unwrap_or(g);
+        // Values no output reads run nothing and take no memory (folding drops them already).
+        let pruned = g.without_dead_nodes();
+        let g = pruned.as_ref().unwrap_or(g);
         let gpu = &be.gpu;
         let external = external_inputs(g, opts)?;
         let views = Views::find(g);
