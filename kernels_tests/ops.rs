@@ -703,6 +703,71 @@ fn rms_norm_with_a_fused_rope() {
     assert_eq!(exec.stats.dispatches - exec.stats.copies, 2, "the norm and its rope: two dispatches");
 }
 
+/// An RMSNorm reads its x in place where x is a view of whole rows at one stride (`views.rs`,
+/// `Views::norm_rows`): Qwen3.5's gated attention slices q out of q_proj's [B, L, H, 2·hd] as
+/// [B, L, H, hd] and norms it per head (1 + w), then, through a reshape, the rotate-half rope
+/// folds in (no rope dispatch). One case norms the second half instead (an offset of hd). Head
+/// dims 64 and 256 (vec4 rows: `rms_sg4` from the buffer, where 256 would
+/// otherwise be copied into a texture) and 30 (the per-row kernels); the gate slice beside it is
+/// an output, so it stays a copy. Every variant and the adapter's own against the reference; the
+/// q slice runs nothing: one dispatch more than the norm of a plain q, the gate's copy.
+#[test]
+fn rms_norm_reads_sliced_rows_in_place() {
+    // (batch, len, heads, head_dim, rot dims, the second half normed)
+    let cases = [(1, 9, 2, 64, 32, false), (2, 40, 2, 256, 64, false), (1, 7, 3, 30, 0, false), (2, 5, 2, 64, 16, true)];
+    for &(bn, l, h, d, rot, second) in &cases {
+        let name = format!("rms_norm of q sliced from [q | gate] b{bn} l{l} h{h} d{d} rot{rot} second{second}");
+        let mut ws = WeightStore::new();
+        let mut rng = Rng::new(hash(&name) ^ 31);
+        rand_weight(&mut ws, &mut rng, "q_norm.weight", &[d], DType::F32, 0.5);
+        let build = |view: bool| {
+            Case::build(&name, TOL_F32, ws.clone(), |b, ins, rng| {
+                // The tables first: a rope folds into a norm only where they exist before it.
+                let tables = (rot > 0).then(|| {
+                    let ang: Vec<f32> = (0..l * rot / 2).map(|_| rng.uniform() * 100.0).collect();
+                    ins.insert("cos".into(), Tensor::new(&[1, l, rot / 2], ang.iter().map(|a| a.cos()).collect()).unwrap());
+                    ins.insert("sin".into(), Tensor::new(&[1, l, rot / 2], ang.iter().map(|a| a.sin()).collect()).unwrap());
+                    (b.input("cos", &[1, l, rot / 2], DType::F32), b.input("sin", &[1, l, rot / 2], DType::F32))
+                });
+                let q = if view {
+                    let qg = rand_input(b, ins, rng, "qg", &[bn, l, h, 2 * d], 2.0);
+                    let (q0, g0) = if second { (d, 0) } else { (0, d) };
+                    let gate = b.slice(qg, 3, g0, d).unwrap();
+                    b.output("gate", gate);
+                    b.slice(qg, 3, q0, d).unwrap()
+                } else {
+                    rand_input(b, ins, rng, "q", &[bn, l, h, d], 2.0)
+                };
+                let w = b.weight("q_norm.weight", &[d]).unwrap();
+                let y = b.rms_norm(q, Some(w), d, 1e-6, true).unwrap();
+                let mut y = b.reshape(y, &[bn, l, h * d]).unwrap();
+                if let Some((c, s)) = tables {
+                    let cfg = RopeCfg { pairing: RopePairing::Half, n_heads: h, head_dim: d, rot_offset: 0, rot_dims: rot };
+                    y = b.rope(y, c, s, cfg).unwrap();
+                }
+                b.output("y", y);
+            })
+        };
+        let (view, plain) = (build(true), build(false));
+        view.check();
+        // (The texture variants copy a large plain q into a texture: counted below.)
+        for v in variants().into_iter().filter(|v| !v.textures) {
+            let be = gpu().with_variants(v);
+            let n = |c: &Case| be.compile_exec(&c.graph, &c.weights).unwrap().stats.dispatches;
+            assert_eq!(n(&view), n(&plain) + 1, "{} [{}]: the q slice runs nothing, the gate's is a copy", view.name, v.describe());
+        }
+        // lavapipe's own variant (textures, device copies), which copies a large plain x into a
+        // texture: one slice dispatch (the gate's), no rope dispatch, and the subgroup norm on
+        // vec4 rows.
+        let (v, lanes, rows) = cpu_adapter_kernels(&view);
+        let slices: u64 = rows.iter().filter(|r| r.op == "slice").map(|r| r.dispatches).sum();
+        assert_eq!(slices, 1, "{} [{}]: ran {rows:?}", view.name, v.describe());
+        assert!(!rows.iter().any(|r| r.op == "rope"), "{}: the rope folds into the norm through the reshape: ran {rows:?}", view.name);
+        let sg4 = kernel_names(&rows).contains(&"rms_sg4");
+        assert_eq!(sg4, lanes.is_some() && d % 4 == 0, "{}: rms_sg4 on the CPU adapter (lanes {lanes:?})", view.name);
+    }
+}
+
 /// `ada_values`' rows read in place (`backend/wgpu/views.rs`): temb [B, T, 6·d] plus the table,
 /// six slices feeding modulate (RMS and LayerNorm), gated_residual, a broadcast binary and, for
 /// one row, a unary (so that row stays a copy). Per-step AdaLN (T = 1), per-token (T > 1, joint mode) and a width off

@@ -31,8 +31,15 @@ struct RmsNormParams {
     rope_offset: u32,
     rope_half: u32,
     rope_batched: u32,
+    // Where row r of x starts: x_offset + r·x_stride (a view read in place, src/backend/wgpu/
+    // views.rs: Qwen3.5's q sliced out of [q | gate]); 0 and group for a plain x. y is plain.
+    x_offset: u32,
+    x_stride: u32,
 }
 @group(0) @binding(0) var<uniform> RMS: RmsNormParams;
+
+// The start of row `row` of x.
+fn rms_x_row(row: u32) -> u32 { return RMS.x_offset + row * RMS.x_stride; }
 @group(0) @binding(15) var<storage, read> RCOS: array<f32>;
 @group(0) @binding(16) var<storage, read> RSIN: array<f32>;
 
@@ -93,13 +100,14 @@ fn half_rotate(h: HalfPair, y: f32, yp: f32) -> f32 {
     let c = RCOS[h.at]; let s = RSIN[h.at];
     return select(y * c + yp * s, y * c - yp * s, h.first);
 }
-// The value at row offset i of the norm (row start o, 1/rms r) through the rotate-half rope.
-fn norm_rope_half(o: u32, i: u32, r: f32) -> f32 {
-    let y = X[o + i] * r * rms_scale(i);
+// The value at row offset i of the norm (row start o in y, xo in x, 1/rms r) through the
+// rotate-half rope.
+fn norm_rope_half(o: u32, xo: u32, i: u32, r: f32) -> f32 {
+    let y = X[xo + i] * r * rms_scale(i);
     let h = half_pair(o + i);
     if (!h.rotated) { return y; }
     let p = half_partner(o + i, h) - o;
-    return half_rotate(h, y, X[o + p] * r * rms_scale(p));
+    return half_rotate(h, y, X[xo + p] * r * rms_scale(p));
 }
 
 // A fused activation (src/backend/wgpu/epilogue.rs) applied to each stored value: 0 none, or
@@ -135,21 +143,22 @@ fn rms_wg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: v
     if (row >= RMS.rows) { return; }
     let g = RMS.group;
     let o = row * g;
+    let xo = rms_x_row(row);
     var ss = 0.0;
-    for (var i = lid; i < g; i = i + WG) { let v = X[o + i]; ss = ss + v * v; }
+    for (var i = lid; i < g; i = i + WG) { let v = X[xo + i]; ss = ss + v * v; }
     let r = inverseSqrt(wg_sum(ss, lid) / f32(g) + RMS.eps);
     if (NORM_ROPE == 2u) {
-        for (var i = lid; i < g; i = i + WG) { Y[o + i] = norm_rope_half(o, i, r); }
+        for (var i = lid; i < g; i = i + WG) { Y[o + i] = norm_rope_half(o, xo, i, r); }
         return;
     }
     if (NORM_ROPE != 0u) {
         for (var i = 2u * lid; i < g; i = i + 2u * WG) {
-            let y = norm_rope(o + i, X[o + i] * r * rms_scale(i), X[o + i + 1u] * r * rms_scale(i + 1u));
+            let y = norm_rope(o + i, X[xo + i] * r * rms_scale(i), X[xo + i + 1u] * r * rms_scale(i + 1u));
             Y[o + i] = y.x; Y[o + i + 1u] = y.y;
         }
         return;
     }
-    for (var i = lid; i < g; i = i + WG) { Y[o + i] = norm_glu(o + i, norm_act(X[o + i] * r * rms_scale(i))); }
+    for (var i = lid; i < g; i = i + WG) { Y[o + i] = norm_glu(o + i, norm_act(X[xo + i] * r * rms_scale(i))); }
 }
 
 @compute @workgroup_size(64)
@@ -158,25 +167,26 @@ fn rms_row(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
     if (row >= RMS.rows) { return; }
     let g = RMS.group;
     let o = row * g;
+    let xo = rms_x_row(row);
     var ss = 0.0;
     for (var i0 = 0u; i0 < g; i0 = i0 + RB) {
         var t = 0.0;
-        for (var i = i0; i < min(i0 + RB, g); i = i + 1u) { let v = X[o + i]; t = t + v * v; }
+        for (var i = i0; i < min(i0 + RB, g); i = i + 1u) { let v = X[xo + i]; t = t + v * v; }
         ss = ss + t;
     }
     let r = inverseSqrt(ss / f32(g) + RMS.eps);
     if (NORM_ROPE == 2u) {
-        for (var i = 0u; i < g; i = i + 1u) { Y[o + i] = norm_rope_half(o, i, r); }
+        for (var i = 0u; i < g; i = i + 1u) { Y[o + i] = norm_rope_half(o, xo, i, r); }
         return;
     }
     if (NORM_ROPE != 0u) {
         for (var i = 0u; i < g; i = i + 2u) {
-            let y = norm_rope(o + i, X[o + i] * r * rms_scale(i), X[o + i + 1u] * r * rms_scale(i + 1u));
+            let y = norm_rope(o + i, X[xo + i] * r * rms_scale(i), X[xo + i + 1u] * r * rms_scale(i + 1u));
             Y[o + i] = y.x; Y[o + i + 1u] = y.y;
         }
         return;
     }
-    for (var i = 0u; i < g; i = i + 1u) { Y[o + i] = norm_glu(o + i, norm_act(X[o + i] * r * rms_scale(i))); }
+    for (var i = 0u; i < g; i = i + 1u) { Y[o + i] = norm_glu(o + i, norm_act(X[xo + i] * r * rms_scale(i))); }
 }
 
 // ---- LayerNorm ----------------------------------------------------------------

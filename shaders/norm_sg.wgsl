@@ -35,6 +35,13 @@ fn rms_s4(i: u32) -> vec4<f32> {
     return select(vec4<f32>(1.0), row_w4(i) + f32(RMS.plus_one), RMS.affine != 0u);
 }
 
+// Texel i of row `row` of rms_sg4's x: the copied texture (a plain x), or its buffer, where a
+// view's rows start at rms_x_row (norm.wgsl; its offset and stride multiples of 4).
+fn rms_x4(i: u32, row: u32) -> vec4<f32> {
+    if (ROW_TEX != 0u) { return textureLoad(XT, vec2<u32>(i, row)); }
+    return X4[rms_x_row(row) / 4u + i];
+}
+
 // Grid: ceil(rows / (64 / LANES)) workgroups (folded as flat_group reads them).
 @compute @workgroup_size(64)
 fn rms_sg4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
@@ -44,17 +51,19 @@ fn rms_sg4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: 
     if (row >= RMS.rows) { return; }
     let g4 = RMS.group / 4u;
     let o = row * g4;
-    // ROW_LN is 0 here: the mean is 0 and .y is 1 / rms.
-    let r = row_stats(row, g4, lane, RMS.eps).y;
+    // row_stats' sum of squares (ROW_LN 0), over x read by rms_x4.
+    var v = vec4<f32>(0.0);
+    for (var i = lane; i < g4; i = i + LANES) { let t = rms_x4(i, row); v = v + t * t; }
+    let r = inverseSqrt(subgroupAdd(v.x + v.y + v.z + v.w) / f32(4u * g4) + RMS.eps);
     for (var i = lane; i < g4; i = i + LANES) {
-        var y = row_x4(i, row, g4) * r * rms_s4(i);
+        var y = rms_x4(i, row) * r * rms_s4(i);
         if (NORM_ROPE == 2u) {
             // Rotate-half: the vec4 and its partner (rot/2 values away, a multiple of 4, in the
             // same row) lie in one half of the rotated range or outside it together.
             let h = half_pair(4u * (o + i));
             if (h.rotated) {
                 let p = (half_partner(4u * (o + i), h) - 4u * o) / 4u;
-                let yp = row_x4(p, row, g4) * r * rms_s4(p);
+                let yp = rms_x4(p, row) * r * rms_s4(p);
                 let c = vec4<f32>(RCOS[h.at], RCOS[h.at + 1u], RCOS[h.at + 2u], RCOS[h.at + 3u]);
                 let sn = vec4<f32>(RSIN[h.at], RSIN[h.at + 1u], RSIN[h.at + 2u], RSIN[h.at + 3u]);
                 y = select(y * c + yp * sn, y * c - yp * sn, h.first);

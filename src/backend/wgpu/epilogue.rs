@@ -119,8 +119,14 @@ impl Epilogues {
                 // Rotate-half (a partner rot/2 away): norm rows of whole heads, and offsets,
                 // head dims and rot/2 of multiples of 4, so that a vec4 and its partner's lie
                 // in one half together.
+                // The norm may be reshaped in between (Qwen3.5's q-norm over [B, T, H, hd], its
+                // rows read in place from [q | gate]): a rope reads flat indices either way.
                 Op::Rope(cfg) => {
                     let (x, cos, sin) = (node.inputs[0], node.inputs[1], node.inputs[2]);
+                    let x = match g.nodes[x].op {
+                        Op::Reshape if sole(x) => g.nodes[x].inputs[0],
+                        _ => x,
+                    };
                     let (hd, off) = (cfg.head_dim, cfg.rot_offset);
                     let aligned = match (&g.nodes[x].op, cfg.pairing) {
                         (Op::RmsNorm { group, .. }, RopePairing::Interleaved) => {

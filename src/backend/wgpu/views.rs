@@ -4,8 +4,9 @@
 //! row j of each token; the output head does the same with 2 rows; the denoising loop slices
 //! each step's timestep embedding out of all steps' (`denoise.rs`). The modulate and
 //! gated-residual kernels read their scale, shift and gate operands by (batch, row) strides, and
-//! the broadcast binary reads both operands by a stride per axis, so a slice (and the reshapes
-//! around it) that feeds only those operands needs no copy: the consumer reads the sliced value
+//! the broadcast binary reads both operands by a stride per axis, and an RMSNorm reads its x as
+//! rows at one stride (Qwen3.5's q, sliced out of q_proj's [q | gate] per head), so a slice (and
+//! the reshapes around it) that feeds only those operands needs no copy: the consumer reads the sliced value
 //! at an element offset with its strides. Each such slice costs a dispatch otherwise (6 per DiT
 //! or action-expert block, per step). The Euler step reads its velocity as runs along the first
 //! axis (`RunView`), so the action head's rows 1..1+H and joint mode's future latents, sliced
@@ -54,7 +55,8 @@ pub struct Views {
 impl Views {
     /// Finds them: slices and reshapes of views whose every consumer is a modulate scale/shift
     /// or a gated-residual gate (with the last axis contiguous), a broadcast binary, an Euler
-    /// step's velocity (strided along the first axis only), or another elided node.
+    /// step's velocity (strided along the first axis only), an RMSNorm's x (rows of its group
+    /// at one stride, `rows_of`), or another elided node.
     pub fn find(g: &Graph) -> Views {
         let n = g.nodes.len();
         // Strided form of every slice / reshape reachable from a buffer value.
@@ -100,6 +102,7 @@ impl Views {
                 let at: Vec<usize> = (0..node.inputs.len()).filter(|&k| node.inputs[k] == i).collect();
                 match node.op {
                     Op::Modulate { .. } => rows_ok && at.iter().all(|&k| k >= 1),
+                    Op::RmsNorm { group, .. } => at == [0] && rows_of(s, group).is_some(),
                     Op::GatedResidual => rows_ok && at == [1],
                     Op::Binary(_) => true,
                     Op::EulerStep { .. } => at == [1] && runs_of(s).is_some(),
@@ -160,6 +163,15 @@ impl Views {
         }
     }
 
+    /// How an RMSNorm over rows of `group` values reads its x, node `i` of shape `shape`: (element
+    /// offset, row stride) of its rows in the root's buffer where elided, else (0, group).
+    pub fn norm_rows(&self, i: usize, group: usize) -> (usize, usize) {
+        match self.elided.get(i).and_then(|s| s.as_ref()).and_then(|s| rows_of(s, group).map(|st| (s.offset, st))) {
+            Some(v) => v,
+            None => (0, group),
+        }
+    }
+
     /// How an Euler step reads its velocity, node `i` of shape `shape`: in place where elided,
     /// else the whole contiguous value as one run.
     pub fn runs(&self, i: usize, shape: &[usize]) -> RunView {
@@ -186,6 +198,45 @@ fn runs_of(s: &Strided) -> Option<(usize, usize)> {
         run *= n;
     }
     (run > 0).then_some((run, if first == 1 { run } else { s.strides[0] }))
+}
+
+/// The row stride of a strided value seen as rows of `group` contiguous values at one stride (a
+/// norm's rows): the innermost `group` values contiguous, and every outer axis stepping over
+/// whole rows of that stride. Qwen3.5's gated attention slices q out of [B, T, H, 2·hd] as
+/// [B, T, H, hd]: rows of hd, 2·hd apart. None where the value is laid out otherwise.
+fn rows_of(s: &Strided, group: usize) -> Option<usize> {
+    // Innermost axes (size-1 ones aside) that make up one row, contiguous.
+    let mut a = s.shape.len();
+    let mut inner = 1;
+    while inner < group {
+        a = a.checked_sub(1)?;
+        let n = s.shape[a];
+        if n != 1 && s.strides[a] != inner {
+            return None;
+        }
+        inner *= n;
+    }
+    if !inner.is_multiple_of(group) {
+        return None;
+    }
+    // Rows within the innermost run lie group apart; the outer axes, innermost first, each
+    // step over the rows of the ones inside it.
+    let per = inner / group;
+    let (mut stride, mut rows) = ((per > 1).then_some(group), per);
+    for b in (0..a).rev() {
+        let n = s.shape[b];
+        if n == 1 {
+            continue;
+        }
+        match stride {
+            None => stride = Some(s.strides[b]),
+            Some(st) if s.strides[b] == st * rows => {}
+            Some(_) => return None,
+        }
+        rows *= n;
+    }
+    let stride = stride.unwrap_or(group);
+    (stride >= group).then_some(stride)
 }
 
 fn contiguous(root: usize, shape: &[usize]) -> Strided {
@@ -317,6 +368,26 @@ mod tests {
         // Strided along a later axis: no runs.
         assert_eq!(runs_of(&Strided { root: 0, offset: 1, shape: vec![2, 3, 4], strides: vec![30, 5, 1] }), None);
         assert_eq!(runs_of(&Strided { root: 0, offset: 1, shape: vec![2, 1, 4], strides: vec![30, 0, 1] }), Some((4, 30)));
+    }
+
+    /// Rows of a norm's group at one stride: Qwen3.5's q (hd of every 2·hd), a contiguous value
+    /// (rows group apart, several in its last axis), and layouts that are not such rows.
+    #[test]
+    fn norm_rows_of_strided_values() {
+        let st = |shape: &[usize], strides: &[usize]| Strided { root: 0, offset: 0, shape: shape.to_vec(), strides: strides.to_vec() };
+        // [B, T, H, hd] of [B, T, H, 2·hd], hd = 8.
+        assert_eq!(rows_of(&st(&[2, 3, 4, 8], &[192, 64, 16, 1]), 8), Some(16));
+        assert_eq!(rows_of(&st(&[1, 3, 1, 8], &[0, 64, 0, 1]), 8), Some(64), "size-1 axes step nowhere");
+        assert_eq!(rows_of(&c(&[2, 3, 16]), 8), Some(8), "contiguous: rows group apart");
+        assert_eq!(rows_of(&c(&[2, 3, 16]), 16), Some(16));
+        assert_eq!(rows_of(&st(&[2, 3, 16], &[96, 32, 1]), 8), None, "two rows a run, runs apart: no one stride");
+        assert_eq!(rows_of(&st(&[2, 3, 4, 8], &[200, 64, 16, 1]), 8), None, "the batch axis off the row stride");
+        assert_eq!(rows_of(&st(&[3, 8], &[16, 2]), 8), None, "a strided row");
+        assert_eq!(rows_of(&st(&[3, 12], &[16, 1]), 8), None, "the group splits no run evenly");
+    }
+
+    fn c(shape: &[usize]) -> Strided {
+        contiguous(0, shape)
     }
 
     #[test]

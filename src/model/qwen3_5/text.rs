@@ -103,10 +103,12 @@ fn full_attention(b: &mut GraphBuilder, cfg: &TextConfig, pre: &str, y: Var, x: 
         let qg = b.reshape(qg, &[bn, l, nh, 2 * hd])?;
         let q = b.slice(qg, 3, 0, hd)?;
         let gate = b.slice(qg, 3, hd, hd)?;
-        let q = b.reshape(q, &[bn, l, nh * hd])?;
         let gate = b.reshape(gate, &[bn, l, nh * hd])?;
+        // q_norm per head on [B, L, H, hd] itself, then back to [B, L, H·hd]: a backend can
+        // read the norm's rows (hd values, 2·hd apart) in place from q_proj's output.
         let qn = b.weight(&format!("{pre}.q_norm.weight"), &[hd])?;
         let q = b.rms_norm(q, Some(qn), hd, cfg.rms_norm_eps, true)?;
+        let q = b.reshape(q, &[bn, l, nh * hd])?;
         let k = b.linear(y, &format!("{pre}.k_proj"), nkv * hd, bias)?;
         let kn = b.weight(&format!("{pre}.k_norm.weight"), &[hd])?;
         let k = b.rms_norm(k, Some(kn), hd, cfg.rms_norm_eps, true)?;

@@ -24,6 +24,10 @@ kernel_params! {
         rope_offset: u32,
         rope_half: u32,
         rope_batched: u32,
+        /// Row r of x starts at x_offset + r·x_stride: a view read in place (`views.rs`,
+        /// `Views::norm_rows`), else 0 and group.
+        x_offset: u32,
+        x_stride: u32,
     }
 
     pub struct LayerNormParams {
@@ -76,12 +80,16 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
         Op::RmsNorm { eps, plus_one, group, affine } => {
             let w = if *affine { ins[1].buf().clone() } else { dummy.clone() };
             let rows = n / group;
+            let (x_offset, x_stride) = cx.views.norm_rows(node.inputs[0], *group);
+            let plain = (x_offset, x_stride) == (0, *group);
             let mut p = RmsNormParams {
                 rows: u(rows),
                 group: u(*group),
                 eps: *eps,
                 plus_one: (*plus_one).into(),
                 affine: (*affine).into(),
+                x_offset: u(x_offset),
+                x_stride: u(x_stride),
                 ..Default::default()
             };
             // A folded rope reads its cos/sin tables at bindings 15 and 16 (the stand-in without).
@@ -103,9 +111,12 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
             let glu_a = cx.glu_a();
             // CPU adapters with subgroups of LANES = 8 or 16: a subgroup per row, vec4 loads; x
             // and w from textures where x's rows can be copied into one (ROW_TEX = 1), else from
-            // their buffers (the other pair of bindings gets stand-ins).
-            if let Some(lanes) = cx.cpu_lanes().filter(|_| group.is_multiple_of(4)) {
-                let (x4, w4, xt, wt, tex) = match row_texture(cx, x.clone(), *group, rows) {
+            // their buffers (the other pair of bindings gets stand-ins). A view's rows are read
+            // from its buffer, in vec4s where its offset and stride allow.
+            let vec4s = [*group, x_offset, x_stride].iter().all(|v| v.is_multiple_of(4));
+            if let Some(lanes) = cx.cpu_lanes().filter(|_| vec4s) {
+                let packed = if plain { row_texture(cx, x.clone(), *group, rows) } else { None };
+                let (x4, w4, xt, wt, tex) = match packed {
                     Some(xt) => {
                         let wt = match affine {
                             true => cx.operand_texture(node.inputs[1], w, *group, group / 4, 1, OPERAND_SLOT),
