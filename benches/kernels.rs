@@ -168,6 +168,31 @@ fn slice_case(len: usize, c: usize) -> BenchCase {
     one_op_case(name, 12, &[1, len, c], 0.0, 8.0 * (len * c / 3) as f64, |b, x| b.slice(x, 2, c / 3, c / 3).unwrap())
 }
 
+/// Qwen3.5-2B's q-norm on a 90-token prompt: q sliced out of q_proj's [90, 8, 2·256] [q | gate]
+/// output, normed per head; the slice is read in place (`Views::norm_rows`), one dispatch. With
+/// `copied`, the slice is also an output, so it is copied first and the norm reads a plain q
+/// (the path before session 20; the output adds q's readback to the wall time, not to the
+/// device time).
+fn q_norm_case(len: usize, heads: usize, hd: usize, copied: bool) -> BenchCase {
+    let mut rng = Rng::new(15);
+    let ws = WeightStore::new();
+    let mut ins = Tensors::new();
+    let graph = {
+        let mut b = GraphBuilder::new(&ws);
+        let x = input(&mut b, &mut ins, &mut rng, "x", &[1, len, heads, 2 * hd]);
+        let q = b.slice(x, 3, 0, hd).unwrap();
+        let y = b.rms_norm(q, None, hd, 1e-6, false).unwrap();
+        b.output("y", y);
+        if copied {
+            b.output("q", q);
+        }
+        b.finish()
+    };
+    let name = format!("rms_norm of q in [q | gate] {len}x{heads}x{hd}{}", if copied { ", q copied" } else { "" });
+    let n = (len * heads * hd) as f64;
+    BenchCase { name, flops: 3.0 * n, bytes: 8.0 * n, weights: ws, graph, inputs: ins, gemm: None, cpu_ref: true }
+}
+
 /// The action stream's [state ; action tokens] at sgwam-2b's width (1 + 36 rows of 1024): rebuilt
 /// every denoising step, one dispatch for both parts (`concat_rows4`).
 fn concat_case(tokens: usize, d: usize) -> BenchCase {
@@ -362,6 +387,8 @@ fn cases(quick: bool) -> Vec<BenchCase> {
     v.push(conv3d_case(1, 64, 64, 128, 128));
     v.push(norm_case(256, 2048));
     v.push(slice_case(256, 6144));
+    v.push(q_norm_case(90, 8, 256, false));
+    v.push(q_norm_case(90, 8, 256, true));
     v.push(concat_case(36, 1024));
     v.push(permute_case(256, 16, 128));
     v.push(conv1d_case(600, 6144));

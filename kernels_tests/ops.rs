@@ -707,10 +707,11 @@ fn rms_norm_with_a_fused_rope() {
 /// `Views::norm_rows`): Qwen3.5's gated attention slices q out of q_proj's [B, L, H, 2·hd] as
 /// [B, L, H, hd] and norms it per head (1 + w), then, through a reshape, the rotate-half rope
 /// folds in (no rope dispatch). One case norms the second half instead (an offset of hd). Head
-/// dims 64 and 256 (vec4 rows: `rms_sg4` from the buffer, where 256 would
-/// otherwise be copied into a texture) and 30 (the per-row kernels); the gate slice beside it is
-/// an output, so it stays a copy. Every variant and the adapter's own against the reference; the
-/// q slice runs nothing: one dispatch more than the norm of a plain q, the gate's copy.
+/// dims 64 and 256 (vec4 rows: `rms_sg4` from the buffer; 256 is large enough that lavapipe's
+/// own variant copies q into a texture instead) and 30 (the per-row kernels); the gate slice
+/// beside it is an output, so it stays a copy. Every variant and the adapter's own against the
+/// reference; the q slice runs nothing: one dispatch more than the norm of a plain q, the gate's
+/// copy.
 #[test]
 fn rms_norm_reads_sliced_rows_in_place() {
     // (batch, len, heads, head_dim, rot dims, the second half normed)
@@ -756,12 +757,15 @@ fn rms_norm_reads_sliced_rows_in_place() {
             let n = |c: &Case| be.compile_exec(&c.graph, &c.weights).unwrap().stats.dispatches;
             assert_eq!(n(&view), n(&plain) + 1, "{} [{}]: the q slice runs nothing, the gate's is a copy", view.name, v.describe());
         }
-        // lavapipe's own variant (textures, device copies), which copies a large plain x into a
-        // texture: one slice dispatch (the gate's), no rope dispatch, and the subgroup norm on
+        // lavapipe's own variant (textures, device copies): the gate's slice, and q's too where a
+        // plain q would go through the norm's copied texture (`norm_reads_views`: faster there
+        // than reading the view's rows from the buffer); no rope dispatch; the subgroup norm on
         // vec4 rows.
         let (v, lanes, rows) = cpu_adapter_kernels(&view);
         let slices: u64 = rows.iter().filter(|r| r.op == "slice").map(|r| r.dispatches).sum();
-        assert_eq!(slices, 1, "{} [{}]: ran {rows:?}", view.name, v.describe());
+        let in_place = sgwam::backend::wgpu::kernels::LowerCx::norm_reads_views(v, d, bn * l * h * d);
+        assert_eq!(in_place, !(v.copies && d == 256), "{} [{}]: only the large q copies", view.name, v.describe());
+        assert_eq!(slices, if in_place { 1 } else { 2 }, "{} [{}]: ran {rows:?}", view.name, v.describe());
         assert!(!rows.iter().any(|r| r.op == "rope"), "{}: the rope folds into the norm through the reshape: ran {rows:?}", view.name);
         let sg4 = kernel_names(&rows).contains(&"rms_sg4");
         assert_eq!(sg4, lanes.is_some() && d % 4 == 0, "{}: rms_sg4 on the CPU adapter (lanes {lanes:?})", view.name);

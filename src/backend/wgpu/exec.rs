@@ -170,7 +170,10 @@ impl WgpuExec {
         let g = pruned.as_ref().unwrap_or(g);
         let gpu = &be.gpu;
         let external = external_inputs(g, opts)?;
-        let views = Views::find(g);
+        let views = Views::find_with(g, |c| match g.nodes[c].op {
+            Op::RmsNorm { group, .. } => LowerCx::norm_reads_views(be.variants, group, g.nodes[c].shape.iter().product()),
+            _ => true,
+        });
         let epilogues = Epilogues::find(g, |i| views.is_elided(i));
         let alias_of: Vec<Option<usize>> = views.alias_of().into_iter().enumerate().map(|(i, v)| v.or(epilogues.folded_into(i))).collect();
         let mp: MemoryPlan = plan::plan_except(g, &external, &alias_of);

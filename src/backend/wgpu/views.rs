@@ -58,6 +58,12 @@ impl Views {
     /// step's velocity (strided along the first axis only), an RMSNorm's x (rows of its group
     /// at one stride, `rows_of`), or another elided node.
     pub fn find(g: &Graph) -> Views {
+        Self::find_with(g, |_| true)
+    }
+
+    /// As `find`, with RMSNorm `c` reading its x in place only where `norm_reads_view(c)` (the
+    /// adapter's choice: `kernels::norm_reads_views`).
+    pub fn find_with(g: &Graph, norm_reads_view: impl Fn(usize) -> bool) -> Views {
         let n = g.nodes.len();
         // Strided form of every slice / reshape reachable from a buffer value.
         let mut strided: Vec<Option<Strided>> = vec![None; n];
@@ -102,7 +108,7 @@ impl Views {
                 let at: Vec<usize> = (0..node.inputs.len()).filter(|&k| node.inputs[k] == i).collect();
                 match node.op {
                     Op::Modulate { .. } => rows_ok && at.iter().all(|&k| k >= 1),
-                    Op::RmsNorm { group, .. } => at == [0] && rows_of(s, group).is_some(),
+                    Op::RmsNorm { group, .. } => at == [0] && rows_of(s, group).is_some() && norm_reads_view(c),
                     Op::GatedResidual => rows_ok && at == [1],
                     Op::Binary(_) => true,
                     Op::EulerStep { .. } => at == [1] && runs_of(s).is_some(),

@@ -230,6 +230,17 @@ impl LowerCx<'_> {
             && (k * 4).is_multiple_of(wgpu::COPY_BYTES_PER_ROW_ALIGNMENT as usize)
     }
 
+    /// Whether an RMSNorm over `values` f32s in rows of `group` should read a view of x in place
+    /// (`views.rs`), on these variants. Not where a plain x would go through a copied texture
+    /// (`norm::row_texture`: CPU adapters, rows that copy, enough values), which a view's
+    /// strided rows do not take: there the slice's device copy and the texture beat a strided
+    /// buffer read lane by lane (the `rms_norm of q in [q | gate]` bench rows, lavapipe: 0.62–0.86
+    /// ms of device time copied, 0.85–1.46 ms in place).
+    pub fn norm_reads_views(variants: Variants, group: usize, values: usize) -> bool {
+        let copies = variants.textures && variants.copies && (group * 4).is_multiple_of(wgpu::COPY_BYTES_PER_ROW_ALIGNMENT as usize);
+        !(copies && values >= ROW_COPY_MIN_VALUES)
+    }
+
     /// Whether a kernel that can read a buffer of `values` f32s should read a copy of it in a
     /// texture instead, where it need not (the row kernels): the copy ends the compute pass, and
     /// a pass costs lavapipe ~30 µs, what the lane-by-lane loads of ~16K values cost. Packs that
