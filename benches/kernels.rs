@@ -169,7 +169,7 @@ fn slice_case(len: usize, c: usize) -> BenchCase {
 }
 
 /// Qwen3.5-2B's q-norm on a 90-token prompt: q sliced out of q_proj's [90, 8, 2·256] [q | gate]
-/// output, normed per head; the slice is read in place (`Views::norm_rows`), one dispatch. With
+/// output, normed per head; the slice is read in place (`Views::rows`), one dispatch. With
 /// `copied`, the slice is also an output, so it is copied first and the norm reads a plain q
 /// (the path before session 20; the output adds q's readback to the wall time, not to the
 /// device time).

@@ -704,7 +704,7 @@ fn rms_norm_with_a_fused_rope() {
 }
 
 /// An RMSNorm reads its x in place where x is a view of whole rows at one stride (`views.rs`,
-/// `Views::norm_rows`): Qwen3.5's gated attention slices q out of q_proj's [B, L, H, 2·hd] as
+/// `Views::rows`): Qwen3.5's gated attention slices q out of q_proj's [B, L, H, 2·hd] as
 /// [B, L, H, hd] and norms it per head (1 + w), then, through a reshape, the rotate-half rope
 /// folds in (no rope dispatch). One case norms the second half instead (an offset of hd). Head
 /// dims 64 and 256 (vec4 rows: `rms_sg4` from the buffer; 256 is large enough that lavapipe's
@@ -834,6 +834,50 @@ fn rope_variants() {
             let y = b.rope(x, c, s, cfg).unwrap();
             b.output("y", y);
         }));
+    }
+}
+
+/// A rope reads its x in place where x is a view of whole token rows at one stride (`views.rs`,
+/// `Views::rows`): the vision tower cuts q, k and v out of one qkv projection [B, L, 3·D] and
+/// ropes q and k. Both pairings, batched tables, a batch of 2; v is also an output, so it stays
+/// a copy. Every variant against the reference; the q and k slices run nothing: one dispatch
+/// more than two ropes of plain inputs (v's copy).
+#[test]
+fn rope_reads_sliced_rows_in_place() {
+    // (pairing, batch, len, heads, head_dim, rot dims, batched tables)
+    let cases = [(RopePairing::Half, 1, 11, 2, 32, 32, false), (RopePairing::Interleaved, 2, 9, 3, 16, 12, true)];
+    for &(pairing, bn, l, h, d, rot, batched) in &cases {
+        let name = format!("rope of q and k sliced from qkv {pairing:?} b{bn} l{l} h{h} d{d} rot{rot} batched{batched}");
+        let dm = h * d;
+        let build = |view: bool| {
+            Case::build(&name, TOL_F32, WeightStore::new(), |b, ins, rng| {
+                let cb = if batched { bn } else { 1 };
+                let ang: Vec<f32> = (0..cb * l * rot / 2).map(|_| rng.uniform() * 100.0).collect();
+                ins.insert("cos".into(), Tensor::new(&[cb, l, rot / 2], ang.iter().map(|a| a.cos()).collect()).unwrap());
+                ins.insert("sin".into(), Tensor::new(&[cb, l, rot / 2], ang.iter().map(|a| a.sin()).collect()).unwrap());
+                let c = b.input("cos", &[cb, l, rot / 2], DType::F32);
+                let s = b.input("sin", &[cb, l, rot / 2], DType::F32);
+                let (q, k) = if view {
+                    let qkv = rand_input(b, ins, rng, "qkv", &[bn, l, 3 * dm], 1.0);
+                    let v = b.slice(qkv, 2, 2 * dm, dm).unwrap();
+                    b.output("v", v);
+                    (b.slice(qkv, 2, 0, dm).unwrap(), b.slice(qkv, 2, dm, dm).unwrap())
+                } else {
+                    (rand_input(b, ins, rng, "q", &[bn, l, dm], 1.0), rand_input(b, ins, rng, "k", &[bn, l, dm], 1.0))
+                };
+                let cfg = RopeCfg { pairing, n_heads: h, head_dim: d, rot_offset: 0, rot_dims: rot };
+                let (q, k) = (b.rope(q, c, s, cfg).unwrap(), b.rope(k, c, s, cfg).unwrap());
+                b.output("q", q);
+                b.output("k", k);
+            })
+        };
+        let (view, plain) = (build(true), build(false));
+        view.check();
+        for v in variants() {
+            let be = gpu().with_variants(v);
+            let n = |c: &Case| be.compile_exec(&c.graph, &c.weights).unwrap().stats.dispatches;
+            assert_eq!(n(&view), n(&plain) + 1, "{} [{}]: the q and k slices run nothing, v's is a copy", view.name, v.describe());
+        }
     }
 }
 

@@ -15,6 +15,10 @@ struct RopeParams {
     interleaved: u32,
     // cos/sin per batch row ([B, L, rot/2]) rather than shared ([1, L, rot/2])
     batched: u32,
+    // Token row r of x starts at x_offset + r·x_stride (a view read in place); 0 and H·d for a
+    // plain x. y is plain.
+    x_offset: u32,
+    x_stride: u32,
 }
 
 @group(0) @binding(0) var<uniform> P: RopeParams;
@@ -32,7 +36,9 @@ fn rope(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     let off = P.rot_offset; let half = P.half_rot;
     let t = e % d;
     let tok = e / (H * d); // b * L + l
-    let x = X[e];
+    // x's index of e (its partner lies in the same token row, as far from it in x as in y).
+    let xe = P.x_offset + tok * P.x_stride + (e - tok * H * d);
+    let x = X[xe];
     if (t < off || t >= off + 2u * half) { Y[e] = x; return; }
     let tt = t - off;
     var pair: u32;
@@ -50,6 +56,6 @@ fn rope(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     if (P.batched == 0u) { row = tok % L; }
     let c = COS[row * half + pair];
     let s = SIN[row * half + pair];
-    let xp = X[partner];
+    let xp = X[xe + partner - e];
     if (first) { Y[e] = x * c - xp * s; } else { Y[e] = x * c + xp * s; }
 }

@@ -4,8 +4,9 @@
 //! row j of each token; the output head does the same with 2 rows; the denoising loop slices
 //! each step's timestep embedding out of all steps' (`denoise.rs`). The modulate and
 //! gated-residual kernels read their scale, shift and gate operands by (batch, row) strides, and
-//! the broadcast binary reads both operands by a stride per axis, and an RMSNorm reads its x as
-//! rows at one stride (Qwen3.5's q, sliced out of q_proj's [q | gate] per head), so a slice (and
+//! the broadcast binary reads both operands by a stride per axis, and an RMSNorm and a rope read
+//! their x as rows at one stride (Qwen3.5's q, sliced out of q_proj's [q | gate] per head; the
+//! vision tower's q and k, sliced out of one qkv projection), so a slice (and
 //! the reshapes around it) that feeds only those operands needs no copy: the consumer reads the sliced value
 //! at an element offset with its strides. Each such slice costs a dispatch otherwise (6 per DiT
 //! or action-expert block, per step). The Euler step reads its velocity as runs along the first
@@ -56,7 +57,8 @@ impl Views {
     /// Finds them: slices and reshapes of views whose every consumer is a modulate scale/shift
     /// or a gated-residual gate (with the last axis contiguous), a broadcast binary, an Euler
     /// step's velocity (strided along the first axis only), an RMSNorm's x (rows of its group
-    /// at one stride, `rows_of`), or another elided node.
+    /// at one stride, `rows_of`), a rope's x (its token rows at one stride), or another elided
+    /// node.
     pub fn find(g: &Graph) -> Views {
         Self::find_with(g, |_| true)
     }
@@ -109,6 +111,7 @@ impl Views {
                 match node.op {
                     Op::Modulate { .. } => rows_ok && at.iter().all(|&k| k >= 1),
                     Op::RmsNorm { group, .. } => at == [0] && rows_of(s, group).is_some() && norm_reads_view(c),
+                    Op::Rope(_) => at == [0] && s.shape.last().is_some_and(|&row| rows_of(s, row).is_some()),
                     Op::GatedResidual => rows_ok && at == [1],
                     Op::Binary(_) => true,
                     Op::EulerStep { .. } => at == [1] && runs_of(s).is_some(),
@@ -169,12 +172,13 @@ impl Views {
         }
     }
 
-    /// How an RMSNorm over rows of `group` values reads its x, node `i` of shape `shape`: (element
-    /// offset, row stride) of its rows in the root's buffer where elided, else (0, group).
-    pub fn norm_rows(&self, i: usize, group: usize) -> (usize, usize) {
-        match self.elided.get(i).and_then(|s| s.as_ref()).and_then(|s| rows_of(s, group).map(|st| (s.offset, st))) {
+    /// How a kernel that reads node `i` as rows of `len` values (an RMSNorm's x in rows of its
+    /// group, a rope's x in rows of a token) reads it: (element offset, row stride) of its rows
+    /// in the root's buffer where elided, else (0, len).
+    pub fn rows(&self, i: usize, len: usize) -> (usize, usize) {
+        match self.elided.get(i).and_then(|s| s.as_ref()).and_then(|s| rows_of(s, len).map(|st| (s.offset, st))) {
             Some(v) => v,
-            None => (0, group),
+            None => (0, len),
         }
     }
 

@@ -419,7 +419,7 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
         Op::Attention(cfg) => attention::lower(cx, cfg, node, shapes, ins, out),
         Op::Softmax | Op::RmsNorm { .. } | Op::LayerNorm { .. } | Op::Modulate { .. } => norm::lower(cx, node, shapes, ins, out),
         Op::Unary(_) | Op::Glu(_) | Op::Binary(_) | Op::Affine { .. } | Op::GatedResidual => elementwise::lower(cx, node, shapes, ins, out),
-        Op::Rope(cfg) => rope::lower(cx, cfg, shapes, ins, out),
+        Op::Rope(cfg) => rope::lower(cx, node.inputs[0], cfg, shapes, ins, out),
         Op::Gather | Op::Permute { .. } | Op::Slice { .. } | Op::Concat { .. } => copy::lower(cx, node, shapes, ins, out),
         Op::CausalConv1d { silu } => conv1d::lower(cx, node, *silu, shapes, ins, out),
         Op::GatedDeltaRule(cfg) => deltanet::lower(cx, cfg, shapes, ins, out),

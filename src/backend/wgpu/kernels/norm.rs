@@ -25,7 +25,7 @@ kernel_params! {
         rope_half: u32,
         rope_batched: u32,
         /// Row r of x starts at x_offset + r·x_stride: a view read in place (`views.rs`,
-        /// `Views::norm_rows`), else 0 and group.
+        /// `Views::rows`), else 0 and group.
         x_offset: u32,
         x_stride: u32,
     }
@@ -80,7 +80,7 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
         Op::RmsNorm { eps, plus_one, group, affine } => {
             let w = if *affine { ins[1].buf().clone() } else { dummy.clone() };
             let rows = n / group;
-            let (x_offset, x_stride) = cx.views.norm_rows(node.inputs[0], *group);
+            let (x_offset, x_stride) = cx.views.rows(node.inputs[0], *group);
             let plain = (x_offset, x_stride) == (0, *group);
             let mut p = RmsNormParams {
                 rows: u(rows),

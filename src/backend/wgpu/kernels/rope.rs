@@ -18,12 +18,18 @@ kernel_params! {
         half_rot: u32,
         interleaved: u32,
         batched: u32,
+        /// Token row r of x starts at x_offset + r·x_stride: a view read in place (`views.rs`,
+        /// `Views::rows`: the vision tower's q and k in its qkv projection), else 0 and
+        /// n_heads·head_dim. y is plain.
+        x_offset: u32,
+        x_stride: u32,
     }
 }
 
-pub fn lower(cx: &mut LowerCx, cfg: &RopeCfg, shapes: &[&[usize]], ins: &[&Loc], out: &wgpu::Buffer) -> Result<()> {
+pub fn lower(cx: &mut LowerCx, x: usize, cfg: &RopeCfg, shapes: &[&[usize]], ins: &[&Loc], out: &wgpu::Buffer) -> Result<()> {
     let xs = shapes[0];
     let n: usize = xs.iter().product();
+    let (x_offset, x_stride) = cx.views.rows(x, *xs.last().unwrap_or(&1));
     let p = Params::of(&RopeParams {
         n: u(n),
         len: u(xs[1]),
@@ -33,6 +39,8 @@ pub fn lower(cx: &mut LowerCx, cfg: &RopeCfg, shapes: &[&[usize]], ins: &[&Loc],
         half_rot: u(cfg.rot_dims / 2),
         interleaved: (cfg.pairing == RopePairing::Interleaved).into(),
         batched: (shapes[1][0] > 1).into(),
+        x_offset: u(x_offset),
+        x_stride: u(x_stride),
     });
     let binds = vec![(1, ins[0].buf().clone()), (2, ins[1].buf().clone()), (3, ins[2].buf().clone()), (4, out.clone())];
     let groups = cx.grid(n.div_ceil(256));
