@@ -193,6 +193,42 @@ fn q_norm_case(len: usize, heads: usize, hd: usize, copied: bool) -> BenchCase {
     BenchCase { name, flops: 3.0 * n, bytes: 8.0 * n, weights: ws, graph, inputs: ins, gemm: None, cpu_ref: true }
 }
 
+/// The vision tower's q rope at sgwam-2b's width (16 heads of 64, rotate-half over the whole
+/// head) on `len` patch tokens: q sliced out of the qkv projection [len, 3·1024] and read in
+/// place by the rope (`Views::rows`), one dispatch. Without `sliced`, the rope of a plain q.
+fn vision_rope_case(len: usize, heads: usize, hd: usize, sliced: bool) -> BenchCase {
+    let mut rng = Rng::new(16);
+    let ws = WeightStore::new();
+    let mut ins = Tensors::new();
+    let d = heads * hd;
+    let graph = {
+        let mut b = GraphBuilder::new(&ws);
+        let c = input(&mut b, &mut ins, &mut rng, "cos", &[1, len, hd / 2]);
+        let s = input(&mut b, &mut ins, &mut rng, "sin", &[1, len, hd / 2]);
+        let q = if sliced {
+            let qkv = input(&mut b, &mut ins, &mut rng, "qkv", &[1, len, 3 * d]);
+            b.slice(qkv, 2, 0, d).unwrap()
+        } else {
+            input(&mut b, &mut ins, &mut rng, "q", &[1, len, d])
+        };
+        let cfg = RopeCfg { pairing: RopePairing::Half, n_heads: heads, head_dim: hd, rot_offset: 0, rot_dims: hd };
+        let y = b.rope(q, c, s, cfg).unwrap();
+        b.output("y", y);
+        b.finish()
+    };
+    let n = (len * d) as f64;
+    BenchCase {
+        name: if sliced { format!("rope of q in qkv {len}x{heads}x{hd}") } else { format!("rope {len}x{heads}x{hd}") },
+        flops: 3.0 * n,
+        bytes: 8.0 * n,
+        weights: ws,
+        graph,
+        inputs: ins,
+        gemm: None,
+        cpu_ref: true,
+    }
+}
+
 /// The action stream's [state ; action tokens] at sgwam-2b's width (1 + 36 rows of 1024): rebuilt
 /// every denoising step, one dispatch for both parts (`concat_rows4`).
 fn concat_case(tokens: usize, d: usize) -> BenchCase {
@@ -389,6 +425,8 @@ fn cases(quick: bool) -> Vec<BenchCase> {
     v.push(slice_case(256, 6144));
     v.push(q_norm_case(90, 8, 256, false));
     v.push(q_norm_case(90, 8, 256, true));
+    v.push(vision_rope_case(784, 16, 64, false));
+    v.push(vision_rope_case(784, 16, 64, true));
     v.push(concat_case(36, 1024));
     v.push(permute_case(256, 16, 128));
     v.push(conv1d_case(600, 6144));
