@@ -4,7 +4,7 @@
 use crate::harness::*;
 use sgwam::backend::wgpu::Variants;
 use sgwam::graph::*;
-use sgwam::tensor::{DType, Rng, Tensor};
+use sgwam::tensor::{DType, Rng, Tensor, Tensors};
 use sgwam::weights::WeightStore;
 
 fn run(case: Case) {
@@ -630,6 +630,15 @@ fn rms_norm_with_a_fused_glu() {
     }
 }
 
+/// Rope tables `cos` and `sin` [rows, len, half] of random angles (0..100 rad), as graph inputs.
+fn rope_tables(b: &mut GraphBuilder, ins: &mut Tensors, rng: &mut Rng, rows: usize, len: usize, half: usize) -> (Var, Var) {
+    let ang: Vec<f32> = (0..rows * len * half).map(|_| rng.uniform() * 100.0).collect();
+    let shape = [rows, len, half];
+    ins.insert("cos".into(), Tensor::new(&shape, ang.iter().map(|a| a.cos()).collect()).unwrap());
+    ins.insert("sin".into(), Tensor::new(&shape, ang.iter().map(|a| a.sin()).collect()).unwrap());
+    (b.input("cos", &shape, DType::F32), b.input("sin", &shape, DType::F32))
+}
+
 /// A rope folded into the RMSNorm that makes its x (`backend/wgpu/epilogue.rs`): interleaved, as
 /// the LTX DiT's and the action expert's qk-norm → rope, and rotate-half, as Qwen3.5's q/k-norm
 /// → partial rope: a norm over the whole row or per head, several heads, a leading pass-through
@@ -656,12 +665,7 @@ fn rms_norm_with_a_fused_rope() {
         rand_weight(&mut ws, &mut rng, "n.weight", &[group], DType::F32, 0.5);
         let build = |pairing: RopePairing, fused: bool| {
             Case::build(&name, TOL_F32, ws.clone(), |b, ins, rng| {
-                let cb = if batched { bn } else { 1 };
-                let ang: Vec<f32> = (0..cb * l * rot / 2).map(|_| rng.uniform() * 100.0).collect();
-                ins.insert("cos".into(), Tensor::new(&[cb, l, rot / 2], ang.iter().map(|a| a.cos()).collect()).unwrap());
-                ins.insert("sin".into(), Tensor::new(&[cb, l, rot / 2], ang.iter().map(|a| a.sin()).collect()).unwrap());
-                let c = b.input("cos", &[cb, l, rot / 2], DType::F32);
-                let s = b.input("sin", &[cb, l, rot / 2], DType::F32);
+                let (c, s) = rope_tables(b, ins, rng, if batched { bn } else { 1 }, l, rot / 2);
                 let x = rand_input(b, ins, rng, "x", &[bn, l, h * d], 2.0);
                 let w = b.weight("n.weight", &[group]).unwrap();
                 let y = b.rms_norm(x, Some(w), group, 1e-6, plus_one).unwrap();
@@ -686,11 +690,7 @@ fn rms_norm_with_a_fused_rope() {
     }
     // The norm's output also read by the graph: the rope runs on its own.
     let case = Case::build("rms_norm+rope, norm also an output", TOL_F32, WeightStore::new(), |b, ins, rng| {
-        let ang: Vec<f32> = (0..9 * 16).map(|_| rng.uniform() * 100.0).collect();
-        ins.insert("cos".into(), Tensor::new(&[1, 9, 16], ang.iter().map(|a| a.cos()).collect()).unwrap());
-        ins.insert("sin".into(), Tensor::new(&[1, 9, 16], ang.iter().map(|a| a.sin()).collect()).unwrap());
-        let c = b.input("cos", &[1, 9, 16], DType::F32);
-        let s = b.input("sin", &[1, 9, 16], DType::F32);
+        let (c, s) = rope_tables(b, ins, rng, 1, 9, 16);
         let x = rand_input(b, ins, rng, "x", &[1, 9, 64], 2.0);
         let n = b.rms_norm(x, None, 64, 1e-6, false).unwrap();
         let cfg = RopeCfg { pairing: RopePairing::Interleaved, n_heads: 2, head_dim: 32, rot_offset: 0, rot_dims: 32 };
@@ -724,12 +724,7 @@ fn rms_norm_reads_sliced_rows_in_place() {
         let build = |view: bool| {
             Case::build(&name, TOL_F32, ws.clone(), |b, ins, rng| {
                 // The tables first: a rope folds into a norm only where they exist before it.
-                let tables = (rot > 0).then(|| {
-                    let ang: Vec<f32> = (0..l * rot / 2).map(|_| rng.uniform() * 100.0).collect();
-                    ins.insert("cos".into(), Tensor::new(&[1, l, rot / 2], ang.iter().map(|a| a.cos()).collect()).unwrap());
-                    ins.insert("sin".into(), Tensor::new(&[1, l, rot / 2], ang.iter().map(|a| a.sin()).collect()).unwrap());
-                    (b.input("cos", &[1, l, rot / 2], DType::F32), b.input("sin", &[1, l, rot / 2], DType::F32))
-                });
+                let tables = (rot > 0).then(|| rope_tables(b, ins, rng, 1, l, rot / 2));
                 let q = if view {
                     let qg = rand_input(b, ins, rng, "qg", &[bn, l, h, 2 * d], 2.0);
                     let (q0, g0) = if second { (d, 0) } else { (0, d) };
@@ -823,13 +818,7 @@ fn rope_variants() {
         let name = format!("rope {pairing:?} b{bn} l{l} h{h} d{d} off{off} rot{rot} batched{batched}");
         run(Case::build(&name, TOL_F32, WeightStore::new(), |b, ins, rng| {
             let x = rand_input(b, ins, rng, "x", &[bn, l, h * d], 1.0);
-            let cb = if batched { bn } else { 1 };
-            let n = cb * l * rot / 2;
-            let ang: Vec<f32> = (0..n).map(|_| rng.uniform() * 100.0).collect();
-            ins.insert("cos".into(), Tensor::new(&[cb, l, rot / 2], ang.iter().map(|a| a.cos()).collect()).unwrap());
-            ins.insert("sin".into(), Tensor::new(&[cb, l, rot / 2], ang.iter().map(|a| a.sin()).collect()).unwrap());
-            let c = b.input("cos", &[cb, l, rot / 2], DType::F32);
-            let s = b.input("sin", &[cb, l, rot / 2], DType::F32);
+            let (c, s) = rope_tables(b, ins, rng, if batched { bn } else { 1 }, l, rot / 2);
             let cfg = RopeCfg { pairing, n_heads: h, head_dim: d, rot_offset: off, rot_dims: rot };
             let y = b.rope(x, c, s, cfg).unwrap();
             b.output("y", y);
@@ -851,12 +840,7 @@ fn rope_reads_sliced_rows_in_place() {
         let dm = h * d;
         let build = |view: bool| {
             Case::build(&name, TOL_F32, WeightStore::new(), |b, ins, rng| {
-                let cb = if batched { bn } else { 1 };
-                let ang: Vec<f32> = (0..cb * l * rot / 2).map(|_| rng.uniform() * 100.0).collect();
-                ins.insert("cos".into(), Tensor::new(&[cb, l, rot / 2], ang.iter().map(|a| a.cos()).collect()).unwrap());
-                ins.insert("sin".into(), Tensor::new(&[cb, l, rot / 2], ang.iter().map(|a| a.sin()).collect()).unwrap());
-                let c = b.input("cos", &[cb, l, rot / 2], DType::F32);
-                let s = b.input("sin", &[cb, l, rot / 2], DType::F32);
+                let (c, s) = rope_tables(b, ins, rng, if batched { bn } else { 1 }, l, rot / 2);
                 let (q, k) = if view {
                     let qkv = rand_input(b, ins, rng, "qkv", &[bn, l, 3 * dm], 1.0);
                     let v = b.slice(qkv, 2, 2 * dm, dm).unwrap();
