@@ -154,10 +154,18 @@ pub fn output_head(b: &mut GraphBuilder, table: &str, e: Var, x: Var, proj: &str
     let w = b.weight(table, &[2, d])?;
     let e4 = b.reshape(e, &[es[0], es[1], 1, d])?;
     let ss = b.add(e4, w)?;
+    head_of_sum(b, ss, x, proj, out)
+}
+
+/// The output head after its table add: (shift, scale) rows 0 and 1 of `ss` [B, T, 2, d], the
+/// modulated LayerNorm₀ of x, then `proj`.
+fn head_of_sum(b: &mut GraphBuilder, ss: Var, x: Var, proj: &str, out: usize) -> Result<Var> {
+    let s = b.shape(ss).to_vec();
+    let rows = [s[0], s[1], s[3]];
     let shift = b.slice(ss, 2, 0, 1)?;
-    let shift = b.reshape(shift, &[es[0], es[1], d])?;
+    let shift = b.reshape(shift, &rows)?;
     let scale = b.slice(ss, 2, 1, 1)?;
-    let scale = b.reshape(scale, &[es[0], es[1], d])?;
+    let scale = b.reshape(scale, &rows)?;
     let h = b.modulate(x, scale, shift, NormKind::Layer, OUT_NORM_EPS)?;
     b.linear(h, proj, out, true)
 }
@@ -178,12 +186,7 @@ pub fn output_head_of_step(b: &mut GraphBuilder, table: &str, e_steps: Var, step
         b.add(e4, w)
     })?;
     let ss = b.slice(ss, 0, step, 1)?;
-    let shift = b.slice(ss, 2, 0, 1)?;
-    let shift = b.reshape(shift, &[1, 1, d])?;
-    let scale = b.slice(ss, 2, 1, 1)?;
-    let scale = b.reshape(scale, &[1, 1, d])?;
-    let h = b.modulate(x, scale, shift, NormKind::Layer, OUT_NORM_EPS)?;
-    b.linear(h, proj, out, true)
+    head_of_sum(b, ss, x, proj, out)
 }
 
 /// What the first half of a block leaves for the second: self-attention q/k/v (k after
