@@ -197,17 +197,11 @@ impl Views {
 }
 
 /// A strided value as runs along its first axis, (run, stride): every later axis contiguous
-/// (size-1 axes aside), the first one at any stride. None where a later axis is strided.
+/// (size-1 axes aside), the first one at any stride (`rows_of` with a row of all later axes).
+/// None where a later axis is strided.
 fn runs_of(s: &Strided) -> Option<(usize, usize)> {
-    let (&first, rest) = s.shape.split_first()?;
-    let mut run = 1;
-    for (a, &n) in rest.iter().enumerate().rev() {
-        if n != 1 && s.strides[a + 1] != run {
-            return None;
-        }
-        run *= n;
-    }
-    (run > 0).then_some((run, if first == 1 { run } else { s.strides[0] }))
+    let run: usize = s.shape.split_first()?.1.iter().product();
+    (run > 0).then(|| rows_of(s, run)).flatten().map(|stride| (run, stride))
 }
 
 /// The row stride of a strided value seen as rows of `group` contiguous values at one stride (a

@@ -198,7 +198,7 @@ fn concat_rows4(cx: &mut LowerCx, axis: usize, shape: &[usize], shapes: &[&[usiz
     }
     let mut col = 0; // the next part's first column of the output row, in vec4s
     for chunk in parts.chunks(CONCAT_PARTS) {
-        let mut ends = [0u32; 4];
+        let mut ends = [0u32; CONCAT_PARTS];
         let mut binds = vec![(5, out.clone())];
         let mut end = 0;
         // Part 0 at SRC4's binding 4, parts 1..3 at 6..8; a missing part ends where the last does.

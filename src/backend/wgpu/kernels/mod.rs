@@ -224,10 +224,12 @@ impl LowerCx<'_> {
     /// instead of a pack dispatch: a row is a texture row exactly (no padding texels to zero) and
     /// its bytes meet the copy's row alignment. CPU adapters only (the texture kernels).
     pub fn copies_rows(&self, k: usize, width: usize) -> bool {
-        self.variants.textures
-            && self.variants.copies
-            && k == 4 * width
-            && (k * 4).is_multiple_of(wgpu::COPY_BYTES_PER_ROW_ALIGNMENT as usize)
+        Self::rows_copy(self.variants, k, width)
+    }
+
+    /// `copies_rows` on `variants`, for the analyses that run before lowering.
+    fn rows_copy(variants: Variants, k: usize, width: usize) -> bool {
+        variants.textures && variants.copies && k == 4 * width && (k * 4).is_multiple_of(wgpu::COPY_BYTES_PER_ROW_ALIGNMENT as usize)
     }
 
     /// Whether an RMSNorm over `values` f32s in rows of `group` should read a view of x in place
@@ -237,8 +239,7 @@ impl LowerCx<'_> {
     /// buffer read lane by lane (the `rms_norm of q in [q | gate]` bench rows, lavapipe: 0.62–0.86
     /// ms of device time copied, 0.85–1.46 ms in place).
     pub fn norm_reads_views(variants: Variants, group: usize, values: usize) -> bool {
-        let copies = variants.textures && variants.copies && (group * 4).is_multiple_of(wgpu::COPY_BYTES_PER_ROW_ALIGNMENT as usize);
-        !(copies && values >= ROW_COPY_MIN_VALUES)
+        !(Self::rows_copy(variants, group, group / 4) && values >= ROW_COPY_MIN_VALUES)
     }
 
     /// Whether a kernel that can read a buffer of `values` f32s should read a copy of it in a
