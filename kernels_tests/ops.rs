@@ -804,6 +804,10 @@ fn ada_rows_read_in_place_by_modulate_and_gated_residual() {
     }
 }
 
+/// Both pairings at the models' shapes and off them. Every span of whole vec4s (head_dim, offset
+/// and rot (interleaved) or rot/2 multiples of 4) runs `rope_rows4`, any other the value-by-value
+/// rope: heads of 4 to 128 vec4s (lanes per head 4 to 64, several heads a workgroup, a head over
+/// two), a rotated span after and before pass-through dims, batched tables.
 #[test]
 fn rope_variants() {
     // (pairing, batch, len, heads, head_dim, offset, rot dims, batched tables)
@@ -813,16 +817,25 @@ fn rope_variants() {
         (RopePairing::Interleaved, 1, 30, 1, 64, 4, 60, false), // LTX 3D: D % 6 leading dims pass
         (RopePairing::Interleaved, 2, 9, 2, 16, 0, 16, false),  // action 1D
         (RopePairing::Half, 1, 1, 1, 2, 0, 2, false),
+        (RopePairing::Half, 1, 3, 3, 512, 8, 256, false),     // a head over two workgroups
+        (RopePairing::Interleaved, 2, 5, 3, 32, 8, 16, true), // pass-through on both sides
+        (RopePairing::Half, 1, 6, 5, 24, 4, 12, false),       // rot/2 = 6: value by value
+        (RopePairing::Interleaved, 1, 5, 2, 16, 4, 6, false), // rot = 6: value by value
     ];
     for &(pairing, bn, l, h, d, off, rot, batched) in &cases {
         let name = format!("rope {pairing:?} b{bn} l{l} h{h} d{d} off{off} rot{rot} batched{batched}");
-        run(Case::build(&name, TOL_F32, WeightStore::new(), |b, ins, rng| {
+        let case = Case::build(&name, TOL_F32, WeightStore::new(), |b, ins, rng| {
             let x = rand_input(b, ins, rng, "x", &[bn, l, h * d], 1.0);
             let (c, s) = rope_tables(b, ins, rng, if batched { bn } else { 1 }, l, rot / 2);
             let cfg = RopeCfg { pairing, n_heads: h, head_dim: d, rot_offset: off, rot_dims: rot };
             let y = b.rope(x, c, s, cfg).unwrap();
             b.output("y", y);
-        }));
+        });
+        let (_, _, rows) = cpu_adapter_kernels(&case);
+        let pairs = if pairing == RopePairing::Interleaved { rot } else { rot / 2 };
+        let vec4s = [d, off, pairs].iter().all(|v| v % 4 == 0);
+        assert_eq!(kernel_names(&rows), [if vec4s { "rope_rows4" } else { "rope" }], "{name}");
+        run(case);
     }
 }
 
@@ -830,22 +843,28 @@ fn rope_variants() {
 /// `Views::rows`): the vision tower cuts q, k and v out of one qkv projection [B, L, 3·D] and
 /// ropes q and k. Both pairings, batched tables, a batch of 2; v is also an output, so it stays
 /// a copy. Every variant against the reference; the q and k slices run nothing: one dispatch
-/// more than two ropes of plain inputs (v's copy).
+/// more than two ropes of plain inputs (v's copy). `lead` columns before q put the views off
+/// whole vec4s: those ropes run value by value, the others in vec4s (`rope_rows4`).
 #[test]
 fn rope_reads_sliced_rows_in_place() {
-    // (pairing, batch, len, heads, head_dim, rot dims, batched tables)
-    let cases = [(RopePairing::Half, 1, 11, 2, 32, 32, false), (RopePairing::Interleaved, 2, 9, 3, 16, 12, true)];
-    for &(pairing, bn, l, h, d, rot, batched) in &cases {
-        let name = format!("rope of q and k sliced from qkv {pairing:?} b{bn} l{l} h{h} d{d} rot{rot} batched{batched}");
+    // (pairing, batch, len, heads, head_dim, rot dims, batched tables, lead)
+    let cases = [
+        (RopePairing::Half, 1, 11, 2, 32, 32, false, 0),
+        (RopePairing::Interleaved, 2, 9, 3, 16, 12, true, 0),
+        (RopePairing::Interleaved, 2, 9, 3, 16, 16, true, 0),
+        (RopePairing::Half, 1, 7, 2, 32, 32, false, 2),
+    ];
+    for &(pairing, bn, l, h, d, rot, batched, lead) in &cases {
+        let name = format!("rope of q and k sliced from qkv {pairing:?} b{bn} l{l} h{h} d{d} rot{rot} batched{batched} lead{lead}");
         let dm = h * d;
         let build = |view: bool| {
             Case::build(&name, TOL_F32, WeightStore::new(), |b, ins, rng| {
                 let (c, s) = rope_tables(b, ins, rng, if batched { bn } else { 1 }, l, rot / 2);
                 let (q, k) = if view {
-                    let qkv = rand_input(b, ins, rng, "qkv", &[bn, l, 3 * dm], 1.0);
-                    let v = b.slice(qkv, 2, 2 * dm, dm).unwrap();
+                    let qkv = rand_input(b, ins, rng, "qkv", &[bn, l, lead + 3 * dm], 1.0);
+                    let v = b.slice(qkv, 2, lead + 2 * dm, dm).unwrap();
                     b.output("v", v);
-                    (b.slice(qkv, 2, 0, dm).unwrap(), b.slice(qkv, 2, dm, dm).unwrap())
+                    (b.slice(qkv, 2, lead, dm).unwrap(), b.slice(qkv, 2, lead + dm, dm).unwrap())
                 } else {
                     (rand_input(b, ins, rng, "q", &[bn, l, dm], 1.0), rand_input(b, ins, rng, "k", &[bn, l, dm], 1.0))
                 };
@@ -862,6 +881,11 @@ fn rope_reads_sliced_rows_in_place() {
             let n = |c: &Case| be.compile_exec(&c.graph, &c.weights).unwrap().stats.dispatches;
             assert_eq!(n(&view), n(&plain) + 1, "{} [{}]: the q and k slices run nothing, v's is a copy", view.name, v.describe());
         }
+        let (_, _, rows) = cpu_adapter_kernels(&view);
+        let pairs = if pairing == RopePairing::Interleaved { rot } else { rot / 2 };
+        let rope = if pairs % 4 == 0 && lead % 4 == 0 { "rope_rows4" } else { "rope" };
+        let ropes: u64 = rows.iter().filter(|r| r.kernel == rope).map(|r| r.dispatches).sum();
+        assert_eq!(ropes, 2, "{}: q's and k's ropes are {rope}: ran {rows:?}", view.name);
     }
 }
 

@@ -19,6 +19,8 @@ struct RopeParams {
     // plain x. y is plain.
     x_offset: u32,
     x_stride: u32,
+    // rope_rows4: log2 of the lanes per head (a power of two up to 64).
+    lanes_log2: u32,
 }
 
 @group(0) @binding(0) var<uniform> P: RopeParams;
@@ -58,4 +60,51 @@ fn rope(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     let s = SIN[row * half + pair];
     let xp = X[xe + partner - e];
     if (first) { Y[e] = x * c - xp * s; } else { Y[e] = x * c + xp * s; }
+}
+
+// rope in vec4s, with no division per value: a head's vec4s along x (2^lanes_log2 lanes a head,
+// a workgroup over 64 / lanes heads of one token), the heads along y and the token rows along z,
+// so each value's place comes from its workgroup id (llvmpipe has no vector integer division:
+// rope's three per value run lane by lane). The lowering takes it where head_dim, rot_offset,
+// x_offset and x_stride are multiples of 4, so a vec4 never straddles a rotated span's edge, and
+// interleaved, where a vec4 is two pairs, rot too; rotate-half, where a vec4's partner is a
+// whole vec4 and its angles one vec4 of the tables, half_rot. Counted in vec4s: x_offset,
+// x_stride.
+@group(0) @binding(5) var<storage, read> X4: array<vec4<f32>>;
+@group(0) @binding(6) var<storage, read> COS4: array<vec4<f32>>;
+@group(0) @binding(7) var<storage, read> SIN4: array<vec4<f32>>;
+@group(0) @binding(8) var<storage, read_write> Y4: array<vec4<f32>>;
+
+@compute @workgroup_size(64)
+fn rope_rows4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let lanes = 1u << P.lanes_log2;
+    let v = wid.x * lanes + (lid & (lanes - 1u)); // vec4 of the head
+    let h = (wid.y << (6u - P.lanes_log2)) + (lid >> P.lanes_log2);
+    let d4 = P.head_dim >> 2u;
+    if (v >= d4 || h >= P.n_heads) { return; }
+    let tok = wid.z; // b * L + l
+    let o = tok * P.n_heads * d4 + h * d4 + v;
+    let xi = P.x_offset + tok * P.x_stride + h * d4 + v;
+    let x = X4[xi];
+    let t = v << 2u;
+    let off = P.rot_offset; let half = P.half_rot;
+    if (t < off || t >= off + 2u * half) { Y4[o] = x; return; }
+    let tt = t - off;
+    var row = tok;
+    if (P.batched == 0u) { row = tok % P.len; }
+    if (P.interleaved != 0u) {
+        // pairs tt/2 and tt/2 + 1: (x.x, x.y) and (x.z, x.w)
+        let at = row * half + (tt >> 1u);
+        let c = vec2<f32>(COS[at], COS[at + 1u]);
+        let s = vec2<f32>(SIN[at], SIN[at + 1u]);
+        Y4[o] = vec4<f32>(x.x * c.x - x.y * s.x, x.y * c.x + x.x * s.x, x.z * c.y - x.w * s.y, x.w * c.y + x.z * s.y);
+        return;
+    }
+    let base = row * half; // a multiple of 4
+    let first = tt < half;
+    let pair = select(tt - half, tt, first);
+    let c = COS4[(base + pair) >> 2u];
+    let s = SIN4[(base + pair) >> 2u];
+    let h4 = half >> 2u;
+    if (first) { Y4[o] = x * c - X4[xi + h4] * s; } else { Y4[o] = x * c + X4[xi - h4] * s; }
 }

@@ -224,6 +224,8 @@ entries! {
     Binary = Elementwise "binary" elementwise::BinaryParams;
     GatedResidual = Elementwise "gated_residual" elementwise::GatedResidualParams;
     Rope = Rope "rope" rope::RopeParams;
+    /// rope in vec4s, heads and token rows on the grid (no division per value).
+    RopeRows4 = Rope "rope_rows4" rope::RopeParams;
     CopyStrided = Copy "copy_strided" copy::StridedCopyParams;
     /// copy_strided over vec4s (innermost axis contiguous, strides and offsets % 4 == 0).
     CopyStrided4 = Copy "copy_strided4" copy::StridedCopyParams;
