@@ -300,6 +300,72 @@ fn attention_two_segments() {
     attn_case(AttnCase { b: 2, lq: 37, lk: 67, lk2: 37, h: 2, hk: 2, d: 64, causal: false, mask: MaskKind::Keys });
 }
 
+/// An attention reads q, k and v in place where each is a view of whole rows at one stride
+/// (`views.rs`, `Views::rows`): the vision tower's q, k and v cut out of one qkv projection
+/// [B, L, 3·D], at a lead offset on or off whole vec4s, 70 queries (`attn_flash` on the GPU
+/// tiling); and joint attention with GQA and a key mask, whose second segment's k and v are cut
+/// out of one [k | v] projection. Every variant against the CPU reference; no slice runs, except
+/// the k/v slices where the attention may pack K/V into textures (`attention_reads_kv_views`:
+/// the CPU adapters' `attn_tex_sg8`), one copy each.
+#[test]
+fn attention_reads_sliced_qkv_in_place() {
+    use sgwam::backend::wgpu::kernels::LowerCx;
+    // (batch, queries, keys of segment 1 (0: q, k, v from one qkv), heads, kv heads, head_dim, lead)
+    let cases = [(1, 70, 0, 2, 2, 32, 0), (1, 70, 0, 2, 2, 32, 3), (2, 9, 21, 4, 2, 16, 2)];
+    for &(bn, l, l1, h, hk, d, lead) in &cases {
+        let name = format!("attention of sliced q k v b{bn} l{l} l1 {l1} h{h} hk{hk} d{d} lead{lead}");
+        let (dq, dkv) = (h * d, hk * d);
+        let joint = l1 > 0;
+        let build = |view: bool| {
+            Case::build(&name, TOL_F32, WeightStore::new(), |b, ins, rng| {
+                let (q, k, v) = if !view {
+                    let q = rand_input(b, ins, rng, "q", &[bn, l, dq], 1.0);
+                    (q, rand_input(b, ins, rng, "k", &[bn, l, dkv], 1.0), rand_input(b, ins, rng, "v", &[bn, l, dkv], 1.0))
+                } else if !joint {
+                    let qkv = rand_input(b, ins, rng, "qkv", &[bn, l, lead + dq + 2 * dkv], 1.0);
+                    let q = b.slice(qkv, 2, lead, dq).unwrap();
+                    (q, b.slice(qkv, 2, lead + dq, dkv).unwrap(), b.slice(qkv, 2, lead + dq + dkv, dkv).unwrap())
+                } else {
+                    let qx = rand_input(b, ins, rng, "qx", &[bn, l, dq + 8], 1.0);
+                    let kv = rand_input(b, ins, rng, "kv", &[bn, l, lead + 2 * dkv], 1.0);
+                    let q = b.slice(qx, 2, 8, dq).unwrap();
+                    (q, b.slice(kv, 2, lead, dkv).unwrap(), b.slice(kv, 2, lead + dkv, dkv).unwrap())
+                };
+                let cfg = AttnCfg {
+                    n_heads: h,
+                    n_kv_heads: hk,
+                    head_dim: d,
+                    scale: 1.0 / (d as f32).sqrt(),
+                    causal: false,
+                    mask: if joint { MaskKind::Keys } else { MaskKind::None },
+                    two_segments: joint,
+                };
+                let y = if joint {
+                    // Segment 1 (the cached video K/V) plain; the action tokens' k and v second.
+                    let k1 = rand_input(b, ins, rng, "k1", &[bn, l1, dkv], 1.0);
+                    let v1 = rand_input(b, ins, rng, "v1", &[bn, l1, dkv], 1.0);
+                    let keep: Vec<f32> = (0..bn * (l1 + l)).map(|j| if j % 5 == 3 { 0.0 } else { 1.0 }).collect();
+                    ins.insert("mask".into(), Tensor::new(&[bn, l1 + l], keep.iter().map(|&m| (1.0 - m) * -10000.0).collect()).unwrap());
+                    let mask = b.input("mask", &[bn, l1 + l], DType::F32);
+                    b.attention(q, k1, v1, Some((k, v)), Some(mask), cfg).unwrap()
+                } else {
+                    b.attention(q, k, v, None, None, cfg).unwrap()
+                };
+                b.output("y", y);
+            })
+        };
+        let (view, plain) = (build(true), build(false));
+        view.check();
+        let lanes = gpu().gpu.adapter.broadcast_lanes();
+        for v in variants() {
+            let be = gpu().with_variants(v);
+            let n = |c: &Case| be.compile_exec(&c.graph, &c.weights).unwrap().stats.dispatches;
+            let kv_copies = if LowerCx::attention_reads_kv_views(v, lanes, d) { 0 } else { 2 };
+            assert_eq!(n(&view), n(&plain) + kv_copies, "{} [{}]: q read in place, k and v {kv_copies} copies", view.name, v.describe());
+        }
+    }
+}
+
 #[test]
 fn softmax_rows() {
     for &(r, d) in &[(1, 1), (7, 33), (3, 1000), (64, 64)] {

@@ -20,6 +20,18 @@ struct AttentionParams {
     // 0 none, 1 full, 2 keys, 3 head bias, 4 head bias + keys
     mask_kind: u32,
     mask_batched: u32,
+    // Row r of q, k, v (segment 1), k2, v2 starts at offset + r·stride (a view read in place,
+    // `views.rs`); 0 and the row's width for a plain operand. O is plain.
+    q_offset: u32,
+    q_stride: u32,
+    k_offset: u32,
+    k_stride: u32,
+    v_offset: u32,
+    v_stride: u32,
+    k2_offset: u32,
+    k2_stride: u32,
+    v2_offset: u32,
+    v2_stride: u32,
 }
 
 @group(0) @binding(0) var<uniform> P: AttentionParams;
@@ -50,11 +62,14 @@ fn out_at(e: u32, v: f32) -> f32 {
 // private array indexed by a loop counter to memory and gathers from it per lane).
 override ATT_D4: u32 = 64u;
 
-// Offset of key/value row j (over both segments) for batch b, kv head kh.
-fn kv_off(b: u32, j: u32, kh: u32) -> u32 {
-    let L1 = P.l1; let Hkv = P.n_kv_heads; let d = P.head_dim;
-    if (j < L1) { return (b * L1 + j) * Hkv * d + kh * d; }
-    return (b * P.l2 + (j - L1)) * Hkv * d + kh * d;
+// Index of key row j's (over both segments) kv head kh for batch b, in K1/K2 and in V1/V2.
+fn k_off(b: u32, j: u32, kh: u32) -> u32 {
+    if (j < P.l1) { return P.k_offset + (b * P.l1 + j) * P.k_stride + kh * P.head_dim; }
+    return P.k2_offset + (b * P.l2 + (j - P.l1)) * P.k2_stride + kh * P.head_dim;
+}
+fn v_off(b: u32, j: u32, kh: u32) -> u32 {
+    if (j < P.l1) { return P.v_offset + (b * P.l1 + j) * P.v_stride + kh * P.head_dim; }
+    return P.v2_offset + (b * P.l2 + (j - P.l1)) * P.v2_stride + kh * P.head_dim;
 }
 fn k_at(b: u32, j: u32, e: u32) -> f32 {
     if (j < P.l1) { return K1[e]; }
@@ -65,26 +80,27 @@ fn v_at(b: u32, j: u32, e: u32) -> f32 {
     return V2[e];
 }
 
-// Row qo of Q (query i of head h, batch b) and values 4t .. 4t + 3 of it, and of O's same row.
-fn q_off(b: u32, i: u32, h: u32) -> u32 { return (b * P.lq + i) * P.n_heads * P.head_dim + h * P.head_dim; }
+// Row qo of Q and oo of O (query i of head h, batch b), and values 4t .. 4t + 3 of them.
+fn q_off(b: u32, i: u32, h: u32) -> u32 { return P.q_offset + (b * P.lq + i) * P.q_stride + h * P.head_dim; }
+fn o_off(b: u32, i: u32, h: u32) -> u32 { return (b * P.lq + i) * P.n_heads * P.head_dim + h * P.head_dim; }
 fn q4(qo: u32, t: u32) -> vec4<f32> {
     let e = qo + 4u * t;
     return vec4<f32>(Q[e], Q[e + 1u], Q[e + 2u], Q[e + 3u]);
 }
-fn store_o4(qo: u32, t: u32, o: vec4<f32>) {
-    let e = qo + 4u * t;
+fn store_o4(oo: u32, t: u32, o: vec4<f32>) {
+    let e = oo + 4u * t;
     O[e] = out_at(e, o.x); O[e + 1u] = out_at(e + 1u, o.y); O[e + 2u] = out_at(e + 2u, o.z); O[e + 3u] = out_at(e + 3u, o.w);
 }
 
 // The query an invocation of the per-query kernels takes: workgroup (x, y) holds `per`
 // consecutive queries of (batch, head) y, with i clamped to the last query (the padding
-// invocations compute it again and store nothing); kh its kv head, qo its row of Q and O.
-struct QueryAt { b: u32, h: u32, i: u32, kh: u32, qo: u32 }
+// invocations compute it again and store nothing); kh its kv head, qo its row of Q, oo of O.
+struct QueryAt { b: u32, h: u32, i: u32, kh: u32, qo: u32, oo: u32 }
 fn query_at(wid: vec3<u32>, lid: u32, per: u32) -> QueryAt {
     let h = wid.y % P.n_heads;
     let b = wid.y / P.n_heads;
     let i = min(wid.x * per + lid, P.lq - 1u);
-    return QueryAt(b, h, i, h / (P.n_heads / P.n_kv_heads), q_off(b, i, h));
+    return QueryAt(b, h, i, h / (P.n_heads / P.n_kv_heads), q_off(b, i, h), o_off(b, i, h));
 }
 
 // Additive bias of (query i, key j) for head h, NEG when the key is not visible.
@@ -138,6 +154,7 @@ fn attn_wg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: 
     let b = flat / (Lq * H);
     let kh = h / (H / Hkv);
     let qo = q_off(b, i, h);
+    let oo = o_off(b, i, h);
     for (var t = lid; t < d; t = t + 64u) { QS[t] = Q[qo + t] * scale; }
     workgroupBarrier();
     var m = NEG;
@@ -150,7 +167,7 @@ fn attn_wg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: 
         if (j < je) {
             let bj = bias(b, h, i, j);
             if (bj > NEG) {
-                let ko = kv_off(b, j, kh);
+                let ko = k_off(b, j, kh);
                 var dot = 0.0;
                 for (var t = 0u; t < d; t = t + 1u) { dot = dot + QS[t] * k_at(b, j, ko + t); }
                 s = dot + bj;
@@ -170,7 +187,7 @@ fn attn_wg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: 
         for (var jj = 0u; jj < nj; jj = jj + 1u) {
             let pj = PS[jj];
             if (pj != 0.0) {
-                let vo = kv_off(b, j0 + jj, kh);
+                let vo = v_off(b, j0 + jj, kh);
                 for (var u = 0u; u < 4u; u = u + 1u) {
                     let t = lid + 64u * u;
                     if (t < d) { acc[u] = acc[u] + pj * v_at(b, j0 + jj, vo + t); }
@@ -184,7 +201,7 @@ fn attn_wg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: 
     if (l > 0.0) { inv = 1.0 / l; }
     for (var u = 0u; u < 4u; u = u + 1u) {
         let t = lid + 64u * u;
-        if (t < d) { O[qo + t] = out_at(qo + t, acc[u] * inv); }
+        if (t < d) { O[oo + t] = out_at(oo + t, acc[u] * inv); }
     }
 }
 
@@ -204,7 +221,7 @@ fn attn_flash(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_i
     let d4 = ATT_D4;
     let bk = ATT_BK;
     let qa = query_at(wid, lid, 64u);
-    let b = qa.b; let h = qa.h; let i = qa.i; let kh = qa.kh; let qo = qa.qo;
+    let b = qa.b; let h = qa.h; let i = qa.i; let kh = qa.kh; let qo = qa.qo; let oo = qa.oo;
     var q: array<vec4<f32>, 32>;
     var acc: array<vec4<f32>, 32>;
     for (var t = 0u; t < d4; t = t + 1u) {
@@ -221,9 +238,10 @@ fn attn_flash(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_i
             var kv = vec4<f32>(0.0);
             var vv = vec4<f32>(0.0);
             if (j < je) {
-                let e = kv_off(b, j, kh) + 4u * (f % d4);
+                let e = k_off(b, j, kh) + 4u * (f % d4);
+                let ev = v_off(b, j, kh) + 4u * (f % d4);
                 kv = vec4<f32>(k_at(b, j, e), k_at(b, j, e + 1u), k_at(b, j, e + 2u), k_at(b, j, e + 3u));
-                vv = vec4<f32>(v_at(b, j, e), v_at(b, j, e + 1u), v_at(b, j, e + 2u), v_at(b, j, e + 3u));
+                vv = vec4<f32>(v_at(b, j, ev), v_at(b, j, ev + 1u), v_at(b, j, ev + 2u), v_at(b, j, ev + 3u));
             }
             KT[f] = kv;
             VT[f] = vv;
@@ -259,7 +277,7 @@ fn attn_flash(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_i
     }
     let inv = select(0.0, 1.0 / l, l > 0.0);
     if (wid.x * 64u + lid < Lq) {
-        for (var t = 0u; t < d4; t = t + 1u) { store_o4(qo, t, acc[t] * inv); }
+        for (var t = 0u; t < d4; t = t + 1u) { store_o4(oo, t, acc[t] * inv); }
     }
 }
 
@@ -272,7 +290,7 @@ fn attn_row(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_ind
     let Lq = P.lq; let H = P.n_heads; let Hkv = P.n_kv_heads; let d = P.head_dim;
     let scale = P.scale;
     let qa = query_at(wid, lid, 64u);
-    let b = qa.b; let h = qa.h; let i = qa.i; let kh = qa.kh; let qo = qa.qo;
+    let b = qa.b; let h = qa.h; let i = qa.i; let kh = qa.kh; let qo = qa.qo; let oo = qa.oo;
     var q: array<f32, 256>;
     var acc: array<f32, 256>;
     for (var t = 0u; t < d; t = t + 1u) { q[t] = Q[qo + t] * scale; acc[t] = 0.0; }
@@ -280,7 +298,8 @@ fn attn_row(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_ind
     var l = 0.0;
     let je = key_end(min(wid.x * 64u + 63u, Lq - 1u));
     for (var j = 0u; j < je; j = j + 1u) {
-        let ko = kv_off(b, j, kh);
+        let ko = k_off(b, j, kh);
+        let vo = v_off(b, j, kh);
         var dot = 0.0;
         for (var t = 0u; t < d; t = t + 1u) { dot = dot + q[t] * k_at(b, j, ko + t); }
         let bj = bias(b, h, i, j);
@@ -290,12 +309,12 @@ fn attn_row(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_ind
         let corr = select(0.0, exp(m - mn), m > NEG);
         let p = select(0.0, exp(s - mn), visible);
         l = l * corr + p;
-        for (var t = 0u; t < d; t = t + 1u) { acc[t] = acc[t] * corr + p * v_at(b, j, ko + t); }
+        for (var t = 0u; t < d; t = t + 1u) { acc[t] = acc[t] * corr + p * v_at(b, j, vo + t); }
         m = mn;
     }
     let inv = select(0.0, 1.0 / l, l > 0.0);
     if (wid.x * 64u + lid < Lq) {
-        for (var t = 0u; t < d; t = t + 1u) { O[qo + t] = out_at(qo + t, acc[t] * inv); }
+        for (var t = 0u; t < d; t = t + 1u) { O[oo + t] = out_at(oo + t, acc[t] * inv); }
     }
 }
 
@@ -309,7 +328,7 @@ fn attn_row4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
     let scale = P.scale;
     let d4 = ATT_D4;
     let qa = query_at(wid, lid, 64u);
-    let b = qa.b; let h = qa.h; let i = qa.i; let kh = qa.kh; let qo = qa.qo;
+    let b = qa.b; let h = qa.h; let i = qa.i; let kh = qa.kh; let qo = qa.qo; let oo = qa.oo;
     var q: array<vec4<f32>, 64>;
     var acc: array<vec4<f32>, 64>;
     for (var t = 0u; t < d4; t = t + 1u) {
@@ -320,7 +339,8 @@ fn attn_row4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
     var l = 0.0;
     let je = key_end(min(wid.x * 64u + 63u, Lq - 1u));
     for (var j = 0u; j < je; j = j + 1u) {
-        let ko = kv_off(b, j, kh);
+        let ko = k_off(b, j, kh);
+        let vo = v_off(b, j, kh);
         var dot4 = vec4<f32>(0.0);
         for (var t = 0u; t < d4; t = t + 1u) {
             let e = ko + 4u * t;
@@ -334,13 +354,13 @@ fn attn_row4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_in
         let p = select(0.0, exp(s - mn), visible);
         l = l * corr + p;
         for (var t = 0u; t < d4; t = t + 1u) {
-            let e = ko + 4u * t;
+            let e = vo + 4u * t;
             acc[t] = acc[t] * corr + p * vec4<f32>(v_at(b, j, e), v_at(b, j, e + 1u), v_at(b, j, e + 2u), v_at(b, j, e + 3u));
         }
         m = mn;
     }
     let inv = select(0.0, 1.0 / l, l > 0.0);
     if (wid.x * 64u + lid < Lq) {
-        for (var t = 0u; t < d4; t = t + 1u) { store_o4(qo, t, acc[t] * inv); }
+        for (var t = 0u; t < d4; t = t + 1u) { store_o4(oo, t, acc[t] * inv); }
     }
 }

@@ -26,7 +26,7 @@ fn attn_tex_sg8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
     let scale = P.scale;
     let Lt = P.l1 + P.l2;
     let qa = query_at(wid, lid, LANES);
-    let b = qa.b; let h = qa.h; let i = qa.i; let kh = qa.kh; let qo = qa.qo;
+    let b = qa.b; let h = qa.h; let i = qa.i; let kh = qa.kh; let qo = qa.qo; let oo = qa.oo;
     let c0 = i32(kh * ATT_D4);
 
     // Head dims 4t .. 4t + 3 of the scaled query in qv{t}, of the output's running sum in av{t}.
@@ -2996,69 +2996,69 @@ fn attn_tex_sg8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
     }
     let inv = select(0.0, 1.0 / l, l > 0.0);
     if (wid.x * LANES + lid < Lq) {
-        if (ATT_D4 > 0u) { store_o4(qo, 0u, av0 * inv); }
-        if (ATT_D4 > 1u) { store_o4(qo, 1u, av1 * inv); }
-        if (ATT_D4 > 2u) { store_o4(qo, 2u, av2 * inv); }
-        if (ATT_D4 > 3u) { store_o4(qo, 3u, av3 * inv); }
-        if (ATT_D4 > 4u) { store_o4(qo, 4u, av4 * inv); }
-        if (ATT_D4 > 5u) { store_o4(qo, 5u, av5 * inv); }
-        if (ATT_D4 > 6u) { store_o4(qo, 6u, av6 * inv); }
-        if (ATT_D4 > 7u) { store_o4(qo, 7u, av7 * inv); }
-        if (ATT_D4 > 8u) { store_o4(qo, 8u, av8 * inv); }
-        if (ATT_D4 > 9u) { store_o4(qo, 9u, av9 * inv); }
-        if (ATT_D4 > 10u) { store_o4(qo, 10u, av10 * inv); }
-        if (ATT_D4 > 11u) { store_o4(qo, 11u, av11 * inv); }
-        if (ATT_D4 > 12u) { store_o4(qo, 12u, av12 * inv); }
-        if (ATT_D4 > 13u) { store_o4(qo, 13u, av13 * inv); }
-        if (ATT_D4 > 14u) { store_o4(qo, 14u, av14 * inv); }
-        if (ATT_D4 > 15u) { store_o4(qo, 15u, av15 * inv); }
-        if (ATT_D4 > 16u) { store_o4(qo, 16u, av16 * inv); }
-        if (ATT_D4 > 17u) { store_o4(qo, 17u, av17 * inv); }
-        if (ATT_D4 > 18u) { store_o4(qo, 18u, av18 * inv); }
-        if (ATT_D4 > 19u) { store_o4(qo, 19u, av19 * inv); }
-        if (ATT_D4 > 20u) { store_o4(qo, 20u, av20 * inv); }
-        if (ATT_D4 > 21u) { store_o4(qo, 21u, av21 * inv); }
-        if (ATT_D4 > 22u) { store_o4(qo, 22u, av22 * inv); }
-        if (ATT_D4 > 23u) { store_o4(qo, 23u, av23 * inv); }
-        if (ATT_D4 > 24u) { store_o4(qo, 24u, av24 * inv); }
-        if (ATT_D4 > 25u) { store_o4(qo, 25u, av25 * inv); }
-        if (ATT_D4 > 26u) { store_o4(qo, 26u, av26 * inv); }
-        if (ATT_D4 > 27u) { store_o4(qo, 27u, av27 * inv); }
-        if (ATT_D4 > 28u) { store_o4(qo, 28u, av28 * inv); }
-        if (ATT_D4 > 29u) { store_o4(qo, 29u, av29 * inv); }
-        if (ATT_D4 > 30u) { store_o4(qo, 30u, av30 * inv); }
-        if (ATT_D4 > 31u) { store_o4(qo, 31u, av31 * inv); }
-        if (ATT_D4 > 32u) { store_o4(qo, 32u, av32 * inv); }
-        if (ATT_D4 > 33u) { store_o4(qo, 33u, av33 * inv); }
-        if (ATT_D4 > 34u) { store_o4(qo, 34u, av34 * inv); }
-        if (ATT_D4 > 35u) { store_o4(qo, 35u, av35 * inv); }
-        if (ATT_D4 > 36u) { store_o4(qo, 36u, av36 * inv); }
-        if (ATT_D4 > 37u) { store_o4(qo, 37u, av37 * inv); }
-        if (ATT_D4 > 38u) { store_o4(qo, 38u, av38 * inv); }
-        if (ATT_D4 > 39u) { store_o4(qo, 39u, av39 * inv); }
-        if (ATT_D4 > 40u) { store_o4(qo, 40u, av40 * inv); }
-        if (ATT_D4 > 41u) { store_o4(qo, 41u, av41 * inv); }
-        if (ATT_D4 > 42u) { store_o4(qo, 42u, av42 * inv); }
-        if (ATT_D4 > 43u) { store_o4(qo, 43u, av43 * inv); }
-        if (ATT_D4 > 44u) { store_o4(qo, 44u, av44 * inv); }
-        if (ATT_D4 > 45u) { store_o4(qo, 45u, av45 * inv); }
-        if (ATT_D4 > 46u) { store_o4(qo, 46u, av46 * inv); }
-        if (ATT_D4 > 47u) { store_o4(qo, 47u, av47 * inv); }
-        if (ATT_D4 > 48u) { store_o4(qo, 48u, av48 * inv); }
-        if (ATT_D4 > 49u) { store_o4(qo, 49u, av49 * inv); }
-        if (ATT_D4 > 50u) { store_o4(qo, 50u, av50 * inv); }
-        if (ATT_D4 > 51u) { store_o4(qo, 51u, av51 * inv); }
-        if (ATT_D4 > 52u) { store_o4(qo, 52u, av52 * inv); }
-        if (ATT_D4 > 53u) { store_o4(qo, 53u, av53 * inv); }
-        if (ATT_D4 > 54u) { store_o4(qo, 54u, av54 * inv); }
-        if (ATT_D4 > 55u) { store_o4(qo, 55u, av55 * inv); }
-        if (ATT_D4 > 56u) { store_o4(qo, 56u, av56 * inv); }
-        if (ATT_D4 > 57u) { store_o4(qo, 57u, av57 * inv); }
-        if (ATT_D4 > 58u) { store_o4(qo, 58u, av58 * inv); }
-        if (ATT_D4 > 59u) { store_o4(qo, 59u, av59 * inv); }
-        if (ATT_D4 > 60u) { store_o4(qo, 60u, av60 * inv); }
-        if (ATT_D4 > 61u) { store_o4(qo, 61u, av61 * inv); }
-        if (ATT_D4 > 62u) { store_o4(qo, 62u, av62 * inv); }
-        if (ATT_D4 > 63u) { store_o4(qo, 63u, av63 * inv); }
+        if (ATT_D4 > 0u) { store_o4(oo, 0u, av0 * inv); }
+        if (ATT_D4 > 1u) { store_o4(oo, 1u, av1 * inv); }
+        if (ATT_D4 > 2u) { store_o4(oo, 2u, av2 * inv); }
+        if (ATT_D4 > 3u) { store_o4(oo, 3u, av3 * inv); }
+        if (ATT_D4 > 4u) { store_o4(oo, 4u, av4 * inv); }
+        if (ATT_D4 > 5u) { store_o4(oo, 5u, av5 * inv); }
+        if (ATT_D4 > 6u) { store_o4(oo, 6u, av6 * inv); }
+        if (ATT_D4 > 7u) { store_o4(oo, 7u, av7 * inv); }
+        if (ATT_D4 > 8u) { store_o4(oo, 8u, av8 * inv); }
+        if (ATT_D4 > 9u) { store_o4(oo, 9u, av9 * inv); }
+        if (ATT_D4 > 10u) { store_o4(oo, 10u, av10 * inv); }
+        if (ATT_D4 > 11u) { store_o4(oo, 11u, av11 * inv); }
+        if (ATT_D4 > 12u) { store_o4(oo, 12u, av12 * inv); }
+        if (ATT_D4 > 13u) { store_o4(oo, 13u, av13 * inv); }
+        if (ATT_D4 > 14u) { store_o4(oo, 14u, av14 * inv); }
+        if (ATT_D4 > 15u) { store_o4(oo, 15u, av15 * inv); }
+        if (ATT_D4 > 16u) { store_o4(oo, 16u, av16 * inv); }
+        if (ATT_D4 > 17u) { store_o4(oo, 17u, av17 * inv); }
+        if (ATT_D4 > 18u) { store_o4(oo, 18u, av18 * inv); }
+        if (ATT_D4 > 19u) { store_o4(oo, 19u, av19 * inv); }
+        if (ATT_D4 > 20u) { store_o4(oo, 20u, av20 * inv); }
+        if (ATT_D4 > 21u) { store_o4(oo, 21u, av21 * inv); }
+        if (ATT_D4 > 22u) { store_o4(oo, 22u, av22 * inv); }
+        if (ATT_D4 > 23u) { store_o4(oo, 23u, av23 * inv); }
+        if (ATT_D4 > 24u) { store_o4(oo, 24u, av24 * inv); }
+        if (ATT_D4 > 25u) { store_o4(oo, 25u, av25 * inv); }
+        if (ATT_D4 > 26u) { store_o4(oo, 26u, av26 * inv); }
+        if (ATT_D4 > 27u) { store_o4(oo, 27u, av27 * inv); }
+        if (ATT_D4 > 28u) { store_o4(oo, 28u, av28 * inv); }
+        if (ATT_D4 > 29u) { store_o4(oo, 29u, av29 * inv); }
+        if (ATT_D4 > 30u) { store_o4(oo, 30u, av30 * inv); }
+        if (ATT_D4 > 31u) { store_o4(oo, 31u, av31 * inv); }
+        if (ATT_D4 > 32u) { store_o4(oo, 32u, av32 * inv); }
+        if (ATT_D4 > 33u) { store_o4(oo, 33u, av33 * inv); }
+        if (ATT_D4 > 34u) { store_o4(oo, 34u, av34 * inv); }
+        if (ATT_D4 > 35u) { store_o4(oo, 35u, av35 * inv); }
+        if (ATT_D4 > 36u) { store_o4(oo, 36u, av36 * inv); }
+        if (ATT_D4 > 37u) { store_o4(oo, 37u, av37 * inv); }
+        if (ATT_D4 > 38u) { store_o4(oo, 38u, av38 * inv); }
+        if (ATT_D4 > 39u) { store_o4(oo, 39u, av39 * inv); }
+        if (ATT_D4 > 40u) { store_o4(oo, 40u, av40 * inv); }
+        if (ATT_D4 > 41u) { store_o4(oo, 41u, av41 * inv); }
+        if (ATT_D4 > 42u) { store_o4(oo, 42u, av42 * inv); }
+        if (ATT_D4 > 43u) { store_o4(oo, 43u, av43 * inv); }
+        if (ATT_D4 > 44u) { store_o4(oo, 44u, av44 * inv); }
+        if (ATT_D4 > 45u) { store_o4(oo, 45u, av45 * inv); }
+        if (ATT_D4 > 46u) { store_o4(oo, 46u, av46 * inv); }
+        if (ATT_D4 > 47u) { store_o4(oo, 47u, av47 * inv); }
+        if (ATT_D4 > 48u) { store_o4(oo, 48u, av48 * inv); }
+        if (ATT_D4 > 49u) { store_o4(oo, 49u, av49 * inv); }
+        if (ATT_D4 > 50u) { store_o4(oo, 50u, av50 * inv); }
+        if (ATT_D4 > 51u) { store_o4(oo, 51u, av51 * inv); }
+        if (ATT_D4 > 52u) { store_o4(oo, 52u, av52 * inv); }
+        if (ATT_D4 > 53u) { store_o4(oo, 53u, av53 * inv); }
+        if (ATT_D4 > 54u) { store_o4(oo, 54u, av54 * inv); }
+        if (ATT_D4 > 55u) { store_o4(oo, 55u, av55 * inv); }
+        if (ATT_D4 > 56u) { store_o4(oo, 56u, av56 * inv); }
+        if (ATT_D4 > 57u) { store_o4(oo, 57u, av57 * inv); }
+        if (ATT_D4 > 58u) { store_o4(oo, 58u, av58 * inv); }
+        if (ATT_D4 > 59u) { store_o4(oo, 59u, av59 * inv); }
+        if (ATT_D4 > 60u) { store_o4(oo, 60u, av60 * inv); }
+        if (ATT_D4 > 61u) { store_o4(oo, 61u, av61 * inv); }
+        if (ATT_D4 > 62u) { store_o4(oo, 62u, av62 * inv); }
+        if (ATT_D4 > 63u) { store_o4(oo, 63u, av63 * inv); }
     }
 }

@@ -49,7 +49,7 @@ fn attn_tex_sg8(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
     let scale = P.scale;
     let Lt = P.l1 + P.l2;
     let qa = query_at(wid, lid, LANES);
-    let b = qa.b; let h = qa.h; let i = qa.i; let kh = qa.kh; let qo = qa.qo;
+    let b = qa.b; let h = qa.h; let i = qa.i; let kh = qa.kh; let qo = qa.qo; let oo = qa.oo;
     let c0 = i32(kh * ATT_D4);
 """
 
@@ -136,7 +136,7 @@ def kernel():
     p("    let inv = select(0.0, 1.0 / l, l > 0.0);")
     p("    if (wid.x * LANES + lid < Lq) {")
     for t in range(MAX_D4):
-        p(f"        {guard(t)} {{ store_o4(qo, {t}u, av{t} * inv); }}")
+        p(f"        {guard(t)} {{ store_o4(oo, {t}u, av{t} * inv); }}")
     p("    }")
     p("}")
     return "\n".join(o) + "\n"

@@ -170,8 +170,10 @@ impl WgpuExec {
         let g = pruned.as_ref().unwrap_or(g);
         let gpu = &be.gpu;
         let external = external_inputs(g, opts)?;
-        let views = Views::find_with(g, |c| match g.nodes[c].op {
-            Op::RmsNorm { group, .. } => LowerCx::norm_reads_views(be.variants, group, g.nodes[c].shape.iter().product()),
+        let lanes = be.gpu.adapter.broadcast_lanes();
+        let views = Views::find_with(g, |c, _| match &g.nodes[c].op {
+            Op::RmsNorm { group, .. } => LowerCx::norm_reads_views(be.variants, *group, g.nodes[c].shape.iter().product()),
+            Op::Attention(cfg) => LowerCx::attention_reads_kv_views(be.variants, lanes, cfg.head_dim),
             _ => true,
         });
         let epilogues = Epilogues::find(g, |i| views.is_elided(i));

@@ -60,12 +60,13 @@ impl Views {
     /// at one stride, `rows_of`), a rope's x (its token rows at one stride), or another elided
     /// node.
     pub fn find(g: &Graph) -> Views {
-        Self::find_with(g, |_| true)
+        Self::find_with(g, |_, _| true)
     }
 
-    /// As `find`, with RMSNorm `c` reading its x in place only where `norm_reads_view(c)` (the
-    /// adapter's choice: `kernels::norm_reads_views`).
-    pub fn find_with(g: &Graph, norm_reads_view: impl Fn(usize) -> bool) -> Views {
+    /// As `find`, with an RMSNorm's x and an attention's k and v (operand `k` of consumer `c`)
+    /// read in place only where `reads_view(c, k)` (the adapter's choice:
+    /// `LowerCx::norm_reads_views`, `LowerCx::attention_reads_kv_views`).
+    pub fn find_with(g: &Graph, reads_view: impl Fn(usize, usize) -> bool) -> Views {
         let n = g.nodes.len();
         // Strided form of every slice / reshape reachable from a buffer value.
         let mut strided: Vec<Option<Strided>> = vec![None; n];
@@ -110,7 +111,13 @@ impl Views {
                 let at: Vec<usize> = (0..node.inputs.len()).filter(|&k| node.inputs[k] == i).collect();
                 match node.op {
                     Op::Modulate { .. } => rows_ok && at.iter().all(|&k| k >= 1),
-                    Op::RmsNorm { group, .. } => at == [0] && rows_of(s, group).is_some() && norm_reads_view(c),
+                    Op::RmsNorm { group, .. } => at == [0] && rows_of(s, group).is_some() && reads_view(c, 0),
+                    // q, k and v (both segments) as rows of heads at one stride; not the masks.
+                    Op::Attention(cfg) => {
+                        let kv = if cfg.two_segments { 4 } else { 2 };
+                        let row = |k: usize| if k == 0 { cfg.n_heads * cfg.head_dim } else { cfg.n_kv_heads * cfg.head_dim };
+                        at.iter().all(|&k| k <= kv && rows_of(s, row(k)).is_some() && (k == 0 || reads_view(c, k)))
+                    }
                     Op::Rope(_) => at == [0] && s.shape.last().is_some_and(|&row| rows_of(s, row).is_some()),
                     Op::GatedResidual => rows_ok && at == [1],
                     Op::Binary(_) => true,

@@ -23,6 +23,18 @@ kernel_params! {
         causal: u32,
         mask_kind: u32,
         mask_batched: u32,
+        /// Row r of q, k and v (segment 1), k2 and v2 starts at offset + r·stride: a view read
+        /// in place (`views.rs`, `Views::rows`), else 0 and the row's width. O is plain.
+        q_offset: u32,
+        q_stride: u32,
+        k_offset: u32,
+        k_stride: u32,
+        v_offset: u32,
+        v_stride: u32,
+        k2_offset: u32,
+        k2_stride: u32,
+        v2_offset: u32,
+        v2_stride: u32,
     }
 }
 
@@ -45,6 +57,12 @@ pub fn lower(cx: &mut LowerCx, cfg: &AttnCfg, node: &Node, shapes: &[&[usize]], 
         MaskKind::HeadBiasKeys => (ins[mi].buf().clone(), 4, shapes[mi][0] > 1),
     };
     let kmask = if cfg.mask == MaskKind::HeadBiasKeys { ins[mi + 1].buf().clone() } else { cx.dummy.clone() };
+    // Each operand's rows where it is a view read in place (q [B, Lq, H·d], k and v [B, L, Hkv·d]).
+    let kv_row = cfg.n_kv_heads * cfg.head_dim;
+    let row_of = |at: usize, row: usize| if at < node.inputs.len() { cx.views.rows(node.inputs[at], row) } else { (0, row) };
+    let (q, k, v) = (row_of(0, cfg.n_heads * cfg.head_dim), row_of(1, kv_row), row_of(2, kv_row));
+    let (k2_, v2_) = if cfg.two_segments { (row_of(3, kv_row), row_of(4, kv_row)) } else { ((0, kv_row), (0, kv_row)) };
+    let kv_plain = [k, v, k2_, v2_].iter().all(|&r| r == (0, kv_row));
     let params = Params::of(&AttentionParams {
         batch: u(b),
         lq: u(lq),
@@ -57,6 +75,16 @@ pub fn lower(cx: &mut LowerCx, cfg: &AttnCfg, node: &Node, shapes: &[&[usize]], 
         causal: cfg.causal.into(),
         mask_kind: kind,
         mask_batched: batched.into(),
+        q_offset: u(q.0),
+        q_stride: u(q.1),
+        k_offset: u(k.0),
+        k_stride: u(k.1),
+        v_offset: u(v.0),
+        v_stride: u(v.1),
+        k2_offset: u(k2_.0),
+        k2_stride: u(k2_.1),
+        v2_offset: u(v2_.0),
+        v2_stride: u(v2_.1),
     });
     let binds = vec![
         (1, ins[0].buf().clone()),
@@ -85,7 +113,9 @@ pub fn lower(cx: &mut LowerCx, cfg: &AttnCfg, node: &Node, shapes: &[&[usize]], 
     // LANES = `cpu_lanes` (8, or 16 with llvmpipe's 512-bit vectors); its only loop is over
     // blocks of LANES keys (shaders/gen/attention_cpu.py).
     let iters_tex = |lanes: u32| lt.div_ceil(lanes as u64) + 64;
-    let tex = cx.variants.textures && cfg.head_dim.is_multiple_of(4);
+    // The textures are packed from plain K/V rows (`views.rs` leaves K/V copies where this
+    // kernel may run: `LowerCx::attention_reads_kv_views`).
+    let tex = cx.variants.textures && cfg.head_dim.is_multiple_of(4) && kv_plain;
     if let Some(lanes) = cx.cpu_lanes().filter(|&n| tex && cx.fits_loop_budget(iters_tex(n))) {
         if let Some(views) = pack_kv_textures(cx, cfg, node, b, l1, l2, ins)? {
             if b * cfg.n_heads > cx.max_groups as usize {

@@ -242,6 +242,16 @@ impl LowerCx<'_> {
         !(Self::rows_copy(variants, group, group / 4) && values >= ROW_COPY_MIN_VALUES)
     }
 
+    /// Whether an attention of `head_dim` should read views of k and v in place (`views.rs`) on
+    /// these variants and an adapter with subgroups of `broadcast_lanes`
+    /// (`AdapterSummary::broadcast_lanes`). Not where it may take `attn_tex_sg8` (CPU adapters),
+    /// which packs plain K/V rows into textures: there the slice's copy and the texture kernel
+    /// beat the buffer kernels a view would need.
+    pub fn attention_reads_kv_views(variants: Variants, broadcast_lanes: Option<u32>, head_dim: usize) -> bool {
+        let tex = variants.textures && variants.tiling == super::variants::Tiling::Cpu && variants.subgroups;
+        !(tex && broadcast_lanes.is_some() && head_dim.is_multiple_of(4))
+    }
+
     /// Whether a kernel that can read a buffer of `values` f32s should read a copy of it in a
     /// texture instead, where it need not (the row kernels): the copy ends the compute pass, and
     /// a pass costs lavapipe ~30 µs, what the lane-by-lane loads of ~16K values cost. Packs that
