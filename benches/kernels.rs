@@ -427,6 +427,8 @@ fn cases(quick: bool) -> Vec<BenchCase> {
     v.push(q_norm_case(90, 8, 256, true));
     v.push(vision_rope_case(784, 16, 64, false));
     v.push(vision_rope_case(784, 16, 64, true));
+    // The tiny preset's vision heads (2 of 16): few heads to a token row.
+    v.push(vision_rope_case(3136, 2, 16, false));
     v.push(concat_case(36, 1024));
     v.push(permute_case(256, 16, 128));
     v.push(conv1d_case(600, 6144));

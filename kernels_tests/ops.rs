@@ -872,8 +872,8 @@ fn ada_rows_read_in_place_by_modulate_and_gated_residual() {
 
 /// Both pairings at the models' shapes and off them. Every span of whole vec4s (head_dim, offset
 /// and rot (interleaved) or rot/2 multiples of 4) runs `rope_rows4`, any other the value-by-value
-/// rope: heads of 4 to 128 vec4s (lanes per head 4 to 64, several heads a workgroup, a head over
-/// two), a rotated span after and before pass-through dims, batched tables.
+/// rope: token rows of 4 to 384 vec4s (several rows a workgroup, a row over six), a rotated span
+/// after and before pass-through dims, batched tables and shared ones over a batch of 2.
 #[test]
 fn rope_variants() {
     // (pairing, batch, len, heads, head_dim, offset, rot dims, batched tables)

@@ -62,14 +62,17 @@ fn rope(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     if (first) { Y[e] = x * c - xp * s; } else { Y[e] = x * c + xp * s; }
 }
 
-// rope in vec4s, with no division per value: a head's vec4s along x (2^lanes_log2 lanes a head,
-// a workgroup over 64 / lanes heads of one token), the heads along y and the token rows along z,
-// so each value's place comes from its workgroup id (llvmpipe has no vector integer division:
-// rope's three per value run lane by lane). The lowering takes it where head_dim, rot_offset,
-// x_offset and x_stride are multiples of 4, so a vec4 never straddles a rotated span's edge, and
-// interleaved, where a vec4 is two pairs, rot too; rotate-half, where a vec4's partner is a
-// whole vec4 and its angles one vec4 of the tables, half_rot. Counted in vec4s: x_offset,
-// x_stride.
+// rope in vec4s, with no division per value by a uniform: a token row's vec4s along x
+// (2^lanes_log2 lanes a row, a workgroup over 64 / lanes consecutive rows, as copy_rows4), the
+// token rows along y, and the head of a vec4 from a division by the pipeline constant ROPE_D4
+// (head_dim / 4), which compiles to a multiply (llvmpipe has no vector integer division: rope's
+// three divisions per value by uniforms run lane by lane). The lowering takes it where
+// head_dim, rot_offset, x_offset and x_stride are multiples of 4, so a vec4 never straddles a
+// rotated span's edge, and interleaved, where a vec4 is two pairs, rot too; rotate-half, where a
+// vec4's partner is a whole vec4 and its angles one vec4 of the tables, half_rot. Counted in
+// vec4s: x_offset, x_stride.
+override ROPE_D4: u32 = 16u;
+
 @group(0) @binding(5) var<storage, read> X4: array<vec4<f32>>;
 @group(0) @binding(6) var<storage, read> COS4: array<vec4<f32>>;
 @group(0) @binding(7) var<storage, read> SIN4: array<vec4<f32>>;
@@ -78,20 +81,22 @@ fn rope(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
 @compute @workgroup_size(64)
 fn rope_rows4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let lanes = 1u << P.lanes_log2;
-    let v = wid.x * lanes + (lid & (lanes - 1u)); // vec4 of the head
-    let h = (wid.y << (6u - P.lanes_log2)) + (lid >> P.lanes_log2);
-    let d4 = P.head_dim >> 2u;
-    if (v >= d4 || h >= P.n_heads) { return; }
-    let tok = wid.z; // b * L + l
-    let o = tok * P.n_heads * d4 + h * d4 + v;
-    let xi = P.x_offset + tok * P.x_stride + h * d4 + v;
+    let col = wid.x * lanes + (lid & (lanes - 1u)); // vec4 of the token row
+    let tok = (wid.y << (6u - P.lanes_log2)) + (lid >> P.lanes_log2); // b * L + l
+    let w4 = P.n_heads * ROPE_D4;
+    if (col >= w4 || tok * w4 >= P.n >> 2u) { return; }
+    let h = col / ROPE_D4;
+    let v = col - h * ROPE_D4; // vec4 of the head
+    let o = tok * w4 + col;
+    let xi = P.x_offset + tok * P.x_stride + col;
     let x = X4[xi];
     let t = v << 2u;
     let off = P.rot_offset; let half = P.half_rot;
     if (t < off || t >= off + 2u * half) { Y4[o] = x; return; }
     let tt = t - off;
     var row = tok;
-    if (P.batched == 0u) { row = tok % P.len; }
+    // (A division only where a batch row past the first reads the shared tables.)
+    if (P.batched == 0u && tok >= P.len) { row = tok % P.len; }
     if (P.interleaved != 0u) {
         // pairs tt/2 and tt/2 + 1: (x.x, x.y) and (x.z, x.w)
         let at = row * half + (tt >> 1u);

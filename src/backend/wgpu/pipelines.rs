@@ -224,7 +224,7 @@ entries! {
     Binary = Elementwise "binary" elementwise::BinaryParams;
     GatedResidual = Elementwise "gated_residual" elementwise::GatedResidualParams;
     Rope = Rope "rope" rope::RopeParams;
-    /// rope in vec4s, heads and token rows on the grid (no division per value).
+    /// rope in vec4s, token rows on the grid, head_dim / 4 a pipeline constant.
     RopeRows4 = Rope "rope_rows4" rope::RopeParams;
     CopyStrided = Copy "copy_strided" copy::StridedCopyParams;
     /// copy_strided over vec4s (innermost axis contiguous, strides and offsets % 4 == 0).

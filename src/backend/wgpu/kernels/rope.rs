@@ -23,13 +23,13 @@ kernel_params! {
         /// n_heads·head_dim. y is plain.
         x_offset: u32,
         x_stride: u32,
-        /// `rope_rows4`: log2 of the lanes per head, a power of two up to 64.
+        /// `rope_rows4`: log2 of the lanes per token row, a power of two up to 64.
         lanes_log2: u32,
     }
 }
 
-/// The rope of x [B, L, H·d]. In vec4s with the heads and token rows on the grid (`rope_rows4`:
-/// no division per value) where every span it reads is whole vec4s (head_dim, rot_offset, the
+/// The rope of x [B, L, H·d]. In vec4s with the token rows on the grid (`rope_rows4`: no division
+/// per value by a uniform) where every span it reads is whole vec4s (head_dim, rot_offset, the
 /// view's offset and stride, and rot (interleaved) or rot/2 (rotate-half) multiples of 4) and
 /// the grid fits; else value by value.
 pub fn lower(cx: &mut LowerCx, x: usize, cfg: &RopeCfg, shapes: &[&[usize]], ins: &[&Loc], out: &wgpu::Buffer) -> Result<()> {
@@ -50,9 +50,9 @@ pub fn lower(cx: &mut LowerCx, x: usize, cfg: &RopeCfg, shapes: &[&[usize]], ins
         x_stride: u(x_stride),
         lanes_log2: 0,
     };
-    let (d4, tokens) = (cfg.head_dim / 4, n / (cfg.n_heads * cfg.head_dim).max(1));
-    let lanes_log2 = d4.next_power_of_two().trailing_zeros().min(6);
-    let grid = [d4.div_ceil(1 << lanes_log2), cfg.n_heads.div_ceil(1 << (6 - lanes_log2)), tokens];
+    let (w4, tokens) = (cfg.n_heads * cfg.head_dim / 4, n / (cfg.n_heads * cfg.head_dim).max(1));
+    let lanes_log2 = w4.next_power_of_two().trailing_zeros().min(6);
+    let grid = [w4.div_ceil(1 << lanes_log2), tokens.div_ceil(1 << (6 - lanes_log2)), 1];
     // A vec4 is two interleaved pairs, or a rotate-half vec4 whose partner and angles are vec4s.
     let pairs = if cfg.pairing == RopePairing::Interleaved { cfg.rot_dims } else { half };
     let in_vec4s = [cfg.head_dim, cfg.rot_offset, pairs, x_offset, x_stride].iter().all(|v| v % 4 == 0);
@@ -61,7 +61,8 @@ pub fn lower(cx: &mut LowerCx, x: usize, cfg: &RopeCfg, shapes: &[&[usize]], ins
         // The tables as scalars (interleaved) and as vec4s (rotate-half).
         let (c, s) = (ins[1].buf(), ins[2].buf());
         let binds = vec![(2, c.clone()), (3, s.clone()), (5, ins[0].buf().clone()), (6, c.clone()), (7, s.clone()), (8, out.clone())];
-        cx.push(KernelKey::new(Entry::RopeRows4), binds, Params::of(&p), grid.map(u));
+        let key = KernelKey::new(Entry::RopeRows4).with("ROPE_D4", u(cfg.head_dim / 4));
+        cx.push(key, binds, Params::of(&p), grid.map(u));
         return Ok(());
     }
     let binds = vec![(1, ins[0].buf().clone()), (2, ins[1].buf().clone()), (3, ins[2].buf().clone()), (4, out.clone())];
