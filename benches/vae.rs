@@ -64,7 +64,7 @@ fn planned_bytes(g: &Graph, vae: &LtxVae) -> (u64, u64) {
     let mut w = 0u64;
     let mut seen = std::collections::BTreeSet::new();
     for n in &g.nodes {
-        if let Op::Weight { name, for_linear } = &n.op {
+        if let Op::Weight { name, for_linear, .. } = &n.op {
             if seen.insert(name.clone()) {
                 let t = vae.weights.get(name).unwrap();
                 w += if *for_linear { (t.nbytes() as u64).next_multiple_of(16) } else { (t.numel() as u64 * 4).next_multiple_of(16) };

@@ -59,6 +59,67 @@ fn linear_batched_3d_input() {
     }));
 }
 
+/// `linear_rows`: the DiT's and the action expert's to_q, to_k and to_v (with biases) as one
+/// linear on their weights' rows stacked at load (`WeightStore::rows_of`), the [q | k | v]
+/// output sliced. The same values as the three linears (CPU reference: bit for bit; every
+/// variant against it), in one linear dispatch instead of three; the q and k norms and the
+/// attention read the slices in place where the variant does (`Views`), so no dispatch is
+/// added. Parts of different dtypes fall back to the separate linears and a concat.
+#[test]
+fn linear_rows_is_one_linear_over_stacked_weights() {
+    use sgwam::backend::cpu::CpuBackend;
+    use sgwam::backend::Backend;
+    for (m, k, d, dt_v) in [(9, 64, 32, DType::BF16), (37, 96, 64, DType::BF16), (5, 40, 16, DType::F16)] {
+        let joined = dt_v == DType::BF16;
+        let name = format!("linear_rows m{m} k{k} d{d} to_v {}", dt_v.name());
+        let mut ws = WeightStore::new();
+        let mut rng = Rng::new(hash(&name));
+        for (p, dt) in [("a.to_q", DType::BF16), ("a.to_k", DType::BF16), ("a.to_v", dt_v)] {
+            rand_weight(&mut ws, &mut rng, &format!("{p}.weight"), &[d, k], dt, 1.0 / (k as f32).sqrt());
+            rand_weight(&mut ws, &mut rng, &format!("{p}.bias"), &[d], DType::F32, 0.5);
+        }
+        let build = |rows: bool, ws: WeightStore| {
+            Case::build(&name, TOL_16, ws, |b, ins, rng| {
+                let x = rand_input(b, ins, rng, "x", &[1, m, k], 1.0);
+                let (q, kk, v) = if rows {
+                    let qkv = b.linear_rows(x, &["a.to_q", "a.to_k", "a.to_v"], &[d, d, d], true).unwrap();
+                    (b.slice(qkv, 2, 0, d).unwrap(), b.slice(qkv, 2, d, d).unwrap(), b.slice(qkv, 2, 2 * d, d).unwrap())
+                } else {
+                    let l = |b: &mut GraphBuilder, p: &str| b.linear(x, p, d, true).unwrap();
+                    (l(b, "a.to_q"), l(b, "a.to_k"), l(b, "a.to_v"))
+                };
+                let (q, kk) = (b.rms_norm(q, None, d, 1e-5, false).unwrap(), b.rms_norm(kk, None, d, 1e-5, false).unwrap());
+                let cfg = AttnCfg {
+                    n_heads: 2,
+                    n_kv_heads: 2,
+                    head_dim: d / 2,
+                    scale: 0.3,
+                    causal: false,
+                    mask: MaskKind::None,
+                    two_segments: false,
+                };
+                let y = b.attention(q, kk, v, None, None, cfg).unwrap();
+                b.output("y", y);
+            })
+        };
+        let (rows, separate) = (build(true, ws.clone()), build(false, ws));
+        let linears = |c: &Case| c.graph.nodes.iter().filter(|n| n.op.kind() == "linear").count();
+        assert_eq!(linears(&rows), if joined { 1 } else { 3 }, "{name}: one linear where the parts stack");
+        let run_cpu = |c: &Case| CpuBackend.compile(&c.graph, &c.weights).and_then(|mut e| e.run(&c.inputs)).unwrap();
+        let (a, b) = (run_cpu(&rows), run_cpu(&separate));
+        assert_eq!(a["y"].f32().unwrap(), b["y"].f32().unwrap(), "{name}: the CPU reference, bit for bit");
+        rows.check();
+        let lanes = gpu().gpu.adapter.broadcast_lanes();
+        for v in variants().into_iter().filter(|_| joined) {
+            let be = gpu().with_variants(v);
+            let n = |c: &Case| be.compile_exec(&c.graph, &c.weights).unwrap().stats.dispatches;
+            let norm_copies = (!sgwam::backend::wgpu::kernels::LowerCx::norm_reads_views(v, d, m * d)) as usize * 2;
+            let kv_copy = (!sgwam::backend::wgpu::kernels::LowerCx::attention_reads_kv_views(v, lanes, d / 2)) as usize;
+            assert_eq!(n(&rows) + 2, n(&separate) + norm_copies + kv_copy, "{name} [{}]: two linear dispatches fewer", v.describe());
+        }
+    }
+}
+
 #[test]
 fn matmul_batched() {
     for &(bt, m, k, n, tb) in &[(1, 1, 1, 1, false), (2, 5, 7, 3, false), (3, 9, 16, 11, true), (1, 65, 33, 70, true)] {

@@ -3,8 +3,9 @@
 //! weights themselves, so nothing is widened on the host unless asked.
 
 use std::collections::BTreeMap;
+use std::collections::HashMap;
 use std::path::Path;
-use std::sync::Arc;
+use std::sync::{Arc, Mutex, OnceLock};
 
 use crate::bail;
 use crate::error::{Error, Result};
@@ -20,6 +21,12 @@ enum Source {
     Owned(Arc<Vec<u8>>),
     /// Shape and dtype only: enough to build (and check) a graph, not to run it.
     Meta,
+    /// The rows of `parts` stacked (`WeightStore::rows_of`), joined on the first read of the
+    /// bytes: a device backend that already holds the joined weight never builds it.
+    Rows {
+        parts: Vec<Weight>,
+        joined: Arc<OnceLock<Vec<u8>>>,
+    },
 }
 
 /// Process-unique id per inserted tensor, so device caches never confuse
@@ -57,12 +64,22 @@ impl Weight {
             Source::Mapped { map, start, end } => Ok(&map[*start..*end]),
             Source::Owned(v) => Ok(v),
             Source::Meta => bail!(Weights, "weight from {} has no data (shape-only store)", self.origin),
+            Source::Rows { parts, joined } => {
+                if let Some(p) = parts.iter().find(|p| !p.has_data()) {
+                    bail!(Weights, "weight from {} has no data (shape-only store)", p.origin);
+                }
+                // Mapped and owned parts' bytes never fail (checked above).
+                Ok(joined.get_or_init(|| parts.iter().flat_map(|p| p.bytes().unwrap_or_default().iter().copied()).collect()))
+            }
         }
     }
     /// Drops this tensor's resident pages of a mapped file (after its device copy is made), so
     /// the host does not hold a second copy of uploaded weights; a later read faults them back
     /// in from the file. Owned and shape-only tensors are left as they are.
     pub fn release_host_pages(&self) {
+        if let Source::Rows { parts, .. } = &self.src {
+            parts.iter().for_each(Weight::release_host_pages);
+        }
         if let Source::Mapped { map, start, end } = &self.src {
             // Whole pages inside the tensor only (its neighbours may still be in use), at 64 KiB
             // so that every page size the kernel may use divides it; a misaligned range would
@@ -79,7 +96,11 @@ impl Weight {
         }
     }
     pub fn has_data(&self) -> bool {
-        !matches!(self.src, Source::Meta)
+        match &self.src {
+            Source::Meta => false,
+            Source::Rows { parts, .. } => parts.iter().all(Weight::has_data),
+            _ => true,
+        }
     }
     /// Widened to f32 (host copy).
     pub fn to_f32(&self) -> Result<Vec<f32>> {
@@ -231,6 +252,50 @@ impl WeightStore {
         self.map.get(name).ok_or_else(|| Error::Weights(format!("missing tensor {name}")))
     }
 
+    /// Weight `name`, or where `parts` are given the rows of those weights stacked (`rows_of`):
+    /// how the backends read a graph's weight node.
+    pub fn resolve(&self, name: &str, parts: &[String]) -> Result<Weight> {
+        if parts.is_empty() {
+            return self.get(name).cloned();
+        }
+        self.rows_of(parts)
+    }
+
+    /// The rows of weights `names` stacked along the first axis, as one weight: the matrices of
+    /// linears over the same x, joined into one linear over their output features side by
+    /// side (their biases likewise). The parts must share their dtype and later dims. The
+    /// bytes are joined on first read; the uid is the same for the same parts, so a device
+    /// cache keeps one copy of the joined weight.
+    pub fn rows_of(&self, names: &[String]) -> Result<Weight> {
+        let parts: Vec<Weight> = names.iter().map(|n| self.get(n).cloned()).collect::<Result<_>>()?;
+        let Some(first) = parts.first() else { bail!(Weights, "a joined weight of no parts") };
+        let mut shape = first.shape.clone();
+        if shape.is_empty() {
+            bail!(Weights, "tensor {} (from {}) is a scalar: its rows cannot be joined", names[0], first.origin);
+        }
+        shape[0] = 0;
+        for (n, w) in names.iter().zip(&parts) {
+            if w.dtype != first.dtype || w.shape.len() != first.shape.len() || w.shape[1..] != first.shape[1..] {
+                bail!(
+                    Weights,
+                    "tensor {n} (from {}) is {} {:?}, but {} is {} {:?}: their rows cannot be joined",
+                    w.origin,
+                    w.dtype.name(),
+                    w.shape,
+                    names[0],
+                    first.dtype.name(),
+                    first.shape
+                );
+            }
+            shape[0] += w.shape[0];
+        }
+        static JOINED: OnceLock<Mutex<HashMap<Vec<u64>, u64>>> = OnceLock::new();
+        let key: Vec<u64> = parts.iter().map(|w| w.uid).collect();
+        let uid = *JOINED.get_or_init(Default::default).lock().unwrap_or_else(|e| e.into_inner()).entry(key).or_insert_with(next_uid);
+        let origin = format!("{} joined", first.origin);
+        Ok(Weight { uid, dtype: first.dtype, shape, origin, src: Source::Rows { parts, joined: Arc::new(OnceLock::new()) } })
+    }
+
     /// The weight, checked against the shape the model expects.
     pub fn get_shaped(&self, name: &str, shape: &[usize]) -> Result<&Weight> {
         let w = self.get(name)?;
@@ -278,5 +343,36 @@ impl WeightStore {
             }
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Stacked rows: the parts' bytes in order, the summed first dim, one uid for the same parts
+    /// (so device caches keep one copy) and another for others; parts that differ in dtype or
+    /// later dims are refused naming both tensors.
+    #[test]
+    fn rows_of_stacks_parts_in_order_with_one_uid_per_parts() {
+        let mut ws = WeightStore::new();
+        let (a, b): (Vec<f32>, Vec<f32>) = ((0..6).map(|i| i as f32 * 0.25 - 1.0).collect(), (0..9).map(|i| 3.0 - i as f32).collect());
+        ws.insert_as("q.weight", DType::BF16, &[2, 3], &a);
+        ws.insert_as("k.weight", DType::BF16, &[3, 3], &b);
+        ws.insert_as("h.weight", DType::F16, &[3, 3], &b);
+        ws.insert_as("w.weight", DType::BF16, &[2, 4], &[0.5; 8]);
+        let names = |n: &[&str]| n.iter().map(|s| s.to_string()).collect::<Vec<_>>();
+        let j = ws.rows_of(&names(&["q.weight", "k.weight"])).unwrap();
+        assert_eq!((j.shape.clone(), j.dtype), (vec![5, 3], DType::BF16));
+        // (Quarters and integers: exact in bf16.)
+        assert_eq!(j.to_f32().unwrap(), a.iter().chain(&b).copied().collect::<Vec<_>>());
+        assert_eq!(j.uid, ws.rows_of(&names(&["q.weight", "k.weight"])).unwrap().uid, "the same parts, the same uid");
+        assert_ne!(j.uid, ws.rows_of(&names(&["k.weight", "q.weight"])).unwrap().uid, "other parts, another uid");
+        for bad in [["q.weight", "h.weight"], ["q.weight", "w.weight"]] {
+            let e = ws.rows_of(&names(&bad)).unwrap_err().to_string();
+            assert!(e.contains(bad[1]) && e.contains("q.weight"), "{e}");
+        }
+        assert!(ws.rows_of(&names(&["q.weight", "missing.weight"])).unwrap_err().to_string().contains("missing.weight"));
+        assert_eq!(ws.resolve("q.weight", &[]).unwrap().uid, ws.get("q.weight").unwrap().uid);
     }
 }

@@ -128,7 +128,7 @@ impl<'w> GraphBuilder<'w> {
                 if !rec.iter().any(|(n, _)| n == name) {
                     rec.push((name.to_string(), s.to_vec()));
                 }
-                let v = self.push(Op::Weight { name: name.to_string(), for_linear }, vec![], s.to_vec(), DType::F32);
+                let v = self.push(Op::Weight { name: name.to_string(), for_linear, parts: vec![] }, vec![], s.to_vec(), DType::F32);
                 self.graph.nodes[v.0].name = name.to_string();
                 self.weight_nodes.insert((name.to_string(), for_linear), v.0);
                 return Ok(v);
@@ -145,7 +145,7 @@ impl<'w> GraphBuilder<'w> {
         if dtype == DType::I32 {
             bail!(Weights, "tensor {name} is i32; weights must be f32, f16 or bf16");
         }
-        let v = self.push(Op::Weight { name: name.to_string(), for_linear }, vec![], shape, dtype);
+        let v = self.push(Op::Weight { name: name.to_string(), for_linear, parts: vec![] }, vec![], shape, dtype);
         self.graph.nodes[v.0].name = name.to_string();
         self.weight_nodes.insert((name.to_string(), for_linear), v.0);
         Ok(v)
@@ -177,6 +177,48 @@ impl<'w> GraphBuilder<'w> {
         let w = self.weight_node(&format!("{prefix}.weight"), Some(&[n, k]), true)?;
         let b = if bias { Some(self.weight(&format!("{prefix}.bias"), &[n])?) } else { None };
         self.linear_w(x, w, b, residual)
+    }
+
+    /// The linears `{prefix}` over the same x (widths `ns`) as one linear, their outputs side by
+    /// side along the last axis: one dispatch instead of one per part, on the weights' rows
+    /// stacked (`WeightStore::rows_of`; biases likewise). Where the parts cannot be stacked
+    /// (their dtypes differ) or a recording builder lacks them, the separate linears and a
+    /// concat, with the same values.
+    pub fn linear_rows(&mut self, x: Var, prefixes: &[&str], ns: &[usize], bias: bool) -> Result<Var> {
+        let k = *self.shape(x).last().unwrap_or(&0);
+        let names = |suffix: &str| -> Vec<String> { prefixes.iter().map(|p| format!("{p}.{suffix}")).collect() };
+        let (wn, bn) = (names("weight"), names("bias"));
+        let present = wn.iter().chain(if bias { &bn[..] } else { &[] }).all(|n| self.weights.contains(n));
+        let mut dtypes = vec![];
+        if present {
+            for ((n, b), &rows) in wn.iter().zip(&bn).zip(ns) {
+                dtypes.push(self.weights.get_shaped(n, &[rows, k])?.dtype);
+                if bias {
+                    self.weights.get_shaped(b, &[rows])?;
+                }
+            }
+        }
+        if prefixes.len() < 2 || !present || dtypes.iter().any(|&d| d != dtypes[0]) {
+            let parts = prefixes.iter().zip(ns).map(|(p, &n)| self.linear(x, p, n, bias)).collect::<Result<Vec<_>>>()?;
+            let axis = self.shape(x).len().saturating_sub(1);
+            return if parts.len() == 1 { Ok(parts[0]) } else { self.concat(&parts, axis) };
+        }
+        let n: usize = ns.iter().sum();
+        let w = self.joined_weight(&wn, vec![n, k], dtypes[0], true);
+        let b = bias.then(|| self.joined_weight(&bn, vec![n], DType::F32, false));
+        self.linear_w(x, w, b, None)
+    }
+
+    /// The weight node of `parts`' rows stacked (`Op::Weight`'s `parts`), named for all of them.
+    fn joined_weight(&mut self, parts: &[String], shape: Vec<usize>, dtype: DType, for_linear: bool) -> Var {
+        let name = parts.join("+");
+        if let Some(&id) = self.weight_nodes.get(&(name.clone(), for_linear)) {
+            return Var(id);
+        }
+        let v = self.push(Op::Weight { name: name.clone(), for_linear, parts: parts.to_vec() }, vec![], shape, dtype);
+        self.graph.nodes[v.0].name = name.clone();
+        self.weight_nodes.insert((name, for_linear), v.0);
+        v
     }
 
     pub fn linear_w(&mut self, x: Var, w: Var, b: Option<Var>, residual: Option<Var>) -> Result<Var> {

@@ -146,10 +146,14 @@ pub enum Op {
         name: String,
     },
     /// A named weight from the store. `for_linear`: consumed as the `[N, K]` matrix of a
-    /// linear, so a backend may store it in another layout; otherwise rows as stored.
+    /// linear, so a backend may store it in another layout; otherwise rows as stored. With
+    /// `parts`, the rows of those weights stacked (`WeightStore::rows_of`: one linear for
+    /// several over the same x), `name` naming the whole.
     Weight {
         name: String,
         for_linear: bool,
+        #[serde(skip_serializing_if = "Vec::is_empty")]
+        parts: Vec<String>,
     },
     /// A small constant made at build time (RoPE tables, position ids).
     Constant {

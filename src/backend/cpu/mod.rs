@@ -38,8 +38,8 @@ impl Backend for CpuBackend {
         let mut w = HashMap::new();
         for (i, n) in graph.nodes.iter().enumerate() {
             match &n.op {
-                Op::Weight { name, .. } => {
-                    w.insert(i, Arc::new(weights.get(name)?.to_f32()?));
+                Op::Weight { name, parts, .. } => {
+                    w.insert(i, Arc::new(weights.resolve(name, parts)?.to_f32()?));
                 }
                 Op::Constant { data } => {
                     w.insert(i, data.clone());

@@ -568,8 +568,8 @@ fn place_nodes(
     let mut held = vec![];
     for (i, node) in g.nodes.iter().enumerate() {
         locs[i] = match &node.op {
-            Op::Weight { name, for_linear } => {
-                let w = weights.get(name)?;
+            Op::Weight { name, for_linear, parts } => {
+                let w = &weights.resolve(name, parts)?;
                 let layout = if *for_linear && kernels::linear::takes_textures(gpu, be.variants, g, i) {
                     Layout::LinearTex
                 } else if *for_linear {

@@ -31,11 +31,14 @@ pub fn mask_to_bias(b: &mut GraphBuilder, mask: Var) -> Var {
 
 /// q, k, v of an `LTXAttention` for self-attention: `to_{q,k,v}` (with bias) into width `d`,
 /// RMSNorm across all heads (weight `norm_{q,k}.weight` [d], eps 1e-5) on q and k, then rope
-/// on q and k when tables are given. `prefix` is the attention module (`…attn1`).
+/// on q and k when tables are given. `prefix` is the attention module (`…attn1`). The three
+/// projections run as one linear (`linear_rows`) whose [q | k | v] output the norms and the
+/// attention read in place (`backend/wgpu/views.rs`).
 pub fn self_qkv(b: &mut GraphBuilder, prefix: &str, x: Var, d: usize, rope: Option<(Var, Var, RopeCfg)>) -> Result<(Var, Var, Var)> {
-    let q = b.linear(x, &format!("{prefix}.to_q"), d, true)?;
-    let k = b.linear(x, &format!("{prefix}.to_k"), d, true)?;
-    let v = b.linear(x, &format!("{prefix}.to_v"), d, true)?;
+    let (pq, pk, pv) = (format!("{prefix}.to_q"), format!("{prefix}.to_k"), format!("{prefix}.to_v"));
+    let qkv = b.linear_rows(x, &[&pq, &pk, &pv], &[d, d, d], true)?;
+    let last = b.shape(qkv).len() - 1;
+    let (q, k, v) = (b.slice(qkv, last, 0, d)?, b.slice(qkv, last, d, d)?, b.slice(qkv, last, 2 * d, d)?);
     let wq = b.weight(&format!("{prefix}.norm_q.weight"), &[d])?;
     let wk = b.weight(&format!("{prefix}.norm_k.weight"), &[d])?;
     let q = b.rms_norm(q, Some(wq), d, QK_NORM_EPS, false)?;
