@@ -342,6 +342,23 @@ fn evicted_text_encoder_frees_its_device_weights_and_changes_nothing() {
     assert!(cpu.memory_report().iter().all(|m| m.device_bytes.is_none()));
 }
 
+/// Every device weight is in one component's row: the rows sum to what the device holds, the
+/// joined [q | k | v] weights of the DiT and the action expert (`WeightStore::rows_of`) in the
+/// world-action model's. On a device of the test's own, so no other test's weights count.
+#[test]
+fn memory_rows_sum_to_the_device_weights() {
+    use sgwam::backend::Backend;
+    let dir = tiny_bundle("memory-sum");
+    let be = crate::harness::open_cpu_adapter();
+    let mut p = Policy::load(&dir, Box::new(be.clone())).unwrap();
+    p.infer(&observation(&p, 3), &InferOptions { seed: Some(1), ..Default::default() }).unwrap();
+    let rows: u64 = p.memory_report().iter().map(|m| m.device_bytes.unwrap()).sum();
+    let all = be.device_weight_bytes(&|_| true).unwrap();
+    assert!(all > 0);
+    assert_eq!(rows, all, "the memory table's rows ({rows} B) against the device's weights ({all} B)");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// `sgwam info --memory` loads the bundle on the device, runs one inference and prints every
 /// component's bytes on disk, on the device and its peak activations, as the bundle's own sizes.
 #[test]

@@ -114,6 +114,31 @@ impl Weight {
     }
 }
 
+/// The uids of joined weights (`WeightStore::rows_of`) by their parts' uids, and back.
+#[derive(Default)]
+struct Joined {
+    by_parts: HashMap<Vec<u64>, u64>,
+    parts: HashMap<u64, Vec<u64>>,
+}
+static JOINED: OnceLock<Mutex<Joined>> = OnceLock::new();
+
+fn joined_uid(parts: Vec<u64>) -> u64 {
+    let mut j = JOINED.get_or_init(Default::default).lock().unwrap_or_else(|e| e.into_inner());
+    if let Some(&uid) = j.by_parts.get(&parts) {
+        return uid;
+    }
+    let uid = next_uid();
+    j.parts.insert(uid, parts.clone());
+    j.by_parts.insert(parts, uid);
+    uid
+}
+
+/// The uids of the parts a joined weight of uid `uid` was stacked from (None for any other
+/// uid): so a memory report counts a joined device copy with its parts' component.
+pub fn joined_parts(uid: u64) -> Option<Vec<u64>> {
+    JOINED.get()?.lock().unwrap_or_else(|e| e.into_inner()).parts.get(&uid).cloned()
+}
+
 /// Every weight a model may reference, by name.
 #[derive(Clone, Default)]
 pub struct WeightStore {
@@ -289,9 +314,7 @@ impl WeightStore {
             }
             shape[0] += w.shape[0];
         }
-        static JOINED: OnceLock<Mutex<HashMap<Vec<u64>, u64>>> = OnceLock::new();
-        let key: Vec<u64> = parts.iter().map(|w| w.uid).collect();
-        let uid = *JOINED.get_or_init(Default::default).lock().unwrap_or_else(|e| e.into_inner()).entry(key).or_insert_with(next_uid);
+        let uid = joined_uid(parts.iter().map(|w| w.uid).collect());
         let origin = format!("{} joined", first.origin);
         Ok(Weight { uid, dtype: first.dtype, shape, origin, src: Source::Rows { parts, joined: Arc::new(OnceLock::new()) } })
     }

@@ -7,6 +7,7 @@ use std::collections::HashSet;
 
 use super::{guard, Policy};
 use crate::bundle::Component;
+use crate::weights::joined_parts;
 
 /// One row of the memory table.
 #[derive(Clone, Debug, PartialEq, Eq, serde::Serialize)]
@@ -28,6 +29,8 @@ impl Policy {
         let be = self.backend.as_ref();
         let planner: HashSet<u64> = self.planner_weights.iter().map(|(_, w)| w.uid).collect();
         let uids = |c: Component| -> HashSet<u64> { self.bundle.store(c).iter().map(|(_, w)| w.uid).collect() };
+        // A weight of the set, or one joined from its weights (`WeightStore::rows_of`).
+        let holds = |set: &HashSet<u64>, u: u64| set.contains(&u) || joined_parts(u).is_some_and(|p| p.iter().all(|x| set.contains(x)));
         let (text, vae, wam) = (uids(Component::TextEncoder), uids(Component::Vae), uids(Component::Wam));
         let peak = |prefix: &str| {
             self.graphs().iter().filter(|(n, _)| n.starts_with(prefix)).map(|(_, g)| guard::activation_peak_bytes(g)).max().unwrap_or(0)
@@ -38,25 +41,25 @@ impl Policy {
             ComponentMemory {
                 component: "planner",
                 disk_bytes: self.bundle.store(Component::Planner).nbytes(),
-                device_bytes: be.device_weight_bytes(&|u| planner.contains(&u) && !wam.contains(&u)),
+                device_bytes: be.device_weight_bytes(&|u| holds(&planner, u) && !holds(&wam, u)),
                 peak_activation_bytes: peak("planner"),
             },
             ComponentMemory {
                 component: "text_encoder",
                 disk_bytes: self.bundle.store(Component::TextEncoder).nbytes(),
-                device_bytes: be.device_weight_bytes(&|u| text.contains(&u)),
+                device_bytes: be.device_weight_bytes(&|u| holds(&text, u)),
                 peak_activation_bytes: text_peak,
             },
             ComponentMemory {
                 component: "vae",
                 disk_bytes: self.bundle.store(Component::Vae).nbytes(),
-                device_bytes: be.device_weight_bytes(&|u| vae.contains(&u)),
+                device_bytes: be.device_weight_bytes(&|u| holds(&vae, u)),
                 peak_activation_bytes: vae_peak.unwrap_or(0),
             },
             ComponentMemory {
                 component: "wam",
                 disk_bytes: self.bundle.store(Component::Wam).nbytes(),
-                device_bytes: be.device_weight_bytes(&|u| wam.contains(&u)),
+                device_bytes: be.device_weight_bytes(&|u| holds(&wam, u)),
                 peak_activation_bytes: peak("fast.").max(peak("joint.")),
             },
         ]
