@@ -64,19 +64,27 @@ fn linear_batched_3d_input() {
 /// output sliced. The same values as the three linears (CPU reference: bit for bit; every
 /// variant against it), in one linear dispatch instead of three; the q and k norms and the
 /// attention read the slices in place where the variant does (`Views`), so no dispatch is
-/// added. Parts of different dtypes fall back to the separate linears and a concat.
+/// added. Parts whose weights or biases differ in dtype fall back to the separate linears and a
+/// concat.
 #[test]
 fn linear_rows_is_one_linear_over_stacked_weights() {
     use sgwam::backend::cpu::CpuBackend;
     use sgwam::backend::Backend;
-    for (m, k, d, dt_v) in [(9, 64, 32, DType::BF16), (37, 96, 64, DType::BF16), (5, 40, 16, DType::F16)] {
-        let joined = dt_v == DType::BF16;
-        let name = format!("linear_rows m{m} k{k} d{d} to_v {}", dt_v.name());
+    // (rows, k, d, to_v's weight dtype, to_v's bias dtype)
+    let cases = [
+        (9, 64, 32, DType::BF16, DType::F32),
+        (37, 96, 64, DType::BF16, DType::F32),
+        (5, 40, 16, DType::F16, DType::F32),
+        (5, 40, 16, DType::BF16, DType::BF16),
+    ];
+    for (m, k, d, dt_v, dt_vb) in cases {
+        let joined = dt_v == DType::BF16 && dt_vb == DType::F32;
+        let name = format!("linear_rows m{m} k{k} d{d} to_v {} bias {}", dt_v.name(), dt_vb.name());
         let mut ws = WeightStore::new();
         let mut rng = Rng::new(hash(&name));
-        for (p, dt) in [("a.to_q", DType::BF16), ("a.to_k", DType::BF16), ("a.to_v", dt_v)] {
+        for (p, dt, dtb) in [("a.to_q", DType::BF16, DType::F32), ("a.to_k", DType::BF16, DType::F32), ("a.to_v", dt_v, dt_vb)] {
             rand_weight(&mut ws, &mut rng, &format!("{p}.weight"), &[d, k], dt, 1.0 / (k as f32).sqrt());
-            rand_weight(&mut ws, &mut rng, &format!("{p}.bias"), &[d], DType::F32, 0.5);
+            rand_weight(&mut ws, &mut rng, &format!("{p}.bias"), &[d], dtb, 0.5);
         }
         let build = |rows: bool, ws: WeightStore| {
             Case::build(&name, TOL_16, ws, |b, ins, rng| {

@@ -75,7 +75,8 @@ impl Weight {
     }
     /// Drops this tensor's resident pages of a mapped file (after its device copy is made), so
     /// the host does not hold a second copy of uploaded weights; a later read faults them back
-    /// in from the file. Owned and shape-only tensors are left as they are.
+    /// in from the file (a joined weight's: its parts'). Owned and shape-only tensors are left
+    /// as they are.
     pub fn release_host_pages(&self) {
         if let Source::Rows { parts, .. } = &self.src {
             parts.iter().for_each(Weight::release_host_pages);

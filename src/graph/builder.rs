@@ -182,20 +182,19 @@ impl<'w> GraphBuilder<'w> {
     /// The linears `{prefix}` over the same x (widths `ns`) as one linear, their outputs side by
     /// side along the last axis: one dispatch instead of one per part, on the weights' rows
     /// stacked (`WeightStore::rows_of`; biases likewise). Where the parts cannot be stacked
-    /// (their dtypes differ) or a recording builder lacks them, the separate linears and a
-    /// concat, with the same values.
+    /// (their weights' or biases' dtypes differ) or a recording builder lacks them, the separate
+    /// linears and a concat, with the same values.
     pub fn linear_rows(&mut self, x: Var, prefixes: &[&str], ns: &[usize], bias: bool) -> Result<Var> {
         let k = *self.shape(x).last().unwrap_or(&0);
         let names = |suffix: &str| -> Vec<String> { prefixes.iter().map(|p| format!("{p}.{suffix}")).collect() };
         let (wn, bn) = (names("weight"), names("bias"));
         let present = wn.iter().chain(if bias { &bn[..] } else { &[] }).all(|n| self.weights.contains(n));
+        // (weight, bias) dtypes of each part: both must agree across the parts to stack.
         let mut dtypes = vec![];
         if present {
             for ((n, b), &rows) in wn.iter().zip(&bn).zip(ns) {
-                dtypes.push(self.weights.get_shaped(n, &[rows, k])?.dtype);
-                if bias {
-                    self.weights.get_shaped(b, &[rows])?;
-                }
+                let w = self.weights.get_shaped(n, &[rows, k])?.dtype;
+                dtypes.push((w, if bias { Some(self.weights.get_shaped(b, &[rows])?.dtype) } else { None }));
             }
         }
         if prefixes.len() < 2 || !present || dtypes.iter().any(|&d| d != dtypes[0]) {
@@ -204,7 +203,7 @@ impl<'w> GraphBuilder<'w> {
             return if parts.len() == 1 { Ok(parts[0]) } else { self.concat(&parts, axis) };
         }
         let n: usize = ns.iter().sum();
-        let w = self.joined_weight(&wn, vec![n, k], dtypes[0], true);
+        let w = self.joined_weight(&wn, vec![n, k], dtypes[0].0, true);
         let b = bias.then(|| self.joined_weight(&bn, vec![n], DType::F32, false));
         self.linear_w(x, w, b, None)
     }
