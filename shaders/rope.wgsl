@@ -19,7 +19,7 @@ struct RopeParams {
     // plain x. y is plain.
     x_offset: u32,
     x_stride: u32,
-    // rope_rows4: log2 of the lanes per head (a power of two up to 64).
+    // rope_rows4: log2 of the lanes per token row (a power of two up to 64).
     lanes_log2: u32,
 }
 

@@ -128,10 +128,7 @@ impl<'w> GraphBuilder<'w> {
                 if !rec.iter().any(|(n, _)| n == name) {
                     rec.push((name.to_string(), s.to_vec()));
                 }
-                let v = self.push(Op::Weight { name: name.to_string(), for_linear, parts: vec![] }, vec![], s.to_vec(), DType::F32);
-                self.graph.nodes[v.0].name = name.to_string();
-                self.weight_nodes.insert((name.to_string(), for_linear), v.0);
-                return Ok(v);
+                return Ok(self.weight_leaf(name, for_linear, vec![], s.to_vec(), DType::F32));
             }
         }
         let w = match shape {
@@ -145,10 +142,15 @@ impl<'w> GraphBuilder<'w> {
         if dtype == DType::I32 {
             bail!(Weights, "tensor {name} is i32; weights must be f32, f16 or bf16");
         }
-        let v = self.push(Op::Weight { name: name.to_string(), for_linear, parts: vec![] }, vec![], shape, dtype);
+        Ok(self.weight_leaf(name, for_linear, vec![], shape, dtype))
+    }
+
+    /// A new weight node `name` (of `parts`' rows where given), remembered for reuse.
+    fn weight_leaf(&mut self, name: &str, for_linear: bool, parts: Vec<String>, shape: Vec<usize>, dtype: DType) -> Var {
+        let v = self.push(Op::Weight { name: name.to_string(), for_linear, parts }, vec![], shape, dtype);
         self.graph.nodes[v.0].name = name.to_string();
         self.weight_nodes.insert((name.to_string(), for_linear), v.0);
-        Ok(v)
+        v
     }
 
     /// A weight used elementwise (norm scales, biases, tables): widened to f32 by the backend.
@@ -211,13 +213,10 @@ impl<'w> GraphBuilder<'w> {
     /// The weight node of `parts`' rows stacked (`Op::Weight`'s `parts`), named for all of them.
     fn joined_weight(&mut self, parts: &[String], shape: Vec<usize>, dtype: DType, for_linear: bool) -> Var {
         let name = parts.join("+");
-        if let Some(&id) = self.weight_nodes.get(&(name.clone(), for_linear)) {
-            return Var(id);
+        match self.weight_nodes.get(&(name.clone(), for_linear)) {
+            Some(&id) => Var(id),
+            None => self.weight_leaf(&name, for_linear, parts.to_vec(), shape, dtype),
         }
-        let v = self.push(Op::Weight { name: name.clone(), for_linear, parts: parts.to_vec() }, vec![], shape, dtype);
-        self.graph.nodes[v.0].name = name.clone();
-        self.weight_nodes.insert((name, for_linear), v.0);
-        v
     }
 
     pub fn linear_w(&mut self, x: Var, w: Var, b: Option<Var>, residual: Option<Var>) -> Result<Var> {

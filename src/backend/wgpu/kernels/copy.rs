@@ -89,9 +89,8 @@ fn strided(cx: &mut LowerCx, shape: &[usize], src: Strided, dst: Strided) -> Res
     let (mut shape, mut sst, mut dst_st) = (shape.clone(), in_units(src.strides), in_units(dst.strides));
     shape[inner] /= unit;
     let n: usize = shape.iter().product();
-    // copy_rows4 (vec4s, rank ≤ 3 padded to 3): 2^lanes_log2 lanes a run, the fewest that cover
-    // it up to 64, and a workgroup over the 64 / lanes runs of consecutive rows.
-    let lanes_log2 = shape[inner].next_power_of_two().trailing_zeros().min(6);
+    // copy_rows4 (vec4s, rank ≤ 3 padded to 3): a run a row (`rows4_lanes_log2`).
+    let lanes_log2 = rows4_lanes_log2(shape[inner]);
     let mut rows4 = unit == 4 && shape.len() <= 3;
     while rows4 && shape.len() < 3 {
         shape.insert(0, 1);
@@ -99,7 +98,7 @@ fn strided(cx: &mut LowerCx, shape: &[usize], src: Strided, dst: Strided) -> Res
         dst_st.insert(0, 0);
     }
     let grid = match shape[..] {
-        [z, y, x] => [x.div_ceil(1 << lanes_log2), y.div_ceil(1 << (6 - lanes_log2)), z],
+        [z, y, x] => rows4_grid(lanes_log2, x, y, z),
         _ => [0; 3],
     };
     rows4 &= grid.iter().all(|&g| g <= cx.max_groups as usize);
@@ -122,6 +121,18 @@ fn strided(cx: &mut LowerCx, shape: &[usize], src: Strided, dst: Strided) -> Res
     let binds = binds.into_iter().map(|(b, buf)| (b, buf.clone())).collect();
     cx.push(KernelKey::new(entry), binds, p, groups);
     Ok(())
+}
+
+/// The layout of the `*_rows4` kernels (`copy_rows4`, `concat_rows4`, `rope_rows4`): a row of
+/// `width` vec4s across 2^lanes_log2 lanes, the fewest that cover it up to 64, and a workgroup
+/// over the 64 / lanes consecutive rows.
+pub(super) fn rows4_lanes_log2(width: usize) -> u32 {
+    width.next_power_of_two().trailing_zeros().min(6)
+}
+
+/// The grid of that layout over `cols` vec4s of `rows` rows, `planes` times (its z).
+pub(super) fn rows4_grid(lanes_log2: u32, cols: usize, rows: usize, planes: usize) -> [usize; 3] {
+    [cols.div_ceil(1 << lanes_log2), rows.div_ceil(1 << (6 - lanes_log2)), planes]
 }
 
 /// The same copy over fewer axes: size-1 axes dropped, and each axis merged into the next where
@@ -191,8 +202,8 @@ fn concat_rows4(cx: &mut LowerCx, axis: usize, shape: &[usize], shapes: &[&[usiz
         return false;
     }
     let widest = parts.chunks(CONCAT_PARTS).map(|c| c.iter().map(|&(_, w)| w / 4).sum::<usize>()).max().unwrap_or(0);
-    let lanes_log2 = widest.next_power_of_two().trailing_zeros().min(6);
-    let grid = |cols: usize| [cols.div_ceil(1 << lanes_log2), rows.div_ceil(1 << (6 - lanes_log2)), 1];
+    let lanes_log2 = rows4_lanes_log2(widest);
+    let grid = |cols: usize| rows4_grid(lanes_log2, cols, rows, 1);
     if grid(widest).iter().any(|&g| g > cx.max_groups as usize) {
         return false;
     }

@@ -156,8 +156,14 @@ impl LowerCx<'_> {
     /// subgroups on, on an adapter whose subgroups are one of those sizes
     /// (`AdapterSummary::broadcast_lanes`).
     pub fn cpu_lanes(&self) -> Option<u32> {
-        let cpu = self.variants.tiling == super::variants::Tiling::Cpu && self.variants.subgroups;
-        cpu.then(|| self.gpu.adapter.broadcast_lanes()).flatten()
+        Self::cpu_lanes_of(self.variants, self.gpu.adapter.broadcast_lanes())
+    }
+
+    /// `cpu_lanes` on `variants` and an adapter with subgroups of `broadcast_lanes`, for the
+    /// analyses that run before lowering.
+    fn cpu_lanes_of(variants: Variants, broadcast_lanes: Option<u32>) -> Option<u32> {
+        let cpu = variants.tiling == super::variants::Tiling::Cpu && variants.subgroups;
+        cpu.then_some(broadcast_lanes).flatten()
     }
     /// The CPU-adapter kernels written for subgroups of exactly 8 alone.
     pub fn cpu_subgroups_of_8(&self) -> bool {
@@ -248,8 +254,7 @@ impl LowerCx<'_> {
     /// which packs plain K/V rows into textures: there the slice's copy and the texture kernel
     /// beat the buffer kernels a view would need.
     pub fn attention_reads_kv_views(variants: Variants, broadcast_lanes: Option<u32>, head_dim: usize) -> bool {
-        let tex = variants.textures && variants.tiling == super::variants::Tiling::Cpu && variants.subgroups;
-        !(tex && broadcast_lanes.is_some() && head_dim.is_multiple_of(4))
+        !(variants.textures && Self::cpu_lanes_of(variants, broadcast_lanes).is_some() && head_dim.is_multiple_of(4))
     }
 
     /// Whether a kernel that can read a buffer of `values` f32s should read a copy of it in a

@@ -51,8 +51,8 @@ pub fn lower(cx: &mut LowerCx, x: usize, cfg: &RopeCfg, shapes: &[&[usize]], ins
         lanes_log2: 0,
     };
     let (w4, tokens) = (cfg.n_heads * cfg.head_dim / 4, n / (cfg.n_heads * cfg.head_dim).max(1));
-    let lanes_log2 = w4.next_power_of_two().trailing_zeros().min(6);
-    let grid = [w4.div_ceil(1 << lanes_log2), tokens.div_ceil(1 << (6 - lanes_log2)), 1];
+    let lanes_log2 = super::copy::rows4_lanes_log2(w4);
+    let grid = super::copy::rows4_grid(lanes_log2, w4, tokens, 1);
     // A vec4 is two interleaved pairs, or a rotate-half vec4 whose partner and angles are vec4s.
     let pairs = if cfg.pairing == RopePairing::Interleaved { cfg.rot_dims } else { half };
     let in_vec4s = [cfg.head_dim, cfg.rot_offset, pairs, x_offset, x_stride].iter().all(|v| v % 4 == 0);
