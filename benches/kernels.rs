@@ -229,6 +229,48 @@ fn vision_rope_case(len: usize, heads: usize, hd: usize, sliced: bool) -> BenchC
     }
 }
 
+/// The sgwam-2b action expert's qk-norms (d = 1024 over 16 heads of 64, interleaved rope per
+/// head folded in) on its 37 tokens, q and k read in place from one [len, 3·d] [q | k | v]:
+/// `joint`, one RMSNorm over both (`self_qkv`: two weight rows, rows at two levels of strides),
+/// else a norm each (the path before session 22), q and k then two outputs.
+fn qk_norm_case(len: usize, heads: usize, hd: usize, joint: bool) -> BenchCase {
+    let mut rng = Rng::new(17);
+    let d = heads * hd;
+    let mut ws = WeightStore::new();
+    ws.insert_f32("a.norm_q.weight", &[d], rng.normal_vec(d, 0.5));
+    ws.insert_f32("a.norm_k.weight", &[d], rng.normal_vec(d, 0.5));
+    let mut ins = Tensors::new();
+    let graph = {
+        let mut b = GraphBuilder::new(&ws);
+        let c = input(&mut b, &mut ins, &mut rng, "cos", &[1, len, hd / 2]);
+        let sn = input(&mut b, &mut ins, &mut rng, "sin", &[1, len, hd / 2]);
+        let qkv = input(&mut b, &mut ins, &mut rng, "qkv", &[1, len, 3 * d]);
+        let cfg = RopeCfg { pairing: RopePairing::Interleaved, n_heads: heads, head_dim: hd, rot_offset: 0, rot_dims: hd };
+        let names = ["a.norm_q.weight".to_string(), "a.norm_k.weight".to_string()];
+        if joint {
+            let w = b.weight_rows(&names, d).unwrap().unwrap();
+            let qk = b.slice(qkv, 2, 0, 2 * d).unwrap();
+            let qk = b.reshape(qk, &[1, len, 2, d]).unwrap();
+            let y = b.rms_norm(qk, Some(w), d, 1e-5, false).unwrap();
+            let y = b.reshape(y, &[1, len, 2 * d]).unwrap();
+            let y = b.rope(y, c, sn, RopeCfg { n_heads: 2 * heads, ..cfg }).unwrap();
+            b.output("qk", y);
+        } else {
+            for (j, out) in ["q", "k"].into_iter().enumerate() {
+                let x = b.slice(qkv, 2, j * d, d).unwrap();
+                let w = b.weight(&names[j], &[d]).unwrap();
+                let y = b.rms_norm(x, Some(w), d, 1e-5, false).unwrap();
+                let y = b.rope(y, c, sn, cfg).unwrap();
+                b.output(out, y);
+            }
+        }
+        b.finish()
+    };
+    let name = format!("rms_norm+rope of q and k in qkv {len}x{d}, {}", if joint { "one norm" } else { "two norms" });
+    let n = (2 * len * d) as f64;
+    BenchCase { name, flops: 9.0 * n, bytes: 8.0 * n, weights: ws, graph, inputs: ins, gemm: None, cpu_ref: true }
+}
+
 /// The action stream's [state ; action tokens] at sgwam-2b's width (1 + 36 rows of 1024): rebuilt
 /// every denoising step, one dispatch for both parts (`concat_rows4`).
 fn concat_case(tokens: usize, d: usize) -> BenchCase {
@@ -430,6 +472,8 @@ fn cases(quick: bool) -> Vec<BenchCase> {
     // The tiny preset's vision heads (2 of 16): few heads to a token row.
     v.push(vision_rope_case(3136, 2, 16, false));
     v.push(concat_case(36, 1024));
+    v.push(qk_norm_case(37, 16, 64, true));
+    v.push(qk_norm_case(37, 16, 64, false));
     v.push(permute_case(256, 16, 128));
     v.push(conv1d_case(600, 6144));
     v.push(sampler_case(2, 704, 128));

@@ -113,7 +113,7 @@ fn block_graph(s: &Size) -> (Graph, Tensors) {
     let tables = video_rope(d, s.spec.grid, &VideoCoords::Scaled(s.cfg.rope_interpolation_scale)).unwrap();
     let (cos, sin) = tables.constants(&mut b, "rope").unwrap();
     let st = VideoStream { x, e, temb, cos, sin, rope: video_rope_cfg(d), ctx: Some(ctx), bias };
-    let pre = t.block_pre(&mut b, 0, x, &st).unwrap();
+    let pre = t.block_pre(&mut b, 0, x, &st, false).unwrap();
     let y = t.block_post(&mut b, 0, x, &pre, &st, Some(z)).unwrap();
     b.output("y", y);
     let mut rng = Rng::new(1);

@@ -902,6 +902,86 @@ fn rms_norm_reads_sliced_rows_in_place() {
     }
 }
 
+/// One RMSNorm for q and k (`ltx::transformer::self_qkv`): the DiT's and the action expert's
+/// norm_q and norm_k over the [q | k] part of one [q | k | v] projection, their rows read in
+/// place at two levels of strides (d apart in a token, tokens 3·d apart: `views.rs`,
+/// `row_levels`), each scaled by its own weight row (stacked: `weight_rows`), the interleaved rope
+/// folded in over q and k as two "heads". Against the two norms apart (`k_leaves`): the CPU
+/// reference bit for bit, every variant within TOL_F32, and one dispatch fewer (two where the
+/// ropes run on their own: d = 30, off every vec4). The cases: the action expert's per-head
+/// rope, LTX video's rope over all of d with pass-through dims, a width off vec4s (the per-row
+/// kernels), and a large [q | k] (40K values) that lavapipe's own variant copies into the norm's
+/// texture, with w's two rows in a texture too.
+#[test]
+fn one_rms_norm_for_q_and_k_of_one_qkv() {
+    use sgwam::backend::cpu::CpuBackend;
+    use sgwam::backend::wgpu::kernels::LowerCx;
+    use sgwam::backend::Backend;
+    use sgwam::model::ltx::transformer::self_qkv;
+    // (batch, len, d, attention heads, rope heads, rope offset, rope dims, batched tables)
+    let cases = [
+        (2, 9, 64, 2, 2, 0, 32, false),  // the action expert: per-head 1D rope
+        (1, 30, 64, 2, 1, 4, 60, false), // LTX video: one rope over d, 4 dims pass through
+        (1, 7, 30, 3, 1, 0, 30, false),  // d % 4 != 0: the per-row kernels, ropes apart
+        (2, 40, 256, 4, 4, 0, 64, true), // 40960 values of [q | k]: lavapipe copies them
+    ];
+    for (bn, l, d, heads, rh, off, rot, batched) in cases {
+        let name = format!("one rms_norm for q and k b{bn} l{l} d{d} heads{heads} rope {rh}x{} off{off} rot{rot}", d / rh);
+        let mut ws = WeightStore::new();
+        let mut rng = Rng::new(hash(&name) ^ 37);
+        for p in ["a.to_q", "a.to_k", "a.to_v"] {
+            rand_weight(&mut ws, &mut rng, &format!("{p}.weight"), &[d, d], DType::F32, 1.0 / (d as f32).sqrt());
+            rand_weight(&mut ws, &mut rng, &format!("{p}.bias"), &[d], DType::F32, 0.5);
+        }
+        rand_weight(&mut ws, &mut rng, "a.norm_q.weight", &[d], DType::F32, 0.5);
+        rand_weight(&mut ws, &mut rng, "a.norm_k.weight", &[d], DType::F32, 0.5);
+        let build = |apart: bool| {
+            Case::build(&name, TOL_F32, ws.clone(), |b, ins, rng| {
+                let (c, s) = rope_tables(b, ins, rng, if batched { bn } else { 1 }, l, rot / 2);
+                let x = rand_input(b, ins, rng, "x", &[bn, l, d], 1.0);
+                let cfg = RopeCfg { pairing: RopePairing::Interleaved, n_heads: rh, head_dim: d / rh, rot_offset: off, rot_dims: rot };
+                let (q, k, v) = self_qkv(b, "a", x, d, Some((c, s, cfg)), apart).unwrap();
+                let acfg = AttnCfg {
+                    n_heads: heads,
+                    n_kv_heads: heads,
+                    head_dim: d / heads,
+                    scale: 0.3,
+                    causal: false,
+                    mask: MaskKind::None,
+                    two_segments: false,
+                };
+                let y = b.attention(q, k, v, None, None, acfg).unwrap();
+                b.output("y", y);
+            })
+        };
+        let (joint, apart) = (build(false), build(true));
+        let norms = |c: &Case| c.graph.nodes.iter().filter(|n| n.op.kind() == "rms_norm").count();
+        assert_eq!((norms(&joint), norms(&apart)), (1, 2), "{name}: one norm for q and k");
+        let run_cpu = |c: &Case| CpuBackend.compile(&c.graph, &c.weights).and_then(|mut e| e.run(&c.inputs)).unwrap();
+        assert_eq!(run_cpu(&joint)["y"].f32().unwrap(), run_cpu(&apart)["y"].f32().unwrap(), "{name}: the CPU reference, bit for bit");
+        joint.check();
+        // Folded where the norm's rows and the rope's pairs lie in whole vec4s of one row.
+        let folds = d % 4 == 0;
+        let lanes = gpu().gpu.adapter.broadcast_lanes();
+        for v in variants() {
+            let be = gpu().with_variants(v);
+            let n = |c: &Case| be.compile_exec(&c.graph, &c.weights).unwrap().stats.dispatches as i64;
+            // Slices copied where the variant reads no views: q and k apart, [q | k] joint
+            // (`norm_reads_views`: each copy then also fills the norm's texture); v apart, k and
+            // v joint (`attention_reads_kv_views`).
+            let copied = |norm_values: usize| !LowerCx::norm_reads_views(v, d, norm_values) as i64;
+            let kv = !LowerCx::attention_reads_kv_views(v, lanes, d / heads) as i64;
+            let fewer = 1 + (!folds) as i64 + 2 * (2 * copied(bn * l * d) - copied(2 * bn * l * d)) - kv;
+            assert_eq!(n(&apart) - n(&joint), fewer, "{name} [{}]: one norm (and rope) dispatch fewer", v.describe());
+        }
+        let (v, lanes, rows) = cpu_adapter_kernels(&joint);
+        let ran = kernel_names(&rows);
+        assert_eq!(ran.iter().filter(|&&k| k.starts_with("rms")).count(), 1, "{name}: one norm on lavapipe: ran {ran:?}");
+        assert_eq!(!ran.iter().any(|k| k.starts_with("rope")), folds, "{name}: the rope folds into the norm: ran {ran:?}");
+        assert_eq!(ran.contains(&"rms_sg4"), lanes.is_some() && d % 4 == 0, "{name} [{}]: rms_sg4 on vec4 rows: ran {ran:?}", v.describe());
+    }
+}
+
 /// `ada_values`' rows read in place (`backend/wgpu/views.rs`): temb [B, T, 6·d] plus the table,
 /// six slices feeding modulate (RMS and LayerNorm), gated_residual, a broadcast binary and, for
 /// one row, a unary (so that row stays a copy). Per-step AdaLN (T = 1), per-token (T > 1, joint mode) and a width off

@@ -31,15 +31,23 @@ struct RmsNormParams {
     rope_offset: u32,
     rope_half: u32,
     rope_batched: u32,
-    // Where row r of x starts: x_offset + r·x_stride (a view read in place, src/backend/wgpu/
-    // views.rs: Qwen3.5's q sliced out of [q | gate]); 0 and group for a plain x. y is plain.
+    // Where row r of x starts: x_offset + (r / x_per)·x_stride + (r % x_per)·x_inner (a view
+    // read in place, src/backend/wgpu/views.rs: Qwen3.5's q sliced out of [q | gate] at one
+    // level; q's and k's rows of one [q | k | v] at two); 0, group, 1 and 0 for a plain x. y is
+    // plain.
     x_offset: u32,
     x_stride: u32,
+    x_per: u32,
+    x_inner: u32,
+    // Rows of w: row r of x is scaled by w's row r % w_rows (q's and k's norm weights stacked).
+    w_rows: u32,
 }
 @group(0) @binding(0) var<uniform> RMS: RmsNormParams;
 
 // The start of row `row` of x.
-fn rms_x_row(row: u32) -> u32 { return RMS.x_offset + row * RMS.x_stride; }
+fn rms_x_row(row: u32) -> u32 { return RMS.x_offset + (row / RMS.x_per) * RMS.x_stride + (row % RMS.x_per) * RMS.x_inner; }
+// The start of the w row that scales row `row`.
+fn rms_w_row(row: u32) -> u32 { return (row % RMS.w_rows) * RMS.group; }
 @group(0) @binding(15) var<storage, read> RCOS: array<f32>;
 @group(0) @binding(16) var<storage, read> RSIN: array<f32>;
 
@@ -100,14 +108,14 @@ fn half_rotate(h: HalfPair, y: f32, yp: f32) -> f32 {
     let c = RCOS[h.at]; let s = RSIN[h.at];
     return select(y * c + yp * s, y * c - yp * s, h.first);
 }
-// The value at row offset i of the norm (row start o in y, xo in x, 1/rms r) through the
-// rotate-half rope.
-fn norm_rope_half(o: u32, xo: u32, i: u32, r: f32) -> f32 {
-    let y = X[xo + i] * r * rms_scale(i);
+// The value at row offset i of the norm (row start o in y, xo in x, wo in w, 1/rms r) through
+// the rotate-half rope.
+fn norm_rope_half(o: u32, xo: u32, wo: u32, i: u32, r: f32) -> f32 {
+    let y = X[xo + i] * r * rms_scale(wo + i);
     let h = half_pair(o + i);
     if (!h.rotated) { return y; }
     let p = half_partner(o + i, h) - o;
-    return half_rotate(h, y, X[xo + p] * r * rms_scale(p));
+    return half_rotate(h, y, X[xo + p] * r * rms_scale(wo + p));
 }
 
 // A fused activation (src/backend/wgpu/epilogue.rs) applied to each stored value: 0 none, or
@@ -129,6 +137,7 @@ fn norm_glu(e: u32, v: f32) -> f32 {
     return v;
 }
 
+// The scale of w's value i (w's row start added: `rms_w_row`).
 fn rms_scale(i: u32) -> f32 {
     if (RMS.affine == 0u) { return 1.0; }
     if (RMS.plus_one != 0u) { return 1.0 + WT[i]; }
@@ -144,21 +153,22 @@ fn rms_wg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: v
     let g = RMS.group;
     let o = row * g;
     let xo = rms_x_row(row);
+    let wo = rms_w_row(row);
     var ss = 0.0;
     for (var i = lid; i < g; i = i + WG) { let v = X[xo + i]; ss = ss + v * v; }
     let r = inverseSqrt(wg_sum(ss, lid) / f32(g) + RMS.eps);
     if (NORM_ROPE == 2u) {
-        for (var i = lid; i < g; i = i + WG) { Y[o + i] = norm_rope_half(o, xo, i, r); }
+        for (var i = lid; i < g; i = i + WG) { Y[o + i] = norm_rope_half(o, xo, wo, i, r); }
         return;
     }
     if (NORM_ROPE != 0u) {
         for (var i = 2u * lid; i < g; i = i + 2u * WG) {
-            let y = norm_rope(o + i, X[xo + i] * r * rms_scale(i), X[xo + i + 1u] * r * rms_scale(i + 1u));
+            let y = norm_rope(o + i, X[xo + i] * r * rms_scale(wo + i), X[xo + i + 1u] * r * rms_scale(wo + i + 1u));
             Y[o + i] = y.x; Y[o + i + 1u] = y.y;
         }
         return;
     }
-    for (var i = lid; i < g; i = i + WG) { Y[o + i] = norm_glu(o + i, norm_act(X[xo + i] * r * rms_scale(i))); }
+    for (var i = lid; i < g; i = i + WG) { Y[o + i] = norm_glu(o + i, norm_act(X[xo + i] * r * rms_scale(wo + i))); }
 }
 
 @compute @workgroup_size(64)
@@ -168,6 +178,7 @@ fn rms_row(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
     let g = RMS.group;
     let o = row * g;
     let xo = rms_x_row(row);
+    let wo = rms_w_row(row);
     var ss = 0.0;
     for (var i0 = 0u; i0 < g; i0 = i0 + RB) {
         var t = 0.0;
@@ -176,17 +187,17 @@ fn rms_row(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
     }
     let r = inverseSqrt(ss / f32(g) + RMS.eps);
     if (NORM_ROPE == 2u) {
-        for (var i = 0u; i < g; i = i + 1u) { Y[o + i] = norm_rope_half(o, xo, i, r); }
+        for (var i = 0u; i < g; i = i + 1u) { Y[o + i] = norm_rope_half(o, xo, wo, i, r); }
         return;
     }
     if (NORM_ROPE != 0u) {
         for (var i = 0u; i < g; i = i + 2u) {
-            let y = norm_rope(o + i, X[xo + i] * r * rms_scale(i), X[xo + i + 1u] * r * rms_scale(i + 1u));
+            let y = norm_rope(o + i, X[xo + i] * r * rms_scale(wo + i), X[xo + i + 1u] * r * rms_scale(wo + i + 1u));
             Y[o + i] = y.x; Y[o + i + 1u] = y.y;
         }
         return;
     }
-    for (var i = 0u; i < g; i = i + 1u) { Y[o + i] = norm_glu(o + i, norm_act(X[xo + i] * r * rms_scale(i))); }
+    for (var i = 0u; i < g; i = i + 1u) { Y[o + i] = norm_glu(o + i, norm_act(X[xo + i] * r * rms_scale(wo + i))); }
 }
 
 // ---- LayerNorm ----------------------------------------------------------------

@@ -16,23 +16,23 @@ override LANES: u32 = 8u;
 @group(0) @binding(18) var<storage, read> NGA4: array<vec4<f32>>;
 
 // x and w from textures that a device copy filled from their buffers (texel (i, row) = values
-// 4i .. 4i + 3 of the row; w is row 0 of its own), or (ROW_TEX = 0) from the buffers X4 and WT4:
-// llvmpipe loads a texel for all lanes at once, a storage buffer lane by lane. The texture path
-// needs group % 64 == 0 (the copy's rows).
+// 4i .. 4i + 3 of the row; w's rows in a texture of their own), or (ROW_TEX = 0) from the
+// buffers X4 and WT4: llvmpipe loads a texel for all lanes at once, a storage buffer lane by
+// lane. The texture path needs group % 64 == 0 (the copy's rows).
 @group(0) @binding(10) var XT: texture_storage_2d<rgba32float, read>;
 @group(0) @binding(11) var WTT: texture_storage_2d<rgba32float, read>;
 
-// Texel i of w (see row_x4).
-fn row_w4(i: u32) -> vec4<f32> {
-    if (ROW_TEX != 0u) { return textureLoad(WTT, vec2<u32>(i, 0u)); }
-    return WT4[i];
+// Texel i of w's row `wr` (see row_x4).
+fn row_w4(i: u32, wr: u32) -> vec4<f32> {
+    if (ROW_TEX != 0u) { return textureLoad(WTT, vec2<u32>(i, wr)); }
+    return WT4[wr * (RMS.group / 4u) + i];
 }
 
-// w (or 1 + w) of texel i where affine, else 1: loaded whatever `affine` (without it w is a
-// stand-in, read in bounds or clamped) and selected: llvmpipe runs a branch on a parameter under
-// a lane mask, where a texel load costs more than twice as much.
-fn rms_s4(i: u32) -> vec4<f32> {
-    return select(vec4<f32>(1.0), row_w4(i) + f32(RMS.plus_one), RMS.affine != 0u);
+// w (or 1 + w) of texel i of w's row `wr` where affine, else 1: loaded whatever `affine`
+// (without it w is a stand-in, read in bounds or clamped) and selected: llvmpipe runs a branch
+// on a parameter under a lane mask, where a texel load costs more than twice as much.
+fn rms_s4(i: u32, wr: u32) -> vec4<f32> {
+    return select(vec4<f32>(1.0), row_w4(i, wr) + f32(RMS.plus_one), RMS.affine != 0u);
 }
 
 // Texel i of row `row` of rms_sg4's x: the copied texture (a plain x), or its buffer, where a
@@ -51,19 +51,20 @@ fn rms_sg4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: 
     if (row >= RMS.rows) { return; }
     let g4 = RMS.group / 4u;
     let o = row * g4;
+    let wr = row % RMS.w_rows;
     // row_stats' sum of squares (ROW_LN 0), over x read by rms_x4.
     var v = vec4<f32>(0.0);
     for (var i = lane; i < g4; i = i + LANES) { let t = rms_x4(i, row); v = v + t * t; }
     let r = inverseSqrt(subgroupAdd(v.x + v.y + v.z + v.w) / f32(4u * g4) + RMS.eps);
     for (var i = lane; i < g4; i = i + LANES) {
-        var y = rms_x4(i, row) * r * rms_s4(i);
+        var y = rms_x4(i, row) * r * rms_s4(i, wr);
         if (NORM_ROPE == 2u) {
             // Rotate-half: the vec4 and its partner (rot/2 values away, a multiple of 4, in the
             // same row) lie in one half of the rotated range or outside it together.
             let h = half_pair(4u * (o + i));
             if (h.rotated) {
                 let p = (half_partner(4u * (o + i), h) - 4u * o) / 4u;
-                let yp = rms_x4(p, row) * r * rms_s4(p);
+                let yp = rms_x4(p, row) * r * rms_s4(p, wr);
                 let c = vec4<f32>(RCOS[h.at], RCOS[h.at + 1u], RCOS[h.at + 2u], RCOS[h.at + 3u]);
                 let sn = vec4<f32>(RSIN[h.at], RSIN[h.at + 1u], RSIN[h.at + 2u], RSIN[h.at + 3u]);
                 y = select(y * c + yp * sn, y * c - yp * sn, h.first);

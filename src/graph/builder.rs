@@ -210,6 +210,24 @@ impl<'w> GraphBuilder<'w> {
         self.linear_w(x, w, b, None)
     }
 
+    /// Elementwise weights `names`, each [len], stacked as one [n·len] (`Op::Weight`'s `parts`):
+    /// the weights of several norms run as one (`rms_norm`'s weight rows). None where the store
+    /// lacks one of them (a recording builder) or their dtypes differ: the caller runs the norms
+    /// apart.
+    pub fn weight_rows(&mut self, names: &[String], len: usize) -> Result<Option<Var>> {
+        if names.len() < 2 || !names.iter().all(|n| self.weights.contains(n)) {
+            return Ok(None);
+        }
+        let mut dtypes = vec![];
+        for n in names {
+            dtypes.push(self.weights.get_shaped(n, &[len])?.dtype);
+        }
+        if dtypes.iter().any(|&d| d != dtypes[0]) {
+            return Ok(None);
+        }
+        Ok(Some(self.joined_weight(names, vec![names.len() * len], DType::F32, false)))
+    }
+
     /// The weight node of `parts`' rows stacked (`Op::Weight`'s `parts`), named for all of them.
     fn joined_weight(&mut self, parts: &[String], shape: Vec<usize>, dtype: DType, for_linear: bool) -> Var {
         let name = parts.join("+");
@@ -321,8 +339,19 @@ impl<'w> GraphBuilder<'w> {
         }
         let mut inputs = vec![x];
         if let Some(w) = w {
-            if self.shape(w) != [group] {
-                bail!(Shape, "{}: rms_norm weight {:?}, expected [{group}]", self.scoped_name("rms_norm"), self.shape(w));
+            // One weight row, or several (`rms_norm_rows`) that the rows take in turn.
+            let rows: usize = s.iter().product::<usize>() / group;
+            let w_rows = match self.shape(w) {
+                [n] if n % group == 0 => n / group,
+                _ => 0,
+            };
+            if w_rows == 0 || !rows.is_multiple_of(w_rows) {
+                bail!(
+                    Shape,
+                    "{}: rms_norm weight {:?}, expected [{group}] or [n·{group}] for n dividing the {rows} rows",
+                    self.scoped_name("rms_norm"),
+                    self.shape(w)
+                );
             }
             inputs.push(w);
         }

@@ -174,7 +174,8 @@ pub enum Op {
     /// Softmax over the last axis.
     Softmax,
     /// x·rsqrt(mean(x²)+eps) over groups of `group` values (the last dim, or a head),
-    /// times w or (1 + w) when affine; inputs x (, w [group]).
+    /// times w or (1 + w) when affine; inputs x (, w [n·group]: n rows of weights, group r
+    /// scaled by row r mod n; n = 1 but where several norms run as one, `weight_rows`).
     RmsNorm {
         eps: f32,
         plus_one: bool,

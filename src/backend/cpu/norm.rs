@@ -14,11 +14,15 @@ pub fn softmax(x: &[f32], d: usize) -> Vec<f32> {
     y
 }
 
+/// Rows of `group` values; w holds one or more rows of `group`, row r scaled by w's row r mod
+/// their count (q's and k's norm weights stacked).
 pub fn rms_norm(x: &[f32], w: Option<&[f32]>, group: usize, eps: f32, plus_one: bool) -> Vec<f32> {
     let mut y = vec![0f32; x.len()];
-    for (xr, yr) in x.chunks(group).zip(y.chunks_mut(group)) {
+    let w_rows = w.map_or(1, |w| w.len() / group);
+    for (r_i, (xr, yr)) in x.chunks(group).zip(y.chunks_mut(group)).enumerate() {
         let ms: f64 = xr.iter().map(|&v| v as f64 * v as f64).sum::<f64>() / group as f64;
         let r = 1.0 / (ms + eps as f64).sqrt();
+        let w = w.map(|w| &w[(r_i % w_rows) * group..][..group]);
         for i in 0..group {
             let s = match w {
                 Some(w) if plus_one => 1.0 + w[i] as f64,

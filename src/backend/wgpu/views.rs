@@ -6,7 +6,8 @@
 //! gated-residual kernels read their scale, shift and gate operands by (batch, row) strides, and
 //! the broadcast binary reads both operands by a stride per axis, and an RMSNorm and a rope read
 //! their x as rows at one stride (Qwen3.5's q, sliced out of q_proj's [q | gate] per head; the
-//! vision tower's q and k, sliced out of one qkv projection), so a slice (and
+//! vision tower's q and k, sliced out of one qkv projection), an RMSNorm also at two (the DiT's
+//! and the action expert's q and k rows of one [q | k | v], normed by one dispatch), so a slice (and
 //! the reshapes around it) that feeds only those operands needs no copy: the consumer reads the sliced value
 //! at an element offset with its strides. Each such slice costs a dispatch otherwise (6 per DiT
 //! or action-expert block, per step). The Euler step reads its velocity as runs along the first
@@ -57,7 +58,7 @@ impl Views {
     /// Finds them: slices and reshapes of views whose every consumer is a modulate scale/shift
     /// or a gated-residual gate (with the last axis contiguous), a broadcast binary, an Euler
     /// step's velocity (strided along the first axis only), an RMSNorm's x (rows of its group
-    /// at one stride, `rows_of`), a rope's x (its token rows at one stride), or another elided
+    /// at one or two levels of strides, `row_levels`), a rope's x (its token rows at one stride), or another elided
     /// node.
     pub fn find(g: &Graph) -> Views {
         Self::find_with(g, |_, _| true)
@@ -111,7 +112,7 @@ impl Views {
                 let at: Vec<usize> = (0..node.inputs.len()).filter(|&k| node.inputs[k] == i).collect();
                 match node.op {
                     Op::Modulate { .. } => rows_ok && at.iter().all(|&k| k >= 1),
-                    Op::RmsNorm { group, .. } => at == [0] && rows_of(s, group).is_some() && reads_view(c, 0),
+                    Op::RmsNorm { group, .. } => at == [0] && row_levels(s, group).is_some() && reads_view(c, 0),
                     // q, k and v (both segments) as rows of heads at one stride; not the masks.
                     Op::Attention(cfg) => {
                         let kv = if cfg.two_segments { 4 } else { 2 };
@@ -189,6 +190,16 @@ impl Views {
         }
     }
 
+    /// How an RMSNorm reads its x, node `i`, in rows of `group` values: at one or two levels of
+    /// strides where elided (`row_levels`), else plain rows.
+    pub fn norm_rows(&self, i: usize, group: usize) -> NormRows {
+        let elided = self.elided.get(i).and_then(|s| s.as_ref());
+        match elided.and_then(|s| row_levels(s, group).map(|(stride, per, inner)| NormRows { offset: s.offset, stride, per, inner })) {
+            Some(v) => v,
+            None => NormRows { offset: 0, stride: group, per: 1, inner: 0 },
+        }
+    }
+
     /// How an Euler step reads its velocity, node `i` of shape `shape`: in place where elided,
     /// else the whole contiguous value as one run.
     pub fn runs(&self, i: usize, shape: &[usize]) -> RunView {
@@ -211,11 +222,31 @@ fn runs_of(s: &Strided) -> Option<(usize, usize)> {
     (run > 0).then(|| rows_of(s, run)).flatten().map(|stride| (run, stride))
 }
 
+/// Where the rows of a strided value lie when it is seen as rows of `group` contiguous values
+/// (a norm's rows): row r at offset + (r / per)·stride + (r % per)·inner. One level (`per` = 1,
+/// `inner` unused) where every row is `stride` from the last; two where the rows come in runs of
+/// `per`, `inner` apart, and the runs `stride` apart.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct NormRows {
+    pub offset: usize,
+    pub stride: usize,
+    pub per: usize,
+    pub inner: usize,
+}
+
 /// The row stride of a strided value seen as rows of `group` contiguous values at one stride (a
-/// norm's rows): the innermost `group` values contiguous, and every outer axis stepping over
-/// whole rows of that stride. Qwen3.5's gated attention slices q out of [B, T, H, 2·hd] as
-/// [B, T, H, hd]: rows of hd, 2·hd apart. None where the value is laid out otherwise.
+/// rope's token rows, an attention's rows of heads). Qwen3.5's gated attention slices q out of
+/// [B, T, H, 2·hd] as [B, T, H, hd]: rows of hd, 2·hd apart. None where the value is laid out
+/// otherwise, two-level rows included.
 fn rows_of(s: &Strided, group: usize) -> Option<usize> {
+    row_levels(s, group).filter(|&(_, per, _)| per == 1).map(|(stride, _, _)| stride)
+}
+
+/// A strided value as rows of `group` contiguous values at one or two levels of strides, (stride,
+/// per, inner) as `NormRows` has them: the innermost `group` values contiguous, the outer axes
+/// stepping over whole rows of one stride, or of two (one size-2 axis of [q | k | v]'s q and k
+/// rows, d apart, inside tokens 3·d apart). None where the value is laid out otherwise.
+fn row_levels(s: &Strided, group: usize) -> Option<(usize, usize, usize)> {
     // Innermost axes (size-1 ones aside) that make up one row, contiguous.
     let mut a = s.shape.len();
     let mut inner = 1;
@@ -231,23 +262,31 @@ fn rows_of(s: &Strided, group: usize) -> Option<usize> {
         return None;
     }
     // Rows within the innermost run lie group apart; the outer axes, innermost first, each
-    // step over the rows of the ones inside it.
+    // step over the rows of the ones inside it, within a level; an axis that does not starts
+    // the second level.
     let per = inner / group;
-    let (mut stride, mut rows) = ((per > 1).then_some(group), per);
+    // Levels as (stride, rows so far).
+    let mut levels: Vec<(usize, usize)> = if per > 1 { vec![(group, per)] } else { vec![] };
     for b in (0..a).rev() {
         let n = s.shape[b];
         if n == 1 {
             continue;
         }
-        match stride {
-            None => stride = Some(s.strides[b]),
-            Some(st) if s.strides[b] == st * rows => {}
-            Some(_) => return None,
+        let depth = levels.len();
+        match levels.last_mut() {
+            Some((st, rows)) if s.strides[b] == *st * *rows => *rows *= n,
+            _ if depth < 2 => levels.push((s.strides[b], n)),
+            _ => return None,
         }
-        rows *= n;
     }
-    let stride = stride.unwrap_or(group);
-    (stride >= group).then_some(stride)
+    let (stride, per, inner) = match levels[..] {
+        [] => (group, 1, 0),
+        [(st, _)] => (st, 1, 0),
+        [(inner, per), (st, _)] => (st, per, inner),
+        _ => unreachable!(),
+    };
+    let (first, span) = if per == 1 { (stride, group) } else { (inner, per * inner) };
+    (first >= group && (per == 1 || stride >= span)).then_some((stride, per, inner))
 }
 
 fn contiguous(root: usize, shape: &[usize]) -> Strided {
@@ -395,6 +434,15 @@ mod tests {
         assert_eq!(rows_of(&st(&[2, 3, 4, 8], &[200, 64, 16, 1]), 8), None, "the batch axis off the row stride");
         assert_eq!(rows_of(&st(&[3, 8], &[16, 2]), 8), None, "a strided row");
         assert_eq!(rows_of(&st(&[3, 12], &[16, 1]), 8), None, "the group splits no run evenly");
+        // Two levels: [B, L, 2, d] of [q | k | v] ([B, L, 3·d], d = 8): q's and k's rows d apart
+        // in a token, tokens 3·d apart; and Qwen3.5's k of a joined [q·gate | k | v].
+        assert_eq!(row_levels(&st(&[2, 5, 2, 8], &[120, 24, 8, 1]), 8), Some((24, 2, 8)));
+        assert_eq!(row_levels(&st(&[2, 3, 16], &[96, 32, 1]), 8), Some((32, 2, 8)), "two rows a run, runs apart");
+        assert_eq!(row_levels(&st(&[1, 4, 3, 8], &[0, 80, 8, 1]), 8), Some((80, 3, 8)));
+        assert_eq!(row_levels(&st(&[2, 3, 16], &[48, 16, 1]), 8), Some((8, 1, 0)), "contiguous: one level");
+        assert_eq!(row_levels(&st(&[2, 3, 2, 8], &[100, 24, 8, 1]), 8), None, "three levels");
+        assert_eq!(row_levels(&st(&[3, 2, 8], &[12, 4, 1]), 8), None, "overlapping rows");
+        assert_eq!(row_levels(&st(&[3, 2, 8], &[12, 8, 1]), 8), None, "runs overlapping the next");
     }
 
     fn c(shape: &[usize]) -> Strided {

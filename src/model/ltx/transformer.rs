@@ -33,14 +33,39 @@ pub fn mask_to_bias(b: &mut GraphBuilder, mask: Var) -> Var {
 /// RMSNorm across all heads (weight `norm_{q,k}.weight` [d], eps 1e-5) on q and k, then rope
 /// on q and k when tables are given. `prefix` is the attention module (`…attn1`). The three
 /// projections run as one linear (`linear_rows`) whose [q | k | v] output the norms and the
-/// attention read in place (`backend/wgpu/views.rs`).
-pub fn self_qkv(b: &mut GraphBuilder, prefix: &str, x: Var, d: usize, rope: Option<(Var, Var, RopeCfg)>) -> Result<(Var, Var, Var)> {
+/// attention read in place (`backend/wgpu/views.rs`). The two norms run as one over q's and k's
+/// rows ([.., 2, d], their weights stacked: `weight_rows`), and so does the rope (q and k as the
+/// two "heads" of a [.., 2·d] row), where the store has both norm weights in one dtype and
+/// `k_leaves` is false. Where k leaves the graph (the video pass's K/V), the norms run apart:
+/// a slice of the joint norm's output would be one more copy.
+pub fn self_qkv(
+    b: &mut GraphBuilder,
+    prefix: &str,
+    x: Var,
+    d: usize,
+    rope: Option<(Var, Var, RopeCfg)>,
+    k_leaves: bool,
+) -> Result<(Var, Var, Var)> {
     let (pq, pk, pv) = (format!("{prefix}.to_q"), format!("{prefix}.to_k"), format!("{prefix}.to_v"));
     let qkv = b.linear_rows(x, &[&pq, &pk, &pv], &[d, d, d], true)?;
-    let last = b.shape(qkv).len() - 1;
-    let (q, k, v) = (b.slice(qkv, last, 0, d)?, b.slice(qkv, last, d, d)?, b.slice(qkv, last, 2 * d, d)?);
-    let wq = b.weight(&format!("{prefix}.norm_q.weight"), &[d])?;
-    let wk = b.weight(&format!("{prefix}.norm_k.weight"), &[d])?;
+    let shape = b.shape(qkv).to_vec();
+    let last = shape.len() - 1;
+    let v = b.slice(qkv, last, 2 * d, d)?;
+    let norms = [format!("{prefix}.norm_q.weight"), format!("{prefix}.norm_k.weight")];
+    if let Some(w) = if k_leaves { None } else { b.weight_rows(&norms, d)? } {
+        let qk = b.slice(qkv, last, 0, 2 * d)?;
+        let rows = [&shape[..last], &[2, d]].concat();
+        let qk = b.reshape(qk, &rows)?;
+        let qk = b.rms_norm(qk, Some(w), d, QK_NORM_EPS, false)?;
+        let mut qk = b.reshape(qk, &[&shape[..last], &[2 * d]].concat())?;
+        if let Some((c, s, cfg)) = rope {
+            qk = b.rope(qk, c, s, RopeCfg { n_heads: 2 * cfg.n_heads, ..cfg })?;
+        }
+        return Ok((b.slice(qk, last, 0, d)?, b.slice(qk, last, d, d)?, v));
+    }
+    let (q, k) = (b.slice(qkv, last, 0, d)?, b.slice(qkv, last, d, d)?);
+    let wq = b.weight(&norms[0], &[d])?;
+    let wk = b.weight(&norms[1], &[d])?;
     let q = b.rms_norm(q, Some(wq), d, QK_NORM_EPS, false)?;
     let k = b.rms_norm(k, Some(wk), d, QK_NORM_EPS, false)?;
     let (q, k) = match rope {
@@ -224,14 +249,15 @@ pub struct VideoStream {
 }
 
 impl LtxConfig {
-    /// `transformer_blocks.{i}` first half: modulation rows, `norm1` + modulate, attn1 q/k/v.
-    pub fn block_pre(&self, b: &mut GraphBuilder, i: usize, x: Var, s: &VideoStream) -> Result<BlockPre> {
+    /// `transformer_blocks.{i}` first half: modulation rows, `norm1` + modulate, attn1 q/k/v;
+    /// `k_leaves` where the caller outputs k (`self_qkv`).
+    pub fn block_pre(&self, b: &mut GraphBuilder, i: usize, x: Var, s: &VideoStream, k_leaves: bool) -> Result<BlockPre> {
         let d = self.dim();
         let p = format!("transformer_blocks.{i}");
         b.scoped(&p, |b| {
             let m = ada_values(b, &format!("{p}.scale_shift_table"), s.temb, 6, d)?;
             let n = b.modulate(x, m[1], m[0], NormKind::Rms, self.norm_eps as f32)?;
-            let (q, k, v) = self_qkv(b, &format!("{p}.attn1"), n, d, Some((s.cos, s.sin, s.rope)))?;
+            let (q, k, v) = self_qkv(b, &format!("{p}.attn1"), n, d, Some((s.cos, s.sin, s.rope)), k_leaves)?;
             Ok(BlockPre { q, k, v, g1: m[2], sh2: m[3], sc2: m[4], g2: m[5] })
         })
     }
@@ -407,7 +433,7 @@ pub fn build_ltx_into(b: &mut GraphBuilder, cfg: &LtxConfig, spec: &LtxSpec) -> 
     let s = cfg.embed(b, lat, ts, text, mask, spec.grid, &spec.coords)?;
     let mut x = s.x;
     for i in 0..cfg.num_layers {
-        let pre = cfg.block_pre(b, i, x, &s)?;
+        let pre = cfg.block_pre(b, i, x, &s, false)?;
         x = cfg.block_post(b, i, x, &pre, &s, None)?;
     }
     let out = output_head(b, "scale_shift_table", s.e, x, "proj_out", cfg.out_channels)?;

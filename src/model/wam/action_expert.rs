@@ -162,7 +162,7 @@ pub fn block_pre(b: &mut GraphBuilder, cfg: &WamConfig, i: usize, x: Var, s: &Ac
             Some(step) => ada_values_of_step(b, &table, s.temb, step, 6, da)?,
         };
         let n = b.modulate(x, m[1], m[0], NormKind::Rms, cfg.action_expert.norm_eps as f32)?;
-        let (q, k, v) = self_qkv(b, &format!("{p}.attn1"), n, d, Some((s.cos, s.sin, s.rope)))?;
+        let (q, k, v) = self_qkv(b, &format!("{p}.attn1"), n, d, Some((s.cos, s.sin, s.rope)), false)?;
         Ok(BlockPre { q, k, v, g1: m[2], sh2: m[3], sc2: m[4], g2: m[5] })
     })
 }

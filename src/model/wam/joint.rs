@@ -104,7 +104,7 @@ fn video_kv_layers(b: &mut GraphBuilder, cfg: &WamConfig, s: &VideoStream, z: Op
     let mut x = s.x;
     let mut out = vec![];
     for i in 0..t.num_layers {
-        let pre = t.block_pre(b, i, x, &s)?;
+        let pre = t.block_pre(b, i, x, &s, true)?;
         out.push((branch_keys(b, pre.k, branches)?, branch_keys(b, pre.v, branches)?));
         if i + 1 < t.num_layers {
             x = t.block_post_ctx(b, i, x, &pre, &s, Context::Raw(text), z.map(Context::Raw), gate)?;
@@ -200,7 +200,7 @@ pub(crate) fn joint_layers(
     let branches = b.shape(a.x)[0];
     let (mut x, mut xa) = (s.x, a.x);
     for (i, &(text, guidance)) in contexts.iter().enumerate() {
-        let pre = t.block_pre(b, i, x, s)?;
+        let pre = t.block_pre(b, i, x, s, kv_outputs)?;
         let pre_a = ae::block_pre(b, cfg, i, xa, a)?;
         let k = branch_keys(b, pre.k, branches)?;
         let v = branch_keys(b, pre.v, branches)?;

@@ -24,10 +24,14 @@ kernel_params! {
         rope_offset: u32,
         rope_half: u32,
         rope_batched: u32,
-        /// Row r of x starts at x_offset + r·x_stride: a view read in place (`views.rs`,
-        /// `Views::rows`), else 0 and group.
+        /// Row r of x starts at x_offset + (r / x_per)·x_stride + (r % x_per)·x_inner: a view
+        /// read in place (`views.rs`, `Views::norm_rows`), else 0, group, 1 and 0.
         x_offset: u32,
         x_stride: u32,
+        x_per: u32,
+        x_inner: u32,
+        /// Rows of w (w holds w_rows·group values): row r is scaled by w's row r % w_rows.
+        w_rows: u32,
     }
 
     pub struct LayerNormParams {
@@ -79,17 +83,21 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
     let ((wg, row), params, rows, binds) = match &node.op {
         Op::RmsNorm { eps, plus_one, group, affine } => {
             let w = if *affine { ins[1].buf().clone() } else { dummy.clone() };
+            let w_rows = if *affine { shapes[1].iter().product::<usize>() / group } else { 1 };
             let rows = n / group;
-            let (x_offset, x_stride) = cx.views.rows(node.inputs[0], *group);
-            let plain = (x_offset, x_stride) == (0, *group);
+            let at = cx.views.norm_rows(node.inputs[0], *group);
+            let plain = (at.offset, at.stride, at.per) == (0, *group, 1);
             let mut p = RmsNormParams {
                 rows: u(rows),
                 group: u(*group),
                 eps: *eps,
                 plus_one: (*plus_one).into(),
                 affine: (*affine).into(),
-                x_offset: u(x_offset),
-                x_stride: u(x_stride),
+                x_offset: u(at.offset),
+                x_stride: u(at.stride),
+                x_per: u(at.per),
+                x_inner: u(at.inner),
+                w_rows: u(w_rows),
                 ..Default::default()
             };
             // A folded rope reads its cos/sin tables at bindings 15 and 16 (the stand-in without).
@@ -113,13 +121,13 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
             // and w from textures where x's rows can be copied into one (ROW_TEX = 1), else from
             // their buffers (the other pair of bindings gets stand-ins). A view's rows are read
             // from its buffer, in vec4s where its offset and stride allow.
-            let vec4s = [*group, x_offset, x_stride].iter().all(|v| v.is_multiple_of(4));
+            let vec4s = [*group, at.offset, at.stride, at.inner].iter().all(|v| v.is_multiple_of(4));
             if let Some(lanes) = cx.cpu_lanes().filter(|_| vec4s) {
                 let packed = if plain { row_texture(cx, x.clone(), *group, rows) } else { None };
                 let (x4, w4, xt, wt, tex) = match packed {
                     Some(xt) => {
                         let wt = match affine {
-                            true => cx.operand_texture(node.inputs[1], w, *group, group / 4, 1, OPERAND_SLOT),
+                            true => cx.operand_texture(node.inputs[1], w, *group, group / 4, w_rows, OPERAND_SLOT),
                             false => xt.clone(),
                         };
                         (dummy.clone(), dummy, xt, wt, 1)
