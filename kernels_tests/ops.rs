@@ -982,6 +982,77 @@ fn one_rms_norm_for_q_and_k_of_one_qkv() {
     }
 }
 
+/// Qwen3.5's gated attention on one [q·gate | k | v] projection (`qwen3_5::text`, q_proj,
+/// k_proj and v_proj as one linear): q's rows read in place by its norm at two levels of strides
+/// (heads 2·hd apart, tokens a whole row apart), k's likewise where there are several kv heads,
+/// v by the attention, and the gate copied straight out of the projection by its slice, through
+/// the [q·gate] slice and the reshape, which run nothing (`Views::strided`); columns before
+/// q·gate put the views at an offset, on and off vec4s. Against the CPU
+/// reference on every variant; without textures (the GPU variants), exactly the dispatches of
+/// the same graph on q·gate, k and v given apart.
+#[test]
+fn qwen_attention_reads_q_gate_k_and_v_of_one_projection() {
+    // (batch, len, heads, kv heads, head_dim, rot dims, columns before q·gate)
+    let cases = [(1, 9, 2, 1, 64, 16, 0), (2, 7, 4, 2, 32, 32, 8), (1, 5, 3, 3, 30, 0, 3)];
+    for (bn, l, nh, nkv, hd, rot, lead) in cases {
+        let name = format!("qwen attention of one qkv b{bn} l{l} h{nh} kv{nkv} d{hd} rot{rot} lead{lead}");
+        let mut ws = WeightStore::new();
+        let mut rng = Rng::new(hash(&name) ^ 41);
+        rand_weight(&mut ws, &mut rng, "q_norm.weight", &[hd], DType::F32, 0.5);
+        rand_weight(&mut ws, &mut rng, "k_norm.weight", &[hd], DType::F32, 0.5);
+        let build = |joined: bool| {
+            Case::build(&name, TOL_F32, ws.clone(), |b, ins, rng| {
+                let tables = (rot > 0).then(|| rope_tables(b, ins, rng, 1, l, rot / 2));
+                let (qg, k, v) = if joined {
+                    let x = rand_input(b, ins, rng, "qkv", &[bn, l, lead + (2 * nh + 2 * nkv) * hd], 1.0);
+                    let qg = b.slice(x, 2, lead, 2 * nh * hd).unwrap();
+                    (
+                        b.reshape(qg, &[bn, l, nh, 2 * hd]).unwrap(),
+                        b.slice(x, 2, lead + 2 * nh * hd, nkv * hd).unwrap(),
+                        b.slice(x, 2, lead + (2 * nh + nkv) * hd, nkv * hd).unwrap(),
+                    )
+                } else {
+                    let qg = rand_input(b, ins, rng, "qg", &[bn, l, nh, 2 * hd], 1.0);
+                    (qg, rand_input(b, ins, rng, "k", &[bn, l, nkv * hd], 1.0), rand_input(b, ins, rng, "v", &[bn, l, nkv * hd], 1.0))
+                };
+                let q = b.slice(qg, 3, 0, hd).unwrap();
+                let gate = b.slice(qg, 3, hd, hd).unwrap();
+                let gate = b.reshape(gate, &[bn, l, nh * hd]).unwrap();
+                let w = b.weight("q_norm.weight", &[hd]).unwrap();
+                let q = b.rms_norm(q, Some(w), hd, 1e-6, true).unwrap();
+                let mut q = b.reshape(q, &[bn, l, nh * hd]).unwrap();
+                let w = b.weight("k_norm.weight", &[hd]).unwrap();
+                let mut k = b.rms_norm(k, Some(w), hd, 1e-6, true).unwrap();
+                if let Some((c, s)) = tables {
+                    let cfg = |n_heads| RopeCfg { pairing: RopePairing::Half, n_heads, head_dim: hd, rot_offset: 0, rot_dims: rot };
+                    q = b.rope(q, c, s, cfg(nh)).unwrap();
+                    k = b.rope(k, c, s, cfg(nkv)).unwrap();
+                }
+                let cfg = AttnCfg {
+                    n_heads: nh,
+                    n_kv_heads: nkv,
+                    head_dim: hd,
+                    scale: (hd as f32).powf(-0.5),
+                    causal: true,
+                    mask: MaskKind::None,
+                    two_segments: false,
+                };
+                let o = b.attention(q, k, v, None, None, cfg).unwrap();
+                let o = b.glu(gate, o, Unary::Sigmoid).unwrap();
+                b.output("o", o);
+            })
+        };
+        let (joined, apart) = (build(true), build(false));
+        joined.check();
+        for v in variants().into_iter().filter(|v| !v.textures) {
+            let be = gpu().with_variants(v);
+            let n = |c: &Case| be.compile_exec(&c.graph, &c.weights).unwrap().stats.dispatches;
+            assert_eq!(n(&joined), n(&apart), "{name} [{}]: the slices of the projection run nothing but the gate's copy", v.describe());
+        }
+        cpu_adapter_kernels(&joined);
+    }
+}
+
 /// `ada_values`' rows read in place (`backend/wgpu/views.rs`): temb [B, T, 6·d] plus the table,
 /// six slices feeding modulate (RMS and LayerNorm), gated_residual, a broadcast binary and, for
 /// one row, a unary (so that row stays a copy). Per-step AdaLN (T = 1), per-token (T > 1, joint mode) and a width off

@@ -8,7 +8,8 @@
 //! their x as rows at one stride (Qwen3.5's q, sliced out of q_proj's [q | gate] per head; the
 //! vision tower's q and k, sliced out of one qkv projection), an RMSNorm also at two (the DiT's
 //! and the action expert's q and k rows of one [q | k | v], normed by one dispatch), so a slice (and
-//! the reshapes around it) that feeds only those operands needs no copy: the consumer reads the sliced value
+//! the reshapes around it) that feeds only those operands, or the copy of another slice (which
+//! reads its input at any strides: `Views::strided`), needs no copy: the consumer reads the sliced value
 //! at an element offset with its strides. Each such slice costs a dispatch otherwise (6 per DiT
 //! or action-expert block, per step). The Euler step reads its velocity as runs along the first
 //! axis (`RunView`), so the action head's rows 1..1+H and joint mode's future latents, sliced
@@ -57,7 +58,7 @@ pub struct Views {
 impl Views {
     /// Finds them: slices and reshapes of views whose every consumer is a modulate scale/shift
     /// or a gated-residual gate (with the last axis contiguous), a broadcast binary, an Euler
-    /// step's velocity (strided along the first axis only), an RMSNorm's x (rows of its group
+    /// step's velocity (strided along the first axis only), a slice's copy, an RMSNorm's x (rows of its group
     /// at one or two levels of strides, `row_levels`), a rope's x (its token rows at one stride), or another elided
     /// node.
     pub fn find(g: &Graph) -> Views {
@@ -123,7 +124,10 @@ impl Views {
                     Op::GatedResidual => rows_ok && at == [1],
                     Op::Binary(_) => true,
                     Op::EulerStep { .. } => at == [1] && runs_of(s).is_some(),
-                    Op::Reshape | Op::Slice { .. } => elided[c].is_some(),
+                    // A slice that is a copy reads its input at any strides (`Views::strided`):
+                    // Qwen3.5's gate, cut from [q·gate] inside one [q·gate | k | v].
+                    Op::Slice { .. } => true,
+                    Op::Reshape => elided[c].is_some(),
                     _ => false,
                 }
             });
@@ -198,6 +202,12 @@ impl Views {
             Some(v) => v,
             None => NormRows { offset: 0, stride: group, per: 1, inner: 0 },
         }
+    }
+
+    /// Where elided node `i`'s values lie in its root's buffer: (element offset, a stride per
+    /// axis of its shape); None where it is not elided (then a plain buffer of its own).
+    pub fn strided(&self, i: usize) -> Option<(usize, &[usize])> {
+        self.elided.get(i).and_then(|s| s.as_ref()).map(|s| (s.offset, &s.strides[..]))
     }
 
     /// How an Euler step reads its velocity, node `i` of shape `shape`: in place where elided,

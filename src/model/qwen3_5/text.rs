@@ -99,20 +99,25 @@ fn full_attention(b: &mut GraphBuilder, cfg: &TextConfig, pre: &str, y: Var, x: 
     let (bn, l) = (s[0], s[1]);
     let bias = cfg.attention_bias;
     b.scoped("self_attn", |b| {
-        let qg = b.linear(y, &format!("{pre}.q_proj"), nh * 2 * hd, bias)?;
+        // q_proj, k_proj and v_proj as one linear (`linear_rows`): [q·gate | k | v] per token,
+        // which the norms (q's rows at two levels of strides: heads 2·hd apart, tokens a whole
+        // row apart) and the attention read in place.
+        let (pq, pk, pv) = (format!("{pre}.q_proj"), format!("{pre}.k_proj"), format!("{pre}.v_proj"));
+        let qkv = b.linear_rows(y, &[&pq, &pk, &pv], &[nh * 2 * hd, nkv * hd, nkv * hd], bias)?;
+        let qg = b.slice(qkv, 2, 0, nh * 2 * hd)?;
         let qg = b.reshape(qg, &[bn, l, nh, 2 * hd])?;
         let q = b.slice(qg, 3, 0, hd)?;
         let gate = b.slice(qg, 3, hd, hd)?;
         let gate = b.reshape(gate, &[bn, l, nh * hd])?;
         // q_norm per head on [B, L, H, hd] itself, then back to [B, L, H·hd]: a backend can
-        // read the norm's rows (hd values, 2·hd apart) in place from q_proj's output.
+        // read the norm's rows (hd values, 2·hd apart within a token) in place.
         let qn = b.weight(&format!("{pre}.q_norm.weight"), &[hd])?;
         let q = b.rms_norm(q, Some(qn), hd, cfg.rms_norm_eps, true)?;
         let q = b.reshape(q, &[bn, l, nh * hd])?;
-        let k = b.linear(y, &format!("{pre}.k_proj"), nkv * hd, bias)?;
+        let k = b.slice(qkv, 2, nh * 2 * hd, nkv * hd)?;
         let kn = b.weight(&format!("{pre}.k_norm.weight"), &[hd])?;
         let k = b.rms_norm(k, Some(kn), hd, cfg.rms_norm_eps, true)?;
-        let v = b.linear(y, &format!("{pre}.v_proj"), nkv * hd, bias)?;
+        let v = b.slice(qkv, 2, (nh * 2 + nkv) * hd, nkv * hd)?;
         let rd = cfg.rotary_dim();
         let q = b.rope(q, cos, sin, RopeCfg { pairing: RopePairing::Half, n_heads: nh, head_dim: hd, rot_offset: 0, rot_dims: rd })?;
         let k = b.rope(k, cos, sin, RopeCfg { pairing: RopePairing::Half, n_heads: nkv, head_dim: hd, rot_offset: 0, rot_dims: rd })?;

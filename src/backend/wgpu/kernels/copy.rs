@@ -268,9 +268,13 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
             strided(cx, &node.shape, Strided::new(ins[0].buf(), &ss, 0), Strided::new(out, &ds, 0))
         }
         Op::Slice { axis, start, .. } => {
-            let st = contiguous_strides(shapes[0]);
+            // The input where it lies: a buffer of its own, or a view in its root's (`views.rs`).
+            let (offset, st) = match cx.views.strided(node.inputs[0]) {
+                Some((offset, st)) => (offset, st.to_vec()),
+                None => (0, contiguous_strides(shapes[0])),
+            };
             let ds = contiguous_strides(&node.shape);
-            strided(cx, &node.shape, Strided::new(ins[0].buf(), &st, start * st[*axis]), Strided::new(out, &ds, 0))
+            strided(cx, &node.shape, Strided::new(ins[0].buf(), &st, offset + start * st[*axis]), Strided::new(out, &ds, 0))
         }
         Op::Concat { axis } => {
             if concat_rows4(cx, *axis, &node.shape, shapes, ins, out) {
