@@ -304,21 +304,29 @@ fn launch_case() -> BenchCase {
 
 /// Gated DeltaNet's short causal conv (4 taps, SiLU) over the q/k/v channels of a Qwen3.5-2B
 /// linear-attention layer (16 × 128 × 2 + 16 × 128) for a prompt of `len` tokens.
-fn conv1d_case(len: usize, c: usize) -> BenchCase {
+/// The Gated DeltaNet's conv at sgwam-2b's width over `len` tokens. With `extra` columns, its qkv
+/// is read in place from the one [qkv | b | a] projection (`Views::rows`; 2 × 16 heads for b and
+/// a at sgwam-2b), else a plain x.
+fn conv1d_case(len: usize, c: usize, extra: usize) -> BenchCase {
     let mut rng = Rng::new(7);
     let mut ws = WeightStore::new();
     ws.insert_f32("w", &[c, 1, 4], rng.normal_vec(4 * c, 0.5));
     let mut ins = Tensors::new();
     let graph = {
         let mut b = GraphBuilder::new(&ws);
-        let x = input(&mut b, &mut ins, &mut rng, "x", &[1, len, c]);
+        let x = if extra > 0 {
+            let proj = input(&mut b, &mut ins, &mut rng, "proj", &[1, len, c + extra]);
+            b.slice(proj, 2, 0, c).unwrap()
+        } else {
+            input(&mut b, &mut ins, &mut rng, "x", &[1, len, c])
+        };
         let w = b.weight("w", &[c, 1, 4]).unwrap();
         let y = b.causal_conv1d(x, w, true).unwrap();
         b.output("y", y);
         b.finish()
     };
     BenchCase {
-        name: format!("causal_conv1d l{len} c{c}"),
+        name: if extra > 0 { format!("causal_conv1d of qkv in [qkv | b | a] l{len} c{c}") } else { format!("causal_conv1d l{len} c{c}") },
         flops: 8.0 * (len * c) as f64,
         bytes: 8.0 * (len * c) as f64,
         weights: ws,
@@ -475,7 +483,8 @@ fn cases(quick: bool) -> Vec<BenchCase> {
     v.push(qk_norm_case(37, 16, 64, true));
     v.push(qk_norm_case(37, 16, 64, false));
     v.push(permute_case(256, 16, 128));
-    v.push(conv1d_case(600, 6144));
+    v.push(conv1d_case(600, 6144, 0));
+    v.push(conv1d_case(600, 6144, 32));
     v.push(sampler_case(2, 704, 128));
     v.push(launch_case());
     v

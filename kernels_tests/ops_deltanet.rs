@@ -128,3 +128,63 @@ fn gated_delta_rule_subgroup_kernel_key_dims() {
         assert!(kernels.contains(&want), "{}: {want} at {lanes:?} lanes: ran {kernels:?}", case.name);
     }
 }
+
+/// The Gated DeltaNet's in_proj_qkv, in_proj_b and in_proj_a as one linear (`qwen3_5::deltanet`):
+/// the causal conv reads qkv's rows in place (`Views::rows`, `CausalConv1dParams`' x offset and
+/// stride) and the delta rule a's and b's (`GatedDeltaParams`' offsets and strides), cut from
+/// one [lead | qkv | b | a] projection; `lead` columns before it put the views at an offset, on
+/// and off vec4s. Against the CPU reference on every variant; without textures, exactly the
+/// dispatches of the same graph on qkv, b and a given apart (the slices run nothing). The large
+/// case (20K+ values of qkv) is one whose plain qkv lavapipe copies into the conv's texture: its
+/// own variant keeps that copy (`LowerCx::conv1d_reads_views`).
+#[test]
+fn gated_deltanet_reads_qkv_b_and_a_of_one_projection() {
+    use sgwam::backend::wgpu::kernels::LowerCx;
+    // (batch, len, DeltaCfg, lead)
+    let cases = [
+        (1, 9, DeltaCfg { n_k_heads: 2, n_v_heads: 4, k_dim: 16, v_dim: 8 }, 0),
+        (2, 7, DeltaCfg { n_k_heads: 1, n_v_heads: 2, k_dim: 32, v_dim: 16 }, 3),
+        (1, 70, DeltaCfg { n_k_heads: 2, n_v_heads: 2, k_dim: 64, v_dim: 32 }, 8),
+    ];
+    for (bn, l, cfg, lead) in cases {
+        let name = format!(
+            "gated deltanet of one projection b{bn} l{l} nk{} nv{} dk{} dv{} lead{lead}",
+            cfg.n_k_heads, cfg.n_v_heads, cfg.k_dim, cfg.v_dim
+        );
+        let (c, nv) = (cfg.channels(), cfg.n_v_heads);
+        let mut ws = WeightStore::new();
+        let mut rng = Rng::new(hash(&name) ^ 43);
+        let a_log: Vec<f32> = (0..nv).map(|_| (0.01f32 + rng.uniform() * 16.0).ln()).collect();
+        ws.insert_f32("A_log", &[nv], a_log);
+        rand_weight(&mut ws, &mut rng, "dt_bias", &[nv], DType::F32, 1.0);
+        rand_weight(&mut ws, &mut rng, "conv1d.weight", &[c, 1, 4], DType::F32, 0.5);
+        let build = |joined: bool| {
+            Case::build(&name, TOL_F32, ws.clone(), |b, ins, rng| {
+                let (qkv, bb, a) = if joined {
+                    let x = rand_input(b, ins, rng, "proj", &[bn, l, lead + c + 2 * nv], 1.0);
+                    (b.slice(x, 2, lead, c).unwrap(), b.slice(x, 2, lead + c, nv).unwrap(), b.slice(x, 2, lead + c + nv, nv).unwrap())
+                } else {
+                    let qkv = rand_input(b, ins, rng, "qkv", &[bn, l, c], 1.0);
+                    (qkv, rand_input(b, ins, rng, "b", &[bn, l, nv], 1.5), rand_input(b, ins, rng, "a", &[bn, l, nv], 1.5))
+                };
+                let w = b.weight("conv1d.weight", &[c, 1, 4]).unwrap();
+                let u = b.causal_conv1d(qkv, w, true).unwrap();
+                let al = b.weight("A_log", &[nv]).unwrap();
+                let dt = b.weight("dt_bias", &[nv]).unwrap();
+                let y = b.gated_delta_rule(u, a, bb, al, dt, cfg).unwrap();
+                b.output("y", y);
+            })
+        };
+        let (joined, apart) = (build(true), build(false));
+        eprintln!("{name}: {:?}", joined.check());
+        for v in variants() {
+            let be = gpu().with_variants(v);
+            let n = |c: &Case| be.compile_exec(&c.graph, &c.weights).unwrap().stats.dispatches;
+            // A qkv slice copied where the variant's conv would copy a plain qkv into its texture
+            // (then the copy and the texture's fill).
+            let copied = !LowerCx::conv1d_reads_views(v, c, bn * l * c) as usize;
+            assert_eq!(n(&joined), n(&apart) + copied, "{name} [{}]: the slices of the projection run nothing", v.describe());
+        }
+        cpu_adapter_kernels(&joined);
+    }
+}

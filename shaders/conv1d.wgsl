@@ -14,6 +14,11 @@ struct CausalConv1dParams {
     k: u32,
     // 0 or 1
     silu: u32,
+    // Row r (= b·L + t) of x starts at x_offset + r·x_stride: a view read in place (Qwen3.5's
+    // qkv, sliced out of the Gated DeltaNet's one input projection), else 0 and channels. y is
+    // plain.
+    x_offset: u32,
+    x_stride: u32,
 }
 
 @group(0) @binding(0) var<uniform> P: CausalConv1dParams;
@@ -28,13 +33,14 @@ fn conv1d_causal(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups)
     if (i >= P.n) { return; }
     let L = P.len; let C = P.channels; let K = P.k;
     let c = i % C;
-    let t = (i / C) % L;
-    let t0 = i - t * C; // (b·L + 0)·C + c
+    let row = i / C;
+    let t = row % L;
+    let x0 = P.x_offset + (row - t) * P.x_stride + c; // row (b·L + 0), channel c
     var acc = 0.0;
     for (var j = 0u; j < K; j = j + 1u) {
         if (t + j + 1u >= K) {
             let tt = t + j + 1u - K;
-            acc = acc + W[c * K + j] * X[t0 + tt * C];
+            acc = acc + W[c * K + j] * X[x0 + tt * P.x_stride];
         }
     }
     if (P.silu != 0u) { acc = acc / (1.0 + exp(-acc)); }
@@ -48,7 +54,8 @@ fn conv1d_causal(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups)
 // conv1d_causal for C % 4 == 0: an invocation per 4 channels of one time step, the step the
 // workgroup's (row = b·L + t from the grid's y), so the index arithmetic is uniform across the
 // lanes (llvmpipe divides lane by lane) and x and y move as vec4s. Same sums in the same order.
-// Grid: (ceil(C / 4 / 64), B·L).
+// x's rows at x_offset + row·x_stride (both multiples of 4). Grid: (ceil(C / 4 / 64), B·L).
+fn conv_x4(row: u32, c4: u32) -> vec4<f32> { return X4[(P.x_offset + row * P.x_stride) / 4u + c4]; }
 @compute @workgroup_size(64)
 fn conv1d_causal4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let C4 = P.channels / 4u; let K = P.k;
@@ -63,15 +70,15 @@ fn conv1d_causal4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocati
         // what a scalar does), taken apart per tap with constant indices, the taps written out
         // in the loop's order (a loop over j indexed the vec4s per lane and ran ~2x slower).
         let w0 = W4[c]; let w1 = W4[c + 1u]; let w2 = W4[c + 2u]; let w3 = W4[c + 3u];
-        if (t >= 3u) { acc = acc + vec4<f32>(w0.x, w1.x, w2.x, w3.x) * X4[(row - 3u) * C4 + c4]; }
-        if (t >= 2u) { acc = acc + vec4<f32>(w0.y, w1.y, w2.y, w3.y) * X4[(row - 2u) * C4 + c4]; }
-        if (t >= 1u) { acc = acc + vec4<f32>(w0.z, w1.z, w2.z, w3.z) * X4[(row - 1u) * C4 + c4]; }
-        acc = acc + vec4<f32>(w0.w, w1.w, w2.w, w3.w) * X4[row * C4 + c4];
+        if (t >= 3u) { acc = acc + vec4<f32>(w0.x, w1.x, w2.x, w3.x) * conv_x4(row - 3u, c4); }
+        if (t >= 2u) { acc = acc + vec4<f32>(w0.y, w1.y, w2.y, w3.y) * conv_x4(row - 2u, c4); }
+        if (t >= 1u) { acc = acc + vec4<f32>(w0.z, w1.z, w2.z, w3.z) * conv_x4(row - 1u, c4); }
+        acc = acc + vec4<f32>(w0.w, w1.w, w2.w, w3.w) * conv_x4(row, c4);
     } else {
         for (var j = 0u; j < K; j = j + 1u) {
             if (t + j + 1u >= K) {
                 let w = vec4<f32>(W[c * K + j], W[(c + 1u) * K + j], W[(c + 2u) * K + j], W[(c + 3u) * K + j]);
-                acc = acc + w * X4[(row + j + 1u - K) * C4 + c4];
+                acc = acc + w * conv_x4(row + j + 1u - K, c4);
             }
         }
     }

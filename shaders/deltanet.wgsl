@@ -41,6 +41,13 @@ struct GatedDeltaParams {
     v_dim: u32,
     t0: u32,
     t1: u32,
+    // Token bt's a and b rows start at a_offset + bt·a_stride and b_offset + bt·b_stride: views
+    // read in place (Qwen3.5's a and b, sliced out of the Gated DeltaNet's one input
+    // projection), else 0 and n_v_heads.
+    a_offset: u32,
+    a_stride: u32,
+    b_offset: u32,
+    b_stride: u32,
 }
 
 @group(0) @binding(0) var<uniform> P: GatedDeltaParams;
@@ -66,10 +73,9 @@ fn sigmoid(x: f32) -> f32 { return 1.0 / (1.0 + exp(-x)); }
 
 // Decay log g and β of (batch-row token `bt`, value head h).
 fn gate_g(bt: u32, h: u32) -> f32 {
-    let nv = P.n_v_heads;
-    return -exp(ALOG[h]) * softplus(GA[bt * nv + h] + DTB[h]);
+    return -exp(ALOG[h]) * softplus(GA[P.a_offset + bt * P.a_stride + h] + DTB[h]);
 }
-fn gate_beta(bt: u32, h: u32) -> f32 { return sigmoid(GB[bt * P.n_v_heads + h]); }
+fn gate_beta(bt: u32, h: u32) -> f32 { return sigmoid(GB[P.b_offset + bt * P.b_stride + h]); }
 
 // ---- chunked WY form -----------------------------------------------------------
 const CH: u32 = 64u;

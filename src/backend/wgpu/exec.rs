@@ -174,6 +174,9 @@ impl WgpuExec {
         let views = Views::find_with(g, |c, _| match &g.nodes[c].op {
             Op::RmsNorm { group, .. } => LowerCx::norm_reads_views(be.variants, *group, g.nodes[c].shape.iter().product()),
             Op::Attention(cfg) => LowerCx::attention_reads_kv_views(be.variants, lanes, cfg.head_dim),
+            Op::CausalConv1d { .. } => {
+                LowerCx::conv1d_reads_views(be.variants, *g.nodes[c].shape.last().unwrap_or(&1), g.nodes[c].shape.iter().product())
+            }
             _ => true,
         });
         let epilogues = Epilogues::find(g, |i| views.is_elided(i));

@@ -65,9 +65,10 @@ impl Views {
         Self::find_with(g, |_, _| true)
     }
 
-    /// As `find`, with an RMSNorm's x and an attention's k and v (operand `k` of consumer `c`)
-    /// read in place only where `reads_view(c, k)` (the adapter's choice:
-    /// `LowerCx::norm_reads_views`, `LowerCx::attention_reads_kv_views`).
+    /// As `find`, with an RMSNorm's x, a conv1d's x and an attention's k and v (operand `k` of
+    /// consumer `c`) read in place only where `reads_view(c, k)` (the adapter's choice:
+    /// `LowerCx::norm_reads_views`, `LowerCx::conv1d_reads_views`,
+    /// `LowerCx::attention_reads_kv_views`).
     pub fn find_with(g: &Graph, reads_view: impl Fn(usize, usize) -> bool) -> Views {
         let n = g.nodes.len();
         // Strided form of every slice / reshape reachable from a buffer value.
@@ -121,6 +122,12 @@ impl Views {
                         at.iter().all(|&k| k <= kv && rows_of(s, row(k)).is_some() && (k == 0 || reads_view(c, k)))
                     }
                     Op::Rope(_) => at == [0] && s.shape.last().is_some_and(|&row| rows_of(s, row).is_some()),
+                    // The Gated DeltaNet's conv over qkv and its delta rule's a and b (rows of
+                    // channels and of heads at one stride), cut from one input projection.
+                    Op::CausalConv1d { .. } => {
+                        at == [0] && s.shape.last().is_some_and(|&row| rows_of(s, row).is_some()) && reads_view(c, 0)
+                    }
+                    Op::GatedDeltaRule(cfg) => at.iter().all(|&k| (k == 1 || k == 2) && rows_of(s, cfg.n_v_heads).is_some()),
                     Op::GatedResidual => rows_ok && at == [1],
                     Op::Binary(_) => true,
                     Op::EulerStep { .. } => at == [1] && runs_of(s).is_some(),

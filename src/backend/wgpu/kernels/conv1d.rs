@@ -9,13 +9,16 @@ use crate::error::Result;
 use crate::graph::Node;
 
 kernel_params! {
-    /// x [B, len, channels] (n = B·len·channels values), k taps; silu 0 or 1.
+    /// x [B, len, channels] (n = B·len·channels values), k taps; silu 0 or 1; x's row r at
+    /// x_offset + r·x_stride (a view read in place, `Views::rows`; else 0 and channels).
     pub struct CausalConv1dParams {
         n: u32,
         len: u32,
         channels: u32,
         k: u32,
         silu: u32,
+        x_offset: u32,
+        x_stride: u32,
     }
 }
 
@@ -27,11 +30,17 @@ pub fn lower(cx: &mut LowerCx, node: &Node, silu: bool, shapes: &[&[usize]], ins
     let (l, c) = (xs[1], xs[2]);
     let k = *shapes[1].last().unwrap();
     let n: usize = xs.iter().product();
-    let params = Params::of(&CausalConv1dParams { n: u(n), len: u(l), channels: u(c), k: u(k), silu: silu.into() });
+    let (x_offset, x_stride) = cx.views.rows(node.inputs[0], c);
+    let plain = (x_offset, x_stride) == (0, c);
+    let p =
+        CausalConv1dParams { n: u(n), len: u(l), channels: u(c), k: u(k), silu: silu.into(), x_offset: u(x_offset), x_stride: u(x_stride) };
+    let params = Params::of(&p);
     let rows = n / c;
     let grid_fits = rows <= cx.max_groups as usize && (c / 4).div_ceil(64) <= cx.max_groups as usize;
     // x [rows, C] as C/4 texels a row, w [C, 4] as one texel a channel.
+    // (A view stays in its buffer: `LowerCx::conv1d_reads_views` keeps a copy where this holds.)
     let tex = k == 4
+        && plain
         && cx.copies_rows(c, c / 4)
         && cx.worth_copying(rows * c)
         && cx.copies_rows(4 * c, c)
@@ -44,7 +53,7 @@ pub fn lower(cx: &mut LowerCx, node: &Node, silu: bool, shapes: &[&[usize]], ins
         cx.push_tex(KernelKey::new(Entry::Conv1dCausal4Tex), vec![(5, out.clone())], vec![(7, xt), (8, wt)], params, groups);
         return Ok(());
     }
-    if c.is_multiple_of(4) && grid_fits {
+    if [c, x_offset, x_stride].iter().all(|v| v.is_multiple_of(4)) && grid_fits {
         let w = ins[1].buf().clone();
         // w as f32s (binding 2) and as vec4s for 4 taps (binding 6; C % 4 == 0 keeps it whole).
         let binds = vec![(4, ins[0].buf().clone()), (2, w.clone()), (6, w), (5, out.clone())];

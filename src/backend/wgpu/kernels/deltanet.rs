@@ -12,7 +12,7 @@ use super::{Loc, LowerCx, Params};
 use crate::backend::wgpu::pipelines::{Entry, KernelKey};
 use crate::backend::wgpu::variants::Tiling;
 use crate::error::Result;
-use crate::graph::DeltaCfg;
+use crate::graph::{DeltaCfg, Node};
 
 kernel_params! {
     /// qkv [batch, len, 2·n_k_heads·k_dim + n_v_heads·v_dim] (`DeltaCfg`'s names).
@@ -26,6 +26,12 @@ kernel_params! {
         /// The tokens [t0, t1) of every row this dispatch runs (a segment of `len`).
         t0: u32,
         t1: u32,
+        /// Token bt's a and b rows at a_offset + bt·a_stride, b_offset + bt·b_stride (views read
+        /// in place, `Views::rows`; else 0 and n_v_heads).
+        a_offset: u32,
+        a_stride: u32,
+        b_offset: u32,
+        b_stride: u32,
     }
 }
 
@@ -59,7 +65,7 @@ fn chunk_iterations(chunks: u64, dk: u64) -> u64 {
 /// Tokens per chunk of `gdr_chunk` (`CH`).
 const CHUNK: usize = 64;
 
-pub fn lower(cx: &mut LowerCx, cfg: &DeltaCfg, shapes: &[&[usize]], ins: &[&Loc], out: &wgpu::Buffer) -> Result<()> {
+pub fn lower(cx: &mut LowerCx, node: &Node, cfg: &DeltaCfg, shapes: &[&[usize]], ins: &[&Loc], out: &wgpu::Buffer) -> Result<()> {
     if cfg.k_dim > SEQ_MAX_DK {
         crate::bail!(Unsupported, "gated delta rule with key head dim {} > {SEQ_MAX_DK}", cfg.k_dim);
     }
@@ -112,8 +118,14 @@ pub fn lower(cx: &mut LowerCx, cfg: &DeltaCfg, shapes: &[&[usize]], ins: &[&Loc]
     };
     let binds: Vec<(u32, wgpu::Buffer)> =
         (0..5).map(|i| (i as u32 + 1, ins[i].buf().clone())).chain([(6, out.clone()), (7, state)]).collect();
+    let (a_offset, a_stride) = cx.views.rows(node.inputs[1], cfg.n_v_heads);
+    let (b_offset, b_stride) = cx.views.rows(node.inputs[2], cfg.n_v_heads);
     for s in 0..segments {
         let params = Params::of(&GatedDeltaParams {
+            a_offset: u(a_offset),
+            a_stride: u(a_stride),
+            b_offset: u(b_offset),
+            b_stride: u(b_stride),
             batch: u(b),
             len: u(l),
             n_k_heads: u(cfg.n_k_heads),

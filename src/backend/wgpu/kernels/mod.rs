@@ -248,6 +248,13 @@ impl LowerCx<'_> {
         !(Self::rows_copy(variants, group, group / 4) && values >= ROW_COPY_MIN_VALUES)
     }
 
+    /// Whether a causal conv1d over `values` f32s of `channels` should read a view of x in place
+    /// (`views.rs`), on these variants: not where a plain x would be copied into the texture of
+    /// `conv1d_causal4_tex` (as `norm_reads_views`).
+    pub fn conv1d_reads_views(variants: Variants, channels: usize, values: usize) -> bool {
+        Self::norm_reads_views(variants, channels, values)
+    }
+
     /// Whether an attention of `head_dim` should read views of k and v in place (`views.rs`) on
     /// these variants and an adapter with subgroups of `broadcast_lanes`
     /// (`AdapterSummary::broadcast_lanes`). Not where it may take `attn_tex_sg8` (CPU adapters),
@@ -438,7 +445,7 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
         Op::Rope(cfg) => rope::lower(cx, node.inputs[0], cfg, shapes, ins, out),
         Op::Gather | Op::Permute { .. } | Op::Slice { .. } | Op::Concat { .. } => copy::lower(cx, node, shapes, ins, out),
         Op::CausalConv1d { silu } => conv1d::lower(cx, node, *silu, shapes, ins, out),
-        Op::GatedDeltaRule(cfg) => deltanet::lower(cx, cfg, shapes, ins, out),
+        Op::GatedDeltaRule(cfg) => deltanet::lower(cx, node, cfg, shapes, ins, out),
         Op::Conv3d(cfg) => conv3d::lower_conv(cx, node, cfg, shapes, ins, out),
         Op::SpaceToDepth { .. } | Op::DepthToSpace { .. } => conv3d::lower_space(cx, node, shapes, ins, out),
         Op::EulerStep { .. } | Op::TimestepSinusoid { .. } => sampler::lower(cx, node, shapes, ins, out),
