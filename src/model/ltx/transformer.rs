@@ -104,10 +104,12 @@ pub struct CrossKv {
     pub v: Var,
 }
 
-/// `to_k` + `norm_k` and `to_v` of `{prefix}` over `kv` `[B|1, L, ·]`.
+/// `to_k` + `norm_k` and `to_v` of `{prefix}` over `kv` `[B|1, L, ·]`: the two projections as one
+/// linear (`linear_rows`) whose [k | v] the norm and the attention read in place.
 pub fn cross_kv(b: &mut GraphBuilder, prefix: &str, kv: Var, d: usize) -> Result<CrossKv> {
-    let k = b.linear(kv, &format!("{prefix}.to_k"), d, true)?;
-    let v = b.linear(kv, &format!("{prefix}.to_v"), d, true)?;
+    let kvp = b.linear_rows(kv, &[&format!("{prefix}.to_k"), &format!("{prefix}.to_v")], &[d, d], true)?;
+    let last = b.shape(kvp).len() - 1;
+    let (k, v) = (b.slice(kvp, last, 0, d)?, b.slice(kvp, last, d, d)?);
     let wk = b.weight(&format!("{prefix}.norm_k.weight"), &[d])?;
     let k = b.rms_norm(k, Some(wk), d, QK_NORM_EPS, false)?;
     Ok(CrossKv { k, v })
