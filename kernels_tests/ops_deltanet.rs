@@ -129,16 +129,17 @@ fn gated_delta_rule_subgroup_kernel_key_dims() {
     }
 }
 
-/// The Gated DeltaNet's in_proj_qkv, in_proj_b and in_proj_a as one linear (`qwen3_5::deltanet`):
-/// the causal conv reads qkv's rows in place (`Views::rows`, `CausalConv1dParams`' x offset and
-/// stride) and the delta rule a's and b's (`GatedDeltaParams`' offsets and strides), cut from
-/// one [lead | qkv | b | a] projection; `lead` columns before it put the views at an offset, on
+/// The Gated DeltaNet's four input projections as one linear (`qwen3_5::deltanet`): the causal
+/// conv reads qkv's rows in place (`Views::rows`, `CausalConv1dParams`' x offset and stride), the
+/// delta rule a's and b's (`GatedDeltaParams`' offsets and strides) and the GLU folded into the
+/// norm after it z's (`RmsNormParams`' glu offset, stride and row), cut from one
+/// [lead | qkv | z | b | a] projection; `lead` columns before it put the views at an offset, on
 /// and off vec4s. Against the CPU reference on every variant; without textures, exactly the
 /// dispatches of the same graph on qkv, b and a given apart (the slices run nothing). The large
 /// case (20K+ values of qkv) is one whose plain qkv lavapipe copies into the conv's texture: its
 /// own variant keeps that copy (`LowerCx::conv1d_reads_views`).
 #[test]
-fn gated_deltanet_reads_qkv_b_and_a_of_one_projection() {
+fn gated_deltanet_reads_qkv_z_b_and_a_of_one_projection() {
     use sgwam::backend::wgpu::kernels::LowerCx;
     // (batch, len, DeltaCfg, lead)
     let cases = [
@@ -158,20 +159,28 @@ fn gated_deltanet_reads_qkv_b_and_a_of_one_projection() {
         ws.insert_f32("A_log", &[nv], a_log);
         rand_weight(&mut ws, &mut rng, "dt_bias", &[nv], DType::F32, 1.0);
         rand_weight(&mut ws, &mut rng, "conv1d.weight", &[c, 1, 4], DType::F32, 0.5);
+        rand_weight(&mut ws, &mut rng, "norm.weight", &[cfg.v_dim], DType::F32, 0.5);
+        let zw = nv * cfg.v_dim;
         let build = |joined: bool| {
             Case::build(&name, TOL_F32, ws.clone(), |b, ins, rng| {
-                let (qkv, bb, a) = if joined {
-                    let x = rand_input(b, ins, rng, "proj", &[bn, l, lead + c + 2 * nv], 1.0);
-                    (b.slice(x, 2, lead, c).unwrap(), b.slice(x, 2, lead + c, nv).unwrap(), b.slice(x, 2, lead + c + nv, nv).unwrap())
+                let (qkv, z, bb, a) = if joined {
+                    let x = rand_input(b, ins, rng, "proj", &[bn, l, lead + c + zw + 2 * nv], 1.0);
+                    let z = b.slice(x, 2, lead + c, zw).unwrap();
+                    let bb = b.slice(x, 2, lead + c + zw, nv).unwrap();
+                    (b.slice(x, 2, lead, c).unwrap(), z, bb, b.slice(x, 2, lead + c + zw + nv, nv).unwrap())
                 } else {
                     let qkv = rand_input(b, ins, rng, "qkv", &[bn, l, c], 1.0);
-                    (qkv, rand_input(b, ins, rng, "b", &[bn, l, nv], 1.5), rand_input(b, ins, rng, "a", &[bn, l, nv], 1.5))
+                    let z = rand_input(b, ins, rng, "z", &[bn, l, zw], 1.0);
+                    (qkv, z, rand_input(b, ins, rng, "b", &[bn, l, nv], 1.5), rand_input(b, ins, rng, "a", &[bn, l, nv], 1.5))
                 };
                 let w = b.weight("conv1d.weight", &[c, 1, 4]).unwrap();
                 let u = b.causal_conv1d(qkv, w, true).unwrap();
                 let al = b.weight("A_log", &[nv]).unwrap();
                 let dt = b.weight("dt_bias", &[nv]).unwrap();
-                let y = b.gated_delta_rule(u, a, bb, al, dt, cfg).unwrap();
+                let o = b.gated_delta_rule(u, a, bb, al, dt, cfg).unwrap();
+                let nw = b.weight("norm.weight", &[cfg.v_dim]).unwrap();
+                let o = b.rms_norm(o, Some(nw), cfg.v_dim, 1e-6, false).unwrap();
+                let y = b.glu(z, o, sgwam::graph::Unary::Silu).unwrap();
                 b.output("y", y);
             })
         };

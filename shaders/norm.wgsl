@@ -41,6 +41,12 @@ struct RmsNormParams {
     x_inner: u32,
     // Rows of w: row r of x is scaled by w's row r % w_rows (q's and k's norm weights stacked).
     w_rows: u32,
+    // A folded GLU's a (NORM_GLU): the value of output index e at glu_offset + (e / glu_row)·
+    // glu_stride + e % glu_row (a view read in place: the Gated DeltaNet's z, cut from its one
+    // input projection); plain where glu_stride = glu_row and glu_offset = 0.
+    glu_offset: u32,
+    glu_stride: u32,
+    glu_row: u32,
 }
 @group(0) @binding(0) var<uniform> RMS: RmsNormParams;
 
@@ -132,8 +138,13 @@ fn norm_act(v: f32) -> f32 {
 // vec4s for rms_sg4). A pipeline constant as NORM_ACT.
 override NORM_GLU: u32 = 0u;
 @group(0) @binding(17) var<storage, read> NGA: array<f32>;
+// Where the GLU's a of output index e lies in NGA.
+fn glu_at(e: u32) -> u32 {
+    if (RMS.glu_offset == 0u && RMS.glu_stride == RMS.glu_row) { return e; }
+    return RMS.glu_offset + (e / RMS.glu_row) * RMS.glu_stride + e % RMS.glu_row;
+}
 fn norm_glu(e: u32, v: f32) -> f32 {
-    if (NORM_GLU != 0u) { return act(NORM_GLU - 1u, NGA[e]) * v; }
+    if (NORM_GLU != 0u) { return act(NORM_GLU - 1u, NGA[glu_at(e)]) * v; }
     return v;
 }
 

@@ -12,7 +12,8 @@ override LANES: u32 = 8u;
 @group(0) @binding(7) var<storage, read> X4: array<vec4<f32>>;
 @group(0) @binding(8) var<storage, read> WT4: array<vec4<f32>>;
 @group(0) @binding(9) var<storage, read_write> Y4: array<vec4<f32>>;
-// rms_sg4's folded GLU `a` (NORM_GLU, norm.wgsl) as vec4s.
+// rms_sg4's folded GLU `a` (NORM_GLU, norm.wgsl) as vec4s (a view's offset, stride and row
+// multiples of 4).
 @group(0) @binding(18) var<storage, read> NGA4: array<vec4<f32>>;
 
 // x and w from textures that a device copy filled from their buffers (texel (i, row) = values
@@ -72,7 +73,7 @@ fn rms_sg4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: 
         }
         if (NORM_ACT != 0u) { y = vec4<f32>(norm_act(y.x), norm_act(y.y), norm_act(y.z), norm_act(y.w)); }
         if (NORM_GLU != 0u) {
-            let a = NGA4[o + i];
+            let a = NGA4[glu_at(4u * (o + i)) / 4u];
             let c = NORM_GLU - 1u;
             y = y * vec4<f32>(act(c, a.x), act(c, a.y), act(c, a.z), act(c, a.w));
         }

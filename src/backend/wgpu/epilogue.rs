@@ -45,6 +45,21 @@ pub struct RopeFold {
     pub cfg: RopeCfg,
 }
 
+/// Whether GLU node `glu` folds into the RMSNorm that makes its `b` whatever its `a` is (a plain
+/// buffer or a view, which the norm kernels read at a row stride): the norm read by the GLU
+/// alone and no output, `a` made before it, of the GLU's shape. `uses[j]`: node j's readers.
+pub fn glu_folds_into_rms(g: &Graph, glu: usize, uses: &[usize], outputs: &[usize]) -> bool {
+    let node = &g.nodes[glu];
+    let (a, y) = (node.inputs[0], node.inputs[1]);
+    let sole = uses[y] == 1 && !outputs.contains(&y);
+    matches!(node.op, Op::Glu(_))
+        && matches!(g.nodes[y].op, Op::RmsNorm { .. })
+        && sole
+        && a < y
+        && !matches!(g.nodes[a].op, Op::Weight { .. })
+        && g.nodes[a].shape == node.shape
+}
+
 #[derive(Clone, Debug, Default)]
 pub struct Epilogues {
     /// Per linear or RMSNorm node: the activation it applies.
@@ -104,11 +119,14 @@ impl Epilogues {
                 // own (not a weight, which is laid out for linears, nor a view).
                 // The producer is a linear, an RMSNorm (Qwen3.5's Gated DeltaNet: norm(o) ⊙ silu(z))
                 // or an attention (Qwen3.5's gated attention: o ⊙ sigmoid(gate)).
+                // An RMSNorm also reads a view of a (`glu_folds_into_rms`; the Gated DeltaNet's
+                // z, cut from its one input projection).
                 Op::Glu(u) => {
                     let (a, y) = (node.inputs[0], node.inputs[1]);
                     let plain = !matches!(g.nodes[a].op, Op::Weight { .. }) && !is_view(a);
                     let producer = sole_linear(y) || sole_rms(y) || (matches!(g.nodes[y].op, Op::Attention(_)) && sole(y));
-                    if producer && a < y && plain && g.nodes[a].shape == node.shape {
+                    let into_rms = glu_folds_into_rms(g, i, &uses, &outputs);
+                    if into_rms || (producer && a < y && plain && g.nodes[a].shape == node.shape) {
                         glu[y] = Some(GluGate { a, act: u });
                         folded_into[i] = Some(y);
                     }

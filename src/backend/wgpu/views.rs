@@ -102,6 +102,7 @@ impl Views {
                 consumers[j].push(c);
             }
         }
+        let uses: Vec<usize> = g.nodes.iter().enumerate().map(|(j, _)| consumers[j].len()).collect();
         let mut elided: Vec<Option<Strided>> = vec![None; n];
         for i in (0..n).rev() {
             let Some(s) = &strided[i] else { continue };
@@ -128,6 +129,13 @@ impl Views {
                         at == [0] && s.shape.last().is_some_and(|&row| rows_of(s, row).is_some()) && reads_view(c, 0)
                     }
                     Op::GatedDeltaRule(cfg) => at.iter().all(|&k| (k == 1 || k == 2) && rows_of(s, cfg.n_v_heads).is_some()),
+                    // A GLU's a where the GLU folds into the RMSNorm before it, which reads a's
+                    // rows at a stride (the Gated DeltaNet's z).
+                    Op::Glu(_) => {
+                        at == [0]
+                            && s.shape.last().is_some_and(|&row| rows_of(s, row).is_some())
+                            && crate::backend::wgpu::epilogue::glu_folds_into_rms(g, c, &uses, &outputs)
+                    }
                     Op::GatedResidual => rows_ok && at == [1],
                     Op::Binary(_) => true,
                     Op::EulerStep { .. } => at == [1] && runs_of(s).is_some(),

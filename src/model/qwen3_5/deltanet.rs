@@ -1,5 +1,5 @@
 //! The Gated DeltaNet mixer of a `linear_attention` layer (`linear_attn.*`):
-//! in_proj_qkv (with in_proj_b and in_proj_a, one linear) → causal depthwise conv + SiLU → the gated delta rule (q/k
+//! in_proj_qkv (with in_proj_z, in_proj_b and in_proj_a, one linear) → causal depthwise conv + SiLU → the gated delta rule (q/k
 //! L2-norm, β = sigmoid(b), g = −exp(A_log)·softplus(a + dt_bias) fused into the
 //! op) → per-head RMSNorm (plain w) ⊙ silu(z) → out_proj (+ the residual, fused).
 
@@ -22,13 +22,14 @@ pub fn gated_deltanet(b: &mut GraphBuilder, cfg: &TextConfig, pre: &str, y: Var,
     );
     let c = cfg.conv_dim();
     b.scoped("linear_attn", |b| {
-        // in_proj_qkv, in_proj_b and in_proj_a as one linear (`linear_rows`): the conv and the
-        // delta rule read their column ranges of [qkv | b | a] in place. z stays a linear of its
-        // own: the GLU folded into the norm reads it as a plain buffer, so a slice would be a copy.
-        let names = [format!("{pre}.in_proj_qkv"), format!("{pre}.in_proj_b"), format!("{pre}.in_proj_a")];
-        let proj = b.linear_rows(y, &[&names[0], &names[1], &names[2]], &[c, nv, nv], false)?;
-        let (qkv, bb, a) = (b.slice(proj, 2, 0, c)?, b.slice(proj, 2, c, nv)?, b.slice(proj, 2, c + nv, nv)?);
-        let z = b.linear(y, &format!("{pre}.in_proj_z"), nv * dv, false)?;
+        // The four input projections as one linear (`linear_rows`): the conv, the GLU folded
+        // into the norm and the delta rule read their column ranges of [qkv | z | b | a] in place.
+        let names = ["in_proj_qkv", "in_proj_z", "in_proj_b", "in_proj_a"].map(|n| format!("{pre}.{n}"));
+        let proj = b.linear_rows(y, &[&names[0], &names[1], &names[2], &names[3]], &[c, nv * dv, nv, nv], false)?;
+        let qkv = b.slice(proj, 2, 0, c)?;
+        let z = b.slice(proj, 2, c, nv * dv)?;
+        let bb = b.slice(proj, 2, c + nv * dv, nv)?;
+        let a = b.slice(proj, 2, c + nv * dv + nv, nv)?;
         let w = b.weight(&format!("{pre}.conv1d.weight"), &[c, 1, kk])?;
         let u = b.causal_conv1d(qkv, w, true)?;
         let a_log = b.weight(&format!("{pre}.A_log"), &[nv])?;

@@ -32,6 +32,11 @@ kernel_params! {
         x_inner: u32,
         /// Rows of w (w holds w_rows·group values): row r is scaled by w's row r % w_rows.
         w_rows: u32,
+        /// A folded GLU's a: output index e's value at glu_offset + (e / glu_row)·glu_stride +
+        /// e % glu_row (a view read in place, `Views::rows`; plain: 0, n, n).
+        glu_offset: u32,
+        glu_stride: u32,
+        glu_row: u32,
     }
 
     pub struct LayerNormParams {
@@ -87,6 +92,15 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
             let rows = n / group;
             let at = cx.views.norm_rows(node.inputs[0], *group);
             let plain = (at.offset, at.stride, at.per) == (0, *group, 1);
+            // A folded GLU's a, as rows of its last axis (at a stride where it is a view).
+            let (glu_offset, glu_stride, glu_row) = match cx.epilogues.glu(cx.current) {
+                Some(gl) => {
+                    let row = *cx.graph.nodes[gl.a].shape.last().unwrap_or(&1);
+                    let (o, st) = cx.views.rows(gl.a, row);
+                    (o, st, row)
+                }
+                None => (0, n, n),
+            };
             let mut p = RmsNormParams {
                 rows: u(rows),
                 group: u(*group),
@@ -98,6 +112,9 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
                 x_per: u(at.per),
                 x_inner: u(at.inner),
                 w_rows: u(w_rows),
+                glu_offset: u(glu_offset),
+                glu_stride: u(glu_stride),
+                glu_row: u(glu_row),
                 ..Default::default()
             };
             // A folded rope reads its cos/sin tables at bindings 15 and 16 (the stand-in without).
@@ -121,7 +138,7 @@ pub fn lower(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&Loc], o
             // and w from textures where x's rows can be copied into one (ROW_TEX = 1), else from
             // their buffers (the other pair of bindings gets stand-ins). A view's rows are read
             // from its buffer, in vec4s where its offset and stride allow.
-            let vec4s = [*group, at.offset, at.stride, at.inner].iter().all(|v| v.is_multiple_of(4));
+            let vec4s = [*group, at.offset, at.stride, at.inner, glu_offset, glu_stride, glu_row].iter().all(|v| v.is_multiple_of(4));
             if let Some(lanes) = cx.cpu_lanes().filter(|_| vec4s) {
                 let packed = if plain { row_texture(cx, x.clone(), *group, rows) } else { None };
                 let (x4, w4, xt, wt, tex) = match packed {
