@@ -223,11 +223,12 @@ pub fn vision_tower_full(b: &mut GraphBuilder, cfg: &VisionConfig, pixel_values:
                 let h = b.layer_norm(x, Some((w1, b1)), LN_EPS)?;
                 let qkv = b.linear(h, &format!("{pre}.attn.qkv"), 3 * d, true)?;
                 let qkv = b.reshape(qkv, &[1, n, 3 * d])?;
-                let q = b.slice(qkv, 2, 0, d)?;
-                let k = b.slice(qkv, 2, d, d)?;
+                // One rope for q and k: [q | k] as 2·heads heads of a token's row, read in place
+                // from qkv; the attention reads q and k back out of its output.
+                let qk = b.slice(qkv, 2, 0, 2 * d)?;
+                let qk = b.rope(qk, cos, sin, RopeCfg { n_heads: 2 * nh, ..rope })?;
+                let (q, k) = (b.slice(qk, 2, 0, d)?, b.slice(qk, 2, d, d)?);
                 let v = b.slice(qkv, 2, 2 * d, d)?;
-                let q = b.rope(q, cos, sin, rope)?;
-                let k = b.rope(k, cos, sin, rope)?;
                 let o = frame_attention(b, cfg, q, k, v, grids)?;
                 let x = b.linear_res(o, &format!("{pre}.attn.proj"), d, true, Some(x))?;
                 let w2 = b.weight(&format!("{pre}.norm2.weight"), &[d])?;
