@@ -59,22 +59,38 @@ fn linear_case(m: usize, k: usize, n: usize, dt: DType, cpu_ref: bool) -> BenchC
     }
 }
 
+/// Multi-head attention over plain q, k, v. `sliced_qkv` (self-attention, lq = lk): q, k and v
+/// sliced out of one [lq, 3·h·d] projection and read in place, on lavapipe k and v through its
+/// texture copy at the projection's row pitch (session 22).
 fn attention_case(h: usize, d: usize, lq: usize, lk: usize, causal: bool) -> BenchCase {
+    attention_case_of(h, d, lq, lk, causal, false)
+}
+
+fn attention_case_of(h: usize, d: usize, lq: usize, lk: usize, causal: bool, sliced_qkv: bool) -> BenchCase {
     let mut rng = Rng::new(2);
     let ws = WeightStore::new();
     let mut ins = Tensors::new();
     let graph = {
         let mut b = GraphBuilder::new(&ws);
-        let q = input(&mut b, &mut ins, &mut rng, "q", &[1, lq, h * d]);
-        let k = input(&mut b, &mut ins, &mut rng, "k", &[1, lk, h * d]);
-        let v = input(&mut b, &mut ins, &mut rng, "v", &[1, lk, h * d]);
+        let (q, k, v) = if sliced_qkv {
+            let qkv = input(&mut b, &mut ins, &mut rng, "qkv", &[1, lq, 3 * h * d]);
+            let part = |b: &mut GraphBuilder, j: usize| b.slice(qkv, 2, j * h * d, h * d).unwrap();
+            (part(&mut b, 0), part(&mut b, 1), part(&mut b, 2))
+        } else {
+            let q = input(&mut b, &mut ins, &mut rng, "q", &[1, lq, h * d]);
+            (q, input(&mut b, &mut ins, &mut rng, "k", &[1, lk, h * d]), input(&mut b, &mut ins, &mut rng, "v", &[1, lk, h * d]))
+        };
         let cfg = AttnCfg { n_heads: h, n_kv_heads: h, head_dim: d, scale: 0.125, causal, mask: MaskKind::None, two_segments: false };
         let y = b.attention(q, k, v, None, None, cfg).unwrap();
         b.output("y", y);
         b.finish()
     };
     BenchCase {
-        name: format!("attention {h}x{d} q{lq} k{lk}{}", if causal { " causal" } else { "" }),
+        name: format!(
+            "attention {h}x{d} q{lq} k{lk}{}{}",
+            if causal { " causal" } else { "" },
+            if sliced_qkv { ", q k v in qkv" } else { "" }
+        ),
         flops: 4.0 * (h * d * lq * lk) as f64,
         bytes: 4.0 * ((lq + 2 * lk) * h * d + lq * h * d) as f64,
         weights: ws,
@@ -469,6 +485,9 @@ fn cases(quick: bool) -> Vec<BenchCase> {
         v.push(attention_case(32, 64, if lk <= 512 { lk } else { 64 }, lk, false));
     }
     v.push(attention_case(16, 64, 37, 37 + 512, false));
+    // The action expert's self-attention (37 tokens) on plain q, k, v and on slices of one qkv.
+    v.push(attention_case(16, 64, 37, 37, false));
+    v.push(attention_case_of(16, 64, 37, 37, false, true));
     // The 0.9.1 VAE's first block (128 channels) on one frame of 64 × 64.
     v.push(conv3d_case(1, 64, 64, 128, 128));
     v.push(norm_case(256, 2048));

@@ -122,7 +122,8 @@ fn linear_rows_is_one_linear_over_stacked_weights() {
             let be = gpu().with_variants(v);
             let n = |c: &Case| be.compile_exec(&c.graph, &c.weights).unwrap().stats.dispatches;
             let norm_copies = (!sgwam::backend::wgpu::kernels::LowerCx::norm_reads_views(v, d, m * d)) as usize * 2;
-            let kv_copy = (!sgwam::backend::wgpu::kernels::LowerCx::attention_reads_kv_views(v, lanes, d / 2)) as usize;
+            let kv_copy =
+                (!sgwam::backend::wgpu::kernels::LowerCx::attention_reads_kv_views(v, lanes, d / 2, Some((2 * d, 3 * d)))) as usize;
             assert_eq!(n(&rows) + 2, n(&separate) + norm_copies + kv_copy, "{name} [{}]: two linear dispatches fewer", v.describe());
         }
     }
@@ -375,7 +376,8 @@ fn attention_two_segments() {
 /// tiling); and joint attention with GQA and a key mask, whose second segment's k and v are cut
 /// out of one [k | v] projection. Every variant against the CPU reference; no slice runs, except
 /// the k/v slices where the attention may pack K/V into textures (`attention_reads_kv_views`:
-/// the CPU adapters' `attn_tex_sg8`), one copy each.
+/// the CPU adapters' `attn_tex_sg8`) and the texture's copy cannot read the view's rows, one
+/// copy each (the first case's rows, 768 bytes apart at whole texels, it can).
 #[test]
 fn attention_reads_sliced_qkv_in_place() {
     use sgwam::backend::wgpu::kernels::LowerCx;
@@ -429,7 +431,13 @@ fn attention_reads_sliced_qkv_in_place() {
         for v in variants() {
             let be = gpu().with_variants(v);
             let n = |c: &Case| be.compile_exec(&c.graph, &c.weights).unwrap().stats.dispatches;
-            let kv_copies = if LowerCx::attention_reads_kv_views(v, lanes, d) { 0 } else { 2 };
+            // k's and v's rows (element offset, stride) in their root.
+            let rows = if joint {
+                [(lead, lead + 2 * dkv), (lead + dkv, lead + 2 * dkv)]
+            } else {
+                [(lead + dq, lead + dq + 2 * dkv), (lead + dq + dkv, lead + dq + 2 * dkv)]
+            };
+            let kv_copies = rows.iter().filter(|&&r| !LowerCx::attention_reads_kv_views(v, lanes, d, Some(r))).count();
             assert_eq!(n(&view), n(&plain) + kv_copies, "{} [{}]: q read in place, k and v {kv_copies} copies", view.name, v.describe());
         }
     }
@@ -967,11 +975,13 @@ fn one_rms_norm_for_q_and_k_of_one_qkv() {
             let be = gpu().with_variants(v);
             let n = |c: &Case| be.compile_exec(&c.graph, &c.weights).unwrap().stats.dispatches as i64;
             // Slices copied where the variant reads no views: q and k apart, [q | k] joint
-            // (`norm_reads_views`: each copy then also fills the norm's texture); v apart, k and
-            // v joint (`attention_reads_kv_views`).
+            // (`norm_reads_views`: each copy then also fills the norm's texture); k joint, where
+            // the attention's texture copy cannot read it (`attention_reads_kv_views`); v is a
+            // view or a copy in both.
             let copied = |norm_values: usize| !LowerCx::norm_reads_views(v, d, norm_values) as i64;
-            let kv = !LowerCx::attention_reads_kv_views(v, lanes, d / heads) as i64;
-            let fewer = 1 + (!folds) as i64 + 2 * (2 * copied(bn * l * d) - copied(2 * bn * l * d)) - kv;
+            let reads = |rows| LowerCx::attention_reads_kv_views(v, lanes, d / heads, Some(rows)) as i64;
+            let k_view = reads((d, 2 * d));
+            let fewer = 1 + (!folds) as i64 + 2 * (2 * copied(bn * l * d) - copied(2 * bn * l * d)) - (1 - k_view);
             assert_eq!(n(&apart) - n(&joint), fewer, "{name} [{}]: one norm (and rope) dispatch fewer", v.describe());
         }
         let (v, lanes, rows) = cpu_adapter_kernels(&joint);

@@ -50,7 +50,9 @@ impl Step {
         };
         let extent = |width, height| wgpu::Extent3d { width, height, depth_or_array_layers: 1 };
         match self {
-            Step::Copy(c) => enc.copy_buffer_to_texture(rows(&c.src, 0, c.width * 16), c.texture.as_image_copy(), extent(c.width, c.rows)),
+            Step::Copy(c) => {
+                enc.copy_buffer_to_texture(rows(&c.src, c.offset, c.pitch), c.texture.as_image_copy(), extent(c.width, c.rows))
+            }
             Step::Blocks(c) => match &c.bounce {
                 None => enc.copy_buffer_to_buffer(&c.src, c.src_offset, &c.dst, c.dst_offset, c.row_bytes as u64),
                 Some(t) => {
@@ -171,9 +173,9 @@ impl WgpuExec {
         let gpu = &be.gpu;
         let external = external_inputs(g, opts)?;
         let lanes = be.gpu.adapter.broadcast_lanes();
-        let views = Views::find_with(g, |c, _| match &g.nodes[c].op {
+        let views = Views::find_with(g, |c, _, rows| match &g.nodes[c].op {
             Op::RmsNorm { group, .. } => LowerCx::norm_reads_views(be.variants, *group, g.nodes[c].shape.iter().product()),
-            Op::Attention(cfg) => LowerCx::attention_reads_kv_views(be.variants, lanes, cfg.head_dim),
+            Op::Attention(cfg) => LowerCx::attention_reads_kv_views(be.variants, lanes, cfg.head_dim, rows),
             Op::CausalConv1d { .. } => {
                 LowerCx::conv1d_reads_views(be.variants, *g.nodes[c].shape.last().unwrap_or(&1), g.nodes[c].shape.iter().product())
             }

@@ -62,14 +62,15 @@ impl Views {
     /// at one or two levels of strides, `row_levels`), a rope's x (its token rows at one stride), or another elided
     /// node.
     pub fn find(g: &Graph) -> Views {
-        Self::find_with(g, |_, _| true)
+        Self::find_with(g, |_, _, _| true)
     }
 
     /// As `find`, with an RMSNorm's x, a conv1d's x and an attention's k and v (operand `k` of
-    /// consumer `c`) read in place only where `reads_view(c, k)` (the adapter's choice:
+    /// consumer `c`) read in place only where `reads_view(c, k, rows)` (the adapter's choice, given
+    /// an attention operand's rows as (element offset, stride):
     /// `LowerCx::norm_reads_views`, `LowerCx::conv1d_reads_views`,
     /// `LowerCx::attention_reads_kv_views`).
-    pub fn find_with(g: &Graph, reads_view: impl Fn(usize, usize) -> bool) -> Views {
+    pub fn find_with(g: &Graph, reads_view: impl Fn(usize, usize, Option<(usize, usize)>) -> bool) -> Views {
         let n = g.nodes.len();
         // Strided form of every slice / reshape reachable from a buffer value.
         let mut strided: Vec<Option<Strided>> = vec![None; n];
@@ -115,18 +116,21 @@ impl Views {
                 let at: Vec<usize> = (0..node.inputs.len()).filter(|&k| node.inputs[k] == i).collect();
                 match node.op {
                     Op::Modulate { .. } => rows_ok && at.iter().all(|&k| k >= 1),
-                    Op::RmsNorm { group, .. } => at == [0] && row_levels(s, group).is_some() && reads_view(c, 0),
+                    Op::RmsNorm { group, .. } => at == [0] && row_levels(s, group).is_some() && reads_view(c, 0, None),
                     // q, k and v (both segments) as rows of heads at one stride; not the masks.
                     Op::Attention(cfg) => {
                         let kv = if cfg.two_segments { 4 } else { 2 };
                         let row = |k: usize| if k == 0 { cfg.n_heads * cfg.head_dim } else { cfg.n_kv_heads * cfg.head_dim };
-                        at.iter().all(|&k| k <= kv && rows_of(s, row(k)).is_some() && (k == 0 || reads_view(c, k)))
+                        at.iter().all(|&k| {
+                            let rows = rows_of(s, row(k)).map(|st| (s.offset, st));
+                            k <= kv && rows.is_some() && (k == 0 || reads_view(c, k, rows))
+                        })
                     }
                     Op::Rope(_) => at == [0] && s.shape.last().is_some_and(|&row| rows_of(s, row).is_some()),
                     // The Gated DeltaNet's conv over qkv and its delta rule's a and b (rows of
                     // channels and of heads at one stride), cut from one input projection.
                     Op::CausalConv1d { .. } => {
-                        at == [0] && s.shape.last().is_some_and(|&row| rows_of(s, row).is_some()) && reads_view(c, 0)
+                        at == [0] && s.shape.last().is_some_and(|&row| rows_of(s, row).is_some()) && reads_view(c, 0, None)
                     }
                     Op::GatedDeltaRule(cfg) => at.iter().all(|&k| (k == 1 || k == 2) && rows_of(s, cfg.n_v_heads).is_some()),
                     // A GLU's a where the GLU folds into the RMSNorm before it, which reads a's

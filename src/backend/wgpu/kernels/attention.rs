@@ -62,7 +62,8 @@ pub fn lower(cx: &mut LowerCx, cfg: &AttnCfg, node: &Node, shapes: &[&[usize]], 
     let row_of = |at: usize, row: usize| if at < node.inputs.len() { cx.views.rows(node.inputs[at], row) } else { (0, row) };
     let (q, k, v) = (row_of(0, cfg.n_heads * cfg.head_dim), row_of(1, kv_row), row_of(2, kv_row));
     let (k2_, v2_) = if cfg.two_segments { (row_of(3, kv_row), row_of(4, kv_row)) } else { ((0, kv_row), (0, kv_row)) };
-    let kv_plain = [k, v, k2_, v2_].iter().all(|&r| r == (0, kv_row));
+    // K/V rows a texture can take: plain, or a view whose rows its copy reads in place.
+    let kv_tex = [k, v, k2_, v2_].iter().all(|&r| r == (0, kv_row) || LowerCx::view_copies_rows(cx.variants, r.0, r.1));
     let params = Params::of(&AttentionParams {
         batch: u(b),
         lq: u(lq),
@@ -113,9 +114,10 @@ pub fn lower(cx: &mut LowerCx, cfg: &AttnCfg, node: &Node, shapes: &[&[usize]], 
     // LANES = `cpu_lanes` (8, or 16 with llvmpipe's 512-bit vectors); its only loop is over
     // blocks of LANES keys (shaders/gen/attention_cpu.py).
     let iters_tex = |lanes: u32| lt.div_ceil(lanes as u64) + 64;
-    // The textures are packed from plain K/V rows (`views.rs` leaves K/V copies where this
-    // kernel may run: `LowerCx::attention_reads_kv_views`).
-    let tex = cx.variants.textures && cfg.head_dim.is_multiple_of(4) && kv_plain;
+    // The textures are packed from plain K/V rows, or copied from a view's rows (`views.rs`
+    // leaves K/V copies where this kernel may run and a copy cannot read them:
+    // `LowerCx::attention_reads_kv_views`).
+    let tex = cx.variants.textures && cfg.head_dim.is_multiple_of(4) && kv_tex;
     if let Some(lanes) = cx.cpu_lanes().filter(|&n| tex && cx.fits_loop_budget(iters_tex(n))) {
         if let Some(views) = pack_kv_textures(cx, cfg, node, b, l1, l2, ins)? {
             if b * cfg.n_heads > cx.max_groups as usize {
@@ -218,7 +220,9 @@ fn pack_kv_textures(
     let mut views = vec![];
     for (at, l, slot) in segs {
         let src = ins[at].buf().clone();
+        let (offset, stride) = cx.views.rows(node.inputs[at], 4 * width);
         views.push(match cx.input_root(node.inputs[at]) {
+            _ if (offset, stride) != (0, 4 * width) => cx.pack_view_texture(src, offset, stride, width, b * l, slot),
             Some(input) => cx.pack_input_texture(input, src, 4 * width, width, b * l),
             None => cx.pack_texture(src, 4 * width, width, b * l, slot),
         });

@@ -41,14 +41,17 @@ pub struct Dispatch {
     pub groups: [u32; 3],
 }
 
-/// A device copy of `rows` rows of `width` texels from the start of `src` into the top left of
-/// `texture` (`LowerCx::copy_rows`): where the layouts match it replaces a pack dispatch, whose
-/// storage-buffer loads llvmpipe runs lane by lane, with what lavapipe does as a memcpy.
+/// A device copy of `rows` rows of `width` texels from `src` (from byte `offset`, `pitch` bytes
+/// apart: 0 and width·16 for a plain buffer, else a view's rows read in place) into the top left
+/// of `texture` (`LowerCx::copy_rows`): where the layouts match it replaces a pack dispatch,
+/// whose storage-buffer loads llvmpipe runs lane by lane, with what lavapipe does as a memcpy.
 pub struct TextureCopy {
     pub src: wgpu::Buffer,
     pub texture: wgpu::Texture,
     pub width: u32,
     pub rows: u32,
+    pub offset: u64,
+    pub pitch: u32,
 }
 
 /// `rows` rows of `row_bytes` from `src` (at `src_offset`, `src_pitch` bytes apart) to `dst` (at
@@ -226,6 +229,34 @@ impl LowerCx<'_> {
         view
     }
 
+    /// Rows of a view read in place (`rows` rows of 4·`width` values, the first at element `offset`
+    /// of `src`, `stride` values apart) copied into the `slot` texture by the device's copy, which
+    /// takes a row pitch (`view_copies_rows` holds).
+    pub fn pack_view_texture(
+        &mut self,
+        src: wgpu::Buffer,
+        offset: usize,
+        stride: usize,
+        width: usize,
+        rows: usize,
+        slot: u8,
+    ) -> wgpu::TextureView {
+        debug_assert!(Self::view_copies_rows(self.variants, offset, stride));
+        let (texture, view) = self.packed_texture(width, rows, slot);
+        let (width, rows, pitch) = (u(width), u(rows), u(stride * 4));
+        self.out.push(Command::Copy(TextureCopy { src, texture, width, rows, offset: (offset * 4) as u64, pitch }));
+        view
+    }
+
+    /// Whether a view's rows (from element `offset`, `stride` values apart) go into a texture by
+    /// a device copy: the copy's offset a whole texel (16 bytes), its row pitch a multiple of 256.
+    pub fn view_copies_rows(variants: Variants, offset: usize, stride: usize) -> bool {
+        variants.textures
+            && variants.copies
+            && offset.is_multiple_of(4)
+            && (stride * 4).is_multiple_of(wgpu::COPY_BYTES_PER_ROW_ALIGNMENT as usize)
+    }
+
     /// Whether rows of `k` f32 values go into a texture `width` texels wide by a device copy
     /// instead of a pack dispatch: a row is a texture row exactly (no padding texels to zero) and
     /// its bytes meet the copy's row alignment. CPU adapters only (the texture kernels).
@@ -258,10 +289,17 @@ impl LowerCx<'_> {
     /// Whether an attention of `head_dim` should read views of k and v in place (`views.rs`) on
     /// these variants and an adapter with subgroups of `broadcast_lanes`
     /// (`AdapterSummary::broadcast_lanes`). Not where it may take `attn_tex_sg8` (CPU adapters),
-    /// which packs plain K/V rows into textures: there the slice's copy and the texture kernel
-    /// beat the buffer kernels a view would need.
-    pub fn attention_reads_kv_views(variants: Variants, broadcast_lanes: Option<u32>, head_dim: usize) -> bool {
-        !(variants.textures && Self::cpu_lanes_of(variants, broadcast_lanes).is_some() && head_dim.is_multiple_of(4))
+    /// which packs K/V rows into textures: there the slice's copy and the texture kernel beat the
+    /// buffer kernels a view would need, unless the texture's copy can read the view's rows
+    /// (`view`: their element offset and stride; `view_copies_rows`).
+    pub fn attention_reads_kv_views(
+        variants: Variants,
+        broadcast_lanes: Option<u32>,
+        head_dim: usize,
+        view: Option<(usize, usize)>,
+    ) -> bool {
+        let textures = variants.textures && Self::cpu_lanes_of(variants, broadcast_lanes).is_some() && head_dim.is_multiple_of(4);
+        !textures || view.is_some_and(|(offset, stride)| Self::view_copies_rows(variants, offset, stride))
     }
 
     /// Whether a kernel that can read a buffer of `values` f32s should read a copy of it in a
@@ -322,7 +360,7 @@ impl LowerCx<'_> {
 
     /// A copy of `rows` rows of `width` texels from the start of `src` into `texture`.
     fn copy_rows(&mut self, src: wgpu::Buffer, texture: wgpu::Texture, width: usize, rows: usize) {
-        self.out.push(Command::Copy(TextureCopy { src, texture, width: u(width), rows: u(rows) }));
+        self.out.push(Command::Copy(TextureCopy { src, texture, width: u(width), rows: u(rows), offset: 0, pitch: u(width * 16) }));
     }
 
     /// The buffer of the `a` of the GLU folded into the node being lowered (`epilogue.rs`), or
@@ -378,7 +416,7 @@ impl LowerCx<'_> {
         debug_assert!(self.copies_rows(k, width), "a weight texture is filled by a copy");
         let (texture, view, made) = self.node_texture(node, width, rows, "sgwam.weight_texture");
         if made {
-            self.setup.push(TextureCopy { src, texture, width: u(width), rows: u(rows) });
+            self.setup.push(TextureCopy { src, texture, width: u(width), rows: u(rows), offset: 0, pitch: u(width * 16) });
         }
         view
     }
