@@ -191,23 +191,34 @@ impl<'w> GraphBuilder<'w> {
         let names = |suffix: &str| -> Vec<String> { prefixes.iter().map(|p| format!("{p}.{suffix}")).collect() };
         let (wn, bn) = (names("weight"), names("bias"));
         let present = wn.iter().chain(if bias { &bn[..] } else { &[] }).all(|n| self.weights.contains(n));
-        // (weight, bias) dtypes of each part: both must agree across the parts to stack.
-        let mut dtypes = vec![];
-        if present {
-            for ((n, b), &rows) in wn.iter().zip(&bn).zip(ns) {
-                let w = self.weights.get_shaped(n, &[rows, k])?.dtype;
-                dtypes.push((w, if bias { Some(self.weights.get_shaped(b, &[rows])?.dtype) } else { None }));
-            }
-        }
-        if prefixes.len() < 2 || !present || dtypes.iter().any(|&d| d != dtypes[0]) {
+        // The weights' dtype, and the biases' where there are any: each must agree across the
+        // parts to stack.
+        let w_dtype = if present { self.stack_dtype(&wn, |j| vec![ns[j], k])? } else { None };
+        let b_stacks = !bias || (present && self.stack_dtype(&bn, |j| vec![ns[j]])?.is_some());
+        let dtype = w_dtype.filter(|_| prefixes.len() >= 2 && b_stacks);
+        let Some(dtype) = dtype else {
             let parts = prefixes.iter().zip(ns).map(|(p, &n)| self.linear(x, p, n, bias)).collect::<Result<Vec<_>>>()?;
             let axis = self.shape(x).len().saturating_sub(1);
             return if parts.len() == 1 { Ok(parts[0]) } else { self.concat(&parts, axis) };
-        }
+        };
         let n: usize = ns.iter().sum();
-        let w = self.joined_weight(&wn, vec![n, k], dtypes[0].0, true);
+        let w = self.joined_weight(&wn, vec![n, k], dtype, true);
         let b = bias.then(|| self.joined_weight(&bn, vec![n], DType::F32, false));
         self.linear_w(x, w, b, None)
+    }
+
+    /// The dtype weights `names` share, each checked against its shape `shape_of(j)`, so their
+    /// rows can be stacked (`WeightStore::rows_of`); None where one is missing from the store (a
+    /// recording builder) or their dtypes differ.
+    fn stack_dtype(&self, names: &[String], shape_of: impl Fn(usize) -> Vec<usize>) -> Result<Option<DType>> {
+        if !names.iter().all(|n| self.weights.contains(n)) {
+            return Ok(None);
+        }
+        let mut dtypes = vec![];
+        for (j, n) in names.iter().enumerate() {
+            dtypes.push(self.weights.get_shaped(n, &shape_of(j))?.dtype);
+        }
+        Ok(dtypes.first().copied().filter(|&d| dtypes.iter().all(|&x| x == d)))
     }
 
     /// Elementwise weights `names`, each [len], stacked as one [n·len] (`Op::Weight`'s `parts`):
@@ -215,14 +226,7 @@ impl<'w> GraphBuilder<'w> {
     /// lacks one of them (a recording builder) or their dtypes differ: the caller runs the norms
     /// apart.
     pub fn weight_rows(&mut self, names: &[String], len: usize) -> Result<Option<Var>> {
-        if names.len() < 2 || !names.iter().all(|n| self.weights.contains(n)) {
-            return Ok(None);
-        }
-        let mut dtypes = vec![];
-        for n in names {
-            dtypes.push(self.weights.get_shaped(n, &[len])?.dtype);
-        }
-        if dtypes.iter().any(|&d| d != dtypes[0]) {
+        if names.len() < 2 || self.stack_dtype(names, |_| vec![len])?.is_none() {
             return Ok(None);
         }
         Ok(Some(self.joined_weight(names, vec![names.len() * len], DType::F32, false)))
@@ -339,7 +343,7 @@ impl<'w> GraphBuilder<'w> {
         }
         let mut inputs = vec![x];
         if let Some(w) = w {
-            // One weight row, or several (`rms_norm_rows`) that the rows take in turn.
+            // One weight row, or several (`weight_rows`) that the rows take in turn.
             let rows: usize = s.iter().product::<usize>() / group;
             let w_rows = match self.shape(w) {
                 [n] if n % group == 0 => n / group,

@@ -124,9 +124,8 @@ impl Epilogues {
                 Op::Glu(u) => {
                     let (a, y) = (node.inputs[0], node.inputs[1]);
                     let plain = !matches!(g.nodes[a].op, Op::Weight { .. }) && !is_view(a);
-                    let producer = sole_linear(y) || sole_rms(y) || (matches!(g.nodes[y].op, Op::Attention(_)) && sole(y));
-                    let into_rms = glu_folds_into_rms(g, i, &uses, &outputs);
-                    if into_rms || (producer && a < y && plain && g.nodes[a].shape == node.shape) {
+                    let producer = sole_linear(y) || (matches!(g.nodes[y].op, Op::Attention(_)) && sole(y));
+                    if glu_folds_into_rms(g, i, &uses, &outputs) || (producer && a < y && plain && g.nodes[a].shape == node.shape) {
                         glu[y] = Some(GluGate { a, act: u });
                         folded_into[i] = Some(y);
                     }

@@ -7,10 +7,10 @@
 //! the broadcast binary reads both operands by a stride per axis, and an RMSNorm and a rope read
 //! their x as rows at one stride (Qwen3.5's q, sliced out of q_proj's [q | gate] per head; the
 //! vision tower's q and k, sliced out of one qkv projection), an RMSNorm also at two (the DiT's
-//! and the action expert's q and k rows of one [q | k | v], normed by one dispatch), so a slice (and
-//! the reshapes around it) that feeds only those operands, or the copy of another slice (which
-//! reads its input at any strides: `Views::strided`), needs no copy: the consumer reads the sliced value
-//! at an element offset with its strides. Each such slice costs a dispatch otherwise (6 per DiT
+//! and the action expert's q and k rows of one [q | k | v], normed by one dispatch), so a slice
+//! (and the reshapes around it) that feeds only those operands, or the copy of another slice
+//! (which reads its input at any strides: `Views::strided`), needs no copy: the consumer reads
+//! the sliced value at an element offset with its strides. Each such slice costs a dispatch otherwise (6 per DiT
 //! or action-expert block, per step). The Euler step reads its velocity as runs along the first
 //! axis (`RunView`), so the action head's rows 1..1+H and joint mode's future latents, sliced
 //! out of the stream each step, are read in place too (one dispatch a step in fast mode, two in
@@ -58,9 +58,10 @@ pub struct Views {
 impl Views {
     /// Finds them: slices and reshapes of views whose every consumer is a modulate scale/shift
     /// or a gated-residual gate (with the last axis contiguous), a broadcast binary, an Euler
-    /// step's velocity (strided along the first axis only), a slice's copy, an RMSNorm's x (rows of its group
-    /// at one or two levels of strides, `row_levels`), a rope's x (its token rows at one stride), or another elided
-    /// node.
+    /// step's velocity (strided along the first axis only), a slice's copy, an RMSNorm's x (rows
+    /// of its group at one or two levels of strides, `row_levels`), a rope's or a conv's x (its
+    /// token rows at one stride), the delta rule's a and b, a GLU's a where the GLU folds into an
+    /// RMSNorm, an attention's q, k and v, or another elided node.
     pub fn find(g: &Graph) -> Views {
         Self::find_with(g, |_, _, _| true)
     }
@@ -103,7 +104,7 @@ impl Views {
                 consumers[j].push(c);
             }
         }
-        let uses: Vec<usize> = g.nodes.iter().enumerate().map(|(j, _)| consumers[j].len()).collect();
+        let uses: Vec<usize> = consumers.iter().map(Vec::len).collect();
         let mut elided: Vec<Option<Strided>> = vec![None; n];
         for i in (0..n).rev() {
             let Some(s) = &strided[i] else { continue };
@@ -111,6 +112,8 @@ impl Views {
                 continue;
             }
             let rows_ok = s.shape.len() == 3 && s.strides[2] == 1;
+            // Rows of its last axis at one stride (a rope's, a conv's, a GLU's a).
+            let last_rows = s.shape.last().is_some_and(|&row| rows_of(s, row).is_some());
             let ok = consumers[i].iter().all(|&c| {
                 let node = &g.nodes[c];
                 let at: Vec<usize> = (0..node.inputs.len()).filter(|&k| node.inputs[k] == i).collect();
@@ -126,20 +129,14 @@ impl Views {
                             k <= kv && rows.is_some() && (k == 0 || reads_view(c, k, rows))
                         })
                     }
-                    Op::Rope(_) => at == [0] && s.shape.last().is_some_and(|&row| rows_of(s, row).is_some()),
+                    Op::Rope(_) => at == [0] && last_rows,
                     // The Gated DeltaNet's conv over qkv and its delta rule's a and b (rows of
                     // channels and of heads at one stride), cut from one input projection.
-                    Op::CausalConv1d { .. } => {
-                        at == [0] && s.shape.last().is_some_and(|&row| rows_of(s, row).is_some()) && reads_view(c, 0, None)
-                    }
+                    Op::CausalConv1d { .. } => at == [0] && last_rows && reads_view(c, 0, None),
                     Op::GatedDeltaRule(cfg) => at.iter().all(|&k| (k == 1 || k == 2) && rows_of(s, cfg.n_v_heads).is_some()),
                     // A GLU's a where the GLU folds into the RMSNorm before it, which reads a's
                     // rows at a stride (the Gated DeltaNet's z).
-                    Op::Glu(_) => {
-                        at == [0]
-                            && s.shape.last().is_some_and(|&row| rows_of(s, row).is_some())
-                            && crate::backend::wgpu::epilogue::glu_folds_into_rms(g, c, &uses, &outputs)
-                    }
+                    Op::Glu(_) => at == [0] && last_rows && crate::backend::wgpu::epilogue::glu_folds_into_rms(g, c, &uses, &outputs),
                     Op::GatedResidual => rows_ok && at == [1],
                     Op::Binary(_) => true,
                     Op::EulerStep { .. } => at == [1] && runs_of(s).is_some(),

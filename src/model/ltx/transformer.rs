@@ -52,7 +52,8 @@ pub fn self_qkv(
     let last = shape.len() - 1;
     let v = b.slice(qkv, last, 2 * d, d)?;
     let norms = [format!("{prefix}.norm_q.weight"), format!("{prefix}.norm_k.weight")];
-    if let Some(w) = if k_leaves { None } else { b.weight_rows(&norms, d)? } {
+    let joint = if k_leaves { None } else { b.weight_rows(&norms, d)? };
+    if let Some(w) = joint {
         let qk = b.slice(qkv, last, 0, 2 * d)?;
         let rows = [&shape[..last], &[2, d]].concat();
         let qk = b.reshape(qk, &rows)?;

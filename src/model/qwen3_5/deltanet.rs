@@ -1,7 +1,8 @@
 //! The Gated DeltaNet mixer of a `linear_attention` layer (`linear_attn.*`):
-//! in_proj_qkv (with in_proj_z, in_proj_b and in_proj_a, one linear) → causal depthwise conv + SiLU → the gated delta rule (q/k
-//! L2-norm, β = sigmoid(b), g = −exp(A_log)·softplus(a + dt_bias) fused into the
-//! op) → per-head RMSNorm (plain w) ⊙ silu(z) → out_proj (+ the residual, fused).
+//! in_proj_qkv (with in_proj_z, in_proj_b and in_proj_a, one linear) → causal depthwise
+//! conv + SiLU → the gated delta rule (q/k L2-norm, β = sigmoid(b), g =
+//! −exp(A_log)·softplus(a + dt_bias) fused into the op) → per-head RMSNorm (plain w) ⊙
+//! silu(z) → out_proj (+ the residual, fused).
 
 use crate::error::Result;
 use crate::graph::{DeltaCfg, GraphBuilder, Unary, Var};
