@@ -602,6 +602,64 @@ fn print_gpu_attention(gpu: &WgpuBackend, quick: bool) {
     println!();
 }
 
+/// The action expert's norm → linear at sgwam-2b's width: `norm(x)(1 + scale) + shift` on
+/// [1, len, d] (scale and shift rows of one AdaLN table, as `ada_values` cuts them), then a linear
+/// d → n in bf16.
+fn modulate_linear_case(len: usize, d: usize, n: usize) -> BenchCase {
+    let mut rng = Rng::new(15);
+    let mut ws = WeightStore::new();
+    ws.insert_as("l.weight", DType::BF16, &[n, d], &rng.normal_vec(n * d, 0.02));
+    let mut ins = Tensors::new();
+    let graph = {
+        let mut b = GraphBuilder::new(&ws);
+        let x = input(&mut b, &mut ins, &mut rng, "x", &[1, len, d]);
+        let ada = input(&mut b, &mut ins, &mut rng, "ada", &[1, 1, 6 * d]);
+        let (scale, shift) = (b.slice(ada, 2, d, d).unwrap(), b.slice(ada, 2, 0, d).unwrap());
+        let m = b.modulate(x, scale, shift, NormKind::Rms, 1e-6).unwrap();
+        let y = b.linear(m, "l", n, false).unwrap();
+        b.output("y", y);
+        b.finish()
+    };
+    let name = format!("modulate+linear {len}x{d}x{n} bf16");
+    let flops = (2 * len * d * n + 6 * len * d) as f64;
+    BenchCase { name, flops, bytes: (2 * n * d + 8 * len * (d + n)) as f64, weights: ws, graph, inputs: ins, gemm: None, cpu_ref: true }
+}
+
+/// The GPU tiling's linear with the modulate folded in (`prologue.rs`) against the modulate's own
+/// dispatch before it, on the same shapes one after the other: dispatches and device time. Printed
+/// on every adapter; on a CPU adapter these are not the kernels it runs (and they are not tuned to
+/// it), so only the dispatch count there says what a GPU's launch-bound step saves.
+fn print_gpu_prologue(gpu: &WgpuBackend) {
+    let gpu_tiling = Variants { tiling: Tiling::Gpu, ..gpu.variants };
+    let only = std::env::var("SGWAM_BENCH_ONLY").unwrap_or_default();
+    let cases: Vec<_> = [(37, 1024, 3072), (37, 1024, 4096)]
+        .into_iter()
+        .map(|(len, d, n)| modulate_linear_case(len, d, n))
+        .filter(|c| c.name.contains(only.as_str()))
+        .collect();
+    if cases.is_empty() {
+        return;
+    }
+    println!(
+        "GPU-tiling modulate + linear on {}: folded into the linear against apart (device ms where timestamps exist, else wall ms)",
+        gpu.gpu.adapter.name
+    );
+    println!("{:<34} {:>10} {:>10} {:>10} {:>10} {:>10}", "case", "folded ms", "apart ms", "x apart", "disp", "disp apart");
+    for c in cases {
+        let run = |prologues: bool| {
+            let be = gpu.with_variants(Variants { prologues, ..gpu_tiling });
+            let mut exec = be.compile_exec(&c.graph, &c.weights).unwrap();
+            drop(exec.run(&c.inputs).unwrap());
+            let t = device_time(&be, &mut exec, &c.inputs)
+                .unwrap_or_else(|| median_time(|| drop(exec.run(&c.inputs).unwrap()), 3, Duration::from_secs(3)).as_secs_f64());
+            (t, exec.stats.dispatches)
+        };
+        let ((tf, df), (ta, da)) = (run(true), run(false));
+        println!("{:<34} {:>10.3} {:>10.3} {:>10.2} {:>10} {:>10}", c.name, tf * 1e3, ta * 1e3, ta / tf, df, da);
+    }
+    println!();
+}
+
 /// `SGWAM_BENCH_ROW_BLOCKS=MxKxN,...` (`SGWAM_BENCH_ROW_BLOCKS_DTYPE=f32`, else bf16): the
 /// device time of each shape's texture linear on every row block (`SGWAM_TEX_ROW_BLOCK`), and of a
 /// 64-value SiLU (the launch floor), the median of 9 rounds that alternate them; the data behind
@@ -678,6 +736,7 @@ fn criterion_benches(c: &mut Criterion) {
     }
     print_table(&gpu, quick);
     print_gpu_attention(&gpu, quick);
+    print_gpu_prologue(&gpu);
     let mut g = c.benchmark_group("kernels");
     g.sample_size(10).measurement_time(Duration::from_secs(3)).warm_up_time(Duration::from_millis(500));
     for case in cases(true) {

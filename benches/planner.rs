@@ -287,8 +287,15 @@ fn bench_kernels(c: &mut Criterion) {
         b.output("y", y);
         b.finish()
     };
-    let gpu_tiling =
-        gpu.with_variants(Variants { tiling: Tiling::Gpu, subgroups: false, f16: false, textures: false, copies: false, flash: true });
+    let gpu_tiling = gpu.with_variants(Variants {
+        tiling: Tiling::Gpu,
+        subgroups: false,
+        f16: false,
+        textures: false,
+        copies: false,
+        flash: true,
+        prologues: true,
+    });
     for (name, conv) in [("causal_conv1d L256 C6144", true), ("gated_delta_rule L256 16x128x128", false)] {
         // Inputs the graph does not read (a, b for the conv) are ignored.
         let (g, ins) = (graph(conv), &inputs);

@@ -28,6 +28,11 @@ fn ltx_transformer_goldens_wgpu() {
 }
 
 #[test]
+fn ltx_transformer_goldens_wgpu_gpu_tiling() {
+    check(&crate::harness::gpu_tiling(), 1e-3);
+}
+
+#[test]
 fn ltx_transformer_bad_inputs_are_errors() {
     use sgwam::model::ltx::{self, LtxSpec, VideoCoords, VideoGrid};
     use sgwam::tensor::Tensor;

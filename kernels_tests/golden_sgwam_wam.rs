@@ -36,6 +36,11 @@ fn wam_tiny_wgpu() {
     check_wam(crate::harness::gpu(), 1e-3);
 }
 
+#[test]
+fn wam_tiny_wgpu_gpu_tiling() {
+    check_wam(&crate::harness::gpu_tiling(), 1e-3);
+}
+
 fn check_sampler(be: &dyn Backend, tol: f64) {
     let r = verify::verify("sgwam_wam", Path::new(SAMPLER), &Path::new(SAMPLER).join("golden.safetensors"), be, Some(tol)).unwrap();
     r.print();
@@ -53,6 +58,11 @@ fn sampler_tiny_cpu() {
 #[test]
 fn sampler_tiny_wgpu() {
     check_sampler(crate::harness::gpu(), 1e-3);
+}
+
+#[test]
+fn sampler_tiny_wgpu_gpu_tiling() {
+    check_sampler(&crate::harness::gpu_tiling(), 1e-3);
 }
 
 fn rand(rng: &mut Rng, shape: &[usize], std: f32) -> Tensor {

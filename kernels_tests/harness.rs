@@ -36,6 +36,14 @@ pub fn gpu() -> &'static WgpuBackend {
     G.get_or_init(open_gpu)
 }
 
+/// The shared device with the GPU tiling (shared-memory tiles, the modulates folded into their
+/// linears), whatever the adapter picks for itself: the model goldens that run on the default
+/// variants alone run on these too, so that what a GPU runs is held to the goldens on lavapipe.
+pub fn gpu_tiling() -> WgpuBackend {
+    let g = gpu();
+    g.with_variants(Variants { tiling: sgwam::backend::wgpu::Tiling::Gpu, ..g.variants })
+}
+
 /// A CPU adapter (lavapipe), whatever adapter `gpu()` is: the CPU-adapter kernels (register
 /// tiling, subgroups of 8, texture linears) and llvmpipe's loop budget are tested on one even on
 /// a machine whose first adapter is a real GPU. None is a failure naming the fix.

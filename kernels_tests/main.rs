@@ -20,6 +20,7 @@ mod ops_cpu_sg;
 mod ops_deltanet;
 mod ops_joint_attention;
 mod ops_precision;
+mod ops_prologue;
 mod policy;
 mod preprocess;
 mod sampler;

@@ -29,6 +29,8 @@ struct MatmulParams {
 @group(0) @binding(4) var<storage, read> R: array<f32>;
 @group(0) @binding(5) var<storage, read_write> Y: array<f32>;
 @group(0) @binding(11) var<storage, read> GATE: array<f32>;
+@group(0) @binding(12) var<storage, read> SC: array<f32>;
+@group(0) @binding(13) var<storage, read> SH: array<f32>;
 
 // Adds bias, the fused activation and residual, stores one value if in range.
 fn store(row: u32, c: u32, v: f32) {
@@ -73,6 +75,65 @@ const BK: u32 = 16u;
 var<workgroup> AS: array<array<f32, 64>, 16>; // [k][m]
 var<workgroup> BS: array<array<f32, 64>, 16>; // [k][n]
 
+// The folded modulate's row statistics (PRO_MOD): the tile's 64 rows, 4 invocations a row.
+var<workgroup> ROW_PART: array<f32, 256>;
+var<workgroup> ROW_MEAN: array<f32, 64>;
+var<workgroup> ROW_RSTD: array<f32, 64>;
+
+// The sum of the 4 partial sums of row r (each invocation's sum over k = q, q + 4, ...).
+fn row_total(r: u32) -> f32 {
+    return (ROW_PART[4u * r] + ROW_PART[4u * r + 1u]) + (ROW_PART[4u * r + 2u] + ROW_PART[4u * r + 3u]);
+}
+
+// The modulate kernel's statistics (norm.wgsl's modulate_wg) for the tile's rows m0 .. m0 + 63:
+// the mean (LayerNorm; 0 for RMSNorm), then inverseSqrt(mean of squared deviations + eps).
+// Called from uniform control flow (PRO_MOD is a pipeline constant).
+fn modulate_stats(m0: u32, lid: u32) {
+    let M = P.m; let K = P.k;
+    let r = lid / 4u;
+    let q = lid % 4u;
+    let row = m0 + r;
+    var mean = 0.0;
+    if (PRO_MOD == 2u) {
+        var s = 0.0;
+        if (row < M) {
+            for (var k0 = q; k0 < K; k0 = k0 + 4u * KB) {
+                var t = 0.0;
+                for (var k = k0; k < min(k0 + 4u * KB, K); k = k + 4u) { t = t + X[row * K + k]; }
+                s = s + t;
+            }
+        }
+        ROW_PART[lid] = s;
+        workgroupBarrier();
+        mean = row_total(r) / f32(K);
+        workgroupBarrier();
+    }
+    var v = 0.0;
+    if (row < M) {
+        for (var k0 = q; k0 < K; k0 = k0 + 4u * KB) {
+            var t = 0.0;
+            for (var k = k0; k < min(k0 + 4u * KB, K); k = k + 4u) { let e = X[row * K + k] - mean; t = t + e * e; }
+            v = v + t;
+        }
+    }
+    ROW_PART[lid] = v;
+    workgroupBarrier();
+    if (q == 0u) {
+        ROW_MEAN[r] = mean;
+        ROW_RSTD[r] = inverseSqrt(row_total(r) / f32(K) + P.mod_eps);
+    }
+    workgroupBarrier();
+}
+
+// x[row, k] modulated: ((x − mean)·rstd)(1 + scale) + shift, r the row within the tile.
+fn modulated(row: u32, r: u32, k: u32, v: f32) -> f32 {
+    let b = row / P.mod_len;
+    let t = row % P.mod_len;
+    let sc = SC[P.scale_offset + b * P.scale_stride_b + t * P.scale_stride_r + k];
+    let sh = SH[P.shift_offset + b * P.shift_stride_b + t * P.shift_stride_r + k];
+    return ((v - ROW_MEAN[r]) * ROW_RSTD[r]) * (1.0 + sc) + sh;
+}
+
 @compute @workgroup_size(256)
 fn linear_tiled(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let M = P.m; let K = P.k; let ldw = P.ldw;
@@ -84,6 +145,7 @@ fn linear_tiled(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
     var acc: array<vec4<f32>, 4>;
     var t: array<vec4<f32>, 4>;
     for (var i = 0u; i < 4u; i = i + 1u) { acc[i] = vec4<f32>(0.0); t[i] = vec4<f32>(0.0); }
+    if (PRO_MOD != 0u) { modulate_stats(m0, lid); }
     for (var k0 = 0u; k0 < K; k0 = k0 + BK) {
         // x tile: 64 rows × 16 k, 4 values per invocation.
         for (var t = 0u; t < 4u; t = t + 1u) {
@@ -93,7 +155,10 @@ fn linear_tiled(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
             let row = m0 + r;
             let k = k0 + kk;
             var v = 0.0;
-            if (row < M && k < K) { v = X[row * K + k]; }
+            if (row < M && k < K) {
+                v = X[row * K + k];
+                if (PRO_MOD != 0u) { v = modulated(row, r, k, v); }
+            }
             AS[kk][r] = v;
         }
         // weight tile: 16 k × 64 columns, one vec4 per invocation.

@@ -6,6 +6,11 @@
 // without one compiles none of it: EPI_ACT 0, or 1 + an activation code of activation.wgsl
 // applied after the bias; EPI_GATE 1: y = R + GATE[gate row] ⊙ y instead of y + R; EPI_GLU 0,
 // or 1 + the activation code of a GLU: y = act(R) ⊙ y (R holds the GLU's a).
+// The fused prologue (src/backend/wgpu/prologue.rs), linear_tiled alone: PRO_MOD 0, or 1 + the
+// norm kind (1 RMSNorm, 2 LayerNorm) of an AdaLN modulate applied to x as it is loaded:
+// norm(x)(1 + scale) + shift, scale and shift read like the gate, at an offset by (batch, row)
+// strides over rows of mod_len.
+override PRO_MOD: u32 = 0u;
 override EPI_ACT: u32 = 0u;
 override EPI_GATE: u32 = 0u;
 override EPI_GLU: u32 = 0u;
@@ -24,4 +29,13 @@ struct LinearParams {
     gate_stride_b: u32,
     gate_stride_r: u32,
     gate_offset: u32,
+    // The folded modulate (PRO_MOD).
+    mod_len: u32,
+    mod_eps: f32,
+    scale_offset: u32,
+    scale_stride_b: u32,
+    scale_stride_r: u32,
+    shift_offset: u32,
+    shift_stride_b: u32,
+    shift_stride_r: u32,
 }

@@ -11,6 +11,7 @@ use super::epilogue::Epilogues;
 use super::kernels::{self, Loc, LowerCx};
 use super::plan::{self, MemoryPlan};
 use super::pool;
+use super::prologue::Prologues;
 use super::upload::{self, GpuWeight, Layout};
 use super::views::Views;
 use super::WgpuBackend;
@@ -182,8 +183,10 @@ impl WgpuExec {
             _ => true,
         });
         let epilogues = Epilogues::find(g, |i| views.is_elided(i));
-        let alias_of: Vec<Option<usize>> = views.alias_of().into_iter().enumerate().map(|(i, v)| v.or(epilogues.folded_into(i))).collect();
-        let mp: MemoryPlan = plan::plan_except(g, &external, &alias_of);
+        let prologues = Prologues::find(g, be.variants.folds_prologues());
+        let alias_of: Vec<Option<usize>> =
+            views.alias_of().into_iter().enumerate().map(|(i, v)| v.or(epilogues.folded_into(i)).or(prologues.alias_of(i))).collect();
+        let mp: MemoryPlan = plan::plan_except(g, &external, &alias_of, &prologues.late_reads());
         check_slot_sizes(g, &mp, gpu.max_binding())?;
         let slots: Vec<wgpu::Buffer> = mp.slot_bytes.iter().map(|&b| be.pool.acquire(&gpu.device, b)).collect();
         let mut keep = vec![];
@@ -200,6 +203,7 @@ impl WgpuExec {
             graph: g,
             views: &views,
             epilogues: &epilogues,
+            prologues: &prologues,
             current: 0,
             locs: &locs,
             out: vec![],
@@ -599,7 +603,7 @@ fn place_nodes(
                 opts.bound_inputs.iter().find(|(n, _)| n == name).map(|(_, b)| Loc::Buf(b.clone()))
             }
             // An elided slice reads its root in place (`views.rs`); a folded activation is its
-            // linear's output (`epilogue.rs`).
+            // linear's output (`epilogue.rs`); a folded modulate reads as its x (`prologue.rs`).
             _ if alias_of[i].is_some() => locs[alias_of[i].unwrap()].clone(),
             // A reshape aliases its input, weights and constants included.
             Op::Reshape => locs[node.inputs[0]].clone(),

@@ -10,6 +10,7 @@ pub mod kernels;
 pub mod pipelines;
 pub mod plan;
 pub mod pool;
+pub mod prologue;
 pub mod upload;
 pub mod variants;
 pub mod views;

@@ -19,15 +19,20 @@ impl MemoryPlan {
 }
 
 pub fn plan(g: &Graph) -> MemoryPlan {
-    plan_except(g, &[], &[])
+    plan_except(g, &[], &[], &[])
 }
 
 /// As `plan`, leaving the nodes in `external` (inputs bound to outside buffers) without a slot;
 /// `alias_of[i] = Some(j)`: node i is read in place from node j's buffer (an elided slice,
-/// `views.rs`), like a reshape.
-pub fn plan_except(g: &Graph, external: &[usize], alias_of: &[Option<usize>]) -> MemoryPlan {
+/// `views.rs`), like a reshape. `late_reads`: (value, node) pairs where a node reads a value
+/// the graph does not give it (a folded modulate's scale and shift, read by its linear:
+/// `prologue.rs`), so that the value lives until that node.
+pub fn plan_except(g: &Graph, external: &[usize], alias_of: &[Option<usize>], late_reads: &[(usize, usize)]) -> MemoryPlan {
     let n = g.nodes.len();
-    let last = g.last_uses();
+    let mut last = g.last_uses();
+    for &(v, at) in late_reads {
+        last[v] = last[v].max(at);
+    }
     let mut root: Vec<usize> = (0..n).collect();
     let alias = |i: usize| alias_of.get(i).copied().flatten();
     for (i, node) in g.nodes.iter().enumerate() {
@@ -80,6 +85,7 @@ pub fn plan_except(g: &Graph, external: &[usize], alias_of: &[Option<usize>]) ->
         }
         // Release what ends here: inputs read for the last time, and unused values.
         let mut cands: Vec<usize> = node.inputs.iter().map(|&j| root[j]).collect();
+        cands.extend(late_reads.iter().filter(|&&(_, at)| at == i).map(|&(v, _)| root[v]));
         cands.push(root[i]);
         for r in cands {
             if end[r] == i && !released[r] {

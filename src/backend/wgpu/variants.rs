@@ -4,7 +4,8 @@
 //! blocked kernels without shared memory; GPUs get shared-memory tiles.
 //! Every variant is tested; env vars force the fallbacks:
 //! `SGWAM_KERNELS=gpu|cpu|naive`, `SGWAM_NO_SUBGROUPS=1`, `SGWAM_NO_F16=1`,
-//! `SGWAM_NO_TEXTURES=1`, `SGWAM_NO_TEXTURE_COPIES=1`, `SGWAM_NO_FLASH_ATTENTION=1`.
+//! `SGWAM_NO_TEXTURES=1`, `SGWAM_NO_TEXTURE_COPIES=1`, `SGWAM_NO_FLASH_ATTENTION=1`,
+//! `SGWAM_NO_PROLOGUES=1`.
 
 use super::device::AdapterSummary;
 
@@ -39,6 +40,10 @@ pub struct Variants {
     /// flash kernel (`attn_flash`: each K/V tile read once per 64 queries) instead of one
     /// workgroup per query (`attn_wg`); see `kernels::attention::gpu_entry`.
     pub flash: bool,
+    /// With `Tiling::Gpu`: an AdaLN modulate that one linear alone reads runs inside that linear,
+    /// which normalises and modulates x's rows as it loads them (`prologue.rs`): one dispatch and
+    /// one round trip of x through memory fewer, where the action steps are launch-bound.
+    pub prologues: bool,
 }
 
 fn env_on(k: &str) -> bool {
@@ -63,6 +68,7 @@ impl Variants {
             textures,
             copies: textures && !env_on("SGWAM_NO_TEXTURE_COPIES"),
             flash: !env_on("SGWAM_NO_FLASH_ATTENTION"),
+            prologues: !env_on("SGWAM_NO_PROLOGUES"),
         }
     }
 
@@ -71,42 +77,57 @@ impl Variants {
         let sg = features.contains(wgpu::Features::SUBGROUP) && !env_on("SGWAM_NO_SUBGROUPS");
         let f16 = features.contains(wgpu::Features::SHADER_F16) && !env_on("SGWAM_NO_F16");
         let flash = !env_on("SGWAM_NO_FLASH_ATTENTION");
+        let prologues = !env_on("SGWAM_NO_PROLOGUES");
         let mut v = vec![
-            Variants { tiling: Tiling::Cpu, subgroups: false, f16: false, textures: false, copies: false, flash },
-            Variants { tiling: Tiling::Gpu, subgroups: false, f16: false, textures: false, copies: false, flash },
-            Variants { tiling: Tiling::Naive, subgroups: false, f16: false, textures: false, copies: false, flash },
+            Variants { tiling: Tiling::Cpu, subgroups: false, f16: false, textures: false, copies: false, flash, prologues },
+            Variants { tiling: Tiling::Gpu, subgroups: false, f16: false, textures: false, copies: false, flash, prologues },
+            Variants { tiling: Tiling::Naive, subgroups: false, f16: false, textures: false, copies: false, flash, prologues },
         ];
         if sg {
-            v.push(Variants { tiling: Tiling::Gpu, subgroups: true, f16: false, textures: false, copies: false, flash });
+            v.push(Variants { tiling: Tiling::Gpu, subgroups: true, f16: false, textures: false, copies: false, flash, prologues });
         }
         if f16 {
-            v.push(Variants { tiling: Tiling::Gpu, subgroups: sg, f16: true, textures: false, copies: false, flash });
+            v.push(Variants { tiling: Tiling::Gpu, subgroups: sg, f16: true, textures: false, copies: false, flash, prologues });
         }
         // What a CPU adapter (lavapipe) runs by default, with and without the
         // texture linears (which take effect only with subgroups of 8 or 16).
         if sg || f16 {
-            v.push(Variants { tiling: Tiling::Cpu, subgroups: sg, f16, textures: false, copies: false, flash });
+            v.push(Variants { tiling: Tiling::Cpu, subgroups: sg, f16, textures: false, copies: false, flash, prologues });
         }
         if sg && !env_on("SGWAM_NO_TEXTURES") {
-            v.push(Variants { tiling: Tiling::Cpu, subgroups: sg, f16, textures: true, copies: !env_on("SGWAM_NO_TEXTURE_COPIES"), flash });
+            v.push(Variants {
+                tiling: Tiling::Cpu,
+                subgroups: sg,
+                f16,
+                textures: true,
+                copies: !env_on("SGWAM_NO_TEXTURE_COPIES"),
+                flash,
+                prologues,
+            });
         }
         v
     }
 
     pub fn describe(&self) -> String {
         format!(
-            "tiling={:?} subgroups={} f16={} textures={}{}{}",
+            "tiling={:?} subgroups={} f16={} textures={}{}{}{}",
             self.tiling,
             if self.subgroups { "on" } else { "off" },
             if self.f16 { "on" } else { "off" },
             if self.textures { "on" } else { "off" },
             if self.textures && !self.copies { " copies=off" } else { "" },
-            if self.tiling == Tiling::Gpu && !self.flash { " flash=off" } else { "" }
+            if self.tiling == Tiling::Gpu && !self.flash { " flash=off" } else { "" },
+            if self.tiling == Tiling::Gpu && !self.prologues { " prologues=off" } else { "" }
         )
     }
 
     /// Whether reductions use subgroup operations.
     pub fn use_subgroups(&self) -> bool {
         self.subgroups && self.tiling == Tiling::Gpu
+    }
+
+    /// Whether modulates fold into the linears that read them (`prologue.rs`).
+    pub fn folds_prologues(&self) -> bool {
+        self.prologues && self.tiling == Tiling::Gpu
     }
 }

@@ -149,10 +149,19 @@ fn params_bytes_are_the_struct_fields() {
         gate_stride_b: 29,
         gate_stride_r: 31,
         gate_offset: 37,
+        mod_len: 41,
+        mod_eps: 0.5,
+        scale_offset: 43,
+        scale_stride_b: 47,
+        scale_stride_r: 53,
+        shift_offset: 59,
+        shift_stride_b: 61,
+        shift_stride_r: 67,
     };
     let words = Params::of(&p).words;
     let offsets: Vec<usize> = LinearParams::LAYOUT.fields.iter().map(|f| f.offset / 4).collect();
-    assert_eq!(offsets, (0..12).collect::<Vec<_>>());
-    assert_eq!(words[..12], [3, 5, 7, 11, 13, 17, 1, 0, 23, 29, 31, 37]);
-    assert!(words[12..].iter().all(|&w| w == 0));
+    assert_eq!(offsets, (0..20).collect::<Vec<_>>());
+    let eps = 0.5f32.to_bits();
+    assert_eq!(words[..20], [3, 5, 7, 11, 13, 17, 1, 0, 23, 29, 31, 37, 41, eps, 43, 47, 53, 59, 61, 67]);
+    assert!(words[20..].iter().all(|&w| w == 0));
 }

@@ -7,7 +7,7 @@ use crate::backend::wgpu::pipelines::{Entry, KernelKey};
 use crate::backend::wgpu::upload::{self, GpuWeight, Layout};
 use crate::backend::wgpu::variants::{Tiling, Variants};
 use crate::error::Result;
-use crate::graph::{Graph, Node, Op};
+use crate::graph::{Graph, Node, NormKind, Op};
 use crate::tensor::DType;
 
 kernel_params! {
@@ -29,6 +29,16 @@ kernel_params! {
         gate_stride_b: u32,
         gate_stride_r: u32,
         gate_offset: u32,
+        /// A folded modulate (`PRO_MOD`, `prologue.rs`; `linear_tiled` alone): rows of mod_len
+        /// a batch, its epsilon, and where scale and shift lie (offset, batch and row strides).
+        mod_len: u32,
+        mod_eps: f32,
+        scale_offset: u32,
+        scale_stride_b: u32,
+        scale_stride_r: u32,
+        shift_offset: u32,
+        shift_stride_b: u32,
+        shift_stride_r: u32,
     }
 
     /// The texture linears and `pack_x` (`shaders/linear_cpu_tex.wgsl`): as
@@ -321,8 +331,9 @@ pub fn lower_linear(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&
         Tiling::Cpu => (Entry::LinearNaive, (64, 1)),
         Tiling::Gpu => (Entry::LinearTiled, (64, 64)),
     };
+    let pro = Prologue::of(cx, &node.name, entry)?;
     for ch in &w.chunks {
-        let key = KernelKey::new(entry).with("W_DTYPE", dtype_code(w.dtype)).with_all(&ep.consts());
+        let key = KernelKey::new(entry).with("W_DTYPE", dtype_code(w.dtype)).with_all(&ep.consts()).with_all(&pro.consts());
         let params = Params::of(&LinearParams {
             m: u(m),
             k: u(k),
@@ -336,14 +347,16 @@ pub fn lower_linear(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&
             gate_stride_b: ep.gate[1],
             gate_stride_r: ep.gate[2],
             gate_offset: ep.gate[3],
+            ..pro.params
         });
         let gx = ch.count.div_ceil(per_group.0);
         let gy = m.div_ceil(per_group.1);
         if gx > cx.max_groups as usize || gy > cx.max_groups as usize {
             crate::bail!(Device, "{}: linear grid {gx}×{gy} exceeds the device's workgroup limit", node.name);
         }
-        let binds =
+        let mut binds =
             vec![(1, ins[0].buf().clone()), (2, ch.buf.clone()), (3, b.clone()), (4, ep.r.clone()), (5, out.clone()), (11, ep.g.clone())];
+        binds.extend(pro.binds.clone());
         cx.push(key, binds, params, [gx as u32, gy as u32, 1]);
     }
     Ok(())
@@ -457,6 +470,55 @@ impl Epilogue {
             c.push(("EPI_GATE", 1));
         }
         c
+    }
+}
+
+/// The linear being lowered's fused prologue (`prologue.rs`): a folded modulate's `PRO_MOD`
+/// constant, its fields of `LinearParams` and its scale and shift bindings (stand-ins without one).
+/// Only `linear_tiled` has one; the lowering of any other entry refuses a folded modulate, which
+/// `Variants::folds_prologues` keeps from happening.
+struct Prologue {
+    kind: u32,
+    params: LinearParams,
+    binds: Vec<(u32, wgpu::Buffer)>,
+}
+
+impl Prologue {
+    fn of(cx: &LowerCx, name: &str, entry: Entry) -> Result<Prologue> {
+        // linear_tiled reads scale and shift bindings whether or not it applies a prologue.
+        let stand_ins = if entry == Entry::LinearTiled { vec![(12, cx.dummy.clone()), (13, cx.dummy.clone())] } else { vec![] };
+        let none = Prologue { kind: 0, params: LinearParams::default(), binds: stand_ins };
+        let Some(m) = cx.prologues.modulate(cx.current) else { return Ok(none) };
+        if entry != Entry::LinearTiled {
+            crate::bail!(Unsupported, "{name}: a modulate folded into a linear that {} cannot apply", entry.name());
+        }
+        let g = cx.graph;
+        let (xs, scs, shs) = (&g.nodes[m.x].shape, &g.nodes[m.scale].shape, &g.nodes[m.shift].shape);
+        let (sc, sh) = (cx.views.row(m.scale, scs), cx.views.row(m.shift, shs));
+        let params = LinearParams {
+            mod_len: u(xs[1]),
+            mod_eps: m.eps,
+            scale_offset: u(sc.offset),
+            scale_stride_b: u(sc.stride_b),
+            scale_stride_r: u(sc.stride_r),
+            shift_offset: u(sh.offset),
+            shift_stride_b: u(sh.stride_b),
+            shift_stride_r: u(sh.stride_r),
+            ..Default::default()
+        };
+        let kind = match m.norm {
+            NormKind::Rms => 1,
+            NormKind::Layer => 2,
+        };
+        Ok(Prologue { kind, params, binds: vec![(12, cx.loc(m.scale).buf().clone()), (13, cx.loc(m.shift).buf().clone())] })
+    }
+    /// `PRO_MOD`, set only where there is a prologue.
+    fn consts(&self) -> Vec<(&'static str, u32)> {
+        if self.kind == 0 {
+            vec![]
+        } else {
+            vec![("PRO_MOD", self.kind)]
+        }
     }
 }
 

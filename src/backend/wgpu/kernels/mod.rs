@@ -129,6 +129,8 @@ pub struct LowerCx<'a> {
     /// Activations, gated residuals and GLUs folded into the linears (activations also into the
     /// RMSNorms) that produce their inputs (`epilogue.rs`).
     pub epilogues: &'a super::epilogue::Epilogues,
+    /// Modulates folded into the linears that read them (`prologue.rs`).
+    pub prologues: &'a super::prologue::Prologues,
     /// The node being lowered.
     pub current: usize,
     /// Where every node's value lives.

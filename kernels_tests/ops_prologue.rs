@@ -1,0 +1,142 @@
+//! The AdaLN modulate folded into the linear that reads it (`prologue.rs`): the GPU tiling's
+//! `linear_tiled` normalises and modulates x's rows as it loads them, the modulate runs nothing.
+
+use crate::harness::*;
+use sgwam::backend::wgpu::Variants;
+use sgwam::graph::*;
+use sgwam::tensor::{DType, Rng, Tensor};
+use sgwam::weights::WeightStore;
+
+/// How a case's scale and shift are laid out.
+#[derive(Clone, Copy, Debug)]
+enum Ada {
+    /// Rows of one [B, 1, 6·D] AdaLN table (as `ada_values` cuts them), read in place at offsets
+    /// j·D and a batch stride of 6·D.
+    TableRows,
+    /// Inputs of their own, [1, 1, D]: one row for every batch and token.
+    Shared,
+    /// Per token, [B, R, D], cut from one [B, R, 2·D] input: a row stride of 2·D.
+    PerToken,
+    /// Per token and shared by the batches, [1, R, D].
+    PerTokenShared,
+}
+
+/// modulate → linear (bias, a fused activation or gated residual after it) against the CPU
+/// reference on every variant, tolerance TOL_F32. x's rows get random offsets of up to ±3, so a
+/// LayerNorm that does not subtract its mean is far off. Rows past one 64-row tile, k off
+/// multiples of the 16-deep k slices and of 4, columns off the 64-column tile.
+#[test]
+fn modulate_folds_into_the_linear_that_reads_it() {
+    // (batch, len, d, n, norm, scale and shift, bias, after)
+    let cases = [
+        (2, 9, 64, 96, NormKind::Rms, Ada::TableRows, true, "gelu"),
+        (1, 70, 100, 70, NormKind::Layer, Ada::Shared, false, "none"),
+        (2, 37, 48, 130, NormKind::Layer, Ada::PerToken, true, "gated residual"),
+        (3, 5, 30, 8, NormKind::Rms, Ada::PerTokenShared, true, "none"),
+        (1, 1, 1024, 40, NormKind::Layer, Ada::TableRows, true, "none"),
+    ];
+    for (bn, l, d, n, norm, ada, bias, after) in cases {
+        let name = format!("modulate {norm:?} -> linear b{bn} l{l} d{d} n{n} {ada:?} bias{bias} then {after}");
+        let mut ws = WeightStore::new();
+        let mut rng = Rng::new(hash(&name) ^ 43);
+        rand_weight(&mut ws, &mut rng, "l.weight", &[n, d], DType::F32, 1.0 / (d as f32).sqrt());
+        rand_weight(&mut ws, &mut rng, "l.bias", &[n], DType::F32, 0.5);
+        let case = Case::build(&name, TOL_F32, ws, |b, ins, rng| {
+            let mut vals = rng.normal_vec(bn * l * d, 1.0);
+            for row in vals.chunks_mut(d) {
+                let off = 3.0 * rng.normal_vec(1, 1.0)[0].clamp(-1.0, 1.0);
+                row.iter_mut().for_each(|v| *v += off);
+            }
+            ins.insert("x".into(), Tensor::new(&[bn, l, d], vals).unwrap());
+            let x = b.input("x", &[bn, l, d], DType::F32);
+            let (scale, shift) = match ada {
+                Ada::TableRows => {
+                    let t = rand_input(b, ins, rng, "ada", &[bn, 1, 6 * d], 0.5);
+                    (b.slice(t, 2, d, d).unwrap(), b.slice(t, 2, 0, d).unwrap())
+                }
+                Ada::Shared => (rand_input(b, ins, rng, "scale", &[1, 1, d], 0.5), rand_input(b, ins, rng, "shift", &[1, 1, d], 0.5)),
+                Ada::PerToken => {
+                    let t = rand_input(b, ins, rng, "ada", &[bn, l, 2 * d], 0.5);
+                    (b.slice(t, 2, d, d).unwrap(), b.slice(t, 2, 0, d).unwrap())
+                }
+                Ada::PerTokenShared => {
+                    (rand_input(b, ins, rng, "scale", &[1, l, d], 0.5), rand_input(b, ins, rng, "shift", &[1, l, d], 0.5))
+                }
+            };
+            let m = b.modulate(x, scale, shift, norm, 1e-6).unwrap();
+            let y = b.linear(m, "l", n, bias).unwrap();
+            let y = match after {
+                "gelu" => b.unary(y, Unary::GeluTanh),
+                "gated residual" => {
+                    let r = rand_input(b, ins, rng, "r", &[bn, l, n], 1.0);
+                    let g = rand_input(b, ins, rng, "g", &[bn, 1, n], 1.0);
+                    b.gated_residual(r, g, y).unwrap()
+                }
+                _ => y,
+            };
+            b.output("y", y);
+        });
+        case.check();
+        // One dispatch fewer where the variant folds it (the GPU tiling), the same elsewhere.
+        for v in variants() {
+            let dispatches = |v: Variants| gpu().with_variants(v).compile_exec(&case.graph, &case.weights).unwrap().stats.dispatches as i64;
+            let apart = dispatches(Variants { prologues: false, ..v });
+            assert_eq!(apart - dispatches(v), v.folds_prologues() as i64, "{name} [{}]: the modulate runs inside the linear", v.describe());
+        }
+    }
+}
+
+/// A modulate read by two linears (or by another op) stays a dispatch of its own; its value is
+/// still right on every variant.
+#[test]
+fn a_modulate_read_twice_stays_apart() {
+    let (bn, l, d) = (2, 7, 32);
+    let name = "modulate read by two linears";
+    let mut ws = WeightStore::new();
+    let mut rng = Rng::new(hash(name));
+    for p in ["a", "b"] {
+        rand_weight(&mut ws, &mut rng, &format!("{p}.weight"), &[d, d], DType::F32, 1.0 / (d as f32).sqrt());
+    }
+    let case = Case::build(name, TOL_F32, ws, |b, ins, rng| {
+        let x = rand_input(b, ins, rng, "x", &[bn, l, d], 1.0);
+        let sc = rand_input(b, ins, rng, "scale", &[bn, 1, d], 0.5);
+        let sh = rand_input(b, ins, rng, "shift", &[bn, 1, d], 0.5);
+        let m = b.modulate(x, sc, sh, NormKind::Layer, 1e-6).unwrap();
+        let ya = b.linear(m, "a", d, false).unwrap();
+        let yb = b.linear(m, "b", d, false).unwrap();
+        let y = b.add(ya, yb).unwrap();
+        b.output("y", y);
+    });
+    case.check();
+    for v in variants() {
+        let dispatches = |v: Variants| gpu().with_variants(v).compile_exec(&case.graph, &case.weights).unwrap().stats.dispatches;
+        assert_eq!(dispatches(v), dispatches(Variants { prologues: false, ..v }), "{name} [{}]: nothing folds", v.describe());
+    }
+}
+
+/// Computed scale and shift, and values made between the modulate and its linear: the linear
+/// reads scale and shift where the graph has the modulate read them, so the memory plan keeps
+/// them alive until the linear (`late_reads`); the values made in between must not take their
+/// buffers.
+#[test]
+fn the_folded_modulates_scale_and_shift_live_until_the_linear() {
+    let (bn, l, d) = (2, 5, 16);
+    let name = "modulate of computed scale and shift, values made before its linear";
+    let mut ws = WeightStore::new();
+    let mut rng = Rng::new(hash(name));
+    rand_weight(&mut ws, &mut rng, "l.weight", &[d, d], DType::F32, 1.0 / (d as f32).sqrt());
+    let case = Case::build(name, TOL_F32, ws, |b, ins, rng| {
+        let x = rand_input(b, ins, rng, "x", &[bn, l, d], 1.0);
+        let e = rand_input(b, ins, rng, "e", &[bn, 1, d], 1.0);
+        let sc = b.unary(e, Unary::Silu);
+        let sh = b.unary(e, Unary::Neg);
+        let m = b.modulate(x, sc, sh, NormKind::Rms, 1e-6).unwrap();
+        // Same size as scale and shift, made after their last reader in the graph.
+        let z1 = b.unary(e, Unary::Sigmoid);
+        let z2 = b.unary(z1, Unary::Relu);
+        let y = b.linear(m, "l", d, false).unwrap();
+        let y = b.add(y, z2).unwrap();
+        b.output("y", y);
+    });
+    case.check();
+}
