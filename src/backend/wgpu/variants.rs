@@ -24,8 +24,10 @@ pub struct Variants {
     pub tiling: Tiling,
     /// Subgroup reductions (only with `Tiling::Gpu`, where workgroups cooperate).
     pub subgroups: bool,
-    /// `SHADER_F16` is present (f16 weights are unpacked with `unpack2x16float`
-    /// either way; this enables native f16 math where a kernel has it).
+    /// `SHADER_F16` is present. No kernel computes in f16 (16-bit weights are unpacked to f32
+    /// with `unpack2x16float` or a shift either way): `linear_tiled` in f16 arithmetic missed the
+    /// goldens' 1e-3 against PyTorch (7.4e-3 on Qwen3.5, `docs/kernel_speed.md`). The flag stays
+    /// so that a kernel that keeps f32 accuracy can be tested under it.
     pub f16: bool,
     /// CPU-adapter linears read x and the weights from read-only storage
     /// textures (llvmpipe loads a texel for all lanes at once, a storage
