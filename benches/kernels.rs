@@ -625,29 +625,52 @@ fn modulate_linear_case(len: usize, d: usize, n: usize) -> BenchCase {
     BenchCase { name, flops, bytes: (2 * n * d + 8 * len * (d + n)) as f64, weights: ws, graph, inputs: ins, gemm: None, cpu_ref: true }
 }
 
-/// The GPU tiling's linear with the modulate folded in (`prologue.rs`) against the modulate's own
-/// dispatch before it, on the same shapes one after the other: dispatches and device time. Printed
-/// on every adapter; on a CPU adapter these are not the kernels it runs (and they are not tuned to
-/// it), so only the dispatch count there says what a GPU's launch-bound step saves.
-fn print_gpu_prologue(gpu: &WgpuBackend) {
-    let gpu_tiling = Variants { tiling: Tiling::Gpu, ..gpu.variants };
+/// The action stream's `[state ; action_in(actions)]` at sgwam-2b's width: the 36 action tokens
+/// (from 32 action dims) after the state token, rebuilt every denoising step.
+fn concat_linear_case(tokens: usize, a: usize, d: usize) -> BenchCase {
+    let mut rng = Rng::new(16);
+    let mut ws = WeightStore::new();
+    ws.insert_as("l.weight", DType::BF16, &[d, a], &rng.normal_vec(d * a, 0.1));
+    ws.insert_f32("l.bias", &[d], rng.normal_vec(d, 0.1));
+    let mut ins = Tensors::new();
+    let graph = {
+        let mut b = GraphBuilder::new(&ws);
+        let state = input(&mut b, &mut ins, &mut rng, "state", &[1, 1, d]);
+        let x = input(&mut b, &mut ins, &mut rng, "x", &[1, tokens, a]);
+        let y = b.linear(x, "l", d, true).unwrap();
+        let c = b.concat(&[state, y], 1).unwrap();
+        let out = b.affine(c, 1.0, 0.5);
+        b.output("y", out);
+        b.finish()
+    };
+    let name = format!("[1x{d} ; linear {tokens}x{a}x{d}] bf16");
+    let flops = (2 * tokens * a * d) as f64;
+    BenchCase { name, flops, bytes: (2 * a * d + 8 * (tokens + 1) * d) as f64, weights: ws, graph, inputs: ins, gemm: None, cpu_ref: true }
+}
+
+/// The GPU tiling's linear with a modulate folded in (`prologue.rs`) or a concat folded in
+/// (`epilogue.rs`, `ConcatFold`) against the same ops with the fusions off
+/// (`Variants::linear_fusions`), on the same shapes one after the other: dispatches and device
+/// time. Printed on every adapter; on a CPU adapter these are not the kernels it runs (and they are
+/// not tuned to it), so only the dispatch count there says what a GPU's launch-bound step saves.
+fn print_gpu_fusions(gpu: &WgpuBackend) {
+    // As `SGWAM_KERNELS=gpu` picks them: no CPU-adapter textures or device copies.
+    let gpu_tiling = Variants { tiling: Tiling::Gpu, textures: false, copies: false, ..gpu.variants };
     let only = std::env::var("SGWAM_BENCH_ONLY").unwrap_or_default();
-    let cases: Vec<_> = [(37, 1024, 3072), (37, 1024, 4096)]
-        .into_iter()
-        .map(|(len, d, n)| modulate_linear_case(len, d, n))
-        .filter(|c| c.name.contains(only.as_str()))
-        .collect();
+    let mut cases: Vec<_> = [(37, 1024, 3072), (37, 1024, 4096)].into_iter().map(|(len, d, n)| modulate_linear_case(len, d, n)).collect();
+    cases.push(concat_linear_case(36, 32, 1024));
+    cases.retain(|c| c.name.contains(only.as_str()));
     if cases.is_empty() {
         return;
     }
     println!(
-        "GPU-tiling modulate + linear on {}: folded into the linear against apart (device ms where timestamps exist, else wall ms)",
+        "GPU-tiling linear fusions on {}: folded into the linear against apart (device ms where timestamps exist, else wall ms)",
         gpu.gpu.adapter.name
     );
     println!("{:<34} {:>10} {:>10} {:>10} {:>10} {:>10}", "case", "folded ms", "apart ms", "x apart", "disp", "disp apart");
     for c in cases {
         let run = |prologues: bool| {
-            let be = gpu.with_variants(Variants { prologues, ..gpu_tiling });
+            let be = gpu.with_variants(Variants { linear_fusions: prologues, ..gpu_tiling });
             let mut exec = be.compile_exec(&c.graph, &c.weights).unwrap();
             drop(exec.run(&c.inputs).unwrap());
             let t = device_time(&be, &mut exec, &c.inputs)
@@ -736,7 +759,7 @@ fn criterion_benches(c: &mut Criterion) {
     }
     print_table(&gpu, quick);
     print_gpu_attention(&gpu, quick);
-    print_gpu_prologue(&gpu);
+    print_gpu_fusions(&gpu);
     let mut g = c.benchmark_group("kernels");
     g.sample_size(10).measurement_time(Duration::from_secs(3)).warm_up_time(Duration::from_millis(500));
     for case in cases(true) {

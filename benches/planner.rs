@@ -294,7 +294,7 @@ fn bench_kernels(c: &mut Criterion) {
         textures: false,
         copies: false,
         flash: true,
-        prologues: true,
+        linear_fusions: true,
     });
     for (name, conv) in [("causal_conv1d L256 C6144", true), ("gated_delta_rule L256 16x128x128", false)] {
         // Inputs the graph does not read (a, b for the conv) are ignored.

@@ -14,6 +14,7 @@ mod hardening;
 mod harness;
 mod ops;
 mod ops_attention_bias;
+mod ops_concat_epilogue;
 mod ops_conv1d;
 mod ops_conv3d;
 mod ops_cpu_sg;

@@ -230,7 +230,7 @@ fn attention_cpu_texture_kernel_at_the_adapter_lanes() {
     eprintln!("attn_tex_sg8 on {} with LANES = {lanes}", be.gpu.adapter.name);
     let profile = KernelProfile::default();
     assert!(be.profile_kernels(Some(profile.clone())), "{}: no timestamp queries for the kernel profile", be.gpu.adapter.name);
-    let v = Variants { tiling: Tiling::Cpu, subgroups: true, f16: true, textures: true, copies: true, flash: true, prologues: true };
+    let v = Variants { tiling: Tiling::Cpu, subgroups: true, f16: true, textures: true, copies: true, flash: true, linear_fusions: true };
     let be = be.with_variants(v);
     let none = MaskKind::None;
     let cases = [

@@ -28,7 +28,7 @@ fn check_cpu_sg(case: &Case) {
     for f16 in [false, true] {
         check_variant(
             case,
-            Variants { tiling: Tiling::Cpu, subgroups: true, f16, textures: false, copies: false, flash: true, prologues: true },
+            Variants { tiling: Tiling::Cpu, subgroups: true, f16, textures: false, copies: false, flash: true, linear_fusions: true },
             None,
         );
     }
@@ -189,7 +189,8 @@ fn linear_cpu_texture_shares_packs_and_splits_tall_weights() {
     });
     // 4 linears + 2 packs + the concat: its three parts (300 rows of 52–56 values each, enough to
     // copy) as the device's copies here, one dispatch without them.
-    let plain = Variants { tiling: Tiling::Cpu, subgroups: true, f16: true, textures: false, copies: false, flash: true, prologues: true };
+    let plain =
+        Variants { tiling: Tiling::Cpu, subgroups: true, f16: true, textures: false, copies: false, flash: true, linear_fusions: true };
     assert_eq!(cpu_adapter().with_variants(plain).compile_exec(&case.graph, &case.weights).unwrap().stats.dispatches, 4 + 1);
     check_tex(&case, 6 + 3);
     // Both x values ([300, 140] and [300, 160]) pack into one texture of 40 × 336 texels at
@@ -198,7 +199,7 @@ fn linear_cpu_texture_shares_packs_and_splits_tall_weights() {
     let lanes = cpu_adapter().gpu.adapter.broadcast_lanes().unwrap() as usize;
     let k4p = 160u64.next_multiple_of(4 * lanes as u64) / 4;
     let peak = |textures| {
-        let v = Variants { tiling: Tiling::Cpu, subgroups: true, f16: true, textures, copies: textures, flash: true, prologues: true };
+        let v = Variants { tiling: Tiling::Cpu, subgroups: true, f16: true, textures, copies: textures, flash: true, linear_fusions: true };
         cpu_adapter().with_variants(v).compile_exec(&case.graph, &case.weights).unwrap().stats.peak_activation_bytes
     };
     assert_eq!(peak(true) - peak(false), k4p * 336 * 16, "x texture bytes in the plan's peak");
@@ -230,7 +231,7 @@ fn assert_texture_linears_here() {
 fn check_tex(case: &Case, dispatches: usize) {
     check_variant(
         case,
-        Variants { tiling: Tiling::Cpu, subgroups: true, f16: true, textures: true, copies: true, flash: true, prologues: true },
+        Variants { tiling: Tiling::Cpu, subgroups: true, f16: true, textures: true, copies: true, flash: true, linear_fusions: true },
         Some(dispatches),
     );
 }

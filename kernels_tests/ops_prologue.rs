@@ -80,8 +80,8 @@ fn modulate_folds_into_the_linear_that_reads_it() {
         // One dispatch fewer where the variant folds it (the GPU tiling), the same elsewhere.
         for v in variants() {
             let dispatches = |v: Variants| gpu().with_variants(v).compile_exec(&case.graph, &case.weights).unwrap().stats.dispatches as i64;
-            let apart = dispatches(Variants { prologues: false, ..v });
-            assert_eq!(apart - dispatches(v), v.folds_prologues() as i64, "{name} [{}]: the modulate runs inside the linear", v.describe());
+            let apart = dispatches(Variants { linear_fusions: false, ..v });
+            assert_eq!(apart - dispatches(v), v.fuses_linears() as i64, "{name} [{}]: the modulate runs inside the linear", v.describe());
         }
     }
 }
@@ -110,7 +110,7 @@ fn a_modulate_read_twice_stays_apart() {
     case.check();
     for v in variants() {
         let dispatches = |v: Variants| gpu().with_variants(v).compile_exec(&case.graph, &case.weights).unwrap().stats.dispatches;
-        assert_eq!(dispatches(v), dispatches(Variants { prologues: false, ..v }), "{name} [{}]: nothing folds", v.describe());
+        assert_eq!(dispatches(v), dispatches(Variants { linear_fusions: false, ..v }), "{name} [{}]: nothing folds", v.describe());
     }
 }
 

@@ -31,6 +31,7 @@ struct MatmulParams {
 @group(0) @binding(11) var<storage, read> GATE: array<f32>;
 @group(0) @binding(12) var<storage, read> SC: array<f32>;
 @group(0) @binding(13) var<storage, read> SH: array<f32>;
+@group(0) @binding(14) var<storage, read> OTHER: array<f32>;
 
 // Adds bias, the fused activation and residual, stores one value if in range.
 fn store(row: u32, c: u32, v: f32) {
@@ -39,7 +40,8 @@ fn store(row: u32, c: u32, v: f32) {
     var o = v;
     if (P.has_bias != 0u) { o = o + B[n0 + c]; }
     if (EPI_ACT != 0u) { o = act(EPI_ACT - 1u, o); }
-    let idx = row * N + n0 + c;
+    var idx = row * N + n0 + c;
+    if (EPI_CAT != 0u) { idx = cat_row(row) * N + n0 + c; }
     if (EPI_GLU != 0u) {
         o = act(EPI_GLU - 1u, R[idx]) * o;
     } else if (EPI_GATE != 0u) {
@@ -47,6 +49,25 @@ fn store(row: u32, c: u32, v: f32) {
         o = R[idx] + GATE[g] * o;
     } else if (P.has_res != 0u) { o = o + R[idx]; }
     Y[idx] = o;
+}
+
+// The output row of y's row `row` in the folded concat (EPI_CAT).
+fn cat_row(row: u32) -> u32 {
+    return (row / P.cat_rows) * (P.cat_lead + P.cat_rows) + P.cat_lead + row % P.cat_rows;
+}
+
+// The folded concat's other rows (EPI_CAT), columns c0 .. c0 + 63 of this chunk: row q of other
+// (batch q / cat_lead) goes before that batch's rows of y.
+fn cat_other(c0: u32, lid: u32) {
+    let N = P.n; let n0 = P.n0;
+    for (var e = lid; e < P.cat_other_rows * TILE; e = e + 256u) {
+        let q = e / TILE;
+        let c = c0 + e % TILE;
+        if (c < P.nc) {
+            let orow = (q / P.cat_lead) * (P.cat_lead + P.cat_rows) + q % P.cat_lead;
+            Y[orow * N + n0 + c] = OTHER[q * N + n0 + c];
+        }
+    }
 }
 
 // Baseline: one invocation per output value.
@@ -189,6 +210,7 @@ fn linear_tiled(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
             store(m0 + ty * 4u + i, c0 + tx * 4u + j, acc[i][j]);
         }
     }
+    if (EPI_CAT != 0u && wid.y == 0u) { cat_other(c0, lid); }
 }
 
 // Batched matmul C[b] = A[b] [M,K] × B[b] ([K,N], or [N,K] when trans_b), naive.

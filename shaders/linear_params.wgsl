@@ -12,6 +12,11 @@
 // strides over rows of mod_len.
 override PRO_MOD: u32 = 0u;
 override EPI_ACT: u32 = 0u;
+// EPI_CAT 1 (linear_tiled alone): y's rows go into a concat [other ; y] along each batch's rows
+// (src/backend/wgpu/epilogue.rs, ConcatFold): row r of y is row (r / cat_rows)·(cat_lead +
+// cat_rows) + cat_lead + r % cat_rows of the output, and the workgroups of the first row tile
+// copy other's cat_other_rows rows (cat_lead a batch) of their columns into the rows before.
+override EPI_CAT: u32 = 0u;
 override EPI_GATE: u32 = 0u;
 override EPI_GLU: u32 = 0u;
 struct LinearParams {
@@ -38,4 +43,8 @@ struct LinearParams {
     shift_offset: u32,
     shift_stride_b: u32,
     shift_stride_r: u32,
+    // The folded concat (EPI_CAT).
+    cat_rows: u32,
+    cat_lead: u32,
+    cat_other_rows: u32,
 }

@@ -37,6 +37,18 @@ pub struct GluGate {
     pub act: Unary,
 }
 
+/// A concat `[other ; y]` along each batch's rows folded into the linear that makes y (the GPU
+/// tiling alone, `Variants::fuses_linears`: the action stream's `[state ; action_in(actions)]`, rebuilt every denoising
+/// step): the linear writes y's rows into the concat's buffer after the `lead` rows of each
+/// batch and copies other's rows ([B, lead, n], made before it) into those; y has `rows` rows a
+/// batch. The concat runs nothing.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ConcatFold {
+    pub other: usize,
+    pub lead: usize,
+    pub rows: usize,
+}
+
 /// A rope folded into the RMSNorm that makes its x: its cos and sin tables and cfg.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct RopeFold {
@@ -70,8 +82,10 @@ pub struct Epilogues {
     glu: Vec<Option<GluGate>>,
     /// Per RMSNorm node: the rope it applies.
     rope: Vec<Option<RopeFold>>,
-    /// Per node folded into its producer (an activation, a gated residual, a GLU, a rope): that
-    /// linear, RMSNorm or attention.
+    /// Per linear node: the concat it writes its rows into (`find_for`'s `tiled` alone).
+    concat: Vec<Option<ConcatFold>>,
+    /// Per node folded into its producer (an activation, a gated residual, a GLU, a rope, a
+    /// concat): that linear, RMSNorm or attention.
     folded_into: Vec<Option<usize>>,
 }
 
@@ -79,6 +93,12 @@ impl Epilogues {
     /// `is_view(i)`: node i is read in place from another node's buffer (`views.rs`); a GLU's `a`
     /// is read at the linear's own output index, so it must be a plain buffer of its own.
     pub fn find(g: &Graph, is_view: impl Fn(usize) -> bool) -> Epilogues {
+        Self::find_for(g, is_view, false)
+    }
+
+    /// As `find`, and where `tiled` (the GPU tiling's linears, `Variants::fuses_linears`) the
+    /// concats folded into the linears that make their last part.
+    pub fn find_for(g: &Graph, is_view: impl Fn(usize) -> bool, tiled: bool) -> Epilogues {
         let n = g.nodes.len();
         let mut uses = vec![0usize; n];
         for node in &g.nodes {
@@ -91,6 +111,7 @@ impl Epilogues {
         let mut gate = vec![None; n];
         let mut glu = vec![None; n];
         let mut rope = vec![None; n];
+        let mut concat = vec![None; n];
         let mut folded_into = vec![None; n];
         let sole = |j: usize| uses[j] == 1 && !outputs.contains(&j);
         let sole_linear = |j: usize| matches!(g.nodes[j].op, Op::Linear { residual: false, .. }) && sole(j);
@@ -160,10 +181,22 @@ impl Epilogues {
                         folded_into[i] = Some(x);
                     }
                 }
+                // [other ; y] along axis 1 of [B, rows, n]: y a linear without residual read by the
+                // concat alone (so no other epilogue reads at its own index); other a plain buffer
+                // made before it.
+                Op::Concat { axis: 1 } if tiled && node.inputs.len() == 2 && !outputs.contains(&i) => {
+                    let (other, y) = (node.inputs[0], node.inputs[1]);
+                    let (os, ys) = (&g.nodes[other].shape, &g.nodes[y].shape);
+                    let fits = os.len() == 3 && ys.len() == 3 && os[0] == ys[0] && os[2] == ys[2];
+                    if sole_linear(y) && fits && other < y && !is_view(other) {
+                        concat[y] = Some(ConcatFold { other, lead: os[1], rows: ys[1] });
+                        folded_into[i] = Some(y);
+                    }
+                }
                 _ => {}
             }
         }
-        Epilogues { act, gate, glu, rope, folded_into }
+        Epilogues { act, gate, glu, rope, concat, folded_into }
     }
 
     /// The `EPI_ACT` / `NORM_ACT` constant of a linear or RMSNorm node: 0, or 1 + the code of the
@@ -186,6 +219,18 @@ impl Epilogues {
     /// 0, or 1 + the code of the activation applied to the GLU's `a`.
     pub fn glu_param(&self, linear: usize) -> u32 {
         self.glu(linear).map_or(0, |g| 1 + unary_code(g.act))
+    }
+
+    /// The concat linear `linear` writes its rows into, if any.
+    pub fn concat(&self, linear: usize) -> Option<ConcatFold> {
+        self.concat.get(linear).copied().flatten()
+    }
+
+    /// (linear, values): the linears whose buffers hold the concat folded into them, larger than
+    /// their own output (for the memory plan).
+    pub fn grown(&self, g: &Graph) -> Vec<(usize, usize)> {
+        let folded = self.folded_into.iter().enumerate().filter_map(|(c, l)| l.filter(|&l| self.concat(l).is_some()).map(|l| (c, l)));
+        folded.map(|(c, l)| (l, g.nodes[c].shape.iter().product())).collect()
     }
 
     /// The rope RMSNorm `norm` applies, if any.
@@ -314,6 +359,42 @@ mod tests {
         // A view's tables are read at an offset the norm does not know: no.
         let e = Epilogues::find(&g, |i| i == cos.0);
         assert_eq!((e.folded_into(r1.0), e.rope(n1.0)), (None, None));
+    }
+
+    #[test]
+    fn a_concat_folds_into_the_linear_that_makes_its_last_part_on_the_gpu_tiling() {
+        let mut ws = WeightStore::new();
+        ws.insert_f32("l.weight", &[8, 4], vec![0.5; 32]);
+        let mut b = GraphBuilder::new(&ws);
+        let state = b.input("state", &[2, 1, 8], DType::F32);
+        let x = b.input("x", &[2, 3, 4], DType::F32);
+        let y1 = b.linear(x, "l", 8, false).unwrap();
+        let c1 = b.concat(&[state, y1], 1).unwrap(); // folds
+        let s1 = b.unary(c1, Unary::Relu);
+        let y2 = b.linear(x, "l", 8, false).unwrap();
+        let c2 = b.concat(&[y2, state], 1).unwrap(); // the linear is the first part: no
+        let y3 = b.linear(x, "l", 8, false).unwrap();
+        let late = b.unary(state, Unary::Neg);
+        let c3 = b.concat(&[late, y3], 1).unwrap(); // the other part made after the linear: no
+        let r = b.input("r", &[2, 3, 8], DType::F32);
+        let y4 = b.linear_res(x, "l", 8, false, Some(r)).unwrap();
+        let c4 = b.concat(&[state, y4], 1).unwrap(); // a residual linear: no
+        let y5 = b.linear(x, "l", 8, false).unwrap();
+        let c5 = b.concat(&[state, y5], 1).unwrap(); // an output: no
+        for (i, c) in [s1, c2, c3, c4].into_iter().enumerate() {
+            b.output(&format!("o{i}"), c);
+        }
+        b.output("c5", c5);
+        let g = b.finish();
+        let e = Epilogues::find_for(&g, |_| false, true);
+        assert_eq!((e.folded_into(c1.0), e.concat(y1.0)), (Some(y1.0), Some(ConcatFold { other: state.0, lead: 1, rows: 3 })));
+        assert_eq!(e.grown(&g), vec![(y1.0, 2 * 4 * 8)]);
+        for (c, y) in [(c2, y2), (c3, y3), (c4, y4), (c5, y5)] {
+            assert_eq!((e.folded_into(c.0), e.concat(y.0)), (None, None));
+        }
+        // Not without the GPU tiling, nor where the other part is a view.
+        assert_eq!(Epilogues::find(&g, |_| false).concat(y1.0), None);
+        assert_eq!(Epilogues::find_for(&g, |i| i == state.0, true).concat(y1.0), None);
     }
 
     #[test]

@@ -182,11 +182,12 @@ impl WgpuExec {
             }
             _ => true,
         });
-        let epilogues = Epilogues::find(g, |i| views.is_elided(i));
-        let prologues = Prologues::find(g, be.variants.folds_prologues());
+        let epilogues = Epilogues::find_for(g, |i| views.is_elided(i), be.variants.fuses_linears());
+        let prologues = Prologues::find(g, be.variants.fuses_linears());
         let alias_of: Vec<Option<usize>> =
             views.alias_of().into_iter().enumerate().map(|(i, v)| v.or(epilogues.folded_into(i)).or(prologues.alias_of(i))).collect();
-        let mp: MemoryPlan = plan::plan_except(g, &external, &alias_of, &prologues.late_reads());
+        let fused = plan::Fused { late_reads: prologues.late_reads(), grown: epilogues.grown(g) };
+        let mp: MemoryPlan = plan::plan_except(g, &external, &alias_of, &fused);
         check_slot_sizes(g, &mp, gpu.max_binding())?;
         let slots: Vec<wgpu::Buffer> = mp.slot_bytes.iter().map(|&b| be.pool.acquire(&gpu.device, b)).collect();
         let mut keep = vec![];

@@ -19,16 +19,26 @@ impl MemoryPlan {
 }
 
 pub fn plan(g: &Graph) -> MemoryPlan {
-    plan_except(g, &[], &[], &[])
+    plan_except(g, &[], &[], &Fused::default())
+}
+
+/// What the fused kernels change in the plan (`prologue.rs`, `epilogue.rs`).
+#[derive(Clone, Debug, Default)]
+pub struct Fused {
+    /// (value, node): a node reads a value the graph does not give it (a folded modulate's scale
+    /// and shift, read by its linear), so that the value lives until that node.
+    pub late_reads: Vec<(usize, usize)>,
+    /// (node, values): a node whose buffer holds more values than its own shape (a linear that
+    /// writes its rows into the concat folded into it).
+    pub grown: Vec<(usize, usize)>,
 }
 
 /// As `plan`, leaving the nodes in `external` (inputs bound to outside buffers) without a slot;
 /// `alias_of[i] = Some(j)`: node i is read in place from node j's buffer (an elided slice,
-/// `views.rs`), like a reshape. `late_reads`: (value, node) pairs where a node reads a value
-/// the graph does not give it (a folded modulate's scale and shift, read by its linear:
-/// `prologue.rs`), so that the value lives until that node.
-pub fn plan_except(g: &Graph, external: &[usize], alias_of: &[Option<usize>], late_reads: &[(usize, usize)]) -> MemoryPlan {
+/// `views.rs`), like a reshape; `fused`: the late reads and grown buffers of fused kernels.
+pub fn plan_except(g: &Graph, external: &[usize], alias_of: &[Option<usize>], fused: &Fused) -> MemoryPlan {
     let n = g.nodes.len();
+    let late_reads = &fused.late_reads;
     let mut last = g.last_uses();
     for &(v, at) in late_reads {
         last[v] = last[v].max(at);
@@ -61,7 +71,9 @@ pub fn plan_except(g: &Graph, external: &[usize], alias_of: &[Option<usize>], la
                 slot_of[i] = slot_of[root[i]];
             }
             _ => {
-                let need = (node.shape.iter().product::<usize>().max(1) * 4) as u64;
+                let own = node.shape.iter().product::<usize>();
+                let values = fused.grown.iter().filter(|&&(j, _)| j == i).fold(own, |v, &(_, w)| v.max(w));
+                let need = (values.max(1) * 4) as u64;
                 let need = need.next_multiple_of(16);
                 let best =
                     free.iter().enumerate().filter(|(_, &s)| slot_bytes[s] >= need).min_by_key(|(_, &s)| slot_bytes[s]).map(|(k, _)| k);

@@ -2,7 +2,7 @@
 //!
 //! Every DiT and action-expert block runs `norm(x)(1 + scale) + shift` right before a linear
 //! (norm1 → [q | k | v], norm2 → the FFN's first linear) and the output heads once more before
-//! their projection. With the GPU tiling (`Variants::folds_prologues`) that linear computes the
+//! their projection. With the GPU tiling (`Variants::fuses_linears`) that linear computes the
 //! norm's row statistics of its x tile first and modulates each value as it loads it into the
 //! tile, so the modulate runs nothing and its output never goes through memory: a denoising step
 //! of the action expert loses a dispatch per modulate, where it is launch-bound. The linear
@@ -12,7 +12,7 @@
 //! from the modulate's buffer.
 //!
 //! The folded modulate reads as its x in the memory plan (an alias), so x lives until the linear
-//! has read it; its scale and shift are late reads of the linear (`plan::plan_except`).
+//! has read it; its scale and shift are late reads of the linear (`plan::Fused`).
 
 use crate::graph::{Graph, NormKind, Op};
 
@@ -36,7 +36,7 @@ pub struct Prologues {
 }
 
 impl Prologues {
-    /// The modulates that fold, where `fold` (the variants fold prologues): a modulate of rows
+    /// The modulates that fold, where `fold` (`Variants::fuses_linears`): a modulate of rows
     /// [B, R, D] read by one linear alone, as its x, and no output. x, scale and shift come before
     /// the modulate, so they exist when the linear runs.
     pub fn find(g: &Graph, fold: bool) -> Prologues {

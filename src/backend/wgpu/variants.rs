@@ -5,7 +5,7 @@
 //! Every variant is tested; env vars force the fallbacks:
 //! `SGWAM_KERNELS=gpu|cpu|naive`, `SGWAM_NO_SUBGROUPS=1`, `SGWAM_NO_F16=1`,
 //! `SGWAM_NO_TEXTURES=1`, `SGWAM_NO_TEXTURE_COPIES=1`, `SGWAM_NO_FLASH_ATTENTION=1`,
-//! `SGWAM_NO_PROLOGUES=1`.
+//! `SGWAM_NO_LINEAR_FUSIONS=1`.
 
 use super::device::AdapterSummary;
 
@@ -42,10 +42,12 @@ pub struct Variants {
     /// flash kernel (`attn_flash`: each K/V tile read once per 64 queries) instead of one
     /// workgroup per query (`attn_wg`); see `kernels::attention::gpu_entry`.
     pub flash: bool,
-    /// With `Tiling::Gpu`: an AdaLN modulate that one linear alone reads runs inside that linear,
-    /// which normalises and modulates x's rows as it loads them (`prologue.rs`): one dispatch and
-    /// one round trip of x through memory fewer, where the action steps are launch-bound.
-    pub prologues: bool,
+    /// With `Tiling::Gpu`: the fusions only the tiled linear runs. An AdaLN modulate that one
+    /// linear alone reads runs inside it, which normalises and modulates x's rows as it loads
+    /// them (`prologue.rs`); a concat `[other ; y]` is written by the linear that makes y, which
+    /// also copies other's rows (`epilogue.rs`, `ConcatFold`). One dispatch and one round trip
+    /// through memory fewer each, where the action steps are launch-bound.
+    pub linear_fusions: bool,
 }
 
 fn env_on(k: &str) -> bool {
@@ -70,7 +72,7 @@ impl Variants {
             textures,
             copies: textures && !env_on("SGWAM_NO_TEXTURE_COPIES"),
             flash: !env_on("SGWAM_NO_FLASH_ATTENTION"),
-            prologues: !env_on("SGWAM_NO_PROLOGUES"),
+            linear_fusions: !env_on("SGWAM_NO_LINEAR_FUSIONS"),
         }
     }
 
@@ -79,22 +81,22 @@ impl Variants {
         let sg = features.contains(wgpu::Features::SUBGROUP) && !env_on("SGWAM_NO_SUBGROUPS");
         let f16 = features.contains(wgpu::Features::SHADER_F16) && !env_on("SGWAM_NO_F16");
         let flash = !env_on("SGWAM_NO_FLASH_ATTENTION");
-        let prologues = !env_on("SGWAM_NO_PROLOGUES");
+        let linear_fusions = !env_on("SGWAM_NO_LINEAR_FUSIONS");
         let mut v = vec![
-            Variants { tiling: Tiling::Cpu, subgroups: false, f16: false, textures: false, copies: false, flash, prologues },
-            Variants { tiling: Tiling::Gpu, subgroups: false, f16: false, textures: false, copies: false, flash, prologues },
-            Variants { tiling: Tiling::Naive, subgroups: false, f16: false, textures: false, copies: false, flash, prologues },
+            Variants { tiling: Tiling::Cpu, subgroups: false, f16: false, textures: false, copies: false, flash, linear_fusions },
+            Variants { tiling: Tiling::Gpu, subgroups: false, f16: false, textures: false, copies: false, flash, linear_fusions },
+            Variants { tiling: Tiling::Naive, subgroups: false, f16: false, textures: false, copies: false, flash, linear_fusions },
         ];
         if sg {
-            v.push(Variants { tiling: Tiling::Gpu, subgroups: true, f16: false, textures: false, copies: false, flash, prologues });
+            v.push(Variants { tiling: Tiling::Gpu, subgroups: true, f16: false, textures: false, copies: false, flash, linear_fusions });
         }
         if f16 {
-            v.push(Variants { tiling: Tiling::Gpu, subgroups: sg, f16: true, textures: false, copies: false, flash, prologues });
+            v.push(Variants { tiling: Tiling::Gpu, subgroups: sg, f16: true, textures: false, copies: false, flash, linear_fusions });
         }
         // What a CPU adapter (lavapipe) runs by default, with and without the
         // texture linears (which take effect only with subgroups of 8 or 16).
         if sg || f16 {
-            v.push(Variants { tiling: Tiling::Cpu, subgroups: sg, f16, textures: false, copies: false, flash, prologues });
+            v.push(Variants { tiling: Tiling::Cpu, subgroups: sg, f16, textures: false, copies: false, flash, linear_fusions });
         }
         if sg && !env_on("SGWAM_NO_TEXTURES") {
             v.push(Variants {
@@ -104,7 +106,7 @@ impl Variants {
                 textures: true,
                 copies: !env_on("SGWAM_NO_TEXTURE_COPIES"),
                 flash,
-                prologues,
+                linear_fusions,
             });
         }
         v
@@ -119,7 +121,7 @@ impl Variants {
             if self.textures { "on" } else { "off" },
             if self.textures && !self.copies { " copies=off" } else { "" },
             if self.tiling == Tiling::Gpu && !self.flash { " flash=off" } else { "" },
-            if self.tiling == Tiling::Gpu && !self.prologues { " prologues=off" } else { "" }
+            if self.tiling == Tiling::Gpu && !self.linear_fusions { " linear_fusions=off" } else { "" }
         )
     }
 
@@ -128,8 +130,8 @@ impl Variants {
         self.subgroups && self.tiling == Tiling::Gpu
     }
 
-    /// Whether modulates fold into the linears that read them (`prologue.rs`).
-    pub fn folds_prologues(&self) -> bool {
-        self.prologues && self.tiling == Tiling::Gpu
+    /// Whether modulates and concats fold into the tiled linears (`linear_fusions`).
+    pub fn fuses_linears(&self) -> bool {
+        self.linear_fusions && self.tiling == Tiling::Gpu
     }
 }

@@ -157,11 +157,14 @@ fn params_bytes_are_the_struct_fields() {
         shift_offset: 59,
         shift_stride_b: 61,
         shift_stride_r: 67,
+        cat_rows: 71,
+        cat_lead: 73,
+        cat_other_rows: 79,
     };
     let words = Params::of(&p).words;
     let offsets: Vec<usize> = LinearParams::LAYOUT.fields.iter().map(|f| f.offset / 4).collect();
-    assert_eq!(offsets, (0..20).collect::<Vec<_>>());
+    assert_eq!(offsets, (0..23).collect::<Vec<_>>());
     let eps = 0.5f32.to_bits();
-    assert_eq!(words[..20], [3, 5, 7, 11, 13, 17, 1, 0, 23, 29, 31, 37, 41, eps, 43, 47, 53, 59, 61, 67]);
-    assert!(words[20..].iter().all(|&w| w == 0));
+    assert_eq!(words[..23], [3, 5, 7, 11, 13, 17, 1, 0, 23, 29, 31, 37, 41, eps, 43, 47, 53, 59, 61, 67, 71, 73, 79]);
+    assert!(words[23..].iter().all(|&w| w == 0));
 }

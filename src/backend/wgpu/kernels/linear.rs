@@ -39,6 +39,11 @@ kernel_params! {
         shift_offset: u32,
         shift_stride_b: u32,
         shift_stride_r: u32,
+        /// A folded concat (`EPI_CAT`, `epilogue.rs`'s `ConcatFold`; `linear_tiled` alone): y's
+        /// rows a batch, the other part's rows a batch, and its rows in all.
+        cat_rows: u32,
+        cat_lead: u32,
+        cat_other_rows: u32,
     }
 
     /// The texture linears and `pack_x` (`shaders/linear_cpu_tex.wgsl`): as
@@ -332,6 +337,10 @@ pub fn lower_linear(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&
         Tiling::Gpu => (Entry::LinearTiled, (64, 64)),
     };
     let pro = Prologue::of(cx, &node.name, entry)?;
+    let tiled = matches!(entry, Entry::LinearTiled);
+    if ep.cat.is_some() && !tiled {
+        crate::bail!(Unsupported, "{}: a concat folded into a linear that {} cannot write", node.name, entry.name());
+    }
     for ch in &w.chunks {
         let key = KernelKey::new(entry).with("W_DTYPE", dtype_code(w.dtype)).with_all(&ep.consts()).with_all(&pro.consts());
         let params = Params::of(&LinearParams {
@@ -347,6 +356,9 @@ pub fn lower_linear(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&
             gate_stride_b: ep.gate[1],
             gate_stride_r: ep.gate[2],
             gate_offset: ep.gate[3],
+            cat_rows: ep.cat.as_ref().map_or(0, |c| c.rows),
+            cat_lead: ep.cat.as_ref().map_or(0, |c| c.lead),
+            cat_other_rows: ep.cat.as_ref().map_or(0, |c| c.other_rows),
             ..pro.params
         });
         let gx = ch.count.div_ceil(per_group.0);
@@ -357,6 +369,9 @@ pub fn lower_linear(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&
         let mut binds =
             vec![(1, ins[0].buf().clone()), (2, ch.buf.clone()), (3, b.clone()), (4, ep.r.clone()), (5, out.clone()), (11, ep.g.clone())];
         binds.extend(pro.binds.clone());
+        if tiled {
+            binds.push((14, ep.cat.as_ref().map_or_else(|| cx.dummy.clone(), |c| c.buf.clone())));
+        }
         cx.push(key, binds, params, [gx as u32, gy as u32, 1]);
     }
     Ok(())
@@ -372,6 +387,9 @@ fn lower_linear_tex(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&
     let mp = m.next_multiple_of(TEX_ROW_PAD);
     let x_value = node.inputs[0];
     let ep = Epilogue::of(cx, residual.then(|| ins[ins.len() - 1].buf().clone()));
+    if ep.cat.is_some() {
+        crate::bail!(Unsupported, "{}: a concat folded into a texture linear, which cannot write it", node.name);
+    }
     // (An x read from its buffer binds a 1 × 1 stand-in: the entry names the texture.)
     let x_buf = reads_x_buffer(m, k, n);
     let xview = if x_buf { cx.x_texture(1, 1) } else { cx.x_texture(k4p, mp) }.view.clone();
@@ -430,6 +448,16 @@ struct Epilogue {
     g: wgpu::Buffer,
     gated: bool,
     gate: [u32; 4],
+    cat: Option<CatOut>,
+}
+
+/// Where a linear with a folded concat writes (`EPI_CAT`): y's rows a batch, the other part's
+/// rows a batch and in all, and the other part's buffer.
+struct CatOut {
+    rows: u32,
+    lead: u32,
+    other_rows: u32,
+    buf: wgpu::Buffer,
 }
 
 impl Epilogue {
@@ -442,7 +470,12 @@ impl Epilogue {
             g: cx.dummy.clone(),
             gated: false,
             gate: [0; 4],
+            cat: None,
         };
+        if let Some(c) = e.concat(i) {
+            let os = &cx.graph.nodes[c.other].shape;
+            ep.cat = Some(CatOut { rows: u(c.rows), lead: u(c.lead), other_rows: u(os[0] * os[1]), buf: cx.loc(c.other).buf().clone() });
+        }
         // A folded GLU (on a linear without residual) reads its a through the residual binding.
         if let Some(glu) = e.glu(i) {
             ep.r = cx.loc(glu.a).buf().clone();
@@ -469,6 +502,9 @@ impl Epilogue {
         if self.gated {
             c.push(("EPI_GATE", 1));
         }
+        if self.cat.is_some() {
+            c.push(("EPI_CAT", 1));
+        }
         c
     }
 }
@@ -476,7 +512,7 @@ impl Epilogue {
 /// The linear being lowered's fused prologue (`prologue.rs`): a folded modulate's `PRO_MOD`
 /// constant, its fields of `LinearParams` and its scale and shift bindings (stand-ins without one).
 /// Only `linear_tiled` has one; the lowering of any other entry refuses a folded modulate, which
-/// `Variants::folds_prologues` keeps from happening.
+/// `Variants::fuses_linears` keeps from happening.
 struct Prologue {
     kind: u32,
     params: LinearParams,
