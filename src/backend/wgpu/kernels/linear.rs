@@ -336,10 +336,12 @@ pub fn lower_linear(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&
         Tiling::Cpu => (Entry::LinearNaive, (64, 1)),
         Tiling::Gpu => (Entry::LinearTiled, (64, 64)),
     };
-    let pro = Prologue::of(cx, &node.name, entry)?;
-    let tiled = matches!(entry, Entry::LinearTiled);
-    if ep.cat.is_some() && !tiled {
-        crate::bail!(Unsupported, "{}: a concat folded into a linear that {} cannot write", node.name, entry.name());
+    // Only linear_tiled fuses a modulate or a concat; `Variants::fuses_linears` keeps them from
+    // any other entry.
+    let tiled = entry == Entry::LinearTiled;
+    let pro = Prologue::of(cx);
+    if (pro.kind != 0 || ep.cat.is_some()) && !tiled {
+        crate::bail!(Unsupported, "{}: a modulate or concat folded into a linear that {} cannot apply", node.name, entry.name());
     }
     for ch in &w.chunks {
         let key = KernelKey::new(entry).with("W_DTYPE", dtype_code(w.dtype)).with_all(&ep.consts()).with_all(&pro.consts());
@@ -368,9 +370,11 @@ pub fn lower_linear(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&
         }
         let mut binds =
             vec![(1, ins[0].buf().clone()), (2, ch.buf.clone()), (3, b.clone()), (4, ep.r.clone()), (5, out.clone()), (11, ep.g.clone())];
-        binds.extend(pro.binds.clone());
         if tiled {
-            binds.push((14, ep.cat.as_ref().map_or_else(|| cx.dummy.clone(), |c| c.buf.clone())));
+            // linear_tiled reads these bindings whether or not it fuses anything.
+            let [sc, sh] = pro.bufs.clone().unwrap_or_else(|| [cx.dummy.clone(), cx.dummy.clone()]);
+            let other = ep.cat.as_ref().map_or_else(|| cx.dummy.clone(), |c| c.buf.clone());
+            binds.extend([(12, sc), (13, sh), (14, other)]);
         }
         cx.push(key, binds, params, [gx as u32, gy as u32, 1]);
     }
@@ -510,24 +514,18 @@ impl Epilogue {
 }
 
 /// The linear being lowered's fused prologue (`prologue.rs`): a folded modulate's `PRO_MOD`
-/// constant, its fields of `LinearParams` and its scale and shift bindings (stand-ins without one).
-/// Only `linear_tiled` has one; the lowering of any other entry refuses a folded modulate, which
-/// `Variants::fuses_linears` keeps from happening.
+/// constant (0 without one), its fields of `LinearParams` and its scale and shift buffers.
 struct Prologue {
     kind: u32,
     params: LinearParams,
-    binds: Vec<(u32, wgpu::Buffer)>,
+    bufs: Option<[wgpu::Buffer; 2]>,
 }
 
 impl Prologue {
-    fn of(cx: &LowerCx, name: &str, entry: Entry) -> Result<Prologue> {
-        // linear_tiled reads scale and shift bindings whether or not it applies a prologue.
-        let stand_ins = if entry == Entry::LinearTiled { vec![(12, cx.dummy.clone()), (13, cx.dummy.clone())] } else { vec![] };
-        let none = Prologue { kind: 0, params: LinearParams::default(), binds: stand_ins };
-        let Some(m) = cx.prologues.modulate(cx.current) else { return Ok(none) };
-        if entry != Entry::LinearTiled {
-            crate::bail!(Unsupported, "{name}: a modulate folded into a linear that {} cannot apply", entry.name());
-        }
+    fn of(cx: &LowerCx) -> Prologue {
+        let Some(m) = cx.prologues.modulate(cx.current) else {
+            return Prologue { kind: 0, params: LinearParams::default(), bufs: None };
+        };
         let g = cx.graph;
         let (xs, scs, shs) = (&g.nodes[m.x].shape, &g.nodes[m.scale].shape, &g.nodes[m.shift].shape);
         let (sc, sh) = (cx.views.row(m.scale, scs), cx.views.row(m.shift, shs));
@@ -546,7 +544,7 @@ impl Prologue {
             NormKind::Rms => 1,
             NormKind::Layer => 2,
         };
-        Ok(Prologue { kind, params, binds: vec![(12, cx.loc(m.scale).buf().clone()), (13, cx.loc(m.shift).buf().clone())] })
+        Prologue { kind, params, bufs: Some([cx.loc(m.scale).buf().clone(), cx.loc(m.shift).buf().clone()]) }
     }
     /// `PRO_MOD`, set only where there is a prologue.
     fn consts(&self) -> Vec<(&'static str, u32)> {
