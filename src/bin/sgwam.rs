@@ -394,6 +394,8 @@ fn graph(bundle: Option<PathBuf>, mode: Option<String>, cfg: Option<f32>, json: 
     let images = cams.iter().enumerate().map(|(i, c)| (c.clone(), sgwam::policy::builtin::test_image(i))).collect();
     let state = vec![0.0; policy.bundle.dims.state_dim];
     let obs = Observation { images, state, instruction: "put the red block in the bowl".into() };
+    // The graphs are the ones a control step builds, so one step runs first, on the reference.
+    eprintln!("sgwam graph: running one 2-step control step on the CPU reference backend to build its graphs (single-threaded: minutes for a full-size bundle)");
     policy.infer(&obs, &InferOptions { num_steps: Some(2), mode, guidance_scale: cfg, ..Default::default() })?;
     for (name, g) in policy.graphs() {
         if json {
