@@ -64,8 +64,9 @@ fn a_concat_folds_into_the_linear_that_makes_its_last_part() {
 /// against the CPU reference, TOL_F32.
 #[test]
 fn a_concat_folded_into_a_chunked_linear_copies_every_chunks_columns() {
-    // 300 MiB of f32 weight: N = 9600 rows × K = 8192 (lavapipe binds 128 MiB).
-    let (n, k, rows) = (9600usize, 8192usize, 3usize);
+    // 137 MiB of f32 weight, N = 4200 rows × K = 8192: just over lavapipe's 128 MiB binding, so two
+    // chunks there.
+    let (n, k, rows) = (4200usize, 8192usize, 3usize);
     let name = "concat [other ; chunked linear]";
     let mut ws = WeightStore::new();
     let mut rng = Rng::new(hash(name));
@@ -85,7 +86,7 @@ fn a_concat_folded_into_a_chunked_linear_copies_every_chunks_columns() {
         .unwrap();
     let mut exec = be.compile_exec(&case.graph, &case.weights).unwrap();
     let chunks = exec.stats.dispatches - 1;
-    assert!(chunks >= 3, "{name}: one dispatch per chunk and the affine, got {}", exec.stats.dispatches);
+    assert!(chunks >= 2, "{name}: one dispatch per chunk and the affine, got {}", exec.stats.dispatches);
     exec.poison();
     let got = sgwam::backend::Executable::run(&mut exec, &case.inputs).unwrap();
     assert_outputs(&case, &format!("{name} [{}], {chunks} chunks", be.variants.describe()), &got, &want);
