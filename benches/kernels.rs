@@ -589,13 +589,7 @@ fn print_gpu_attention(gpu: &WgpuBackend, quick: bool) {
     );
     println!("{:<34} {:>10} {:>10} {:>10}", "case", "flash ms", "wg ms", "x wg");
     for c in cases {
-        let time = |flash: bool| {
-            let be = gpu.with_variants(Variants { flash, ..gpu_tiling });
-            let mut exec = be.compile_exec(&c.graph, &c.weights).unwrap();
-            drop(exec.run(&c.inputs).unwrap());
-            device_time(&be, &mut exec, &c.inputs)
-                .unwrap_or_else(|| median_time(|| drop(exec.run(&c.inputs).unwrap()), 3, Duration::from_secs(3)).as_secs_f64())
-        };
+        let time = |flash: bool| pass_time(&gpu.with_variants(Variants { flash, ..gpu_tiling }), &c).0;
         let (tf, tw) = (time(true), time(false));
         println!("{:<34} {:>10.3} {:>10.3} {:>10.2}", c.name, tf * 1e3, tw * 1e3, tw / tf);
     }
@@ -669,14 +663,7 @@ fn print_gpu_fusions(gpu: &WgpuBackend) {
     );
     println!("{:<34} {:>10} {:>10} {:>10} {:>10} {:>10}", "case", "folded ms", "apart ms", "x apart", "disp", "disp apart");
     for c in cases {
-        let run = |prologues: bool| {
-            let be = gpu.with_variants(Variants { linear_fusions: prologues, ..gpu_tiling });
-            let mut exec = be.compile_exec(&c.graph, &c.weights).unwrap();
-            drop(exec.run(&c.inputs).unwrap());
-            let t = device_time(&be, &mut exec, &c.inputs)
-                .unwrap_or_else(|| median_time(|| drop(exec.run(&c.inputs).unwrap()), 3, Duration::from_secs(3)).as_secs_f64());
-            (t, exec.stats.dispatches)
-        };
+        let run = |linear_fusions: bool| pass_time(&gpu.with_variants(Variants { linear_fusions, ..gpu_tiling }), &c);
         let ((tf, df), (ta, da)) = (run(true), run(false));
         println!("{:<34} {:>10.3} {:>10.3} {:>10.2} {:>10} {:>10}", c.name, tf * 1e3, ta * 1e3, ta / tf, df, da);
     }
@@ -731,6 +718,16 @@ fn print_row_blocks(gpu: &WgpuBackend, spec: &str) {
         let cols: String = ms.iter().map(|v| format!("{v:>9.3}")).collect();
         println!("{:<20} {:>9.3}{cols} {fl:>9.3}", format!("{m}x{k}x{n}"), cpu_s * 1e3);
     }
+}
+
+/// Case `c` compiled on `be` and run once: then its pass's device time (s) where the adapter has
+/// timestamps, else the median wall time of a run; and its dispatches.
+fn pass_time(be: &WgpuBackend, c: &BenchCase) -> (f64, usize) {
+    let mut exec = be.compile_exec(&c.graph, &c.weights).unwrap();
+    drop(exec.run(&c.inputs).unwrap());
+    let t = device_time(be, &mut exec, &c.inputs)
+        .unwrap_or_else(|| median_time(|| drop(exec.run(&c.inputs).unwrap()), 3, Duration::from_secs(3)).as_secs_f64());
+    (t, exec.stats.dispatches)
 }
 
 /// The median device time (s) of `exec`'s pass over a few runs, where the adapter has timestamps.

@@ -35,7 +35,7 @@ pub fn fold_constants(g: &Graph, weights: &WeightStore, max_bytes: usize) -> Res
         };
         computes[i] = konst[i] && !node.op.is_leaf() && (!matches!(node.op, Op::Reshape) || node.inputs.iter().any(|&j| computes[j]));
     }
-    let outputs: Vec<usize> = g.outputs.iter().map(|&(_, o)| o).collect();
+    let outputs = g.output_nodes();
     // Read by a node that is not constant itself (leaves read nothing).
     let mut read_outside = vec![false; n];
     for (i, node) in g.nodes.iter().enumerate() {

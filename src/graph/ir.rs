@@ -362,10 +362,26 @@ impl Graph {
         Graph { nodes, outputs: outputs.into_iter().map(|(name, o)| (name, new_id[o])).collect() }
     }
 
+    /// The nodes the outputs are, in the outputs' order.
+    pub fn output_nodes(&self) -> Vec<NodeId> {
+        self.outputs.iter().map(|&(_, o)| o).collect()
+    }
+
+    /// Per node, how many times the other nodes read it (a node reading it twice counts twice).
+    pub fn reader_counts(&self) -> Vec<usize> {
+        let mut uses = vec![0; self.nodes.len()];
+        for node in &self.nodes {
+            for &j in &node.inputs {
+                uses[j] += 1;
+            }
+        }
+        uses
+    }
+
     /// The nodes that every run needs: what the outputs read, directly or through others, and
     /// every graph input (a caller supplies each input the graph declares, read or not).
     pub fn live_nodes(&self) -> Vec<bool> {
-        let outputs: Vec<NodeId> = self.outputs.iter().map(|&(_, o)| o).collect();
+        let outputs = self.output_nodes();
         self.with_inputs((0..self.nodes.len()).map(|i| outputs.contains(&i) || matches!(self.nodes[i].op, Op::Input { .. })).collect())
     }
 

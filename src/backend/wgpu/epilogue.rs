@@ -38,12 +38,13 @@ pub struct GluGate {
 }
 
 /// A concat `[other ; y]` along each batch's rows folded into the linear that makes y (the GPU
-/// tiling alone, `Variants::fuses_linears`: the action stream's `[state ; action_in(actions)]`, rebuilt every denoising
-/// step): the linear writes y's rows into the concat's buffer after the `lead` rows of each
-/// batch and copies other's rows ([B, lead, n], made before it) into those; y has `rows` rows a
-/// batch. The concat runs nothing.
+/// tiling alone, `Variants::fuses_linears`: the action stream's `[state ; action_in(actions)]`,
+/// rebuilt every denoising step): the linear writes y's rows into the buffer of the concat node
+/// `concat` after the `lead` rows of each batch and copies other's rows ([B, lead, n], made
+/// before it) into those; y has `rows` rows a batch. The concat runs nothing.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct ConcatFold {
+    pub concat: usize,
     pub other: usize,
     pub lead: usize,
     pub rows: usize,
@@ -100,13 +101,8 @@ impl Epilogues {
     /// concats folded into the linears that make their last part.
     pub fn find_for(g: &Graph, is_view: impl Fn(usize) -> bool, tiled: bool) -> Epilogues {
         let n = g.nodes.len();
-        let mut uses = vec![0usize; n];
-        for node in &g.nodes {
-            for &j in &node.inputs {
-                uses[j] += 1;
-            }
-        }
-        let outputs: Vec<usize> = g.outputs.iter().map(|&(_, o)| o).collect();
+        let uses = g.reader_counts();
+        let outputs = g.output_nodes();
         let mut act = vec![None; n];
         let mut gate = vec![None; n];
         let mut glu = vec![None; n];
@@ -189,7 +185,7 @@ impl Epilogues {
                     let (os, ys) = (&g.nodes[other].shape, &g.nodes[y].shape);
                     let fits = os.len() == 3 && ys.len() == 3 && os[0] == ys[0] && os[2] == ys[2];
                     if sole_linear(y) && fits && other < y && !is_view(other) {
-                        concat[y] = Some(ConcatFold { other, lead: os[1], rows: ys[1] });
+                        concat[y] = Some(ConcatFold { concat: i, other, lead: os[1], rows: ys[1] });
                         folded_into[i] = Some(y);
                     }
                 }
@@ -229,8 +225,8 @@ impl Epilogues {
     /// (linear, values): the linears whose buffers hold the concat folded into them, larger than
     /// their own output (for the memory plan).
     pub fn grown(&self, g: &Graph) -> Vec<(usize, usize)> {
-        let folded = self.folded_into.iter().enumerate().filter_map(|(c, l)| l.filter(|&l| self.concat(l).is_some()).map(|l| (c, l)));
-        folded.map(|(c, l)| (l, g.nodes[c].shape.iter().product())).collect()
+        let folds = self.concat.iter().enumerate().filter_map(|(l, c)| c.map(|c| (l, c.concat)));
+        folds.map(|(l, c)| (l, g.nodes[c].shape.iter().product())).collect()
     }
 
     /// The rope RMSNorm `norm` applies, if any.
@@ -387,7 +383,10 @@ mod tests {
         b.output("c5", c5);
         let g = b.finish();
         let e = Epilogues::find_for(&g, |_| false, true);
-        assert_eq!((e.folded_into(c1.0), e.concat(y1.0)), (Some(y1.0), Some(ConcatFold { other: state.0, lead: 1, rows: 3 })));
+        assert_eq!(
+            (e.folded_into(c1.0), e.concat(y1.0)),
+            (Some(y1.0), Some(ConcatFold { concat: c1.0, other: state.0, lead: 1, rows: 3 }))
+        );
         assert_eq!(e.grown(&g), vec![(y1.0, 2 * 4 * 8)]);
         for (c, y) in [(c2, y2), (c3, y3), (c4, y4), (c5, y5)] {
             assert_eq!((e.folded_into(c.0), e.concat(y.0)), (None, None));

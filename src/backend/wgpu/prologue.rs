@@ -45,13 +45,8 @@ impl Prologues {
         if !fold {
             return p;
         }
-        let mut uses = vec![0usize; n];
-        for node in &g.nodes {
-            for &j in &node.inputs {
-                uses[j] += 1;
-            }
-        }
-        let outputs: Vec<usize> = g.outputs.iter().map(|&(_, o)| o).collect();
+        let uses = g.reader_counts();
+        let outputs = g.output_nodes();
         for (i, node) in g.nodes.iter().enumerate() {
             let Op::Linear { .. } = node.op else { continue };
             let (m, w) = (node.inputs[0], node.inputs[1]);

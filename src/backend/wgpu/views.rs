@@ -10,11 +10,11 @@
 //! and the action expert's q and k rows of one [q | k | v], normed by one dispatch), so a slice
 //! (and the reshapes around it) that feeds only those operands, or the copy of another slice
 //! (which reads its input at any strides: `Views::strided`), needs no copy: the consumer reads
-//! the sliced value at an element offset with its strides. Each such slice costs a dispatch otherwise (6 per DiT
-//! or action-expert block, per step). The Euler step reads its velocity as runs along the first
-//! axis (`RunView`), so the action head's rows 1..1+H and joint mode's future latents, sliced
-//! out of the stream each step, are read in place too (one dispatch a step in fast mode, two in
-//! joint mode).
+//! the sliced value at an element offset with its strides. Each such slice costs a dispatch
+//! otherwise (6 per DiT or action-expert block, per step). The Euler step reads its velocity as
+//! runs along the first axis (`RunView`), so the action head's rows 1..1+H and joint mode's
+//! future latents, sliced out of the stream each step, are read in place too (one dispatch a
+//! step in fast mode, two in joint mode).
 //!
 //! The memory plan treats an elided slice as an alias of the value it views, so that value lives
 //! as long as the slice's consumers.
@@ -97,7 +97,7 @@ impl Views {
                 _ => None,
             };
         }
-        let outputs: Vec<usize> = g.outputs.iter().map(|&(_, o)| o).collect();
+        let outputs = g.output_nodes();
         let mut consumers: Vec<Vec<usize>> = vec![vec![]; n];
         for (c, node) in g.nodes.iter().enumerate() {
             for &j in &node.inputs {

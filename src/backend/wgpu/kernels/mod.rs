@@ -54,6 +54,13 @@ pub struct TextureCopy {
     pub pitch: u32,
 }
 
+impl TextureCopy {
+    /// Rows of a plain buffer, from its start: whole texture rows of `width` texels, no pitch.
+    fn plain(src: wgpu::Buffer, texture: wgpu::Texture, width: usize, rows: usize) -> TextureCopy {
+        TextureCopy { src, texture, width: u(width), rows: u(rows), offset: 0, pitch: u(width * 16) }
+    }
+}
+
 /// `rows` rows of `row_bytes` from `src` (at `src_offset`, `src_pitch` bytes apart) to `dst` (at
 /// `dst_offset`, `dst_pitch` apart) by the device's copies, not a dispatch (`copy::strided` on
 /// CPU adapters, which do them as memcpys): one buffer copy for one row, else two through
@@ -362,7 +369,7 @@ impl LowerCx<'_> {
 
     /// A copy of `rows` rows of `width` texels from the start of `src` into `texture`.
     fn copy_rows(&mut self, src: wgpu::Buffer, texture: wgpu::Texture, width: usize, rows: usize) {
-        self.out.push(Command::Copy(TextureCopy { src, texture, width: u(width), rows: u(rows), offset: 0, pitch: u(width * 16) }));
+        self.out.push(Command::Copy(TextureCopy::plain(src, texture, width, rows)));
     }
 
     /// The buffer of the `a` of the GLU folded into the node being lowered (`epilogue.rs`), or
@@ -418,7 +425,7 @@ impl LowerCx<'_> {
         debug_assert!(self.copies_rows(k, width), "a weight texture is filled by a copy");
         let (texture, view, made) = self.node_texture(node, width, rows, "sgwam.weight_texture");
         if made {
-            self.setup.push(TextureCopy { src, texture, width: u(width), rows: u(rows), offset: 0, pitch: u(width * 16) });
+            self.setup.push(TextureCopy::plain(src, texture, width, rows));
         }
         view
     }
