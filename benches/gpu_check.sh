@@ -9,7 +9,8 @@
 #                 harness runs every case under every kernel variant the adapter supports
 #                 (Variants::all_supported: Cpu / Gpu / Naive tilings, subgroups, f16, textures);
 #                 the CPU-adapter cases (ops_cpu_sg, the delta-rule loop-budget case) need lavapipe
-#                 beside the GPU and are SKIPPED, said so in the table, where there is none
+#                 beside the GPU and are SKIPPED, said so in the table, where there is none; the
+#                 chunked fusion cases need a binding limit under 137 MiB and are always SKIPPED
 #      tiers      (--tiers) the whole-model golden tests (kernels_tests/golden_*) once per forced
 #                 tier SGWAM_KERNELS=gpu, cpu, naive
 #   3. init       weights_tool init --preset sgwam-2b (random init, 20.2 GB of bf16 on disk: needs
@@ -46,7 +47,7 @@ cd "$(dirname "$0")/.."
 REPO=$(pwd)
 ALLOW_SOFTWARE=0 PRESET=sgwam-2b BUNDLE="" BUILD=1 BIN_DIR="$REPO/target/release" KBIN="" TIERS=0 ITERS=3
 BUDGET=570 TORCH=1 PY="" TPRESETS=tiny,small
-CONFORM_FILTER="ops:: ops_attention_bias:: ops_conv1d:: ops_conv3d:: ops_cpu_sg:: ops_deltanet:: ops_joint_attention::"
+CONFORM_FILTER="ops:: ops_attention_bias:: ops_concat_epilogue:: ops_conv1d:: ops_conv3d:: ops_cpu_sg:: ops_deltanet:: ops_glu_pair:: ops_joint_attention:: ops_precision:: ops_prologue::"
 while [ $# -gt 0 ]; do
   case "$1" in
     --allow-software) ALLOW_SOFTWARE=1 ;;
@@ -162,9 +163,11 @@ row adapter ok 0 "$note"
 if [ -z "$KBIN" ] || [ ! -x "$KBIN" ]; then
   row conform FAIL 0 "no kernels test binary (build it, or --kernels-bin PATH)"
 else
-  SKIP=()
+  # The chunked fusion cases need a storage binding under their 137 MiB weights (lavapipe's 128
+  # MiB); a GPU's is larger, so there they would stop at their own precondition.
+  SKIP=(--skip chunked)
   if [ -z "$CPU_AD" ]; then
-    SKIP=(--skip ops_cpu_sg:: --skip gated_delta_rule_past_the_loop_budget_splits_into_segments)
+    SKIP+=(--skip ops_cpu_sg:: --skip gated_delta_rule_past_the_loop_budget_splits_into_segments)
   fi
   # shellcheck disable=SC2086
   run conform 300 "$KBIN" $CONFORM_FILTER "${SKIP[@]}" --nocapture --test-threads 4
@@ -173,7 +176,8 @@ else
   NPASS=$(echo "$RES" | sed -nE 's/.* ([0-9]+) passed.*/\1/p')
   note="${RES:-no libtest result line}; $NV distinct variants ran (features: $FEATS)"
   [ "$RC" = 0 ] && [ "${NPASS:-0}" = 0 ] && { RC=1; note="ran no test: $note"; }
-  [ ${#SKIP[@]} -gt 0 ] && note="$note; SKIPPED the CPU-adapter cases (no lavapipe beside the GPU)"
+  note="$note; SKIPPED the chunked fusion cases (they need a binding limit under 137 MiB)"
+  [ -z "$CPU_AD" ] && note="$note and the CPU-adapter cases (no lavapipe beside the GPU)"
   row conform "$(status_of $RC)" "$SECS" "$(why $RC)$note"
   if [ "$TIERS" = 1 ]; then
     for tier in gpu cpu naive; do

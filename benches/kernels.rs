@@ -642,8 +642,31 @@ fn concat_linear_case(tokens: usize, a: usize, d: usize) -> BenchCase {
     BenchCase { name, flops, bytes: (2 * a * d + 8 * (tokens + 1) * d) as f64, weights: ws, graph, inputs: ins, gemm: None, cpu_ref: true }
 }
 
-/// The GPU tiling's linear with a modulate folded in (`prologue.rs`) or a concat folded in
-/// (`epilogue.rs`, `ConcatFold`) against the same ops with the fusions off
+/// Qwen3.5's SwiGLU MLP before its down projection: silu(x W_gateᵀ) ⊙ (x W_upᵀ), rows × k → n,
+/// bf16 weights; with the GPU tiling's fusions, one `linear_tiled_pair` (`glu_pair.rs`).
+fn glu_pair_case(rows: usize, k: usize, n: usize) -> BenchCase {
+    let mut rng = Rng::new(17);
+    let mut ws = WeightStore::new();
+    for part in ["gate", "up"] {
+        ws.insert_as(&format!("{part}.weight"), DType::BF16, &[n, k], &rng.normal_vec(n * k, 0.05));
+    }
+    let mut ins = Tensors::new();
+    let graph = {
+        let mut b = GraphBuilder::new(&ws);
+        let x = input(&mut b, &mut ins, &mut rng, "x", &[1, rows, k]);
+        let g = b.linear(x, "gate", n, false).unwrap();
+        let u = b.linear(x, "up", n, false).unwrap();
+        let y = b.glu(g, u, Unary::Silu).unwrap();
+        b.output("y", y);
+        b.finish()
+    };
+    let name = format!("silu(gate) * up {rows}x{k}x{n} bf16");
+    let flops = (4 * rows * k * n) as f64;
+    BenchCase { name, flops, bytes: (4 * k * n + 4 * rows * (k + n)) as f64, weights: ws, graph, inputs: ins, gemm: None, cpu_ref: true }
+}
+
+/// The GPU tiling's linear with a modulate folded in (`prologue.rs`), a concat folded in
+/// (`epilogue.rs`, `ConcatFold`) or a GLU's gate linear beside it (`glu_pair.rs`) against the same ops with the fusions off
 /// (`Variants::linear_fusions`), on the same shapes one after the other: dispatches and device
 /// time. Printed on every adapter; on a CPU adapter these are not the kernels it runs (and they are
 /// not tuned to it), so only the dispatch count there says what a GPU's launch-bound step saves.
@@ -653,6 +676,7 @@ fn print_gpu_fusions(gpu: &WgpuBackend) {
     let only = std::env::var("SGWAM_BENCH_ONLY").unwrap_or_default();
     let mut cases: Vec<_> = [(37, 1024, 3072), (37, 1024, 4096)].into_iter().map(|(len, d, n)| modulate_linear_case(len, d, n)).collect();
     cases.push(concat_linear_case(36, 32, 1024));
+    cases.push(glu_pair_case(64, 1024, 3072));
     cases.retain(|c| c.name.contains(only.as_str()));
     if cases.is_empty() {
         return;

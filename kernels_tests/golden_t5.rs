@@ -42,6 +42,15 @@ fn t5_goldens_wgpu() {
     }
 }
 
+/// The GPU tiling, whatever the adapter picks: its gated-GELU feed-forward runs `wi_0` inside
+/// `wi_1`'s dispatch (`glu_pair.rs`).
+#[test]
+fn t5_goldens_wgpu_gpu_tiling() {
+    for c in CASES {
+        check(c, &crate::harness::gpu_tiling(), 1e-3);
+    }
+}
+
 /// The goldens exercise both masking modes, and the graph uses the matching attention mask kind.
 #[test]
 fn t5_golden_modes_and_mask_kinds() {

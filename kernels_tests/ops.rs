@@ -666,7 +666,7 @@ fn linear_with_a_fused_gated_residual() {
 /// A GLU `act(gate) ⊙ up` folded into the up projection (`backend/wgpu/epilogue.rs`), as the
 /// Qwen3.5 SwiGLU MLP and T5's gated GELU build it: the gate a linear made first, or a graph
 /// input; with and without bias; on every linear path. The fused graph runs as many dispatches
-/// as the two linears alone.
+/// as the two linears alone (one fewer where the gate linear runs inside the up linear too).
 #[test]
 fn linear_with_a_fused_glu() {
     for &(m, k, n, act, gate_input) in &[
@@ -700,7 +700,15 @@ fn linear_with_a_fused_glu() {
             };
             let case = build(true);
             case.check();
-            assert_folded(&case, &build(false), 0);
+            // With the GPU tiling's linear fusions the gate linear also runs inside the up
+            // linear (`glu_pair.rs`, `ops_glu_pair`): one dispatch fewer than the two apart.
+            let unfused = build(false);
+            for v in variants() {
+                let be = gpu().with_variants(v);
+                let n = |c: &Case| be.compile_exec(&c.graph, &c.weights).unwrap().stats.dispatches;
+                let fewer = usize::from(v.fuses_linears() && !gate_input);
+                assert_eq!(n(&case), n(&unfused) - fewer, "{name} [{}]: the GLU runs no dispatch of its own", v.describe());
+            }
         }
     }
 }

@@ -155,9 +155,38 @@ fn modulated(row: u32, r: u32, k: u32, v: f32) -> f32 {
     return ((v - ROW_MEAN[r]) * ROW_RSTD[r]) * (1.0 + sc) + sh;
 }
 
+// The x tile of slice k0: 64 rows × 16 k into AS, 4 values per invocation (modulated as they
+// are loaded where a modulate is folded in).
+fn stage_x(m0: u32, k0: u32, lid: u32) {
+    let M = P.m; let K = P.k;
+    for (var t = 0u; t < 4u; t = t + 1u) {
+        let e = lid * 4u + t;
+        let r = e / BK;
+        let kk = e % BK;
+        let row = m0 + r;
+        let k = k0 + kk;
+        var v = 0.0;
+        if (row < M && k < K) {
+            v = X[row * K + k];
+            if (PRO_MOD != 0u) { v = modulated(row, r, k, v); }
+        }
+        AS[kk][r] = v;
+    }
+}
+
+// The weight tile of slice k0: 16 k × 64 columns of W into BS, one vec4 per invocation.
+fn stage_w(c0: u32, k0: u32, lid: u32) {
+    let kk = lid / 16u;
+    let cc = (lid % 16u) * 4u;
+    let k = k0 + kk;
+    var w = vec4<f32>(0.0);
+    if (k < P.k && c0 + cc < P.ldw) { w = load_w4(k, c0 + cc, P.ldw); }
+    BS[kk][cc] = w.x; BS[kk][cc + 1u] = w.y; BS[kk][cc + 2u] = w.z; BS[kk][cc + 3u] = w.w;
+}
+
 @compute @workgroup_size(256)
 fn linear_tiled(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
-    let M = P.m; let K = P.k; let ldw = P.ldw;
+    let K = P.k;
     let m0 = wid.y * TILE;
     let c0 = wid.x * TILE;
     let tx = lid % 16u;
@@ -168,29 +197,8 @@ fn linear_tiled(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
     for (var i = 0u; i < 4u; i = i + 1u) { acc[i] = vec4<f32>(0.0); t[i] = vec4<f32>(0.0); }
     if (PRO_MOD != 0u) { modulate_stats(m0, lid); }
     for (var k0 = 0u; k0 < K; k0 = k0 + BK) {
-        // x tile: 64 rows × 16 k, 4 values per invocation.
-        for (var t = 0u; t < 4u; t = t + 1u) {
-            let e = lid * 4u + t;
-            let r = e / BK;
-            let kk = e % BK;
-            let row = m0 + r;
-            let k = k0 + kk;
-            var v = 0.0;
-            if (row < M && k < K) {
-                v = X[row * K + k];
-                if (PRO_MOD != 0u) { v = modulated(row, r, k, v); }
-            }
-            AS[kk][r] = v;
-        }
-        // weight tile: 16 k × 64 columns, one vec4 per invocation.
-        {
-            let kk = lid / 16u;
-            let cc = (lid % 16u) * 4u;
-            let k = k0 + kk;
-            var w = vec4<f32>(0.0);
-            if (k < K && c0 + cc < ldw) { w = load_w4(k, c0 + cc, ldw); }
-            BS[kk][cc] = w.x; BS[kk][cc + 1u] = w.y; BS[kk][cc + 2u] = w.z; BS[kk][cc + 3u] = w.w;
-        }
+        stage_x(m0, k0, lid);
+        stage_w(c0, k0, lid);
         workgroupBarrier();
         for (var kk = 0u; kk < BK; kk = kk + 1u) {
             let a = vec4<f32>(AS[kk][ty * 4u], AS[kk][ty * 4u + 1u], AS[kk][ty * 4u + 2u], AS[kk][ty * 4u + 3u]);
@@ -211,6 +219,87 @@ fn linear_tiled(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
         }
     }
     if (EPI_CAT != 0u && wid.y == 0u) { cat_other(c0, lid); }
+}
+
+// A GLU's two linears over the same x in one dispatch (src/backend/wgpu/glu_pair.rs; the GPU
+// tiling alone): W and B are the GLU's b linear (its up projection), W2 and B2 its a linear
+// (the gate) with the same columns, and y = act(x W2ᵀ + b2) ⊙ (x Wᵀ + b), what linear_tiled's
+// GLU epilogue stores after the gate's own dispatch. Each x tile is loaded once for both.
+@group(0) @binding(15) var<storage, read> W2: array<u32>;
+@group(0) @binding(16) var<storage, read> B2: array<f32>;
+var<workgroup> BS2: array<array<f32, 64>, 16>; // [k][n] of W2
+
+// As load_w4 (weights.wgsl), from W2.
+fn load_w2_4(k: u32, c: u32, ldw: u32) -> vec4<f32> {
+    let e = k * ldw + c;
+    if (W_DTYPE == 0u) {
+        return vec4<f32>(bitcast<f32>(W2[e]), bitcast<f32>(W2[e + 1u]), bitcast<f32>(W2[e + 2u]), bitcast<f32>(W2[e + 3u]));
+    }
+    return unpack_h16x4(W2[e >> 1u], W2[(e >> 1u) + 1u], W_DTYPE);
+}
+
+// As stage_w, W2's tile into BS2.
+fn stage_w2(c0: u32, k0: u32, lid: u32) {
+    let kk = lid / 16u;
+    let cc = (lid % 16u) * 4u;
+    let k = k0 + kk;
+    var w = vec4<f32>(0.0);
+    if (k < P.k && c0 + cc < P.ldw) { w = load_w2_4(k, c0 + cc, P.ldw); }
+    BS2[kk][cc] = w.x; BS2[kk][cc + 1u] = w.y; BS2[kk][cc + 2u] = w.z; BS2[kk][cc + 3u] = w.w;
+}
+
+// Stores act(a + b2) ⊙ (v + b) if in range (EPI_GLU: 1 + the activation code).
+fn store_pair(row: u32, c: u32, v: f32, a: f32) {
+    let n0 = P.n0;
+    if (row >= P.m || c >= P.nc) { return; }
+    var o = v;
+    var g = a;
+    if (P.has_bias != 0u) { o = o + B[n0 + c]; g = g + B2[n0 + c]; }
+    Y[row * P.n + n0 + c] = act(EPI_GLU - 1u, g) * o;
+}
+
+@compute @workgroup_size(256)
+fn linear_tiled_pair(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let K = P.k;
+    let m0 = wid.y * TILE;
+    let c0 = wid.x * TILE;
+    let tx = lid % 16u;
+    let ty = lid / 16u;
+    // As linear_tiled's, for W (acc, t) and W2 (acc2, t2).
+    var acc: array<vec4<f32>, 4>;
+    var t: array<vec4<f32>, 4>;
+    var acc2: array<vec4<f32>, 4>;
+    var t2: array<vec4<f32>, 4>;
+    for (var i = 0u; i < 4u; i = i + 1u) {
+        acc[i] = vec4<f32>(0.0); t[i] = vec4<f32>(0.0); acc2[i] = vec4<f32>(0.0); t2[i] = vec4<f32>(0.0);
+    }
+    for (var k0 = 0u; k0 < K; k0 = k0 + BK) {
+        stage_x(m0, k0, lid);
+        stage_w(c0, k0, lid);
+        stage_w2(c0, k0, lid);
+        workgroupBarrier();
+        for (var kk = 0u; kk < BK; kk = kk + 1u) {
+            let a = vec4<f32>(AS[kk][ty * 4u], AS[kk][ty * 4u + 1u], AS[kk][ty * 4u + 2u], AS[kk][ty * 4u + 3u]);
+            let b = vec4<f32>(BS[kk][tx * 4u], BS[kk][tx * 4u + 1u], BS[kk][tx * 4u + 2u], BS[kk][tx * 4u + 3u]);
+            let b2 = vec4<f32>(BS2[kk][tx * 4u], BS2[kk][tx * 4u + 1u], BS2[kk][tx * 4u + 2u], BS2[kk][tx * 4u + 3u]);
+            t[0] = t[0] + a.x * b; t2[0] = t2[0] + a.x * b2;
+            t[1] = t[1] + a.y * b; t2[1] = t2[1] + a.y * b2;
+            t[2] = t[2] + a.z * b; t2[2] = t2[2] + a.z * b2;
+            t[3] = t[3] + a.w * b; t2[3] = t2[3] + a.w * b2;
+        }
+        if ((k0 + BK) % KB == 0u || k0 + BK >= K) {
+            for (var i = 0u; i < 4u; i = i + 1u) {
+                acc[i] = acc[i] + t[i]; t[i] = vec4<f32>(0.0);
+                acc2[i] = acc2[i] + t2[i]; t2[i] = vec4<f32>(0.0);
+            }
+        }
+        workgroupBarrier();
+    }
+    for (var i = 0u; i < 4u; i = i + 1u) {
+        for (var j = 0u; j < 4u; j = j + 1u) {
+            store_pair(m0 + ty * 4u + i, c0 + tx * 4u + j, acc[i][j], acc2[i][j]);
+        }
+    }
 }
 
 // Batched matmul C[b] = A[b] [M,K] × B[b] ([K,N], or [N,K] when trans_b), naive.

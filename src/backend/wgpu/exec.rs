@@ -8,6 +8,7 @@ use std::sync::Arc;
 
 use super::counters::Counters;
 use super::epilogue::Epilogues;
+use super::glu_pair::GluPairs;
 use super::kernels::{self, Loc, LowerCx};
 use super::plan::{self, MemoryPlan};
 use super::pool;
@@ -184,8 +185,14 @@ impl WgpuExec {
         });
         let epilogues = Epilogues::find_for(g, |i| views.is_elided(i), be.variants.fuses_linears());
         let prologues = Prologues::find(g, be.variants.fuses_linears());
-        let alias_of: Vec<Option<usize>> =
-            views.alias_of().into_iter().enumerate().map(|(i, v)| v.or(epilogues.folded_into(i)).or(prologues.alias_of(i))).collect();
+        let stored = |w: usize| stored_dtype(g, weights, w);
+        let pairs = GluPairs::find(g, &epilogues, be.variants.fuses_linears(), |a, b| stored(a).is_some() && stored(a) == stored(b));
+        let alias_of: Vec<Option<usize>> = views
+            .alias_of()
+            .into_iter()
+            .enumerate()
+            .map(|(i, v)| v.or(epilogues.folded_into(i)).or(prologues.alias_of(i)).or(pairs.inside(i)))
+            .collect();
         let fused = plan::Fused { late_reads: prologues.late_reads(), grown: epilogues.grown(g) };
         let mp: MemoryPlan = plan::plan_except(g, &external, &alias_of, &fused);
         check_slot_sizes(g, &mp, gpu.max_binding())?;
@@ -205,6 +212,7 @@ impl WgpuExec {
             views: &views,
             epilogues: &epilogues,
             prologues: &prologues,
+            pairs: &pairs,
             current: 0,
             locs: &locs,
             out: vec![],
@@ -555,6 +563,13 @@ fn check_slot_sizes(g: &Graph, mp: &MemoryPlan, max_binding: u64) -> Result<()> 
         }
     }
     Ok(())
+}
+
+/// The dtype weight node `w` is stored in (its parts' where it stacks several, which agree), if
+/// the store has it.
+fn stored_dtype(g: &Graph, weights: &WeightStore, w: usize) -> Option<DType> {
+    let Op::Weight { name, parts, .. } = &g.nodes[w].op else { return None };
+    weights.get(parts.first().unwrap_or(name)).ok().map(|t| t.dtype)
 }
 
 /// Where every node's value lives: weights on the device in the layout their consumers read

@@ -6,6 +6,7 @@ pub mod counters;
 pub mod device;
 pub mod epilogue;
 pub mod exec;
+pub mod glu_pair;
 pub mod kernels;
 pub mod pipelines;
 pub mod plan;

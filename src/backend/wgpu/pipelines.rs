@@ -172,6 +172,8 @@ impl std::fmt::Display for Entry {
 entries! {
     LinearNaive = Linear "linear_naive" linear::LinearParams;
     LinearTiled = Linear "linear_tiled" linear::LinearParams;
+    /// A GLU's gate and up linears over one x as one dispatch (`glu_pair.rs`).
+    LinearTiledPair = Linear "linear_tiled_pair" linear::LinearParams;
     MatmulNaive = Linear "matmul_naive" linear::MatmulParams;
     LinearRbF32 = LinearCpu "linear_rb_f32" linear::LinearParams;
     LinearRbH16 = LinearCpu "linear_rb_h16" linear::LinearParams;

@@ -45,8 +45,9 @@ pub struct Variants {
     /// With `Tiling::Gpu`: the fusions only the tiled linear runs. An AdaLN modulate that one
     /// linear alone reads runs inside it, which normalises and modulates x's rows as it loads
     /// them (`prologue.rs`); a concat `[other ; y]` is written by the linear that makes y, which
-    /// also copies other's rows (`epilogue.rs`, `ConcatFold`). One dispatch and one round trip
-    /// through memory fewer each, where the action steps are launch-bound.
+    /// also copies other's rows (`epilogue.rs`, `ConcatFold`); a GLU's gate linear runs inside
+    /// its up linear (`glu_pair.rs`). One dispatch and one round trip through memory fewer each,
+    /// where the action steps are launch-bound.
     pub linear_fusions: bool,
 }
 
@@ -130,7 +131,8 @@ impl Variants {
         self.subgroups && self.tiling == Tiling::Gpu
     }
 
-    /// Whether modulates and concats fold into the tiled linears (`linear_fusions`).
+    /// Whether modulates, concats and GLU gate linears fold into the tiled linears
+    /// (`linear_fusions`).
     pub fn fuses_linears(&self) -> bool {
         self.linear_fusions && self.tiling == Tiling::Gpu
     }

@@ -3,6 +3,7 @@
 use super::params::{kernel_params, u};
 use super::{Loc, LowerCx, Params};
 use crate::backend::wgpu::device::Gpu;
+use crate::backend::wgpu::glu_pair::PairFold;
 use crate::backend::wgpu::pipelines::{Entry, KernelKey};
 use crate::backend::wgpu::upload::{self, GpuWeight, Layout};
 use crate::backend::wgpu::variants::{Tiling, Variants};
@@ -336,14 +337,22 @@ pub fn lower_linear(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&
         Tiling::Cpu => (Entry::LinearNaive, (64, 1)),
         Tiling::Gpu => (Entry::LinearTiled, (64, 64)),
     };
-    // Only linear_tiled fuses a modulate or a concat; `Variants::fuses_linears` keeps them from
-    // any other entry.
-    let tiled = entry == Entry::LinearTiled;
+    // A GLU's gate linear folded in (`glu_pair.rs`) takes linear_tiled's twin over two weights.
+    let pair = cx.pairs.pair(cx.current).map(|p| pair_operands(cx, node, w, p)).transpose()?;
+    let entry = if pair.is_some() && entry == Entry::LinearTiled { Entry::LinearTiledPair } else { entry };
+    // Only the tiled linears fuse a modulate, a concat or a gate linear; `Variants::fuses_linears`
+    // keeps them from any other entry.
+    let tiled = matches!(entry, Entry::LinearTiled | Entry::LinearTiledPair);
     let pro = Prologue::of(cx);
-    if (pro.kind != 0 || ep.cat.is_some()) && !tiled {
-        crate::bail!(Unsupported, "{}: a modulate or concat folded into a linear that {} cannot apply", node.name, entry.name());
+    if (pro.kind != 0 || ep.cat.is_some() || pair.is_some()) && !tiled {
+        crate::bail!(
+            Unsupported,
+            "{}: a modulate, concat or gate linear folded into a linear that {} cannot apply",
+            node.name,
+            entry.name()
+        );
     }
-    for ch in &w.chunks {
+    for (j, ch) in w.chunks.iter().enumerate() {
         let key = KernelKey::new(entry).with("W_DTYPE", dtype_code(w.dtype)).with_all(&ep.consts()).with_all(&pro.consts());
         let params = Params::of(&LinearParams {
             m: u(m),
@@ -368,17 +377,40 @@ pub fn lower_linear(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&
         if gx > cx.max_groups as usize || gy > cx.max_groups as usize {
             crate::bail!(Device, "{}: linear grid {gx}×{gy} exceeds the device's workgroup limit", node.name);
         }
-        let mut binds =
-            vec![(1, ins[0].buf().clone()), (2, ch.buf.clone()), (3, b.clone()), (4, ep.r.clone()), (5, out.clone()), (11, ep.g.clone())];
+        let mut binds = vec![(1, ins[0].buf().clone()), (2, ch.buf.clone()), (3, b.clone()), (5, out.clone())];
+        if !matches!(entry, Entry::LinearTiledPair) {
+            binds.extend([(4, ep.r.clone()), (11, ep.g.clone())]);
+        }
         if tiled {
-            // linear_tiled reads these bindings whether or not it fuses anything.
+            // The tiled linears read these bindings whether or not they fuse anything (the pair
+            // neither a residual, a gate nor a concat's other part).
             let [sc, sh] = pro.bufs.clone().unwrap_or_else(|| [cx.dummy.clone(), cx.dummy.clone()]);
-            let other = ep.cat.as_ref().map_or_else(|| cx.dummy.clone(), |c| c.buf.clone());
-            binds.extend([(12, sc), (13, sh), (14, other)]);
+            binds.extend([(12, sc), (13, sh)]);
+        }
+        if let Some((wa, ba)) = &pair {
+            binds.extend([(15, wa.chunks[j].buf.clone()), (16, ba.clone())]);
+        } else if tiled {
+            binds.push((14, ep.cat.as_ref().map_or_else(|| cx.dummy.clone(), |c| c.buf.clone())));
         }
         cx.push(key, binds, params, [gx as u32, gy as u32, 1]);
     }
     Ok(())
+}
+
+/// The weight and bias buffer of the gate linear folded into linear `node` (`glu_pair.rs`): its
+/// weight in the linear layout, split into the same column chunks as the linear's own `w`.
+fn pair_operands(cx: &LowerCx, node: &Node, w: &GpuWeight, p: PairFold) -> Result<(std::sync::Arc<GpuWeight>, wgpu::Buffer)> {
+    let wa = match cx.loc(p.weight) {
+        Loc::Weight(wa) if wa.layout == Layout::Linear => wa,
+        _ => crate::bail!(Unsupported, "{}: the gate linear folded into it needs a linear-layout weight", node.name),
+    };
+    let cols = |w: &GpuWeight| w.chunks.iter().map(|c| (c.start, c.count, c.ldw)).collect::<Vec<_>>();
+    if wa.dtype != w.dtype || cols(wa) != cols(w) {
+        let (da, db) = (wa.dtype.name(), w.dtype.name());
+        crate::bail!(Unsupported, "{}: its folded gate linear's weight ({da}) is not laid out like its own ({db})", node.name);
+    }
+    let ba = p.bias.map_or_else(|| cx.dummy.clone(), |b| cx.loc(b).buf().clone());
+    Ok((wa.clone(), ba))
 }
 
 /// x packed into a texture (once per value: linears reading the same x share
@@ -480,9 +512,12 @@ impl Epilogue {
             let os = &cx.graph.nodes[c.other].shape;
             ep.cat = Some(CatOut { rows: u(c.rows), lead: u(c.lead), other_rows: u(os[0] * os[1]), buf: cx.loc(c.other).buf().clone() });
         }
-        // A folded GLU (on a linear without residual) reads its a through the residual binding.
+        // A folded GLU (on a linear without residual) reads its a through the residual binding,
+        // unless its a is computed in the same dispatch (`glu_pair.rs`: a has no buffer).
         if let Some(glu) = e.glu(i) {
-            ep.r = cx.loc(glu.a).buf().clone();
+            if cx.pairs.pair(i).is_none() {
+                ep.r = cx.loc(glu.a).buf().clone();
+            }
         } else if let Some(gate) = e.gate(i) {
             let (xs, gs) = (&cx.graph.nodes[gate.x].shape, &cx.graph.nodes[gate.g].shape);
             let v = cx.views.row(gate.g, gs);

@@ -138,6 +138,8 @@ pub struct LowerCx<'a> {
     pub epilogues: &'a super::epilogue::Epilogues,
     /// Modulates folded into the linears that read them (`prologue.rs`).
     pub prologues: &'a super::prologue::Prologues,
+    /// GLU gate linears computed inside the linears that make the GLUs' `b` (`glu_pair.rs`).
+    pub pairs: &'a super::glu_pair::GluPairs,
     /// The node being lowered.
     pub current: usize,
     /// Where every node's value lives.
