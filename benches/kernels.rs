@@ -619,6 +619,38 @@ fn modulate_linear_case(len: usize, d: usize, n: usize) -> BenchCase {
     BenchCase { name, flops, bytes: (2 * n * d + 8 * len * (d + n)) as f64, weights: ws, graph, inputs: ins, gemm: None, cpu_ref: true }
 }
 
+/// Qwen3.5's input norm before its layer's joined projection: RMSNorm (times 1 + w) over rows of
+/// d, then a linear to n, bf16 weights; with the GPU tiling's fusions, one `linear_tiled` that
+/// normalises x's rows as it loads them (`prologue.rs`).
+fn norm_linear_case(rows: usize, d: usize, n: usize) -> BenchCase {
+    let mut rng = Rng::new(18);
+    let mut ws = WeightStore::new();
+    ws.insert_as("l.weight", DType::BF16, &[n, d], &rng.normal_vec(n * d, 0.02));
+    ws.insert_f32("norm.weight", &[d], rng.normal_vec(d, 0.1));
+    let mut ins = Tensors::new();
+    let graph = {
+        let mut b = GraphBuilder::new(&ws);
+        let x = input(&mut b, &mut ins, &mut rng, "x", &[1, rows, d]);
+        let w = b.weight("norm.weight", &[d]).unwrap();
+        let h = b.rms_norm(x, Some(w), d, 1e-6, true).unwrap();
+        let y = b.linear(h, "l", n, false).unwrap();
+        b.output("y", y);
+        b.finish()
+    };
+    let name = format!("rms_norm+linear {rows}x{d}x{n} bf16");
+    let flops = (2 * rows * d * n + 4 * rows * d) as f64;
+    BenchCase {
+        name,
+        flops,
+        bytes: (2 * n * d + 4 * d + 8 * rows * (d + n)) as f64,
+        weights: ws,
+        graph,
+        inputs: ins,
+        gemm: None,
+        cpu_ref: true,
+    }
+}
+
 /// The action stream's `[state ; action_in(actions)]` at sgwam-2b's width: the 36 action tokens
 /// (from 32 action dims) after the state token, rebuilt every denoising step.
 fn concat_linear_case(tokens: usize, a: usize, d: usize) -> BenchCase {
@@ -665,10 +697,10 @@ fn glu_pair_case(rows: usize, k: usize, n: usize) -> BenchCase {
     BenchCase { name, flops, bytes: (4 * k * n + 4 * rows * (k + n)) as f64, weights: ws, graph, inputs: ins, gemm: None, cpu_ref: true }
 }
 
-/// The GPU tiling's linear with a modulate folded in (`prologue.rs`), a concat folded in
-/// (`epilogue.rs`, `ConcatFold`) or a GLU's gate linear beside it (`glu_pair.rs`) against the same ops with the fusions off
-/// (`Variants::linear_fusions`), on the same shapes one after the other: dispatches and device
-/// time. Printed on every adapter; on a CPU adapter these are not the kernels it runs (and they are
+/// The GPU tiling's linear with a modulate or a norm folded in (`prologue.rs`), a concat folded
+/// in (`epilogue.rs`, `ConcatFold`) or a GLU's gate linear beside it (`glu_pair.rs`) against the
+/// same ops with the fusions off (`Variants::linear_fusions`), on the same shapes one after the
+/// other: dispatches and device time. Printed on every adapter; on a CPU adapter these are not the kernels it runs (and they are
 /// not tuned to it), so only the dispatch count there says what a GPU's launch-bound step saves.
 fn print_gpu_fusions(gpu: &WgpuBackend) {
     // As `SGWAM_KERNELS=gpu` picks them: no CPU-adapter textures or device copies.
@@ -677,6 +709,7 @@ fn print_gpu_fusions(gpu: &WgpuBackend) {
     let mut cases: Vec<_> = [(37, 1024, 3072), (37, 1024, 4096)].into_iter().map(|(len, d, n)| modulate_linear_case(len, d, n)).collect();
     cases.push(concat_linear_case(36, 32, 1024));
     cases.push(glu_pair_case(64, 1024, 3072));
+    cases.push(norm_linear_case(64, 1024, 3072));
     cases.retain(|c| c.name.contains(only.as_str()));
     if cases.is_empty() {
         return;

@@ -36,6 +36,13 @@ fn golden_sgwam_heads_wgpu() {
     check(crate::harness::gpu(), 1e-3);
 }
 
+/// The GPU tiling, whatever the adapter picks: the resamplers' and the fusion's norms run inside
+/// the linears that read them (`prologue.rs`).
+#[test]
+fn golden_sgwam_heads_wgpu_gpu_tiling() {
+    check(&crate::harness::gpu_tiling(), 1e-3);
+}
+
 /// The weights the heads request (name, shape) and the shapes of F_tg, F_spa, Z and the query block.
 type Recorded = (Vec<(String, Vec<usize>)>, Vec<Vec<usize>>);
 

@@ -1,5 +1,6 @@
-//! The AdaLN modulate folded into the linear that reads it (`prologue.rs`): the GPU tiling's
-//! `linear_tiled` normalises and modulates x's rows as it loads them, the modulate runs nothing.
+//! Row norms folded into the linears that read them (`prologue.rs`): the GPU tiling's
+//! `linear_tiled` (and `linear_tiled_pair`) normalises x's rows as it loads them, scaled and
+//! shifted as the AdaLN modulate, the RMSNorm or the LayerNorm does; the norm runs nothing.
 
 use crate::harness::*;
 use sgwam::backend::wgpu::Variants;
@@ -86,31 +87,125 @@ fn modulate_folds_into_the_linear_that_reads_it() {
     }
 }
 
-/// A modulate read by two linears (or by another op) stays a dispatch of its own; its value is
-/// still right on every variant.
+/// A modulate read by two linears folds into both; one also read by another op stays a dispatch
+/// of its own. The values are right on every variant either way.
 #[test]
-fn a_modulate_read_twice_stays_apart() {
+fn a_modulate_read_by_two_linears_folds_into_both() {
     let (bn, l, d) = (2, 7, 32);
-    let name = "modulate read by two linears";
-    let mut ws = WeightStore::new();
-    let mut rng = Rng::new(hash(name));
-    for p in ["a", "b"] {
-        rand_weight(&mut ws, &mut rng, &format!("{p}.weight"), &[d, d], DType::F32, 1.0 / (d as f32).sqrt());
+    for also_added in [false, true] {
+        let name = format!("modulate read by two linears, also added {also_added}");
+        let mut ws = WeightStore::new();
+        let mut rng = Rng::new(hash(&name));
+        for p in ["a", "b"] {
+            rand_weight(&mut ws, &mut rng, &format!("{p}.weight"), &[d, d], DType::F32, 1.0 / (d as f32).sqrt());
+        }
+        let case = Case::build(&name, TOL_F32, ws, |b, ins, rng| {
+            let x = rand_input(b, ins, rng, "x", &[bn, l, d], 1.0);
+            let sc = rand_input(b, ins, rng, "scale", &[bn, 1, d], 0.5);
+            let sh = rand_input(b, ins, rng, "shift", &[bn, 1, d], 0.5);
+            let m = b.modulate(x, sc, sh, NormKind::Layer, 1e-6).unwrap();
+            let ya = b.linear(m, "a", d, false).unwrap();
+            let yb = b.linear(m, "b", d, false).unwrap();
+            let y = b.add(ya, yb).unwrap();
+            let y = if also_added { b.add(y, m).unwrap() } else { y };
+            b.output("y", y);
+        });
+        case.check();
+        for v in variants() {
+            let dispatches = |v: Variants| gpu().with_variants(v).compile_exec(&case.graph, &case.weights).unwrap().stats.dispatches;
+            let fewer = usize::from(v.fuses_linears() && !also_added);
+            let (fused, apart) = (dispatches(v), dispatches(Variants { linear_fusions: false, ..v }));
+            assert_eq!(fused, apart - fewer, "{name} [{}]: {fused} dispatches ({apart} apart)", v.describe());
+        }
     }
-    let case = Case::build(name, TOL_F32, ws, |b, ins, rng| {
-        let x = rand_input(b, ins, rng, "x", &[bn, l, d], 1.0);
-        let sc = rand_input(b, ins, rng, "scale", &[bn, 1, d], 0.5);
-        let sh = rand_input(b, ins, rng, "shift", &[bn, 1, d], 0.5);
-        let m = b.modulate(x, sc, sh, NormKind::Layer, 1e-6).unwrap();
-        let ya = b.linear(m, "a", d, false).unwrap();
-        let yb = b.linear(m, "b", d, false).unwrap();
-        let y = b.add(ya, yb).unwrap();
-        b.output("y", y);
-    });
-    case.check();
-    for v in variants() {
-        let dispatches = |v: Variants| gpu().with_variants(v).compile_exec(&case.graph, &case.weights).unwrap().stats.dispatches;
-        assert_eq!(dispatches(v), dispatches(Variants { linear_fusions: false, ..v }), "{name} [{}]: nothing folds", v.describe());
+}
+
+/// An RMSNorm (times 1 + w as Qwen3.5's, times w as T5's, or no weight) or a LayerNorm (with w
+/// and b as the vision tower's, or none) over whole rows, read by one linear, by two, or by a
+/// GLU's gate and up linears (`glu_pair.rs`: then the norm, the gate and the GLU all run inside
+/// one dispatch), against the CPU reference on every variant (TOL_F32). x's rows get random
+/// offsets of up to ±3, so a LayerNorm that does not subtract its mean is far off. Rows past one
+/// 64-row tile, k off the 16-deep k slices.
+#[test]
+fn a_norm_folds_into_the_linears_that_read_it() {
+    #[derive(Clone, Copy, Debug, PartialEq)]
+    enum Norm {
+        RmsOnePlus,
+        RmsPlain,
+        Rms,
+        LayerAffine,
+        Layer,
+    }
+    #[derive(Clone, Copy, Debug, PartialEq)]
+    enum Readers {
+        One,
+        Two,
+        GluPair,
+    }
+    // (rows, k, n, norm, readers)
+    let cases = [
+        (37, 64, 96, Norm::RmsOnePlus, Readers::GluPair),
+        (70, 40, 24, Norm::RmsPlain, Readers::Two),
+        (9, 20, 70, Norm::Rms, Readers::One),
+        (65, 48, 32, Norm::LayerAffine, Readers::One),
+        (5, 16, 130, Norm::Layer, Readers::Two),
+        (12, 36, 40, Norm::LayerAffine, Readers::GluPair),
+    ];
+    for (rows, k, n, norm, readers) in cases {
+        let name = format!("norm into linears rows{rows} k{k} n{n} {norm:?} {readers:?}");
+        let mut ws = WeightStore::new();
+        let mut rng = Rng::new(hash(&name) ^ 59);
+        for p in ["a", "b"] {
+            rand_weight(&mut ws, &mut rng, &format!("{p}.weight"), &[n, k], DType::F32, 1.0 / (k as f32).sqrt());
+            rand_weight(&mut ws, &mut rng, &format!("{p}.bias"), &[n], DType::F32, 0.5);
+        }
+        rand_weight(&mut ws, &mut rng, "norm.weight", &[k], DType::F32, 0.5);
+        rand_weight(&mut ws, &mut rng, "norm.bias", &[k], DType::F32, 0.5);
+        let case = Case::build(&name, TOL_F32, ws, |b, ins, rng| {
+            let x = rand_input(b, ins, rng, "x", &[rows, k], 1.0);
+            let off = rand_input(b, ins, rng, "offset", &[rows, 1], 3.0);
+            let x = b.add(x, off).unwrap();
+            let w = b.weight("norm.weight", &[k]).unwrap();
+            let y = match norm {
+                Norm::RmsOnePlus => b.rms_norm(x, Some(w), k, 1e-6, true).unwrap(),
+                Norm::RmsPlain => b.rms_norm(x, Some(w), k, 1e-6, false).unwrap(),
+                Norm::Rms => b.rms_norm(x, None, k, 1e-5, false).unwrap(),
+                Norm::LayerAffine => {
+                    let bias = b.weight("norm.bias", &[k]).unwrap();
+                    b.layer_norm(x, Some((w, bias)), 1e-5).unwrap()
+                }
+                Norm::Layer => b.layer_norm(x, None, 1e-6).unwrap(),
+            };
+            let ya = b.linear(y, "a", n, true).unwrap();
+            let out = match readers {
+                Readers::One => ya,
+                Readers::Two => {
+                    let yb = b.linear(y, "b", n, false).unwrap();
+                    b.add(ya, yb).unwrap()
+                }
+                Readers::GluPair => {
+                    let yb = b.linear(y, "b", n, true).unwrap();
+                    b.glu(ya, yb, Unary::Silu).unwrap()
+                }
+            };
+            b.output("y", out);
+        });
+        case.check();
+        // The GPU tiling: the norm runs inside each linear (and the gate inside the up linear).
+        for v in variants() {
+            let dispatches = |v: Variants| gpu().with_variants(v).compile_exec(&case.graph, &case.weights).unwrap().stats.dispatches;
+            let (fused, apart) = (dispatches(v), dispatches(Variants { linear_fusions: false, ..v }));
+            let want = match readers {
+                Readers::One => 2,
+                Readers::Two => 4,
+                Readers::GluPair => 2,
+            };
+            if v.fuses_linears() {
+                assert!(fused == want && apart > fused, "{name} [{}]: {fused} dispatches, {want} wanted ({apart} apart)", v.describe());
+            } else {
+                assert_eq!(fused, apart, "{name} [{}]", v.describe());
+            }
+        }
     }
 }
 

@@ -146,13 +146,19 @@ fn modulate_stats(m0: u32, lid: u32) {
     workgroupBarrier();
 }
 
-// x[row, k] modulated: ((x − mean)·rstd)(1 + scale) + shift, r the row within the tile.
+// x[row, k] normalised, r the row within the tile: (x − mean)·rstd, then scaled (PRO_SCALE 1:
+// · (1 + scale), 2: · scale) and shifted (PRO_SHIFT 1: + shift); a modulate takes both (the
+// defaults), a norm its weight (and bias) with strides 0.
 fn modulated(row: u32, r: u32, k: u32, v: f32) -> f32 {
     let b = row / P.mod_len;
     let t = row % P.mod_len;
-    let sc = SC[P.scale_offset + b * P.scale_stride_b + t * P.scale_stride_r + k];
-    let sh = SH[P.shift_offset + b * P.shift_stride_b + t * P.shift_stride_r + k];
-    return ((v - ROW_MEAN[r]) * ROW_RSTD[r]) * (1.0 + sc) + sh;
+    var y = (v - ROW_MEAN[r]) * ROW_RSTD[r];
+    if (PRO_SCALE != 0u) {
+        let sc = SC[P.scale_offset + b * P.scale_stride_b + t * P.scale_stride_r + k];
+        if (PRO_SCALE == 1u) { y = y * (1.0 + sc); } else { y = y * sc; }
+    }
+    if (PRO_SHIFT != 0u) { y = y + SH[P.shift_offset + b * P.shift_stride_b + t * P.shift_stride_r + k]; }
+    return y;
 }
 
 // The x tile of slice k0: 64 rows × 16 k into AS, 4 values per invocation (modulated as they
@@ -273,6 +279,7 @@ fn linear_tiled_pair(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invoc
     for (var i = 0u; i < 4u; i = i + 1u) {
         acc[i] = vec4<f32>(0.0); t[i] = vec4<f32>(0.0); acc2[i] = vec4<f32>(0.0); t2[i] = vec4<f32>(0.0);
     }
+    if (PRO_MOD != 0u) { modulate_stats(m0, lid); }
     for (var k0 = 0u; k0 < K; k0 = k0 + BK) {
         stage_x(m0, k0, lid);
         stage_w(c0, k0, lid);

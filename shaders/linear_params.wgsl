@@ -6,11 +6,14 @@
 // without one compiles none of it: EPI_ACT 0, or 1 + an activation code of activation.wgsl
 // applied after the bias; EPI_GATE 1: y = R + GATE[gate row] ⊙ y instead of y + R; EPI_GLU 0,
 // or 1 + the activation code of a GLU: y = act(R) ⊙ y (R holds the GLU's a).
-// The fused prologue (src/backend/wgpu/prologue.rs), linear_tiled alone: PRO_MOD 0, or 1 + the
-// norm kind (1 RMSNorm, 2 LayerNorm) of an AdaLN modulate applied to x as it is loaded:
-// norm(x)(1 + scale) + shift, scale and shift read like the gate, at an offset by (batch, row)
-// strides over rows of mod_len.
+// The fused prologue (src/backend/wgpu/prologue.rs), the tiled linears alone: PRO_MOD 0, or 1 +
+// the norm kind (1 RMSNorm, 2 LayerNorm) of a norm applied to x as it is loaded: an AdaLN
+// modulate norm(x)(1 + scale) + shift (PRO_SCALE 1, PRO_SHIFT 1), or a norm times (1 + w)
+// (PRO_SCALE 1), times w (2) or not scaled (0), plus b (PRO_SHIFT 1) or not (0); scale and shift
+// read like the gate, at an offset by (batch, row) strides over rows of mod_len.
 override PRO_MOD: u32 = 0u;
+override PRO_SCALE: u32 = 1u;
+override PRO_SHIFT: u32 = 1u;
 override EPI_ACT: u32 = 0u;
 // EPI_CAT 1 (linear_tiled alone): y's rows go into a concat [other ; y] along each batch's rows
 // (src/backend/wgpu/epilogue.rs, ConcatFold): row r of y is row (r / cat_rows)·(cat_lead +

@@ -184,7 +184,7 @@ impl WgpuExec {
             _ => true,
         });
         let epilogues = Epilogues::find_for(g, |i| views.is_elided(i), be.variants.fuses_linears());
-        let prologues = Prologues::find(g, be.variants.fuses_linears());
+        let prologues = Prologues::find(g, be.variants.fuses_linears(), |i| views.is_elided(i));
         let stored = |w: usize| stored_dtype(g, weights, w);
         let pairs = GluPairs::find(g, &epilogues, be.variants.fuses_linears(), |a, b| stored(a).is_some() && stored(a) == stored(b));
         let alias_of: Vec<Option<usize>> = views

@@ -42,9 +42,9 @@ pub struct Variants {
     /// flash kernel (`attn_flash`: each K/V tile read once per 64 queries) instead of one
     /// workgroup per query (`attn_wg`); see `kernels::attention::gpu_entry`.
     pub flash: bool,
-    /// With `Tiling::Gpu`: the fusions only the tiled linear runs. An AdaLN modulate that one
-    /// linear alone reads runs inside it, which normalises and modulates x's rows as it loads
-    /// them (`prologue.rs`); a concat `[other ; y]` is written by the linear that makes y, which
+    /// With `Tiling::Gpu`: the fusions only the tiled linear runs. An AdaLN modulate, RMSNorm or
+    /// LayerNorm that linears alone read runs inside each of them, which normalise x's rows as
+    /// they load them (`prologue.rs`); a concat `[other ; y]` is written by the linear that makes y, which
     /// also copies other's rows (`epilogue.rs`, `ConcatFold`); a GLU's gate linear runs inside
     /// its up linear (`glu_pair.rs`). One dispatch and one round trip through memory fewer each,
     /// where the action steps are launch-bound.
@@ -131,7 +131,7 @@ impl Variants {
         self.subgroups && self.tiling == Tiling::Gpu
     }
 
-    /// Whether modulates, concats and GLU gate linears fold into the tiled linears
+    /// Whether norms, modulates, concats and GLU gate linears fold into the tiled linears
     /// (`linear_fusions`).
     pub fn fuses_linears(&self) -> bool {
         self.linear_fusions && self.tiling == Tiling::Gpu

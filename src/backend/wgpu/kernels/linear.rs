@@ -5,6 +5,7 @@ use super::{Loc, LowerCx, Params};
 use crate::backend::wgpu::device::Gpu;
 use crate::backend::wgpu::glu_pair::PairFold;
 use crate::backend::wgpu::pipelines::{Entry, KernelKey};
+use crate::backend::wgpu::prologue::Scale;
 use crate::backend::wgpu::upload::{self, GpuWeight, Layout};
 use crate::backend::wgpu::variants::{Tiling, Variants};
 use crate::error::Result;
@@ -548,46 +549,70 @@ impl Epilogue {
     }
 }
 
-/// The linear being lowered's fused prologue (`prologue.rs`): a folded modulate's `PRO_MOD`
-/// constant (0 without one), its fields of `LinearParams` and its scale and shift buffers.
+/// The linear being lowered's fused prologue (`prologue.rs`): a folded norm's `PRO_MOD`,
+/// `PRO_SCALE` and `PRO_SHIFT` constants (a `PRO_MOD` of 0 without one), its fields of
+/// `LinearParams` and its scale and shift buffers (stand-ins where it has none).
 struct Prologue {
     kind: u32,
+    scale: u32,
+    shift: u32,
     params: LinearParams,
     bufs: Option<[wgpu::Buffer; 2]>,
 }
 
 impl Prologue {
     fn of(cx: &LowerCx) -> Prologue {
-        let Some(m) = cx.prologues.modulate(cx.current) else {
-            return Prologue { kind: 0, params: LinearParams::default(), bufs: None };
+        let Some(m) = cx.prologues.norm(cx.current) else {
+            return Prologue { kind: 0, scale: 0, shift: 0, params: LinearParams::default(), bufs: None };
         };
         let g = cx.graph;
-        let (xs, scs, shs) = (&g.nodes[m.x].shape, &g.nodes[m.scale].shape, &g.nodes[m.shift].shape);
-        let (sc, sh) = (cx.views.row(m.scale, scs), cx.views.row(m.shift, shs));
+        // A modulate's scale and shift by (batch, row) as the views say; a norm's weight and bias
+        // one row for every row.
+        let at = |v: Option<usize>| match v {
+            Some(v) if m.per_row => {
+                let r = cx.views.row(v, &g.nodes[v].shape);
+                [u(r.offset), u(r.stride_b), u(r.stride_r)]
+            }
+            _ => [0; 3],
+        };
+        let (sc, sh) = (at(m.scale), at(m.shift));
         let params = LinearParams {
-            mod_len: u(xs[1]),
+            mod_len: if m.per_row { u(g.nodes[m.x].shape[1]) } else { 1 },
             mod_eps: m.eps,
-            scale_offset: u(sc.offset),
-            scale_stride_b: u(sc.stride_b),
-            scale_stride_r: u(sc.stride_r),
-            shift_offset: u(sh.offset),
-            shift_stride_b: u(sh.stride_b),
-            shift_stride_r: u(sh.stride_r),
+            scale_offset: sc[0],
+            scale_stride_b: sc[1],
+            scale_stride_r: sc[2],
+            shift_offset: sh[0],
+            shift_stride_b: sh[1],
+            shift_stride_r: sh[2],
             ..Default::default()
         };
         let kind = match m.norm {
             NormKind::Rms => 1,
             NormKind::Layer => 2,
         };
-        Prologue { kind, params, bufs: Some([cx.loc(m.scale).buf().clone(), cx.loc(m.shift).buf().clone()]) }
+        let scale = match m.scale_kind {
+            Scale::OnePlus => 1,
+            Scale::Plain => 2,
+            Scale::None => 0,
+        };
+        let buf = |v: Option<usize>| v.map_or_else(|| cx.dummy.clone(), |v| cx.loc(v).buf().clone());
+        Prologue { kind, scale, shift: m.shift.is_some().into(), params, bufs: Some([buf(m.scale), buf(m.shift)]) }
     }
-    /// `PRO_MOD`, set only where there is a prologue.
+    /// `PRO_MOD`, `PRO_SCALE` and `PRO_SHIFT`, set only where there is a prologue (the last two
+    /// only where they are not a modulate's, the defaults).
     fn consts(&self) -> Vec<(&'static str, u32)> {
         if self.kind == 0 {
-            vec![]
-        } else {
-            vec![("PRO_MOD", self.kind)]
+            return vec![];
         }
+        let mut c = vec![("PRO_MOD", self.kind)];
+        if self.scale != 1 {
+            c.push(("PRO_SCALE", self.scale));
+        }
+        if self.shift != 1 {
+            c.push(("PRO_SHIFT", self.shift));
+        }
+        c
     }
 }
 
