@@ -190,6 +190,14 @@ fn stage_w(c0: u32, k0: u32, lid: u32) {
     BS[kk][cc] = w.x; BS[kk][cc + 1u] = w.y; BS[kk][cc + 2u] = w.z; BS[kk][cc + 3u] = w.w;
 }
 
+// The 4 rows of x (invocation row ty) and the 4 columns of W (column group tx) at k slice row kk.
+fn as4(kk: u32, ty: u32) -> vec4<f32> {
+    return vec4<f32>(AS[kk][ty * 4u], AS[kk][ty * 4u + 1u], AS[kk][ty * 4u + 2u], AS[kk][ty * 4u + 3u]);
+}
+fn bs4(kk: u32, tx: u32) -> vec4<f32> {
+    return vec4<f32>(BS[kk][tx * 4u], BS[kk][tx * 4u + 1u], BS[kk][tx * 4u + 2u], BS[kk][tx * 4u + 3u]);
+}
+
 @compute @workgroup_size(256)
 fn linear_tiled(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let K = P.k;
@@ -207,8 +215,8 @@ fn linear_tiled(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
         stage_w(c0, k0, lid);
         workgroupBarrier();
         for (var kk = 0u; kk < BK; kk = kk + 1u) {
-            let a = vec4<f32>(AS[kk][ty * 4u], AS[kk][ty * 4u + 1u], AS[kk][ty * 4u + 2u], AS[kk][ty * 4u + 3u]);
-            let b = vec4<f32>(BS[kk][tx * 4u], BS[kk][tx * 4u + 1u], BS[kk][tx * 4u + 2u], BS[kk][tx * 4u + 3u]);
+            let a = as4(kk, ty);
+            let b = bs4(kk, tx);
             t[0] = t[0] + a.x * b;
             t[1] = t[1] + a.y * b;
             t[2] = t[2] + a.z * b;
@@ -254,6 +262,11 @@ fn stage_w2(c0: u32, k0: u32, lid: u32) {
     BS2[kk][cc] = w.x; BS2[kk][cc + 1u] = w.y; BS2[kk][cc + 2u] = w.z; BS2[kk][cc + 3u] = w.w;
 }
 
+// As bs4, from W2's tile.
+fn bs2_4(kk: u32, tx: u32) -> vec4<f32> {
+    return vec4<f32>(BS2[kk][tx * 4u], BS2[kk][tx * 4u + 1u], BS2[kk][tx * 4u + 2u], BS2[kk][tx * 4u + 3u]);
+}
+
 // Stores act(a + b2) ⊙ (v + b) if in range (EPI_GLU: 1 + the activation code).
 fn store_pair(row: u32, c: u32, v: f32, a: f32) {
     let n0 = P.n0;
@@ -286,9 +299,9 @@ fn linear_tiled_pair(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invoc
         stage_w2(c0, k0, lid);
         workgroupBarrier();
         for (var kk = 0u; kk < BK; kk = kk + 1u) {
-            let a = vec4<f32>(AS[kk][ty * 4u], AS[kk][ty * 4u + 1u], AS[kk][ty * 4u + 2u], AS[kk][ty * 4u + 3u]);
-            let b = vec4<f32>(BS[kk][tx * 4u], BS[kk][tx * 4u + 1u], BS[kk][tx * 4u + 2u], BS[kk][tx * 4u + 3u]);
-            let b2 = vec4<f32>(BS2[kk][tx * 4u], BS2[kk][tx * 4u + 1u], BS2[kk][tx * 4u + 2u], BS2[kk][tx * 4u + 3u]);
+            let a = as4(kk, ty);
+            let b = bs4(kk, tx);
+            let b2 = bs2_4(kk, tx);
             t[0] = t[0] + a.x * b; t2[0] = t2[0] + a.x * b2;
             t[1] = t[1] + a.y * b; t2[1] = t2[1] + a.y * b2;
             t[2] = t[2] + a.z * b; t2[2] = t2[2] + a.z * b2;
