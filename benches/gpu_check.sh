@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # The GPU check: one script for a machine with a hardware GPU adapter, no network needed, under
 # 10 minutes on one GPU and 16 cores (a global deadline enforces it). Steps, each time-boxed:
-#   1. build      cargo build --release --offline --locked (sgwam, weights_tool) and the release
-#                 `kernels` test binary
+#   1. build      cargo build --release --offline --locked (sgwam, weights_tool), the release
+#                 `kernels` test binary and the `kernels` bench binary
 #   2. adapter    `sgwam devices`: the first hardware adapter (DiscreteGpu / IntegratedGpu /
 #                 VirtualGpu); none is a failure (exit 2) unless --allow-software
 #      conform    the conformance suite (kernels_tests/ops*.rs) on that adapter (SGWAM_DEVICE): the
@@ -16,6 +16,9 @@
 #   3. init       weights_tool init --preset sgwam-2b (random init, 20.2 GB of bf16 on disk: needs
 #                 22 GB free; reused if the folder already holds a bundle)
 #      bench      sgwam bench --bundle it --backend wgpu --mode fast --iters N --json
+#      fusions    the kernel bench's GPU-tiling fusion rows (SGWAM_BENCH_FUSIONS=1): each fused
+#                 linear (modulate or norm inside, concat, GLU pair) against the same ops apart,
+#                 device time and dispatches on this GPU
 #   4. torch      if python has torch, transformers and diffusers: benches/torch_compare.py on
 #                 tiny and small (wgpu backend) and the full-size planner forward on the same
 #                 sgwam-2b bundle; SKIPPED (said so) without them
@@ -34,6 +37,7 @@
 #   --no-build           use the binaries in --bin-dir (default target/release) as they are
 #   --bin-dir DIR        where sgwam and weights_tool are
 #   --kernels-bin PATH   the kernels test binary to run (default: the one step 1 builds)
+#   --kernels-bench PATH the kernels bench binary to run (default: the one step 1 builds)
 #   --conform-filter F   libtest filters for the conformance step (default: every ops*:: module)
 #   --tiers              also run the golden tests once per forced kernel tier
 #   --iters N            timed bench calls (default 3)
@@ -45,7 +49,7 @@ set -uo pipefail
 
 cd "$(dirname "$0")/.."
 REPO=$(pwd)
-ALLOW_SOFTWARE=0 PRESET=sgwam-2b BUNDLE="" BUILD=1 BIN_DIR="$REPO/target/release" KBIN="" TIERS=0 ITERS=3
+ALLOW_SOFTWARE=0 PRESET=sgwam-2b BUNDLE="" BUILD=1 BIN_DIR="$REPO/target/release" KBIN="" KBENCH="" TIERS=0 ITERS=3
 BUDGET=570 TORCH=1 PY="" TPRESETS=tiny,small
 CONFORM_FILTER="ops:: ops_attention_bias:: ops_concat_epilogue:: ops_conv1d:: ops_conv3d:: ops_cpu_sg:: ops_deltanet:: ops_glu_pair:: ops_joint_attention:: ops_precision:: ops_prologue::"
 while [ $# -gt 0 ]; do
@@ -56,6 +60,7 @@ while [ $# -gt 0 ]; do
     --no-build) BUILD=0 ;;
     --bin-dir) BIN_DIR=$(cd "$2" && pwd); shift ;;
     --kernels-bin) KBIN=$2; shift ;;
+    --kernels-bench) KBENCH=$2; shift ;;
     --conform-filter) CONFORM_FILTER=$2; shift ;;
     --tiers) TIERS=1 ;;
     --iters) ITERS=$2; shift ;;
@@ -110,6 +115,7 @@ summary() {
     printf '%-10s %-8s %6s  %s\n' "$s" "$st" "$sec" "$note"
   done
   [ -f "$WORK/bench.txt" ] && { echo; cat "$WORK/bench.txt"; }
+  [ -s "$WORK/fusions.txt" ] && { echo; cat "$WORK/fusions.txt"; }
   [ -f "$WORK/torch.txt" ] && { echo; cat "$WORK/torch.txt"; }
 }
 
@@ -128,7 +134,14 @@ if [ "$BUILD" = 1 ]; then
     KBIN=$(sed -n 's/.*Executable .*(\(.*kernels-[0-9a-f]*\)).*/\1/p' "$LOG/build_tests.log" | tail -1)
     [ "$RC" = 0 ] && [ -z "$KBIN" ] && RC=1
   fi
-  row build "$(status_of $RC)" "$SECS" "$(why $RC)release sgwam, weights_tool, kernels tests${KBIN:+ ($(basename "$KBIN"))}"
+  if [ "$RC" = 0 ]; then
+    b=$SECS
+    run build_bench 240 cargo bench --offline --locked --bench kernels --no-run
+    SECS=$(( SECS + b ))
+    KBENCH=$(sed -n 's/.*Executable benches\/kernels.rs (\(.*kernels-[0-9a-f]*\)).*/\1/p' "$LOG/build_bench.log" | tail -1)
+    [ "$RC" = 0 ] && [ -z "$KBENCH" ] && RC=1
+  fi
+  row build "$(status_of $RC)" "$SECS" "$(why $RC)release sgwam, weights_tool, kernels tests${KBIN:+ ($(basename "$KBIN"))}, kernels bench"
   if [ "$RC" != 0 ]; then echo "build failed: see $LOG/build*.log" >&2; summary; exit 1; fi
 else
   row build SKIPPED 0 "--no-build: $BIN_DIR as it is"
@@ -227,6 +240,17 @@ EOF
   row bench "$(status_of $RC)" "$SECS" "$(why $RC)sgwam bench ${BARGS[*]} --mode fast --iters $ITERS${tot:+: $tot}"
 else
   row bench "NOT RUN" 0 "no bundle"
+fi
+
+# ---- 3b. the fused linears against the same ops apart ------------------------------------------
+if [ -z "$KBENCH" ] || [ ! -x "$KBENCH" ]; then
+  row fusions "NOT RUN" 0 "no kernels bench binary (build it, or --kernels-bench PATH)"
+else
+  run fusions 120 env SGWAM_BENCH_FUSIONS=1 SGWAM_DEVICE="$IDX" "$KBENCH" --bench --test
+  sed -n '/^GPU-tiling linear fusions/,/^$/p' "$LOG/fusions.log" > "$WORK/fusions.txt"
+  n=$(grep -cE ' [0-9]+ +[0-9]+$' "$WORK/fusions.txt")
+  [ "$RC" = 0 ] && [ "$n" = 0 ] && RC=1
+  row fusions "$(status_of $RC)" "$SECS" "$(why $RC)$n fused linears timed against the same ops apart ($WORK/fusions.txt)"
 fi
 
 # ---- 4. PyTorch comparison --------------------------------------------------------------------

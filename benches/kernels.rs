@@ -4,7 +4,9 @@
 //! CPU sgemm from `matrixmultiply`), then criterion groups for the same cases.
 //! `SGWAM_BENCH_QUICK=1` runs a reduced set; `SGWAM_BENCH_ONLY=linear` the cases
 //! whose name contains the string; `SGWAM_BENCH_ROW_BLOCKS=MxKxN,...` times the texture
-//! linears' row blocks instead (`print_row_blocks`).
+//! linears' row blocks instead (`print_row_blocks`); `SGWAM_BENCH_FUSIONS=1` prints the GPU
+//! tiling's fused linears against the same ops apart alone (`print_gpu_fusions`, the GPU check's
+//! fusions step).
 
 use std::time::{Duration, Instant};
 
@@ -809,6 +811,10 @@ fn criterion_benches(c: &mut Criterion) {
     let gpu = WgpuBackend::open(None).expect("a wgpu adapter");
     if let Ok(spec) = std::env::var("SGWAM_BENCH_ROW_BLOCKS") {
         print_row_blocks(&gpu, &spec);
+        return;
+    }
+    if std::env::var("SGWAM_BENCH_FUSIONS").is_ok_and(|v| v == "1") {
+        print_gpu_fusions(&gpu);
         return;
     }
     print_table(&gpu, quick);

@@ -209,6 +209,31 @@ fn a_norm_folds_into_the_linears_that_read_it() {
     }
 }
 
+/// A norm whose x is read in place from a wider value (a slice of its columns, at an offset,
+/// through a reshape too) stays apart where the slice is elided: the tiled linear reads x from the
+/// start of its buffer. The values are right on every variant (TOL_F32).
+#[test]
+fn a_norm_of_a_slice_read_in_place_stays_right() {
+    let (rows, k, n) = (9, 32, 40);
+    for reshaped in [false, true] {
+        let name = format!("norm of a column slice, reshaped {reshaped}");
+        let mut ws = WeightStore::new();
+        let mut rng = Rng::new(hash(&name));
+        rand_weight(&mut ws, &mut rng, "l.weight", &[n, k], DType::F32, 1.0 / (k as f32).sqrt());
+        rand_weight(&mut ws, &mut rng, "norm.weight", &[k], DType::F32, 0.5);
+        let case = Case::build(&name, TOL_F32, ws, |b, ins, rng| {
+            let wide = rand_input(b, ins, rng, "wide", &[1, rows, 3 * k], 1.0);
+            let x = b.slice(wide, 2, k, k).unwrap();
+            let x = if reshaped { b.reshape(x, &[rows, k]).unwrap() } else { x };
+            let w = b.weight("norm.weight", &[k]).unwrap();
+            let h = b.rms_norm(x, Some(w), k, 1e-6, true).unwrap();
+            let y = b.linear(h, "l", n, false).unwrap();
+            b.output("y", y);
+        });
+        case.check();
+    }
+}
+
 /// Computed scale and shift, and values made between the modulate and its linear: the linear
 /// reads scale and shift where the graph has the modulate read them, so the memory plan keeps
 /// them alive until the linear (`late_reads`); the values made in between must not take their
