@@ -653,6 +653,41 @@ fn norm_linear_case(rows: usize, d: usize, n: usize) -> BenchCase {
     }
 }
 
+/// The action expert's output head and Euler step at sgwam-2b's width, without CFG: a linear
+/// over [state ; actions] rows (1 + `tokens`) × d → a, its action rows as the velocity of one
+/// Euler step; with the GPU tiling's fusions, one `linear_tiled` that stores the step
+/// (`epilogue.rs`, `EulerFold`).
+fn euler_linear_case(tokens: usize, d: usize, a: usize) -> BenchCase {
+    let mut rng = Rng::new(19);
+    let mut ws = WeightStore::new();
+    ws.insert_as("l.weight", DType::BF16, &[a, d], &rng.normal_vec(a * d, 0.03));
+    ws.insert_f32("l.bias", &[a], rng.normal_vec(a, 0.1));
+    let mut ins = Tensors::new();
+    let graph = {
+        let mut b = GraphBuilder::new(&ws);
+        let h = input(&mut b, &mut ins, &mut rng, "h", &[1, 1 + tokens, d]);
+        let x = input(&mut b, &mut ins, &mut rng, "x", &[1, tokens, a]);
+        let sigma = input(&mut b, &mut ins, &mut rng, "sigma", &[11]);
+        let y = b.linear(h, "l", a, true).unwrap();
+        let v = b.slice(y, 1, 1, tokens).unwrap();
+        let x = b.euler_step(x, v, sigma, None, 4).unwrap();
+        b.output("x", x);
+        b.finish()
+    };
+    let name = format!("euler+linear {}x{d}x{a} bf16", 1 + tokens);
+    let flops = (2 * (1 + tokens) * d * a + 2 * tokens * a) as f64;
+    BenchCase {
+        name,
+        flops,
+        bytes: (2 * a * d + 4 * (1 + tokens) * d + 12 * tokens * a) as f64,
+        weights: ws,
+        graph,
+        inputs: ins,
+        gemm: None,
+        cpu_ref: true,
+    }
+}
+
 /// The action stream's `[state ; action_in(actions)]` at sgwam-2b's width: the 36 action tokens
 /// (from 32 action dims) after the state token, rebuilt every denoising step.
 fn concat_linear_case(tokens: usize, a: usize, d: usize) -> BenchCase {
@@ -699,8 +734,8 @@ fn glu_pair_case(rows: usize, k: usize, n: usize) -> BenchCase {
     BenchCase { name, flops, bytes: (4 * k * n + 4 * rows * (k + n)) as f64, weights: ws, graph, inputs: ins, gemm: None, cpu_ref: true }
 }
 
-/// The GPU tiling's linear with a modulate or a norm folded in (`prologue.rs`), a concat folded
-/// in (`epilogue.rs`, `ConcatFold`) or a GLU's gate linear beside it (`glu_pair.rs`) against the
+/// The GPU tiling's linear with a modulate or a norm folded in (`prologue.rs`), a concat or an
+/// Euler step folded in (`epilogue.rs`) or a GLU's gate linear beside it (`glu_pair.rs`) against the
 /// same ops with the fusions off (`Variants::linear_fusions`), on the same shapes one after the
 /// other: dispatches and device time. Printed on every adapter; on a CPU adapter these are not the kernels it runs (and they are
 /// not tuned to it), so only the dispatch count there says what a GPU's launch-bound step saves.
@@ -712,6 +747,7 @@ fn print_gpu_fusions(gpu: &WgpuBackend) {
     cases.push(concat_linear_case(36, 32, 1024));
     cases.push(glu_pair_case(64, 1024, 3072));
     cases.push(norm_linear_case(64, 1024, 3072));
+    cases.push(euler_linear_case(36, 1024, 32));
     cases.retain(|c| c.name.contains(only.as_str()));
     if cases.is_empty() {
         return;

@@ -213,6 +213,14 @@ fn golden_e2e_tiny_wgpu() {
     run(Box::new(crate::harness::gpu().clone()), "wgpu", 1e-3);
 }
 
+/// The whole policy on the GPU tiling, whatever the adapter picks: the norms, modulates, GLU
+/// pairs, the action stream's concat and each denoising step's Euler step run inside linears
+/// there (`prologue.rs`, `glu_pair.rs`, `epilogue.rs`).
+#[test]
+fn golden_e2e_tiny_wgpu_gpu_tiling() {
+    run(Box::new(crate::harness::gpu_tiling()), "wgpu gpu tiling", 1e-3);
+}
+
 /// The golden's video noise `[V, C, F', H', W']` (as diffusers' `prepare_latents` draws it; frame
 /// 0 is masked out there) → the future tokens the policy takes, `[V, N_future, C]` packed.
 fn future_noise(c: &Case) -> Vec<f32> {

@@ -19,6 +19,7 @@ mod ops_conv1d;
 mod ops_conv3d;
 mod ops_cpu_sg;
 mod ops_deltanet;
+mod ops_euler_epilogue;
 mod ops_glu_pair;
 mod ops_joint_attention;
 mod ops_precision;

@@ -42,6 +42,17 @@ fn store(row: u32, c: u32, v: f32) {
     if (EPI_ACT != 0u) { o = act(EPI_ACT - 1u, o); }
     var idx = row * N + n0 + c;
     if (EPI_CAT != 0u) { idx = cat_row(row) * N + n0 + c; }
+    if (EPI_EULER != 0u) {
+        // Only the values of v (runs of euler_run, euler_stride apart, from euler_offset), stored
+        // at v's own index j: x + dt·v with x in R and the σ table in GATE.
+        if (idx < P.euler_offset) { return; }
+        let q = idx - P.euler_offset;
+        let r = q % P.euler_stride;
+        if (r >= P.euler_run) { return; }
+        let j = (q / P.euler_stride) * P.euler_run + r;
+        Y[j] = R[j] + (GATE[P.euler_step + 1u] - GATE[P.euler_step]) * o;
+        return;
+    }
     if (EPI_GLU != 0u) {
         o = act(EPI_GLU - 1u, R[idx]) * o;
     } else if (EPI_GATE != 0u) {

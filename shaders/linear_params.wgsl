@@ -20,6 +20,11 @@ override EPI_ACT: u32 = 0u;
 // cat_rows) + cat_lead + r % cat_rows of the output, and the workgroups of the first row tile
 // copy other's cat_other_rows rows (cat_lead a batch) of their columns into the rows before.
 override EPI_CAT: u32 = 0u;
+// EPI_EULER 1 (linear_tiled alone): an Euler step without CFG (epilogue.rs, EulerFold): y's values
+// in v's runs (euler_run values, euler_stride apart, from euler_offset: a slice of y read in place,
+// or all of y) are stored at v's own index j as R[j] + (σ[euler_step + 1] − σ[euler_step])·v,
+// R holding x and GATE the σ table; the others are not stored.
+override EPI_EULER: u32 = 0u;
 override EPI_GATE: u32 = 0u;
 override EPI_GLU: u32 = 0u;
 struct LinearParams {
@@ -50,4 +55,9 @@ struct LinearParams {
     cat_rows: u32,
     cat_lead: u32,
     cat_other_rows: u32,
+    // The folded Euler step (EPI_EULER).
+    euler_step: u32,
+    euler_offset: u32,
+    euler_run: u32,
+    euler_stride: u32,
 }

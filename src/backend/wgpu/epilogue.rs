@@ -16,7 +16,10 @@
 //! is the `b` of a GLU (Qwen3.5's gated attention, o ⊙ sigmoid(gate)) applies it as it stores
 //! its output. One dispatch and one round trip through memory fewer each. The folded node then runs
 //! nothing and aliases the producer's buffer in the memory plan. The kernels compute exactly what
-//! the unfused ones do (the same `act` of `shaders/activation.wgsl`, the same `x + g·y`).
+//! the unfused ones do (the same `act` of `shaders/activation.wgsl`, the same `x + g·y`). With
+//! the GPU tiling alone (`Variants::fuses_linears`), two more fold into `linear_tiled`: a concat
+//! `[other ; y]` written by the linear that makes y (`ConcatFold`), and an Euler step without CFG
+//! stored by the linear that makes its velocity (`EulerFold`).
 
 use crate::graph::{Graph, Op, RopeCfg, RopePairing, Unary};
 
@@ -48,6 +51,21 @@ pub struct ConcatFold {
     pub other: usize,
     pub lead: usize,
     pub rows: usize,
+}
+
+/// An Euler step without CFG folded into the linear that makes its velocity (the GPU tiling
+/// alone: the action expert's output head, every denoising step): the step node `euler`, its x
+/// and σ table and the step; its velocity `v` is the linear's output or a slice of it read in
+/// place (the head's action rows, past the state row). The linear stores `x + (σ[step + 1] −
+/// σ[step])·v` for the values of v alone, at v's own indices, into its buffer, which the Euler
+/// step reads as.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct EulerFold {
+    pub euler: usize,
+    pub v: usize,
+    pub x: usize,
+    pub sigma: usize,
+    pub step: usize,
 }
 
 /// A rope folded into the RMSNorm that makes its x: its cos and sin tables and cfg.
@@ -85,6 +103,8 @@ pub struct Epilogues {
     rope: Vec<Option<RopeFold>>,
     /// Per linear node: the concat it writes its rows into (`find_for`'s `tiled` alone).
     concat: Vec<Option<ConcatFold>>,
+    /// Per linear node: the Euler step it applies (`find_for`'s `tiled` alone).
+    euler: Vec<Option<EulerFold>>,
     /// Per node folded into its producer (an activation, a gated residual, a GLU, a rope, a
     /// concat): that linear, RMSNorm or attention.
     folded_into: Vec<Option<usize>>,
@@ -108,6 +128,7 @@ impl Epilogues {
         let mut glu = vec![None; n];
         let mut rope = vec![None; n];
         let mut concat = vec![None; n];
+        let mut euler = vec![None; n];
         let mut folded_into = vec![None; n];
         let sole = |j: usize| uses[j] == 1 && !outputs.contains(&j);
         let sole_linear = |j: usize| matches!(g.nodes[j].op, Op::Linear { residual: false, .. }) && sole(j);
@@ -189,10 +210,26 @@ impl Epilogues {
                         folded_into[i] = Some(y);
                     }
                 }
+                // x + dt·v with v a linear without residual or another epilogue, read by the step
+                // alone, directly or through a slice read in place that the step alone reads; x
+                // and σ plain buffers made before it (x lives until the step, after the linear).
+                Op::EulerStep { step, cfg: false } if tiled && !outputs.contains(&node.inputs[1]) => {
+                    let (x, v, sigma) = (node.inputs[0], node.inputs[1], node.inputs[2]);
+                    let lin = match g.nodes[v].op {
+                        Op::Slice { .. } if is_view(v) && sole(v) => g.nodes[v].inputs[0],
+                        _ => v,
+                    };
+                    let bare = act[lin].is_none() && gate[lin].is_none() && glu[lin].is_none() && concat[lin].is_none();
+                    let ready = x < lin && sigma < lin && !is_view(x) && !is_view(sigma);
+                    if sole_linear(lin) && bare && ready {
+                        euler[lin] = Some(EulerFold { euler: i, v, x, sigma, step });
+                        folded_into[i] = Some(lin);
+                    }
+                }
                 _ => {}
             }
         }
-        Epilogues { act, gate, glu, rope, concat, folded_into }
+        Epilogues { act, gate, glu, rope, concat, euler, folded_into }
     }
 
     /// The `EPI_ACT` / `NORM_ACT` constant of a linear or RMSNorm node: 0, or 1 + the code of the
@@ -227,6 +264,11 @@ impl Epilogues {
     pub fn grown(&self, g: &Graph) -> Vec<(usize, usize)> {
         let folds = self.concat.iter().enumerate().filter_map(|(l, c)| c.map(|c| (l, c.concat)));
         folds.map(|(l, c)| (l, g.nodes[c].shape.iter().product())).collect()
+    }
+
+    /// The Euler step linear `linear` applies, if any.
+    pub fn euler(&self, linear: usize) -> Option<EulerFold> {
+        self.euler.get(linear).copied().flatten()
     }
 
     /// The rope RMSNorm `norm` applies, if any.

@@ -45,8 +45,9 @@ pub struct Variants {
     /// With `Tiling::Gpu`: the fusions only the tiled linear runs. An AdaLN modulate, RMSNorm or
     /// LayerNorm that linears alone read runs inside each of them, which normalise x's rows as
     /// they load them (`prologue.rs`); a concat `[other ; y]` is written by the linear that makes y, which
-    /// also copies other's rows (`epilogue.rs`, `ConcatFold`); a GLU's gate linear runs inside
-    /// its up linear (`glu_pair.rs`). One dispatch and one round trip through memory fewer each,
+    /// also copies other's rows (`epilogue.rs`, `ConcatFold`); an Euler step without CFG is stored
+    /// by the linear that makes its velocity (`EulerFold`); a GLU's gate linear runs inside its
+    /// up linear (`glu_pair.rs`). One dispatch and one round trip through memory fewer each,
     /// where the action steps are launch-bound.
     pub linear_fusions: bool,
 }
@@ -131,8 +132,8 @@ impl Variants {
         self.subgroups && self.tiling == Tiling::Gpu
     }
 
-    /// Whether norms, modulates, concats and GLU gate linears fold into the tiled linears
-    /// (`linear_fusions`).
+    /// Whether norms, modulates, concats, Euler steps and GLU gate linears fold into the tiled
+    /// linears (`linear_fusions`).
     pub fn fuses_linears(&self) -> bool {
         self.linear_fusions && self.tiling == Tiling::Gpu
     }

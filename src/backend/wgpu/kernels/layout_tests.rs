@@ -160,11 +160,15 @@ fn params_bytes_are_the_struct_fields() {
         cat_rows: 71,
         cat_lead: 73,
         cat_other_rows: 79,
+        euler_step: 83,
+        euler_offset: 89,
+        euler_run: 97,
+        euler_stride: 101,
     };
     let words = Params::of(&p).words;
     let offsets: Vec<usize> = LinearParams::LAYOUT.fields.iter().map(|f| f.offset / 4).collect();
-    assert_eq!(offsets, (0..23).collect::<Vec<_>>());
+    assert_eq!(offsets, (0..27).collect::<Vec<_>>());
     let eps = 0.5f32.to_bits();
-    assert_eq!(words[..23], [3, 5, 7, 11, 13, 17, 1, 0, 23, 29, 31, 37, 41, eps, 43, 47, 53, 59, 61, 67, 71, 73, 79]);
-    assert!(words[23..].iter().all(|&w| w == 0));
+    assert_eq!(words[..27], [3, 5, 7, 11, 13, 17, 1, 0, 23, 29, 31, 37, 41, eps, 43, 47, 53, 59, 61, 67, 71, 73, 79, 83, 89, 97, 101]);
+    assert!(words[27..].iter().all(|&w| w == 0));
 }

@@ -46,6 +46,12 @@ kernel_params! {
         cat_rows: u32,
         cat_lead: u32,
         cat_other_rows: u32,
+        /// A folded Euler step (`EPI_EULER`, `epilogue.rs`'s `EulerFold`; `linear_tiled` alone):
+        /// its step, and where v's values lie in y (`Views::runs`).
+        euler_step: u32,
+        euler_offset: u32,
+        euler_run: u32,
+        euler_stride: u32,
     }
 
     /// The texture linears and `pack_x` (`shaders/linear_cpu_tex.wgsl`): as
@@ -345,10 +351,10 @@ pub fn lower_linear(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&
     // keeps them from any other entry.
     let tiled = matches!(entry, Entry::LinearTiled | Entry::LinearTiledPair);
     let pro = Prologue::of(cx);
-    if (pro.kind != 0 || ep.cat.is_some() || pair.is_some()) && !tiled {
+    if (pro.kind != 0 || ep.cat.is_some() || ep.euler.is_some() || pair.is_some()) && !tiled {
         crate::bail!(
             Unsupported,
-            "{}: a modulate, concat or gate linear folded into a linear that {} cannot apply",
+            "{}: a norm, concat, Euler step or gate linear folded into a linear that {} cannot apply",
             node.name,
             entry.name()
         );
@@ -371,6 +377,10 @@ pub fn lower_linear(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&
             cat_rows: ep.cat.as_ref().map_or(0, |c| c.rows),
             cat_lead: ep.cat.as_ref().map_or(0, |c| c.lead),
             cat_other_rows: ep.cat.as_ref().map_or(0, |c| c.other_rows),
+            euler_step: ep.euler.map_or(0, |e| e[0]),
+            euler_offset: ep.euler.map_or(0, |e| e[1]),
+            euler_run: ep.euler.map_or(0, |e| e[2]),
+            euler_stride: ep.euler.map_or(0, |e| e[3]),
             ..pro.params
         });
         let gx = ch.count.div_ceil(per_group.0);
@@ -424,8 +434,8 @@ fn lower_linear_tex(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&
     let mp = m.next_multiple_of(TEX_ROW_PAD);
     let x_value = node.inputs[0];
     let ep = Epilogue::of(cx, residual.then(|| ins[ins.len() - 1].buf().clone()));
-    if ep.cat.is_some() {
-        crate::bail!(Unsupported, "{}: a concat folded into a texture linear, which cannot write it", node.name);
+    if ep.cat.is_some() || ep.euler.is_some() {
+        crate::bail!(Unsupported, "{}: a concat or Euler step folded into a texture linear, which cannot apply it", node.name);
     }
     // (An x read from its buffer binds a 1 × 1 stand-in: the entry names the texture.)
     let x_buf = reads_x_buffer(m, k, n);
@@ -486,6 +496,9 @@ struct Epilogue {
     gated: bool,
     gate: [u32; 4],
     cat: Option<CatOut>,
+    /// A folded Euler step (`EPI_EULER`): `[step, offset, run, stride]` of v's values in y; its x
+    /// in `r`, its σ table in `g`.
+    euler: Option<[u32; 4]>,
 }
 
 /// Where a linear with a folded concat writes (`EPI_CAT`): y's rows a batch, the other part's
@@ -508,10 +521,19 @@ impl Epilogue {
             gated: false,
             gate: [0; 4],
             cat: None,
+            euler: None,
         };
         if let Some(c) = e.concat(i) {
             let os = &cx.graph.nodes[c.other].shape;
             ep.cat = Some(CatOut { rows: u(c.rows), lead: u(c.lead), other_rows: u(os[0] * os[1]), buf: cx.loc(c.other).buf().clone() });
+        }
+        // A folded Euler step (on a linear without residual or other epilogue) reads its x
+        // through the residual binding and its σ table through the gate's.
+        if let Some(f) = e.euler(i) {
+            let v = cx.views.runs(f.v, &cx.graph.nodes[f.v].shape);
+            ep.r = cx.loc(f.x).buf().clone();
+            ep.g = cx.loc(f.sigma).buf().clone();
+            ep.euler = Some([u(f.step), u(v.offset), u(v.run), u(v.stride)]);
         }
         // A folded GLU (on a linear without residual) reads its a through the residual binding,
         // unless its a is computed in the same dispatch (`glu_pair.rs`: a has no buffer).
@@ -544,6 +566,9 @@ impl Epilogue {
         }
         if self.cat.is_some() {
             c.push(("EPI_CAT", 1));
+        }
+        if self.euler.is_some() {
+            c.push(("EPI_EULER", 1));
         }
         c
     }
