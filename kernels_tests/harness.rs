@@ -117,6 +117,13 @@ pub fn cpu_adapter_kernels(case: &Case) -> (Variants, Option<u32>, Vec<sgwam::ba
     (v, lanes, rows)
 }
 
+/// The dispatches `case` compiles to under variant `v`, and under `v` with the linear fusions off
+/// (`Variants::linear_fusions`): what a fused op saves.
+pub fn fused_and_apart(case: &Case, v: Variants) -> (usize, usize) {
+    let d = |v: Variants| gpu().with_variants(v).compile_exec(&case.graph, &case.weights).unwrap().stats.dispatches;
+    (d(v), d(Variants { linear_fusions: false, ..v }))
+}
+
 /// The kernel entries in a profile's rows.
 pub fn kernel_names(rows: &[sgwam::backend::KernelTime]) -> Vec<&str> {
     rows.iter().map(|r| r.kernel.as_str()).collect()

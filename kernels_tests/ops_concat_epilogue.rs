@@ -4,7 +4,6 @@
 //! lead rows and copies the other part's rows before them; the concat runs nothing.
 
 use crate::harness::*;
-use sgwam::backend::wgpu::Variants;
 use sgwam::graph::*;
 use sgwam::tensor::{DType, Rng};
 use sgwam::weights::WeightStore;
@@ -43,8 +42,7 @@ fn a_concat_folds_into_the_linear_that_makes_its_last_part() {
         // the concat is work of its own (one dispatch for parts of whole vec4 rows, else one a
         // part), as it is on the other tilings (or device copies).
         for v in variants() {
-            let dispatches = |v: Variants| gpu().with_variants(v).compile_exec(&case.graph, &case.weights).unwrap().stats.dispatches;
-            let (fused, apart) = (dispatches(v), dispatches(Variants { linear_fusions: false, ..v }));
+            let (fused, apart) = fused_and_apart(&case, v);
             if v.fuses_linears() {
                 assert!(
                     fused == 3 && apart > fused,

@@ -4,7 +4,6 @@
 //! rows, past the state row), at v's own indices; the step runs nothing.
 
 use crate::harness::*;
-use sgwam::backend::wgpu::Variants;
 use sgwam::tensor::{DType, Rng};
 use sgwam::weights::WeightStore;
 
@@ -43,8 +42,7 @@ fn an_euler_step_folds_into_the_linear_that_makes_its_velocity() {
         case.check();
         // The GPU tiling: one linear a step; apart, each step's Euler step is a dispatch too.
         for v in variants() {
-            let dispatches = |v: Variants| gpu().with_variants(v).compile_exec(&case.graph, &case.weights).unwrap().stats.dispatches;
-            let (fused, apart) = (dispatches(v), dispatches(Variants { linear_fusions: false, ..v }));
+            let (fused, apart) = fused_and_apart(&case, v);
             if v.fuses_linears() {
                 assert!(fused == steps && apart == 2 * steps, "{name} [{}]: {fused} dispatches ({apart} apart)", v.describe());
             } else {
@@ -79,8 +77,8 @@ fn an_euler_step_with_cfg_or_a_shared_velocity_stays_apart() {
         });
         case.check();
         for v in variants().into_iter().filter(|v| v.fuses_linears()) {
-            let dispatches = |v: Variants| gpu().with_variants(v).compile_exec(&case.graph, &case.weights).unwrap().stats.dispatches;
-            assert_eq!(dispatches(v), dispatches(Variants { linear_fusions: false, ..v }), "{name} [{}]: nothing folds", v.describe());
+            let (fused, apart) = fused_and_apart(&case, v);
+            assert_eq!(fused, apart, "{name} [{}]: nothing folds", v.describe());
         }
     }
 }

@@ -4,16 +4,9 @@
 //! linear runs nothing and has no buffer.
 
 use crate::harness::*;
-use sgwam::backend::wgpu::Variants;
 use sgwam::graph::*;
 use sgwam::tensor::{DType, Rng};
 use sgwam::weights::WeightStore;
-
-/// The dispatches of `case` under variant `v`, and with the linear fusions off.
-fn dispatches(case: &Case, v: Variants) -> (usize, usize) {
-    let d = |v: Variants| gpu().with_variants(v).compile_exec(&case.graph, &case.weights).unwrap().stats.dispatches;
-    (d(v), d(Variants { linear_fusions: false, ..v }))
-}
 
 /// x (a SiLU of an input, so computed) → act(x W_aᵀ (+ b_a)) ⊙ (x W_bᵀ (+ b_b)) → a down linear
 /// with x as its residual, as the MLP runs it, against the CPU reference on every variant
@@ -51,7 +44,7 @@ fn a_glu_gate_linear_runs_inside_its_up_linear() {
         // The GPU tiling: the SiLU, the pair and the down linear; the gate linear is a dispatch
         // of its own with the fusions off and on the other tilings.
         for v in variants() {
-            let (fused, apart) = dispatches(&case, v);
+            let (fused, apart) = fused_and_apart(&case, v);
             if v.fuses_linears() {
                 assert!(fused == 3 && apart == 4, "{name} [{}]: the gate runs inside the up linear: {fused} ({apart} apart)", v.describe());
             } else {
@@ -85,7 +78,7 @@ fn a_glu_pair_that_cannot_fold_stays_two_linears() {
         });
         case.check();
         for v in variants().into_iter().filter(|v| v.fuses_linears()) {
-            let (fused, apart) = dispatches(&case, v);
+            let (fused, apart) = fused_and_apart(&case, v);
             assert_eq!(fused, apart, "{name} [{}]: nothing folds", v.describe());
         }
     }

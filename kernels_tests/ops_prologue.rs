@@ -3,7 +3,6 @@
 //! shifted as the AdaLN modulate, the RMSNorm or the LayerNorm does; the norm runs nothing.
 
 use crate::harness::*;
-use sgwam::backend::wgpu::Variants;
 use sgwam::graph::*;
 use sgwam::tensor::{DType, Rng, Tensor};
 use sgwam::weights::WeightStore;
@@ -80,9 +79,8 @@ fn modulate_folds_into_the_linear_that_reads_it() {
         case.check();
         // One dispatch fewer where the variant folds it (the GPU tiling), the same elsewhere.
         for v in variants() {
-            let dispatches = |v: Variants| gpu().with_variants(v).compile_exec(&case.graph, &case.weights).unwrap().stats.dispatches as i64;
-            let apart = dispatches(Variants { linear_fusions: false, ..v });
-            assert_eq!(apart - dispatches(v), v.fuses_linears() as i64, "{name} [{}]: the modulate runs inside the linear", v.describe());
+            let (fused, apart) = fused_and_apart(&case, v);
+            assert_eq!(apart - fused, usize::from(v.fuses_linears()), "{name} [{}]: the modulate runs inside the linear", v.describe());
         }
     }
 }
@@ -112,9 +110,8 @@ fn a_modulate_read_by_two_linears_folds_into_both() {
         });
         case.check();
         for v in variants() {
-            let dispatches = |v: Variants| gpu().with_variants(v).compile_exec(&case.graph, &case.weights).unwrap().stats.dispatches;
             let fewer = usize::from(v.fuses_linears() && !also_added);
-            let (fused, apart) = (dispatches(v), dispatches(Variants { linear_fusions: false, ..v }));
+            let (fused, apart) = fused_and_apart(&case, v);
             assert_eq!(fused, apart - fewer, "{name} [{}]: {fused} dispatches ({apart} apart)", v.describe());
         }
     }
@@ -193,8 +190,7 @@ fn a_norm_folds_into_the_linears_that_read_it() {
         case.check();
         // The GPU tiling: the norm runs inside each linear (and the gate inside the up linear).
         for v in variants() {
-            let dispatches = |v: Variants| gpu().with_variants(v).compile_exec(&case.graph, &case.weights).unwrap().stats.dispatches;
-            let (fused, apart) = (dispatches(v), dispatches(Variants { linear_fusions: false, ..v }));
+            let (fused, apart) = fused_and_apart(&case, v);
             let want = match readers {
                 Readers::One => 2,
                 Readers::Two => 4,
