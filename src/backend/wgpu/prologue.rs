@@ -89,6 +89,8 @@ impl Prologues {
             }
             is_view(x)
         };
+        // Per norm node that folds: what each of its linears applies.
+        let mut folds = vec![None; n];
         for (m, node) in g.nodes.iter().enumerate() {
             if read[m] == 0 || !only_linears[m] || outputs.contains(&m) || node.inputs.first().is_none_or(|&x| viewed(x)) {
                 continue;
@@ -122,13 +124,16 @@ impl Prologues {
                 }
                 _ => None,
             };
-            let Some(f) = fold else { continue };
-            for (l, reader) in g.nodes.iter().enumerate() {
-                if reader.inputs.first() == Some(&m) {
-                    p.norm[l] = Some(f);
-                }
+            if let Some(f) = fold {
+                folds[m] = Some(f);
+                p.alias[m] = Some(f.x);
             }
-            p.alias[m] = Some(f.x);
+        }
+        // Every reader of a folding norm is a linear reading it as x.
+        for (l, reader) in g.nodes.iter().enumerate() {
+            if let Some(&m) = reader.inputs.first() {
+                p.norm[l] = folds[m];
+            }
         }
         p
     }

@@ -44,11 +44,11 @@ pub struct Variants {
     pub flash: bool,
     /// With `Tiling::Gpu`: the fusions only the tiled linear runs. An AdaLN modulate, RMSNorm or
     /// LayerNorm that linears alone read runs inside each of them, which normalise x's rows as
-    /// they load them (`prologue.rs`); a concat `[other ; y]` is written by the linear that makes y, which
-    /// also copies other's rows (`epilogue.rs`, `ConcatFold`); an Euler step without CFG is stored
-    /// by the linear that makes its velocity (`EulerFold`); a GLU's gate linear runs inside its
-    /// up linear (`glu_pair.rs`). One dispatch and one round trip through memory fewer each,
-    /// where the action steps are launch-bound.
+    /// they load them (`prologue.rs`); a concat `[other ; y]` is written by the linear that makes
+    /// y, which also copies other's rows (`epilogue.rs`, `ConcatFold`); an Euler step without CFG
+    /// is stored by the linear that makes its velocity (`EulerFold`); a GLU's gate linear runs
+    /// inside its up linear (`glu_pair.rs`). One dispatch and one round trip through memory fewer
+    /// each, where the action steps are launch-bound.
     pub linear_fusions: bool,
 }
 

@@ -395,7 +395,7 @@ pub fn lower_linear(cx: &mut LowerCx, node: &Node, shapes: &[&[usize]], ins: &[&
         if tiled {
             // The tiled linears read these bindings whether or not they fuse anything (the pair
             // neither a residual, a gate nor a concat's other part).
-            let [sc, sh] = pro.bufs.clone().unwrap_or_else(|| [cx.dummy.clone(), cx.dummy.clone()]);
+            let [sc, sh] = pro.bufs.clone();
             binds.extend([(12, sc), (13, sh)]);
         }
         if let Some((wa, ba)) = &pair {
@@ -582,13 +582,14 @@ struct Prologue {
     scale: u32,
     shift: u32,
     params: LinearParams,
-    bufs: Option<[wgpu::Buffer; 2]>,
+    bufs: [wgpu::Buffer; 2],
 }
 
 impl Prologue {
     fn of(cx: &LowerCx) -> Prologue {
         let Some(m) = cx.prologues.norm(cx.current) else {
-            return Prologue { kind: 0, scale: 0, shift: 0, params: LinearParams::default(), bufs: None };
+            let bufs = [cx.dummy.clone(), cx.dummy.clone()];
+            return Prologue { kind: 0, scale: 0, shift: 0, params: LinearParams::default(), bufs };
         };
         let g = cx.graph;
         // A modulate's scale and shift by (batch, row) as the views say; a norm's weight and bias
@@ -622,7 +623,7 @@ impl Prologue {
             Scale::None => 0,
         };
         let buf = |v: Option<usize>| v.map_or_else(|| cx.dummy.clone(), |v| cx.loc(v).buf().clone());
-        Prologue { kind, scale, shift: m.shift.is_some().into(), params, bufs: Some([buf(m.scale), buf(m.shift)]) }
+        Prologue { kind, scale, shift: m.shift.is_some().into(), params, bufs: [buf(m.scale), buf(m.shift)] }
     }
     /// `PRO_MOD`, `PRO_SCALE` and `PRO_SHIFT`, set only where there is a prologue (the last two
     /// only where they are not a modulate's, the defaults).
